@@ -1,0 +1,368 @@
+"""The scene-specific joint estimator: frozen ViT features -> fusion -> heatmaps -> (x, y, NDC depth).
+
+Paper layout (METHOD.md section 4): DINOv2-B/14-reg4 and FiT3D-S/14-reg4 patch features at 40x64
+(input 560x896), a 3x3 conv per branch, concat, two 3x3 convs -> F (512 ch); three x2 upsamplings with
+residual blocks -> one heatmap per joint, resized to the render resolution; soft-argmax -> pixels;
+a depth MLP (F sampled at each estimated joint + x, y, joint index) -> NDC depth.
+
+Optional extra branch (``cnn_branch``, on in `tiny()`): a small from-scratch CNN on the raw image. The
+tiny random backbones see the image at stride 14 and carry little; the CNN branch gives the head
+fine, trainable features. With it on, the fusion grid is the CNN's grid and the ViT features are
+bilinearly resized onto it.
+
+Pixel convention (shared with the render set): pixel column i covers x in [i, i+1) and its centre is
+x = i + 0.5; so x = 0 is the left image edge and x = W the right edge (same for y, rows, top edge).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, replace
+from typing import Optional, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from anymole_core.estimator import backbones as bb
+
+BRANCH_NAMES = ("dinov2", "fit3d")
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Everything that shapes a `JointEstimator` (serialisable into the saved head's metadata)."""
+
+    num_joints: int
+    render_hw: tuple[int, int] = (320, 512)  # output pixel frame (H, W): heatmaps and coordinates
+    dinov2: Optional[bb.ViTConfig] = field(default_factory=bb.full_dinov2_vitb14_reg4)
+    fit3d: Optional[bb.ViTConfig] = field(default_factory=bb.full_fit3d_small_reg4)
+    backbone_hw: tuple[int, int] = (560, 896)  # images are resized to this before the ViTs (x14)
+    branch_channels: int = 256  # output of each branch's 3x3 conv
+    fused_channels: int = 512  # F
+    head_channels: tuple[int, int, int] = (256, 128, 64)  # after each x2 upsampling
+    depth_hidden: tuple[int, ...] = (512, 128, 32)  # (fused + 3) -> hidden... -> 1
+    cnn_branch: bool = False
+    cnn_channels: tuple[int, ...] = (32, 64, 128)  # one stride-2 stage each: grid = render / 2**len
+    seed: int = 0  # head init; random (tiny) backbones use seed + 1 and seed + 2
+
+    @staticmethod
+    def full(num_joints: int, render_hw: tuple[int, int] = (320, 512)) -> "EstimatorConfig":
+        """The paper's estimator (needs the published backbone weights)."""
+        return EstimatorConfig(num_joints=num_joints, render_hw=tuple(render_hw))
+
+    @staticmethod
+    def tiny(num_joints: int, render_hw: tuple[int, int] = (128, 208)) -> "EstimatorConfig":
+        """CPU default: tiny random backbones of the same code, plus the raw-image CNN branch."""
+        h, w = render_hw
+        bh, bw = max(14, round(h / 14) * 14), max(14, round(w / 14) * 14)
+        return EstimatorConfig(
+            num_joints=num_joints,
+            render_hw=(h, w),
+            dinov2=bb.tiny_dinov2(),
+            fit3d=bb.tiny_fit3d(),
+            backbone_hw=(bh, bw),
+            branch_channels=32,
+            fused_channels=64,
+            head_channels=(48, 32, 16),
+            depth_hidden=(64, 32, 16),
+            cnn_branch=True,
+            cnn_channels=(24, 48, 64),
+        )
+
+    def with_(self, **changes) -> "EstimatorConfig":
+        return replace(self, **changes)
+
+    def backbone_cfgs(self) -> dict[str, bb.ViTConfig]:
+        return {n: c for n, c in (("dinov2", self.dinov2), ("fit3d", self.fit3d)) if c is not None}
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "EstimatorConfig":
+        d = dict(d)
+        for k in BRANCH_NAMES:
+            if d.get(k) is not None:
+                d[k] = bb.ViTConfig(**d[k])
+        for k in ("render_hw", "backbone_hw", "head_channels", "depth_hidden", "cnn_channels"):
+            d[k] = tuple(d[k])
+        return EstimatorConfig(**d)
+
+
+# ----------------------------------------------------------------------------- pure functions
+
+
+def pixel_centres(n: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """Centres i + 0.5 of n pixels (pixel i covers [i, i+1))."""
+    return torch.arange(n, device=device, dtype=dtype) + 0.5
+
+
+def soft_argmax(heatmaps: torch.Tensor) -> torch.Tensor:
+    """[B,J,H,W] logits -> [B,J,2] expected (x_px, y_px) under softmax over each map.
+
+    Pixel-centre convention: a map peaked at column i, row r gives (i + 0.5, r + 0.5).
+    """
+    b, j, h, w = heatmaps.shape
+    p = torch.softmax(heatmaps.reshape(b, j, h * w).float(), dim=-1).reshape(b, j, h, w)
+    x = (p.sum(2) * pixel_centres(w, heatmaps.device)).sum(-1)
+    y = (p.sum(3) * pixel_centres(h, heatmaps.device)).sum(-1)
+    return torch.stack((x, y), dim=-1)
+
+
+def sample_at_pixels(feat: torch.Tensor, xy: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
+    """Bilinearly sample [B,C,h,w] features (covering the whole image) at [B,J,2] pixel coords -> [B,J,C].
+
+    With align_corners=False the feature map's extent is the image's, so pixel x maps to 2x/W - 1.
+    """
+    h, w = image_hw
+    g = torch.stack((xy[..., 0] * (2.0 / w) - 1.0, xy[..., 1] * (2.0 / h) - 1.0), dim=-1)
+    s = F.grid_sample(feat, g[:, :, None, :].to(feat.dtype), mode="bilinear", padding_mode="border",
+                      align_corners=False)
+    return s[..., 0].transpose(1, 2)
+
+
+def _groups(c: int) -> int:
+    for g in (8, 4, 2):
+        if c % g == 0:
+            return g
+    return 1
+
+
+def conv_norm_act(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
+        nn.GroupNorm(_groups(cout), cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+class ResBlock(nn.Module):
+    """Two 3x3 convs with GroupNorm (batch-size independent: training and single-frame use agree)."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(c, c, 3, padding=1, bias=False)
+        self.norm1 = nn.GroupNorm(_groups(c), c)
+        self.conv2 = nn.Conv2d(c, c, 3, padding=1, bias=False)
+        self.norm2 = nn.GroupNorm(_groups(c), c)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.relu(self.norm1(self.conv1(x)), inplace=True)
+        return F.relu(x + self.norm2(self.conv2(y)), inplace=True)
+
+
+class ImageCNN(nn.Module):
+    """From-scratch CNN on the raw image: stride-2 stages, each conv + residual block."""
+
+    def __init__(self, channels: Sequence[int]):
+        super().__init__()
+        stages, cin = [], 3
+        for c in channels:
+            stages.append(nn.Sequential(conv_norm_act(cin, c, stride=2), ResBlock(c)))
+            cin = c
+        self.stages = nn.Sequential(*stages)
+        self.out_channels = cin
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.stages(x * 2.0 - 1.0)
+
+
+class UpStage(nn.Module):
+    """x2 bilinear upsampling, 3x3 conv to the new width, residual block."""
+
+    def __init__(self, cin: int, cout: int):
+        super().__init__()
+        self.conv = conv_norm_act(cin, cout)
+        self.res = ResBlock(cout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+        return self.res(self.conv(x))
+
+
+class DepthMLP(nn.Module):
+    def __init__(self, cin: int, hidden: Sequence[int]):
+        super().__init__()
+        layers, c = [], cin
+        for hdim in hidden:
+            layers += [nn.Linear(c, hdim), nn.ReLU(inplace=True)]
+            c = hdim
+        layers.append(nn.Linear(c, 1))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)[..., 0]
+
+
+# ----------------------------------------------------------------------------- the estimator
+
+
+class JointEstimator(nn.Module):
+    """images [B,H,W,3] in 0..1 -> [B,J,3] (x_px, y_px, ndc_depth) in the render pixel frame.
+
+    Backbones (attributes ``dinov2`` / ``fit3d``) are frozen and never trained or saved with the head;
+    everything else is "the head". Pass loaded backbones for the full model; without them each
+    configured backbone gets deterministic random weights (tiny CPU mode), so rebuilding the same
+    config rebuilds the same backbone.
+    """
+
+    def __init__(self, cfg: EstimatorConfig, backbones: Optional[dict[str, bb.VisionTransformer]] = None):
+        super().__init__()
+        if cfg.num_joints < 1:
+            raise ValueError("num_joints must be >= 1")
+        self.cfg = cfg
+        backbones = dict(backbones or {})
+        bcfgs = cfg.backbone_cfgs()
+        if not bcfgs and not cfg.cnn_branch:
+            raise ValueError("the estimator needs at least one backbone or the CNN branch")
+        for bh in cfg.backbone_hw:
+            if bh % 14:
+                raise ValueError(f"backbone_hw {cfg.backbone_hw} must be multiples of 14")
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            for i, (name, vc) in enumerate(bcfgs.items()):
+                m = backbones.get(name)
+                if m is None:
+                    m = bb.VisionTransformer(vc).init_random(cfg.seed + 1 + i)
+                setattr(self, name, bb.freeze(m))
+            self.branch_names = tuple(bcfgs)
+            self.proj = nn.ModuleDict(
+                {n: conv_norm_act(bcfgs[n].embed_dim, cfg.branch_channels) for n in bcfgs}
+            )
+            cin = cfg.branch_channels * len(bcfgs)
+            if cfg.cnn_branch:
+                self.cnn = ImageCNN(cfg.cnn_channels)
+                self.cnn_proj = conv_norm_act(self.cnn.out_channels, cfg.branch_channels)
+                cin += cfg.branch_channels
+            self.fuse = nn.Sequential(conv_norm_act(cin, cfg.fused_channels),
+                                      conv_norm_act(cfg.fused_channels, cfg.fused_channels))
+            ups, c = [], cfg.fused_channels
+            for hc in cfg.head_channels:
+                ups.append(UpStage(c, hc))
+                c = hc
+            self.up = nn.Sequential(*ups)
+            self.to_heatmap = nn.Conv2d(c, cfg.num_joints, 1)
+            self.depth_mlp = DepthMLP(cfg.fused_channels + 3, cfg.depth_hidden)
+
+    # -- helpers ------------------------------------------------------------------------------
+
+    def train(self, mode: bool = True) -> "JointEstimator":
+        super().train(mode)
+        for n in self.branch_names:
+            getattr(self, n).eval()  # frozen backbones stay in eval mode
+        return self
+
+    def backbone_modules(self) -> dict[str, bb.VisionTransformer]:
+        return {n: getattr(self, n) for n in self.branch_names}
+
+    def head_state_dict(self) -> dict[str, torch.Tensor]:
+        """Trainable part only (what `save_head` writes)."""
+        skip = tuple(n + "." for n in self.branch_names)
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(skip)}
+
+    def backbone_fingerprint(self) -> str:
+        """sha256 over the backbone weights, so a head is never reused on other backbone weights."""
+        h = hashlib.sha256()
+        for n in self.branch_names:
+            for k, v in getattr(self, n).state_dict().items():
+                h.update(f"{n}.{k}:{tuple(v.shape)}".encode())
+                h.update(v.detach().float().cpu().contiguous().numpy().tobytes())
+        return h.hexdigest()
+
+    def _to_render(self, images: torch.Tensor) -> torch.Tensor:
+        """[B,H,W,3] 0..1 -> [B,3,h,w] at the render resolution (resized if the input differs)."""
+        if images.ndim != 4 or images.shape[-1] != 3:
+            raise ValueError(f"expected images [B,H,W,3], got {tuple(images.shape)}")
+        x = images.permute(0, 3, 1, 2).float()
+        if tuple(x.shape[-2:]) != tuple(self.cfg.render_hw):
+            x = F.interpolate(x, size=tuple(self.cfg.render_hw), mode="bilinear", antialias=True,
+                              align_corners=False)
+        return x
+
+    @torch.no_grad()
+    def backbone_features(self, images: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Frozen features, one [B,C,h,w] per backbone (cacheable: they depend on pixels only)."""
+        if not self.branch_names:
+            return ()
+        x = bb.preprocess(images, self.cfg.backbone_hw)
+        return tuple(getattr(self, n).patch_features(x) for n in self.branch_names)
+
+    def fusion_hw(self) -> tuple[int, int]:
+        if self.cfg.cnn_branch:
+            s = 2 ** len(self.cfg.cnn_channels)
+            h, w = self.cfg.render_hw
+            return (-(-h // s), -(-w // s))
+        return (self.cfg.backbone_hw[0] // 14, self.cfg.backbone_hw[1] // 14)
+
+    # -- forward ------------------------------------------------------------------------------
+
+    def fused(self, feats: Sequence[torch.Tensor], images: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """F: per-branch 3x3 conv, concat, two 3x3 convs (on the fusion grid)."""
+        if len(feats) != len(self.branch_names):
+            raise ValueError(f"expected {len(self.branch_names)} backbone features, got {len(feats)}")
+        hw = self.fusion_hw()
+        parts = []
+        for n, f in zip(self.branch_names, feats):
+            if tuple(f.shape[-2:]) != hw:
+                f = F.interpolate(f, size=hw, mode="bilinear", align_corners=False)
+            parts.append(self.proj[n](f))
+        if self.cfg.cnn_branch:
+            if images is None:
+                raise ValueError("the CNN branch needs the images as well as the cached features")
+            c = self.cnn(self._to_render(images))
+            if tuple(c.shape[-2:]) != hw:
+                c = F.interpolate(c, size=hw, mode="bilinear", align_corners=False)
+            parts.append(self.cnn_proj(c))
+        return self.fuse(torch.cat(parts, dim=1))
+
+    def heatmaps(self, fused: torch.Tensor) -> torch.Tensor:
+        """F -> [B,J,H,W] logits at the render resolution."""
+        hm = self.to_heatmap(self.up(fused))
+        if tuple(hm.shape[-2:]) != tuple(self.cfg.render_hw):
+            hm = F.interpolate(hm, size=tuple(self.cfg.render_hw), mode="bilinear", align_corners=False)
+        return hm
+
+    def depth(self, fused: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+        """NDC depth from F sampled at the (detached) estimated joints + (x/W, y/H, j/(J-1))."""
+        b, j, _ = xy.shape
+        h, w = self.cfg.render_hw
+        xy = xy.detach()
+        s = sample_at_pixels(fused, xy, (h, w))
+        idx = torch.arange(j, device=xy.device, dtype=s.dtype) / max(1, j - 1)
+        extra = torch.stack((xy[..., 0] / w, xy[..., 1] / h, idx.expand(b, j)), dim=-1).to(s.dtype)
+        return self.depth_mlp(torch.cat((s, extra), dim=-1))
+
+    def forward_from_features(self, feats: Sequence[torch.Tensor],
+                              images: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Cached backbone features (+ the images when the CNN branch is on) -> [B,J,3]."""
+        f = self.fused(feats, images)
+        xy = soft_argmax(self.heatmaps(f))
+        return torch.cat((xy, self.depth(f, xy)[..., None]), dim=-1)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.forward_from_features(self.backbone_features(images), images)
+
+    @torch.no_grad()
+    def predict(self, images: torch.Tensor, batch: int = 16) -> torch.Tensor:
+        """Eval-mode inference in chunks: [N,H,W,3] -> [N,J,3] on the CPU."""
+        was = self.training
+        self.eval()
+        dev = next(self.parameters()).device
+        out = [self(images[i:i + batch].to(dev)).cpu() for i in range(0, len(images), batch)]
+        self.train(was)
+        return torch.cat(out) if out else torch.zeros(0, self.cfg.num_joints, 3)
+
+
+def build_estimator(cfg: EstimatorConfig, backbone_dir=None) -> JointEstimator:
+    """The estimator with published backbones loaded from `backbone_dir` (raises ModelFileMissing),
+    or with deterministic random backbones when `backbone_dir` is None (tiny CPU mode)."""
+    loaded = None
+    if backbone_dir is not None:
+        loaded = {n: bb.load_backbone(backbone_dir, c) for n, c in cfg.backbone_cfgs().items()}
+    return JointEstimator(cfg, loaded)
+
+
+def config_json(cfg: EstimatorConfig) -> str:
+    return json.dumps(cfg.to_dict(), sort_keys=True)

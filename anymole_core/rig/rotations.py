@@ -1,0 +1,245 @@
+"""Rotation toolkit in torch: quaternions are (w, x, y, z), any leading batch shape, differentiable.
+
+Conventions used everywhere in the pack:
+- a quaternion q rotates a vector v as q * v * q^-1;
+- composition follows FK: global[child] = global[parent] * local[child] (apply the right one first);
+- Euler angles are *intrinsic* in the order written (BVH's "Zrotation Xrotation Yrotation" is order
+  "ZXY": R = Rz @ Rx @ Ry), which equals extrinsic rotations in the reversed order.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+Tensor = torch.Tensor
+
+_AXES = {"X": 0, "Y": 1, "Z": 2}
+
+
+def quat_identity(shape: tuple[int, ...] = (), dtype=torch.float32, device=None) -> Tensor:
+    q = torch.zeros(*shape, 4, dtype=dtype, device=device)
+    q[..., 0] = 1.0
+    return q
+
+
+def quat_normalize(q: Tensor, eps: float = 1e-12) -> Tensor:
+    return q / q.norm(dim=-1, keepdim=True).clamp_min(eps)
+
+
+def quat_conjugate(q: Tensor) -> Tensor:
+    return torch.cat([q[..., :1], -q[..., 1:]], dim=-1)
+
+
+def quat_inverse(q: Tensor) -> Tensor:
+    """Inverse of any non-zero quaternion (conjugate over squared norm)."""
+    return quat_conjugate(q) / (q * q).sum(-1, keepdim=True).clamp_min(1e-24)
+
+
+def quat_mul(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product a * b (apply b first, then a)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        dim=-1,
+    )
+
+
+def quat_rotate(q: Tensor, v: Tensor) -> Tensor:
+    """Rotate vectors v [...,3] by unit quaternions q [...,4] (broadcasting)."""
+    u, v = torch.broadcast_tensors(q[..., 1:], v)
+    w = q[..., :1]
+    t = 2.0 * torch.linalg.cross(u, v, dim=-1)
+    return v + w * t + torch.linalg.cross(u, t, dim=-1)
+
+
+def quat_to_matrix(q: Tensor) -> Tensor:
+    """Unit quaternion -> rotation matrix [...,3,3]."""
+    q = quat_normalize(q)
+    w, x, y, z = q.unbind(-1)
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    m = torch.stack(
+        [
+            1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
+            2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
+            2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy),
+        ],
+        dim=-1,
+    )
+    return m.reshape(q.shape[:-1] + (3, 3))
+
+
+def matrix_to_quat(m: Tensor) -> Tensor:
+    """Rotation matrix [...,3,3] -> unit quaternion with w >= 0 (numerically stable branch choice)."""
+    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    # Four candidate (unnormalised) quaternions, each well conditioned in its own region.
+    cands = torch.stack(
+        [
+            torch.stack([1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01], -1),
+            torch.stack([m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20], -1),
+            torch.stack([m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21], -1),
+            torch.stack([m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22], -1),
+        ],
+        dim=-2,
+    )
+    # The largest of (trace, m00, m11, m22) picks the branch (trace competes against the diagonals).
+    score = torch.stack([m00 + m11 + m22, m00 - m11 - m22, m11 - m00 - m22, m22 - m00 - m11], -1)
+    idx = score.argmax(-1)
+    q = torch.gather(cands, -2, idx[..., None, None].expand(idx.shape + (1, 4))).squeeze(-2)
+    q = quat_normalize(q)
+    return torch.where(q[..., :1] < 0, -q, q)
+
+
+def axis_angle_to_quat(aa: Tensor) -> Tensor:
+    """Axis-angle vectors [...,3] (angle = norm, radians) -> quaternions; smooth at zero."""
+    angle = aa.norm(dim=-1, keepdim=True)
+    half = 0.5 * angle
+    # sin(half)/angle, with its Taylor series near 0 so the gradient stays finite.
+    small = angle < 1e-6
+    safe = torch.where(small, torch.ones_like(angle), angle)
+    k = torch.where(small, 0.5 - angle * angle / 48.0, torch.sin(half) / safe)
+    return torch.cat([torch.cos(half), aa * k], dim=-1)
+
+
+def quat_to_axis_angle(q: Tensor) -> Tensor:
+    """Unit quaternion -> axis-angle [...,3] with angle in [0, pi] (shortest representative)."""
+    q = quat_normalize(q)
+    q = torch.where(q[..., :1] < 0, -q, q)
+    v = q[..., 1:]
+    s = v.norm(dim=-1, keepdim=True)
+    angle = 2.0 * torch.atan2(s, q[..., :1])
+    small = s < 1e-8
+    k = torch.where(small, 2.0 / q[..., :1].clamp_min(1e-12), angle / torch.where(small, torch.ones_like(s), s))
+    return v * k
+
+
+def rot6d_to_matrix(d6: Tensor) -> Tensor:
+    """6D rotation (first two matrix columns, Zhou et al. 2019) -> rotation matrix by Gram-Schmidt."""
+    a1, a2 = d6[..., :3], d6[..., 3:]
+    b1 = F.normalize(a1, dim=-1)
+    b2 = F.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1)
+    b3 = torch.linalg.cross(b1, b2, dim=-1)
+    return torch.stack([b1, b2, b3], dim=-1)
+
+
+def matrix_to_rot6d(m: Tensor) -> Tensor:
+    return torch.cat([m[..., :, 0], m[..., :, 1]], dim=-1)
+
+
+def quat_to_rot6d(q: Tensor) -> Tensor:
+    return matrix_to_rot6d(quat_to_matrix(q))
+
+
+def rot6d_to_quat(d6: Tensor) -> Tensor:
+    return matrix_to_quat(rot6d_to_matrix(d6))
+
+
+def _axis_quat(axis: int, angle: Tensor) -> Tensor:
+    half = 0.5 * angle
+    q = torch.zeros(angle.shape + (4,), dtype=angle.dtype, device=angle.device)
+    q[..., 0] = torch.cos(half)
+    q[..., 1 + axis] = torch.sin(half)
+    return q
+
+
+def _check_order(order: str) -> str:
+    order = order.upper()
+    if len(order) != 3 or any(c not in _AXES for c in order):
+        raise ValueError(f"Euler order must be three of X/Y/Z, got {order!r}")
+    return order
+
+
+def euler_to_quat(angles: Tensor, order: str = "ZXY", degrees: bool = False) -> Tensor:
+    """Intrinsic Euler angles [...,3] (angles[...,i] about axis order[i]) -> quaternion.
+
+    R = R_order[0](a0) @ R_order[1](a1) @ R_order[2](a2); any order, including repeated axes (ZXZ).
+    """
+    order = _check_order(order)
+    if degrees:
+        angles = angles * (math.pi / 180.0)
+    q = _axis_quat(_AXES[order[0]], angles[..., 0])
+    for i in (1, 2):
+        q = quat_mul(q, _axis_quat(_AXES[order[i]], angles[..., i]))
+    return q
+
+
+def quat_to_euler(q: Tensor, order: str = "ZXY", degrees: bool = False) -> Tensor:
+    """Quaternion -> intrinsic Euler angles in `order` (inverse of euler_to_quat for Tait-Bryan orders).
+
+    Uses the rotation matrix; at gimbal lock the third angle is set to 0 and the first absorbs it.
+    """
+    order = _check_order(order)
+    if len(set(order)) != 3:
+        raise ValueError("quat_to_euler supports Tait-Bryan orders (three distinct axes)")
+    m = quat_to_matrix(q)
+    i, j, k = (_AXES[c] for c in order)
+    # Sign of the permutation (i, j, k): +1 for cyclic (XYZ, YZX, ZXY), -1 otherwise.
+    sign = 1.0 if (j - i) % 3 == 1 else -1.0
+    # For R = Ri(a) Rj(b) Rk(c): R[i,k] = sign * sin(b).
+    sb = (sign * m[..., i, k]).clamp(-1.0, 1.0)
+    b = torch.asin(sb)
+    a = torch.atan2(-sign * m[..., j, k], m[..., k, k])
+    c = torch.atan2(-sign * m[..., i, j], m[..., i, i])
+    lock = sb.abs() > 1.0 - 1e-7
+    if bool(lock.any()):
+        a_lock = torch.atan2(sign * m[..., k, j], m[..., j, j])
+        a = torch.where(lock, a_lock, a)
+        c = torch.where(lock, torch.zeros_like(c), c)
+    out = torch.stack([a, b, c], dim=-1)
+    if degrees:
+        out = out * (180.0 / math.pi)
+    return out
+
+
+def quat_dot(a: Tensor, b: Tensor) -> Tensor:
+    return (a * b).sum(-1)
+
+
+def slerp(q0: Tensor, q1: Tensor, t: Tensor | float, shortest: bool = True) -> Tensor:
+    """Spherical linear interpolation along the shortest arc (q and -q are the same rotation)."""
+    q0 = quat_normalize(q0)
+    q1 = quat_normalize(q1)
+    t = torch.as_tensor(t, dtype=q0.dtype, device=q0.device)
+    if t.dim() > 0 and t.shape[-1] != 1:
+        t = t[..., None]
+    d = quat_dot(q0, q1)[..., None]
+    if shortest:
+        q1 = torch.where(d < 0, -q1, q1)
+        d = d.abs()
+    d = d.clamp(-1.0, 1.0)
+    theta = torch.acos(d)
+    s = torch.sin(theta)
+    near = s < 1e-6
+    s_safe = torch.where(near, torch.ones_like(s), s)
+    w0 = torch.where(near, 1.0 - t, torch.sin((1.0 - t) * theta) / s_safe)
+    w1 = torch.where(near, t, torch.sin(t * theta) / s_safe)
+    return quat_normalize(w0 * q0 + w1 * q1)
+
+
+def quat_continuity(q: Tensor, dim: int = 0) -> Tensor:
+    """Flip signs along `dim` (time) so consecutive quaternions have a non-negative dot product."""
+    q = q.movedim(dim, 0)
+    if q.shape[0] < 2:
+        return q.movedim(0, dim)
+    dots = (q[1:] * q[:-1]).sum(-1)
+    flips = torch.cumprod(torch.where(dots < 0, -1.0, 1.0).to(q.dtype), dim=0)
+    signs = torch.cat([torch.ones_like(flips[:1]), flips], dim=0)
+    return (q * signs[..., None]).movedim(0, dim)
+
+
+def quat_angle(a: Tensor, b: Tensor) -> Tensor:
+    """Geodesic angle (radians) between rotations a and b, sign-invariant."""
+    d = quat_dot(quat_normalize(a), quat_normalize(b)).abs().clamp(max=1.0)
+    return 2.0 * torch.acos(d)

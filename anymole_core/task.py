@@ -1,0 +1,128 @@
+"""The in-betweening task: which frames are known (context + keyframes) and which are generated."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .errors import TaskError
+from .rig.skeleton import Character, Motion
+
+
+@dataclass(frozen=True, eq=False)
+class Task:
+    """motion: the input motion (ground truth where it has one) at `fps`; frames 0..n_context-1 are the
+    context; `keyframes` are sorted frame indices after the context; everything between the last context
+    frame and the last keyframe that is not a keyframe is generated (and scored)."""
+
+    character: Character
+    motion: Motion
+    n_context: int
+    keyframes: tuple[int, ...]
+    has_ground_truth: bool = True
+
+    @property
+    def fps(self) -> float:
+        return self.motion.fps
+
+    @property
+    def end_frame(self) -> int:
+        return self.keyframes[-1]
+
+    @property
+    def num_frames(self) -> int:
+        """Frames of the in-betweened result: 0..last keyframe."""
+        return self.end_frame + 1
+
+    @property
+    def known_frames(self) -> np.ndarray:
+        return np.array(sorted(set(range(self.n_context)) | set(self.keyframes)), dtype=np.int64)
+
+    @property
+    def generated_frames(self) -> np.ndarray:
+        known = set(self.known_frames.tolist())
+        return np.array([f for f in range(self.n_context, self.end_frame + 1) if f not in known], dtype=np.int64)
+
+    def gaps(self) -> list[tuple[int, int]]:
+        """(a, b) pairs of consecutive known frames with generated frames strictly between them."""
+        anchors = [self.n_context - 1] + list(self.keyframes)
+        return [(a, b) for a, b in zip(anchors[:-1], anchors[1:]) if b - a > 1]
+
+    def frame_times(self, frames: Sequence[int] | np.ndarray) -> np.ndarray:
+        return np.asarray(frames, dtype=np.float64) / self.fps
+
+
+def make_task(
+    character: Character,
+    motion: Motion,
+    n_context: int = 61,
+    keyframe_interval: Optional[int] = 30,
+    keyframes: Optional[Sequence[int]] = None,
+    num_keyframes: Optional[int] = None,
+    loop: bool = False,
+    has_ground_truth: bool = True,
+) -> Task:
+    """Build and check a task. Default: the paper's 2 s context at 30 fps and a keyframe every second.
+
+    Either an explicit keyframe list or an interval (keyframes n_context-1+k*interval while they fit,
+    or exactly `num_keyframes` of them). `loop=True` repeats a cyclic clip to reach the needed length.
+    """
+    motion.check_skeleton(character.skeleton)
+    if n_context < 2:
+        raise TaskError(f"the context needs at least 2 frames, got {n_context}")
+    t = motion.num_frames
+    if keyframes is not None and len(keyframes) > 0:
+        kf = [int(k) for k in keyframes]
+    else:
+        if not keyframe_interval or keyframe_interval < 2:
+            raise TaskError(f"keyframe interval must be at least 2 frames, got {keyframe_interval}")
+        start = n_context - 1
+        if num_keyframes:
+            kf = [start + keyframe_interval * (i + 1) for i in range(num_keyframes)]
+        else:
+            avail = t if not loop else t
+            kf = [start + keyframe_interval * (i + 1) for i in range(max((avail - 1 - start) // keyframe_interval, 0))]
+            if not kf:
+                kf = [start + keyframe_interval]
+    if sorted(kf) != kf or len(set(kf)) != len(kf):
+        raise TaskError(f"keyframes must be strictly increasing, got {kf}")
+    if kf[0] <= n_context - 1:
+        raise TaskError(f"the first keyframe ({kf[0]}) must come after the context (frames 0..{n_context - 1})")
+    need = kf[-1] + 1
+    if need > t:
+        if loop:
+            motion = loop_motion(motion, need)
+        else:
+            fit = max((t - n_context) // max(keyframe_interval or 1, 1), 0)
+            raise TaskError(
+                f"the task needs {need} frames (context {n_context}, last keyframe {kf[-1]}) but the motion has {t} "
+                f"({t / motion.fps:.2f} s at {motion.fps:g} fps); with this context at most {fit} keyframe(s) of "
+                f"interval {keyframe_interval} fit, or shorten the context, or enable looping for a cyclic clip")
+    return Task(character=character, motion=motion, n_context=int(n_context), keyframes=tuple(kf),
+                has_ground_truth=has_ground_truth)
+
+
+def loop_motion(motion: Motion, num_frames: int) -> Motion:
+    """Repeat a cyclic clip to `num_frames`, carrying the root's displacement so it keeps walking.
+
+    The last frame of a cyclic clip equals its first (glTF loops), so each cycle appends frames 1..T-1
+    with the root translation offset by the per-cycle displacement.
+    """
+    r, tr = motion.rotations, motion.translations
+    T = r.shape[0]
+    if T < 2:
+        raise TaskError("cannot loop a motion of fewer than 2 frames")
+    step = tr[-1] - tr[0]
+    # Only the horizontal drift of moving joints (roots) accumulates; static offsets have zero drift.
+    rots, trs = [r], [tr]
+    n = T
+    k = 1
+    while n < num_frames:
+        rots.append(r[1:])
+        trs.append(tr[1:] + k * step)
+        n += T - 1
+        k += 1
+    return Motion(np.concatenate(rots)[:num_frames], np.concatenate(trs)[:num_frames], motion.fps,
+                  motion.name + "(looped)")
