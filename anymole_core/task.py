@@ -95,11 +95,18 @@ def make_task(
         if loop:
             motion = loop_motion(motion, need)
         else:
-            fit = max((t - n_context) // max(keyframe_interval or 1, 1), 0)
-            raise TaskError(
-                f"the task needs {need} frames (context {n_context}, last keyframe {kf[-1]}) but the motion has {t} "
-                f"({t / motion.fps:.2f} s at {motion.fps:g} fps); with this context at most {fit} keyframe(s) of "
-                f"interval {keyframe_interval} fit, or shorten the context, or enable looping for a cyclic clip")
+            have = f"the task needs {need} frames (context {n_context}, last keyframe {kf[-1]}) but the motion has " \
+                   f"{t} ({t / motion.fps:.2f} s at {motion.fps:g} fps)"
+            if keyframes is not None and len(keyframes) > 0:
+                ok = [k for k in kf if k <= t - 1]
+                hint = (f"keyframes must be at most frame {t - 1}" + (f" (these fit: {ok})" if ok else ""))
+            else:
+                fit = max((t - n_context) // max(keyframe_interval, 1), 0)
+                max_ctx = t - keyframe_interval
+                hint = (f"with this context at most {fit} keyframe(s) of interval {keyframe_interval} fit"
+                        + (f"; a context of at most {max_ctx} frames leaves room for one" if max_ctx >= 2 else "")
+                        + "; or use a shorter interval")
+            raise TaskError(f"{have}: {hint}, or shorten the context, or enable looping for a cyclic clip")
     return Task(character=character, motion=motion, n_context=int(n_context), keyframes=tuple(kf),
                 has_ground_truth=has_ground_truth)
 

@@ -1,0 +1,79 @@
+"""Character and motion files: BVH and glTF 2.0 (.gltf/.glb), read and written without any SDK.
+
+`load_character` / `save_motion` dispatch on the extension; every problem with a file is a
+`FormatError` naming the file and what is wrong.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Optional
+
+from ..errors import FormatError
+from ..rig.skeleton import Character, Motion
+from ..rig.resample import resample_motion
+from .bone_mesh import bone_mesh, joint_side, part_color
+from .bvh import BvhLayout, read_bvh, read_bvh_layout, write_bvh
+from .gltf import read_gltf, write_glb, write_gltf
+
+SUPPORTED = (".bvh", ".gltf", ".glb")
+_HINT = "supported: .bvh .gltf .glb; convert FBX to GLB in Blender (File > Export > glTF 2.0)"
+
+__all__ = [
+    "load_character", "save_motion", "read_bvh", "write_bvh", "read_bvh_layout", "BvhLayout",
+    "read_gltf", "write_glb", "write_gltf", "bone_mesh", "joint_side", "part_color",
+    "SUPPORTED",
+]
+
+
+def _ext(path: Path) -> str:
+    ext = path.suffix.lower()
+    if ext not in SUPPORTED:
+        raise FormatError(path, f"unsupported file type {ext or '(no extension)'!r}; {_HINT}")
+    return ext
+
+
+def load_character(path: str | os.PathLike, clip: Optional[str] = None,
+                   fps: Optional[float] = 30.0) -> tuple[Character, Motion]:
+    """Load a character and one motion from .bvh/.gltf/.glb.
+
+    BVH characters get a generated bone mesh; their motion is resampled to `fps` (None keeps the
+    file's rate). glTF clips are resampled to `fps` (30 when None); `clip` picks one by name (default:
+    the first). A file without animation gives a one-frame rest pose.
+    """
+    path = Path(path)
+    ext = _ext(path)
+    if fps is not None and not fps > 0:
+        raise FormatError(path, f"fps must be positive, got {fps}")
+    if ext == ".bvh":
+        char, motion = read_bvh(path)
+        if clip not in (None, "", "bvh"):
+            raise FormatError(path, f"no clip named {clip!r}; a BVH file has one clip: 'bvh'")
+        if fps is not None:
+            motion = resample_motion(motion, fps)
+        char = Character(skeleton=char.skeleton, meshes=(bone_mesh(char.skeleton),), name=char.name,
+                         source=char.source, clips={"bvh": motion})
+        return char, motion
+    char = read_gltf(path, fps=30.0 if fps is None else fps)
+    if not char.clips:
+        if clip not in (None, ""):
+            raise FormatError(path, f"no clip named {clip!r}: the file has no animation")
+        return char, char.skeleton.rest_pose().replace(fps=30.0 if fps is None else fps, name="rest")
+    if clip in (None, ""):
+        return char, next(iter(char.clips.values()))
+    if clip not in char.clips:
+        raise FormatError(path, f"no clip named {clip!r}; clips: {', '.join(char.clips)}")
+    return char, char.clips[clip]
+
+
+def save_motion(path: str | os.PathLike, character: Character, motion: Motion, overwrite: bool = False,
+                clip_name: str = "anymole") -> Path:
+    """Write `motion` on `character` to .bvh (skeleton + motion) or .glb/.gltf (character + clip)."""
+    path = Path(path)
+    ext = _ext(path)
+    if ext == ".bvh":
+        return write_bvh(path, character.skeleton, motion, overwrite=overwrite)
+    if ext == ".glb":
+        return write_glb(path, character, motion, clip_name=clip_name, overwrite=overwrite)
+    return write_gltf(path, character, motion, clip_name=clip_name, overwrite=overwrite)

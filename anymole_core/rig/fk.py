@@ -79,16 +79,16 @@ def global_transforms(fk: FKResult) -> Tensor:
 def skeleton_tensors(skeleton: Skeleton, dtype=torch.float32, device=None) -> dict:
     return {
         "parents": skeleton.parents,
-        "scales": torch.as_tensor(skeleton.rest_scales, dtype=dtype, device=device),
+        "scales": torch.tensor(skeleton.rest_scales, dtype=dtype, device=device),
     }
 
 
 def motion_fk(skeleton: Skeleton, motion: Motion, dtype=torch.float64, device=None) -> FKResult:
     """FK of a whole Motion handle (torch result)."""
     motion.check_skeleton(skeleton)
-    r = torch.as_tensor(motion.rotations, dtype=dtype, device=device)
-    t = torch.as_tensor(motion.translations, dtype=dtype, device=device)
-    s = torch.as_tensor(skeleton.rest_scales, dtype=dtype, device=device)
+    r = torch.tensor(motion.rotations, dtype=dtype, device=device)
+    t = torch.tensor(motion.translations, dtype=dtype, device=device)
+    s = torch.tensor(skeleton.rest_scales, dtype=dtype, device=device)
     return forward_kinematics(skeleton.parents, r, t, s)
 
 
@@ -102,8 +102,8 @@ def fk_numpy(skeleton: Skeleton, motion: Motion) -> tuple[np.ndarray, np.ndarray
 def skinning_weights_dense(mesh: SkinnedMesh, num_joints: int, dtype=torch.float32, device=None) -> Tensor:
     """[V,J] dense weight matrix, so skinning is one matrix product instead of a gather per influence."""
     w = torch.zeros(mesh.num_vertices, num_joints, dtype=dtype, device=device)
-    jn = torch.as_tensor(mesh.joints, device=device)
-    wt = torch.as_tensor(mesh.weights, dtype=dtype, device=device)
+    jn = torch.tensor(mesh.joints, device=device)
+    wt = torch.tensor(mesh.weights, dtype=dtype, device=device)
     w.scatter_add_(1, jn, wt)
     return w
 
@@ -128,7 +128,7 @@ def skin_character_meshes(skeleton: Skeleton, meshes, fk: FKResult) -> list[Tens
     out = []
     for mesh in meshes:
         w = skinning_weights_dense(mesh, skeleton.num_joints, dtype=g.dtype, device=g.device)
-        v = torch.as_tensor(mesh.vertices, dtype=g.dtype, device=g.device)
-        ib = torch.as_tensor(mesh.inverse_bind, dtype=g.dtype, device=g.device)
+        v = torch.tensor(mesh.vertices, dtype=g.dtype, device=g.device)
+        ib = torch.tensor(mesh.inverse_bind, dtype=g.dtype, device=g.device)
         out.append(linear_blend_skinning(v, w, g, ib))
     return out

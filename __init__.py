@@ -1,0 +1,20 @@
+"""ComfyUI entry point of the AnyMoLe node pack (classic node API).
+
+ComfyUI imports this folder from custom_nodes/ as a package under the folder's own name, without
+putting the folder on sys.path; the folder is appended to sys.path (at the end, so it shadows
+nothing, notably not ComfyUI's own `nodes` module) so the nodes can import `anymole_core`.
+"""
+
+import os
+import sys
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+if _HERE not in sys.path:
+    sys.path.append(_HERE)
+
+if __package__:  # imported as a package: ComfyUI's loader (or a tool walking up from tests/)
+    from .nodes import NODE_CLASS_MAPPINGS, NODE_DISPLAY_NAME_MAPPINGS
+else:  # imported as a plain module by path (a test collector, never ComfyUI): the folder is on sys.path
+    from nodes import NODE_CLASS_MAPPINGS, NODE_DISPLAY_NAME_MAPPINGS
+
+__all__ = ["NODE_CLASS_MAPPINGS", "NODE_DISPLAY_NAME_MAPPINGS"]

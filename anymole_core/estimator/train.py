@@ -1,0 +1,223 @@
+"""Training the estimator's head on plain tensors, and saving/loading the head as safetensors.
+
+Loss (METHOD.md section 4): MSE on (x_px, y_px, ndc_depth * H/2), weighted per sample (keyframes w=3).
+Adam with a one-cycle schedule, grad-clip 4. Augmentation: integer shifts of +-shift_px (targets
+shifted by the same pixels; the uncovered border repeats the edge pixels) and colour jitter. Frozen
+backbone features are computed once and cached when no augmentation changes pixels.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Optional, Union
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from anymole_core.errors import AnymoleError, FormatError
+from anymole_core.estimator.head import EstimatorConfig, JointEstimator
+from anymole_core.progress import CancelFn, ProgressFn, check, report
+
+
+def estimator_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor, render_h: int) -> torch.Tensor:
+    """Per-sample weighted MSE on (x, y, depth * H/2): every term in pixels."""
+    scale = torch.tensor([1.0, 1.0, render_h / 2.0], device=pred.device, dtype=pred.dtype)
+    per = ((pred - target) * scale).square().mean(dim=(1, 2))
+    w = weights.to(per.dtype)
+    return (per * w).sum() / w.sum().clamp_min(1e-12)
+
+
+def shift_batch(images: torch.Tensor, targets: torch.Tensor, max_px: int, gen: torch.Generator):
+    """Integer-shift each [H,W,3] image by (dx, dy) in [-max_px, max_px]; targets move by the same."""
+    if max_px <= 0:
+        return images, targets
+    b, h, w, _ = images.shape
+    d = torch.randint(-max_px, max_px + 1, (b, 2), generator=gen)
+    out = torch.empty_like(images)
+    for i in range(b):
+        dx, dy = int(d[i, 0]), int(d[i, 1])
+        # source index of each output pixel, clamped: the border repeats the edge
+        ys = (torch.arange(h) - dy).clamp(0, h - 1)
+        xs = (torch.arange(w) - dx).clamp(0, w - 1)
+        out[i] = images[i].index_select(0, ys.to(images.device)).index_select(1, xs.to(images.device))
+    t = targets.clone()
+    t[..., 0] += d[:, 0, None].to(t)
+    t[..., 1] += d[:, 1, None].to(t)
+    return out, t
+
+
+def colour_jitter(images: torch.Tensor, strength: float, gen: torch.Generator) -> torch.Tensor:
+    """Random brightness, contrast, saturation (factors 1 +- strength) and a small per-channel gain."""
+    if strength <= 0:
+        return images
+    b = images.shape[0]
+
+    def f(*shape):
+        return (1.0 + strength * (2 * torch.rand(b, *shape, generator=gen) - 1)).to(images)
+
+    x = images * f(1, 1, 1)
+    m = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = (x - m) * f(1, 1, 1) + m
+    g = x.mean(dim=3, keepdim=True)
+    x = (x - g) * f(1, 1, 1) + g
+    x = x * (1.0 + 0.3 * strength * (2 * torch.rand(b, 1, 1, 3, generator=gen) - 1)).to(images)
+    return x.clamp(0, 1)
+
+
+def train_estimator(
+    model: JointEstimator,
+    images: torch.Tensor,
+    targets: torch.Tensor,
+    weights: Optional[torch.Tensor] = None,
+    *,
+    steps: int,
+    batch: int = 32,
+    lr: float = 3e-4,
+    pct_start: float = 0.3,
+    grad_clip: float = 4.0,
+    shift_px: Optional[int] = None,
+    jitter: float = 0.2,
+    seed: int = 0,
+    progress: Optional[ProgressFn] = None,
+    cancel: Optional[CancelFn] = None,
+) -> tuple[JointEstimator, list[float]]:
+    """Train the head of `model` in place on images [N,H,W,3] 0..1 and targets [N,J,3] (x_px, y_px, ndc).
+
+    `images` must be at the model's render resolution (targets are in its pixels). shift_px None means
+    the research code's +-30 px scaled to the render height (30 * H / 320); 0 turns shifts off. With
+    shift_px == 0 and jitter == 0 backbone features are computed once and cached. Returns the model
+    (left in eval mode) and the per-step loss.
+    """
+    cfg = model.cfg
+    n, h, w, c = images.shape
+    if (h, w) != tuple(cfg.render_hw) or c != 3:
+        raise AnymoleError(f"training images are {h}x{w}x{c}; the estimator expects {cfg.render_hw} RGB")
+    if targets.shape != (n, cfg.num_joints, 3):
+        raise AnymoleError(f"targets {tuple(targets.shape)} do not match {n} images x {cfg.num_joints} joints x 3")
+    if n == 0 or steps < 1:
+        raise AnymoleError("training needs at least one image and one step")
+    weights = torch.ones(n) if weights is None else weights.reshape(n).float()
+    if shift_px is None:
+        shift_px = int(round(30 * h / 320))
+    dev = next(p for p in model.parameters() if p.requires_grad).device
+    images = images.float()
+    targets = targets.float()
+    gen = torch.Generator().manual_seed(seed)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=lr)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=pct_start)
+    augment = shift_px > 0 or jitter > 0
+    cache = None
+    if not augment and model.branch_names:
+        chunks = []
+        for i in range(0, n, 16):
+            check(cancel)
+            chunks.append(model.backbone_features(images[i:i + 16].to(dev)))
+        cache = tuple(torch.cat([ch[k] for ch in chunks]) for k in range(len(model.branch_names)))
+    bsz = min(batch, n)
+    curve: list[float] = []
+    order = torch.randperm(n, generator=gen)
+    pos = 0
+    model.train()
+    for step in range(steps):
+        check(cancel)
+        if pos + bsz > n:
+            order, pos = torch.randperm(n, generator=gen), 0
+        idx = order[pos:pos + bsz]
+        pos += bsz
+        x, t, wt = images[idx], targets[idx], weights[idx]
+        if augment:
+            x, t = shift_batch(x, t, shift_px, gen)
+            x = colour_jitter(x, jitter, gen)
+        x, t, wt = x.to(dev), t.to(dev), wt.to(dev)
+        feats = tuple(f[idx.to(f.device)] for f in cache) if cache is not None else model.backbone_features(x)
+        pred = model.forward_from_features(feats, x)
+        loss = estimator_loss(pred, t, wt, h)
+        if not torch.isfinite(loss):
+            from anymole_core.errors import OptimisationError
+
+            raise OptimisationError(f"estimator loss became {loss.item()} at step {step}; lower lr")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, grad_clip)
+        opt.step()
+        sched.step()
+        curve.append(float(loss.detach()))
+        report(progress, step + 1, steps)
+    model.eval()
+    return model, curve
+
+
+# ----------------------------------------------------------------------------- head files
+
+_META_KIND = "anymole.estimator_head.v1"
+
+
+def save_head(model: JointEstimator, path: Union[str, Path]) -> Path:
+    """Write the trainable head (no backbone weights) + its config and backbone fingerprint, atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.head_state_dict().items()}
+    meta = {
+        "kind": _META_KIND,
+        "config": json.dumps(model.cfg.to_dict(), sort_keys=True),
+        "backbone_fingerprint": model.backbone_fingerprint(),
+    }
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata=meta)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def read_head_config(path: Union[str, Path]) -> EstimatorConfig:
+    """The EstimatorConfig stored in a head file (to rebuild the model before `load_head`)."""
+    meta = _read_meta(Path(path))
+    return EstimatorConfig.from_dict(json.loads(meta["config"]))
+
+
+def _read_meta(path: Path) -> dict:
+    if not path.is_file():
+        raise FormatError(path, "estimator head file not found")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+    except Exception as e:  # noqa: BLE001
+        raise FormatError(path, f"not a safetensors file: {e}") from e
+    if meta.get("kind") != _META_KIND:
+        raise FormatError(path, "not an AnyMoLe estimator head")
+    return meta
+
+
+def load_head(path: Union[str, Path], model: Optional[JointEstimator] = None,
+              backbone_dir=None) -> JointEstimator:
+    """Load a saved head into `model` (or into a new model built from the file's config; its backbones
+    are then loaded from `backbone_dir`, or random-deterministic if None). Refuses a head trained on
+    other backbone weights or another config. Returns the model in eval mode."""
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    meta = _read_meta(path)
+    cfg = EstimatorConfig.from_dict(json.loads(meta["config"]))
+    if model is None:
+        from anymole_core.estimator.head import build_estimator
+
+        model = build_estimator(cfg, backbone_dir)
+    elif model.cfg != cfg:
+        raise FormatError(path, "head was saved for a different estimator config")
+    if meta.get("backbone_fingerprint") != model.backbone_fingerprint():
+        raise FormatError(path, "head was trained on different backbone weights")
+    sd = load_file(str(path))
+    want = model.head_state_dict()
+    if set(sd) != set(want):
+        raise FormatError(path, "head tensors do not match the estimator")
+    model.load_state_dict({**model.state_dict(), **sd}, strict=True)
+    return model.eval()

@@ -1,0 +1,442 @@
+"""BVH (Biovision hierarchy) reading and writing, with no third-party parser.
+
+Conventions (the same as the independent `bvhio` package, checked in tests):
+- a joint's rotation channels, in file order, are intrinsic Euler angles in degrees
+  ("Zrotation Xrotation Yrotation" is R = Rz @ Rx @ Ry);
+- position channels (on roots or any other joint) *replace* the OFFSET component they name;
+- local transform = T(translation) R(rotation); End Sites are kept in `skeleton.end_sites` (joint
+  index -> offset) for writing back, they are not joints.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from ..errors import FormatError
+from ..rig.rotations import quat_to_euler
+from ..rig.skeleton import Character, Motion, Skeleton
+from ._util import atomic_write, q_axis, q_continuity, q_mul, q_normalize
+
+_AX = {"X": 0, "Y": 1, "Z": 2}
+_POS = {"xposition": "Xposition", "yposition": "Yposition", "zposition": "Zposition"}
+_ROT = {"xrotation": "Xrotation", "yrotation": "Yrotation", "zrotation": "Zrotation"}
+_SCALE = {"xscale", "yscale", "zscale"}
+
+
+@dataclass
+class BvhLayout:
+    """What a BVH file says beyond the Skeleton: each joint's channel list, in file order."""
+
+    channels: list[tuple[str, ...]] = field(default_factory=list)
+    frame_time: float = 1.0 / 30.0
+
+
+# ----------------------------------------------------------------------------- reading
+
+class _Tokens:
+    """Whitespace tokens with line numbers, so errors can say where the file went wrong."""
+
+    def __init__(self, path: Path, lines: list[str]):
+        self.path = path
+        self.toks: list[tuple[str, int]] = []
+        for ln, line in enumerate(lines, 1):
+            for t in line.split():
+                self.toks.append((t, ln))
+        self.i = 0
+
+    def error(self, problem: str) -> FormatError:
+        ln = self.toks[min(self.i, len(self.toks) - 1)][1] if self.toks else 0
+        return FormatError(self.path, f"{problem} (line {ln})")
+
+    def peek(self) -> Optional[str]:
+        return self.toks[self.i][0] if self.i < len(self.toks) else None
+
+    def next(self, what: str) -> str:
+        if self.i >= len(self.toks):
+            raise FormatError(self.path, f"file is truncated: expected {what} but the file ended")
+        t = self.toks[self.i][0]
+        self.i += 1
+        return t
+
+    def expect(self, word: str) -> None:
+        t = self.next(repr(word))
+        if t.upper() != word.upper():
+            self.i -= 1
+            raise self.error(f"expected {word!r} but found {t!r}")
+
+    def number(self, what: str) -> float:
+        t = self.next(what)
+        try:
+            v = float(t)
+        except ValueError:
+            self.i -= 1
+            raise self.error(f"expected a number for {what} but found {t!r}") from None
+        if not math.isfinite(v):
+            self.i -= 1
+            raise self.error(f"{what} is not a finite number ({t!r})")
+        return v
+
+    def rest_of_line(self) -> str:
+        """Joint names may contain spaces: take every token left on the current line (minus '{')."""
+        if self.i >= len(self.toks):
+            raise FormatError(self.path, "file is truncated: expected a joint name")
+        ln = self.toks[self.i][1]
+        parts = []
+        while self.i < len(self.toks) and self.toks[self.i][1] == ln and self.toks[self.i][0] != "{":
+            parts.append(self.toks[self.i][0])
+            self.i += 1
+        return " ".join(parts)
+
+
+def _parse_hierarchy(tk: _Tokens):
+    names: list[str] = []
+    parents: list[int] = []
+    offsets: list[list[float]] = []
+    channels: list[tuple[str, ...]] = []
+    end_sites: dict[int, np.ndarray] = {}
+
+    def offset() -> list[float]:
+        tk.expect("OFFSET")
+        return [tk.number("OFFSET x"), tk.number("OFFSET y"), tk.number("OFFSET z")]
+
+    def joint(parent: int) -> None:
+        name = tk.rest_of_line() or f"joint{len(names)}"
+        tk.expect("{")
+        idx = len(names)
+        names.append(name)
+        parents.append(parent)
+        offsets.append(offset())
+        chans: tuple[str, ...] = ()
+        if (tk.peek() or "").upper() == "CHANNELS":
+            tk.next("CHANNELS")
+            t = tk.next("channel count")
+            if not t.isdigit():
+                tk.i -= 1
+                raise tk.error(f"joint {name!r}: CHANNELS needs a count, found {t!r}")
+            n = int(t)
+            got = []
+            for k in range(n):
+                c = tk.next(f"channel {k + 1} of {n} for joint {name!r}")
+                cl = c.lower()
+                if cl in _POS:
+                    got.append(_POS[cl])
+                elif cl in _ROT:
+                    got.append(_ROT[cl])
+                elif cl in _SCALE:
+                    got.append(c[0].upper() + "scale")
+                else:
+                    tk.i -= 1
+                    raise tk.error(f"joint {name!r}: CHANNELS {n} lists {k} channel names, then {c!r} "
+                                   "(wrong channel count or unknown channel)")
+            chans = tuple(got)
+        channels.append(chans)
+        while True:
+            t = tk.next(f"'}}' closing joint {name!r}")
+            tu = t.upper()
+            if tu == "}":
+                return
+            if tu == "JOINT":
+                joint(idx)
+            elif tu == "END":
+                tk.expect("Site")
+                tk.expect("{")
+                end_sites[idx] = np.asarray(offset(), np.float64)
+                tk.expect("}")
+            else:
+                tk.i -= 1
+                raise tk.error(f"unexpected {t!r} inside joint {name!r}")
+
+    tk.expect("HIERARCHY")
+    if (tk.peek() or "").upper() != "ROOT":
+        raise tk.error("expected ROOT after HIERARCHY")
+    while (tk.peek() or "").upper() == "ROOT":
+        tk.next("ROOT")
+        joint(-1)
+    return names, parents, offsets, channels, end_sites
+
+
+def _parse(path: Path):
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except FileNotFoundError:
+        raise FormatError(path, "file not found") from None
+    except OSError as e:
+        raise FormatError(path, f"cannot read file: {e}") from None
+    lines = text.splitlines()
+    # Split at the MOTION line: the hierarchy is tokenised, the frame block is parsed in bulk.
+    mline = next((i for i, l in enumerate(lines) if l.strip().upper().startswith("MOTION")), None)
+    tk = _Tokens(path, lines if mline is None else lines[:mline])
+    if not tk.toks:
+        raise FormatError(path, "file is empty")
+    names, parents, offsets, channels, end_sites = _parse_hierarchy(tk)
+    if tk.peek() is not None:
+        raise tk.error(f"unexpected {tk.peek()!r} after the hierarchy (expected MOTION)")
+    if mline is None:
+        raise FormatError(path, "file is truncated: no MOTION section")
+    # Header: "MOTION", "Frames: N", "Frame Time: f" (tolerating spacing variations).
+    head = _Tokens(path, lines[mline:mline + 3])
+    head.toks = [(t, ln + mline) for t, ln in head.toks]
+    head.expect("MOTION")
+    frames = None
+    frame_time = None
+    body_start = mline + 1
+    for k in range(mline + 1, min(mline + 4, len(lines))):
+        l = lines[k].strip()
+        low = l.lower().replace(" ", "").replace("\t", "")
+        if low.startswith("frames:") or low.startswith("frames"):
+            m = re.search(r"[-+]?\d+", l)
+            if not m:
+                raise FormatError(path, f"cannot read the frame count from {l!r} (line {k + 1})")
+            frames = int(m.group(0))
+            body_start = k + 1
+        elif low.startswith("frametime"):
+            m = re.search(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?", l.split(":", 1)[-1])
+            if not m:
+                raise FormatError(path, f"cannot read the frame time from {l!r} (line {k + 1})")
+            frame_time = float(m.group(0))
+            body_start = k + 1
+            break
+    if frames is None:
+        raise FormatError(path, "file is truncated or malformed: no 'Frames:' line after MOTION")
+    if frame_time is None:
+        raise FormatError(path, "file is truncated or malformed: no 'Frame Time:' line after MOTION")
+    if frames < 0:
+        raise FormatError(path, f"negative frame count {frames}")
+    if not (frame_time > 0 and math.isfinite(frame_time)):
+        raise FormatError(path, f"frame time must be positive, got {frame_time}")
+    nch = sum(len(c) for c in channels)
+    rows = [l for l in lines[body_start:] if l.strip()]
+    if len(rows) < frames:
+        raise FormatError(path, f"file is truncated: header says {frames} frames but only {len(rows)} frame lines follow")
+    if len(rows) > frames:
+        warnings.warn(f"{path}: {len(rows) - frames} extra frame lines after the {frames} declared; ignored",
+                      stacklevel=3)
+        rows = rows[:frames]
+    for k, r in enumerate(rows):
+        n = len(r.split())
+        if n != nch:
+            raise FormatError(path, f"frame {k} (line {body_start + 1 + k}) has {n} values but the hierarchy "
+                                    f"declares {nch} channels")
+    try:
+        data = np.array(" ".join(rows).split(), dtype=np.float64).reshape(frames, nch)
+    except ValueError:
+        bad = next(t for t in " ".join(rows).split() if not _is_float(t))
+        raise FormatError(path, f"non-numeric value {bad!r} in the frame data") from None
+    if not np.isfinite(data).all():
+        f, c = np.argwhere(~np.isfinite(data))[0]
+        raise FormatError(path, f"frame {f} channel {c} is not a finite number (NaN/inf keys)")
+    return names, parents, offsets, channels, end_sites, frame_time, data
+
+
+def _is_float(t: str) -> bool:
+    try:
+        float(t)
+        return True
+    except ValueError:
+        return False
+
+
+def _nice_fps(frame_time: float) -> float:
+    """1/frame_time, snapped to a nearby integer (files store 0.0333333 for 30 fps)."""
+    fps = 1.0 / frame_time
+    r = round(fps)
+    return float(r) if r > 0 and abs(fps - r) < 5e-4 * r else fps
+
+
+def read_bvh_layout(path: str | os.PathLike) -> BvhLayout:
+    """Each joint's channel list and the frame time, e.g. to write a motion back in the same layout."""
+    names, parents, offsets, channels, end_sites, ft, _ = _parse(Path(path))
+    return BvhLayout(channels=list(channels), frame_time=ft)
+
+
+def read_bvh(path: str | os.PathLike) -> tuple[Character, Motion]:
+    """Read a BVH file: a Character (skeleton only, clip "bvh") and its Motion at the file's frame rate."""
+    path = Path(path)
+    names, parents, offsets, channels, end_sites, frame_time, data = _parse(path)
+    skel = Skeleton(names=tuple(names), parents=np.asarray(parents), offsets=np.asarray(offsets), end_sites=end_sites)
+    J = len(names)
+    T = data.shape[0]
+    fps = _nice_fps(frame_time)
+    if T == 0:
+        warnings.warn(f"{path}: the file has 0 frames; using the rest pose as a 1-frame motion", stacklevel=2)
+        motion = skel.rest_pose().replace(fps=fps, name=path.stem)
+    else:
+        trans = np.repeat(skel.offsets[None], T, axis=0).copy()
+        rots = np.zeros((T, J, 4))
+        rots[..., 0] = 1.0
+        col = 0
+        scale_warned = False
+        for j, chans in enumerate(channels):
+            q = None
+            for c in chans:
+                ax = _AX[c[0]]
+                if c.endswith("position"):
+                    trans[:, j, ax] = data[:, col]
+                elif c.endswith("rotation"):
+                    qa = q_axis(ax, np.deg2rad(data[:, col]))
+                    q = qa if q is None else q_mul(q, qa)
+                elif not scale_warned:
+                    warnings.warn(f"{path}: scale channels are not supported and are ignored", stacklevel=2)
+                    scale_warned = True
+                col += 1
+            if q is not None:
+                rots[:, j] = q_normalize(q)
+        motion = Motion(q_continuity(rots), trans, fps, path.stem)
+    char = Character(skeleton=skel, meshes=(), name=path.stem, source=str(path), clips={"bvh": motion})
+    return char, motion
+
+
+# ----------------------------------------------------------------------------- writing
+
+def _dfs_order(skeleton: Skeleton) -> list[int]:
+    order: list[int] = []
+    stack = list(reversed(skeleton.roots))
+    kids = [skeleton.children(j) for j in range(skeleton.num_joints)]
+    while stack:
+        j = stack.pop()
+        order.append(j)
+        stack.extend(reversed(kids[j]))
+    return order
+
+
+def _usable_layout(chans: Sequence[str]) -> bool:
+    rot = [c[0] for c in chans if c.endswith("rotation")]
+    pos = [c[0] for c in chans if c.endswith("position")]
+    ok_rot = len(rot) == 3 and len(set(rot)) == 3
+    ok_pos = len(pos) in (0, 3) and len(set(pos)) == len(pos)
+    return ok_rot and ok_pos and all(c.endswith(("rotation", "position")) for c in chans)
+
+
+def _fmt(v: float, digits: int) -> str:
+    s = f"{v:.{digits}g}"
+    return "0" if s in ("-0", "0") else s
+
+
+def write_bvh(
+    path: str | os.PathLike,
+    skeleton: Skeleton,
+    motion: Motion,
+    order: str = "ZXY",
+    channels: Optional[Sequence[Sequence[str]]] = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write `motion` on `skeleton` as BVH; returns the path.
+
+    Every joint gets rotation channels in `order` (intrinsic, as read); roots, and any joint whose
+    translation is animated or differs from its offset, also get position channels. `channels`
+    (per joint index, e.g. `read_bvh_layout(src).channels`) keeps a file's original layout where it
+    can carry the motion. Rest rotations (glTF) need no special care because motion rotations are
+    full local rotations; static uniform scales are baked into offsets. Joints are written in
+    depth-first order (the order `read_bvh` returns).
+    """
+    path = Path(path)
+    if motion.num_joints != skeleton.num_joints:
+        raise FormatError(path, f"motion has {motion.num_joints} joints but the skeleton has {skeleton.num_joints}")
+    order = order.upper()
+    if len(order) != 3 or set(order) != {"X", "Y", "Z"}:
+        raise FormatError(path, f"BVH rotation order must be a permutation of XYZ, got {order!r}")
+    if motion.num_frames == 0:
+        raise FormatError(path, "motion has no frames")
+    J = skeleton.num_joints
+    if J == 0:
+        raise FormatError(path, "skeleton has no joints")
+    if channels is not None and len(channels) != J:
+        raise FormatError(path, f"channel layout has {len(channels)} joints but the skeleton has {J}")
+    size = skeleton.size()
+
+    # Bake static scales: a joint's translation is scaled by the accumulated scale of its ancestors.
+    rs = skeleton.rest_scales
+    if not np.allclose(rs, 1.0, atol=1e-6):
+        if not np.allclose(rs, rs.mean(1, keepdims=True), rtol=1e-4):
+            warnings.warn(f"{path}: non-uniform joint scales cannot be stored in BVH; using their mean", stacklevel=2)
+    su = rs.mean(1)
+    cum = np.ones(J)
+    for j, p in enumerate(skeleton.parents):
+        cum[j] = su[j] * (cum[p] if p >= 0 else 1.0)
+    pscale = np.array([cum[p] if p >= 0 else 1.0 for p in skeleton.parents])
+    offsets = skeleton.offsets * pscale[:, None]
+    trans = motion.translations * pscale[None, :, None]
+
+    animated = np.abs(motion.translations - skeleton.offsets[None]).max(axis=(0, 2)) > 1e-7 * size
+    layout: list[tuple[str, ...]] = []
+    for j in range(J):
+        need_pos = skeleton.parents[j] < 0 or bool(animated[j])
+        chans = tuple(channels[j]) if channels is not None else ()
+        if chans and _usable_layout(chans) and (not need_pos or any(c.endswith("position") for c in chans)):
+            layout.append(chans)
+        else:
+            rot = tuple(f"{a}rotation" for a in order)
+            layout.append((("Xposition", "Yposition", "Zposition") if need_pos else ()) + rot)
+
+    # Euler angles per joint in its own order.
+    q = torch.tensor(np.array(motion.rotations, np.float64))
+    euler: dict[str, np.ndarray] = {}
+    for o in {"".join(c[0] for c in ch if c.endswith("rotation")) for ch in layout}:
+        euler[o] = quat_to_euler(q, o, degrees=True).numpy()
+
+    kids = [skeleton.children(j) for j in range(J)]
+    out: list[str] = ["HIERARCHY"]
+
+    def vec(v) -> str:
+        return " ".join(_fmt(float(x), 10) for x in v)
+
+    def write_joint(j: int, depth: int) -> None:
+        ind = "\t" * depth
+        kw = "ROOT" if skeleton.parents[j] < 0 else "JOINT"
+        name = skeleton.names[j].strip() or f"joint{j}"
+        out.append(f"{ind}{kw} {name}")
+        out.append(f"{ind}{{")
+        out.append(f"{ind}\tOFFSET {vec(offsets[j])}")
+        out.append(f"{ind}\tCHANNELS {len(layout[j])} {' '.join(layout[j])}")
+        for c in kids[j]:
+            write_joint(c, depth + 1)
+        site = skeleton.end_sites.get(j) if isinstance(skeleton.end_sites, dict) else None
+        if site is None and not kids[j]:
+            # BVH needs something below a leaf: a short stub along the incoming bone.
+            o = np.asarray(offsets[j], np.float64)
+            n = np.linalg.norm(o)
+            site = o / n * max(0.25 * n, 1e-3 * size) if n > 1e-9 * size else np.array([0.0, 0.02 * size, 0.0])
+        elif site is not None:
+            site = np.asarray(site, np.float64).reshape(-1)[:3] * cum[j]
+        if site is not None:
+            out.append(f"{ind}\tEnd Site")
+            out.append(f"{ind}\t{{")
+            out.append(f"{ind}\t\tOFFSET {vec(site)}")
+            out.append(f"{ind}\t}}")
+        out.append(f"{ind}}}")
+
+    dfs = _dfs_order(skeleton)
+    for r in skeleton.roots:
+        write_joint(r, 0)
+
+    # Frame block: columns in DFS order, each joint's channels in its layout order.
+    cols = []
+    for j in dfs:
+        o = "".join(c[0] for c in layout[j] if c.endswith("rotation"))
+        k = 0
+        for c in layout[j]:
+            if c.endswith("position"):
+                cols.append(("%.9g", trans[:, j, _AX[c[0]]]))
+            else:
+                cols.append(("%.6f", euler[o][:, j, k]))
+                k += 1
+    T = motion.num_frames
+    out.append("MOTION")
+    out.append(f"Frames: {T}")
+    out.append(f"Frame Time: {1.0 / motion.fps:.8f}")
+    fmt = " ".join(f for f, _ in cols)
+    mat = np.stack([c for _, c in cols], axis=1) if cols else np.zeros((T, 0))
+    mat = np.where(np.abs(mat) < 1e-12, 0.0, mat)
+    for t in range(T):
+        out.append(fmt % tuple(mat[t]))
+    text = "\n".join(out) + "\n"
+    return atomic_write(path, text.encode("utf-8"), overwrite=overwrite)

@@ -1,0 +1,896 @@
+"""glTF 2.0 (.gltf / .glb) reading and GLB writing, decoding accessors ourselves (no SDK).
+
+Reading:
+- the skeleton is the union of every skin's joints (first skin's order when it lists parents first);
+  a joint's parent is its nearest joint ancestor. Non-joint nodes between joints, and every non-joint
+  ancestor of a root joint (e.g. Blender's "Armature"), are baked into the joint's rest (and animated)
+  local transform, so FK gives the same world transforms the glTF node graph does;
+- every mesh primitive becomes a SkinnedMesh: skinned ones keep their inverse bind matrices (the
+  mesh node's own transform is ignored, as the spec says); an unskinned mesh under a joint is bound
+  rigidly to it. A file without skins is a multi-object scene: every node is a joint (objects=True);
+- each animation is resampled to `fps` (LINEAR with slerp, STEP, CUBICSPLINE Hermite) from its
+  first to its last key time; animated scale is ignored with a warning.
+
+Writing: `write_glb` stores the character (nodes, skin, meshes, materials, texture) and the motion
+as one added animation clip, strictly following the spec (min/max, alignment, targets).
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import math
+import os
+import struct
+import urllib.parse
+import warnings
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from ..errors import AnymoleError, FormatError
+from ..rig.skeleton import Character, Motion, Skeleton, SkinnedMesh
+from ._util import (atomic_write, decompose, q_continuity, q_mul, q_normalize, q_slerp, trs_matrix)
+
+_GLB_MAGIC = b"glTF"
+_CHUNK_JSON = 0x4E4F534A
+_CHUNK_BIN = 0x004E4942
+_COMP = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+_NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+_NORM = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
+ARRAY_BUFFER = 34962
+ELEMENT_ARRAY_BUFFER = 34963
+
+
+# ============================================================================ reading: containers
+
+class _Doc:
+    """A parsed glTF document with lazy buffers and accessor decoding; every failure is a FormatError."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.dir = path.parent
+        self.bin: Optional[bytes] = None
+        self._buffers: dict[int, bytes] = {}
+        self._acc: dict[int, np.ndarray] = {}
+        try:
+            raw = path.read_bytes()
+        except FileNotFoundError:
+            raise FormatError(path, "file not found") from None
+        except OSError as e:
+            raise FormatError(path, f"cannot read file: {e}") from None
+        if raw[:4] == _GLB_MAGIC:
+            self.json = self._parse_glb(raw)
+        else:
+            if path.suffix.lower() == ".glb":
+                raise FormatError(path, "not a GLB file (missing 'glTF' magic)")
+            try:
+                self.json = json.loads(raw.decode("utf-8-sig"))
+            except (UnicodeDecodeError, json.JSONDecodeError) as e:
+                raise FormatError(path, f"invalid glTF JSON ({e}); the file may be truncated") from None
+        if not isinstance(self.json, dict):
+            raise FormatError(path, "glTF JSON must be an object")
+        ver = str((self.json.get("asset") or {}).get("version", ""))
+        if not ver.startswith("2"):
+            raise FormatError(path, f"unsupported glTF version {ver!r} (only glTF 2.0 is supported)")
+
+    def err(self, problem: str) -> FormatError:
+        return FormatError(self.path, problem)
+
+    def _parse_glb(self, raw: bytes) -> dict:
+        if len(raw) < 12:
+            raise self.err("GLB file is truncated (no header)")
+        _, version, length = struct.unpack_from("<4sII", raw, 0)
+        if version != 2:
+            raise self.err(f"unsupported GLB version {version} (only 2 is supported)")
+        if length > len(raw):
+            raise self.err(f"GLB file is truncated: header says {length} bytes but the file has {len(raw)}")
+        off = 12
+        doc = None
+        while off < length:
+            if off + 8 > length:
+                raise self.err("GLB file is truncated inside a chunk header")
+            clen, ctype = struct.unpack_from("<II", raw, off)
+            start, end = off + 8, off + 8 + clen
+            if end > length:
+                raise self.err(f"GLB file is truncated: a chunk needs {clen} bytes, {length - start} remain")
+            if doc is None:
+                if ctype != _CHUNK_JSON:
+                    raise self.err("GLB's first chunk is not JSON")
+                try:
+                    doc = json.loads(raw[start:end].decode("utf-8").rstrip(" \x00"))
+                except (UnicodeDecodeError, json.JSONDecodeError) as e:
+                    raise self.err(f"GLB JSON chunk is invalid ({e})") from None
+            elif ctype == _CHUNK_BIN and self.bin is None:
+                self.bin = raw[start:end]
+            off = end + ((4 - end % 4) % 4 if end % 4 else 0)
+        if doc is None:
+            raise self.err("GLB file has no JSON chunk")
+        return doc
+
+    def items(self, kind: str) -> list:
+        v = self.json.get(kind, [])
+        if not isinstance(v, list):
+            raise self.err(f"'{kind}' must be an array")
+        return v
+
+    def item(self, kind: str, idx: Any, what: str = "") -> dict:
+        lst = self.items(kind)
+        if not isinstance(idx, int) or isinstance(idx, bool) or not 0 <= idx < len(lst):
+            raise self.err(f"{what + ': ' if what else ''}{kind[:-1] if kind.endswith('s') else kind} index "
+                           f"{idx!r} does not exist (the file has {len(lst)})")
+        it = lst[idx]
+        if not isinstance(it, dict):
+            raise self.err(f"{kind}[{idx}] is not an object")
+        return it
+
+    def buffer(self, i: int) -> bytes:
+        if i in self._buffers:
+            return self._buffers[i]
+        b = self.item("buffers", i)
+        n = b.get("byteLength")
+        uri = b.get("uri")
+        if uri is None:
+            if self.bin is None:
+                raise self.err(f"buffer {i} has no uri and there is no GLB binary chunk (missing buffer)")
+            data = self.bin
+        elif uri.startswith("data:"):
+            head, _, payload = uri.partition(",")
+            if ";base64" not in head:
+                data = urllib.parse.unquote_to_bytes(payload)
+            else:
+                try:
+                    data = base64.b64decode(payload, validate=False)
+                except (ValueError, TypeError) as e:
+                    raise self.err(f"buffer {i}: invalid base64 data URI ({e})") from None
+        else:
+            f = self.dir / urllib.parse.unquote(uri)
+            try:
+                data = f.read_bytes()
+            except OSError:
+                raise self.err(f"buffer {i}: external file {uri!r} is missing (looked in {str(self.dir)!r})") from None
+        if isinstance(n, int) and len(data) < n:
+            raise self.err(f"buffer {i} is truncated: byteLength {n} but only {len(data)} bytes")
+        self._buffers[i] = data
+        return data
+
+    def view_bytes(self, vi: int) -> tuple[bytes, int, int, Optional[int]]:
+        """(buffer bytes, start offset, byte length, byteStride) of a bufferView, bounds-checked."""
+        v = self.item("bufferViews", vi)
+        buf = self.buffer(v.get("buffer", -1))
+        off = int(v.get("byteOffset", 0))
+        n = v.get("byteLength")
+        if not isinstance(n, int) or off < 0 or off + n > len(buf):
+            raise self.err(f"bufferView {vi} (offset {off}, length {n}) lies outside its buffer ({len(buf)} bytes)")
+        return buf, off, n, v.get("byteStride")
+
+    def _read_dense(self, vi: int, byte_offset: int, comp: int, type_: str, count: int, what: str) -> np.ndarray:
+        dt = np.dtype(_COMP[comp]).newbyteorder("<")
+        n = _NCOMP[type_]
+        buf, voff, vlen, stride = self.view_bytes(vi)
+        isz = dt.itemsize
+        if type_.startswith("MAT") and isz < 4 and type_ != "MAT4":
+            rows = int(type_[3])
+            col = -(-rows * isz // 4) * 4  # columns start on 4-byte boundaries
+            elem = col * rows
+        else:
+            rows, col, elem = None, None, n * isz
+        stride = stride or elem
+        if count == 0:
+            return np.zeros((0, n), dt)
+        need = byte_offset + stride * (count - 1) + elem
+        if byte_offset < 0 or need > vlen:
+            raise self.err(f"{what}: {count} elements need {need} bytes but bufferView {vi} has {vlen} (truncated buffer?)")
+        base = voff + byte_offset
+        if rows is None:
+            arr = np.ndarray((count, n), dtype=dt, buffer=buf, offset=base, strides=(stride, isz))
+        else:
+            arr = np.ndarray((count, rows, rows), dtype=dt, buffer=buf, offset=base,
+                             strides=(stride, col, isz)).reshape(count, n)
+        return np.array(arr)
+
+    def accessor(self, i: Any, what: str = "accessor") -> np.ndarray:
+        """Decoded accessor [count, ncomp]: float64 for float or normalized data, int64 otherwise."""
+        if isinstance(i, int) and i in self._acc:
+            return self._acc[i]
+        a = self.item("accessors", i, what)
+        comp = a.get("componentType")
+        type_ = a.get("type")
+        count = a.get("count")
+        if comp not in _COMP or type_ not in _NCOMP or not isinstance(count, int) or count < 0:
+            raise self.err(f"{what}: accessor {i} has an invalid componentType/type/count "
+                           f"({comp!r}, {type_!r}, {count!r})")
+        n = _NCOMP[type_]
+        if "bufferView" in a:
+            arr = self._read_dense(a["bufferView"], int(a.get("byteOffset", 0)), comp, type_, count, f"{what} (accessor {i})")
+        else:
+            arr = np.zeros((count, n), _COMP[comp])
+        sp = a.get("sparse")
+        if sp:
+            k = sp.get("count", 0)
+            ii, vv = sp.get("indices", {}), sp.get("values", {})
+            ic = ii.get("componentType")
+            if ic not in (5121, 5123, 5125):
+                raise self.err(f"{what}: sparse accessor {i} has invalid index type {ic!r}")
+            idx = self._read_dense(ii.get("bufferView", -1), int(ii.get("byteOffset", 0)), ic, "SCALAR", k,
+                                   f"{what} (sparse indices of accessor {i})")[:, 0].astype(np.int64)
+            vals = self._read_dense(vv.get("bufferView", -1), int(vv.get("byteOffset", 0)), comp, type_, k,
+                                    f"{what} (sparse values of accessor {i})")
+            if k and (idx.min() < 0 or idx.max() >= count):
+                raise self.err(f"{what}: sparse accessor {i} has an index outside 0..{count - 1}")
+            arr = arr.copy()
+            arr[idx] = vals
+        if comp == 5126:
+            out = arr.astype(np.float64)
+        elif a.get("normalized"):
+            out = np.maximum(arr.astype(np.float64) / _NORM[comp], -1.0)
+        else:
+            out = arr.astype(np.int64)
+        if isinstance(i, int):
+            self._acc[i] = out
+        return out
+
+    def floats(self, i: Any, what: str) -> np.ndarray:
+        """An accessor as float64, normalising integer data even when the flag is missing."""
+        a = self.accessor(i, what)
+        if a.dtype != np.float64:
+            comp = self.item("accessors", i)["componentType"]
+            a = np.maximum(a.astype(np.float64) / _NORM.get(comp, 1.0), -1.0)
+        if not np.isfinite(a).all():
+            raise self.err(f"{what}: accessor {i} contains NaN or infinite values")
+        return a
+
+
+# ============================================================================ reading: node graph
+
+def _node_trs(doc: _Doc, n: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rest (translation, rotation wxyz, scale) of a node, from TRS or its matrix."""
+    if "matrix" in n:
+        m = np.asarray(n["matrix"], np.float64)
+        if m.shape != (16,) or not np.isfinite(m).all():
+            raise doc.err(f"node {n.get('name', '')!r} has an invalid matrix")
+        return decompose(m.reshape(4, 4).T)
+    t = np.asarray(n.get("translation", [0, 0, 0]), np.float64)
+    r = np.asarray(n.get("rotation", [0, 0, 0, 1]), np.float64)
+    s = np.asarray(n.get("scale", [1, 1, 1]), np.float64)
+    if t.shape != (3,) or r.shape != (4,) or s.shape != (3,) or not (
+            np.isfinite(t).all() and np.isfinite(r).all() and np.isfinite(s).all()):
+        raise doc.err(f"node {n.get('name', '')!r} has an invalid translation/rotation/scale")
+    return t, q_normalize(np.array([r[3], r[0], r[1], r[2]])), s
+
+
+class _Graph:
+    """Parent links, traversal order and rest world matrices of all nodes; rejects cycles."""
+
+    def __init__(self, doc: _Doc):
+        nodes = doc.items("nodes")
+        self.n = len(nodes)
+        self.nodes = [doc.item("nodes", i) for i in range(self.n)]
+        self.parent = [-1] * self.n
+        for i, nd in enumerate(self.nodes):
+            for c in nd.get("children", []) or []:
+                if not isinstance(c, int) or not 0 <= c < self.n:
+                    raise doc.err(f"node {i} lists child {c!r}, which does not exist")
+                if c == i:
+                    raise doc.err(f"node {i} is its own child (cycle in the node hierarchy)")
+                if self.parent[c] >= 0:
+                    raise doc.err(f"node {c} has two parents ({self.parent[c]} and {i}); the node hierarchy must be a tree")
+                self.parent[c] = i
+        for i in range(self.n):  # any cycle leaves nodes that never reach a root
+            seen, j = 0, i
+            while j >= 0:
+                j = self.parent[j]
+                seen += 1
+                if seen > self.n:
+                    raise doc.err(f"cycle in the node hierarchy (through node {i})")
+        scenes = doc.items("scenes")
+        sroots: list[int] = []
+        if scenes:
+            si = doc.json.get("scene", 0)
+            sc = doc.item("scenes", si, "default scene")
+            sroots = [r for r in sc.get("nodes", []) if isinstance(r, int) and 0 <= r < self.n and self.parent[r] < 0]
+        roots = sroots + [i for i in range(self.n) if self.parent[i] < 0 and i not in sroots]
+        self.order: list[int] = []
+        stack = list(reversed(roots))
+        while stack:
+            j = stack.pop()
+            self.order.append(j)
+            stack.extend(reversed(self.nodes[j].get("children", []) or []))
+        self.trs = [_node_trs(doc, nd) for nd in self.nodes]
+        self.local = [trs_matrix(*x) for x in self.trs]
+        self.world = [np.eye(4)] * self.n
+        for j in self.order:
+            p = self.parent[j]
+            self.world[j] = self.local[j] if p < 0 else self.world[p] @ self.local[j]
+
+    def ancestors(self, j: int) -> list[int]:
+        out = []
+        p = self.parent[j]
+        while p >= 0:
+            out.append(p)
+            p = self.parent[p]
+        return out
+
+
+def _joint_order(doc: _Doc, g: _Graph) -> tuple[list[int], bool]:
+    """Skeleton joints as node indices (parents first) and whether the file is a multi-object scene."""
+    skins = doc.items("skins")
+    listed: list[int] = []
+    for si, s in enumerate(skins):
+        for jn in s.get("joints", []) or []:
+            if not isinstance(jn, int) or not 0 <= jn < g.n:
+                raise doc.err(f"skin {si} lists joint node {jn!r}, which does not exist")
+            if jn not in listed:
+                listed.append(jn)
+    if not listed:
+        return list(g.order), True
+    jset = set(listed)
+    pos = {n: k for k, n in enumerate(listed)}
+    ok = all(not any(a in jset and pos[a] > pos[n] for a in g.ancestors(n)) for n in listed)
+    if ok:
+        return listed, False
+    return [n for n in g.order if n in jset], False
+
+
+# ============================================================================ reading: animation
+
+def _sample(times: np.ndarray, values: np.ndarray, interp: str, t: np.ndarray, rot: bool) -> np.ndarray:
+    """Evaluate one sampler at times t -> [len(t), k]. Clamps outside the key range."""
+    K = len(times)
+    if interp == "CUBICSPLINE":
+        v3 = values.reshape(K, 3, -1)
+        a, v, b = v3[:, 0], v3[:, 1], v3[:, 2]
+    else:
+        v = values.reshape(K, -1)
+    if K == 1:
+        out = np.repeat(v[:1], len(t), 0)
+        return q_normalize(out) if rot else out
+    idx = np.searchsorted(times, t, side="right") - 1
+    i = np.clip(idx, 0, K - 2)
+    t0, t1 = times[i], times[i + 1]
+    dt = t1 - t0
+    u = np.clip(np.where(dt > 0, (t - t0) / np.where(dt > 0, dt, 1.0), 0.0), 0.0, 1.0)[:, None]
+    if interp == "STEP":
+        out = v[np.clip(idx, 0, K - 1)]
+    elif interp == "CUBICSPLINE":
+        u2, u3 = u * u, u * u * u
+        d = dt[:, None]
+        out = ((2 * u3 - 3 * u2 + 1) * v[i] + (u3 - 2 * u2 + u) * d * b[i]
+               + (-2 * u3 + 3 * u2) * v[i + 1] + (u3 - u2) * d * a[i + 1])
+    elif rot:
+        out = q_slerp(v[i], v[i + 1], u)
+    else:
+        out = v[i] * (1 - u) + v[i + 1] * u
+    out = np.where((idx < 0)[:, None], v[0], out)
+    out = np.where((idx >= K - 1)[:, None], v[-1], out)
+    return q_normalize(out) if rot else out
+
+
+def _effective(g: _Graph, joints: list[int], chains: list[list[int]],
+               T: dict[int, np.ndarray], R: dict[int, np.ndarray], S: dict[int, np.ndarray]):
+    """Per-joint (translation, rotation, scale) [F,...] with the non-joint chain nodes baked in."""
+    outs_t, outs_r, outs_s = [], [], []
+    aniso = False
+    for j, ch in zip(joints, chains):
+        t, r, s = T[j], R[j], S[j]
+        if ch:
+            c = None
+            for n in ch:
+                m = trs_matrix(T[n], R[n], S[n])
+                c = m if c is None else c @ m
+            tc, qc, sc = decompose(c)
+            t = (c[..., :3, :3] @ t[..., None])[..., 0] + c[..., :3, 3]
+            r = q_normalize(q_mul(qc, r))
+            if np.abs(sc - sc.mean(-1, keepdims=True)).max() > 1e-4 * np.abs(sc).max():
+                aniso = True
+            s = sc * s
+        outs_t.append(t)
+        outs_r.append(r)
+        outs_s.append(s)
+    return np.stack(outs_t, -2), np.stack(outs_r, -2), np.stack(outs_s, -2), aniso
+
+
+def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]], fps: float,
+                rest_scales: np.ndarray, influential: np.ndarray) -> dict[str, Motion]:
+    relevant = set(joints) | {n for ch in chains for n in ch}
+    clips: dict[str, Motion] = {}
+    for ai, an in enumerate(doc.items("animations")):
+        name = str(an.get("name") or f"clip{ai}")
+        base, k = name, 2
+        while name in clips:
+            name = f"{base}_{k}"
+            k += 1
+        samplers = an.get("samplers", []) or []
+        chans = []
+        for ci, c in enumerate(an.get("channels", []) or []):
+            tgt = c.get("target", {}) or {}
+            node, path_ = tgt.get("node"), tgt.get("path")
+            if node not in relevant or path_ not in ("translation", "rotation", "scale"):
+                continue
+            si = c.get("sampler")
+            if not isinstance(si, int) or not 0 <= si < len(samplers):
+                raise doc.err(f"animation {name!r} channel {ci} uses sampler {si!r}, which does not exist")
+            s = samplers[si]
+            interp = s.get("interpolation", "LINEAR")
+            if interp not in ("LINEAR", "STEP", "CUBICSPLINE"):
+                raise doc.err(f"animation {name!r}: unknown interpolation {interp!r}")
+            what = f"animation {name!r} channel {ci} ({path_} of node {node})"
+            times = doc.floats(s.get("input"), what + " key times")[:, 0]
+            vals = doc.floats(s.get("output"), what + " key values")
+            if len(times) == 0:
+                continue
+            if np.any(np.diff(times) < 0):
+                raise doc.err(f"{what}: key times are not increasing")
+            k = 4 if path_ == "rotation" else 3
+            mult = 3 if interp == "CUBICSPLINE" else 1
+            if vals.size != len(times) * mult * k:
+                raise doc.err(f"{what}: {len(times)} key times but {vals.size} values "
+                              f"(expected {len(times) * mult * k} for {interp})")
+            vals = vals.reshape(len(times) * mult, k)
+            if path_ == "rotation":
+                vals = vals[:, [3, 0, 1, 2]]
+            chans.append((node, path_, times, vals, interp))
+        if not chans:
+            continue
+        t0 = min(c[2][0] for c in chans)
+        t1 = max(c[2][-1] for c in chans)
+        nf = int(math.floor((t1 - t0) * fps + 1e-6)) + 1
+        ts = t0 + np.arange(nf) / fps
+        T = {n: np.repeat(g.trs[n][0][None], nf, 0) for n in relevant}
+        R = {n: np.repeat(g.trs[n][1][None], nf, 0) for n in relevant}
+        S = {n: np.repeat(g.trs[n][2][None], nf, 0) for n in relevant}
+        for node, path_, times, vals, interp in chans:
+            v = _sample(times, vals, interp, ts, path_ == "rotation")
+            {"translation": T, "rotation": R, "scale": S}[path_][node] = v
+        tr, rot, sc, _ = _effective(g, joints, chains, T, R, S)
+        dev = np.abs(sc - rest_scales[None]).max(axis=(0, 2)) > 1e-3 * np.maximum(1.0, np.abs(rest_scales).max(1))
+        dev &= influential
+        if dev.any():
+            who = [str(g.nodes[joints[k]].get("name") or joints[k]) for k in np.nonzero(dev)[0][:5]]
+            warnings.warn(f"{doc.path}: clip {name!r} animates the scale of {', '.join(who)}"
+                          f"{' ...' if dev.sum() > 5 else ''}; animated scale is ignored", stacklevel=3)
+        clips[name] = Motion(q_continuity(rot), tr, fps, name)
+    return clips
+
+
+# ============================================================================ reading: meshes
+
+def _decode_image(doc: _Doc, ii: int) -> Optional[np.ndarray]:
+    from PIL import Image
+
+    im = doc.item("images", ii, "texture image")
+    try:
+        if "bufferView" in im:
+            buf, off, n, _ = doc.view_bytes(im["bufferView"])
+            data = bytes(buf[off:off + n])
+        elif str(im.get("uri", "")).startswith("data:"):
+            data = base64.b64decode(im["uri"].partition(",")[2])
+        elif "uri" in im:
+            data = (doc.dir / urllib.parse.unquote(im["uri"])).read_bytes()
+        else:
+            return None
+        with Image.open(io.BytesIO(data)) as img:
+            alpha = "A" in img.getbands() or "transparency" in img.info
+            return np.asarray(img.convert("RGBA" if alpha else "RGB"), dtype=np.uint8).copy()
+    except FormatError:
+        raise
+    except Exception as e:  # a broken texture should not stop the motion from loading
+        warnings.warn(f"{doc.path}: image {ii} could not be decoded ({e}); using the base colour", stacklevel=3)
+        return None
+
+
+def _faces(doc: _Doc, prim: dict, nverts: int, what: str) -> Optional[np.ndarray]:
+    mode = prim.get("mode", 4)
+    if "indices" in prim:
+        idx = doc.accessor(prim["indices"], what + " indices")[:, 0].astype(np.int64)
+    else:
+        idx = np.arange(nverts)
+    if idx.size and (idx.min() < 0 or idx.max() >= nverts):
+        raise doc.err(f"{what}: index {idx.max()} is out of range for {nverts} vertices")
+    if mode == 4:
+        return idx[: len(idx) // 3 * 3].reshape(-1, 3)
+    if mode == 5:
+        k = np.arange(max(len(idx) - 2, 0))
+        f = np.stack([idx[k], idx[k + 1], idx[k + 2]], 1)
+        f[1::2] = f[1::2][:, [1, 0, 2]]
+        return f
+    if mode == 6:
+        k = np.arange(1, max(len(idx) - 1, 1))
+        return np.stack([np.full_like(k, idx[0]), idx[k], idx[k + 1]], 1) if len(idx) >= 3 else np.zeros((0, 3), np.int64)
+    return None
+
+
+def _read_meshes(doc: _Doc, g: _Graph, joints: list[int], objects: bool) -> list[SkinnedMesh]:
+    J = len(joints)
+    jidx = {n: k for k, n in enumerate(joints)}
+    images: dict[int, Optional[np.ndarray]] = {}
+    out: list[SkinnedMesh] = []
+    for ni in g.order:
+        nd = g.nodes[ni]
+        if "mesh" not in nd:
+            continue
+        mesh = doc.item("meshes", nd["mesh"], f"node {ni}")
+        mname = str(mesh.get("name") or nd.get("name") or f"mesh{nd['mesh']}")
+        ibm = np.tile(np.eye(4), (J, 1, 1))
+        skin_map = None
+        rigid = None
+        if "skin" in nd:
+            skin = doc.item("skins", nd["skin"], f"node {ni}")
+            sj = skin.get("joints", []) or []
+            skin_map = np.array([jidx[n] for n in sj], np.int64)
+            if "inverseBindMatrices" in skin:
+                m = doc.floats(skin["inverseBindMatrices"], f"skin {nd['skin']} inverse bind matrices")
+                if m.shape[1] != 16 or m.shape[0] < len(sj):
+                    raise doc.err(f"skin {nd['skin']}: {m.shape[0]} inverse bind matrices for {len(sj)} joints")
+                ibm[skin_map] = m[: len(sj)].reshape(-1, 4, 4).transpose(0, 2, 1)
+        else:
+            anc = [ni] + g.ancestors(ni)
+            rigid = next((a for a in anc if a in jidx), None)
+            if rigid is None:
+                warnings.warn(f"{doc.path}: mesh {mname!r} is not skinned and not under any joint; skipped", stacklevel=3)
+                continue
+            ibm[jidx[rigid]] = np.linalg.inv(g.world[rigid]) @ g.world[ni]
+        for pi, prim in enumerate(mesh.get("primitives", []) or []):
+            what = f"mesh {mname!r} primitive {pi}"
+            attrs = prim.get("attributes", {}) or {}
+            if "POSITION" not in attrs:
+                raise doc.err(f"{what} has no POSITION attribute")
+            v = doc.floats(attrs["POSITION"], what + " POSITION")
+            if v.shape[1] != 3:
+                raise doc.err(f"{what}: POSITION must be VEC3")
+            f = _faces(doc, prim, len(v), what)
+            if f is None:
+                warnings.warn(f"{doc.path}: {what} is points/lines (mode {prim.get('mode')}); skipped", stacklevel=3)
+                continue
+            if skin_map is not None:
+                js, ws = [], []
+                k = 0
+                while f"JOINTS_{k}" in attrs and f"WEIGHTS_{k}" in attrs:
+                    jj = doc.accessor(attrs[f"JOINTS_{k}"], f"{what} JOINTS_{k}")
+                    ww = doc.floats(attrs[f"WEIGHTS_{k}"], f"{what} WEIGHTS_{k}")
+                    if len(jj) != len(v) or len(ww) != len(v) or jj.shape != ww.shape:
+                        raise doc.err(f"{what}: JOINTS_{k}/WEIGHTS_{k} do not match the {len(v)} vertices")
+                    if jj.size and (jj.min() < 0 or jj.max() >= len(skin_map)):
+                        raise doc.err(f"{what}: JOINTS_{k} references joint {jj.max()} but the skin has {len(skin_map)}")
+                    js.append(skin_map[jj])
+                    ws.append(ww)
+                    k += 1
+                if not js:
+                    raise doc.err(f"{what} belongs to a skin but has no JOINTS_0/WEIGHTS_0")
+                jn, wt = np.concatenate(js, 1), np.concatenate(ws, 1)
+            else:
+                jn = np.full((len(v), 1), jidx[rigid], np.int64)
+                wt = np.ones((len(v), 1))
+            base = (1.0, 1.0, 1.0, 1.0)
+            tex = uv = None
+            if "material" in prim:
+                mat = doc.item("materials", prim["material"], what)
+                pbr = mat.get("pbrMetallicRoughness", {}) or {}
+                bc = pbr.get("baseColorFactor", [1, 1, 1, 1])
+                if len(bc) == 4 and all(isinstance(x, (int, float)) for x in bc):
+                    base = tuple(float(x) for x in bc)
+                bt = pbr.get("baseColorTexture")
+                if bt is not None:
+                    texd = doc.item("textures", bt.get("index"), what + " base colour texture")
+                    src = texd.get("source")
+                    if src is not None:
+                        if src not in images:
+                            images[src] = _decode_image(doc, src)
+                        tex = images[src]
+                        tc = f"TEXCOORD_{int(bt.get('texCoord', 0))}"
+                        if tex is not None and tc in attrs:
+                            uv = doc.floats(attrs[tc], f"{what} {tc}")[:, :2]
+                        elif tex is not None:
+                            tex = None
+            if uv is None and "TEXCOORD_0" in attrs:
+                uv = doc.floats(attrs["TEXCOORD_0"], f"{what} TEXCOORD_0")[:, :2]
+            vc = doc.floats(attrs["COLOR_0"], f"{what} COLOR_0") if "COLOR_0" in attrs else None
+            try:
+                out.append(SkinnedMesh(vertices=v, faces=f, joints=jn, weights=wt, inverse_bind=ibm,
+                                       base_color=base, vertex_colors=vc, uvs=uv, texture=tex,
+                                       name=mname if len(mesh.get("primitives", [])) == 1 else f"{mname}.{pi}"))
+            except AnymoleError as e:
+                raise doc.err(f"{what}: {e}") from None
+    return out
+
+
+def read_gltf(path: str | os.PathLike, fps: float = 30.0) -> Character:
+    """Read a .gltf/.glb file: skeleton, every skinned mesh, and every clip resampled to `fps`."""
+    path = Path(path)
+    if not fps > 0:
+        raise FormatError(path, f"fps must be positive, got {fps}")
+    try:
+        doc = _Doc(path)
+        g = _Graph(doc)
+        joints, objects = _joint_order(doc, g)
+        if not joints:
+            raise doc.err("the file has no nodes")
+        jset = set(joints)
+        jpos = {n: k for k, n in enumerate(joints)}
+        parents, chains = [], []
+        for n in joints:
+            anc = g.ancestors(n)
+            k = next((i for i, a in enumerate(anc) if a in jset), None)
+            parents.append(jpos[anc[k]] if k is not None else -1)
+            chains.append(list(reversed(anc[:k] if k is not None else anc)))
+        T = {n: g.trs[n][0] for n in range(g.n)}
+        R = {n: g.trs[n][1] for n in range(g.n)}
+        S = {n: g.trs[n][2] for n in range(g.n)}
+        off, rr, rs, aniso = _effective(g, joints, chains, T, R, S)
+        if aniso:
+            warnings.warn(f"{path}: a non-joint parent has non-uniform scale; joint rest transforms are approximate",
+                          stacklevel=2)
+        names = [str(g.nodes[n].get("name") or f"node{n}") for n in joints]
+        skel = Skeleton(names=tuple(names), parents=np.asarray(parents), offsets=off, rest_rotations=rr, rest_scales=rs)
+        meshes = _read_meshes(doc, g, joints, objects)
+        # Joints that move vertices (directly or through descendants): only their scale matters.
+        infl = np.zeros(len(joints), bool) if meshes else np.ones(len(joints), bool)
+        for m in meshes:
+            infl[np.unique(m.joints[m.weights > 0])] = True
+        for k in range(len(joints) - 1, -1, -1):
+            if infl[k] and parents[k] >= 0:
+                infl[parents[k]] = True
+        clips = _read_clips(doc, g, joints, chains, float(fps), rs, infl)
+        return Character(skeleton=skel, meshes=tuple(meshes), name=path.stem, source=str(path),
+                         clips=clips, objects=objects)
+    except FormatError:
+        raise
+    except AnymoleError as e:
+        raise FormatError(path, str(e)) from None
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError, struct.error, OverflowError) as e:
+        raise FormatError(path, f"malformed glTF ({type(e).__name__}: {e})") from None
+
+
+# ============================================================================ writing
+
+class _Bin:
+    """Accumulates the binary chunk: one 4-byte-aligned bufferView per accessor or image."""
+
+    def __init__(self):
+        self.data = bytearray()
+        self.views: list[dict] = []
+        self.accessors: list[dict] = []
+
+    def view(self, raw: bytes, target: Optional[int] = None) -> int:
+        self.data.extend(b"\x00" * ((4 - len(self.data) % 4) % 4))
+        v = {"buffer": 0, "byteOffset": len(self.data), "byteLength": len(raw)}
+        if target is not None:
+            v["target"] = target
+        self.data.extend(raw)
+        self.views.append(v)
+        return len(self.views) - 1
+
+    def accessor(self, arr: np.ndarray, type_: str, target: Optional[int] = None, minmax: bool = False) -> int:
+        arr = np.ascontiguousarray(arr)
+        comp = {np.dtype(np.float32): 5126, np.dtype(np.uint16): 5123, np.dtype(np.uint32): 5125,
+                np.dtype(np.uint8): 5121}[arr.dtype]
+        n = _NCOMP[type_]
+        flat = arr.reshape(-1, n)
+        acc = {"bufferView": self.view(flat.astype(arr.dtype.newbyteorder("<")).tobytes(), target),
+               "componentType": comp, "count": int(flat.shape[0]), "type": type_}
+        if minmax and flat.shape[0]:
+            cast = float if comp == 5126 else int
+            acc["min"] = [cast(x) for x in flat.min(0)]
+            acc["max"] = [cast(x) for x in flat.max(0)]
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+
+def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    n = np.zeros_like(v)
+    if len(f):
+        fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        for k in range(3):
+            np.add.at(n, f[:, k], fn)
+    ln = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.where(ln > 1e-20, n / np.where(ln > 1e-20, ln, 1.0), np.array([0.0, 0.0, 1.0]))
+
+
+def _pack_influences(mesh: SkinnedMesh, J: int) -> tuple[np.ndarray, np.ndarray]:
+    """Merge duplicate joints, sort by weight, pad to a multiple of 4, zero-weight slots use joint 0."""
+    V = mesh.num_vertices
+    dense = np.zeros((V, J))
+    np.add.at(dense, (np.repeat(np.arange(V), mesh.joints.shape[1]), mesh.joints.reshape(-1)), mesh.weights.reshape(-1))
+    empty = dense.sum(1) <= 0
+    if empty.any():
+        warnings.warn(f"mesh {mesh.name!r}: {int(empty.sum())} vertices have no skin weights; bound to joint 0",
+                      stacklevel=3)
+        dense[empty, 0] = 1.0
+    nz = int((dense > 0).sum(1).max()) if V else 1
+    k = max(4, -(-nz // 4) * 4)
+    if dense.shape[1] < k:
+        dense = np.concatenate([dense, np.zeros((V, k - dense.shape[1]))], 1)
+    order = np.argsort(-dense, axis=1, kind="stable")[:, :k]
+    w = np.take_along_axis(dense, order, 1)
+    jn = np.where(w > 0, order, 0)
+    w = w / w.sum(1, keepdims=True)
+    return jn, w
+
+
+def _rest_globals(skeleton: Skeleton) -> np.ndarray:
+    from ..rig.fk import global_transforms, motion_fk
+    import torch
+
+    with torch.no_grad():
+        g = global_transforms(motion_fk(skeleton, skeleton.rest_pose()))
+    return g[0].numpy()
+
+
+def _png(img: np.ndarray) -> bytes:
+    from PIL import Image
+
+    a = np.asarray(img)
+    if a.dtype != np.uint8:
+        a = np.clip(a * (255.0 if a.dtype.kind == "f" and a.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, -1)
+    bio = io.BytesIO()
+    Image.fromarray(a[..., :4] if a.shape[-1] in (3, 4) else a[..., :3]).save(bio, format="PNG")
+    return bio.getvalue()
+
+
+def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tuple[dict, bytes]:
+    sk = character.skeleton
+    J = sk.num_joints
+    b = _Bin()
+    nodes: list[dict] = []
+    for j in range(J):
+        nd: dict[str, Any] = {"name": sk.names[j]}
+        t = sk.offsets[j]
+        if np.any(t != 0):
+            nd["translation"] = [float(x) for x in t]
+        q = q_normalize(sk.rest_rotations[j])
+        if not np.allclose(q, [1, 0, 0, 0], atol=0):
+            nd["rotation"] = [float(q[1]), float(q[2]), float(q[3]), float(q[0])]
+        s = sk.rest_scales[j]
+        if not np.allclose(s, 1.0, atol=0):
+            nd["scale"] = [float(x) for x in s]
+        kids = sk.children(j)
+        if kids:
+            nd["children"] = kids
+        nodes.append(nd)
+    roots = list(sk.roots)
+    if len(roots) > 1:  # one common root keeps validators (and Blender's armature import) happy
+        nodes.append({"name": "Armature", "children": roots})
+        scene_nodes = [len(nodes) - 1]
+        skel_root = len(nodes) - 1
+    else:
+        scene_nodes = roots
+        skel_root = roots[0]
+
+    # Skins: meshes sharing the same inverse bind matrices share a skin.
+    skins: list[dict] = []
+    skin_ibms: list[np.ndarray] = []
+
+    def skin_for(ibm: np.ndarray) -> int:
+        for k, m in enumerate(skin_ibms):
+            if m.shape == ibm.shape and np.allclose(m, ibm, atol=1e-9):
+                return k
+        mats = np.asarray(ibm, np.float64).transpose(0, 2, 1).reshape(J, 16).astype(np.float32)
+        skins.append({"joints": list(range(J)), "skeleton": skel_root,
+                      "inverseBindMatrices": b.accessor(mats, "MAT4")})
+        skin_ibms.append(np.asarray(ibm))
+        return len(skins) - 1
+
+    meshes, materials, textures, images = [], [], [], []
+    for mi, m in enumerate(character.meshes):
+        attrs = {}
+        v = m.vertices.astype(np.float32)
+        attrs["POSITION"] = b.accessor(v, "VEC3", ARRAY_BUFFER, minmax=True)
+        attrs["NORMAL"] = b.accessor(_vertex_normals(m.vertices, m.faces).astype(np.float32), "VEC3", ARRAY_BUFFER)
+        if m.uvs is not None:
+            attrs["TEXCOORD_0"] = b.accessor(np.asarray(m.uvs, np.float32)[:, :2], "VEC2", ARRAY_BUFFER)
+        if m.vertex_colors is not None:
+            vc = np.clip(np.asarray(m.vertex_colors, np.float32), 0, 1)
+            attrs["COLOR_0"] = b.accessor(vc, "VEC4" if vc.shape[1] == 4 else "VEC3", ARRAY_BUFFER)
+        jn, w = _pack_influences(m, J)
+        for k in range(jn.shape[1] // 4):
+            attrs[f"JOINTS_{k}"] = b.accessor(jn[:, 4 * k:4 * k + 4].astype(np.uint16), "VEC4", ARRAY_BUFFER)
+            attrs[f"WEIGHTS_{k}"] = b.accessor(w[:, 4 * k:4 * k + 4].astype(np.float32), "VEC4", ARRAY_BUFFER)
+        idt = np.uint16 if m.num_vertices <= 65535 else np.uint32
+        prim: dict[str, Any] = {"attributes": attrs, "mode": 4,
+                                "indices": b.accessor(m.faces.reshape(-1).astype(idt), "SCALAR", ELEMENT_ARRAY_BUFFER)}
+        pbr: dict[str, Any] = {"baseColorFactor": [float(np.clip(x, 0, 1)) for x in m.base_color],
+                               "metallicFactor": 0.0, "roughnessFactor": 0.9}
+        if m.texture is not None and m.uvs is not None:
+            images.append({"bufferView": b.view(_png(m.texture)), "mimeType": "image/png"})
+            textures.append({"sampler": 0, "source": len(images) - 1})
+            pbr["baseColorTexture"] = {"index": len(textures) - 1, "texCoord": 0}
+        materials.append({"name": (m.name or f"mesh{mi}") + "_material", "pbrMetallicRoughness": pbr,
+                          "doubleSided": True})
+        prim["material"] = len(materials) - 1
+        meshes.append({"name": m.name or f"mesh{mi}", "primitives": [prim]})
+        nodes.append({"name": m.name or f"mesh{mi}", "mesh": mi, "skin": skin_for(m.inverse_bind)})
+        scene_nodes.append(len(nodes) - 1)
+    if not skins:  # a skeleton without a body still exports as a skin so readers find the rig
+        skin_for(np.linalg.inv(_rest_globals(sk)))
+
+    animations = []
+    size = sk.size()
+    for name, mo in motions:
+        if mo.num_joints != J:
+            raise AnymoleError(f"motion {name!r} has {mo.num_joints} joints but the character has {J}")
+        times = (np.arange(mo.num_frames) / mo.fps).astype(np.float32)
+        tin = b.accessor(times, "SCALAR", minmax=True)
+        samplers, channels = [], []
+        rot = q_continuity(q_normalize(np.asarray(mo.rotations, np.float64)))
+        for j in range(J):
+            tr = mo.translations[:, j]
+            if np.abs(tr - sk.offsets[j]).max() > 1e-7 * size or sk.parents[j] < 0:
+                samplers.append({"input": tin, "interpolation": "LINEAR",
+                                 "output": b.accessor(tr.astype(np.float32), "VEC3")})
+                channels.append({"sampler": len(samplers) - 1, "target": {"node": j, "path": "translation"}})
+            q = rot[:, j][:, [1, 2, 3, 0]]
+            samplers.append({"input": tin, "interpolation": "LINEAR",
+                             "output": b.accessor(q_normalize(q).astype(np.float32), "VEC4")})
+            channels.append({"sampler": len(samplers) - 1, "target": {"node": j, "path": "rotation"}})
+        animations.append({"name": name, "samplers": samplers, "channels": channels})
+
+    doc: dict[str, Any] = {
+        "asset": {"version": "2.0", "generator": "anymole-nodes"},
+        "scene": 0,
+        "scenes": [{"name": character.name or "scene", "nodes": scene_nodes}],
+        "nodes": nodes,
+    }
+    for key, val in (("meshes", meshes), ("skins", skins), ("animations", animations), ("materials", materials),
+                     ("textures", textures), ("images", images), ("accessors", b.accessors),
+                     ("bufferViews", b.views)):
+        if val:
+            doc[key] = val
+    if textures:
+        doc["samplers"] = [{"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497}]
+    data = bytes(b.data) + b"\x00" * ((4 - len(b.data) % 4) % 4)
+    if data:
+        doc["buffers"] = [{"byteLength": len(data)}]
+    return doc, data
+
+
+def _motions_to_write(character: Character, motion: Optional[Motion], clip_name: str, keep_clips: bool):
+    out: list[tuple[str, Motion]] = []
+    if keep_clips:
+        for n, m in character.clips.items():
+            if m is not motion and m.num_joints == character.num_joints:
+                out.append((str(n), m))
+    if motion is not None:
+        name, k = clip_name, 2
+        while any(n == name for n, _ in out):
+            name = f"{clip_name}_{k}"
+            k += 1
+        out.append((name, motion))
+    return out
+
+
+def write_glb(path: str | os.PathLike, character: Character, motion: Optional[Motion] = None,
+              clip_name: str = "anymole", keep_clips: bool = False, overwrite: bool = False) -> Path:
+    """Write the character and `motion` (as animation `clip_name`) to a binary glTF; returns the path.
+
+    keep_clips also writes the character's own clips. Never overwrites unless overwrite=True.
+    """
+    path = Path(path)
+    try:
+        doc, data = _build_gltf(character, _motions_to_write(character, motion, clip_name, keep_clips))
+    except AnymoleError as e:
+        raise FormatError(path, str(e)) from None
+    js = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    js += b" " * ((4 - len(js) % 4) % 4)
+    chunks = struct.pack("<II", len(js), _CHUNK_JSON) + js
+    if data:
+        chunks += struct.pack("<II", len(data), _CHUNK_BIN) + data
+    blob = struct.pack("<4sII", _GLB_MAGIC, 2, 12 + len(chunks)) + chunks
+    return atomic_write(path, blob, overwrite=overwrite)
+
+
+def write_gltf(path: str | os.PathLike, character: Character, motion: Optional[Motion] = None,
+               clip_name: str = "anymole", keep_clips: bool = False, overwrite: bool = False) -> Path:
+    """Same content as write_glb, as a single .gltf JSON file with an embedded base64 buffer."""
+    path = Path(path)
+    try:
+        doc, data = _build_gltf(character, _motions_to_write(character, motion, clip_name, keep_clips))
+    except AnymoleError as e:
+        raise FormatError(path, str(e)) from None
+    if data:
+        doc["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(data).decode("ascii")
+    js = json.dumps(doc, indent=1, allow_nan=False).encode("utf-8")
+    return atomic_write(path, js, overwrite=overwrite)

@@ -1,0 +1,87 @@
+"""`anymole run WORKFLOW.json [--out DIR] [--set NODE_ID.INPUT=VALUE ...] [--models DIR]`.
+
+anymole_core/cli.py calls `add_run_subcommand(subparsers)`; the parser's `func` is `cmd_run`.
+Exit codes: 0 done, 1 the workflow or a node failed (message, no traceback), 130 cancelled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Sequence
+
+from anymole_core.errors import AnymoleError
+from anymole_core.graph.execute import ExecutionError
+from anymole_core.graph.outputs import DEFAULT_OUTPUT_DIR
+
+
+def add_run_subcommand(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "run", help="run a ComfyUI workflow file headless (UI or API format)",
+        description="Run a workflow JSON (ComfyUI UI or API format) without ComfyUI.")
+    p.add_argument("workflow", help="workflow .json (e.g. workflows/baseline.json)")
+    p.add_argument("--out", default=DEFAULT_OUTPUT_DIR, help=f"output folder (default ./{DEFAULT_OUTPUT_DIR})")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="NODE_ID.INPUT=VALUE",
+                   help="override a widget value, e.g. --set 4.steps=10 (repeatable)")
+    p.add_argument("--models", default=None, metavar="DIR",
+                   help="model folder (default: $ANYMOLE_MODELS_DIR or ./models/anymole)")
+    p.add_argument("--check", action="store_true", help="only parse and validate, run nothing")
+    p.add_argument("--quiet", "-q", action="store_true", help="print only errors and the files written")
+    p.add_argument("--traceback", action="store_true", help="show the Python traceback of a failing node")
+    p.set_defaults(func=cmd_run)
+    return p
+
+
+def _print_ui(res, out) -> None:
+    for nid in res.order:
+        ui = res.ui.get(nid) or {}
+        for line in ui.get("text", []) if isinstance(ui, dict) else []:
+            print(f"node {nid}: {line}", file=out)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from anymole_core.graph.runner import prepare, run_workflow
+
+    err = sys.stderr
+    log = None if args.quiet else (lambda msg: print(msg, file=err, flush=True))
+    try:
+        if getattr(args, "check", False):
+            plan = prepare(args.workflow, args.overrides)
+            for w in plan.graph.warnings:
+                print(f"warning: {w}", file=err)
+            print(f"ok: {len(plan.order)} node(s) would run, outputs {', '.join(plan.outputs)}")
+            return 0
+        res = run_workflow(args.workflow, args.out, args.overrides, models_dir=args.models, log=log)
+    except ExecutionError as e:
+        if getattr(args, "traceback", False) and e.traceback_text:
+            print(e.traceback_text, file=err)
+        if e.cancelled:
+            print(f"cancelled: {e}", file=err)
+            return 130
+        print(f"error: {e}", file=err)
+        return 1
+    except AnymoleError as e:
+        print(f"error: {e}", file=err)
+        return 1
+    except KeyboardInterrupt:
+        print("aborted", file=err)
+        return 130
+    if not args.quiet:
+        _print_ui(res, sys.stdout)
+        print(f"ran {len(res.order)} node(s) in {res.seconds:.2f}s; output folder {res.out_dir}", file=err)
+    for f in res.files:
+        print(f)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Standalone entry (`python -m anymole_core.graph.cli_run run ...`), same as `anymole run`."""
+    parser = argparse.ArgumentParser(prog="anymole")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_run_subcommand(sub)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

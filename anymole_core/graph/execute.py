@@ -1,0 +1,203 @@
+"""Headless execution of a validated graph, plus `--set NODE_ID.INPUT=VALUE` overrides.
+
+Runs only the output nodes and what they depend on, in dependency order, each node once per run.
+Node functions get their inputs as keyword arguments; they may return a tuple or
+{"ui": ..., "result": (...)}. A failure stops the run with the node's id, type and message.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Mapping
+
+from anymole_core.errors import AnymoleError, Cancelled
+from anymole_core.graph.spec import ValueProblem, coerce, input_infos, return_types
+from anymole_core.graph.validate import Plan
+from anymole_core.graph.workflow import Graph, Link, Registry
+
+
+class ExecutionError(AnymoleError):
+    """A node failed: carries its id, type and a message fit for the user."""
+
+    def __init__(self, node_id: str, class_type: str, message: str, title: str | None = None,
+                 cause: BaseException | None = None, traceback_text: str = ""):
+        self.node_id = node_id
+        self.class_type = class_type
+        self.problem = message
+        self.title = title
+        self.cause = cause
+        self.traceback_text = traceback_text
+        named = f" \"{title}\"" if title and title != class_type else ""
+        super().__init__(f"node {node_id} ({class_type}{named}) failed: {message}")
+
+    @property
+    def cancelled(self) -> bool:
+        return isinstance(self.cause, Cancelled)
+
+
+class OverrideError(AnymoleError):
+    """A `--set NODE_ID.INPUT=VALUE` that does not fit the workflow."""
+
+
+@dataclass
+class ExecutionResult:
+    outputs: dict[str, tuple] = field(default_factory=dict)
+    ui: dict[str, dict] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    order: list[str] = field(default_factory=list)
+
+
+def _short_cause(e: BaseException) -> str:
+    """'ValueError: bad shape (at foo.py:12 in bar)': enough to find a bug without a traceback."""
+    msg = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+    frames = traceback.extract_tb(e.__traceback__)
+    if frames:
+        f = frames[-1]
+        msg += f" (at {f.filename.rsplit('/', 1)[-1]}:{f.lineno} in {f.name})"
+    return msg
+
+
+def _hidden_values(cls: type, nid: str, graph: Graph) -> dict[str, Any]:
+    values: dict[str, Any] = {}
+    for info in input_infos(cls, include_hidden=True):
+        if info.category != "hidden":
+            continue
+        kind = info.type
+        if kind == "PROMPT":
+            values[info.name] = graph.to_api()
+        elif kind == "EXTRA_PNGINFO":
+            values[info.name] = {"workflow": graph.source} if graph.format == "ui" and graph.source else None
+        elif kind == "UNIQUE_ID":
+            values[info.name] = nid
+        else:
+            values[info.name] = None
+    return values
+
+
+def _normalise(result: Any, cls: type) -> tuple[tuple, dict | None]:
+    """Split a node's return value into (outputs, ui)."""
+    ui = None
+    if isinstance(result, Mapping) and ("ui" in result or "result" in result):
+        if "expand" in result:
+            raise TypeError("node expansion ('expand') is not supported headless")
+        ui = result.get("ui")
+        result = result.get("result", ())
+    if result is None:
+        result = ()
+    if isinstance(result, list):
+        result = tuple(result)
+    if not isinstance(result, tuple):
+        raise TypeError(f"node returned {type(result).__name__}, expected a tuple of outputs")
+    n = len(return_types(cls))
+    if len(result) != n:
+        raise TypeError(f"node returned {len(result)} value(s) but declares {n} output(s) in RETURN_TYPES")
+    return result, ui
+
+
+def execute(plan: Plan, registry: Registry, *, cancel: Callable[[], None] | None = None,
+            on_start: Callable[[str, str, int, int], None] | None = None,
+            on_done: Callable[[str, str, float], None] | None = None) -> ExecutionResult:
+    """Run the plan. `cancel()` is called between nodes (it raises Cancelled to stop)."""
+    res = ExecutionResult(order=list(plan.order))
+    graph = plan.graph
+    total = len(plan.order)
+    for k, nid in enumerate(plan.order, 1):
+        node = graph.nodes[nid]
+        cls = registry[node.class_type]
+        if on_start is not None:
+            on_start(nid, node.class_type, k, total)
+        t0 = time.perf_counter()
+        try:
+            if cancel is not None:
+                cancel()
+            kwargs: dict[str, Any] = {}
+            for name, value in plan.inputs[nid].items():
+                kwargs[name] = res.outputs[value.node_id][value.output] if isinstance(value, Link) else value
+            kwargs.update(_hidden_values(cls, nid, graph))
+            fn_name = getattr(cls, "FUNCTION", None)
+            obj = cls()
+            fn = getattr(obj, fn_name, None) if isinstance(fn_name, str) else None
+            if fn is None:
+                raise TypeError(f"node class has no function FUNCTION={fn_name!r}")
+            outputs, ui = _normalise(fn(**kwargs), cls)
+        except AnymoleError as e:
+            raise ExecutionError(nid, node.class_type, str(e), node.title, e) from e
+        except Exception as e:  # noqa: BLE001 - reported with node id, type and a short cause
+            raise ExecutionError(nid, node.class_type, _short_cause(e), node.title, e,
+                                 traceback.format_exc()) from e
+        dt = time.perf_counter() - t0
+        res.outputs[nid] = outputs
+        if ui is not None:
+            res.ui[nid] = ui
+        res.timings[nid] = dt
+        if on_done is not None:
+            on_done(nid, node.class_type, dt)
+    return res
+
+
+# ----------------------------------------------------------------------------- overrides
+
+def parse_override(text: str) -> tuple[str, str, str]:
+    """'4.seed=3' -> ('4', 'seed', '3')."""
+    key, eq, value = text.partition("=")
+    nid, dot, name = key.strip().rpartition(".")
+    if not eq or not dot or not nid or not name:
+        raise OverrideError(f"bad override '{text}': expected NODE_ID.INPUT=VALUE")
+    return nid, name, value
+
+
+def _find_node(graph: Graph, ref: str) -> str:
+    if ref in graph.nodes:
+        return ref
+    titled = [nid for nid, n in graph.nodes.items() if n.title == ref]
+    if len(titled) == 1:
+        return titled[0]
+    if len(titled) > 1:
+        raise OverrideError(f"override target '{ref}': several nodes have that title ({', '.join(titled)}); use the id")
+    raise OverrideError(f"override target '{ref}': no such node id (or title) in the workflow")
+
+
+def apply_overrides(graph: Graph, overrides: Iterable[str] | Mapping[str, Any] | None,
+                    registry: Registry) -> Graph:
+    """A copy of `graph` with widget inputs set from 'NODE_ID.INPUT=VALUE' strings or a mapping.
+
+    Values are converted per INPUT_TYPES (so '--set 4.steps=10' gives an int); bounds and options
+    are checked later by validation. Setting a widget that was converted to a socket replaces its
+    link with the constant. Socket inputs (custom types, IMAGE...) cannot be set.
+    """
+    if not overrides:
+        return graph
+    if isinstance(overrides, Mapping):
+        items = []
+        for key, value in overrides.items():
+            if isinstance(key, tuple):
+                nid, name = key
+            else:
+                nid, dot, name = str(key).rpartition(".")
+                if not dot:
+                    raise OverrideError(f"bad override key '{key}': expected NODE_ID.INPUT")
+            items.append((str(nid), name, value))
+    else:
+        items = [parse_override(t) for t in overrides]
+    g = graph.copy()
+    for ref, name, value in items:
+        nid = _find_node(g, ref)
+        node = g.nodes[nid]
+        cls = registry.get(node.class_type)
+        if cls is None:
+            raise OverrideError(f"override {ref}.{name}: node {nid} has unknown type '{node.class_type}'")
+        infos = {i.name: i for i in input_infos(cls)}
+        info = infos.get(name)
+        if info is None:
+            raise OverrideError(f"override {ref}.{name}: node {nid} ({node.class_type}) has no input '{name}' "
+                                f"(inputs: {', '.join(infos) or 'none'})")
+        if not info.is_widget and info.type not in ("INT", "FLOAT", "STRING", "BOOLEAN"):
+            raise OverrideError(f"override {ref}.{name}: '{name}' is a {info.type_name} socket; "
+                                "only widget values can be set")
+        try:
+            node.inputs[name] = coerce(info, value)
+        except ValueProblem as e:
+            raise OverrideError(f"override {ref}.{name}={value!r}: {e}") from None
+    return g

@@ -1,0 +1,422 @@
+"""In-betweening metrics, exactly as ../shared/docs/metrics.md defines them (two families, never mixed).
+
+LaFAN1 family (parity with Harvey et al. 2020's benchmark code):
+  L2Q  = mean over scored frames of || g_hat - g ||_2, one norm over all J*4 global quaternion numbers;
+  L2P  = the same over z-scored global positions (J*3 numbers, std with ddof=0);
+  NPSS = power-weighted earth mover distance between normalised real-FFT power spectra.
+Per-joint family (AnyMoLe's tables):
+  e(t,j) = || q_hat(t,j) - q(t,j) ||_2 after a hemisphere policy; L2Q_joint = mean of e over frames and
+  joints; HL2Q_joint = the same over the shallow half of the hierarchy; MSE variants; L2P_joint in the
+  character's units (and divided by its height).
+Only generated frames are scored: never the context, never the keyframes. Array functions take
+quaternions (w, x, y, z) with time on axis -3 ([..., T, J, 4]) and positions [..., T, J, 3].
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from .errors import AnymoleError, TaskError
+from .rig.fk import fk_numpy
+from .rig.rotations import quat_continuity
+from .rig.skeleton import Character, Motion, Skeleton
+
+HEMISPHERE_POLICIES = ("none", "time_continuity", "align_to_gt")
+QUAT_SPACES = ("global", "local")
+UNAVAILABLE_LPIPS = "unavailable (no local LPIPS weights; not computed)"
+UNAVAILABLE_CLIP = "unavailable (no local CLIP weights for image similarity; not computed)"
+
+
+# ----------------------------------------------------------------------------------------------
+# LaFAN1 family
+# ----------------------------------------------------------------------------------------------
+
+def l2q_lafan(pred_q: np.ndarray, gt_q: np.ndarray) -> float:
+    """Mean over frames of the norm over all J*4 global quaternion numbers of a frame (no alignment)."""
+    d = np.asarray(pred_q, np.float64) - np.asarray(gt_q, np.float64)
+    per_frame = np.sqrt((d * d).sum(axis=(-1, -2)))
+    return float(per_frame.mean())
+
+
+def position_stats(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-coordinate mean and std (ddof=0) of global positions [..., J, 3] -> two vectors of length J*3."""
+    p = np.asarray(positions, np.float64)
+    flat = p.reshape(-1, p.shape[-2] * 3)
+    return flat.mean(0), flat.std(0)
+
+
+def l2p_lafan(pred_p: np.ndarray, gt_p: np.ndarray, mean: np.ndarray, std: np.ndarray) -> float:
+    """Mean over frames of the norm over J*3 z-scored global position numbers, (p - mean) / std."""
+    pred_p = np.asarray(pred_p, np.float64)
+    gt_p = np.asarray(gt_p, np.float64)
+    shape = pred_p.shape[:-2] + (pred_p.shape[-2] * 3,)
+    mean = np.asarray(mean, np.float64).reshape(-1)
+    std = np.asarray(std, np.float64).reshape(-1)
+    if mean.size not in (1, 3, shape[-1]) or std.size not in (1, 3, shape[-1]):
+        raise AnymoleError(f"L2P stats must have J*3 = {shape[-1]} values, got mean {mean.size}, std {std.size}")
+    if mean.size == 3:
+        mean = np.tile(mean, shape[-1] // 3)
+    if std.size == 3:
+        std = np.tile(std, shape[-1] // 3)
+    if not (std > 0).all():
+        raise AnymoleError("L2P std must be positive in every coordinate")
+    zp = (pred_p.reshape(shape) - mean) / std
+    zg = (gt_p.reshape(shape) - mean) / std
+    return float(np.sqrt(((zp - zg) ** 2).sum(-1)).mean())
+
+
+def _npss_terms(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """EMD[d] and GT total power[d] for one sequence [T, D].
+
+    Zero-power dimensions (the reference divides by zero there): a signal with no power has its
+    normalised spectrum taken as all in bin 0 (the limit of a constant signal), i.e. C = 1 for all t.
+    A GT dimension with zero power has weight 0 in the average, so it never contributes.
+    """
+    def cdf(x):
+        f = np.real(np.fft.fft(x, axis=0))
+        p = f * f
+        tot = p.sum(0)
+        safe = np.where(tot > 0, tot, 1.0)
+        c = np.cumsum(p / safe, axis=0)
+        c = np.where(tot > 0, c, 1.0)
+        return c, tot
+
+    cp, _ = cdf(np.asarray(pred, np.float64))
+    cg, tg = cdf(np.asarray(gt, np.float64))
+    return np.abs(cp - cg).sum(0), tg
+
+
+def npss(pred, gt) -> float:
+    """NPSS over sequences: arrays [B, T, D] (or [T, D]) or lists of [T_b, D] of possibly different T_b.
+
+    One power-weighted average of EMD over all (sequence, dimension) pairs; nothing divided by T.
+    Returns 0.0 when the ground truth has no power at all (nothing to weigh; see `_npss_terms`).
+    """
+    if isinstance(pred, np.ndarray) or torch.is_tensor(pred):
+        pred = np.asarray(pred, np.float64)
+        gt = np.asarray(gt, np.float64)
+        if pred.shape != gt.shape:
+            raise AnymoleError(f"NPSS inputs differ in shape: {pred.shape} vs {gt.shape}")
+        if pred.ndim == 2:
+            pred, gt = pred[None], gt[None]
+        pairs = list(zip(pred, gt))
+    else:
+        pairs = list(zip(pred, gt))
+    emds, ws = [], []
+    for p, g in pairs:
+        p = np.asarray(p, np.float64)
+        g = np.asarray(g, np.float64)
+        p = p.reshape(p.shape[0], -1)
+        g = g.reshape(g.shape[0], -1)
+        e, w = _npss_terms(p, g)
+        emds.append(e)
+        ws.append(w)
+    emd = np.concatenate(emds)
+    w = np.concatenate(ws)
+    if w.sum() <= 0:
+        return 0.0
+    return float((emd * w).sum() / w.sum())
+
+
+# ----------------------------------------------------------------------------------------------
+# Per-joint family
+# ----------------------------------------------------------------------------------------------
+
+def joint_depths(parents: Sequence[int] | np.ndarray) -> np.ndarray:
+    """depth(root) = 0, depth(child) = depth(parent) + 1 (parents before children)."""
+    parents = np.asarray(parents, np.int64).reshape(-1)
+    d = np.zeros(len(parents), np.int64)
+    for j, p in enumerate(parents):
+        d[j] = 0 if p < 0 else d[p] + 1
+    return d
+
+
+def hierarchy_joints(parents: Sequence[int] | np.ndarray, ratio: float = 0.5) -> np.ndarray:
+    """H = { j : depth(j) <= ratio * max depth }: the joints HL2Q scores (sorted indices)."""
+    d = joint_depths(parents)
+    if d.size == 0:
+        return np.zeros(0, np.int64)
+    return np.nonzero(d <= ratio * d.max() + 1e-12)[0]
+
+
+def apply_hemisphere(pred_q: np.ndarray, gt_q: np.ndarray, policy: str = "none") -> tuple[np.ndarray, np.ndarray]:
+    """Sign policy before per-joint quaternion errors; arrays [..., T, J, 4].
+
+    none: as given. align_to_gt: flip pred where dot(pred, gt) < 0. time_continuity: make each
+    sequence (pred and GT separately) sign-continuous along time starting from its frame 0, which
+    the caller makes the last context frame (so it anchors both sequences).
+    """
+    pred_q = np.asarray(pred_q, np.float64)
+    gt_q = np.asarray(gt_q, np.float64)
+    if policy == "none":
+        return pred_q, gt_q
+    if policy == "align_to_gt":
+        dot = (pred_q * gt_q).sum(-1, keepdims=True)
+        return np.where(dot < 0, -pred_q, pred_q), gt_q
+    if policy == "time_continuity":
+        cont = lambda q: quat_continuity(torch.tensor(q), dim=q.ndim - 3).numpy()
+        return cont(pred_q), cont(gt_q)
+    raise AnymoleError(f"unknown hemisphere policy {policy!r}; choose one of {', '.join(HEMISPHERE_POLICIES)}")
+
+
+def joint_quat_errors(pred_q: np.ndarray, gt_q: np.ndarray) -> np.ndarray:
+    """e(..., t, j) = || q_hat - q ||_2 per joint (no sign handling: apply a policy first)."""
+    d = np.asarray(pred_q, np.float64) - np.asarray(gt_q, np.float64)
+    return np.sqrt((d * d).sum(-1))
+
+
+def l2q_joint(pred_q: np.ndarray, gt_q: np.ndarray, joints: Optional[Sequence[int]] = None) -> float:
+    """Mean over frames and joints (optionally a joint subset, e.g. H) of the per-joint quaternion norm."""
+    e = joint_quat_errors(pred_q, gt_q)
+    if joints is not None:
+        e = e[..., list(joints)]
+    return float(e.mean())
+
+
+def l2q_joint_mse(pred_q: np.ndarray, gt_q: np.ndarray, joints: Optional[Sequence[int]] = None) -> float:
+    """Mean of squared component differences over frames, joints (optionally a subset) and w,x,y,z."""
+    d = np.asarray(pred_q, np.float64) - np.asarray(gt_q, np.float64)
+    if joints is not None:
+        d = d[..., list(joints), :]
+    return float((d * d).mean())
+
+
+def hl2q_joint(pred_q: np.ndarray, gt_q: np.ndarray, parents, ratio: float = 0.5) -> float:
+    return l2q_joint(pred_q, gt_q, hierarchy_joints(parents, ratio))
+
+
+def l2p_joint(pred_p: np.ndarray, gt_p: np.ndarray, scale: float = 1.0) -> float:
+    """Mean over frames and joints of the Euclidean position error, divided by `scale` (e.g. height)."""
+    d = np.asarray(pred_p, np.float64) - np.asarray(gt_p, np.float64)
+    return float(np.sqrt((d * d).sum(-1)).mean() / scale)
+
+
+def character_height(character: Character, up_axis: int = 1) -> tuple[float, str]:
+    """(height, how it was measured): extent along the up axis (Y for glTF and BVH) of the bind-pose
+    mesh vertices, else of the rest-pose joints; a flat rig (a snake) falls back to the skeleton's size."""
+    sk = character.skeleton
+    size = sk.size()
+    if character.meshes:
+        v = np.concatenate([np.asarray(m.vertices)[:, up_axis] for m in character.meshes])
+        h = float(v.max() - v.min()) if v.size else 0.0
+        if h > 1e-6 * size:
+            return h, f"mesh extent along axis {'XYZ'[up_axis]}"
+    pos = fk_numpy(sk, sk.rest_pose())[0][0]
+    h = float(pos[:, up_axis].max() - pos[:, up_axis].min()) if len(pos) else 0.0
+    if h > 1e-3 * size:
+        return h, f"rest-pose joint extent along axis {'XYZ'[up_axis]}"
+    return size, "rest-pose joint bounding-box diagonal (rig is flat along the up axis)"
+
+
+# ----------------------------------------------------------------------------------------------
+# Image metrics
+# ----------------------------------------------------------------------------------------------
+
+def _to_float_images(x) -> tuple[torch.Tensor, float]:
+    t = torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x)
+    if t.dtype == torch.uint8:
+        return t.to(torch.float64) / 255.0, 1.0
+    return t.to(torch.float64), 1.0
+
+
+def ssim_per_image(images_a, images_b, data_range: Optional[float] = None, window: int = 11,
+                   sigma: float = 1.5, k1: float = 0.01, k2: float = 0.03) -> np.ndarray:
+    """Gaussian-window SSIM (Wang et al. 2004) per image of two batches [B, H, W, 3].
+
+    uint8 images are scaled to [0, 1]; floats are taken as [0, 1] unless `data_range` says otherwise.
+    Channels are scored separately and averaged; the mean is over 'valid' window positions.
+    """
+    a, rng_a = _to_float_images(images_a)
+    b, _ = _to_float_images(images_b)
+    if a.shape != b.shape:
+        raise AnymoleError(f"SSIM needs image batches of the same shape, got {tuple(a.shape)} and {tuple(b.shape)}")
+    if a.dim() == 3:
+        a, b = a[None], b[None]
+    if a.dim() != 4:
+        raise AnymoleError(f"SSIM expects images [B, H, W, C], got {tuple(a.shape)}")
+    L = float(data_range) if data_range is not None else rng_a
+    a = a.permute(0, 3, 1, 2)
+    b = b.permute(0, 3, 1, 2)
+    C = a.shape[1]
+    win = min(window, a.shape[2], a.shape[3])
+    if win % 2 == 0:
+        win -= 1
+    if win < 1:
+        raise AnymoleError("SSIM needs non-empty images")
+    x = torch.arange(win, dtype=torch.float64) - (win - 1) / 2.0
+    g = torch.exp(-(x * x) / (2 * sigma * sigma))
+    g = g / g.sum()
+    kh = g.view(1, 1, win, 1).repeat(C, 1, 1, 1)
+    kw = g.view(1, 1, 1, win).repeat(C, 1, 1, 1)
+
+    def blur(z):
+        return torch.nn.functional.conv2d(torch.nn.functional.conv2d(z, kh, groups=C), kw, groups=C)
+
+    c1, c2 = (k1 * L) ** 2, (k2 * L) ** 2
+    mu_a, mu_b = blur(a), blur(b)
+    saa = blur(a * a) - mu_a * mu_a
+    sbb = blur(b * b) - mu_b * mu_b
+    sab = blur(a * b) - mu_a * mu_b
+    s = ((2 * mu_a * mu_b + c1) * (2 * sab + c2)) / ((mu_a * mu_a + mu_b * mu_b + c1) * (saa + sbb + c2))
+    return s.mean(dim=(1, 2, 3)).numpy()
+
+
+def ssim(images_a, images_b, **kw) -> float:
+    """Mean SSIM over a batch of image pairs [B, H, W, 3] (see `ssim_per_image`); 1.0 for identical images."""
+    return float(ssim_per_image(images_a, images_b, **kw).mean())
+
+
+def image_metrics(pred_images, gt_images) -> dict:
+    """Image metrics between renders of prediction and GT from the same camera.
+
+    SSIM always; LPIPS and CLIP similarity need weights that are not shipped, so they are reported as
+    unavailable rather than approximated.
+    """
+    return {"ssim": ssim(pred_images, gt_images), "lpips": UNAVAILABLE_LPIPS, "clip_similarity": UNAVAILABLE_CLIP}
+
+
+# ----------------------------------------------------------------------------------------------
+# Whole-task evaluation
+# ----------------------------------------------------------------------------------------------
+
+def _check_pred(task, pred: Motion) -> None:
+    if not task.has_ground_truth:
+        raise TaskError("this task has no ground truth to score against")
+    pred.check_skeleton(task.character.skeleton, "prediction")
+    if abs(pred.fps - task.fps) > 1e-6:
+        raise TaskError(f"prediction is at {pred.fps:g} fps but the task at {task.fps:g} fps: resample it first "
+                        "(anymole_core.rig.resample.resample_motion)")
+    if pred.num_frames < task.num_frames:
+        raise TaskError(f"prediction has {pred.num_frames} frames but the task needs {task.num_frames} "
+                        f"(frames 0..{task.end_frame})")
+    if len(task.generated_frames) == 0:
+        raise TaskError("the task has no generated frames to score (keyframes follow each other directly)")
+
+
+def _prepared(skeleton: Skeleton, motion: Motion, n: int, continuity: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(local quats, global quats, global positions) of frames 0..n-1."""
+    m = motion.frames(slice(0, n))
+    if continuity:
+        r = quat_continuity(torch.tensor(m.rotations), dim=0).numpy()
+        m = Motion(r, m.translations, m.fps, m.name)
+    pos, glq = fk_numpy(skeleton, m)
+    return np.asarray(m.rotations), glq, pos
+
+
+def evaluate_motion(
+    task,
+    pred_motion: Motion,
+    *,
+    hemisphere: str = "none",
+    quat_space: str = "global",
+    hierarchy_ratio: float = 0.5,
+    sign_continuity: bool = True,
+    l2p_mean: Optional[np.ndarray] = None,
+    l2p_std: Optional[np.ndarray] = None,
+    std_floor_ratio: float = 1e-3,
+    npss_sequences: str = "gaps",
+    height: Optional[float] = None,
+    up_axis: int = 1,
+) -> dict:
+    """All metrics of `pred_motion` against the task's ground truth, on the generated frames only.
+
+    Conventions (echoed in the result's "conventions" entry):
+    - sign_continuity: make both motions' local quaternions sign-continuous along time before FK
+      (LaFAN1's data preparation); no alignment happens at LaFAN1 scoring time.
+    - l2p_mean/l2p_std: LaFAN1 z-score stats (J*3 vectors). Default: computed from the ground truth's
+      known frames (context + keyframes) of this task, with any std below std_floor_ratio * height
+      raised to that floor (a constant coordinate would otherwise divide by zero).
+    - npss_sequences: "gaps" (each keyframe gap is one sequence, like a LaFAN1 transition) or "all"
+      (the generated frames concatenated into one sequence).
+    - hemisphere / quat_space / hierarchy_ratio: the per-joint family's sign policy, global or local
+      quaternions, and the HL2Q depth cut. time_continuity anchors each sequence at the last context frame.
+    - height: the L2P_joint normaliser (default: `character_height`).
+    """
+    if hemisphere not in HEMISPHERE_POLICIES:
+        raise AnymoleError(f"unknown hemisphere policy {hemisphere!r}; choose one of {', '.join(HEMISPHERE_POLICIES)}")
+    if quat_space not in QUAT_SPACES:
+        raise AnymoleError(f"quat_space must be 'global' or 'local', got {quat_space!r}")
+    if npss_sequences not in ("gaps", "all"):
+        raise AnymoleError(f"npss_sequences must be 'gaps' or 'all', got {npss_sequences!r}")
+    _check_pred(task, pred_motion)
+    sk = task.character.skeleton
+    n = task.num_frames
+    gen = task.generated_frames
+    gl_loc, gt_glq, gt_pos = _prepared(sk, task.motion, n, sign_continuity)
+    pr_loc, pr_glq, pr_pos = _prepared(sk, pred_motion, n, sign_continuity)
+
+    # LaFAN1 family.
+    out: dict = {}
+    out["lafan1_l2q"] = l2q_lafan(pr_glq[gen], gt_glq[gen])
+    if height is None:
+        h, h_src = character_height(task.character, up_axis)
+    else:
+        h, h_src = float(height), "given"
+    floored = 0
+    if l2p_mean is None or l2p_std is None:
+        mean, std = position_stats(gt_pos[task.known_frames])
+        stats_src = "task known frames (context + keyframes) of the ground truth"
+        floor = std_floor_ratio * h
+        floored = int((std < floor).sum())
+        std = np.maximum(std, floor)
+        if l2p_mean is not None:
+            mean = np.asarray(l2p_mean, np.float64)
+        if l2p_std is not None:
+            std = np.asarray(l2p_std, np.float64)
+            floored = 0
+    else:
+        mean, std = np.asarray(l2p_mean, np.float64), np.asarray(l2p_std, np.float64)
+        stats_src = "given"
+    out["lafan1_l2p"] = l2p_lafan(pr_pos[gen], gt_pos[gen], mean, std)
+    if npss_sequences == "gaps":
+        seqs = [np.arange(a + 1, b) for a, b in task.gaps()]
+    else:
+        seqs = [gen]
+    J = sk.num_joints
+    out["lafan1_npss"] = npss([pr_glq[s].reshape(len(s), J * 4) for s in seqs],
+                              [gt_glq[s].reshape(len(s), J * 4) for s in seqs])
+
+    # Per-joint family.
+    pq, gq = (pr_glq, gt_glq) if quat_space == "global" else (pr_loc, gl_loc)
+    start = task.n_context - 1
+    pq_s, gq_s = apply_hemisphere(pq[start:], gq[start:], hemisphere)
+    sel = gen - start
+    pq_s, gq_s = pq_s[sel], gq_s[sel]
+    H = hierarchy_joints(sk.parents, hierarchy_ratio)
+    out["l2q_joint"] = l2q_joint(pq_s, gq_s)
+    out["hl2q_joint"] = l2q_joint(pq_s, gq_s, H)
+    out["l2q_joint_mse"] = l2q_joint_mse(pq_s, gq_s)
+    out["hl2q_joint_mse"] = l2q_joint_mse(pq_s, gq_s, H)
+    out["l2p_joint"] = l2p_joint(pr_pos[gen], gt_pos[gen])
+    out["l2p_joint_height"] = l2p_joint(pr_pos[gen], gt_pos[gen], scale=h)
+    out["num_scored_frames"] = int(len(gen))
+    out["conventions"] = {
+        "scored_frames": [int(f) for f in gen],
+        "context_frames": int(task.n_context),
+        "keyframes": [int(k) for k in task.keyframes],
+        "fps": float(task.fps),
+        "lafan1": {
+            "quaternions": "global, (w,x,y,z), one norm over J*4 numbers per frame, no alignment at scoring",
+            "sign_continuity_before_fk": bool(sign_continuity),
+            "l2p_stats": stats_src,
+            "l2p_std_ddof": 0,
+            "l2p_std_floor": (float(std_floor_ratio * h) if stats_src != "given" else None),
+            "l2p_std_floored_coordinates": floored,
+            "npss_sequences": npss_sequences,
+            "npss_zero_power": "a zero-power dimension's CDF is taken as 1 (all power in bin 0); "
+                               "zero-power GT dimensions have weight 0",
+        },
+        "per_joint": {
+            "hemisphere": hemisphere,
+            "quat_space": quat_space,
+            "hierarchy_ratio": float(hierarchy_ratio),
+            "hierarchy_joints": [sk.names[j] for j in H],
+            "mse": "mean of squared component differences over frames, joints and w,x,y,z",
+            "height": float(h),
+            "height_source": h_src,
+        },
+    }
+    return out

@@ -1,0 +1,132 @@
+"""The per-frame objective of motion-video mimicking (paper eq. 4, METHOD.md section 5).
+
+    L = w_joint * joint + w_image * image + w_root * root + w_rot * rot
+
+Every term returns one value *per frame* ([B]); the optimiser sums them, so a frame's gradient never
+depends on which other frames share the batch (batched and one-gap-at-a-time runs agree).
+
+Units (the weights' meaning depends on them, so they are fixed here):
+- joint: mean over joints and the three coordinates of squared error on (x_px, y_px, ndc_depth * H/2)
+  -- the estimator's own loss -- with pixels rescaled so the character's on-screen extent (larger
+  side of the keyframe joints' bounding box) is `joint_ref_extent` pixels; the weights then keep
+  their balance at any resolution and framing. 1 reference px of error = 1.0.
+- image: mean over pixels and channels of the squared RGB difference (0..1 colours), weight 50.
+- root: mean over roots and coordinates of ((P - P_interp) / size)^2, size = the character's length
+  scale (`Skeleton.size()`), weight 7000: a 1 % of body size drift costs 0.7 (about 1 px of joint error).
+- rot: mean over joints and the 4 components of (q - q_prev)^2 (q_prev sign-aligned to q), weight
+  30000: one of 20 joints turned by 0.1 rad costs about 0.9.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Optional
+
+import torch
+
+Tensor = torch.Tensor
+
+PARAMETERISATIONS = ("axis_angle_delta", "quaternion", "rot6d")
+
+
+@dataclass(frozen=True)
+class MimicConfig:
+    """Weights and schedule of the mimicking optimisation (defaults: METHOD.md section 5).
+
+    frames_per_step: f, frames optimised per side per step. middle_slerp: blend of the two sides used
+    to initialise the frame where they meet (research code 0.3, paper symmetric 0.5).
+    lr_min/lr_max/lr_cycle: triangular cyclic learning rate, lr_cycle iterations per full cycle.
+    restart_factor/restart_stall: a frame restarts from its best state when its loss exceeds
+    restart_factor x its best or has not improved for restart_stall iterations.
+    smooth_sigma: Gaussian filter on the video-rate curve in video frames (0 = off); keyframes and
+    context never move. parameterisation: how rotations are optimised (see optimize.py).
+    """
+
+    w_joint: float = 1.0
+    w_image: float = 50.0
+    w_root: float = 7000.0
+    w_rot: float = 30000.0
+    joint_ref_extent: Optional[float] = 1000.0
+    iterations: int = 100
+    frames_per_step: int = 1
+    middle_slerp: float = 0.5
+    lr_min: float = 1e-5
+    lr_max: float = 2e-3
+    lr_cycle: int = 20
+    grad_clip: float = 1.0
+    restart_factor: float = 2.0
+    restart_stall: int = 40
+    smooth_sigma: float = 1.0
+    parameterisation: str = "axis_angle_delta"
+    estimator_batch: int = 8
+
+    def __post_init__(self) -> None:
+        if self.parameterisation not in PARAMETERISATIONS:
+            raise ValueError(f"parameterisation must be one of {PARAMETERISATIONS}, got {self.parameterisation!r}")
+        if self.iterations < 1 or self.frames_per_step < 1:
+            raise ValueError("iterations and frames_per_step must be at least 1")
+        if not 0.0 <= self.middle_slerp <= 1.0:
+            raise ValueError(f"middle_slerp must be in [0, 1], got {self.middle_slerp}")
+
+    @staticmethod
+    def full() -> "MimicConfig":
+        """The paper's settings."""
+        return MimicConfig()
+
+    @staticmethod
+    def tiny() -> "MimicConfig":
+        """Fast settings for tests and previews (fewer iterations per step)."""
+        return MimicConfig(iterations=30, lr_cycle=10, restart_stall=15)
+
+    def with_(self, **changes) -> "MimicConfig":
+        return replace(self, **changes)
+
+
+def joint_coords(xy: Tensor, ndc_depth: Tensor, image_height: float) -> Tensor:
+    """(x_px, y_px, ndc_depth * H/2) [...,3]: the estimator's loss space."""
+    return torch.cat([xy, (ndc_depth * (0.5 * image_height))[..., None]], dim=-1)
+
+
+def joint_term(pred_xy: Tensor, pred_depth: Tensor, target: Tensor, image_height: float,
+               scale: float | Tensor = 1.0) -> Tensor:
+    """Per-frame [B] MSE between projected FK joints and the estimator's (x_px, y_px, ndc_depth).
+
+    pred_xy [B,J,2], pred_depth [B,J], target [B,J,3]; `scale` (float or [B]) converts pixels to
+    reference pixels (see `joint_scale`).
+    """
+    d = joint_coords(pred_xy, pred_depth, image_height) - joint_coords(target[..., :2], target[..., 2], image_height)
+    if torch.is_tensor(scale):
+        scale = scale.to(d).view(-1, *([1] * (d.dim() - 1)))
+    return ((d * scale) ** 2).flatten(1).mean(1)
+
+
+def joint_scale(projected_extent_px: float, ref_extent: Optional[float]) -> float:
+    """Pixels -> reference pixels: the character's on-screen extent becomes `ref_extent` pixels."""
+    if not ref_extent:
+        return 1.0
+    return float(ref_extent) / max(float(projected_extent_px), 1e-6)
+
+
+def image_term(rendered: Tensor, frames: Tensor) -> Tensor:
+    """Per-frame [B] mean squared RGB difference; rendered and frames [B,H,W,C] in 0..1."""
+    return ((rendered - frames.to(rendered)) ** 2).flatten(1).mean(1)
+
+
+def root_term(root: Tensor, root_interp: Tensor, size: float) -> Tensor:
+    """Per-frame [B] mean squared root offset from the keyframes' interpolation, in body sizes."""
+    return (((root - root_interp) / size) ** 2).flatten(1).mean(1)
+
+
+def rotation_term(q: Tensor, q_prev: Tensor) -> Tensor:
+    """Per-frame [B] mean squared quaternion difference to the initialising neighbour (sign-aligned)."""
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    sign = torch.where((q * q_prev).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(q)
+    return ((q - sign * q_prev) ** 2).flatten(1).mean(1)
+
+
+def cyclic_lr(it: int, lr_min: float, lr_max: float, cycle: int) -> float:
+    """Triangular cyclic learning rate: lr_min at it = 0, lr_max at half a cycle, back at a full one."""
+    cycle = max(int(cycle), 2)
+    phase = (it % cycle) / cycle
+    tri = 1.0 - abs(2.0 * phase - 1.0)
+    return lr_min + (lr_max - lr_min) * tri

@@ -1,0 +1,224 @@
+"""pyrender offscreen rendering of skinned characters (EGL by default, OSMesa as a fallback).
+
+The GL platform is chosen before anything imports OpenGL: PYOPENGL_PLATFORM if the user set it,
+else EGL when an EGL display initialises (probed through ctypes, without importing OpenGL), else
+OSMesa. pyrender is imported lazily inside functions. A GL context belongs to the thread that made
+it, so each thread gets its own renderer (thread-local), created on first use in that thread.
+
+Scene: white background, a checkerboard floor at the motion's lowest point (y up), one point light
+riding with the camera plus ambient (see soft.Lighting), materials from the meshes (base colour,
+vertex colours, UV textures). The silhouette mask comes from a single-sample segmentation pass of the character alone (a pixel
+is in the mask when its centre is covered, the soft renderer's 0.5 level).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import sys
+import threading
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from ..errors import AnymoleError
+from ..progress import CancelFn, ProgressFn, check, report
+from ..rig.skeleton import Character, Motion
+from .cameras import Camera, check_size, points_in_view
+from .soft import Floor, Lighting, character_meshes, motion_tensors, skin_surfaces, surfaces_for, vertex_normals
+
+_local = threading.local()
+_platform_lock = threading.Lock()
+
+
+def _egl_works() -> bool:
+    """Can an EGL display be initialised here? (ctypes probe; does not import OpenGL)."""
+    name = ctypes.util.find_library("EGL") or "libEGL.so.1"
+    try:
+        egl = ctypes.CDLL(name)
+        egl.eglGetDisplay.restype = ctypes.c_void_p
+        egl.eglGetDisplay.argtypes = [ctypes.c_void_p]
+        egl.eglInitialize.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_int), ctypes.POINTER(ctypes.c_int)]
+        dpy = egl.eglGetDisplay(ctypes.c_void_p(0))
+        if not dpy:
+            return False
+        major, minor = ctypes.c_int(), ctypes.c_int()
+        return bool(egl.eglInitialize(ctypes.c_void_p(dpy), ctypes.byref(major), ctypes.byref(minor)))
+    except (OSError, AttributeError):
+        return False
+
+
+def ensure_gl_platform() -> str:
+    """Set PYOPENGL_PLATFORM (egl, or osmesa when EGL is unusable) unless already set; return it."""
+    with _platform_lock:
+        plat = os.environ.get("PYOPENGL_PLATFORM")
+        if plat:
+            return plat
+        if "OpenGL" in sys.modules:
+            # OpenGL was imported by someone else without a platform: it picked its own default.
+            os.environ["PYOPENGL_PLATFORM"] = "egl"
+            return "egl"
+        plat = "egl" if _egl_works() else ("osmesa" if ctypes.util.find_library("OSMesa") else "egl")
+        os.environ["PYOPENGL_PLATFORM"] = plat
+        return plat
+
+
+def _renderer(width: int, height: int):
+    """This thread's pyrender OffscreenRenderer, resized to (width, height)."""
+    ensure_gl_platform()
+    import pyrender
+
+    r = getattr(_local, "renderer", None)
+    if r is None:
+        try:
+            r = pyrender.OffscreenRenderer(width, height)
+        except Exception as e:  # noqa: BLE001 (platform errors come in many types)
+            raise AnymoleError(
+                f"could not create an offscreen OpenGL context with PYOPENGL_PLATFORM="
+                f"{os.environ.get('PYOPENGL_PLATFORM')!r} ({type(e).__name__}: {e}). Install Mesa EGL "
+                "(libegl1 libegl-mesa0 libgl1-mesa-dri) or OSMesa (libosmesa6) and set PYOPENGL_PLATFORM "
+                "before starting") from e
+        _local.renderer = r
+    elif (r.viewport_width, r.viewport_height) != (width, height):
+        r.viewport_width, r.viewport_height = width, height
+    return r
+
+
+def release_renderer() -> None:
+    """Free this thread's GL context (call from the thread that rendered)."""
+    r = getattr(_local, "renderer", None)
+    if r is not None:
+        r.delete()
+        _local.renderer = None
+
+
+def _material(mesh, pyrender):
+    """pyrender material for a SkinnedMesh: base colour factor and base colour texture, double sided."""
+    tex = None
+    if mesh.texture is not None and mesh.uvs is not None:
+        t = np.asarray(mesh.texture)
+        if np.issubdtype(t.dtype, np.floating):
+            t = (np.clip(t, 0, 1) * 255).astype(np.uint8)
+        if t.ndim == 2:
+            t = np.repeat(t[..., None], 3, -1)
+        tex = pyrender.Texture(source=np.ascontiguousarray(t[..., :3]), source_channels="RGB")
+    return pyrender.MetallicRoughnessMaterial(
+        baseColorFactor=[float(c) for c in mesh.base_color[:3]] + [1.0], baseColorTexture=tex,
+        metallicFactor=0.0, roughnessFactor=1.0, doubleSided=True)
+
+
+def _floor_meshes(floor: Floor, pyrender) -> list:
+    lv, lf, dv, df = floor.quads()
+    out = []
+    for v, f, col in ((lv, lf, floor.light), (dv, df, floor.dark)):
+        if len(f) == 0:
+            continue
+        mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=list(col) + [1.0], metallicFactor=0.0,
+                                                 roughnessFactor=1.0, doubleSided=True)
+        prim = pyrender.Primitive(positions=v.astype(np.float32),
+                                  normals=np.tile(np.float32([0, 1, 0]), (len(v), 1)),
+                                  indices=f.astype(np.uint32), material=mat)
+        out.append(pyrender.Mesh([prim]))
+    return out
+
+
+def render_frames(character: Character, motion: Motion, frames: Sequence[int], cameras: Sequence[Camera],
+                  size: Optional[tuple[int, int]] = None, *, floor: Optional[Floor] | bool = True,
+                  lighting: Lighting = Lighting(), centre=None, progress: Optional[ProgressFn] = None,
+                  cancel: Optional[CancelFn] = None, check_framing: bool = True) -> dict:
+    """Render `frames` of `motion` from every camera.
+
+    size: (height, width); default the cameras' size (cameras are resized to it otherwise).
+    floor: a Floor, True (a floor under the rendered frames) or False/None (white background only).
+    Returns dict(images uint8 [V,F,H,W,3], masks bool [V,F,H,W] (pixel centre covered by the character),
+    joints [F,J,3] world, floor, centre, lighting, cameras).
+    """
+    if not cameras:
+        raise AnymoleError("no cameras given")
+    if size is not None:
+        h, w = int(size[0]), int(size[1])
+        check_size(w, h)
+        cameras = [c if (c.width, c.height) == (w, h) else c.resized(w, h) for c in cameras]
+    else:
+        h, w = cameras[0].height, cameras[0].width
+        check_size(w, h)
+        if any((c.width, c.height) != (w, h) for c in cameras):
+            raise AnymoleError("cameras of one render must share an image size")
+    frames = [int(f) for f in frames]
+    if not frames:
+        raise AnymoleError("no frames to render")
+    motion.check_skeleton(character.skeleton)
+    meshes = character_meshes(character)  # raises for no mesh and no bones
+    surfaces = surfaces_for(character, torch.float64)
+    rot, tr = motion_tensors(motion, frames, torch.float64)
+    with torch.no_grad():
+        verts, joints = skin_surfaces(character, surfaces, rot, tr)
+        normals = [vertex_normals(v, s.faces) for v, s in zip(verts, surfaces)]
+    verts_np = [v.numpy() for v in verts]
+    normals_np = [n.numpy().astype(np.float32) for n in normals]
+    allpts = np.concatenate([v.reshape(-1, 3) for v in verts_np] + [joints.numpy().reshape(-1, 3)])
+    if check_framing:
+        for i, cam in enumerate(cameras):
+            if not points_in_view(cam, allpts).any():
+                raise AnymoleError(f"camera {i} frames nothing: the character is entirely outside its view "
+                                   "(check the camera distance / look-at / field of view)")
+    if floor is True:
+        floor = Floor.under(allpts)
+    elif floor is False:
+        floor = None
+    centre = allpts.mean(0) if centre is None else np.asarray(centre, np.float64)
+
+    ensure_gl_platform()
+    import pyrender
+
+    r = _renderer(w, h)
+    scene = pyrender.Scene(bg_color=[1.0, 1.0, 1.0, 1.0], ambient_light=[lighting.ambient] * 3)
+    floor_nodes = [scene.add(m) for m in _floor_meshes(floor, pyrender)] if floor is not None else []
+    cam_nodes = []
+    light_nodes = []
+    for cam in cameras:
+        pc = pyrender.PerspectiveCamera(yfov=np.radians(cam.fov_y), znear=cam.near, zfar=cam.far,
+                                        aspectRatio=cam.aspect)
+        cam_nodes.append(scene.add(pc, pose=cam.camera_to_world))
+        lp, li = lighting.light_for(cam, centre)
+        pose = np.eye(4)
+        pose[:3, 3] = lp
+        light_nodes.append(scene.add(pyrender.PointLight(color=np.ones(3), intensity=li), pose=pose))
+    materials = [_material(m, pyrender) for m in meshes]
+    V, F = len(cameras), len(frames)
+    images = np.zeros((V, F, h, w, 3), np.uint8)
+    masks = np.zeros((V, F, h, w), bool)
+    flags_seg = pyrender.RenderFlags.SEG | pyrender.RenderFlags.SKIP_CULL_FACES
+    intensities = [lighting.light_for(c, centre)[1] for c in cameras]
+    for fi in range(F):
+        check(cancel)
+        prims = []
+        for k, (m, mat) in enumerate(zip(meshes, materials)):
+            kw = {}
+            if m.texture is not None and m.uvs is not None:
+                uv = np.asarray(m.uvs, np.float32).copy()
+                uv[:, 1] = 1.0 - uv[:, 1]  # glTF (v down) -> pyrender (v up; it flips images on upload)
+                kw["texcoord_0"] = uv
+            if m.vertex_colors is not None:
+                vc = np.asarray(m.vertex_colors, np.float32)
+                if vc.shape[1] == 3:
+                    vc = np.concatenate([vc, np.ones((len(vc), 1), np.float32)], 1)
+                kw["color_0"] = vc
+            prims.append(pyrender.Primitive(positions=verts_np[k][fi].astype(np.float32), normals=normals_np[k][fi],
+                                            indices=np.asarray(m.faces, np.uint32), material=mat, **kw))
+        mesh_node = scene.add(pyrender.Mesh(prims))
+        for vi, cn in enumerate(cam_nodes):
+            scene.main_camera_node = cn
+            for li, ln in enumerate(light_nodes):
+                ln.light.intensity = intensities[li] if li == vi else 0.0
+            color, _ = r.render(scene, flags=pyrender.RenderFlags.SKIP_CULL_FACES)
+            images[vi, fi] = color
+            # silhouette: a single-sample (pixel centre) flat pass of the character alone
+            seg, _ = r.render(scene, flags=flags_seg, seg_node_map={mesh_node: (255, 255, 255)})
+            masks[vi, fi] = seg[..., 0] > 127
+        scene.remove_node(mesh_node)
+        report(progress, fi + 1, F)
+    return {"images": images, "masks": masks, "joints": joints.numpy(), "floor": floor,
+            "centre": centre, "lighting": lighting, "cameras": list(cameras)}

@@ -1,0 +1,213 @@
+"""RenderMultiView's core: render a task's context frames and keyframes from several fixed views.
+
+The RenderSet handle is what ICAdapt (images), the estimator (joint pixels + NDC depth targets) and
+MotionMimic (cameras, floor, lighting for the differentiable renderer) consume.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from ..errors import AnymoleError
+from ..progress import CancelFn, ProgressFn
+from ..rig.skeleton import Character, Motion
+from ..task import Task
+from .cameras import Camera, auto_frame, camera_stack, check_size, project_points, resolve_views
+from .gl import render_frames
+from .soft import Floor, Lighting, SoftRenderer, SoftSettings, motion_tensors, skin_surfaces, surfaces_for
+
+Tensor = torch.Tensor
+
+
+@dataclass(frozen=True, eq=False)
+class RenderSet:
+    """Renders of one character's known frames from V fixed views.
+
+    images [V,F,H,W,3] float32 0..1; masks [V,F,H,W] bool; joints_px [V,F,J,2] (pixel convention of
+    render.cameras: centre of pixel i at i+0.5, y down); joints_ndc_depth [V,F,J] (OpenGL NDC);
+    frames: motion frame indices [F]; frame_times [F] seconds; is_keyframe [F] (False = context).
+    """
+
+    view_names: tuple[str, ...]
+    azimuths: tuple[float, ...]
+    elevation_deg: float
+    cameras: tuple[Camera, ...]
+    frames: np.ndarray
+    frame_times: np.ndarray
+    fps: float
+    images: Tensor
+    masks: Tensor
+    joints_px: Tensor
+    joints_ndc_depth: Tensor
+    is_keyframe: np.ndarray
+    floor: Optional[Floor] = None
+    lighting: Lighting = Lighting()
+    centre: Optional[np.ndarray] = None
+    joint_names: tuple[str, ...] = ()
+
+    @property
+    def num_views(self) -> int:
+        return len(self.cameras)
+
+    @property
+    def num_frames(self) -> int:
+        return int(len(self.frames))
+
+    @property
+    def height(self) -> int:
+        return self.cameras[0].height
+
+    @property
+    def width(self) -> int:
+        return self.cameras[0].width
+
+    @property
+    def context_index(self) -> np.ndarray:
+        """Positions (into the F axis) of the context frames."""
+        return np.nonzero(~self.is_keyframe)[0]
+
+    @property
+    def keyframe_index(self) -> np.ndarray:
+        return np.nonzero(self.is_keyframe)[0]
+
+    def view_index(self, view: int | str) -> int:
+        if isinstance(view, str):
+            if view not in self.view_names:
+                raise AnymoleError(f"no view named {view!r}; views: {', '.join(self.view_names)}")
+            return self.view_names.index(view)
+        if not -self.num_views <= view < self.num_views:
+            raise AnymoleError(f"view {view} out of range (the render set has {self.num_views} views)")
+        return int(view) % self.num_views
+
+    def view_images(self, view: int | str) -> Tensor:
+        """ComfyUI IMAGE batch [F,H,W,3] float32 0..1 of one view."""
+        return self.images[self.view_index(view)]
+
+    def frame_position(self, frame: int) -> int:
+        """Position in the F axis of a motion frame index."""
+        hit = np.nonzero(self.frames == int(frame))[0]
+        if len(hit) == 0:
+            raise AnymoleError(f"frame {frame} was not rendered")
+        return int(hit[0])
+
+    def side_by_side(self, frame_subset: Optional[Sequence[int]] = None) -> Tensor:
+        """[F',H,V*W,3]: the views next to each other for each position in `frame_subset` (F-axis
+        positions; default all)."""
+        idx = list(range(self.num_frames)) if frame_subset is None else [int(i) for i in frame_subset]
+        imgs = self.images[:, idx]                   # [V,F',H,W,3]
+        return imgs.permute(1, 2, 0, 3, 4).reshape(len(idx), self.height, self.num_views * self.width, 3)
+
+    def soft_renderer(self, character: Character, floor: bool = True, settings: SoftSettings = SoftSettings(),
+                      dtype=torch.float32, device=None) -> SoftRenderer:
+        """A differentiable renderer with the same cameras, light and (optionally) floor as these renders."""
+        return SoftRenderer(character, self.cameras, centre=self.centre, lighting=self.lighting,
+                            floor=self.floor if floor else None, settings=settings, dtype=dtype, device=device)
+
+    def camera_info(self) -> list[dict]:
+        """Per view: name, azimuth, intrinsics, extrinsics and projection (JSON-friendly)."""
+        return [dict(name=n, azimuth_deg=a, elevation_deg=self.elevation_deg, **c.to_dict())
+                for n, a, c in zip(self.view_names, self.azimuths, self.cameras)]
+
+
+def project_joints(cameras: Sequence[Camera], joints_world) -> tuple[Tensor, Tensor]:
+    """Joint world positions [F,J,3] -> (pixels [V,F,J,2], NDC depth [V,F,J]) for every camera."""
+    j = torch.as_tensor(np.asarray(joints_world), dtype=torch.float64)
+    w2c, proj = camera_stack(list(cameras), torch.float64)
+    xy, d = project_points(j[None], w2c[:, None], proj[:, None], cameras[0].width, cameras[0].height)
+    return xy.float(), d.float()
+
+
+def motion_points(character: Character, motion: Motion, frames: Sequence[int]) -> np.ndarray:
+    """Joints and skinned vertices [F, N, 3] of the given frames (the volume to frame)."""
+    surfaces = surfaces_for(character, torch.float64)
+    rot, tr = motion_tensors(motion, frames, torch.float64)
+    with torch.no_grad():
+        verts, joints = skin_surfaces(character, surfaces, rot, tr)
+    return torch.cat([joints] + list(verts), 1).numpy()
+
+
+def render_motion_frames(character: Character, motion: Motion, frames: Sequence[int], cameras: Sequence[Camera],
+                         size: Optional[tuple[int, int]] = None, floor: Optional[Floor] | bool = True,
+                         lighting: Lighting = Lighting(), centre=None, progress: Optional[ProgressFn] = None,
+                         cancel: Optional[CancelFn] = None) -> dict:
+    """GL renders of any frames of any motion under given cameras (oracle videos, previews).
+
+    Returns render_frames' dict plus images_f float32 [V,F,H,W,3] 0..1 and joints_px / joints_ndc_depth.
+    """
+    out = render_frames(character, motion, frames, cameras, size, floor=floor, lighting=lighting, centre=centre,
+                        progress=progress, cancel=cancel)
+    out["images_f"] = torch.from_numpy(out["images"]).float().div_(255.0)
+    out["joints_px"], out["joints_ndc_depth"] = project_joints(out["cameras"], out["joints"])
+    return out
+
+
+def render_multiview(task: Task, views: str | Sequence = "paper", elevation_deg: float = 20.0,
+                     size: tuple[int, int] = (320, 512), distance: Optional[float] = None, look_at=None,
+                     fov_deg: Optional[float] = None, azimuth_offset_deg: float = 0.0, margin: float = 0.06,
+                     floor: bool = True, lighting: Lighting = Lighting(), progress: Optional[ProgressFn] = None,
+                     cancel: Optional[CancelFn] = None) -> RenderSet:
+    """Render the task's context frames and keyframes from the chosen views (size = (H, W)).
+
+    Cameras are framed once from the bounding volume of joints and skinned vertices over all rendered
+    frames (fixed over time); `distance`, `look_at`, `fov_deg` override the automatic framing.
+    """
+    h, w = int(size[0]), int(size[1])
+    check_size(w, h)
+    named = resolve_views(views, azimuth_offset_deg)
+    frames = task.known_frames
+    character, motion = task.character, task.motion
+    pts = motion_points(character, motion, frames)
+    cams = auto_frame(pts, [a for _, a in named], elevation_deg, 40.0 if fov_deg is None else float(fov_deg), w, h,
+                      margin=margin, distance=distance, look_at=look_at)
+    fl = Floor.under(pts) if floor else None
+    out = render_motion_frames(character, motion, frames, cams, None, floor=fl if fl is not None else False,
+                               lighting=lighting, centre=pts.reshape(-1, 3).mean(0), progress=progress, cancel=cancel)
+    kf = set(int(k) for k in task.keyframes)
+    return RenderSet(
+        view_names=tuple(n for n, _ in named), azimuths=tuple(a for _, a in named), elevation_deg=float(elevation_deg),
+        cameras=tuple(out["cameras"]), frames=np.asarray(frames, np.int64), frame_times=task.frame_times(frames),
+        fps=task.fps, images=out["images_f"], masks=torch.from_numpy(out["masks"]), joints_px=out["joints_px"],
+        joints_ndc_depth=out["joints_ndc_depth"], is_keyframe=np.array([int(f) in kf for f in frames]),
+        floor=out["floor"], lighting=lighting, centre=np.asarray(out["centre"]),
+        joint_names=tuple(character.skeleton.names))
+
+
+def save_animated_preview(images, path: str | os.PathLike, fps: float = 15.0, loop: int = 0) -> Path:
+    """Write [F,H,W,3] (uint8 or float 0..1, numpy or torch) as animated WebP (.webp) or GIF (other).
+
+    Atomic: written to a temporary file in the same folder, then renamed.
+    """
+    from PIL import Image
+
+    arr = images.detach().cpu().numpy() if isinstance(images, torch.Tensor) else np.asarray(images)
+    if arr.ndim == 3:
+        arr = arr[None]
+    if arr.ndim != 4 or arr.shape[-1] not in (3, 4) or arr.shape[0] == 0:
+        raise AnymoleError(f"preview frames must be [F,H,W,3], got {arr.shape}")
+    if arr.dtype != np.uint8:
+        arr = (np.clip(arr, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames = [Image.fromarray(a[..., :3]) for a in arr]
+    duration = max(int(round(1000.0 / max(fps, 1e-3))), 1)
+    fmt = "WEBP" if path.suffix.lower() == ".webp" else "GIF"
+    fd, tmp = tempfile.mkstemp(suffix=path.suffix or ".gif", dir=str(path.parent))
+    os.close(fd)
+    try:
+        kw = dict(save_all=True, append_images=frames[1:], duration=duration, loop=loop)
+        if fmt == "WEBP":
+            kw.update(lossless=False, quality=85)
+        frames[0].save(tmp, format=fmt, **kw)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path

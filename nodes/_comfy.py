@@ -1,0 +1,373 @@
+"""The ONE adapter to ComfyUI services, with plain fallbacks when ComfyUI is not importable.
+
+Inside ComfyUI: comfy.utils.ProgressBar, comfy.model_management (interrupts, devices, caches),
+folder_paths (model folders, output/temp folders). Headless: a console progress bar on stderr, a
+cancellation flag set by SIGINT (or a test), cpu/cuda, ANYMOLE_MODELS_DIR or ./models/anymole,
+the runner's --out folder (default ./anymole_output). Nothing else in the repo imports ComfyUI.
+Set ANYMOLE_HEADLESS=1 to force the fallbacks even where ComfyUI is importable.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, Callable, Iterator, Sequence
+
+from anymole_core.errors import Cancelled, ModelFileMissing
+from anymole_core.graph import display as _display
+from anymole_core.graph import outputs as _outputs
+
+MODEL_FOLDER = "anymole"
+MODELS_ENV = "ANYMOLE_MODELS_DIR"
+DEFAULT_MODELS_DIR = os.path.join("models", MODEL_FOLDER)
+
+# ----------------------------------------------------------------------------- detection
+
+_services: SimpleNamespace | None | bool = False  # False: not probed yet; None: headless
+
+
+def _probe() -> SimpleNamespace | None:
+    if os.environ.get("ANYMOLE_HEADLESS", "") not in ("", "0"):
+        return None
+    try:
+        folder_paths = importlib.import_module("folder_paths")
+        utils = importlib.import_module("comfy.utils")
+        mm = importlib.import_module("comfy.model_management")
+    except Exception:  # noqa: BLE001 - anything short of a working ComfyUI means headless
+        return None
+    return SimpleNamespace(folder_paths=folder_paths, utils=utils, mm=mm)
+
+
+def comfy() -> SimpleNamespace | None:
+    """The ComfyUI modules (folder_paths, utils, mm) when running inside ComfyUI, else None."""
+    global _services
+    if _services is False:
+        _services = _probe()
+        if _services is not None:
+            _register_model_folder(_services)
+    return _services
+
+
+def in_comfyui() -> bool:
+    return comfy() is not None
+
+
+def reset_detection() -> None:
+    """Probe again on next use (tests swap fake comfy modules in and out)."""
+    global _services
+    _services = False
+
+
+def _register_model_folder(svc: SimpleNamespace) -> None:
+    fp = svc.folder_paths
+    path = os.path.join(fp.models_dir, MODEL_FOLDER)
+    try:
+        fp.add_model_folder_path(MODEL_FOLDER, path)
+    except Exception:  # noqa: BLE001 - older folder_paths: register by hand
+        fp.folder_names_and_paths.setdefault(MODEL_FOLDER, ([path], set()))
+
+
+# ----------------------------------------------------------------------------- progress
+
+def _fmt_time(s: float) -> str:
+    s = int(max(0, s))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60:02d}:{s % 60:02d}"
+
+
+class ConsoleProgress:
+    """A tqdm-like bar on stderr: 'label:  40%|####      | 4/10 [00:02<00:03]'."""
+
+    def __init__(self, total: int, label: str = "", stream=None, width: int = 24, min_interval: float = 0.2):
+        self.total = max(1, int(total))
+        self.label = label
+        self.stream = stream if stream is not None else sys.stderr
+        self.width = width
+        self.min_interval = min_interval
+        self.start = time.monotonic()
+        self.last_draw = 0.0
+        self.done = 0
+        self.finished = False
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+
+    def render(self, done: int, total: int) -> str:
+        total = max(1, total)
+        frac = min(1.0, max(0.0, done / total))
+        fill = int(round(frac * self.width))
+        elapsed = time.monotonic() - self.start
+        eta = elapsed / frac - elapsed if frac > 0 else 0.0
+        head = f"{self.label}: " if self.label else ""
+        return (f"{head}{int(frac * 100):3d}%|{'#' * fill}{' ' * (self.width - fill)}| {done}/{total} "
+                f"[{_fmt_time(elapsed)}<{_fmt_time(eta)}]")
+
+    def update(self, done: int, total: int | None = None) -> None:
+        if total is not None:
+            self.total = max(1, int(total))
+        self.done = int(done)
+        now = time.monotonic()
+        final = self.done >= self.total
+        if self.finished:
+            return
+        if not final and now - self.last_draw < (self.min_interval if self.tty else 5.0):
+            return
+        self.last_draw = now
+        line = self.render(self.done, self.total)
+        if self.tty:
+            self.stream.write("\r" + line + ("\n" if final else ""))
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+        self.finished = final
+
+
+def progress_callback(total: int, label: str = "") -> Callable[[int, int], None]:
+    """A `(done, total)` callback for core loops: ComfyUI's ProgressBar, or a console bar."""
+    svc = comfy()
+    if svc is not None:
+        bar = svc.utils.ProgressBar(int(total))
+
+        def report(done: int, tot: int) -> None:
+            bar.update_absolute(int(done), int(tot))
+
+        return report
+    console = ConsoleProgress(total, label)
+    return console.update
+
+
+# ----------------------------------------------------------------------------- cancellation
+
+_cancel_flag = threading.Event()
+
+
+def request_cancel() -> None:
+    """Ask the headless run to stop at the next check (the SIGINT handler calls this)."""
+    _cancel_flag.set()
+
+
+def clear_cancel() -> None:
+    _cancel_flag.clear()
+
+
+def cancel_requested() -> bool:
+    return _cancel_flag.is_set()
+
+
+def check_cancel() -> None:
+    """Call inside long loops: raises ComfyUI's interrupt inside ComfyUI, Cancelled headless."""
+    svc = comfy()
+    if svc is not None:
+        svc.mm.throw_exception_if_processing_interrupted()
+        return
+    if _cancel_flag.is_set():
+        raise Cancelled("cancelled by the user")
+
+
+def cancel_callback() -> Callable[[], None]:
+    """The `cancel` callable to pass into core loops."""
+    return check_cancel
+
+
+@contextlib.contextmanager
+def sigint_cancels() -> Iterator[None]:
+    """While active (headless, main thread), Ctrl-C requests cancellation; a second one aborts."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGINT)
+
+    def handler(signum, frame):
+        if _cancel_flag.is_set():
+            raise KeyboardInterrupt
+        sys.stderr.write("\ninterrupt: stopping at the next check (Ctrl-C again to abort)\n")
+        request_cancel()
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+# ----------------------------------------------------------------------------- devices
+
+def get_torch_device():
+    """ComfyUI's compute device, or cuda when available, else cpu (ANYMOLE_DEVICE overrides)."""
+    import torch
+
+    svc = comfy()
+    if svc is not None:
+        return svc.mm.get_torch_device()
+    forced = os.environ.get("ANYMOLE_DEVICE")
+    if forced:
+        return torch.device(forced)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def offload_device():
+    """Where to park weights between uses (ComfyUI's unet_offload_device, else cpu)."""
+    import torch
+
+    svc = comfy()
+    if svc is not None and hasattr(svc.mm, "unet_offload_device"):
+        return svc.mm.unet_offload_device()
+    return torch.device("cpu")
+
+
+def soft_empty_cache() -> None:
+    svc = comfy()
+    if svc is not None and hasattr(svc.mm, "soft_empty_cache"):
+        svc.mm.soft_empty_cache()
+        return
+    import torch
+
+    if torch.cuda.is_available():
+        torch.cuda.empty_cache()
+
+
+# ----------------------------------------------------------------------------- model folders
+
+_models_dir: Path | None = None
+
+
+def set_models_dir(path: os.PathLike | str | None) -> None:
+    """Headless model folder option (the runner's --models); None falls back to env/default."""
+    global _models_dir
+    _models_dir = None if path is None else Path(path)
+
+
+def models_dir() -> Path:
+    """The folder model files live in: ComfyUI's models/anymole, else option, env var, default."""
+    svc = comfy()
+    if svc is not None:
+        paths = svc.folder_paths.get_folder_paths(MODEL_FOLDER)
+        return Path(paths[0]) if paths else Path(svc.folder_paths.models_dir) / MODEL_FOLDER
+    if _models_dir is not None:
+        return _models_dir
+    env = os.environ.get(MODELS_ENV)
+    return Path(env) if env else Path(DEFAULT_MODELS_DIR)
+
+
+def list_model_files(suffixes: Sequence[str] | None = None) -> list[str]:
+    """Model files (relative names, '/' separated) for a dropdown; optionally filtered by suffix."""
+    svc = comfy()
+    if svc is not None:
+        names = list(svc.folder_paths.get_filename_list(MODEL_FOLDER))
+    else:
+        root = models_dir()
+        names = []
+        if root.is_dir():
+            for p in sorted(root.rglob("*")):
+                if p.is_file():
+                    names.append(p.relative_to(root).as_posix())
+    if suffixes:
+        low = tuple(s.lower() for s in suffixes)
+        names = [n for n in names if n.lower().endswith(low)]
+    return sorted(names)
+
+
+def find_model_file(name: str, hint: str = "") -> Path:
+    """Full path of a model file, or ModelFileMissing naming the file and the folder to put it in."""
+    svc = comfy()
+    if svc is not None:
+        full = svc.folder_paths.get_full_path(MODEL_FOLDER, name)
+        if full:
+            return Path(full)
+    else:
+        cand = models_dir() / name
+        if cand.is_file():
+            return cand
+    raise ModelFileMissing(name, str(models_dir()), hint)
+
+
+# ----------------------------------------------------------------------------- output folders
+
+def set_output_dir(path: os.PathLike | str | None) -> None:
+    """Headless output folder (the runner sets it from --out)."""
+    _outputs.set_output_dir(path)
+
+
+def output_dir() -> Path:
+    svc = comfy()
+    if svc is not None:
+        return Path(svc.folder_paths.get_output_directory())
+    return _outputs.get_output_dir()
+
+
+def temp_dir() -> Path:
+    svc = comfy()
+    if svc is not None:
+        return Path(svc.folder_paths.get_temp_directory())
+    return _outputs.get_temp_dir()
+
+
+def save_paths(prefix: str, exts: Sequence[str]) -> list[Path]:
+    """Fresh numbered paths in the output folder sharing one counter (e.g. .bvh and .glb)."""
+    return _outputs.next_numbered_paths(output_dir(), prefix, exts)
+
+
+def save_path(prefix: str, ext: str) -> Path:
+    return save_paths(prefix, [ext])[0]
+
+
+def output_relpath(path: os.PathLike | str) -> str:
+    """A path as ComfyUI's viewers want it: relative to the output folder, '/' separated."""
+    p = Path(path)
+    try:
+        return p.resolve().relative_to(output_dir().resolve()).as_posix()
+    except ValueError:
+        return str(p)
+
+
+@contextlib.contextmanager
+def headless_settings(out_dir: os.PathLike | str | None = None,
+                      models: os.PathLike | str | None = None) -> Iterator[None]:
+    """Set the headless output/model folders for a run and restore the previous ones after."""
+    global _models_dir
+    prev_out, prev_models = _outputs._output_dir, _models_dir
+    if out_dir is not None:
+        _outputs.set_output_dir(out_dir)
+    if models is not None:
+        _models_dir = Path(models)
+    try:
+        yield
+    finally:
+        _outputs.set_output_dir(prev_out)
+        _models_dir = prev_models
+
+
+# ----------------------------------------------------------------------------- previews
+
+def preview_images(images: Any, prefix: str = "anymole_preview", temp: bool = True) -> dict:
+    """Write an IMAGE batch as PNGs and return the ui dict {"images": [...]} a node returns."""
+    folder = temp_dir() if temp else output_dir()
+    entries = _display.save_image_batch(images, folder, prefix, kind="temp" if temp else "output",
+                                        base=folder, compress_level=1 if temp else 4)
+    return {"images": entries}
+
+
+def preview_animation(frames: Any, fps: float = 8.0, prefix: str = "anymole_anim", temp: bool = True) -> dict:
+    """Write frames as one animated WebP; ui dict {"images": [...], "animated": (True,)}."""
+    folder = temp_dir() if temp else output_dir()
+    entry = _display.save_animated_webp(frames, folder, prefix, fps=fps, kind="temp" if temp else "output",
+                                        base=folder)
+    return {"images": [entry], "animated": (True,)}
+
+
+def with_ui(ui: dict, *result: Any) -> dict:
+    """What a node returns to show something: {"ui": ui, "result": result}."""
+    return {"ui": ui, "result": tuple(result)}
+
+
+def text_ui(*lines: str) -> dict:
+    """A ui dict with text (shown by display-text front ends; printed by `anymole run`)."""
+    return {"text": list(lines)}
+
+
+# Probe once at import: inside ComfyUI this registers models/anymole before any dropdown is built.
+comfy()

@@ -1,0 +1,258 @@
+import io
+import os
+import signal
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import pytest
+import torch
+from PIL import Image
+
+from anymole_core.errors import Cancelled, ModelFileMissing
+from anymole_core.graph import outputs
+from anymole_core.graph.execute import ExecutionError
+from anymole_core.graph.runner import run_workflow
+
+from nodes import _comfy
+
+from graph_fakes import registry
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(autouse=True)
+def headless(monkeypatch):
+    monkeypatch.delenv("ANYMOLE_MODELS_DIR", raising=False)
+    monkeypatch.delenv("ANYMOLE_DEVICE", raising=False)
+    _comfy.reset_detection()
+    _comfy.clear_cancel()
+    _comfy.set_models_dir(None)
+    yield
+    _comfy.reset_detection()
+    _comfy.clear_cancel()
+    _comfy.set_models_dir(None)
+    outputs.set_output_dir(None)
+
+
+def test_headless_detection():
+    assert not _comfy.in_comfyui()
+
+
+def test_console_progress_bar():
+    buf = io.StringIO()
+    bar = _comfy.ConsoleProgress(4, "mimic", stream=buf, min_interval=0.0)
+    for i in range(1, 5):
+        bar.update(i, 4)
+    text = buf.getvalue()
+    assert "mimic: 100%|" in text and "| 4/4 [" in text
+    assert text.count("\n") == 2  # not a tty: first and final line only (the rest is throttled)
+
+
+def test_progress_callback_headless_writes_to_stderr(capsys):
+    cb = _comfy.progress_callback(3, "steps")
+    for i in range(1, 4):
+        cb(i, 3)
+    assert "steps: 100%" in capsys.readouterr().err
+
+
+def test_cancellation_raises_cancelled():
+    _comfy.check_cancel()  # nothing requested: no-op
+    _comfy.request_cancel()
+    with pytest.raises(Cancelled):
+        _comfy.check_cancel()
+    _comfy.clear_cancel()
+    _comfy.check_cancel()
+
+
+def test_sigint_requests_cancellation_instead_of_killing():
+    with _comfy.sigint_cancels():
+        os.kill(os.getpid(), signal.SIGINT)
+        assert _comfy.cancel_requested()
+        with pytest.raises(Cancelled):
+            _comfy.check_cancel()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+class LongLoop:
+    @classmethod
+    def INPUT_TYPES(cls):
+        return {"required": {"steps": ("INT", {"default": 5})}}
+
+    RETURN_TYPES = ()
+    OUTPUT_NODE = True
+    FUNCTION = "run"
+
+    def run(self, steps):
+        for i in range(steps):
+            if i == 2:
+                _comfy.request_cancel()  # as Ctrl-C would
+            _comfy.check_cancel()
+        return ()
+
+
+def test_cancel_inside_a_node_stops_the_run(tmp_path):
+    reg = dict(registry(), LongLoop=LongLoop)
+    with pytest.raises(ExecutionError) as exc:
+        run_workflow({"1": {"class_type": "LongLoop", "inputs": {"steps": 5}}}, tmp_path, registry=reg)
+    assert exc.value.cancelled and "node 1 (LongLoop)" in str(exc.value)
+
+
+def test_model_folder_option_env_and_default(tmp_path, monkeypatch):
+    assert _comfy.models_dir() == Path("models/anymole")
+    monkeypatch.setenv("ANYMOLE_MODELS_DIR", str(tmp_path / "env"))
+    assert _comfy.models_dir() == tmp_path / "env"
+    _comfy.set_models_dir(tmp_path / "opt")
+    assert _comfy.models_dir() == tmp_path / "opt"
+    (tmp_path / "opt" / "video").mkdir(parents=True)
+    (tmp_path / "opt" / "video" / "tiny.safetensors").write_bytes(b"x")
+    (tmp_path / "opt" / "notes.txt").write_text("x")
+    assert _comfy.list_model_files([".safetensors"]) == ["video/tiny.safetensors"]
+    assert _comfy.find_model_file("video/tiny.safetensors") == tmp_path / "opt" / "video" / "tiny.safetensors"
+    with pytest.raises(ModelFileMissing) as exc:
+        _comfy.find_model_file("dynamicrafter_512.ckpt", hint="see the README")
+    assert str(tmp_path / "opt") in str(exc.value) and "dynamicrafter_512.ckpt" in str(exc.value)
+
+
+def test_headless_settings_restore(tmp_path):
+    with _comfy.headless_settings(tmp_path / "o", tmp_path / "m"):
+        assert _comfy.output_dir() == tmp_path / "o" and _comfy.temp_dir() == tmp_path / "o" / "temp"
+        assert _comfy.models_dir() == tmp_path / "m"
+        p = _comfy.save_paths("motion", [".bvh", ".glb"])
+        assert [x.name for x in p] == ["motion_00001_.bvh", "motion_00001_.glb"]
+        assert _comfy.output_relpath(tmp_path / "o" / "a" / "b.glb") == "a/b.glb"
+    assert _comfy.output_dir() == Path("anymole_output")
+    assert _comfy.models_dir() == Path("models/anymole")
+
+
+def test_device(monkeypatch):
+    expected = "cuda" if torch.cuda.is_available() else "cpu"
+    assert _comfy.get_torch_device().type == expected
+    monkeypatch.setenv("ANYMOLE_DEVICE", "cpu")
+    assert _comfy.get_torch_device() == torch.device("cpu")
+    assert _comfy.offload_device() == torch.device("cpu")
+
+
+def test_preview_helpers(tmp_path):
+    outputs.set_output_dir(tmp_path)
+    ui = _comfy.preview_images(torch.rand(2, 4, 4, 3), prefix="stage")
+    assert [e["filename"] for e in ui["images"]] == ["stage_00001_.png", "stage_00002_.png"]
+    anim = _comfy.preview_animation(torch.rand(5, 8, 8, 3), fps=10, prefix="video", temp=False)
+    assert anim["animated"] == (True,) and anim["images"][0]["type"] == "output"
+    im = Image.open(tmp_path / anim["images"][0]["filename"])
+    assert im.format == "WEBP" and getattr(im, "n_frames", 1) == 5
+    assert _comfy.with_ui(ui, 1, 2) == {"ui": ui, "result": (1, 2)}
+
+
+@pytest.fixture
+def fake_comfyui(tmp_path, monkeypatch):
+    """Minimal stand-ins for ComfyUI's folder_paths / comfy.utils / comfy.model_management."""
+    calls = {"progress": [], "interrupt": 0}
+    fp = types.ModuleType("folder_paths")
+    fp.models_dir = str(tmp_path / "models")
+    fp.folder_names_and_paths = {}
+
+    def add_model_folder_path(name, path, is_default=False):
+        fp.folder_names_and_paths.setdefault(name, ([], set()))[0].append(path)
+
+    fp.add_model_folder_path = add_model_folder_path
+    fp.get_folder_paths = lambda name: fp.folder_names_and_paths[name][0]
+    fp.get_filename_list = lambda name: ["a.safetensors"]
+    fp.get_full_path = lambda name, f: os.path.join(fp.get_folder_paths(name)[0], f) if f == "a.safetensors" else None
+    fp.get_output_directory = lambda: str(tmp_path / "comfy_out")
+    fp.get_temp_directory = lambda: str(tmp_path / "comfy_temp")
+    comfy_pkg = types.ModuleType("comfy")
+    utils = types.ModuleType("comfy.utils")
+
+    class ProgressBar:
+        def __init__(self, total):
+            self.total = total
+
+        def update_absolute(self, value, total=None, preview=None):
+            calls["progress"].append((value, total))
+
+    utils.ProgressBar = ProgressBar
+    mm = types.ModuleType("comfy.model_management")
+
+    def interrupted():
+        calls["interrupt"] += 1
+
+    mm.throw_exception_if_processing_interrupted = interrupted
+    mm.get_torch_device = lambda: torch.device("meta")
+    for name, mod in [("folder_paths", fp), ("comfy", comfy_pkg), ("comfy.utils", utils),
+                      ("comfy.model_management", mm)]:
+        monkeypatch.setitem(sys.modules, name, mod)
+    _comfy.reset_detection()
+    return calls
+
+
+def test_uses_comfyui_services_when_present(fake_comfyui, tmp_path):
+    assert _comfy.in_comfyui()
+    cb = _comfy.progress_callback(10)
+    cb(3, 10)
+    assert fake_comfyui["progress"] == [(3, 10)]
+    _comfy.request_cancel()  # the headless flag is not consulted inside ComfyUI
+    _comfy.check_cancel()
+    assert fake_comfyui["interrupt"] == 1
+    assert _comfy.get_torch_device() == torch.device("meta")
+    assert _comfy.models_dir() == tmp_path / "models" / "anymole"  # registered under models/
+    assert _comfy.find_model_file("a.safetensors") == tmp_path / "models" / "anymole" / "a.safetensors"
+    with pytest.raises(ModelFileMissing):
+        _comfy.find_model_file("b.safetensors")
+    assert _comfy.output_dir() == tmp_path / "comfy_out" and _comfy.temp_dir() == tmp_path / "comfy_temp"
+
+
+def test_forced_headless(fake_comfyui, monkeypatch):
+    monkeypatch.setenv("ANYMOLE_HEADLESS", "1")
+    _comfy.reset_detection()
+    assert not _comfy.in_comfyui()
+
+
+def test_nothing_else_imports_comfyui():
+    offenders = []
+    for path in list(ROOT.glob("anymole_core/**/*.py")) + list(ROOT.glob("nodes/*.py")):
+        if path.name == "_comfy.py":
+            continue
+        text = path.read_text(encoding="utf-8")
+        for bad in ("import comfy", "from comfy", "import folder_paths", "from folder_paths"):
+            if bad in text:
+                offenders.append(f"{path.relative_to(ROOT)}: {bad}")
+    assert offenders == []
+
+
+def test_node_modules_import_the_pack_relatively():
+    """Inside ComfyUI the top-level name `nodes` is ComfyUI's nodes.py: `from nodes...` would break."""
+    import re
+
+    pat = re.compile(r"^\s*(from\s+nodes[\s.]|import\s+nodes\b)", re.M)
+    offenders = [p.name for p in (ROOT / "nodes").glob("*.py") if pat.search(p.read_text(encoding="utf-8"))]
+    assert offenders == []
+
+
+def test_pack_loads_the_way_comfyui_loads_it():
+    """ComfyUI imports custom_nodes/<folder>/__init__.py under the folder name, with its own `nodes`."""
+    code = (
+        "import importlib.util, sys, types\n"
+        "sys.modules['nodes'] = types.ModuleType('nodes')  # ComfyUI's own nodes.py\n"
+        f"spec = importlib.util.spec_from_file_location('ComfyUI-AnyMoLe', {str(ROOT / '__init__.py')!r})\n"
+        "mod = importlib.util.module_from_spec(spec); sys.modules['ComfyUI-AnyMoLe'] = mod\n"
+        "spec.loader.exec_module(mod)\n"
+        "import anymole_core\n"
+        "assert isinstance(mod.NODE_CLASS_MAPPINGS, dict) and isinstance(mod.NODE_DISPLAY_NAME_MAPPINGS, dict)\n"
+        "assert set(mod.NODE_CLASS_MAPPINGS) == set(mod.NODE_DISPLAY_NAME_MAPPINGS)\n"
+        "assert not hasattr(sys.modules['nodes'], 'NODE_CLASS_MAPPINGS')  # ComfyUI's module untouched\n"
+        "print('ok', len(mod.NODE_CLASS_MAPPINGS))\n"
+    )
+    env = dict(os.environ, PYTHONPATH="")
+    r = subprocess.run([sys.executable, "-c", code], cwd="/", env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("ok")
+
+
+def test_example_workflows_is_the_workflows_folder():
+    ex, wf = ROOT / "example_workflows", ROOT / "workflows"
+    assert ex.is_symlink() and ex.resolve() == wf.resolve()
+    for f in wf.rglob("*"):
+        if f.is_file():
+            assert (ex / f.relative_to(wf)).read_bytes() == f.read_bytes()

@@ -1,0 +1,70 @@
+"""Synthetic rigs, tasks and cameras for the mimic tests (no files, no renderer)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from anymole_core.render.cameras import Camera
+from anymole_core.rig.fk import fk_numpy
+from anymole_core.rig.rotations import euler_to_quat
+from anymole_core.rig.skeleton import Character, Motion, Skeleton
+from anymole_core.task import make_task
+
+# a small creature: root, spine, head, two arms (branching so rotations are observable), a tail
+PARENTS = [-1, 0, 1, 1, 1, 0, 3, 4]
+OFFSETS = [[0, 1.0, 0], [0, 0.4, 0], [0, 0.35, 0.05], [0.3, 0.2, 0], [-0.3, 0.2, 0], [0, -0.1, -0.4],
+           [0.3, 0, 0.05], [-0.3, 0, 0.05]]
+
+
+def skeleton() -> Skeleton:
+    return Skeleton(names=tuple(f"j{i}" for i in range(len(PARENTS))), parents=np.array(PARENTS),
+                    offsets=np.array(OFFSETS, float))
+
+
+def true_motion(n_frames: int = 41, fps: float = 30.0, seed: int = 0, amp: float = 0.5) -> Motion:
+    """Smooth sinusoidal joint angles and a drifting, bobbing root."""
+    rng = np.random.default_rng(seed)
+    sk = skeleton()
+    J = sk.num_joints
+    t = np.arange(n_frames) / fps
+    freq = rng.uniform(0.5, 1.2, (J, 3))
+    phase = rng.uniform(0, 2 * np.pi, (J, 3))
+    ang = amp * np.sin(2 * np.pi * freq[None] * t[:, None, None] + phase[None])
+    ang[:, 0] *= 0.4
+    q = euler_to_quat(torch.as_tensor(ang), "ZXY").numpy()
+    tr = np.tile(sk.offsets[None], (n_frames, 1, 1))
+    tr[:, 0, 0] = 0.6 * t
+    tr[:, 0, 1] = 1.0 + 0.05 * np.sin(2 * np.pi * 2 * t)
+    return Motion(q, tr, fps, "synthetic")
+
+
+def character(objects: bool = False) -> Character:
+    return Character(skeleton(), name="synthetic", objects=objects)
+
+
+def task(n_frames: int = 41, n_context: int = 11, keyframes=(20, 30, 40), motion=None, objects=False):
+    m = motion if motion is not None else true_motion(n_frames)
+    return make_task(character(objects), m, n_context=n_context, keyframes=list(keyframes))
+
+
+def camera(width: int = 208, height: int = 128) -> Camera:
+    return Camera.looking_at((0.3, 1.2, 6.0), (0.3, 1.2, 0.0), width=width, height=height, fov_y=40.0,
+                             near=0.1, far=30.0)
+
+
+def video_times(task, fps: float = 15.0) -> np.ndarray:
+    """Video frames at `fps` from the context's last frame to the last keyframe."""
+    t0, t1 = (task.n_context - 1) / task.fps, task.end_frame / task.fps
+    n = int(round((t1 - t0) * fps)) + 1
+    return t0 + np.arange(n) / fps
+
+
+def projected_targets(task, times: np.ndarray, cam: Camera, motion=None) -> torch.Tensor:
+    """Exact estimator output for the true motion at the given times: (x_px, y_px, ndc_depth)."""
+    from anymole_core.rig.resample import sample_motion
+
+    m = sample_motion(motion if motion is not None else task.motion, times)
+    pos, _ = fk_numpy(task.character.skeleton, m)
+    xy, d = cam.project(torch.as_tensor(pos))
+    return torch.cat([xy, d[..., None]], -1)
