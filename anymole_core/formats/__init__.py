@@ -67,13 +67,28 @@ def load_character(path: str | os.PathLike, clip: Optional[str] = None,
     return char, char.clips[clip]
 
 
+def _source_layout(character: Character):
+    """The channel layout of the BVH file the character came from, when it still matches its joints."""
+    src = Path(character.source) if character.source else None
+    if src is None or src.suffix.lower() != ".bvh" or not src.is_file():
+        return None
+    try:
+        layout = read_bvh_layout(src)
+    except FormatError:
+        return None
+    return layout.channels if layout.names == character.skeleton.names else None
+
+
 def save_motion(path: str | os.PathLike, character: Character, motion: Motion, overwrite: bool = False,
                 clip_name: str = "anymole") -> Path:
-    """Write `motion` on `character` to .bvh (skeleton + motion) or .glb/.gltf (character + clip)."""
+    """Write `motion` on `character` to .bvh (skeleton + motion) or .glb/.gltf (character + clip).
+
+    A character read from a BVH file is written back with that file's channel layout.
+    """
     path = Path(path)
     ext = _ext(path)
     if ext == ".bvh":
-        return write_bvh(path, character.skeleton, motion, overwrite=overwrite)
+        return write_bvh(path, character.skeleton, motion, channels=_source_layout(character), overwrite=overwrite)
     if ext == ".glb":
         return write_glb(path, character, motion, clip_name=clip_name, overwrite=overwrite)
     return write_gltf(path, character, motion, clip_name=clip_name, overwrite=overwrite)

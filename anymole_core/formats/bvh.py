@@ -38,6 +38,7 @@ class BvhLayout:
 
     channels: list[tuple[str, ...]] = field(default_factory=list)
     frame_time: float = 1.0 / 30.0
+    names: tuple[str, ...] = ()
 
 
 # ----------------------------------------------------------------------------- reading
@@ -255,7 +256,7 @@ def _nice_fps(frame_time: float) -> float:
 def read_bvh_layout(path: str | os.PathLike) -> BvhLayout:
     """Each joint's channel list and the frame time, e.g. to write a motion back in the same layout."""
     names, parents, offsets, channels, end_sites, ft, _ = _parse(Path(path))
-    return BvhLayout(channels=list(channels), frame_time=ft)
+    return BvhLayout(channels=list(channels), frame_time=ft, names=tuple(names))
 
 
 def read_bvh(path: str | os.PathLike) -> tuple[Character, Motion]:

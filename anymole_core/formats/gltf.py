@@ -40,6 +40,11 @@ _CHUNK_BIN = 0x004E4942
 _COMP = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
 _NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 _NORM = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
+_MAX_ELEMENTS = 50_000_000
+_MAX_FRAMES = 1_000_000
+# Extensions whose data we cannot decode: a file that requires one cannot be read correctly.
+_UNSUPPORTED_REQUIRED = {"KHR_draco_mesh_compression": "Draco mesh compression",
+                         "EXT_meshopt_compression": "meshopt compression"}
 ARRAY_BUFFER = 34962
 ELEMENT_ARRAY_BUFFER = 34963
 
@@ -75,6 +80,10 @@ class _Doc:
         ver = str((self.json.get("asset") or {}).get("version", ""))
         if not ver.startswith("2"):
             raise FormatError(path, f"unsupported glTF version {ver!r} (only glTF 2.0 is supported)")
+        for ext in self.json.get("extensionsRequired", []) or []:
+            if ext in _UNSUPPORTED_REQUIRED:
+                raise FormatError(path, f"the file requires {ext} ({_UNSUPPORTED_REQUIRED[ext]}), which is not "
+                                        "supported; re-export it from Blender without compression")
 
     def err(self, problem: str) -> FormatError:
         return FormatError(self.path, problem)
@@ -144,7 +153,7 @@ class _Doc:
                 try:
                     data = base64.b64decode(payload, validate=False)
                 except (ValueError, TypeError) as e:
-                    raise self.err(f"buffer {i}: invalid base64 data URI ({e})") from None
+                    raise self.err(f"buffer {i}: base64 data URI is invalid or truncated ({e})") from None
         else:
             f = self.dir / urllib.parse.unquote(uri)
             try:
@@ -203,6 +212,8 @@ class _Doc:
             raise self.err(f"{what}: accessor {i} has an invalid componentType/type/count "
                            f"({comp!r}, {type_!r}, {count!r})")
         n = _NCOMP[type_]
+        if "bufferView" not in a and count > _MAX_ELEMENTS:
+            raise self.err(f"{what}: accessor {i} claims {count} elements with no data")
         if "bufferView" in a:
             arr = self._read_dense(a["bufferView"], int(a.get("byteOffset", 0)), comp, type_, count, f"{what} (accessor {i})")
         else:
@@ -233,11 +244,8 @@ class _Doc:
         return out
 
     def floats(self, i: Any, what: str) -> np.ndarray:
-        """An accessor as float64, normalising integer data even when the flag is missing."""
-        a = self.accessor(i, what)
-        if a.dtype != np.float64:
-            comp = self.item("accessors", i)["componentType"]
-            a = np.maximum(a.astype(np.float64) / _NORM.get(comp, 1.0), -1.0)
+        """An accessor as float64 (integers stay literal unless the accessor says normalized)."""
+        a = self.accessor(i, what).astype(np.float64)
         if not np.isfinite(a).all():
             raise self.err(f"{what}: accessor {i} contains NaN or infinite values")
         return a
@@ -248,13 +256,19 @@ class _Doc:
 def _node_trs(doc: _Doc, n: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rest (translation, rotation wxyz, scale) of a node, from TRS or its matrix."""
     if "matrix" in n:
-        m = np.asarray(n["matrix"], np.float64)
+        try:
+            m = np.asarray(n["matrix"], np.float64)
+        except (TypeError, ValueError):
+            raise doc.err(f"node {n.get('name', '')!r} has an invalid matrix") from None
         if m.shape != (16,) or not np.isfinite(m).all():
             raise doc.err(f"node {n.get('name', '')!r} has an invalid matrix")
         return decompose(m.reshape(4, 4).T)
-    t = np.asarray(n.get("translation", [0, 0, 0]), np.float64)
-    r = np.asarray(n.get("rotation", [0, 0, 0, 1]), np.float64)
-    s = np.asarray(n.get("scale", [1, 1, 1]), np.float64)
+    try:
+        t = np.asarray(n.get("translation", [0, 0, 0]), np.float64)
+        r = np.asarray(n.get("rotation", [0, 0, 0, 1]), np.float64)
+        s = np.asarray(n.get("scale", [1, 1, 1]), np.float64)
+    except (TypeError, ValueError):
+        raise doc.err(f"node {n.get('name', '')!r} has an invalid translation/rotation/scale") from None
     if t.shape != (3,) or r.shape != (4,) or s.shape != (3,) or not (
             np.isfinite(t).all() and np.isfinite(r).all() and np.isfinite(s).all()):
         raise doc.err(f"node {n.get('name', '')!r} has an invalid translation/rotation/scale")
@@ -436,7 +450,9 @@ def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]]
             continue
         t0 = min(c[2][0] for c in chans)
         t1 = max(c[2][-1] for c in chans)
-        nf = int(math.floor((t1 - t0) * fps + 1e-6)) + 1
+        nf = int(math.floor((t1 - t0) * fps + 1e-3)) + 1  # key times are float32
+        if nf > _MAX_FRAMES:
+            raise doc.err(f"animation {name!r} lasts {t1 - t0:.6g} s ({nf} frames at {fps} fps): too long")
         ts = t0 + np.arange(nf) / fps
         T = {n: np.repeat(g.trs[n][0][None], nf, 0) for n in relevant}
         R = {n: np.repeat(g.trs[n][1][None], nf, 0) for n in relevant}

@@ -544,12 +544,12 @@ class SoftRenderer:
         depth = torch.cat([p.depth for p in all_pairs])
         col = torch.cat(colours)
         npx = B * H * W
-        # coverage: union (1 - prod(1 - D)) within each orientation group, max across the groups, so
-        # a front and a back triangle folding at the same silhouette edge do not double count
-        grp = torch.cat([p.group for p in all_pairs]).long()
-        log_empty = torch.zeros(2 * npx, dtype=self.dtype, device=cover.device).index_add(
-            0, pix * 2 + grp, torch.log1p(-cover.clamp(max=1.0 - 1e-7)))
-        alpha = (1.0 - torch.exp(log_empty)).reshape(npx, 2).max(-1).values
+        # coverage: the max over a pixel's pairs. Interior edges are hard (see _coverage_terms), so
+        # the max is the soft distance to the nearest silhouette edge; a union (1 - prod(1 - D)) would
+        # double count where two silhouette triangles meet (convex vertices, front/back folds) and
+        # fatten thin parts by up to a pixel.
+        alpha = torch.zeros(npx, dtype=self.dtype, device=cover.device).scatter_reduce(
+            0, pix, cover, reduce="amax", include_self=True)
         gamma = self.settings.gamma * float((zmax - zmin).clamp_min(1e-6)) if zmin is not None else 1.0
         # visibility: each pixel's reference depth is its nearest COVERING surface (coverage > 0.5;
         # the nearest tail where nothing covers it); nearer tails count by their coverage only,

@@ -238,3 +238,34 @@ def test_write_is_atomic_and_refuses_overwrite(shared_dir, tmp_path):
     write_bvh(out, char.skeleton, motion.frames(slice(0, 3)), overwrite=True)
     assert read_bvh(out)[1].num_frames == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bird.bvh"]  # no temp files left behind
+
+
+def test_save_motion_keeps_the_source_layout(shared_dir, tmp_path):
+    from anymole_core.formats import load_character, save_motion
+
+    src = shared_dir / "assets" / "bvh" / "cmu_08_01_walk.bvh"
+    char, motion = load_character(src, fps=None)
+    out = tmp_path / "walk.bvh"
+    save_motion(out, char, motion.frames(slice(0, 20)))
+    assert read_bvh_layout(out).channels == read_bvh_layout(src).channels  # root keeps Zrotation Yrotation Xrotation
+    char2, motion2 = read_bvh(out)
+    err = np.abs(_positions(char2, motion2) - _positions(char, motion.frames(slice(0, 20)))).max()
+    assert err < 1e-4 * char.skeleton.size()
+
+
+@pytest.mark.parametrize("name", ["Fox.glb", "spider_animated.gltf"])
+def test_gltf_skeleton_to_bvh(shared_dir, tmp_path, name):
+    import warnings
+
+    from anymole_core.formats import read_gltf
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        c = read_gltf(shared_dir / "assets" / "gltf" / name)
+    motion = next(iter(c.clips.values()))
+    out = tmp_path / "from_gltf.bvh"
+    write_bvh(out, c.skeleton, motion)
+    c2, m2 = read_bvh(out)
+    assert c2.skeleton.names == c.skeleton.names
+    err = np.abs(_positions(c2, m2) - _positions(c, motion)).max()
+    assert err < 1e-4 * c.skeleton.size(), err

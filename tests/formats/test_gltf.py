@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import struct
 import warnings
 
@@ -344,3 +345,56 @@ def test_write_rejects_mismatched_motion(shared_dir, tmp_path):
     with pytest.raises(FormatError, match="5 joints"):
         write_glb(tmp_path / "x.glb", c, bad)
     assert not (tmp_path / "x.glb").exists()
+
+
+def test_many_influences_and_two_skins_round_trip(shared_dir, tmp_path):
+    """Meshes with 6 influences per vertex (JOINTS_1/WEIGHTS_1) and different bind poses (two skins)."""
+    from anymole_core.formats import bone_mesh
+    from anymole_core.rig.skeleton import Character, SkinnedMesh
+
+    char, motion = load_character(shared_dir / "assets" / "bvh" / "synthetic_bird.bvh")
+    sk = char.skeleton
+    rng = np.random.default_rng(0)
+    bones = bone_mesh(sk)
+    n = 50
+    v = rng.normal(size=(n, 3)) * sk.size() * 0.2
+    joints = np.stack([rng.choice(sk.num_joints, 6, replace=False) for _ in range(n)])
+    ibm = np.array(bones.inverse_bind)
+    ibm[:, 0, 3] += 0.5  # another bind pose: needs its own skin
+    blob = SkinnedMesh(vertices=v, faces=rng.integers(0, n, (40, 3)), joints=joints,
+                       weights=rng.uniform(0.1, 1, (n, 6)), inverse_bind=ibm,
+                       base_color=(0.2, 0.4, 0.6, 1.0), name="blob")
+    c = Character(skeleton=sk, meshes=(bones, blob), name="bird")
+    doc, back = _round_trip(c, motion.frames(slice(0, 10)), tmp_path)
+    assert len(doc["skins"]) == 2
+    assert "JOINTS_1" in doc["meshes"][1]["primitives"][0]["attributes"]
+    assert back.meshes[1].joints.shape[1] == 8
+    np.testing.assert_allclose(back.meshes[1].base_color, (0.2, 0.4, 0.6, 1.0), atol=1e-7)
+
+
+_VALIDATOR_JS = """
+const v = require('gltf-validator'); const fs = require('fs');
+v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[2])), {maxIssues: 100})
+ .then(r => { console.log(JSON.stringify(r.issues)); });
+"""
+
+
+@pytest.mark.skipif(not os.environ.get("GLTF_VALIDATOR_DIR"),
+                    reason="optional: set GLTF_VALIDATOR_DIR to a folder where `npm install gltf-validator` ran")
+def test_khronos_validator_accepts_written_files(shared_dir, tmp_path):
+    """The official Khronos validator (what three.js / Blender users check against): no errors, no warnings."""
+    import subprocess
+
+    files = []
+    c = read_gltf(_gltf(shared_dir, "Fox.glb"))
+    files.append(write_glb(tmp_path / "fox.glb", c, c.clips["Walk"], keep_clips=True))
+    char, motion = load_character(shared_dir / "assets" / "bvh" / "cmu_08_01_walk.bvh")
+    files.append(write_glb(tmp_path / "cmu.glb", char, motion))
+    script = tmp_path / "validate.js"
+    script.write_text(_VALIDATOR_JS)
+    for f in files:
+        out = subprocess.run(["node", str(script), str(f)], capture_output=True, text=True, timeout=60,
+                             cwd=os.environ["GLTF_VALIDATOR_DIR"],
+                             env={**os.environ, "NODE_PATH": os.path.join(os.environ["GLTF_VALIDATOR_DIR"], "node_modules")})
+        issues = json.loads(out.stdout)
+        assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"][:5]

@@ -1,0 +1,258 @@
+"""Two-stage in-between video generation (METHOD.md section 3): coarse autoregressive, then fine per gap.
+
+Coarse: windows of 16 latent frames at 5 fps, one per keyframe, each ending on it; slot 0 and the
+keyframe are the interpolation condition; known frames (context renders, keyframes, what earlier
+windows generated) are injected RePaint-style - all of them while t > 750, afterwards only the real
+renders. Fine: one window per gap at 15 fps, both ends as the condition, the coarse frames inside the
+gap injected as guidance while t > 750; all gaps are independent, so they are sampled as one batch.
+The slot <-> time mapping is `planning.py`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..errors import AnymoleError
+from ..progress import CancelFn, ProgressFn, check, report
+from .ddim import KnownFrames, ddim_sample
+from .handle import VideoModelHandle
+from .icadapt import to_model_input
+from .planning import GENERATED, NEW, Window, coarse_guidance_times, plan_coarse_windows, plan_fine_windows
+
+
+@dataclass(frozen=True)
+class SamplerSettings:
+    steps: int = 50
+    eta: float = 1.0
+    guidance_scale: float = 7.5
+    guidance_rescale: float = 0.7
+    guidance_t: int = 750          # known-but-generated frames are injected only while t > guidance_t
+    cfg_batch: bool = False        # cond+uncond in one UNet batch (faster on GPU)
+    inject_known: bool = True      # RePaint-style known-frame injection (off only for ablations)
+    seed: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class GeneratedVideo:
+    """An in-between video: frames IMAGE [N,H,W,3] 0..1 at real times (seconds), sorted by time.
+
+    kinds[i] is the slot kind (context/keyframe/generated/new); `frame_index[i]` is the task frame at
+    that time or -1; view/camera say which render view it was generated for. latents [N,4,h,w] are
+    kept so the fine stage can inject coarse frames without a VAE round trip.
+    """
+
+    images: Tensor
+    times: np.ndarray
+    kinds: tuple[str, ...]
+    frame_index: np.ndarray
+    fps: float
+    view: int
+    camera: object
+    latents: Optional[Tensor] = None
+    stage: str = "coarse"
+    info: dict = field(default_factory=dict)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.images.shape[0])
+
+    def generated_mask(self) -> np.ndarray:
+        return np.array([k in (NEW, GENERATED) for k in self.kinds])
+
+
+def _decode(model, z: Tensor, cancel: Optional[CancelFn]) -> Tensor:
+    """Latents [N,4,h,w] -> IMAGE [N,H,W,3] 0..1."""
+    x = model.decode_latents(z, chunk=4, cancel=cancel)
+    return ((x.clamp(-1, 1) + 1) / 2).permute(0, 2, 3, 1).float().cpu()
+
+
+def _render_lookup(renders: Tensor, frames: np.ndarray) -> dict[int, int]:
+    return {int(f): i for i, f in enumerate(frames)}
+
+
+class _LatentBank:
+    """Latents of known frames by task frame index (encoded once) and of generated slots by time."""
+
+    def __init__(self, handle: VideoModelHandle, images: Tensor, frames: np.ndarray, generator: torch.Generator):
+        self.handle, self.images, self.gen = handle, images, generator
+        self.pos = _render_lookup(images, frames)
+        self.real: dict[int, Tensor] = {}
+        self.by_time: dict[float, Tensor] = {}
+
+    def real_latent(self, frame: int) -> Tensor:
+        if frame not in self.real:
+            if frame not in self.pos:
+                raise AnymoleError(f"frame {frame} is known but was not rendered; render the task's known frames")
+            m = self.handle.model
+            x = to_model_input(self.images[self.pos[frame]][None], self.handle.size).to(m.device, m.dtype)
+            self.real[frame] = m.encode_frames(x, generator=self.gen)[0]
+        return self.real[frame]
+
+    def real_image(self, frame: int) -> Tensor:
+        return to_model_input(self.images[self.pos[frame]][None], self.handle.size)
+
+    def nearest_real(self, time: float, fps: float) -> int:
+        """Nearest rendered frame to a time inside the context (times between frames)."""
+        f = int(round(time * fps))
+        if f not in self.pos:
+            f = min(self.pos, key=lambda k: abs(k - time * fps))
+        return f
+
+
+def _slot_latent(bank: _LatentBank, slot, fps: float) -> Optional[Tensor]:
+    key = round(slot.time, 6)
+    if slot.kind in ("context", "keyframe"):
+        f = slot.frame if slot.frame is not None and slot.frame in bank.pos else bank.nearest_real(slot.time, fps)
+        return bank.real_latent(f)
+    if slot.kind == GENERATED:
+        return bank.by_time.get(key)
+    return None
+
+
+def _window_inputs(bank: _LatentBank, w: Window, fps: float, shape: tuple) -> tuple[Tensor, Tensor, Tensor]:
+    """(x0 [4,T,h,w], mask_known [T], mask_real [T]) for one window."""
+    c, t, h, wd = shape
+    x0 = torch.zeros(c, t, h, wd)
+    known = torch.zeros(t)
+    real = torch.zeros(t)
+    for s in w.slots:
+        z = _slot_latent(bank, s, fps)
+        if z is None:
+            continue
+        x0[:, s.index] = z.float().cpu()
+        known[s.index] = 1.0
+        real[s.index] = 1.0 if s.real else 0.0
+    return x0, known, real
+
+
+def _condition_image(bank: _LatentBank, model, w: Window, fps: float, slot_index: int, cancel) -> Tensor:
+    s = w.slots[slot_index]
+    if s.kind in ("context", "keyframe"):
+        f = s.frame if s.frame is not None and s.frame in bank.pos else bank.nearest_real(s.time, fps)
+        return bank.real_image(f)
+    z = bank.by_time.get(round(s.time, 6))
+    if z is None:
+        raise AnymoleError(f"internal: no latent for the condition slot at t={s.time:.3f}s")
+    return model.decode_latents(z[None].to(model.device), chunk=1, cancel=cancel).float().cpu().clamp(-1, 1)
+
+
+def _sample_windows(handle: VideoModelHandle, bank: _LatentBank, windows: Sequence[Window], fps: float, prompt: str,
+                    settings: SamplerSettings, gen: torch.Generator, progress, cancel, step_offset: int,
+                    total_steps: int) -> Tensor:
+    """Sample a batch of independent windows; returns latents [B,4,T,h,w]."""
+    model = handle.model
+    dev = model.device
+    b = len(windows)
+    tlen = model.cfg.video_length
+    first = torch.cat([_condition_image(bank, model, w, fps, 0, cancel) for w in windows]).to(dev, model.dtype)
+    last = torch.cat([_condition_image(bank, model, w, fps, tlen - 1, cancel) for w in windows]).to(dev, model.dtype)
+    fs = torch.tensor([w.fs for w in windows], device=dev)
+    cond, uncond = model.build_conditioning(first, last, prompt, fs, n_frames=tlen, generator=gen)
+    h, wd = cond["c_concat"].shape[-2:]
+    shape = (model.cfg.latent_channels, tlen, h, wd)
+    # the condition slots use the same latents in c_concat and in the injected x0
+    ins = [_window_inputs(bank, w, fps, shape) for w in windows]
+    x0 = torch.stack([i[0] for i in ins]).to(dev)
+    m_known = torch.stack([i[1] for i in ins]).view(b, 1, tlen, 1, 1).to(dev)
+    m_real = torch.stack([i[2] for i in ins]).view(b, 1, tlen, 1, 1).to(dev)
+    x0[:, :, 0] = cond["c_concat"][:, :, 0].float()
+    x0[:, :, -1] = cond["c_concat"][:, :, -1].float()
+    gt = settings.guidance_t
+    known = KnownFrames(x0=x0, mask_at=lambda t: m_known if t > gt else m_real)
+    x_T = torch.randn((b,) + shape, generator=gen).to(dev)
+
+    def prog(i, n):
+        report(progress, step_offset + i, total_steps)
+
+    res = ddim_sample(model.unet, model.schedule, x_T, cond, uncond, steps=settings.steps, eta=settings.eta,
+                      guidance_scale=settings.guidance_scale, guidance_rescale=settings.guidance_rescale, fs=fs,
+                      generator=gen, known=known if settings.inject_known else None, cfg_batch=settings.cfg_batch, progress=prog, cancel=cancel)
+    return res.x
+
+
+def _to_video(handle, windows, latents_by_time: dict, fps_video: float, view: int, camera, stage: str, cancel,
+              task_fps: float, extra: dict) -> GeneratedVideo:
+    times = sorted(latents_by_time)
+    kinds_by_time: dict = {}
+    for w in windows:
+        for s in w.slots:
+            k = round(s.time, 6)
+            if k in latents_by_time and (k not in kinds_by_time or s.kind == NEW):
+                kinds_by_time[k] = s.kind
+    z = torch.stack([latents_by_time[t] for t in times]).to(handle.model.device)
+    imgs = _decode(handle.model, z, cancel)
+    fidx = np.array([int(round(t * task_fps)) if abs(t * task_fps - round(t * task_fps)) < 1e-4 else -1 for t in times])
+    return GeneratedVideo(images=imgs, times=np.array(times), kinds=tuple(kinds_by_time[t] for t in times),
+                          frame_index=fidx, fps=fps_video, view=view, camera=camera, latents=z.cpu(), stage=stage,
+                          info=extra)
+
+
+@torch.no_grad()
+def coarse_generate(handle: VideoModelHandle, renders, n_context: int, keyframes: Sequence[int], fps: float,
+                    prompt: str, coarse_fps: float = 5.0, view: int = 0,
+                    settings: SamplerSettings = SamplerSettings(),
+                    progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None) -> GeneratedVideo:
+    """Autoregressive coarse video over the whole task in one view (front by default)."""
+    model = handle.model
+    windows = plan_coarse_windows(n_context, keyframes, fps, coarse_fps, model.cfg.video_length)
+    gen = torch.Generator().manual_seed(settings.seed)
+    images = renders.images[view]
+    bank = _LatentBank(handle, images, np.asarray(renders.frames), gen)
+    out: dict[float, Tensor] = {}
+    total = settings.steps * len(windows)
+    with handle.applied():
+        for i, w in enumerate(windows):
+            check(cancel)
+            z = _sample_windows(handle, bank, [w], fps, prompt, settings, gen, progress, cancel,
+                                i * settings.steps, total)[0]
+            for s in w.slots:
+                key = round(s.time, 6)
+                if s.kind == NEW:
+                    bank.by_time[key] = z[:, s.index].detach()
+                    out[key] = z[:, s.index].detach()
+                elif s.real and key not in out:
+                    out[key] = z[:, s.index].detach()
+        video = _to_video(handle, windows, out, coarse_fps, view, renders.cameras[view], "coarse", cancel, fps,
+                          {"windows": len(windows), "model": handle.label})
+    return video
+
+
+@torch.no_grad()
+def fine_generate(handle: VideoModelHandle, renders, coarse: Optional[GeneratedVideo], n_context: int,
+                  keyframes: Sequence[int], fps: float, prompt: str, fine_fps: float = 15.0,
+                  settings: SamplerSettings = SamplerSettings(), batch_windows: int = 8,
+                  progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None) -> GeneratedVideo:
+    """Fill every gap at `fine_fps`, with the coarse frames inside the gap as early guidance."""
+    model = handle.model
+    view = coarse.view if coarse is not None else 0
+    coarse_times = [] if coarse is None else [float(t) for t, k in zip(coarse.times, coarse.kinds) if k == NEW]
+    windows = plan_fine_windows(n_context, keyframes, fps, coarse_times, fine_fps, model.cfg.video_length)
+    if not windows:
+        raise AnymoleError("the task has no gaps to fill (keyframes are adjacent)")
+    gen = torch.Generator().manual_seed(settings.seed + 1)
+    bank = _LatentBank(handle, renders.images[view], np.asarray(renders.frames), gen)
+    if coarse is not None and coarse.latents is not None:
+        for t, z in zip(coarse.times, coarse.latents):
+            bank.by_time[round(float(t), 6)] = z
+    out: dict[float, Tensor] = {}
+    groups = [windows[i:i + batch_windows] for i in range(0, len(windows), max(1, batch_windows))]
+    total = settings.steps * len(groups)
+    with handle.applied():
+        for gi, group in enumerate(groups):
+            check(cancel)
+            z = _sample_windows(handle, bank, group, fps, prompt, settings, gen, progress, cancel,
+                                gi * settings.steps, total)
+            for w, zw in zip(group, z):
+                for s in w.slots:
+                    key = round(s.time, 6)
+                    if s.kind in (NEW, GENERATED) or key not in out:
+                        out[key] = zw[:, s.index].detach()
+        video = _to_video(handle, windows, out, fine_fps, view, renders.cameras[view], "fine", cancel, fps,
+                          {"windows": len(windows), "model": handle.label})
+    return video
