@@ -16,6 +16,7 @@ from typing import Optional, Sequence
 from .errors import AnymoleError
 
 EXIT_USER_ERROR = 1
+RESULT_CLIP = "anymole"  # the clip name save_motion gives a written result
 
 
 # ------------------------------------------------------------------------------------------- loading
@@ -40,10 +41,7 @@ def _load(path: str, clip: Optional[str] = None, fps: Optional[float] = None):
     if p.is_dir():
         raise IsADirectoryError(f"{path} is a folder, not a motion file")
     fmt = _formats()
-    if fps is not None:
-        character, motion = fmt.load_character(str(p), clip=clip, fps=float(fps))
-    else:
-        character, motion = fmt.load_character(str(p), clip=clip)
+    character, motion = fmt.load_character(str(p), clip=clip, fps=None if fps is None else float(fps))
     if fps is not None and abs(motion.fps - float(fps)) > 1e-9:
         motion = resample_motion(motion, float(fps))
     return character, motion
@@ -154,8 +152,11 @@ def cmd_evaluate(args) -> int:
     pred_char, pred = _load(args.pred, args.pred_clip, task.fps)
     pred_clip = args.pred_clip
     if pred_clip is None and len(pred_char.clips) > 1:
-        pred_clip = list(pred_char.clips)[-1]  # an in-betweened GLB carries its result as the added (last) clip
+        # An in-betweened GLB carries its result as an added clip ("anymole", written last).
+        pred_clip = RESULT_CLIP if RESULT_CLIP in pred_char.clips else list(pred_char.clips)[-1]
         pred = pred_char.clip(pred_clip)
+        if abs(pred.fps - task.fps) > 1e-9:
+            pred = resample_motion(pred, task.fps)
     if abs(pred.fps - task.fps) > 1e-9:
         pred = resample_motion(pred, task.fps)
     result = evaluate_motion(
@@ -240,7 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="score a predicted motion against ground truth on the generated frames")
     p.add_argument("pred")
     p.add_argument("gt")
-    p.add_argument("--pred-clip", default=None, help="clip of PRED to score (default: its last, i.e. added, clip)")
+    p.add_argument("--pred-clip", default=None, help="clip of PRED to score (default: the 'anymole' result clip, else its last clip)")
     p.add_argument("--hemisphere", choices=("none", "time_continuity", "align_to_gt"), default="none")
     p.add_argument("--quat-space", choices=("global", "local"), default="global")
     p.add_argument("--hierarchy-ratio", type=float, default=0.5)

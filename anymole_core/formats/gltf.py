@@ -706,23 +706,41 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
 
 def _pack_influences(mesh: SkinnedMesh, J: int) -> tuple[np.ndarray, np.ndarray]:
     """Merge duplicate joints, sort by weight, pad to a multiple of 4, zero-weight slots use joint 0."""
-    V = mesh.num_vertices
-    dense = np.zeros((V, J))
-    np.add.at(dense, (np.repeat(np.arange(V), mesh.joints.shape[1]), mesh.joints.reshape(-1)), mesh.weights.reshape(-1))
-    empty = dense.sum(1) <= 0
+    V, K = mesh.joints.shape
+    o = np.argsort(mesh.joints, axis=1, kind="stable")
+    jn = np.take_along_axis(mesh.joints, o, 1).copy()
+    w = np.clip(np.take_along_axis(mesh.weights, o, 1), 0.0, None)
+    for c in range(K - 1, 0, -1):  # fold runs of the same joint into their first slot
+        dup = jn[:, c] == jn[:, c - 1]
+        w[dup, c - 1] += w[dup, c]
+        w[dup, c] = 0.0
+    empty = w.sum(1) <= 0
     if empty.any():
         warnings.warn(f"mesh {mesh.name!r}: {int(empty.sum())} vertices have no skin weights; bound to joint 0",
                       stacklevel=3)
-        dense[empty, 0] = 1.0
-    nz = int((dense > 0).sum(1).max()) if V else 1
+        jn[empty, 0] = 0
+        w[empty, 0] = 1.0
+    nz = int((w > 0).sum(1).max()) if V else 1
     k = max(4, -(-nz // 4) * 4)
-    if dense.shape[1] < k:
-        dense = np.concatenate([dense, np.zeros((V, k - dense.shape[1]))], 1)
-    order = np.argsort(-dense, axis=1, kind="stable")[:, :k]
-    w = np.take_along_axis(dense, order, 1)
-    jn = np.where(w > 0, order, 0)
-    w = w / w.sum(1, keepdims=True)
-    return jn, w
+    if K < k:
+        jn = np.concatenate([jn, np.zeros((V, k - K), jn.dtype)], 1)
+        w = np.concatenate([w, np.zeros((V, k - K))], 1)
+    o = np.argsort(-w, axis=1, kind="stable")[:, :k]
+    w = np.take_along_axis(w, o, 1)
+    jn = np.where(w > 0, np.take_along_axis(jn, o, 1), 0)
+    return jn, w / w.sum(1, keepdims=True)
+
+
+def _rigid_joint(mesh: SkinnedMesh) -> Optional[int]:
+    """The single joint a mesh is bound to with full weight, or None."""
+    if mesh.num_vertices == 0:
+        return None
+    rows = np.arange(mesh.num_vertices)
+    k = mesh.weights.argmax(1)
+    main = mesh.joints[rows, k]
+    if np.all(main == main[0]) and np.allclose(mesh.weights[rows, k], 1.0):
+        return int(main[0])
+    return None
 
 
 def _rest_globals(skeleton: Skeleton) -> np.ndarray:
@@ -768,7 +786,13 @@ def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tupl
             nd["children"] = kids
         nodes.append(nd)
     roots = list(sk.roots)
-    if len(roots) > 1:  # one common root keeps validators (and Blender's armature import) happy
+    # A multi-object scene whose meshes each ride one object is written as plain animated nodes
+    # (no skin), which reads back as the same scene.
+    rigid = [_rigid_joint(m) for m in character.meshes]
+    as_objects = bool(character.objects and all(r is not None for r in rigid) and len(set(rigid)) == len(rigid))
+    if as_objects:
+        scene_nodes = list(roots)
+    elif len(roots) > 1:  # one common root keeps validators (and Blender's armature import) happy
         nodes.append({"name": "Armature", "children": roots})
         scene_nodes = [len(nodes) - 1]
         skel_root = len(nodes) - 1
@@ -793,15 +817,19 @@ def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tupl
     meshes, materials, textures, images = [], [], [], []
     for mi, m in enumerate(character.meshes):
         attrs = {}
-        v = m.vertices.astype(np.float32)
+        verts = m.vertices
+        if as_objects:  # vertices in the object's own frame
+            ib = np.asarray(m.inverse_bind[rigid[mi]])
+            verts = verts @ ib[:3, :3].T + ib[:3, 3]
+        v = verts.astype(np.float32)
         attrs["POSITION"] = b.accessor(v, "VEC3", ARRAY_BUFFER, minmax=True)
-        attrs["NORMAL"] = b.accessor(_vertex_normals(m.vertices, m.faces).astype(np.float32), "VEC3", ARRAY_BUFFER)
+        attrs["NORMAL"] = b.accessor(_vertex_normals(verts, m.faces).astype(np.float32), "VEC3", ARRAY_BUFFER)
         if m.uvs is not None:
             attrs["TEXCOORD_0"] = b.accessor(np.asarray(m.uvs, np.float32)[:, :2], "VEC2", ARRAY_BUFFER)
         if m.vertex_colors is not None:
             vc = np.clip(np.asarray(m.vertex_colors, np.float32), 0, 1)
             attrs["COLOR_0"] = b.accessor(vc, "VEC4" if vc.shape[1] == 4 else "VEC3", ARRAY_BUFFER)
-        jn, w = _pack_influences(m, J)
+        jn, w = _pack_influences(m, J) if not as_objects else (np.zeros((m.num_vertices, 0), np.int64), None)
         for k in range(jn.shape[1] // 4):
             attrs[f"JOINTS_{k}"] = b.accessor(jn[:, 4 * k:4 * k + 4].astype(np.uint16), "VEC4", ARRAY_BUFFER)
             attrs[f"WEIGHTS_{k}"] = b.accessor(w[:, 4 * k:4 * k + 4].astype(np.float32), "VEC4", ARRAY_BUFFER)
@@ -818,9 +846,12 @@ def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tupl
                           "doubleSided": True})
         prim["material"] = len(materials) - 1
         meshes.append({"name": m.name or f"mesh{mi}", "primitives": [prim]})
+        if as_objects:
+            nodes[rigid[mi]]["mesh"] = mi
+            continue
         nodes.append({"name": m.name or f"mesh{mi}", "mesh": mi, "skin": skin_for(m.inverse_bind)})
         scene_nodes.append(len(nodes) - 1)
-    if not skins:  # a skeleton without a body still exports as a skin so readers find the rig
+    if not skins and not character.objects:  # a bare skeleton still exports a skin so readers find the rig
         skin_for(np.linalg.inv(_rest_globals(sk)))
 
     animations = []

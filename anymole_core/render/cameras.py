@@ -260,7 +260,7 @@ def _frame_one(pts: np.ndarray, azimuth: float, elevation: float, fov_y: float, 
         sx, sy = 0.5 * (hx + lx), 0.5 * (hy + ly)
         centre_z = float(0.5 * (z.max() + z.min()))
     # keep the nearest point a little in front of the camera
-    sz_fit = max(sz_fit, float(z.max()) + 0.05 * size)
+    sz_fit = max(sz_fit, float(z.max()) + 0.02 * size)
     sz = centre_z + distance if distance is not None else sz_fit
     eye = sx * r + sy * u + sz * b
     depth_min, depth_max = sz - float(z.max()), sz - float(z.min())

@@ -5,7 +5,6 @@ Local transform of joint j: T(translation_j) R(rotation_j) S(rest_scale_j); glob
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from typing import Optional
 
@@ -23,41 +22,6 @@ class FKResult:
     positions: Tensor        # [...,J,3] joint world positions
     rotations: Tensor        # [...,J,4] global quaternions (scale ignored)
     linear: Tensor           # [...,J,3,3] global linear part (rotation @ scale)
-    matrices: Optional[Tensor] = None  # [...,J,4,4] global transforms (filled by forward_kinematics)
-
-
-@functools.lru_cache(maxsize=256)
-def _fk_plan(parents: tuple[int, ...]) -> tuple:
-    """Joints grouped by depth: every joint of level d has its parent in level d-1, so FK runs one
-    batched step per level (a 65-joint humanoid has ~12 levels) instead of one per joint.
-
-    Returns (levels, parent_slots, inverse_order): per level the joint indices, per level >= 1 each
-    joint's parent position inside the previous level, and the permutation from level order back
-    to joint order (None when they coincide).
-    """
-    n = len(parents)
-    depth = [0] * n
-    for j, p in enumerate(parents):
-        if p >= j:
-            raise ValueError(f"joint {j} has parent {p}: parents must come before children")
-        depth[j] = 0 if p < 0 else depth[p] + 1
-    nlev = max(depth) + 1 if n else 0
-    levels = [[j for j in range(n) if depth[j] == d] for d in range(nlev)]
-    slot = [0] * n
-    for lv in levels:
-        for i, j in enumerate(lv):
-            slot[j] = i
-    parent_slots = [None] + [[slot[parents[j]] for j in lv] for lv in levels[1:]]
-    order = [j for lv in levels for j in lv]
-    inverse = None if order == list(range(n)) else [order.index(j) for j in range(n)]
-    return levels, parent_slots, inverse
-
-
-def _take(x: Tensor, dim: int, idx: list[int]) -> Tensor:
-    """x restricted to indices idx along dim: a view when idx is a contiguous run, else a gather."""
-    if idx == list(range(idx[0], idx[0] + len(idx))):
-        return x.narrow(dim, idx[0], len(idx))
-    return x.index_select(dim, torch.as_tensor(idx, device=x.device))
 
 
 def forward_kinematics(
@@ -69,47 +33,40 @@ def forward_kinematics(
 ) -> FKResult:
     """FK for any tree (several roots allowed). rotations [...,J,4], translations [...,J,3], scales [J,3].
 
-    Local 4x4 transforms T R S are built for all joints at once; then one batched matrix product per
-    hierarchy level (parents first), so the cost grows with the depth only, not with the number of
-    frames or of joints per level. root_transform (4x4) places the roots.
+    One pass over joints in order (parents first); each step is batched over all leading dims, so the
+    cost grows with J only, not with the number of frames. root_transform (4x4) places the roots.
     """
-    levels, parent_slots, inverse = _fk_plan(tuple(int(p) for p in np.asarray(parents).reshape(-1)))
-    if not levels:  # a rig without joints
-        z = rotations.new_zeros(rotations.shape[:-1])
-        return FKResult(positions=z[..., None].expand(z.shape + (3,)), rotations=rotations,
-                        linear=z[..., None, None].expand(z.shape + (3, 3)), matrices=z[..., None, None].expand(z.shape + (4, 4)))
+    parents = [int(p) for p in np.asarray(parents).reshape(-1)]
     q = quat_normalize(rotations)
     m = quat_to_matrix(q)
     if scales is not None:
         m = m * scales.to(m)[..., None, :]
-    top = torch.cat([m, translations.to(m)[..., None]], dim=-1)  # [...,J,3,4]
-    bottom = torch.zeros((1, 4), dtype=m.dtype, device=m.device)
-    bottom[0, 3] = 1.0
-    local = torch.cat([top, bottom.expand(top.shape[:-2] + (1, 4))], dim=-2)  # [...,J,4,4]
-    g_lv: list[Tensor] = []
-    q_lv: list[Tensor] = []
-    for d, lv in enumerate(levels):
-        ld = _take(local, -3, lv)
-        qd = _take(q, -2, lv)
-        if d == 0:
-            g_lv.append(ld if root_transform is None else root_transform.to(ld) @ ld)
-            q_lv.append(qd)
+    lin: list[Tensor] = []
+    pos: list[Tensor] = []
+    glq: list[Tensor] = []
+    if root_transform is not None:
+        root_transform = root_transform.to(m)
+        rl, rt = root_transform[:3, :3], root_transform[:3, 3]
+    for j, p in enumerate(parents):
+        mj, tj, qj = m[..., j, :, :], translations[..., j, :], q[..., j, :]
+        if p < 0:
+            if root_transform is not None:
+                lin.append(rl @ mj)
+                pos.append(tj @ rl.T + rt)
+            else:
+                lin.append(mj)
+                pos.append(tj)
+            glq.append(qj)
         else:
-            ps = parent_slots[d]
-            g_lv.append(_take(g_lv[-1], -3, ps) @ ld)
-            q_lv.append(quat_mul(_take(q_lv[-1], -2, ps), qd))
-    g = torch.cat(g_lv, dim=-3) if len(g_lv) != 1 else g_lv[0]
-    gq = torch.cat(q_lv, dim=-2) if len(q_lv) != 1 else q_lv[0]
-    if inverse is not None:
-        g = g.index_select(-3, torch.as_tensor(inverse, device=g.device))
-        gq = gq.index_select(-2, torch.as_tensor(inverse, device=g.device))
-    return FKResult(positions=g[..., :3, 3].contiguous(), rotations=gq, linear=g[..., :3, :3].contiguous(), matrices=g)
+            lp = lin[p]
+            lin.append(lp @ mj)
+            pos.append((lp @ tj[..., None])[..., 0] + pos[p])
+            glq.append(quat_mul(glq[p], qj))
+    return FKResult(positions=torch.stack(pos, -2), rotations=torch.stack(glq, -2), linear=torch.stack(lin, -3))
 
 
 def global_transforms(fk: FKResult) -> Tensor:
     """[...,J,4,4] global joint matrices from an FKResult."""
-    if fk.matrices is not None:
-        return fk.matrices
     shape = fk.positions.shape[:-1]
     top = torch.cat([fk.linear, fk.positions[..., None]], dim=-1)
     bottom = torch.zeros(shape + (1, 4), dtype=top.dtype, device=top.device)

@@ -38,41 +38,8 @@ def quat_inverse(q: Tensor) -> Tensor:
     return quat_conjugate(q) / (q * q).sum(-1, keepdim=True).clamp_min(1e-24)
 
 
-_QMUL_TABLES: dict = {}
-
-
-def _qmul_table(dtype, device) -> Tensor:
-    """[16,4] signs so that (a outer b).flatten() @ table = a * b (Hamilton)."""
-    key = (dtype, str(device))
-    t = _QMUL_TABLES.get(key)
-    if t is None:
-        c = torch.zeros(4, 4, 4, dtype=torch.float64)
-        # (row = component of a, column = component of b) -> (output component, sign)
-        for i, j, k, s in [
-            (0, 0, 0, 1), (1, 1, 0, -1), (2, 2, 0, -1), (3, 3, 0, -1),
-            (0, 1, 1, 1), (1, 0, 1, 1), (2, 3, 1, 1), (3, 2, 1, -1),
-            (0, 2, 2, 1), (1, 3, 2, -1), (2, 0, 2, 1), (3, 1, 2, 1),
-            (0, 3, 3, 1), (1, 2, 3, 1), (2, 1, 3, -1), (3, 0, 3, 1),
-        ]:
-            c[i, j, k] = s
-        t = c.reshape(16, 4).to(dtype=dtype, device=device)
-        _QMUL_TABLES[key] = t
-    return t
-
-
 def quat_mul(a: Tensor, b: Tensor) -> Tensor:
-    """Hamilton product a * b (apply b first, then a); broadcasts over leading dims.
-
-    Written as one outer product and one small matrix product (instead of 28 scalar operations) so a
-    batched call costs a few kernel launches: FK calls this once per hierarchy level.
-    """
-    outer = (a[..., :, None] * b[..., None, :]).flatten(-2)
-    if torch.is_autocast_enabled(outer.device.type):  # keep full precision: no low-precision matmul
-        return _quat_mul_elementwise(a, b)
-    return outer @ _qmul_table(outer.dtype, outer.device)
-
-
-def _quat_mul_elementwise(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product a * b (apply b first, then a)."""
     aw, ax, ay, az = a.unbind(-1)
     bw, bx, by, bz = b.unbind(-1)
     return torch.stack(

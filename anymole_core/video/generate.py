@@ -256,3 +256,50 @@ def fine_generate(handle: VideoModelHandle, renders, coarse: Optional[GeneratedV
         video = _to_video(handle, windows, out, fine_fps, view, renders.cameras[view], "fine", cancel, fps,
                           {"windows": len(windows), "model": handle.label})
     return video
+
+
+def video_to_tensors(video: GeneratedVideo) -> tuple[dict, dict]:
+    """(tensors, metadata) for the stage cache."""
+    t = {"images": video.images.contiguous(), "times": torch.from_numpy(np.asarray(video.times, np.float64)),
+         "frame_index": torch.from_numpy(np.asarray(video.frame_index, np.int64))}
+    if video.latents is not None:
+        t["latents"] = video.latents.float().contiguous()
+    cam = video.camera.to_dict() if hasattr(video.camera, "to_dict") else None
+    meta = {"kinds": list(video.kinds), "fps": video.fps, "view": video.view, "stage": video.stage, "camera": cam,
+            "info": {k: v for k, v in video.info.items() if isinstance(v, (str, int, float, bool))}}
+    return t, meta
+
+
+def video_from_tensors(tensors: dict, meta: dict) -> GeneratedVideo:
+    cam = meta.get("camera")
+    if cam is not None:
+        from ..render.cameras import Camera
+
+        cam = Camera(width=cam["width"], height=cam["height"], fov_y=cam["fov_y_deg"],
+                     world_to_camera=np.array(cam["world_to_camera"]), near=cam["near"], far=cam["far"])
+    return GeneratedVideo(images=tensors["images"], times=tensors["times"].numpy(), kinds=tuple(meta["kinds"]),
+                          frame_index=tensors["frame_index"].numpy(), fps=float(meta["fps"]), view=int(meta["view"]),
+                          camera=cam, latents=tensors.get("latents"), stage=meta["stage"],
+                          info={**meta.get("info", {}), "cached": True})
+
+
+@torch.no_grad()
+def interpolate_images(handle: VideoModelHandle, first: Tensor, last: Tensor, prompt: str, fs: int = 10,
+                       settings: SamplerSettings = SamplerSettings(), progress: Optional[ProgressFn] = None,
+                       cancel: Optional[CancelFn] = None) -> Tensor:
+    """Plain DynamiCrafter interpolation: IMAGE first/last [1,H,W,3] -> IMAGE [16,H,W,3]."""
+    model = handle.model
+    dev = model.device
+    a = to_model_input(first, handle.size).to(dev, model.dtype)
+    b = to_model_input(last, handle.size).to(dev, model.dtype)
+    gen = torch.Generator().manual_seed(settings.seed)
+    with handle.applied():
+        cond, uncond = model.build_conditioning(a, b, prompt, fs, generator=gen)
+        tlen = model.cfg.video_length
+        shape = (1, model.cfg.latent_channels, tlen) + tuple(cond["c_concat"].shape[-2:])
+        x_T = torch.randn(shape, generator=gen).to(dev)
+        res = ddim_sample(model.unet, model.schedule, x_T, cond, uncond, steps=settings.steps, eta=settings.eta,
+                          guidance_scale=settings.guidance_scale, guidance_rescale=settings.guidance_rescale,
+                          fs=cond["fs"], generator=gen, cfg_batch=settings.cfg_batch, progress=progress, cancel=cancel)
+        z = res.x[0].permute(1, 0, 2, 3)
+        return _decode(model, z, cancel)

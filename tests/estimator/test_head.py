@@ -71,8 +71,6 @@ def test_full_config_shapes_on_meta():
     cfg = EstimatorConfig.full(5)
     assert cfg.backbone_hw == (560, 896) and cfg.fused_channels == 512
     assert cfg.depth_hidden == (512, 128, 32)
-    with torch.device("meta"):
-        m = JointEstimator.__new__(JointEstimator)
     # building the full model on meta (no init cost) and checking the depth MLP input width
     with torch.device("meta"):
         m = JointEstimator(cfg.with_(seed=0), backbones={})  # random init runs on meta: no values

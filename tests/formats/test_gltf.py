@@ -224,11 +224,10 @@ def validate_glb(data: bytes) -> dict:
             assert doc["bufferViews"][doc["accessors"][p["indices"]]["bufferView"]]["target"] == 34963
             assert idx.max() < nv and len(idx) % 3 == 0
             assert doc["accessors"][p["indices"]]["componentType"] in (5121, 5123, 5125)
-            for k in range(4):
-                if f"WEIGHTS_{k}" not in at:
-                    break
-            wsum = sum(read(at[f"WEIGHTS_{i}"]).astype(float).sum(1) for i in range(k or 1))
-            assert np.allclose(wsum, 1, atol=1e-5)
+            nw = sum(1 for k in range(8) if f"WEIGHTS_{k}" in at)
+            if nw:
+                wsum = sum(read(at[f"WEIGHTS_{i}"]).astype(float).sum(1) for i in range(nw))
+                assert np.allclose(wsum, 1, atol=1e-5)
     for node in nodes:
         if "skin" in node:
             skin = doc["skins"][node["skin"]]
@@ -398,3 +397,45 @@ def test_khronos_validator_accepts_written_files(shared_dir, tmp_path):
                              env={**os.environ, "NODE_PATH": os.path.join(os.environ["GLTF_VALIDATOR_DIR"], "node_modules")})
         issues = json.loads(out.stdout)
         assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"][:5]
+
+
+def _two_balls(folder):
+    """A scene without skins: two animated mesh nodes (a multi-object scene such as two balls)."""
+    b = gs._Blob()
+    tri = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]], np.float32)
+    pos = b.acc(tri, 5126, "VEC3", minmax=True)
+    t = b.acc(np.array([0, 1.0], np.float32), 5126, "SCALAR", minmax=True)
+    a = b.acc(np.array([[0, 0, 0], [1, 0, 0]], np.float32), 5126, "VEC3")
+    c = b.acc(np.array([[0, 2, 0], [0, 0, 0]], np.float32), 5126, "VEC3")
+    data = bytes(b.data)
+    import base64
+
+    doc = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0, 1]}],
+           "nodes": [{"name": "ballA", "mesh": 0}, {"name": "ballB", "mesh": 0, "translation": [0, 2, 0]}],
+           "meshes": [{"primitives": [{"attributes": {"POSITION": pos}}]}],
+           "animations": [{"name": "bounce", "samplers": [{"input": t, "output": a}, {"input": t, "output": c}],
+                           "channels": [{"sampler": 0, "target": {"node": 0, "path": "translation"}},
+                                        {"sampler": 1, "target": {"node": 1, "path": "translation"}}]}],
+           "accessors": b.accessors, "bufferViews": b.views,
+           "buffers": [{"byteLength": len(data),
+                        "uri": "data:application/octet-stream;base64," + base64.b64encode(data).decode()}]}
+    p = folder / "balls.gltf"
+    p.write_text(json.dumps(doc))
+    return p
+
+
+def test_multi_object_scene_round_trip(tmp_path):
+    c = read_gltf(_two_balls(tmp_path), fps=10.0)
+    assert c.objects and c.skeleton.names == ("ballA", "ballB") and c.skeleton.roots == (0, 1)
+    m = c.clips["bounce"]
+    np.testing.assert_allclose(m.translations[[0, -1]], [[[0, 0, 0], [0, 2, 0]], [[1, 0, 0], [0, 0, 0]]], atol=1e-7)
+    v = _skinned(c, m)
+    np.testing.assert_allclose(v[1][-1], v[0][0], atol=1e-6)  # ball B ends where ball A started
+    out = tmp_path / "balls.glb"
+    write_glb(out, c, m)
+    doc = validate_glb(out.read_bytes())
+    assert "skins" not in doc and [n.get("mesh") for n in doc["nodes"]] == [0, 1]
+    back = read_gltf(out, fps=10.0)
+    assert back.objects and back.skeleton.names == c.skeleton.names
+    for x, y in zip(_skinned(c, m), _skinned(back, back.clips["anymole"])):
+        np.testing.assert_allclose(x, y, atol=1e-6)

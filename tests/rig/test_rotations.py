@@ -215,14 +215,3 @@ def test_float32_works():
     assert R.matrix_to_quat(R.quat_to_matrix(q)).dtype == torch.float32
     assert R.euler_to_quat(torch.zeros(5, 3), "XYZ").dtype == torch.float32
 
-
-def test_quat_mul_matches_elementwise_form_and_autocast():
-    a, b = _rand_quat(64, 11), _rand_quat(64, 12)
-    assert torch.allclose(R.quat_mul(a, b), R._quat_mul_elementwise(a, b), atol=1e-14)
-    a32, b32 = a.float(), b.float()
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        out = R.quat_mul(a32, b32)
-    assert out.dtype == torch.float32
-    assert torch.allclose(out, R._quat_mul_elementwise(a32, b32), atol=1e-6)
-    # Mixed precision inputs promote.
-    assert R.quat_mul(a32, b).dtype == torch.float64

@@ -1,0 +1,101 @@
+"""Build UI-format (version 0.4) workflow files from a compact description, using the node registry.
+
+The shipped workflows are generated with this (scripts/make_workflows.py) so their widget order always
+matches INPUT_TYPES; the files themselves are the source of truth a user loads in the editor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Optional, Sequence
+
+from .spec import input_infos, return_types
+
+
+@dataclass
+class NodeDesc:
+    id: int
+    type: str
+    pos: tuple[float, float]
+    widgets: dict = field(default_factory=dict)      # widget name -> value (others take the default)
+    links: dict = field(default_factory=dict)        # input name -> (source node id, output index)
+    title: Optional[str] = None
+    size: tuple[float, float] = (320.0, 180.0)
+
+
+def _default(info) -> Any:
+    d = info.extra.get("default")
+    if d is not None:
+        return d
+    if info.options:
+        return info.options[0]
+    return {"INT": 0, "FLOAT": 0.0, "STRING": "", "BOOLEAN": False}.get(info.type, None)
+
+
+def _output_names(cls) -> list[str]:
+    names = getattr(cls, "RETURN_NAMES", None)
+    types = return_types(cls)
+    return list(names) if names else [str(t) for t in types]
+
+
+def build_ui_workflow(nodes: Sequence[NodeDesc], registry: Mapping[str, type],
+                      groups: Sequence[dict] = (), extra: Optional[dict] = None) -> dict:
+    """A UI-format workflow dict: nodes with inputs/outputs/widgets_values, the links table, groups."""
+    by_id = {n.id: n for n in nodes}
+    links = []
+    link_id = 0
+    out_links: dict[tuple[int, int], list[int]] = {}
+    in_link: dict[tuple[int, str], int] = {}
+    for n in nodes:
+        cls = registry[n.type]
+        infos = {i.name: i for i in input_infos(cls)}
+        for name, (src, idx) in n.links.items():
+            if name not in infos:
+                raise KeyError(f"node {n.id} ({n.type}) has no input {name!r}")
+            src_cls = registry[by_id[src].type]
+            typ = return_types(src_cls)[idx]
+            link_id += 1
+            links.append([link_id, src, idx, n.id, None, typ])  # target slot filled below
+            out_links.setdefault((src, idx), []).append(link_id)
+            in_link[(n.id, name)] = link_id
+    slot_of: dict[int, int] = {}
+    out_nodes = []
+    for order, n in enumerate(nodes):
+        cls = registry[n.type]
+        infos = input_infos(cls)
+        inputs, widgets = [], []
+        for info in infos:
+            lk = in_link.get((n.id, info.name))
+            if info.is_socket or (lk is not None):
+                entry = {"name": info.name, "type": info.type_name if info.options is None else "COMBO",
+                         "link": lk}
+                if info.is_widget:
+                    entry["widget"] = {"name": info.name}
+                if lk is not None:
+                    slot_of[lk] = len(inputs)
+                inputs.append(entry)
+            if info.is_widget:
+                value = n.widgets.get(info.name, _default(info))
+                widgets.append(value)
+                if info.has_control_after_generate:
+                    widgets.append("fixed")
+        unknown = set(n.widgets) - {i.name for i in infos}
+        if unknown:
+            raise KeyError(f"node {n.id} ({n.type}) has no widget(s) {sorted(unknown)}")
+        outputs = []
+        for idx, (name, typ) in enumerate(zip(_output_names(cls), return_types(cls))):
+            outputs.append({"name": name, "type": typ, "links": out_links.get((n.id, idx), []), "slot_index": idx})
+        d = {"id": n.id, "type": n.type, "pos": list(n.pos), "size": list(n.size), "flags": {}, "order": order,
+             "mode": 0, "inputs": inputs, "outputs": outputs, "properties": {"Node name for S&R": n.type},
+             "widgets_values": widgets}
+        if n.title:
+            d["title"] = n.title
+        out_nodes.append(d)
+    for l in links:
+        l[4] = slot_of[l[0]]
+    return {"last_node_id": max((n.id for n in nodes), default=0), "last_link_id": link_id, "nodes": out_nodes,
+            "links": links, "groups": list(groups), "config": {}, "extra": dict(extra or {}), "version": 0.4}
+
+
+def group(title: str, x: float, y: float, w: float, h: float, color: str = "#3f789e") -> dict:
+    return {"title": title, "bounding": [x, y, w, h], "color": color, "font_size": 24, "flags": {}}

@@ -1,0 +1,74 @@
+"""Loading characters and saving motions (BVH + GLB into the output folder, never overwriting)."""
+
+from __future__ import annotations
+
+from . import _comfy
+from ._base import (ANYMOLE_CHARACTER, ANYMOLE_MOTION, STRING, Combo, Float, Out, Socket, String, node)
+
+FILE_CHOICE = "(file path below)"
+
+
+def _sample_choices() -> list[str]:
+    from anymole_core.samples import sample_names
+
+    return sample_names() + [FILE_CHOICE]
+
+
+@node(category="AnyMoLe/io", display="Load Character (AnyMoLe)",
+      inputs=[Combo("sample", _sample_choices, default="fox (glb, quadruped)",
+                    tooltip="a bundled sample, or the file path below"),
+              String("path", "", tooltip="a .glb, .gltf or .bvh file (used when sample is the file-path choice "
+                                         "or when filled in)"),
+              String("clip", "", tooltip="animation clip name (glTF); empty = the first clip (Fox: Survey, Walk, Run)"),
+              Float("fps", 30.0, min=1.0, max=240.0, step=1.0, tooltip="frame rate the motion is resampled to")],
+      outputs=[Out(ANYMOLE_CHARACTER, "character"), Out(ANYMOLE_MOTION, "motion"), Out(STRING, "info")])
+class LoadCharacter:
+    """A rigged character and one of its motions from a glTF/GLB/BVH file or a bundled sample."""
+
+    def run(self, sample, path, clip, fps):
+        from anymole_core.formats import load_character
+        from anymole_core.samples import GENERATED, sample_path
+
+        path = (path or "").strip()
+        if path or sample == FILE_CHOICE:
+            if not path:
+                from anymole_core.errors import AnymoleError
+
+                raise AnymoleError("choose a bundled sample or give a file path (.glb, .gltf, .bvh)")
+            character, motion = load_character(path, clip=clip or None, fps=fps)
+        elif sample in GENERATED:
+            from anymole_core.rig.resample import resample_motion
+            from anymole_core.samples.two_balls import make_two_balls
+
+            character, motion = make_two_balls()
+            if abs(motion.fps - fps) > 1e-9:
+                motion = resample_motion(motion, fps)
+        else:
+            character, motion = load_character(sample_path(sample), clip=clip or None, fps=fps)
+        sk = character.skeleton
+        info = (f"{character.name or sample}: {sk.num_joints} joints, {len(sk.roots)} root(s), "
+                f"{len(character.meshes)} mesh(es), clip '{motion.name}' {motion.num_frames} frames at "
+                f"{motion.fps:g} fps ({motion.duration:.2f} s); clips: {', '.join(character.clips) or '-'}")
+        return _comfy.with_ui(_comfy.text_ui(info), character, motion, info)
+
+
+@node(category="AnyMoLe/io", display="Save Motion (AnyMoLe)", output_node=True,
+      inputs=[Socket("character", ANYMOLE_CHARACTER), Socket("motion", ANYMOLE_MOTION),
+              String("filename_prefix", "anymole/motion"),
+              Combo("formats", ["bvh+glb", "glb", "bvh"], default="bvh+glb")],
+      outputs=[Out(STRING, "glb_path", "GLB path relative to the output folder (connect to Preview 3D - Animation)"),
+               Out(STRING, "bvh_path", "BVH path relative to the output folder")])
+class SaveMotion:
+    """Write the motion as BVH and/or GLB (character + motion as a clip) with numbered names; never overwrites."""
+
+    def run(self, character, motion, filename_prefix, formats):
+        from anymole_core.formats import save_motion
+
+        exts = {"bvh+glb": [".bvh", ".glb"], "glb": [".glb"], "bvh": [".bvh"]}[formats]
+        paths = _comfy.save_paths(filename_prefix, exts)
+        written = {}
+        for ext, p in zip(exts, paths):
+            save_motion(p, character, motion)
+            written[ext] = _comfy.output_relpath(p)
+        lines = [f"saved {v}" for v in written.values()]
+        return _comfy.with_ui(_comfy.text_ui(*lines), written.get(".glb", ""), written.get(".bvh", ""))

@@ -1,0 +1,48 @@
+"""RenderMultiView: the task's context frames and keyframes from several fixed views."""
+
+from __future__ import annotations
+
+from . import _comfy
+from ._base import ANYMOLE_RENDERS, ANYMOLE_TASK, IMAGE, Combo, Float, Int, Out, Socket, String, node
+
+
+def parse_vec3(text: str):
+    from anymole_core.errors import AnymoleError
+
+    text = (text or "").strip()
+    if not text:
+        return None
+    try:
+        v = [float(x) for x in text.replace(";", ",").split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 3:
+        raise AnymoleError(f"look_at must be three numbers 'x,y,z', got {text!r}")
+    return v
+
+
+@node(category="AnyMoLe/render", display="Render Multi-View (AnyMoLe)",
+      inputs=[Socket("task", ANYMOLE_TASK),
+              Combo("views", ["paper", "research", "front"], default="paper",
+                    tooltip="paper: front/left/right/back at 90 deg; research: front, front +-5 deg, back at -179 deg"),
+              Float("elevation_deg", 20.0, min=-89.0, max=89.0, step=1.0,
+                    tooltip="camera elevation (a snake seen level shows its wave edge-on)"),
+              Int("height", 320, min=16, max=4096, step=8), Int("width", 512, min=16, max=4096, step=8),
+              Float("distance", 0.0, min=0.0, max=1e6, tooltip="0 = automatic framing"),
+              Float("fov_deg", 0.0, min=0.0, max=170.0, tooltip="0 = 40 degrees"),
+              String("look_at", "", tooltip="x,y,z; empty = centre of the motion's bounding volume")],
+      outputs=[Out(ANYMOLE_RENDERS, "renders"), Out(IMAGE, "views_side_by_side"), Out(IMAGE, "front")])
+class RenderMultiView:
+    """Render context frames and keyframes from N views (pyrender offscreen) with joint pixels, depth and masks."""
+
+    def run(self, task, views, elevation_deg, height, width, distance, fov_deg, look_at):
+        from anymole_core.render.renderset import render_multiview
+
+        n = len(task.known_frames)
+        prog = _comfy.progress_callback(n, "render")
+        rs = render_multiview(task, views=views, elevation_deg=elevation_deg, size=(height, width),
+                              distance=distance or None, look_at=parse_vec3(look_at), fov_deg=fov_deg or None,
+                              progress=prog, cancel=_comfy.cancel_callback())
+        sbs = rs.side_by_side()
+        ui = _comfy.preview_animation(sbs, fps=min(task.fps, 15.0), prefix="anymole_renders")
+        return _comfy.with_ui(ui, rs, sbs, rs.view_images(0))

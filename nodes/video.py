@@ -1,0 +1,239 @@
+"""The video diffusion model: loading, ICAdapt fine-tuning, coarse and fine inpainting, plain interpolation."""
+
+from __future__ import annotations
+
+import os
+
+from . import _comfy
+from ._base import (ANYMOLE_RENDERS, ANYMOLE_TASK, ANYMOLE_VIDEO, ANYMOLE_VIDEO_MODEL, IMAGE, Combo, Float, Int, Out,
+                    Socket, String, node)
+
+TINY = "tiny (CPU smoke test, random weights)"
+FULL_CKPT = "dynamicrafter/model.ckpt"
+PRUNED = "dynamicrafter/dynamicrafter_512_interp_fp16_pruned.safetensors"
+CLIP_VISION = "clip_vision/CLIP-ViT-H-14-laion2B-s32B-b79K.safetensors"
+CLIP_TEXT = "clip_text/open_clip_pytorch_model.bin"
+DEFAULT_PROMPT = "a 3D character moving smoothly, rendered on a white background"
+
+
+def _model_choices() -> list[str]:
+    return [TINY, FULL_CKPT, PRUNED]
+
+
+def stage_cache():
+    from anymole_core.cache import StageCache
+
+    root = os.environ.get("ANYMOLE_CACHE_DIR") or str(_comfy.output_dir() / ".anymole_cache")
+    return StageCache(root)
+
+
+@node(category="AnyMoLe/video", display="Load Video Model (AnyMoLe)",
+      inputs=[Combo("model", _model_choices, default=TINY,
+                    tooltip="the real DynamiCrafter 512 interp weights (in models/anymole/dynamicrafter/), or the "
+                            "tiny random model that runs the pipeline on a CPU"),
+              Combo("dtype", ["auto", "bf16", "fp16", "fp32"], default="auto",
+                    tooltip="auto: bf16 on a GPU that supports it, else fp16 on GPU, fp32 on CPU"),
+              Int("height", 320, min=64, max=2048, step=64, tooltip="working resolution of the video model"),
+              Int("width", 512, min=64, max=2048, step=64),
+              String("clip_vision", CLIP_VISION, tooltip="only with the pruned file: CLIP ViT-H image encoder"),
+              String("clip_text", CLIP_TEXT, tooltip="only with the pruned file: OpenCLIP ViT-H text encoder"),
+              Int("tiny_seed", 0, min=0, max=2**31 - 1, tooltip="seed of the tiny model's random weights")],
+      outputs=[Out(ANYMOLE_VIDEO_MODEL, "video_model")])
+class LoadVideoModel:
+    """DynamiCrafter 512 interpolation (UNet, VAE, CLIP encoders, Resampler), or its tiny CPU configuration."""
+
+    def run(self, model, dtype, height, width, clip_vision, clip_text, tiny_seed):
+        import torch
+
+        from anymole_core.errors import AnymoleError
+        from anymole_core.video.handle import VideoModelHandle
+        from anymole_core.video.weights import load_video_model, tiny_random_model
+
+        device = _comfy.get_torch_device()
+        if model == TINY:
+            m = tiny_random_model(tiny_seed, device=device)
+            return (VideoModelHandle(m, weights_id=f"tiny-seed-{tiny_seed}", is_tiny=True, size=(height, width)),)
+        if height % 64 or width % 64:
+            raise AnymoleError(f"the full model needs a size divisible by 64, got {height}x{width} (paper: 320x512)")
+        if dtype == "auto":
+            if device.type == "cuda":
+                dt = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+            else:
+                dt = torch.float32
+        else:
+            dt = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}[dtype]
+        path = _comfy.find_model_file(model, "DynamiCrafter_512_Interp from Doubiiu/DynamiCrafter_512_Interp")
+        kw = {}
+        if model == PRUNED:
+            kw = dict(pruned_path=path, clip_vision_path=_comfy.find_model_file(clip_vision, "CLIP ViT-H-14 image encoder"),
+                      clip_text_path=_comfy.find_model_file(clip_text, "OpenCLIP ViT-H-14 text encoder"))
+        else:
+            kw = dict(ckpt_path=path)
+        m = load_video_model(dtype=dt, device=device, **kw)
+        st = path.stat()
+        wid = f"{path.name}:{st.st_size}:{int(st.st_mtime)}:{dt}"
+        return (VideoModelHandle(m, weights_id=wid, is_tiny=False, size=(height, width)),)
+
+
+def _views(renders, which: str) -> list[int]:
+    if which == "front":
+        return [0]
+    if which == "all but back":
+        return [i for i, n in enumerate(renders.view_names) if n != "back"] or [0]
+    return list(range(renders.num_views))
+
+
+def loss_curve_image(losses):
+    """A small plot of the loss curve as an IMAGE [1,H,W,3] (drawn with pillow, no matplotlib)."""
+    import numpy as np
+    import torch
+    from PIL import Image, ImageDraw
+
+    w, h, pad = 480, 200, 24
+    img = Image.new("RGB", (w, h), "white")
+    d = ImageDraw.Draw(img)
+    d.rectangle([pad, pad // 2, w - pad // 2, h - pad], outline=(180, 180, 180))
+    if len(losses) > 1:
+        y = np.asarray(losses, dtype=np.float64)
+        k = max(1, len(y) // 50)
+        ys = np.convolve(y, np.ones(k) / k, mode="valid") if k > 1 else y
+        lo, hi = float(ys.min()), float(ys.max())
+        span = hi - lo or 1.0
+        pts = [(pad + (w - 1.5 * pad) * i / (len(ys) - 1), (h - pad) - (h - 1.5 * pad) * (v - lo) / span)
+               for i, v in enumerate(ys)]
+        d.line(pts, fill=(30, 90, 200), width=2)
+        d.text((pad + 4, pad // 2 + 2), f"loss {ys[0]:.4f} -> {ys[-1]:.4f} ({len(y)} steps)", fill=(0, 0, 0))
+    else:
+        d.text((pad + 4, h // 2), "loss curve: cached (no training this run)" if not losses else "1 step",
+               fill=(0, 0, 0))
+    return torch.from_numpy(np.asarray(img, dtype=np.float32) / 255.0)[None]
+
+
+@node(category="AnyMoLe/video", display="ICAdapt Finetune (AnyMoLe)",
+      inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("renders", ANYMOLE_RENDERS),
+              String("prompt", DEFAULT_PROMPT, multiline=True),
+              Int("steps", 500, min=0, max=100000), Float("lr", 1e-5, min=0.0, max=1.0, step=1e-6, round=False),
+              Int("batch_size", 16, min=1, max=1024, tooltip="effective batch (micro-batch x gradient accumulation)"),
+              Int("micro_batch", 4, min=1, max=256), Float("grad_clip", 0.5, min=0.0, max=100.0),
+              Combo("views", ["all", "all but back", "front"], default="all"),
+              Int("seed", 0, min=0, max=2**31 - 1)],
+      outputs=[Out(ANYMOLE_VIDEO_MODEL, "video_model"), Out(IMAGE, "loss_curve")])
+class ICAdaptFinetune:
+    """Adapt the video model's spatial layers to the character's context renders (cached by input hash)."""
+
+    def run(self, video_model, renders, prompt, steps, lr, batch_size, micro_batch, grad_clip, views, seed):
+        from anymole_core.video.icadapt import ICAdaptSettings, finetune
+
+        if steps == 0:
+            return _comfy.with_ui(_comfy.text_ui("ICAdapt skipped (0 steps)"), video_model, loss_curve_image([]))
+        s = ICAdaptSettings(steps=steps, lr=lr, batch_size=batch_size, micro_batch=micro_batch, grad_clip=grad_clip,
+                            seed=seed)
+        ctx = renders.images[:, renders.context_index]
+        running = []
+        prog = _comfy.progress_callback(steps, "ICAdapt")
+        adapted, losses = finetune(video_model, ctx, renders.fps, prompt, s, views=_views(renders, views),
+                                   cache=stage_cache(), progress=prog, cancel=_comfy.cancel_callback(),
+                                   loss_callback=lambda i, l: running.append(l))
+        curve = loss_curve_image(losses)
+        ui = _comfy.preview_images(curve, "anymole_icadapt_loss")
+        ui.update(_comfy.text_ui(f"ICAdapt {'loaded from cache' if adapted.info.get('icadapt_cached') else 'trained'}"
+                                 f" ({adapted.delta_id}); final loss {losses[-1] if losses else float('nan'):.4f}"))
+        return _comfy.with_ui(ui, adapted, curve)
+
+
+def _sampler_inputs(fs_default: float, name: str):
+    return [Float(name, fs_default, min=0.5, max=60.0, step=0.5), Int("steps", 50, min=1, max=1000),
+            Float("eta", 1.0, min=0.0, max=1.0, step=0.05), Float("cfg", 7.5, min=1.0, max=30.0, step=0.5),
+            Float("guidance_rescale", 0.7, min=0.0, max=1.0, step=0.05), Int("seed", 0, min=0, max=2**31 - 1)]
+
+
+def _video_preview(video, prefix):
+    return _comfy.preview_animation(video.images, fps=min(video.fps, 15.0), prefix=prefix)
+
+
+def _cached_video(kind: str, key_parts: tuple, make):
+    """Generated videos are cached on disk by a hash of their inputs (resume after a crash)."""
+    from anymole_core.cache import hash_inputs
+    from anymole_core.video.generate import video_from_tensors, video_to_tensors
+
+    cache = stage_cache()
+    key = hash_inputs(kind, *key_parts)
+    hit = cache.load(kind, key)
+    if hit is not None:
+        return video_from_tensors(*hit), True
+    video = make()
+    cache.save(kind, key, *video_to_tensors(video))
+    return video, False
+
+
+@node(category="AnyMoLe/video", display="Coarse Inpaint Gen (AnyMoLe)",
+      inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("renders", ANYMOLE_RENDERS), Socket("task", ANYMOLE_TASK),
+              String("prompt", DEFAULT_PROMPT, multiline=True)] + _sampler_inputs(5.0, "coarse_fps"),
+      outputs=[Out(ANYMOLE_VIDEO, "coarse_video"), Out(IMAGE, "frames")])
+class CoarseInpaintGen:
+    """Autoregressive coarse video (5 fps) over the whole task in the front view, window by keyframe."""
+
+    def run(self, video_model, renders, task, prompt, coarse_fps, steps, eta, cfg, guidance_rescale, seed):
+        from anymole_core.video.generate import SamplerSettings, coarse_generate
+        from anymole_core.video.planning import plan_coarse_windows
+
+        st = SamplerSettings(steps=steps, eta=eta, guidance_scale=cfg, guidance_rescale=guidance_rescale, seed=seed)
+        n_win = len(plan_coarse_windows(task.n_context, task.keyframes, task.fps, coarse_fps))
+        prog = _comfy.progress_callback(steps * n_win, "coarse video")
+        video, cached = _cached_video(
+            "coarse", (video_model.cache_key(), renders.images[0], renders.frames, task.n_context, task.keyframes,
+                       task.fps, prompt, coarse_fps, st),
+            lambda: coarse_generate(video_model, renders, task.n_context, task.keyframes, task.fps, prompt,
+                                    coarse_fps=coarse_fps, settings=st, progress=prog, cancel=_comfy.cancel_callback()))
+        ui = _video_preview(video, "anymole_coarse")
+        ui.update(_comfy.text_ui(f"coarse video: {video.num_frames} frames at {coarse_fps:g} fps"
+                                 + (" (cached)" if cached else "")))
+        return _comfy.with_ui(ui, video, video.images)
+
+
+@node(category="AnyMoLe/video", display="Fine Inpaint Gen (AnyMoLe)",
+      inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("renders", ANYMOLE_RENDERS), Socket("task", ANYMOLE_TASK),
+              Socket("coarse_video", ANYMOLE_VIDEO), String("prompt", DEFAULT_PROMPT, multiline=True)]
+      + _sampler_inputs(15.0, "fine_fps")
+      + [Int("guidance_t", 750, min=-1, max=999, tooltip="coarse frames are injected while t > this"),
+         Int("batch_windows", 8, min=1, max=256, tooltip="gaps sampled together in one batch")],
+      outputs=[Out(ANYMOLE_VIDEO, "video"), Out(IMAGE, "frames")])
+class FineInpaintGen:
+    """Fill every keyframe gap at 15 fps with both keyframes as the condition and the coarse frames as guidance."""
+
+    def run(self, video_model, renders, task, coarse_video, prompt, fine_fps, steps, eta, cfg, guidance_rescale, seed,
+            guidance_t, batch_windows):
+        from anymole_core.video.generate import SamplerSettings, fine_generate
+
+        st = SamplerSettings(steps=steps, eta=eta, guidance_scale=cfg, guidance_rescale=guidance_rescale, seed=seed,
+                             guidance_t=guidance_t)
+        n_groups = -(-len(task.gaps()) // batch_windows)
+        prog = _comfy.progress_callback(steps * max(n_groups, 1), "fine video")
+        video, cached = _cached_video(
+            "fine", (video_model.cache_key(), renders.images[0], renders.frames, task.n_context, task.keyframes,
+                     task.fps, prompt, fine_fps, st, coarse_video.latents, batch_windows),
+            lambda: fine_generate(video_model, renders, coarse_video, task.n_context, task.keyframes, task.fps, prompt,
+                                  fine_fps=fine_fps, settings=st, batch_windows=batch_windows, progress=prog,
+                                  cancel=_comfy.cancel_callback()))
+        ui = _video_preview(video, "anymole_fine")
+        ui.update(_comfy.text_ui(f"fine video: {video.num_frames} frames at {fine_fps:g} fps" + (" (cached)" if cached else "")))
+        return _comfy.with_ui(ui, video, video.images)
+
+
+@node(category="AnyMoLe/video", display="Video Interpolate (AnyMoLe)",
+      inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("first", IMAGE), Socket("last", IMAGE),
+              String("prompt", DEFAULT_PROMPT, multiline=True), Int("fs", 10, min=1, max=60),
+              Int("steps", 50, min=1, max=1000), Float("cfg", 7.5, min=1.0, max=30.0, step=0.5),
+              Int("seed", 0, min=0, max=2**31 - 1)],
+      outputs=[Out(IMAGE, "frames")])
+class VideoInterpolate:
+    """First and last image -> 16 in-between frames (DynamiCrafter interpolation on its own)."""
+
+    def run(self, video_model, first, last, prompt, fs, steps, cfg, seed):
+        from anymole_core.video.generate import SamplerSettings, interpolate_images
+
+        prog = _comfy.progress_callback(steps, "interpolate")
+        frames = interpolate_images(video_model, first[:1], last[:1], prompt, fs,
+                                    SamplerSettings(steps=steps, guidance_scale=cfg, seed=seed), progress=prog,
+                                    cancel=_comfy.cancel_callback())
+        return _comfy.with_ui(_comfy.preview_animation(frames, fps=8.0, prefix="anymole_interp"), frames)
