@@ -51,7 +51,7 @@ def _save(path: str, character, motion, overwrite: bool) -> None:
     fmt = _formats()
     params = _inspect.signature(fmt.save_motion).parameters
     kw = {"overwrite": overwrite} if "overwrite" in params else {}
-    if not kw and Path(path).exists() and not overwrite:
+    if Path(path).exists() and not overwrite:
         raise AnymoleError(f"{path} already exists; pass --overwrite to replace it")
     fmt.save_motion(str(path), character, motion, **kw)
 
@@ -82,7 +82,7 @@ def _task(character, motion, args):
 # ------------------------------------------------------------------------------------------- commands
 
 def cmd_inspect(args) -> int:
-    character, motion = _load(args.file, args.clip)
+    character, motion = _load(args.file, args.clip, args.fps)
     sk = character.skeleton
     info = {
         "file": str(args.file),
@@ -219,6 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("inspect", help="show joints, frames, clips and meshes of a BVH/glTF/GLB file")
     p.add_argument("file")
     p.add_argument("--clip", default=None)
+    p.add_argument("--fps", type=float, default=None,
+                   help="sample the motion at this rate (default: BVH's own rate; glTF keys at 30 fps)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_inspect)
 
@@ -289,6 +291,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except (FileNotFoundError, IsADirectoryError, PermissionError) as e:
         print(f"anymole: error: {e}", file=sys.stderr)
         return EXIT_USER_ERROR
+    except BrokenPipeError:  # output piped into `head` and closed early
+        try:
+            sys.stdout = open(__import__("os").devnull, "w")
+        except OSError:
+            pass
+        return 0
     except KeyboardInterrupt:
         print("anymole: interrupted", file=sys.stderr)
         return 130

@@ -2,7 +2,7 @@
 
 Prints JSON. Wall-clock figures on a shared machine are noisy: the minimum over runs is the best
 estimate of the cost, the median shows the contention. Usage:
-    python benchmarks/bench_fk.py [--threads 2] [--repeats 20] [--write]
+    python benchmarks/bench_fk.py [--threads 2 1] [--repeats 20] [--write]
 """
 
 from __future__ import annotations
@@ -61,45 +61,51 @@ def chain65() -> list[int]:
 
 def _time(fn, repeats: int) -> dict:
     fn()  # warm-up
-    ts = []
+    ts, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-    return {"min_ms": round(min(ts) * 1e3, 3), "median_ms": round(statistics.median(ts) * 1e3, 3)}
+        cpu.append(time.process_time() - c0)
+    return {"min_ms": round(min(ts) * 1e3, 3), "median_ms": round(statistics.median(ts) * 1e3, 3),
+            "min_cpu_ms": round(min(cpu) * 1e3, 3)}
 
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, nargs="+", default=[2, 1], help="torch thread counts to try")
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--loop-repeats", type=int, default=3)
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--write", action="store_true", help="also write benchmarks/results/bench_fk.json")
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     g = torch.Generator().manual_seed(0)
     out = {"benchmark": "fk", "frames": args.frames, "joints": 65, "dtype": "float32", "device": "cpu",
-           "threads": args.threads, "torch": torch.__version__, "machine": platform.machine(),
-           "cpu_count": os.cpu_count(), "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-           "target_ms": 50.0, "rigs": {}}
-    for name, parents in (("humanoid65", humanoid65()), ("chain65", chain65())):
-        rot = quat_normalize(torch.randn(args.frames, 65, 4, generator=g))
-        tr = torch.randn(args.frames, 65, 3, generator=g)
-        sc = torch.ones(65, 3)
-        with torch.no_grad():
-            one = _time(lambda: forward_kinematics(parents, rot, tr, sc), args.repeats)
-            loop = _time(lambda: [forward_kinematics(parents, rot[i], tr[i], sc) for i in range(args.frames)],
-                         args.loop_repeats)
-        with torch.enable_grad():
+           "torch": torch.__version__, "machine": platform.machine(), "cpu_count": os.cpu_count(),
+           "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+           "target_ms": 50.0, "note": "min_ms is the best estimate on a shared machine; see load_avg_1min",
+           "runs": {}}
+    rigs = (("humanoid65", humanoid65()), ("chain65", chain65()))
+    data = {name: (quat_normalize(torch.randn(args.frames, 65, 4, generator=g)),
+                   torch.randn(args.frames, 65, 3, generator=g)) for name, _ in rigs}
+    sc = torch.ones(65, 3)
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        run = out["runs"][f"threads_{threads}"] = {}
+        for name, parents in rigs:
+            rot, tr = data[name]
+            with torch.no_grad():
+                one = _time(lambda: forward_kinematics(parents, rot, tr, sc), args.repeats)
+                loop = _time(lambda: [forward_kinematics(parents, rot[i], tr[i], sc) for i in range(args.frames)],
+                             args.loop_repeats)
             r = rot.clone().requires_grad_(True)
             grad = _time(lambda: forward_kinematics(parents, r, tr, sc).positions.sum().backward(), args.repeats)
-        out["rigs"][name] = {
-            "one_call": one, "per_frame_loop": loop, "one_call_forward_backward": grad,
-            "speedup_vs_loop": round(loop["min_ms"] / max(one["min_ms"], 1e-9), 1),
-            "meets_target": one["min_ms"] < out["target_ms"],
-        }
+            run[name] = {
+                "one_call": one, "per_frame_loop": loop, "one_call_forward_backward": grad,
+                "speedup_vs_loop": round(loop["min_ms"] / max(one["min_ms"], 1e-9), 1),
+                "meets_target": one["min_ms"] < out["target_ms"],
+            }
     print(json.dumps(out, indent=2))
     if args.write:
         res = Path(__file__).resolve().parent / "results" / "bench_fk.json"

@@ -73,6 +73,10 @@ def scores(task, motion) -> dict:
     return {k: float(r[k]) for k in KEYS}
 
 
+def log(msg: str, t0: float) -> None:
+    print(f"[{time.time() - t0:7.1f}s] {msg}", file=sys.stderr, flush=True)
+
+
 def run_character(name: str, args) -> dict:
     t_start = time.time()
     ch, motion, loop = load(name)
@@ -94,6 +98,7 @@ def run_character(name: str, args) -> dict:
     cams = auto_frame(pts[:: max(len(pts) // 20000, 1)], [a for _, a in VIEWS], elevation_deg=20.0,
                       width=HW[1], height=HW[0])
     front = cams[0]
+    log(f"{name}: task {task.num_frames} frames, keyframes {task.keyframes}; framed", t_start)
 
     # training set: context + keyframes from every view, keyframes weight 3
     train_frames = [int(f) for f in task.known_frames]
@@ -103,22 +108,26 @@ def run_character(name: str, args) -> dict:
     tg = torch.stack([targets_for(c, joints) for c in cams])  # [V,F,J,3]
     w = torch.tensor([3.0 if f in task.keyframes else 1.0 for f in train_frames])
     V, F = imgs.shape[:2]
-    t0 = time.time()
-    est = JointEstimator(EstimatorConfig.tiny(sk.num_joints, HW))
-    est, curve = train_estimator(est, imgs.reshape(V * F, *imgs.shape[2:]), tg.reshape(V * F, -1, 3),
-                                 w.repeat(V), steps=args.estimator_steps, batch=16, lr=1e-3)
-    t_train = time.time() - t0
-
-    # the oracle video: the truth at 15 fps from the front, from the last context frame to the end
+    log(f"rendered {V}x{F} training images", t_start)
     vframes = list(range(task.n_context - 1, task.end_frame + 1, 2))
     vid = render_frames(ch, task.motion, vframes, [front], floor=rs["floor"], centre=rs["centre"])
     video = torch.as_tensor(vid["images"][0]).float().div(255.0)
     times = np.asarray(vframes, np.float64) / task.fps
-    with torch.no_grad():
-        est_out = torch.cat([est(video[i:i + 8]) for i in range(0, len(video), 8)]).double()
     true_tg = targets_for(front, vid["joints"]).double()
-    est_err_px = float((est_out[..., :2] - true_tg[..., :2]).norm(dim=-1).mean())
-
+    t_train, curve, est_err_px = 0.0, [float("nan")], 0.0
+    if args.estimator_steps > 0:
+        t0 = time.time()
+        est = JointEstimator(EstimatorConfig.tiny(sk.num_joints, HW))
+        est, curve = train_estimator(est, imgs.reshape(V * F, *imgs.shape[2:]), tg.reshape(V * F, -1, 3),
+                                     w.repeat(V), steps=args.estimator_steps, batch=args.estimator_batch, lr=1e-3)
+        t_train = time.time() - t0
+        log(f"estimator trained ({args.estimator_steps} steps, loss {np.mean(curve[-20:]):.2f})", t_start)
+        with torch.no_grad():
+            est_out = torch.cat([est(video[i:i + 8]) for i in range(0, len(video), 8)]).double()
+        est_err_px = float((est_out[..., :2] - true_tg[..., :2]).norm(dim=-1).mean())
+    else:  # a perfect estimator: the true joints' projections (isolates the optimiser)
+        est_out = true_tg
+    log(f"video rendered and estimated: {est_err_px:.2f} px mean 2D error", t_start)
     soft = SoftRenderer(ch, [front], centre=rs["centre"], floor=rs["floor"], dtype=torch.float32)
 
     def renderer(q, tr):
@@ -133,7 +142,6 @@ def run_character(name: str, args) -> dict:
     if args.param_study:
         for p in ("quaternion", "rot6d"):
             variants[f"no_image_{p}"] = (base.with_(parameterisation=p), None)
-        variants["no_image_oracle_targets"] = (base, None)
     if args.only:
         variants = {k: v for k, v in variants.items() if k in args.only.split(",")}
     out = {"character": name, "joints": sk.num_joints, "frames": task.num_frames, "keyframes": list(task.keyframes),
@@ -143,8 +151,7 @@ def run_character(name: str, args) -> dict:
            "render_hw": list(HW), "interpolation": scores(task, interpolate(task)), "mimic": {}}
     for vname, (cfg, rend) in variants.items():
         t0 = time.time()
-        tgts = true_tg if vname.endswith("oracle_targets") else est_out
-        m = mimic_motion(task, video, times, front, targets=tgts, renderer=rend, config=cfg)
+        m = mimic_motion(task, video, times, front, targets=est_out, renderer=rend, config=cfg)
         res = scores(task, m)
         res["seconds"] = round(time.time() - t0, 1)
         res["l2p_ratio"] = res["l2p_joint"] / max(out["interpolation"]["l2p_joint"], 1e-12)
@@ -158,7 +165,8 @@ def run_character(name: str, args) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--characters", default="fox,spider,snake,bird")
-    ap.add_argument("--estimator-steps", type=int, default=600)
+    ap.add_argument("--estimator-steps", type=int, default=600, help="0: oracle targets (true projections)")
+    ap.add_argument("--estimator-batch", type=int, default=16)
     ap.add_argument("--iterations", type=int, default=100)
     ap.add_argument("--param-study", action="store_true", help="also compare rotation parameterisations")
     ap.add_argument("--only", default="", help="comma-separated variant names")

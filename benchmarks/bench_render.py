@@ -51,7 +51,7 @@ def bench_soft(rs, task, size, frames: int = 4, repeats: int = 2) -> dict:
         rr, tt = r.clone().requires_grad_(True), t.clone().requires_grad_(True)
         t0 = time.perf_counter()
         out = sr.render(rr, tt)
-        ((out.rgb - rs.images[0, :frames].to(out.rgb)) ** 2).mean().add(out.silhouette.mean()).backward()
+        ((out.rgb - 0.5) ** 2).mean().add(out.silhouette.mean()).backward()
         best = min(best, time.perf_counter() - t0)
     return {"size_hw": list(size), "frames_per_call": frames, "ms_per_frame": round(1000 * best / frames, 1)}
 

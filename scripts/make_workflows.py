@@ -42,7 +42,84 @@ def baseline_compare() -> tuple[list, list, dict]:
     return nodes, groups, {"anymole": {"description": "interpolation and zero-velocity against the ground truth"}}
 
 
-WORKFLOWS = {"baseline_compare": baseline_compare}
+# the paper's settings (real weights) and the CPU smoke settings of the same graph
+FULL = dict(
+    sample="fox (glb, quadruped)", clip="Walk", loop=True, render=(320, 512), video_model="dynamicrafter/model.ckpt",
+    video=(320, 512), icadapt=dict(steps=500, batch_size=16, micro_batch=4), sampler_steps=50,
+    estimator=dict(backbones="dinov2_vitb14_reg4 + fit3d (published weights)", steps=3500, synthetic_poses=0),
+    mimic=dict(iterations=100, w_image=50.0), note="AnyMoLe full pipeline (paper settings; needs the model files)")
+TINY = dict(
+    sample="bird (bvh)", clip="", loop=False, render=(128, 192), video_model="tiny (CPU smoke test, random weights)",
+    video=(64, 96), icadapt=dict(steps=12, batch_size=2, micro_batch=1), sampler_steps=6,
+    estimator=dict(backbones="tiny (CPU, random backbones + image CNN)", steps=400, synthetic_poses=120),
+    mimic=dict(iterations=25, w_image=0.0),
+    note="SMOKE CONFIGURATION: tiny random video model and estimator backbone, few steps - it shows the pipeline "
+         "runs end to end on a CPU, not the paper's quality")
+
+
+def pipeline(p: dict, oracle: bool = False, balls: bool = False) -> tuple[list, list, dict]:
+    """The AnyMoLe graph; `oracle` replaces the generated video by renders of the true motion."""
+    nodes = [
+        N(1, "LoadCharacter", at(0, 0), {"sample": p["sample"], "clip": p["clip"]}, title="1. Character"),
+        N(2, "DefineTask", at(0, 1), {"loop": p["loop"]}, {"character": (1, 0), "motion": (1, 1)},
+          title="2. Task: 2 s context, a keyframe every 1 s"),
+        N(3, "RenderMultiView", at(1, 0), {"height": p["render"][0], "width": p["render"][1]}, {"task": (2, 0)},
+          title="3. RenderMultiView"),
+    ]
+    if oracle:
+        nodes.append(N(7, "OracleVideo", at(2, 1), {}, {"task": (2, 0), "renders": (3, 0)},
+                       title="4-6. Oracle video (true motion renders)"))
+    else:
+        nodes += [
+            N(4, "LoadVideoModel", at(1, 1.3), {"model": p["video_model"], "height": p["video"][0],
+                                                "width": p["video"][1]}, title="Video model"),
+            N(5, "ICAdaptFinetune", at(2, 0), p["icadapt"], {"video_model": (4, 0), "renders": (3, 0)},
+              title="4. ICAdapt"),
+            N(6, "CoarseInpaintGen", at(3, 0), {"steps": p["sampler_steps"]},
+              {"video_model": (5, 0), "renders": (3, 0), "task": (2, 0)}, title="5. Coarse video (5 fps)"),
+            N(7, "FineInpaintGen", at(4, 0), {"steps": p["sampler_steps"]},
+              {"video_model": (5, 0), "renders": (3, 0), "task": (2, 0), "coarse_video": (6, 0)},
+              title="6. Fine video (15 fps)"),
+            N(15, "SaveImage", at(2, 2.2), {"filename_prefix": "anymole/icadapt_loss"}, {"images": (5, 1)}),
+        ]
+    nodes += [
+        N(8, "TrainSceneEstimator", at(3, 1.3), p["estimator"], {"task": (2, 0), "renders": (3, 0)},
+          title="7. Scene estimator"),
+        N(9, "MotionMimic", at(5, 0), p["mimic"],
+          {"task": (2, 0), "video": (7, 0), "estimator": (8, 0), "renders": (3, 0)}, title="8. Motion mimic"),
+        N(10, "SaveMotion", at(6, 0), {"filename_prefix": "anymole/" + ("oracle" if oracle else "anymole")},
+          {"character": (1, 0), "motion": (9, 0)}),
+        N(11, "Preview3DAnimation", at(7, 0), {}, {"model_file": (10, 0)}, size=(360, 360)),
+        N(12, "EvaluateMotion", at(6, 1), {"label": "oracle mimic" if oracle else "anymole"},
+          {"task": (2, 0), "motion": (9, 0)}),
+        N(13, "BaselineInbetween", at(5, 2), {"method": "interp"}, {"task": (2, 0)}),
+        N(14, "EvaluateMotion", at(6, 2), {"label": "interpolation"}, {"task": (2, 0), "motion": (13, 0)}),
+        N(16, "PreviewMotion", at(7, 1.5), {}, {"task": (2, 0), "motion": (9, 0), "renders": (3, 0)}),
+    ]
+    groups = [group("Input", 20, 10, 2 * COL, 560), group("Video generation", 20 + 2 * COL, 10, 3 * COL, 820),
+              group("Lifting to the rig", 20 + 3 * COL, 300, 3 * COL, 540, "#88a"),
+              group("Outputs", 20 + 6 * COL, 10, 2 * COL + 20, 840, "#8a5a2b")]
+    return nodes, groups, {"anymole": {"description": p["note"]}}
+
+
+def two_balls() -> tuple[list, list, dict]:
+    p = dict(TINY, sample="two balls (generated scene)", note=TINY["note"] + " (multi-object: two bouncing balls)")
+    p["estimator"] = dict(TINY["estimator"], synthetic_poses=60)
+    nodes, groups, extra = pipeline(p)
+    for n in nodes:
+        if n.type == "SaveMotion":
+            n.widgets["filename_prefix"] = "anymole/two_balls"
+    return nodes, groups, extra
+
+
+WORKFLOWS = {
+    "baseline_compare": baseline_compare,
+    "anymole_full": lambda: pipeline(FULL),
+    "anymole_cpu_tiny": lambda: pipeline(TINY),
+    "anymole_oracle": lambda: pipeline(dict(TINY, note="oracle: the video is renders of the true motion; measures "
+                                                       "the 3D lifting (estimator + mimic) alone"), oracle=True),
+    "two_balls": two_balls,
+}
 
 
 def main() -> int:

@@ -319,6 +319,8 @@ class VisionTransformer(nn.Module):
         """
         g = torch.Generator().manual_seed(seed)
         for name, t in self.state_dict(keep_vars=True).items():
+            if t.device.type == "meta":  # shape-only model: nothing to fill
+                continue
             n = torch.randn(t.shape, generator=g)
             last = name.rsplit(".", 1)[-1]
             if name.endswith("gamma"):

@@ -68,7 +68,7 @@ class EstimatorConfig:
             head_channels=(48, 32, 16),
             depth_hidden=(64, 32, 16),
             cnn_branch=True,
-            cnn_channels=(24, 48, 64),
+            cnn_channels=(16, 32, 64, 96),
         )
 
     def with_(self, **changes) -> "EstimatorConfig":
@@ -154,13 +154,15 @@ class ResBlock(nn.Module):
 
 
 class ImageCNN(nn.Module):
-    """From-scratch CNN on the raw image: stride-2 stages, each conv + residual block."""
+    """From-scratch CNN on the raw image: stride-2 stages, each a conv + a residual block (the first,
+    at half resolution, a conv only: it is the costliest place for a block)."""
 
     def __init__(self, channels: Sequence[int]):
         super().__init__()
         stages, cin = [], 3
-        for c in channels:
-            stages.append(nn.Sequential(conv_norm_act(cin, c, stride=2), ResBlock(c)))
+        for i, c in enumerate(channels):
+            down = conv_norm_act(cin, c, stride=2)
+            stages.append(down if i == 0 else nn.Sequential(down, ResBlock(c)))
             cin = c
         self.stages = nn.Sequential(*stages)
         self.out_channels = cin

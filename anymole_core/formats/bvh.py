@@ -216,21 +216,28 @@ def _parse(path: Path):
         raise FormatError(path, f"frame time must be positive, got {frame_time}")
     nch = sum(len(c) for c in channels)
     rows = [l for l in lines[body_start:] if l.strip()]
-    if len(rows) < frames:
-        raise FormatError(path, f"file is truncated: header says {frames} frames but only {len(rows)} frame lines follow")
-    if len(rows) > frames:
-        warnings.warn(f"{path}: {len(rows) - frames} extra frame lines after the {frames} declared; ignored",
-                      stacklevel=3)
-        rows = rows[:frames]
-    for k, r in enumerate(rows):
-        n = len(r.split())
-        if n != nch:
-            raise FormatError(path, f"frame {k} (line {body_start + 1 + k}) has {n} values but the hierarchy "
-                                    f"declares {nch} channels")
+    flat = " ".join(rows).split()
+    if len(flat) != frames * nch:  # (values wrapped over several lines are fine when the total matches)
+        if len(rows) > frames and all(len(r.split()) == nch for r in rows[:frames]):
+            warnings.warn(f"{path}: {len(rows) - frames} extra frame lines after the {frames} declared; ignored",
+                          stacklevel=3)
+            flat = " ".join(rows[:frames]).split()
+        else:
+            for k, r in enumerate(rows[:frames]):
+                n = len(r.split())
+                if n != nch:
+                    last = " (the file looks truncated)" if k == len(rows) - 1 and n < nch else ""
+                    raise FormatError(path, f"frame {k} (line {body_start + 1 + k}) has {n} values but the hierarchy "
+                                            f"declares {nch} channels{last}")
+            if len(rows) < frames:
+                raise FormatError(path, f"file is truncated: header says {frames} frames but only {len(rows)} "
+                                        "frame lines follow")
+            raise FormatError(path, f"frame data has {len(flat)} values; {frames} frames x {nch} channels "
+                                    f"need {frames * nch}")
     try:
-        data = np.array(" ".join(rows).split(), dtype=np.float64).reshape(frames, nch)
+        data = np.array(flat, dtype=np.float64).reshape(frames, nch)
     except ValueError:
-        bad = next(t for t in " ".join(rows).split() if not _is_float(t))
+        bad = next(t for t in flat if not _is_float(t))
         raise FormatError(path, f"non-numeric value {bad!r} in the frame data") from None
     if not np.isfinite(data).all():
         f, c = np.argwhere(~np.isfinite(data))[0]

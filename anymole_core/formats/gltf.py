@@ -518,7 +518,7 @@ def _faces(doc: _Doc, prim: dict, nverts: int, what: str) -> Optional[np.ndarray
     return None
 
 
-def _read_meshes(doc: _Doc, g: _Graph, joints: list[int], objects: bool) -> list[SkinnedMesh]:
+def _read_meshes(doc: _Doc, g: _Graph, joints: list[int]) -> list[SkinnedMesh]:
     J = len(joints)
     jidx = {n: k for k, n in enumerate(joints)}
     images: dict[int, Optional[np.ndarray]] = {}
@@ -640,7 +640,7 @@ def read_gltf(path: str | os.PathLike, fps: float = 30.0) -> Character:
                           stacklevel=2)
         names = [str(g.nodes[n].get("name") or f"node{n}") for n in joints]
         skel = Skeleton(names=tuple(names), parents=np.asarray(parents), offsets=off, rest_rotations=rr, rest_scales=rs)
-        meshes = _read_meshes(doc, g, joints, objects)
+        meshes = _read_meshes(doc, g, joints)
         # Joints that move vertices (directly or through descendants): only their scale matters.
         infl = np.zeros(len(joints), bool) if meshes else np.ones(len(joints), bool)
         for m in meshes:

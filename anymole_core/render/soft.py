@@ -238,30 +238,19 @@ def to_display(linear: Tensor) -> Tensor:
     return linear.clamp(1e-6, None).pow(1.0 / 2.2).clamp(0.0, 1.0)
 
 
-# --- soft rasteriser ------------------------------------------------------------------------------
+# --- deferred soft rasteriser ---------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class SoftSettings:
-    """sigma_px: edge softness in pixels (0.5 level = the exact edge); radius: pairs kept within
-    radius * sigma of a triangle; gamma: depth softness as a fraction of the scene depth range."""
+    """sigma_px: edge softness in pixels (0.5 level = the exact edge); radius: soft tails evaluated
+    within radius * sigma pixels of contour triangles; gamma: an edge's soft tail blends over a
+    surface only when nearer than it by gamma x the depth range of the drawn vertices; max_pairs:
+    limit on (pixel, triangle) pairs per call (memory guard)."""
 
     sigma_px: float = 0.7
     radius: float = 5.0
-    gamma: float = 2e-3
+    gamma: float = 1e-2
     max_pairs: int = 60_000_000
-
-
-@dataclass
-class Pairs:
-    """(pixel, triangle) pairs of one surface for a batch of B images."""
-
-    pix: Tensor       # [P] flat pixel index b*H*W + y*W + x
-    batch: Tensor     # [P] image index b
-    face: Tensor      # [P] face index within the surface
-    cover: Tensor     # [P] soft coverage D in (0,1)
-    depth: Tensor     # [P] interpolated view depth
-    bary: Tensor      # [P,3] perspective-correct barycentrics (clamped to the triangle)
-    group: Tensor     # [P] bool: screen orientation of the triangle (front- vs back-facing group)
 
 
 def _cross2(ax, ay, bx, by):
@@ -348,94 +337,198 @@ class Topology:
         sil_e = bnd[None] | (o0 != o1) | (o0 == 0)
         return sil_e[:, self.face_edges]
 
+    @staticmethod
+    def concatenate(parts: Sequence["Topology"], face_counts: Sequence[int]) -> "Topology":
+        """One topology for meshes drawn together (face ids offset, no edges shared between meshes)."""
+        fe, ef, e_off, f_off = [], [], 0, 0
+        for t, nf in zip(parts, face_counts):
+            fe.append(t.face_edges + e_off)
+            ef.append(torch.where(t.edge_faces >= 0, t.edge_faces + f_off, t.edge_faces))
+            e_off += t.edge_faces.shape[0]
+            f_off += int(nf)
+        return Topology(torch.cat(fe), torch.cat(ef))
 
-def rasterize_pairs(xy: Tensor, depth: Tensor, faces: Tensor, height: int, width: int, near: Tensor,
-                    settings: SoftSettings, topology: Optional[Topology] = None) -> Pairs:
-    """Enumerate and evaluate (pixel, triangle) pairs. xy [B,N,2] pixels, depth [B,N] view depth (>0
-    in front), faces [Fc,3], near [B] near-plane depth per image. Without a topology every edge
-    counts as a silhouette edge (SoftRas behaviour: faint lines at interior edges)."""
+
+def _box_pixels(x0: Tensor, y0: Tensor, x1: Tensor, y1: Tensor, chunk: int = 2_000_000):
+    """Yield (item index [P], px [P], py [P]) over the inclusive pixel boxes of items, in chunks."""
+    bw = x1 - x0 + 1
+    cnt = bw * (y1 - y0 + 1)
+    if len(cnt) == 0:
+        return
+    cum = torch.cumsum(cnt, 0)
+    total = int(cum[-1])
+    start = 0
+    lo = 0
+    n = len(cnt)
+    while lo < n and start < total:
+        hi = int(torch.searchsorted(cum, torch.tensor(start + chunk, device=cum.device), right=True))
+        hi = min(max(hi, lo + 1), n)
+        c = cnt[lo:hi]
+        item = torch.repeat_interleave(torch.arange(lo, hi, device=cnt.device), c)
+        first = cum[lo:hi] - c
+        k = torch.arange(start, int(cum[hi - 1]), device=cnt.device) - first[item - lo]
+        w = bw[item]
+        yield item, x0[item] + k % w, y0[item] + torch.div(k, w, rounding_mode="floor")
+        start = int(cum[hi - 1])
+        lo = hi
+
+
+@dataclass
+class Visibility:
+    """Non-differentiable visibility of B images of one mesh (flat pixel index p = b*H*W + y*W + x).
+
+    front [B*H*W] long: the nearest triangle covering the pixel centre (-1: none); front_depth its view
+    depth; solid [B*H*W] bool: covered by a triangle without silhouette edges (coverage exactly 1);
+    alpha_pair / edge_pair [B*H*W] long: the contour pair of largest coverage (for alpha) and the pair
+    of largest coverage nearer than the visible surface (an occluding edge's tail), -1 when none;
+    pair_* the contour (pixel, triangle) pairs those index into.
+    """
+
+    front: Tensor
+    front_depth: Tensor
+    solid: Tensor
+    alpha_pair: Tensor
+    edge_pair: Tensor
+    pair_face: Tensor
+    pair_batch: Tensor
+    pair_px: Tensor
+    pair_py: Tensor
+    pair_sil: Tensor
+
+
+def visibility(xy: Tensor, depth: Tensor, faces: Tensor, height: int, width: int, near: Tensor,
+               settings: SoftSettings, topology: Optional[Topology] = None) -> Visibility:
+    """The z-buffer and the contour tails of B images (no gradients; see Visibility).
+
+    xy [B,N,2] pixels, depth [B,N] view depth (> 0 in front), faces [Fc,3], near [B]. Without a
+    topology every edge counts as a silhouette edge."""
     B, Fc = xy.shape[0], faces.shape[0]
-    dev = xy.device
+    dev, dt = xy.device, xy.dtype
+    HW = height * width
+    npx = B * HW
     r = settings.radius * settings.sigma_px
     with torch.no_grad():
+        xy, depth = xy.detach(), depth.detach()
         txy = xy[:, faces]                       # [B,Fc,3,2]
         tz = depth[:, faces]                     # [B,Fc,3]
-        e1, e2 = txy[:, :, 1] - txy[:, :, 0], txy[:, :, 2] - txy[:, :, 0]
-        area_f = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
-        orient = torch.sign(area_f) * (area_f.abs() > 1e-10)
-        if topology is None:
-            sil = torch.ones(B, Fc, 3, dtype=torch.bool, device=dev)
-        else:
-            sil = topology.silhouette_edges(orient)
-        lo = torch.floor(txy.min(2).values - r - 0.5)
-        hi = torch.floor(txy.max(2).values + r - 0.5) + 1
-        x0 = lo[..., 0].clamp(0, width - 1).long()
-        y0 = lo[..., 1].clamp(0, height - 1).long()
-        x1 = hi[..., 0].clamp(-1, width - 1).long()
-        y1 = hi[..., 1].clamp(-1, height - 1).long()
-        ok = (tz.min(-1).values > near[:, None]) & (x1 >= x0) & (y1 >= y0) & (orient != 0)
-        ok &= (lo[..., 0] <= width - 1) & (lo[..., 1] <= height - 1) & (hi[..., 0] >= 0) & (hi[..., 1] >= 0)
-        bw = (x1 - x0 + 1).clamp_min(0)
-        counts = torch.where(ok, bw * (y1 - y0 + 1).clamp_min(0), torch.zeros_like(bw)).reshape(-1)
-        total = int(counts.sum())
-        if total > settings.max_pairs:
-            raise AnymoleError(f"soft render needs {total} pixel-triangle pairs (limit {settings.max_pairs}): "
-                               "render fewer frames at once or a smaller size")
-        # edge lines as unit normals pointing inwards: e_k(p) = n_k . p + c_k (pixels, + inside)
-        a_, b_, c_ = txy[:, :, 0], txy[:, :, 1], txy[:, :, 2]
-        sgn = torch.where(area_f >= 0, 1.0, -1.0).to(xy.dtype)[..., None]
-        lines = []
-        for p0, p1 in ((a_, b_), (b_, c_), (c_, a_)):
-            d = p1 - p0
-            nrm = torch.stack([-d[..., 1], d[..., 0]], -1) * sgn
-            nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-            lines.append(torch.cat([nrm, -(nrm * p0).sum(-1, keepdim=True)], -1))
-        lines = torch.stack(lines, 2).reshape(B * Fc, 3, 3)           # [BF,3,(nx,ny,c)]
-        # enumerate per row band to bound memory; a cheap line test prunes pairs before the exact pass
-        bf_l, px_l, py_l = [], [], []
-        chunk = 4_000_000
-        face_ids = torch.nonzero(counts > 0)[:, 0]
-        cum = torch.cumsum(counts[face_ids], 0)
-        lo_i = 0
-        while lo_i < len(face_ids):
-            base = int(cum[lo_i - 1]) if lo_i > 0 else 0
-            hi_i = int(torch.searchsorted(cum, torch.tensor(base + chunk, device=dev), right=True))
-            hi_i = max(hi_i, lo_i + 1)
-            ids = face_ids[lo_i:hi_i]
-            cnt = counts[ids]
-            bf = torch.repeat_interleave(ids, cnt)
-            st = torch.cumsum(cnt, 0) - cnt
-            k = torch.arange(int(cnt.sum()), device=dev) - torch.repeat_interleave(st, cnt)
-            bwf = bw.reshape(-1)[bf]
-            px = x0.reshape(-1)[bf] + k % bwf
-            py = y0.reshape(-1)[bf] + torch.div(k, bwf, rounding_mode="floor")
-            ln = lines[bf]
-            e = ln[..., 0] * (px.to(xy.dtype) + 0.5)[:, None] + ln[..., 1] * (py.to(xy.dtype) + 0.5)[:, None] + ln[..., 2]
-            silp = sil.reshape(B * Fc, 3)[bf]
-            keep = (e > -r).all(-1) & ~((e < 0) & ~silp).any(-1)
-            bf_l.append(bf[keep]); px_l.append(px[keep]); py_l.append(py[keep])
-            lo_i = hi_i
-        bf = torch.cat(bf_l) if bf_l else torch.zeros(0, dtype=torch.long, device=dev)
-        px = torch.cat(px_l) if px_l else bf.clone()
-        py = torch.cat(py_l) if py_l else bf.clone()
-        sil_p = sil.reshape(B * Fc, 3)[bf]
-        grp = (orient.reshape(-1)[bf] > 0)
-    b = torch.div(bf, Fc, rounding_mode="floor")
-    f = bf - b * Fc
-    fxy = xy[b[:, None], faces[f]]               # [P,3,2] with grad
-    fz = depth[b[:, None], faces[f]]             # [P,3]
-    sd, bary, _ = _coverage_terms(fxy, px.to(xy.dtype) + 0.5, py.to(xy.dtype) + 0.5, sil_p)
-    cover = torch.sigmoid(sd.clamp(-60.0 * settings.sigma_px, 60.0 * settings.sigma_px) / settings.sigma_px)
-    bc = bary.clamp(0.0, 1.0)
-    bc = bc / bc.sum(-1, keepdim=True).clamp_min(1e-12)
+        a, b, c = txy[:, :, 0], txy[:, :, 1], txy[:, :, 2]
+        area = _cross2(b[..., 0] - a[..., 0], b[..., 1] - a[..., 1], c[..., 0] - a[..., 0], c[..., 1] - a[..., 1])
+        orient = torch.sign(area) * (area.abs() > 1e-10)
+        sil = torch.ones(B, Fc, 3, dtype=torch.bool, device=dev) if topology is None else topology.silhouette_edges(orient)
+        front_ok = (tz.min(-1).values > near[:, None]) & (orient != 0)
+        lo = txy.min(2).values
+        hi = txy.max(2).values
+        # --- z-buffer: pixel centres i + 0.5 inside the triangle -----------------------------------
+        x0 = torch.ceil(lo[..., 0] - 0.5).clamp_min(0).long()
+        y0 = torch.ceil(lo[..., 1] - 0.5).clamp_min(0).long()
+        x1 = torch.floor(hi[..., 0] - 0.5).clamp_max(width - 1).long()
+        y1 = torch.floor(hi[..., 1] - 0.5).clamp_max(height - 1).long()
+        ok = front_ok & (x1 >= x0) & (y1 >= y0)
+        ids = torch.nonzero(ok.reshape(-1))[:, 0]
+        _check_pairs(((x1 - x0 + 1) * (y1 - y0 + 1)).reshape(-1)[ids], settings)
+        # per triangle: 3 edge functions (+ inside, scaled to barycentrics) and 1/z as planes in (x, y)
+        inv_a = 1.0 / torch.where(area.abs() < 1e-12, torch.full_like(area, 1e-12), area)
+        coef = []
+        for p0, p1 in ((b, c), (c, a), (a, b)):             # barycentric of a, b, c
+            ex, ey = p1[..., 0] - p0[..., 0], p1[..., 1] - p0[..., 1]
+            # cross(p1 - p0, p - p0) = ex (py - p0y) - ey (px - p0x)
+            coef.append(torch.stack([-ey * inv_a, ex * inv_a, (ey * p0[..., 0] - ex * p0[..., 1]) * inv_a], -1))
+        coef = torch.stack(coef, -2)                         # [B,Fc,3,3] bary = coef @ (x, y, 1)
+        iz = (coef * (1.0 / tz.clamp_min(1e-12))[..., None]).sum(-2)   # [B,Fc,3] 1/z plane
+        table = torch.cat([coef.reshape(B, Fc, 9), iz], -1).reshape(B * Fc, 12)
+        noncontour = ~sil.any(-1).reshape(-1)
+        zbuf = torch.full((npx,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=dev)
+        solid = torch.zeros(npx, dtype=torch.bool, device=dev)
+        for item, px, py in _box_pixels(x0.reshape(-1)[ids], y0.reshape(-1)[ids], x1.reshape(-1)[ids],
+                                        y1.reshape(-1)[ids]):
+            bf = ids[item]
+            t = table[bf]
+            fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
+            l0 = t[:, 0] * fx + t[:, 1] * fy + t[:, 2]
+            l1 = t[:, 3] * fx + t[:, 4] * fy + t[:, 5]
+            l2 = t[:, 6] * fx + t[:, 7] * fy + t[:, 8]
+            inside = (l0 >= 0) & (l1 >= 0) & (l2 >= 0)
+            izp = t[:, 9] * fx + t[:, 10] * fy + t[:, 11]
+            bf, px, py, izp = bf[inside], px[inside], py[inside], izp[inside]
+            pix = torch.div(bf, Fc, rounding_mode="floor") * HW + py * width + px
+            zbits = (1.0 / izp.clamp_min(1e-30)).to(torch.float32).view(torch.int32).to(torch.int64)
+            zbuf.scatter_reduce_(0, pix, (zbits << 32) | (bf % Fc), reduce="amin")
+            solid[pix[noncontour[bf]]] = True
+        covered = zbuf != torch.iinfo(torch.int64).max
+        front = torch.where(covered, zbuf & 0xFFFFFFFF, torch.full_like(zbuf, -1))
+        front_depth = torch.where(covered, (zbuf >> 32).to(torch.int32).view(torch.float32).to(dt),
+                                  torch.full((npx,), torch.inf, dtype=dt, device=dev))
+        # --- contour tails: triangles with a silhouette edge, boxes widened by the soft radius ------
+        cont = front_ok & sil.any(-1)
+        x0 = torch.floor(lo[..., 0] - r - 0.5).clamp_min(0).long()
+        y0 = torch.floor(lo[..., 1] - r - 0.5).clamp_min(0).long()
+        x1 = torch.floor(hi[..., 0] + r - 0.5).add(1).clamp_max(width - 1).long()
+        y1 = torch.floor(hi[..., 1] + r - 0.5).add(1).clamp_max(height - 1).long()
+        cont &= (x1 >= x0) & (y1 >= y0)
+        ids = torch.nonzero(cont.reshape(-1))[:, 0]
+        _check_pairs(((x1 - x0 + 1) * (y1 - y0 + 1)).reshape(-1)[ids], settings)
+        silf = sil.reshape(B * Fc, 3)
+        keep_l = []
+        for item, px, py in _box_pixels(x0.reshape(-1)[ids], y0.reshape(-1)[ids], x1.reshape(-1)[ids],
+                                        y1.reshape(-1)[ids]):
+            bf = ids[item]
+            t = table[bf]
+            fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
+            # barycentrics x 2*area = edge function; scaled by the edge length it is a line distance
+            l = torch.stack([t[:, 0] * fx + t[:, 1] * fy + t[:, 2], t[:, 3] * fx + t[:, 4] * fy + t[:, 5],
+                             t[:, 6] * fx + t[:, 7] * fy + t[:, 8]], -1)
+            g = t[:, [0, 3, 6]].square() + t[:, [1, 4, 7]].square()
+            dist = l * torch.rsqrt(g.clamp_min(1e-30))        # signed distance to each edge line
+            s = silf[bf][:, [1, 2, 0]]                         # bary of a <-> edge bc, etc.
+            keep = (dist > -r).all(-1) & ~((dist < 0) & ~s).any(-1)
+            keep_l.append(torch.stack([bf[keep], px[keep], py[keep]], 0))
+        kp = torch.cat(keep_l, 1) if keep_l else torch.zeros(3, 0, dtype=torch.long, device=dev)
+        bf, px, py = kp[0], kp[1], kp[2]
+        bi = torch.div(bf, Fc, rounding_mode="floor")
+        f = bf - bi * Fc
+        sil_p = silf[bf]
+        sd, bary, _ = _coverage_terms(txy.reshape(B * Fc, 3, 2)[bf], px.to(dt) + 0.5, py.to(dt) + 0.5, sil_p)
+        cover = torch.sigmoid(sd.clamp(-60.0 * settings.sigma_px, 60.0 * settings.sigma_px) / settings.sigma_px)
+        pix = bi * HW + py * width + px
+        P = len(pix)
+        pid = torch.arange(P, device=dev)
+        q = (cover.clamp(0, 1) * (2 ** 30)).to(torch.int64) << 32
+        alpha_key = torch.full((npx,), -1, dtype=torch.int64, device=dev)
+        alpha_key.scatter_reduce_(0, pix, q | pid, reduce="amax")
+        # plane depth of the pair's triangle at the pixel (unclamped barycentrics), for occlusion
+        izp = (table[bf, 9] * (px.to(dt) + 0.5) + table[bf, 10] * (py.to(dt) + 0.5) + table[bf, 11])
+        zspan = float(depth.max() - depth.min()) if depth.numel() else 1.0
+        zp = 1.0 / izp.clamp_min(1e-30)
+        fr = front[pix]
+        eligible = (fr < 0) | ((zp < front_depth[pix] - settings.gamma * max(zspan, 1e-9)) & (fr != f))
+        edge_key = torch.full((npx,), -1, dtype=torch.int64, device=dev)
+        edge_key.scatter_reduce_(0, pix[eligible], (q | pid)[eligible], reduce="amax")
+        alpha_pair = torch.where(alpha_key >= 0, alpha_key & 0xFFFFFFFF, alpha_key)
+        edge_pair = torch.where(edge_key >= 0, edge_key & 0xFFFFFFFF, edge_key)
+    return Visibility(front=front, front_depth=front_depth, solid=solid, alpha_pair=alpha_pair, edge_pair=edge_pair,
+                      pair_face=f, pair_batch=bi, pair_px=px, pair_py=py, pair_sil=sil_p)
+
+
+def _check_pairs(counts: Tensor, settings: SoftSettings) -> None:
+    total = int(counts.sum()) if len(counts) else 0
+    if total > settings.max_pairs:
+        raise AnymoleError(f"soft render needs {total} pixel-triangle pairs (limit {settings.max_pairs}): "
+                           "render fewer frames at once or a smaller size")
+
+
+def _perspective_bary(fxy: Tensor, fz: Tensor, px: Tensor, py: Tensor) -> Tensor:
+    """Perspective-correct barycentrics [P,3] of pixel centres in triangles fxy [P,3,2] (clamped to
+    the triangle, so a pixel outside takes the attributes of the nearest point of the triangle)."""
+    ax, ay = fxy[:, 0, 0], fxy[:, 0, 1]
+    bx, by = fxy[:, 1, 0], fxy[:, 1, 1]
+    cx, cy = fxy[:, 2, 0], fxy[:, 2, 1]
+    area = _cross2(bx - ax, by - ay, cx - ax, cy - ay)
+    safe = torch.where(area.abs() < 1e-12, torch.full_like(area, 1e-12), area)
+    la = _cross2(bx - px, by - py, cx - px, cy - py) / safe
+    lb = _cross2(cx - px, cy - py, ax - px, ay - py) / safe
+    bc = torch.stack([la, lb, 1.0 - la - lb], -1).clamp(0.0, 1.0)
     inv = bc / fz
-    inv_sum = inv.sum(-1, keepdim=True)
-    # depth for visibility from the triangle's plane extended to the pixel (unclamped barycentrics),
-    # so a neighbour's soft tail is not nearer than the surface actually covering the pixel
-    inv_plane = (bary / fz).sum(-1).clamp_min(1e-12)
-    inv_plane = torch.maximum(inv_plane, 0.5 * inv_sum[:, 0].detach())
-    return Pairs(pix=b * (height * width) + py * width + px, batch=b, face=f, cover=cover,
-                 depth=1.0 / inv_plane, bary=inv / inv_sum, group=grp)
+    return inv / inv.sum(-1, keepdim=True).clamp_min(1e-30)
 
 
 def floor_background(floor: Optional[Floor], cameras: Sequence[Camera], centre: np.ndarray, lighting: Lighting,
@@ -473,6 +566,7 @@ def floor_background(floor: Optional[Floor], cameras: Sequence[Camera], centre: 
     return torch.stack(out).to(dtype=dtype, device=device)
 
 
+
 @dataclass
 class SoftRender:
     rgb: Tensor          # [V,F,H,W,3] display space 0..1 (white or floor background)
@@ -501,7 +595,17 @@ class SoftRenderer:
         self.shade = shade
         self.dtype, self.device = dtype, device
         self.surfaces = surfaces_for(character, dtype, device)
-        self.topologies = {id(s): Topology.of(s.mesh.vertices, s.mesh.faces, device) for s in self.surfaces}
+        # all surfaces drawn as one mesh: global vertex / face numbering, per-face surface id
+        nv = [s.vertices.shape[0] for s in self.surfaces]
+        nf = [s.faces.shape[0] for s in self.surfaces]
+        self._v_off = np.concatenate([[0], np.cumsum(nv)]).astype(int)
+        self._f_off = np.concatenate([[0], np.cumsum(nf)]).astype(int)
+        self.faces = torch.cat([s.faces + int(o) for s, o in zip(self.surfaces, self._v_off)])
+        self.topology = Topology.concatenate([Topology.of(s.mesh.vertices, s.mesh.faces, device) for s in self.surfaces], nf)
+        self.face_color = torch.cat([s.base_color.expand(n, 3) for s, n in zip(self.surfaces, nf)])
+        self.has_vcol = any(s.vertex_colors is not None for s in self.surfaces)
+        self.vcol = torch.cat([s.vertex_colors if s.vertex_colors is not None
+                               else torch.ones(n, 3, dtype=dtype, device=device) for s, n in zip(self.surfaces, nv)])
         self.w2c, self.proj = camera_stack(self.cameras, dtype, device)
         self.H, self.W = self.cameras[0].height, self.cameras[0].width
         if centre is None:
@@ -522,83 +626,90 @@ class SoftRenderer:
         """verts: per surface [F,N,3] world positions; joints [F,J,3] (optional, for projections)."""
         V, H, W = len(self.cameras), self.H, self.W
         F = verts[0].shape[0]
-        B = V * F
-        w2c, proj = self.w2c[:, None], self.proj[:, None]    # [V,1,4,4]
-        all_pairs, colours = [], []
-        zmin, zmax = None, None
-        for surf, vw in zip(self.surfaces, verts):
-            xy, _ = project_points(vw[None], w2c, proj, W, H)   # [V,F,N,2]
-            cam = vw[None] @ self.w2c[:, None, :3, :3].transpose(-1, -2) + self.w2c[:, None, None, :3, 3]
-            z = -cam[..., 2]                                     # view depth [V,F,N]
-            near_b = self.near[:, None].expand(V, F).reshape(B)
-            pr = rasterize_pairs(xy.reshape(B, -1, 2), z.reshape(B, -1), surf.faces, H, W, near_b, self.settings,
-                                 self.topologies[id(surf)])
-            colours.append(self._pair_colours(surf, vw, pr, F))
-            all_pairs.append(pr)
-            with torch.no_grad():
-                zlo, zhi = z.min(), z.max()
-                zmin = zlo if zmin is None else torch.minimum(zmin, zlo)
-                zmax = zhi if zmax is None else torch.maximum(zmax, zhi)
-        pix = torch.cat([p.pix for p in all_pairs])
-        cover = torch.cat([p.cover for p in all_pairs])
-        depth = torch.cat([p.depth for p in all_pairs])
-        col = torch.cat(colours)
-        npx = B * H * W
-        # coverage: the max over a pixel's pairs. Interior edges are hard (see _coverage_terms), so
-        # the max is the soft distance to the nearest silhouette edge; a union (1 - prod(1 - D)) would
-        # double count where two silhouette triangles meet (convex vertices, front/back folds) and
-        # fatten thin parts by up to a pixel.
-        alpha = torch.zeros(npx, dtype=self.dtype, device=cover.device).scatter_reduce(
-            0, pix, cover, reduce="amax", include_self=True)
-        gamma = self.settings.gamma * float((zmax - zmin).clamp_min(1e-6)) if zmin is not None else 1.0
-        # visibility: each pixel's reference depth is its nearest COVERING surface (coverage > 0.5;
-        # the nearest tail where nothing covers it); nearer tails count by their coverage only,
-        # farther surfaces fade as exp(-dz / gamma). A soft tail of a nearer triangle can then not
-        # take over a pixel it does not cover (SoftRas's exp(-z/gamma) lets it).
-        with torch.no_grad():
-            d = depth.detach()
-            inf = torch.full((npx,), torch.inf, dtype=self.dtype, device=cover.device)
-            zc = inf.scatter_reduce(0, pix, torch.where(cover > 0.5, d, torch.full_like(d, torch.inf)), reduce="amin")
-            za = inf.scatter_reduce(0, pix, d, reduce="amin")
-            zref = torch.where(torch.isfinite(zc), zc, za)[pix]
-        wgt = cover * torch.exp(-torch.relu(depth - zref) / gamma)
-        wsum = torch.zeros(npx, dtype=self.dtype, device=cover.device).index_add(0, pix, wgt)
-        csum = torch.zeros(npx, 3, dtype=self.dtype, device=cover.device).index_add(0, pix, wgt[:, None] * col)
-        surf_col = csum / wsum.clamp_min(1e-12)[:, None]
+        B, HW = V * F, H * W
+        npx = B * HW
+        vw = torch.cat(list(verts), 1) if len(verts) > 1 else verts[0]          # [F,N,3]
+        w2c, proj = self.w2c[:, None], self.proj[:, None]                        # [V,1,4,4]
+        xy, _ = project_points(vw[None], w2c, proj, W, H)                       # [V,F,N,2]
+        cam = vw[None] @ self.w2c[:, None, :3, :3].transpose(-1, -2) + self.w2c[:, None, None, :3, 3]
+        xy, z = xy.reshape(B, -1, 2), (-cam[..., 2]).reshape(B, -1)             # view depth > 0 in front
+        near_b = self.near[:, None].expand(V, F).reshape(B)
+        vis = visibility(xy, z, self.faces, H, W, near_b, self.settings, self.topology)
+        dt, dev = xy.dtype, xy.device
+        # soft coverage of the chosen contour pairs: the alpha pair where the pixel is not solid,
+        # and the tail of an occluding edge (edge pair)
+        a_pix = torch.nonzero((vis.alpha_pair >= 0) & ~vis.solid)[:, 0]
+        e_pix = torch.nonzero(vis.edge_pair >= 0)[:, 0]
+        sel = torch.cat([vis.alpha_pair[a_pix], vis.edge_pair[e_pix]])
+        sb, sf = vis.pair_batch[sel], vis.pair_face[sel]
+        spx, spy = vis.pair_px[sel].to(dt) + 0.5, vis.pair_py[sel].to(dt) + 0.5
+        s_xy = xy[sb[:, None], self.faces[sf]]
+        sd, _, _ = _coverage_terms(s_xy, spx, spy, vis.pair_sil[sel])
+        sig = self.settings.sigma_px
+        cover = torch.sigmoid(sd.clamp(-60.0 * sig, 60.0 * sig) / sig)
+        cov_a, cov_e = cover[:len(a_pix)], cover[len(a_pix):]
+        alpha = vis.solid.to(dt).index_put((a_pix,), cov_a)
+        # shading: the front triangle at covered pixels, the edge pair's triangle at edge pixels
+        f_pix = torch.nonzero(vis.front >= 0)[:, 0]
+        fb = torch.div(f_pix, HW, rounding_mode="floor")
+        rem = f_pix - fb * HW
+        fpy = torch.div(rem, W, rounding_mode="floor")
+        fpx = rem - fpy * W
+        nE = len(e_pix)
+        cols = self._shade(torch.cat([fb, sb[len(a_pix):]]), torch.cat([vis.front[f_pix], sf[len(a_pix):]]),
+                           torch.cat([fpx.to(dt) + 0.5, spx[len(a_pix):]]), torch.cat([fpy.to(dt) + 0.5, spy[len(a_pix):]]),
+                           xy, z, vw, F)
+        c_front, c_edge = cols[:len(f_pix)], cols[len(f_pix):]
+        surf = torch.zeros(npx, 3, dtype=dt, device=dev).index_put((f_pix,), c_front)
+        if nE:
+            under = surf[e_pix]
+            covered = (vis.front[e_pix] >= 0)[:, None]
+            mix = torch.where(covered, cov_e[:, None] * c_edge + (1.0 - cov_e[:, None]) * under, c_edge)
+            surf = surf.index_put((e_pix,), mix)
+        if len(sel) == 0 and len(f_pix) == 0:
+            alpha = alpha + 0.0 * xy.sum()                   # keep the graph connected (nothing in view)
         alpha = alpha.reshape(V, F, H, W)
         bg = self.background[:, None]
-        rgb = alpha[..., None] * surf_col.reshape(V, F, H, W, 3) + (1.0 - alpha[..., None]) * bg
+        rgb = bg + alpha[..., None] * (surf.reshape(V, F, H, W, 3) - bg)
         if joints is None:
-            jxy = torch.zeros(V, F, 0, 2, dtype=self.dtype, device=cover.device)
-            jd = torch.zeros(V, F, 0, dtype=self.dtype, device=cover.device)
+            jxy = torch.zeros(V, F, 0, 2, dtype=self.dtype, device=dev)
+            jd = torch.zeros(V, F, 0, dtype=self.dtype, device=dev)
         else:
             jxy, jd = project_points(joints[None].to(self.dtype), w2c, proj, W, H)
         return SoftRender(rgb=rgb, silhouette=alpha, joints_px=jxy, joints_ndc_depth=jd)
 
-    def _pair_colours(self, surf: Surface, vw: Tensor, pr: Pairs, F: int) -> Tensor:
-        """Shaded display-space colour of every pair [P,3]."""
-        fv = surf.faces[pr.face]                           # [P,3]
-        albedo = surf.base_color.expand(pr.face.shape[0], 3)
-        if surf.texture is not None:
-            uv = (pr.bary[..., None] * surf.uvs[fv]).sum(1)
-            uv = uv - torch.floor(uv.detach())             # GL_REPEAT
-            grid = (uv * 2.0 - 1.0)[None, None]            # v down = grid y down (glTF convention)
-            tex = torch.nn.functional.grid_sample(surf.texture, grid, mode="bilinear", align_corners=False)
-            albedo = albedo * srgb_to_linear(tex[0, :, 0].T)
+    def _shade(self, batch: Tensor, face: Tensor, px: Tensor, py: Tensor, xy: Tensor, z: Tensor, vw: Tensor,
+               F: int) -> Tensor:
+        """Display-space colour [P,3] of triangle `face` of image `batch` at pixel centres (px, py)."""
+        fv = self.faces[face]                                  # [P,3]
+        bi = batch[:, None]
+        bary = _perspective_bary(xy[bi, fv], z[bi, fv], px, py)[..., None]   # [P,3,1]
+        albedo = self.face_color[face]
+        for k, s in enumerate(self.surfaces):
+            if s.texture is None:
+                continue
+            lo, hi = int(self._f_off[k]), int(self._f_off[k + 1])
+            m = torch.nonzero((face >= lo) & (face < hi))[:, 0]
+            if len(m) == 0:
+                continue
+            uv = (bary[m] * s.uvs[fv[m] - int(self._v_off[k])]).sum(1)
+            uv = uv - torch.floor(uv.detach())                  # GL_REPEAT
+            grid = (uv * 2.0 - 1.0)[None, None]                 # v down = grid y down (glTF convention)
+            tex = torch.nn.functional.grid_sample(s.texture, grid, mode="bilinear", align_corners=False)
+            albedo = albedo.index_put((m,), albedo[m] * srgb_to_linear(tex[0, :, 0].T))
         if not self.shade:
             lin = albedo
-            if surf.vertex_colors is not None:
-                lin = lin * (pr.bary[..., None] * surf.vertex_colors[fv]).sum(1)
-            return to_display(lin)
-        frame = pr.batch % F
-        view = torch.div(pr.batch, F, rounding_mode="floor")
-        normals = vertex_normals(vw, surf.faces)           # [F,N,3]
-        pos = (pr.bary[..., None] * vw[frame[:, None], fv]).sum(1)
-        nrm = (pr.bary[..., None] * normals[frame[:, None], fv]).sum(1)
-        lin = pbr_shade(albedo, nrm, pos, self.eyes[view], self.light_pos[view], self.light_int[view],
-                        self.lighting.ambient)
-        if surf.vertex_colors is not None:
-            lin = lin * (pr.bary[..., None] * surf.vertex_colors[fv]).sum(1)
+        else:
+            frame = batch % F
+            view = torch.div(batch, F, rounding_mode="floor")
+            normals = vertex_normals(vw, self.faces)            # [F,N,3]
+            fr = frame[:, None]
+            pos = (bary * vw[fr, fv]).sum(1)
+            nrm = (bary * normals[fr, fv]).sum(1)
+            lin = pbr_shade(albedo, nrm, pos, self.eyes[view], self.light_pos[view], self.light_int[view],
+                            self.lighting.ambient)
+        if self.has_vcol:
+            lin = lin * (bary * self.vcol[fv]).sum(1)
         return to_display(lin)
 
 

@@ -5,13 +5,14 @@ Local transform of joint j: T(translation_j) R(rotation_j) S(rest_scale_j); glob
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
 import torch
 
-from .rotations import quat_mul, quat_normalize, quat_to_matrix
+from .rotations import matrix_to_quat, quat_mul, quat_normalize, quat_to_matrix
 from .skeleton import Motion, Skeleton, SkinnedMesh
 
 Tensor = torch.Tensor
@@ -24,6 +25,29 @@ class FKResult:
     linear: Tensor           # [...,J,3,3] global linear part (rotation @ scale)
 
 
+@functools.lru_cache(maxsize=256)
+def _quat_levels(parents: tuple[int, ...]) -> tuple[list[Tensor], list[Optional[Tensor]], Tensor]:
+    """Joints grouped by depth (every parent sits one level up) for the global-quaternion chain.
+
+    Returns per level the joint indices, per level >= 1 each joint's parent slot in the level above,
+    and the permutation from level order back to joint order.
+    """
+    n = len(parents)
+    depth = [0] * n
+    for j, p in enumerate(parents):
+        depth[j] = 0 if p < 0 else depth[p] + 1
+    levels = [[j for j in range(n) if depth[j] == d] for d in range(max(depth) + 1)] if n else []
+    slot = [0] * n
+    for lv in levels:
+        for i, j in enumerate(lv):
+            slot[j] = i
+    parent_slots = [None] + [torch.tensor([slot[parents[j]] for j in lv]) for lv in levels[1:]]
+    order = [j for lv in levels for j in lv]
+    inverse = torch.empty(n, dtype=torch.long)
+    inverse[torch.tensor(order, dtype=torch.long)] = torch.arange(n)
+    return [torch.tensor(lv) for lv in levels], parent_slots, inverse
+
+
 def forward_kinematics(
     parents: np.ndarray | list[int],
     rotations: Tensor,
@@ -33,8 +57,10 @@ def forward_kinematics(
 ) -> FKResult:
     """FK for any tree (several roots allowed). rotations [...,J,4], translations [...,J,3], scales [J,3].
 
-    One pass over joints in order (parents first); each step is batched over all leading dims, so the
-    cost grows with J only, not with the number of frames. root_transform (4x4) places the roots.
+    Matrices: one pass over joints in order (parents first), each step batched over all leading dims,
+    so the cost grows with J only, not with the number of frames. Global quaternions: one product
+    per hierarchy level (a 65-joint humanoid has ~12), which is where the per-joint pass spent most
+    of its small kernels. root_transform (4x4) places the roots.
     """
     parents = [int(p) for p in np.asarray(parents).reshape(-1)]
     q = quat_normalize(rotations)
@@ -43,12 +69,11 @@ def forward_kinematics(
         m = m * scales.to(m)[..., None, :]
     lin: list[Tensor] = []
     pos: list[Tensor] = []
-    glq: list[Tensor] = []
     if root_transform is not None:
         root_transform = root_transform.to(m)
         rl, rt = root_transform[:3, :3], root_transform[:3, 3]
     for j, p in enumerate(parents):
-        mj, tj, qj = m[..., j, :, :], translations[..., j, :], q[..., j, :]
+        mj, tj = m[..., j, :, :], translations[..., j, :]
         if p < 0:
             if root_transform is not None:
                 lin.append(rl @ mj)
@@ -56,13 +81,23 @@ def forward_kinematics(
             else:
                 lin.append(mj)
                 pos.append(tj)
-            glq.append(qj)
         else:
             lp = lin[p]
             lin.append(lp @ mj)
             pos.append((lp @ tj[..., None])[..., 0] + pos[p])
-            glq.append(quat_mul(glq[p], qj))
-    return FKResult(positions=torch.stack(pos, -2), rotations=torch.stack(glq, -2), linear=torch.stack(lin, -3))
+    levels, parent_slots, inverse = _quat_levels(tuple(parents))
+    dev = q.device
+    glq: list[Tensor] = []
+    for d, idx in enumerate(levels):
+        qd = q.index_select(-2, idx.to(dev))
+        glq.append(qd if d == 0 else quat_mul(glq[-1].index_select(-2, parent_slots[d].to(dev)), qd))
+    if not parents:  # a rig without joints
+        return FKResult(positions=translations, rotations=q, linear=m)
+    gq = torch.cat(glq, -2).index_select(-2, inverse.to(dev))
+    if root_transform is not None:
+        # The root transform precedes every root, so its rotation left-multiplies every global quaternion.
+        gq = quat_mul(matrix_to_quat(rl).expand_as(gq), gq)
+    return FKResult(positions=torch.stack(pos, -2), rotations=gq, linear=torch.stack(lin, -3))
 
 
 def global_transforms(fk: FKResult) -> Tensor:

@@ -39,6 +39,8 @@ def sample_motion(motion: Motion, times: np.ndarray | list[float], fps: float | 
     """Read `motion` at arbitrary times (seconds): lerp translations, slerp rotations (shortest arc).
 
     The result's fps is `fps` (default: the source's); times outside [0, duration] are clamped.
+    Samples on a source frame copy it exactly (same quaternion sign), so a sign-continuous source
+    gives a sign-continuous result.
     """
     times = np.asarray(times, dtype=np.float64).reshape(-1)
     T = motion.num_frames

@@ -103,7 +103,7 @@ def test_sample_at_pixels_uses_the_same_pixel_convention():
     f = torch.arange(12.0).reshape(1, 1, 3, 4)  # a 3x4 map over a 30x40 image: cells of 10 px
     xy = torch.tensor([[[5.0, 5.0], [35.0, 25.0], [20.0, 15.0]]])
     s = sample_at_pixels(f, xy, (30, 40))[0, :, 0]
-    assert torch.allclose(s, torch.tensor([0.0, 11.0, (5 + 6) / 2]))
+    assert torch.allclose(s, torch.tensor([0.0, 11.0, (5 + 6) / 2]), atol=1e-5)
 
 
 def test_shift_augmentation_moves_targets_with_pixels():

@@ -186,3 +186,11 @@ def test_unsupported_and_missing(tmp_path):
 
 def test_read_bvh_direct_errors_too(tmp_path):
     _expect(_bad(tmp_path, "x.bvh", GOOD_BVH.replace("Frames: 2", "Frames: 5")), "truncated", loader=read_bvh)
+
+
+def test_bvh_frames_wrapped_over_lines_are_accepted(tmp_path):
+    text = GOOD_BVH.replace("0 1 0 10 0 0 5 5 5", "0 1 0 10\n0 0 5 5 5")
+    char, motion = load_character(_bad(tmp_path, "wrapped.bvh", text), fps=None)
+    assert motion.num_frames == 2 and abs(motion.translations[1, 0, 1] - 1.0) < 1e-12
+    cut = GOOD_BVH.replace("0 1 0 10 0 0 5 5 5", "0 1 0 10")
+    _expect(_bad(tmp_path, "cut_line.bvh", cut), "truncated")

@@ -13,7 +13,7 @@ import torch
 
 import gltf_synth as gs
 from anymole_core.errors import FormatError
-from anymole_core.formats import load_character, read_gltf, save_motion, write_glb, write_gltf
+from anymole_core.formats import load_character, read_gltf, save_motion, write_glb
 from anymole_core.rig.fk import fk_numpy, motion_fk, skin_character_meshes
 from anymole_core.rig.skeleton import Motion
 
@@ -358,6 +358,7 @@ def test_many_influences_and_two_skins_round_trip(shared_dir, tmp_path):
     n = 50
     v = rng.normal(size=(n, 3)) * sk.size() * 0.2
     joints = np.stack([rng.choice(sk.num_joints, 6, replace=False) for _ in range(n)])
+    joints[0] = [3, 3, 5, 5, 5, 1]  # duplicates are merged on writing
     ibm = np.array(bones.inverse_bind)
     ibm[:, 0, 3] += 0.5  # another bind pose: needs its own skin
     blob = SkinnedMesh(vertices=v, faces=rng.integers(0, n, (40, 3)), joints=joints,

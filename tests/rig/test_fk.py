@@ -72,6 +72,26 @@ def test_root_transform_places_every_root():
     a = forward_kinematics(PARENTS, rot, tr, root_transform=M)
     b = global_transforms(forward_kinematics(PARENTS, rot, tr))
     assert torch.allclose(global_transforms(a), M @ b, atol=1e-12)
+    # Global quaternions include the root transform's rotation (they match the matrices).
+    np.testing.assert_allclose(quat_to_matrix(a.rotations).numpy(), a.linear.numpy(), atol=1e-10)
+
+
+def test_deep_and_wide_trees_match_reference():
+    rng = np.random.default_rng(5)
+    for parents in ([-1] + list(range(30)), [-1] + [int(rng.integers(0, i)) for i in range(1, 40)],
+                    [-1, -1, 0, 1, 0, 1, 2, 3, 2, 3]):
+        rot, tr = _pose((3,), J=len(parents), seed=len(parents))
+        r = forward_kinematics(parents, rot, tr)
+        ref = _reference_fk(parents, rot, tr)
+        np.testing.assert_allclose(r.positions.numpy(), ref[..., :3, 3], atol=1e-10)
+        np.testing.assert_allclose(quat_to_matrix(r.rotations).numpy(), ref[..., :3, :3], atol=1e-10)
+        # Global quaternions are the plain product chain (no re-signing).
+        q = rot.clone()
+        chain = [None] * len(parents)
+        from anymole_core.rig.rotations import quat_mul
+        for j, p in enumerate(parents):
+            chain[j] = q[:, j] if p < 0 else quat_mul(chain[p], q[:, j])
+        assert torch.allclose(r.rotations, torch.stack(chain, 1), atol=1e-12)
 
 
 def test_float32_and_float64():

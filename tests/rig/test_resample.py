@@ -65,3 +65,13 @@ def test_sample_clamps_outside():
     np.testing.assert_allclose(s.translations[1], m.translations[-1])
     one = m.frames(slice(0, 1))
     assert sample_motion(one, [0.0, 0.3]).num_frames == 2
+
+
+def test_continuous_source_gives_continuous_result():
+    m = _motion(241, 120.0, rate=4.0)  # several full turns
+    m = Motion(np.array(m.rotations), m.translations, m.fps)
+    from anymole_core.rig.rotations import quat_continuity
+    src = quat_continuity(torch.tensor(m.rotations), dim=0).numpy()
+    r = resample_motion(Motion(src, m.translations, m.fps), 48.0)
+    dots = (r.rotations[1:] * r.rotations[:-1]).sum(-1)
+    assert (dots > 0).all() and r.num_frames == 97

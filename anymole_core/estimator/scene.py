@@ -1,0 +1,166 @@
+"""Training the scene-specific joint estimator on a render set (METHOD.md section 4), with a stage cache.
+
+Data: every view's context renders and keyframe renders (keyframes weighted w = 3, the back view left
+out by default), targets = the render set's joint pixels and NDC depth. Optional extra training
+poses: blends of known poses with small perturbations, rendered under the SAME cameras with exact
+labels; they cover the in-between poses the context never shows, which a from-scratch estimator
+otherwise cannot recognise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..cache import StageCache, hash_inputs
+from ..errors import AnymoleError
+from ..progress import CancelFn, ProgressFn, check, report
+from ..rig.rotations import quat_mul, quat_normalize, axis_angle_to_quat, slerp
+from ..rig.skeleton import Motion
+from .head import EstimatorConfig, JointEstimator, build_estimator
+from .train import train_estimator
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    steps: int = 3500
+    batch: int = 32
+    lr: float = 3e-4
+    keyframe_weight: float = 3.0
+    exclude_back: bool = True
+    shift_px: Optional[int] = None       # None: +-30 px at 320 rows, scaled to the render height
+    jitter: float = 0.2
+    synthetic_poses: int = 0             # extra blended/perturbed poses rendered per view
+    perturb_deg: float = 8.0
+    seed: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class EstimatorHandle:
+    """A trained estimator with the cameras it was trained for: IMAGE frames -> per-joint (x, y, depth)."""
+
+    model: JointEstimator
+    cameras: tuple
+    view_names: tuple
+    render_hw: tuple[int, int]
+    key: str = ""
+    info: dict = field(default_factory=dict)
+
+    @property
+    def num_joints(self) -> int:
+        return self.model.cfg.num_joints
+
+    def estimate(self, images: torch.Tensor, batch: int = 16) -> torch.Tensor:
+        """IMAGE [N,H,W,3] (any size: resized to the training resolution, outputs in its pixels) -> [N,J,3]."""
+        if images.ndim != 4 or images.shape[-1] != 3:
+            raise AnymoleError(f"the estimator takes IMAGE batches [N,H,W,3], got {tuple(images.shape)}")
+        if images.shape[0] == 0:
+            raise AnymoleError("the estimator got no frames")
+        x = images.float()
+        h, w = self.render_hw
+        if tuple(x.shape[1:3]) != (h, w):
+            x = F.interpolate(x.permute(0, 3, 1, 2), size=(h, w), mode="bilinear", align_corners=False,
+                              antialias=True).permute(0, 2, 3, 1)
+        return self.model.predict(x.clamp(0, 1), batch=batch)
+
+
+def training_views(view_names: Sequence[str], exclude_back: bool) -> list[int]:
+    idx = [i for i, n in enumerate(view_names) if not (exclude_back and n == "back")]
+    return idx or [0]
+
+
+def renderset_training_data(renders, views: Sequence[int], keyframe_weight: float):
+    """(images [N,H,W,3], targets [N,J,3], weights [N]) from a RenderSet."""
+    imgs = renders.images[list(views)]
+    v, f = imgs.shape[:2]
+    tgt = torch.cat([renders.joints_px[list(views)], renders.joints_ndc_depth[list(views)][..., None]], -1)
+    w = torch.where(torch.as_tensor(renders.is_keyframe), float(keyframe_weight), 1.0).float()
+    return imgs.reshape(v * f, *imgs.shape[2:]), tgt.reshape(v * f, *tgt.shape[2:]).float(), w.repeat(v)
+
+
+def synthetic_pose_motion(motion: Motion, frames: Sequence[int], count: int, perturb_deg: float,
+                          seed: int, objects: bool = False) -> Motion:
+    """`count` poses blended between random pairs of nearby known frames, with small random rotations.
+
+    Translations are blended too (roots move between the two poses); for multi-object scenes only
+    positions are blended.
+    """
+    g = torch.Generator().manual_seed(seed)
+    fr = np.asarray(sorted(frames))
+    rot = torch.tensor(motion.rotations, dtype=torch.float64)
+    tr = torch.tensor(motion.translations, dtype=torch.float64)
+    j = rot.shape[1]
+    a_idx = torch.randint(0, len(fr), (count,), generator=g)
+    step = torch.randint(1, 4, (count,), generator=g)
+    b_idx = torch.clamp(a_idx + step, max=len(fr) - 1)
+    a, b = torch.as_tensor(fr)[a_idx], torch.as_tensor(fr)[b_idx]
+    t = torch.rand(count, 1, generator=g, dtype=torch.float64)
+    q = slerp(rot[a], rot[b], t[..., None].expand(count, j, 1))
+    p = tr[a] + (tr[b] - tr[a]) * t[..., None]
+    if perturb_deg > 0 and not objects:
+        aa = torch.randn(count, j, 3, generator=g, dtype=torch.float64) * np.deg2rad(perturb_deg) / np.sqrt(3)
+        q = quat_normalize(quat_mul(q, axis_angle_to_quat(aa)))
+    return Motion(q.numpy(), p.numpy(), motion.fps, "synthetic poses")
+
+
+def estimator_key(renders, cfg: EstimatorConfig, settings: EstimatorSettings, fingerprint: str) -> str:
+    return hash_inputs("estimator", renders.images, renders.joints_px, renders.joints_ndc_depth, cfg.to_dict(),
+                       asdict(settings), fingerprint)
+
+
+def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
+                          settings: EstimatorSettings = EstimatorSettings(), backbone_dir=None,
+                          cache: Optional[StageCache] = None, device: str | torch.device = "cpu",
+                          progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None) -> EstimatorHandle:
+    """Train (or load from the cache) the estimator for this render set's cameras."""
+    h, w = renders.height, renders.width
+    nj = len(renders.joint_names) or task.character.num_joints
+    cfg = cfg or EstimatorConfig.tiny(nj, (h, w))
+    if tuple(cfg.render_hw) != (h, w):
+        cfg = cfg.with_(render_hw=(h, w))
+    if cfg.num_joints != nj:
+        raise AnymoleError(f"the estimator is configured for {cfg.num_joints} joints but the rig has {nj}")
+    model = build_estimator(cfg, backbone_dir).to(device)
+    key = estimator_key(renders, cfg, settings, model.backbone_fingerprint())
+    views = training_views(renders.view_names, settings.exclude_back)
+    base = dict(cameras=tuple(renders.cameras), view_names=tuple(renders.view_names), render_hw=(h, w), key=key)
+    if cache is not None:
+        hit = cache.load("estimator", key)
+        if hit is not None:
+            tensors, meta = hit
+            model.load_state_dict({**model.state_dict(), **{k: v.to(device) for k, v in tensors.items()}}, strict=True)
+            report(progress, settings.steps, settings.steps)
+            return EstimatorHandle(model.eval(), info={"cached": True, "losses": meta.get("losses", [])[-1:]}, **base)
+    images, targets, weights = renderset_training_data(renders, views, settings.keyframe_weight)
+    if settings.synthetic_poses > 0:
+        from ..render.renderset import render_motion_frames
+
+        syn = synthetic_pose_motion(task.motion, renders.frames, settings.synthetic_poses, settings.perturb_deg,
+                                    settings.seed, task.character.objects)
+        cams = [renders.cameras[v] for v in views]
+        out = render_motion_frames(task.character, syn, list(range(syn.num_frames)), cams, None,
+                                   floor=renders.floor if renders.floor is not None else False,
+                                   lighting=renders.lighting, centre=renders.centre, cancel=cancel)
+        si = out["images_f"].reshape(-1, h, w, 3)
+        st = torch.cat([out["joints_px"], out["joints_ndc_depth"][..., None]], -1).reshape(-1, nj, 3).float()
+        images = torch.cat([images, si])
+        targets = torch.cat([targets, st])
+        weights = torch.cat([weights, torch.ones(len(si))])
+    check(cancel)
+    model, losses = train_estimator(model, images.to(device), targets.to(device), weights.to(device),
+                                    steps=settings.steps, batch=settings.batch, lr=settings.lr,
+                                    shift_px=settings.shift_px, jitter=settings.jitter, seed=settings.seed,
+                                    progress=progress, cancel=cancel)
+    if not np.isfinite(losses[-1]):
+        from ..errors import OptimisationError
+
+        raise OptimisationError(f"estimator training diverged (loss {losses[-1]}); lower the learning rate "
+                                f"(now {settings.lr})")
+    if cache is not None:
+        cache.save("estimator", key, model.head_state_dict(), {"losses": [float(x) for x in losses[-50:]],
+                                                               "config": cfg.to_dict()})
+    return EstimatorHandle(model.eval(), info={"cached": False, "losses": losses, "num_images": len(images)}, **base)

@@ -1,0 +1,76 @@
+"""TrainSceneEstimator: the scene-specific 3D joint estimator (frozen ViT backbones + trained head)."""
+
+from __future__ import annotations
+
+from . import _comfy
+from ._base import (ANYMOLE_ESTIMATOR, ANYMOLE_RENDERS, ANYMOLE_TASK, IMAGE, STRING, Bool, Combo, Float, Int, Out,
+                    Socket, node)
+
+TINY = "tiny (CPU, random backbones + image CNN)"
+FULL = "dinov2_vitb14_reg4 + fit3d (published weights)"
+
+
+def draw_joints(images, joints_px, colour=(1.0, 0.1, 0.1)):
+    """IMAGE [N,H,W,3] with a small cross at each joint (pure torch, for previews)."""
+    import torch
+
+    out = images.clone()
+    n, h, w, _ = out.shape
+    c = torch.tensor(colour, dtype=out.dtype)
+    for i in range(n):
+        for x, y in joints_px[i, :, :2].tolist():
+            xi, yi = int(x), int(y)
+            for dx in range(-2, 3):
+                for px, py in ((xi + dx, yi), (xi, yi + dx)):
+                    if 0 <= px < w and 0 <= py < h:
+                        out[i, py, px] = c
+    return out
+
+
+@node(category="AnyMoLe/estimator", display="Train Scene Estimator (AnyMoLe)",
+      inputs=[Socket("task", ANYMOLE_TASK), Socket("renders", ANYMOLE_RENDERS),
+              Combo("backbones", [TINY, FULL], default=TINY,
+                    tooltip="published DINOv2 ViT-B/14-reg4 + FiT3D ViT-S/14-reg4 from models/anymole/backbones/"),
+              Int("steps", 3500, min=1, max=1000000), Int("batch", 32, min=1, max=1024),
+              Float("lr", 3e-4, min=1e-7, max=1.0, step=1e-5, round=False),
+              Float("keyframe_weight", 3.0, min=0.0, max=100.0),
+              Bool("exclude_back", True, tooltip="leave the back view out of training (paper)"),
+              Int("synthetic_poses", 0, min=0, max=100000,
+                  tooltip="extra training poses blended from known ones (rendered with exact labels, all views)"),
+              Float("jitter", 0.2, min=0.0, max=1.0, tooltip="colour jitter strength"),
+              Int("seed", 0, min=0, max=2**31 - 1)],
+      outputs=[Out(ANYMOLE_ESTIMATOR, "estimator"), Out(IMAGE, "preview"), Out(STRING, "report")])
+class TrainSceneEstimator:
+    """Train the joint estimator on the render set (context + keyframes, keyframes weighted); cached by input hash."""
+
+    def run(self, task, renders, backbones, steps, batch, lr, keyframe_weight, exclude_back, synthetic_poses, jitter,
+            seed):
+        from anymole_core.estimator.head import EstimatorConfig
+        from anymole_core.estimator.scene import EstimatorSettings, train_scene_estimator
+
+        from .video import stage_cache
+
+        nj = task.character.num_joints
+        hw = (renders.height, renders.width)
+        if backbones == FULL:
+            cfg = EstimatorConfig.full(nj, hw)
+            bdir = _comfy.find_model_file("backbones/dinov2_vitb14_reg4_pretrain.pth", "torch.hub DINOv2").parent
+            _comfy.find_model_file("backbones/dinov2_reg_small_finetuned.pth", "FiT3D")
+        else:
+            cfg, bdir = EstimatorConfig.tiny(nj, hw), None
+        st = EstimatorSettings(steps=steps, batch=batch, lr=lr, keyframe_weight=keyframe_weight,
+                               exclude_back=exclude_back, synthetic_poses=synthetic_poses, jitter=jitter, seed=seed)
+        prog = _comfy.progress_callback(steps, "estimator")
+        est = train_scene_estimator(task, renders, cfg, st, backbone_dir=bdir, cache=stage_cache(),
+                                    device=_comfy.get_torch_device(), progress=prog, cancel=_comfy.cancel_callback())
+        front = renders.view_images(0)
+        pred = est.estimate(front)
+        err = (pred[..., :2] - renders.joints_px[0]).norm(dim=-1).mean().item()
+        losses = est.info.get("losses") or []
+        rep = (f"estimator {'loaded from cache' if est.info.get('cached') else 'trained'} ({est.key}); "
+               f"front-view training-frame error {err:.2f} px"
+               + (f"; final loss {losses[-1]:.3f}" if losses else ""))
+        prev = draw_joints(front, pred)
+        ui = _comfy.preview_animation(prev, fps=10.0, prefix="anymole_estimator")
+        ui.update(_comfy.text_ui(rep))
+        return _comfy.with_ui(ui, est, prev, rep)

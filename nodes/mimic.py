@@ -1,0 +1,113 @@
+"""MotionMimic (lift the generated video onto the rig), the oracle video, and motion previews."""
+
+from __future__ import annotations
+
+from . import _comfy
+from ._base import (ANYMOLE_ESTIMATOR, ANYMOLE_MOTION, ANYMOLE_RENDERS, ANYMOLE_TASK, ANYMOLE_VIDEO, IMAGE, STRING,
+                    Combo, Float, Int, Out, Socket, node)
+
+
+def _resize_video(video, renders):
+    """Video frames at the render set's size (the estimator's and the camera's pixels)."""
+    import torch.nn.functional as F
+
+    from anymole_core.errors import AnymoleError
+
+    imgs = video.images
+    h, w = renders.height, renders.width
+    vh, vw = imgs.shape[1:3]
+    if abs(vw / vh - w / h) > 0.02 * (w / h):
+        raise AnymoleError(f"the video is {vh}x{vw} but the renders are {h}x{w}: use the same aspect ratio for the "
+                           "video model's working size and RenderMultiView")
+    if (vh, vw) != (h, w):
+        imgs = F.interpolate(imgs.permute(0, 3, 1, 2), size=(h, w), mode="bilinear", align_corners=False,
+                             antialias=True).permute(0, 2, 3, 1)
+    return imgs.clamp(0, 1)
+
+
+def render_front(character, motion, renders, frames):
+    """GL renders of `frames` of `motion` in the render set's front camera, IMAGE [F,H,W,3]."""
+    from anymole_core.render.renderset import render_motion_frames
+
+    out = render_motion_frames(character, motion, frames, [renders.cameras[0]], None,
+                               floor=renders.floor if renders.floor is not None else False, lighting=renders.lighting,
+                               centre=renders.centre)
+    return out["images_f"][0]
+
+
+@node(category="AnyMoLe/mimic", display="Motion Mimic (AnyMoLe)",
+      inputs=[Socket("task", ANYMOLE_TASK), Socket("video", ANYMOLE_VIDEO), Socket("estimator", ANYMOLE_ESTIMATOR),
+              Socket("renders", ANYMOLE_RENDERS),
+              Int("iterations", 100, min=1, max=100000, tooltip="Adam iterations per step"),
+              Int("frames_per_step", 1, min=1, max=64, tooltip="frames optimised per side per step"),
+              Float("w_joint", 1.0, min=0.0, max=1e9), Float("w_image", 50.0, min=0.0, max=1e9),
+              Float("w_root", 7000.0, min=0.0, max=1e9), Float("w_rot", 30000.0, min=0.0, max=1e9),
+              Float("smooth_sigma", 1.0, min=0.0, max=10.0, tooltip="Gaussian smoothing on the video-rate curve"),
+              Combo("parameterisation", ["axis_angle_delta", "quaternion", "6d"], default="axis_angle_delta")],
+      outputs=[Out(ANYMOLE_MOTION, "motion"), Out(IMAGE, "preview")])
+class MotionMimic:
+    """Optimise root and joint rotations frame by frame from both keyframes inwards to match the video."""
+
+    def run(self, task, video, estimator, renders, iterations, frames_per_step, w_joint, w_image, w_root, w_rot,
+            smooth_sigma, parameterisation):
+        import numpy as np
+        import torch
+
+        from anymole_core.mimic.objective import MimicConfig
+        from anymole_core.mimic.optimize import mimic_motion
+        from anymole_core.render.soft import SoftRenderer
+
+        cfg = MimicConfig(w_joint=w_joint, w_image=w_image, w_root=w_root, w_rot=w_rot, iterations=iterations,
+                          frames_per_step=frames_per_step, smooth_sigma=smooth_sigma,
+                          parameterisation=parameterisation)
+        frames = _resize_video(video, renders)
+        gen = np.array([k in ("new", "generated") for k in video.kinds])
+        times = video.times[gen]
+        frames = frames[torch.from_numpy(gen)]
+        renderer = None
+        if w_image > 0:
+            sr = SoftRenderer(task.character, [renders.cameras[0]], centre=renders.centre, lighting=renders.lighting,
+                              floor=renders.floor)
+            renderer = lambda r, t: sr.render(r, t).rgb[0]  # noqa: E731
+        total = len(times)
+        prog = _comfy.progress_callback(max(total, 1), "mimic")
+        motion = mimic_motion(task, frames, times, renders.cameras[0], estimator_fn=estimator.estimate,
+                              renderer=renderer, config=cfg, progress=prog, cancel=_comfy.cancel_callback())
+        # preview: the result rendered next to the generated video, at the video's times
+        fidx = [int(round(t * task.fps)) for t in times]
+        ours = render_front(task.character, motion, renders, fidx)
+        prev = torch.cat([frames, ours], dim=2)
+        ui = _comfy.preview_animation(prev, fps=min(video.fps, 15.0), prefix="anymole_mimic")
+        return _comfy.with_ui(ui, motion, prev)
+
+
+@node(category="AnyMoLe/mimic", display="Oracle Video (AnyMoLe)",
+      inputs=[Socket("task", ANYMOLE_TASK), Socket("renders", ANYMOLE_RENDERS),
+              Float("video_fps", 15.0, min=1.0, max=120.0)],
+      outputs=[Out(ANYMOLE_VIDEO, "video"), Out(IMAGE, "frames")])
+class OracleVideo:
+    """Renders of the TRUE motion in the front view at the video rate, standing in for the generated video."""
+
+    def run(self, task, renders, video_fps):
+        from anymole_core.mimic.oracle import oracle_video
+
+        video = oracle_video(task, renders, video_fps)
+        return _comfy.with_ui(_comfy.preview_animation(video.images, fps=min(video_fps, 15.0), prefix="anymole_oracle"),
+                              video, video.images)
+
+
+@node(category="AnyMoLe/mimic", display="Preview Motion (AnyMoLe)", output_node=True,
+      inputs=[Socket("task", ANYMOLE_TASK), Socket("motion", ANYMOLE_MOTION), Socket("renders", ANYMOLE_RENDERS),
+              Int("stride", 2, min=1, max=30, tooltip="render every Nth frame")],
+      outputs=[Out(IMAGE, "frames")])
+class PreviewMotion:
+    """The motion rendered in the front camera over the whole task (ground truth next to it when there is one)."""
+
+    def run(self, task, motion, renders, stride):
+        import torch
+
+        frames = list(range(0, min(task.num_frames, motion.num_frames), stride))
+        imgs = render_front(task.character, motion, renders, frames)
+        if task.has_ground_truth:
+            imgs = torch.cat([imgs, render_front(task.character, task.motion, renders, frames)], dim=2)
+        return _comfy.with_ui(_comfy.preview_animation(imgs, fps=task.fps / stride, prefix="anymole_motion"), imgs)
