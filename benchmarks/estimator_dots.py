@@ -54,6 +54,7 @@ def main() -> None:
     ap.add_argument("--shift", type=int, default=0)
     ap.add_argument("--jitter", type=float, default=0.0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--heatmap-weight", type=float, default=None, help="None: the trainer's default")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.set_flush_denormal(True)
@@ -68,14 +69,15 @@ def main() -> None:
     m = JointEstimator(cfg)
     t0 = time.time()
     m, curve = train_estimator(m, xtr, ytr, steps=a.steps, batch=a.batch, lr=a.lr, shift_px=a.shift,
-                               jitter=a.jitter)
+                               jitter=a.jitter, heatmap_weight=a.heatmap_weight)
     dt = time.time() - t0
     p = m.predict(xte)
     err = (p[..., :2] - yte[..., :2]).norm(dim=-1)
     print(json.dumps({
         "config": {"cnn_branch": cfg.cnn_branch, "vit": bool(cfg.backbone_cfgs()), "render_hw": hw,
                    "steps": a.steps, "batch": a.batch, "lr": a.lr, "train_images": a.train,
-                   "shift_px": a.shift, "jitter": a.jitter, "threads": a.threads},
+                   "shift_px": a.shift, "jitter": a.jitter, "threads": a.threads,
+                   "heatmap_weight": a.heatmap_weight},
         "head_params": sum(q.numel() for q in m.parameters() if q.requires_grad),
         "train_s": round(dt, 1),
         "loss_first": round(curve[0], 2), "loss_last10": round(sum(curve[-10:]) / 10, 3),

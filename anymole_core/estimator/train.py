@@ -1,7 +1,8 @@
 """Training the estimator's head on plain tensors, and saving/loading the head as safetensors.
 
 Loss (METHOD.md section 4): MSE on (x_px, y_px, ndc_depth * H/2), weighted per sample (keyframes w=3).
-Adam with a one-cycle schedule, grad-clip 4. Augmentation: integer shifts of +-shift_px (targets
+Optional auxiliary heatmap cross-entropy (`heatmap_loss`, not in the paper; on by default for the
+from-scratch tiny head). Adam with a one-cycle schedule, grad-clip 4. Augmentation: integer shifts of +-shift_px (targets
 shifted by the same pixels; the uncovered border repeats the edge pixels) and colour jitter. Frozen
 backbone features are computed once and cached when no augmentation changes pixels.
 """
@@ -18,8 +19,8 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from anymole_core.errors import AnymoleError, FormatError
-from anymole_core.estimator.head import EstimatorConfig, JointEstimator
+from anymole_core.errors import AnymoleError, FormatError, OptimisationError
+from anymole_core.estimator.head import EstimatorConfig, JointEstimator, pixel_centres
 from anymole_core.progress import CancelFn, ProgressFn, check, report
 
 
@@ -29,6 +30,44 @@ def estimator_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tens
     per = ((pred - target) * scale).square().mean(dim=(1, 2))
     w = weights.to(per.dtype)
     return (per * w).sum() / w.sum().clamp_min(1e-12)
+
+
+def heatmap_loss(logits: torch.Tensor, xy: torch.Tensor, weights: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Auxiliary cross-entropy between each joint's softmax map and a Gaussian (sigma px) at its target.
+
+    Not in the paper: it gives a from-scratch head a direct, local signal, so the soft-argmax converges
+    in far fewer steps (measured on synthetic data; see benchmarks/estimator_dots.py).
+    """
+    b, j, h, w = logits.shape
+    xs = pixel_centres(w, logits.device)
+    ys = pixel_centres(h, logits.device)
+    gx = -((xs[None, None, :] - xy[..., 0:1]) ** 2) / (2 * sigma ** 2)
+    gy = -((ys[None, None, :] - xy[..., 1:2]) ** 2) / (2 * sigma ** 2)
+    target = torch.softmax((gy[..., :, None] + gx[..., None, :]).reshape(b, j, -1), dim=-1)
+    logp = torch.log_softmax(logits.reshape(b, j, -1).float(), dim=-1)
+    per = -(target * logp).sum(-1).mean(-1)
+    wt = weights.to(per.dtype)
+    return (per * wt).sum() / wt.sum().clamp_min(1e-12)
+
+
+def resize_training_set(images: torch.Tensor, targets: torch.Tensor, hw: tuple[int, int]):
+    """Resize [N,H,W,3] images to hw (bilinear, antialias) and scale target pixels to match.
+
+    Edge-based pixel coordinates (pixel i covers [i, i+1)) scale exactly: x' = x * W'/W. Depth is kept.
+    """
+    n, h, w, _ = images.shape
+    if (h, w) == tuple(hw):
+        return images, targets
+    out = []
+    for i in range(0, n, 64):
+        x = images[i:i + 64].permute(0, 3, 1, 2).float()
+        x = torch.nn.functional.interpolate(x, size=tuple(hw), mode="bilinear", antialias=True,
+                                            align_corners=False)
+        out.append(x.permute(0, 2, 3, 1).clamp(0, 1))
+    t = targets.clone().float()
+    t[..., 0] *= hw[1] / w
+    t[..., 1] *= hw[0] / h
+    return torch.cat(out), t
 
 
 def shift_batch(images: torch.Tensor, targets: torch.Tensor, max_px: int, gen: torch.Generator):
@@ -81,6 +120,8 @@ def train_estimator(
     grad_clip: float = 4.0,
     shift_px: Optional[int] = None,
     jitter: float = 0.2,
+    heatmap_weight: Optional[float] = None,
+    heatmap_sigma: float = 2.0,
     seed: int = 0,
     progress: Optional[ProgressFn] = None,
     cancel: Optional[CancelFn] = None,
@@ -89,8 +130,10 @@ def train_estimator(
 
     `images` must be at the model's render resolution (targets are in its pixels). shift_px None means
     the research code's +-30 px scaled to the render height (30 * H / 320); 0 turns shifts off. With
-    shift_px == 0 and jitter == 0 backbone features are computed once and cached. Returns the model
-    (left in eval mode) and the per-step loss.
+    shift_px == 0 and jitter == 0 backbone features are computed once and cached.
+    heatmap_weight adds `heatmap_loss` (not in the paper); None means 10 when the model has the
+    from-scratch CNN branch (tiny CPU config: it converges much faster) and 0 otherwise (paper loss).
+    Returns the model (left in eval mode) and the per-step loss.
     """
     cfg = model.cfg
     n, h, w, c = images.shape
@@ -103,6 +146,8 @@ def train_estimator(
     weights = torch.ones(n) if weights is None else weights.reshape(n).float()
     if shift_px is None:
         shift_px = int(round(30 * h / 320))
+    if heatmap_weight is None:
+        heatmap_weight = 10.0 if cfg.cnn_branch else 0.0
     dev = next(p for p in model.parameters() if p.requires_grad).device
     images = images.float()
     targets = targets.float()
@@ -135,11 +180,11 @@ def train_estimator(
             x = colour_jitter(x, jitter, gen)
         x, t, wt = x.to(dev), t.to(dev), wt.to(dev)
         feats = tuple(f[idx.to(f.device)] for f in cache) if cache is not None else model.backbone_features(x)
-        pred = model.forward_from_features(feats, x)
+        pred, hm = model.forward_parts(feats, x)
         loss = estimator_loss(pred, t, wt, h)
+        if heatmap_weight > 0:
+            loss = loss + heatmap_weight * heatmap_loss(hm, t[..., :2], wt, heatmap_sigma)
         if not torch.isfinite(loss):
-            from anymole_core.errors import OptimisationError
-
             raise OptimisationError(f"estimator loss became {loss.item()} at step {step}; lower lr")
         opt.zero_grad(set_to_none=True)
         loss.backward()

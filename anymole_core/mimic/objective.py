@@ -40,6 +40,9 @@ class MimicConfig:
     restart_factor x its best or has not improved for restart_stall iterations.
     smooth_sigma: Gaussian filter on the video-rate curve in video frames (0 = off); keyframes and
     context never move. parameterisation: how rotations are optimised (see optimize.py).
+    init: "neighbour" (the paper: a new frame starts as a copy of its optimised neighbour) or "carry"
+    (the neighbour moved along the keyframe interpolation between the two times; what the video
+    does not constrain then follows the interpolation instead of freezing).
     """
 
     w_joint: float = 1.0
@@ -51,18 +54,21 @@ class MimicConfig:
     frames_per_step: int = 1
     middle_slerp: float = 0.5
     lr_min: float = 1e-5
-    lr_max: float = 2e-3
+    lr_max: float = 1e-2
     lr_cycle: int = 20
     grad_clip: float = 1.0
     restart_factor: float = 2.0
     restart_stall: int = 40
     smooth_sigma: float = 1.0
-    parameterisation: str = "axis_angle_delta"
+    parameterisation: str = "quaternion"
+    init: str = "carry"
     estimator_batch: int = 8
 
     def __post_init__(self) -> None:
         if self.parameterisation not in PARAMETERISATIONS:
             raise ValueError(f"parameterisation must be one of {PARAMETERISATIONS}, got {self.parameterisation!r}")
+        if self.init not in ("carry", "neighbour"):
+            raise ValueError(f"init must be 'carry' or 'neighbour', got {self.init!r}")
         if self.iterations < 1 or self.frames_per_step < 1:
             raise ValueError("iterations and frames_per_step must be at least 1")
         if not 0.0 <= self.middle_slerp <= 1.0:
@@ -70,8 +76,15 @@ class MimicConfig:
 
     @staticmethod
     def full() -> "MimicConfig":
-        """The paper's settings."""
+        """The defaults: the paper's weights and schedule shape, with the two measured changes
+        (benchmarks/bench_mimic_oracle.py): lr_max 1e-2 instead of 2e-3 and the "carry" init."""
         return MimicConfig()
+
+    @staticmethod
+    def paper() -> "MimicConfig":
+        """The research code as documented: raw quaternions, copy-of-neighbour init, LR 1e-5..2e-3,
+        middle frame slerp 0.3."""
+        return MimicConfig(lr_max=2e-3, init="neighbour", parameterisation="quaternion", middle_slerp=0.3)
 
     @staticmethod
     def tiny() -> "MimicConfig":

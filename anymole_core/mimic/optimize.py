@@ -11,12 +11,12 @@ restarts, all *per frame*: each frame's clip norm, restart and moments are its o
 result does not depend on the other frames in the batch (batched and gap-by-gap runs agree).
 
 Rotation parameterisations (``MimicConfig.parameterisation``):
-- ``axis_angle_delta`` (default): q = q_init * exp(d), d (half the axis-angle: the quaternion log)
-  starts at 0 -- a minimal 3-number chart centred on the initialising neighbour, no normalisation
-  drift, and the same step size per learning-rate unit as a raw quaternion component;
-- ``quaternion``: raw 4 numbers normalised inside FK (the research code);
+- ``quaternion`` (default): raw 4 numbers normalised inside FK (the research code);
+- ``axis_angle_delta``: q = q_init * exp(d), d (half the axis-angle: the quaternion log) starts at 0;
 - ``rot6d``: the 6D representation of Zhou et al.
-(The oracle benchmark, benchmarks/bench_mimic_oracle.py, compares them.)
+Oracle benchmark (benchmarks/results/bench_mimic_oracle_params.json, perfect joint targets, joint
+term only): the three land within 5 % of each other on L2P/L2Q (Fox 2.18/2.27/2.23 L2P_joint,
+spider 0.0175/0.0194/0.0177), raw quaternions slightly best and the fastest per iteration.
 
 Output: samples at the video's times, optionally Gaussian-smoothed (anchors fixed), then read at the
 task's frame times by lerp / slerp between the bracketing samples, which handles video times that are
@@ -35,7 +35,7 @@ import torch
 from ..errors import OptimisationError, TaskError
 from ..progress import CancelFn, ProgressFn, check, report
 from ..rig.fk import forward_kinematics
-from ..rig.rotations import (axis_angle_to_quat, quat_mul, quat_normalize, quat_to_rot6d, rot6d_to_quat,
+from ..rig.rotations import (axis_angle_to_quat, quat_conjugate, quat_mul, quat_normalize, quat_to_rot6d, rot6d_to_quat,
                              slerp)
 from ..rig.skeleton import Motion
 from ..task import Task
@@ -276,6 +276,15 @@ def _optimise_batch(prob: _Problem, b: _Batch, stage: str, cancel: Optional[Canc
     return q.detach(), root.detach()
 
 
+def renderer_from_soft(soft, view: int = 0) -> Renderer:
+    """Adapt a ``render.soft.SoftRenderer`` (built for the video's camera, floor and lighting) to the
+    image term's renderer(rotations, translations) -> RGB [B,H,W,3]."""
+    def render(q: Tensor, t: Tensor) -> Tensor:
+        return soft.render(q.to(soft.dtype), t.to(soft.dtype)).rgb[view]
+
+    return render
+
+
 # --- inputs ---------------------------------------------------------------------------------------
 
 def _estimate(estimator_fn: EstimatorFn, frames: Tensor, batch: int, cancel: Optional[CancelFn]) -> Tensor:
@@ -345,6 +354,17 @@ def _gap_video_frames(task: Task, times: np.ndarray) -> list[tuple[int, int, np.
     return out
 
 
+def _init_from(c: dict, src: int, pos: int, roots: list[int], mode: str) -> tuple[Tensor, Tensor]:
+    """Start of sample `pos` from the optimised sample `src`: a copy ("neighbour", the paper), or the
+    neighbour carried along the keyframe interpolation ("carry": q_src * I_src^-1 * I_pos and
+    root_src + (I_pos - I_src)), so what the video cannot see follows the interpolation."""
+    q, r = c["q"][src], c["t"][src, roots]
+    if mode == "neighbour" or src == pos:
+        return q, r
+    qi = quat_mul(quat_mul(q, quat_conjugate(c["iq"][src])), c["iq"][pos])
+    return quat_normalize(qi), r + (c["ir"][pos] - c["ir"][src])
+
+
 # --- entry point ----------------------------------------------------------------------------------
 
 def mimic_samples(
@@ -391,7 +411,11 @@ def mimic_samples(
         st = torch.as_tensor(s, dtype=dtype)[:, None, None]
         t[1:-1] = (1 - st) * mot_t[a] + st * mot_t[b]  # non-root translations (and root interp)
         scale = joint_scale(_projected_extent(task, camera, (a, b)), cfg.joint_ref_extent)
-        curves.append(dict(a=a, b=b, idx=idx, q=q, t=t, interp=t[1:-1, roots].clone(), scale=scale,
+        iq = torch.zeros_like(q)
+        iq[0], iq[-1] = q[0], q[-1]
+        iq[1:-1] = slerp(q[0].expand(n, J, 4), q[-1].expand(n, J, 4), st.expand(n, J, 1))
+        curves.append(dict(a=a, b=b, idx=idx, q=q, t=t, interp=t[1:-1, roots].clone(), scale=scale, iq=iq,
+                           ir=t[:, roots].clone(),
                            steps=gap_schedule(n, cfg.frames_per_step), left=0, right=n + 1))
     n_steps = max(len(c["steps"]) for c in curves)
     report(progress, 0, n_steps)
@@ -411,11 +435,12 @@ def mimic_samples(
             else:
                 src = None
             if src is not None:
-                qi, rt = c["q"][src], c["t"][src, roots]
+                qi, rt = _init_from(c, src, pos, roots, cfg.init)
             else:
                 w = cfg.middle_slerp
-                qi = slerp(c["q"][c["left"]], c["q"][c["right"]], w)
-                rt = (1 - w) * c["t"][c["left"], roots] + w * c["t"][c["right"], roots]
+                ql, rl = _init_from(c, c["left"], pos, roots, cfg.init)
+                qr, rr = _init_from(c, c["right"], pos, roots, cfg.init)
+                qi, rt = slerp(ql, qr, w), (1 - w) * rl + w * rr
             q0.append(qi)
             r0.append(rt)
             ri.append(c["interp"][pos - 1])

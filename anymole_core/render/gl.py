@@ -7,8 +7,13 @@ it, so each thread gets its own renderer (thread-local), created on first use in
 
 Scene: white background, a checkerboard floor at the motion's lowest point (y up), one point light
 riding with the camera plus ambient (see soft.Lighting), materials from the meshes (base colour,
-vertex colours, UV textures). The silhouette mask comes from a single-sample segmentation pass of the character alone (a pixel
-is in the mask when its centre is covered, the soft renderer's 0.5 level).
+vertex colours, UV textures).
+
+Speed (llvmpipe on a CPU): the floor is drawn once per view; each frame draws only the character,
+over a transparent background, in ONE pass per view, and is composited over the floor with its
+multisample coverage (alpha). The silhouette mask comes from a single-sample flat segmentation
+pass of the character (a pixel is in the mask when its centre is covered, the soft renderer's 0.5
+level); that pass costs a few ms, the shaded multisample pass tens.
 """
 
 from __future__ import annotations
@@ -174,50 +179,79 @@ def render_frames(character: Character, motion: Motion, frames: Sequence[int], c
     import pyrender
 
     r = _renderer(w, h)
-    scene = pyrender.Scene(bg_color=[1.0, 1.0, 1.0, 1.0], ambient_light=[lighting.ambient] * 3)
-    floor_nodes = [scene.add(m) for m in _floor_meshes(floor, pyrender)] if floor is not None else []
-    cam_nodes = []
-    light_nodes = []
-    for cam in cameras:
-        pc = pyrender.PerspectiveCamera(yfov=np.radians(cam.fov_y), znear=cam.near, zfar=cam.far,
-                                        aspectRatio=cam.aspect)
-        cam_nodes.append(scene.add(pc, pose=cam.camera_to_world))
-        lp, li = lighting.light_for(cam, centre)
+    V, F = len(cameras), len(frames)
+    # one point light, moved to each camera's headlight position (unused lights still cost shading)
+    lights = [lighting.light_for(cam, centre) for cam in cameras]
+    light_poses = []
+    for lp, _ in lights:
         pose = np.eye(4)
         pose[:3, 3] = lp
-        light_nodes.append(scene.add(pyrender.PointLight(color=np.ones(3), intensity=li), pose=pose))
+        light_poses.append(pose)
+
+    def new_scene(bg_alpha: float):
+        sc = pyrender.Scene(bg_color=[1.0, 1.0, 1.0, bg_alpha], ambient_light=[lighting.ambient] * 3)
+        cns = [sc.add(pyrender.PerspectiveCamera(yfov=np.radians(c.fov_y), znear=c.near, zfar=c.far,
+                                                 aspectRatio=c.aspect), pose=c.camera_to_world) for c in cameras]
+        ln = sc.add(pyrender.PointLight(color=np.ones(3), intensity=1.0), pose=np.eye(4))
+        return sc, cns, ln
+
+    def use_view(sc, cns, ln, vi):
+        sc.main_camera_node = cns[vi]
+        sc.set_pose(ln, light_poses[vi])
+        ln.light.intensity = lights[vi][1]
+
+    flags = pyrender.RenderFlags.SKIP_CULL_FACES
+    flags_seg = pyrender.RenderFlags.SEG | pyrender.RenderFlags.SKIP_CULL_FACES
+    # the floor is static: render it once per view; the character is rendered alone over a
+    # transparent background and composited over it with its multisample coverage (exact for the
+    # resolve's average of samples, as the floor neither occludes nor lights the character)
+    floor_img = None
+    if floor is not None:
+        fsc, fcns, fln = new_scene(1.0)
+        for m_ in _floor_meshes(floor, pyrender):
+            fsc.add(m_)
+        floor_img = np.zeros((V, h, w, 3), np.float32)
+        for vi in range(V):
+            use_view(fsc, fcns, fln, vi)
+            col, _ = r.render(fsc, flags=flags)
+            floor_img[vi] = col[..., :3]
+    scene, cam_nodes, light_node = new_scene(0.0)
     materials = [_material(m, pyrender) for m in meshes]
-    V, F = len(cameras), len(frames)
+    static = []
+    for m in meshes:
+        kw = {}
+        if m.texture is not None and m.uvs is not None:
+            uv = np.asarray(m.uvs, np.float32).copy()
+            uv[:, 1] = 1.0 - uv[:, 1]  # glTF (v down) -> pyrender (v up; it flips images on upload)
+            kw["texcoord_0"] = uv
+        if m.vertex_colors is not None:
+            vc = np.asarray(m.vertex_colors, np.float32)
+            if vc.shape[1] == 3:
+                vc = np.concatenate([vc, np.ones((len(vc), 1), np.float32)], 1)
+            kw["color_0"] = vc
+        static.append((np.asarray(m.faces, np.uint32), kw))
     images = np.zeros((V, F, h, w, 3), np.uint8)
     masks = np.zeros((V, F, h, w), bool)
-    flags_seg = pyrender.RenderFlags.SEG | pyrender.RenderFlags.SKIP_CULL_FACES
-    intensities = [lighting.light_for(c, centre)[1] for c in cameras]
     for fi in range(F):
         check(cancel)
-        prims = []
-        for k, (m, mat) in enumerate(zip(meshes, materials)):
-            kw = {}
-            if m.texture is not None and m.uvs is not None:
-                uv = np.asarray(m.uvs, np.float32).copy()
-                uv[:, 1] = 1.0 - uv[:, 1]  # glTF (v down) -> pyrender (v up; it flips images on upload)
-                kw["texcoord_0"] = uv
-            if m.vertex_colors is not None:
-                vc = np.asarray(m.vertex_colors, np.float32)
-                if vc.shape[1] == 3:
-                    vc = np.concatenate([vc, np.ones((len(vc), 1), np.float32)], 1)
-                kw["color_0"] = vc
-            prims.append(pyrender.Primitive(positions=verts_np[k][fi].astype(np.float32), normals=normals_np[k][fi],
-                                            indices=np.asarray(m.faces, np.uint32), material=mat, **kw))
+        prims = [pyrender.Primitive(positions=verts_np[k][fi].astype(np.float32), normals=normals_np[k][fi],
+                                    indices=idx, material=mat, **kw)
+                 for k, ((idx, kw), mat) in enumerate(zip(static, materials))]
         mesh_node = scene.add(pyrender.Mesh(prims))
-        for vi, cn in enumerate(cam_nodes):
-            scene.main_camera_node = cn
-            for li, ln in enumerate(light_nodes):
-                ln.light.intensity = intensities[li] if li == vi else 0.0
-            color, _ = r.render(scene, flags=pyrender.RenderFlags.SKIP_CULL_FACES)
-            images[vi, fi] = color
-            # silhouette: a single-sample (pixel centre) flat pass of the character alone
+        for vi in range(V):
+            use_view(scene, cam_nodes, light_node, vi)
+            rgba, _ = r.render(scene, flags=flags | pyrender.RenderFlags.RGBA)
+            a = rgba[..., 3]
+            # silhouette: a single-sample (pixel centre) flat pass (cheap: no shading, no resolve)
             seg, _ = r.render(scene, flags=flags_seg, seg_node_map={mesh_node: (255, 255, 255)})
             masks[vi, fi] = seg[..., 0] > 127
+            if floor_img is None:
+                images[vi, fi] = rgba[..., :3]
+            else:
+                # resolved = cov * char + (1 - cov) * white  ->  cov * char + (1 - cov) * floor
+                out = rgba[..., :3].astype(np.float32) + (1.0 - a[..., None].astype(np.float32) / 255.0) * (
+                    floor_img[vi] - 255.0)
+                images[vi, fi] = np.clip(out + 0.5, 0.0, 255.0).astype(np.uint8)
         scene.remove_node(mesh_node)
         report(progress, fi + 1, F)
     return {"images": images, "masks": masks, "joints": joints.numpy(), "floor": floor,

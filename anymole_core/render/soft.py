@@ -202,12 +202,13 @@ def srgb_to_linear(c: Tensor) -> Tensor:
     return torch.where(c >= 0.04045, ((c.clamp_min(0.0) + 0.055) / 1.055) ** 2.4, c / 12.92)
 
 
-def pbr_shade(albedo: Tensor, normal: Tensor, position: Tensor, eye: Tensor, light_pos: Tensor,
-              light_intensity: Tensor, ambient: float) -> Tensor:
-    """pyrender mesh.frag for a dielectric (metallic 0, roughness 1) under one point light + ambient.
+def pbr_terms(normal: Tensor, position: Tensor, eye: Tensor, light_pos: Tensor, light_intensity: Tensor,
+              ambient: float) -> tuple[Tensor, Tensor]:
+    """pyrender mesh.frag for a dielectric (metallic 0, roughness 1) under one point light + ambient,
+    split as linear colour = albedo * diffuse + specular (both [...,1]); the shading is linear in the
+    albedo, so the two geometric terms can be computed per vertex and interpolated (Gouraud).
 
-    All inputs broadcast [...,3] (light_intensity [...,1]); returns LINEAR colour (before the 1/2.2 gamma).
-    """
+    Inputs broadcast [...,3] (light_intensity [...,1])."""
     n = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     v = eye - position
     v = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
@@ -227,10 +228,20 @@ def pbr_shade(albedo: Tensor, normal: Tensor, position: Tensor, eye: Tensor, lig
     a2 = roughness ** 4
     denom = nh * nh * (a2 - 1.0) + 1.0
     D = a2 / (math.pi * denom * denom)
-    c_diff = albedo * (1.0 - 0.04)
-    radiance = light_intensity / dist2
-    brdf = (1.0 - F) * c_diff / math.pi + F * G * D / (4.0 * nl * nv + 0.001)
-    return nl * radiance * brdf + albedo * ambient
+    lit = nl * (light_intensity / dist2)
+    diffuse = lit * (1.0 - F) * (1.0 - f0) / math.pi + ambient
+    specular = lit * F * G * D / (4.0 * nl * nv + 0.001)
+    return diffuse, specular
+
+
+def pbr_shade(albedo: Tensor, normal: Tensor, position: Tensor, eye: Tensor, light_pos: Tensor,
+              light_intensity: Tensor, ambient: float) -> Tensor:
+    """pyrender mesh.frag for a dielectric (metallic 0, roughness 1) under one point light + ambient.
+
+    All inputs broadcast [...,3] (light_intensity [...,1]); returns LINEAR colour (before the 1/2.2 gamma).
+    """
+    diffuse, specular = pbr_terms(normal, position, eye, light_pos, light_intensity, ambient)
+    return albedo * diffuse + specular
 
 
 def to_display(linear: Tensor) -> Tensor:
@@ -245,12 +256,15 @@ class SoftSettings:
     """sigma_px: edge softness in pixels (0.5 level = the exact edge); radius: soft tails evaluated
     within radius * sigma pixels of contour triangles; gamma: an edge's soft tail blends over a
     surface only when nearer than it by gamma x the depth range of the drawn vertices; max_pairs:
-    limit on (pixel, triangle) pairs per call (memory guard)."""
+    limit on (pixel, triangle) pairs per call (memory guard); per_pixel_shading: evaluate the
+    lighting per pixel from interpolated normals (as pyrender does) instead of per vertex
+    (Gouraud: ~30 % faster at 320x512, colour within ~0.01 of per-pixel except on very coarse meshes)."""
 
     sigma_px: float = 0.7
     radius: float = 5.0
     gamma: float = 1e-2
     max_pairs: int = 60_000_000
+    per_pixel_shading: bool = False
 
 
 def _cross2(ax, ay, bx, by):
@@ -299,20 +313,26 @@ def _coverage_terms(tri_xy: Tensor, px: Tensor, py: Tensor, sil: Tensor):
 class Topology:
     """Edge adjacency of a mesh, welded by bind-pose position (UV seams are not silhouette edges).
     face_edges [Fc,3] edge ids of (ab, bc, ca); edge_faces [E,2] adjacent faces (-1: boundary or
-    non-manifold, always a silhouette)."""
+    non-manifold, always a silhouette). facing [Fc] (float or None): for a closed, consistently
+    wound mesh, s with "s * screen area > 0" meaning front-facing (0: cannot tell, draw both sides).
+    A ray from outside a closed surface first meets a front-facing triangle, so back-facing ones
+    can be skipped: they change neither the visible surface nor the outer silhouette."""
 
     face_edges: Tensor
     edge_faces: Tensor
+    facing: Optional[Tensor] = None
 
     @classmethod
     def of(cls, vertices: np.ndarray, faces: np.ndarray, device=None) -> "Topology":
         v = np.asarray(vertices, np.float64)
+        faces = np.asarray(faces, np.int64)
         scale = max(float(np.ptp(v, axis=0).max()) if len(v) else 1.0, 1e-12)
-        _, weld = np.unique(np.round(v / (scale * 1e-6)).astype(np.int64), axis=0, return_inverse=True)
+        _, first, weld = np.unique(np.round(v / (scale * 1e-6)).astype(np.int64), axis=0, return_index=True,
+                                   return_inverse=True)
         weld = weld.reshape(-1)
-        f = weld[np.asarray(faces, np.int64)]
-        pairs = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 1).reshape(-1, 2)
-        pairs.sort(1)
+        f = weld[faces]
+        directed = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 1).reshape(-1, 2)
+        pairs = np.sort(directed, 1)
         uniq, eid = np.unique(pairs, axis=0, return_inverse=True)
         eid = eid.reshape(-1)
         E = len(uniq)
@@ -321,11 +341,22 @@ class Topology:
         ef = np.full((E, 2), -1, np.int64)
         order = np.argsort(eid, kind="stable")
         starts = np.cumsum(cnt) - cnt
-        first = face_of[order[starts]]
+        first_f = face_of[order[starts]]
         second = face_of[order[np.minimum(starts + 1, len(order) - 1)]]
         ok = cnt == 2
-        ef[ok, 0], ef[ok, 1] = first[ok], second[ok]
-        return cls(torch.as_tensor(eid.reshape(-1, 3), device=device), torch.as_tensor(ef, device=device))
+        ef[ok, 0], ef[ok, 1] = first_f[ok], second[ok]
+        # closed and consistently wound: every edge has two faces that traverse it in opposite directions
+        facing = None
+        if len(f) and ok.all():
+            fwd = directed[:, 0] < directed[:, 1]
+            n_fwd = np.bincount(eid, weights=fwd.astype(np.float64), minlength=E)
+            if np.all(n_fwd == 1):
+                p = v[first][f]                                  # welded positions [Fc,3,3]
+                vol = float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum()) / 6.0
+                if abs(vol) > 1e-9 * scale ** 3:
+                    # outward winding is counter-clockwise in NDC (y up) = negative area in pixels (y down)
+                    facing = torch.full((len(f),), -1.0 if vol > 0 else 1.0, device=device)
+        return cls(torch.as_tensor(eid.reshape(-1, 3), device=device), torch.as_tensor(ef, device=device), facing)
 
     def silhouette_edges(self, orient: Tensor) -> Tensor:
         """[B,Fc,3] bool: is each face edge on the silhouette (adjacent faces face opposite ways)?
@@ -340,36 +371,40 @@ class Topology:
     @staticmethod
     def concatenate(parts: Sequence["Topology"], face_counts: Sequence[int]) -> "Topology":
         """One topology for meshes drawn together (face ids offset, no edges shared between meshes)."""
-        fe, ef, e_off, f_off = [], [], 0, 0
+        fe, ef, fc, e_off, f_off = [], [], [], 0, 0
         for t, nf in zip(parts, face_counts):
             fe.append(t.face_edges + e_off)
             ef.append(torch.where(t.edge_faces >= 0, t.edge_faces + f_off, t.edge_faces))
+            fc.append(t.facing if t.facing is not None else torch.zeros(int(nf), device=t.face_edges.device))
             e_off += t.edge_faces.shape[0]
             f_off += int(nf)
-        return Topology(torch.cat(fe), torch.cat(ef))
+        facing = torch.cat(fc) if any(t.facing is not None for t in parts) else None
+        return Topology(torch.cat(fe), torch.cat(ef), facing)
 
 
-def _box_pixels(x0: Tensor, y0: Tensor, x1: Tensor, y1: Tensor, chunk: int = 2_000_000):
+def _box_pixels(x0: Tensor, y0: Tensor, x1: Tensor, y1: Tensor, chunk: int = 1_000_000):
     """Yield (item index [P], px [P], py [P]) over the inclusive pixel boxes of items, in chunks."""
     bw = x1 - x0 + 1
     cnt = bw * (y1 - y0 + 1)
-    if len(cnt) == 0:
+    n = len(cnt)
+    if n == 0:
         return
     cum = torch.cumsum(cnt, 0)
-    total = int(cum[-1])
-    start = 0
+    # within-box offsets are split into (x, y) in floating point (exact below 2^24; integer
+    # division is several times slower on the CPU)
+    fdt = torch.float32 if int(cnt.max()) < 2 ** 22 else torch.float64
+    bwf = bw.to(fdt)
     lo = 0
-    n = len(cnt)
-    while lo < n and start < total:
+    while lo < n:
+        start = int(cum[lo - 1]) if lo else 0
         hi = int(torch.searchsorted(cum, torch.tensor(start + chunk, device=cum.device), right=True))
         hi = min(max(hi, lo + 1), n)
         c = cnt[lo:hi]
         item = torch.repeat_interleave(torch.arange(lo, hi, device=cnt.device), c)
-        first = cum[lo:hi] - c
-        k = torch.arange(start, int(cum[hi - 1]), device=cnt.device) - first[item - lo]
-        w = bw[item]
-        yield item, x0[item] + k % w, y0[item] + torch.div(k, w, rounding_mode="floor")
-        start = int(cum[hi - 1])
+        k = (torch.arange(start, int(cum[hi - 1]), device=cnt.device) - (cum - cnt).index_select(0, item)).to(fdt)
+        w = bwf.index_select(0, item)
+        qy = torch.floor((k + 0.5) / w)
+        yield item, x0.index_select(0, item) + (k - qy * w).long(), y0.index_select(0, item) + qy.long()
         lo = hi
 
 
@@ -378,10 +413,10 @@ class Visibility:
     """Non-differentiable visibility of B images of one mesh (flat pixel index p = b*H*W + y*W + x).
 
     front [B*H*W] long: the nearest triangle covering the pixel centre (-1: none); front_depth its view
-    depth; solid [B*H*W] bool: covered by a triangle without silhouette edges (coverage exactly 1);
-    alpha_pair / edge_pair [B*H*W] long: the contour pair of largest coverage (for alpha) and the pair
-    of largest coverage nearer than the visible surface (an occluding edge's tail), -1 when none;
-    pair_* the contour (pixel, triangle) pairs those index into.
+    depth; solid [B*H*W] bool: coverage exactly 1 (inside a triangle, farther than the soft radius
+    from its silhouette edges); alpha_pair / edge_pair [B*H*W] long: the contour pair of largest
+    coverage (for alpha) and the pair of largest coverage nearer than the visible surface (an
+    occluding edge's tail), -1 when none; pair_* the contour (pixel, triangle) pairs they index.
     """
 
     front: Tensor
@@ -396,117 +431,153 @@ class Visibility:
     pair_sil: Tensor
 
 
+def _triangle_table(txy: Tensor, tz: Tensor, sil: Tensor) -> Tensor:
+    """Per triangle [...,15]: barycentrics as planes in the pixel centre (x, y) (3 x-coefficients, 3
+    y-coefficients, 3 constants), 3 factors turning a barycentric into the distance (pixels) to the
+    opposite edge's line, and the plane of 1/z (perspective-correct depth is linear in screen space)."""
+    a, b, c = txy[..., 0, :], txy[..., 1, :], txy[..., 2, :]
+    area = _cross2(b[..., 0] - a[..., 0], b[..., 1] - a[..., 1], c[..., 0] - a[..., 0], c[..., 1] - a[..., 1])
+    inv_a = 1.0 / torch.where(area.abs() < 1e-12, torch.full_like(area, 1e-12), area)
+    cx, cy, cc, dist = [], [], [], []
+    for p0, p1 in ((b, c), (c, a), (a, b)):                  # barycentric of a, b, c (edges bc, ca, ab)
+        ex, ey = p1[..., 0] - p0[..., 0], p1[..., 1] - p0[..., 1]
+        # cross(p1 - p0, p - p0) = ex (py - p0y) - ey (px - p0x)
+        cx.append(-ey * inv_a)
+        cy.append(ex * inv_a)
+        cc.append((ey * p0[..., 0] - ex * p0[..., 1]) * inv_a)
+        dist.append(area.abs() / (ex * ex + ey * ey).sqrt().clamp_min(1e-12))
+    cx, cy, cc, dist = (torch.stack(v, -1) for v in (cx, cy, cc, dist))
+    iz = 1.0 / tz.clamp_min(1e-12)
+    izc = [(v * iz).sum(-1, keepdim=True) for v in (cx, cy, cc)]
+    return torch.cat([cx, cy, cc, dist] + izc, -1)
+
+
+def _planes(tab: Tensor, fx: Tensor, fy: Tensor, rows: tuple[int, int, int]) -> Tensor:
+    """Evaluate the plane rows (x-coefficient, y-coefficient, constant) of a gathered table [15,P]."""
+    return torch.addcmul(torch.addcmul(tab[rows[2]], tab[rows[0]], fx), tab[rows[1]], fy)
+
+
 def visibility(xy: Tensor, depth: Tensor, faces: Tensor, height: int, width: int, near: Tensor,
-               settings: SoftSettings, topology: Optional[Topology] = None) -> Visibility:
+               settings: SoftSettings, topology: Optional[Topology] = None, cull: bool = True) -> Visibility:
     """The z-buffer and the contour tails of B images (no gradients; see Visibility).
 
     xy [B,N,2] pixels, depth [B,N] view depth (> 0 in front), faces [Fc,3], near [B]. Without a
-    topology every edge counts as a silhouette edge."""
+    topology every edge counts as a silhouette edge. Coverage of a triangle at a pixel is
+    sigmoid(sd / sigma) with sd the signed distance to its silhouette edges (see _coverage_terms),
+    taken as exactly 1 / 0 beyond +-radius * sigma, so only pixels within that band of a contour
+    edge are evaluated softly.
+    """
     B, Fc = xy.shape[0], faces.shape[0]
     dev, dt = xy.device, xy.dtype
     HW = height * width
     npx = B * HW
     r = settings.radius * settings.sigma_px
+    big = torch.iinfo(torch.int64).max
     with torch.no_grad():
         xy, depth = xy.detach(), depth.detach()
         txy = xy[:, faces]                       # [B,Fc,3,2]
         tz = depth[:, faces]                     # [B,Fc,3]
-        a, b, c = txy[:, :, 0], txy[:, :, 1], txy[:, :, 2]
-        area = _cross2(b[..., 0] - a[..., 0], b[..., 1] - a[..., 1], c[..., 0] - a[..., 0], c[..., 1] - a[..., 1])
+        e1, e2 = txy[:, :, 1] - txy[:, :, 0], txy[:, :, 2] - txy[:, :, 0]
+        area = _cross2(e1[..., 0], e1[..., 1], e2[..., 0], e2[..., 1])
         orient = torch.sign(area) * (area.abs() > 1e-10)
         sil = torch.ones(B, Fc, 3, dtype=torch.bool, device=dev) if topology is None else topology.silhouette_edges(orient)
-        front_ok = (tz.min(-1).values > near[:, None]) & (orient != 0)
-        lo = txy.min(2).values
-        hi = txy.max(2).values
-        # --- z-buffer: pixel centres i + 0.5 inside the triangle -----------------------------------
+        drawn = (tz.min(-1).values > near[:, None]) & (orient != 0)
+        if cull and topology is not None and topology.facing is not None:
+            drawn &= orient * topology.facing.to(orient.dtype) >= 0     # skip back faces of closed meshes
+        table = _triangle_table(txy, tz, sil).reshape(B * Fc, 15)
+        # distance factors: silhouette edges (barycentric order bc, ca, ab) count, interior ones never
+        sil_b = sil[..., [1, 2, 0]].reshape(B * Fc, 3)
+        table[:, 9:12] = torch.where(sil_b, table[:, 9:12], torch.full_like(table[:, 9:12], 1e30))
+        table = table.T.contiguous()                         # [15, B*Fc]: gathered rows stay contiguous
+        lo, hi = txy.min(2).values, txy.max(2).values
+        # --- z-buffer over pixel centres i + 0.5 inside each triangle ---------------------------------
         x0 = torch.ceil(lo[..., 0] - 0.5).clamp_min(0).long()
         y0 = torch.ceil(lo[..., 1] - 0.5).clamp_min(0).long()
         x1 = torch.floor(hi[..., 0] - 0.5).clamp_max(width - 1).long()
         y1 = torch.floor(hi[..., 1] - 0.5).clamp_max(height - 1).long()
-        ok = front_ok & (x1 >= x0) & (y1 >= y0)
-        ids = torch.nonzero(ok.reshape(-1))[:, 0]
-        _check_pairs(((x1 - x0 + 1) * (y1 - y0 + 1)).reshape(-1)[ids], settings)
-        # per triangle: 3 edge functions (+ inside, scaled to barycentrics) and 1/z as planes in (x, y)
-        inv_a = 1.0 / torch.where(area.abs() < 1e-12, torch.full_like(area, 1e-12), area)
-        coef = []
-        for p0, p1 in ((b, c), (c, a), (a, b)):             # barycentric of a, b, c
-            ex, ey = p1[..., 0] - p0[..., 0], p1[..., 1] - p0[..., 1]
-            # cross(p1 - p0, p - p0) = ex (py - p0y) - ey (px - p0x)
-            coef.append(torch.stack([-ey * inv_a, ex * inv_a, (ey * p0[..., 0] - ex * p0[..., 1]) * inv_a], -1))
-        coef = torch.stack(coef, -2)                         # [B,Fc,3,3] bary = coef @ (x, y, 1)
-        iz = (coef * (1.0 / tz.clamp_min(1e-12))[..., None]).sum(-2)   # [B,Fc,3] 1/z plane
-        table = torch.cat([coef.reshape(B, Fc, 9), iz], -1).reshape(B * Fc, 12)
-        noncontour = ~sil.any(-1).reshape(-1)
-        zbuf = torch.full((npx,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=dev)
-        solid = torch.zeros(npx, dtype=torch.bool, device=dev)
-        for item, px, py in _box_pixels(x0.reshape(-1)[ids], y0.reshape(-1)[ids], x1.reshape(-1)[ids],
-                                        y1.reshape(-1)[ids]):
-            bf = ids[item]
-            t = table[bf]
+        ids = torch.nonzero((drawn & (x1 >= x0) & (y1 >= y0)).reshape(-1))[:, 0]
+        x0, y0, x1, y1 = (v.reshape(-1).index_select(0, ids) for v in (x0, y0, x1, y1))
+        _check_pairs((x1 - x0 + 1) * (y1 - y0 + 1), settings)
+        zbuf = torch.full((npx + 1,), big, dtype=torch.int64, device=dev)    # slot npx: discarded
+        solid = torch.zeros(npx + 1, dtype=torch.bool, device=dev)
+        soft_l = []
+        for item, px, py in _box_pixels(x0, y0, x1, y1):
+            bf = ids.index_select(0, item)
+            t = table.index_select(1, bf)
             fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
-            l0 = t[:, 0] * fx + t[:, 1] * fy + t[:, 2]
-            l1 = t[:, 3] * fx + t[:, 4] * fy + t[:, 5]
-            l2 = t[:, 6] * fx + t[:, 7] * fy + t[:, 8]
-            inside = (l0 >= 0) & (l1 >= 0) & (l2 >= 0)
-            izp = t[:, 9] * fx + t[:, 10] * fy + t[:, 11]
-            bf, px, py, izp = bf[inside], px[inside], py[inside], izp[inside]
-            pix = torch.div(bf, Fc, rounding_mode="floor") * HW + py * width + px
+            l0, l1, l2 = _planes(t, fx, fy, (0, 3, 6)), _planes(t, fx, fy, (1, 4, 7)), _planes(t, fx, fy, (2, 5, 8))
+            inside = torch.minimum(torch.minimum(l0, l1), l2) >= 0
+            izp = _planes(t, fx, fy, (12, 13, 14))
+            b_ = torch.div(bf, Fc, rounding_mode="floor")
+            pix = torch.where(inside, b_ * HW + py * width + px, npx)
             zbits = (1.0 / izp.clamp_min(1e-30)).to(torch.float32).view(torch.int32).to(torch.int64)
-            zbuf.scatter_reduce_(0, pix, (zbits << 32) | (bf % Fc), reduce="amin")
-            solid[pix[noncontour[bf]]] = True
-        covered = zbuf != torch.iinfo(torch.int64).max
-        front = torch.where(covered, zbuf & 0xFFFFFFFF, torch.full_like(zbuf, -1))
-        front_depth = torch.where(covered, (zbuf >> 32).to(torch.int32).view(torch.float32).to(dt),
-                                  torch.full((npx,), torch.inf, dtype=dt, device=dev))
-        # --- contour tails: triangles with a silhouette edge, boxes widened by the soft radius ------
-        cont = front_ok & sil.any(-1)
-        x0 = torch.floor(lo[..., 0] - r - 0.5).clamp_min(0).long()
-        y0 = torch.floor(lo[..., 1] - r - 0.5).clamp_min(0).long()
-        x1 = torch.floor(hi[..., 0] + r - 0.5).add(1).clamp_max(width - 1).long()
-        y1 = torch.floor(hi[..., 1] + r - 0.5).add(1).clamp_max(height - 1).long()
-        cont &= (x1 >= x0) & (y1 >= y0)
-        ids = torch.nonzero(cont.reshape(-1))[:, 0]
-        _check_pairs(((x1 - x0 + 1) * (y1 - y0 + 1)).reshape(-1)[ids], settings)
-        silf = sil.reshape(B * Fc, 3)
-        keep_l = []
-        for item, px, py in _box_pixels(x0.reshape(-1)[ids], y0.reshape(-1)[ids], x1.reshape(-1)[ids],
-                                        y1.reshape(-1)[ids]):
-            bf = ids[item]
-            t = table[bf]
+            zbuf.scatter_reduce_(0, pix, (zbits << 32) | (bf - b_ * Fc), reduce="amin")
+            # farther than r from every silhouette edge's line (hence from the edge): coverage 1;
+            # nearer: a soft pair (interior edges have distance factor 1e30)
+            dmin = torch.minimum(torch.minimum((l0 + 1e-12) * t[9], (l1 + 1e-12) * t[10]), (l2 + 1e-12) * t[11])
+            hard = dmin > r
+            solid[torch.where(hard, pix, npx)] = True
+            k = torch.nonzero(inside & ~hard)[:, 0]
+            soft_l.append(torch.stack([bf.index_select(0, k), px.index_select(0, k), py.index_select(0, k)], 0))
+        zbuf, solid = zbuf[:npx], solid[:npx]
+        covered = zbuf != big
+        front = torch.where(covered, zbuf & 0xFFFFFFFF, -1)
+        front_depth = torch.where(covered, (zbuf >> 32).to(torch.int32).view(torch.float32).to(dt), torch.inf)
+        # --- outside tails: pixels outside a triangle within r of one of its silhouette edges --------
+        seg = torch.stack([txy, txy[:, :, [1, 2, 0]]], 3)    # [B,Fc,3(ab,bc,ca),2(ends),2]
+        slo, shi = seg.min(3).values, seg.max(3).values      # [B,Fc,3,2]
+        x0 = torch.floor(slo[..., 0] - r - 0.5).add(1).clamp_min(0).long()
+        y0 = torch.floor(slo[..., 1] - r - 0.5).add(1).clamp_min(0).long()
+        x1 = torch.floor(shi[..., 0] + r - 0.5).clamp_max(width - 1).long()
+        y1 = torch.floor(shi[..., 1] + r - 0.5).clamp_max(height - 1).long()
+        use = drawn[..., None] & sil & (x1 >= x0) & (y1 >= y0)
+        ids = torch.nonzero(use.reshape(-1))[:, 0]           # (b*Fc + f)*3 + edge
+        x0, y0, x1, y1 = (v.reshape(-1).index_select(0, ids) for v in (x0, y0, x1, y1))
+        _check_pairs((x1 - x0 + 1) * (y1 - y0 + 1), settings)
+        ids = torch.div(ids, 3, rounding_mode="floor")
+        keep_l = soft_l
+        for item, px, py in _box_pixels(x0, y0, x1, y1):
+            bf = ids.index_select(0, item)
+            t = table.index_select(1, bf)
             fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
-            # barycentrics x 2*area = edge function; scaled by the edge length it is a line distance
-            l = torch.stack([t[:, 0] * fx + t[:, 1] * fy + t[:, 2], t[:, 3] * fx + t[:, 4] * fy + t[:, 5],
-                             t[:, 6] * fx + t[:, 7] * fy + t[:, 8]], -1)
-            g = t[:, [0, 3, 6]].square() + t[:, [1, 4, 7]].square()
-            dist = l * torch.rsqrt(g.clamp_min(1e-30))        # signed distance to each edge line
-            s = silf[bf][:, [1, 2, 0]]                         # bary of a <-> edge bc, etc.
-            keep = (dist > -r).all(-1) & ~((dist < 0) & ~s).any(-1)
-            keep_l.append(torch.stack([bf[keep], px[keep], py[keep]], 0))
+            l0, l1, l2 = _planes(t, fx, fy, (0, 3, 6)), _planes(t, fx, fy, (1, 4, 7)), _planes(t, fx, fy, (2, 5, 8))
+            # outside, within r of the silhouette edge lines, not beyond an interior edge (-1e30 x)
+            dmin = torch.minimum(torch.minimum((l0 + 1e-12) * t[9], (l1 + 1e-12) * t[10]), (l2 + 1e-12) * t[11])
+            k = torch.nonzero((dmin > -r) & (torch.minimum(torch.minimum(l0, l1), l2) < 0))[:, 0]
+            keep_l.append(torch.stack([bf.index_select(0, k), px.index_select(0, k), py.index_select(0, k)], 0))
         kp = torch.cat(keep_l, 1) if keep_l else torch.zeros(3, 0, dtype=torch.long, device=dev)
         bf, px, py = kp[0], kp[1], kp[2]
         bi = torch.div(bf, Fc, rounding_mode="floor")
         f = bf - bi * Fc
-        sil_p = silf[bf]
-        sd, bary, _ = _coverage_terms(txy.reshape(B * Fc, 3, 2)[bf], px.to(dt) + 0.5, py.to(dt) + 0.5, sil_p)
-        cover = torch.sigmoid(sd.clamp(-60.0 * settings.sigma_px, 60.0 * settings.sigma_px) / settings.sigma_px)
+        sil_p = sil.reshape(B * Fc, 3).index_select(0, bf)
+        fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
+        sd, _, _ = _coverage_terms(txy.reshape(B * Fc, 3, 2).index_select(0, bf), fx, fy, sil_p)
+        cover = soft_cover(sd, settings)
         pix = bi * HW + py * width + px
-        P = len(pix)
-        pid = torch.arange(P, device=dev)
-        q = (cover.clamp(0, 1) * (2 ** 30)).to(torch.int64) << 32
+        key = ((cover * (2 ** 30)).to(torch.int64) << 32) | torch.arange(len(pix), device=dev)
         alpha_key = torch.full((npx,), -1, dtype=torch.int64, device=dev)
-        alpha_key.scatter_reduce_(0, pix, q | pid, reduce="amax")
-        # plane depth of the pair's triangle at the pixel (unclamped barycentrics), for occlusion
-        izp = (table[bf, 9] * (px.to(dt) + 0.5) + table[bf, 10] * (py.to(dt) + 0.5) + table[bf, 11])
+        alpha_key.scatter_reduce_(0, pix, key, reduce="amax")
+        # an occluding edge: the pair's triangle plane (extended to the pixel) nearer than the visible
+        # surface by a margin, or nothing visible there at all
+        zp = 1.0 / _planes(table.index_select(1, bf), fx, fy, (12, 13, 14)).clamp_min(1e-30)
         zspan = float(depth.max() - depth.min()) if depth.numel() else 1.0
-        zp = 1.0 / izp.clamp_min(1e-30)
         fr = front[pix]
         eligible = (fr < 0) | ((zp < front_depth[pix] - settings.gamma * max(zspan, 1e-9)) & (fr != f))
-        edge_key = torch.full((npx,), -1, dtype=torch.int64, device=dev)
-        edge_key.scatter_reduce_(0, pix[eligible], (q | pid)[eligible], reduce="amax")
-        alpha_pair = torch.where(alpha_key >= 0, alpha_key & 0xFFFFFFFF, alpha_key)
-        edge_pair = torch.where(edge_key >= 0, edge_key & 0xFFFFFFFF, edge_key)
+        eligible &= key >= 1 << 32                          # coverage > 0
+        edge_key = torch.full((npx + 1,), -1, dtype=torch.int64, device=dev)
+        edge_key.scatter_reduce_(0, torch.where(eligible, pix, npx), key, reduce="amax")
+        edge_key = edge_key[:npx]
+        alpha_pair = torch.where(alpha_key >= 1 << 32, alpha_key & 0xFFFFFFFF, -1)
+        edge_pair = torch.where(edge_key >= 0, edge_key & 0xFFFFFFFF, -1)
     return Visibility(front=front, front_depth=front_depth, solid=solid, alpha_pair=alpha_pair, edge_pair=edge_pair,
                       pair_face=f, pair_batch=bi, pair_px=px, pair_py=py, pair_sil=sil_p)
+
+
+def soft_cover(sd: Tensor, settings: SoftSettings) -> Tensor:
+    """Coverage from the signed distance: sigmoid(sd / sigma) within +-radius * sigma, 1 / 0 beyond."""
+    r = settings.radius * settings.sigma_px
+    c = torch.sigmoid(sd.clamp(-r, r) / settings.sigma_px)
+    return torch.where(sd > r, torch.ones_like(c), torch.where(sd < -r, torch.zeros_like(c), c))
 
 
 def _check_pairs(counts: Tensor, settings: SoftSettings) -> None:
@@ -516,9 +587,10 @@ def _check_pairs(counts: Tensor, settings: SoftSettings) -> None:
                            "render fewer frames at once or a smaller size")
 
 
-def _perspective_bary(fxy: Tensor, fz: Tensor, px: Tensor, py: Tensor) -> Tensor:
-    """Perspective-correct barycentrics [P,3] of pixel centres in triangles fxy [P,3,2] (clamped to
-    the triangle, so a pixel outside takes the attributes of the nearest point of the triangle)."""
+def _perspective_bary(fxy: Tensor, inv_z: Tensor, px: Tensor, py: Tensor) -> Tensor:
+    """Perspective-correct barycentrics [P,3] of pixel centres in triangles fxy [P,3,2] with vertex
+    inverse depths inv_z [P,3] (clamped to the triangle: a pixel outside takes the attributes of
+    the triangle's edge)."""
     ax, ay = fxy[:, 0, 0], fxy[:, 0, 1]
     bx, by = fxy[:, 1, 0], fxy[:, 1, 1]
     cx, cy = fxy[:, 2, 0], fxy[:, 2, 1]
@@ -527,44 +599,50 @@ def _perspective_bary(fxy: Tensor, fz: Tensor, px: Tensor, py: Tensor) -> Tensor
     la = _cross2(bx - px, by - py, cx - px, cy - py) / safe
     lb = _cross2(cx - px, cy - py, ax - px, ay - py) / safe
     bc = torch.stack([la, lb, 1.0 - la - lb], -1).clamp(0.0, 1.0)
-    inv = bc / fz
+    inv = bc * inv_z
     return inv / inv.sum(-1, keepdim=True).clamp_min(1e-30)
 
 
+#: sub-pixel sample positions of 4x multisampling (the standard rotated grid), as GL resolves them
+MSAA4 = ((0.375, 0.125), (0.875, 0.375), (0.125, 0.625), (0.625, 0.875))
+
+
 def floor_background(floor: Optional[Floor], cameras: Sequence[Camera], centre: np.ndarray, lighting: Lighting,
-                     dtype=torch.float32, device=None) -> Tensor:
-    """[V,H,W,3] display-space background: the lit checkerboard floor by ray casting, white elsewhere."""
+                     dtype=torch.float32, device=None, samples: Sequence[tuple[float, float]] = MSAA4) -> Tensor:
+    """[V,H,W,3] display-space background: the lit checkerboard floor by ray casting, white elsewhere,
+    averaged over `samples` sub-pixel positions (as the GL render's multisample resolve does)."""
     H, W = cameras[0].height, cameras[0].width
     out = []
     for cam in cameras:
-        img = torch.ones(H, W, 3, dtype=torch.float64)
-        if floor is not None:
-            fx, fy, cx, cy = cam.intrinsics()
-            xs = (torch.arange(W, dtype=torch.float64) + 0.5 - cx) / fx
-            ys = -(torch.arange(H, dtype=torch.float64) + 0.5 - cy) / fy
+        if floor is None:
+            out.append(torch.ones(H, W, 3, dtype=torch.float64))
+            continue
+        acc = torch.zeros(H, W, 3, dtype=torch.float64)
+        fx, fy, cx, cy = cam.intrinsics()
+        c2w = torch.as_tensor(np.array(cam.camera_to_world))
+        eye = c2w[:3, 3]
+        lp, li = lighting.light_for(cam, centre)
+        he = floor.half_extent
+        for ox, oy in samples:
+            xs = (torch.arange(W, dtype=torch.float64) + ox - cx) / fx
+            ys = -(torch.arange(H, dtype=torch.float64) + oy - cy) / fy
             dirs_c = torch.stack(torch.broadcast_tensors(xs[None, :], ys[:, None], -torch.ones(H, W, dtype=torch.float64)), -1)
-            c2w = torch.as_tensor(cam.camera_to_world)
             dirs = dirs_c @ c2w[:3, :3].T
-            eye = c2w[:3, 3]
             t = (floor.y - eye[1]) / torch.where(dirs[..., 1].abs() < 1e-12, torch.full_like(dirs[..., 1], 1e-12), dirs[..., 1])
-            hit = eye + t[..., None] * dirs
-            depth = t  # along the unit-z camera ray, so t is the view depth
-            he = floor.half_extent
-            inside = ((t > cam.near) & (depth < cam.far) & ((hit[..., 0] - floor.cx).abs() <= he)
+            hit = eye + t[..., None] * dirs   # t is the view depth (unit-z camera rays)
+            inside = ((t > cam.near) & (t < cam.far) & ((hit[..., 0] - floor.cx).abs() <= he)
                       & ((hit[..., 2] - floor.cz).abs() <= he))
             i = torch.floor((hit[..., 0] - floor.cx + he) / floor.square)
             k = torch.floor((hit[..., 2] - floor.cz + he) / floor.square)
             light_sq = ((i + k) % 2 == 0)[..., None]
             alb = torch.where(light_sq, torch.tensor(floor.light, dtype=torch.float64),
                               torch.tensor(floor.dark, dtype=torch.float64))
-            lp, li = lighting.light_for(cam, centre)
             n = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64).expand_as(hit)
             lin = pbr_shade(alb, n, hit, eye, torch.as_tensor(lp), torch.tensor([li], dtype=torch.float64),
                             lighting.ambient)
-            img = torch.where(inside[..., None], to_display(lin), img)
-        out.append(img)
+            acc += torch.where(inside[..., None], to_display(lin), torch.ones_like(lin))
+        out.append(acc / len(samples))
     return torch.stack(out).to(dtype=dtype, device=device)
-
 
 
 @dataclass
@@ -603,6 +681,10 @@ class SoftRenderer:
         self.faces = torch.cat([s.faces + int(o) for s, o in zip(self.surfaces, self._v_off)])
         self.topology = Topology.concatenate([Topology.of(s.mesh.vertices, s.mesh.faces, device) for s in self.surfaces], nf)
         self.face_color = torch.cat([s.base_color.expand(n, 3) for s, n in zip(self.surfaces, nf)])
+        self.uvs = None
+        if any(s.texture is not None for s in self.surfaces):
+            self.uvs = torch.cat([s.uvs if s.texture is not None else torch.zeros(n, 2, dtype=dtype, device=device)
+                                  for s, n in zip(self.surfaces, nv)])
         self.has_vcol = any(s.vertex_colors is not None for s in self.surfaces)
         self.vcol = torch.cat([s.vertex_colors if s.vertex_colors is not None
                                else torch.ones(n, 3, dtype=dtype, device=device) for s, n in zip(self.surfaces, nv)])
@@ -645,8 +727,7 @@ class SoftRenderer:
         spx, spy = vis.pair_px[sel].to(dt) + 0.5, vis.pair_py[sel].to(dt) + 0.5
         s_xy = xy[sb[:, None], self.faces[sf]]
         sd, _, _ = _coverage_terms(s_xy, spx, spy, vis.pair_sil[sel])
-        sig = self.settings.sigma_px
-        cover = torch.sigmoid(sd.clamp(-60.0 * sig, 60.0 * sig) / sig)
+        cover = soft_cover(sd, self.settings)
         cov_a, cov_e = cover[:len(a_pix)], cover[len(a_pix):]
         alpha = vis.solid.to(dt).index_put((a_pix,), cov_a)
         # shading: the front triangle at covered pixels, the edge pair's triangle at edge pixels
@@ -656,9 +737,9 @@ class SoftRenderer:
         fpy = torch.div(rem, W, rounding_mode="floor")
         fpx = rem - fpy * W
         nE = len(e_pix)
-        cols = self._shade(torch.cat([fb, sb[len(a_pix):]]), torch.cat([vis.front[f_pix], sf[len(a_pix):]]),
-                           torch.cat([fpx.to(dt) + 0.5, spx[len(a_pix):]]), torch.cat([fpy.to(dt) + 0.5, spy[len(a_pix):]]),
-                           xy, z, vw, F)
+        attr = self._vertex_attributes(xy, z, vw, F)
+        cols = self._shade(attr, torch.cat([fb, sb[len(a_pix):]]), torch.cat([vis.front[f_pix], sf[len(a_pix):]]),
+                           torch.cat([fpx.to(dt) + 0.5, spx[len(a_pix):]]), torch.cat([fpy.to(dt) + 0.5, spy[len(a_pix):]]))
         c_front, c_edge = cols[:len(f_pix)], cols[len(f_pix):]
         surf = torch.zeros(npx, 3, dtype=dt, device=dev).index_put((f_pix,), c_front)
         if nE:
@@ -678,38 +759,59 @@ class SoftRenderer:
             jxy, jd = project_points(joints[None].to(self.dtype), w2c, proj, W, H)
         return SoftRender(rgb=rgb, silhouette=alpha, joints_px=jxy, joints_ndc_depth=jd)
 
-    def _shade(self, batch: Tensor, face: Tensor, px: Tensor, py: Tensor, xy: Tensor, z: Tensor, vw: Tensor,
-               F: int) -> Tensor:
+    def _vertex_attributes(self, xy: Tensor, z: Tensor, vw: Tensor, F: int) -> Tensor:
+        """Per image and vertex [B,N,C]: pixel x, y, 1/z, then the shading terms (diffuse, specular;
+        Gouraud: per vertex), UVs and vertex colours where present; gathered once per pixel."""
+        V = len(self.cameras)
+        cols = [xy, (1.0 / z.clamp_min(1e-12))[..., None]]
+        if self.shade:
+            normals = vertex_normals(vw, self.faces)                       # [F,N,3]
+            if self.settings.per_pixel_shading:
+                cols += [normals.repeat(V, 1, 1), vw.repeat(V, 1, 1)]
+            else:
+                diffuse, specular = pbr_terms(normals[None], vw[None], self.eyes[:, None, None],
+                                              self.light_pos[:, None, None], self.light_int[:, None, None],
+                                              self.lighting.ambient)          # [V,F,N,1]
+                cols += [diffuse.reshape(V * F, -1, 1), specular.reshape(V * F, -1, 1)]
+        if self.uvs is not None:
+            cols.append(self.uvs.expand(V * F, -1, 2))
+        if self.has_vcol:
+            cols.append(self.vcol.expand(V * F, -1, 3))
+        return torch.cat(cols, -1)
+
+    def _shade(self, attr: Tensor, batch: Tensor, face: Tensor, px: Tensor, py: Tensor) -> Tensor:
         """Display-space colour [P,3] of triangle `face` of image `batch` at pixel centres (px, py)."""
         fv = self.faces[face]                                  # [P,3]
-        bi = batch[:, None]
-        bary = _perspective_bary(xy[bi, fv], z[bi, fv], px, py)[..., None]   # [P,3,1]
+        g = attr[batch[:, None], fv]                           # [P,3,C]
+        bary = _perspective_bary(g[..., 0:2], g[..., 2], px, py)[..., None]   # [P,3,1] (g[...,2] = 1/z)
+        val = (bary * g[..., 3:]).sum(1)                       # [P,C-3] interpolated attributes
         albedo = self.face_color[face]
-        for k, s in enumerate(self.surfaces):
-            if s.texture is None:
-                continue
-            lo, hi = int(self._f_off[k]), int(self._f_off[k + 1])
-            m = torch.nonzero((face >= lo) & (face < hi))[:, 0]
-            if len(m) == 0:
-                continue
-            uv = (bary[m] * s.uvs[fv[m] - int(self._v_off[k])]).sum(1)
-            uv = uv - torch.floor(uv.detach())                  # GL_REPEAT
-            grid = (uv * 2.0 - 1.0)[None, None]                 # v down = grid y down (glTF convention)
-            tex = torch.nn.functional.grid_sample(s.texture, grid, mode="bilinear", align_corners=False)
-            albedo = albedo.index_put((m,), albedo[m] * srgb_to_linear(tex[0, :, 0].T))
-        if not self.shade:
-            lin = albedo
-        else:
-            frame = batch % F
-            view = torch.div(batch, F, rounding_mode="floor")
-            normals = vertex_normals(vw, self.faces)            # [F,N,3]
-            fr = frame[:, None]
-            pos = (bary * vw[fr, fv]).sum(1)
-            nrm = (bary * normals[fr, fv]).sum(1)
-            lin = pbr_shade(albedo, nrm, pos, self.eyes[view], self.light_pos[view], self.light_int[view],
-                            self.lighting.ambient)
+        c = 0
+        if self.shade and self.settings.per_pixel_shading:
+            view = torch.div(batch, attr.shape[0] // len(self.cameras), rounding_mode="floor")   # b = view * F + frame
+            diffuse, specular = pbr_terms(val[:, 0:3], val[:, 3:6], self.eyes[view], self.light_pos[view],
+                                          self.light_int[view], self.lighting.ambient)
+            c = 6
+        elif self.shade:
+            diffuse, specular = val[:, 0:1], val[:, 1:2]
+            c = 2
+        if self.uvs is not None:
+            uv = val[:, c:c + 2]
+            c += 2
+            for k, s in enumerate(self.surfaces):
+                if s.texture is None:
+                    continue
+                lo, hi = int(self._f_off[k]), int(self._f_off[k + 1])
+                m = torch.nonzero((face >= lo) & (face < hi))[:, 0] if len(self.surfaces) > 1 else None
+                u = uv if m is None else uv[m]
+                u = u - torch.floor(u.detach())                 # GL_REPEAT
+                grid = (u * 2.0 - 1.0)[None, None]               # v down = grid y down (glTF convention)
+                tex = srgb_to_linear(torch.nn.functional.grid_sample(s.texture, grid, mode="bilinear",
+                                                                     align_corners=False)[0, :, 0].T)
+                albedo = albedo * tex if m is None else albedo.index_put((m,), albedo[m] * tex)
+        lin = albedo * diffuse + specular if self.shade else albedo
         if self.has_vcol:
-            lin = lin * (bary * self.vcol[fv]).sum(1)
+            lin = lin * val[:, c:c + 3]
         return to_display(lin)
 
 

@@ -60,7 +60,8 @@ def forward_kinematics(
     Matrices: one pass over joints in order (parents first), each step batched over all leading dims,
     so the cost grows with J only, not with the number of frames. Global quaternions: one product
     per hierarchy level (a 65-joint humanoid has ~12), which is where the per-joint pass spent most
-    of its small kernels. root_transform (4x4) places the roots.
+    of its small kernels. root_transform (4x4, rigid) places the roots; its rotation is part of the
+    global quaternions too.
     """
     parents = [int(p) for p in np.asarray(parents).reshape(-1)]
     q = quat_normalize(rotations)

@@ -17,7 +17,7 @@ from ..errors import AnymoleError
 
 def _ro(a: np.ndarray) -> np.ndarray:
     """Make an array read-only so a handle shared by several nodes cannot be edited in place."""
-    a = np.asarray(a)
+    a = np.array(a)  # a private copy: never freeze the caller's array
     a.setflags(write=False)
     return a
 

@@ -12,7 +12,7 @@ from anymole_core.estimator.head import (
     EstimatorConfig, JointEstimator, sample_at_pixels, soft_argmax,
 )
 from anymole_core.estimator.train import (
-    estimator_loss, load_head, read_head_config, save_head, shift_batch, train_estimator,
+    estimator_loss, heatmap_loss, load_head, resize_training_set, read_head_config, save_head, shift_batch, train_estimator,
 )
 
 HW = (56, 84)
@@ -121,6 +121,14 @@ def test_shift_augmentation_moves_targets_with_pixels():
     assert torch.equal(s_t[..., 2], t[..., 2])
 
 
+def test_resize_training_set_scales_pixels_exactly():
+    img, t = dot_images(2, 2, hw=(40, 60), seed=4)
+    r_img, r_t = resize_training_set(img, t, (20, 90))
+    assert r_img.shape == (2, 20, 90, 3)
+    assert torch.allclose(r_t[..., 0], t[..., 0] * 1.5) and torch.allclose(r_t[..., 1], t[..., 1] * 0.5)
+    assert torch.equal(r_t[..., 2], t[..., 2])
+
+
 def test_loss_is_weighted_per_sample_and_scales_depth():
     p = torch.zeros(2, 1, 3)
     t = torch.zeros(2, 1, 3)
@@ -128,6 +136,19 @@ def test_loss_is_weighted_per_sample_and_scales_depth():
     t[1, 0, 0] = 1.0
     l = estimator_loss(p, t, torch.tensor([3.0, 1.0]), 100)
     assert math.isclose(l.item(), (3 * 25 / 3 + 1 * 1 / 3) / 4, rel_tol=1e-6)
+
+
+def test_heatmap_loss_is_lowest_at_the_target():
+    h, w = 20, 30
+    xy = torch.tensor([[[10.5, 6.5]]])
+    xs, ys = torch.arange(w) + 0.5, torch.arange(h) + 0.5
+    def peak(cx, cy):
+        return (-((xs[None, :] - cx) ** 2 + (ys[:, None] - cy) ** 2) / 8.0)[None, None]
+    one = torch.ones(1)
+    at = heatmap_loss(peak(10.5, 6.5), xy, one, 2.0)
+    off = heatmap_loss(peak(13.5, 6.5), xy, one, 2.0)
+    flat = heatmap_loss(torch.zeros(1, 1, h, w), xy, one, 2.0)
+    assert at < off < flat
 
 
 def test_saved_head_reloads_to_identical_outputs(tmp_path):
@@ -165,12 +186,15 @@ def test_training_on_dots_reduces_loss_a_lot():
     j = 2
     img, t = dot_images(64, j, seed=1)
     m = JointEstimator(small_cfg(j))
+    before = (m.predict(img)[..., :2] - t[..., :2]).norm(dim=-1).mean()
     calls = []
     m, curve = train_estimator(m, img, t, torch.ones(64), steps=60, batch=16, lr=3e-3, shift_px=0,
                                jitter=0.0, progress=lambda d, n: calls.append((d, n)))
     assert calls[-1] == (60, 60) and len(curve) == 60
     first, last = sum(curve[:5]) / 5, sum(curve[-5:]) / 5
-    assert last < 0.2 * first, (first, last)
+    after = (m.predict(img)[..., :2] - t[..., :2]).norm(dim=-1).mean()
+    assert last < 0.3 * first, (first, last)
+    assert after < 0.3 * before, (before, after)
     assert not m.training
 
 

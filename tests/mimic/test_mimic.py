@@ -81,7 +81,7 @@ def test_one_gap_recovers_known_motion(setup):
     1.5 % of the character size (mean) at the video frames, and < 1/3 of interpolation's error."""
     task, cam, times, tg = setup
     one = Task(task.character, task.motion, n_context=21, keyframes=(30,))
-    cfg = MimicConfig(w_root=0.0, w_rot=0.0, w_image=0.0, iterations=300, smooth_sigma=0.0)
+    cfg = MimicConfig(w_root=0.0, w_rot=0.0, w_image=0.0, iterations=300, smooth_sigma=0.0, lr_max=2e-3)
     m = mimic_motion(one, None, times, cam, targets=tg, config=cfg)
     video = [f for f in one.generated_frames if f % 2 == 0]  # 15 fps video -> even 30 fps frames
     pt, pm, pi = _pos(one, one.motion), _pos(one, m), _pos(one, interpolate(one))
@@ -198,16 +198,16 @@ def test_objects_optimise_positions_only(setup):
     tg = S.projected_targets(task, times, cam)
     m = mimic_motion(task, None, times, cam, targets=tg, config=FAST.with_(smooth_sigma=0.0))
     gen = task.generated_frames
-    a, b = task.gaps()[0]
-    # rotations are never optimised: the first video frame of the gap keeps keyframe a's rotations
-    assert np.allclose(m.rotations[a + 2], task.motion.rotations[a])
+    # rotations are never optimised: with the "carry" init they are the keyframes' interpolation
+    assert np.allclose(m.rotations[gen], interpolate(task).rotations[gen], atol=1e-6)
     assert not np.allclose(m.translations[gen, 0], interpolate(task).translations[gen, 0])
 
 
-@pytest.mark.parametrize("kind", ["quaternion", "rot6d"])
+@pytest.mark.parametrize("kind", ["axis_angle_delta", "rot6d", "paper"])
 def test_other_parameterisations_run(setup, kind):
     task, cam, times, tg = setup
-    m = mimic_motion(task, None, times, cam, targets=tg, config=FAST.with_(parameterisation=kind))
+    cfg = FAST.with_(parameterisation=kind) if kind != "paper" else MimicConfig.paper().with_(iterations=25)
+    m = mimic_motion(task, None, times, cam, targets=tg, config=cfg)
     assert np.array_equal(m.rotations[task.known_frames], task.motion.rotations[task.known_frames])
     gen = task.generated_frames
     pt, pm, pi = _pos(task, task.motion), _pos(task, m), _pos(task, interpolate(task))

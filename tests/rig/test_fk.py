@@ -187,3 +187,13 @@ def test_rigid_skinning_matches_fk():
     v = linear_blend_skinning(torch.as_tensor(verts), 0.5 * w + 0.5 * w.roll(1, dims=1),
                               global_transforms(fk), torch.tensor(ib))
     assert torch.isfinite(v).all() and v.shape == (T, 15, 3)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    rot, tr = _pose((8,), dtype=torch.float32)
+    cpu = forward_kinematics(PARENTS, rot, tr)
+    gpu = forward_kinematics(PARENTS, rot.cuda(), tr.cuda(), torch.ones(len(PARENTS), 3, device="cuda"))
+    assert gpu.positions.is_cuda and gpu.rotations.is_cuda
+    assert torch.allclose(gpu.positions.cpu(), cpu.positions, atol=1e-5)
+    assert torch.allclose(gpu.rotations.cpu(), cpu.rotations, atol=1e-5)

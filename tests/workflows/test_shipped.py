@@ -1,0 +1,101 @@
+"""Every shipped workflow runs headless (UI and API formats) and writes what it promises."""
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from anymole_core.errors import ModelFileMissing
+from anymole_core.graph.runner import default_registry, run_workflow
+from anymole_core.graph.workflow import ui_to_api
+from anymole_core.graph.validate import validate
+from anymole_core.graph.workflow import load_workflow
+
+ROOT = Path(__file__).resolve().parents[2]
+WF = ROOT / "workflows"
+SHIPPED = sorted(p.stem for p in WF.glob("*.json"))
+
+# Makes the pipeline workflows quick enough for the default suite (same graph, fewer steps, smaller images).
+FAST = {
+    "3.height": 64, "3.width": 96, "4.height": 64, "4.width": 96,
+    "5.steps": 2, "5.batch_size": 1, "6.steps": 2, "7.steps": 2,
+    "8.steps": 4, "8.synthetic_poses": 0, "8.batch": 8, "9.iterations": 2, "16.stride": 10,
+}
+
+
+def fast_overrides(name):
+    wf = json.loads((WF / f"{name}.json").read_text())
+    ids = {str(n["id"]) for n in wf["nodes"]}
+    return {k: v for k, v in FAST.items() if k.split(".")[0] in ids}
+
+
+@pytest.fixture(autouse=True)
+def _cache_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("ANYMOLE_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("ANYMOLE_HEADLESS", "1")
+
+
+def test_expected_workflows_are_shipped():
+    assert {"anymole_full", "anymole_cpu_tiny", "anymole_oracle", "baseline_compare", "two_balls"} <= set(SHIPPED)
+    # the template browser folder shows the same files
+    ex = ROOT / "example_workflows"
+    assert sorted(p.name for p in ex.glob("*.json")) == sorted(p.name for p in WF.glob("*.json"))
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_every_workflow_validates_in_both_formats(name):
+    reg = default_registry()
+    ui = json.loads((WF / f"{name}.json").read_text())
+    assert ui["version"] == 0.4 and ui["groups"], "UI format with stage groups"
+    validate(load_workflow(ui, reg), reg)
+    api = ui_to_api(ui, reg)
+    validate(load_workflow(api, reg), reg)
+
+
+def _files(res, suffix):
+    return [p for p in res.files if p.suffix == suffix]
+
+
+def test_baseline_compare_both_formats(tmp_path):
+    reg = default_registry()
+    ui = json.loads((WF / "baseline_compare.json").read_text())
+    r1 = run_workflow(ui, tmp_path / "ui")
+    r2 = run_workflow(ui_to_api(ui, reg), tmp_path / "api")
+    for r in (r1, r2):
+        assert len(_files(r, ".bvh")) == 1 and len(_files(r, ".glb")) == 1 and len(_files(r, ".json")) == 2
+        metrics = [json.loads(p.read_text()) for p in _files(r, ".json")]
+        assert {m["label"] for m in metrics} == {"interpolation", "zero-velocity"}
+        assert all(m["l2p_joint"] > 0 and m["num_scored_frames"] == 116 for m in metrics)
+    a = json.loads(_files(r1, ".json")[0].read_text())
+    b = json.loads(_files(r2, ".json")[0].read_text())
+    assert a["l2q_joint"] == b["l2q_joint"]
+
+
+@pytest.mark.parametrize("name", ["anymole_cpu_tiny", "two_balls", "anymole_oracle"])
+def test_pipeline_workflows_run_end_to_end(name, tmp_path):
+    res = run_workflow(WF / f"{name}.json", tmp_path, fast_overrides(name))
+    glb, bvh = _files(res, ".glb"), _files(res, ".bvh")
+    assert len(glb) == 1 and len(bvh) == 1 and glb[0].stat().st_size > 1000
+    metrics = [json.loads(p.read_text()) for p in _files(res, ".json")]
+    assert len(metrics) == 2 and all("l2q_joint" in m for m in metrics)
+    # previews were written (animated WebP of renders, videos, mimic result)
+    assert any(p.suffix == ".webp" for p in res.files) or any(
+        f.suffix == ".webp" for f in tmp_path.rglob("*.webp"))
+    motion = res.output("9", 0)
+    task = res.output("2", 0)
+    import numpy as np
+    for k in task.keyframes:
+        assert np.array_equal(motion.rotations[k], task.motion.rotations[k])
+    if name != "anymole_oracle":
+        assert "SMOKE" in json.loads((WF / f"{name}.json").read_text())["extra"]["anymole"]["description"]
+
+
+def test_full_workflow_needs_model_files_and_writes_nothing(tmp_path, monkeypatch):
+    monkeypatch.setenv("ANYMOLE_MODELS_DIR", str(tmp_path / "models"))
+    out = tmp_path / "out"
+    with pytest.raises(Exception) as exc:
+        run_workflow(WF / "anymole_full.json", out)
+    msg = str(exc.value)
+    assert "model.ckpt" in msg and "models" in msg
+    assert not any(p.suffix in (".glb", ".bvh", ".json") for p in out.rglob("*"))
