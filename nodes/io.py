@@ -68,6 +68,7 @@ class SaveMotion:
         paths = _comfy.save_paths(filename_prefix, exts)
         written = {}
         for ext, p in zip(exts, paths):
+            p.parent.mkdir(parents=True, exist_ok=True)
             save_motion(p, character, motion)
             written[ext] = _comfy.output_relpath(p)
         lines = [f"saved {v}" for v in written.values()]

@@ -1,19 +1,26 @@
 """Differentiable renderer in pure torch, under the same camera, lighting and floor as the GL renderer.
 
-Choice: a soft rasteriser of the skinned TRIANGLES (SoftRas-style), not Gaussians on the surface.
-- Silhouettes: a triangle's coverage is sigmoid(signed pixel distance / sigma), so the 0.5 level set
-  is the exact triangle edge: the soft silhouette agrees with pyrender's to IoU ~0.98+, which
-  Gaussian splats (blobby edges, need many splats per triangle) do not reach without tuning per mesh.
-- Colours: barycentric, perspective-correct interpolation of the same vertex attributes pyrender
-  uses (base colour, vertex colours, UV textures, vertex normals) and the same PBR shading formula
-  (pyrender's mesh.frag, metallic 0), so the colour images are directly comparable to RenderMultiView.
-- Cost: (triangle, pixel) pairs are enumerated only inside each triangle's pixel box widened by the
-  soft radius, and pairs further than the radius are dropped before the differentiable pass, so work
-  grows with covered area, not with pixels x triangles. Measured in benchmarks/bench_render.py.
-Visibility: pixel colour = sum_j w_j c_j / sum_j w_j with w_j = D_j exp(-z_j / gamma) (z view depth,
-gamma a fraction of the scene depth), composited over the floor/white background with the soft
-silhouette alpha = 1 - prod_j (1 - D_j). Gradients reach vertices (hence root position and joint
-rotations through linear blend skinning) through coverage, depth weights and shading.
+Choice: a DEFERRED rasteriser of the skinned triangles with a soft outline (nvdiffrast-style, in
+torch), not Gaussians on the surface and no longer a SoftRas-style sum over all nearby triangles.
+- Visibility (no gradients): a z-buffer of (depth, triangle id) keys per pixel centre, filled by
+  one scatter-min over the pixels of each triangle's box; back faces of closed meshes are skipped
+  (a ray from outside meets a front face first). Then, for the pixels within `radius * sigma` of a
+  silhouette edge (edge between a front- and a back-facing triangle), the nearest edge that lies on
+  the OUTLINE there (the pixel just outside it is empty), and the nearest occluding edge.
+- Differentiable pass: barycentrics of the chosen triangle at each pixel recomputed from the
+  projected vertices, attributes interpolated (perspective-correct) and shaded; soft coverage
+  alpha = sigmoid(+-distance to the outline edge / sigma) (+ inside, - outside), so the 0.5 level
+  is exactly the hard silhouette (IoU with pyrender ~0.999) and alpha is continuous as the mesh
+  moves: gradients agree with finite differences (tests/render/test_soft_raster.py). An occluding
+  edge's soft tail blends its colour over the surface behind, so interior outlines get gradients.
+- Shading: pyrender's PBR formula (mesh.frag, metallic 0). It is linear in the albedo, so the
+  diffuse and specular terms are computed per vertex and interpolated (Gouraud; per-pixel shading
+  is an option); base colour, vertex colours and UV textures as pyrender uses them.
+- Cost grows with covered pixels plus the outline band, not with pixels x triangles: Fox (576
+  triangles) forward+backward ~13-30 ms per 128x128 frame on 1-2 loaded CPU cores
+  (benchmarks/bench_render.py). torch.set_flush_denormal(True) is set (sigmoid tails).
+Gradients reach vertices (hence root position and joint rotations through linear blend skinning)
+through coverage, barycentric interpolation and shading.
 
 This module also holds what both renderers share: the surfaces to draw (meshes or the bone mesh),
 batched skinning, vertex normals, the headlight and the checkerboard floor.
@@ -253,14 +260,16 @@ def to_display(linear: Tensor) -> Tensor:
 
 @dataclass(frozen=True)
 class SoftSettings:
-    """sigma_px: edge softness in pixels (0.5 level = the exact edge); radius: soft tails evaluated
-    within radius * sigma pixels of contour triangles; gamma: an edge's soft tail blends over a
-    surface only when nearer than it by gamma x the depth range of the drawn vertices; max_pairs:
-    limit on (pixel, triangle) pairs per call (memory guard); per_pixel_shading: evaluate the
-    lighting per pixel from interpolated normals (as pyrender does) instead of per vertex
-    (Gouraud: ~30 % faster at 320x512, colour within ~0.01 of per-pixel except on very coarse meshes)."""
+    """sigma_px: edge softness in pixels (0.5 level = the exact edge; 0.35 matches the GL renders'
+    4x multisampling best, larger widens the gradients' reach); radius: coverage is evaluated within
+    radius * sigma pixels of the outline (exactly 0 / 1 beyond); gamma: an occluding edge's tail
+    blends over a surface only when nearer than it by gamma x the depth range of the drawn
+    vertices; max_pairs: limit on enumerated (pixel, triangle or edge) candidates per call (memory
+    guard); per_pixel_shading: evaluate the lighting per pixel from interpolated normals (as
+    pyrender does) instead of per vertex (Gouraud: ~30 % faster at 320x512; colours within ~0.01
+    of per-pixel on the shared characters, more on very coarse meshes)."""
 
-    sigma_px: float = 0.7
+    sigma_px: float = 0.5
     radius: float = 5.0
     gamma: float = 1e-2
     max_pairs: int = 60_000_000
@@ -269,44 +278,6 @@ class SoftSettings:
 
 def _cross2(ax, ay, bx, by):
     return ax * by - ay * bx
-
-
-def _segment_dist2(px, py, ax, ay, bx, by):
-    dx, dy = bx - ax, by - ay
-    t = ((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy).clamp_min(1e-12)
-    t = t.clamp(0.0, 1.0)
-    ex, ey = px - ax - t * dx, py - ay - t * dy
-    return ex * ex + ey * ey
-
-
-def _coverage_terms(tri_xy: Tensor, px: Tensor, py: Tensor, sil: Tensor):
-    """Signed distance (pixels, + inside) of pixel centres to triangles, counting only SILHOUETTE edges.
-
-    tri_xy [P,3,2]; px, py [P] pixel centres; sil [P,3] bool per edge (ab, bc, ca). Inside: distance
-    to the nearest silhouette edge (+inf if none: interior pixels are covered hard). Outside across
-    an interior edge: -inf (the neighbour covers the pixel). Outside across silhouette edges only:
-    minus the distance to the triangle. Returns (signed distance, unclamped barycentrics, 2*area).
-    """
-    ax, ay = tri_xy[:, 0, 0], tri_xy[:, 0, 1]
-    bx, by = tri_xy[:, 1, 0], tri_xy[:, 1, 1]
-    cx, cy = tri_xy[:, 2, 0], tri_xy[:, 2, 1]
-    area = _cross2(bx - ax, by - ay, cx - ax, cy - ay)
-    safe = torch.where(area.abs() < 1e-12, torch.full_like(area, 1e-12), area)
-    la = _cross2(bx - px, by - py, cx - px, cy - py) / safe
-    lb = _cross2(cx - px, cy - py, ax - px, ay - py) / safe
-    lc = 1.0 - la - lb
-    d2 = torch.stack([_segment_dist2(px, py, ax, ay, bx, by), _segment_dist2(px, py, bx, by, cx, cy),
-                      _segment_dist2(px, py, cx, cy, ax, ay)], -1)         # edges ab, bc, ca
-    outside_edge = torch.stack([lc < 0, la < 0, lb < 0], -1)            # pixel beyond edge ab / bc / ca
-    inside = ~outside_edge.any(-1)
-    big = torch.full_like(d2, 1e30)
-    d_in = torch.where(sil, d2, big).min(-1).values
-    d_out = d2.min(-1).values
-    blocked = (outside_edge & ~sil).any(-1)
-    d_in = (d_in + 1e-12).sqrt()
-    d_out = (d_out + 1e-12).sqrt()
-    sd = torch.where(inside, d_in, torch.where(blocked, torch.full_like(d_out, -1e15), -d_out))
-    return sd, torch.stack([la, lb, lc], -1), area
 
 
 @dataclass(frozen=True, eq=False)
@@ -412,60 +383,67 @@ def _box_pixels(x0: Tensor, y0: Tensor, x1: Tensor, y1: Tensor, chunk: int = 1_0
 class Visibility:
     """Non-differentiable visibility of B images of one mesh (flat pixel index p = b*H*W + y*W + x).
 
-    front [B*H*W] long: the nearest triangle covering the pixel centre (-1: none); front_depth its view
-    depth; solid [B*H*W] bool: coverage exactly 1 (inside a triangle, farther than the soft radius
-    from its silhouette edges); alpha_pair / edge_pair [B*H*W] long: the contour pair of largest
-    coverage (for alpha) and the pair of largest coverage nearer than the visible surface (an
-    occluding edge's tail), -1 when none; pair_* the contour (pixel, triangle) pairs they index.
+    front [B*H*W] long: the nearest triangle covering the pixel centre (-1: none); front_depth its
+    view depth. The soft band: (pixel, silhouette edge) pairs within the soft radius, the edge given
+    as image pair_b, triangle pair_f and edge pair_k (0: ab, 1: bc, 2: ca); alpha_pair [B*H*W] the
+    pair giving the pixel's distance to the OUTLINE (the nearest silhouette edge with nothing drawn
+    just outside it; any nearest edge for an uncovered pixel), edge_pair the nearest edge of a
+    triangle nearer than the visible surface that the pixel lies outside of (an occluding edge's
+    tail); -1 where none.
     """
 
     front: Tensor
     front_depth: Tensor
-    solid: Tensor
     alpha_pair: Tensor
     edge_pair: Tensor
-    pair_face: Tensor
-    pair_batch: Tensor
+    pair_b: Tensor
+    pair_f: Tensor
+    pair_k: Tensor
     pair_px: Tensor
     pair_py: Tensor
-    pair_sil: Tensor
 
 
-def _triangle_table(txy: Tensor, tz: Tensor, sil: Tensor) -> Tensor:
-    """Per triangle [...,15]: barycentrics as planes in the pixel centre (x, y) (3 x-coefficients, 3
-    y-coefficients, 3 constants), 3 factors turning a barycentric into the distance (pixels) to the
-    opposite edge's line, and the plane of 1/z (perspective-correct depth is linear in screen space)."""
+def _triangle_table(txy: Tensor, tz: Tensor) -> Tensor:
+    """Per triangle [...,12]: barycentrics as planes in the pixel centre (x, y) (3 x-coefficients,
+    3 y-coefficients, 3 constants) and the plane of 1/z (perspective-correct depth is linear in
+    screen space)."""
     a, b, c = txy[..., 0, :], txy[..., 1, :], txy[..., 2, :]
     area = _cross2(b[..., 0] - a[..., 0], b[..., 1] - a[..., 1], c[..., 0] - a[..., 0], c[..., 1] - a[..., 1])
     inv_a = 1.0 / torch.where(area.abs() < 1e-12, torch.full_like(area, 1e-12), area)
-    cx, cy, cc, dist = [], [], [], []
-    for p0, p1 in ((b, c), (c, a), (a, b)):                  # barycentric of a, b, c (edges bc, ca, ab)
+    cx, cy, cc = [], [], []
+    for p0, p1 in ((b, c), (c, a), (a, b)):                  # barycentric of a, b, c
         ex, ey = p1[..., 0] - p0[..., 0], p1[..., 1] - p0[..., 1]
         # cross(p1 - p0, p - p0) = ex (py - p0y) - ey (px - p0x)
         cx.append(-ey * inv_a)
         cy.append(ex * inv_a)
         cc.append((ey * p0[..., 0] - ex * p0[..., 1]) * inv_a)
-        dist.append(area.abs() / (ex * ex + ey * ey).sqrt().clamp_min(1e-12))
-    cx, cy, cc, dist = (torch.stack(v, -1) for v in (cx, cy, cc, dist))
+    cx, cy, cc = (torch.stack(v, -1) for v in (cx, cy, cc))
     iz = 1.0 / tz.clamp_min(1e-12)
     izc = [(v * iz).sum(-1, keepdim=True) for v in (cx, cy, cc)]
-    return torch.cat([cx, cy, cc, dist] + izc, -1)
+    return torch.cat([cx, cy, cc] + izc, -1)
 
 
 def _planes(tab: Tensor, fx: Tensor, fy: Tensor, rows: tuple[int, int, int]) -> Tensor:
-    """Evaluate the plane rows (x-coefficient, y-coefficient, constant) of a gathered table [15,P]."""
+    """Evaluate the plane rows (x-coefficient, y-coefficient, constant) of a gathered table [C,P]."""
     return torch.addcmul(torch.addcmul(tab[rows[2]], tab[rows[0]], fx), tab[rows[1]], fy)
+
+
+def segment_distance(px: Tensor, py: Tensor, ax: Tensor, ay: Tensor, bx: Tensor, by: Tensor) -> Tensor:
+    """Distance (pixels) from points to segments ab (differentiable; +1e-12 inside the sqrt)."""
+    dx, dy = bx - ax, by - ay
+    t = (((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy).clamp_min(1e-12)).clamp(0.0, 1.0)
+    ex, ey = px - ax - t * dx, py - ay - t * dy
+    return (ex * ex + ey * ey + 1e-12).sqrt()
 
 
 def visibility(xy: Tensor, depth: Tensor, faces: Tensor, height: int, width: int, near: Tensor,
                settings: SoftSettings, topology: Optional[Topology] = None, cull: bool = True) -> Visibility:
-    """The z-buffer and the contour tails of B images (no gradients; see Visibility).
+    """The z-buffer and the soft band of B images (no gradients; see Visibility).
 
     xy [B,N,2] pixels, depth [B,N] view depth (> 0 in front), faces [Fc,3], near [B]. Without a
-    topology every edge counts as a silhouette edge. Coverage of a triangle at a pixel is
-    sigmoid(sd / sigma) with sd the signed distance to its silhouette edges (see _coverage_terms),
-    taken as exactly 1 / 0 beyond +-radius * sigma, so only pixels within that band of a contour
-    edge are evaluated softly.
+    topology every triangle edge counts as a silhouette edge (interior ones then never qualify as
+    outline: pixels just across them are covered). With a closed mesh's topology, back faces are
+    skipped (cull).
     """
     B, Fc = xy.shape[0], faces.shape[0]
     dev, dt = xy.device, xy.dtype
@@ -484,11 +462,7 @@ def visibility(xy: Tensor, depth: Tensor, faces: Tensor, height: int, width: int
         drawn = (tz.min(-1).values > near[:, None]) & (orient != 0)
         if cull and topology is not None and topology.facing is not None:
             drawn &= orient * topology.facing.to(orient.dtype) >= 0     # skip back faces of closed meshes
-        table = _triangle_table(txy, tz, sil).reshape(B * Fc, 15)
-        # distance factors: silhouette edges (barycentric order bc, ca, ab) count, interior ones never
-        sil_b = sil[..., [1, 2, 0]].reshape(B * Fc, 3)
-        table[:, 9:12] = torch.where(sil_b, table[:, 9:12], torch.full_like(table[:, 9:12], 1e30))
-        table = table.T.contiguous()                         # [15, B*Fc]: gathered rows stay contiguous
+        table = _triangle_table(txy, tz).reshape(B * Fc, 12).T.contiguous()   # [12, B*Fc]
         lo, hi = txy.min(2).values, txy.max(2).values
         # --- z-buffer over pixel centres i + 0.5 inside each triangle ---------------------------------
         x0 = torch.ceil(lo[..., 0] - 0.5).clamp_min(0).long()
@@ -499,85 +473,86 @@ def visibility(xy: Tensor, depth: Tensor, faces: Tensor, height: int, width: int
         x0, y0, x1, y1 = (v.reshape(-1).index_select(0, ids) for v in (x0, y0, x1, y1))
         _check_pairs((x1 - x0 + 1) * (y1 - y0 + 1), settings)
         zbuf = torch.full((npx + 1,), big, dtype=torch.int64, device=dev)    # slot npx: discarded
-        solid = torch.zeros(npx + 1, dtype=torch.bool, device=dev)
-        soft_l = []
         for item, px, py in _box_pixels(x0, y0, x1, y1):
             bf = ids.index_select(0, item)
             t = table.index_select(1, bf)
             fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
-            l0, l1, l2 = _planes(t, fx, fy, (0, 3, 6)), _planes(t, fx, fy, (1, 4, 7)), _planes(t, fx, fy, (2, 5, 8))
-            inside = torch.minimum(torch.minimum(l0, l1), l2) >= 0
-            izp = _planes(t, fx, fy, (12, 13, 14))
+            inside = torch.minimum(torch.minimum(_planes(t, fx, fy, (0, 3, 6)), _planes(t, fx, fy, (1, 4, 7))),
+                                   _planes(t, fx, fy, (2, 5, 8))) >= 0
+            izp = _planes(t, fx, fy, (9, 10, 11))
             b_ = torch.div(bf, Fc, rounding_mode="floor")
             pix = torch.where(inside, b_ * HW + py * width + px, npx)
             zbits = (1.0 / izp.clamp_min(1e-30)).to(torch.float32).view(torch.int32).to(torch.int64)
             zbuf.scatter_reduce_(0, pix, (zbits << 32) | (bf - b_ * Fc), reduce="amin")
-            # farther than r from every silhouette edge's line (hence from the edge): coverage 1;
-            # nearer: a soft pair (interior edges have distance factor 1e30)
-            dmin = torch.minimum(torch.minimum((l0 + 1e-12) * t[9], (l1 + 1e-12) * t[10]), (l2 + 1e-12) * t[11])
-            hard = dmin > r
-            solid[torch.where(hard, pix, npx)] = True
-            k = torch.nonzero(inside & ~hard)[:, 0]
-            soft_l.append(torch.stack([bf.index_select(0, k), px.index_select(0, k), py.index_select(0, k)], 0))
-        zbuf, solid = zbuf[:npx], solid[:npx]
+        zbuf = zbuf[:npx]
         covered = zbuf != big
         front = torch.where(covered, zbuf & 0xFFFFFFFF, -1)
         front_depth = torch.where(covered, (zbuf >> 32).to(torch.int32).view(torch.float32).to(dt), torch.inf)
-        # --- outside tails: pixels outside a triangle within r of one of its silhouette edges --------
-        seg = torch.stack([txy, txy[:, :, [1, 2, 0]]], 3)    # [B,Fc,3(ab,bc,ca),2(ends),2]
-        slo, shi = seg.min(3).values, seg.max(3).values      # [B,Fc,3,2]
-        x0 = torch.floor(slo[..., 0] - r - 0.5).add(1).clamp_min(0).long()
-        y0 = torch.floor(slo[..., 1] - r - 0.5).add(1).clamp_min(0).long()
-        x1 = torch.floor(shi[..., 0] + r - 0.5).clamp_max(width - 1).long()
-        y1 = torch.floor(shi[..., 1] + r - 0.5).clamp_max(height - 1).long()
-        use = drawn[..., None] & sil & (x1 >= x0) & (y1 >= y0)
-        ids = torch.nonzero(use.reshape(-1))[:, 0]           # (b*Fc + f)*3 + edge
-        x0, y0, x1, y1 = (v.reshape(-1).index_select(0, ids) for v in (x0, y0, x1, y1))
+        # --- soft band: pixels within r of a silhouette edge ------------------------------------------
+        p0 = txy
+        p1 = txy[:, :, [1, 2, 0]]                            # edges ab, bc, ca
+        use = drawn[..., None] & sil
+        x0 = torch.floor(torch.minimum(p0[..., 0], p1[..., 0]) - r - 0.5).add(1).clamp_min(0).long()
+        y0 = torch.floor(torch.minimum(p0[..., 1], p1[..., 1]) - r - 0.5).add(1).clamp_min(0).long()
+        x1 = torch.floor(torch.maximum(p0[..., 0], p1[..., 0]) + r - 0.5).clamp_max(width - 1).long()
+        y1 = torch.floor(torch.maximum(p0[..., 1], p1[..., 1]) + r - 0.5).clamp_max(height - 1).long()
+        use &= (x1 >= x0) & (y1 >= y0)
+        eid = torch.nonzero(use.reshape(-1))[:, 0]           # (b*Fc + f)*3 + k
+        x0, y0, x1, y1 = (v.reshape(-1).index_select(0, eid) for v in (x0, y0, x1, y1))
         _check_pairs((x1 - x0 + 1) * (y1 - y0 + 1), settings)
-        ids = torch.div(ids, 3, rounding_mode="floor")
-        keep_l = soft_l
+        # per edge: end a, direction d, 1/|d|^2, outward unit normal (away from its triangle)
+        sgn = torch.where(area >= 0, 1.0, -1.0).to(dt)[..., None]        # [B,Fc,1]
+        d = p1 - p0
+        nrm = torch.stack([d[..., 1], -d[..., 0]], -1) * sgn[..., None]  # outward for either winding
+        nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        etab = torch.cat([p0, d, (1.0 / (d * d).sum(-1, keepdim=True).clamp_min(1e-12)), nrm], -1)
+        etab = etab.reshape(-1, 7).index_select(0, eid).T.contiguous()   # [7, E]
+        keep_l = []
         for item, px, py in _box_pixels(x0, y0, x1, y1):
-            bf = ids.index_select(0, item)
-            t = table.index_select(1, bf)
+            e = etab.index_select(1, item)
             fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
-            l0, l1, l2 = _planes(t, fx, fy, (0, 3, 6)), _planes(t, fx, fy, (1, 4, 7)), _planes(t, fx, fy, (2, 5, 8))
-            # outside, within r of the silhouette edge lines, not beyond an interior edge (-1e30 x)
-            dmin = torch.minimum(torch.minimum((l0 + 1e-12) * t[9], (l1 + 1e-12) * t[10]), (l2 + 1e-12) * t[11])
-            k = torch.nonzero((dmin > -r) & (torch.minimum(torch.minimum(l0, l1), l2) < 0))[:, 0]
-            keep_l.append(torch.stack([bf.index_select(0, k), px.index_select(0, k), py.index_select(0, k)], 0))
-        kp = torch.cat(keep_l, 1) if keep_l else torch.zeros(3, 0, dtype=torch.long, device=dev)
-        bf, px, py = kp[0], kp[1], kp[2]
+            rx, ry = fx - e[0], fy - e[1]
+            tt = ((rx * e[2] + ry * e[3]) * e[4]).clamp(0.0, 1.0)
+            ex, ey = rx - tt * e[2], ry - tt * e[3]
+            dist = (ex * ex + ey * ey).sqrt()
+            k = torch.nonzero(dist <= r)[:, 0]
+            keep_l.append(torch.stack([item.index_select(0, k), px.index_select(0, k), py.index_select(0, k),
+                                       (dist.index_select(0, k) * 2 ** 20).long(),
+                                       (tt.index_select(0, k) * 2 ** 20).long()], 0))
+        kp = torch.cat(keep_l, 1) if keep_l else torch.zeros(5, 0, dtype=torch.long, device=dev)
+        item, px, py, dq = kp[0], kp[1], kp[2], kp[3]
+        tt = kp[4].to(dt) / 2 ** 20
+        e = etab.index_select(1, item)
+        fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
+        code = eid.index_select(0, item)
+        bf = torch.div(code, 3, rounding_mode="floor")
         bi = torch.div(bf, Fc, rounding_mode="floor")
         f = bf - bi * Fc
-        sil_p = sil.reshape(B * Fc, 3).index_select(0, bf)
-        fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
-        sd, _, _ = _coverage_terms(txy.reshape(B * Fc, 3, 2).index_select(0, bf), fx, fy, sil_p)
-        cover = soft_cover(sd, settings)
+        kk = code - bf * 3
         pix = bi * HW + py * width + px
-        key = ((cover * (2 ** 30)).to(torch.int64) << 32) | torch.arange(len(pix), device=dev)
-        alpha_key = torch.full((npx,), -1, dtype=torch.int64, device=dev)
-        alpha_key.scatter_reduce_(0, pix, key, reduce="amax")
-        # an occluding edge: the pair's triangle plane (extended to the pixel) nearer than the visible
-        # surface by a margin, or nothing visible there at all
-        zp = 1.0 / _planes(table.index_select(1, bf), fx, fy, (12, 13, 14)).clamp_min(1e-30)
+        # is the edge on the outline here? the pixel one step outside its nearest point is empty
+        ax = torch.floor(e[0] + tt * e[2] + e[5]).long()
+        ay = torch.floor(e[1] + tt * e[3] + e[6]).long()
+        inimg = (ax >= 0) & (ax < width) & (ay >= 0) & (ay < height)
+        across = torch.where(inimg, bi * HW + ay.clamp(0, height - 1) * width + ax.clamp(0, width - 1), 0)
+        outline = ~(inimg & covered[across])
+        cov_p = covered[pix]
+        key = (dq << 32) | torch.arange(len(pix), device=dev)
+        alpha_key = torch.full((npx + 1,), big, dtype=torch.int64, device=dev)
+        alpha_key.scatter_reduce_(0, torch.where(outline | ~cov_p, pix, npx), key, reduce="amin")
+        # an occluding edge: the pixel outside the edge, covered by another triangle that is farther
+        # than this edge's triangle (its plane extended to the pixel) by a margin
+        outside = (fx - e[0]) * e[5] + (fy - e[1]) * e[6] > 0
+        zp = 1.0 / _planes(table.index_select(1, bf), fx, fy, (9, 10, 11)).clamp_min(1e-30)
         zspan = float(depth.max() - depth.min()) if depth.numel() else 1.0
-        fr = front[pix]
-        eligible = (fr < 0) | ((zp < front_depth[pix] - settings.gamma * max(zspan, 1e-9)) & (fr != f))
-        eligible &= key >= 1 << 32                          # coverage > 0
-        edge_key = torch.full((npx + 1,), -1, dtype=torch.int64, device=dev)
-        edge_key.scatter_reduce_(0, torch.where(eligible, pix, npx), key, reduce="amax")
-        edge_key = edge_key[:npx]
-        alpha_pair = torch.where(alpha_key >= 1 << 32, alpha_key & 0xFFFFFFFF, -1)
-        edge_pair = torch.where(edge_key >= 0, edge_key & 0xFFFFFFFF, -1)
-    return Visibility(front=front, front_depth=front_depth, solid=solid, alpha_pair=alpha_pair, edge_pair=edge_pair,
-                      pair_face=f, pair_batch=bi, pair_px=px, pair_py=py, pair_sil=sil_p)
-
-
-def soft_cover(sd: Tensor, settings: SoftSettings) -> Tensor:
-    """Coverage from the signed distance: sigmoid(sd / sigma) within +-radius * sigma, 1 / 0 beyond."""
-    r = settings.radius * settings.sigma_px
-    c = torch.sigmoid(sd.clamp(-r, r) / settings.sigma_px)
-    return torch.where(sd > r, torch.ones_like(c), torch.where(sd < -r, torch.zeros_like(c), c))
+        occl = cov_p & outside & (front[pix] != f) & (zp < front_depth[pix] - settings.gamma * max(zspan, 1e-9))
+        edge_key = torch.full((npx + 1,), big, dtype=torch.int64, device=dev)
+        edge_key.scatter_reduce_(0, torch.where(occl, pix, npx), key, reduce="amin")
+        alpha_pair = torch.where(alpha_key[:npx] != big, alpha_key[:npx] & 0xFFFFFFFF, -1)
+        edge_pair = torch.where(edge_key[:npx] != big, edge_key[:npx] & 0xFFFFFFFF, -1)
+        edge_pair = torch.where(covered, edge_pair, alpha_pair)   # uncovered: the colour of the nearest edge
+    return Visibility(front=front, front_depth=front_depth, alpha_pair=alpha_pair, edge_pair=edge_pair,
+                      pair_b=bi, pair_f=f, pair_k=kk, pair_px=px, pair_py=py)
 
 
 def _check_pairs(counts: Tensor, settings: SoftSettings) -> None:
@@ -718,34 +693,38 @@ class SoftRenderer:
         near_b = self.near[:, None].expand(V, F).reshape(B)
         vis = visibility(xy, z, self.faces, H, W, near_b, self.settings, self.topology)
         dt, dev = xy.dtype, xy.device
-        # soft coverage of the chosen contour pairs: the alpha pair where the pixel is not solid,
-        # and the tail of an occluding edge (edge pair)
-        a_pix = torch.nonzero((vis.alpha_pair >= 0) & ~vis.solid)[:, 0]
+        sig = self.settings.sigma_px
+        # soft coverage from the distance to the outline (covered: 0.5..1, uncovered: 0..0.5), and
+        # the tail of an occluding edge over the surface behind it (edge pairs at covered pixels)
+        covered = vis.front >= 0
+        a_pix = torch.nonzero(vis.alpha_pair >= 0)[:, 0]
         e_pix = torch.nonzero(vis.edge_pair >= 0)[:, 0]
         sel = torch.cat([vis.alpha_pair[a_pix], vis.edge_pair[e_pix]])
-        sb, sf = vis.pair_batch[sel], vis.pair_face[sel]
+        sb, sf, sk = vis.pair_b[sel], vis.pair_f[sel], vis.pair_k[sel]
         spx, spy = vis.pair_px[sel].to(dt) + 0.5, vis.pair_py[sel].to(dt) + 0.5
-        s_xy = xy[sb[:, None], self.faces[sf]]
-        sd, _, _ = _coverage_terms(s_xy, spx, spy, vis.pair_sil[sel])
-        cover = soft_cover(sd, self.settings)
-        cov_a, cov_e = cover[:len(a_pix)], cover[len(a_pix):]
-        alpha = vis.solid.to(dt).index_put((a_pix,), cov_a)
-        # shading: the front triangle at covered pixels, the edge pair's triangle at edge pixels
-        f_pix = torch.nonzero(vis.front >= 0)[:, 0]
+        fv = self.faces[sf]
+        pa = xy[sb, fv.gather(1, sk[:, None])[:, 0]]
+        pb = xy[sb, fv.gather(1, ((sk + 1) % 3)[:, None])[:, 0]]
+        dist = segment_distance(spx, spy, pa[:, 0], pa[:, 1], pb[:, 0], pb[:, 1])
+        nA = len(a_pix)
+        sgn = torch.where(covered[a_pix], 1.0, -1.0).to(dt)
+        alpha = covered.to(dt).index_put((a_pix,), torch.sigmoid(sgn * dist[:nA] / sig))
+        cov_e = torch.sigmoid(-dist[nA:] / sig)
+        # shading: the front triangle at covered pixels, the edge's triangle at edge pixels
+        f_pix = torch.nonzero(covered)[:, 0]
         fb = torch.div(f_pix, HW, rounding_mode="floor")
         rem = f_pix - fb * HW
         fpy = torch.div(rem, W, rounding_mode="floor")
         fpx = rem - fpy * W
-        nE = len(e_pix)
         attr = self._vertex_attributes(xy, z, vw, F)
-        cols = self._shade(attr, torch.cat([fb, sb[len(a_pix):]]), torch.cat([vis.front[f_pix], sf[len(a_pix):]]),
-                           torch.cat([fpx.to(dt) + 0.5, spx[len(a_pix):]]), torch.cat([fpy.to(dt) + 0.5, spy[len(a_pix):]]))
+        cols = self._shade(attr, torch.cat([fb, sb[nA:]]), torch.cat([vis.front[f_pix], sf[nA:]]),
+                           torch.cat([fpx.to(dt) + 0.5, spx[nA:]]), torch.cat([fpy.to(dt) + 0.5, spy[nA:]]))
         c_front, c_edge = cols[:len(f_pix)], cols[len(f_pix):]
         surf = torch.zeros(npx, 3, dtype=dt, device=dev).index_put((f_pix,), c_front)
-        if nE:
+        if len(e_pix):
             under = surf[e_pix]
-            covered = (vis.front[e_pix] >= 0)[:, None]
-            mix = torch.where(covered, cov_e[:, None] * c_edge + (1.0 - cov_e[:, None]) * under, c_edge)
+            cov_px = covered[e_pix][:, None]
+            mix = torch.where(cov_px, cov_e[:, None] * c_edge + (1.0 - cov_e[:, None]) * under, c_edge)
             surf = surf.index_put((e_pix,), mix)
         if len(sel) == 0 and len(f_pix) == 0:
             alpha = alpha + 0.0 * xy.sum()                   # keep the graph connected (nothing in view)

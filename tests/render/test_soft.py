@@ -49,7 +49,8 @@ def test_soft_matches_pyrender_shared(shared_dir, asset):
     ch, m = formats.load_character(path)
     frames = [0, m.num_frames // 2]
     iou, mad, mad_char, _, _ = _compare(ch, m, frames)
-    # measured at 96x128, 3 views: Fox IoU 0.99, mean colour diff ~0.006 (0.011 on the character)
+    # measured at 96x128, 3 views (deferred renderer, sigma 0.5): IoU 0.9999 / 0.9998 / 0.9986 and mean
+    # colour diff 0.009 / 0.008 / 0.006 overall, 0.024 / 0.014 / 0.032 on the character (Fox/spider/bird)
     assert iou >= 0.95, iou
     assert mad < 0.03, mad
     assert mad_char < 0.06, mad_char
@@ -106,7 +107,7 @@ def test_recover_root_offset_and_turn():
     m = wave_motion(ch, 1, amplitude_deg=25.0)
     pos_err, ang_err = _recover(ch, m, (48, 64), (0.0, 90.0), steps=120, lr=0.02)
     # tolerances: root within 2% of the character size, turn within 3 deg (from 10% and 25 deg);
-    # measured: 0.2% and 0.15 deg
+    # measured: 0.1% and 0.08 deg
     assert float(pos_err.norm()) < 0.02, pos_err
     assert ang_err < 3.0, ang_err
 

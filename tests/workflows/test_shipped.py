@@ -25,9 +25,12 @@ FAST = {
 
 
 def fast_overrides(name):
+    from anymole_core.graph.spec import input_infos
+
     wf = json.loads((WF / f"{name}.json").read_text())
-    ids = {str(n["id"]) for n in wf["nodes"]}
-    return {k: v for k, v in FAST.items() if k.split(".")[0] in ids}
+    reg = default_registry()
+    inputs = {str(n["id"]): {i.name for i in input_infos(reg[n["type"]])} for n in wf["nodes"]}
+    return {k: v for k, v in FAST.items() if k.split(".")[1] in inputs.get(k.split(".")[0], ())}
 
 
 @pytest.fixture(autouse=True)
