@@ -96,6 +96,24 @@ def _normalise(result: Any, cls: type) -> tuple[tuple, dict | None]:
     return result, ui
 
 
+OOM_HINTS = {
+    "ICAdaptFinetune": "lower micro_batch (gradient accumulation keeps the effective batch), or the video model's "
+                       "working size",
+    "CoarseInpaintGen": "lower the video model's working size or load it in bf16/fp16",
+    "FineInpaintGen": "lower batch_windows (gaps sampled together) or the video model's working size",
+    "TrainSceneEstimator": "lower batch or synthetic_poses, or the render size",
+    "MotionMimic": "set w_image to 0 (no differentiable render) or lower the render size",
+    "RenderMultiView": "lower the render size",
+    "LoadVideoModel": "load in bf16/fp16, or use the pruned fp16 file",
+}
+
+
+def out_of_memory_advice(class_type: str) -> str:
+    """The message for an out-of-memory failure: the stage and what to change."""
+    hint = OOM_HINTS.get(class_type, "lower the sizes or batch settings of this node")
+    return f"ran out of memory in {class_type}: {hint}; finished stages are cached and a re-run resumes after them"
+
+
 def execute(plan: Plan, registry: Registry, *, cancel: Callable[[], None] | None = None,
             on_start: Callable[[str, str, int, int], None] | None = None,
             on_done: Callable[[str, str, float], None] | None = None) -> ExecutionResult:
@@ -124,6 +142,12 @@ def execute(plan: Plan, registry: Registry, *, cancel: Callable[[], None] | None
             outputs, ui = _normalise(fn(**kwargs), cls)
         except AnymoleError as e:
             raise ExecutionError(nid, node.class_type, str(e), node.title, e) from e
+        except (MemoryError, RuntimeError) as e:
+            if isinstance(e, RuntimeError) and "out of memory" not in str(e).lower():
+                raise ExecutionError(nid, node.class_type, _short_cause(e), node.title, e,
+                                     traceback.format_exc()) from e
+            raise ExecutionError(nid, node.class_type, out_of_memory_advice(node.class_type), node.title, e,
+                                 traceback.format_exc()) from e
         except Exception as e:  # noqa: BLE001 - reported with node id, type and a short cause
             raise ExecutionError(nid, node.class_type, _short_cause(e), node.title, e,
                                  traceback.format_exc()) from e

@@ -10,7 +10,7 @@ riding with the camera plus ambient (see soft.Lighting), materials from the mesh
 vertex colours, UV textures).
 
 Speed (llvmpipe on a CPU): the floor is drawn once per view; each frame draws only the character,
-over a transparent background, in ONE pass per view, and is composited over the floor with its
+over a transparent background, in one shaded pass per view, and is composited over the floor with its
 multisample coverage (alpha). The silhouette mask comes from a single-sample flat segmentation
 pass of the character (a pixel is in the mask when its centre is covered, the soft renderer's 0.5
 level); that pass costs a few ms, the shaded multisample pass tens.
