@@ -7,6 +7,7 @@ from ._base import (ANYMOLE_ESTIMATOR, ANYMOLE_RENDERS, ANYMOLE_TASK, IMAGE, STR
                     Socket, node)
 
 TINY = "tiny (CPU, random backbones + image CNN)"
+BACKBONE_FILES = ("backbones/dinov2_vitb14_reg4_pretrain.pth", "backbones/dinov2_reg_small_finetuned.pth")
 FULL = "dinov2_vitb14_reg4 + fit3d (published weights)"
 
 
@@ -42,6 +43,21 @@ def draw_joints(images, joints_px, colour=(1.0, 0.1, 0.1)):
       outputs=[Out(ANYMOLE_ESTIMATOR, "estimator"), Out(IMAGE, "preview"), Out(STRING, "report")])
 class TrainSceneEstimator:
     """Train the joint estimator on the render set (context + keyframes, keyframes weighted); cached by input hash."""
+
+    @classmethod
+    def VALIDATE_INPUTS(cls, backbones):
+        """The published backbone files are checked before anything runs."""
+        from anymole_core.errors import ModelFileMissing
+
+        if backbones not in (TINY, FULL):
+            return f"backbones {backbones!r} is not one of {[TINY, FULL]}"
+        if backbones == FULL:
+            try:
+                for f in BACKBONE_FILES:
+                    _comfy.find_model_file(f, "published DINOv2 / FiT3D weights")
+            except ModelFileMissing as e:
+                return str(e)
+        return True
 
     def run(self, task, renders, backbones, steps, batch, lr, keyframe_weight, exclude_back, synthetic_poses, jitter,
             seed):

@@ -578,6 +578,41 @@ def _perspective_bary(fxy: Tensor, inv_z: Tensor, px: Tensor, py: Tensor) -> Ten
     return inv / inv.sum(-1, keepdim=True).clamp_min(1e-30)
 
 
+def _mip_pyramid(texture: Tensor) -> list[Tensor]:
+    """[1,3,h,w] -> levels down to 1x1 (2x2 box filter; odd sizes floor, as GL)."""
+    levels = [texture]
+    while max(levels[-1].shape[-2:]) > 1:
+        t = levels[-1]
+        h, w = max(t.shape[-2] // 2, 1), max(t.shape[-1] // 2, 1)
+        levels.append(torch.nn.functional.adaptive_avg_pool2d(t, (h, w)))
+    return levels
+
+
+def _sample_trilinear(levels: Sequence[Tensor], uv: Tensor, lod: Optional[Tensor]) -> Tensor:
+    """Colours [P,3] at uv [P,2] (0..1, v down) blending the two mip levels around lod [P] (bilinear
+    within a level; level 0 everywhere when lod is None), as GL_LINEAR_MIPMAP_LINEAR."""
+    grid = (uv * 2.0 - 1.0)[None, None]                        # v down = grid y down (glTF convention)
+
+    def at(level: int, sel: Optional[Tensor]) -> Tensor:
+        g = grid if sel is None else grid[:, :, sel]
+        return torch.nn.functional.grid_sample(levels[level], g, mode="bilinear", align_corners=False)[0, :, 0].T
+
+    if lod is None:
+        return at(0, None)
+    top = len(levels) - 1
+    lod = lod.clamp(0.0, float(top))
+    lo = torch.floor(lod).long().clamp_max(max(top - 1, 0))
+    frac = (lod - lo.to(lod.dtype)).clamp(0.0, 1.0)[:, None] if top > 0 else torch.zeros_like(lod)[:, None]
+    out = torch.zeros(uv.shape[0], 3, dtype=uv.dtype, device=uv.device)
+    for level in torch.unique(lo).tolist():
+        sel = torch.nonzero(lo == level)[:, 0]
+        c = at(level, sel)
+        if top > 0:
+            c = c + frac[sel] * (at(level + 1, sel) - c)
+        out = out.index_put((sel,), c)
+    return out
+
+
 #: sub-pixel sample positions of 4x multisampling (the standard rotated grid), as GL resolves them
 MSAA4 = ((0.375, 0.125), (0.875, 0.375), (0.125, 0.625), (0.625, 0.875))
 
@@ -660,6 +695,16 @@ class SoftRenderer:
         if any(s.texture is not None for s in self.surfaces):
             self.uvs = torch.cat([s.uvs if s.texture is not None else torch.zeros(n, 2, dtype=dtype, device=device)
                                   for s, n in zip(self.surfaces, nv)])
+        # mip pyramids (2x2 box filter of the stored sRGB values, as glGenerateMipmap) and per-face
+        # UV areas in texels, for trilinear sampling like the GL renderer's
+        self.mips = {k: _mip_pyramid(s.texture) for k, s in enumerate(self.surfaces) if s.texture is not None}
+        self.face_texels = None
+        if self.uvs is not None:
+            fuv = self.uvs[self.faces]                                          # [Fc,3,2]
+            e1, e2 = fuv[:, 1] - fuv[:, 0], fuv[:, 2] - fuv[:, 0]
+            tex_px = torch.cat([torch.full((n,), float(s.texture.shape[-1] * s.texture.shape[-2]) if s.texture is not None
+                                           else 0.0, dtype=dtype, device=device) for s, n in zip(self.surfaces, nf)])
+            self.face_texels = 0.5 * _cross2(e1[:, 0], e1[:, 1], e2[:, 0], e2[:, 1]).abs() * tex_px
         self.has_vcol = any(s.vertex_colors is not None for s in self.surfaces)
         self.vcol = torch.cat([s.vertex_colors if s.vertex_colors is not None
                                else torch.ones(n, 3, dtype=dtype, device=device) for s, n in zip(self.surfaces, nv)])
@@ -762,6 +807,13 @@ class SoftRenderer:
         """Display-space colour [P,3] of triangle `face` of image `batch` at pixel centres (px, py)."""
         fv = self.faces[face]                                  # [P,3]
         g = attr[batch[:, None], fv]                           # [P,3,C]
+        lod = None
+        if self.face_texels is not None:
+            with torch.no_grad():                              # mip level: texels per pixel of the triangle
+                gx = g[..., 0:2].detach()
+                e1, e2 = gx[:, 1] - gx[:, 0], gx[:, 2] - gx[:, 0]
+                pix_area = 0.5 * _cross2(e1[:, 0], e1[:, 1], e2[:, 0], e2[:, 1]).abs().clamp_min(1e-12)
+                lod = 0.5 * torch.log2((self.face_texels[face] / pix_area).clamp_min(1e-12))
         bary = _perspective_bary(g[..., 0:2], g[..., 2], px, py)[..., None]   # [P,3,1] (g[...,2] = 1/z)
         val = (bary * g[..., 3:]).sum(1)                       # [P,C-3] interpolated attributes
         albedo = self.face_color[face]
@@ -784,9 +836,8 @@ class SoftRenderer:
                 m = torch.nonzero((face >= lo) & (face < hi))[:, 0] if len(self.surfaces) > 1 else None
                 u = uv if m is None else uv[m]
                 u = u - torch.floor(u.detach())                 # GL_REPEAT
-                grid = (u * 2.0 - 1.0)[None, None]               # v down = grid y down (glTF convention)
-                tex = srgb_to_linear(torch.nn.functional.grid_sample(s.texture, grid, mode="bilinear",
-                                                                     align_corners=False)[0, :, 0].T)
+                lod_k = None if lod is None else (lod if m is None else lod[m])
+                tex = srgb_to_linear(_sample_trilinear(self.mips[k], u, lod_k))
                 albedo = albedo * tex if m is None else albedo.index_put((m,), albedo[m] * tex)
         lin = albedo * diffuse + specular if self.shade else albedo
         if self.has_vcol:

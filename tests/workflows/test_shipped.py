@@ -47,7 +47,13 @@ def test_expected_workflows_are_shipped():
 
 
 @pytest.mark.parametrize("name", SHIPPED)
-def test_every_workflow_validates_in_both_formats(name):
+def test_every_workflow_validates_in_both_formats(name, tmp_path, monkeypatch):
+    # model files only need to exist for validation (placeholders; loading them is tested elsewhere)
+    for f in ("dynamicrafter/model.ckpt", "backbones/dinov2_vitb14_reg4_pretrain.pth",
+              "backbones/dinov2_reg_small_finetuned.pth"):
+        (tmp_path / "models" / f).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / "models" / f).write_bytes(b"")
+    monkeypatch.setenv("ANYMOLE_MODELS_DIR", str(tmp_path / "models"))
     reg = default_registry()
     ui = json.loads((WF / f"{name}.json").read_text())
     assert ui["version"] == 0.4 and ui["groups"], "UI format with stage groups"
@@ -101,4 +107,5 @@ def test_full_workflow_needs_model_files_and_writes_nothing(tmp_path, monkeypatc
         run_workflow(WF / "anymole_full.json", out)
     msg = str(exc.value)
     assert "model.ckpt" in msg and "models" in msg
-    assert not any(p.suffix in (".glb", ".bvh", ".json") for p in out.rglob("*"))
+    assert "dinov2_vitb14_reg4_pretrain.pth" in msg  # every missing file in one report, before anything ran
+    assert not out.exists() or not any(p.is_file() for p in out.rglob("*"))
