@@ -50,8 +50,8 @@ FULL = dict(
     mimic=dict(iterations=100, w_image=50.0), note="AnyMoLe full pipeline (paper settings; needs the model files)")
 TINY = dict(
     sample="bird (bvh)", clip="", loop=False, render=(128, 192), video_model="tiny (CPU smoke test, random weights)",
-    video=(64, 96), icadapt=dict(steps=12, batch_size=2, micro_batch=1), sampler_steps=6,
-    estimator=dict(backbones="tiny (CPU, random backbones + image CNN)", steps=400, synthetic_poses=120),
+    video=(64, 96), icadapt=dict(steps=8, batch_size=2, micro_batch=1), sampler_steps=6,
+    estimator=dict(backbones="tiny (CPU, random backbones + image CNN)", steps=200, batch=16, synthetic_poses=60),
     mimic=dict(iterations=25, w_image=0.0),
     note="SMOKE CONFIGURATION: tiny random video model and estimator backbone, few steps - it shows the pipeline "
          "runs end to end on a CPU, not the paper's quality")

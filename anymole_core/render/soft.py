@@ -15,10 +15,13 @@ torch), not Gaussians on the surface and no longer a SoftRas-style sum over all 
   edge's soft tail blends its colour over the surface behind, so interior outlines get gradients.
 - Shading: pyrender's PBR formula (mesh.frag, metallic 0). It is linear in the albedo, so the
   diffuse and specular terms are computed per vertex and interpolated (Gouraud; per-pixel shading
-  is an option); base colour, vertex colours and UV textures as pyrender uses them.
+  is an option); base colour, vertex colours and UV textures as pyrender uses them (trilinear
+  mipmaps with repeat wrap; the mip level from each triangle's texels per pixel).
 - Cost grows with covered pixels plus the outline band, not with pixels x triangles: Fox (576
-  triangles) forward+backward ~13-30 ms per 128x128 frame on 1-2 loaded CPU cores
-  (benchmarks/bench_render.py). torch.set_flush_denormal(True) is set (sigmoid tails).
+  triangles) forward+backward ~12 ms per 128x128 frame, ~55 ms at 320x512, on a shared 2-core CPU
+  (benchmarks/bench_render.py). With 2+ torch threads on a LOADED machine run with
+  OMP_WAIT_POLICY=PASSIVE: OpenMP's default spinning made every op 5-20x slower there.
+  torch.set_flush_denormal(True) is set (sigmoid tails).
 Gradients reach vertices (hence root position and joint rotations through linear blend skinning)
 through coverage, barycentric interpolation and shading.
 
@@ -579,23 +582,29 @@ def _perspective_bary(fxy: Tensor, inv_z: Tensor, px: Tensor, py: Tensor) -> Ten
 
 
 def _mip_pyramid(texture: Tensor) -> list[Tensor]:
-    """[1,3,h,w] -> levels down to 1x1 (2x2 box filter; odd sizes floor, as GL)."""
+    """[1,3,h,w] -> levels down to 1x1 (2x2 box filter; odd sizes floor, as GL), each padded by one
+    texel on every side with the opposite edge (GL_REPEAT for bilinear lookups)."""
     levels = [texture]
     while max(levels[-1].shape[-2:]) > 1:
         t = levels[-1]
         h, w = max(t.shape[-2] // 2, 1), max(t.shape[-1] // 2, 1)
         levels.append(torch.nn.functional.adaptive_avg_pool2d(t, (h, w)))
-    return levels
+    return [torch.nn.functional.pad(t, (1, 1, 1, 1), mode="circular") for t in levels]
 
 
 def _sample_trilinear(levels: Sequence[Tensor], uv: Tensor, lod: Optional[Tensor]) -> Tensor:
-    """Colours [P,3] at uv [P,2] (0..1, v down) blending the two mip levels around lod [P] (bilinear
-    within a level; level 0 everywhere when lod is None), as GL_LINEAR_MIPMAP_LINEAR."""
-    grid = (uv * 2.0 - 1.0)[None, None]                        # v down = grid y down (glTF convention)
+    """Colours [P,3] at uv [P,2] (in [0, 1), v down) of padded mip levels, blending the two levels
+    around lod [P] (bilinear within a level, repeat wrap; level 0 where lod is None), as
+    GL_LINEAR_MIPMAP_LINEAR."""
 
     def at(level: int, sel: Optional[Tensor]) -> Tensor:
-        g = grid if sel is None else grid[:, :, sel]
-        return torch.nn.functional.grid_sample(levels[level], g, mode="bilinear", align_corners=False)[0, :, 0].T
+        t = levels[level]
+        h, w = t.shape[-2] - 2, t.shape[-1] - 2
+        u = uv if sel is None else uv[sel]
+        scale = torch.tensor([w / (w + 2.0), h / (h + 2.0)], dtype=u.dtype, device=u.device)
+        shift = torch.tensor([1.0 / (w + 2.0), 1.0 / (h + 2.0)], dtype=u.dtype, device=u.device)
+        grid = ((u * scale + shift) * 2.0 - 1.0)[None, None]   # v down = grid y down (glTF convention)
+        return torch.nn.functional.grid_sample(t, grid, mode="bilinear", align_corners=False)[0, :, 0].T
 
     if lod is None:
         return at(0, None)

@@ -148,3 +148,24 @@ def test_nothing_in_view_still_backpropagates():
     assert float(out.silhouette.detach().max()) == 0.0
     out.rgb.sum().backward()
     assert t.grad is not None and torch.isfinite(t.grad).all()
+
+
+def test_trilinear_mip_sampling():
+    from anymole_core.render.soft import _mip_pyramid, _sample_trilinear
+
+    tex = torch.zeros(1, 3, 16, 16)
+    tex[..., ::2, ::2] = 1.0
+    tex[..., 1::2, 1::2] = 1.0          # a one-texel checker: mean 0.5
+    levels = _mip_pyramid(tex)
+    assert [tuple(t.shape[-2:]) for t in levels] == [(18, 18), (10, 10), (6, 6), (4, 4), (3, 3)]  # +1 texel wrap pad
+    uv = torch.rand(50, 2, generator=torch.Generator().manual_seed(0))
+    base = _sample_trilinear(levels, uv, None)
+    assert torch.allclose(base, _sample_trilinear(levels, uv, torch.zeros(50)))   # magnified: level 0
+    far = _sample_trilinear(levels, uv, torch.full((50,), 10.0))                # minified: the mean
+    assert torch.allclose(far, torch.full_like(far, 0.5), atol=1e-6)
+    half = _sample_trilinear(levels, uv, torch.full((50,), 0.5))                # between levels 0 and 1
+    assert torch.allclose(half, 0.5 * (_sample_trilinear(levels, uv, torch.zeros(50))
+                                       + _sample_trilinear(levels, uv, torch.ones(50))), atol=1e-6)
+    # repeat wrap: u = 0 and u = 1 - tiny sample the same texel pair (no dark zero padding)
+    edge = _sample_trilinear(levels, torch.tensor([[0.0, 0.3], [1.0 - 1e-6, 0.3]]), None)
+    assert torch.allclose(edge[0], edge[1], atol=1e-4) and float(edge.min()) > 0.2

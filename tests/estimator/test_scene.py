@@ -1,0 +1,105 @@
+"""The render-set adapter of the estimator (anymole_core/estimator/scene.py): data, cache, shapes."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from anymole_core.cache import StageCache
+from anymole_core.errors import AnymoleError
+from anymole_core.estimator.head import EstimatorConfig
+from anymole_core.estimator.scene import (EstimatorSettings, renderset_training_data, synthetic_pose_motion,
+                                          train_scene_estimator, training_views)
+from anymole_core.rig.skeleton import Motion
+
+HW = (32, 48)
+VIEWS = ("front", "left", "right", "back")
+
+
+def fake_renders(j: int, frames=(0, 1, 2, 5), keyframes=(5,), seed: int = 0):
+    """A RenderSet stand-in: random images, joint pixels inside the image, NDC depth in (0, 1)."""
+    g = torch.Generator().manual_seed(seed)
+    v, f = len(VIEWS), len(frames)
+    images = torch.rand(v, f, *HW, 3, generator=g)
+    px = torch.rand(v, f, j, 2, generator=g) * torch.tensor([HW[1] - 8.0, HW[0] - 8.0]) + 4
+    # a view-identifying value in the targets, to check which views are used
+    depth = torch.arange(v, dtype=torch.float32)[:, None, None].expand(v, f, j) * 0.1 + 0.5
+    return SimpleNamespace(images=images, joints_px=px, joints_ndc_depth=depth.contiguous(),
+                           is_keyframe=np.array([fr in keyframes for fr in frames]), frames=np.array(frames),
+                           view_names=VIEWS, cameras=tuple(f"cam{i}" for i in range(v)), height=HW[0],
+                           width=HW[1], joint_names=tuple(f"j{i}" for i in range(j)))
+
+
+def small_cfg(j: int) -> EstimatorConfig:
+    return EstimatorConfig.tiny(j, HW).with_(dinov2=None, fit3d=None, cnn_channels=(8, 8, 16),
+                                            branch_channels=8, fused_channels=16, head_channels=(8, 8),
+                                            depth_hidden=(8,))
+
+
+def test_training_views_exclude_back_only_when_asked():
+    assert training_views(VIEWS, True) == [0, 1, 2]
+    assert training_views(VIEWS, False) == [0, 1, 2, 3]
+    assert training_views(("back",), True) == [0]  # never empty
+
+
+def test_training_data_weights_keyframes_and_drops_back_view():
+    r = fake_renders(3)
+    imgs, tgt, w = renderset_training_data(r, training_views(r.view_names, True), 3.0)
+    assert imgs.shape == (3 * 4, *HW, 3) and tgt.shape == (12, 3, 3) and w.shape == (12,)
+    # per view: frames (0, 1, 2) context weight 1, frame 5 keyframe weight 3
+    assert w.tolist() == [1, 1, 1, 3] * 3
+    # depth column carries the view: 0.5 (front), 0.6, 0.7; the back view (0.8) is absent
+    assert sorted(set(np.round(tgt[:, 0, 2].double().numpy(), 3).tolist())) == [0.5, 0.6, 0.7]
+    assert torch.equal(imgs[4], r.images[1, 0])
+
+
+def test_synthetic_poses_are_unit_blends_of_known_frames():
+    g = np.random.default_rng(0)
+    q = g.normal(size=(10, 4, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    tr = g.normal(size=(10, 4, 3))
+    m = Motion(q, tr, 30.0, "m")
+    s = synthetic_pose_motion(m, [0, 2, 4, 6], 7, perturb_deg=0.0, seed=1)
+    assert s.rotations.shape == (7, 4, 4) and s.translations.shape == (7, 4, 3)
+    assert np.allclose(np.linalg.norm(s.rotations, axis=-1), 1.0, atol=1e-6)
+    lo, hi = tr[[0, 2, 4, 6]].min(0), tr[[0, 2, 4, 6]].max(0)
+    assert np.all(s.translations >= lo - 1e-9) and np.all(s.translations <= hi + 1e-9)
+    s2 = synthetic_pose_motion(m, [0, 2, 4, 6], 7, perturb_deg=0.0, seed=1)
+    assert np.array_equal(s.rotations, s2.rotations)  # seeded
+
+
+@pytest.mark.parametrize("j", [1, 5, 57])
+def test_handle_shapes_for_several_skeletons(j):
+    r = fake_renders(j)
+    h = train_scene_estimator(SimpleNamespace(character=None), r, small_cfg(j),
+                              EstimatorSettings(steps=2, batch=4, lr=1e-3, shift_px=1))
+    out = h.estimate(torch.rand(3, *HW, 3))
+    assert out.shape == (3, j, 3) and torch.isfinite(out).all()
+    assert h.num_joints == j and h.render_hw == HW
+    # another input size is resized to the training resolution; outputs stay in its pixels
+    assert h.estimate(torch.rand(2, 64, 96, 3)).shape == (2, j, 3)
+    with pytest.raises(AnymoleError):
+        h.estimate(torch.rand(0, *HW, 3))
+
+
+def test_wrong_joint_count_is_a_clear_error():
+    with pytest.raises(AnymoleError, match="joints"):
+        train_scene_estimator(SimpleNamespace(character=None), fake_renders(4), small_cfg(5),
+                              EstimatorSettings(steps=1, batch=2))
+
+
+def test_cache_hit_reloads_identical_outputs(tmp_path):
+    r = fake_renders(4)
+    cache = StageCache(tmp_path)
+    s = EstimatorSettings(steps=3, batch=4, lr=1e-3, jitter=0.1)
+    task = SimpleNamespace(character=None)
+    a = train_scene_estimator(task, r, small_cfg(4), s, cache=cache)
+    b = train_scene_estimator(task, r, small_cfg(4), s, cache=cache)
+    assert a.info["cached"] is False and b.info["cached"] is True and a.key == b.key
+    x = torch.rand(2, *HW, 3)
+    assert torch.equal(a.estimate(x), b.estimate(x))
+    # other settings -> another key, trained afresh
+    c = train_scene_estimator(task, r, small_cfg(4), EstimatorSettings(steps=3, batch=4, lr=2e-3, jitter=0.1),
+                              cache=cache)
+    assert c.key != a.key and c.info["cached"] is False
