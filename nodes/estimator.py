@@ -79,6 +79,7 @@ class TrainSceneEstimator:
         prog = _comfy.progress_callback(steps, "estimator")
         est = train_scene_estimator(task, renders, cfg, st, backbone_dir=bdir, cache=stage_cache(),
                                     device=_comfy.get_torch_device(), progress=prog, cancel=_comfy.cancel_callback())
+        _comfy.soft_empty_cache()
         front = renders.view_images(0)
         pred = est.estimate(front)
         err = (pred[..., :2] - renders.joints_px[0]).norm(dim=-1).mean().item()

@@ -153,6 +153,7 @@ class ICAdaptFinetune:
         adapted, losses = finetune(video_model, ctx, renders.fps, prompt, s, views=_views(renders, views),
                                    cache=stage_cache(), progress=prog, cancel=_comfy.cancel_callback(),
                                    loss_callback=lambda i, l: running.append(l))
+        _comfy.soft_empty_cache()
         curve = loss_curve_image(losses)
         ui = _comfy.preview_images(curve, "anymole_icadapt_loss")
         ui.update(_comfy.text_ui(f"ICAdapt {'loaded from cache' if adapted.info.get('icadapt_cached') else 'trained'}"
@@ -181,6 +182,7 @@ def _cached_video(kind: str, key_parts: tuple, make):
     if hit is not None:
         return video_from_tensors(*hit), True
     video = make()
+    _comfy.soft_empty_cache()
     cache.save(kind, key, *video_to_tensors(video))
     return video, False
 
