@@ -5,8 +5,8 @@ from __future__ import annotations
 import os
 
 from . import _comfy
-from ._base import (ANYMOLE_RENDERS, ANYMOLE_TASK, ANYMOLE_VIDEO, ANYMOLE_VIDEO_MODEL, IMAGE, Combo, Float, Int, Out,
-                    Socket, String, node)
+from ._base import (ANYMOLE_RENDERS, ANYMOLE_TASK, ANYMOLE_VIDEO, ANYMOLE_VIDEO_MODEL, IMAGE, Bool, Combo, Float, Int,
+                    Out, Socket, String, node)
 
 TINY = "tiny (CPU smoke test, random weights)"
 FULL_CKPT = "dynamicrafter/model.ckpt"
@@ -37,7 +37,8 @@ def stage_cache():
               Int("width", 512, min=64, max=2048, step=64),
               String("clip_vision", CLIP_VISION, tooltip="only with the pruned file: CLIP ViT-H image encoder"),
               String("clip_text", CLIP_TEXT, tooltip="only with the pruned file: OpenCLIP ViT-H text encoder"),
-              Int("tiny_seed", 0, min=0, max=2**31 - 1, tooltip="seed of the tiny model's random weights")],
+              Int("tiny_seed", 0, min=0, max=2**31 - 1, tooltip="seed of the tiny model's random weights"),
+              Bool("offload_encoders", True, tooltip="keep the VAE and CLIP encoders on the CPU between uses (GPU)")],
       outputs=[Out(ANYMOLE_VIDEO_MODEL, "video_model")])
 class LoadVideoModel:
     """DynamiCrafter 512 interpolation (UNet, VAE, CLIP encoders, Resampler), or its tiny CPU configuration."""
@@ -61,7 +62,7 @@ class LoadVideoModel:
             return str(e)
         return True
 
-    def run(self, model, dtype, height, width, clip_vision, clip_text, tiny_seed):
+    def run(self, model, dtype, height, width, clip_vision, clip_text, tiny_seed, offload_encoders):
         import torch
 
         from anymole_core.errors import AnymoleError
@@ -88,7 +89,10 @@ class LoadVideoModel:
                       clip_text_path=_comfy.find_model_file(clip_text, "OpenCLIP ViT-H-14 text encoder"))
         else:
             kw = dict(ckpt_path=path)
-        m = load_video_model(dtype=dt, device=device, **kw)
+        offload = offload_encoders and device.type == "cuda"
+        m = load_video_model(dtype=dt, device="cpu" if offload else device, **kw)
+        if offload:
+            m.enable_offload(device, "cpu")
         st = path.stat()
         wid = f"{path.name}:{st.st_size}:{int(st.st_mtime)}:{dt}"
         return (VideoModelHandle(m, weights_id=wid, is_tiny=False, size=(height, width)),)

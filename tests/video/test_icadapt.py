@@ -116,3 +116,12 @@ def test_injected_known_frames_stay_close(handle):
         return float((v.latents[known] - ref).abs().mean())
 
     assert known_error(True) < 0.6 * known_error(False)
+
+
+def test_plain_interpolation_gives_16_frames(handle):
+    from anymole_core.video.generate import interpolate_images
+
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.rand(1, 40, 70, 3, generator=g), torch.rand(1, 40, 70, 3, generator=g)
+    out = interpolate_images(handle, a, b, "x", fs=10, settings=SamplerSettings(steps=2))
+    assert out.shape == (16, 32, 64, 3) and float(out.min()) >= 0 and float(out.max()) <= 1
