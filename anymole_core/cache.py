@@ -12,12 +12,13 @@ import hashlib
 import json
 import logging
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 import torch
+
+from .fileio import atomic_write_bytes
 
 log = logging.getLogger("anymole.cache")
 
@@ -78,23 +79,8 @@ def file_digest(path: Path) -> str:
 
 
 def atomic_write(path: Path, data: bytes, overwrite: bool = False) -> Path:
-    """Write bytes to a temporary file beside `path`, then rename: readers never see half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists; refusing to overwrite it")
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".part", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    """Atomic write (see fileio); kept here for the cache's callers."""
+    return atomic_write_bytes(path, data, overwrite=overwrite)
 
 
 class StageCache:

@@ -10,8 +10,6 @@ backbone features are computed once and cached when no augmentation changes pixe
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Optional, Union
 
@@ -20,6 +18,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from anymole_core.errors import AnymoleError, FormatError, OptimisationError
+from anymole_core.fileio import atomic_path
 from anymole_core.estimator.head import EstimatorConfig, JointEstimator, pixel_centres
 from anymole_core.progress import CancelFn, ProgressFn, check, report
 
@@ -212,14 +211,8 @@ def save_head(model: JointEstimator, path: Union[str, Path]) -> Path:
         "config": json.dumps(model.cfg.to_dict(), sort_keys=True),
         "backbone_fingerprint": model.backbone_fingerprint(),
     }
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=meta)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(path, overwrite=True) as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
     return path
 
 

@@ -7,13 +7,13 @@ works on float64 NumPy arrays; the torch toolkit in `rig.rotations` is the refer
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from ..errors import FormatError
+from ..fileio import OutputExists, atomic_write_bytes
 from ..rig.rotations import matrix_to_quat
 
 
@@ -28,22 +28,12 @@ def check_can_write(path: str | os.PathLike, overwrite: bool) -> Path:
 
 
 def atomic_write(path: str | os.PathLike, data: bytes, overwrite: bool = False) -> Path:
-    """Write to a temp file next to `path`, then rename: readers never see a half-written file."""
+    """Write via a temp file next to `path`, then rename: readers never see a half-written file."""
     p = check_can_write(path, overwrite)
-    fd, tmp = tempfile.mkstemp(prefix="." + p.name + ".", suffix=".tmp", dir=str(p.parent))
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        if p.exists() and not overwrite:  # raced with another writer
-            raise FormatError(p, "file already exists; pass overwrite=True to replace it")
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return p
+        return atomic_write_bytes(p, data, overwrite=overwrite)
+    except OutputExists:  # raced with another writer
+        raise FormatError(p, "file already exists; pass overwrite=True to replace it") from None
 
 
 # ----------------------------------------------------------------------------- NumPy quaternions

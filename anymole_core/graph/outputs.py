@@ -6,27 +6,21 @@ half way through a write must not leave a truncated BVH/GLB that looks finished.
 
 from __future__ import annotations
 
-import contextlib
-import errno
 import os
 import re
-import tempfile
 from pathlib import Path
-from typing import IO, Iterator, Sequence
+from typing import Sequence
 
 from anymole_core.errors import AnymoleError
+from anymole_core.fileio import (OutputExists, atomic_path, atomic_write, atomic_write_bytes,  # noqa: F401
+                                 atomic_write_text)
 
 DEFAULT_OUTPUT_DIR = "anymole_output"
 
 _output_dir: Path | None = None
 
 
-class OutputExists(AnymoleError, FileExistsError):
-    """An output file is already there; outputs are never overwritten."""
 
-    def __init__(self, path: os.PathLike | str):
-        self.path = str(path)
-        super().__init__(f"refusing to overwrite existing file '{self.path}'")
 
 
 # ----------------------------------------------------------------------------- headless output dir
@@ -101,78 +95,6 @@ def next_numbered_paths(directory: os.PathLike | str, prefix: str, exts: Sequenc
 def next_numbered_path(directory: os.PathLike | str, prefix: str, ext: str) -> Path:
     """ComfyUI-style `prefix_00001_.ext` in `directory` that does not exist yet."""
     return next_numbered_paths(directory, prefix, [ext])[0]
-
-
-# ----------------------------------------------------------------------------- atomic writes
-
-def _commit(tmp: str, final: Path, overwrite: bool) -> None:
-    """Move a finished temp file into place; without `overwrite`, never replace an existing file."""
-    if overwrite:
-        os.replace(tmp, final)
-        return
-    try:
-        os.link(tmp, final)  # atomic "create only if absent"
-    except FileExistsError:
-        raise OutputExists(final) from None
-    except OSError as e:  # filesystem without hard links: check, then rename
-        if e.errno == errno.EEXIST:
-            raise OutputExists(final) from None
-        if os.path.lexists(final):
-            raise OutputExists(final) from None
-        os.replace(tmp, final)
-        return
-    os.unlink(tmp)
-
-
-def _temp_name(final: Path) -> tuple[int, str]:
-    return tempfile.mkstemp(prefix=f".{final.stem}.", suffix=f".tmp{final.suffix}", dir=final.parent)
-
-
-@contextlib.contextmanager
-def atomic_path(path: os.PathLike | str, overwrite: bool = False) -> Iterator[Path]:
-    """Yield a temporary path (same folder, same suffix) to write; on success it becomes `path`.
-
-    For writers that want a file name (PIL, trimesh, pygltflib). On any error the temp file is
-    removed and `path` is left untouched.
-    """
-    final = Path(path)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    if not overwrite and os.path.lexists(final):
-        raise OutputExists(final)
-    fd, tmp = _temp_name(final)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        _commit(tmp, final, overwrite)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-
-
-@contextlib.contextmanager
-def atomic_write(path: os.PathLike | str, mode: str = "wb", overwrite: bool = False,
-                 encoding: str | None = None) -> Iterator[IO]:
-    """Open a temporary file for writing; on success it is synced and moved to `path`."""
-    if "w" not in mode:
-        raise ValueError("atomic_write needs a write mode ('w', 'wb')")
-    with atomic_path(path, overwrite=overwrite) as tmp:
-        kwargs = {} if "b" in mode else {"encoding": encoding or "utf-8"}
-        with open(tmp, mode, **kwargs) as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-
-
-def atomic_write_bytes(path: os.PathLike | str, data: bytes, overwrite: bool = False) -> Path:
-    """Write bytes atomically; refuses to replace an existing file unless `overwrite`."""
-    with atomic_write(path, "wb", overwrite=overwrite) as f:
-        f.write(data)
-    return Path(path)
-
-
-def atomic_write_text(path: os.PathLike | str, text: str, overwrite: bool = False) -> Path:
-    """Write UTF-8 text atomically; refuses to replace an existing file unless `overwrite`."""
-    return atomic_write_bytes(path, text.encode("utf-8"), overwrite=overwrite)
 
 
 def write_numbered(directory: os.PathLike | str, prefix: str, ext: str, data: bytes) -> Path:

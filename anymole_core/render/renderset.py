@@ -7,7 +7,6 @@ MotionMimic (cameras, floor, lighting for the differentiable renderer) consume.
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
@@ -18,6 +17,7 @@ import torch
 from ..errors import AnymoleError
 from ..progress import CancelFn, ProgressFn
 from ..rig.skeleton import Character, Motion
+from ..fileio import atomic_path
 from ..task import Task
 from .cameras import Camera, auto_frame, camera_stack, check_size, project_points, resolve_views
 from .gl import render_frames
@@ -198,16 +198,9 @@ def save_animated_preview(images, path: str | os.PathLike, fps: float = 15.0, lo
     frames = [Image.fromarray(a[..., :3]) for a in arr]
     duration = max(int(round(1000.0 / max(fps, 1e-3))), 1)
     fmt = "WEBP" if path.suffix.lower() == ".webp" else "GIF"
-    fd, tmp = tempfile.mkstemp(suffix=path.suffix or ".gif", dir=str(path.parent))
-    os.close(fd)
-    try:
-        kw = dict(save_all=True, append_images=frames[1:], duration=duration, loop=loop)
-        if fmt == "WEBP":
-            kw.update(lossless=False, quality=85)
+    kw = dict(save_all=True, append_images=frames[1:], duration=duration, loop=loop)
+    if fmt == "WEBP":
+        kw.update(lossless=False, quality=85)
+    with atomic_path(path, overwrite=True) as tmp:
         frames[0].save(tmp, format=fmt, **kw)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
