@@ -8,7 +8,6 @@ duration and makes Ctrl-C request a clean cancellation.
 from __future__ import annotations
 
 import contextlib
-import importlib
 import os
 import time
 from dataclasses import dataclass, field
@@ -18,6 +17,7 @@ from typing import Any, Callable, Iterable, Mapping
 from anymole_core.graph import outputs as _outputs
 from anymole_core.graph.display import DISPLAY_NODES
 from anymole_core.graph.execute import apply_overrides, execute
+from anymole_core.graph.pack import pack_adapter, pack_module
 from anymole_core.graph.validate import Plan, validate
 from anymole_core.graph.workflow import Graph, Registry, load_workflow
 
@@ -45,31 +45,16 @@ class RunResult:
 
 
 def _adapter(load: bool = True):
-    """nodes/_comfy.py when the pack is importable (headless it always is from the repo).
-
-    With `load=False` only an already-imported adapter is used: a run with a custom registry
-    then does not import the pack's stage modules.
-    """
-    import sys
-
-    if not load:
-        return sys.modules.get("nodes._comfy")
-    try:
-        return importlib.import_module("nodes._comfy")
-    except ModuleNotFoundError as e:
-        if e.name in ("nodes", "nodes._comfy"):
-            return None
-        raise
+    """nodes/_comfy.py when the pack is present. With `load=False` only an already-imported adapter
+    is used: a run with a custom registry then does not import the pack's stage modules."""
+    return pack_adapter(load)
 
 
 def default_registry() -> dict[str, type]:
     """The pack's nodes plus the headless display nodes (a name clash is a bug: raises)."""
     reg: dict[str, type] = dict(DISPLAY_NODES)
-    try:
-        pack = importlib.import_module("nodes")
-    except ModuleNotFoundError as e:
-        if e.name != "nodes":
-            raise
+    pack = pack_module()
+    if pack is None:
         return reg
     for name, cls in getattr(pack, "NODE_CLASS_MAPPINGS", {}).items():
         if name in reg:
