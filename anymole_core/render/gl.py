@@ -39,20 +39,18 @@ _platform_lock = threading.Lock()
 
 
 def _egl_works() -> bool:
-    """Can an EGL display be initialised here? (ctypes probe; does not import OpenGL)."""
-    name = ctypes.util.find_library("EGL") or "libEGL.so.1"
+    """Can pyrender make an EGL offscreen context here? Probed once in a child process, because
+    PyOpenGL's platform cannot change after it is imported (and a bare eglGetDisplay probe fails
+    on headless Mesa even where pyrender's surfaceless EGL works)."""
+    import subprocess
+
+    code = ("import os; os.environ['PYOPENGL_PLATFORM'] = 'egl'; import pyrender; "
+            "r = pyrender.OffscreenRenderer(8, 8); r.delete()")
     try:
-        egl = ctypes.CDLL(name)
-        egl.eglGetDisplay.restype = ctypes.c_void_p
-        egl.eglGetDisplay.argtypes = [ctypes.c_void_p]
-        egl.eglInitialize.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_int), ctypes.POINTER(ctypes.c_int)]
-        dpy = egl.eglGetDisplay(ctypes.c_void_p(0))
-        if not dpy:
-            return False
-        major, minor = ctypes.c_int(), ctypes.c_int()
-        return bool(egl.eglInitialize(ctypes.c_void_p(dpy), ctypes.byref(major), ctypes.byref(minor)))
-    except (OSError, AttributeError):
+        res = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
         return False
+    return res.returncode == 0
 
 
 def ensure_gl_platform() -> str:
@@ -241,10 +239,11 @@ def render_frames(character: Character, motion: Motion, frames: Sequence[int], c
         for vi in range(V):
             use_view(scene, cam_nodes, light_node, vi)
             rgba, _ = r.render(scene, flags=flags | pyrender.RenderFlags.RGBA)
-            a = rgba[..., 3]
             # silhouette: a single-sample (pixel centre) flat pass (cheap: no shading, no resolve)
             seg, _ = r.render(scene, flags=flags_seg, seg_node_map={mesh_node: (255, 255, 255)})
             masks[vi, fi] = seg[..., 0] > 127
+            # coverage from the resolved alpha; OSMesa returns RGB only: use the hard mask there
+            a = rgba[..., 3] if rgba.shape[-1] == 4 else (masks[vi, fi].astype(np.uint8) * 255)
             if floor_img is None:
                 images[vi, fi] = rgba[..., :3]
             else:
