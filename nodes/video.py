@@ -72,7 +72,9 @@ class LoadVideoModel:
         device = _comfy.get_torch_device()
         if model == TINY:
             m = tiny_random_model(tiny_seed, device=device)
-            return (VideoModelHandle(m, weights_id=f"tiny-seed-{tiny_seed}", is_tiny=True, size=(height, width)),)
+            handle = VideoModelHandle(m, weights_id=f"tiny-seed-{tiny_seed}", is_tiny=True, size=(height, width))
+            return _comfy.with_ui(_comfy.text_ui("SMOKE CONFIGURATION: tiny video model with random weights (for "
+                                                 "testing the pipeline; its videos are noise-like)"), handle)
         if height % 64 or width % 64:
             raise AnymoleError(f"the full model needs a size divisible by 64, got {height}x{width} (paper: 320x512)")
         if dtype == "auto":

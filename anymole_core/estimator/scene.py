@@ -38,6 +38,18 @@ class EstimatorSettings:
     perturb_deg: float = 8.0
     seed: int = 0
 
+    @staticmethod
+    def full() -> "EstimatorSettings":
+        """The paper's schedule (3,500 steps, lr 3e-4, no synthetic poses): for the published backbones."""
+        return EstimatorSettings()
+
+    @staticmethod
+    def tiny() -> "EstimatorSettings":
+        """Measured CPU settings for the tiny from-scratch estimator (benchmarks/bench_estimator.py):
+        300 steps at lr 2e-3 (one-cycle) with 300 synthetic blended/perturbed poses per view; about
+        3-5 minutes per character at 96x160 on 2 shared cores."""
+        return EstimatorSettings(steps=300, lr=2e-3, synthetic_poses=300)
+
 
 @dataclass(frozen=True, eq=False)
 class EstimatorHandle:

@@ -39,6 +39,17 @@ def _print_ui(res, out) -> None:
             print(f"node {nid}: {line}", file=out)
 
 
+def _workflow_note(path) -> str:
+    """The workflow's own description (extra.anymole.description), e.g. that it is the smoke configuration."""
+    import json
+
+    try:
+        data = json.loads(open(path, encoding="utf-8").read())
+        return str(((data.get("extra") or {}).get("anymole") or {}).get("description") or "")
+    except (OSError, ValueError, AttributeError, TypeError):
+        return ""
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from anymole_core.graph.runner import prepare, run_workflow
 
@@ -51,6 +62,9 @@ def cmd_run(args: argparse.Namespace) -> int:
                 print(f"warning: {w}", file=err)
             print(f"ok: {len(plan.order)} node(s) would run, outputs {', '.join(plan.outputs)}")
             return 0
+        note = _workflow_note(args.workflow)
+        if note:
+            print(f"workflow: {note}", file=sys.stdout, flush=True)
         res = run_workflow(args.workflow, args.out, args.overrides, models_dir=args.models, log=log)
     except ExecutionError as e:
         if getattr(args, "traceback", False) and e.traceback_text:
@@ -69,6 +83,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not args.quiet:
         _print_ui(res, sys.stdout)
         print(f"ran {len(res.order)} node(s) in {res.seconds:.2f}s; output folder {res.out_dir}", file=err)
+        note = _workflow_note(args.workflow)
+        if "SMOKE" in note:
+            print("note: this was the SMOKE CONFIGURATION (tiny random video model and estimator backbone): the "
+                  "motion shows the pipeline runs, not the paper's quality; use workflows/anymole_full.json with "
+                  "the model files for real results", file=sys.stdout)
     for f in res.files:
         print(f)
     return 0

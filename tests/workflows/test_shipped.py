@@ -109,3 +109,15 @@ def test_full_workflow_needs_model_files_and_writes_nothing(tmp_path, monkeypatc
     assert "model.ckpt" in msg and "models" in msg
     assert "dinov2_vitb14_reg4_pretrain.pth" in msg  # every missing file in one report, before anything ran
     assert not out.exists() or not any(p.is_file() for p in out.rglob("*"))
+
+
+def test_cli_says_plainly_it_is_the_smoke_configuration(tmp_path, capsys):
+    from anymole_core.cli import main
+
+    sets = []
+    for k, v in fast_overrides("anymole_cpu_tiny").items():
+        sets += ["--set", f"{k}={v}"]
+    rc = main(["run", str(WF / "anymole_cpu_tiny.json"), "--out", str(tmp_path), "-q"] + sets)
+    out = capsys.readouterr().out
+    assert rc == 0 and "SMOKE CONFIGURATION" in out
+    assert any(line.endswith(".glb") for line in out.splitlines())
