@@ -5,23 +5,14 @@ import json
 import pytest
 import torch
 import torch.nn.functional as F
-from safetensors import safe_open
 
 from anymole_core.video.clip import (CLIPImageEncoder, CLIPTextConfig, CLIPTextEncoder, CLIPVisionConfig,
                                      antialias_resize, preprocess_for_clip)
 
 
 @pytest.fixture(scope="module")
-def fx(shared_dir):
-    path = shared_dir / "fixtures/dynamicrafter/tiny_parity.safetensors"
-    if not path.exists():
-        pytest.skip("tiny parity fixture missing")
-    return safe_open(str(path), "pt")
-
-
-@pytest.fixture(scope="module")
-def arch(shared_dir):
-    return json.loads((shared_dir / "fixtures/dynamicrafter/tiny_config.json").read_text())["open_clip_model_configs"]["TinyViT-14"]
+def arch(tiny_config):
+    return tiny_config["open_clip_model_configs"]["TinyViT-14"]
 
 
 def _sub(fx, prefix):

@@ -1,10 +1,8 @@
 """Resampler (image_proj_model) parity with the official recording."""
 
-import json
 
 import pytest
 import torch
-from safetensors import safe_open
 
 from anymole_core.video.resampler import Resampler, ResamplerConfig
 
@@ -12,16 +10,8 @@ PREFIX = "image_proj_model."
 
 
 @pytest.fixture(scope="module")
-def fx(shared_dir):
-    path = shared_dir / "fixtures/dynamicrafter/tiny_parity.safetensors"
-    if not path.exists():
-        pytest.skip("tiny parity fixture missing")
-    return safe_open(str(path), "pt")
-
-
-@pytest.fixture(scope="module")
-def resampler(fx, shared_dir):
-    cfg = json.loads((shared_dir / "fixtures/dynamicrafter/tiny_config.json").read_text())
+def resampler(fx, tiny_config):
+    cfg = tiny_config
     params = cfg["model"]["params"]["image_proj_stage_config"]["params"]
     r = Resampler(ResamplerConfig.from_official(params)).eval()
     sd = {k[len(PREFIX):]: fx.get_tensor(k) for k in fx.keys() if k.startswith(PREFIX)}

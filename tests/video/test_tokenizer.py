@@ -4,17 +4,8 @@ import json
 
 import pytest
 import torch
-from safetensors import safe_open
 
 from anymole_core.video.tokenizer import EOT_ID, SOT_ID, clean_text, get_tokenizer, tokenize
-
-
-@pytest.fixture(scope="module")
-def fx(shared_dir):
-    path = shared_dir / "fixtures/dynamicrafter/tiny_parity.safetensors"
-    if not path.exists():
-        pytest.skip("tiny parity fixture missing")
-    return safe_open(str(path), "pt")
 
 
 @pytest.mark.parametrize("prompts,tokens", [

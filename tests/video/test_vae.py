@@ -1,10 +1,8 @@
 """KL-f8 VAE parity (encode posterior, scaled sample, decode) and the per-frame video layout."""
 
-import json
 
 import pytest
 import torch
-from safetensors import safe_open
 
 from anymole_core.video.vae import AutoencoderKL, VAEConfig
 
@@ -12,16 +10,8 @@ PREFIX = "first_stage_model."
 
 
 @pytest.fixture(scope="module")
-def fx(shared_dir):
-    path = shared_dir / "fixtures/dynamicrafter/tiny_parity.safetensors"
-    if not path.exists():
-        pytest.skip("tiny parity fixture missing")
-    return safe_open(str(path), "pt")
-
-
-@pytest.fixture(scope="module")
-def vae(fx, shared_dir):
-    cfg = json.loads((shared_dir / "fixtures/dynamicrafter/tiny_config.json").read_text())
+def vae(fx, tiny_config):
+    cfg = tiny_config
     v = AutoencoderKL(VAEConfig.from_official(cfg["model"]["params"]["first_stage_config"]["params"])).eval()
     v.load_state_dict({k[len(PREFIX):]: fx.get_tensor(k) for k in fx.keys() if k.startswith(PREFIX)}, strict=True)
     return v
