@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from . import _comfy
-from ._base import (ANYMOLE_ESTIMATOR, ANYMOLE_MOTION, ANYMOLE_RENDERS, ANYMOLE_TASK, ANYMOLE_VIDEO, IMAGE, STRING,
+from ._base import (ANYMOLE_ESTIMATOR, ANYMOLE_MOTION, ANYMOLE_RENDERS, ANYMOLE_TASK, ANYMOLE_VIDEO, IMAGE,
                     Combo, Float, Int, Out, Socket, node)
 
 

@@ -13,7 +13,9 @@ from typing import Sequence
 
 from anymole_core.errors import AnymoleError
 from anymole_core.fileio import (OutputExists, atomic_path, atomic_write, atomic_write_bytes,  # noqa: F401
-                                 atomic_write_text)
+                                 atomic_write_text)  # re-exported: callers import them from here too
+
+__all__ = ["OutputExists", "atomic_path", "atomic_write", "atomic_write_bytes", "atomic_write_text", "set_output_dir", "get_output_dir", "get_temp_dir", "split_prefix", "next_numbered_paths", "next_numbered_path", "write_numbered"]
 
 DEFAULT_OUTPUT_DIR = "anymole_output"
 

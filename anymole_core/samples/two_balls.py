@@ -38,7 +38,6 @@ def uv_sphere(radius: float, n_lat: int = 10, n_lon: int = 16) -> tuple[np.ndarr
 def bounce(t: np.ndarray, h0: float, restitution: float, radius: float, g: float = 9.81) -> np.ndarray:
     """Height of a ball dropped from h0 (centre), bouncing on y=0 with the given restitution."""
     y = np.empty_like(t)
-    v_up = None
     t_land = np.sqrt(2 * (h0 - radius) / g)
     for i, ti in enumerate(t):
         if ti <= t_land:

@@ -15,7 +15,6 @@ from typing import Optional, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from ..errors import AnymoleError
@@ -23,7 +22,7 @@ from ..progress import CancelFn, ProgressFn, check, report
 from .ddim import KnownFrames, ddim_sample
 from .handle import VideoModelHandle
 from .icadapt import to_model_input
-from .planning import GENERATED, NEW, Window, coarse_guidance_times, plan_coarse_windows, plan_fine_windows
+from .planning import GENERATED, NEW, Window, plan_coarse_windows, plan_fine_windows
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ between real frame times and slots: nothing about 30 fps, 2 s or 1 s spacing is 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np
@@ -145,7 +145,6 @@ def plan_fine_windows(
     (length-1)/fine_fps seconds gets exactly `fine_fps`; other gap lengths get the rate that fits,
     reported as the window's fs. Coarse frames whose time matches a slot are GENERATED guidance.
     """
-    kset = set(int(k) for k in keyframes)
     anchors = [n_context - 1] + [int(k) for k in keyframes]
     windows = []
     for a, b in zip(anchors[:-1], anchors[1:]):
