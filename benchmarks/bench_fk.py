@@ -7,6 +7,9 @@ estimate of the cost, the median shows the contention. Usage:
 
 from __future__ import annotations
 
+import os
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: busy-wait OpenMP is 5-20x slower on a shared CPU
+
 import argparse
 import json
 import os

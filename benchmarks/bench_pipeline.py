@@ -20,6 +20,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import anymole_core  # noqa: E402,F401  (sets OMP_WAIT_POLICY before torch loads)
+
 
 def main() -> int:
     ap = argparse.ArgumentParser()

@@ -14,6 +14,9 @@ Usage: python benchmarks/bench_video_unet.py [--threads N] [--gpu-full] [--out r
 
 from __future__ import annotations
 
+import os
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: busy-wait OpenMP is 5-20x slower on a shared CPU
+
 import argparse
 import json
 import subprocess

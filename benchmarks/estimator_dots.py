@@ -6,6 +6,9 @@ error, training time). Usage: python benchmarks/estimator_dots.py [--steps 300] 
 
 from __future__ import annotations
 
+import os
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: busy-wait OpenMP is 5-20x slower on a shared CPU
+
 import argparse
 import json
 import sys
