@@ -44,5 +44,6 @@ class RenderMultiView:
                               distance=distance or None, look_at=parse_vec3(look_at), fov_deg=fov_deg or None,
                               progress=prog, cancel=_comfy.cancel_callback())
         sbs = rs.side_by_side()
-        ui = _comfy.preview_animation(sbs, fps=min(task.fps, 15.0), prefix="anymole_renders")
+        # shown on the node and kept as a file in the output folder (animated WebP, numbered)
+        ui = _comfy.preview_animation(sbs, fps=min(task.fps, 15.0), prefix="anymole/renders", temp=False)
         return _comfy.with_ui(ui, rs, sbs, rs.view_images(0))
