@@ -106,7 +106,8 @@ def run_character(name: str, args) -> dict:
     render_s = time.time() - t0
     settings = EstimatorSettings(steps=args.steps, batch=args.batch, lr=args.lr,
                                  synthetic_poses=args.synthetic, perturb_deg=args.perturb, seed=args.seed,
-                                 jitter=args.jitter, shift_px=args.shift)
+                                 jitter=args.jitter, shift_px=args.shift,
+                                 depth_weight=args.depth_weight)
     cfg = EstimatorConfig.tiny(task.character.num_joints, hw)
     if args.no_vit:
         cfg = cfg.with_(dinov2=None, fit3d=None)
@@ -153,6 +154,7 @@ def main() -> None:
     ap.add_argument("--jitter", type=float, default=d.jitter)
     ap.add_argument("--shift", type=int, default=d.shift_px)
     ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--depth-weight", type=float, default=d.depth_weight)
     ap.add_argument("--no-vit", action="store_true", help="drop the tiny random ViT branches (CNN only)")
     ap.add_argument("--cnn", default="", help="CNN branch widths, e.g. 16,32,64")
     ap.add_argument("--eval-stride", type=int, default=1)

@@ -37,6 +37,7 @@ class EstimatorSettings:
     synthetic_poses: int = 0             # extra blended/perturbed poses rendered per view
     perturb_deg: float = 8.0
     seed: int = 0
+    depth_weight: float = 1.0            # scale of the depth coordinate in the loss (1 = the paper)
 
     @staticmethod
     def full() -> "EstimatorSettings":
@@ -166,6 +167,7 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
     model, losses = train_estimator(model, images.to(device), targets.to(device), weights.to(device),
                                     steps=settings.steps, batch=settings.batch, lr=settings.lr,
                                     shift_px=settings.shift_px, jitter=settings.jitter, seed=settings.seed,
+                                    depth_weight=settings.depth_weight,
                                     progress=progress, cancel=cancel)
     if not np.isfinite(losses[-1]):
         from ..errors import OptimisationError

@@ -23,9 +23,12 @@ from anymole_core.estimator.head import EstimatorConfig, JointEstimator, pixel_c
 from anymole_core.progress import CancelFn, ProgressFn, check, report
 
 
-def estimator_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor, render_h: int) -> torch.Tensor:
-    """Per-sample weighted MSE on (x, y, depth * H/2): every term in pixels."""
-    scale = torch.tensor([1.0, 1.0, render_h / 2.0], device=pred.device, dtype=pred.dtype)
+def estimator_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor, render_h: int,
+                   depth_weight: float = 1.0) -> torch.Tensor:
+    """Per-sample weighted MSE on (x, y, depth * H/2): every term in pixels. depth_weight (1 = the
+    paper) scales the depth coordinate: NDC depth varies little over a character, so at CPU sizes
+    its error is small in these units yet large in 3D (measured in benchmarks/bench_mimic_oracle.py)."""
+    scale = torch.tensor([1.0, 1.0, depth_weight * render_h / 2.0], device=pred.device, dtype=pred.dtype)
     per = ((pred - target) * scale).square().mean(dim=(1, 2))
     w = weights.to(per.dtype)
     return (per * w).sum() / w.sum().clamp_min(1e-12)
@@ -121,6 +124,7 @@ def train_estimator(
     jitter: float = 0.2,
     heatmap_weight: Optional[float] = None,
     heatmap_sigma: float = 2.0,
+    depth_weight: float = 1.0,
     seed: int = 0,
     progress: Optional[ProgressFn] = None,
     cancel: Optional[CancelFn] = None,
@@ -180,7 +184,7 @@ def train_estimator(
         x, t, wt = x.to(dev), t.to(dev), wt.to(dev)
         feats = tuple(f[idx.to(f.device)] for f in cache) if cache is not None else model.backbone_features(x)
         pred, hm = model.forward_parts(feats, x)
-        loss = estimator_loss(pred, t, wt, h)
+        loss = estimator_loss(pred, t, wt, h, depth_weight)
         if heatmap_weight > 0:
             loss = loss + heatmap_weight * heatmap_loss(hm, t[..., :2], wt, heatmap_sigma)
         if not torch.isfinite(loss):

@@ -103,3 +103,19 @@ def test_cache_hit_reloads_identical_outputs(tmp_path):
     c = train_scene_estimator(task, r, small_cfg(4), EstimatorSettings(steps=3, batch=4, lr=2e-3, jitter=0.1),
                               cache=cache)
     assert c.key != a.key and c.info["cached"] is False
+
+
+def test_depth_weight_scales_only_the_depth_term():
+    from anymole_core.estimator.train import estimator_loss
+
+    t = torch.zeros(2, 3, 3)
+    p = t.clone()
+    p[..., 2] = 0.01  # depth error only
+    w = torch.ones(2)
+    base = estimator_loss(p, t, w, 100)
+    assert torch.isclose(estimator_loss(p, t, w, 100, depth_weight=10.0), base * 100)
+    q = t.clone()
+    q[..., 0] = 2.0  # pixel error only: unaffected
+    assert torch.isclose(estimator_loss(q, t, w, 100, depth_weight=10.0), estimator_loss(q, t, w, 100))
+    s = EstimatorSettings.tiny()
+    assert s.synthetic_poses > 0 and s.steps < EstimatorSettings.full().steps
