@@ -32,22 +32,7 @@ import torch  # noqa: E402
 from anymole_core.video.ddim import Cond, ddim_sample  # noqa: E402
 from anymole_core.video.schedule import NoiseSchedule  # noqa: E402
 from anymole_core.video.training import diffusion_loss, freeze_for_icadapt, icadapt_optimizer  # noqa: E402
-from anymole_core.video.unet import UNetConfig, UNetModel  # noqa: E402
-
-
-def randomize_(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
-    """O(1) random weights everywhere (the default init zeroes several output layers)."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for name, p in model.named_parameters():
-            r = torch.randn(p.shape, generator=g)
-            if name.endswith("bias"):
-                p.copy_(0.1 * r)
-            elif p.ndim == 1:
-                p.copy_(1 + 0.1 * r)
-            else:
-                p.copy_(r / p[0].numel() ** 0.5)
-    return model
+from anymole_core.video.unet import UNetConfig, UNetModel, randomize_  # noqa: E402
 
 
 def inputs(cfg: UNetConfig, b: int, t: int, h: int, w: int, device="cpu", seed: int = 1):
@@ -74,7 +59,7 @@ META_CHILD = r"""
 import resource, sys, json
 sys.path.insert(0, sys.argv[1])
 import torch
-from anymole_core.video.unet import UNetConfig, UNetModel
+from anymole_core.video.unet import UNetConfig, UNetModel, randomize_
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 import time; t0 = time.perf_counter()
 with torch.device('meta'):

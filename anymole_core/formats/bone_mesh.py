@@ -73,7 +73,7 @@ def part_color(name: str, depth: int = 0) -> tuple[float, float, float]:
     return colorsys.hsv_to_rgb(hue, sat, val)
 
 
-def _unit_sphere(seg: int, rings: int) -> tuple[np.ndarray, np.ndarray]:
+def unit_sphere(seg: int, rings: int) -> tuple[np.ndarray, np.ndarray]:
     """UV sphere with poles on +-z: vertices [V,3], faces [F,3] (outward winding)."""
     verts = [[0.0, 0.0, -1.0]]
     for i in range(1, rings):
@@ -124,7 +124,7 @@ def bone_mesh(skeleton: Skeleton, radius_scale: float = 0.14, segments: int = 10
     size = skeleton.size()
     rmin, rmax = 0.005 * size, 0.04 * size
     depth = skeleton.depths()
-    sv, sf = _unit_sphere(segments, rings)
+    sv, sf = unit_sphere(segments, rings)
     V, F, JN, COL = [], [], [], []
     nv = 0
 

@@ -8,31 +8,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..formats.bone_mesh import unit_sphere
 from ..rig.skeleton import Character, Motion, Skeleton, SkinnedMesh
 
 
 def uv_sphere(radius: float, n_lat: int = 10, n_lon: int = 16) -> tuple[np.ndarray, np.ndarray]:
-    verts = [[0.0, radius, 0.0]]
-    for i in range(1, n_lat):
-        th = np.pi * i / n_lat
-        for j in range(n_lon):
-            ph = 2 * np.pi * j / n_lon
-            verts.append([radius * np.sin(th) * np.cos(ph), radius * np.cos(th), radius * np.sin(th) * np.sin(ph)])
-    verts.append([0.0, -radius, 0.0])
-    faces = []
-    for j in range(n_lon):
-        faces.append([0, 1 + (j + 1) % n_lon, 1 + j])
-    for i in range(n_lat - 2):
-        a, b = 1 + i * n_lon, 1 + (i + 1) * n_lon
-        for j in range(n_lon):
-            j2 = (j + 1) % n_lon
-            faces.append([a + j, a + j2, b + j])
-            faces.append([a + j2, b + j2, b + j])
-    last = len(verts) - 1
-    base = 1 + (n_lat - 2) * n_lon
-    for j in range(n_lon):
-        faces.append([last, base + j, base + (j + 1) % n_lon])
-    return np.array(verts), np.array(faces)
+    """A ball of `radius` (the bone mesh's unit sphere, scaled)."""
+    v, f = unit_sphere(n_lon, n_lat)
+    return v * radius, f
 
 
 def bounce(t: np.ndarray, h0: float, restitution: float, radius: float, g: float = 9.81) -> np.ndarray:

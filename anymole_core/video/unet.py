@@ -350,3 +350,19 @@ def strip_unet_prefix(state: Mapping[str, Tensor]) -> dict:
     """The `model.diffusion_model.*` entries of a full state dict, prefix removed."""
     n = len(UNET_PREFIX)
     return {k[n:]: v for k, v in state.items() if k.startswith(UNET_PREFIX)}
+
+
+def randomize_(model: nn.Module, seed: int = 0) -> nn.Module:
+    """O(1) random weights in every parameter, in place (the official init zeroes several output
+    layers, which would hide whole paths from tests and timings)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            r = torch.randn(p.shape, generator=g)
+            if name.endswith("bias"):
+                p.copy_(0.1 * r)
+            elif p.ndim == 1:
+                p.copy_(1 + 0.1 * r)
+            else:
+                p.copy_(r / p[0].numel() ** 0.5)
+    return model

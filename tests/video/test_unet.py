@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from anymole_core.errors import AnymoleError
-from anymole_core.video.unet import (UNetConfig, UNetModel, icadapt_trainable, param_group, strip_unet_prefix)
+from anymole_core.video.unet import (UNetConfig, UNetModel, icadapt_trainable, param_group, randomize_,
+                                     strip_unet_prefix)
 
 from ._dc_fixture import assert_close, fixture_json, fixture_tensors, tiny_unet
 
@@ -93,21 +94,6 @@ def test_tiny_group_totals(shared_dir):
     icadapt = sum(v.numel() for k, v in fx.items() if re.match(r"(model\.diffusion_model|image_proj_model)\.", k)
                   and icadapt_trainable(k))
     assert icadapt == fixture_json(shared_dir, "tiny_config.json")["tiny_state_dict"]["icadapt_trainable_elements"]
-
-
-def randomize_(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
-    """Every parameter O(1)-active (the official init zeroes several output layers)."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for name, p in model.named_parameters():
-            r = torch.randn(p.shape, generator=g)
-            if name.endswith("bias"):
-                p.copy_(0.1 * r)
-            elif p.ndim == 1:
-                p.copy_(1 + 0.1 * r)
-            else:
-                p.copy_(r / p[0].numel() ** 0.5)
-    return model
 
 
 def _small_inputs(seed=0):
