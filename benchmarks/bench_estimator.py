@@ -109,7 +109,7 @@ def run_character(name: str, args) -> dict:
                                  jitter=args.jitter, shift_px=args.shift,
                                  depth_weight=args.depth_weight)
     cfg = EstimatorConfig.tiny(task.character.num_joints, hw)
-    if args.no_vit:
+    if not args.vit:
         cfg = cfg.with_(dinov2=None, fit3d=None)
     if args.cnn:
         cfg = cfg.with_(cnn_channels=tuple(int(c) for c in args.cnn.split(",")))
@@ -143,9 +143,9 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--characters", default="fox,spider,snake,bird")
     ap.add_argument("--tag", default="default")
-    ap.add_argument("--h", type=int, default=128)
-    ap.add_argument("--w", type=int, default=208)
-    d = EstimatorSettings()
+    ap.add_argument("--h", type=int, default=96)
+    ap.add_argument("--w", type=int, default=160)
+    d = EstimatorSettings.tiny()
     ap.add_argument("--steps", type=int, default=d.steps)
     ap.add_argument("--batch", type=int, default=d.batch)
     ap.add_argument("--lr", type=float, default=d.lr)
@@ -155,7 +155,7 @@ def main() -> None:
     ap.add_argument("--shift", type=int, default=d.shift_px)
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--depth-weight", type=float, default=d.depth_weight)
-    ap.add_argument("--no-vit", action="store_true", help="drop the tiny random ViT branches (CNN only)")
+    ap.add_argument("--vit", action="store_true", help="keep the tiny random ViT branches (default: CNN only)")
     ap.add_argument("--cnn", default="", help="CNN branch widths, e.g. 16,32,64")
     ap.add_argument("--eval-stride", type=int, default=1)
     ap.add_argument("--threads", type=int, default=2)

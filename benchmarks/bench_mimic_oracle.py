@@ -65,7 +65,7 @@ def estimator_for(name: str, task, renders, args) -> tuple[EstimatorHandle, dict
         model = load_head(path)
         return EstimatorHandle(model, **base), {"source": str(path), "train_s": 0.0}
     cfg = EstimatorConfig.tiny(task.character.num_joints, (renders.height, renders.width))
-    if args.no_vit:
+    if not args.vit:
         cfg = cfg.with_(dinov2=None, fit3d=None)
     settings = EstimatorSettings(steps=args.estimator_steps, lr=args.estimator_lr, synthetic_poses=args.synthetic)
     load0 = os.getloadavg()
@@ -73,7 +73,7 @@ def estimator_for(name: str, task, renders, args) -> tuple[EstimatorHandle, dict
     handle = train_scene_estimator(task, renders, cfg, settings)
     info = {"source": "trained", "train_s": round(time.time() - t0, 1), "loadavg_before": list(load0),
             "loadavg_after": list(os.getloadavg()),
-            "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__}, "vit": not args.no_vit}
+            "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__}, "vit": bool(args.vit)}
     if path is not None:
         save_head(handle.model, path)
     return handle, info
@@ -139,17 +139,17 @@ def main() -> None:
     ap.add_argument("--characters", default="fox,spider,snake,bird")
     ap.add_argument("--variants", default="joint", help="comma-separated: joint, joint_image, image")
     ap.add_argument("--tag", default="default")
-    ap.add_argument("--h", type=int, default=128)
-    ap.add_argument("--w", type=int, default=208)
+    ap.add_argument("--h", type=int, default=96)
+    ap.add_argument("--w", type=int, default=160)
     ap.add_argument("--iterations", type=int, default=100)
     ap.add_argument("--oracle-targets", action="store_true", help="true projections instead of the estimator")
     ap.add_argument("--head-dir", default="", help="reuse/save trained heads here ({character}_{head_tag})")
     ap.add_argument("--head-tag", default="default")
-    d = EstimatorSettings()
+    d = EstimatorSettings.tiny()
     ap.add_argument("--estimator-steps", type=int, default=d.steps)
     ap.add_argument("--estimator-lr", type=float, default=d.lr)
     ap.add_argument("--synthetic", type=int, default=d.synthetic_poses)
-    ap.add_argument("--no-vit", action="store_true")
+    ap.add_argument("--vit", action="store_true", help="keep the tiny random ViT branches (default: CNN only)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/bench_mimic_oracle.json"))
     args = ap.parse_args()
