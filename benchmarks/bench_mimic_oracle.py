@@ -113,7 +113,7 @@ def run_character(name: str, args, sink) -> dict:
     soft = SoftRenderer(task.character, [cam], centre=renders.centre, lighting=renders.lighting,
                         floor=renders.floor, dtype=torch.float32)
     renderer = renderer_from_soft(soft, 0)
-    base = MimicConfig(iterations=args.iterations)
+    base = MimicConfig(iterations=args.iterations, w_depth=args.w_depth)
     variants = {"joint": (base, None), "joint_image": (base, renderer),
                 "image": (base.with_(w_joint=0.0), renderer)}
     for vname in [v.strip() for v in args.variants.split(",") if v.strip()]:
@@ -142,6 +142,7 @@ def main() -> None:
     ap.add_argument("--h", type=int, default=96)
     ap.add_argument("--w", type=int, default=160)
     ap.add_argument("--iterations", type=int, default=100)
+    ap.add_argument("--w-depth", type=float, default=1.0, help="weight of estimated depth in the joint term")
     ap.add_argument("--oracle-targets", action="store_true", help="true projections instead of the estimator")
     ap.add_argument("--head-dir", default="", help="reuse/save trained heads here ({character}_{head_tag})")
     ap.add_argument("--head-tag", default="default")

@@ -46,6 +46,7 @@ class MimicConfig:
     """
 
     w_joint: float = 1.0
+    w_depth: float = 1.0  # weight of the depth component inside the joint term (1 = the paper's loss)
     w_image: float = 50.0
     w_root: float = 7000.0
     w_rot: float = 30000.0
@@ -101,13 +102,15 @@ def joint_coords(xy: Tensor, ndc_depth: Tensor, image_height: float) -> Tensor:
 
 
 def joint_term(pred_xy: Tensor, pred_depth: Tensor, target: Tensor, image_height: float,
-               scale: float | Tensor = 1.0) -> Tensor:
+               scale: float | Tensor = 1.0, depth_weight: float = 1.0) -> Tensor:
     """Per-frame [B] MSE between projected FK joints and the estimator's (x_px, y_px, ndc_depth).
 
     pred_xy [B,J,2], pred_depth [B,J], target [B,J,3]; `scale` (float or [B]) converts pixels to
     reference pixels (see `joint_scale`).
     """
     d = joint_coords(pred_xy, pred_depth, image_height) - joint_coords(target[..., :2], target[..., 2], image_height)
+    if depth_weight != 1.0:  # the estimator's depth is far noisier than its 2D joints: trust it less
+        d = d * torch.tensor([1.0, 1.0, depth_weight ** 0.5], dtype=d.dtype, device=d.device)
     if torch.is_tensor(scale):
         scale = scale.to(d).view(-1, *([1] * (d.dim() - 1)))
     return ((d * scale) ** 2).flatten(1).mean(1)

@@ -212,3 +212,18 @@ def test_other_parameterisations_run(setup, kind):
     gen = task.generated_frames
     pt, pm, pi = _pos(task, task.motion), _pos(task, m), _pos(task, interpolate(task))
     assert np.linalg.norm(pm[gen] - pt[gen], axis=-1).mean() < np.linalg.norm(pi[gen] - pt[gen], axis=-1).mean()
+
+
+def test_joint_term_depth_weight():
+    import torch
+
+    from anymole_core.mimic.objective import joint_term
+
+    xy = torch.zeros(1, 2, 2)
+    depth = torch.zeros(1, 2)
+    target = torch.zeros(1, 2, 3)
+    target[..., 2] = 0.5  # depth differs, 2D agrees
+    full = joint_term(xy, depth, target, 100.0)
+    assert float(full) > 0
+    assert float(joint_term(xy, depth, target, 100.0, depth_weight=0.0)) == 0.0
+    assert torch.allclose(joint_term(xy, depth, target, 100.0, depth_weight=0.25), 0.25 * full)
