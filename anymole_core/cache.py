@@ -78,11 +78,6 @@ def file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def atomic_write(path: Path, data: bytes, overwrite: bool = False) -> Path:
-    """Atomic write (see fileio); kept here for the cache's callers."""
-    return atomic_write_bytes(path, data, overwrite=overwrite)
-
-
 class StageCache:
     """Cache of stage results under `root/<stage>/<key>.safetensors` with a `.sum` checksum beside each."""
 
@@ -127,6 +122,6 @@ class StageCache:
         p = self.path(stage, key)
         data = save({k: v.detach().to("cpu").contiguous() for k, v in tensors.items()},
                     metadata={k: json.dumps(v) for k, v in (metadata or {}).items()})
-        atomic_write(p, data, overwrite=True)
-        atomic_write(p.with_suffix(".sum"), file_digest(p).encode(), overwrite=True)
+        atomic_write_bytes(p, data, overwrite=True)
+        atomic_write_bytes(p.with_suffix(".sum"), file_digest(p).encode(), overwrite=True)
         return p

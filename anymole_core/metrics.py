@@ -22,7 +22,7 @@ import torch
 from .errors import AnymoleError, TaskError
 from .rig.fk import fk_numpy
 from .rig.rotations import quat_continuity
-from .rig.skeleton import Character, Motion, Skeleton
+from .rig.skeleton import Character, Motion, Skeleton, joint_depths  # noqa: F401  (joint_depths is part of the metrics API)
 
 HEMISPHERE_POLICIES = ("none", "time_continuity", "align_to_gt")
 QUAT_SPACES = ("global", "local")
@@ -124,15 +124,6 @@ def npss(pred, gt) -> float:
 # ----------------------------------------------------------------------------------------------
 # Per-joint family
 # ----------------------------------------------------------------------------------------------
-
-def joint_depths(parents: Sequence[int] | np.ndarray) -> np.ndarray:
-    """depth(root) = 0, depth(child) = depth(parent) + 1 (parents before children)."""
-    parents = np.asarray(parents, np.int64).reshape(-1)
-    d = np.zeros(len(parents), np.int64)
-    for j, p in enumerate(parents):
-        d[j] = 0 if p < 0 else d[p] + 1
-    return d
-
 
 def hierarchy_joints(parents: Sequence[int] | np.ndarray, ratio: float = 0.5) -> np.ndarray:
     """H = { j : depth(j) <= ratio * max depth }: the joints HL2Q scores (sorted indices)."""

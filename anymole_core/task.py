@@ -82,8 +82,7 @@ def make_task(
         if num_keyframes:
             kf = [start + keyframe_interval * (i + 1) for i in range(num_keyframes)]
         else:
-            avail = t if not loop else t
-            kf = [start + keyframe_interval * (i + 1) for i in range(max((avail - 1 - start) // keyframe_interval, 0))]
+            kf = [start + keyframe_interval * (i + 1) for i in range(max((t - 1 - start) // keyframe_interval, 0))]
             if not kf:
                 kf = [start + keyframe_interval]
     if sorted(kf) != kf or len(set(kf)) != len(kf):

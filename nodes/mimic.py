@@ -50,7 +50,6 @@ class MotionMimic:
 
     def run(self, task, video, estimator, renders, iterations, frames_per_step, w_joint, w_image, w_root, w_rot,
             smooth_sigma, parameterisation):
-        import numpy as np
         import torch
 
         from anymole_core.mimic.objective import MimicConfig
@@ -61,7 +60,7 @@ class MotionMimic:
                           frames_per_step=frames_per_step, smooth_sigma=smooth_sigma,
                           parameterisation=parameterisation)
         frames = _resize_video(video, renders)
-        gen = np.array([k in ("new", "generated") for k in video.kinds])
+        gen = video.generated_mask()
         times = video.times[gen]
         frames = frames[torch.from_numpy(gen)]
         renderer = None

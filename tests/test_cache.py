@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from anymole_core.cache import StageCache, atomic_write, hash_inputs
+from anymole_core.cache import StageCache, hash_inputs
+from anymole_core.fileio import atomic_write_bytes as atomic_write
 
 
 def test_hash_is_stable_and_sensitive():

@@ -110,13 +110,6 @@ def global_transforms(fk: FKResult) -> Tensor:
     return torch.cat([top, bottom], dim=-2)
 
 
-def skeleton_tensors(skeleton: Skeleton, dtype=torch.float32, device=None) -> dict:
-    return {
-        "parents": skeleton.parents,
-        "scales": torch.tensor(skeleton.rest_scales, dtype=dtype, device=device),
-    }
-
-
 def motion_fk(skeleton: Skeleton, motion: Motion, dtype=torch.float64, device=None) -> FKResult:
     """FK of a whole Motion handle (torch result)."""
     motion.check_skeleton(skeleton)

@@ -22,6 +22,15 @@ def _ro(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def joint_depths(parents: Sequence[int] | np.ndarray) -> np.ndarray:
+    """depth(root) = 0, depth(child) = depth(parent) + 1 (parents before children)."""
+    parents = np.asarray(parents, np.int64).reshape(-1)
+    d = np.zeros(len(parents), np.int64)
+    for j, p in enumerate(parents):
+        d[j] = 0 if p < 0 else d[p] + 1
+    return d
+
+
 @dataclass(frozen=True, eq=False)
 class Skeleton:
     """Joint hierarchy. Parents come before children; parent -1 marks a root (several roots allowed).
@@ -68,10 +77,7 @@ class Skeleton:
         return [int(i) for i in np.nonzero(self.parents == j)[0]]
 
     def depths(self) -> np.ndarray:
-        d = np.zeros(self.num_joints, dtype=np.int64)
-        for i, p in enumerate(self.parents):
-            d[i] = 0 if p < 0 else d[p] + 1
-        return d
+        return joint_depths(self.parents)
 
     def index(self, name: str) -> int:
         try:

@@ -71,16 +71,12 @@ def _decode(model, z: Tensor, cancel: Optional[CancelFn]) -> Tensor:
     return ((x.clamp(-1, 1) + 1) / 2).permute(0, 2, 3, 1).float().cpu()
 
 
-def _render_lookup(renders: Tensor, frames: np.ndarray) -> dict[int, int]:
-    return {int(f): i for i, f in enumerate(frames)}
-
-
 class _LatentBank:
     """Latents of known frames by task frame index (encoded once) and of generated slots by time."""
 
     def __init__(self, handle: VideoModelHandle, images: Tensor, frames: np.ndarray, generator: torch.Generator):
         self.handle, self.images, self.gen = handle, images, generator
-        self.pos = _render_lookup(images, frames)
+        self.pos = {int(f): i for i, f in enumerate(frames)}  # task frame -> rendered position
         self.real: dict[int, Tensor] = {}
         self.by_time: dict[float, Tensor] = {}
 
@@ -96,6 +92,12 @@ class _LatentBank:
     def real_image(self, frame: int) -> Tensor:
         return to_model_input(self.images[self.pos[frame]][None], self.handle.size)
 
+    def frame_for(self, slot, fps: float) -> int:
+        """The rendered frame standing for a real (context/keyframe) slot."""
+        if slot.frame is not None and slot.frame in self.pos:
+            return slot.frame
+        return self.nearest_real(slot.time, fps)
+
     def nearest_real(self, time: float, fps: float) -> int:
         """Nearest rendered frame to a time inside the context (times between frames)."""
         f = int(round(time * fps))
@@ -107,8 +109,7 @@ class _LatentBank:
 def _slot_latent(bank: _LatentBank, slot, fps: float) -> Optional[Tensor]:
     key = round(slot.time, 6)
     if slot.kind in ("context", "keyframe"):
-        f = slot.frame if slot.frame is not None and slot.frame in bank.pos else bank.nearest_real(slot.time, fps)
-        return bank.real_latent(f)
+        return bank.real_latent(bank.frame_for(slot, fps))
     if slot.kind == GENERATED:
         return bank.by_time.get(key)
     return None
@@ -133,8 +134,7 @@ def _window_inputs(bank: _LatentBank, w: Window, fps: float, shape: tuple) -> tu
 def _condition_image(bank: _LatentBank, model, w: Window, fps: float, slot_index: int, cancel) -> Tensor:
     s = w.slots[slot_index]
     if s.kind in ("context", "keyframe"):
-        f = s.frame if s.frame is not None and s.frame in bank.pos else bank.nearest_real(s.time, fps)
-        return bank.real_image(f)
+        return bank.real_image(bank.frame_for(s, fps))
     z = bank.by_time.get(round(s.time, 6))
     if z is None:
         raise AnymoleError(f"internal: no latent for the condition slot at t={s.time:.3f}s")

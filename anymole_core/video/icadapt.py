@@ -92,7 +92,7 @@ def encode_context(handle: VideoModelHandle, context_images: Tensor, generator: 
     lat, tok = [], []
     for i in range(v):
         x = to_model_input(context_images[i], handle.size).to(model.device, model.dtype)
-        z = torch.cat([model.encode_frames(x[j:j + 8], generator=None if generator is None else generator)
+        z = torch.cat([model.encode_frames(x[j:j + 8], generator=generator)
                        for j in range(0, f, 8)])
         check(cancel)
         t = torch.cat([model.encode_clip_image(x[j:j + 8]) for j in range(0, f, 8)])
