@@ -27,12 +27,7 @@ def _resize_video(video, renders):
 
 def render_front(character, motion, renders, frames):
     """GL renders of `frames` of `motion` in the render set's front camera, IMAGE [F,H,W,3]."""
-    from anymole_core.render.renderset import render_motion_frames
-
-    out = render_motion_frames(character, motion, frames, [renders.cameras[0]], None,
-                               floor=renders.floor if renders.floor is not None else False, lighting=renders.lighting,
-                               centre=renders.centre)
-    return out["images_f"][0]
+    return renders.render_motion(character, motion, frames, views=[0])["images_f"][0]
 
 
 @node(category="AnyMoLe/mimic", display="Motion Mimic (AnyMoLe)",

@@ -101,11 +101,11 @@ class LoadVideoModel:
 
 
 def _views(renders, which: str) -> list[int]:
+    from anymole_core.estimator.scene import training_views
+
     if which == "front":
         return [0]
-    if which == "all but back":
-        return [i for i, n in enumerate(renders.view_names) if n != "back"] or [0]
-    return list(range(renders.num_views))
+    return training_views(renders.view_names, exclude_back=which == "all but back")
 
 
 def loss_curve_image(losses):

@@ -150,14 +150,9 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
             return EstimatorHandle(model.eval(), info={"cached": True, "losses": meta.get("losses", [])[-1:]}, **base)
     images, targets, weights = renderset_training_data(renders, views, settings.keyframe_weight)
     if settings.synthetic_poses > 0:
-        from ..render.renderset import render_motion_frames
-
         syn = synthetic_pose_motion(task.motion, renders.frames, settings.synthetic_poses, settings.perturb_deg,
                                     settings.seed, task.character.objects)
-        cams = [renders.cameras[v] for v in views]
-        out = render_motion_frames(task.character, syn, list(range(syn.num_frames)), cams, None,
-                                   floor=renders.floor if renders.floor is not None else False,
-                                   lighting=renders.lighting, centre=renders.centre, cancel=cancel)
+        out = renders.render_motion(task.character, syn, list(range(syn.num_frames)), views=views, cancel=cancel)
         si = out["images_f"].reshape(-1, h, w, 3)
         st = torch.cat([out["joints_px"], out["joints_ndc_depth"][..., None]], -1).reshape(-1, nj, 3).float()
         images = torch.cat([images, si])

@@ -110,6 +110,15 @@ class RenderSet:
         return SoftRenderer(character, self.cameras, centre=self.centre, lighting=self.lighting,
                             floor=self.floor if floor else None, settings=settings, dtype=dtype, device=device)
 
+    def render_motion(self, character: Character, motion: Motion, frames: Sequence[int],
+                      views: Optional[Sequence[int]] = None, cancel: Optional[CancelFn] = None) -> dict:
+        """GL renders of any frames of any motion in this set's scene: the same cameras (all, or
+        `views`), floor, light and centre (oracle videos, extra training poses, previews)."""
+        cams = list(self.cameras) if views is None else [self.cameras[v] for v in views]
+        return render_motion_frames(character, motion, frames, cams, None,
+                                    floor=self.floor if self.floor is not None else False, lighting=self.lighting,
+                                    centre=self.centre, cancel=cancel)
+
     def camera_info(self) -> list[dict]:
         """Per view: name, azimuth, intrinsics, extrinsics and projection (JSON-friendly)."""
         return [dict(name=n, azimuth_deg=a, elevation_deg=self.elevation_deg, **c.to_dict())
