@@ -101,6 +101,11 @@ def run_character(name: str, args, sink) -> dict:
     sink(out)
     if args.oracle_targets:
         targets, out["estimator"] = truth, {"source": "true projections"}
+    elif args.targets_file:
+        src = args.targets_file.format(character=name)
+        targets, out["estimator"] = torch.load(src)["targets"].double(), {"source": src}
+        err = (targets[..., :2] - truth[..., :2]).norm(dim=-1)
+        out["estimator"]["video_mean_px"] = round(float(err.mean()), 3)
     else:
         handle, out["estimator"] = estimator_for(name, task, renders, args)
         t0 = time.time()
@@ -113,7 +118,7 @@ def run_character(name: str, args, sink) -> dict:
     soft = SoftRenderer(task.character, [cam], centre=renders.centre, lighting=renders.lighting,
                         floor=renders.floor, dtype=torch.float32)
     renderer = renderer_from_soft(soft, 0)
-    base = MimicConfig(iterations=args.iterations, w_depth=args.w_depth)
+    base = MimicConfig(iterations=args.iterations, w_depth=args.w_depth, w_free=args.w_free)
     variants = {"joint": (base, None), "joint_image": (base, renderer),
                 "image": (base.with_(w_joint=0.0), renderer)}
     for vname in [v.strip() for v in args.variants.split(",") if v.strip()]:
@@ -143,6 +148,11 @@ def main() -> None:
     ap.add_argument("--w", type=int, default=160)
     ap.add_argument("--iterations", type=int, default=100)
     ap.add_argument("--w-depth", type=float, default=1.0, help="weight of estimated depth in the joint term")
+    ap.add_argument("--w-free", type=float, default=MimicConfig().w_free,
+                    help="weight of the prior on rotation parts no joint position sees (0 = the paper)")
+    ap.add_argument("--targets-file", default="",
+                    help="precomputed estimator targets on the oracle video, torch file with 'targets' [N,J,3]; "
+                         "'{character}' in the path is replaced")
     ap.add_argument("--oracle-targets", action="store_true", help="true projections instead of the estimator")
     ap.add_argument("--head-dir", default="", help="reuse/save trained heads here ({character}_{head_tag})")
     ap.add_argument("--head-tag", default="default")

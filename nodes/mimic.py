@@ -37,21 +37,28 @@ def render_front(character, motion, renders, frames):
               Int("frames_per_step", 1, min=1, max=64, tooltip="frames optimised per side per step"),
               Float("w_joint", 1.0, min=0.0, max=1e9), Float("w_image", 50.0, min=0.0, max=1e9),
               Float("w_root", 7000.0, min=0.0, max=1e9), Float("w_rot", 30000.0, min=0.0, max=1e9),
+              Float("w_free", 3e5, min=0.0, max=1e12,
+                    tooltip="pull what the video cannot show (twist about a bone, leaf joints) towards the "
+                            "keyframe interpolation; 0 = the paper"),
+              Float("joint_robust", 25.0, min=0.0, max=1e6,
+                    tooltip="robust (Cauchy) scale of the joint term in reference pixels, so a misread joint "
+                            "cannot drag the pose; 0 = plain squared error (the paper)"),
               Float("smooth_sigma", 1.0, min=0.0, max=10.0, tooltip="Gaussian smoothing on the video-rate curve"),
-              Combo("parameterisation", ["axis_angle_delta", "quaternion", "6d"], default="axis_angle_delta")],
+              Combo("parameterisation", ["quaternion", "axis_angle_delta", "rot6d"], default="quaternion")],
       outputs=[Out(ANYMOLE_MOTION, "motion"), Out(IMAGE, "preview")])
 class MotionMimic:
     """Optimise root and joint rotations frame by frame from both keyframes inwards to match the video."""
 
     def run(self, task, video, estimator, renders, iterations, frames_per_step, w_joint, w_image, w_root, w_rot,
-            smooth_sigma, parameterisation):
+            w_free, joint_robust, smooth_sigma, parameterisation):
         import torch
 
         from anymole_core.mimic.objective import MimicConfig
         from anymole_core.mimic.optimize import mimic_motion
         from anymole_core.render.soft import SoftRenderer
 
-        cfg = MimicConfig(w_joint=w_joint, w_image=w_image, w_root=w_root, w_rot=w_rot, iterations=iterations,
+        cfg = MimicConfig(w_joint=w_joint, w_image=w_image, w_root=w_root, w_rot=w_rot, w_free=w_free,
+                          joint_robust=joint_robust or None, iterations=iterations,
                           frames_per_step=frames_per_step, smooth_sigma=smooth_sigma,
                           parameterisation=parameterisation)
         frames = _resize_video(video, renders)

@@ -1,6 +1,6 @@
 """The per-frame objective of motion-video mimicking (paper eq. 4, METHOD.md section 5).
 
-    L = w_joint * joint + w_image * image + w_root * root + w_rot * rot
+    L = w_joint * joint + w_image * image + w_root * root + w_rot * rot (+ w_free * free)
 
 Every term returns one value *per frame* ([B]); the optimiser sums them, so a frame's gradient never
 depends on which other frames share the batch (batched and one-gap-at-a-time runs agree).
@@ -15,6 +15,12 @@ Units (the weights' meaning depends on them, so they are fixed here):
   scale (`Skeleton.size()`), weight 7000: a 1 % of body size drift costs 0.7 (about 1 px of joint error).
 - rot: mean over joints and the 4 components of (q - q_prev)^2 (q_prev sign-aligned to q), weight
   30000: one of 20 joints turned by 0.1 rad costs about 0.9.
+- free (not in the paper, `w_free`, 0 = off): what joint positions cannot see follows the keyframe
+  slerp. Per joint, with d = q_ref^-1 q (q_ref the slerp of the gap's keyframes at the frame's time;
+  with free_space "global", both are the global rotations from FK of q and of the slerp pose, so
+  the twist is measured in the joint's own frame either way) and v its vector part: (v . a)^2 for a joint whose children all lie along one bone axis a (its
+  twist about the bone moves no joint), |v|^2 for a leaf (its rotation moves no joint), 0 otherwise;
+  mean over joints. sin^2(angle/2) units: a 0.1 rad twist of one of 20 joints costs 1.25e-4 * w_free.
 """
 
 from __future__ import annotations
@@ -22,7 +28,10 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Optional
 
+import numpy as np
 import torch
+
+from ..rig.rotations import quat_conjugate, quat_mul
 
 Tensor = torch.Tensor
 
@@ -50,6 +59,9 @@ class MimicConfig:
     w_image: float = 50.0
     w_root: float = 7000.0
     w_rot: float = 30000.0
+    w_free: float = 3e5
+    joint_robust: Optional[float] = 25.0  # Cauchy scale of the joint term in reference px (None: plain MSE)
+    free_space: str = "local"  # the free-DOF prior on local rotations (measured better) or global ones
     joint_ref_extent: Optional[float] = 1000.0
     iterations: int = 100
     frames_per_step: int = 1
@@ -68,6 +80,8 @@ class MimicConfig:
     def __post_init__(self) -> None:
         if self.parameterisation not in PARAMETERISATIONS:
             raise ValueError(f"parameterisation must be one of {PARAMETERISATIONS}, got {self.parameterisation!r}")
+        if self.free_space not in ("global", "local"):
+            raise ValueError(f"free_space must be 'global' or 'local', got {self.free_space!r}")
         if self.init not in ("carry", "neighbour"):
             raise ValueError(f"init must be 'carry' or 'neighbour', got {self.init!r}")
         if self.iterations < 1 or self.frames_per_step < 1:
@@ -77,15 +91,19 @@ class MimicConfig:
 
     @staticmethod
     def full() -> "MimicConfig":
-        """The defaults: the paper's weights and schedule shape, with the two measured changes
-        (benchmarks/bench_mimic_oracle.py): lr_max 1e-2 instead of 2e-3 and the "carry" init."""
+        """The defaults: the paper's weights and schedule shape, with the measured changes
+        (benchmarks/bench_mimic_oracle.py): lr_max 1e-2 instead of 2e-3, the "carry" init, the
+        free-DOF prior (w_free 3e5: with exact joint targets the snake's L2Q falls from 1.32x to
+        0.63x interpolation's, the others unchanged within 3 %) and a Cauchy joint term at 25
+        reference px (estimated targets: L2P 4-8 % lower on bird and fox)."""
         return MimicConfig()
 
     @staticmethod
     def paper() -> "MimicConfig":
         """The research code as documented: raw quaternions, copy-of-neighbour init, LR 1e-5..2e-3,
         middle frame slerp 0.3."""
-        return MimicConfig(lr_max=2e-3, init="neighbour", parameterisation="quaternion", middle_slerp=0.3)
+        return MimicConfig(lr_max=2e-3, init="neighbour", parameterisation="quaternion", middle_slerp=0.3,
+                           w_free=0.0, joint_robust=None)
 
     @staticmethod
     def tiny() -> "MimicConfig":
@@ -102,7 +120,7 @@ def joint_coords(xy: Tensor, ndc_depth: Tensor, image_height: float) -> Tensor:
 
 
 def joint_term(pred_xy: Tensor, pred_depth: Tensor, target: Tensor, image_height: float,
-               scale: float | Tensor = 1.0, depth_weight: float = 1.0) -> Tensor:
+               scale: float | Tensor = 1.0, depth_weight: float = 1.0, robust: Optional[float] = None) -> Tensor:
     """Per-frame [B] MSE between projected FK joints and the estimator's (x_px, y_px, ndc_depth).
 
     pred_xy [B,J,2], pred_depth [B,J], target [B,J,3]; `scale` (float or [B]) converts pixels to
@@ -113,7 +131,13 @@ def joint_term(pred_xy: Tensor, pred_depth: Tensor, target: Tensor, image_height
         d = d * torch.tensor([1.0, 1.0, depth_weight ** 0.5], dtype=d.dtype, device=d.device)
     if torch.is_tensor(scale):
         scale = scale.to(d).view(-1, *([1] * (d.dim() - 1)))
-    return ((d * scale) ** 2).flatten(1).mean(1)
+    sq = (d * scale) ** 2
+    if robust:
+        # Cauchy on each joint's squared error (3 coordinates): quadratic below `robust` reference px,
+        # logarithmic above, so one misread joint cannot drag the pose; same value scale as MSE near 0
+        r2 = sq.sum(-1)
+        return (robust ** 2 * torch.log1p(r2 / robust ** 2) / 3.0).flatten(1).mean(1)
+    return sq.flatten(1).mean(1)
 
 
 def joint_scale(projected_extent_px: float, ref_extent: Optional[float]) -> float:
@@ -138,6 +162,53 @@ def rotation_term(q: Tensor, q_prev: Tensor) -> Tensor:
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     sign = torch.where((q * q_prev).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(q)
     return ((q - sign * q_prev) ** 2).flatten(1).mean(1)
+
+
+def free_axes(parents, offsets, scales=None, tol_deg: float = 5.0):
+    """Per joint, the part of its rotation that no joint position depends on.
+
+    Returns (kind [J] int: 0 none, 1 twist about one bone axis, 2 leaf (whole rotation free),
+    child [J] int: the child whose local translation gives the bone axis, or -1). A joint's children
+    with zero-length offsets do not count as bones; when all children are such, nothing is free
+    (the rotation is shared with the children's). The axis is read per frame from the child's local
+    translation times the joint's rest scale (FK: p_child = p_j + G_parent R_j S_j t_child).
+    """
+    parents = np.asarray(parents)
+    offsets = np.asarray(offsets, np.float64)
+    scales = np.ones_like(offsets) if scales is None else np.asarray(scales, np.float64)
+    j_count = len(parents)
+    kind = np.zeros(j_count, np.int64)
+    child = np.full(j_count, -1, np.int64)
+    cos_tol = np.cos(np.deg2rad(tol_deg))
+    for j in range(j_count):
+        kids = [c for c in range(j_count) if parents[c] == j]
+        if not kids:
+            kind[j] = 2
+            continue
+        vecs = [(c, offsets[c] * scales[j]) for c in kids]
+        long = [(c, v) for c, v in vecs if np.linalg.norm(v) > 1e-9]
+        if not long or len(long) < len(kids):
+            continue
+        c0, v0 = max(long, key=lambda cv: np.linalg.norm(cv[1]))
+        a = v0 / np.linalg.norm(v0)
+        if all(float(np.dot(v / np.linalg.norm(v), a)) >= cos_tol for _, v in long):
+            kind[j], child[j] = 1, c0
+    return kind, child
+
+
+def free_term(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor) -> Tensor:
+    """Per-frame [B] prior on the unobservable rotation parts (see the module docstring).
+
+    q, q_ref [B,J,4]; axes [B,J,3] unit bone axes in the joint's rotated frame (ignored where kind != 1);
+    kind [J] from `free_axes`.
+    """
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    v = quat_mul(quat_conjugate(q_ref.to(q)), q)[..., 1:]
+    twist = (v * axes.to(q)).sum(-1) ** 2
+    whole = (v * v).sum(-1)
+    k = kind.to(q.device)
+    per = torch.where(k == 1, twist, torch.where(k == 2, whole, torch.zeros_like(whole)))
+    return per.mean(-1)
 
 
 def cyclic_lr(it: int, lr_min: float, lr_max: float, cycle: int) -> float:

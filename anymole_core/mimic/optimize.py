@@ -39,7 +39,8 @@ from ..rig.rotations import (axis_angle_to_quat, quat_conjugate, quat_mul, quat_
                              slerp)
 from ..rig.skeleton import Motion
 from ..task import Task
-from .objective import MimicConfig, cyclic_lr, image_term, joint_scale, joint_term, root_term, rotation_term
+from .objective import (MimicConfig, cyclic_lr, free_axes, free_term, image_term, joint_scale, joint_term, root_term,
+                        rotation_term)
 
 Tensor = torch.Tensor
 
@@ -138,6 +139,8 @@ class _Batch:
     targets: Tensor       # [B,J,3] estimator (x_px, y_px, ndc_depth)
     frames: Optional[Tensor]  # [B,H,W,3] video frames (image term)
     scale: Tensor         # [B] pixel -> reference pixel factor of the frame's gap
+    q_ref: Optional[Tensor] = None  # [B,J,4] keyframe slerp at the frame's time (free-DOF prior)
+    g_ref: Optional[Tensor] = None  # its global rotations (filled on first use)
 
 
 class _FrameAdam:
@@ -203,6 +206,14 @@ class _Problem:
         self.camera, self.cfg, self.renderer = camera, config, renderer
         self.h, self.size, self.dtype = float(image_height), float(size), dtype
         self.rotate = not task.character.objects
+        kind, child = free_axes(sk.parents, sk.offsets, sk.rest_scales)
+        self.free_kind = torch.as_tensor(kind)
+        self.free_child = torch.as_tensor(np.where(child >= 0, child, 0))
+
+    def bone_axes(self, translations: Tensor) -> Tensor:
+        """[B,J,3] unit twist axes (child local translation x the joint's rest scale)."""
+        v = translations[:, self.free_child] * self.scales.to(translations)[None]
+        return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
     def pose(self, rot_p: Optional[Tensor], root_p: Tensor, b: _Batch) -> tuple[Tensor, Tensor, Tensor]:
         q = _rot_from_param(rot_p, b.q_init, self.cfg.parameterisation) if self.rotate else b.q_init
@@ -218,11 +229,22 @@ class _Problem:
         total = cfg.w_root * root_term(root, b.root_interp, self.size)
         if self.rotate and cfg.w_rot:
             total = total + cfg.w_rot * rotation_term(q, b.q_init)
+        fk = None
+        if self.rotate and cfg.w_free and b.q_ref is not None:
+            if cfg.free_space == "global":
+                fk = forward_kinematics(self.parents, q, tr, self.scales)
+                if b.g_ref is None:
+                    with torch.no_grad():
+                        b.g_ref = forward_kinematics(self.parents, b.q_ref, tr, self.scales).rotations
+                cur, ref = fk.rotations, b.g_ref
+            else:
+                cur, ref = q, b.q_ref
+            total = total + cfg.w_free * free_term(cur, ref, self.bone_axes(b.translations), self.free_kind)
         if cfg.w_joint:
-            fk = forward_kinematics(self.parents, q, tr, self.scales)
+            fk = fk if fk is not None else forward_kinematics(self.parents, q, tr, self.scales)
             xy, depth = self.camera.project(fk.positions)
             total = total + cfg.w_joint * joint_term(xy.to(self.dtype), depth.to(self.dtype), b.targets, self.h,
-                                                     b.scale, cfg.w_depth)
+                                                     b.scale, cfg.w_depth, cfg.joint_robust)
         if self.renderer is not None and cfg.w_image and b.frames is not None:
             img = self.renderer(q, tr)
             total = total + cfg.w_image * image_term(img.to(self.dtype), b.frames)
@@ -426,7 +448,7 @@ def mimic_samples(
                 continue
             for i, side in c["steps"][k]:
                 rows.append((c, i + 1, side))
-        q0, r0, ri, tr, tg, fr, sc = [], [], [], [], [], [], []
+        q0, r0, ri, tr, tg, fr, sc, qref = [], [], [], [], [], [], [], []
         for c, pos, side in rows:
             if side == 0:
                 src = c["left"]
@@ -444,6 +466,7 @@ def mimic_samples(
             q0.append(qi)
             r0.append(rt)
             ri.append(c["interp"][pos - 1])
+            qref.append(c["iq"][pos])
             tr.append(c["t"][pos])
             sc.append(c["scale"])
             vi = int(c["idx"][pos - 1])
@@ -451,7 +474,7 @@ def mimic_samples(
             if frames_t is not None and renderer is not None:
                 fr.append(frames_t[vi])
         batch = _Batch(torch.stack(q0), torch.stack(r0), torch.stack(ri), torch.stack(tr), torch.stack(tg),
-                       torch.stack(fr).to(dtype) if fr else None, torch.tensor(sc, dtype=dtype))
+                       torch.stack(fr).to(dtype) if fr else None, torch.tensor(sc, dtype=dtype), torch.stack(qref))
         q_opt, root_opt = _optimise_batch(prob, batch, f"step {k + 1}/{n_steps}", cancel)
         for j, (c, pos, side) in enumerate(rows):
             c["q"][pos] = q_opt[j]
