@@ -118,7 +118,8 @@ def run_character(name: str, args, sink) -> dict:
     soft = SoftRenderer(task.character, [cam], centre=renders.centre, lighting=renders.lighting,
                         floor=renders.floor, dtype=torch.float32)
     renderer = renderer_from_soft(soft, 0)
-    base = MimicConfig(iterations=args.iterations, w_depth=args.w_depth, w_free=args.w_free)
+    base = MimicConfig(iterations=args.iterations, w_depth=args.w_depth, w_free=args.w_free,
+                       joint_robust=args.joint_robust or None, relative_depth=args.relative_depth)
     variants = {"joint": (base, None), "joint_image": (base, renderer),
                 "image": (base.with_(w_joint=0.0), renderer)}
     for vname in [v.strip() for v in args.variants.split(",") if v.strip()]:
@@ -150,6 +151,9 @@ def main() -> None:
     ap.add_argument("--w-depth", type=float, default=1.0, help="weight of estimated depth in the joint term")
     ap.add_argument("--w-free", type=float, default=MimicConfig().w_free,
                     help="weight of the prior on rotation parts no joint position sees (0 = the paper)")
+    ap.add_argument("--joint-robust", type=float, default=MimicConfig().joint_robust or 0.0,
+                    help="Cauchy scale of the joint term in reference px (0 = plain squared error, the paper)")
+    ap.add_argument("--relative-depth", action="store_true", help="joint term on depth relative to the joints' mean")
     ap.add_argument("--targets-file", default="",
                     help="precomputed estimator targets on the oracle video, torch file with 'targets' [N,J,3]; "
                          "'{character}' in the path is replaced")

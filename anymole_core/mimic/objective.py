@@ -60,6 +60,7 @@ class MimicConfig:
     w_root: float = 7000.0
     w_rot: float = 30000.0
     w_free: float = 3e5
+    relative_depth: bool = False  # joint term on depth relative to the frame's mean over joints
     joint_robust: Optional[float] = 25.0  # Cauchy scale of the joint term in reference px (None: plain MSE)
     free_space: str = "local"  # the free-DOF prior on local rotations (measured better) or global ones
     joint_ref_extent: Optional[float] = 1000.0
@@ -120,13 +121,18 @@ def joint_coords(xy: Tensor, ndc_depth: Tensor, image_height: float) -> Tensor:
 
 
 def joint_term(pred_xy: Tensor, pred_depth: Tensor, target: Tensor, image_height: float,
-               scale: float | Tensor = 1.0, depth_weight: float = 1.0, robust: Optional[float] = None) -> Tensor:
+               scale: float | Tensor = 1.0, depth_weight: float = 1.0, robust: Optional[float] = None,
+               relative_depth: bool = False) -> Tensor:
     """Per-frame [B] MSE between projected FK joints and the estimator's (x_px, y_px, ndc_depth).
 
     pred_xy [B,J,2], pred_depth [B,J], target [B,J,3]; `scale` (float or [B]) converts pixels to
     reference pixels (see `joint_scale`).
     """
-    d = joint_coords(pred_xy, pred_depth, image_height) - joint_coords(target[..., :2], target[..., 2], image_height)
+    tz = target[..., 2]
+    if relative_depth:  # compare each joint's depth to the frame's mean over joints, on both sides
+        pred_depth = pred_depth - pred_depth.mean(-1, keepdim=True)
+        tz = tz - tz.mean(-1, keepdim=True)
+    d = joint_coords(pred_xy, pred_depth, image_height) - joint_coords(target[..., :2], tz, image_height)
     if depth_weight != 1.0:  # the estimator's depth is far noisier than its 2D joints: trust it less
         d = d * torch.tensor([1.0, 1.0, depth_weight ** 0.5], dtype=d.dtype, device=d.device)
     if torch.is_tensor(scale):

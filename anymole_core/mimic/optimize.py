@@ -244,7 +244,7 @@ class _Problem:
             fk = fk if fk is not None else forward_kinematics(self.parents, q, tr, self.scales)
             xy, depth = self.camera.project(fk.positions)
             total = total + cfg.w_joint * joint_term(xy.to(self.dtype), depth.to(self.dtype), b.targets, self.h,
-                                                     b.scale, cfg.w_depth, cfg.joint_robust)
+                                                     b.scale, cfg.w_depth, cfg.joint_robust, cfg.relative_depth)
         if self.renderer is not None and cfg.w_image and b.frames is not None:
             img = self.renderer(q, tr)
             total = total + cfg.w_image * image_term(img.to(self.dtype), b.frames)

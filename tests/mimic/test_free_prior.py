@@ -129,3 +129,15 @@ def test_mimic_node_widgets_build_valid_configs():
     d = MimicConfig()
     assert req["w_free"][1]["default"] == d.w_free and req["joint_robust"][1]["default"] == d.joint_robust
     assert req["parameterisation"][1]["default"] == d.parameterisation
+
+
+def test_relative_depth_ignores_a_common_depth_offset():
+    xy = torch.zeros(1, 3, 2, dtype=torch.float64)
+    d = torch.tensor([[0.1, 0.2, 0.3]], dtype=torch.float64)
+    tgt = torch.zeros(1, 3, 3, dtype=torch.float64)
+    tgt[0, :, 2] = d[0] + 0.05  # the whole character read 0.05 NDC too far
+    assert float(joint_term(xy, d, tgt, 100.0)) > 1.0
+    assert float(joint_term(xy, d, tgt, 100.0, relative_depth=True)) == pytest.approx(0.0, abs=1e-20)
+    tgt[0, 0, 2] += 0.02  # one joint off relative to the others still costs
+    # 0.02 NDC = 1 px at H = 100; relative to the mean: offsets (2/3, -1/3, -1/3) px -> mean square 2/27
+    assert float(joint_term(xy, d, tgt, 100.0, relative_depth=True)) == pytest.approx(2.0 / 27.0)
