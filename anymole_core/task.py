@@ -8,6 +8,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from .errors import TaskError
+from .formats.part_colours import colour_parts
 from .rig.skeleton import Character, Motion
 
 
@@ -63,8 +64,13 @@ def make_task(
     num_keyframes: Optional[int] = None,
     loop: bool = False,
     has_ground_truth: bool = True,
+    part_colours: str = "auto",
 ) -> Task:
     """Build and check a task. Default: the paper's 2 s context at 30 fps and a keyframe every second.
+
+    `part_colours` ("auto" | "on" | "off", see formats/part_colours.py): the task's character (what is
+    rendered, generated and read back) gets per-part colours where its mesh is plain (untextured, one
+    colour); the character passed in, and so what is saved, keeps its own look.
 
     Either an explicit keyframe list or an interval (keyframes n_context-1+k*interval while they fit,
     or exactly `num_keyframes` of them). `loop=True` repeats a cyclic clip to reach the needed length.
@@ -106,6 +112,7 @@ def make_task(
                         + (f"; a context of at most {max_ctx} frames leaves room for one" if max_ctx >= 2 else "")
                         + "; or use a shorter interval")
             raise TaskError(f"{have}: {hint}, or shorten the context, or enable looping for a cyclic clip")
+    character = colour_parts(character, part_colours)
     return Task(character=character, motion=motion, n_context=int(n_context), keyframes=tuple(kf),
                 has_ground_truth=has_ground_truth)
 

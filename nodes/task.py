@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from . import _comfy
-from ._base import ANYMOLE_CHARACTER, ANYMOLE_MOTION, ANYMOLE_TASK, STRING, Bool, Int, Out, Socket, String, node
+from ._base import ANYMOLE_CHARACTER, ANYMOLE_MOTION, ANYMOLE_TASK, STRING, Bool, Combo, Int, Out, Socket, String, node
 
 
 def parse_int_list(text: str) -> list[int]:
@@ -24,16 +24,22 @@ def parse_int_list(text: str) -> list[int]:
               Int("keyframe_interval", 30, min=2, max=100000, tooltip="a keyframe every K frames after the context"),
               Int("num_keyframes", 0, min=0, max=10000, tooltip="0 = as many as fit in the motion"),
               String("keyframes", "", tooltip="explicit keyframe list, e.g. 90,120,150 (overrides the interval)"),
-              Bool("loop", False, tooltip="repeat a cyclic clip (Fox Walk/Run) to reach the needed length")],
+              Bool("loop", False, tooltip="repeat a cyclic clip (Fox Walk/Run) to reach the needed length"),
+              Combo("part_colours", ["auto", "on", "off"], default="auto",
+                    tooltip="paint body parts in distinct colours for rendering (left reds, right blues) so the "
+                            "video model and the estimator can tell legs apart; auto = only untextured, "
+                            "single-colour meshes; the saved character keeps its own look")],
       outputs=[Out(ANYMOLE_TASK, "task"), Out(STRING, "summary")])
 class DefineTask:
     """Which frames are known (context + keyframes) and which are generated."""
 
-    def run(self, character, motion, context_frames, keyframe_interval, num_keyframes, keyframes, loop):
+    def run(self, character, motion, context_frames, keyframe_interval, num_keyframes, keyframes, loop,
+            part_colours="auto"):
         from anymole_core.task import make_task
 
         task = make_task(character, motion, n_context=context_frames, keyframe_interval=keyframe_interval,
-                         keyframes=parse_int_list(keyframes) or None, num_keyframes=num_keyframes or None, loop=loop)
+                         keyframes=parse_int_list(keyframes) or None, num_keyframes=num_keyframes or None, loop=loop,
+                         part_colours=part_colours)
         summary = (f"context 0..{task.n_context - 1}, keyframes {list(task.keyframes)}, "
                    f"{len(task.generated_frames)} generated frames in {len(task.gaps())} gap(s) at {task.fps:g} fps")
         return _comfy.with_ui(_comfy.text_ui(summary), task, summary)

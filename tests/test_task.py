@@ -97,3 +97,18 @@ def test_messages_name_what_fits():
     c, m = _char_motion(67)
     with pytest.raises(TaskError, match="context of at most 37 frames"):
         make_task(c, m)
+
+
+def test_task_character_gets_part_colours_only_when_plain():
+    """The spider sample is an untextured white glTF: the task's character is painted by part, the loaded
+    character is not; the textured Fox keeps its texture; "off" keeps the spider white."""
+    from anymole_core.formats import load_character
+    from anymole_core.samples import sample_path
+    from anymole_core.task import make_task
+
+    ch, motion = load_character(sample_path("spider (gltf, 8 legs)"))
+    task = make_task(ch, motion, 11, 10, num_keyframes=1)
+    assert ch.meshes[0].vertex_colors is None and task.character.meshes[0].vertex_colors is not None
+    assert make_task(ch, motion, 11, 10, num_keyframes=1, part_colours="off").character is ch
+    fox, fm = load_character(sample_path("fox (glb, quadruped)"), clip="Walk")
+    assert make_task(fox, fm, 11, 10, num_keyframes=1).character.meshes[0].texture is not None
