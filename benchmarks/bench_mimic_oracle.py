@@ -119,7 +119,8 @@ def run_character(name: str, args, sink) -> dict:
                         floor=renders.floor, dtype=torch.float32)
     renderer = renderer_from_soft(soft, 0)
     base = MimicConfig(iterations=args.iterations, w_depth=args.w_depth, w_free=args.w_free,
-                       joint_robust=args.joint_robust or None, relative_depth=args.relative_depth)
+                       joint_robust=args.joint_robust or None, relative_depth=args.relative_depth,
+                       depth_source=args.depth_source)
     variants = {"joint": (base, None), "joint_image": (base, renderer),
                 "image": (base.with_(w_joint=0.0), renderer)}
     for vname in [v.strip() for v in args.variants.split(",") if v.strip()]:
@@ -153,6 +154,8 @@ def main() -> None:
                     help="weight of the prior on rotation parts no joint position sees (0 = the paper)")
     ap.add_argument("--joint-robust", type=float, default=MimicConfig().joint_robust or 0.0,
                     help="Cauchy scale of the joint term in reference px (0 = plain squared error, the paper)")
+    ap.add_argument("--depth-source", default=MimicConfig().depth_source, choices=("estimator", "interpolation"),
+                    help="depth targets from the estimator (the paper) or from the keyframe interpolation")
     ap.add_argument("--relative-depth", action="store_true", help="joint term on depth relative to the joints' mean")
     ap.add_argument("--targets-file", default="",
                     help="precomputed estimator targets on the oracle video, torch file with 'targets' [N,J,3]; "

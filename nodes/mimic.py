@@ -43,6 +43,9 @@ def render_front(character, motion, renders, frames):
               Float("joint_robust", 25.0, min=0.0, max=1e6,
                     tooltip="robust (Cauchy) scale of the joint term in reference pixels, so a misread joint "
                             "cannot drag the pose; 0 = plain squared error (the paper)"),
+              Combo("depth_source", ["estimator", "interpolation"], default="estimator",
+                    tooltip="depth targets of the joint term: the estimator's (the paper) or the keyframe "
+                            "interpolation's (the video then gives the 2D joints only)"),
               Float("smooth_sigma", 1.0, min=0.0, max=10.0, tooltip="Gaussian smoothing on the video-rate curve"),
               Combo("parameterisation", ["quaternion", "axis_angle_delta", "rot6d"], default="quaternion")],
       outputs=[Out(ANYMOLE_MOTION, "motion"), Out(IMAGE, "preview")])
@@ -50,7 +53,7 @@ class MotionMimic:
     """Optimise root and joint rotations frame by frame from both keyframes inwards to match the video."""
 
     def run(self, task, video, estimator, renders, iterations, frames_per_step, w_joint, w_image, w_root, w_rot,
-            w_free, joint_robust, smooth_sigma, parameterisation):
+            w_free, joint_robust, depth_source, smooth_sigma, parameterisation):
         import torch
 
         from anymole_core.mimic.objective import MimicConfig
@@ -58,7 +61,7 @@ class MotionMimic:
         from anymole_core.render.soft import SoftRenderer
 
         cfg = MimicConfig(w_joint=w_joint, w_image=w_image, w_root=w_root, w_rot=w_rot, w_free=w_free,
-                          joint_robust=joint_robust or None, iterations=iterations,
+                          joint_robust=joint_robust or None, depth_source=depth_source, iterations=iterations,
                           frames_per_step=frames_per_step, smooth_sigma=smooth_sigma,
                           parameterisation=parameterisation)
         frames = _resize_video(video, renders)

@@ -49,6 +49,8 @@ class MimicConfig:
     restart_factor x its best or has not improved for restart_stall iterations.
     smooth_sigma: Gaussian filter on the video-rate curve in video frames (0 = off); keyframes and
     context never move. parameterisation: how rotations are optimised (see optimize.py).
+    depth_source: where the joint term's depth targets come from: the estimator (the paper) or the
+    NDC depth of the keyframe interpolation at the frame's time (the video's 2D joints, a depth prior).
     init: "neighbour" (the paper: a new frame starts as a copy of its optimised neighbour) or "carry"
     (the neighbour moved along the keyframe interpolation between the two times; what the video
     does not constrain then follows the interpolation instead of freezing).
@@ -61,6 +63,7 @@ class MimicConfig:
     w_rot: float = 30000.0
     w_free: float = 3e5
     relative_depth: bool = False  # joint term on depth relative to the frame's mean over joints
+    depth_source: str = "estimator"  # or "interpolation": depth targets from the keyframe interpolation
     joint_robust: Optional[float] = 25.0  # Cauchy scale of the joint term in reference px (None: plain MSE)
     free_space: str = "local"  # the free-DOF prior on local rotations (measured better) or global ones
     joint_ref_extent: Optional[float] = 1000.0
@@ -83,6 +86,8 @@ class MimicConfig:
             raise ValueError(f"parameterisation must be one of {PARAMETERISATIONS}, got {self.parameterisation!r}")
         if self.free_space not in ("global", "local"):
             raise ValueError(f"free_space must be 'global' or 'local', got {self.free_space!r}")
+        if self.depth_source not in ("estimator", "interpolation"):
+            raise ValueError(f"depth_source must be 'estimator' or 'interpolation', got {self.depth_source!r}")
         if self.init not in ("carry", "neighbour"):
             raise ValueError(f"init must be 'carry' or 'neighbour', got {self.init!r}")
         if self.iterations < 1 or self.frames_per_step < 1:

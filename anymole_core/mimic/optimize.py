@@ -436,7 +436,13 @@ def mimic_samples(
         iq = torch.zeros_like(q)
         iq[0], iq[-1] = q[0], q[-1]
         iq[1:-1] = slerp(q[0].expand(n, J, 4), q[-1].expand(n, J, 4), st.expand(n, J, 1))
+        idepth = None
+        if cfg.depth_source == "interpolation":
+            with torch.no_grad():
+                fk = forward_kinematics(prob.parents, iq[1:-1], t[1:-1], prob.scales)
+                idepth = camera.project(fk.positions)[1].to(dtype)
         curves.append(dict(a=a, b=b, idx=idx, q=q, t=t, interp=t[1:-1, roots].clone(), scale=scale, iq=iq,
+                           idepth=idepth,
                            ir=t[:, roots].clone(),
                            steps=gap_schedule(n, cfg.frames_per_step), left=0, right=n + 1))
     n_steps = max(len(c["steps"]) for c in curves)
@@ -470,7 +476,10 @@ def mimic_samples(
             tr.append(c["t"][pos])
             sc.append(c["scale"])
             vi = int(c["idx"][pos - 1])
-            tg.append(targets[vi] if cfg.w_joint else torch.zeros(J, 3, dtype=dtype))
+            tgt = targets[vi] if cfg.w_joint else torch.zeros(J, 3, dtype=dtype)
+            if c["idepth"] is not None:
+                tgt = torch.cat([tgt[:, :2], c["idepth"][pos - 1][:, None]], -1)
+            tg.append(tgt)
             if frames_t is not None and renderer is not None:
                 fr.append(frames_t[vi])
         batch = _Batch(torch.stack(q0), torch.stack(r0), torch.stack(ri), torch.stack(tr), torch.stack(tg),

@@ -129,6 +129,7 @@ def test_mimic_node_widgets_build_valid_configs():
     d = MimicConfig()
     assert req["w_free"][1]["default"] == d.w_free and req["joint_robust"][1]["default"] == d.joint_robust
     assert req["parameterisation"][1]["default"] == d.parameterisation
+    assert req["depth_source"][1]["default"] == d.depth_source
 
 
 def test_relative_depth_ignores_a_common_depth_offset():
@@ -141,3 +142,23 @@ def test_relative_depth_ignores_a_common_depth_offset():
     tgt[0, 0, 2] += 0.02  # one joint off relative to the others still costs
     # 0.02 NDC = 1 px at H = 100; relative to the mean: offsets (2/3, -1/3, -1/3) px -> mean square 2/27
     assert float(joint_term(xy, d, tgt, 100.0, relative_depth=True)) == pytest.approx(2.0 / 27.0)
+
+
+def test_depth_source_interpolation_ignores_the_estimated_depth():
+    """With depth_source="interpolation" the estimator's depth is never read: garbage depth gives the
+    same result as exact depth, and the result differs from trusting the garbage."""
+    task = S.task()
+    cam = S.camera()
+    times = S.video_times(task)
+    tg = S.projected_targets(task, times, cam)
+    bad = tg.clone()
+    bad[..., 2] = 0.9  # a flat, wrong depth
+    cfg = MimicConfig(iterations=15, lr_cycle=10, restart_stall=10, smooth_sigma=0.0,
+                      depth_source="interpolation")
+    a = mimic_motion(task, None, times, cam, targets=tg, config=cfg)
+    b = mimic_motion(task, None, times, cam, targets=bad, config=cfg)
+    assert np.allclose(a.rotations, b.rotations) and np.allclose(a.translations, b.translations)
+    c = mimic_motion(task, None, times, cam, targets=bad, config=cfg.with_(depth_source="estimator"))
+    assert not np.allclose(b.rotations, c.rotations)
+    with pytest.raises(ValueError, match="depth_source"):
+        MimicConfig(depth_source="lidar")
