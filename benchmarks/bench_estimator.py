@@ -107,12 +107,15 @@ def run_character(name: str, args) -> dict:
     settings = EstimatorSettings(steps=args.steps, batch=args.batch, lr=args.lr,
                                  synthetic_poses=args.synthetic, perturb_deg=args.perturb, seed=args.seed,
                                  jitter=args.jitter, shift_px=args.shift,
-                                 depth_weight=args.depth_weight)
+                                 depth_weight=args.depth_weight, pair_span=args.pair_span,
+                                 blend_extrapolate=args.extrapolate, depth_lr_mult=args.depth_lr)
     cfg = EstimatorConfig.tiny(task.character.num_joints, hw)
     if not args.vit:
         cfg = cfg.with_(dinov2=None, fit3d=None)
     if args.cnn:
         cfg = cfg.with_(cnn_channels=tuple(int(c) for c in args.cnn.split(",")))
+    if args.depth_code:
+        cfg = cfg.with_(depth_joint_code=args.depth_code)
     load0 = os.getloadavg()
     t1 = time.time()
     handle = train_scene_estimator(task, renders, cfg, settings)
@@ -122,6 +125,7 @@ def run_character(name: str, args) -> dict:
            "render_hw": list(hw), "eval_frames": int(len(frames)), "train_images": handle.info.get("num_images"),
            "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__},
            "cnn_channels": list(cfg.cnn_channels), "vit": bool(cfg.backbone_cfgs()),
+           "depth_joint_code": cfg.depth_joint_code, "heatmap_hw": list(handle.model.heatmap_hw()),
            "train_s": round(train_s, 1), "render_s": round(render_s, 1),
            "loadavg_before": [round(x, 2) for x in load0], "loadavg_after": [round(x, 2) for x in load1],
            "final_loss": round(float(np.mean(handle.info["losses"][-20:])), 3)}
@@ -143,8 +147,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--characters", default="fox,spider,snake,bird")
     ap.add_argument("--tag", default="default")
-    ap.add_argument("--h", type=int, default=96)
-    ap.add_argument("--w", type=int, default=160)
+    ap.add_argument("--h", type=int, default=128)
+    ap.add_argument("--w", type=int, default=208)
     d = EstimatorSettings.tiny()
     ap.add_argument("--steps", type=int, default=d.steps)
     ap.add_argument("--batch", type=int, default=d.batch)
@@ -155,6 +159,10 @@ def main() -> None:
     ap.add_argument("--shift", type=int, default=d.shift_px)
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--depth-weight", type=float, default=d.depth_weight)
+    ap.add_argument("--pair-span", type=int, default=d.pair_span, help="synthetic blend pairs; <= 0: any two poses")
+    ap.add_argument("--extrapolate", type=float, default=d.blend_extrapolate)
+    ap.add_argument("--depth-lr", type=float, default=d.depth_lr_mult, help="depth MLP lr multiplier")
+    ap.add_argument("--depth-code", default="", help="index | onehot (default: the tiny config's)")
     ap.add_argument("--vit", action="store_true", help="keep the tiny random ViT branches (default: CNN only)")
     ap.add_argument("--cnn", default="", help="CNN branch widths, e.g. 16,32,64")
     ap.add_argument("--eval-stride", type=int, default=1)

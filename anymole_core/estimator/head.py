@@ -2,8 +2,11 @@
 
 Paper layout (METHOD.md section 4): DINOv2-B/14-reg4 and FiT3D-S/14-reg4 patch features at 40x64
 (input 560x896), a 3x3 conv per branch, concat, two 3x3 convs -> F (512 ch); three x2 upsamplings with
-residual blocks -> one heatmap per joint, resized to the render resolution; soft-argmax -> pixels;
-a depth MLP (F sampled at each estimated joint + x, y, joint index) -> NDC depth.
+residual blocks -> one heatmap per joint (kept at the head's output resolution, which is the render
+resolution in the paper's layout); soft-argmax -> render pixels;
+a depth MLP (F sampled at each estimated joint + x, y, joint index) -> NDC depth, as
+depth_mean + depth_std * mlp(...) with the two scalars (buffers, saved with the head) taken from the
+training targets, so the MLP works on a standardised target whatever the camera's near/far planes.
 
 Optional extra branch (``cnn_branch``, on in `tiny()`): a small from-scratch CNN on the raw image. The
 tiny random backbones see the image at stride 14 and carry little; the CNN branch gives the head
@@ -43,6 +46,7 @@ class EstimatorConfig:
     fused_channels: int = 512  # F
     head_channels: tuple[int, ...] = (256, 128, 64)  # one x2 upsampling each (paper: three)
     depth_hidden: tuple[int, ...] = (512, 128, 32)  # (fused + 3) -> hidden... -> 1
+    depth_joint_code: str = "index"  # depth MLP's joint input: "index" j/(J-1) (paper) or "onehot" (J inputs)
     cnn_branch: bool = False
     cnn_channels: tuple[int, ...] = (32, 64, 128)  # one stride-2 stage each: grid = render / 2**len
     seed: int = 0  # head init; random (tiny) backbones use seed + 1 and seed + 2
@@ -57,8 +61,10 @@ class EstimatorConfig:
         """CPU default: tiny random backbones of the same code, plus the raw-image CNN branch.
 
         Measured on synthetic discs (64x104, 150 steps): a stride-8 fusion grid reached 1.2 px mean
-        error against 5.8 px for stride 16; two upsamplings (heatmaps at half resolution, then resized
-        to the render size) keep a training step cheap on 2 CPU cores.
+        error against 5.8 px for stride 16; two upsamplings (heatmaps kept at half resolution, soft-argmax
+        scaled to render pixels) keep a training step cheap on 2 CPU cores even for many joints (spider,
+        57 joints, 300 steps at 96x160: 956 s -> 341 s). One-hot joint codes for the depth MLP (see
+        `depth`). Measured figures: benchmarks/results/bench_estimator.json, run "final".
         """
         h, w = render_hw
         bh, bw = max(14, round(h / 14) * 14), max(14, round(w / 14) * 14)
@@ -70,8 +76,9 @@ class EstimatorConfig:
             backbone_hw=(bh, bw),
             branch_channels=32,
             fused_channels=64,
-            head_channels=(48, 24),  # stride-8 fusion grid -> heatmaps at half resolution, resized
+            head_channels=(48, 24),  # stride-8 fusion grid -> heatmaps at half resolution
             depth_hidden=(64, 32, 16),
+            depth_joint_code="onehot",
             cnn_branch=True,
             cnn_channels=(16, 32, 64),
         )
@@ -104,15 +111,26 @@ def pixel_centres(n: int, device=None, dtype=torch.float32) -> torch.Tensor:
     return torch.arange(n, device=device, dtype=dtype) + 0.5
 
 
-def soft_argmax(heatmaps: torch.Tensor) -> torch.Tensor:
-    """[B,J,H,W] logits -> [B,J,2] expected (x_px, y_px) under softmax over each map.
+def grid_centres(n: int, extent: Optional[float] = None, device=None, dtype=torch.float32) -> torch.Tensor:
+    """Centres of n cells tiling [0, extent) (default extent n: pixel centres i + 0.5), i.e.
+    (i + 0.5) * extent / n: a coarse heatmap cell i covers [i, i+1) * extent / n render pixels."""
+    c = pixel_centres(n, device, dtype)
+    return c if extent is None else c * (float(extent) / n)
 
-    Pixel-centre convention: a map peaked at column i, row r gives (i + 0.5, r + 0.5).
+
+def soft_argmax(heatmaps: torch.Tensor, image_hw: Optional[tuple[int, int]] = None) -> torch.Tensor:
+    """[B,J,h,w] logits -> [B,J,2] expected (x_px, y_px) under softmax over each map.
+
+    Pixel-edge convention: a map peaked at column i, row r gives (i + 0.5, r + 0.5) in map cells. With
+    `image_hw` = (H, W) the map covers an H x W image (cell i covers [i, i+1) * W / w), so the result
+    is in image pixels: x = x_map * W / w exactly. The head keeps its heatmaps at its own resolution
+    (half the render size in the tiny config) instead of upsampling J maps: much cheaper for many joints.
     """
     b, j, h, w = heatmaps.shape
+    eh, ew = (h, w) if image_hw is None else image_hw
     p = torch.softmax(heatmaps.reshape(b, j, h * w).float(), dim=-1).reshape(b, j, h, w)
-    x = (p.sum(2) * pixel_centres(w, heatmaps.device)).sum(-1)
-    y = (p.sum(3) * pixel_centres(h, heatmaps.device)).sum(-1)
+    x = (p.sum(2) * grid_centres(w, ew, heatmaps.device)).sum(-1)
+    y = (p.sum(3) * grid_centres(h, eh, heatmaps.device)).sum(-1)
     return torch.stack((x, y), dim=-1)
 
 
@@ -251,7 +269,15 @@ class JointEstimator(nn.Module):
                 c = hc
             self.up = nn.Sequential(*ups)
             self.to_heatmap = nn.Conv2d(c, cfg.num_joints, 1)
-            self.depth_mlp = DepthMLP(cfg.fused_channels + 3, cfg.depth_hidden)
+            if cfg.depth_joint_code not in ("index", "onehot"):
+                raise ValueError(f"depth_joint_code must be 'index' or 'onehot', not {cfg.depth_joint_code!r}")
+            code = cfg.num_joints if cfg.depth_joint_code == "onehot" else 1
+            self.depth_mlp = DepthMLP(cfg.fused_channels + 2 + code, cfg.depth_hidden)
+        # Output depth = depth_mean + depth_std * mlp(...): a standardised target, independent of how the
+        # camera's near/far planes compress NDC depth (auto-framed cameras give about 0.1..0.7 with a
+        # spread of 0.06). Set from the training targets by `train_estimator`; saved with the head.
+        self.register_buffer("depth_mean", torch.tensor(0.0))
+        self.register_buffer("depth_std", torch.tensor(1.0))
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -325,28 +351,45 @@ class JointEstimator(nn.Module):
         return self.fuse(torch.cat(parts, dim=1))
 
     def heatmaps(self, fused: torch.Tensor) -> torch.Tensor:
-        """F -> [B,J,H,W] logits at the render resolution."""
-        hm = self.to_heatmap(self.up(fused))
-        if tuple(hm.shape[-2:]) != tuple(self.cfg.render_hw):
-            hm = F.interpolate(hm, size=tuple(self.cfg.render_hw), mode="bilinear", align_corners=False)
-        return hm
+        """F -> [B,J,h,w] logits at the head's output resolution (fusion grid x 2**len(head_channels);
+        the render size in the full config, half of it in the tiny one). They cover the whole render
+        frame: use `soft_argmax(hm, cfg.render_hw)` for render pixels."""
+        return self.to_heatmap(self.up(fused))
+
+    def heatmap_hw(self) -> tuple[int, int]:
+        s = 2 ** len(self.cfg.head_channels)
+        h, w = self.fusion_hw()
+        return (h * s, w * s)
 
     def depth(self, fused: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
-        """NDC depth from F sampled at the (detached) estimated joints + (x/W, y/H, j/(J-1))."""
+        """NDC depth from F sampled at the (detached) estimated joints + (x/W, y/H) + the joint's code:
+        j/(J-1) (paper) or a one-hot vector (measured on the bird's features: an MLP resolves per-joint
+        offsets from a single scalar only slowly; a one-hot code roughly halved its depth error)."""
         b, j, _ = xy.shape
         h, w = self.cfg.render_hw
         xy = xy.detach()
         s = sample_at_pixels(fused, xy, (h, w))
-        idx = torch.arange(j, device=xy.device, dtype=s.dtype) / max(1, j - 1)
-        extra = torch.stack((xy[..., 0] / w, xy[..., 1] / h, idx.expand(b, j)), dim=-1).to(s.dtype)
-        return self.depth_mlp(torch.cat((s, extra), dim=-1))
+        if self.cfg.depth_joint_code == "onehot":
+            code = torch.eye(j, device=xy.device, dtype=s.dtype).expand(b, j, j)
+        else:
+            code = (torch.arange(j, device=xy.device, dtype=s.dtype) / max(1, j - 1)).expand(b, j)[..., None]
+        pos = torch.stack((xy[..., 0] / w, xy[..., 1] / h), dim=-1).to(s.dtype)
+        z = self.depth_mlp(torch.cat((s, pos, code), dim=-1))
+        return self.depth_mean.to(z.dtype) + self.depth_std.to(z.dtype) * z
+
+    @torch.no_grad()
+    def set_depth_normalisation(self, depth: torch.Tensor, min_std: float = 1e-4) -> None:
+        """depth_mean / depth_std from target NDC depths (any shape; std clamped to >= min_std)."""
+        d = depth.detach().double().reshape(-1)
+        self.depth_mean.fill_(float(d.mean()))
+        self.depth_std.fill_(max(float(d.std(unbiased=False)) if d.numel() > 1 else 0.0, min_std))
 
     def forward_parts(self, feats: Sequence[torch.Tensor],
                       images: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
         """([B,J,3] joints, [B,J,H,W] heatmap logits) from cached features (+ images for the CNN)."""
         f = self.fused(feats, images)
         hm = self.heatmaps(f)
-        xy = soft_argmax(hm)
+        xy = soft_argmax(hm, self.cfg.render_hw)
         return torch.cat((xy, self.depth(f, xy)[..., None]), dim=-1), hm
 
     def forward_from_features(self, feats: Sequence[torch.Tensor],

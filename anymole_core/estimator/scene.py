@@ -2,9 +2,10 @@
 
 Data: every view's context renders and keyframe renders (keyframes weighted w = 3, the back view left
 out by default), targets = the render set's joint pixels and NDC depth. Optional extra training
-poses: blends of known poses with small perturbations, rendered under the SAME cameras with exact
-labels; they cover the in-between poses the context never shows, which a from-scratch estimator
-otherwise cannot recognise.
+poses: blends of known poses (nearby pairs, or any two poses, optionally extrapolated a little past
+the pair) with random perturbations, rendered under the SAME cameras with exact labels; they cover
+the in-between poses the context never shows, which a from-scratch estimator otherwise cannot
+recognise (the snake: PCK@5% 0.12 -> 0.96 with any-pair blends, a thicker generated body, 128x208).
 """
 
 from __future__ import annotations
@@ -36,8 +37,11 @@ class EstimatorSettings:
     jitter: float = 0.2
     synthetic_poses: int = 0             # extra blended/perturbed poses rendered per view
     perturb_deg: float = 8.0
+    pair_span: int = 3                   # synthetic blends: pairs 1..pair_span known frames apart; <= 0: any pair
+    blend_extrapolate: float = 0.0       # synthetic blend weight t in [-e, 1 + e]
     seed: int = 0
     depth_weight: float = 1.0            # scale of the depth coordinate in the loss (1 = the paper)
+    depth_lr_mult: float = 1.0           # depth MLP learning rate = lr * depth_lr_mult
 
     @staticmethod
     def full() -> "EstimatorSettings":
@@ -46,10 +50,14 @@ class EstimatorSettings:
 
     @staticmethod
     def tiny() -> "EstimatorSettings":
-        """Measured CPU settings for the tiny from-scratch estimator (benchmarks/bench_estimator.py):
-        300 steps at lr 2e-3 (one-cycle) with 300 synthetic blended/perturbed poses per view; about
-        3-5 minutes per character at 96x160 on 2 shared cores."""
-        return EstimatorSettings(steps=300, lr=2e-3, synthetic_poses=300)
+        """Measured CPU settings for the tiny from-scratch estimator (benchmarks/bench_estimator.py,
+        results/bench_estimator.json): 600 steps at lr 2e-3 (one-cycle), 600 synthetic poses per view
+        blended from ANY two known poses with t in [-0.25, 1.25] and 12 deg perturbations, depth MLP
+        at 5x the learning rate. Run "final" at 128x208 (2 shared cores, load ~2): PCK@5% / mean px /
+        train s = bird 1.000 / 1.13 / 326, spider 0.968 / 1.92 / 457, snake 0.961 / 2.87 / 395,
+        fox 0.938 / 2.31 / 515 (fox just under 0.95; all below both trivial baselines)."""
+        return EstimatorSettings(steps=600, lr=2e-3, synthetic_poses=600, perturb_deg=12.0, pair_span=0,
+                                 blend_extrapolate=0.25, depth_lr_mult=5.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -96,9 +104,14 @@ def renderset_training_data(renders, views: Sequence[int], keyframe_weight: floa
 
 
 def synthetic_pose_motion(motion: Motion, frames: Sequence[int], count: int, perturb_deg: float,
-                          seed: int, objects: bool = False) -> Motion:
-    """`count` poses blended between random pairs of nearby known frames, with small random rotations.
+                          seed: int, objects: bool = False, pair_span: int = 3,
+                          extrapolate: float = 0.0) -> Motion:
+    """`count` poses blended between random pairs of known frames, with small random rotations.
 
+    pair_span > 0: the second pose is 1..pair_span known frames after the first (nearby poses);
+    pair_span <= 0: ANY two known poses (wider coverage: an in-between far from every known pose,
+    e.g. a snake's turn, is still often near a blend of two of them). The blend weight t is uniform in
+    [-extrapolate, 1 + extrapolate] (slerp and the linear translation blend extend past the pair).
     Translations are blended too (roots move between the two poses); for multi-object scenes only
     positions are blended.
     """
@@ -108,10 +121,13 @@ def synthetic_pose_motion(motion: Motion, frames: Sequence[int], count: int, per
     tr = torch.tensor(motion.translations, dtype=torch.float64)
     j = rot.shape[1]
     a_idx = torch.randint(0, len(fr), (count,), generator=g)
-    step = torch.randint(1, 4, (count,), generator=g)
-    b_idx = torch.clamp(a_idx + step, max=len(fr) - 1)
+    if pair_span > 0:
+        step = torch.randint(1, pair_span + 1, (count,), generator=g)
+        b_idx = torch.clamp(a_idx + step, max=len(fr) - 1)
+    else:
+        b_idx = torch.randint(0, len(fr), (count,), generator=g)
     a, b = torch.as_tensor(fr)[a_idx], torch.as_tensor(fr)[b_idx]
-    t = torch.rand(count, 1, generator=g, dtype=torch.float64)
+    t = torch.rand(count, 1, generator=g, dtype=torch.float64) * (1 + 2 * extrapolate) - extrapolate
     q = slerp(rot[a], rot[b], t[..., None].expand(count, j, 1))
     p = tr[a] + (tr[b] - tr[a]) * t[..., None]
     if perturb_deg > 0 and not objects:
@@ -151,7 +167,8 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
     images, targets, weights = renderset_training_data(renders, views, settings.keyframe_weight)
     if settings.synthetic_poses > 0:
         syn = synthetic_pose_motion(task.motion, renders.frames, settings.synthetic_poses, settings.perturb_deg,
-                                    settings.seed, task.character.objects)
+                                    settings.seed, task.character.objects, settings.pair_span,
+                                    settings.blend_extrapolate)
         out = renders.render_motion(task.character, syn, list(range(syn.num_frames)), views=views, cancel=cancel)
         si = out["images_f"].reshape(-1, h, w, 3)
         st = torch.cat([out["joints_px"], out["joints_ndc_depth"][..., None]], -1).reshape(-1, nj, 3).float()
@@ -162,7 +179,7 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
     model, losses = train_estimator(model, images.to(device), targets.to(device), weights.to(device),
                                     steps=settings.steps, batch=settings.batch, lr=settings.lr,
                                     shift_px=settings.shift_px, jitter=settings.jitter, seed=settings.seed,
-                                    depth_weight=settings.depth_weight,
+                                    depth_weight=settings.depth_weight, depth_lr_mult=settings.depth_lr_mult,
                                     progress=progress, cancel=cancel)
     if not np.isfinite(losses[-1]):
         from ..errors import OptimisationError

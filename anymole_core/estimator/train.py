@@ -2,8 +2,11 @@
 
 Loss (METHOD.md section 4): MSE on (x_px, y_px, ndc_depth * H/2), weighted per sample (keyframes w=3).
 Optional auxiliary heatmap cross-entropy (`heatmap_loss`, not in the paper; on by default for the
-from-scratch tiny head). Adam with a one-cycle schedule, grad-clip 4. Augmentation: integer shifts of +-shift_px (targets
-shifted by the same pixels; the uncovered border repeats the edge pixels) and colour jitter. Frozen
+from-scratch tiny head), on the head's own heatmap grid with targets and sigma in render pixels.
+Before training the head's depth_mean/depth_std are set from the targets (its depth output is
+normalised). Adam with a one-cycle schedule (the depth MLP optionally at a multiple of the rate),
+grad-clip 4. Augmentation: integer shifts of +-shift_px (targets shifted by the same pixels; the
+uncovered border repeats the edge pixels) and colour jitter. Frozen
 backbone features are computed once and cached when no augmentation changes pixels.
 """
 
@@ -19,7 +22,7 @@ from safetensors.torch import save_file
 
 from anymole_core.errors import AnymoleError, FormatError, OptimisationError
 from anymole_core.fileio import atomic_path
-from anymole_core.estimator.head import EstimatorConfig, JointEstimator, pixel_centres
+from anymole_core.estimator.head import EstimatorConfig, JointEstimator, grid_centres
 from anymole_core.progress import CancelFn, ProgressFn, check, report
 
 
@@ -34,15 +37,20 @@ def estimator_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tens
     return (per * w).sum() / w.sum().clamp_min(1e-12)
 
 
-def heatmap_loss(logits: torch.Tensor, xy: torch.Tensor, weights: torch.Tensor, sigma: float) -> torch.Tensor:
+def heatmap_loss(logits: torch.Tensor, xy: torch.Tensor, weights: torch.Tensor, sigma: float,
+                 image_hw: Optional[tuple[int, int]] = None) -> torch.Tensor:
     """Auxiliary cross-entropy between each joint's softmax map and a Gaussian (sigma px) at its target.
 
     Not in the paper: it gives a from-scratch head a direct, local signal, so the soft-argmax converges
-    in far fewer steps (measured on synthetic data; see benchmarks/estimator_dots.py).
+    in far fewer steps (measured on synthetic data; see benchmarks/estimator_dots.py). With `image_hw`
+    the [B,J,h,w] maps cover an H x W image and `xy`, `sigma` are in its pixels (the Gaussian is
+    evaluated at the map cells' centres in image pixels, i.e. sigma scaled to the grid); without it,
+    in map cells.
     """
     b, j, h, w = logits.shape
-    xs = pixel_centres(w, logits.device)
-    ys = pixel_centres(h, logits.device)
+    eh, ew = (h, w) if image_hw is None else image_hw
+    xs = grid_centres(w, ew, logits.device)
+    ys = grid_centres(h, eh, logits.device)
     gx = -((xs[None, None, :] - xy[..., 0:1]) ** 2) / (2 * sigma ** 2)
     gy = -((ys[None, None, :] - xy[..., 1:2]) ** 2) / (2 * sigma ** 2)
     target = torch.softmax((gy[..., :, None] + gx[..., None, :]).reshape(b, j, -1), dim=-1)
@@ -125,6 +133,7 @@ def train_estimator(
     heatmap_weight: Optional[float] = None,
     heatmap_sigma: float = 2.0,
     depth_weight: float = 1.0,
+    depth_lr_mult: float = 1.0,
     seed: int = 0,
     progress: Optional[ProgressFn] = None,
     cancel: Optional[CancelFn] = None,
@@ -136,6 +145,8 @@ def train_estimator(
     shift_px == 0 and jitter == 0 backbone features are computed once and cached.
     heatmap_weight adds `heatmap_loss` (not in the paper); None means 10 when the model has the
     from-scratch CNN branch (tiny CPU config: it converges much faster) and 0 otherwise (paper loss).
+    depth_lr_mult scales the depth MLP's learning rate (it sees a weak signal and few steps on the CPU).
+    Before training, the head's depth_mean/depth_std are set from the targets' depth.
     Returns the model (left in eval mode) and the per-step loss.
     """
     cfg = model.cfg
@@ -154,10 +165,15 @@ def train_estimator(
     dev = next(p for p in model.parameters() if p.requires_grad).device
     images = images.float()
     targets = targets.float()
+    model.set_depth_normalisation(targets[..., 2])
     gen = torch.Generator().manual_seed(seed)
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=lr)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=pct_start)
+    dparams = {id(p) for p in model.depth_mlp.parameters()}
+    groups = [{"params": [p for p in params if id(p) not in dparams], "lr": lr},
+              {"params": [p for p in params if id(p) in dparams], "lr": lr * depth_lr_mult}]
+    opt = torch.optim.Adam(groups, lr=lr)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=[lr, lr * depth_lr_mult], total_steps=steps,
+                                                pct_start=pct_start)
     augment = shift_px > 0 or jitter > 0
     cache = None
     if not augment and model.branch_names:
@@ -186,7 +202,7 @@ def train_estimator(
         pred, hm = model.forward_parts(feats, x)
         loss = estimator_loss(pred, t, wt, h, depth_weight)
         if heatmap_weight > 0:
-            loss = loss + heatmap_weight * heatmap_loss(hm, t[..., :2], wt, heatmap_sigma)
+            loss = loss + heatmap_weight * heatmap_loss(hm, t[..., :2], wt, heatmap_sigma, (h, w))
         if not torch.isfinite(loss):
             raise OptimisationError(f"estimator loss became {loss.item()} at step {step}; lower lr")
         opt.zero_grad(set_to_none=True)

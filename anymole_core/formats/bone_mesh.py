@@ -2,9 +2,10 @@
 
 Each bone (parent joint -> child joint, or joint -> End Site) becomes an ellipsoid spanning it,
 bound with weight 1 to the parent joint, so posing the skeleton poses the body exactly. Roots and
-leaves get a sphere. Colours come per part from the joint name, with left and right sides in clearly
-different hue bands (warm vs cool, centre in between) so an image-based pose estimator can tell a
-mirrored pose from the real one.
+leaves get a sphere. Colours come per part from the joint name and its place along the chain: left
+and right sides in clearly different hue bands (warm vs cool, centre in between) so an image-based
+pose estimator can tell a mirrored pose from the real one, and hue/brightness changing monotonically
+from the root outwards so the ends of a long chain (a snake's head and tail) differ too.
 """
 
 from __future__ import annotations
@@ -58,15 +59,26 @@ def _strip_side(name: str) -> str:
     return s.lower()
 
 
-def part_color(name: str, depth: int = 0) -> tuple[float, float, float]:
+def part_color(name: str, depth: int = 0, max_depth: int = 0) -> tuple[float, float, float]:
     """RGB in 0..1 for a body part: left in reds/oranges, right in blues/cyans, centre in greens/yellows.
 
-    The hue within a band and the brightness come from a hash of the side-less name, so mirrored parts
-    get matching shades of different bands and neighbouring parts differ.
+    With `max_depth` > 0 the part's position along its chain, f = depth / max_depth, sets most of the
+    hue within the band and the brightness, both monotonically (root end light and at one end of the
+    band, far end darker and at the other), so the two ends of a long uniform chain (a snake's head
+    and tail) look different; saturation alternates with the depth's parity, striping neighbouring
+    segments. A hash of the side-less name adds a small hue offset, so mirrored parts get matching
+    shades of different bands and same-depth parts on one side still differ. With max_depth = 0 (no
+    chain information) hue and brightness come from the name hash alone.
     """
     side = joint_side(name)
     h = zlib.crc32(_strip_side(name).encode("utf-8")) / 2**32
     band = {1: (-0.03, 0.10), -1: (0.52, 0.66), 0: (0.17, 0.38)}[side]
+    if max_depth > 0:
+        f = min(max(depth / max_depth, 0.0), 1.0)
+        hue = (band[0] + (band[1] - band[0]) * (0.8 * f + 0.2 * h)) % 1.0
+        val = 0.95 - 0.35 * f
+        sat = (0.85 if side else 0.65) - (0.25 if depth % 2 else 0.0)
+        return colorsys.hsv_to_rgb(hue, sat, val)
     hue = (band[0] + (band[1] - band[0]) * h) % 1.0
     val = 0.70 + 0.25 * ((h * 7.0 + 0.37 * depth) % 1.0)
     sat = 0.75 if side else 0.45
@@ -109,10 +121,12 @@ def _frame(axis: np.ndarray) -> np.ndarray:
 
 
 def bone_mesh(skeleton: Skeleton, radius_scale: float = 0.14, segments: int = 10, rings: int = 6,
-              name: str = "bones") -> SkinnedMesh:
+              name: str = "bones", min_radius: float = 0.015) -> SkinnedMesh:
     """A SkinnedMesh of ellipsoids along the skeleton's bones at the rest pose (rigid skinning).
 
-    radius_scale: bone radius as a fraction of its length (clamped to 0.5%..4% of the skeleton size).
+    radius_scale: bone radius as a fraction of its length, clamped to min_radius..4% of the skeleton
+    size. min_radius 1.5% (was 0.5%) keeps a long chain of short bones (a snake: 23 bones, ~0.6%
+    each) a few pixels thick at CPU render sizes instead of a 1-px line the estimator cannot see.
     """
     from ..rig.fk import global_transforms, motion_fk
     import torch
@@ -122,8 +136,10 @@ def bone_mesh(skeleton: Skeleton, radius_scale: float = 0.14, segments: int = 10
         g = global_transforms(motion_fk(skeleton, skeleton.rest_pose())).numpy()[0]  # [J,4,4]
     pos = g[:, :3, 3]
     size = skeleton.size()
-    rmin, rmax = 0.005 * size, 0.04 * size
+    rmax = 0.04 * size
+    rmin = min(min_radius * size, rmax)
     depth = skeleton.depths()
+    max_depth = int(depth.max()) if J else 0
     sv, sf = unit_sphere(segments, rings)
     V, F, JN, COL = [], [], [], []
     nv = 0
@@ -154,7 +170,7 @@ def bone_mesh(skeleton: Skeleton, radius_scale: float = 0.14, segments: int = 10
         r = float(np.clip(radius_scale * L, rmin, rmax))
         radius_of[joint] = max(radius_of[joint], r)
         add((a + b) / 2, _frame(d), np.array([r, r, 0.5 * L * 1.04]), joint,
-            part_color(skeleton.names[joint], int(depth[joint])))
+            part_color(skeleton.names[joint], int(depth[joint]), max_depth))
     kids = np.zeros(J, int)
     for p in skeleton.parents:
         if p >= 0:
@@ -164,7 +180,7 @@ def bone_mesh(skeleton: Skeleton, radius_scale: float = 0.14, segments: int = 10
             p = int(skeleton.parents[j])
             r = radius_of[j] or (radius_of[p] if p >= 0 else 0.0) or 2 * rmin
             r = float(np.clip(1.3 * r, rmin, rmax * 1.5))
-            add(pos[j], np.eye(3), np.array([r, r, r]), j, part_color(skeleton.names[j], int(depth[j])))
+            add(pos[j], np.eye(3), np.array([r, r, r]), j, part_color(skeleton.names[j], int(depth[j]), max_depth))
     verts = np.concatenate(V, 0)
     ibm = np.linalg.inv(g)
     return SkinnedMesh(

@@ -49,7 +49,8 @@ def test_shapes_for_several_skeletons(j):
         y = m(x)
         hm = m.heatmaps(m.fused(m.backbone_features(x), x))
     assert y.shape == (2, j, 3)
-    assert hm.shape == (2, j, *HW)
+    assert hm.shape == (2, j, *m.heatmap_hw())  # kept at the head's resolution, not upsampled
+    assert m.heatmap_hw() == (28, 44)  # stride-8 fusion grid (7 x 11) x 4
     assert torch.isfinite(y).all()
     assert ((y[..., 0] >= 0) & (y[..., 0] <= HW[1]) & (y[..., 1] >= 0) & (y[..., 1] <= HW[0])).all()
 
@@ -97,6 +98,57 @@ def test_soft_argmax_exact_on_synthetic_heatmaps():
     assert abs(xy[0, 0, 0].item() - cx) < 1e-5 and abs(xy[0, 0, 1].item() - cy) < 1e-5
     # a flat map gives the image centre
     assert torch.allclose(soft_argmax(torch.zeros(1, 1, h, w)), torch.tensor([[[w / 2, h / 2]]]))
+
+
+def test_soft_argmax_scaled_to_the_image_is_exact():
+    # a 10x15 map covering a 40x60 image: cell (c, r) covers [4c, 4c+4) x [4r, 4r+4), centre 4c+2
+    h, w = 10, 15
+    hm = torch.full((1, 2, h, w), -1e4)
+    hm[0, 0, 0, 0] = 0.0
+    hm[0, 1, 9, 14] = 0.0
+    xy = soft_argmax(hm, (40, 60))
+    assert torch.allclose(xy[0], torch.tensor([[2.0, 2.0], [58.0, 38.0]]), atol=1e-5)
+    # scaling is exactly x_image = x_map * W / w for any map
+    g = torch.randn(2, 3, h, w)
+    assert torch.allclose(soft_argmax(g, (40, 60)), soft_argmax(g) * 4.0, atol=1e-5)
+    # non-uniform scale: x by 60/15, y by 20/10
+    assert torch.allclose(soft_argmax(g, (20, 60)), soft_argmax(g) * torch.tensor([4.0, 2.0]), atol=1e-5)
+    # a Gaussian between cells, evaluated at cell centres in image pixels, returns its centre
+    cx, cy = 28.0, 20.0  # between cells (26, 30) in x, on the image centre row boundary in y
+    xs = (torch.arange(w) + 0.5) * 4
+    ys = (torch.arange(h) + 0.5) * 4
+    gm = -((xs[None, :] - cx) ** 2 + (ys[:, None] - cy) ** 2) / (2 * 5.0 ** 2)
+    out = soft_argmax(gm[None, None].double(), (40, 60))
+    assert abs(out[0, 0, 0].item() - cx) < 1e-4 and abs(out[0, 0, 1].item() - cy) < 1e-4
+
+
+def test_model_coordinates_use_the_scaled_heatmaps():
+    m = JointEstimator(small_cfg(3)).eval()
+    x = torch.rand(2, *HW, 3)
+    with torch.no_grad():
+        y, hm = m.forward_parts(m.backbone_features(x), x)
+    assert hm.shape[-2:] == (28, 44)
+    want = soft_argmax(hm) * torch.tensor([HW[1] / 44, HW[0] / 28])
+    assert torch.allclose(y[..., :2], want, atol=1e-4)
+
+
+def test_depth_normalisation_is_set_from_targets_and_saved(tmp_path):
+    img, t = dot_images(8, 2, seed=5)
+    t[..., 2] = 0.99 + 0.004 * t[..., 2]
+    m = JointEstimator(small_cfg(2))
+    assert {"depth_mean", "depth_std"} <= set(m.head_state_dict())
+    train_estimator(m, img, t, steps=1, batch=4, shift_px=0, jitter=0.0)
+    assert abs(m.depth_mean.item() - t[..., 2].mean().item()) < 1e-6
+    assert abs(m.depth_std.item() - t[..., 2].std(unbiased=False).item()) < 1e-6
+    with torch.no_grad():  # the output sits at the targets' scale from the start
+        d = m(img)[..., 2]
+    assert (d - 0.99).abs().max() < 0.05
+    path = save_head(m, tmp_path / "h.safetensors")
+    fresh = load_head(path)
+    assert fresh.depth_mean.item() == m.depth_mean.item() and fresh.depth_std.item() == m.depth_std.item()
+    # constant depth: std clamped away from zero
+    m.set_depth_normalisation(torch.full((5,), 0.9))
+    assert m.depth_std.item() > 0
 
 
 def test_sample_at_pixels_uses_the_same_pixel_convention():
@@ -149,6 +201,10 @@ def test_heatmap_loss_is_lowest_at_the_target():
     off = heatmap_loss(peak(13.5, 6.5), xy, one, 2.0)
     flat = heatmap_loss(torch.zeros(1, 1, h, w), xy, one, 2.0)
     assert at < off < flat
+    # the same maps covering a 2x larger image: targets and sigma in image pixels give the same loss
+    at2 = heatmap_loss(peak(10.5, 6.5), xy * 2, one, 4.0, (2 * h, 2 * w))
+    off2 = heatmap_loss(peak(10.5, 6.5), xy * 2 + torch.tensor([6.0, 0.0]), one, 4.0, (2 * h, 2 * w))
+    assert math.isclose(at2.item(), at.item(), rel_tol=1e-5) and off2 > at2
 
 
 def test_saved_head_reloads_to_identical_outputs(tmp_path):
@@ -211,3 +267,29 @@ def test_training_with_augmentation_runs_and_cancel_interrupts():
         train_estimator(m, img, t, steps=3, cancel=cancel)
     with pytest.raises(AnymoleError):
         train_estimator(m, img[:, :20], t, steps=1)
+
+
+def test_depth_joint_code_options():
+    m = JointEstimator(small_cfg(5, depth_joint_code="onehot")).eval()
+    assert m.depth_mlp.net[0].in_features == m.cfg.fused_channels + 2 + 5
+    assert JointEstimator(small_cfg(5, depth_joint_code="index")).depth_mlp.net[0].in_features == \
+        m.cfg.fused_channels + 3
+    with torch.no_grad():
+        assert m(torch.rand(1, *HW, 3)).shape == (1, 5, 3)
+    with pytest.raises(ValueError, match="depth_joint_code"):
+        JointEstimator(small_cfg(2, depth_joint_code="bogus"))
+
+
+def test_depth_lr_multiplier_only_changes_the_depth_mlp_rate():
+    img, t = dot_images(8, 2, seed=6)
+    a = JointEstimator(small_cfg(2))
+    b = JointEstimator(small_cfg(2))
+    train_estimator(a, img, t, steps=1, batch=4, shift_px=0, jitter=0.0, lr=1e-3)
+    train_estimator(b, img, t, steps=1, batch=4, shift_px=0, jitter=0.0, lr=1e-3, depth_lr_mult=10.0)
+    fresh = JointEstimator(small_cfg(2)).state_dict()
+    sa, sb = a.state_dict(), b.state_dict()
+    k_fuse = next(k for k in sa if k.startswith("fuse."))
+    k_depth = next(k for k in sa if k.startswith("depth_mlp.") and k.endswith("weight"))
+    assert torch.allclose(sa[k_fuse], sb[k_fuse])  # one step: the rest moves identically
+    da, db = (sa[k_depth] - fresh[k_depth]).abs().mean(), (sb[k_depth] - fresh[k_depth]).abs().mean()
+    assert db > 3 * da

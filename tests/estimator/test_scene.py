@@ -119,3 +119,23 @@ def test_depth_weight_scales_only_the_depth_term():
     assert torch.isclose(estimator_loss(q, t, w, 100, depth_weight=10.0), estimator_loss(q, t, w, 100))
     s = EstimatorSettings.tiny()
     assert s.synthetic_poses > 0 and s.steps < EstimatorSettings.full().steps
+
+
+def test_synthetic_poses_from_any_pair_and_extrapolated():
+    g = np.random.default_rng(1)
+    q = g.normal(size=(10, 3, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    tr = np.zeros((10, 3, 3))
+    tr[:, 0, 0] = np.arange(10.0)  # root x = frame index
+    m = Motion(q, tr, 30.0, "m")
+    known = [0, 3, 6, 9]
+    near = synthetic_pose_motion(m, known, 200, perturb_deg=0.0, seed=2, pair_span=1)
+    wide = synthetic_pose_motion(m, known, 200, perturb_deg=0.0, seed=2, pair_span=0)
+    # nearby pairs stay within one known gap of each other; any pair spans the whole motion
+    assert near.translations[:, 0, 0].min() >= 0 and near.translations[:, 0, 0].max() <= 9
+    assert np.ptp(wide.translations[:, 0, 0]) > 7
+    ext = synthetic_pose_motion(m, known, 400, perturb_deg=0.0, seed=2, pair_span=0, extrapolate=0.25)
+    x = ext.translations[:, 0, 0]
+    assert x.min() < -0.1 or x.max() > 9.1  # beyond the known range (t outside [0, 1])
+    assert x.min() >= -0.25 * 9 - 1e-9 and x.max() <= 9 + 0.25 * 9 + 1e-9
+    assert np.allclose(np.linalg.norm(ext.rotations, axis=-1), 1.0, atol=1e-6)

@@ -89,3 +89,39 @@ def test_end_sites_and_leaves_get_geometry(shared_dir):
     mesh = bone_mesh(sk)
     used = set(mesh.joints[:, 0].tolist())
     assert used == set(range(sk.num_joints))  # every joint carries a part (tail via its End Site)
+
+
+def test_colour_changes_monotonically_along_a_chain(shared_dir):
+    char, _ = read_bvh(shared_dir / "assets" / "bvh" / "synthetic_snake.bvh")
+    sk = char.skeleton
+    mesh = bone_mesh(sk)
+    depth = sk.depths()
+    cols = {}
+    for j in range(sk.num_joints):
+        c = mesh.vertex_colors[mesh.joints[:, 0] == j]
+        if len(c):
+            cols[int(depth[j])] = colorsys.rgb_to_hsv(*c[0])
+    ds = sorted(cols)
+    assert len(ds) > 10  # a long centre-line chain
+    vals = [cols[d][2] for d in ds]
+    assert all(a > b for a, b in zip(vals, vals[1:]))  # brightness falls from the root outwards
+    head, tail = np.array(colorsys.hsv_to_rgb(*cols[ds[0]])), np.array(colorsys.hsv_to_rgb(*cols[ds[-1]]))
+    assert np.abs(head - tail).max() > 0.25
+    assert abs(cols[ds[0]][0] - cols[ds[-1]][0]) > 0.1  # and the hue moves across the centre band
+    for d in ds:
+        assert 0.15 < cols[d][0] < 0.40  # still the centre (green) band
+    # neighbouring segments are striped (saturation alternates)
+    assert cols[ds[1]][1] < cols[ds[0]][1] and cols[ds[1]][1] < cols[ds[2]][1]
+
+
+def test_short_bones_keep_a_minimum_thickness(shared_dir):
+    char, _ = read_bvh(shared_dir / "assets" / "bvh" / "synthetic_snake.bvh")
+    sk = char.skeleton
+    thick, thin = bone_mesh(sk), bone_mesh(sk, min_radius=0.005)
+
+    def width(mesh):  # smallest extent of the body across its long axis, roughly twice the radius
+        c = mesh.vertices[mesh.joints[:, 0] == 5]
+        return float(np.ptp(c - c.mean(0), axis=0).min())
+
+    assert width(thick) >= 2 * 0.015 * sk.size() * 0.9
+    assert width(thick) > 2 * width(thin)
