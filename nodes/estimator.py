@@ -61,6 +61,8 @@ class TrainSceneEstimator:
 
     def run(self, task, renders, backbones, steps, batch, lr, keyframe_weight, exclude_back, synthetic_poses, jitter,
             seed):
+        import dataclasses
+
         from anymole_core.estimator.head import EstimatorConfig
         from anymole_core.estimator.scene import EstimatorSettings, train_scene_estimator
 
@@ -74,8 +76,12 @@ class TrainSceneEstimator:
             _comfy.find_model_file("backbones/dinov2_reg_small_finetuned.pth", "FiT3D")
         else:
             cfg, bdir = EstimatorConfig.tiny(nj, hw), None
-        st = EstimatorSettings(steps=steps, batch=batch, lr=lr, keyframe_weight=keyframe_weight,
-                               exclude_back=exclude_back, synthetic_poses=synthetic_poses, jitter=jitter, seed=seed)
+        # the widgets override the measured settings of the chosen configuration; the rest (pose coverage,
+        # depth learning rate) stays as measured for it
+        base = EstimatorSettings.full() if backbones == FULL else EstimatorSettings.tiny()
+        st = dataclasses.replace(base, steps=steps, batch=batch, lr=lr, keyframe_weight=keyframe_weight,
+                                 exclude_back=exclude_back, synthetic_poses=synthetic_poses, jitter=jitter,
+                                 seed=seed)
         prog = _comfy.progress_callback(steps, "estimator")
         est = train_scene_estimator(task, renders, cfg, st, backbone_dir=bdir, cache=stage_cache(),
                                     device=_comfy.get_torch_device(), progress=prog, cancel=_comfy.cancel_callback())

@@ -139,3 +139,36 @@ def test_synthetic_poses_from_any_pair_and_extrapolated():
     assert x.min() < -0.1 or x.max() > 9.1  # beyond the known range (t outside [0, 1])
     assert x.min() >= -0.25 * 9 - 1e-9 and x.max() <= 9 + 0.25 * 9 + 1e-9
     assert np.allclose(np.linalg.norm(ext.rotations, axis=-1), 1.0, atol=1e-6)
+
+
+def test_node_keeps_the_measured_tiny_settings_it_does_not_expose(monkeypatch):
+    """The TrainSceneEstimator node's widgets override steps/lr/...; pose coverage and the depth learning
+    rate stay at EstimatorSettings.tiny() for the tiny backbones."""
+    import anymole_core.estimator.scene as scene_mod
+    from anymole_core.estimator.scene import EstimatorSettings
+    from nodes.estimator import TINY, TrainSceneEstimator
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake(task, renders, cfg, st, **kw):
+        seen["st"] = st
+        raise Stop
+
+    monkeypatch.setattr(scene_mod, "train_scene_estimator", fake)
+
+    class R:
+        height, width = 32, 48
+
+    class T:
+        class character:
+            num_joints = 3
+
+    with pytest.raises(Stop):
+        TrainSceneEstimator().run(T, R, TINY, 7, 4, 1e-3, 3.0, True, 5, 0.1, 2)
+    st, tiny = seen["st"], EstimatorSettings.tiny()
+    assert (st.steps, st.batch, st.lr, st.synthetic_poses, st.jitter, st.seed) == (7, 4, 1e-3, 5, 0.1, 2)
+    assert (st.pair_span, st.blend_extrapolate, st.perturb_deg, st.depth_lr_mult) == (
+        tiny.pair_span, tiny.blend_extrapolate, tiny.perturb_deg, tiny.depth_lr_mult)
