@@ -51,13 +51,15 @@ class EstimatorSettings:
     @staticmethod
     def tiny() -> "EstimatorSettings":
         """Measured CPU settings for the tiny from-scratch estimator (benchmarks/bench_estimator.py,
-        results/bench_estimator.json): 600 steps at lr 2e-3 (one-cycle), 600 synthetic poses per view
-        blended from ANY two known poses with t in [-0.25, 1.25] and 12 deg perturbations, depth MLP
-        at 5x the learning rate. Run "final" at 128x208 (2 shared cores, load ~2): PCK@5% / mean px /
-        train s = bird 1.000 / 1.13 / 326, spider 0.968 / 1.92 / 457, snake 0.961 / 2.87 / 395,
-        fox 0.938 / 2.31 / 515 (fox just under 0.95; all below both trivial baselines)."""
-        return EstimatorSettings(steps=600, lr=2e-3, synthetic_poses=600, perturb_deg=12.0, pair_span=0,
-                                 blend_extrapolate=0.25, depth_lr_mult=5.0)
+        results/bench_estimator.json, runs "v3_span3_p4_s800" and "fox_span3_p4_s800"): 800 steps at
+        lr 2e-3 (one-cycle), 600 synthetic poses per view blended from known poses at most 3 apart with
+        4 deg perturbations (small perturbations keep the limbs' coordination, which is what tells where
+        an occluded limb is: the Fox's hind feet behind its front legs), depth MLP at 5x the rate.
+        At 128x208 on 2 cores (load ~1.7): PCK@5% / mean px / train s = fox 0.992 / 1.01 / 545,
+        spider 0.997 / 0.59 / 736, snake 0.963 / 2.46 / 590, bird (see the JSON). Any-pair blends with
+        12 deg perturbations and 600 steps (run "final") gave fox 0.938, spider 0.968 / 1.92 px."""
+        return EstimatorSettings(steps=800, lr=2e-3, synthetic_poses=600, perturb_deg=4.0, pair_span=3,
+                                 blend_extrapolate=0.0, depth_lr_mult=5.0)
 
 
 @dataclass(frozen=True, eq=False)

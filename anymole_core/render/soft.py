@@ -168,9 +168,9 @@ def surfaces_for(character: Character, dtype=torch.float32, device=None) -> list
             uvs = torch.as_tensor(np.asarray(m.uvs, np.float64), dtype=dtype, device=device)
         out.append(Surface(
             vertices=torch.as_tensor(np.array(m.vertices), dtype=dtype, device=device),
-            faces=torch.as_tensor(m.faces, dtype=torch.long, device=device),
+            faces=torch.tensor(np.asarray(m.faces), dtype=torch.long, device=device),
             weights=skinning_weights_dense(m, J, dtype=dtype, device=device),
-            inverse_bind=torch.as_tensor(m.inverse_bind, dtype=dtype, device=device),
+            inverse_bind=torch.tensor(np.asarray(m.inverse_bind), dtype=dtype, device=device),
             base_color=torch.as_tensor(m.base_color[:3], dtype=dtype, device=device),
             vertex_colors=vc, uvs=uvs, texture=tex, mesh=m))
     return out
