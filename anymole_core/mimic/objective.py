@@ -16,9 +16,9 @@ Units (the weights' meaning depends on them, so they are fixed here):
 - rot: mean over joints and the 4 components of (q - q_prev)^2 (q_prev sign-aligned to q), weight
   30000: one of 20 joints turned by 0.1 rad costs about 0.9.
 - free (not in the paper, `w_free`, 0 = off): what joint positions cannot see follows the keyframe
-  slerp. Per joint, with d = q_ref^-1 q (q_ref the slerp of the gap's keyframes at the frame's time;
-  with free_space "global", both are the global rotations from FK of q and of the slerp pose, so
-  the twist is measured in the joint's own frame either way) and v its vector part: (v . a)^2 for a joint whose children all lie along one bone axis a (its
+  slerp. Per joint, with d = q_ref^-1 q (q_ref the slerp of the gap's keyframes at the frame's time,
+  local rotations: the same prior on global rotations measured worse, bird 0.32 -> 0.65 L2Q ratio)
+  and v its vector part: (v . a)^2 for a joint whose children all lie along one bone axis a (its
   twist about the bone moves no joint), |v|^2 for a leaf (its rotation moves no joint), 0 otherwise;
   mean over joints. sin^2(angle/2) units: a 0.1 rad twist of one of 20 joints costs 1.25e-4 * w_free.
 """
@@ -65,7 +65,6 @@ class MimicConfig:
     relative_depth: bool = False  # joint term on depth relative to the frame's mean over joints
     depth_source: str = "estimator"  # or "interpolation": depth targets from the keyframe interpolation
     joint_robust: Optional[float] = 25.0  # Cauchy scale of the joint term in reference px (None: plain MSE)
-    free_space: str = "local"  # the free-DOF prior on local rotations (measured better) or global ones
     joint_ref_extent: Optional[float] = 1000.0
     iterations: int = 100
     frames_per_step: int = 1
@@ -84,8 +83,6 @@ class MimicConfig:
     def __post_init__(self) -> None:
         if self.parameterisation not in PARAMETERISATIONS:
             raise ValueError(f"parameterisation must be one of {PARAMETERISATIONS}, got {self.parameterisation!r}")
-        if self.free_space not in ("global", "local"):
-            raise ValueError(f"free_space must be 'global' or 'local', got {self.free_space!r}")
         if self.depth_source not in ("estimator", "interpolation"):
             raise ValueError(f"depth_source must be 'estimator' or 'interpolation', got {self.depth_source!r}")
         if self.init not in ("carry", "neighbour"):

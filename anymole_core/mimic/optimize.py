@@ -140,7 +140,6 @@ class _Batch:
     frames: Optional[Tensor]  # [B,H,W,3] video frames (image term)
     scale: Tensor         # [B] pixel -> reference pixel factor of the frame's gap
     q_ref: Optional[Tensor] = None  # [B,J,4] keyframe slerp at the frame's time (free-DOF prior)
-    g_ref: Optional[Tensor] = None  # its global rotations (filled on first use)
 
 
 class _FrameAdam:
@@ -229,19 +228,10 @@ class _Problem:
         total = cfg.w_root * root_term(root, b.root_interp, self.size)
         if self.rotate and cfg.w_rot:
             total = total + cfg.w_rot * rotation_term(q, b.q_init)
-        fk = None
         if self.rotate and cfg.w_free and b.q_ref is not None:
-            if cfg.free_space == "global":
-                fk = forward_kinematics(self.parents, q, tr, self.scales)
-                if b.g_ref is None:
-                    with torch.no_grad():
-                        b.g_ref = forward_kinematics(self.parents, b.q_ref, tr, self.scales).rotations
-                cur, ref = fk.rotations, b.g_ref
-            else:
-                cur, ref = q, b.q_ref
-            total = total + cfg.w_free * free_term(cur, ref, self.bone_axes(b.translations), self.free_kind)
+            total = total + cfg.w_free * free_term(q, b.q_ref, self.bone_axes(b.translations), self.free_kind)
         if cfg.w_joint:
-            fk = fk if fk is not None else forward_kinematics(self.parents, q, tr, self.scales)
+            fk = forward_kinematics(self.parents, q, tr, self.scales)
             xy, depth = self.camera.project(fk.positions)
             total = total + cfg.w_joint * joint_term(xy.to(self.dtype), depth.to(self.dtype), b.targets, self.h,
                                                      b.scale, cfg.w_depth, cfg.joint_robust, cfg.relative_depth)

@@ -110,11 +110,6 @@ def test_robust_joint_term_matches_mse_near_zero_and_caps_outliers():
     assert rob == pytest.approx(25.0 ** 2 * np.log1p(1000.0 ** 2 / 25.0 ** 2) / 12.0, rel=1e-3)
 
 
-def test_config_rejects_unknown_free_space():
-    with pytest.raises(ValueError, match="free_space"):
-        MimicConfig(free_space="world")
-
-
 def test_mimic_node_widgets_build_valid_configs():
     """Every parameterisation the MotionMimic node offers is one MimicConfig accepts, and its defaults
     are the core's defaults."""
