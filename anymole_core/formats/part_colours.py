@@ -13,7 +13,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..rig.skeleton import Character, SkinnedMesh, joint_depths
+from ..rig.skeleton import Character, SkinnedMesh
 from .bone_mesh import part_color
 
 MODES = ("auto", "on", "off")
@@ -46,7 +46,7 @@ def colour_parts(character: Character, mode: str = "auto") -> Character:
     if mode == "off" or character.objects or not character.meshes:
         return character
     sk = character.skeleton
-    depth = joint_depths(sk.parents)
+    depth = sk.depths()
     jc = np.array([part_color(n, int(d)) for n, d in zip(sk.names, depth)], np.float64)
     meshes, changed = [], False
     for m in character.meshes:

@@ -176,9 +176,8 @@ def free_axes(parents, offsets, scales=None, tol_deg: float = 5.0):
     """Per joint, the part of its rotation that no joint position depends on.
 
     Returns (kind [J] int: 0 none, 1 twist about one bone axis, 2 leaf (whole rotation free),
-    child [J] int: the child whose local translation gives the bone axis, or -1). A joint's children
-    with zero-length offsets do not count as bones; when all children are such, nothing is free
-    (the rotation is shared with the children's). The axis is read per frame from the child's local
+    child [J] int: the child whose local translation gives the bone axis, or -1). A joint with any
+    zero-length child frees nothing: that child's rotation can take over any part of the joint's. The axis is read per frame from the child's local
     translation times the joint's rest scale (FK: p_child = p_j + G_parent R_j S_j t_child).
     """
     parents = np.asarray(parents)
@@ -189,7 +188,7 @@ def free_axes(parents, offsets, scales=None, tol_deg: float = 5.0):
     child = np.full(j_count, -1, np.int64)
     cos_tol = np.cos(np.deg2rad(tol_deg))
     for j in range(j_count):
-        kids = [c for c in range(j_count) if parents[c] == j]
+        kids = np.nonzero(parents == j)[0].tolist()
         if not kids:
             kind[j] = 2
             continue
