@@ -32,10 +32,11 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from anymole_core.estimator.head import EstimatorConfig  # noqa: E402
-from anymole_core.estimator.scene import EstimatorSettings, train_scene_estimator  # noqa: E402
+from anymole_core.estimator.scene import EstimatorSettings, marker_targets, train_scene_estimator  # noqa: E402
 from anymole_core.formats import load_character  # noqa: E402
 from anymole_core.render.renderset import render_motion_frames, render_multiview  # noqa: E402
 from anymole_core.render.soft import Lighting  # noqa: E402
+from anymole_core.rig.markers import bone_markers  # noqa: E402
 from anymole_core.samples import sample_path  # noqa: E402
 from anymole_core.task import make_task  # noqa: E402
 
@@ -108,8 +109,11 @@ def run_character(name: str, args) -> dict:
                                  synthetic_poses=args.synthetic, perturb_deg=args.perturb, seed=args.seed,
                                  jitter=args.jitter, shift_px=args.shift,
                                  depth_weight=args.depth_weight, pair_span=args.pair_span,
-                                 blend_extrapolate=args.extrapolate, depth_lr_mult=args.depth_lr)
-    cfg = EstimatorConfig.tiny(task.character.num_joints, hw)
+                                 blend_extrapolate=args.extrapolate, depth_lr_mult=args.depth_lr,
+                                 bone_markers=args.markers)
+    markers = bone_markers(task.character.skeleton, args.markers) if args.markers > 0 else None
+    n_markers = markers.count if markers is not None else 0
+    cfg = EstimatorConfig.tiny(task.character.num_joints + n_markers, hw)
     if not args.vit:
         cfg = cfg.with_(dinov2=None, fit3d=None)
     if args.cnn:
@@ -121,7 +125,8 @@ def run_character(name: str, args) -> dict:
     handle = train_scene_estimator(task, renders, cfg, settings)
     train_s = time.time() - t1
     load1 = os.getloadavg()
-    out = {"character": name, "joints": task.character.num_joints, "keyframes": list(task.keyframes),
+    out = {"character": name, "joints": task.character.num_joints, "markers": n_markers,
+           "keyframes": list(task.keyframes),
            "render_hw": list(hw), "eval_frames": int(len(frames)), "train_images": handle.info.get("num_images"),
            "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__},
            "cnn_channels": list(cfg.cnn_channels), "vit": bool(cfg.backbone_cfgs()),
@@ -131,8 +136,13 @@ def run_character(name: str, args) -> dict:
            "final_loss": round(float(np.mean(handle.info["losses"][-20:])), 3)}
     for k, v in baselines(task, renders, frames, front).items():
         out[k] = scores(v, truth, hw[0])
+    nj = task.character.num_joints
     for k, imgs in inputs.items():
-        out["estimator_" + k] = scores(handle.estimate(imgs), truth, hw[0])
+        pred = handle.estimate(imgs)
+        out["estimator_" + k] = scores(pred[:, :nj], truth, hw[0])
+        if n_markers and k == "clean":
+            mt = marker_targets(task.character, task.motion, list(frames), [cam], markers)[0]
+            out["markers_clean"] = scores(pred[:, nj:], mt, hw[0])
     e = out["estimator_clean"]
     out["meets_target"] = bool(e["pck5"] >= 0.95 and e["mean_px"] < out["hold_nearest"]["mean_px"]
                                and e["mean_px"] < out["interpolate_2d"]["mean_px"] and train_s < 600)
@@ -165,6 +175,8 @@ def main() -> None:
     ap.add_argument("--depth-code", default="", help="index | onehot (default: the tiny config's)")
     ap.add_argument("--vit", action="store_true", help="keep the tiny random ViT branches (default: CNN only)")
     ap.add_argument("--cnn", default="", help="CNN branch widths, e.g. 16,32,64")
+    ap.add_argument("--markers", type=float, default=d.bone_markers,
+                    help="> 0: also train bone markers at this ratio of the bone length (rig.markers)")
     ap.add_argument("--eval-stride", type=int, default=1)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--save-head", default="", help="folder to save each trained head in")

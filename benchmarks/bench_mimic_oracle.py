@@ -17,6 +17,7 @@ Usage: python benchmarks/bench_mimic_oracle.py [--characters fox,spider,snake,bi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -43,6 +44,8 @@ from anymole_core.mimic.optimize import mimic_motion, renderer_from_soft  # noqa
 from anymole_core.mimic.oracle import oracle_times  # noqa: E402
 from anymole_core.render.renderset import render_motion_frames, render_multiview  # noqa: E402
 from anymole_core.render.soft import SoftRenderer  # noqa: E402
+from anymole_core.rig.fk import motion_fk  # noqa: E402
+from anymole_core.rig.markers import bone_markers, keypoints  # noqa: E402
 
 KEYS = ("l2p_joint", "l2p_joint_height", "l2q_joint", "hl2q_joint", "lafan1_l2p", "lafan1_l2q", "lafan1_npss")
 
@@ -56,18 +59,26 @@ def log(msg: str, t0: float) -> None:
     print(f"[{time.time() - t0:7.1f}s] {msg}", file=sys.stderr, flush=True)
 
 
-def estimator_for(name: str, task, renders, args) -> tuple[EstimatorHandle, dict]:
+def estimator_for(name: str, task, renders, args, markers) -> tuple[EstimatorHandle, dict]:
     """A saved head of this character (bench_estimator.py --save-head) or a freshly trained one."""
     path = Path(args.head_dir) / f"{name}_{args.head_tag}.safetensors" if args.head_dir else None
+    nk = task.character.num_joints + (markers.count if markers is not None else 0)
     base = dict(cameras=tuple(renders.cameras), view_names=tuple(renders.view_names),
                 render_hw=(renders.height, renders.width))
     if path is not None and path.exists():
         model = load_head(path)
+        if model.cfg.num_joints != nk:
+            raise SystemExit(f"{path}: {model.cfg.num_joints} keypoints, expected {nk} (--markers must match)")
+        if markers is not None:
+            base["markers"] = markers
         return EstimatorHandle(model, **base), {"source": str(path), "train_s": 0.0}
-    cfg = EstimatorConfig.tiny(task.character.num_joints, (renders.height, renders.width))
+    cfg = EstimatorConfig.tiny(nk, (renders.height, renders.width))
     if not args.vit:
         cfg = cfg.with_(dinov2=None, fit3d=None)
-    settings = EstimatorSettings(steps=args.estimator_steps, lr=args.estimator_lr, synthetic_poses=args.synthetic)
+    # the measured tiny settings (pose coverage, depth rate), with the flags' steps / lr / poses
+    settings = dataclasses.replace(EstimatorSettings.tiny(), steps=args.estimator_steps, lr=args.estimator_lr,
+                                   synthetic_poses=args.synthetic,
+                                   bone_markers=args.marker_ratio if markers is not None else 0.0)
     load0 = os.getloadavg()
     t0 = time.time()
     handle = train_scene_estimator(task, renders, cfg, settings)
@@ -99,37 +110,59 @@ def run_character(name: str, args, sink) -> dict:
            "video_frames": len(vframes), "render_hw": list(hw),
            "interpolation": scores(task, interpolate(task)), "mimic": {}}
     sink(out)
+    markers = bone_markers(task.character.skeleton, args.marker_ratio) if args.markers else None
+    truth_k = truth
+    if markers is not None:  # the true projections of joints and markers, by the mimic's own camera
+        with torch.no_grad():
+            fk = motion_fk(task.character.skeleton, task.motion)
+            xy, dz = cam.project(keypoints(fk.positions[vframes], fk.linear[vframes], markers))
+        truth_k = torch.cat([xy, dz[..., None]], -1).double()
+        out["markers"] = markers.count
+        out["joint_check_px"] = float((truth_k[:, :truth.shape[1], :2] - truth[..., :2]).abs().max())
     if args.oracle_targets:
-        targets, out["estimator"] = truth, {"source": "true projections"}
+        targets, out["estimator"] = truth_k, {"source": "true projections"}
     elif args.targets_file:
         src = args.targets_file.format(character=name)
         targets, out["estimator"] = torch.load(src)["targets"].double(), {"source": src}
         err = (targets[..., :2] - truth[..., :2]).norm(dim=-1)
         out["estimator"]["video_mean_px"] = round(float(err.mean()), 3)
     else:
-        handle, out["estimator"] = estimator_for(name, task, renders, args)
+        handle, out["estimator"] = estimator_for(name, task, renders, args, markers)
         t0 = time.time()
         targets = handle.estimate(video).double()
         out["estimator"]["video_s"] = round(time.time() - t0, 2)
-        err = (targets[..., :2] - truth[..., :2]).norm(dim=-1)
+        err = (targets[:, :truth.shape[1], :2] - truth[..., :2]).norm(dim=-1)
         out["estimator"]["video_mean_px"] = round(float(err.mean()), 3)
         out["estimator"]["video_pck5"] = round(float((err < 0.05 * hw[0]).float().mean()), 4)
+        if markers is not None:
+            merr = (targets[:, truth.shape[1]:, :2] - truth_k[:, truth.shape[1]:, :2]).norm(dim=-1)
+            out["estimator"]["video_marker_mean_px"] = round(float(merr.mean()), 3)
         log(f"estimator on the video: {out['estimator']['video_mean_px']} px mean", t_start)
     soft = SoftRenderer(task.character, [cam], centre=renders.centre, lighting=renders.lighting,
                         floor=renders.floor, dtype=torch.float32)
     renderer = renderer_from_soft(soft, 0)
     base = MimicConfig(iterations=args.iterations, w_depth=args.w_depth, w_free=args.w_free,
                        joint_robust=args.joint_robust or None, relative_depth=args.relative_depth,
-                       depth_source=args.depth_source)
+                       depth_source=args.depth_source, optimizer=args.optimizer, lm_iterations=args.lm_iterations,
+                       w_rot=args.w_rot, smooth_sigma=args.smooth)
     variants = {"joint": (base, None), "joint_image": (base, renderer),
                 "image": (base.with_(w_joint=0.0), renderer)}
-    for vname in [v.strip() for v in args.variants.split(",") if v.strip()]:
+    names = [v.strip() for v in args.variants.split(",") if v.strip()]
+    for extra in json.loads(args.sweep) if args.sweep else []:  # joint-term variants with config overrides
+        extra = dict(extra)
+        vname = extra.pop("name")
+        with_image = extra.pop("image", False)
+        variants[vname] = (base.with_(**extra), renderer if with_image else None)
+        names.append(vname)
+    for vname in names:
         cfg, rend = variants[vname]
         load0 = os.getloadavg()
         t0 = time.time()
-        m = mimic_motion(task, video, times, cam, targets=targets, renderer=rend, config=cfg)
+        m = mimic_motion(task, video, times, cam, targets=targets, renderer=rend, config=cfg, markers=markers)
         res = scores(task, m)
         res["seconds"] = round(time.time() - t0, 1)
+        res["config"] = {k: getattr(cfg, k) for k in ("optimizer", "lm_iterations", "iterations", "w_rot", "w_free",
+                                                      "smooth_sigma", "joint_robust", "depth_source", "w_image")}
         res["loadavg_before"] = [round(x, 2) for x in load0]
         res["l2p_ratio"] = res["l2p_joint"] / max(out["interpolation"]["l2p_joint"], 1e-12)
         res["l2q_ratio"] = res["l2q_joint"] / max(out["interpolation"]["l2q_joint"], 1e-12)
@@ -154,13 +187,22 @@ def main() -> None:
                     help="weight of the prior on rotation parts no joint position sees (0 = the paper)")
     ap.add_argument("--joint-robust", type=float, default=MimicConfig().joint_robust or 0.0,
                     help="Cauchy scale of the joint term in reference px (0 = plain squared error, the paper)")
-    ap.add_argument("--depth-source", default=MimicConfig().depth_source, choices=("estimator", "interpolation"),
-                    help="depth targets from the estimator (the paper) or from the keyframe interpolation")
+    ap.add_argument("--depth-source", default=MimicConfig().depth_source,
+                    choices=("estimator", "interpolation", "mean"),
+                    help="depth targets from the estimator (the paper), the keyframe interpolation, or their mean")
     ap.add_argument("--relative-depth", action="store_true", help="joint term on depth relative to the joints' mean")
     ap.add_argument("--targets-file", default="",
                     help="precomputed estimator targets on the oracle video, torch file with 'targets' [N,J,3]; "
                          "'{character}' in the path is replaced")
     ap.add_argument("--oracle-targets", action="store_true", help="true projections instead of the estimator")
+    ap.add_argument("--optimizer", default=MimicConfig().optimizer, choices=("adam", "lm"))
+    ap.add_argument("--lm-iterations", type=int, default=MimicConfig().lm_iterations)
+    ap.add_argument("--w-rot", type=float, default=MimicConfig().w_rot)
+    ap.add_argument("--smooth", type=float, default=MimicConfig().smooth_sigma, help="smooth_sigma (video frames)")
+    ap.add_argument("--sweep", default="", help='JSON list of extra variants: [{"name": "lm", "optimizer": "lm"}, ...]'
+                                                ' (MimicConfig overrides of the base; "image": true adds the renderer)')
+    ap.add_argument("--markers", action="store_true", help="bone markers as extra keypoints (rig.markers)")
+    ap.add_argument("--marker-ratio", type=float, default=0.5)
     ap.add_argument("--head-dir", default="", help="reuse/save trained heads here ({character}_{head_tag})")
     ap.add_argument("--head-tag", default="default")
     d = EstimatorSettings.tiny()

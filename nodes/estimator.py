@@ -39,7 +39,11 @@ def draw_joints(images, joints_px, colour=(1.0, 0.1, 0.1)):
               Int("synthetic_poses", 0, min=0, max=100000,
                   tooltip="extra training poses blended from known ones (rendered with exact labels, all views)"),
               Float("jitter", 0.2, min=0.0, max=1.0, tooltip="colour jitter strength"),
-              Int("seed", 0, min=0, max=2**31 - 1)],
+              Int("seed", 0, min=0, max=2**31 - 1),
+              Float("bone_markers", 0.0, min=0.0, max=2.0, step=0.05,
+                    tooltip="> 0: also learn points beside the bones (this fraction of a bone's length away), "
+                            "so MotionMimic can see each bone's twist and the leaf joints' rotation; 0 = joints "
+                            "only (the paper)")],
       outputs=[Out(ANYMOLE_ESTIMATOR, "estimator"), Out(IMAGE, "preview"), Out(STRING, "report")])
 class TrainSceneEstimator:
     """Train the joint estimator on the render set (context + keyframes, keyframes weighted); cached by input hash."""
@@ -60,7 +64,7 @@ class TrainSceneEstimator:
         return True
 
     def run(self, task, renders, backbones, steps, batch, lr, keyframe_weight, exclude_back, synthetic_poses, jitter,
-            seed):
+            seed, bone_markers=0.0):
         import dataclasses
 
         from anymole_core.estimator.head import EstimatorConfig
@@ -68,7 +72,11 @@ class TrainSceneEstimator:
 
         from .video import stage_cache
 
+        from anymole_core.rig.markers import bone_markers as markers_of
+
         nj = task.character.num_joints
+        if bone_markers > 0 and not task.character.objects:
+            nj += markers_of(task.character.skeleton, bone_markers).count  # keypoints: joints, then markers
         hw = (renders.height, renders.width)
         if backbones == FULL:
             cfg = EstimatorConfig.full(nj, hw)
@@ -81,19 +89,23 @@ class TrainSceneEstimator:
         base = EstimatorSettings.full() if backbones == FULL else EstimatorSettings.tiny()
         st = dataclasses.replace(base, steps=steps, batch=batch, lr=lr, keyframe_weight=keyframe_weight,
                                  exclude_back=exclude_back, synthetic_poses=synthetic_poses, jitter=jitter,
-                                 seed=seed)
+                                 seed=seed, bone_markers=bone_markers)
         prog = _comfy.progress_callback(steps, "estimator")
         est = train_scene_estimator(task, renders, cfg, st, backbone_dir=bdir, cache=stage_cache(),
                                     device=_comfy.get_torch_device(), progress=prog, cancel=_comfy.cancel_callback())
         _comfy.soft_empty_cache()
         front = renders.view_images(0)
-        pred = est.estimate(front)
+        full = est.estimate(front)
+        pred = full[:, :est.num_joints]
         err = (pred[..., :2] - renders.joints_px[0]).norm(dim=-1).mean().item()
         losses = est.info.get("losses") or []
         rep = (f"estimator {'loaded from cache' if est.info.get('cached') else 'trained'} ({est.key}); "
-               f"front-view training-frame error {err:.2f} px"
+               + (f"{est.markers.count} bone markers; " if est.markers.count else "")
+               + f"front-view training-frame error {err:.2f} px"
                + (f"; final loss {losses[-1]:.3f}" if losses else ""))
         prev = draw_joints(front, pred)
+        if est.markers.count:  # bone markers in blue beside the red joints
+            prev = draw_joints(prev, full[:, est.num_joints:], colour=(0.1, 0.3, 1.0))
         ui = _comfy.preview_animation(prev, fps=10.0, prefix="anymole_estimator")
         ui.update(_comfy.text_ui(rep))
         return _comfy.with_ui(ui, est, prev, rep)

@@ -43,17 +43,22 @@ def render_front(character, motion, renders, frames):
               Float("joint_robust", 25.0, min=0.0, max=1e6,
                     tooltip="robust (Cauchy) scale of the joint term in reference pixels, so a misread joint "
                             "cannot drag the pose; 0 = plain squared error (the paper)"),
-              Combo("depth_source", ["estimator", "interpolation"], default="estimator",
-                    tooltip="depth targets of the joint term: the estimator's (the paper) or the keyframe "
-                            "interpolation's (the video then gives the 2D joints only)"),
+              Combo("depth_source", ["estimator", "interpolation", "mean"], default="estimator",
+                    tooltip="depth targets of the joint term: the estimator's (the paper), the keyframe "
+                            "interpolation's (the video then gives the 2D joints only), or the mean of both"),
               Float("smooth_sigma", 1.0, min=0.0, max=10.0, tooltip="Gaussian smoothing on the video-rate curve"),
-              Combo("parameterisation", ["quaternion", "axis_angle_delta", "rot6d"], default="quaternion")],
+              Combo("parameterisation", ["quaternion", "axis_angle_delta", "rot6d"], default="quaternion"),
+              Combo("optimizer", ["adam", "lm"], default="adam",
+                    tooltip="adam: the paper's (iterations per step); lm: Levenberg-Marquardt on the same objective "
+                            "(lm_iterations per step; converges on long chains where Adam stalls; the image term, "
+                            "if on, is then refined by Adam)"),
+              Int("lm_iterations", 30, min=1, max=10000, tooltip="Levenberg-Marquardt iterations per step")],
       outputs=[Out(ANYMOLE_MOTION, "motion"), Out(IMAGE, "preview")])
 class MotionMimic:
     """Optimise root and joint rotations frame by frame from both keyframes inwards to match the video."""
 
     def run(self, task, video, estimator, renders, iterations, frames_per_step, w_joint, w_image, w_root, w_rot,
-            w_free, joint_robust, depth_source, smooth_sigma, parameterisation):
+            w_free, joint_robust, depth_source, smooth_sigma, parameterisation, optimizer="adam", lm_iterations=30):
         import torch
 
         from anymole_core.mimic.objective import MimicConfig
@@ -63,7 +68,7 @@ class MotionMimic:
         cfg = MimicConfig(w_joint=w_joint, w_image=w_image, w_root=w_root, w_rot=w_rot, w_free=w_free,
                           joint_robust=joint_robust or None, depth_source=depth_source, iterations=iterations,
                           frames_per_step=frames_per_step, smooth_sigma=smooth_sigma,
-                          parameterisation=parameterisation)
+                          parameterisation=parameterisation, optimizer=optimizer, lm_iterations=lm_iterations)
         frames = _resize_video(video, renders)
         gen = video.generated_mask()
         times = video.times[gen]
@@ -76,7 +81,8 @@ class MotionMimic:
         total = len(times)
         prog = _comfy.progress_callback(max(total, 1), "mimic")
         motion = mimic_motion(task, frames, times, renders.cameras[0], estimator_fn=estimator.estimate,
-                              renderer=renderer, config=cfg, progress=prog, cancel=_comfy.cancel_callback())
+                              renderer=renderer, config=cfg, progress=prog, cancel=_comfy.cancel_callback(),
+                              markers=getattr(estimator, "markers", None))
         # preview: the result rendered next to the generated video, at the video's times
         fidx = [int(round(t * task.fps)) for t in times]
         ours = render_front(task.character, motion, renders, fidx)

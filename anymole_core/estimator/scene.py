@@ -20,6 +20,8 @@ import torch.nn.functional as F
 from ..cache import StageCache, hash_inputs
 from ..errors import AnymoleError
 from ..progress import CancelFn, ProgressFn, check, report
+from ..rig.fk import motion_fk
+from ..rig.markers import Markers, bone_markers, keypoints
 from ..rig.rotations import quat_mul, quat_normalize, axis_angle_to_quat, slerp
 from ..rig.skeleton import Motion
 from .head import EstimatorConfig, JointEstimator, build_estimator
@@ -42,6 +44,7 @@ class EstimatorSettings:
     seed: int = 0
     depth_weight: float = 1.0            # scale of the depth coordinate in the loss (1 = the paper)
     depth_lr_mult: float = 1.0           # depth MLP learning rate = lr * depth_lr_mult
+    bone_markers: float = 0.0            # > 0: also predict bone markers at this ratio of the bone length
 
     @staticmethod
     def full() -> "EstimatorSettings":
@@ -51,20 +54,23 @@ class EstimatorSettings:
     @staticmethod
     def tiny() -> "EstimatorSettings":
         """Measured CPU settings for the tiny from-scratch estimator (benchmarks/bench_estimator.py,
-        results/bench_estimator.json, runs "v3_span3_p4_s800" and "fox_span3_p4_s800"): 800 steps at
-        lr 2e-3 (one-cycle), 600 synthetic poses per view blended from known poses at most 3 apart with
-        4 deg perturbations (small perturbations keep the limbs' coordination, which is what tells where
-        an occluded limb is: the Fox's hind feet behind its front legs), depth MLP at 5x the rate.
-        At 128x208 on 2 cores (load ~1.7): PCK@5% / mean px / train s = fox 0.992 / 1.01 / 545,
-        spider 0.997 / 0.59 / 736, snake 0.963 / 2.46 / 590, bird (see the JSON). Any-pair blends with
-        12 deg perturbations and 600 steps (run "final") gave fox 0.938, spider 0.968 / 1.92 px."""
-        return EstimatorSettings(steps=800, lr=2e-3, synthetic_poses=600, perturb_deg=4.0, pair_span=3,
+        results/bench_estimator.json, runs "v4_s600" and "v3_spider_s600"): 600 steps at lr 2e-3
+        (one-cycle), 600 synthetic poses per view blended from known poses at most 3 apart with 4 deg
+        perturbations (small perturbations keep the limbs' coordination, which is what tells where an
+        occluded limb is: the Fox's hind feet behind its front legs), depth MLP at 5x the rate.
+        At 128x208 on 2 cores: PCK@5% / mean px / train s = fox 0.989 / 1.27 / 444, spider 0.992 /
+        0.72 / 535, snake 0.978 / 2.46 / 472, bird 1.000 / 0.70 / 459 (800 steps: fox 0.992 / 1.01,
+        spider 0.997 / 0.59 but 736 s). Any-pair blends with 12 deg perturbations (run "final") gave
+        fox 0.938, spider 0.968 / 1.92 px."""
+        return EstimatorSettings(steps=600, lr=2e-3, synthetic_poses=600, perturb_deg=4.0, pair_span=3,
                                  blend_extrapolate=0.0, depth_lr_mult=5.0)
 
 
 @dataclass(frozen=True, eq=False)
 class EstimatorHandle:
-    """A trained estimator with the cameras it was trained for: IMAGE frames -> per-joint (x, y, depth)."""
+    """A trained estimator with the cameras it was trained for: IMAGE frames -> per-joint (x, y, depth).
+
+    With bone markers (``rig.markers``) the output has the J joints first, then the M markers."""
 
     model: JointEstimator
     cameras: tuple
@@ -72,13 +78,23 @@ class EstimatorHandle:
     render_hw: tuple[int, int]
     key: str = ""
     info: dict = field(default_factory=dict)
+    markers: Markers = field(default_factory=Markers.none)
+
+    @property
+    def num_keypoints(self) -> int:
+        return self.model.cfg.num_joints
 
     @property
     def num_joints(self) -> int:
-        return self.model.cfg.num_joints
+        return self.model.cfg.num_joints - self.markers.count
+
+    def estimate_joints(self, images: torch.Tensor, batch: int = 16) -> torch.Tensor:
+        """Like `estimate`, the J joints only (no markers)."""
+        return self.estimate(images, batch)[:, :self.num_joints]
 
     def estimate(self, images: torch.Tensor, batch: int = 16) -> torch.Tensor:
-        """IMAGE [N,H,W,3] (any size: resized to the training resolution, outputs in its pixels) -> [N,J,3]."""
+        """IMAGE [N,H,W,3] (any size: resized to the training resolution, outputs in its pixels) ->
+        [N,J+M,3] (x_px, y_px, ndc_depth), M = 0 without markers."""
         if images.ndim != 4 or images.shape[-1] != 3:
             raise AnymoleError(f"the estimator takes IMAGE batches [N,H,W,3], got {tuple(images.shape)}")
         if images.shape[0] == 0:
@@ -138,6 +154,18 @@ def synthetic_pose_motion(motion: Motion, frames: Sequence[int], count: int, per
     return Motion(q.numpy(), p.numpy(), motion.fps, "synthetic poses")
 
 
+def marker_targets(character, motion: Motion, frames: Sequence[int], cameras, markers: Markers) -> torch.Tensor:
+    """[V,F,M,3] (x_px, y_px, ndc_depth) of the bone markers of `motion` at `frames` in every camera."""
+    from ..render.renderset import project_joints
+
+    with torch.no_grad():
+        fk = motion_fk(character.skeleton, motion)
+        idx = torch.as_tensor(list(frames), dtype=torch.long)
+        pts = keypoints(fk.positions[idx], fk.linear[idx], markers)[:, character.num_joints:]
+    xy, d = project_joints(list(cameras), pts.numpy())
+    return torch.cat([xy, d[..., None]], -1).float()
+
+
 def estimator_key(renders, cfg: EstimatorConfig, settings: EstimatorSettings, fingerprint: str) -> str:
     return hash_inputs("estimator", renders.images, renders.joints_px, renders.joints_ndc_depth, cfg.to_dict(),
                        asdict(settings), fingerprint)
@@ -150,15 +178,21 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
     """Train (or load from the cache) the estimator for this render set's cameras."""
     h, w = renders.height, renders.width
     nj = len(renders.joint_names) or task.character.num_joints
-    cfg = cfg or EstimatorConfig.tiny(nj, (h, w))
+    markers = (bone_markers(task.character.skeleton, settings.bone_markers)
+               if settings.bone_markers > 0 and not task.character.objects else Markers.none())
+    nk = nj + markers.count
+    cfg = cfg or EstimatorConfig.tiny(nk, (h, w))
     if tuple(cfg.render_hw) != (h, w):
         cfg = cfg.with_(render_hw=(h, w))
-    if cfg.num_joints != nj:
-        raise AnymoleError(f"the estimator is configured for {cfg.num_joints} joints but the rig has {nj}")
+    if cfg.num_joints != nk:
+        what = f"{nj} joints" + (f" + {markers.count} bone markers" if markers.count else "")
+        raise AnymoleError(f"the estimator is configured for {cfg.num_joints} keypoints but the rig has {what}; "
+                           f"build its config with EstimatorConfig.tiny/full({nk}, ...)")
     model = build_estimator(cfg, backbone_dir).to(device)
     key = estimator_key(renders, cfg, settings, model.backbone_fingerprint())
     views = training_views(renders.view_names, settings.exclude_back)
-    base = dict(cameras=tuple(renders.cameras), view_names=tuple(renders.view_names), render_hw=(h, w), key=key)
+    base = dict(cameras=tuple(renders.cameras), view_names=tuple(renders.view_names), render_hw=(h, w), key=key,
+                markers=markers)
     if cache is not None:
         hit = cache.load("estimator", key)
         if hit is not None:
@@ -167,13 +201,20 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
             report(progress, settings.steps, settings.steps)
             return EstimatorHandle(model.eval(), info={"cached": True, "losses": meta.get("losses", [])[-1:]}, **base)
     images, targets, weights = renderset_training_data(renders, views, settings.keyframe_weight)
+    cams = [renders.cameras[v] for v in views]
+    if markers.count:
+        mt = marker_targets(task.character, task.motion, renders.frames, cams, markers)
+        targets = torch.cat([targets, mt.reshape(-1, markers.count, 3)], 1)
     if settings.synthetic_poses > 0:
         syn = synthetic_pose_motion(task.motion, renders.frames, settings.synthetic_poses, settings.perturb_deg,
                                     settings.seed, task.character.objects, settings.pair_span,
                                     settings.blend_extrapolate)
         out = renders.render_motion(task.character, syn, list(range(syn.num_frames)), views=views, cancel=cancel)
         si = out["images_f"].reshape(-1, h, w, 3)
-        st = torch.cat([out["joints_px"], out["joints_ndc_depth"][..., None]], -1).reshape(-1, nj, 3).float()
+        st = torch.cat([out["joints_px"], out["joints_ndc_depth"][..., None]], -1)
+        if markers.count:
+            st = torch.cat([st, marker_targets(task.character, syn, range(syn.num_frames), cams, markers)], 2)
+        st = st.reshape(-1, nk, 3).float()
         images = torch.cat([images, si])
         targets = torch.cat([targets, st])
         weights = torch.cat([weights, torch.ones(len(si))])

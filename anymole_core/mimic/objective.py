@@ -36,6 +36,8 @@ from ..rig.rotations import quat_conjugate, quat_mul
 Tensor = torch.Tensor
 
 PARAMETERISATIONS = ("axis_angle_delta", "quaternion", "rot6d")
+OPTIMIZERS = ("adam", "lm")
+DEPTH_SOURCES = ("estimator", "interpolation", "mean")
 
 
 @dataclass(frozen=True)
@@ -49,8 +51,12 @@ class MimicConfig:
     restart_factor x its best or has not improved for restart_stall iterations.
     smooth_sigma: Gaussian filter on the video-rate curve in video frames (0 = off); keyframes and
     context never move. parameterisation: how rotations are optimised (see optimize.py).
-    depth_source: where the joint term's depth targets come from: the estimator (the paper) or the
-    NDC depth of the keyframe interpolation at the frame's time (the video's 2D joints, a depth prior).
+    depth_source: where the joint term's depth targets come from: the estimator (the paper), the
+    NDC depth of the keyframe interpolation at the frame's time (the video's 2D joints, a depth prior),
+    or the mean of the two (their errors differ per character: the tiny estimator's depth beats
+    interpolation's on the fox and snake and loses on the bird, so the mean is never far from the
+    better one). optimizer: "adam" (the paper) or "lm" (Levenberg-Marquardt, mimic/lm.py, then Adam
+    for the image term only), lm_iterations Gauss-Newton iterations per step.
     init: "neighbour" (the paper: a new frame starts as a copy of its optimised neighbour) or "carry"
     (the neighbour moved along the keyframe interpolation between the two times; what the video
     does not constrain then follows the interpolation instead of freezing).
@@ -63,7 +69,7 @@ class MimicConfig:
     w_rot: float = 30000.0
     w_free: float = 3e5
     relative_depth: bool = False  # joint term on depth relative to the frame's mean over joints
-    depth_source: str = "estimator"  # or "interpolation": depth targets from the keyframe interpolation
+    depth_source: str = "estimator"  # "interpolation": the keyframe interpolation's; "mean": of both
     joint_robust: Optional[float] = 25.0  # Cauchy scale of the joint term in reference px (None: plain MSE)
     joint_ref_extent: Optional[float] = 1000.0
     iterations: int = 100
@@ -77,14 +83,18 @@ class MimicConfig:
     restart_stall: int = 40
     smooth_sigma: float = 1.0
     parameterisation: str = "quaternion"
+    optimizer: str = "adam"  # or "lm": Levenberg-Marquardt on the squared terms (mimic/lm.py)
+    lm_iterations: int = 30
     init: str = "carry"
     estimator_batch: int = 8
 
     def __post_init__(self) -> None:
         if self.parameterisation not in PARAMETERISATIONS:
             raise ValueError(f"parameterisation must be one of {PARAMETERISATIONS}, got {self.parameterisation!r}")
-        if self.depth_source not in ("estimator", "interpolation"):
-            raise ValueError(f"depth_source must be 'estimator' or 'interpolation', got {self.depth_source!r}")
+        if self.depth_source not in DEPTH_SOURCES:
+            raise ValueError(f"depth_source must be one of {DEPTH_SOURCES}, got {self.depth_source!r}")
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         if self.init not in ("carry", "neighbour"):
             raise ValueError(f"init must be 'carry' or 'neighbour', got {self.init!r}")
         if self.iterations < 1 or self.frames_per_step < 1:
@@ -106,7 +116,7 @@ class MimicConfig:
         """The research code as documented: raw quaternions, copy-of-neighbour init, LR 1e-5..2e-3,
         middle frame slerp 0.3."""
         return MimicConfig(lr_max=2e-3, init="neighbour", parameterisation="quaternion", middle_slerp=0.3,
-                           w_free=0.0, joint_robust=None)
+                           w_free=0.0, joint_robust=None, optimizer="adam", depth_source="estimator")
 
     @staticmethod
     def tiny() -> "MimicConfig":

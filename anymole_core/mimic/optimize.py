@@ -35,8 +35,9 @@ import torch
 from ..errors import OptimisationError, TaskError
 from ..progress import CancelFn, ProgressFn, check, report
 from ..rig.fk import forward_kinematics
-from ..rig.rotations import (axis_angle_to_quat, quat_conjugate, quat_mul, quat_normalize, quat_to_rot6d, rot6d_to_quat,
-                             slerp)
+from ..rig.markers import Markers, keypoints
+from ..rig.rotations import (axis_angle_to_quat, quat_conjugate, quat_mul, quat_normalize, quat_to_axis_angle,
+                             quat_to_rot6d, rot6d_to_quat, slerp)
 from ..rig.skeleton import Motion
 from ..task import Task
 from .objective import (MimicConfig, cyclic_lr, free_axes, free_term, image_term, joint_scale, joint_term, root_term,
@@ -197,22 +198,31 @@ class _Problem:
     """The fixed parts of the objective: rig, camera, weights, units."""
 
     def __init__(self, task: Task, camera, config: MimicConfig, renderer: Optional[Renderer],
-                 image_height: float, size: float, dtype):
+                 image_height: float, size: float, dtype, markers: Optional[Markers] = None):
         sk = task.character.skeleton
+        self.markers = markers if markers is not None else Markers.none()
         self.parents = sk.parents
         self.roots = list(sk.roots)
-        self.scales = torch.as_tensor(sk.rest_scales, dtype=dtype)
+        self.scales = torch.tensor(np.array(sk.rest_scales), dtype=dtype)
         self.camera, self.cfg, self.renderer = camera, config, renderer
         self.h, self.size, self.dtype = float(image_height), float(size), dtype
         self.rotate = not task.character.objects
         kind, child = free_axes(sk.parents, sk.offsets, sk.rest_scales)
         self.free_kind = torch.as_tensor(kind)
         self.free_child = torch.as_tensor(np.where(child >= 0, child, 0))
+        self.root_onehot = torch.zeros(sk.num_joints, len(self.roots), dtype=dtype)
+        for i, r in enumerate(self.roots):
+            self.root_onehot[r, i] = 1.0
 
     def bone_axes(self, translations: Tensor) -> Tensor:
         """[B,J,3] unit twist axes (child local translation x the joint's rest scale)."""
         v = translations[:, self.free_child] * self.scales.to(translations)[None]
         return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+    def keypoints(self, q: Tensor, tr: Tensor) -> Tensor:
+        """[B,J+M,3] world joints then markers."""
+        fk = forward_kinematics(self.parents, q, tr, self.scales)
+        return keypoints(fk.positions, fk.linear, self.markers)
 
     def pose(self, rot_p: Optional[Tensor], root_p: Tensor, b: _Batch) -> tuple[Tensor, Tensor, Tensor]:
         q = _rot_from_param(rot_p, b.q_init, self.cfg.parameterisation) if self.rotate else b.q_init
@@ -223,33 +233,66 @@ class _Problem:
 
     def loss(self, rot_p: Optional[Tensor], root_p: Tensor, b: _Batch) -> Tensor:
         """Per-frame total loss [B]."""
-        cfg = self.cfg
         q, tr, root = self.pose(rot_p, root_p, b)
+        return self.loss_from_pose(q, tr, root, b)
+
+    def loss_from_pose(self, q: Tensor, tr: Tensor, root: Tensor, b: _Batch, with_image: bool = True) -> Tensor:
+        """Per-frame total loss [B] of a pose (rotations, translations with the roots, roots)."""
+        cfg = self.cfg
         total = cfg.w_root * root_term(root, b.root_interp, self.size)
         if self.rotate and cfg.w_rot:
             total = total + cfg.w_rot * rotation_term(q, b.q_init)
         if self.rotate and cfg.w_free and b.q_ref is not None:
             total = total + cfg.w_free * free_term(q, b.q_ref, self.bone_axes(b.translations), self.free_kind)
         if cfg.w_joint:
-            fk = forward_kinematics(self.parents, q, tr, self.scales)
-            xy, depth = self.camera.project(fk.positions)
+            xy, depth = self.camera.project(self.keypoints(q, tr))
             total = total + cfg.w_joint * joint_term(xy.to(self.dtype), depth.to(self.dtype), b.targets, self.h,
                                                      b.scale, cfg.w_depth, cfg.joint_robust, cfg.relative_depth)
-        if self.renderer is not None and cfg.w_image and b.frames is not None:
+        if with_image and self.renderer is not None and cfg.w_image and b.frames is not None:
             img = self.renderer(q, tr)
             total = total + cfg.w_image * image_term(img.to(self.dtype), b.frames)
         return total
 
 
 def _optimise_batch(prob: _Problem, b: _Batch, stage: str, cancel: Optional[CancelFn]) -> tuple[Tensor, Tensor]:
-    """Adam + cyclic LR + per-frame best-state restart; returns the best (q [B,J,4], root [B,R,3])."""
+    """One step's frames: Levenberg-Marquardt (``optimizer="lm"``, then Adam only for the image term)
+    or Adam alone; returns the best (q [B,J,4], root [B,R,3])."""
+    cfg = prob.cfg
+    if cfg.optimizer == "adam":
+        return _optimise_adam(prob, b, stage, cancel)
+    from .lm import optimise_lm
+
+    q, root = optimise_lm(prob, b, cfg.lm_iterations, cancel)
+    if prob.renderer is None or not cfg.w_image or b.frames is None:
+        return q, root
+    return _optimise_adam(prob, b, stage, cancel, start=(q, root))
+
+
+def _start_param(q_init: Tensor, q_start: Tensor, kind: str) -> Tensor:
+    """The parameter of `kind` that gives rotations q_start (relative to q_init for the delta form)."""
+    if kind == "quaternion":
+        return q_start.clone()
+    if kind == "rot6d":
+        return quat_to_rot6d(q_start)
+    return 0.5 * quat_to_axis_angle(quat_mul(quat_conjugate(q_init), q_start))
+
+
+def _optimise_adam(prob: _Problem, b: _Batch, stage: str, cancel: Optional[CancelFn],
+                   start: Optional[tuple[Tensor, Tensor]] = None) -> tuple[Tensor, Tensor]:
+    """Adam + cyclic LR + per-frame best-state restart; returns the best (q [B,J,4], root [B,R,3]).
+    start: (q, root) to begin from instead of the frame's init (the rotation term still pulls
+    towards the init)."""
     cfg = prob.cfg
     nb = b.q_init.shape[0]
-    root_p = torch.zeros(b.root_init.shape, dtype=prob.dtype, requires_grad=True)
+    root_p = torch.zeros(b.root_init.shape, dtype=prob.dtype)
+    if start is not None:
+        root_p = (start[1].to(prob.dtype) - b.root_init) / prob.size
+    root_p.requires_grad_(True)
     params = [root_p]
     rot_p = None
     if prob.rotate:
-        rot_p = _rot_param_init(b.q_init, cfg.parameterisation).requires_grad_(True)
+        rot_p = (_rot_param_init(b.q_init, cfg.parameterisation) if start is None else
+                 _start_param(b.q_init, start[0].to(prob.dtype), cfg.parameterisation)).requires_grad_(True)
         params.append(rot_p)
     opt = _FrameAdam(params, cfg.grad_clip)
     best = torch.full((nb,), math.inf, dtype=prob.dtype)
@@ -308,14 +351,16 @@ def _estimate(estimator_fn: EstimatorFn, frames: Tensor, batch: int, cancel: Opt
     return torch.cat(out, 0) if out else torch.zeros(0, 0, 3)
 
 
-def _check_targets(targets: Tensor, n_frames: int, n_joints: int, idx: Sequence[int]) -> None:
+def _check_targets(targets: Tensor, n_frames: int, n_joints: int, idx: Sequence[int], n_markers: int = 0) -> None:
     if targets.numel() == 0 or targets.shape[0] == 0:
         raise OptimisationError(
             "MotionMimic (joint estimation): the estimator returned no joints for the video; train the "
             "estimator for this character (TrainSceneEstimator) or pass targets of shape [N, J, 3]")
-    if targets.dim() != 3 or targets.shape[0] != n_frames or targets.shape[2] != 3 or targets.shape[1] != n_joints:
+    k = n_joints + n_markers
+    if targets.dim() != 3 or targets.shape[0] != n_frames or targets.shape[2] != 3 or targets.shape[1] != k:
+        what = f"J={n_joints}" if not n_markers else f"J+M={n_joints}+{n_markers} (joints, then bone markers)"
         raise OptimisationError(
-            f"MotionMimic (joint estimation): expected estimator output [N={n_frames}, J={n_joints}, 3], "
+            f"MotionMimic (joint estimation): expected estimator output [N={n_frames}, {what}, 3], "
             f"got {tuple(targets.shape)}; use the estimator trained for this character and video")
     sub = targets[list(idx)]
     bad = ~torch.isfinite(sub).all(-1).all(-1)
@@ -391,9 +436,11 @@ def mimic_samples(
     cancel: Optional[CancelFn] = None,
     image_height: Optional[float] = None,
     dtype=torch.float64,
+    markers: Optional[Markers] = None,
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """The optimisation at the video's rate. Returns per gap (times [S], rotations [S,J,4],
-    translations [S,J,3]) with the two keyframes as first and last samples (not yet smoothed)."""
+    translations [S,J,3]) with the two keyframes as first and last samples (not yet smoothed).
+    markers: the bone markers the targets carry after the J joints (targets [N,J+M,3])."""
     cfg = config or MimicConfig()
     times = np.asarray(frame_times, np.float64).reshape(-1)
     sk = task.character.skeleton
@@ -401,17 +448,18 @@ def mimic_samples(
     targets = torch.as_tensor(targets, dtype=dtype)
     gaps = _gap_video_frames(task, times)
     used = sorted({int(i) for _, _, idx in gaps for i in idx})
+    markers = markers if markers is not None else Markers.none()
     if cfg.w_joint:
-        _check_targets(targets, len(times), J, used)
+        _check_targets(targets, len(times), J, used, markers.count)
     h = float(image_height if image_height is not None else getattr(camera, "height", 0) or
               (video_frames.shape[1] if video_frames is not None else 0))
     if cfg.w_joint and h <= 0:
         raise TaskError("MotionMimic: cannot tell the image height: pass a camera with .height or image_height")
-    prob = _Problem(task, camera, cfg, renderer, h, _char_size(task), dtype)
+    prob = _Problem(task, camera, cfg, renderer, h, _char_size(task), dtype, markers)
     frames_t = None if video_frames is None else torch.as_tensor(video_frames)
 
-    mot_r = torch.as_tensor(task.motion.rotations, dtype=dtype)
-    mot_t = torch.as_tensor(task.motion.translations, dtype=dtype)
+    mot_r = torch.tensor(np.array(task.motion.rotations), dtype=dtype)
+    mot_t = torch.tensor(np.array(task.motion.translations), dtype=dtype)
     # per gap: sample arrays (index 0 = left keyframe, n+1 = right keyframe)
     curves = []
     for a, b, idx in gaps:
@@ -427,10 +475,9 @@ def mimic_samples(
         iq[0], iq[-1] = q[0], q[-1]
         iq[1:-1] = slerp(q[0].expand(n, J, 4), q[-1].expand(n, J, 4), st.expand(n, J, 1))
         idepth = None
-        if cfg.depth_source == "interpolation":
+        if cfg.depth_source in ("interpolation", "mean"):
             with torch.no_grad():
-                fk = forward_kinematics(prob.parents, iq[1:-1], t[1:-1], prob.scales)
-                idepth = camera.project(fk.positions)[1].to(dtype)
+                idepth = camera.project(prob.keypoints(iq[1:-1], t[1:-1]))[1].to(dtype)
         curves.append(dict(a=a, b=b, idx=idx, q=q, t=t, interp=t[1:-1, roots].clone(), scale=scale, iq=iq,
                            idepth=idepth,
                            ir=t[:, roots].clone(),
@@ -466,9 +513,12 @@ def mimic_samples(
             tr.append(c["t"][pos])
             sc.append(c["scale"])
             vi = int(c["idx"][pos - 1])
-            tgt = targets[vi] if cfg.w_joint else torch.zeros(J, 3, dtype=dtype)
+            tgt = targets[vi] if cfg.w_joint else torch.zeros(J + markers.count, 3, dtype=dtype)
             if c["idepth"] is not None:
-                tgt = torch.cat([tgt[:, :2], c["idepth"][pos - 1][:, None]], -1)
+                dz = c["idepth"][pos - 1]
+                if cfg.depth_source == "mean":  # two noisy depth reads with different failure modes
+                    dz = 0.5 * (dz + tgt[:, 2])
+                tgt = torch.cat([tgt[:, :2], dz[:, None]], -1)
             tg.append(tgt)
             if frames_t is not None and renderer is not None:
                 fr.append(frames_t[vi])
@@ -505,6 +555,7 @@ def mimic_motion(
     progress: Optional[ProgressFn] = None,
     cancel: Optional[CancelFn] = None,
     image_height: Optional[float] = None,
+    markers: Optional[Markers] = None,
 ) -> Motion:
     """Fit the rig to the generated in-between video; returns the motion at the task's fps.
 
@@ -512,7 +563,9 @@ def mimic_motion(
     seconds from the task's frame 0 (any rate, e.g. 15 fps; frames at keyframe times are ignored),
     camera: the view the video was generated from (``render.cameras.Camera``: ``project`` and
     ``height``). Joint targets: ``estimator_fn(images [B,H,W,3]) -> [B,J,3]`` (x_px, y_px, ndc_depth)
-    or precomputed ``targets`` [N,J,3]. renderer(rotations [B,J,4], translations [B,J,3]) ->
+    or precomputed ``targets`` [N,J,3] (``[N,J+M,3]`` with M bone ``markers`` after the joints: they
+    make twist and leaf rotations visible to the joint term; ``rig.markers``).
+    renderer(rotations [B,J,4], translations [B,J,3]) ->
     RGB [B,H,W,3] enables the image term (None: joint term only). The result passes through every
     keyframe exactly; context and frames outside the gaps are the input's.
     """
@@ -535,9 +588,9 @@ def mimic_motion(
             raise TaskError("MotionMimic: the joint term needs an estimator and the video frames (or targets)")
         targets = _estimate(estimator_fn, frames_t.float(), cfg.estimator_batch, cancel)
     if targets is None:
-        targets = torch.zeros(len(times), task.character.num_joints, 3)
+        targets = torch.zeros(len(times), task.character.num_joints + (markers.count if markers else 0), 3)
     samples = mimic_samples(task, times, camera, torch.as_tensor(targets), frames_t, renderer, cfg, progress,
-                            cancel, image_height)
+                            cancel, image_height, markers=markers)
     return assemble_motion(task, samples, cfg.smooth_sigma)
 
 

@@ -180,7 +180,7 @@ def skin_surfaces(character: Character, surfaces: Sequence[Surface], rotations: 
                   ) -> tuple[list[Tensor], Tensor]:
     """Skinned vertices per surface [F,N,3] and joint positions [F,J,3] for poses [F,J,4] / [F,J,3]."""
     sk = character.skeleton
-    scales = torch.as_tensor(sk.rest_scales, dtype=rotations.dtype, device=rotations.device)
+    scales = torch.tensor(np.array(sk.rest_scales), dtype=rotations.dtype, device=rotations.device)
     fk = forward_kinematics(sk.parents, rotations, translations, scales)
     g = global_transforms(fk)
     return [linear_blend_skinning(s.vertices, s.weights, g, s.inverse_bind) for s in surfaces], fk.positions

@@ -154,7 +154,7 @@ def test_node_keeps_the_measured_tiny_settings_it_does_not_expose(monkeypatch):
         pass
 
     def fake(task, renders, cfg, st, **kw):
-        seen["st"] = st
+        seen["st"], seen["cfg"] = st, cfg
         raise Stop
 
     monkeypatch.setattr(scene_mod, "train_scene_estimator", fake)
@@ -172,3 +172,55 @@ def test_node_keeps_the_measured_tiny_settings_it_does_not_expose(monkeypatch):
     assert (st.steps, st.batch, st.lr, st.synthetic_poses, st.jitter, st.seed) == (7, 4, 1e-3, 5, 0.1, 2)
     assert (st.pair_span, st.blend_extrapolate, st.perturb_deg, st.depth_lr_mult) == (
         tiny.pair_span, tiny.blend_extrapolate, tiny.perturb_deg, tiny.depth_lr_mult)
+    assert st.bone_markers == 0.0 and seen["cfg"].num_joints == 3
+    # with bone markers the head gets one output per joint and per marker
+    from anymole_core.rig.markers import bone_markers
+    from anymole_core.rig.skeleton import Skeleton
+
+    sk = Skeleton(names=("a", "b", "c"), parents=np.array([-1, 0, 1]), offsets=np.array([[0, 0, 0], [0, 1.0, 0],
+                                                                                          [0, 1.0, 0]]))
+
+    class T2:
+        class character:
+            num_joints, objects, skeleton = 3, False, sk
+
+    with pytest.raises(Stop):
+        TrainSceneEstimator().run(T2, R, TINY, 7, 4, 1e-3, 3.0, True, 5, 0.1, 2, 0.5)
+    assert seen["st"].bone_markers == 0.5 and seen["cfg"].num_joints == 3 + bone_markers(sk, 0.5).count == 7
+
+
+@pytest.mark.gl
+def test_bone_markers_are_trained_and_returned_after_the_joints():
+    """With settings.bone_markers the estimator predicts J joints then M markers; the marker labels
+    are the markers' true projections (checked against the render set's own joint labels' camera)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "render"))
+    from synth import box_chain, wave_motion
+
+    from anymole_core.estimator.scene import marker_targets
+    from anymole_core.render.renderset import render_multiview
+    from anymole_core.rig.markers import bone_markers
+    from anymole_core.task import make_task
+
+    ch = box_chain()
+    task = make_task(ch, wave_motion(ch, 12, walk=0.4), n_context=4, keyframes=[7, 11])
+    r = render_multiview(task, views="paper", size=HW)
+    mk = bone_markers(ch.skeleton, 0.5)
+    assert mk.count > 0
+    j = ch.num_joints
+    # marker labels: zero offsets would put every marker on its joint, so the joint labels must come back
+    zero = type(mk)(mk.joint, np.zeros_like(mk.offset))
+    mt0 = marker_targets(ch, task.motion, r.frames, r.cameras, zero)
+    assert torch.allclose(mt0[..., :2], r.joints_px[:, :, torch.tensor(np.array(mk.joint))], atol=1e-3)
+    mt = marker_targets(ch, task.motion, r.frames, r.cameras, mk)
+    assert mt.shape == (4, len(r.frames), mk.count, 3)
+    assert float((mt[..., :2] - mt0[..., :2]).norm(dim=-1).min()) > 0.1  # markers sit off their joints
+    st = EstimatorSettings(steps=2, batch=4, synthetic_poses=2, bone_markers=0.5)
+    h = train_scene_estimator(task, r, small_cfg(j + mk.count), st)
+    assert h.markers.count == mk.count and h.num_joints == j and h.num_keypoints == j + mk.count
+    x = r.view_images(0)[:2]
+    assert h.estimate(x).shape == (2, j + mk.count, 3) and h.estimate_joints(x).shape == (2, j, 3)
+    with pytest.raises(AnymoleError, match="bone markers"):
+        train_scene_estimator(task, r, small_cfg(j), st)

@@ -125,6 +125,11 @@ def test_mimic_node_widgets_build_valid_configs():
     assert req["w_free"][1]["default"] == d.w_free and req["joint_robust"][1]["default"] == d.joint_robust
     assert req["parameterisation"][1]["default"] == d.parameterisation
     assert req["depth_source"][1]["default"] == d.depth_source
+    from anymole_core.mimic.objective import DEPTH_SOURCES, OPTIMIZERS
+
+    assert tuple(req["depth_source"][0]) == DEPTH_SOURCES and tuple(req["optimizer"][0]) == OPTIMIZERS
+    assert req["optimizer"][1]["default"] == d.optimizer and req["lm_iterations"][1]["default"] == d.lm_iterations
+    assert req["w_rot"][1]["default"] == d.w_rot and req["smooth_sigma"][1]["default"] == d.smooth_sigma
 
 
 def test_relative_depth_ignores_a_common_depth_offset():
@@ -157,3 +162,41 @@ def test_depth_source_interpolation_ignores_the_estimated_depth():
     assert not np.allclose(b.rotations, c.rotations)
     with pytest.raises(ValueError, match="depth_source"):
         MimicConfig(depth_source="lidar")
+
+
+@pytest.mark.parametrize("source", ["estimator", "interpolation", "mean"])
+def test_depth_source_sets_the_joint_terms_depth_targets(source, monkeypatch):
+    """The joint term's depth targets: the estimator's, the keyframe interpolation's, or their mean;
+    the 2D targets are always the estimator's."""
+    from anymole_core.mimic import optimize
+
+    task = S.task()
+    cam = S.camera()
+    times = S.video_times(task)
+    tg = S.projected_targets(task, times, cam)
+    tg[..., 2] += 0.01  # the estimator reads every joint 0.01 NDC deeper than the truth
+    seen = []
+    real = optimize._optimise_batch
+
+    def spy(prob, b, stage, cancel):
+        seen.append(b.targets.clone())
+        return real(prob, b, stage, cancel)
+
+    monkeypatch.setattr(optimize, "_optimise_batch", spy)
+    cfg = MimicConfig(iterations=2, smooth_sigma=0.0, depth_source=source)
+    optimize.mimic_motion(task, None, times, cam, targets=tg, config=cfg)
+    got = seen[0]
+    # first step: the left frame of the first gap, interpolation at its time
+    gaps = optimize._gap_video_frames(task, times)
+    a, b, idx = gaps[0]
+    vi = int(idx[0])
+    est = tg[vi].double()
+    assert torch.allclose(got[0, :, :2], est[:, :2])
+    from anymole_core.rig.rotations import slerp
+
+    s = (times[vi] - a / task.fps) / ((b - a) / task.fps)
+    q = slerp(torch.tensor(task.motion.rotations[a]), torch.tensor(task.motion.rotations[b]), float(s))
+    tr = (1 - s) * torch.tensor(task.motion.translations[a]) + s * torch.tensor(task.motion.translations[b])
+    interp = cam.project(forward_kinematics(task.character.skeleton.parents, q[None], tr[None]).positions)[1][0]
+    want = {"estimator": est[:, 2], "interpolation": interp, "mean": 0.5 * (est[:, 2] + interp)}[source]
+    assert torch.allclose(got[0, :, 2], want.to(got), atol=1e-9)

@@ -25,14 +25,6 @@ from anymole_core.task import Task  # noqa: E402
 FAST = MimicConfig(iterations=25, lr_cycle=10, restart_stall=10)
 
 
-@pytest.fixture(scope="module")
-def setup():
-    task = S.task()
-    cam = S.camera()
-    times = S.video_times(task)
-    return task, cam, times, S.projected_targets(task, times, cam)
-
-
 def _pos(task, motion):
     return fk_numpy(task.character.skeleton, motion)[0]
 

@@ -99,7 +99,7 @@ def _recover(ch, m, size, views, steps, lr):
         opt.zero_grad()
         loss.backward()
         opt.step()
-    return d_pos.detach(), float(np.degrees(d_rot.detach().norm()))
+    return d_pos.detach(), float(np.degrees(float(d_rot.detach().norm())))
 
 
 def test_recover_root_offset_and_turn():

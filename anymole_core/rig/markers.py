@@ -1,0 +1,134 @@
+"""Bone markers: extra keypoints rigidly attached to joints, so rotations no joint position shows
+(the twist of a bone about its own axis, the whole rotation of a leaf) become visible points.
+
+Optical motion capture puts markers on the body for the same reason: joint centres alone leave a
+bone's roll free. Here a marker is a point at a fixed offset in its joint's frame; its world position
+is ``p_j + L_j @ offset`` with ``L_j`` the joint's global linear part (rotation and scale, the same frame
+the joint's children hang in), so FK gives it for free and any code that handles joints can handle
+markers as extra keypoints (the estimator predicts them, MotionMimic fits them).
+
+Which joints get markers (``bone_markers``):
+- a joint whose children all lie along one bone axis a (its twist moves no joint): one marker
+  perpendicular to a, at `ratio` x the bone's length from the joint;
+- a leaf: two markers, one continuing the incoming bone (at rest) or on the BVH End Site, one
+  perpendicular to it, at `ratio` x the incoming bone's length;
+- every other joint: none (its children already pin its rotation).
+
+Measured on the Fox (benchmarks/bench_mimic_oracle.py, 128x208, L2Q ratio to interpolation's, LM):
+with true projections of joints only 0.42; of joints and markers, the free-DOF prior off, 0.12. With
+the tiny estimator (run "v4_markers05": markers read at 2.45 px mean, joints 1.57 px, 501 s of
+training) only 0.72 -> 0.69: a marker half a bone from its joint is a few pixels away at this size,
+so a 2-px misread is tens of degrees. Hence off by default (EstimatorSettings.bone_markers = 0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .skeleton import Skeleton
+
+Tensor = torch.Tensor
+
+
+@dataclass(frozen=True, eq=False)
+class Markers:
+    """M markers: joint [M] (the joint each hangs on) and offset [M,3] in that joint's frame."""
+
+    joint: np.ndarray
+    offset: np.ndarray
+
+    def __post_init__(self) -> None:
+        j = np.asarray(self.joint, np.int64).reshape(-1)
+        o = np.asarray(self.offset, np.float64).reshape(-1, 3)
+        if j.shape[0] != o.shape[0]:
+            raise ValueError(f"markers: {j.shape[0]} joints but {o.shape[0]} offsets")
+        j.setflags(write=False)
+        o.setflags(write=False)
+        object.__setattr__(self, "joint", j)
+        object.__setattr__(self, "offset", o)
+
+    @property
+    def count(self) -> int:
+        return int(self.joint.shape[0])
+
+    @staticmethod
+    def none() -> "Markers":
+        return Markers(np.zeros(0, np.int64), np.zeros((0, 3)))
+
+
+def _perpendicular(a: np.ndarray) -> np.ndarray:
+    """A unit vector perpendicular to a (deterministic: crossed with the least aligned axis)."""
+    a = a / np.linalg.norm(a)
+    e = np.zeros(3)
+    e[int(np.argmin(np.abs(a)))] = 1.0
+    u = np.cross(a, e)
+    return u / np.linalg.norm(u)
+
+
+def _quat_rotate_np(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    w, x = q[0], q[1:]
+    return v + 2.0 * np.cross(x, np.cross(x, v) + w * v)
+
+
+def bone_markers(skeleton: Skeleton, ratio: float = 0.5, tol_deg: float = 5.0) -> Markers:
+    """The markers that make twist and leaf rotations observable (see the module docstring).
+
+    Offsets are in each joint's frame (the space its children's local translations live in), so the
+    marker's distance from the joint is `ratio` x the bone length in rest units."""
+    from ..mimic.objective import free_axes  # the same rule decides what is free
+
+    parents = np.asarray(skeleton.parents)
+    offsets = np.asarray(skeleton.offsets, np.float64)
+    kind, child = free_axes(parents, offsets, skeleton.rest_scales, tol_deg)
+    joints: list[int] = []
+    offs: list[np.ndarray] = []
+    for j in range(skeleton.num_joints):
+        if kind[j] == 1:
+            a = offsets[child[j]]
+            joints.append(j)
+            offs.append(ratio * np.linalg.norm(a) * _perpendicular(a))
+        elif kind[j] == 2:
+            site = skeleton.end_sites.get(j) if skeleton.end_sites else None
+            if site is not None and np.linalg.norm(site) > 1e-9:
+                a = np.asarray(site, np.float64)  # the bone to the End Site is drawn: put the marker on it
+                length = np.linalg.norm(a)
+                along = a
+            else:
+                if parents[j] < 0:
+                    continue  # a lone root leaf: its rotation is the character's orientation, no bone
+                t = offsets[j] * skeleton.rest_scales[parents[j]]
+                length = float(np.linalg.norm(t))
+                if length < 1e-9:
+                    continue
+                # the incoming bone's direction in the leaf's own (rest) frame: L_j = L_parent R_j S_j
+                qr = np.asarray(skeleton.rest_rotations[j], np.float64)
+                qinv = qr * np.array([1.0, -1.0, -1.0, -1.0])
+                d = _quat_rotate_np(qinv, t) / np.maximum(skeleton.rest_scales[j], 1e-12)
+                along = ratio * length * d / np.linalg.norm(d)
+            u = _perpendicular(along)
+            joints += [j, j]
+            offs += [along, ratio * length * u]
+    if not joints:
+        return Markers.none()
+    return Markers(np.array(joints, np.int64), np.stack(offs))
+
+
+def marker_positions(positions: Tensor, linear: Tensor, markers: Markers) -> Tensor:
+    """World positions [...,M,3] of the markers from FK's joint positions [...,J,3] and linear parts
+    [...,J,3,3] (``FKResult.positions`` / ``.linear``)."""
+    if markers.count == 0:
+        return positions[..., :0, :]
+    idx = torch.tensor(markers.joint, device=positions.device)
+    off = torch.tensor(markers.offset, dtype=linear.dtype, device=linear.device)
+    lin = linear.index_select(-3, idx)
+    return positions.index_select(-2, idx) + (lin @ off[..., None])[..., 0]
+
+
+def keypoints(positions: Tensor, linear: Tensor, markers: Markers) -> Tensor:
+    """Joints then markers: [...,J+M,3]."""
+    if markers.count == 0:
+        return positions
+    return torch.cat([positions, marker_positions(positions, linear, markers)], -2)
