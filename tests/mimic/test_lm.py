@@ -178,3 +178,16 @@ def test_lm_on_a_long_chain_with_many_parameters():
     pt, pm = fk_numpy(sk, task.motion)[0][gen], fk_numpy(sk, m)[0][gen]
     pi = fk_numpy(sk, interpolate(task))[0][gen]
     assert np.linalg.norm(pm - pt, axis=-1).mean() < 0.3 * np.linalg.norm(pi - pt, axis=-1).mean()
+
+
+def test_lm_moves_only_positions_of_objects(setup):
+    _, cam, times, _ = setup
+    task = S.task(objects=True)
+    tg = S.projected_targets(task, times, cam)
+    m = mimic_motion(task, None, times, cam, targets=tg, config=MimicConfig(optimizer="lm", smooth_sigma=0.0))
+    gen = task.generated_frames
+    assert np.allclose(m.rotations[gen], interpolate(task).rotations[gen], atol=1e-6)
+    assert not np.allclose(m.translations[gen, 0], interpolate(task).translations[gen, 0])
+    # the same optimum as Adam's (positions only: a small, well-conditioned problem)
+    adam = mimic_motion(task, None, times, cam, targets=tg, config=MimicConfig(smooth_sigma=0.0, iterations=300))
+    assert np.abs(m.translations[gen, 0] - adam.translations[gen, 0]).max() < 0.02 * task.character.skeleton.size()
