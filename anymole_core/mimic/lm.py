@@ -171,7 +171,8 @@ def optimise_lm(prob, b, iterations: int, cancel: Optional[CancelFn] = None,
                 x = torch.where(ok[:, None], x + step, x)
                 gain = torch.where(ok, (cur - new) / cur.clamp_min(1e-30), gain)
                 cur = torch.where(ok, new, cur)
-                lam = torch.where(ok, (lam / 3.0).clamp_min(1e-9), torch.where(pending, (lam * 4.0).clamp_max(1e12), lam))
+                raised = torch.where(pending, (lam * 4.0).clamp_max(1e12), lam)
+                lam = torch.where(ok, (lam / 3.0).clamp_min(1e-9), raised)
                 pending = pending & ~ok
             if not bool(pending.any()):
                 break

@@ -187,8 +187,9 @@ def free_axes(parents, offsets, scales=None, tol_deg: float = 5.0):
 
     Returns (kind [J] int: 0 none, 1 twist about one bone axis, 2 leaf (whole rotation free),
     child [J] int: the child whose local translation gives the bone axis, or -1). A joint with any
-    zero-length child frees nothing: that child's rotation can take over any part of the joint's. The axis is read per frame from the child's local
-    translation times the joint's rest scale (FK: p_child = p_j + G_parent R_j S_j t_child).
+    zero-length child frees nothing: that child's rotation can take over any part of the joint's.
+    The axis is read per frame from the child's local translation times the joint's rest scale
+    (FK: p_child = p_j + G_parent R_j S_j t_child).
     """
     parents = np.asarray(parents)
     offsets = np.asarray(offsets, np.float64)
