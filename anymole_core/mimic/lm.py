@@ -32,8 +32,8 @@ from typing import Optional
 import torch
 
 from ..progress import CancelFn, check
-from ..rig.rotations import quat_conjugate, quat_mul, quat_normalize
-from .objective import joint_coords
+from ..rig.rotations import quat_mul, quat_normalize
+from .objective import free_residual, joint_residual, root_residual, rotation_residual
 
 Tensor = torch.Tensor
 
@@ -60,43 +60,36 @@ def _pose(prob, x: Tensor, b) -> tuple[Tensor, Tensor, Tensor]:
     return q, tr, root
 
 
+def _joint_differences(prob, q: Tensor, tr: Tensor, b) -> Tensor:
+    """[B,K,3] the joint term's per-keypoint differences in reference pixels (objective.joint_residual)."""
+    cfg = prob.cfg
+    xy, depth = prob.camera.project(prob.keypoints(q, tr))
+    return joint_residual(xy.to(q), depth.to(q), b.targets.to(q), prob.h, b.scale, cfg.w_depth,
+                          cfg.relative_depth)
+
+
 def residuals(prob, x: Tensor, b, joint_w: Optional[Tensor] = None) -> Tensor:
     """[B,N] residuals whose squared sum per frame is the objective without the image term (with
-    `joint_w` [B,K] IRLS weights standing in for the Cauchy joint term; None = plain squares)."""
+    `joint_w` [B,K] IRLS weights standing in for the Cauchy joint term; None = plain squares): each
+    term's residual from mimic/objective.py, scaled by sqrt(weight / its number of entries)."""
     cfg = prob.cfg
     q, tr, root = _pose(prob, x, b)
     nb = x.shape[0]
     parts = []
     if cfg.w_joint:
-        xy, depth = prob.camera.project(prob.keypoints(q, tr))
-        pred_d, tz = depth.to(x), b.targets[..., 2].to(x)
-        if cfg.relative_depth:
-            pred_d = pred_d - pred_d.mean(-1, keepdim=True)
-            tz = tz - tz.mean(-1, keepdim=True)
-        d = joint_coords(xy.to(x), pred_d, prob.h) - joint_coords(b.targets[..., :2].to(x), tz, prob.h)
-        d = d * torch.tensor([1.0, 1.0, cfg.w_depth ** 0.5], dtype=x.dtype)
-        d = d * b.scale.to(x).view(-1, 1, 1)
+        d = _joint_differences(prob, q, tr, b)
         k = d.shape[1]
-        w = torch.full((nb, k), 1.0, dtype=x.dtype) if joint_w is None else joint_w.to(x)
-        parts.append((d * (w * cfg.w_joint / (3.0 * k)).sqrt()[..., None]).reshape(nb, -1))
-    nr = root.shape[1]
-    parts.append(((root - b.root_interp.to(x)) / prob.size * math.sqrt(cfg.w_root / (3.0 * nr))).reshape(nb, -1))
+        w = torch.ones(nb, k, dtype=x.dtype) if joint_w is None else joint_w.to(x)
+        parts.append(d * (w * cfg.w_joint / (3.0 * k)).sqrt()[..., None])
+    r = root_residual(root, b.root_interp.to(x), prob.size)
+    parts.append(r * math.sqrt(cfg.w_root / r[0].numel()))
     if prob.rotate and cfg.w_rot:
-        q_prev = b.q_init.to(x)
-        sign = torch.where((q * q_prev).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(x).detach()
-        j = q.shape[1]
-        parts.append(((q - sign * q_prev) * math.sqrt(cfg.w_rot / (4.0 * j))).reshape(nb, -1))
+        r = rotation_residual(q, b.q_init.to(x))
+        parts.append(r * math.sqrt(cfg.w_rot / r[0].numel()))
     if prob.rotate and cfg.w_free and b.q_ref is not None:
-        v = quat_mul(quat_conjugate(b.q_ref.to(x)), q)[..., 1:]  # [B,J,3]
-        axes = prob.bone_axes(b.translations).to(x)
-        kind = prob.free_kind
-        twist = (v * axes).sum(-1, keepdim=True)  # [B,J,1]
-        t_mask = (kind == 1).to(x)[None, :, None]
-        l_mask = (kind == 2).to(x)[None, :, None]
-        free = torch.cat([twist * t_mask, torch.zeros_like(v[..., :2])], -1) + v * l_mask
-        j = q.shape[1]
-        parts.append((free * math.sqrt(cfg.w_free / j)).reshape(nb, -1))
-    return torch.cat(parts, -1)
+        r = free_residual(q, b.q_ref, prob.bone_axes(b.translations), prob.free_kind)
+        parts.append(r * math.sqrt(cfg.w_free / r.shape[1]))
+    return torch.cat([p.reshape(nb, -1) for p in parts], -1)
 
 
 def _joint_weights(prob, x: Tensor, b) -> Optional[Tensor]:
@@ -105,11 +98,8 @@ def _joint_weights(prob, x: Tensor, b) -> Optional[Tensor]:
     if not c or not prob.cfg.w_joint:
         return None
     with torch.no_grad():
-        r = residuals(prob, x, b, None)
-        k = b.targets.shape[1]
-        # the joint block comes first: [B, K*3] scaled by sqrt(w_joint / 3K); undo it for e^2
-        scale = prob.cfg.w_joint / (3.0 * k)
-        e2 = (r[:, :3 * k].reshape(x.shape[0], k, 3) ** 2).sum(-1) / scale
+        q, tr, _ = _pose(prob, x, b)
+        e2 = (_joint_differences(prob, q, tr, b) ** 2).sum(-1)
         return 1.0 / (1.0 + e2 / c ** 2)
 
 

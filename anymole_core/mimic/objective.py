@@ -132,14 +132,10 @@ def joint_coords(xy: Tensor, ndc_depth: Tensor, image_height: float) -> Tensor:
     return torch.cat([xy, (ndc_depth * (0.5 * image_height))[..., None]], dim=-1)
 
 
-def joint_term(pred_xy: Tensor, pred_depth: Tensor, target: Tensor, image_height: float,
-               scale: float | Tensor = 1.0, depth_weight: float = 1.0, robust: Optional[float] = None,
-               relative_depth: bool = False) -> Tensor:
-    """Per-frame [B] MSE between projected FK joints and the estimator's (x_px, y_px, ndc_depth).
-
-    pred_xy [B,J,2], pred_depth [B,J], target [B,J,3]; `scale` (float or [B]) converts pixels to
-    reference pixels (see `joint_scale`).
-    """
+def joint_residual(pred_xy: Tensor, pred_depth: Tensor, target: Tensor, image_height: float,
+                   scale: float | Tensor = 1.0, depth_weight: float = 1.0, relative_depth: bool = False) -> Tensor:
+    """[B,J,3] joint differences in reference pixels on (x_px, y_px, ndc_depth * H/2), the depth
+    coordinate scaled by sqrt(depth_weight): `joint_term`'s per-joint errors (also LM's residuals)."""
     tz = target[..., 2]
     if relative_depth:  # compare each joint's depth to the frame's mean over joints, on both sides
         pred_depth = pred_depth - pred_depth.mean(-1, keepdim=True)
@@ -149,7 +145,18 @@ def joint_term(pred_xy: Tensor, pred_depth: Tensor, target: Tensor, image_height
         d = d * torch.tensor([1.0, 1.0, depth_weight ** 0.5], dtype=d.dtype, device=d.device)
     if torch.is_tensor(scale):
         scale = scale.to(d).view(-1, *([1] * (d.dim() - 1)))
-    sq = (d * scale) ** 2
+    return d * scale
+
+
+def joint_term(pred_xy: Tensor, pred_depth: Tensor, target: Tensor, image_height: float,
+               scale: float | Tensor = 1.0, depth_weight: float = 1.0, robust: Optional[float] = None,
+               relative_depth: bool = False) -> Tensor:
+    """Per-frame [B] MSE between projected FK joints and the estimator's (x_px, y_px, ndc_depth).
+
+    pred_xy [B,J,2], pred_depth [B,J], target [B,J,3]; `scale` (float or [B]) converts pixels to
+    reference pixels (see `joint_scale`).
+    """
+    sq = joint_residual(pred_xy, pred_depth, target, image_height, scale, depth_weight, relative_depth) ** 2
     if robust:
         # Cauchy on each joint's squared error (3 coordinates): quadratic below `robust` reference px,
         # logarithmic above, so one misread joint cannot drag the pose; same value scale as MSE near 0
@@ -170,16 +177,27 @@ def image_term(rendered: Tensor, frames: Tensor) -> Tensor:
     return ((rendered - frames.to(rendered)) ** 2).flatten(1).mean(1)
 
 
+def root_residual(root: Tensor, root_interp: Tensor, size: float) -> Tensor:
+    """[B,R,3] root offsets from the keyframes' interpolation, in body sizes."""
+    return (root - root_interp) / size
+
+
 def root_term(root: Tensor, root_interp: Tensor, size: float) -> Tensor:
     """Per-frame [B] mean squared root offset from the keyframes' interpolation, in body sizes."""
-    return (((root - root_interp) / size) ** 2).flatten(1).mean(1)
+    return (root_residual(root, root_interp, size) ** 2).flatten(1).mean(1)
+
+
+def rotation_residual(q: Tensor, q_prev: Tensor) -> Tensor:
+    """[B,J,4] normalised q minus the initialising neighbour (sign-aligned to q; the sign is not
+    differentiated)."""
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    sign = torch.where((q * q_prev).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(q)
+    return q - sign * q_prev
 
 
 def rotation_term(q: Tensor, q_prev: Tensor) -> Tensor:
     """Per-frame [B] mean squared quaternion difference to the initialising neighbour (sign-aligned)."""
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    sign = torch.where((q * q_prev).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(q)
-    return ((q - sign * q_prev) ** 2).flatten(1).mean(1)
+    return (rotation_residual(q, q_prev) ** 2).flatten(1).mean(1)
 
 
 def free_axes(parents, offsets, scales=None, tol_deg: float = 5.0):
@@ -214,19 +232,24 @@ def free_axes(parents, offsets, scales=None, tol_deg: float = 5.0):
     return kind, child
 
 
-def free_term(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor) -> Tensor:
-    """Per-frame [B] prior on the unobservable rotation parts (see the module docstring).
+def free_residual(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor) -> Tensor:
+    """[B,J,3] the unobservable rotation parts (see the module docstring): with v the vector part of
+    q_ref^-1 q, (v . a, 0, 0) for a twist-free joint (kind 1), v for a leaf (kind 2), 0 otherwise.
 
     q, q_ref [B,J,4]; axes [B,J,3] unit bone axes in the joint's rotated frame (ignored where kind != 1);
     kind [J] from `free_axes`.
     """
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     v = quat_mul(quat_conjugate(q_ref.to(q)), q)[..., 1:]
-    twist = (v * axes.to(q)).sum(-1) ** 2
-    whole = (v * v).sum(-1)
-    k = kind.to(q.device)
-    per = torch.where(k == 1, twist, torch.where(k == 2, whole, torch.zeros_like(whole)))
-    return per.mean(-1)
+    k = kind.to(q.device)[None, :, None]
+    twist = (v * axes.to(q)).sum(-1, keepdim=True)
+    twist3 = torch.cat([twist, torch.zeros_like(v[..., :2])], -1)
+    return torch.where(k == 1, twist3, torch.where(k == 2, v, torch.zeros_like(v)))
+
+
+def free_term(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor) -> Tensor:
+    """Per-frame [B] prior on the unobservable rotation parts: mean over joints of |free_residual|^2."""
+    return (free_residual(q, q_ref, axes, kind) ** 2).sum(-1).mean(-1)
 
 
 def cyclic_lr(it: int, lr_min: float, lr_max: float, cycle: int) -> float:
