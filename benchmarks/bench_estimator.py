@@ -36,7 +36,7 @@ from anymole_core.estimator.scene import EstimatorSettings, marker_targets, trai
 from anymole_core.formats import load_character  # noqa: E402
 from anymole_core.render.renderset import render_motion_frames, render_multiview  # noqa: E402
 from anymole_core.render.soft import Lighting  # noqa: E402
-from anymole_core.rig.markers import bone_markers  # noqa: E402
+from anymole_core.rig.markers import character_markers  # noqa: E402
 from anymole_core.samples import sample_path  # noqa: E402
 from anymole_core.task import make_task  # noqa: E402
 
@@ -111,8 +111,8 @@ def run_character(name: str, args) -> dict:
                                  depth_weight=args.depth_weight, pair_span=args.pair_span,
                                  blend_extrapolate=args.extrapolate, depth_lr_mult=args.depth_lr,
                                  bone_markers=args.markers)
-    markers = bone_markers(task.character.skeleton, args.markers) if args.markers > 0 else None
-    n_markers = markers.count if markers is not None else 0
+    markers = character_markers(task.character, args.markers)
+    n_markers = markers.count
     cfg = EstimatorConfig.tiny(task.character.num_joints + n_markers, hw)
     if not args.vit:
         cfg = cfg.with_(dinov2=None, fit3d=None)

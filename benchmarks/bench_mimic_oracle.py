@@ -36,7 +36,8 @@ from bench_estimator import load_task  # noqa: E402
 
 from anymole_core.baselines import interpolate  # noqa: E402
 from anymole_core.estimator.head import EstimatorConfig  # noqa: E402
-from anymole_core.estimator.scene import EstimatorHandle, EstimatorSettings, train_scene_estimator  # noqa: E402
+from anymole_core.estimator.scene import (EstimatorHandle, EstimatorSettings, marker_targets,  # noqa: E402
+                                          train_scene_estimator)
 from anymole_core.estimator.train import load_head, save_head  # noqa: E402
 from anymole_core.metrics import evaluate_motion  # noqa: E402
 from anymole_core.mimic.objective import MimicConfig  # noqa: E402
@@ -44,8 +45,7 @@ from anymole_core.mimic.optimize import mimic_motion, renderer_from_soft  # noqa
 from anymole_core.mimic.oracle import oracle_times  # noqa: E402
 from anymole_core.render.renderset import render_motion_frames, render_multiview  # noqa: E402
 from anymole_core.render.soft import SoftRenderer  # noqa: E402
-from anymole_core.rig.fk import motion_fk  # noqa: E402
-from anymole_core.rig.markers import bone_markers, keypoints  # noqa: E402
+from anymole_core.rig.markers import character_markers  # noqa: E402
 
 KEYS = ("l2p_joint", "l2p_joint_height", "l2q_joint", "hl2q_joint", "lafan1_l2p", "lafan1_l2q", "lafan1_npss")
 
@@ -62,15 +62,14 @@ def log(msg: str, t0: float) -> None:
 def estimator_for(name: str, task, renders, args, markers) -> tuple[EstimatorHandle, dict]:
     """A saved head of this character (bench_estimator.py --save-head) or a freshly trained one."""
     path = Path(args.head_dir) / f"{name}_{args.head_tag}.safetensors" if args.head_dir else None
-    nk = task.character.num_joints + (markers.count if markers is not None else 0)
+    nk = task.character.num_joints + markers.count
     base = dict(cameras=tuple(renders.cameras), view_names=tuple(renders.view_names),
                 render_hw=(renders.height, renders.width))
     if path is not None and path.exists():
         model = load_head(path)
         if model.cfg.num_joints != nk:
             raise SystemExit(f"{path}: {model.cfg.num_joints} keypoints, expected {nk} (--markers must match)")
-        if markers is not None:
-            base["markers"] = markers
+        base["markers"] = markers
         return EstimatorHandle(model, **base), {"source": str(path), "train_s": 0.0}
     cfg = EstimatorConfig.tiny(nk, (renders.height, renders.width))
     if not args.vit:
@@ -78,7 +77,7 @@ def estimator_for(name: str, task, renders, args, markers) -> tuple[EstimatorHan
     # the measured tiny settings (pose coverage, depth rate), with the flags' steps / lr / poses
     settings = dataclasses.replace(EstimatorSettings.tiny(), steps=args.estimator_steps, lr=args.estimator_lr,
                                    synthetic_poses=args.synthetic,
-                                   bone_markers=args.marker_ratio if markers is not None else 0.0)
+                                   bone_markers=args.marker_ratio if markers.count else 0.0)
     load0 = os.getloadavg()
     t0 = time.time()
     handle = train_scene_estimator(task, renders, cfg, settings)
@@ -110,15 +109,12 @@ def run_character(name: str, args, sink) -> dict:
            "video_frames": len(vframes), "render_hw": list(hw),
            "interpolation": scores(task, interpolate(task)), "mimic": {}}
     sink(out)
-    markers = bone_markers(task.character.skeleton, args.marker_ratio) if args.markers else None
-    truth_k = truth
-    if markers is not None:  # the true projections of joints and markers, by the mimic's own camera
-        with torch.no_grad():
-            fk = motion_fk(task.character.skeleton, task.motion)
-            xy, dz = cam.project(keypoints(fk.positions[vframes], fk.linear[vframes], markers))
-        truth_k = torch.cat([xy, dz[..., None]], -1).double()
+    markers = character_markers(task.character, args.marker_ratio if args.markers else 0.0)
+    truth_k = truth  # joints, then the markers' true projections
+    if markers.count:
+        mt = marker_targets(task.character, task.motion, vframes, [cam], markers)[0]
+        truth_k = torch.cat([truth, mt.double()], 1)
         out["markers"] = markers.count
-        out["joint_check_px"] = float((truth_k[:, :truth.shape[1], :2] - truth[..., :2]).abs().max())
     if args.oracle_targets:
         targets, out["estimator"] = truth_k, {"source": "true projections"}
     elif args.targets_file:
@@ -134,7 +130,7 @@ def run_character(name: str, args, sink) -> dict:
         err = (targets[:, :truth.shape[1], :2] - truth[..., :2]).norm(dim=-1)
         out["estimator"]["video_mean_px"] = round(float(err.mean()), 3)
         out["estimator"]["video_pck5"] = round(float((err < 0.05 * hw[0]).float().mean()), 4)
-        if markers is not None:
+        if markers.count:
             merr = (targets[:, truth.shape[1]:, :2] - truth_k[:, truth.shape[1]:, :2]).norm(dim=-1)
             out["estimator"]["video_marker_mean_px"] = round(float(merr.mean()), 3)
         log(f"estimator on the video: {out['estimator']['video_mean_px']} px mean", t_start)

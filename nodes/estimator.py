@@ -72,11 +72,10 @@ class TrainSceneEstimator:
 
         from .video import stage_cache
 
-        from anymole_core.rig.markers import bone_markers as markers_of
+        from anymole_core.rig.markers import character_markers
 
-        nj = task.character.num_joints
-        if bone_markers > 0 and not task.character.objects:
-            nj += markers_of(task.character.skeleton, bone_markers).count  # keypoints: joints, then markers
+        # keypoints: the joints, then the bone markers
+        nj = task.character.num_joints + character_markers(task.character, bone_markers).count
         hw = (renders.height, renders.width)
         if backbones == FULL:
             cfg = EstimatorConfig.full(nj, hw)

@@ -21,7 +21,7 @@ from ..cache import StageCache, hash_inputs
 from ..errors import AnymoleError
 from ..progress import CancelFn, ProgressFn, check, report
 from ..rig.fk import motion_fk
-from ..rig.markers import Markers, bone_markers, keypoints
+from ..rig.markers import Markers, character_markers, keypoints
 from ..rig.rotations import quat_mul, quat_normalize, axis_angle_to_quat, slerp
 from ..rig.skeleton import Motion
 from .head import EstimatorConfig, JointEstimator, build_estimator
@@ -178,8 +178,7 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
     """Train (or load from the cache) the estimator for this render set's cameras."""
     h, w = renders.height, renders.width
     nj = len(renders.joint_names) or task.character.num_joints
-    markers = (bone_markers(task.character.skeleton, settings.bone_markers)
-               if settings.bone_markers > 0 and not task.character.objects else Markers.none())
+    markers = character_markers(task.character, settings.bone_markers)
     nk = nj + markers.count
     cfg = cfg or EstimatorConfig.tiny(nk, (h, w))
     if tuple(cfg.render_hw) != (h, w):

@@ -203,7 +203,7 @@ class _Problem:
         self.markers = markers if markers is not None else Markers.none()
         self.parents = sk.parents
         self.roots = list(sk.roots)
-        self.scales = torch.tensor(np.array(sk.rest_scales), dtype=dtype)
+        self.scales = torch.tensor(sk.rest_scales, dtype=dtype)
         self.camera, self.cfg, self.renderer = camera, config, renderer
         self.h, self.size, self.dtype = float(image_height), float(size), dtype
         self.rotate = not task.character.objects
@@ -458,8 +458,8 @@ def mimic_samples(
     prob = _Problem(task, camera, cfg, renderer, h, _char_size(task), dtype, markers)
     frames_t = None if video_frames is None else torch.as_tensor(video_frames)
 
-    mot_r = torch.tensor(np.array(task.motion.rotations), dtype=dtype)
-    mot_t = torch.tensor(np.array(task.motion.translations), dtype=dtype)
+    mot_r = torch.tensor(task.motion.rotations, dtype=dtype)
+    mot_t = torch.tensor(task.motion.translations, dtype=dtype)
     # per gap: sample arrays (index 0 = left keyframe, n+1 = right keyframe)
     curves = []
     for a, b, idx in gaps:

@@ -139,7 +139,7 @@ class Camera:
 
     def matrices(self, dtype=torch.float32, device=None) -> tuple[Tensor, Tensor]:
         """(world_to_camera, projection) as torch tensors."""
-        return (torch.tensor(np.array(self.world_to_camera), dtype=dtype, device=device),
+        return (torch.tensor(self.world_to_camera, dtype=dtype, device=device),
                 torch.as_tensor(self.projection_matrix(), dtype=dtype, device=device))
 
     def project(self, points) -> tuple[Tensor, Tensor]:
@@ -196,7 +196,7 @@ def camera_stack(cameras: Sequence[Camera], dtype=torch.float32, device=None) ->
     sizes = {(c.width, c.height) for c in cameras}
     if len(sizes) > 1:
         raise AnymoleError(f"all cameras of one render must share an image size, got {sorted(sizes)}")
-    w2c = torch.stack([torch.tensor(np.array(c.world_to_camera), dtype=dtype, device=device) for c in cameras])
+    w2c = torch.stack([torch.tensor(c.world_to_camera, dtype=dtype, device=device) for c in cameras])
     proj = torch.stack([torch.as_tensor(c.projection_matrix(), dtype=dtype, device=device) for c in cameras])
     return w2c, proj
 

@@ -168,9 +168,9 @@ def surfaces_for(character: Character, dtype=torch.float32, device=None) -> list
             uvs = torch.as_tensor(np.asarray(m.uvs, np.float64), dtype=dtype, device=device)
         out.append(Surface(
             vertices=torch.as_tensor(np.array(m.vertices), dtype=dtype, device=device),
-            faces=torch.tensor(np.asarray(m.faces), dtype=torch.long, device=device),
+            faces=torch.tensor(m.faces, dtype=torch.long, device=device),
             weights=skinning_weights_dense(m, J, dtype=dtype, device=device),
-            inverse_bind=torch.tensor(np.asarray(m.inverse_bind), dtype=dtype, device=device),
+            inverse_bind=torch.tensor(m.inverse_bind, dtype=dtype, device=device),
             base_color=torch.as_tensor(m.base_color[:3], dtype=dtype, device=device),
             vertex_colors=vc, uvs=uvs, texture=tex, mesh=m))
     return out
@@ -180,7 +180,7 @@ def skin_surfaces(character: Character, surfaces: Sequence[Surface], rotations: 
                   ) -> tuple[list[Tensor], Tensor]:
     """Skinned vertices per surface [F,N,3] and joint positions [F,J,3] for poses [F,J,4] / [F,J,3]."""
     sk = character.skeleton
-    scales = torch.tensor(np.array(sk.rest_scales), dtype=rotations.dtype, device=rotations.device)
+    scales = torch.tensor(sk.rest_scales, dtype=rotations.dtype, device=rotations.device)
     fk = forward_kinematics(sk.parents, rotations, translations, scales)
     g = global_transforms(fk)
     return [linear_blend_skinning(s.vertices, s.weights, g, s.inverse_bind) for s in surfaces], fk.positions

@@ -116,6 +116,14 @@ def bone_markers(skeleton: Skeleton, ratio: float = 0.5, tol_deg: float = 5.0) -
     return Markers(np.array(joints, np.int64), np.stack(offs))
 
 
+def character_markers(character, ratio: float) -> Markers:
+    """The markers an estimator of this character learns at `ratio` (`EstimatorSettings.bone_markers`):
+    none when ratio <= 0 or for a multi-object scene (its joints are rigid objects, with no bones)."""
+    if ratio <= 0 or character.objects:
+        return Markers.none()
+    return bone_markers(character.skeleton, ratio)
+
+
 def marker_positions(positions: Tensor, linear: Tensor, markers: Markers) -> Tensor:
     """World positions [...,M,3] of the markers from FK's joint positions [...,J,3] and linear parts
     [...,J,3,3] (``FKResult.positions`` / ``.linear``)."""

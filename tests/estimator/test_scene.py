@@ -213,7 +213,7 @@ def test_bone_markers_are_trained_and_returned_after_the_joints():
     # marker labels: zero offsets would put every marker on its joint, so the joint labels must come back
     zero = type(mk)(mk.joint, np.zeros_like(mk.offset))
     mt0 = marker_targets(ch, task.motion, r.frames, r.cameras, zero)
-    assert torch.allclose(mt0[..., :2], r.joints_px[:, :, torch.tensor(np.array(mk.joint))], atol=1e-3)
+    assert torch.allclose(mt0[..., :2], r.joints_px[:, :, torch.tensor(mk.joint)], atol=1e-3)
     mt = marker_targets(ch, task.motion, r.frames, r.cameras, mk)
     assert mt.shape == (4, len(r.frames), mk.count, 3)
     assert float((mt[..., :2] - mt0[..., :2]).norm(dim=-1).min()) > 0.1  # markers sit off their joints

@@ -29,8 +29,8 @@ def _problem_and_batch(task, cam, cfg, nb=3, seed=0):
     d = torch.float64
     prob = _Problem(task, cam, cfg, None, float(cam.height), task.character.skeleton.size(), d)
     frames = [22, 25, 28][:nb]
-    q_true = torch.tensor(np.array(task.motion.rotations[frames]), dtype=d)
-    tr = torch.tensor(np.array(task.motion.translations[frames]), dtype=d)
+    q_true = torch.tensor(task.motion.rotations[frames], dtype=d)
+    tr = torch.tensor(task.motion.translations[frames], dtype=d)
     noise = torch.randn(q_true.shape, generator=g, dtype=d) * 0.1
     q0 = quat_normalize(q_true + noise)
     pos = torch.tensor(fk_numpy(task.character.skeleton, task.motion)[0][frames])

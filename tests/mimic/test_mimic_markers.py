@@ -23,8 +23,8 @@ from anymole_core.rig.resample import sample_motion  # noqa: E402
 
 def _keypoint_targets(task, times, cam, markers):
     m = sample_motion(task.motion, times)
-    q = torch.tensor(np.array(m.rotations))
-    t = torch.tensor(np.array(m.translations))
+    q = torch.tensor(m.rotations)
+    t = torch.tensor(m.translations)
     fk = forward_kinematics(task.character.skeleton.parents, q, t)
     xy, d = cam.project(keypoints(fk.positions, fk.linear, markers))
     return torch.cat([xy, d[..., None]], -1)

@@ -14,8 +14,8 @@ def _chain() -> Skeleton:
 
 
 def _fk(sk: Skeleton, q: torch.Tensor):
-    t = torch.tensor(np.array(sk.offsets), dtype=torch.float64).expand(q.shape[0], -1, -1)
-    return forward_kinematics(sk.parents, q, t, torch.tensor(np.array(sk.rest_scales)))
+    t = torch.tensor(sk.offsets, dtype=torch.float64).expand(q.shape[0], -1, -1)
+    return forward_kinematics(sk.parents, q, t, torch.tensor(sk.rest_scales))
 
 
 def test_bone_markers_choose_twist_and_leaf_joints():
@@ -70,7 +70,18 @@ def test_rest_rotation_of_a_gltf_leaf_is_undone():
     sk = Skeleton(names=("root", "leaf"), parents=np.array([-1, 0]), offsets=np.array([[0.0, 0, 0], [0, 2.0, 0]]),
                   rest_rotations=np.array([[1.0, 0, 0, 0], qz]))
     m = bone_markers(sk)
-    q = torch.tensor(np.array(sk.rest_rotations))[None]
+    q = torch.tensor(sk.rest_rotations)[None]
     f = _fk(sk, q)
     tip = marker_positions(f.positions, f.linear, m)[0, 1]
     assert torch.allclose(tip, torch.tensor([0, 3.0, 0], dtype=torch.float64), atol=1e-9)
+
+
+def test_character_markers_off_for_zero_ratio_and_object_scenes():
+    from anymole_core.rig.markers import character_markers
+    from anymole_core.rig.skeleton import Character
+
+    sk = _chain()
+    assert character_markers(Character(sk, name="c"), 0.0).count == 0
+    assert character_markers(Character(sk, name="balls", objects=True), 0.5).count == 0
+    m = character_markers(Character(sk, name="c"), 0.5)
+    assert m.joint.tolist() == bone_markers(sk, 0.5).joint.tolist()
