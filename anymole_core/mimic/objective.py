@@ -28,9 +28,9 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Optional
 
-import numpy as np
 import torch
 
+from ..rig.markers import free_axes  # noqa: F401  (re-exported: the prior and the markers share the rule)
 from ..rig.rotations import quat_conjugate, quat_mul
 
 Tensor = torch.Tensor
@@ -198,38 +198,6 @@ def rotation_residual(q: Tensor, q_prev: Tensor) -> Tensor:
 def rotation_term(q: Tensor, q_prev: Tensor) -> Tensor:
     """Per-frame [B] mean squared quaternion difference to the initialising neighbour (sign-aligned)."""
     return (rotation_residual(q, q_prev) ** 2).flatten(1).mean(1)
-
-
-def free_axes(parents, offsets, scales=None, tol_deg: float = 5.0):
-    """Per joint, the part of its rotation that no joint position depends on.
-
-    Returns (kind [J] int: 0 none, 1 twist about one bone axis, 2 leaf (whole rotation free),
-    child [J] int: the child whose local translation gives the bone axis, or -1). A joint with any
-    zero-length child frees nothing: that child's rotation can take over any part of the joint's.
-    The axis is read per frame from the child's local translation times the joint's rest scale
-    (FK: p_child = p_j + G_parent R_j S_j t_child).
-    """
-    parents = np.asarray(parents)
-    offsets = np.asarray(offsets, np.float64)
-    scales = np.ones_like(offsets) if scales is None else np.asarray(scales, np.float64)
-    j_count = len(parents)
-    kind = np.zeros(j_count, np.int64)
-    child = np.full(j_count, -1, np.int64)
-    cos_tol = np.cos(np.deg2rad(tol_deg))
-    for j in range(j_count):
-        kids = np.nonzero(parents == j)[0].tolist()
-        if not kids:
-            kind[j] = 2
-            continue
-        vecs = [(c, offsets[c] * scales[j]) for c in kids]
-        long = [(c, v) for c, v in vecs if np.linalg.norm(v) > 1e-9]
-        if not long or len(long) < len(kids):
-            continue
-        c0, v0 = max(long, key=lambda cv: np.linalg.norm(cv[1]))
-        a = v0 / np.linalg.norm(v0)
-        if all(float(np.dot(v / np.linalg.norm(v), a)) >= cos_tol for _, v in long):
-            kind[j], child[j] = 1, c0
-    return kind, child
 
 
 def free_residual(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor) -> Tensor:

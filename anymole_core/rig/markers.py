@@ -7,7 +7,8 @@ is ``p_j + L_j @ offset`` with ``L_j`` the joint's global linear part (rotation 
 the joint's children hang in), so FK gives it for free and any code that handles joints can handle
 markers as extra keypoints (the estimator predicts them, MotionMimic fits them).
 
-Which joints get markers (``bone_markers``):
+Which joints get markers (``bone_markers``), by the rule `free_axes` states (MotionMimic's free-DOF
+prior uses the same rule for what it pulls towards the keyframe interpolation):
 - a joint whose children all lie along one bone axis a (its twist moves no joint): one marker
   perpendicular to a, at `ratio` x the bone's length from the joint;
 - a leaf: two markers, one continuing the incoming bone (at rest) or on the BVH End Site, one
@@ -73,13 +74,43 @@ def _quat_rotate_np(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return v + 2.0 * np.cross(x, np.cross(x, v) + w * v)
 
 
+def free_axes(parents, offsets, scales=None, tol_deg: float = 5.0):
+    """Per joint, the part of its rotation that no joint position depends on.
+
+    Returns (kind [J] int: 0 none, 1 twist about one bone axis, 2 leaf (whole rotation free),
+    child [J] int: the child whose local translation gives the bone axis, or -1). A joint with any
+    zero-length child frees nothing: that child's rotation can take over any part of the joint's.
+    The axis is read per frame from the child's local translation times the joint's rest scale
+    (FK: p_child = p_j + G_parent R_j S_j t_child).
+    """
+    parents = np.asarray(parents)
+    offsets = np.asarray(offsets, np.float64)
+    scales = np.ones_like(offsets) if scales is None else np.asarray(scales, np.float64)
+    j_count = len(parents)
+    kind = np.zeros(j_count, np.int64)
+    child = np.full(j_count, -1, np.int64)
+    cos_tol = np.cos(np.deg2rad(tol_deg))
+    for j in range(j_count):
+        kids = np.nonzero(parents == j)[0].tolist()
+        if not kids:
+            kind[j] = 2
+            continue
+        vecs = [(c, offsets[c] * scales[j]) for c in kids]
+        long = [(c, v) for c, v in vecs if np.linalg.norm(v) > 1e-9]
+        if not long or len(long) < len(kids):
+            continue
+        c0, v0 = max(long, key=lambda cv: np.linalg.norm(cv[1]))
+        a = v0 / np.linalg.norm(v0)
+        if all(float(np.dot(v / np.linalg.norm(v), a)) >= cos_tol for _, v in long):
+            kind[j], child[j] = 1, c0
+    return kind, child
+
+
 def bone_markers(skeleton: Skeleton, ratio: float = 0.5, tol_deg: float = 5.0) -> Markers:
     """The markers that make twist and leaf rotations observable (see the module docstring).
 
     Offsets are in each joint's frame (the space its children's local translations live in), so the
     marker's distance from the joint is `ratio` x the bone length in rest units."""
-    from ..mimic.objective import free_axes  # the same rule decides what is free
-
     parents = np.asarray(skeleton.parents)
     offsets = np.asarray(skeleton.offsets, np.float64)
     kind, child = free_axes(parents, offsets, skeleton.rest_scales, tol_deg)
