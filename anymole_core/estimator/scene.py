@@ -54,12 +54,12 @@ class EstimatorSettings:
     @staticmethod
     def tiny() -> "EstimatorSettings":
         """Measured CPU settings for the tiny from-scratch estimator (benchmarks/bench_estimator.py,
-        results/bench_estimator.json, runs "v4_s600" and "v3_spider_s600"): 600 steps at lr 2e-3
+        results/bench_estimator.json, runs "v4_s600" and "v4_spider_s600"): 600 steps at lr 2e-3
         (one-cycle), 600 synthetic poses per view blended from known poses at most 3 apart with 4 deg
         perturbations (small perturbations keep the limbs' coordination, which is what tells where an
         occluded limb is: the Fox's hind feet behind its front legs), depth MLP at 5x the rate.
         At 128x208 on 2 cores: PCK@5% / mean px / train s = fox 0.989 / 1.27 / 444, spider 0.992 /
-        0.72 / 535, snake 0.978 / 2.46 / 472, bird 1.000 / 0.70 / 459 (800 steps: fox 0.992 / 1.01,
+        0.72 / 486, snake 0.978 / 2.46 / 472, bird 1.000 / 0.70 / 459 (800 steps: fox 0.992 / 1.01,
         spider 0.997 / 0.59 but 736 s). Any-pair blends with 12 deg perturbations (run "final") gave
         fox 0.938, spider 0.968 / 1.92 px."""
         return EstimatorSettings(steps=600, lr=2e-3, synthetic_poses=600, perturb_deg=4.0, pair_span=3,
