@@ -52,13 +52,20 @@ def render_front(character, motion, renders, frames):
                     tooltip="adam: the paper's (iterations per step); lm: Levenberg-Marquardt on the same objective "
                             "(lm_iterations per step; converges on long chains where Adam stalls; the image term, "
                             "if on, is then refined by Adam)"),
-              Int("lm_iterations", 30, min=1, max=10000, tooltip="Levenberg-Marquardt iterations per step")],
+              Int("lm_iterations", 30, min=1, max=10000, tooltip="Levenberg-Marquardt iterations per step"),
+              Combo("free_reference", ["slerp", "context"], default="slerp",
+                    tooltip="what the unseen rotation parts follow: the keyframe slerp, or the context frames "
+                            "nearest each frame's first fit (a second sweep; gait cycles)"),
+              Float("w_context", 0.0, min=0.0, max=1e12,
+                    tooltip="with free_reference=context: weight of a pull of every joint rotation towards the "
+                            "retrieved context pose (0 = only the unseen parts)")],
       outputs=[Out(ANYMOLE_MOTION, "motion"), Out(IMAGE, "preview")])
 class MotionMimic:
     """Optimise root and joint rotations frame by frame from both keyframes inwards to match the video."""
 
     def run(self, task, video, estimator, renders, iterations, frames_per_step, w_joint, w_image, w_root, w_rot,
-            w_free, joint_robust, depth_source, smooth_sigma, parameterisation, optimizer="adam", lm_iterations=30):
+            w_free, joint_robust, depth_source, smooth_sigma, parameterisation, optimizer="adam", lm_iterations=30,
+            free_reference="slerp", w_context=0.0):
         import torch
 
         from anymole_core.mimic.objective import MimicConfig
@@ -68,7 +75,8 @@ class MotionMimic:
         cfg = MimicConfig(w_joint=w_joint, w_image=w_image, w_root=w_root, w_rot=w_rot, w_free=w_free,
                           joint_robust=joint_robust or None, depth_source=depth_source, iterations=iterations,
                           frames_per_step=frames_per_step, smooth_sigma=smooth_sigma,
-                          parameterisation=parameterisation, optimizer=optimizer, lm_iterations=lm_iterations)
+                          parameterisation=parameterisation, optimizer=optimizer, lm_iterations=lm_iterations,
+                          free_reference=free_reference, w_context=w_context)
         frames = _resize_video(video, renders)
         gen = video.generated_mask()
         times = video.times[gen]

@@ -33,7 +33,7 @@ import torch
 
 from ..progress import CancelFn, check
 from ..rig.rotations import quat_mul, quat_normalize
-from .objective import free_residual, joint_residual, root_residual, rotation_residual
+from .objective import free_residual, joint_residual, pose_residual, root_residual, rotation_residual
 
 Tensor = torch.Tensor
 
@@ -89,6 +89,9 @@ def residuals(prob, x: Tensor, b, joint_w: Optional[Tensor] = None) -> Tensor:
     if prob.rotate and cfg.w_free and b.q_ref is not None:
         r = free_residual(q, b.q_ref, prob.bone_axes(b.translations), prob.free_kind)
         parts.append(r * math.sqrt(cfg.w_free / r.shape[1]))
+    if prob.rotate and cfg.w_context and b.context:
+        r = pose_residual(q, b.q_ref, prob.nonroot)
+        parts.append(r * math.sqrt(cfg.w_context / r.shape[1]))
     return torch.cat([p.reshape(nb, -1) for p in parts], -1)
 
 

@@ -38,6 +38,7 @@ Tensor = torch.Tensor
 PARAMETERISATIONS = ("axis_angle_delta", "quaternion", "rot6d")
 OPTIMIZERS = ("adam", "lm")
 DEPTH_SOURCES = ("estimator", "interpolation", "mean")
+FREE_REFERENCES = ("slerp", "context")
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,12 @@ class MimicConfig:
     init: "neighbour" (the paper: a new frame starts as a copy of its optimised neighbour) or "carry"
     (the neighbour moved along the keyframe interpolation between the two times; what the video
     does not constrain then follows the interpolation instead of freezing).
+    free_reference: what the free-DOF prior pulls towards: "slerp" (the keyframe slerp) or "context"
+    (a second sweep; each frame's reference is the blend of the `context_neighbours` known frames
+    nearest its first fit in observable pose, mimic/context_prior.py: a paw's flex inside a gait
+    cycle, which the slerp between two keyframes at the same phase cannot know). w_context: in that
+    second sweep, weight of a pull of every non-root rotation towards the retrieved pose (mean over
+    joints of sin^2(angle/2); 0 = only the unobservable parts).
     """
 
     w_joint: float = 1.0
@@ -86,6 +93,9 @@ class MimicConfig:
     optimizer: str = "adam"  # or "lm": Levenberg-Marquardt on the squared terms (mimic/lm.py)
     lm_iterations: int = 30
     init: str = "carry"
+    free_reference: str = "slerp"  # or "context": known frames nearest the first-pass fit (two passes)
+    context_neighbours: int = 4
+    w_context: float = 0.0  # second pass only: every non-root rotation towards the retrieved pose
     estimator_batch: int = 8
 
     def __post_init__(self) -> None:
@@ -97,6 +107,10 @@ class MimicConfig:
             raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         if self.init not in ("carry", "neighbour"):
             raise ValueError(f"init must be 'carry' or 'neighbour', got {self.init!r}")
+        if self.free_reference not in FREE_REFERENCES:
+            raise ValueError(f"free_reference must be one of {FREE_REFERENCES}, got {self.free_reference!r}")
+        if self.context_neighbours < 1:
+            raise ValueError(f"context_neighbours must be at least 1, got {self.context_neighbours}")
         if self.iterations < 1 or self.frames_per_step < 1:
             raise ValueError("iterations and frames_per_step must be at least 1")
         if not 0.0 <= self.middle_slerp <= 1.0:
@@ -213,6 +227,14 @@ def free_residual(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor) -> Tenso
     twist = (v * axes.to(q)).sum(-1, keepdim=True)
     twist3 = torch.cat([twist, torch.zeros_like(v[..., :2])], -1)
     return torch.where(k == 1, twist3, torch.where(k == 2, v, torch.zeros_like(v)))
+
+
+def pose_residual(q: Tensor, q_ref: Tensor, nonroot: Tensor) -> Tensor:
+    """[B,J,3] vector part of q_ref^-1 q for non-root joints (nonroot [J] bool), 0 for roots: the
+    retrieved context pose as a prior on the whole rotation (sin(angle/2) units)."""
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    v = quat_mul(quat_conjugate(q_ref.to(q)), q)[..., 1:]
+    return v * nonroot.to(q)[None, :, None]
 
 
 def free_term(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor) -> Tensor:

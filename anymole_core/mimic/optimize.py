@@ -18,6 +18,11 @@ Oracle benchmark (benchmarks/results/bench_mimic_oracle_params.json, perfect joi
 term only): the three land within 5 % of each other on L2P/L2Q (Fox 2.18/2.27/2.23 L2P_joint,
 spider 0.0175/0.0194/0.0177), raw quaternions slightly best and the fastest per iteration.
 
+With ``free_reference="context"`` the sweep runs twice: the first fit of every frame picks the known
+frames (context + keyframes) nearest it in observable pose (mimic/context_prior.py), and the second
+sweep pulls the rotation parts no joint shows (and, with ``w_context``, every rotation) towards their
+blend instead of the keyframe slerp; progress counts both sweeps.
+
 Output: samples at the video's times, optionally Gaussian-smoothed (anchors fixed), then read at the
 task's frame times by lerp / slerp between the bracketing samples, which handles video times that are
 not on the task grid. Context, keyframes and frames outside the gaps are copied from the input.
@@ -40,8 +45,8 @@ from ..rig.rotations import (axis_angle_to_quat, quat_conjugate, quat_mul, quat_
                              quat_to_rot6d, rot6d_to_quat, slerp)
 from ..rig.skeleton import Motion
 from ..task import Task
-from .objective import (MimicConfig, cyclic_lr, free_axes, free_term, image_term, joint_scale, joint_term, root_term,
-                        rotation_term)
+from .objective import (MimicConfig, cyclic_lr, free_axes, free_term, image_term, joint_scale, joint_term,
+                        pose_residual, root_term, rotation_term)
 
 Tensor = torch.Tensor
 
@@ -141,6 +146,7 @@ class _Batch:
     frames: Optional[Tensor]  # [B,H,W,3] video frames (image term)
     scale: Tensor         # [B] pixel -> reference pixel factor of the frame's gap
     q_ref: Optional[Tensor] = None  # [B,J,4] keyframe slerp at the frame's time (free-DOF prior)
+    context: bool = False  # q_ref is a retrieved context pose: the w_context term applies
 
 
 class _FrameAdam:
@@ -209,6 +215,7 @@ class _Problem:
         self.rotate = not task.character.objects
         kind, child = free_axes(sk.parents, sk.offsets, sk.rest_scales)
         self.free_kind = torch.as_tensor(kind)
+        self.nonroot = torch.as_tensor(np.asarray(sk.parents) >= 0)
         self.free_child = torch.as_tensor(np.where(child >= 0, child, 0))
         self.root_onehot = torch.zeros(sk.num_joints, len(self.roots), dtype=dtype)
         for i, r in enumerate(self.roots):
@@ -244,6 +251,8 @@ class _Problem:
             total = total + cfg.w_rot * rotation_term(q, b.q_init)
         if self.rotate and cfg.w_free and b.q_ref is not None:
             total = total + cfg.w_free * free_term(q, b.q_ref, self.bone_axes(b.translations), self.free_kind)
+        if self.rotate and cfg.w_context and b.context:
+            total = total + cfg.w_context * (pose_residual(q, b.q_ref, self.nonroot) ** 2).sum(-1).mean(-1)
         if cfg.w_joint:
             xy, depth = self.camera.project(self.keypoints(q, tr))
             total = total + cfg.w_joint * joint_term(xy.to(self.dtype), depth.to(self.dtype), b.targets, self.h,
@@ -422,6 +431,85 @@ def _init_from(c: dict, src: int, pos: int, roots: list[int], mode: str) -> tupl
     return quat_normalize(qi), r + (c["ir"][pos] - c["ir"][src])
 
 
+def _solve_pass(prob: "_Problem", curves: list[dict], targets: Tensor, frames_t: Optional[Tensor],
+                renderer: Optional[Renderer], cfg: MimicConfig, J: int, roots: list[int], markers: Markers, dtype,
+                n_steps: int, offset: int, total: int, progress: Optional[ProgressFn],
+                cancel: Optional[CancelFn], context: bool = False) -> None:
+    """One sweep of every gap from both keyframes inwards; writes the optimised samples into curves.
+    context: the curves' references are retrieved context poses (the w_context term applies)."""
+    for k in range(n_steps):
+        rows = []  # (curve, sample position in the curve, side)
+        for c in curves:
+            if k >= len(c["steps"]):
+                continue
+            for i, side in c["steps"][k]:
+                rows.append((c, i + 1, side))
+        q0, r0, ri, tr, tg, fr, sc, qref = [], [], [], [], [], [], [], []
+        for c, pos, side in rows:
+            if side == 0:
+                src = c["left"]
+            elif side == 1:
+                src = c["right"]
+            else:
+                src = None
+            if src is not None:
+                qi, rt = _init_from(c, src, pos, roots, cfg.init)
+            else:
+                w = cfg.middle_slerp
+                ql, rl = _init_from(c, c["left"], pos, roots, cfg.init)
+                qr, rr = _init_from(c, c["right"], pos, roots, cfg.init)
+                qi, rt = slerp(ql, qr, w), (1 - w) * rl + w * rr
+            q0.append(qi)
+            r0.append(rt)
+            ri.append(c["interp"][pos - 1])
+            qref.append(c["qref"][pos])
+            tr.append(c["t"][pos])
+            sc.append(c["scale"])
+            vi = int(c["idx"][pos - 1])
+            tgt = targets[vi] if cfg.w_joint else torch.zeros(J + markers.count, 3, dtype=dtype)
+            if c["idepth"] is not None:
+                dz = c["idepth"][pos - 1]
+                if cfg.depth_source == "mean":  # two noisy depth reads with different failure modes
+                    dz = 0.5 * (dz + tgt[:, 2])
+                tgt = torch.cat([tgt[:, :2], dz[:, None]], -1)
+            tg.append(tgt)
+            if frames_t is not None and renderer is not None:
+                fr.append(frames_t[vi])
+        batch = _Batch(torch.stack(q0), torch.stack(r0), torch.stack(ri), torch.stack(tr), torch.stack(tg),
+                       torch.stack(fr).to(dtype) if fr else None, torch.tensor(sc, dtype=dtype), torch.stack(qref),
+                       context=context)
+        q_opt, root_opt = _optimise_batch(prob, batch, f"step {k + 1}/{n_steps}", cancel)
+        for j, (c, pos, side) in enumerate(rows):
+            c["q"][pos] = q_opt[j]
+            c["t"][pos, roots] = root_opt[j]
+        for c in curves:  # advance each side's frontier after the whole step
+            if k < len(c["steps"]):
+                for i, side in c["steps"][k]:
+                    if side == 0:
+                        c["left"] = max(c["left"], i + 1)
+                    elif side == 1:
+                        c["right"] = min(c["right"], i + 1)
+        report(progress, offset + k + 1, total)
+
+
+def _reset_curves(curves: list[dict]) -> None:
+    """Back to the state before the first step: frontiers at the keyframes (interior samples are
+    overwritten as the sweep reaches them)."""
+    for c in curves:
+        c["left"], c["right"] = 0, len(c["idx"]) + 1
+
+
+def _context_references(task: Task, prob: "_Problem", curves: list[dict], k: int) -> None:
+    """Replace each interior sample's free-DOF reference by the blend of the known frames nearest its
+    first-pass fit in observable pose (mimic/context_prior.py)."""
+    from .context_prior import retrieve_reference
+
+    pool = torch.tensor(task.motion.rotations[task.known_frames], dtype=prob.dtype)
+    for c in curves:
+        axes = prob.bone_axes(c["t"][:1])[0]
+        c["qref"][1:-1] = retrieve_reference(c["q"][1:-1], pool, axes, prob.free_kind, prob.parents, k)
+
+
 # --- entry point ----------------------------------------------------------------------------------
 
 def mimic_samples(
@@ -479,63 +567,19 @@ def mimic_samples(
             with torch.no_grad():
                 idepth = camera.project(prob.keypoints(iq[1:-1], t[1:-1]))[1].to(dtype)
         curves.append(dict(a=a, b=b, idx=idx, q=q, t=t, interp=t[1:-1, roots].clone(), scale=scale, iq=iq,
+                           qref=iq.clone(),
                            idepth=idepth,
                            ir=t[:, roots].clone(),
                            steps=gap_schedule(n, cfg.frames_per_step), left=0, right=n + 1))
     n_steps = max(len(c["steps"]) for c in curves)
-    report(progress, 0, n_steps)
-    for k in range(n_steps):
-        rows = []  # (curve, sample position in the curve, side)
-        for c in curves:
-            if k >= len(c["steps"]):
-                continue
-            for i, side in c["steps"][k]:
-                rows.append((c, i + 1, side))
-        q0, r0, ri, tr, tg, fr, sc, qref = [], [], [], [], [], [], [], []
-        for c, pos, side in rows:
-            if side == 0:
-                src = c["left"]
-            elif side == 1:
-                src = c["right"]
-            else:
-                src = None
-            if src is not None:
-                qi, rt = _init_from(c, src, pos, roots, cfg.init)
-            else:
-                w = cfg.middle_slerp
-                ql, rl = _init_from(c, c["left"], pos, roots, cfg.init)
-                qr, rr = _init_from(c, c["right"], pos, roots, cfg.init)
-                qi, rt = slerp(ql, qr, w), (1 - w) * rl + w * rr
-            q0.append(qi)
-            r0.append(rt)
-            ri.append(c["interp"][pos - 1])
-            qref.append(c["iq"][pos])
-            tr.append(c["t"][pos])
-            sc.append(c["scale"])
-            vi = int(c["idx"][pos - 1])
-            tgt = targets[vi] if cfg.w_joint else torch.zeros(J + markers.count, 3, dtype=dtype)
-            if c["idepth"] is not None:
-                dz = c["idepth"][pos - 1]
-                if cfg.depth_source == "mean":  # two noisy depth reads with different failure modes
-                    dz = 0.5 * (dz + tgt[:, 2])
-                tgt = torch.cat([tgt[:, :2], dz[:, None]], -1)
-            tg.append(tgt)
-            if frames_t is not None and renderer is not None:
-                fr.append(frames_t[vi])
-        batch = _Batch(torch.stack(q0), torch.stack(r0), torch.stack(ri), torch.stack(tr), torch.stack(tg),
-                       torch.stack(fr).to(dtype) if fr else None, torch.tensor(sc, dtype=dtype), torch.stack(qref))
-        q_opt, root_opt = _optimise_batch(prob, batch, f"step {k + 1}/{n_steps}", cancel)
-        for j, (c, pos, side) in enumerate(rows):
-            c["q"][pos] = q_opt[j]
-            c["t"][pos, roots] = root_opt[j]
-        for c in curves:  # advance each side's frontier after the whole step
-            if k < len(c["steps"]):
-                for i, side in c["steps"][k]:
-                    if side == 0:
-                        c["left"] = max(c["left"], i + 1)
-                    elif side == 1:
-                        c["right"] = min(c["right"], i + 1)
-        report(progress, k + 1, n_steps)
+    passes = 2 if cfg.free_reference == "context" and prob.rotate and (cfg.w_free or cfg.w_context) else 1
+    report(progress, 0, passes * n_steps)
+    for p in range(passes):
+        if p == 1:  # second pass: unobservable parts follow the context frames nearest the first fit
+            _reset_curves(curves)
+            _context_references(task, prob, curves, cfg.context_neighbours)
+        _solve_pass(prob, curves, targets, frames_t, renderer, cfg, J, roots, markers, dtype, n_steps,
+                    p * n_steps, passes * n_steps, progress, cancel, context=p == 1)
     out = []
     for c in curves:
         ts = np.concatenate([[c["a"] / task.fps], times[c["idx"]], [c["b"] / task.fps]])
