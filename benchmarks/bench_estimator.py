@@ -110,7 +110,7 @@ def run_character(name: str, args) -> dict:
                                  jitter=args.jitter, shift_px=args.shift,
                                  depth_weight=args.depth_weight, pair_span=args.pair_span,
                                  blend_extrapolate=args.extrapolate, depth_lr_mult=args.depth_lr,
-                                 bone_markers=args.markers)
+                                 bone_markers=args.markers, crop_margin=args.crop_margin or None)
     markers = character_markers(task.character, args.markers)
     n_markers = markers.count
     cfg = EstimatorConfig.tiny(task.character.num_joints + n_markers, hw)
@@ -138,7 +138,7 @@ def run_character(name: str, args) -> dict:
         out[k] = scores(v, truth, hw[0])
     nj = task.character.num_joints
     for k, imgs in inputs.items():
-        pred = handle.estimate(imgs)
+        pred = handle.estimate(imgs, view=front)
         out["estimator_" + k] = scores(pred[:, :nj], truth, hw[0])
         if n_markers and k == "clean":
             mt = marker_targets(task.character, task.motion, list(frames), [cam], markers)[0]
@@ -173,6 +173,8 @@ def main() -> None:
     ap.add_argument("--extrapolate", type=float, default=d.blend_extrapolate)
     ap.add_argument("--depth-lr", type=float, default=d.depth_lr_mult, help="depth MLP lr multiplier")
     ap.add_argument("--depth-code", default="", help="index | onehot (default: the tiny config's)")
+    ap.add_argument("--crop-margin", type=float, default=d.crop_margin or 0.0,
+                    help="read character-centred crops, box = margin x the character's extent (0 = off)")
     ap.add_argument("--vit", action="store_true", help="keep the tiny random ViT branches (default: CNN only)")
     ap.add_argument("--cnn", default="", help="CNN branch widths, e.g. 16,32,64")
     ap.add_argument("--markers", type=float, default=d.bone_markers,

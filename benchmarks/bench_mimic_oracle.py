@@ -37,7 +37,7 @@ from bench_estimator import load_task  # noqa: E402
 from anymole_core.baselines import interpolate  # noqa: E402
 from anymole_core.estimator.head import EstimatorConfig  # noqa: E402
 from anymole_core.estimator.scene import (EstimatorHandle, EstimatorSettings, marker_targets,  # noqa: E402
-                                          train_scene_estimator)
+                                          scene_backgrounds, train_scene_estimator)
 from anymole_core.estimator.train import load_head, save_head  # noqa: E402
 from anymole_core.metrics import evaluate_motion  # noqa: E402
 from anymole_core.mimic.objective import MimicConfig  # noqa: E402
@@ -70,6 +70,8 @@ def estimator_for(name: str, task, renders, args, markers) -> tuple[EstimatorHan
         if model.cfg.num_joints != nk:
             raise SystemExit(f"{path}: {model.cfg.num_joints} keypoints, expected {nk} (--markers must match)")
         base["markers"] = markers
+        if args.crop_margin:
+            base.update(crop_margin=args.crop_margin, backgrounds=scene_backgrounds(task, renders))
         return EstimatorHandle(model, **base), {"source": str(path), "train_s": 0.0}
     cfg = EstimatorConfig.tiny(nk, (renders.height, renders.width))
     if not args.vit:
@@ -77,7 +79,8 @@ def estimator_for(name: str, task, renders, args, markers) -> tuple[EstimatorHan
     # the measured tiny settings (pose coverage, depth rate), with the flags' steps / lr / poses
     settings = dataclasses.replace(EstimatorSettings.tiny(), steps=args.estimator_steps, lr=args.estimator_lr,
                                    synthetic_poses=args.synthetic,
-                                   bone_markers=args.marker_ratio if markers.count else 0.0)
+                                   bone_markers=args.marker_ratio if markers.count else 0.0,
+                                   crop_margin=args.crop_margin or None)
     load0 = os.getloadavg()
     t0 = time.time()
     handle = train_scene_estimator(task, renders, cfg, settings)
@@ -125,7 +128,7 @@ def run_character(name: str, args, sink) -> dict:
     else:
         handle, out["estimator"] = estimator_for(name, task, renders, args, markers)
         t0 = time.time()
-        targets = handle.estimate(video).double()
+        targets = handle.estimate(video, view=front).double()
         out["estimator"]["video_s"] = round(time.time() - t0, 2)
         err = (targets[:, :truth.shape[1], :2] - truth[..., :2]).norm(dim=-1)
         out["estimator"]["video_mean_px"] = round(float(err.mean()), 3)
@@ -157,8 +160,9 @@ def run_character(name: str, args, sink) -> dict:
         m = mimic_motion(task, video, times, cam, targets=targets, renderer=rend, config=cfg, markers=markers)
         res = scores(task, m)
         res["seconds"] = round(time.time() - t0, 1)
-        res["config"] = {k: getattr(cfg, k) for k in ("optimizer", "lm_iterations", "iterations", "w_rot", "w_free",
-                                                      "smooth_sigma", "joint_robust", "depth_source", "w_image")}
+        res["config"] = {k: getattr(cfg, k) for k in ("optimizer", "lm_iterations", "iterations", "w_rot", "w_root",
+                                                      "w_free", "smooth_sigma", "joint_robust", "depth_source",
+                                                      "w_image", "free_reference", "w_context")}
         res["loadavg_before"] = [round(x, 2) for x in load0]
         res["l2p_ratio"] = res["l2p_joint"] / max(out["interpolation"]["l2p_joint"], 1e-12)
         res["l2q_ratio"] = res["l2q_joint"] / max(out["interpolation"]["l2q_joint"], 1e-12)
@@ -205,6 +209,8 @@ def main() -> None:
     ap.add_argument("--estimator-steps", type=int, default=d.steps)
     ap.add_argument("--estimator-lr", type=float, default=d.lr)
     ap.add_argument("--synthetic", type=int, default=d.synthetic_poses)
+    ap.add_argument("--crop-margin", type=float, default=d.crop_margin or 0.0,
+                    help="estimator reads character-centred crops, box = margin x the character's extent (0 = off)")
     ap.add_argument("--vit", action="store_true", help="keep the tiny random ViT branches (default: CNN only)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/bench_mimic_oracle.json"))

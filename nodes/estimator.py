@@ -43,7 +43,11 @@ def draw_joints(images, joints_px, colour=(1.0, 0.1, 0.1)):
               Float("bone_markers", 0.0, min=0.0, max=2.0, step=0.05,
                     tooltip="> 0: also learn points beside the bones (this fraction of a bone's length away), "
                             "so MotionMimic can see each bone's twist and the leaf joints' rotation; 0 = joints "
-                            "only (the paper)")],
+                            "only (the paper)"),
+              Float("crop_margin", 0.0, min=0.0, max=4.0, step=0.05,
+                    tooltip="> 0: read each frame in a crop around the character (found against the empty "
+                            "scene), this many times its extent, so a small or travelling character is seen "
+                            "large; 0 = whole frames (the paper)")],
       outputs=[Out(ANYMOLE_ESTIMATOR, "estimator"), Out(IMAGE, "preview"), Out(STRING, "report")])
 class TrainSceneEstimator:
     """Train the joint estimator on the render set (context + keyframes, keyframes weighted); cached by input hash."""
@@ -64,7 +68,7 @@ class TrainSceneEstimator:
         return True
 
     def run(self, task, renders, backbones, steps, batch, lr, keyframe_weight, exclude_back, synthetic_poses, jitter,
-            seed, bone_markers=0.0):
+            seed, bone_markers=0.0, crop_margin=0.0):
         import dataclasses
 
         from anymole_core.estimator.head import EstimatorConfig
@@ -88,7 +92,7 @@ class TrainSceneEstimator:
         base = EstimatorSettings.full() if backbones == FULL else EstimatorSettings.tiny()
         st = dataclasses.replace(base, steps=steps, batch=batch, lr=lr, keyframe_weight=keyframe_weight,
                                  exclude_back=exclude_back, synthetic_poses=synthetic_poses, jitter=jitter,
-                                 seed=seed, bone_markers=bone_markers)
+                                 seed=seed, bone_markers=bone_markers, crop_margin=crop_margin or None)
         prog = _comfy.progress_callback(steps, "estimator")
         est = train_scene_estimator(task, renders, cfg, st, backbone_dir=bdir, cache=stage_cache(),
                                     device=_comfy.get_torch_device(), progress=prog, cancel=_comfy.cancel_callback())

@@ -24,6 +24,7 @@ from ..rig.fk import motion_fk
 from ..rig.markers import Markers, character_markers, keypoints
 from ..rig.rotations import quat_mul, quat_normalize, axis_angle_to_quat, slerp
 from ..rig.skeleton import Motion
+from .crop import boxes_from_masks, crop_images, foreground_mask, from_crop
 from .head import EstimatorConfig, JointEstimator, build_estimator
 from .train import train_estimator
 
@@ -45,6 +46,7 @@ class EstimatorSettings:
     depth_weight: float = 1.0            # scale of the depth coordinate in the loss (1 = the paper)
     depth_lr_mult: float = 1.0           # depth MLP learning rate = lr * depth_lr_mult
     bone_markers: float = 0.0            # > 0: also predict bone markers at this ratio of the bone length
+    crop_margin: Optional[float] = None  # read character-centred crops (estimator/crop.py): box = margin x extent
 
     @staticmethod
     def full() -> "EstimatorSettings":
@@ -79,6 +81,8 @@ class EstimatorHandle:
     key: str = ""
     info: dict = field(default_factory=dict)
     markers: Markers = field(default_factory=Markers.none)
+    crop_margin: Optional[float] = None  # set: images are read in character-centred crops
+    backgrounds: Optional[torch.Tensor] = None  # [V,H,W,3] each view's scene without the character
 
     @property
     def num_keypoints(self) -> int:
@@ -88,13 +92,14 @@ class EstimatorHandle:
     def num_joints(self) -> int:
         return self.model.cfg.num_joints - self.markers.count
 
-    def estimate_joints(self, images: torch.Tensor, batch: int = 16) -> torch.Tensor:
+    def estimate_joints(self, images: torch.Tensor, batch: int = 16, view: int = 0) -> torch.Tensor:
         """Like `estimate`, the J joints only (no markers)."""
-        return self.estimate(images, batch)[:, :self.num_joints]
+        return self.estimate(images, batch, view)[:, :self.num_joints]
 
-    def estimate(self, images: torch.Tensor, batch: int = 16) -> torch.Tensor:
+    def estimate(self, images: torch.Tensor, batch: int = 16, view: int = 0) -> torch.Tensor:
         """IMAGE [N,H,W,3] (any size: resized to the training resolution, outputs in its pixels) ->
-        [N,J+M,3] (x_px, y_px, ndc_depth), M = 0 without markers."""
+        [N,J+M,3] (x_px, y_px, ndc_depth), M = 0 without markers. view: the camera the frames were
+        taken from (its background locates the character when the estimator reads crops)."""
         if images.ndim != 4 or images.shape[-1] != 3:
             raise AnymoleError(f"the estimator takes IMAGE batches [N,H,W,3], got {tuple(images.shape)}")
         if images.shape[0] == 0:
@@ -104,7 +109,22 @@ class EstimatorHandle:
         if tuple(x.shape[1:3]) != (h, w):
             x = F.interpolate(x.permute(0, 3, 1, 2), size=(h, w), mode="bilinear", align_corners=False,
                               antialias=True).permute(0, 2, 3, 1)
-        return self.model.predict(x.clamp(0, 1), batch=batch)
+        x = x.clamp(0, 1)
+        if not self.crop_margin:
+            return self.model.predict(x, batch=batch)
+        boxes = self.crop_boxes(x, view)
+        out = self.model.predict(crop_images(x, boxes, (h, w)), batch=batch)
+        out[..., :2] = from_crop(out[..., :2], boxes, (h, w))
+        return out
+
+    def crop_boxes(self, images: torch.Tensor, view: int = 0) -> torch.Tensor:
+        """[N,4] the character's box in each frame of `view` (what differs from that view's background)."""
+        if self.backgrounds is None:
+            raise AnymoleError("this estimator reads character crops but has no background images; "
+                               "retrain it with TrainSceneEstimator")
+        if not 0 <= view < len(self.backgrounds):
+            raise AnymoleError(f"view {view} out of range: the estimator knows {len(self.backgrounds)} views")
+        return boxes_from_masks(foreground_mask(images, self.backgrounds[view]), self.render_hw, self.crop_margin)
 
 
 def training_views(view_names: Sequence[str], exclude_back: bool) -> list[int]:
@@ -166,6 +186,12 @@ def marker_targets(character, motion: Motion, frames: Sequence[int], cameras, ma
     return torch.cat([xy, d[..., None]], -1).float()
 
 
+def scene_backgrounds(task, renders) -> torch.Tensor:
+    """[V,H,W,3] every view of the render set's scene without the character (floor, light, white)."""
+    out = renders.render_motion(task.character, task.motion, [int(renders.frames[0])])
+    return torch.as_tensor(out["background"], dtype=torch.float32)
+
+
 def estimator_key(renders, cfg: EstimatorConfig, settings: EstimatorSettings, fingerprint: str) -> str:
     return hash_inputs("estimator", renders.images, renders.joints_px, renders.joints_ndc_depth, cfg.to_dict(),
                        asdict(settings), fingerprint)
@@ -192,6 +218,8 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
     views = training_views(renders.view_names, settings.exclude_back)
     base = dict(cameras=tuple(renders.cameras), view_names=tuple(renders.view_names), render_hw=(h, w), key=key,
                 markers=markers)
+    if settings.crop_margin:
+        base.update(crop_margin=float(settings.crop_margin), backgrounds=scene_backgrounds(task, renders))
     if cache is not None:
         hit = cache.load("estimator", key)
         if hit is not None:
@@ -218,11 +246,18 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
         targets = torch.cat([targets, st])
         weights = torch.cat([weights, torch.ones(len(si))])
     check(cancel)
+    boxes = None
+    if settings.crop_margin:
+        bg = base["backgrounds"][views]  # training images are view-major: renders, then synthetic poses
+        per_view = [renders.images.shape[1]] + ([settings.synthetic_poses] if settings.synthetic_poses > 0 else [])
+        bgs = torch.cat([bg.repeat_interleave(k, 0) for k in per_view])
+        boxes = torch.cat([boxes_from_masks(foreground_mask(images[i:i + 256], bgs[i:i + 256]), (h, w),
+                                            settings.crop_margin) for i in range(0, len(images), 256)])
     model, losses = train_estimator(model, images.to(device), targets.to(device), weights.to(device),
                                     steps=settings.steps, batch=settings.batch, lr=settings.lr,
                                     shift_px=settings.shift_px, jitter=settings.jitter, seed=settings.seed,
                                     depth_weight=settings.depth_weight, depth_lr_mult=settings.depth_lr_mult,
-                                    progress=progress, cancel=cancel)
+                                    boxes=boxes, progress=progress, cancel=cancel)
     if not np.isfinite(losses[-1]):
         from ..errors import OptimisationError
 

@@ -23,6 +23,7 @@ from safetensors.torch import save_file
 from anymole_core.errors import AnymoleError, FormatError, OptimisationError
 from anymole_core.fileio import atomic_path
 from anymole_core.estimator.head import EstimatorConfig, JointEstimator, grid_centres
+from anymole_core.estimator.crop import crop_images, jitter_boxes, to_crop
 from anymole_core.progress import CancelFn, ProgressFn, check, report
 
 
@@ -135,6 +136,8 @@ def train_estimator(
     depth_weight: float = 1.0,
     depth_lr_mult: float = 1.0,
     seed: int = 0,
+    boxes: Optional[torch.Tensor] = None,
+    box_jitter: tuple[float, float] = (0.15, 0.08),
     progress: Optional[ProgressFn] = None,
     cancel: Optional[CancelFn] = None,
 ) -> tuple[JointEstimator, list[float]]:
@@ -147,6 +150,9 @@ def train_estimator(
     from-scratch CNN branch (tiny CPU config: it converges much faster) and 0 otherwise (paper loss).
     depth_lr_mult scales the depth MLP's learning rate (it sees a weak signal and few steps on the CPU).
     Before training, the head's depth_mean/depth_std are set from the targets' depth.
+    boxes [N,4] (cx, cy, bw, bh): train on character-centred crops (estimator/crop.py) instead of whole
+    images; each batch jitters its boxes (box_jitter = (log-scale, centre shift as a fraction of the
+    box)), which replaces the pixel shifts.
     Returns the model (left in eval mode) and the per-step loss.
     """
     cfg = model.cfg
@@ -158,8 +164,12 @@ def train_estimator(
     if n == 0 or steps < 1:
         raise AnymoleError("training needs at least one image and one step")
     weights = torch.ones(n) if weights is None else weights.reshape(n).float()
+    if boxes is not None and tuple(boxes.shape) != (n, 4):
+        raise AnymoleError(f"boxes {tuple(boxes.shape)} do not match {n} images x 4")
     if shift_px is None:
         shift_px = int(round(30 * h / 320))
+    if boxes is not None:
+        shift_px = 0
     if heatmap_weight is None:
         heatmap_weight = 10.0 if cfg.cnn_branch else 0.0
     dev = next(p for p in model.parameters() if p.requires_grad).device
@@ -174,7 +184,7 @@ def train_estimator(
     opt = torch.optim.Adam(groups, lr=lr)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=[lr, lr * depth_lr_mult], total_steps=steps,
                                                 pct_start=pct_start)
-    augment = shift_px > 0 or jitter > 0
+    augment = shift_px > 0 or jitter > 0 or boxes is not None
     cache = None
     if not augment and model.branch_names:
         chunks = []
@@ -195,6 +205,11 @@ def train_estimator(
         pos += bsz
         x, t, wt = images[idx], targets[idx], weights[idx]
         if augment:
+            if boxes is not None:
+                jb = jitter_boxes(boxes[idx], box_jitter[0], box_jitter[1], gen)
+                x = crop_images(x, jb, (h, w))
+                t = t.clone()
+                t[..., :2] = to_crop(t[..., :2], jb, (h, w))
             x, t = shift_batch(x, t, shift_px, gen)
             x = colour_jitter(x, jitter, gen)
         x, t, wt = x.to(dev), t.to(dev), wt.to(dev)

@@ -136,7 +136,8 @@ def render_frames(character: Character, motion: Motion, frames: Sequence[int], c
     size: (height, width); default the cameras' size (cameras are resized to it otherwise).
     floor: a Floor, True (a floor under the rendered frames) or False/None (white background only).
     Returns dict(images uint8 [V,F,H,W,3], masks bool [V,F,H,W] (pixel centre covered by the character),
-    joints [F,J,3] world, floor, centre, lighting, cameras).
+    joints [F,J,3] world, floor, centre, lighting, cameras, background float [V,H,W,3] 0..1: the scene
+    without the character, what a frame's character mask is measured against).
     """
     if not cameras:
         raise AnymoleError("no cameras given")
@@ -253,5 +254,7 @@ def render_frames(character: Character, motion: Motion, frames: Sequence[int], c
                 images[vi, fi] = np.clip(out + 0.5, 0.0, 255.0).astype(np.uint8)
         scene.remove_node(mesh_node)
         report(progress, fi + 1, F)
+    background = np.full((V, h, w, 3), 255.0, np.float32) if floor_img is None else floor_img
     return {"images": images, "masks": masks, "joints": joints.numpy(), "floor": floor,
-            "centre": centre, "lighting": lighting, "cameras": list(cameras)}
+            "centre": centre, "lighting": lighting, "cameras": list(cameras),
+            "background": np.clip(background, 0.0, 255.0) / 255.0}
