@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from . import _comfy
 from ._base import (ANYMOLE_ESTIMATOR, ANYMOLE_MOTION, ANYMOLE_RENDERS, ANYMOLE_TASK, ANYMOLE_VIDEO, IMAGE,
-                    Combo, Float, Int, Out, Socket, node)
+                    Bool, Combo, Float, Int, Out, Socket, node)
 
 
 def _resize_video(video, renders):
@@ -58,14 +58,20 @@ def render_front(character, motion, renders, frames):
                             "nearest each frame's first fit (a second sweep; gait cycles)"),
               Float("w_context", 0.0, min=0.0, max=1e12,
                     tooltip="with free_reference=context: weight of a pull of every joint rotation towards the "
-                            "retrieved context pose (0 = only the unseen parts)")],
+                            "retrieved context pose (0 = only the unseen parts)"),
+              Float("w_depth", 1.0, min=0.0, max=100.0, step=0.05,
+                    tooltip="weight of the estimated depth inside the joint term (1 = the paper; the tiny CPU "
+                            "estimator's depth is noisier than its 2D joints: 0.3 measured best)"),
+              Bool("root_from_context", False,
+                   tooltip="scale w_root by how straight the root moves in the context: full weight for a root "
+                           "that travels in straight lines, much less for one that bobs")],
       outputs=[Out(ANYMOLE_MOTION, "motion"), Out(IMAGE, "preview")])
 class MotionMimic:
     """Optimise root and joint rotations frame by frame from both keyframes inwards to match the video."""
 
     def run(self, task, video, estimator, renders, iterations, frames_per_step, w_joint, w_image, w_root, w_rot,
             w_free, joint_robust, depth_source, smooth_sigma, parameterisation, optimizer="adam", lm_iterations=30,
-            free_reference="slerp", w_context=0.0):
+            free_reference="slerp", w_context=0.0, w_depth=1.0, root_from_context=False):
         import torch
 
         from anymole_core.mimic.objective import MimicConfig
@@ -76,7 +82,8 @@ class MotionMimic:
                           joint_robust=joint_robust or None, depth_source=depth_source, iterations=iterations,
                           frames_per_step=frames_per_step, smooth_sigma=smooth_sigma,
                           parameterisation=parameterisation, optimizer=optimizer, lm_iterations=lm_iterations,
-                          free_reference=free_reference, w_context=w_context)
+                          free_reference=free_reference, w_context=w_context, w_depth=w_depth,
+                          root_from_context=bool(root_from_context))
         frames = _resize_video(video, renders)
         gen = video.generated_mask()
         times = video.times[gen]

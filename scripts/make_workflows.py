@@ -56,6 +56,14 @@ TINY = dict(
     note="SMOKE CONFIGURATION: tiny random video model and estimator backbone, few steps - it shows the pipeline "
          "runs end to end on a CPU, not the paper's quality")
 
+# the oracle (renders of the true motion as the video) with the lifting settings measured on it
+# (benchmarks/bench_mimic_oracle.py): character crops in the estimator, MimicConfig.tiny_estimator()
+ORACLE = dict(
+    TINY, estimator=dict(TINY["estimator"], crop_margin=1.25),
+    mimic=dict(TINY["mimic"], optimizer="lm", w_root=7e5, w_rot=3e3, w_depth=0.3, free_reference="context",
+               w_context=1e4, root_from_context=True),
+    note="oracle: the video is renders of the true motion; measures the 3D lifting (estimator + mimic) alone")
+
 
 def pipeline(p: dict, oracle: bool = False, balls: bool = False) -> tuple[list, list, dict]:
     """The AnyMoLe graph; `oracle` replaces the generated video by renders of the true motion."""
@@ -116,8 +124,7 @@ WORKFLOWS = {
     "baseline_compare": baseline_compare,
     "anymole_full": lambda: pipeline(FULL),
     "anymole_cpu_tiny": lambda: pipeline(TINY),
-    "anymole_oracle": lambda: pipeline(dict(TINY, note="oracle: the video is renders of the true motion; measures "
-                                                       "the 3D lifting (estimator + mimic) alone"), oracle=True),
+    "anymole_oracle": lambda: pipeline(ORACLE, oracle=True),
     "two_balls": two_balls,
 }
 

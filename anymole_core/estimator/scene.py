@@ -47,6 +47,7 @@ class EstimatorSettings:
     depth_lr_mult: float = 1.0           # depth MLP learning rate = lr * depth_lr_mult
     bone_markers: float = 0.0            # > 0: also predict bone markers at this ratio of the bone length
     crop_margin: Optional[float] = None  # read character-centred crops (estimator/crop.py): box = margin x extent
+    crop_max_fraction: float = 0.6       # ... unless the median box is at least this fraction of the frame
 
     @staticmethod
     def full() -> "EstimatorSettings":
@@ -224,6 +225,8 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
         hit = cache.load("estimator", key)
         if hit is not None:
             tensors, meta = hit
+            if not meta.get("crop", True):  # trained on whole frames (the character fills the frame)
+                base.update(crop_margin=None, backgrounds=None)
             model.load_state_dict({**model.state_dict(), **{k: v.to(device) for k, v in tensors.items()}}, strict=True)
             report(progress, settings.steps, settings.steps)
             return EstimatorHandle(model.eval(), info={"cached": True, "losses": meta.get("losses", [])[-1:]}, **base)
@@ -253,6 +256,10 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
         bgs = torch.cat([bg.repeat_interleave(k, 0) for k in per_view])
         boxes = torch.cat([boxes_from_masks(foreground_mask(images[i:i + 256], bgs[i:i + 256]), (h, w),
                                             settings.crop_margin) for i in range(0, len(images), 256)])
+        frac = float(boxes[:, 2].median()) / w
+        if frac >= settings.crop_max_fraction:  # the character already fills the frame: whole frames
+            boxes = None
+            base.update(crop_margin=None, backgrounds=None)
     model, losses = train_estimator(model, images.to(device), targets.to(device), weights.to(device),
                                     steps=settings.steps, batch=settings.batch, lr=settings.lr,
                                     shift_px=settings.shift_px, jitter=settings.jitter, seed=settings.seed,
@@ -265,5 +272,6 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
                                 f"(now {settings.lr})")
     if cache is not None:
         cache.save("estimator", key, model.head_state_dict(), {"losses": [float(x) for x in losses[-50:]],
-                                                               "config": cfg.to_dict()})
+                                                               "config": cfg.to_dict(),
+                                                               "crop": bool(base.get("crop_margin"))})
     return EstimatorHandle(model.eval(), info={"cached": False, "losses": losses, "num_images": len(images)}, **base)

@@ -96,6 +96,8 @@ class MimicConfig:
     free_reference: str = "slerp"  # or "context": known frames nearest the first-pass fit (two passes)
     context_neighbours: int = 4
     w_context: float = 0.0  # second pass only: every non-root rotation towards the retrieved pose
+    root_from_context: bool = False  # scale w_root by how straight the context's root moves (root_weight_scale)
+    root_sigma0: float = 0.003  # body sizes: deviations below this count as straight
     estimator_batch: int = 8
 
     def __post_init__(self) -> None:
@@ -131,6 +133,17 @@ class MimicConfig:
         middle frame slerp 0.3."""
         return MimicConfig(lr_max=2e-3, init="neighbour", parameterisation="quaternion", middle_slerp=0.3,
                            w_free=0.0, joint_robust=None, optimizer="adam", depth_source="estimator")
+
+    @staticmethod
+    def tiny_estimator() -> "MimicConfig":
+        """For the tiny CPU estimator's targets (about 1-1.5 px of error at 128x208): Levenberg-Marquardt,
+        the context reference with every rotation pulled towards the retrieved pose (w_context 1e4), a
+        100x heavier root term (w_root 7e5: the estimator's errors otherwise drag the whole body off the
+        keyframe line), a 10x lighter rotation term (w_rot 3e3: the paper's 3e4 lags on a snake's
+        travelling wave) and the estimator's noisier depth at 0.3. Measured on the oracle benchmark
+        (benchmarks/bench_mimic_oracle.py, run "v5_crop_s800", variant "B")."""
+        return MimicConfig(optimizer="lm", w_root=7e5, w_rot=3e3, w_depth=0.3, free_reference="context",
+                           w_context=1e4, root_from_context=True)
 
     @staticmethod
     def tiny() -> "MimicConfig":
@@ -240,6 +253,25 @@ def pose_residual(q: Tensor, q_ref: Tensor, nonroot: Tensor) -> Tensor:
 def free_term(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor) -> Tensor:
     """Per-frame [B] prior on the unobservable rotation parts: mean over joints of |free_residual|^2."""
     return (free_residual(q, q_ref, axes, kind) ** 2).sum(-1).mean(-1)
+
+
+def root_weight_scale(roots, n_context: int, window: int, size: float, sigma0: float) -> float:
+    """1 / (1 + s^2 / sigma0^2), s = RMS deviation (in body sizes) of the context's root positions
+    (roots [F,R,3], frames 0..n_context-1) from the chord of every `window`-frame stretch: the root
+    term keeps its weight for a root that moves in straight lines in the context (a snake, a walk
+    cycle in place) and relaxes for one that bobs (a spider's body, a bird's flaps), as a Gaussian
+    prior on the root's deviation from the keyframe line would."""
+    import numpy as np
+
+    r = np.asarray(roots, np.float64)[:n_context]
+    window = int(min(max(window, 2), len(r) - 1))
+    if window < 2 or len(r) < 3:
+        return 1.0
+    t = np.linspace(0.0, 1.0, window + 1)[:, None, None]
+    dev = [((r[a:a + window + 1] - ((1 - t) * r[a] + t * r[a + window])) / max(size, 1e-12)) ** 2
+           for a in range(len(r) - window)]
+    s2 = float(np.mean(np.concatenate(dev)))
+    return 1.0 / (1.0 + s2 / max(sigma0, 1e-12) ** 2)
 
 
 def cyclic_lr(it: int, lr_min: float, lr_max: float, cycle: int) -> float:

@@ -46,7 +46,7 @@ from ..rig.rotations import (axis_angle_to_quat, quat_conjugate, quat_mul, quat_
 from ..rig.skeleton import Motion
 from ..task import Task
 from .objective import (MimicConfig, cyclic_lr, free_axes, free_term, image_term, joint_scale, joint_term,
-                        pose_residual, root_term, rotation_term)
+                        pose_residual, root_term, root_weight_scale, rotation_term)
 
 Tensor = torch.Tensor
 
@@ -543,7 +543,13 @@ def mimic_samples(
               (video_frames.shape[1] if video_frames is not None else 0))
     if cfg.w_joint and h <= 0:
         raise TaskError("MotionMimic: cannot tell the image height: pass a camera with .height or image_height")
-    prob = _Problem(task, camera, cfg, renderer, h, _char_size(task), dtype, markers)
+    size = _char_size(task)
+    if cfg.root_from_context and cfg.w_root:
+        window = int(np.median([b - a for a, b in task.gaps()]))
+        roots_ctx = task.motion.translations[:task.n_context][:, list(sk.roots)]
+        cfg = cfg.with_(w_root=cfg.w_root * root_weight_scale(roots_ctx, task.n_context, window, size,
+                                                              cfg.root_sigma0))
+    prob = _Problem(task, camera, cfg, renderer, h, size, dtype, markers)
     frames_t = None if video_frames is None else torch.as_tensor(video_frames)
 
     mot_r = torch.tensor(task.motion.rotations, dtype=dtype)

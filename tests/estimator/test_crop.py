@@ -99,7 +99,8 @@ def test_handle_reads_the_crop_around_the_character_and_maps_back():
 
 
 @pytest.mark.gl
-def test_scene_estimator_trains_on_crops_with_the_scene_background():
+def test_scene_estimator_trains_on_crops_with_the_scene_background(tmp_path):
+    import dataclasses
     import sys
     from pathlib import Path
 
@@ -125,7 +126,13 @@ def test_scene_estimator_trains_on_crops_with_the_scene_background():
     cfg = EstimatorConfig.tiny(ch.num_joints, HW).with_(dinov2=None, fit3d=None, cnn_channels=(8, 8, 16),
                                                         branch_channels=8, fused_channels=16, head_channels=(8, 8),
                                                         depth_hidden=(8,))
-    h = train_scene_estimator(task, r, cfg, EstimatorSettings(steps=2, batch=4, synthetic_poses=2, crop_margin=1.3))
+    # this chain fills its small frame: by default the estimator keeps whole frames
+    fill = float(boxes_from_masks(foreground_mask(r.images[0], bg[0]), HW, 1.3)[:, 2].median()) / HW[1]
+    assert fill >= 0.6
+    st = EstimatorSettings(steps=2, batch=4, synthetic_poses=2, crop_margin=1.3)
+    whole = train_scene_estimator(task, r, cfg, st)
+    assert whole.crop_margin is None and whole.backgrounds is None
+    h = train_scene_estimator(task, r, cfg, dataclasses.replace(st, crop_max_fraction=1.01))
     assert h.crop_margin == 1.3 and h.backgrounds is not None
     boxes = h.crop_boxes(r.view_images(0)[:3])
     px = r.joints_px[0, :3]
@@ -136,6 +143,15 @@ def test_scene_estimator_trains_on_crops_with_the_scene_background():
     assert bool(inside.all())  # every joint inside its frame's box
     assert h.estimate(r.view_images(0)[:2]).shape == (2, ch.num_joints, 3)
     assert np.isfinite(h.estimate(r.view_images(0)[:2]).numpy()).all()
+    # a cached estimator comes back reading the way it was trained
+    from anymole_core.cache import StageCache
+
+    cache = StageCache(tmp_path / "cache")
+    for s_ in (st, dataclasses.replace(st, crop_max_fraction=1.01)):
+        a = train_scene_estimator(task, r, cfg, s_, cache=cache)
+        b = train_scene_estimator(task, r, cfg, s_, cache=cache)
+        assert b.info["cached"] and a.crop_margin == b.crop_margin
+        assert torch.allclose(a.estimate(r.view_images(0)[:2]), b.estimate(r.view_images(0)[:2]), atol=1e-5)
 
 
 def test_training_crops_move_images_and_targets_together(monkeypatch):

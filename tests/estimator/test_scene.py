@@ -187,6 +187,10 @@ def test_node_keeps_the_measured_tiny_settings_it_does_not_expose(monkeypatch):
     with pytest.raises(Stop):
         TrainSceneEstimator().run(T2, R, TINY, 7, 4, 1e-3, 3.0, True, 5, 0.1, 2, 0.5)
     assert seen["st"].bone_markers == 0.5 and seen["cfg"].num_joints == 3 + bone_markers(sk, 0.5).count == 7
+    assert seen["st"].crop_margin is None  # widget 0: whole frames
+    with pytest.raises(Stop):
+        TrainSceneEstimator().run(T2, R, TINY, 7, 4, 1e-3, 3.0, True, 5, 0.1, 2, 0.0, 1.25)
+    assert seen["st"].crop_margin == 1.25
 
 
 @pytest.mark.gl

@@ -149,3 +149,53 @@ def test_context_passes_report_progress():
     assert one[-1] * 2 == n
     with pytest.raises(ValueError, match="free_reference"):
         MimicConfig(free_reference="dataset")
+
+
+def test_root_weight_follows_how_straight_the_context_root_moves():
+    from anymole_core.mimic.objective import root_weight_scale
+
+    t = np.arange(61)[:, None, None] / 30.0
+    straight = np.concatenate([1.5 * t, 0.0 * t, -0.5 * t], -1)  # [61,1,3]
+    assert root_weight_scale(straight, 61, 30, 1.0, 0.003) == pytest.approx(1.0)
+    bob = straight.copy()
+    bob[..., 1] += 0.02 * np.sin(2 * np.pi * 2 * t[..., 0])  # 2 % of the body size, twice a second
+    s = root_weight_scale(bob, 61, 30, 1.0, 0.003)
+    assert 0.0 < s < 0.1
+    # the same bob on a body ten times larger is ten times smaller in body sizes: closer to straight
+    assert root_weight_scale(bob * 10, 61, 30, 10.0, 0.003) == pytest.approx(s, rel=1e-9)
+    assert root_weight_scale(bob, 61, 30, 10.0, 0.003) > s
+    # frames after the context never count
+    late = straight.copy()
+    late[40:, :, 1] += 5.0
+    assert root_weight_scale(late, 40, 30, 1.0, 0.003) == pytest.approx(1.0)
+
+
+def test_root_from_context_scales_the_root_term(monkeypatch):
+    """The mimic's root weight is w_root x root_weight_scale of the task's context."""
+    from anymole_core.mimic import optimize
+
+    base = _cyclic_task()
+    tr = np.array(base.motion.translations)
+    tr[:, 0, 1] += 0.05 * np.sin(2 * np.pi * 2 * np.arange(len(tr)) / 30.0)  # a bobbing root
+    m = Motion(base.motion.rotations, tr, base.motion.fps, "bob")
+    task = make_task(base.character, m, n_context=base.n_context, keyframes=list(base.keyframes))
+    cam = S.camera()
+    times = S.video_times(task)
+    tg = S.projected_targets(task, times, cam)
+    seen = []
+    real = optimize._optimise_batch
+
+    def spy(prob, b, stage, cancel):
+        seen.append(prob.cfg.w_root)
+        return real(prob, b, stage, cancel)
+
+    monkeypatch.setattr(optimize, "_optimise_batch", spy)
+    cfg = MimicConfig(iterations=2, smooth_sigma=0.0, w_root=7e5)
+    optimize.mimic_samples(task, times, cam, tg, config=cfg)
+    optimize.mimic_samples(task, times, cam, tg, config=cfg.with_(root_from_context=True))
+    from anymole_core.mimic.objective import root_weight_scale
+
+    sk = task.character.skeleton
+    want = 7e5 * root_weight_scale(task.motion.translations[:, list(sk.roots)], task.n_context, 30,
+                                   optimize._char_size(task), cfg.root_sigma0)
+    assert seen[0] == 7e5 and seen[-1] == pytest.approx(want) and want < 0.5 * 7e5

@@ -130,6 +130,16 @@ def test_mimic_node_widgets_build_valid_configs():
     assert tuple(req["depth_source"][0]) == DEPTH_SOURCES and tuple(req["optimizer"][0]) == OPTIMIZERS
     assert req["optimizer"][1]["default"] == d.optimizer and req["lm_iterations"][1]["default"] == d.lm_iterations
     assert req["w_rot"][1]["default"] == d.w_rot and req["smooth_sigma"][1]["default"] == d.smooth_sigma
+    from anymole_core.mimic.objective import FREE_REFERENCES
+
+    assert tuple(req["free_reference"][0]) == FREE_REFERENCES and req["free_reference"][1]["default"] == d.free_reference
+    assert req["w_context"][1]["default"] == d.w_context and req["w_depth"][1]["default"] == d.w_depth
+    # the measured preset for the tiny estimator is expressible with the node's widgets
+    t = MimicConfig.tiny_estimator()
+    for k in ("optimizer", "w_root", "w_rot", "w_depth", "free_reference", "w_context", "root_from_context"):
+        assert k in req, k
+    assert req["root_from_context"][1]["default"] == d.root_from_context
+    assert t.free_reference == "context" and t.optimizer in req["optimizer"][0]
 
 
 def test_relative_depth_ignores_a_common_depth_offset():

@@ -20,7 +20,8 @@ SHIPPED = sorted(p.stem for p in WF.glob("*.json"))
 FAST = {
     "3.height": 64, "3.width": 96, "4.height": 64, "4.width": 96,
     "5.steps": 2, "5.batch_size": 1, "6.steps": 2, "7.steps": 2,
-    "8.steps": 4, "8.synthetic_poses": 0, "8.batch": 8, "9.iterations": 2, "16.stride": 10,
+    "8.steps": 4, "8.synthetic_poses": 0, "8.batch": 8, "9.iterations": 2, "9.lm_iterations": 2,
+    "16.stride": 10,
 }
 
 
@@ -121,3 +122,21 @@ def test_cli_says_plainly_it_is_the_smoke_configuration(tmp_path, capsys):
     out = capsys.readouterr().out
     assert rc == 0 and "SMOKE CONFIGURATION" in out
     assert any(line.endswith(".glb") for line in out.splitlines())
+
+
+def test_oracle_workflow_uses_the_measured_lifting_settings():
+    """The anymole_oracle workflow's MotionMimic widgets are MimicConfig.tiny_estimator(), and its
+    estimator reads character crops."""
+    from anymole_core.graph.spec import input_infos
+    from anymole_core.mimic.objective import MimicConfig
+
+    wf = json.loads((WF / "anymole_oracle.json").read_text())
+    reg = default_registry()
+    node = {n["type"]: n for n in wf["nodes"]}
+    names = [i.name for i in input_infos(reg["MotionMimic"]) if i.is_widget]
+    vals = dict(zip(names, node["MotionMimic"]["widgets_values"]))
+    want = MimicConfig.tiny_estimator()
+    for k in ("optimizer", "w_root", "w_rot", "w_depth", "free_reference", "w_context", "root_from_context"):
+        assert vals[k] == getattr(want, k), k
+    est = [i.name for i in input_infos(reg["TrainSceneEstimator"]) if i.is_widget]
+    assert "crop_margin" in est
