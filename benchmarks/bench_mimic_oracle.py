@@ -9,6 +9,9 @@ reads it; mimic; score the generated frames against the truth with anymole_core.
 and LaFAN1 families) next to the interpolation baseline.
 Variants: joint term only (default: the image term is off), joint + image term, image term only.
 --oracle-targets replaces the estimator by the true projections (isolates the optimiser).
+Defaults = the measured configuration: 128x208, the tiny estimator trained for 800 steps on
+character crops (margin 1.25), MimicConfig.tiny_estimator(); `--variants joint,joint_image,image`
+adds the two ablations of the issue (image term on; joint term off).
 
 Prints JSON to stdout and writes benchmarks/results/bench_mimic_oracle.json after every variant.
 Usage: python benchmarks/bench_mimic_oracle.py [--characters fox,spider,snake,bird] [--variants joint,...]
@@ -50,6 +53,9 @@ from anymole_core.rig.markers import character_markers  # noqa: E402
 KEYS = ("l2p_joint", "l2p_joint_height", "l2q_joint", "hl2q_joint", "lafan1_l2p", "lafan1_l2q", "lafan1_npss")
 
 
+PRESETS = {"tiny_estimator": MimicConfig.tiny_estimator, "defaults": MimicConfig, "paper": MimicConfig.paper}
+
+
 def scores(task, motion) -> dict:
     r = evaluate_motion(task, motion)
     return {k: float(r[k]) for k in KEYS}
@@ -65,14 +71,14 @@ def estimator_for(name: str, task, renders, args, markers) -> tuple[EstimatorHan
     nk = task.character.num_joints + markers.count
     base = dict(cameras=tuple(renders.cameras), view_names=tuple(renders.view_names),
                 render_hw=(renders.height, renders.width))
-    if path is not None and path.exists():
+    if path is not None and path.exists():  # a reused head reads crops only with --crop-margin > 0
         model = load_head(path)
         if model.cfg.num_joints != nk:
             raise SystemExit(f"{path}: {model.cfg.num_joints} keypoints, expected {nk} (--markers must match)")
         base["markers"] = markers
         if args.crop_margin:
             base.update(crop_margin=args.crop_margin, backgrounds=scene_backgrounds(task, renders))
-        return EstimatorHandle(model, **base), {"source": str(path), "train_s": 0.0}
+        return EstimatorHandle(model, **base), {"source": str(path), "train_s": 0.0, "crops": bool(args.crop_margin)}
     cfg = EstimatorConfig.tiny(nk, (renders.height, renders.width))
     if not args.vit:
         cfg = cfg.with_(dinov2=None, fit3d=None)
@@ -86,7 +92,8 @@ def estimator_for(name: str, task, renders, args, markers) -> tuple[EstimatorHan
     handle = train_scene_estimator(task, renders, cfg, settings)
     info = {"source": "trained", "train_s": round(time.time() - t0, 1), "loadavg_before": list(load0),
             "loadavg_after": list(os.getloadavg()),
-            "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__}, "vit": bool(args.vit)}
+            "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__}, "vit": bool(args.vit),
+            "crops": bool(handle.crop_margin)}  # settings.crop_max_fraction may keep whole frames
     if path is not None:
         save_head(handle.model, path)
     return handle, info
@@ -140,10 +147,14 @@ def run_character(name: str, args, sink) -> dict:
     soft = SoftRenderer(task.character, [cam], centre=renders.centre, lighting=renders.lighting,
                         floor=renders.floor, dtype=torch.float32)
     renderer = renderer_from_soft(soft, 0)
-    base = MimicConfig(iterations=args.iterations, w_depth=args.w_depth, w_free=args.w_free,
-                       joint_robust=args.joint_robust or None, relative_depth=args.relative_depth,
-                       depth_source=args.depth_source, optimizer=args.optimizer, lm_iterations=args.lm_iterations,
-                       w_rot=args.w_rot, smooth_sigma=args.smooth)
+    base = PRESETS[args.preset]()
+    flags = dict(iterations=args.iterations, w_depth=args.w_depth, w_free=args.w_free, w_root=args.w_root,
+                 joint_robust=None if args.joint_robust is None else (args.joint_robust or None),
+                 relative_depth=args.relative_depth or None, depth_source=args.depth_source,
+                 optimizer=args.optimizer, lm_iterations=args.lm_iterations, w_rot=args.w_rot,
+                 smooth_sigma=args.smooth, free_reference=args.free_reference, w_context=args.w_context,
+                 root_from_context=None if args.root_from_context is None else bool(args.root_from_context))
+    base = base.with_(**{k: v for k, v in flags.items() if v is not None})  # flags given override the preset
     variants = {"joint": (base, None), "joint_image": (base, renderer),
                 "image": (base.with_(w_joint=0.0), renderer)}
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -161,8 +172,9 @@ def run_character(name: str, args, sink) -> dict:
         res = scores(task, m)
         res["seconds"] = round(time.time() - t0, 1)
         res["config"] = {k: getattr(cfg, k) for k in ("optimizer", "lm_iterations", "iterations", "w_rot", "w_root",
-                                                      "w_free", "smooth_sigma", "joint_robust", "depth_source",
-                                                      "w_image", "free_reference", "w_context")}
+                                                      "w_free", "w_depth", "smooth_sigma", "joint_robust", "depth_source",
+                                                      "w_image", "free_reference", "w_context",
+                                                      "root_from_context")}
         res["loadavg_before"] = [round(x, 2) for x in load0]
         res["l2p_ratio"] = res["l2p_joint"] / max(out["interpolation"]["l2p_joint"], 1e-12)
         res["l2q_ratio"] = res["l2q_joint"] / max(out["interpolation"]["l2q_joint"], 1e-12)
@@ -179,26 +191,33 @@ def main() -> None:
     ap.add_argument("--characters", default="fox,spider,snake,bird")
     ap.add_argument("--variants", default="joint", help="comma-separated: joint, joint_image, image")
     ap.add_argument("--tag", default="default")
-    ap.add_argument("--h", type=int, default=96)
-    ap.add_argument("--w", type=int, default=160)
-    ap.add_argument("--iterations", type=int, default=100)
-    ap.add_argument("--w-depth", type=float, default=1.0, help="weight of estimated depth in the joint term")
-    ap.add_argument("--w-free", type=float, default=MimicConfig().w_free,
+    ap.add_argument("--h", type=int, default=128)
+    ap.add_argument("--w", type=int, default=208)
+    ap.add_argument("--preset", default="tiny_estimator", choices=sorted(PRESETS),
+                    help="base MimicConfig: tiny_estimator (measured for the tiny estimator; the default), "
+                         "defaults (MimicConfig()), paper; the flags below override it")
+    ap.add_argument("--iterations", type=int, default=None)
+    ap.add_argument("--w-depth", type=float, default=None, help="weight of estimated depth in the joint term")
+    ap.add_argument("--w-free", type=float, default=None,
                     help="weight of the prior on rotation parts no joint position sees (0 = the paper)")
-    ap.add_argument("--joint-robust", type=float, default=MimicConfig().joint_robust or 0.0,
+    ap.add_argument("--w-root", type=float, default=None)
+    ap.add_argument("--joint-robust", type=float, default=None,
                     help="Cauchy scale of the joint term in reference px (0 = plain squared error, the paper)")
-    ap.add_argument("--depth-source", default=MimicConfig().depth_source,
-                    choices=("estimator", "interpolation", "mean"),
+    ap.add_argument("--depth-source", default=None, choices=("estimator", "interpolation", "mean"),
                     help="depth targets from the estimator (the paper), the keyframe interpolation, or their mean")
     ap.add_argument("--relative-depth", action="store_true", help="joint term on depth relative to the joints' mean")
     ap.add_argument("--targets-file", default="",
                     help="precomputed estimator targets on the oracle video, torch file with 'targets' [N,J,3]; "
                          "'{character}' in the path is replaced")
     ap.add_argument("--oracle-targets", action="store_true", help="true projections instead of the estimator")
-    ap.add_argument("--optimizer", default=MimicConfig().optimizer, choices=("adam", "lm"))
-    ap.add_argument("--lm-iterations", type=int, default=MimicConfig().lm_iterations)
-    ap.add_argument("--w-rot", type=float, default=MimicConfig().w_rot)
-    ap.add_argument("--smooth", type=float, default=MimicConfig().smooth_sigma, help="smooth_sigma (video frames)")
+    ap.add_argument("--optimizer", default=None, choices=("adam", "lm"))
+    ap.add_argument("--lm-iterations", type=int, default=None)
+    ap.add_argument("--w-rot", type=float, default=None)
+    ap.add_argument("--smooth", type=float, default=None, help="smooth_sigma (video frames)")
+    ap.add_argument("--free-reference", default=None, choices=("slerp", "context"))
+    ap.add_argument("--w-context", type=float, default=None)
+    ap.add_argument("--root-from-context", type=int, default=None, choices=(0, 1),
+                    help="scale w_root by how straight the context's root moves (1: the preset's)")
     ap.add_argument("--sweep", default="", help='JSON list of extra variants: [{"name": "lm", "optimizer": "lm"}, ...]'
                                                 ' (MimicConfig overrides of the base; "image": true adds the renderer)')
     ap.add_argument("--markers", action="store_true", help="bone markers as extra keypoints (rig.markers)")
@@ -206,10 +225,12 @@ def main() -> None:
     ap.add_argument("--head-dir", default="", help="reuse/save trained heads here ({character}_{head_tag})")
     ap.add_argument("--head-tag", default="default")
     d = EstimatorSettings.tiny()
-    ap.add_argument("--estimator-steps", type=int, default=d.steps)
+    # the oracle's budget is 15 min per character for training AND mimicking: 800 steps (tiny() has 600
+    # to keep the estimator alone under 10 min) and character crops (the snake is small in its frame)
+    ap.add_argument("--estimator-steps", type=int, default=800)
     ap.add_argument("--estimator-lr", type=float, default=d.lr)
     ap.add_argument("--synthetic", type=int, default=d.synthetic_poses)
-    ap.add_argument("--crop-margin", type=float, default=d.crop_margin or 0.0,
+    ap.add_argument("--crop-margin", type=float, default=1.25,
                     help="estimator reads character-centred crops, box = margin x the character's extent (0 = off)")
     ap.add_argument("--vit", action="store_true", help="keep the tiny random ViT branches (default: CNN only)")
     ap.add_argument("--threads", type=int, default=2)
