@@ -64,7 +64,10 @@ class EstimatorSettings:
         At 128x208 on 2 cores: PCK@5% / mean px / train s = fox 0.989 / 1.27 / 444, spider 0.992 /
         0.72 / 486, snake 0.978 / 2.46 / 472, bird 1.000 / 0.70 / 459 (800 steps: fox 0.992 / 1.01,
         spider 0.997 / 0.59 but 736 s). Any-pair blends with 12 deg perturbations (run "final") gave
-        fox 0.938, spider 0.968 / 1.92 px."""
+        fox 0.938, spider 0.968 / 1.92 px. Character crops (crop_margin) are off here: they are measured
+        only on the oracle benchmark (bench_mimic_oracle.json run "v5_crop_s800": snake 2.41 -> 1.41 px
+        on its video at 800 steps, spider 0.61 -> 0.73 px when forced on a character that fills the
+        frame, which crop_max_fraction now prevents)."""
         return EstimatorSettings(steps=600, lr=2e-3, synthetic_poses=600, perturb_deg=4.0, pair_span=3,
                                  blend_extrapolate=0.0, depth_lr_mult=5.0)
 
