@@ -43,11 +43,12 @@ def _problem_and_batch(task, cam, cfg, nb=3, seed=0):
     return prob, b
 
 
-@pytest.mark.parametrize("robust", [None, 25.0])
-def test_residuals_square_to_the_objective(setup, robust):
+@pytest.mark.parametrize("robust,context", [(None, False), (None, True), (25.0, False)])
+def test_residuals_square_to_the_objective(setup, robust, context):
     task, cam, _, _ = setup
-    cfg = MimicConfig(joint_robust=robust, w_free=3e5)
+    cfg = MimicConfig(joint_robust=robust, w_free=3e5, w_context=1e4 if context else 0.0)
     prob, b = _problem_and_batch(task, cam, cfg)
+    b.context = context  # the second sweep of free_reference="context": the whole-pose pull applies
     x = torch.randn(3, 3 + 3 * task.character.num_joints, dtype=torch.float64) * 0.05
     q, tr, root = lm._pose(prob, x, b)
     loss = prob.loss_from_pose(q, tr, root, b)
