@@ -60,8 +60,8 @@ def render_front(character, motion, renders, frames):
                     tooltip="with free_reference=context: weight of a pull of every joint rotation towards the "
                             "retrieved context pose (0 = only the unseen parts)"),
               Float("w_depth", 1.0, min=0.0, max=100.0, step=0.05,
-                    tooltip="weight of the estimated depth inside the joint term (1 = the paper; the tiny CPU "
-                            "estimator's depth is noisier than its 2D joints: 0.3 measured best)"),
+                    tooltip="weight of the estimated depth inside the joint term (1 = the paper; lower it when "
+                            "the estimator's depth is much noisier than its 2D joints)"),
               Bool("root_from_context", False,
                    tooltip="scale w_root by how straight the root moves in the context: full weight for a root "
                            "that travels in straight lines, much less for one that bobs")],

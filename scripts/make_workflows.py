@@ -60,8 +60,8 @@ TINY = dict(
 # (benchmarks/bench_mimic_oracle.py): character crops in the estimator, MimicConfig.tiny_estimator()
 ORACLE = dict(
     TINY, estimator=dict(TINY["estimator"], crop_margin=1.25),
-    mimic=dict(TINY["mimic"], optimizer="lm", w_root=7e5, w_rot=3e3, w_depth=0.3, free_reference="context",
-               w_context=1e4, root_from_context=True),
+    mimic=dict(TINY["mimic"], optimizer="lm", w_root=7e5, w_rot=3e3, free_reference="context", w_context=1e4,
+               root_from_context=True),
     note="oracle: the video is renders of the true motion; measures the 3D lifting (estimator + mimic) alone")
 
 

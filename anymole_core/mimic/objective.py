@@ -136,14 +136,15 @@ class MimicConfig:
 
     @staticmethod
     def tiny_estimator() -> "MimicConfig":
-        """For the tiny CPU estimator's targets (about 1-1.5 px of error at 128x208): Levenberg-Marquardt,
+        """For the tiny CPU estimator's targets (about 0.5-1.5 px of error at 128x208): Levenberg-Marquardt,
         the context reference with every rotation pulled towards the retrieved pose (w_context 1e4), a
         100x heavier root term (w_root 7e5: the estimator's errors otherwise drag the whole body off the
-        keyframe line), a 10x lighter rotation term (w_rot 3e3: the paper's 3e4 lags on a snake's
-        travelling wave) and the estimator's noisier depth at 0.3. Measured on the oracle benchmark
-        (benchmarks/bench_mimic_oracle.py, run "v5_crop_s800", variant "B")."""
-        return MimicConfig(optimizer="lm", w_root=7e5, w_rot=3e3, w_depth=0.3, free_reference="context",
-                           w_context=1e4, root_from_context=True)
+        keyframe line) scaled down for a root that bobs in the context (root_from_context), and a 10x
+        lighter rotation term (w_rot 3e3: the paper's 3e4 lags on a snake's travelling wave). Measured
+        on the oracle benchmark (benchmarks/bench_mimic_oracle.py, run "v7_final"): L2P / L2Q at most
+        0.48 / 0.45 of interpolation's on the fox, spider, snake and bird."""
+        return MimicConfig(optimizer="lm", w_root=7e5, w_rot=3e3, free_reference="context", w_context=1e4,
+                           root_from_context=True)
 
     @staticmethod
     def tiny() -> "MimicConfig":
