@@ -256,8 +256,8 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
     if settings.crop_margin:
         bg = base["backgrounds"][views]  # training images are view-major: renders, then synthetic poses
         per_view = [renders.images.shape[1]] + ([settings.synthetic_poses] if settings.synthetic_poses > 0 else [])
-        bgs = torch.cat([bg.repeat_interleave(k, 0) for k in per_view])
-        boxes = torch.cat([boxes_from_masks(foreground_mask(images[i:i + 256], bgs[i:i + 256]), (h, w),
+        view_of = torch.cat([torch.arange(len(views)).repeat_interleave(k) for k in per_view])  # each image's view
+        boxes = torch.cat([boxes_from_masks(foreground_mask(images[i:i + 256], bg[view_of[i:i + 256]]), (h, w),
                                             settings.crop_margin) for i in range(0, len(images), 256)])
         frac = float(boxes[:, 2].median()) / w
         if frac >= settings.crop_max_fraction:  # the character already fills the frame: whole frames

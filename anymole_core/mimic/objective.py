@@ -28,6 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Optional
 
+import numpy as np
 import torch
 
 from ..rig.markers import free_axes  # noqa: F401  (re-exported: the prior and the markers share the rule)
@@ -228,6 +229,12 @@ def rotation_term(q: Tensor, q_prev: Tensor) -> Tensor:
     return (rotation_residual(q, q_prev) ** 2).flatten(1).mean(1)
 
 
+def _relative_vector(q: Tensor, q_ref: Tensor) -> Tensor:
+    """[...,3] vector part of q_ref^-1 normalize(q): sin(angle/2) x the axis of the rotation from q_ref to q."""
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return quat_mul(quat_conjugate(q_ref.to(q)), q)[..., 1:]
+
+
 def free_residual(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor) -> Tensor:
     """[B,J,3] the unobservable rotation parts (see the module docstring): with v the vector part of
     q_ref^-1 q, (v . a, 0, 0) for a twist-free joint (kind 1), v for a leaf (kind 2), 0 otherwise.
@@ -235,8 +242,7 @@ def free_residual(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor) -> Tenso
     q, q_ref [B,J,4]; axes [B,J,3] unit bone axes in the joint's rotated frame (ignored where kind != 1);
     kind [J] from `free_axes`.
     """
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    v = quat_mul(quat_conjugate(q_ref.to(q)), q)[..., 1:]
+    v = _relative_vector(q, q_ref)
     k = kind.to(q.device)[None, :, None]
     twist = (v * axes.to(q)).sum(-1, keepdim=True)
     twist3 = torch.cat([twist, torch.zeros_like(v[..., :2])], -1)
@@ -246,9 +252,13 @@ def free_residual(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor) -> Tenso
 def pose_residual(q: Tensor, q_ref: Tensor, nonroot: Tensor) -> Tensor:
     """[B,J,3] vector part of q_ref^-1 q for non-root joints (nonroot [J] bool), 0 for roots: the
     retrieved context pose as a prior on the whole rotation (sin(angle/2) units)."""
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    v = quat_mul(quat_conjugate(q_ref.to(q)), q)[..., 1:]
-    return v * nonroot.to(q)[None, :, None]
+    v = _relative_vector(q, q_ref)
+    return v * nonroot.to(v)[None, :, None]
+
+
+def pose_term(q: Tensor, q_ref: Tensor, nonroot: Tensor) -> Tensor:
+    """Per-frame [B] prior towards a whole pose: mean over joints of |pose_residual|^2."""
+    return (pose_residual(q, q_ref, nonroot) ** 2).sum(-1).mean(-1)
 
 
 def free_term(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor) -> Tensor:
@@ -262,8 +272,6 @@ def root_weight_scale(roots, n_context: int, window: int, size: float, sigma0: f
     term keeps its weight for a root that moves in straight lines in the context (a snake, a walk
     cycle in place) and relaxes for one that bobs (a spider's body, a bird's flaps), as a Gaussian
     prior on the root's deviation from the keyframe line would."""
-    import numpy as np
-
     r = np.asarray(roots, np.float64)[:n_context]
     window = int(min(max(window, 2), len(r) - 1))
     if window < 2 or len(r) < 3:

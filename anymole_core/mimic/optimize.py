@@ -46,7 +46,7 @@ from ..rig.rotations import (axis_angle_to_quat, quat_conjugate, quat_mul, quat_
 from ..rig.skeleton import Motion
 from ..task import Task
 from .objective import (MimicConfig, cyclic_lr, free_axes, free_term, image_term, joint_scale, joint_term,
-                        pose_residual, root_term, root_weight_scale, rotation_term)
+                        pose_term, root_term, root_weight_scale, rotation_term)
 
 Tensor = torch.Tensor
 
@@ -252,7 +252,7 @@ class _Problem:
         if self.rotate and cfg.w_free and b.q_ref is not None:
             total = total + cfg.w_free * free_term(q, b.q_ref, self.bone_axes(b.translations), self.free_kind)
         if self.rotate and cfg.w_context and b.context:
-            total = total + cfg.w_context * (pose_residual(q, b.q_ref, self.nonroot) ** 2).sum(-1).mean(-1)
+            total = total + cfg.w_context * pose_term(q, b.q_ref, self.nonroot)
         if cfg.w_joint:
             xy, depth = self.camera.project(self.keypoints(q, tr))
             total = total + cfg.w_joint * joint_term(xy.to(self.dtype), depth.to(self.dtype), b.targets, self.h,
@@ -432,11 +432,12 @@ def _init_from(c: dict, src: int, pos: int, roots: list[int], mode: str) -> tupl
 
 
 def _solve_pass(prob: "_Problem", curves: list[dict], targets: Tensor, frames_t: Optional[Tensor],
-                renderer: Optional[Renderer], cfg: MimicConfig, J: int, roots: list[int], markers: Markers, dtype,
                 n_steps: int, offset: int, total: int, progress: Optional[ProgressFn],
                 cancel: Optional[CancelFn], context: bool = False) -> None:
     """One sweep of every gap from both keyframes inwards; writes the optimised samples into curves.
     context: the curves' references are retrieved context poses (the w_context term applies)."""
+    cfg, roots, dtype, renderer = prob.cfg, prob.roots, prob.dtype, prob.renderer
+    n_keypoints = curves[0]["q"].shape[1] + prob.markers.count
     for k in range(n_steps):
         rows = []  # (curve, sample position in the curve, side)
         for c in curves:
@@ -466,7 +467,7 @@ def _solve_pass(prob: "_Problem", curves: list[dict], targets: Tensor, frames_t:
             tr.append(c["t"][pos])
             sc.append(c["scale"])
             vi = int(c["idx"][pos - 1])
-            tgt = targets[vi] if cfg.w_joint else torch.zeros(J + markers.count, 3, dtype=dtype)
+            tgt = targets[vi] if cfg.w_joint else torch.zeros(n_keypoints, 3, dtype=dtype)
             if c["idepth"] is not None:
                 dz = c["idepth"][pos - 1]
                 if cfg.depth_source == "mean":  # two noisy depth reads with different failure modes
@@ -546,8 +547,8 @@ def mimic_samples(
     size = _char_size(task)
     if cfg.root_from_context and cfg.w_root:
         window = int(np.median([b - a for a, b in task.gaps()]))
-        roots_ctx = task.motion.translations[:task.n_context][:, list(sk.roots)]
-        cfg = cfg.with_(w_root=cfg.w_root * root_weight_scale(roots_ctx, task.n_context, window, size,
+        roots_xyz = task.motion.translations[:, list(sk.roots)]
+        cfg = cfg.with_(w_root=cfg.w_root * root_weight_scale(roots_xyz, task.n_context, window, size,
                                                               cfg.root_sigma0))
     prob = _Problem(task, camera, cfg, renderer, h, size, dtype, markers)
     frames_t = None if video_frames is None else torch.as_tensor(video_frames)
@@ -584,8 +585,8 @@ def mimic_samples(
         if p == 1:  # second pass: unobservable parts follow the context frames nearest the first fit
             _reset_curves(curves)
             _context_references(task, prob, curves, cfg.context_neighbours)
-        _solve_pass(prob, curves, targets, frames_t, renderer, cfg, J, roots, markers, dtype, n_steps,
-                    p * n_steps, passes * n_steps, progress, cancel, context=p == 1)
+        _solve_pass(prob, curves, targets, frames_t, n_steps, p * n_steps, passes * n_steps, progress, cancel,
+                    context=p == 1)
     out = []
     for c in curves:
         ts = np.concatenate([[c["a"] / task.fps], times[c["idx"]], [c["b"] / task.fps]])

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .rotations import quat_rotate
 from .skeleton import Skeleton
 
 Tensor = torch.Tensor
@@ -67,11 +68,6 @@ def _perpendicular(a: np.ndarray) -> np.ndarray:
     e[int(np.argmin(np.abs(a)))] = 1.0
     u = np.cross(a, e)
     return u / np.linalg.norm(u)
-
-
-def _quat_rotate_np(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    w, x = q[0], q[1:]
-    return v + 2.0 * np.cross(x, np.cross(x, v) + w * v)
 
 
 def free_axes(parents, offsets, scales=None, tol_deg: float = 5.0):
@@ -137,7 +133,8 @@ def bone_markers(skeleton: Skeleton, ratio: float = 0.5, tol_deg: float = 5.0) -
                 # the incoming bone's direction in the leaf's own (rest) frame: L_j = L_parent R_j S_j
                 qr = np.asarray(skeleton.rest_rotations[j], np.float64)
                 qinv = qr * np.array([1.0, -1.0, -1.0, -1.0])
-                d = _quat_rotate_np(qinv, t) / np.maximum(skeleton.rest_scales[j], 1e-12)
+                d = quat_rotate(torch.as_tensor(qinv), torch.as_tensor(t)).numpy() / np.maximum(
+                    skeleton.rest_scales[j], 1e-12)
                 along = ratio * length * d / np.linalg.norm(d)
             u = _perpendicular(along)
             joints += [j, j]
