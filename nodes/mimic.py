@@ -7,24 +7,6 @@ from ._base import (ANYMOLE_ESTIMATOR, ANYMOLE_MOTION, ANYMOLE_RENDERS, ANYMOLE_
                     Bool, Combo, Float, Int, Out, Socket, node)
 
 
-def _resize_video(video, renders):
-    """Video frames at the render set's size (the estimator's and the camera's pixels)."""
-    import torch.nn.functional as F
-
-    from anymole_core.errors import AnymoleError
-
-    imgs = video.images
-    h, w = renders.height, renders.width
-    vh, vw = imgs.shape[1:3]
-    if abs(vw / vh - w / h) > 0.02 * (w / h):
-        raise AnymoleError(f"the video is {vh}x{vw} but the renders are {h}x{w}: use the same aspect ratio for the "
-                           "video model's working size and RenderMultiView")
-    if (vh, vw) != (h, w):
-        imgs = F.interpolate(imgs.permute(0, 3, 1, 2), size=(h, w), mode="bilinear", align_corners=False,
-                             antialias=True).permute(0, 2, 3, 1)
-    return imgs.clamp(0, 1)
-
-
 def render_front(character, motion, renders, frames):
     """GL renders of `frames` of `motion` in the render set's front camera, IMAGE [F,H,W,3]."""
     return renders.render_motion(character, motion, frames, views=[0])["images_f"][0]
@@ -74,9 +56,8 @@ class MotionMimic:
             free_reference="slerp", w_context=0.0, w_depth=1.0, root_from_context=False):
         import torch
 
+        from anymole_core.mimic.from_video import mimic_video
         from anymole_core.mimic.objective import MimicConfig
-        from anymole_core.mimic.optimize import mimic_motion
-        from anymole_core.render.soft import SoftRenderer
 
         cfg = MimicConfig(w_joint=w_joint, w_image=w_image, w_root=w_root, w_rot=w_rot, w_free=w_free,
                           joint_robust=joint_robust or None, depth_source=depth_source, iterations=iterations,
@@ -84,20 +65,10 @@ class MotionMimic:
                           parameterisation=parameterisation, optimizer=optimizer, lm_iterations=lm_iterations,
                           free_reference=free_reference, w_context=w_context, w_depth=w_depth,
                           root_from_context=bool(root_from_context))
-        frames = _resize_video(video, renders)
-        gen = video.generated_mask()
-        times = video.times[gen]
-        frames = frames[torch.from_numpy(gen)]
-        renderer = None
-        if w_image > 0:
-            sr = SoftRenderer(task.character, [renders.cameras[0]], centre=renders.centre, lighting=renders.lighting,
-                              floor=renders.floor)
-            renderer = lambda r, t: sr.render(r, t).rgb[0]  # noqa: E731
-        total = len(times)
-        prog = _comfy.progress_callback(max(total, 1), "mimic")
-        motion = mimic_motion(task, frames, times, renders.cameras[0], estimator_fn=estimator.estimate,
-                              renderer=renderer, config=cfg, progress=prog, cancel=_comfy.cancel_callback(),
-                              markers=getattr(estimator, "markers", None))
+        times = video.times[video.generated_mask()]
+        prog = _comfy.progress_callback(max(len(times), 1), "mimic")
+        motion, frames = mimic_video(task, video, estimator, renders, cfg, progress=prog,
+                                     cancel=_comfy.cancel_callback())
         # preview: the result rendered next to the generated video, at the video's times
         fidx = [int(round(t * task.fps)) for t in times]
         ours = render_front(task.character, motion, renders, fidx)

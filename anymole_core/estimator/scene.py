@@ -17,6 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..autograd import trains
 from ..cache import StageCache, hash_inputs
 from ..errors import AnymoleError
 from ..progress import CancelFn, ProgressFn, check, report
@@ -201,6 +202,7 @@ def estimator_key(renders, cfg: EstimatorConfig, settings: EstimatorSettings, fi
                        asdict(settings), fingerprint)
 
 
+@trains
 def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
                           settings: EstimatorSettings = EstimatorSettings(), backbone_dir=None,
                           cache: Optional[StageCache] = None, device: str | torch.device = "cpu",

@@ -20,6 +20,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
+from anymole_core.autograd import trains
 from anymole_core.errors import AnymoleError, FormatError, OptimisationError
 from anymole_core.fileio import atomic_path
 from anymole_core.estimator.head import EstimatorConfig, JointEstimator, grid_centres
@@ -118,6 +119,7 @@ def colour_jitter(images: torch.Tensor, strength: float, gen: torch.Generator) -
     return x.clamp(0, 1)
 
 
+@trains
 def train_estimator(
     model: JointEstimator,
     images: torch.Tensor,

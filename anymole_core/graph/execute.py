@@ -1,8 +1,17 @@
 """Headless execution of a validated graph, plus `--set NODE_ID.INPUT=VALUE` overrides.
 
-Runs only the output nodes and what they depend on, in dependency order, each node once per run.
-Node functions get their inputs as keyword arguments; they may return a tuple or
-{"ui": ..., "result": (...)}. A failure stops the run with the node's id, type and message.
+What it reproduces of ComfyUI's execution (execution.py of 0.3.6x), because node code relies on it:
+- every node function runs inside ``torch.inference_mode()``: a node that optimises must leave it
+  itself (``anymole_core.autograd``), and tensors it receives are inference tensors;
+- only the output nodes and what they depend on run, in dependency order, each node once per run;
+  one node's outputs are handed by reference to every consumer (so nodes must never mutate inputs);
+- node functions get their inputs as keyword arguments (hidden PROMPT / EXTRA_PNGINFO / UNIQUE_ID
+  filled in); they return a tuple or {"ui": ..., "result": (...)};
+- validation happens before anything runs and reports every problem (graph/validate.py).
+What it does not: the output cache across prompts (IS_CHANGED) is the pack's own stage cache here,
+and a graph with any invalid output node is refused as a whole (ComfyUI runs the valid branches).
+Lazy inputs, list mapping, node expansion and async nodes are not supported. A failure stops the
+run with the node's id, type and message.
 """
 
 from __future__ import annotations
@@ -11,6 +20,8 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping
+
+import torch
 
 from anymole_core.errors import AnymoleError, Cancelled
 from anymole_core.graph.spec import ValueProblem, coerce, input_infos, return_types
@@ -139,7 +150,8 @@ def execute(plan: Plan, registry: Registry, *, cancel: Callable[[], None] | None
             fn = getattr(obj, fn_name, None) if isinstance(fn_name, str) else None
             if fn is None:
                 raise TypeError(f"node class has no function FUNCTION={fn_name!r}")
-            outputs, ui = _normalise(fn(**kwargs), cls)
+            with torch.inference_mode():
+                outputs, ui = _normalise(fn(**kwargs), cls)
         except AnymoleError as e:
             raise ExecutionError(nid, node.class_type, str(e), node.title, e) from e
         except (MemoryError, RuntimeError) as e:

@@ -37,6 +37,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 import torch
 
+from ..autograd import trains
 from ..errors import OptimisationError, TaskError
 from ..progress import CancelFn, ProgressFn, check, report
 from ..rig.fk import forward_kinematics
@@ -513,6 +514,7 @@ def _context_references(task: Task, prob: "_Problem", curves: list[dict], k: int
 
 # --- entry point ----------------------------------------------------------------------------------
 
+@trains
 def mimic_samples(
     task: Task,
     frame_times: Sequence[float] | np.ndarray,
@@ -594,6 +596,7 @@ def mimic_samples(
     return out
 
 
+@trains
 def mimic_motion(
     task: Task,
     video_frames: Optional[Tensor | np.ndarray],

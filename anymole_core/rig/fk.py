@@ -12,6 +12,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from ..autograd import outside_inference
 from .rotations import matrix_to_quat, quat_mul, quat_normalize, quat_to_matrix
 from .skeleton import Motion, Skeleton, SkinnedMesh
 
@@ -26,6 +27,7 @@ class FKResult:
 
 
 @functools.lru_cache(maxsize=256)
+@outside_inference()  # cached: the tables outlive the call that made them (and may be saved for backward)
 def _quat_levels(parents: tuple[int, ...]) -> tuple[list[Tensor], list[Optional[Tensor]], Tensor]:
     """Joints grouped by depth (every parent sits one level up) for the global-quaternion chain.
 

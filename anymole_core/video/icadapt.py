@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..autograd import trains
 from ..cache import StageCache, hash_inputs
 from ..errors import AnymoleError, OptimisationError
 from ..progress import CancelFn, ProgressFn, check, report
@@ -101,6 +102,7 @@ def encode_context(handle: VideoModelHandle, context_images: Tensor, generator: 
     return torch.stack(lat), torch.stack(tok)
 
 
+@trains
 def finetune(handle: VideoModelHandle, context_images: Tensor, fps: float, prompt: str,
              settings: ICAdaptSettings = ICAdaptSettings(), views: Optional[Sequence[int]] = None,
              cache: Optional[StageCache] = None, progress: Optional[ProgressFn] = None,
@@ -141,68 +143,72 @@ def finetune(handle: VideoModelHandle, context_images: Tensor, fps: float, promp
     micro = max(1, min(settings.micro_batch, settings.batch_size))
     accum = max(1, math.ceil(settings.batch_size / micro))
     losses: list[float] = []
-    try:
-        # fp32 master copies of the trained tensors when the model is held in half precision:
-        # updates of lr 1e-5 vanish in bf16/fp16 storage. autocast keeps the matmuls in bf16.
-        for k in names:
-            if params[k].dtype != torch.float32:
-                params[k].data = params[k].data.float()
-        trainable = freeze_for_icadapt(unet, proj)
-        opt = torch.optim.AdamW(trainable, lr=settings.lr)
-        if hasattr(unet, "set_gradient_checkpointing"):
-            unet.set_gradient_checkpointing(settings.gradient_checkpointing and dev.type == "cuda")
-        model.train()
-        model.first_stage_model.eval()
-        model.cond_stage_model.eval()
-        model.embedder.eval()
-        for step in range(settings.steps):
-            opt.zero_grad(set_to_none=True)
-            total = 0.0
-            for _ in range(accum):
-                idx = torch.randint(0, len(clips), (micro,), generator=gen).tolist()
-                batch = [clips[i] for i in idx]
-                x0 = torch.stack([latents[c.view, list(c.frames)] for c in batch]).permute(0, 2, 1, 3, 4)
-                x0 = x0.to(dev, torch.float32)
-                first_tok = torch.stack([tokens[c.view, c.frames[0]] for c in batch])
-                r = torch.rand(micro, generator=gen)
-                drop_text = (r < 2 * settings.uncond_prob).to(dev)
-                drop_img = ((r >= settings.uncond_prob) & (r < 3 * settings.uncond_prob)).to(dev)
-                tok = torch.where(drop_img[:, None, None], uc_tokens.expand_as(first_tok), first_tok)
-                txt = torch.where(drop_text[:, None, None], uc_text.expand(micro, -1, -1), text.expand(micro, -1, -1))
-                with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
-                    img_ctx = model.project_image_tokens(tok.to(dev))
-                    context = torch.cat([txt.to(img_ctx.dtype), img_ctx], dim=1)
-                    c_concat = torch.zeros_like(x0)
-                    c_concat[:, :, 0] = x0[:, :, 0]
-                    c_concat[:, :, -1] = x0[:, :, -1]
-                    fs = torch.tensor([clip_fs(fps, c.interval) for c in batch], device=dev)
-                    t = sample_timesteps(micro, model.schedule.num_timesteps, generator=gen).to(dev)
-                    noise = torch.randn(x0.shape, generator=gen).to(dev)
-                    terms = diffusion_loss(unet, model.schedule, x0, t, noise, context, c_concat, fs)
-                loss = terms.loss / accum
-                if not torch.isfinite(loss):
-                    raise OptimisationError(
-                        f"ICAdapt: the loss became {loss.item()} at step {step}; lower the learning rate "
-                        f"(now {settings.lr}) or disable mixed precision")
-                loss.backward()
-                total += float(loss.detach())
-            torch.nn.utils.clip_grad_norm_(trainable, settings.grad_clip)
-            opt.step()
-            losses.append(total)
-            if loss_callback is not None:
-                loss_callback(step, total)
-            report(progress, step + 1, settings.steps)
-            check(cancel)
-        delta = {k: params[k].detach().to("cpu", originals[k].dtype).clone() for k in names}
-    finally:
-        # put the base weights back and freeze everything again: the input handle stays unchanged
-        with torch.no_grad():
-            for k, v in originals.items():
-                params[k].data = v
-        model.requires_grad_(False)
-        model.train(was_training)
-        if hasattr(unet, "set_gradient_checkpointing"):
-            unet.set_gradient_checkpointing(False)
+    # dropout draws from the global generator: fork it and seed it, so a fixed seed gives the same
+    # adaptation every time (the stage cache relies on that) and the caller's stream is left as it was
+    with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
+        torch.manual_seed(settings.seed)
+        try:
+            # fp32 master copies of the trained tensors when the model is held in half precision:
+            # updates of lr 1e-5 vanish in bf16/fp16 storage. autocast keeps the matmuls in bf16.
+            for k in names:
+                if params[k].dtype != torch.float32:
+                    params[k].data = params[k].data.float()
+            trainable = freeze_for_icadapt(unet, proj)
+            opt = torch.optim.AdamW(trainable, lr=settings.lr)
+            if hasattr(unet, "set_gradient_checkpointing"):
+                unet.set_gradient_checkpointing(settings.gradient_checkpointing and dev.type == "cuda")
+            model.train()
+            model.first_stage_model.eval()
+            model.cond_stage_model.eval()
+            model.embedder.eval()
+            for step in range(settings.steps):
+                opt.zero_grad(set_to_none=True)
+                total = 0.0
+                for _ in range(accum):
+                    idx = torch.randint(0, len(clips), (micro,), generator=gen).tolist()
+                    batch = [clips[i] for i in idx]
+                    x0 = torch.stack([latents[c.view, list(c.frames)] for c in batch]).permute(0, 2, 1, 3, 4)
+                    x0 = x0.to(dev, torch.float32)
+                    first_tok = torch.stack([tokens[c.view, c.frames[0]] for c in batch])
+                    r = torch.rand(micro, generator=gen)
+                    drop_text = (r < 2 * settings.uncond_prob).to(dev)
+                    drop_img = ((r >= settings.uncond_prob) & (r < 3 * settings.uncond_prob)).to(dev)
+                    tok = torch.where(drop_img[:, None, None], uc_tokens.expand_as(first_tok), first_tok)
+                    txt = torch.where(drop_text[:, None, None], uc_text.expand(micro, -1, -1), text.expand(micro, -1, -1))
+                    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
+                        img_ctx = model.project_image_tokens(tok.to(dev))
+                        context = torch.cat([txt.to(img_ctx.dtype), img_ctx], dim=1)
+                        c_concat = torch.zeros_like(x0)
+                        c_concat[:, :, 0] = x0[:, :, 0]
+                        c_concat[:, :, -1] = x0[:, :, -1]
+                        fs = torch.tensor([clip_fs(fps, c.interval) for c in batch], device=dev)
+                        t = sample_timesteps(micro, model.schedule.num_timesteps, generator=gen).to(dev)
+                        noise = torch.randn(x0.shape, generator=gen).to(dev)
+                        terms = diffusion_loss(unet, model.schedule, x0, t, noise, context, c_concat, fs)
+                    loss = terms.loss / accum
+                    if not torch.isfinite(loss):
+                        raise OptimisationError(
+                            f"ICAdapt: the loss became {loss.item()} at step {step}; lower the learning rate "
+                            f"(now {settings.lr}) or disable mixed precision")
+                    loss.backward()
+                    total += float(loss.detach())
+                torch.nn.utils.clip_grad_norm_(trainable, settings.grad_clip)
+                opt.step()
+                losses.append(total)
+                if loss_callback is not None:
+                    loss_callback(step, total)
+                report(progress, step + 1, settings.steps)
+                check(cancel)
+            delta = {k: params[k].detach().to("cpu", originals[k].dtype).clone() for k in names}
+        finally:
+            # put the base weights back and freeze everything again: the input handle stays unchanged
+            with torch.no_grad():
+                for k, v in originals.items():
+                    params[k].data = v
+            model.requires_grad_(False)
+            model.train(was_training)
+            if hasattr(unet, "set_gradient_checkpointing"):
+                unet.set_gradient_checkpointing(False)
     if cache is not None:
         cache.save("icadapt", key, delta, {"losses": losses, "prompt": prompt, "settings": asdict(settings),
                                            "base": handle.weights_id})

@@ -30,6 +30,7 @@ from typing import Callable, Iterable, Mapping
 import torch
 from torch import Tensor
 
+from ..autograd import outside_inference
 from ..errors import AnymoleError, FormatError, ModelFileMissing
 from .config import VideoModelConfig
 from .model import VideoDiffusionModel
@@ -565,6 +566,7 @@ def _finish(model: VideoDiffusionModel, report: LoadReport, device: torch.device
     return model.eval()
 
 
+@outside_inference()  # the weights must be trainable by ICAdapt even when loaded inside ComfyUI
 def load_video_model(
     config: VideoModelConfig | None = None,
     ckpt_path: str | Path | None = None,
@@ -612,6 +614,7 @@ def load_video_model(
     return _finish(model, report, device)
 
 
+@outside_inference()  # the weights must be trainable by ICAdapt even when loaded inside ComfyUI
 def load_state_into(
     config: VideoModelConfig,
     state: Mapping[str, Tensor],
@@ -650,6 +653,7 @@ def _random_tensor(key: str, shape: torch.Size, g: torch.Generator, device: torc
     return x / math.sqrt(math.prod(shape[1:]))
 
 
+@outside_inference()  # the weights must be trainable by ICAdapt even when loaded inside ComfyUI
 def random_video_model(
     config: VideoModelConfig,
     seed: int = 0,
@@ -680,6 +684,7 @@ def tiny_random_model(seed: int = 0, *, dtype: torch.dtype = torch.float32, devi
     return random_video_model(VideoModelConfig.tiny(), seed, dtype=dtype, device=device)
 
 
+@outside_inference()  # the weights must be trainable by ICAdapt even when loaded inside ComfyUI
 def load_tiny_fixture(path: str | Path, *, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu") -> VideoDiffusionModel:
     """The tiny parity model from ``tiny_parity.safetensors`` (config from the sibling tiny_config.json
     when present); only the metadata's ``weight_keys`` are loaded, strictly."""

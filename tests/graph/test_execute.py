@@ -1,6 +1,7 @@
 import json
 
 import pytest
+import torch
 
 from anymole_core.errors import AnymoleError
 from anymole_core.graph.cli_run import main as cli_main
@@ -140,3 +141,37 @@ def test_cli_run_exit_codes_and_messages(tmp_path, capsys):
     wf.write_text(json.dumps({"1": {"class_type": "Nope", "inputs": {}}}))
     assert cli_main(["run", str(wf), "--out", str(tmp_path / "out")]) == 1
     assert "node 1 (Nope): unknown node type" in capsys.readouterr().err
+
+
+def test_nodes_run_under_inference_mode_as_in_comfyui():
+    """ComfyUI runs every node inside torch.inference_mode(); the runner does too, so a node that needs
+    autograd and does not leave it fails here as it would there."""
+    seen = []
+
+    class Probe:
+        @classmethod
+        def INPUT_TYPES(cls):
+            return {"required": {"number": ("NUMBER",)}}
+
+        RETURN_TYPES = ()
+        FUNCTION = "run"
+        OUTPUT_NODE = True
+
+        def run(self, number):
+            seen.append(torch.is_inference_mode_enabled())
+            return {"ui": {"text": [str(number)]}}
+
+    class NaiveTrainer(Probe):
+        def run(self, number):
+            w = torch.zeros(1, requires_grad=True)
+            (w * number).sum().backward()  # no grad under inference mode: raises
+            return {"ui": {"text": ["trained"]}}
+
+    reg = {**registry(), "Probe": Probe, "NaiveTrainer": NaiveTrainer}
+    api = {"1": {"class_type": "MakeNumber", "inputs": {"value": 2.0}},
+           "2": {"class_type": "Probe", "inputs": {"number": ["1", 0]}}}
+    execute(validate(load_workflow(api, reg), reg), reg)
+    assert seen == [True] and not torch.is_inference_mode_enabled()
+    api["2"]["class_type"] = "NaiveTrainer"
+    with pytest.raises(ExecutionError, match="does not require grad"):
+        execute(validate(load_workflow(api, reg), reg), reg)
