@@ -17,4 +17,7 @@ if __package__:  # imported as a package: ComfyUI's loader (or a tool walking up
 else:  # imported as a plain module by path (a test collector, never ComfyUI): the folder is on sys.path
     from nodes import NODE_CLASS_MAPPINGS, NODE_DISPLAY_NAME_MAPPINGS
 
-__all__ = ["NODE_CLASS_MAPPINGS", "NODE_DISPLAY_NAME_MAPPINGS"]
+# the frontend extension (served under /extensions/<this folder>/): text results on every AnyMoLe node
+WEB_DIRECTORY = "./web"
+
+__all__ = ["NODE_CLASS_MAPPINGS", "NODE_DISPLAY_NAME_MAPPINGS", "WEB_DIRECTORY"]

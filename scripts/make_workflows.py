@@ -2,43 +2,81 @@
 
     .venv/bin/python scripts/make_workflows.py
 
-The JSON files are what users load (and what `example_workflows/` shows); this script keeps their
-widget order in step with the nodes' INPUT_TYPES. Node types a workflow needs must be registered.
+The JSON files are what users load (and what ComfyUI's template browser lists, with the <name>.jpg
+thumbnails this script renders); it keeps their widget order in step with the nodes' INPUT_TYPES and
+lays the nodes out from the sizes the frontend gives them, so no two nodes or groups overlap.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from anymole_core.graph.build import NodeDesc as N, build_ui_workflow, group  # noqa: E402
+from anymole_core.graph.build import (TITLE_H, NodeDesc as N, build_ui_workflow, estimated_size, group,  # noqa: E402
+                                      overlaps)
 from anymole_core.graph.runner import default_registry  # noqa: E402
 
-COL = 380  # column width of the layout
+GAP_X, GAP_Y = 60.0, 40.0       # between columns, between stacked nodes (below a node, above the next title)
+PAD, GROUP_TITLE, TOP = 20.0, 44.0, 60.0
+GROUP_GAP = 40.0                  # between neighbouring groups
 
 
-def at(col: float, row: float) -> tuple[float, float]:
-    return (40 + col * COL, 60 + row * 260)
+@dataclass
+class Stage:
+    """A group of the layout: columns of nodes, each column stacked top to bottom."""
+
+    title: str
+    columns: list[list[N]]
+    color: str = "#3f789e"
 
 
-def baseline_compare() -> tuple[list, list, dict]:
-    nodes = [
-        N(1, "LoadCharacter", at(0, 0), {"sample": "snake (bvh)"}, title="Character"),
-        N(2, "DefineTask", at(1, 0), {}, {"character": (1, 0), "motion": (1, 1)}, title="Task (paper layout)"),
-        N(3, "BaselineInbetween", at(2, 0), {"method": "interp"}, {"task": (2, 0)}, title="Interpolation"),
-        N(4, "BaselineInbetween", at(2, 1), {"method": "zero"}, {"task": (2, 0)}, title="Zero velocity"),
-        N(5, "EvaluateMotion", at(3, 0), {"label": "interpolation"}, {"task": (2, 0), "motion": (3, 0)}),
-        N(6, "EvaluateMotion", at(3, 1), {"label": "zero-velocity"}, {"task": (2, 0), "motion": (4, 0)}),
-        N(7, "SaveMotion", at(3, 2), {"filename_prefix": "anymole/baseline_interp"},
-          {"character": (1, 0), "motion": (3, 0)}),
-        N(8, "Preview3DAnimation", at(4, 2), {}, {"model_file": (7, 0)}, size=(360, 360)),
+def lay_out(stages: list[Stage], reg) -> tuple[list[N], list[dict]]:
+    """Positions for every node and a bounding box for every group, left to right, from the sizes
+    the frontend will give the nodes (graph/build.py: estimated_size), so nothing overlaps."""
+    nodes, groups = [], []
+    x = 40.0
+    y0 = TOP + GROUP_TITLE + TITLE_H  # a node's position is below its title bar
+    for st in stages:
+        left, bottom = x - PAD, y0
+        for col in st.columns:
+            y, width = y0, 0.0
+            for n in col:
+                w, h = n.size if n.size is not None else estimated_size(reg[n.type])
+                n.pos = (x, y)
+                width = max(width, w)
+                bottom = max(bottom, y + h)
+                y += h + TITLE_H + GAP_Y
+                nodes.append(n)
+            x += width + GAP_X
+        right = x - GAP_X + PAD
+        groups.append(group(st.title, left, TOP, right - left, bottom + PAD - TOP, st.color))
+        x += GROUP_GAP
+    return nodes, groups
+
+
+def baseline_compare(reg) -> tuple[list, list, dict]:
+    stages = [
+        Stage("Input", [[N(1, "LoadCharacter", (0, 0), {"sample": "snake (bvh)"}, title="Character")],
+                        [N(2, "DefineTask", (0, 0), {}, {"character": (1, 0), "motion": (1, 1)},
+                           title="Task (paper layout)")]]),
+        Stage("Baselines", [[N(3, "BaselineInbetween", (0, 0), {"method": "interp"}, {"task": (2, 0)},
+                               title="Interpolation"),
+                             N(4, "BaselineInbetween", (0, 0), {"method": "zero"}, {"task": (2, 0)},
+                               title="Zero velocity")]]),
+        Stage("Evaluate and save", [
+            [N(5, "EvaluateMotion", (0, 0), {"label": "interpolation"}, {"task": (2, 0), "motion": (3, 0)}),
+             N(6, "EvaluateMotion", (0, 0), {"label": "zero-velocity"}, {"task": (2, 0), "motion": (4, 0)})],
+            [N(7, "SaveMotion", (0, 0), {"filename_prefix": "anymole/baseline_interp"},
+               {"character": (1, 0), "motion": (3, 0)}),
+             N(8, "Preview3DAnimation", (0, 0), {}, {"model_file": (7, 0)})]], "#8a5a2b"),
     ]
-    groups = [group("Input", 20, 10, 2 * COL + 20, 300), group("Baselines", 20 + 2 * COL, 10, COL, 560),
-              group("Evaluate and save", 20 + 3 * COL, 10, 2 * COL + 40, 840, "#8a5a2b")]
+    nodes, groups = lay_out(stages, reg)
     return nodes, groups, {"anymole": {"description": "interpolation and zero-velocity against the ground truth"}}
 
 
@@ -65,55 +103,55 @@ ORACLE = dict(
     note="oracle: the video is renders of the true motion; measures the 3D lifting (estimator + mimic) alone")
 
 
-def pipeline(p: dict, oracle: bool = False, balls: bool = False) -> tuple[list, list, dict]:
+def pipeline(reg, p: dict, oracle: bool = False) -> tuple[list, list, dict]:
     """The AnyMoLe graph; `oracle` replaces the generated video by renders of the true motion."""
-    nodes = [
-        N(1, "LoadCharacter", at(0, 0), {"sample": p["sample"], "clip": p["clip"]}, title="1. Character"),
-        N(2, "DefineTask", at(0, 1), {"loop": p["loop"]}, {"character": (1, 0), "motion": (1, 1)},
-          title="2. Task: 2 s context, a keyframe every 1 s"),
-        N(3, "RenderMultiView", at(1, 0), {"height": p["render"][0], "width": p["render"][1]}, {"task": (2, 0)},
-          title="3. RenderMultiView"),
-    ]
+    character = N(1, "LoadCharacter", (0, 0), {"sample": p["sample"], "clip": p["clip"]}, title="1. Character")
+    task = N(2, "DefineTask", (0, 0), {"loop": p["loop"]}, {"character": (1, 0), "motion": (1, 1)},
+             title="2. Task: 2 s context, a keyframe every 1 s")
+    render = N(3, "RenderMultiView", (0, 0), {"height": p["render"][0], "width": p["render"][1]}, {"task": (2, 0)},
+               title="3. RenderMultiView")
     if oracle:
-        nodes.append(N(7, "OracleVideo", at(2, 1), {}, {"task": (2, 0), "renders": (3, 0)},
-                       title="4-6. Oracle video (true motion renders)"))
+        video = N(7, "OracleVideo", (0, 0), {}, {"task": (2, 0), "renders": (3, 0)},
+                  title="4-6. Oracle video (true motion renders)")
+        stages = [Stage("Input", [[character, task], [render]]), Stage("Oracle video", [[video]])]
     else:
-        nodes += [
-            N(4, "LoadVideoModel", at(1, 1.3), {"model": p["video_model"], "height": p["video"][0],
-                                                "width": p["video"][1]}, title="Video model"),
-            N(5, "ICAdaptFinetune", at(2, 0), p["icadapt"], {"video_model": (4, 0), "renders": (3, 0)},
-              title="4. ICAdapt"),
-            N(6, "CoarseInpaintGen", at(3, 0), {"steps": p["sampler_steps"]},
-              {"video_model": (5, 0), "renders": (3, 0), "task": (2, 0)}, title="5. Coarse video (5 fps)"),
-            N(7, "FineInpaintGen", at(4, 0), {"steps": p["sampler_steps"]},
-              {"video_model": (5, 0), "renders": (3, 0), "task": (2, 0), "coarse_video": (6, 0)},
-              title="6. Fine video (15 fps)"),
-            N(15, "SaveImage", at(2, 2.2), {"filename_prefix": "anymole/icadapt_loss"}, {"images": (5, 1)}),
-        ]
-    nodes += [
-        N(8, "TrainSceneEstimator", at(3, 1.3), p["estimator"], {"task": (2, 0), "renders": (3, 0)},
-          title="7. Scene estimator"),
-        N(9, "MotionMimic", at(5, 0), p["mimic"],
-          {"task": (2, 0), "video": (7, 0), "estimator": (8, 0), "renders": (3, 0)}, title="8. Motion mimic"),
-        N(10, "SaveMotion", at(6, 0), {"filename_prefix": "anymole/" + ("oracle" if oracle else "anymole")},
-          {"character": (1, 0), "motion": (9, 0)}),
-        N(11, "Preview3DAnimation", at(7, 0), {}, {"model_file": (10, 0)}, size=(360, 360)),
-        N(12, "EvaluateMotion", at(6, 1), {"label": "oracle mimic" if oracle else "anymole"},
-          {"task": (2, 0), "motion": (9, 0)}),
-        N(13, "BaselineInbetween", at(5, 2), {"method": "interp"}, {"task": (2, 0)}),
-        N(14, "EvaluateMotion", at(6, 2), {"label": "interpolation"}, {"task": (2, 0), "motion": (13, 0)}),
-        N(16, "PreviewMotion", at(7, 1.5), {}, {"task": (2, 0), "motion": (9, 0), "renders": (3, 0)}),
+        model = N(4, "LoadVideoModel", (0, 0), {"model": p["video_model"], "height": p["video"][0],
+                                                "width": p["video"][1]}, title="Video model")
+        icadapt = N(5, "ICAdaptFinetune", (0, 0), p["icadapt"], {"video_model": (4, 0), "renders": (3, 0)},
+                    title="4. ICAdapt")
+        loss = N(15, "SaveImage", (0, 0), {"filename_prefix": "anymole/icadapt_loss"}, {"images": (5, 1)})
+        coarse = N(6, "CoarseInpaintGen", (0, 0), {"steps": p["sampler_steps"]},
+                   {"video_model": (5, 0), "renders": (3, 0), "task": (2, 0)}, title="5. Coarse video (5 fps)")
+        video = N(7, "FineInpaintGen", (0, 0), {"steps": p["sampler_steps"]},
+                  {"video_model": (5, 0), "renders": (3, 0), "task": (2, 0), "coarse_video": (6, 0)},
+                  title="6. Fine video (15 fps)")
+        stages = [Stage("Input", [[character, task], [render, model]]),
+                  Stage("Video generation", [[icadapt, loss], [coarse], [video]])]
+    estimator = N(8, "TrainSceneEstimator", (0, 0), p["estimator"], {"task": (2, 0), "renders": (3, 0)},
+                  title="7. Scene estimator")
+    mimic = N(9, "MotionMimic", (0, 0), p["mimic"],
+              {"task": (2, 0), "video": (7, 0), "estimator": (8, 0), "renders": (3, 0)}, title="8. Motion mimic")
+    stages += [
+        Stage("Lifting to the rig", [[estimator], [mimic]], "#88a"),
+        Stage("Evaluate and save", [
+            [N(13, "BaselineInbetween", (0, 0), {"method": "interp"}, {"task": (2, 0)}),
+             N(12, "EvaluateMotion", (0, 0), {"label": "oracle mimic" if oracle else "anymole"},
+               {"task": (2, 0), "motion": (9, 0)}),
+             N(14, "EvaluateMotion", (0, 0), {"label": "interpolation"}, {"task": (2, 0), "motion": (13, 0)})],
+            [N(10, "SaveMotion", (0, 0), {"filename_prefix": "anymole/" + ("oracle" if oracle else "anymole")},
+               {"character": (1, 0), "motion": (9, 0)}),
+             N(11, "Preview3DAnimation", (0, 0), {}, {"model_file": (10, 0)}),
+             N(16, "PreviewMotion", (0, 0), {}, {"task": (2, 0), "motion": (9, 0), "renders": (3, 0)})]],
+            "#8a5a2b"),
     ]
-    groups = [group("Input", 20, 10, 2 * COL, 560), group("Video generation", 20 + 2 * COL, 10, 3 * COL, 820),
-              group("Lifting to the rig", 20 + 3 * COL, 300, 3 * COL, 540, "#88a"),
-              group("Outputs", 20 + 6 * COL, 10, 2 * COL + 20, 840, "#8a5a2b")]
+    nodes, groups = lay_out(stages, reg)
     return nodes, groups, {"anymole": {"description": p["note"]}}
 
 
-def two_balls() -> tuple[list, list, dict]:
+def two_balls(reg) -> tuple[list, list, dict]:
     p = dict(TINY, sample="two balls (generated scene)", note=TINY["note"] + " (multi-object: two bouncing balls)")
     p["estimator"] = dict(TINY["estimator"], synthetic_poses=60)
-    nodes, groups, extra = pipeline(p)
+    nodes, groups, extra = pipeline(reg, p)
     for n in nodes:
         if n.type == "SaveMotion":
             n.widgets["filename_prefix"] = "anymole/two_balls"
@@ -122,25 +160,69 @@ def two_balls() -> tuple[list, list, dict]:
 
 WORKFLOWS = {
     "baseline_compare": baseline_compare,
-    "anymole_full": lambda: pipeline(FULL),
-    "anymole_cpu_tiny": lambda: pipeline(TINY),
-    "anymole_oracle": lambda: pipeline(ORACLE, oracle=True),
+    "anymole_full": lambda reg: pipeline(reg, FULL),
+    "anymole_cpu_tiny": lambda reg: pipeline(reg, TINY),
+    "anymole_oracle": lambda reg: pipeline(reg, ORACLE, oracle=True),
     "two_balls": two_balls,
 }
 
 
-def main() -> int:
+def thumbnail(workflow: dict, name: str, path: Path, size: tuple[int, int] = (288, 384)) -> None:
+    """The template browser's card picture: the workflow's character in the middle of its context,
+    seen three-quarter from above, with the workflow's name (<name>.jpg beside the workflow)."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    from anymole_core.graph.execute import execute
+    from anymole_core.graph.validate import validate
+    from anymole_core.graph.workflow import load_workflow
+
+    reg = default_registry()
+    graph = load_workflow(workflow, reg)
+    keep = {nid for nid, n in graph.nodes.items() if n.class_type in ("LoadCharacter", "DefineTask")}
+    graph.nodes = {nid: n for nid, n in graph.nodes.items() if nid in keep}
+    task_id = next(nid for nid in keep if graph.nodes[nid].class_type == "DefineTask")
+    plan = validate(graph, {**reg, "DefineTask": _as_output(reg["DefineTask"])})
+    task = execute(plan, {**reg, "DefineTask": _as_output(reg["DefineTask"])}).outputs[task_id][0]
+    from anymole_core.render.renderset import render_multiview
+    from anymole_core.task import make_task
+
+    # a three-quarter view from above, framed on a stretch of the context (the way it travels)
+    span = task.motion.frames(range(0, task.n_context, max(1, task.n_context // 8)))
+    shot = make_task(task.character, span, n_context=len(span.rotations) - 1, keyframes=[len(span.rotations) - 1],
+                     has_ground_truth=False)
+    rs = render_multiview(shot, views=[("thumbnail", 35.0)], elevation_deg=30.0, size=size)
+    img = Image.fromarray((rs.images[0, len(span.rotations) // 2].numpy() * 255 + 0.5).astype("uint8"))
+    draw = ImageDraw.Draw(img)
+    draw.rectangle([0, size[0] - 36, size[1], size[0]], fill=(30, 30, 38))
+    draw.text((12, size[0] - 30), name, fill=(235, 235, 240), font=ImageFont.load_default(size=20))
+    img.save(path, format="JPEG", quality=88)
+
+
+def _as_output(cls):
+    """A subclass marked as an output node (so a partial graph ending there validates)."""
+    return type(cls.__name__, (cls,), {"OUTPUT_NODE": True})
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    args.add_argument("--no-thumbnails", action="store_true", help="skip rendering the template pictures")
+    opts = args.parse_args(argv)
     reg = default_registry()
     out = ROOT / "workflows"
     out.mkdir(exist_ok=True)
     for name, make in WORKFLOWS.items():
-        nodes, groups, extra = make()
+        nodes, groups, extra = make(reg)
         missing = sorted({n.type for n in nodes} - set(reg))
         if missing:
             print(f"skip {name}: nodes not registered: {missing}")
             continue
         wf = build_ui_workflow(nodes, reg, groups, extra)
+        problems = overlaps(wf)
+        if problems:
+            raise SystemExit(f"{name}: layout overlaps: {'; '.join(problems)}")
         (out / f"{name}.json").write_text(json.dumps(wf, indent=2) + "\n")
+        if not opts.no_thumbnails:
+            thumbnail(wf, name, out / f"{name}.jpg")
         print(f"wrote workflows/{name}.json ({len(nodes)} nodes)")
     return 0
 

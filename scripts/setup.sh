@@ -1,15 +1,16 @@
 #!/usr/bin/env bash
-# Sets up a fresh Debian machine for the pack: offscreen GL (EGL + OSMesa, Mesa software), a virtual
-# environment in .venv, torch pinned to a CPU-safe build, and the pack with its test extras.
+# Sets up a fresh Debian machine for the pack: offscreen GL (EGL + OSMesa, Mesa software), Chromium
+# (the browser tests drive ComfyUI's web UI headless), a virtual environment in .venv, torch pinned to
+# a CPU-safe build, and the pack with its test extras.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SUDO=""
 if [ "$(id -u)" != "0" ] && command -v sudo >/dev/null 2>&1; then SUDO="sudo"; fi
 if command -v apt-get >/dev/null 2>&1; then
-  if ! dpkg -s libegl-mesa0 libosmesa6 libgl1-mesa-dri libopengl0 >/dev/null 2>&1; then
+  if ! dpkg -s libegl-mesa0 libosmesa6 libgl1-mesa-dri libopengl0 chromium >/dev/null 2>&1; then
     $SUDO apt-get update -qq
     DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq \
-      libegl1 libegl-mesa0 libgl1 libopengl0 libgl1-mesa-dri libosmesa6 >/dev/null
+      libegl1 libegl-mesa0 libgl1 libopengl0 libgl1-mesa-dri libosmesa6 chromium >/dev/null
   fi
 fi
 PY="${PYTHON:-python3}"

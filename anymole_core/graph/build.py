@@ -20,7 +20,7 @@ class NodeDesc:
     widgets: dict = field(default_factory=dict)      # widget name -> value (others take the default)
     links: dict = field(default_factory=dict)        # input name -> (source node id, output index)
     title: Optional[str] = None
-    size: tuple[float, float] = (320.0, 180.0)
+    size: Optional[tuple[float, float]] = None        # None: the frontend's size for it (estimated_size)
 
 
 def _default(info) -> Any:
@@ -85,7 +85,8 @@ def build_ui_workflow(nodes: Sequence[NodeDesc], registry: Mapping[str, type],
         outputs = []
         for idx, (name, typ) in enumerate(zip(_output_names(cls), return_types(cls))):
             outputs.append({"name": name, "type": typ, "links": out_links.get((n.id, idx), []), "slot_index": idx})
-        d = {"id": n.id, "type": n.type, "pos": list(n.pos), "size": list(n.size), "flags": {}, "order": order,
+        size = n.size if n.size is not None else estimated_size(cls)
+        d = {"id": n.id, "type": n.type, "pos": list(n.pos), "size": list(size), "flags": {}, "order": order,
              "mode": 0, "inputs": inputs, "outputs": outputs, "properties": {"Node name for S&R": n.type},
              "widgets_values": widgets}
         if n.title:
@@ -99,3 +100,61 @@ def build_ui_workflow(nodes: Sequence[NodeDesc], registry: Mapping[str, type],
 
 def group(title: str, x: float, y: float, w: float, h: float, color: str = "#3f789e") -> dict:
     return {"title": title, "bounding": [x, y, w, h], "color": color, "font_size": 24, "flags": {}}
+
+
+# ----------------------------------------------------------------------------- layout
+
+# The stock frontend (1.27) sizes a node as: 14 px + 20 px per row of sockets (link-only inputs beside
+# outputs) + 24 px per widget + 54 px per multiline text widget, with a 30 px title bar above the
+# position (measured there for every node of this pack). A node saved smaller is grown to that size,
+# so a layout made from these figures is the layout the artist sees. AnyMoLe nodes get one more
+# multiline widget from the pack's frontend extension (web/anymole.js): their results box.
+# Nodes that show an image after a run (an IMAGE output, or an image saver) keep PREVIEW_H below their
+# widgets for it, so the node does not grow into its neighbour when the preview arrives.
+TITLE_H, SOCKET_H, WIDGET_H, MULTILINE_H, BASE_H, PREVIEW_H = 30, 20, 24, 54, 14, 230
+NODE_W = 340.0
+RESULTS_CATEGORY = "AnyMoLe"
+FIXED_SIZES = {"Preview3D": (360.0, 360.0), "Preview3DAnimation": (360.0, 360.0)}  # viewers: a square canvas
+IMAGE_SAVERS = ("SaveImage", "PreviewImage")
+
+
+def estimated_size(cls) -> tuple[float, float]:
+    """The size the stock frontend gives a node of this class (width: NODE_W for ours), with room for
+    the preview image it shows after a run."""
+    name = getattr(cls, "__name__", "")
+    if name in FIXED_SIZES:
+        return FIXED_SIZES[name]
+    infos = input_infos(cls)
+    sockets = sum(1 for i in infos if not i.is_widget)
+    widgets = sum(1 + bool(i.has_control_after_generate) for i in infos if i.is_widget and not i.extra.get("multiline"))
+    multiline = sum(1 for i in infos if i.is_widget and i.extra.get("multiline"))
+    if str(getattr(cls, "CATEGORY", "")).startswith(RESULTS_CATEGORY):
+        multiline += 1
+    rows = max(sockets, len(return_types(cls)))
+    preview = name in IMAGE_SAVERS or "IMAGE" in return_types(cls)
+    return NODE_W, float(BASE_H + SOCKET_H * rows + WIDGET_H * widgets + MULTILINE_H * multiline
+                         + PREVIEW_H * preview)
+
+
+def bounding(node: Mapping) -> tuple[float, float, float, float]:
+    """(x, y, w, h) of a UI node including its title bar, as the frontend draws it."""
+    x, y = node["pos"]
+    w, h = node["size"]
+    return float(x), float(y) - TITLE_H, float(w), float(h) + TITLE_H
+
+
+def _overlap(a, b) -> bool:
+    return a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]
+
+
+def overlaps(workflow: Mapping) -> list[str]:
+    """Every pair of nodes, and every pair of groups, whose boxes overlap (a group holding a node is fine)."""
+    found = []
+    nodes = [(f"node {n['id']} ({n['type']})", bounding(n)) for n in workflow.get("nodes", [])]
+    groups = [(f"group '{g['title']}'", tuple(g["bounding"])) for g in workflow.get("groups", [])]
+    for items in (nodes, groups):
+        for i, (na, ba) in enumerate(items):
+            for nb, bb in items[i + 1:]:
+                if _overlap(ba, bb):
+                    found.append(f"{na} overlaps {nb}")
+    return found

@@ -1,9 +1,10 @@
-"""Find the node pack (`nodes/` beside `anymole_core/`) for the headless runner.
+"""Find the node pack for the headless runner.
 
-From a checkout run in its root, `import nodes` finds it. An installed console script does not have
-the checkout on sys.path, and a top-level package called `nodes` must never be installed (it would
-shadow ComfyUI's own nodes.py), so the pack is then loaded from its folder under a private name.
-The node modules only use relative imports, so they work under either name.
+Three ways the pack can be present: a checkout run in its root (`import nodes` finds `nodes/`), an
+install (wheel or editable: the package `anymole_nodes`, which is the checkout's `nodes/` under a
+name that cannot shadow ComfyUI's own nodes.py), or a checkout whose `nodes/` is not importable (it
+is then loaded from its folder under the same private name). The node modules only use relative
+imports, so they work under either name.
 """
 
 from __future__ import annotations
@@ -15,21 +16,33 @@ from pathlib import Path
 from types import ModuleType
 from typing import Optional
 
-PACK_DIR = Path(__file__).resolve().parents[2] / "nodes"
+PACK_DIR = Path(__file__).resolve().parents[2] / "nodes"  # in a checkout
 PRIVATE_NAME = "anymole_nodes"
+
+
+def _pack_init() -> Optional[Path]:
+    """The pack's __init__.py: the checkout's nodes/, else the installed anymole_nodes, else None."""
+    init = PACK_DIR / "__init__.py"
+    if init.is_file():
+        return init.resolve()
+    spec = importlib.util.find_spec(PRIVATE_NAME)
+    return Path(spec.origin).resolve() if spec is not None and spec.origin else None
 
 
 def _is_ours(mod: ModuleType) -> bool:
     f = getattr(mod, "__file__", None)
-    return f is not None and Path(f).resolve() == (PACK_DIR / "__init__.py").resolve()
+    return f is not None and Path(f).resolve() == _pack_init()
 
 
 def pack_module() -> Optional[ModuleType]:
-    """The pack's `nodes` package (imported once), or None when the checkout has no nodes/ folder."""
+    """The pack's node package (imported once), or None when neither a checkout nor an install has it."""
     for name in ("nodes", PRIVATE_NAME):
         mod = sys.modules.get(name)
         if mod is not None and _is_ours(mod):
             return mod
+    init = _pack_init()
+    if init is None:
+        return None
     try:
         mod = importlib.import_module("nodes")
         if _is_ours(mod):
@@ -37,10 +50,9 @@ def pack_module() -> Optional[ModuleType]:
     except ModuleNotFoundError as e:
         if e.name != "nodes":
             raise
-    init = PACK_DIR / "__init__.py"
-    if not init.is_file():
-        return None
-    spec = importlib.util.spec_from_file_location(PRIVATE_NAME, init, submodule_search_locations=[str(PACK_DIR)])
+    if init.parent != PACK_DIR.resolve():  # installed: import it by its name
+        return importlib.import_module(PRIVATE_NAME)
+    spec = importlib.util.spec_from_file_location(PRIVATE_NAME, init, submodule_search_locations=[str(init.parent)])
     mod = importlib.util.module_from_spec(spec)
     sys.modules[PRIVATE_NAME] = mod
     try:

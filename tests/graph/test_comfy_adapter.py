@@ -250,9 +250,18 @@ def test_pack_loads_the_way_comfyui_loads_it():
     assert r.stdout.startswith("ok")
 
 
-def test_example_workflows_is_the_workflows_folder():
-    ex, wf = ROOT / "example_workflows", ROOT / "workflows"
-    assert ex.is_symlink() and ex.resolve() == wf.resolve()
-    for f in wf.rglob("*"):
-        if f.is_file():
-            assert (ex / f.relative_to(wf)).read_bytes() == f.read_bytes()
+# the folder names ComfyUI 0.3.64 scans for a pack's templates (app/custom_node_manager.py); every one
+# that exists is listed, so a second name (e.g. a symlink) lists each workflow twice
+COMFY_TEMPLATE_FOLDERS = ("example_workflows", "example", "examples", "workflow", "workflows")
+
+
+def test_templates_come_from_one_folder_with_a_thumbnail_each():
+    present = [n for n in COMFY_TEMPLATE_FOLDERS if os.path.lexists(ROOT / n)]
+    assert present == ["workflows"]
+    for wf in (ROOT / "workflows").glob("*.json"):
+        thumb = wf.with_suffix(".jpg")  # the template browser asks for <name>.jpg beside it
+        assert thumb.is_file(), f"no thumbnail for {wf.name}"
+        from PIL import Image
+
+        with Image.open(thumb) as im:
+            assert im.format == "JPEG" and min(im.size) >= 128

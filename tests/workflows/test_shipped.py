@@ -2,6 +2,7 @@
 
 import json
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -12,27 +13,10 @@ from anymole_core.graph.workflow import ui_to_api
 from anymole_core.graph.validate import validate
 from anymole_core.graph.workflow import load_workflow
 
-ROOT = Path(__file__).resolve().parents[2]
-WF = ROOT / "workflows"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fast import FAST, ROOT, WF, fast_overrides  # noqa: E402,F401
+
 SHIPPED = sorted(p.stem for p in WF.glob("*.json"))
-
-# Makes the pipeline workflows quick enough for the default suite (same graph, fewer steps, smaller images).
-FAST = {
-    "3.height": 64, "3.width": 96, "4.height": 64, "4.width": 96,
-    "5.steps": 2, "5.batch_size": 1, "6.steps": 2, "7.steps": 2,
-    "8.steps": 4, "8.synthetic_poses": 0, "8.batch": 8, "9.iterations": 2, "9.lm_iterations": 2,
-    "16.stride": 10,
-}
-
-
-def fast_overrides(name):
-    from anymole_core.graph.spec import input_infos
-
-    wf = json.loads((WF / f"{name}.json").read_text())
-    reg = default_registry()
-    inputs = {str(n["id"]): {i.name for i in input_infos(reg[n["type"]])} for n in wf["nodes"]}
-    return {k: v for k, v in FAST.items() if k.split(".")[1] in inputs.get(k.split(".")[0], ())}
-
 
 @pytest.fixture(autouse=True)
 def _cache_dir(tmp_path, monkeypatch):
@@ -42,9 +26,6 @@ def _cache_dir(tmp_path, monkeypatch):
 
 def test_expected_workflows_are_shipped():
     assert {"anymole_full", "anymole_cpu_tiny", "anymole_oracle", "baseline_compare", "two_balls"} <= set(SHIPPED)
-    # the template browser folder shows the same files
-    ex = ROOT / "example_workflows"
-    assert sorted(p.name for p in ex.glob("*.json")) == sorted(p.name for p in WF.glob("*.json"))
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -140,3 +121,27 @@ def test_oracle_workflow_uses_the_measured_lifting_settings():
         assert vals[k] == getattr(want, k), k
     est = [i.name for i in input_infos(reg["TrainSceneEstimator"]) if i.is_widget]
     assert "crop_margin" in est
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_layout_has_no_overlaps_at_the_frontend_sizes(name):
+    """No two nodes and no two groups overlap, with every node at least the size the stock frontend gives
+    it (a node saved smaller is grown by the frontend, which would break the layout)."""
+    from anymole_core.graph.build import estimated_size, overlaps
+
+    wf = json.loads((WF / f"{name}.json").read_text())
+    reg = default_registry()
+    assert overlaps(wf) == []
+    for n in wf["nodes"]:
+        w, h = estimated_size(reg[n["type"]])
+        assert n["size"][0] >= w and n["size"][1] >= h, (n["id"], n["type"], n["size"], (w, h))
+    inside = {n["id"]: [g["title"] for g in wf["groups"] if _contains(g["bounding"], n)] for n in wf["nodes"]}
+    assert all(len(v) == 1 for v in inside.values()), inside
+
+
+def _contains(box, node):
+    from anymole_core.graph.build import bounding
+
+    x, y, w, h = bounding(node)
+    gx, gy, gw, gh = box
+    return gx <= x and gy <= y and x + w <= gx + gw and y + h <= gy + gh

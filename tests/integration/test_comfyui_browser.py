@@ -1,0 +1,235 @@
+"""The graph UI in a real browser: ComfyUI's own frontend (1.27) in headless Chromium, served by the
+real server, loaded the way an artist does (the template browser), read back from the page.
+
+For every shipped workflow: its card in the template browser (once, with a thumbnail) loads it; the
+graph on the page has no missing node types and no broken links, every widget holds the value the
+file gives it (control_after_generate included), no two nodes or groups overlap at the sizes the
+frontend drew them, and a screenshot is saved under .test_output/browser/. Queued from the page, the
+prompt the frontend builds is the one the pack's converter builds, the run finishes, and every text
+result (info, summary, smoke notice, saved paths, metrics) is readable in the node's results box;
+a workflow with missing model files shows the problem on the node concerned.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+import harness
+from cdp import Browser, find_chromium
+from fast import WF, fast_overrides
+
+pytestmark = [pytest.mark.comfyui, pytest.mark.browser]
+
+SHIPPED = sorted(p.stem for p in WF.glob("*.json"))
+RUNNABLE = ["baseline_compare", "anymole_cpu_tiny", "anymole_oracle", "two_balls"]
+
+# page-side helpers: read the graph back, load a template through the template browser, queue and wait
+HELPERS = r"""
+window.__anymole = (() => {
+  const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+  const until = async (f, ms = 60000) => { const end = Date.now() + ms;
+    while (Date.now() < end) { const v = f(); if (v) return v; await sleep(100); } throw new Error('timeout'); };
+  const status = { last: null };
+  for (const kind of ['execution_success', 'execution_error', 'execution_interrupted'])
+    app.api.addEventListener(kind, (e) => { status.last = { kind, prompt_id: e.detail?.prompt_id }; });
+  const rect = (b) => [b[0], b[1], b[2], b[3]];
+  function readGraph() {
+    const g = app.graph;
+    const links = [];
+    const all = g.links instanceof Map ? [...g.links.values()] : Object.values(g.links || {});
+    for (const l of all) if (l) links.push({ id: l.id, origin: l.origin_id, oslot: l.origin_slot,
+      target: l.target_id, tslot: l.target_slot, type: l.type });
+    return {
+      nodes: g._nodes.map((n) => ({
+        id: n.id, type: n.type, registered: Boolean(LiteGraph.registered_node_types[n.type]),
+        bounding: rect(n.getBounding()), mode: n.mode,
+        inputs: (n.inputs || []).map((i) => ({ name: i.name, type: i.type, link: i.link })),
+        outputs: (n.outputs || []).map((o) => ({ name: o.name, type: o.type, links: o.links || [] })),
+        widgets: (n.widgets || []).map((w) => ({ name: w.name, value: w.value, serialize: w.serialize !== false })),
+      })),
+      links,
+      groups: g._groups.map((gr) => ({ title: gr.title, bounding: rect(gr._bounding || gr.bounding) })),
+    };
+  }
+  async function openTemplate(module, name) {
+    await app.extensionManager.command.execute('Comfy.BrowseTemplates');
+    const item = await until(() => [...document.querySelectorAll('li')].find((e) => e.textContent.trim() === module));
+    item.click();
+    const card = await until(() => [...document.querySelectorAll('img')].find((i) => i.alt === name));
+    const dialog = card.closest('.p-dialog') || document;
+    const cards = [...dialog.querySelectorAll('img')].filter((i) => i.alt && !/logo/i.test(i.alt));
+    await until(() => card.complete && card.naturalWidth > 0, 15000).catch(() => null);
+    const thumb = { src: card.src, width: card.naturalWidth, cards: cards.map((i) => i.alt) };
+    const before = app.graph._nodes.length ? app.graph.serialize() : null;
+    card.click();
+    await until(() => !document.querySelector('.p-dialog') && app.graph._nodes.length > 0, 60000);
+    await sleep(500);
+    return thumb;
+  }
+  function setWidgets(values) {
+    for (const [key, value] of Object.entries(values)) {
+      const [id, name] = key.split('.');
+      const node = app.graph.getNodeById(Number(id));
+      const w = node?.widgets?.find((x) => x.name === name);
+      if (!w) throw new Error('no widget ' + key);
+      w.value = value;
+    }
+  }
+  async function queueAndWait(ms) {
+    status.last = null;
+    const p = await app.graphToPrompt();
+    await app.queuePrompt(0, 1);
+    const done = await until(() => status.last, ms);
+    return { status: done.kind, prompt: p.output };
+  }
+  function results(id) {
+    const w = app.graph.getNodeById(Number(id))?.widgets?.find((x) => x.name === 'results');
+    return w ? { value: w.value, kind: w.inputEl?.dataset?.kind || '' } : null;
+  }
+  return { readGraph, openTemplate, setWidgets, queueAndWait, results, status };
+})();
+true
+"""
+
+
+@pytest.fixture(scope="module")
+def page(comfy_server, artifacts):
+    exe = find_chromium()
+    if exe is None:
+        harness.skip_or_fail("no Chromium for the browser tests (apt-get install chromium)")
+    with Browser(exe) as b:
+        b.goto(comfy_server.url + "/")
+        b.wait_for("window.app && app.graph && app.canvas && window.LiteGraph && "
+                   "LiteGraph.registered_node_types['MotionMimic']", 120)
+        b.evaluate(HELPERS)
+        yield b
+        errors = [e for e in b.console_errors() if "anymole" in e.lower()]
+        assert not errors, errors  # nothing the pack's extension did threw in the page
+
+
+def _js(page, expr: str, timeout: float = 120.0):
+    return page.evaluate(f"(async () => {{ return {expr}; }})()", timeout=timeout)
+
+
+def _widget_values(ui_node: dict, cls) -> list[tuple[str, object]]:
+    """(widget name, value) in the file's order, control_after_generate after seed widgets."""
+    from anymole_core.graph.spec import input_infos
+
+    vals = list(ui_node.get("widgets_values") or [])
+    out, pos = [], 0
+    for info in input_infos(cls):
+        if not info.is_widget:
+            continue
+        out.append((info.name, vals[pos]))
+        pos += 1
+        if info.has_control_after_generate:
+            out.append(("control_after_generate", vals[pos]))
+            pos += 1
+    return out
+
+
+def _overlapping(boxes: list[tuple[str, list]]) -> list[str]:
+    bad = []
+    for i, (na, a) in enumerate(boxes):
+        for nb, b in boxes[i + 1:]:
+            if a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]:
+                bad.append(f"{na} / {nb}")
+    return bad
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_template_loads_a_faithful_graph(name, page, registry, artifacts):
+    thumb = _js(page, f"__anymole.openTemplate({json.dumps(harness.PACK_NAME)}, {json.dumps(name)})")
+    assert sorted(thumb["cards"]) == SHIPPED  # each workflow once
+    assert thumb["width"] >= 128, f"thumbnail of {name} did not load: {thumb}"
+    g = _js(page, "__anymole.readGraph()")
+    wf = json.loads((WF / f"{name}.json").read_text())
+    by_id = {n["id"]: n for n in g["nodes"]}
+    assert sorted(by_id) == sorted(n["id"] for n in wf["nodes"])
+    assert all(n["registered"] for n in g["nodes"]), [n["type"] for n in g["nodes"] if not n["registered"]]
+    # links: both ends exist, the slots point back at the link, the types agree
+    assert len(g["links"]) == len(wf["links"])
+    for lk in g["links"]:
+        src, dst = by_id[lk["origin"]], by_id[lk["target"]]
+        assert lk["id"] in src["outputs"][lk["oslot"]]["links"]
+        assert dst["inputs"][lk["tslot"]]["link"] == lk["id"]
+        assert dst["inputs"][lk["tslot"]]["type"] in (lk["type"], "*")
+    # every widget holds the file's value
+    for ui_node in wf["nodes"]:
+        page_widgets = {w["name"]: w["value"] for w in by_id[ui_node["id"]]["widgets"]}
+        for wname, want in _widget_values(ui_node, registry[ui_node["type"]]):
+            assert page_widgets.get(wname) == want, (name, ui_node["id"], ui_node["type"], wname)
+        if str(getattr(registry[ui_node["type"]], "CATEGORY", "")).startswith("AnyMoLe"):
+            assert "results" in page_widgets  # the pack's extension gave it a results box
+    # nothing overlaps at the sizes the frontend drew
+    assert _overlapping([(f"node {n['id']} {n['type']}", n["bounding"]) for n in g["nodes"]]) == []
+    assert _overlapping([(f"group {gr['title']}", gr["bounding"]) for gr in g["groups"]]) == []
+    _js(page, "app.extensionManager.command.execute('Comfy.Canvas.FitView')")
+    time.sleep(0.5)
+    shots = artifacts / "browser"
+    shots.mkdir(exist_ok=True)
+    assert page.screenshot(shots / f"{name}.png").stat().st_size > 10000
+
+
+FRONTEND_ONLY = {"Preview3D": {"image"}, "Preview3DAnimation": {"image"}}  # the 3D viewer's own widget
+
+
+def _declared(prompt: dict, registry) -> dict:
+    """Per node: class and the inputs its INPUT_TYPES declares (the frontend adds its viewer widgets)."""
+    from anymole_core.graph.spec import input_infos
+
+    out = {}
+    for k, v in prompt.items():
+        names = {i.name for i in input_infos(registry[v["class_type"]])}
+        extra = set(v["inputs"]) - names
+        assert extra <= FRONTEND_ONLY.get(v["class_type"], set()), (k, v["class_type"], extra)
+        out[k] = {"class_type": v["class_type"], "inputs": {n: x for n, x in v["inputs"].items() if n in names}}
+    return out
+
+
+EXPECTED_TEXT = {  # node id -> a piece of the text its results box must show after the run
+    "baseline_compare": {"1": "joints", "2": "frames", "5": "interpolation: lafan1_l2q", "7": "saved anymole/"},
+    "anymole_cpu_tiny": {"1": "joints", "4": "SMOKE CONFIGURATION", "5": "final loss", "8": "estimator",
+                         "10": "saved anymole/", "12": "anymole: lafan1_l2q", "14": "interpolation: lafan1_l2q"},
+    "anymole_oracle": {"1": "joints", "8": "estimator", "10": "saved anymole/", "12": "oracle mimic: lafan1_l2q"},
+    "two_balls": {"1": "joints", "4": "SMOKE CONFIGURATION", "10": "saved anymole/two_balls"},
+}
+
+
+@pytest.mark.parametrize("name", RUNNABLE)
+def test_queued_from_the_page_it_runs_and_shows_its_results(name, page, client, registry, artifacts):
+    _js(page, f"__anymole.openTemplate({json.dumps(harness.PACK_NAME)}, {json.dumps(name)})")
+    fast = fast_overrides(name, registry)
+    page.evaluate(f"__anymole.setWidgets({json.dumps(fast)})")
+    client.post("/free", {"free_memory": True})  # a fresh execution: every node runs and reports
+    out = _js(page, "__anymole.queueAndWait(900000)", timeout=960)
+    assert out["status"] == "execution_success", out["status"]
+    # the frontend's own UI -> API conversion equals the pack's converter
+    assert _declared(out["prompt"], registry) == _declared(harness.api_prompt(WF / f"{name}.json", registry, fast), registry)
+    for nid, piece in EXPECTED_TEXT[name].items():
+        box = _js(page, f"__anymole.results({json.dumps(nid)})")
+        assert box and piece in box["value"], (name, nid, box)
+    # the previews that arrived did not make nodes grow into each other
+    g = _js(page, "__anymole.readGraph()")
+    assert _overlapping([(f"node {n['id']} {n['type']}", n["bounding"]) for n in g["nodes"]]) == []
+    _js(page, "app.extensionManager.command.execute('Comfy.Canvas.FitView')")
+    page.screenshot(artifacts / "browser" / f"{name}_after_run.png")
+    # and at 100 % on the outputs, where the text is legible
+    out_id = next(n["id"] for n in g["nodes"] if n["type"] == "EvaluateMotion")
+    page.evaluate(f"(() => {{ const n = app.graph.getNodeById({out_id}); app.canvas.ds.scale = 1; "
+                  "app.canvas.ds.offset = [-n.pos[0] + 80, -n.pos[1] + 120]; app.canvas.setDirty(true, true); })()")
+    time.sleep(0.5)
+    page.screenshot(artifacts / "browser" / f"{name}_results.png")
+
+
+def test_missing_model_files_are_shown_on_the_node(page):
+    _js(page, f"__anymole.openTemplate({json.dumps(harness.PACK_NAME)}, 'anymole_full')")
+    _js(page, "app.queuePrompt(0, 1).catch(() => null)")
+    page.wait_for("__anymole.results('4') && __anymole.results('4').kind === 'error'", 60)
+    box = _js(page, "__anymole.results('4')")
+    assert "dynamicrafter/model.ckpt" in box["value"] and "anymole" in box["value"], box
+    est = _js(page, "__anymole.results('8')")
+    assert est["kind"] == "error" and "dinov2_vitb14_reg4_pretrain.pth" in est["value"], est
