@@ -1,20 +1,32 @@
-"""Atomic file writes, one implementation for every writer in the pack.
+"""Atomic file writes and bounded reads, one implementation for every writer and reader in the pack.
 
 A file is written to a temporary name in the same folder, synced, then moved into place; without
 `overwrite` an existing file is never replaced (a hard link makes "create only if absent" atomic).
-Readers never see half a file, and an interrupted write leaves nothing behind.
+Readers never see half a file, and an interrupted write leaves nothing behind. Files are created
+with the umask's permissions (0644 typically), as ComfyUI's own savers do. A failing write (disk
+full, read-only or forbidden folder) is an `OutputWriteError` naming the file and what to do.
+
+Reading: `read_regular_file` refuses anything but a regular file (a FIFO would hang, /dev/zero never
+ends) and files over the size limit; `loads_json` bounds the nesting depth before parsing (the
+parser recurses) so a hostile file is a message, not a RecursionError.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import json
 import os
-import tempfile
+import re
+import secrets
+import stat
 from pathlib import Path
-from typing import IO, Iterator
+from typing import IO, Any, Iterator
 
-from .errors import AnymoleError
+import numpy as np
+
+from . import limits
+from .errors import AnymoleError, FormatError
 
 
 class OutputExists(AnymoleError, FileExistsError):
@@ -23,6 +35,37 @@ class OutputExists(AnymoleError, FileExistsError):
     def __init__(self, path: os.PathLike | str):
         self.path = str(path)
         super().__init__(f"refusing to overwrite existing file '{self.path}'")
+
+
+_ERRNO_HINTS = {
+    errno.ENOSPC: "the disk is full: free some space or choose another output folder",
+    errno.EDQUOT: "the disk quota is exhausted: free some space or choose another output folder",
+    errno.EROFS: "the folder is on a read-only file system: choose another output folder",
+    errno.EACCES: "permission denied: choose a folder you can write to",
+    errno.EPERM: "permission denied: choose a folder you can write to",
+    errno.ENOENT: "the folder does not exist",
+    errno.ENOTDIR: "a part of the path is a file, not a folder",
+    errno.ENAMETOOLONG: "the file name is too long",
+}
+
+
+class OutputWriteError(AnymoleError):
+    """Writing an output failed at the operating-system level (ENOSPC, EROFS, EACCES, ...)."""
+
+    def __init__(self, path: os.PathLike | str, err: OSError):
+        self.path = str(path)
+        self.errno = err.errno
+        reason = _ERRNO_HINTS.get(err.errno) or (err.strerror or str(err))
+        name = errno.errorcode.get(err.errno or 0, "")
+        super().__init__(f"cannot write '{self.path}': {reason}" + (f" ({name})" if name else ""))
+
+
+def os_error_message(err: OSError) -> str:
+    """One line for an OSError: the file, the reason and what to do."""
+    where = f"'{err.filename}': " if err.filename else ""
+    reason = _ERRNO_HINTS.get(err.errno) or (err.strerror or str(err))
+    name = errno.errorcode.get(err.errno or 0, "")
+    return f"{where}{reason}" + (f" ({name})" if name else "")
 
 
 def _commit(tmp: str, final: Path, overwrite: bool) -> None:
@@ -45,7 +88,14 @@ def _commit(tmp: str, final: Path, overwrite: bool) -> None:
 
 
 def _temp_name(final: Path) -> tuple[int, str]:
-    return tempfile.mkstemp(prefix=f".{final.stem}.", suffix=f".tmp{final.suffix}", dir=final.parent)
+    """A fresh temp file beside `final`, created with mode 0666 so the umask decides (mkstemp: 0600)."""
+    for _ in range(100):
+        name = str(final.parent / f".{final.stem}.{secrets.token_hex(4)}.tmp{final.suffix}")
+        try:
+            return os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666), name
+        except FileExistsError:
+            continue
+    raise FileExistsError(errno.EEXIST, "no free temporary name", str(final))
 
 
 @contextlib.contextmanager
@@ -56,17 +106,23 @@ def atomic_path(path: os.PathLike | str, overwrite: bool = False) -> Iterator[Pa
     removed and `path` is left untouched.
     """
     final = Path(path)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    if not overwrite and os.path.lexists(final):
-        raise OutputExists(final)
-    fd, tmp = _temp_name(final)
-    os.close(fd)
+    tmp = None
     try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if not overwrite and os.path.lexists(final):
+            raise OutputExists(final)
+        fd, tmp = _temp_name(final)
+        os.close(fd)
         yield Path(tmp)
         _commit(tmp, final, overwrite)
+    except OutputExists:
+        raise
+    except OSError as e:
+        raise OutputWriteError(final, e) from None
     finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
 
 
 @contextlib.contextmanager
@@ -93,3 +149,74 @@ def atomic_write_bytes(path: os.PathLike | str, data: bytes, overwrite: bool = F
 def atomic_write_text(path: os.PathLike | str, text: str, overwrite: bool = False) -> Path:
     """Write UTF-8 text atomically; refuses to replace an existing file unless `overwrite`."""
     return atomic_write_bytes(path, text.encode("utf-8"), overwrite=overwrite)
+
+
+# ----------------------------------------------------------------------------- bounded reading
+
+def read_regular_file(path: os.PathLike | str, what: str = "file", max_bytes: int | None = None) -> bytes:
+    """The bytes of a regular file no bigger than the file-size limit; FormatError otherwise.
+
+    Opened without blocking and checked on the open descriptor, so a FIFO, a device or a file
+    swapped in after a check is refused instead of hanging or reading forever.
+    """
+    p = Path(path)
+    try:
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0)
+                     | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise FormatError(p, f"{what} not found") from None
+    except IsADirectoryError:
+        raise FormatError(p, f"{what} is a folder, not a file") from None
+    except OSError as e:
+        raise FormatError(p, f"cannot read {what}: {os_error_message(e)}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file (device, pipe or socket)"
+            raise FormatError(p, f"{what} is {kind}")
+        cap = limits.FILE_MB.value * limits.MB if max_bytes is None else max_bytes
+        if st.st_size > cap:
+            raise FormatError(p, f"{what} is {st.st_size / limits.MB:,.1f} MB, over the {limits.FILE_MB.name} limit "
+                                 f"of {cap / limits.MB:,.0f} MB (set {limits.FILE_MB.env} to raise it)")
+        with os.fdopen(fd, "rb", closefd=True) as f:
+            fd = -1
+            data = f.read(cap + 1)
+        if len(data) > cap:
+            raise FormatError(p, f"{what} grew past the {limits.FILE_MB.name} limit while being read")
+        return data
+    except OSError as e:
+        raise FormatError(p, f"cannot read {what}: {os_error_message(e)}") from None
+    finally:
+        if fd >= 0:
+            os.close(fd)
+
+
+_JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"')
+
+
+def json_depth(text: str | bytes) -> int:
+    """Deepest bracket nesting of a JSON text (strings skipped), computed without recursion."""
+    raw = text.encode("utf-8", "surrogatepass") if isinstance(text, str) else bytes(text)
+    bare = np.frombuffer(_JSON_STRING.sub(b'""', raw), np.uint8)
+    opens = (bare == ord("[")) | (bare == ord("{"))
+    closes = (bare == ord("]")) | (bare == ord("}"))
+    idx = np.flatnonzero(opens | closes)
+    if idx.size == 0:
+        return 0
+    return int(np.cumsum(np.where(opens[idx], 1, -1)).max())
+
+
+def loads_json(text: str | bytes, source: os.PathLike | str, **kwargs: Any) -> Any:
+    """json.loads with the nesting depth bounded first; every failure is a FormatError naming `source`."""
+    depth = json_depth(text)
+    if depth > limits.JSON_DEPTH.value:
+        raise FormatError(source, f"JSON nesting depth {depth} is over the {limits.JSON_DEPTH.name} limit of "
+                                  f"{limits.JSON_DEPTH.value} (set {limits.JSON_DEPTH.env} to raise it)")
+    try:
+        return json.loads(text, **kwargs)
+    except json.JSONDecodeError as e:
+        raise FormatError(source, f"not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+    except UnicodeDecodeError as e:
+        raise FormatError(source, f"JSON is not valid UTF-8 ({e.reason} at byte {e.start})") from None
+    except RecursionError:
+        raise FormatError(source, "JSON is nested too deeply to parse") from None

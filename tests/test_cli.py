@@ -58,12 +58,11 @@ def test_convert(assets, capsys, tmp_path, src, dst):
     rc2, out2, _ = _run(capsys, "inspect", assets / src, "--json")
     ref = json.loads(out2)
     assert [j["name"] for j in info["joints"]] == [j["name"] for j in ref["joints"]]
-    if dst.endswith(".bvh"):
-        assert info["fps"] == pytest.approx(15)
-    else:  # glTF keys have no frame rate: they are sampled at 30 fps unless asked otherwise
-        assert info["fps"] == pytest.approx(30)
-        rc, out, _ = _run(capsys, "inspect", out_path, "--json", "--fps", "15")
-        assert json.loads(out)["fps"] == pytest.approx(15)
+    # Both formats keep the rate they were written at: a glTF clip's keys lie on its frame grid.
+    assert info["fps"] == pytest.approx(15)
+    if dst.endswith(".glb"):
+        rc, out, _ = _run(capsys, "inspect", out_path, "--json", "--fps", "30")
+        assert json.loads(out)["fps"] == pytest.approx(30)
     assert info["duration_s"] == pytest.approx(ref["duration_s"], abs=1 / 15 + 1e-6)
 
 

@@ -6,22 +6,25 @@
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Optional
 
+from .. import limits
 from ..errors import FormatError
 from ..rig.skeleton import Character, Motion
 from ..rig.resample import resample_motion
 from .bone_mesh import bone_mesh, joint_side, part_color
-from .bvh import BvhLayout, read_bvh, read_bvh_layout, write_bvh
-from .gltf import read_gltf, write_glb, write_gltf
+from ._util import atomic_write
+from .bvh import BvhLayout, bvh_bytes, read_bvh, read_bvh_layout, write_bvh
+from .gltf import glb_bytes, gltf_bytes, read_gltf, write_glb, write_gltf
 
 SUPPORTED = (".bvh", ".gltf", ".glb")
 _HINT = "supported: .bvh .gltf .glb; convert FBX to GLB in Blender (File > Export > glTF 2.0)"
 
 __all__ = [
-    "load_character", "save_motion", "read_bvh", "write_bvh", "read_bvh_layout", "BvhLayout",
+    "load_character", "save_motion", "encode_motion", "read_bvh", "write_bvh", "read_bvh_layout", "BvhLayout",
     "read_gltf", "write_glb", "write_gltf", "bone_mesh", "joint_side", "part_color",
     "SUPPORTED",
 ]
@@ -38,24 +41,26 @@ def load_character(path: str | os.PathLike, clip: Optional[str] = None,
                    fps: Optional[float] = 30.0) -> tuple[Character, Motion]:
     """Load a character and one motion from .bvh/.gltf/.glb.
 
-    BVH characters get a generated bone mesh; their motion is resampled to `fps` (None keeps the
-    file's rate). glTF clips are resampled to `fps` (30 when None); `clip` picks one by name (default:
-    the first). A file without animation gives a one-frame rest pose.
+    BVH characters get a generated bone mesh. The motion (and every glTF clip) is resampled to `fps`;
+    None keeps the file's own rate (BVH's Frame Time, a glTF clip's key grid). `clip` picks one by
+    name (default: the first). A file without animation gives a one-frame rest pose (30 fps when None).
     """
     path = Path(path)
     ext = _ext(path)
-    if fps is not None and not fps > 0:
-        raise FormatError(path, f"fps must be positive, got {fps}")
+    if fps is not None and not (fps > 0 and math.isfinite(fps)):
+        raise FormatError(path, f"fps must be a positive finite number, got {fps}")
     if ext == ".bvh":
         char, motion = read_bvh(path)
         if clip not in (None, "", "bvh"):
             raise FormatError(path, f"no clip named {clip!r}; a BVH file has one clip: 'bvh'")
         if fps is not None:
+            limits.check_motion(math.floor(motion.duration * fps) + 1, motion.num_joints,
+                                f"{path}: resampling {motion.duration:.6g} s to {fps:g} fps")
             motion = resample_motion(motion, fps)
         char = Character(skeleton=char.skeleton, meshes=(bone_mesh(char.skeleton),), name=char.name,
                          source=char.source, clips={"bvh": motion})
         return char, motion
-    char = read_gltf(path, fps=30.0 if fps is None else fps)
+    char = read_gltf(path, fps=fps)
     if not char.clips:
         if clip not in (None, ""):
             raise FormatError(path, f"no clip named {clip!r}: the file has no animation")
@@ -79,16 +84,29 @@ def _source_layout(character: Character):
     return layout.channels if layout.names == character.skeleton.names else None
 
 
-def save_motion(path: str | os.PathLike, character: Character, motion: Motion, overwrite: bool = False,
-                clip_name: str = "anymole") -> Path:
-    """Write `motion` on `character` to .bvh (skeleton + motion) or .glb/.gltf (character + clip).
+def encode_motion(path: str | os.PathLike, character: Character, motion: Optional[Motion],
+                  clip_name: str = "anymole", keep_clips: bool = False) -> bytes:
+    """The contents `save_motion` writes (for savers that pick the file name themselves).
 
-    A character read from a BVH file is written back with that file's channel layout.
+    .bvh: the skeleton and `motion`, in the source BVH's channel layout when it came from one.
+    .glb/.gltf: the character and `motion` as clip `clip_name`; keep_clips also stores the
+    character's own clips under their names (motion=None: only those).
     """
     path = Path(path)
     ext = _ext(path)
     if ext == ".bvh":
-        return write_bvh(path, character.skeleton, motion, channels=_source_layout(character), overwrite=overwrite)
-    if ext == ".glb":
-        return write_glb(path, character, motion, clip_name=clip_name, overwrite=overwrite)
-    return write_gltf(path, character, motion, clip_name=clip_name, overwrite=overwrite)
+        if motion is None:
+            raise FormatError(path, "a BVH file needs a motion")
+        return bvh_bytes(path, character.skeleton, motion, channels=_source_layout(character))
+    encode = glb_bytes if ext == ".glb" else gltf_bytes
+    return encode(path, character, motion, clip_name=clip_name, keep_clips=keep_clips)
+
+
+def save_motion(path: str | os.PathLike, character: Character, motion: Optional[Motion], overwrite: bool = False,
+                clip_name: str = "anymole", keep_clips: bool = False) -> Path:
+    """Write `motion` on `character` to .bvh (skeleton + motion) or .glb/.gltf (character + clip).
+
+    A character read from a BVH file is written back with that file's channel layout.
+    """
+    data = encode_motion(path, character, motion, clip_name=clip_name, keep_clips=keep_clips)
+    return atomic_write(path, data, overwrite=overwrite)

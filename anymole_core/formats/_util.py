@@ -17,6 +17,21 @@ from ..fileio import OutputExists, atomic_write_bytes
 from ..rig.rotations import matrix_to_quat
 
 
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def check_storable(path: str | os.PathLike, values, what: str, bound: float = FLOAT32_MAX) -> None:
+    """Writers refuse NaN/inf and values that would overflow to inf in the file's 32-bit floats."""
+    a = np.asarray(values, np.float64)
+    if a.size == 0:
+        return
+    bad = ~np.isfinite(a) | (np.abs(np.where(np.isfinite(a), a, 0.0)) > bound)
+    if bad.any():
+        v = a.reshape(-1)[int(np.flatnonzero(bad.reshape(-1))[0])]
+        raise FormatError(path, f"{what} contains {v:.6g}, which cannot be stored (NaN/inf, or beyond |x| < "
+                                f"{bound:.3g} where 32-bit floats overflow); nothing was written")
+
+
 def check_can_write(path: str | os.PathLike, overwrite: bool) -> Path:
     """Refuse to clobber an existing file unless asked; make sure the folder exists."""
     p = Path(path)

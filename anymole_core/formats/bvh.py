@@ -21,10 +21,12 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
+from .. import limits
 from ..errors import FormatError
+from ..fileio import read_regular_file
 from ..rig.rotations import quat_to_euler
 from ..rig.skeleton import Character, Motion, Skeleton
-from ._util import atomic_write, q_axis, q_continuity, q_mul, q_normalize
+from ._util import FLOAT32_MAX, atomic_write, check_storable, q_axis, q_continuity, q_mul, q_normalize
 
 _AX = {"X": 0, "Y": 1, "Z": 2}
 _POS = {"xposition": "Xposition", "yposition": "Yposition", "zposition": "Zposition"}
@@ -98,18 +100,52 @@ class _Tokens:
         return " ".join(parts)
 
 
+def _channels(tk: _Tokens, name: str) -> tuple[str, ...]:
+    """The CHANNELS line of a joint (after the keyword): count, then that many channel names."""
+    t = tk.next("channel count")
+    if not t.isdigit():
+        tk.i -= 1
+        raise tk.error(f"joint {name!r}: CHANNELS needs a count, found {t!r}")
+    n = int(t)
+    if n > 64:
+        raise tk.error(f"joint {name!r}: CHANNELS {n} is more than any joint can have")
+    got = []
+    for k in range(n):
+        c = tk.next(f"channel {k + 1} of {n} for joint {name!r}")
+        cl = c.lower()
+        if cl in _POS:
+            got.append(_POS[cl])
+        elif cl in _ROT:
+            got.append(_ROT[cl])
+        elif cl in _SCALE:
+            got.append(c[0].upper() + "scale")
+        else:
+            tk.i -= 1
+            raise tk.error(f"joint {name!r}: CHANNELS {n} lists {k} channel names, then {c!r} "
+                           "(wrong channel count or unknown channel)")
+    return tuple(got)
+
+
 def _parse_hierarchy(tk: _Tokens):
+    """The joint tree, read with an explicit stack (no recursion on the file's nesting depth)."""
     names: list[str] = []
     parents: list[int] = []
     offsets: list[list[float]] = []
     channels: list[tuple[str, ...]] = []
     end_sites: dict[int, np.ndarray] = {}
+    max_joints, max_depth = limits.JOINTS.value, limits.DEPTH.value
 
     def offset() -> list[float]:
         tk.expect("OFFSET")
         return [tk.number("OFFSET x"), tk.number("OFFSET y"), tk.number("OFFSET z")]
 
-    def joint(parent: int) -> None:
+    def open_joint(parent: int, depth: int) -> int:
+        if len(names) >= max_joints:
+            raise tk.error(f"more than {max_joints:,} joints: over the {limits.JOINTS.name} limit "
+                           f"(set {limits.JOINTS.env} to raise it)")
+        if depth > max_depth:
+            raise tk.error(f"joints nested more than {max_depth:,} deep: over the {limits.DEPTH.name} limit "
+                           f"(set {limits.DEPTH.env} to raise it)")
         name = tk.rest_of_line() or f"joint{len(names)}"
         tk.expect("{")
         idx = len(names)
@@ -119,34 +155,24 @@ def _parse_hierarchy(tk: _Tokens):
         chans: tuple[str, ...] = ()
         if (tk.peek() or "").upper() == "CHANNELS":
             tk.next("CHANNELS")
-            t = tk.next("channel count")
-            if not t.isdigit():
-                tk.i -= 1
-                raise tk.error(f"joint {name!r}: CHANNELS needs a count, found {t!r}")
-            n = int(t)
-            got = []
-            for k in range(n):
-                c = tk.next(f"channel {k + 1} of {n} for joint {name!r}")
-                cl = c.lower()
-                if cl in _POS:
-                    got.append(_POS[cl])
-                elif cl in _ROT:
-                    got.append(_ROT[cl])
-                elif cl in _SCALE:
-                    got.append(c[0].upper() + "scale")
-                else:
-                    tk.i -= 1
-                    raise tk.error(f"joint {name!r}: CHANNELS {n} lists {k} channel names, then {c!r} "
-                                   "(wrong channel count or unknown channel)")
-            chans = tuple(got)
+            chans = _channels(tk, name)
         channels.append(chans)
-        while True:
-            t = tk.next(f"'}}' closing joint {name!r}")
+        return idx
+
+    tk.expect("HIERARCHY")
+    if (tk.peek() or "").upper() != "ROOT":
+        raise tk.error("expected ROOT after HIERARCHY")
+    while (tk.peek() or "").upper() == "ROOT":
+        tk.next("ROOT")
+        stack = [open_joint(-1, 1)]
+        while stack:
+            idx = stack[-1]
+            t = tk.next(f"'}}' closing joint {names[idx]!r}")
             tu = t.upper()
             if tu == "}":
-                return
-            if tu == "JOINT":
-                joint(idx)
+                stack.pop()
+            elif tu == "JOINT":
+                stack.append(open_joint(idx, len(stack) + 1))
             elif tu == "END":
                 tk.expect("Site")
                 tk.expect("{")
@@ -154,56 +180,46 @@ def _parse_hierarchy(tk: _Tokens):
                 tk.expect("}")
             else:
                 tk.i -= 1
-                raise tk.error(f"unexpected {t!r} inside joint {name!r}")
-
-    tk.expect("HIERARCHY")
-    if (tk.peek() or "").upper() != "ROOT":
-        raise tk.error("expected ROOT after HIERARCHY")
-    while (tk.peek() or "").upper() == "ROOT":
-        tk.next("ROOT")
-        joint(-1)
+                raise tk.error(f"unexpected {t!r} inside joint {names[idx]!r}")
     return names, parents, offsets, channels, end_sites
 
 
-def _parse(path: Path):
+def _decode(path: Path, raw: bytes) -> str:
+    """UTF-8 (a byte-order mark is dropped); other bytes are read as Latin-1 and reported, never replaced."""
     try:
-        text = path.read_text(encoding="utf-8", errors="replace")
-    except FileNotFoundError:
-        raise FormatError(path, "file not found") from None
-    except OSError as e:
-        raise FormatError(path, f"cannot read file: {e}") from None
-    lines = text.splitlines()
-    # Split at the MOTION line: the hierarchy is tokenised, the frame block is parsed in bulk.
-    mline = next((i for i, l in enumerate(lines) if l.strip().upper().startswith("MOTION")), None)
-    tk = _Tokens(path, lines if mline is None else lines[:mline])
-    if not tk.toks:
-        raise FormatError(path, "file is empty")
-    names, parents, offsets, channels, end_sites = _parse_hierarchy(tk)
-    if tk.peek() is not None:
-        raise tk.error(f"unexpected {tk.peek()!r} after the hierarchy (expected MOTION)")
-    if mline is None:
-        raise FormatError(path, "file is truncated: no MOTION section")
-    # Header: "MOTION", "Frames: N", "Frame Time: f" (tolerating spacing variations).
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        warnings.warn(f"{path}: not UTF-8 text (byte 0x{raw[e.start]:02x} on line {line}); read as Latin-1, so "
+                      "joint names keep every byte", stacklevel=4)
+        return raw.decode("latin-1")
+
+
+def _header_int(path: Path, line: str, k: int) -> int:
+    value = line.split(":", 1)[1].strip() if ":" in line else line.strip()[len("frames"):].strip()
+    if not re.fullmatch(r"[-+]?\d+", value):
+        raise FormatError(path, f"the frame count must be a whole number, got {value!r} (line {k + 1})")
+    return int(value)
+
+
+def _header(path: Path, lines: list[str], mline: int) -> tuple[int, float, int]:
+    """(frames, frame time, first frame line) from the lines after MOTION."""
     head = _Tokens(path, lines[mline:mline + 3])
     head.toks = [(t, ln + mline) for t, ln in head.toks]
     head.expect("MOTION")
-    frames = None
-    frame_time = None
+    frames = frame_time = None
     body_start = mline + 1
     for k in range(mline + 1, min(mline + 4, len(lines))):
         l = lines[k].strip()
         low = l.lower().replace(" ", "").replace("\t", "")
-        if low.startswith("frames:") or low.startswith("frames"):
-            m = re.search(r"[-+]?\d+", l)
-            if not m:
-                raise FormatError(path, f"cannot read the frame count from {l!r} (line {k + 1})")
-            frames = int(m.group(0))
+        if low.startswith("frames:") or (low.startswith("frames") and not low.startswith("frametime")):
+            frames = _header_int(path, l, k)
             body_start = k + 1
         elif low.startswith("frametime"):
-            m = re.search(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?", l.split(":", 1)[-1])
+            m = re.fullmatch(r"\s*([-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?)\s*", l.split(":", 1)[-1])
             if not m:
                 raise FormatError(path, f"cannot read the frame time from {l!r} (line {k + 1})")
-            frame_time = float(m.group(0))
+            frame_time = float(m.group(1))
             body_start = k + 1
             break
     if frames is None:
@@ -212,15 +228,21 @@ def _parse(path: Path):
         raise FormatError(path, "file is truncated or malformed: no 'Frame Time:' line after MOTION")
     if frames < 0:
         raise FormatError(path, f"negative frame count {frames}")
-    if not (frame_time > 0 and math.isfinite(frame_time)):
-        raise FormatError(path, f"frame time must be positive, got {frame_time}")
-    nch = sum(len(c) for c in channels)
+    if not (frame_time > 0 and math.isfinite(frame_time) and math.isfinite(1.0 / frame_time)):
+        raise FormatError(path, f"frame time must be a positive number with a finite frame rate, got {frame_time}")
+    return frames, frame_time, body_start
+
+
+def _frame_block(path: Path, lines: list[str], body_start: int, frames: int, nch: int) -> np.ndarray:
+    """The [frames, channels] values; every line-count problem named precisely."""
+    limits.check(limits.FRAMES, frames, f"{path}: 'Frames:'")
+    limits.check_memory(float(frames) * max(nch, 1) * 80, f"{path}: {frames:,} frames x {nch} channels")
     rows = [l for l in lines[body_start:] if l.strip()]
     flat = " ".join(rows).split()
     if len(flat) != frames * nch:  # (values wrapped over several lines are fine when the total matches)
         if len(rows) > frames and all(len(r.split()) == nch for r in rows[:frames]):
             warnings.warn(f"{path}: {len(rows) - frames} extra frame lines after the {frames} declared; ignored",
-                          stacklevel=3)
+                          stacklevel=4)
             flat = " ".join(rows[:frames]).split()
         else:
             for k, r in enumerate(rows[:frames]):
@@ -242,6 +264,33 @@ def _parse(path: Path):
     if not np.isfinite(data).all():
         f, c = np.argwhere(~np.isfinite(data))[0]
         raise FormatError(path, f"frame {f} channel {c} is not a finite number (NaN/inf keys)")
+    if data.size and np.abs(data).max() > FLOAT32_MAX:
+        f, c = np.argwhere(np.abs(data) > FLOAT32_MAX)[0]
+        raise FormatError(path, f"frame {f} channel {c} is {data[f, c]:.3g}, beyond the 32-bit range the pack "
+                                f"computes in (|x| < {FLOAT32_MAX:.3g})")
+    return data
+
+
+def _parse(path: Path):
+    text = _decode(path, read_regular_file(path, "BVH file"))
+    lines = text.splitlines()
+    # Split at the MOTION line: the hierarchy is tokenised, the frame block is parsed in bulk.
+    mline = next((i for i, l in enumerate(lines) if l.strip().upper().startswith("MOTION")), None)
+    tk = _Tokens(path, lines if mline is None else lines[:mline])
+    if not tk.toks:
+        raise FormatError(path, "file is empty")
+    names, parents, offsets, channels, end_sites = _parse_hierarchy(tk)
+    if tk.peek() is not None:
+        raise tk.error(f"unexpected {tk.peek()!r} after the hierarchy (expected MOTION)")
+    if mline is None:
+        raise FormatError(path, "file is truncated: no MOTION section")
+    big = [k for k, o in enumerate(offsets) if max(abs(x) for x in o) > FLOAT32_MAX]
+    if big:
+        raise FormatError(path, f"joint {names[big[0]]!r} has an OFFSET beyond the 32-bit range the pack computes "
+                                f"in (|x| < {FLOAT32_MAX:.3g})")
+    frames, frame_time, body_start = _header(path, lines, mline)
+    nch = sum(len(c) for c in channels)
+    data = _frame_block(path, lines, body_start, frames, nch)
     return names, parents, offsets, channels, end_sites, frame_time, data
 
 
@@ -273,6 +322,7 @@ def read_bvh(path: str | os.PathLike) -> tuple[Character, Motion]:
     skel = Skeleton(names=tuple(names), parents=np.asarray(parents), offsets=np.asarray(offsets), end_sites=end_sites)
     J = len(names)
     T = data.shape[0]
+    limits.check_motion(T, J, f"{path}: the motion")
     fps = _nice_fps(frame_time)
     if T == 0:
         warnings.warn(f"{path}: the file has 0 frames; using the rest pose as a 1-frame motion", stacklevel=2)
@@ -305,10 +355,30 @@ def read_bvh(path: str | os.PathLike) -> tuple[Character, Motion]:
 
 # ----------------------------------------------------------------------------- writing
 
+def _children_lists(skeleton: Skeleton) -> list[list[int]]:
+    """Each joint's children in index order, in one pass (children(j) per joint is quadratic)."""
+    kids: list[list[int]] = [[] for _ in range(skeleton.num_joints)]
+    for j, p in enumerate(skeleton.parents):
+        if p >= 0:
+            kids[int(p)].append(j)
+    return kids
+
+
+def _frame_time_text(path: Path, fps: float) -> str:
+    """Frame Time with enough digits that it reads back as the same rate (1e-300 s must not become 0)."""
+    ft = 1.0 / float(fps)
+    text = f"{ft:.10g}"
+    back = float(text)
+    if not (math.isfinite(ft) and back > 0 and math.isfinite(1.0 / back)
+            and abs(_nice_fps(back) - fps) <= 1e-6 * fps):
+        raise FormatError(path, f"frame rate {fps:g} fps cannot be stored as a BVH Frame Time; nothing was written")
+    return text
+
+
 def _dfs_order(skeleton: Skeleton) -> list[int]:
     order: list[int] = []
     stack = list(reversed(skeleton.roots))
-    kids = [skeleton.children(j) for j in range(skeleton.num_joints)]
+    kids = _children_lists(skeleton)
     while stack:
         j = stack.pop()
         order.append(j)
@@ -337,7 +407,18 @@ def write_bvh(
     channels: Optional[Sequence[Sequence[str]]] = None,
     overwrite: bool = False,
 ) -> Path:
-    """Write `motion` on `skeleton` as BVH; returns the path.
+    """Write `motion` on `skeleton` as BVH (see `bvh_bytes`); returns the path. Never overwrites unless asked."""
+    return atomic_write(path, bvh_bytes(path, skeleton, motion, order, channels), overwrite=overwrite)
+
+
+def bvh_bytes(
+    path: str | os.PathLike,
+    skeleton: Skeleton,
+    motion: Motion,
+    order: str = "ZXY",
+    channels: Optional[Sequence[Sequence[str]]] = None,
+) -> bytes:
+    """`motion` on `skeleton` as BVH file contents (`path` names the file in messages).
 
     Every joint gets rotation channels in `order` (intrinsic, as read); roots, and any joint whose
     translation is animated or differs from its offset, also get position channels. `channels`
@@ -359,6 +440,9 @@ def write_bvh(
         raise FormatError(path, "skeleton has no joints")
     if channels is not None and len(channels) != J:
         raise FormatError(path, f"channel layout has {len(channels)} joints but the skeleton has {J}")
+    check_storable(path, skeleton.offsets, "a joint OFFSET")
+    check_storable(path, motion.translations, "a joint translation")
+    check_storable(path, skeleton.rest_scales, "a joint scale")
     size = skeleton.size()
 
     # Bake static scales: a joint's translation is scaled by the accumulated scale of its ancestors.
@@ -391,22 +475,13 @@ def write_bvh(
     for o in {"".join(c[0] for c in ch if c.endswith("rotation")) for ch in layout}:
         euler[o] = quat_to_euler(q, o, degrees=True).numpy()
 
-    kids = [skeleton.children(j) for j in range(J)]
+    kids = _children_lists(skeleton)
     out: list[str] = ["HIERARCHY"]
 
     def vec(v) -> str:
         return " ".join(_fmt(float(x), 10) for x in v)
 
-    def write_joint(j: int, depth: int) -> None:
-        ind = "\t" * depth
-        kw = "ROOT" if skeleton.parents[j] < 0 else "JOINT"
-        name = skeleton.names[j].strip() or f"joint{j}"
-        out.append(f"{ind}{kw} {name}")
-        out.append(f"{ind}{{")
-        out.append(f"{ind}\tOFFSET {vec(offsets[j])}")
-        out.append(f"{ind}\tCHANNELS {len(layout[j])} {' '.join(layout[j])}")
-        for c in kids[j]:
-            write_joint(c, depth + 1)
+    def end_site(j: int, ind: str) -> None:
         site = skeleton.end_sites.get(j) if isinstance(skeleton.end_sites, dict) else None
         if site is None and not kids[j]:
             # BVH needs something below a leaf: a short stub along the incoming bone.
@@ -416,15 +491,25 @@ def write_bvh(
         elif site is not None:
             site = np.asarray(site, np.float64).reshape(-1)[:3] * cum[j]
         if site is not None:
-            out.append(f"{ind}\tEnd Site")
-            out.append(f"{ind}\t{{")
-            out.append(f"{ind}\t\tOFFSET {vec(site)}")
-            out.append(f"{ind}\t}}")
-        out.append(f"{ind}}}")
+            out.extend([f"{ind}\tEnd Site", f"{ind}\t{{", f"{ind}\t\tOFFSET {vec(site)}", f"{ind}\t}}"])
 
+    # Depth-first with an explicit stack (no recursion on the skeleton's depth): ("open", j, depth)
+    # writes a joint's header and schedules its children, ("close", j, depth) its End Site and brace.
+    todo: list[tuple[str, int, int]] = [("open", r, 0) for r in reversed(skeleton.roots)]
+    while todo:
+        op, j, depth = todo.pop()
+        ind = "\t" * depth
+        if op == "close":
+            end_site(j, ind)
+            out.append(f"{ind}}}")
+            continue
+        kw = "ROOT" if skeleton.parents[j] < 0 else "JOINT"
+        name = " ".join(t if t not in "{}" else "_" for t in skeleton.names[j].split()) or f"joint{j}"
+        out.extend([f"{ind}{kw} {name}", f"{ind}{{", f"{ind}\tOFFSET {vec(offsets[j])}",
+                    f"{ind}\tCHANNELS {len(layout[j])} {' '.join(layout[j])}"])
+        todo.append(("close", j, depth))
+        todo.extend(("open", c, depth + 1) for c in reversed(kids[j]))
     dfs = _dfs_order(skeleton)
-    for r in skeleton.roots:
-        write_joint(r, 0)
 
     # Frame block: columns in DFS order, each joint's channels in its layout order.
     cols = []
@@ -440,11 +525,11 @@ def write_bvh(
     T = motion.num_frames
     out.append("MOTION")
     out.append(f"Frames: {T}")
-    out.append(f"Frame Time: {1.0 / motion.fps:.8f}")
+    out.append(f"Frame Time: {_frame_time_text(path, motion.fps)}")
     fmt = " ".join(f for f, _ in cols)
     mat = np.stack([c for _, c in cols], axis=1) if cols else np.zeros((T, 0))
     mat = np.where(np.abs(mat) < 1e-12, 0.0, mat)
+    check_storable(path, mat, "the frame data")
     for t in range(T):
         out.append(fmt % tuple(mat[t]))
-    text = "\n".join(out) + "\n"
-    return atomic_write(path, text.encode("utf-8"), overwrite=overwrite)
+    return ("\n".join(out) + "\n").encode("utf-8")

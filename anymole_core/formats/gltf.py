@@ -9,7 +9,10 @@ Reading:
   mesh node's own transform is ignored, as the spec says); an unskinned mesh under a joint is bound
   rigidly to it. A file without skins is a multi-object scene: every node is a joint (objects=True);
 - each animation is resampled to `fps` (LINEAR with slerp, STEP, CUBICSPLINE Hermite) from its
-  first to its last key time; animated scale is ignored with a warning.
+  first to its last key time, or with fps=None at its own rate (the grid its key times lie on);
+  animated scale is ignored with a warning;
+- external buffers and images are read only from regular files inside the glTF's own folder, and
+  every count is checked against anymole_core.limits before anything is allocated.
 
 Writing: `write_glb` stores the character (nodes, skin, meshes, materials, texture) and the motion
 as one added animation clip, strictly following the spec (min/max, alignment, targets).
@@ -30,9 +33,11 @@ from typing import Any, Optional
 
 import numpy as np
 
+from .. import limits
 from ..errors import AnymoleError, FormatError
+from ..fileio import loads_json, read_regular_file
 from ..rig.skeleton import Character, Motion, Skeleton, SkinnedMesh
-from ._util import (atomic_write, decompose, q_continuity, q_mul, q_normalize, q_slerp, trs_matrix)
+from ._util import (FLOAT32_MAX, atomic_write, check_storable, decompose, q_continuity, q_mul, q_normalize, q_slerp, trs_matrix)
 
 _GLB_MAGIC = b"glTF"
 _CHUNK_JSON = 0x4E4F534A
@@ -40,11 +45,11 @@ _CHUNK_BIN = 0x004E4942
 _COMP = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
 _NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 _NORM = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
-_MAX_ELEMENTS = 50_000_000
-_MAX_FRAMES = 1_000_000
 # Extensions whose data we cannot decode: a file that requires one cannot be read correctly.
 _UNSUPPORTED_REQUIRED = {"KHR_draco_mesh_compression": "Draco mesh compression",
                          "EXT_meshopt_compression": "meshopt compression"}
+DEFAULT_FPS = 30.0
+MAX_NATIVE_FPS = 1000.0  # a clip's own rate is at most this (denser keys are sampled at it)
 ARRAY_BUFFER = 34962
 ELEMENT_ARRAY_BUFFER = 34963
 
@@ -60,21 +65,13 @@ class _Doc:
         self.bin: Optional[bytes] = None
         self._buffers: dict[int, bytes] = {}
         self._acc: dict[int, np.ndarray] = {}
-        try:
-            raw = path.read_bytes()
-        except FileNotFoundError:
-            raise FormatError(path, "file not found") from None
-        except OSError as e:
-            raise FormatError(path, f"cannot read file: {e}") from None
+        raw = read_regular_file(path, "glTF file")
         if raw[:4] == _GLB_MAGIC:
             self.json = self._parse_glb(raw)
         else:
             if path.suffix.lower() == ".glb":
                 raise FormatError(path, "not a GLB file (missing 'glTF' magic)")
-            try:
-                self.json = json.loads(raw.decode("utf-8-sig"))
-            except (UnicodeDecodeError, json.JSONDecodeError) as e:
-                raise FormatError(path, f"invalid glTF JSON ({e}); the file may be truncated") from None
+            self.json = self._loads(raw, "glTF JSON")
         if not isinstance(self.json, dict):
             raise FormatError(path, "glTF JSON must be an object")
         ver = str((self.json.get("asset") or {}).get("version", ""))
@@ -88,6 +85,31 @@ class _Doc:
     def err(self, problem: str) -> FormatError:
         return FormatError(self.path, problem)
 
+    def _loads(self, raw: bytes, what: str) -> Any:
+        if raw[:3] == b"\xef\xbb\xbf":  # a byte-order mark (not allowed by the spec, written by some tools)
+            raw = raw[3:]
+        try:
+            return loads_json(raw, self.path)
+        except FormatError as e:
+            raise self.err(f"invalid {what}: {e.problem}; the file may be truncated") from None
+
+    def external(self, uri: str, what: str) -> bytes:
+        """An external file named by a relative URI: only a regular file inside the glTF's own folder.
+
+        The refusal says nothing about the target (whether it exists, its size or type) when it lies
+        outside the folder, so a crafted file cannot probe the disk.
+        """
+        rel = urllib.parse.unquote(uri)
+        scheme = urllib.parse.urlsplit(uri).scheme
+        root = self.dir.resolve()
+        target = (root / rel).resolve()
+        if (scheme and len(scheme) > 1) or os.path.isabs(rel) or not target.is_relative_to(root):
+            raise self.err(f"{what}: URI {uri!r} points outside the glTF's folder; external buffers and images "
+                           "must be files beside the .gltf (or embed them: export as .glb)")
+        try:
+            return read_regular_file(target, f"{what} ({uri!r})")
+        except FormatError as e:
+            raise self.err(f"{what}: {e.problem}") from None
     def _parse_glb(self, raw: bytes) -> dict:
         if len(raw) < 12:
             raise self.err("GLB file is truncated (no header)")
@@ -108,10 +130,7 @@ class _Doc:
             if doc is None:
                 if ctype != _CHUNK_JSON:
                     raise self.err("GLB's first chunk is not JSON")
-                try:
-                    doc = json.loads(raw[start:end].decode("utf-8").rstrip(" \x00"))
-                except (UnicodeDecodeError, json.JSONDecodeError) as e:
-                    raise self.err(f"GLB JSON chunk is invalid ({e})") from None
+                doc = self._loads(bytes(raw[start:end]).rstrip(b" \x00"), "GLB JSON chunk")
             elif ctype == _CHUNK_BIN and self.bin is None:
                 self.bin = raw[start:end]
             off = end + ((4 - end % 4) % 4 if end % 4 else 0)
@@ -145,7 +164,7 @@ class _Doc:
             if self.bin is None:
                 raise self.err(f"buffer {i} has no uri and there is no GLB binary chunk (missing buffer)")
             data = self.bin
-        elif uri.startswith("data:"):
+        elif isinstance(uri, str) and uri.startswith("data:"):
             head, _, payload = uri.partition(",")
             if ";base64" not in head:
                 data = urllib.parse.unquote_to_bytes(payload)
@@ -154,12 +173,10 @@ class _Doc:
                     data = base64.b64decode(payload, validate=False)
                 except (ValueError, TypeError) as e:
                     raise self.err(f"buffer {i}: base64 data URI is invalid or truncated ({e})") from None
+        elif isinstance(uri, str):
+            data = self.external(uri, f"buffer {i}")
         else:
-            f = self.dir / urllib.parse.unquote(uri)
-            try:
-                data = f.read_bytes()
-            except OSError:
-                raise self.err(f"buffer {i}: external file {uri!r} is missing (looked in {str(self.dir)!r})") from None
+            raise self.err(f"buffer {i}: uri must be a string, got {uri!r}")
         if isinstance(n, int) and len(data) < n:
             raise self.err(f"buffer {i} is truncated: byteLength {n} but only {len(data)} bytes")
         self._buffers[i] = data
@@ -187,6 +204,8 @@ class _Doc:
         else:
             rows, col, elem = None, None, n * isz
         stride = stride or elem
+        if not isinstance(stride, int) or isinstance(stride, bool) or stride < elem:
+            raise self.err(f"{what}: bufferView {vi} has byteStride {stride!r}, less than the {elem}-byte element")
         if count == 0:
             return np.zeros((0, n), dt)
         need = byte_offset + stride * (count - 1) + elem
@@ -212,8 +231,10 @@ class _Doc:
             raise self.err(f"{what}: accessor {i} has an invalid componentType/type/count "
                            f"({comp!r}, {type_!r}, {count!r})")
         n = _NCOMP[type_]
-        if "bufferView" not in a and count > _MAX_ELEMENTS:
-            raise self.err(f"{what}: accessor {i} claims {count} elements with no data")
+        limits.check(limits.ACCESSOR_ELEMENTS, count, f"{self.path}: {what} (accessor {i})")
+        # float64 result + the raw copy + a cast: what decoding this accessor holds at once.
+        limits.check_memory(float(count) * n * (np.dtype(_COMP[comp]).itemsize + 16),
+                            f"{self.path}: {what} (accessor {i}, {count:,} x {type_})")
         if "bufferView" in a:
             arr = self._read_dense(a["bufferView"], int(a.get("byteOffset", 0)), comp, type_, count, f"{what} (accessor {i})")
         else:
@@ -221,6 +242,8 @@ class _Doc:
         sp = a.get("sparse")
         if sp:
             k = sp.get("count", 0)
+            if not isinstance(k, int) or isinstance(k, bool) or not 0 <= k <= count:
+                raise self.err(f"{what}: sparse accessor {i} has count {k!r} (must be 0..{count})")
             ii, vv = sp.get("indices", {}), sp.get("values", {})
             ic = ii.get("componentType")
             if ic not in (5121, 5123, 5125):
@@ -292,13 +315,6 @@ class _Graph:
                 if self.parent[c] >= 0:
                     raise doc.err(f"node {c} has two parents ({self.parent[c]} and {i}); the node hierarchy must be a tree")
                 self.parent[c] = i
-        for i in range(self.n):  # any cycle leaves nodes that never reach a root
-            seen, j = 0, i
-            while j >= 0:
-                j = self.parent[j]
-                seen += 1
-                if seen > self.n:
-                    raise doc.err(f"cycle in the node hierarchy (through node {i})")
         scenes = doc.items("scenes")
         sroots: list[int] = []
         if scenes:
@@ -307,11 +323,22 @@ class _Graph:
             sroots = [r for r in sc.get("nodes", []) if isinstance(r, int) and 0 <= r < self.n and self.parent[r] < 0]
         roots = sroots + [i for i in range(self.n) if self.parent[i] < 0 and i not in sroots]
         self.order: list[int] = []
+        depth = [0] * self.n
         stack = list(reversed(roots))
+        max_depth = limits.DEPTH.value
         while stack:
             j = stack.pop()
             self.order.append(j)
+            p = self.parent[j]
+            depth[j] = 1 if p < 0 else depth[p] + 1
+            if depth[j] > max_depth:
+                raise doc.err(f"the node hierarchy is more than {max_depth:,} levels deep: over the "
+                              f"{limits.DEPTH.name} limit (set {limits.DEPTH.env} to raise it)")
             stack.extend(reversed(self.nodes[j].get("children", []) or []))
+        if len(self.order) < self.n:  # nodes on a cycle never hang below a root
+            reached = set(self.order)
+            lost = next(i for i in range(self.n) if i not in reached)
+            raise doc.err(f"cycle in the node hierarchy (through node {lost})")
         self.trs = [_node_trs(doc, nd) for nd in self.nodes]
         self.local = [trs_matrix(*x) for x in self.trs]
         self.world = [np.eye(4)] * self.n
@@ -406,7 +433,32 @@ def _effective(g: _Graph, joints: list[int], chains: list[list[int]],
     return np.stack(outs_t, -2), np.stack(outs_r, -2), np.stack(outs_s, -2), aniso
 
 
-def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]], fps: float,
+def _clip_rate(doc: _Doc, name: str, key_times: list[np.ndarray]) -> tuple[float, bool]:
+    """(frame rate, on_grid) of a clip's keys: the rate whose frames hit every key time when there is
+    one (Blender writes keys on its scene rate, sometimes skipping frames), else the densest key
+    spacing (capped at MAX_NATIVE_FPS) with a warning."""
+    ts = np.unique(np.concatenate(key_times))
+    if len(ts) < 2:
+        return DEFAULT_FPS, True
+    rel = ts - ts[0]
+    step = float(np.diff(ts).min())
+    tol = 2e-3 + 4.0 * np.spacing(np.abs(ts).astype(np.float32)).astype(np.float64) / step
+    for k in range(1, 9):  # keys may skip frames: try the key spacing, then its integer fractions
+        rate = k / step
+        r = round(rate)
+        rate = float(r) if r > 0 and abs(rate - r) < 1e-3 * r else rate
+        if rate > MAX_NATIVE_FPS + 1e-6:
+            break
+        u = rel * rate
+        if np.all(np.abs(u - np.round(u)) <= tol * k):
+            return rate, True
+    rate = min(1.0 / step, MAX_NATIVE_FPS)
+    warnings.warn(f"{doc.path}: clip {name!r} has irregular key times; sampled at {rate:.6g} fps (its densest key "
+                  "spacing); pass an explicit fps to choose", stacklevel=4)
+    return rate, False
+
+
+def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]], fps: Optional[float],
                 rest_scales: np.ndarray, influential: np.ndarray) -> dict[str, Motion]:
     relevant = set(joints) | {n for ch in chains for n in ch}
     clips: dict[str, Motion] = {}
@@ -450,10 +502,13 @@ def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]]
             continue
         t0 = min(c[2][0] for c in chans)
         t1 = max(c[2][-1] for c in chans)
-        nf = int(math.floor((t1 - t0) * fps + 1e-3)) + 1  # key times are float32
-        if nf > _MAX_FRAMES:
-            raise doc.err(f"animation {name!r} lasts {t1 - t0:.6g} s ({nf} frames at {fps} fps): too long")
-        ts = t0 + np.arange(nf) / fps
+        rate, on_grid = (float(fps), False) if fps is not None else _clip_rate(doc, name, [c[2] for c in chans])
+        span = (t1 - t0) * rate
+        limits.check_motion(span + 1, len(relevant), f"{doc.path}: animation {name!r} ({t1 - t0:.6g} s at "
+                                                      f"{rate:g} fps)")
+        # key times are float32: on the clip's own grid the last key is a frame; else never run past it
+        nf = int(round(span) if on_grid else math.floor(span + 1e-3)) + 1
+        ts = t0 + np.arange(nf) / rate
         T = {n: np.repeat(g.trs[n][0][None], nf, 0) for n in relevant}
         R = {n: np.repeat(g.trs[n][1][None], nf, 0) for n in relevant}
         S = {n: np.repeat(g.trs[n][2][None], nf, 0) for n in relevant}
@@ -467,7 +522,7 @@ def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]]
             who = [str(g.nodes[joints[k]].get("name") or joints[k]) for k in np.nonzero(dev)[0][:5]]
             warnings.warn(f"{doc.path}: clip {name!r} animates the scale of {', '.join(who)}"
                           f"{' ...' if dev.sum() > 5 else ''}; animated scale is ignored", stacklevel=3)
-        clips[name] = Motion(q_continuity(rot), tr, fps, name)
+        clips[name] = Motion(q_continuity(rot), tr, rate, name)
     return clips
 
 
@@ -483,8 +538,8 @@ def _decode_image(doc: _Doc, ii: int) -> Optional[np.ndarray]:
             data = bytes(buf[off:off + n])
         elif str(im.get("uri", "")).startswith("data:"):
             data = base64.b64decode(im["uri"].partition(",")[2])
-        elif "uri" in im:
-            data = (doc.dir / urllib.parse.unquote(im["uri"])).read_bytes()
+        elif isinstance(im.get("uri"), str):
+            data = doc.external(im["uri"], f"image {ii}")
         else:
             return None
         with Image.open(io.BytesIO(data)) as img:
@@ -612,17 +667,21 @@ def _read_meshes(doc: _Doc, g: _Graph, joints: list[int]) -> list[SkinnedMesh]:
     return out
 
 
-def read_gltf(path: str | os.PathLike, fps: float = 30.0) -> Character:
-    """Read a .gltf/.glb file: skeleton, every skinned mesh, and every clip resampled to `fps`."""
+def read_gltf(path: str | os.PathLike, fps: Optional[float] = 30.0) -> Character:
+    """Read a .gltf/.glb file: skeleton, every skinned mesh, and every clip resampled to `fps`.
+
+    fps=None keeps each clip's own rate (see `_clip_rate`).
+    """
     path = Path(path)
-    if not fps > 0:
-        raise FormatError(path, f"fps must be positive, got {fps}")
+    if fps is not None and not (fps > 0 and math.isfinite(fps)):
+        raise FormatError(path, f"fps must be a positive finite number, got {fps}")
     try:
         doc = _Doc(path)
         g = _Graph(doc)
         joints, objects = _joint_order(doc, g)
         if not joints:
             raise doc.err("the file has no nodes")
+        limits.check(limits.JOINTS, len(joints), f"{path}: the skeleton")
         jset = set(joints)
         jpos = {n: k for k, n in enumerate(joints)}
         parents, chains = [], []
@@ -648,14 +707,15 @@ def read_gltf(path: str | os.PathLike, fps: float = 30.0) -> Character:
         for k in range(len(joints) - 1, -1, -1):
             if infl[k] and parents[k] >= 0:
                 infl[parents[k]] = True
-        clips = _read_clips(doc, g, joints, chains, float(fps), rs, infl)
+        clips = _read_clips(doc, g, joints, chains, None if fps is None else float(fps), rs, infl)
         return Character(skeleton=skel, meshes=tuple(meshes), name=path.stem, source=str(path),
                          clips=clips, objects=objects)
     except FormatError:
         raise
     except AnymoleError as e:
         raise FormatError(path, str(e)) from None
-    except (KeyError, IndexError, TypeError, ValueError, AttributeError, struct.error, OverflowError) as e:
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError, struct.error, OverflowError,
+            RecursionError) as e:
         raise FormatError(path, f"malformed glTF ({type(e).__name__}: {e})") from None
 
 
@@ -765,7 +825,34 @@ def _png(img: np.ndarray) -> bytes:
     return bio.getvalue()
 
 
+def _key_times(name: str, mo: Motion) -> np.ndarray:
+    """float32 key times k/fps; refused when the rate rounds them to equal or infinite values."""
+    times = (np.arange(mo.num_frames) / mo.fps).astype(np.float32)
+    if not np.isfinite(times).all() or (len(times) > 1 and not np.all(np.diff(times) > 0)):
+        raise AnymoleError(f"motion {name!r} at {mo.fps:g} fps over {mo.num_frames} frames cannot be stored: its key "
+                           "times round to equal or infinite 32-bit values; resample it first")
+    return times
+
+
+def _check_storable(character: Character, motions: list[tuple[str, Motion]]) -> None:
+    """Everything the GLB stores as 32-bit floats must fit, before anything is computed from it."""
+    sk = character.skeleton
+    check_storable("", sk.offsets, "a joint offset")
+    check_storable("", sk.rest_scales, "a joint scale")
+    for name, mo in motions:
+        check_storable("", mo.translations, f"motion {name!r}")
+    for m in character.meshes:
+        check_storable("", m.vertices, f"mesh {m.name!r} vertices")
+        check_storable("", m.inverse_bind, f"mesh {m.name!r} inverse bind matrices")
+        if m.uvs is not None:
+            check_storable("", m.uvs, f"mesh {m.name!r} texture coordinates")
+
+
 def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tuple[dict, bytes]:
+    try:
+        _check_storable(character, motions)
+    except FormatError as e:
+        raise AnymoleError(e.problem) from None
     sk = character.skeleton
     J = sk.num_joints
     b = _Bin()
@@ -859,8 +946,7 @@ def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tupl
     for name, mo in motions:
         if mo.num_joints != J:
             raise AnymoleError(f"motion {name!r} has {mo.num_joints} joints but the character has {J}")
-        times = (np.arange(mo.num_frames) / mo.fps).astype(np.float32)
-        tin = b.accessor(times, "SCALAR", minmax=True)
+        tin = b.accessor(_key_times(name, mo), "SCALAR", minmax=True)
         samplers, channels = [], []
         rot = q_continuity(q_normalize(np.asarray(mo.rotations, np.float64)))
         for j in range(J):
@@ -909,13 +995,12 @@ def _motions_to_write(character: Character, motion: Optional[Motion], clip_name:
     return out
 
 
-def write_glb(path: str | os.PathLike, character: Character, motion: Optional[Motion] = None,
-              clip_name: str = "anymole", keep_clips: bool = False, overwrite: bool = False) -> Path:
-    """Write the character and `motion` (as animation `clip_name`) to a binary glTF; returns the path.
+def glb_bytes(path: str | os.PathLike, character: Character, motion: Optional[Motion] = None,
+              clip_name: str = "anymole", keep_clips: bool = False) -> bytes:
+    """The character and `motion` (as animation `clip_name`) as binary glTF contents.
 
-    keep_clips also writes the character's own clips. Never overwrites unless overwrite=True.
+    keep_clips also stores the character's own clips under their names. `path` names the file in messages.
     """
-    path = Path(path)
     try:
         doc, data = _build_gltf(character, _motions_to_write(character, motion, clip_name, keep_clips))
     except AnymoleError as e:
@@ -925,19 +1010,28 @@ def write_glb(path: str | os.PathLike, character: Character, motion: Optional[Mo
     chunks = struct.pack("<II", len(js), _CHUNK_JSON) + js
     if data:
         chunks += struct.pack("<II", len(data), _CHUNK_BIN) + data
-    blob = struct.pack("<4sII", _GLB_MAGIC, 2, 12 + len(chunks)) + chunks
-    return atomic_write(path, blob, overwrite=overwrite)
+    return struct.pack("<4sII", _GLB_MAGIC, 2, 12 + len(chunks)) + chunks
 
 
-def write_gltf(path: str | os.PathLike, character: Character, motion: Optional[Motion] = None,
-               clip_name: str = "anymole", keep_clips: bool = False, overwrite: bool = False) -> Path:
-    """Same content as write_glb, as a single .gltf JSON file with an embedded base64 buffer."""
-    path = Path(path)
+def gltf_bytes(path: str | os.PathLike, character: Character, motion: Optional[Motion] = None,
+               clip_name: str = "anymole", keep_clips: bool = False) -> bytes:
+    """Same content as glb_bytes, as one .gltf JSON text with an embedded base64 buffer."""
     try:
         doc, data = _build_gltf(character, _motions_to_write(character, motion, clip_name, keep_clips))
     except AnymoleError as e:
         raise FormatError(path, str(e)) from None
     if data:
         doc["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(data).decode("ascii")
-    js = json.dumps(doc, indent=1, allow_nan=False).encode("utf-8")
-    return atomic_write(path, js, overwrite=overwrite)
+    return json.dumps(doc, indent=1, allow_nan=False).encode("utf-8")
+
+
+def write_glb(path: str | os.PathLike, character: Character, motion: Optional[Motion] = None,
+              clip_name: str = "anymole", keep_clips: bool = False, overwrite: bool = False) -> Path:
+    """Write `glb_bytes(...)` to `path`; returns the path. Never overwrites unless overwrite=True."""
+    return atomic_write(path, glb_bytes(path, character, motion, clip_name, keep_clips), overwrite=overwrite)
+
+
+def write_gltf(path: str | os.PathLike, character: Character, motion: Optional[Motion] = None,
+               clip_name: str = "anymole", keep_clips: bool = False, overwrite: bool = False) -> Path:
+    """Write `gltf_bytes(...)` to `path`; returns the path. Never overwrites unless overwrite=True."""
+    return atomic_write(path, gltf_bytes(path, character, motion, clip_name, keep_clips), overwrite=overwrite)
