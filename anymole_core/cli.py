@@ -1,21 +1,30 @@
 """The `anymole` command: inspect, convert, baseline and evaluate motion files (and `run` workflows).
 
-Every subcommand is a small function over the core; user mistakes (bad files, tasks that do not fit)
-print one line to stderr and exit non-zero, never a traceback.
+Every subcommand is a small function over the core. Every failure prints one line to stderr naming
+the file or option and exits 2, never a traceback: user mistakes (bad files, tasks that do not fit,
+bad option values), operating-system errors (disk full, read-only or forbidden folder), running out
+of memory, and, as "internal error", bugs (ANYMOLE_TRACEBACK=1 shows their traceback). Ctrl-C exits
+130. Warnings from the readers (what a file lost on the way in) are one line each.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import inspect as _inspect
 import json
+import math
+import os
 import sys
+import traceback
+import warnings
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 from .errors import AnymoleError
 
-EXIT_USER_ERROR = 1
+EXIT_USER_ERROR = 2
+EXIT_CANCELLED = 130
 RESULT_CLIP = "anymole"  # the clip name save_motion gives a written result
 
 
@@ -47,13 +56,18 @@ def _load(path: str, clip: Optional[str] = None, fps: Optional[float] = None):
     return character, motion
 
 
-def _save(path: str, character, motion, overwrite: bool) -> None:
+def _save(path: str, character, motion, overwrite: bool, **extra) -> None:
     fmt = _formats()
     params = _inspect.signature(fmt.save_motion).parameters
     kw = {"overwrite": overwrite} if "overwrite" in params else {}
+    kw.update({k: v for k, v in extra.items() if k in params})
     if Path(path).exists() and not overwrite:
         raise AnymoleError(f"{path} already exists; pass --overwrite to replace it")
     fmt.save_motion(str(path), character, motion, **kw)
+
+
+def _note(msg: str) -> None:
+    print(f"anymole: note: {msg}", file=sys.stderr)
 
 
 def _parse_keyframes(text: Optional[str]) -> Optional[list[int]]:
@@ -124,10 +138,33 @@ def cmd_inspect(args) -> int:
     return 0
 
 
+def _clips_to_convert(character, motion, clip: Optional[str]) -> dict:
+    """Every clip of the source (each at its own rate unless --fps), or only the one --clip names."""
+    clips = dict(character.clips) if character.clips else {motion.name or "clip": motion}
+    if clip:
+        clips = {name: m for name, m in clips.items() if name == clip} or {clip: motion}
+    return clips
+
+
 def cmd_convert(args) -> int:
     character, motion = _load(args.input, args.clip, args.fps)
-    _save(args.output, character, motion, args.overwrite)
-    print(f"wrote {args.output}: {character.skeleton.num_joints} joints, {motion.num_frames} frames at {motion.fps:g} fps")
+    clips = _clips_to_convert(character, motion, args.clip)
+    dropped = [n for n in character.clips if n not in clips]
+    if Path(args.output).suffix.lower() == ".bvh":
+        first = next(iter(clips))
+        if len(clips) > 1:
+            _note(f"a BVH file holds one clip: wrote {first!r}; not written: {', '.join(map(repr, list(clips)[1:]))} "
+                  "(use --clip NAME to convert another)")
+        _save(args.output, character, motion, args.overwrite)
+        written = {first: motion}
+    else:
+        out_char = dataclasses.replace(character, clips=clips)
+        _save(args.output, out_char, None, args.overwrite, keep_clips=True)
+        written = clips
+    if dropped:
+        _note(f"only clip {args.clip!r} was asked for; not written: {', '.join(map(repr, dropped))}")
+    desc = ", ".join(f"{n!r} {m.num_frames} frames at {m.fps:g} fps" for n, m in written.items())
+    print(f"wrote {args.output}: {character.skeleton.num_joints} joints, {len(written)} clip(s): {desc}")
     return 0
 
 
@@ -188,13 +225,34 @@ def cmd_evaluate(args) -> int:
 
 # ------------------------------------------------------------------------------------------- parser
 
+def _number(kind: Callable, lo: float, hi: float = math.inf, lo_open: bool = False) -> Callable[[str], float]:
+    """An argparse type: a finite number of `kind` in [lo, hi] (or (lo, hi] when lo_open)."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, "
+                                             f"got {text!r}") from None
+        if not math.isfinite(v) or v < lo or (lo_open and v == lo) or v > hi:
+            rng = f"{'above' if lo_open else 'at least'} {lo:g}" + (f" and at most {hi:g}" if hi < math.inf else "")
+            raise argparse.ArgumentTypeError(f"must be a finite number {rng}, got {text!r}")
+        return v
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+_FPS = _number(float, 0.0, 100_000.0, lo_open=True)
+
+
 def _add_task_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("task (defaults: the paper's 2 s context and a keyframe every second at 30 fps)")
     g.add_argument("--clip", default=None, help="clip name (glTF files with several animations)")
-    g.add_argument("--fps", type=float, default=30.0, help="resample the motion to this frame rate first (default 30)")
-    g.add_argument("--context-frames", type=int, default=61, help="number of context frames (default 61)")
-    g.add_argument("--keyframe-interval", type=int, default=30, help="frames between keyframes (default 30)")
-    g.add_argument("--num-keyframes", type=int, default=None, help="exactly this many keyframes (default: all that fit)")
+    g.add_argument("--fps", type=_FPS, default=30.0, help="resample the motion to this frame rate first (default 30)")
+    g.add_argument("--context-frames", type=_number(int, 2), default=61, help="number of context frames (default 61)")
+    g.add_argument("--keyframe-interval", type=_number(int, 2), default=30, help="frames between keyframes (default 30)")
+    g.add_argument("--num-keyframes", type=_number(int, 1), default=None,
+                   help="exactly this many keyframes (default: all that fit)")
     g.add_argument("--keyframes", default=None, help="explicit keyframe list, e.g. 90,120,150 (overrides the interval)")
     g.add_argument("--loop", action="store_true", help="repeat a cyclic clip to reach the needed length")
 
@@ -219,8 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("inspect", help="show joints, frames, clips and meshes of a BVH/glTF/GLB file")
     p.add_argument("file")
     p.add_argument("--clip", default=None)
-    p.add_argument("--fps", type=float, default=None,
-                   help="sample the motion at this rate (default: BVH's own rate; glTF keys at 30 fps)")
+    p.add_argument("--fps", type=_FPS, default=None,
+                   help="sample the motion at this rate (default: the file's own rate)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_inspect)
 
@@ -228,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input")
     p.add_argument("output")
     p.add_argument("--clip", default=None)
-    p.add_argument("--fps", type=float, default=None, help="resample to this frame rate (default: keep)")
+    p.add_argument("--fps", type=_FPS, default=None, help="resample every clip to this frame rate (default: keep)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     p.set_defaults(func=cmd_convert)
 
@@ -246,7 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pred-clip", default=None, help="clip of PRED to score (default: the 'anymole' result clip, else its last clip)")
     p.add_argument("--hemisphere", choices=("none", "time_continuity", "align_to_gt"), default="none")
     p.add_argument("--quat-space", choices=("global", "local"), default="global")
-    p.add_argument("--hierarchy-ratio", type=float, default=0.5)
+    p.add_argument("--hierarchy-ratio", type=_number(float, 0.0, 1.0), default=0.5)
     p.add_argument("--npss-sequences", choices=("gaps", "all"), default="gaps")
     p.add_argument("--no-sign-continuity", action="store_true",
                    help="do not make local quaternions sign-continuous before FK")
@@ -283,24 +341,48 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         from .graph import cli_run
 
         func = cli_run.cmd_run
-    try:
-        rc = func(args)
-    except AnymoleError as e:
-        print(f"anymole: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as e:
-        print(f"anymole: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
-    except BrokenPipeError:  # output piped into `head` and closed early
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
         try:
-            sys.stdout = open(__import__("os").devnull, "w")
-        except OSError:
-            pass
-        return 0
-    except KeyboardInterrupt:
-        print("anymole: interrupted", file=sys.stderr)
-        return 130
+            rc = func(args)
+        except BrokenPipeError:  # output piped into `head` and closed early
+            try:
+                sys.stdout = open(os.devnull, "w")
+            except OSError:
+                pass
+            return 0
+        except KeyboardInterrupt:
+            print("anymole: interrupted", file=sys.stderr)
+            return EXIT_CANCELLED
+        except Exception as e:  # noqa: BLE001 - every failure is one line, never a traceback
+            print(f"anymole: error: {failure_message(e)}", file=sys.stderr)
+            return EXIT_USER_ERROR
     return int(rc or 0)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"anymole: warning: {message}", file=sys.stderr)
+
+
+def failure_message(e: BaseException) -> str:
+    """One line for any failure: the error's own message, or what the OS / memory / a bug says."""
+    from .fileio import os_error_message
+
+    if isinstance(e, AnymoleError):
+        return str(e)
+    if isinstance(e, OSError):
+        return os_error_message(e)
+    if isinstance(e, MemoryError):
+        return ("ran out of memory; the input is larger than this machine can hold (lower the limits in "
+                "anymole_core/limits.py via their environment variables to fail earlier, or use a smaller input)")
+    if isinstance(e, RecursionError):
+        return "the input is nested too deeply to process"
+    if os.environ.get("ANYMOLE_TRACEBACK"):
+        traceback.print_exception(e, file=sys.stderr)
+    where = traceback.extract_tb(e.__traceback__)[-1:] if e.__traceback__ else []
+    at = f" at {Path(where[0].filename).name}:{where[0].lineno}" if where else ""
+    return (f"internal error ({type(e).__name__}: {e}{at}); please report it "
+            "(set ANYMOLE_TRACEBACK=1 to see the traceback)")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -38,7 +38,7 @@ class EvaluateMotion:
 
     def run(self, task, motion, label, hemisphere, quat_space, filename_prefix):
         from anymole_core.errors import AnymoleError
-        from anymole_core.graph.outputs import atomic_write_text
+        from anymole_core.graph.outputs import write_numbered
         from anymole_core.metrics import evaluate_motion
 
         if not task.has_ground_truth:
@@ -48,6 +48,5 @@ class EvaluateMotion:
             metrics = {"label": label, **metrics}
         text = format_metrics(label, metrics)
         js = json.dumps(metrics, indent=2, default=float)
-        path = _comfy.save_path(filename_prefix, ".json")
-        atomic_write_text(path, js)
+        path = write_numbered(_comfy.output_dir(), filename_prefix, ".json", js.encode("utf-8"))
         return _comfy.with_ui(_comfy.text_ui(text, f"saved {_comfy.output_relpath(path)}"), text, js, metrics)

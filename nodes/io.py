@@ -62,14 +62,12 @@ class SaveMotion:
     """Write the motion as BVH and/or GLB (character + motion as a clip) with numbered names; never overwrites."""
 
     def run(self, character, motion, filename_prefix, formats):
-        from anymole_core.formats import save_motion
+        from anymole_core.formats import encode_motion
+        from anymole_core.graph.outputs import write_numbered_files
 
         exts = {"bvh+glb": [".bvh", ".glb"], "glb": [".glb"], "bvh": [".bvh"]}[formats]
-        paths = _comfy.save_paths(filename_prefix, exts)
-        written = {}
-        for ext, p in zip(exts, paths):
-            p.parent.mkdir(parents=True, exist_ok=True)
-            save_motion(p, character, motion)
-            written[ext] = _comfy.output_relpath(p)
+        files = {ext: encode_motion(f"{filename_prefix}{ext}", character, motion) for ext in exts}
+        paths = write_numbered_files(_comfy.output_dir(), filename_prefix, files)
+        written = {ext: _comfy.output_relpath(p) for ext, p in zip(exts, paths)}
         lines = [f"saved {v}" for v in written.values()]
         return _comfy.with_ui(_comfy.text_ui(*lines), written.get(".glb", ""), written.get(".bvh", ""))

@@ -94,7 +94,7 @@ def test_baseline_glb_loop_and_explicit_keyframes(assets, capsys, tmp_path):
     fox = assets / "gltf/Fox.glb"
     out_path = tmp_path / "fox.glb"
     rc, out, err = _run(capsys, "baseline", fox, out_path, "--method", "interp", "--clip", "Walk")
-    assert rc == 1 and "loop" in err and "22" in err
+    assert rc == 2 and "loop" in err and "22" in err
     rc, out, _ = _run(capsys, "baseline", fox, out_path, "--method", "interp", "--clip", "Walk", "--loop",
                       "--context-frames", "31", "--keyframes", "45,60")
     assert rc == 0 and "keyframes [45, 60]" in out
@@ -109,25 +109,25 @@ def test_baseline_glb_loop_and_explicit_keyframes(assets, capsys, tmp_path):
 def test_user_errors_exit_nonzero_without_traceback(assets, capsys, tmp_path):
     bird = assets / "bvh/synthetic_bird.bvh"
     rc, _, err = _run(capsys, "inspect", tmp_path / "missing.bvh")
-    assert rc == 1 and "missing.bvh" in err
+    assert rc == 2 and "missing.bvh" in err
     rc, _, err = _run(capsys, "inspect", assets / "README.md")
-    assert rc == 1 and "unsupported" in err
+    assert rc == 2 and "unsupported" in err
     rc, _, err = _run(capsys, "inspect", tmp_path)
-    assert rc == 1
+    assert rc == 2
     rc, _, err = _run(capsys, "baseline", assets / "bvh/cmu_08_01_walk.bvh", tmp_path / "x.bvh", "--method", "interp")
-    assert rc == 1 and "needs 91 frames" in err and not (tmp_path / "x.bvh").exists()
+    assert rc == 2 and "needs 91 frames" in err and not (tmp_path / "x.bvh").exists()
     rc, _, err = _run(capsys, "baseline", bird, tmp_path / "x.bvh", "--method", "interp", "--keyframes", "150,90")
-    assert rc == 1 and "increasing" in err
+    assert rc == 2 and "increasing" in err
     rc, _, err = _run(capsys, "baseline", bird, tmp_path / "x.bvh", "--method", "interp", "--keyframes", "9o")
-    assert rc == 1 and "comma-separated" in err
+    assert rc == 2 and "comma-separated" in err
     (tmp_path / "exists.bvh").write_text("x")
     rc, _, err = _run(capsys, "baseline", bird, tmp_path / "exists.bvh", "--method", "zero")
-    assert rc == 1 and "--overwrite" in err
+    assert rc == 2 and "--overwrite" in err
     rc, _, err = _run(capsys, "evaluate", bird, assets / "gltf/Fox.glb", "--clip", "Survey",
                       "--context-frames", "31", "--keyframes", "60")
-    assert rc == 1 and "joints" in err
+    assert rc == 2 and "joints" in err
     rc, _, err = _run(capsys, "inspect", assets / "gltf/Fox.glb", "--clip", "Dance")
-    assert rc == 1 and "Dance" in err
+    assert rc == 2 and "Dance" in err
     rc, _, err = _run(capsys, "baseline", bird, tmp_path / "y.bvh")
     assert rc == 2 and "--method" in err
     rc, _, err = _run(capsys, "frobnicate")

@@ -1,7 +1,8 @@
 """`anymole run WORKFLOW.json [--out DIR] [--set NODE_ID.INPUT=VALUE ...] [--models DIR]`.
 
 anymole_core/cli.py calls `add_run_subcommand(subparsers)`; the parser's `func` is `cmd_run`.
-Exit codes: 0 done, 1 the workflow or a node failed (message, no traceback), 130 cancelled.
+Exit codes: 0 done, 2 the workflow, a node, an option or the output folder failed (a message naming
+it, no traceback; --traceback adds a failing node's), 130 cancelled.
 """
 
 from __future__ import annotations
@@ -10,7 +11,6 @@ import argparse
 import sys
 from typing import Sequence
 
-from anymole_core.errors import AnymoleError
 from anymole_core.graph.execute import ExecutionError
 from anymole_core.graph.outputs import DEFAULT_OUTPUT_DIR
 
@@ -41,23 +41,28 @@ def _print_ui(res, out) -> None:
 
 def _workflow_note(path) -> str:
     """The workflow's own description (extra.anymole.description), e.g. that it is the smoke configuration."""
-    import json
+    from anymole_core.graph.workflow import read_json
 
     try:
-        data = json.loads(open(path, encoding="utf-8").read())
+        data = read_json(path)
         return str(((data.get("extra") or {}).get("anymole") or {}).get("description") or "")
-    except (OSError, ValueError, AttributeError, TypeError):
+    except Exception:  # noqa: BLE001 - a note is optional; the run reports a broken file itself
         return ""
 
 
+EXIT_FAILED = 2
+EXIT_CANCELLED = 130
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    from anymole_core.cli import failure_message
     from anymole_core.graph.runner import prepare, run_workflow
 
     err = sys.stderr
     log = None if args.quiet else (lambda msg: print(msg, file=err, flush=True))
     try:
         if getattr(args, "check", False):
-            plan = prepare(args.workflow, args.overrides)
+            plan = prepare(args.workflow, args.overrides, out_dir=args.out)
             for w in plan.graph.warnings:
                 print(f"warning: {w}", file=err)
             print(f"ok: {len(plan.order)} node(s) would run, outputs {', '.join(plan.outputs)}")
@@ -71,15 +76,15 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(e.traceback_text, file=err)
         if e.cancelled:
             print(f"cancelled: {e}", file=err)
-            return 130
+            return EXIT_CANCELLED
         print(f"error: {e}", file=err)
-        return 1
-    except AnymoleError as e:
-        print(f"error: {e}", file=err)
-        return 1
+        return EXIT_FAILED
     except KeyboardInterrupt:
         print("aborted", file=err)
-        return 130
+        return EXIT_CANCELLED
+    except Exception as e:  # noqa: BLE001 - workflow, option, output-folder, OS and memory failures: one message
+        print(f"error: {failure_message(e)}", file=err)
+        return EXIT_FAILED
     if not args.quiet:
         _print_ui(res, sys.stdout)
         print(f"ran {len(res.order)} node(s) in {res.seconds:.2f}s; output folder {res.out_dir}", file=err)

@@ -8,6 +8,7 @@ both ComfyUI and `anymole run`. They write into the headless output folder
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import random
@@ -55,6 +56,17 @@ def _png_info(prompt: Any, extra_pnginfo: Any):
     return info
 
 
+def _ui_entry(path: Path, root: Path, kind: str) -> dict:
+    sub = os.path.relpath(path.parent, root)
+    return {"filename": path.name, "subfolder": "" if sub == "." else sub.replace(os.sep, "/"), "type": kind}
+
+
+def _encoded(img, **save_kw) -> bytes:
+    bio = io.BytesIO()
+    img.save(bio, **save_kw)
+    return bio.getvalue()
+
+
 def save_image_batch(images: Any, folder: os.PathLike | str, prefix: str, *, kind: str,
                      base: os.PathLike | str | None = None, compress_level: int = 4,
                      prompt: Any = None, extra_pnginfo: Any = None) -> list[dict]:
@@ -63,19 +75,10 @@ def save_image_batch(images: Any, folder: os.PathLike | str, prefix: str, *, kin
     root = Path(base if base is not None else folder)
     results = []
     for frame in frames:
-        img = _pil(frame)
-        info = _png_info(prompt, extra_pnginfo)
-        while True:
-            path = outputs.next_numbered_path(folder, prefix, ".png")
-            try:
-                with outputs.atomic_path(path) as tmp:
-                    img.save(tmp, format="PNG", pnginfo=info, compress_level=compress_level)
-                break
-            except outputs.OutputExists:
-                continue
-        sub = os.path.relpath(path.parent, root)
-        results.append({"filename": path.name, "subfolder": "" if sub == "." else sub.replace(os.sep, "/"),
-                        "type": kind})
+        data = _encoded(_pil(frame), format="PNG", pnginfo=_png_info(prompt, extra_pnginfo),
+                        compress_level=compress_level)
+        path = outputs.write_numbered(folder, prefix, ".png", data)
+        results.append(_ui_entry(path, root, kind))
     return results
 
 
@@ -85,18 +88,10 @@ def save_animated_webp(frames: Any, folder: os.PathLike | str, prefix: str, *, f
     arr = image_batch_to_uint8(frames)
     imgs = [_pil(f) for f in arr]
     duration = max(1, int(round(1000.0 / max(fps, 1e-3))))
-    root = Path(base if base is not None else folder)
-    while True:
-        path = outputs.next_numbered_path(folder, prefix, ".webp")
-        try:
-            with outputs.atomic_path(path) as tmp:
-                imgs[0].save(tmp, format="WEBP", save_all=True, append_images=imgs[1:], duration=duration,
-                             loop=0, quality=quality)
-            break
-        except outputs.OutputExists:
-            continue
-    sub = os.path.relpath(path.parent, root)
-    return {"filename": path.name, "subfolder": "" if sub == "." else sub.replace(os.sep, "/"), "type": kind}
+    data = _encoded(imgs[0], format="WEBP", save_all=True, append_images=imgs[1:], duration=duration, loop=0,
+                    quality=quality)
+    path = outputs.write_numbered(folder, prefix, ".webp", data)
+    return _ui_entry(path, Path(base if base is not None else folder), kind)
 
 
 # ----------------------------------------------------------------------------- the nodes

@@ -160,6 +160,14 @@ def execute(plan: Plan, registry: Registry, *, cancel: Callable[[], None] | None
                                      traceback.format_exc()) from e
             raise ExecutionError(nid, node.class_type, out_of_memory_advice(node.class_type), node.title, e,
                                  traceback.format_exc()) from e
+        except OSError as e:  # disk full, read-only or forbidden folder, a file gone: say which and why
+            from anymole_core.fileio import os_error_message
+
+            raise ExecutionError(nid, node.class_type, os_error_message(e), node.title, e,
+                                 traceback.format_exc()) from e
+        except RecursionError as e:
+            raise ExecutionError(nid, node.class_type, "an input is nested too deeply to process", node.title, e,
+                                 traceback.format_exc()) from e
         except Exception as e:  # noqa: BLE001 - reported with node id, type and a short cause
             raise ExecutionError(nid, node.class_type, _short_cause(e), node.title, e,
                                  traceback.format_exc()) from e

@@ -1,7 +1,10 @@
 """Output-folder helpers: ComfyUI-style numbered names and atomic, never-overwriting writes.
 
 Why: a run (or two runs at once) must never clobber a file an artist already has, and a crash
-half way through a write must not leave a truncated BVH/GLB that looks finished.
+half way through a write must not leave a truncated BVH/GLB that looks finished. Every saver goes
+through `write_numbered_files`, which retries with the next number when another writer took one.
+Prefixes are confined to the output folder by their *resolved* path, so a symlink inside the
+folder cannot send a file elsewhere (and every file written shows up in the folder's listing).
 """
 
 from __future__ import annotations
@@ -9,20 +12,20 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 from anymole_core.errors import AnymoleError
 from anymole_core.fileio import (OutputExists, atomic_path, atomic_write, atomic_write_bytes,  # noqa: F401
                                  atomic_write_text)  # re-exported: callers import them from here too
 
-__all__ = ["OutputExists", "atomic_path", "atomic_write", "atomic_write_bytes", "atomic_write_text", "set_output_dir", "get_output_dir", "get_temp_dir", "split_prefix", "next_numbered_paths", "next_numbered_path", "write_numbered"]
+__all__ = ["OutputExists", "atomic_path", "atomic_write", "atomic_write_bytes", "atomic_write_text", "set_output_dir",
+           "get_output_dir", "get_temp_dir", "split_prefix", "next_numbered_paths", "next_numbered_path",
+           "write_numbered", "write_numbered_files", "output_dir_problem"]
 
 DEFAULT_OUTPUT_DIR = "anymole_output"
+MAX_TRIES = 1000
 
 _output_dir: Path | None = None
-
-
-
 
 
 # ----------------------------------------------------------------------------- headless output dir
@@ -71,9 +74,11 @@ def split_prefix(directory: os.PathLike | str, prefix: str) -> tuple[Path, str]:
     base = Path(directory)
     sub, _, stem = prefix.replace("\\", "/").rpartition("/")
     folder = (base / sub) if sub else base
-    root = os.path.abspath(base)
-    if os.path.commonpath([root, os.path.abspath(folder)]) != root:
+    root = os.path.realpath(base)
+    if os.path.isabs(sub) or os.path.commonpath([root, os.path.realpath(folder)]) != root:
         raise AnymoleError(f"filename prefix '{prefix}' points outside the output folder '{base}'")
+    if stem in (".", ".."):
+        raise AnymoleError(f"filename prefix '{prefix}' has no file name part")
     if not stem:
         raise AnymoleError(f"filename prefix '{prefix}' has no file name part")
     return folder, stem
@@ -99,12 +104,57 @@ def next_numbered_path(directory: os.PathLike | str, prefix: str, ext: str) -> P
     return next_numbered_paths(directory, prefix, [ext])[0]
 
 
+def write_numbered_files(directory: os.PathLike | str, prefix: str, files: Mapping[str, bytes]) -> list[Path]:
+    """Write {ext: bytes} as `prefix_NNNNN_.ext` files sharing one free counter; returns their paths.
+
+    The one numbered writer of the pack: when another writer (a concurrent run) takes a name first,
+    the files this call already wrote under that number are removed and the whole group moves to
+    the next number, so a .bvh and its .glb always share a counter and nothing is overwritten.
+    """
+    exts = list(files)
+    for _ in range(MAX_TRIES):
+        paths = next_numbered_paths(directory, prefix, exts)
+        done: list[Path] = []
+        try:
+            for ext, path in zip(exts, paths):
+                done.append(atomic_write_bytes(path, files[ext]))
+            return done
+        except OutputExists:
+            for p in done:  # our own files of a number another writer also took: move on together
+                os.unlink(p)
+            continue
+        except BaseException:
+            for p in done:
+                os.unlink(p)
+            raise
+    raise AnymoleError(f"could not find a free file name for '{prefix}' in '{directory}'")
+
+
 def write_numbered(directory: os.PathLike | str, prefix: str, ext: str, data: bytes) -> Path:
     """Write bytes to the next free `prefix_NNNNN_.ext`, retrying if another writer won the race."""
-    for _ in range(1000):
-        path = next_numbered_path(directory, prefix, ext)
-        try:
-            return atomic_write_bytes(path, data)
-        except OutputExists:
-            continue
-    raise AnymoleError(f"could not find a free file name for '{prefix}' in '{directory}'")
+    return write_numbered_files(directory, prefix, {ext: data})[0]
+
+
+def output_dir_problem(directory: os.PathLike | str) -> str | None:
+    """Why outputs cannot be written into `directory` (checked before a run starts), or None.
+
+    A missing folder is fine when it can be created: its nearest existing ancestor must be a
+    writable folder.
+    """
+    p = Path(directory)
+    probe = p
+    while not os.path.lexists(probe):
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if not probe.is_dir():
+        return f"output folder '{p}': '{probe}' is not a folder"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        return f"output folder '{p}': '{probe}' is not writable (read-only or no permission); choose another with --out"
+    try:
+        st = os.statvfs(probe)
+    except OSError:
+        return None
+    if getattr(os, "ST_RDONLY", 1) & st.f_flag:
+        return f"output folder '{p}' is on a read-only file system; choose another with --out"
+    return None

@@ -7,6 +7,7 @@ parser (value conversion) must agree exactly on what a widget is and how a value
 from __future__ import annotations
 
 import inspect
+import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
@@ -158,7 +159,7 @@ def coerce(info: InputInfo, value: Any) -> Any:
         if isinstance(value, int):
             return value
         if isinstance(value, float):
-            if value.is_integer():
+            if math.isfinite(value) and value.is_integer():
                 return int(value)
             raise ValueProblem(f"expects INT, got {_describe(value)}")
         if isinstance(value, str):
@@ -177,13 +178,17 @@ def coerce(info: InputInfo, value: Any) -> Any:
         if isinstance(value, bool):
             raise ValueProblem(f"expects FLOAT, got {_describe(value)}")
         if isinstance(value, (int, float)):
-            return float(value)
-        if isinstance(value, str):
+            f = float(value)
+        elif isinstance(value, str):
             try:
-                return float(value.strip())
+                f = float(value.strip())
             except ValueError:
                 raise ValueProblem(f"expects FLOAT, got {_describe(value)}") from None
-        raise ValueProblem(f"expects FLOAT, got {_describe(value)}")
+        else:
+            raise ValueProblem(f"expects FLOAT, got {_describe(value)}")
+        if not math.isfinite(f):
+            raise ValueProblem(f"expects a finite FLOAT, got {_describe(value)}")
+        return f
     if typ == "BOOLEAN":
         if isinstance(value, bool):
             return value
@@ -210,6 +215,8 @@ def bounds_problem(info: InputInfo, value: Any) -> str | None:
             return f"value {value!r} is not among the options [{shown}]"
         return None
     if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if isinstance(value, float) and not math.isfinite(value):
+            return f"value {value} is not a finite number"
         lo, hi = info.extra.get("min"), info.extra.get("max")
         if lo is not None and value < lo:
             return f"value {value} is smaller than min {lo}"

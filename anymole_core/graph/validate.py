@@ -5,11 +5,14 @@ they depend on): missing required inputs, links to missing nodes/outputs, link t
 ('*' and comma-separated unions as ComfyUI), constants of the wrong type, values outside min/max
 or not among the options (unless VALIDATE_INPUTS takes that input, ComfyUI's exemption), constants
 given to socket inputs, VALIDATE_INPUTS's own verdict, cycles, and that an output node exists.
+Given the run's output folder, also that it can be written and that no `filename_prefix` leaves it
+(so a read-only folder or an escaping prefix fails before any node runs, not after an hour).
 """
 
 from __future__ import annotations
 
 import inspect
+import os
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -246,9 +249,30 @@ def find_issues(graph: Graph, registry: Registry) -> tuple[list[Issue], Plan | N
     return [], Plan(graph, tuple(order), tuple(outputs), inputs)
 
 
-def validate(graph: Graph, registry: Registry) -> Plan:
-    """The Plan to execute, or ValidationError listing every problem."""
+PREFIX_INPUT = "filename_prefix"
+
+
+def output_issues(plan: Plan, out_dir: os.PathLike | str) -> list[Issue]:
+    """Problems writing the plan's outputs into `out_dir`: the folder itself, and escaping prefixes."""
+    from anymole_core.graph.outputs import output_dir_problem, split_prefix
+
+    problem = output_dir_problem(out_dir)
+    issues = [Issue(None, None, problem)] if problem else []
+    for nid in plan.order:
+        prefix = plan.inputs.get(nid, {}).get(PREFIX_INPUT)
+        if isinstance(prefix, str):
+            try:
+                split_prefix(out_dir, prefix)
+            except AnymoleError as e:
+                issues.append(Issue(nid, plan.graph.nodes[nid].class_type, str(e), PREFIX_INPUT))
+    return issues
+
+
+def validate(graph: Graph, registry: Registry, out_dir: os.PathLike | str | None = None) -> Plan:
+    """The Plan to execute, or ValidationError listing every problem (with `out_dir`: output paths too)."""
     issues, plan = find_issues(graph, registry)
-    if plan is None:
+    if plan is not None and out_dir is not None:
+        issues = output_issues(plan, out_dir)
+    if plan is None or issues:
         raise ValidationError(issues)
     return plan

@@ -17,7 +17,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from anymole_core import limits
 from anymole_core.errors import AnymoleError, FormatError
+from anymole_core.fileio import loads_json, read_regular_file
 from anymole_core.graph.spec import CONTROL_VALUES, input_infos, sorted_ids, types_match
 
 Registry = Mapping[str, type]
@@ -84,21 +86,43 @@ class Graph:
 
 # ----------------------------------------------------------------------------- entry points
 
+class JsonObject(dict):
+    """A JSON object that remembers keys it saw twice (json.loads keeps only the last silently)."""
+
+    duplicates: tuple = ()
+
+
+def _object(pairs: list) -> JsonObject:
+    obj = JsonObject()
+    dup = []
+    for k, v in pairs:
+        if k in obj:
+            dup.append(k)
+        obj[k] = v
+    if dup:
+        obj.duplicates = tuple(dup)
+    return obj
+
+
 def read_json(path: os.PathLike | str) -> dict:
+    """A workflow file as JSON: a bounded read, bounded nesting, duplicate keys remembered."""
     p = Path(path)
+    raw = read_regular_file(p, "workflow file")
     try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FormatError(p, "workflow file not found") from None
-    except OSError as e:
-        raise FormatError(p, f"cannot read workflow: {e.strerror or e}") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise FormatError(p, f"not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise FormatError(p, f"not UTF-8 text (byte 0x{raw[e.start]:02x} at offset {e.start})") from None
+    data = loads_json(text, p, object_pairs_hook=_object)
     if not isinstance(data, dict):
         raise FormatError(p, "a workflow must be a JSON object")
     return data
+
+
+def _int_id(value: Any) -> int | None:
+    """A link id or slot as the int it must be (True, 1.5, '3' are not), else None."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        return None
+    return value
 
 
 def detect_format(data: Mapping) -> str:
@@ -119,10 +143,16 @@ def load_workflow(workflow: os.PathLike | str | Mapping, registry: Registry) -> 
     if not isinstance(data, Mapping):
         raise WorkflowError("a workflow must be a JSON object")
     fmt = detect_format(data)
-    if fmt == "ui":
-        return parse_ui(data, registry)
-    body = data["prompt"] if isinstance(data.get("prompt"), dict) else data
-    return parse_api(body)
+    n = len(data["nodes"]) if fmt == "ui" else len(data["prompt"] if isinstance(data.get("prompt"), dict) else data)
+    limits.check(limits.WORKFLOW_NODES, n, "workflow")
+    try:
+        if fmt == "ui":
+            return parse_ui(data, registry)
+        body = data["prompt"] if isinstance(data.get("prompt"), dict) else data
+        return parse_api(body)
+    except (TypeError, AttributeError, ValueError, KeyError, IndexError) as e:  # a field of the wrong shape
+        where = f"{workflow}: " if isinstance(workflow, (str, os.PathLike)) else ""
+        raise WorkflowError(f"{where}malformed {fmt.upper()} workflow ({type(e).__name__}: {e})") from None
 
 
 def ui_to_api(ui_json: Mapping, registry: Registry) -> dict:
@@ -144,6 +174,9 @@ def parse_api(prompt: Mapping) -> Graph:
     """Parse an API prompt: every list input is a link, constants may be wrapped in __value__."""
     nodes: dict[str, GraphNode] = {}
     problems: list[tuple[str, str, str]] = []
+    for dup in getattr(prompt, "duplicates", ()):
+        problems.append((str(dup), "?", f"node id {dup} is used more than once in the workflow file "
+                                       "(JSON keeps only the last: give each node its own id)"))
     for raw_id, entry in prompt.items():
         nid = str(raw_id)
         if not isinstance(entry, Mapping) or not isinstance(entry.get("class_type"), str):
@@ -155,6 +188,8 @@ def parse_api(prompt: Mapping) -> Graph:
         if not isinstance(raw_inputs, Mapping):
             problems.append((nid, ctype, "'inputs' must be an object"))
             raw_inputs = {}
+        for dup in getattr(raw_inputs, "duplicates", ()):
+            problems.append((nid, ctype, f"input '{dup}' is given more than once"))
         for name, value in raw_inputs.items():
             if isinstance(value, list):
                 link = _as_link(value)
@@ -188,9 +223,13 @@ class _Const:
     value: Any
 
 
-def _links_table(ui: Mapping) -> dict[int, _UILink]:
+def _links_table(ui: Mapping, problems: list[tuple[str, str, str]]) -> dict[int, _UILink]:
     table: dict[int, _UILink] = {}
-    for entry in ui.get("links") or []:
+    links = ui.get("links") or []
+    if not isinstance(links, list):
+        problems.append(("?", "?", "'links' must be a list"))
+        links = []
+    for entry in links:
         if isinstance(entry, (list, tuple)) and len(entry) >= 5:
             lid, o, os_, t, ts = entry[:5]
             typ = entry[5] if len(entry) > 5 else "*"
@@ -201,7 +240,15 @@ def _links_table(ui: Mapping) -> dict[int, _UILink]:
             continue
         if lid is None or o is None:
             continue
-        table[int(lid)] = _UILink(str(o), int(os_ or 0), str(t), int(ts or 0), typ)
+        ids = (_int_id(lid), _int_id(os_ or 0), _int_id(ts or 0))
+        if None in ids:
+            problems.append((str(t), "?", f"link {lid!r} has a link id or slot that is not an integer "
+                                          f"(id {lid!r}, slots {os_!r} -> {ts!r})"))
+            continue
+        if ids[0] in table:
+            problems.append((str(t), "?", f"link id {lid} is used by more than one link"))
+            continue
+        table[ids[0]] = _UILink(str(o), ids[1], str(t), ids[2], typ)
     return table
 
 
@@ -209,18 +256,30 @@ class _UIParser:
     def __init__(self, ui: Mapping, registry: Registry):
         self.ui = ui
         self.registry = registry
-        self.links = _links_table(ui)
-        self.raw = {str(n.get("id")): n for n in ui.get("nodes") or [] if isinstance(n, Mapping)}
+        self.problems: list[tuple[str, str, str]] = []
+        self.links = _links_table(ui, self.problems)
+        self.raw: dict[str, Mapping] = {}
+        for n in ui.get("nodes") or []:
+            if not isinstance(n, Mapping):
+                continue
+            nid = str(n.get("id"))
+            if nid in self.raw:
+                self.problems.append((nid, str(n.get("type", "?")), f"node id {nid} is used by more than one node "
+                                      f"(also by a {self.raw[nid].get('type', '?')}): give each node its own id"))
+                continue
+            self.raw[nid] = n
         subgraphs = ((ui.get("definitions") or {}).get("subgraphs") or []) if isinstance(ui.get("definitions"), Mapping) else []
         self.subgraph_ids = {str(s.get("id")) for s in subgraphs if isinstance(s, Mapping)}
-        self.problems: list[tuple[str, str, str]] = []
         self.warnings: list[str] = []
 
     # -- link resolution through frontend-only and disabled nodes
     def resolve(self, link_id: Any, seen: frozenset = frozenset()) -> Link | _Const | None:
         if link_id is None:
             return None
-        link = self.links.get(int(link_id))
+        if _int_id(link_id) is None:
+            self.problems.append((None, None, f"an input names link {link_id!r}, which is not an integer link id"))
+            return None
+        link = self.links.get(link_id)
         if link is None:
             self.warnings.append(f"link {link_id} is not in the links table; input left unconnected")
             return None
@@ -331,9 +390,7 @@ def parse_ui(ui: Mapping, registry: Registry) -> Graph:
         raise WorkflowError("UI workflow has no 'nodes' list")
     p = _UIParser(ui, registry)
     nodes: dict[str, GraphNode] = {}
-    for raw in ui["nodes"]:
-        if not isinstance(raw, Mapping):
-            continue
+    for raw in p.raw.values():
         gn = p.parse_node(raw)
         if gn is not None:
             nodes[gn.id] = gn

@@ -135,11 +135,11 @@ def test_cli_run_exit_codes_and_messages(tmp_path, capsys):
     assert cli_main(["run", str(wf), "--out", str(tmp_path / "out"), "-q"]) == 0
     assert cli_main(["run", str(wf), "--check"]) == 0
     assert "1 node(s) would run" in capsys.readouterr().out
-    assert cli_main(["run", str(wf), "--out", str(tmp_path / "out"), "--set", "1.model_file=nothing.glb"]) == 1
+    assert cli_main(["run", str(wf), "--out", str(tmp_path / "out"), "--set", "1.model_file=nothing.glb"]) == 2
     err = capsys.readouterr().err
     assert "error: node 1 (Preview3DAnimation) failed: 3D preview: model file 'nothing.glb' not found" in err
     wf.write_text(json.dumps({"1": {"class_type": "Nope", "inputs": {}}}))
-    assert cli_main(["run", str(wf), "--out", str(tmp_path / "out")]) == 1
+    assert cli_main(["run", str(wf), "--out", str(tmp_path / "out")]) == 2
     assert "node 1 (Nope): unknown node type" in capsys.readouterr().err
 
 
