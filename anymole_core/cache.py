@@ -13,7 +13,7 @@ import json
 import logging
 import os
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Mapping, Optional
 
 import numpy as np
 import torch
@@ -22,7 +22,7 @@ from .fileio import atomic_write_bytes
 
 log = logging.getLogger("anymole.cache")
 
-CACHE_VERSION = "1"
+CACHE_VERSION = "2"  # 2: entries carry a manifest (stage, key, tensor shapes and dtypes)
 
 
 def _feed(h: "hashlib._Hash", obj: Any) -> None:
@@ -78,8 +78,38 @@ def file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
+_MANIFEST = "__anymole_entry__"  # metadata key: stage, key and every tensor's shape and dtype
+
+
+def _manifest(stage: str, key: str, tensors: dict) -> dict:
+    return {"stage": stage, "key": key,
+            "tensors": {k: [list(v.shape), str(v.dtype).replace("torch.", "")] for k, v in sorted(tensors.items())}}
+
+
+def _check_entry(stage: str, key: str, tensors: dict, manifest: Any, expect: Optional[Mapping[str, Any]]) -> None:
+    """Raise ValueError unless the entry is the one asked for, with the tensors it says it has."""
+    if not isinstance(manifest, dict) or manifest.get("stage") != stage or manifest.get("key") != key:
+        raise ValueError(f"entry is not {stage}/{key} (it records {manifest!r:.80})")
+    if manifest.get("tensors") != _manifest(stage, key, tensors)["tensors"]:
+        raise ValueError("tensor names, shapes or dtypes differ from the entry's record")
+    for name, want in (expect or {}).items():
+        got = tensors.get(name)
+        if got is None:
+            raise ValueError(f"tensor {name!r} is missing")
+        shape, dtype = (want.shape, want.dtype) if isinstance(want, torch.Tensor) else want
+        if tuple(got.shape) != tuple(shape) or (dtype is not None and got.dtype != dtype):
+            raise ValueError(f"tensor {name!r} is {tuple(got.shape)} {got.dtype}, expected {tuple(shape)} {dtype}")
+    if expect is not None and set(tensors) - set(expect):
+        raise ValueError(f"unexpected tensors {sorted(set(tensors) - set(expect))[:5]}")
+
+
 class StageCache:
-    """Cache of stage results under `root/<stage>/<key>.safetensors` with a `.sum` checksum beside each."""
+    """Cache of stage results under `root/<stage>/<key>.safetensors` with a `.sum` checksum beside each.
+
+    An entry is used only when its checksum matches and it records the same stage, key and tensor
+    names, shapes and dtypes it holds (and, when the caller passes `expect`, the ones it needs):
+    a file copied under another key, or one rewritten with a fresh checksum, is rebuilt, not used.
+    """
 
     def __init__(self, root: Optional[os.PathLike] = None):
         root = root or os.environ.get("ANYMOLE_CACHE_DIR") or Path.home() / ".cache" / "anymole"
@@ -88,8 +118,11 @@ class StageCache:
     def path(self, stage: str, key: str) -> Path:
         return self.root / stage / f"{key}.safetensors"
 
-    def load(self, stage: str, key: str) -> Optional[tuple[dict, dict]]:
-        """(tensors, metadata) if a verified entry exists, else None. A corrupt entry is moved aside."""
+    def load(self, stage: str, key: str, expect: Optional[Mapping[str, Any]] = None) -> Optional[tuple[dict, dict]]:
+        """(tensors, metadata) if a verified entry exists, else None. A corrupt entry is moved aside.
+
+        expect: {name: tensor, or (shape, dtype or None)} the caller needs, checked exactly.
+        """
         from safetensors.torch import load_file, safe_open
 
         p = self.path(stage, key)
@@ -103,7 +136,9 @@ class StageCache:
             tensors = load_file(str(p))
             with safe_open(str(p), framework="pt") as f:
                 meta = dict(f.metadata() or {})
-            return tensors, {k: json.loads(v) for k, v in meta.items()}
+            meta = {k: json.loads(v) for k, v in meta.items()}
+            _check_entry(stage, key, tensors, meta.pop(_MANIFEST, None), expect)
+            return tensors, meta
         except Exception as exc:  # corrupt: never use it, keep it aside for inspection, rebuild
             bad = p.with_suffix(".corrupt")
             log.warning("cache entry %s is corrupt (%s); rebuilding it", p, exc)
@@ -116,12 +151,14 @@ class StageCache:
             return None
 
     def save(self, stage: str, key: str, tensors: dict, metadata: Optional[dict] = None) -> Path:
-        """Atomically write an entry (tensors contiguous on the CPU) and its checksum."""
+        """Atomically write an entry (tensors contiguous on the CPU), its manifest and its checksum."""
         from safetensors.torch import save
 
         p = self.path(stage, key)
-        data = save({k: v.detach().to("cpu").contiguous() for k, v in tensors.items()},
-                    metadata={k: json.dumps(v) for k, v in (metadata or {}).items()})
+        cpu = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
+        meta = {k: json.dumps(v) for k, v in (metadata or {}).items()}
+        meta[_MANIFEST] = json.dumps(_manifest(stage, key, cpu))
+        data = save(cpu, metadata=meta)
         atomic_write_bytes(p, data, overwrite=True)
         atomic_write_bytes(p.with_suffix(".sum"), file_digest(p).encode(), overwrite=True)
         return p

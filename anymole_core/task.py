@@ -7,6 +7,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from . import limits
 from .errors import TaskError
 from .formats.part_colours import colour_parts
 from .rig.skeleton import Character, Motion
@@ -82,15 +83,7 @@ def make_task(
     if keyframes is not None and len(keyframes) > 0:
         kf = [int(k) for k in keyframes]
     else:
-        if not keyframe_interval or keyframe_interval < 2:
-            raise TaskError(f"keyframe interval must be at least 2 frames, got {keyframe_interval}")
-        start = n_context - 1
-        if num_keyframes:
-            kf = [start + keyframe_interval * (i + 1) for i in range(num_keyframes)]
-        else:
-            kf = [start + keyframe_interval * (i + 1) for i in range(max((t - 1 - start) // keyframe_interval, 0))]
-            if not kf:
-                kf = [start + keyframe_interval]
+        kf = _interval_keyframes(n_context, keyframe_interval, num_keyframes, t, loop, motion.num_joints)
     if sorted(kf) != kf or len(set(kf)) != len(kf):
         raise TaskError(f"keyframes must be strictly increasing, got {kf}")
     if kf[0] <= n_context - 1:
@@ -98,6 +91,7 @@ def make_task(
     need = kf[-1] + 1
     if need > t:
         if loop:
+            limits.check_motion(need, motion.num_joints, f"the looped motion (frames 0..{kf[-1]})")
             motion = loop_motion(motion, need)
         else:
             have = f"the task needs {need} frames (context {n_context}, last keyframe {kf[-1]}) but the motion has " \
@@ -115,6 +109,27 @@ def make_task(
     character = colour_parts(character, part_colours)
     return Task(character=character, motion=motion, n_context=int(n_context), keyframes=tuple(kf),
                 has_ground_truth=has_ground_truth)
+
+
+def _interval_keyframes(n_context: int, interval: Optional[int], num_keyframes: Optional[int], t: int, loop: bool,
+                        joints: int) -> list[int]:
+    """Keyframes n_context-1+k*interval: `num_keyframes` of them, or as many as fit in t frames.
+
+    The last one is known before the list is built, so a huge count fails on the limits (or as a
+    task that does not fit) instead of allocating first.
+    """
+    if not interval or interval < 2:
+        raise TaskError(f"keyframe interval must be at least 2 frames, got {interval}")
+    if num_keyframes is not None and num_keyframes < 0:
+        raise TaskError(f"the number of keyframes must be at least 1 (0 or empty: as many as fit), got {num_keyframes}")
+    start = n_context - 1
+    count = num_keyframes or max(max((t - 1 - start) // interval, 0), 1)
+    last = start + interval * count
+    if loop:
+        limits.check_motion(last + 1, joints, f"the looped motion (frames 0..{last})")
+    else:
+        limits.check(limits.FRAMES, last + 1, f"the task (frames 0..{last})")
+    return list(range(start + interval, last + 1, interval))
 
 
 def loop_motion(motion: Motion, num_frames: int) -> Motion:
