@@ -53,13 +53,13 @@ def _fmt(x: float) -> str:
 
 
 JOINTS = Limit("joint count", "ANYMOLE_MAX_JOINTS", 10_000, "joints")
-FRAMES = Limit("frame count", "ANYMOLE_MAX_FRAMES", 1_000_000, "frames")  # also duration x fps of a resampling
+FRAMES = Limit("frame count", "ANYMOLE_MAX_FRAMES", 216_000, "frames")  # 30 min at 120 fps; also duration x fps
 ACCESSOR_ELEMENTS = Limit("accessor element count", "ANYMOLE_MAX_ACCESSOR_ELEMENTS", 50_000_000, "elements")
 FILE_MB = Limit("file size", "ANYMOLE_MAX_FILE_MB", 2048, "MB")
 DEPTH = Limit("hierarchy depth", "ANYMOLE_MAX_DEPTH", 1_000, "levels")
 JSON_DEPTH = Limit("JSON nesting depth", "ANYMOLE_MAX_JSON_DEPTH", 200, "levels")
 WORKFLOW_NODES = Limit("workflow size", "ANYMOLE_MAX_WORKFLOW_NODES", 10_000, "nodes")
-MEMORY_MB = Limit("memory estimate", "ANYMOLE_MAX_MEMORY_MB", 4096, "MB")
+MEMORY_MB = Limit("memory estimate", "ANYMOLE_MAX_MEMORY_MB", 2048, "MB")
 
 ALL = (JOINTS, FRAMES, ACCESSOR_ELEMENTS, FILE_MB, DEPTH, JSON_DEPTH, WORKFLOW_NODES, MEMORY_MB)
 

@@ -143,3 +143,130 @@ def test_run_hook_is_registered_when_present(capsys):
         pytest.skip("anymole_core.graph.cli_run not installed")
     rc, out, _ = _run(capsys, "run", "--help")
     assert rc == 0 and "usage: anymole run" in out
+
+
+# ----------------------------------------------------------------------------- issue 16: hostile input, fidelity
+
+def _bvh_60fps(path, frames=753):
+    head = ("HIERARCHY\nROOT hips\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation "
+            "Yrotation\n JOINT spine\n {\n  OFFSET 0 1 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n  End Site\n"
+            "  {\n   OFFSET 0 1 0\n  }\n }\n}\n")
+    rows = [f"{k * 0.01:.4f} 1 0 {np.sin(k / 9) * 40:.4f} 0 0 {k % 17} 0 0" for k in range(frames)]
+    path.write_text(head + f"MOTION\nFrames: {frames}\nFrame Time: 0.0166667\n" + "\n".join(rows) + "\n")
+    return path
+
+
+def _frames(capsys, path, *extra):
+    rc, out, err = _run(capsys, "inspect", path, "--json", *extra)
+    assert rc == 0, err
+    return json.loads(out)
+
+
+def test_bvh_glb_bvh_keeps_60fps_and_every_frame(capsys, tmp_path):
+    src = _bvh_60fps(tmp_path / "walk60.bvh")
+    assert _run(capsys, "convert", src, tmp_path / "a.glb")[0] == 0
+    assert _run(capsys, "convert", tmp_path / "a.glb", tmp_path / "b.bvh")[0] == 0
+    for p in (tmp_path / "a.glb", tmp_path / "b.bvh"):
+        info = _frames(capsys, p)
+        assert info["fps"] == 60 and info["num_frames"] == 753, p
+    from anymole_core.formats import read_bvh
+
+    a, b = read_bvh(src)[1], read_bvh(tmp_path / "b.bvh")[1]
+    np.testing.assert_allclose(b.translations, a.translations, atol=1e-4)
+    np.testing.assert_allclose(np.abs((a.rotations * b.rotations).sum(-1)), 1.0, atol=1e-6)
+
+
+def test_glb_to_glb_keeps_every_clip_and_its_name(assets, capsys, tmp_path):
+    rc, out, err = _run(capsys, "convert", assets / "gltf/Fox.glb", tmp_path / "fox.glb")
+    assert rc == 0 and "3 clip(s)" in out
+    ref, got = _frames(capsys, assets / "gltf/Fox.glb"), _frames(capsys, tmp_path / "fox.glb")
+    assert [(c["name"], c["num_frames"], c["fps"]) for c in got["clips"]] == \
+           [(c["name"], c["num_frames"], c["fps"]) for c in ref["clips"]]
+    rc, out, err = _run(capsys, "convert", assets / "gltf/Fox.glb", tmp_path / "walk.glb", "--clip", "Walk")
+    assert rc == 0 and "not written: 'Survey', 'Run'" in err
+    assert [c["name"] for c in _frames(capsys, tmp_path / "walk.glb")["clips"]] == ["Walk"]
+    rc, out, err = _run(capsys, "convert", assets / "gltf/Fox.glb", tmp_path / "fox.bvh")
+    assert rc == 0 and "a BVH file holds one clip: wrote 'Survey'; not written: 'Walk', 'Run'" in err
+
+
+def test_glb_to_glb_keeps_all_14_clips_of_a_many_clip_file(capsys, tmp_path, monkeypatch):
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).parent / "formats"))
+    import gltf_synth as gs
+
+    src = gs.build(tmp_path / "src", "glb", "robot")
+    data = src.read_bytes()
+    jlen = int.from_bytes(data[12:16], "little")
+    doc = json.loads(data[20:20 + jlen])
+    base = doc["animations"]
+    doc["animations"] = [dict(base[k % 3], name=f"{base[k % 3]['name']}_{k:02d}") for k in range(14)]
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    rest = data[20 + jlen:]
+    body = len(js).to_bytes(4, "little") + data[16:20] + js + rest
+    src.write_bytes(data[:8] + (12 + len(body)).to_bytes(4, "little") + body)
+    ref = _frames(capsys, src)
+    assert len(ref["clips"]) == 14
+    rc, out, _ = _run(capsys, "convert", src, tmp_path / "out.glb")
+    assert rc == 0 and "14 clip(s)" in out
+    got = _frames(capsys, tmp_path / "out.glb")
+    assert [(c["name"], c["num_frames"], c["fps"]) for c in got["clips"]] == \
+           [(c["name"], c["num_frames"], c["fps"]) for c in ref["clips"]]
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["convert", "{bird}", "{tmp}/o.glb", "--fps", "inf"], "--fps"),
+    (["convert", "{bird}", "{tmp}/o.glb", "--fps", "nan"], "--fps"),
+    (["convert", "{bird}", "{tmp}/o.glb", "--fps", "-3"], "--fps"),
+    (["baseline", "{bird}", "{tmp}/o.bvh", "--method", "zero", "--num-keyframes", "-1"], "--num-keyframes"),
+    (["evaluate", "{bird}", "{bird}", "--hierarchy-ratio", "nan"], "--hierarchy-ratio"),
+    (["baseline", "{bird}", "{tmp}/o.bvh", "--method", "zero", "--context-frames", "1"], "--context-frames"),
+])
+def test_bad_option_values_are_usage_errors(assets, capsys, tmp_path, argv, match):
+    argv = [a.format(bird=assets / "bvh/synthetic_bird.bvh", tmp=tmp_path) for a in argv]
+    rc, _, err = _run(capsys, *argv)
+    assert rc == 2 and match in err and not list(tmp_path.iterdir())
+
+
+def test_huge_looped_task_is_refused_before_allocating(assets, capsys, tmp_path):
+    import time
+
+    t0 = time.perf_counter()
+    rc, _, err = _run(capsys, "baseline", assets / "bvh/synthetic_bird.bvh", tmp_path / "o.bvh", "--method", "zero",
+                      "--loop", "--keyframes", "90,10000000")
+    assert rc == 2 and "ANYMOLE_MAX_" in err and time.perf_counter() - t0 < 10
+
+
+@pytest.mark.parametrize("err_no,match", [(28, "disk is full"), (30, "read-only"), (13, "permission denied")])
+def test_os_errors_while_writing_are_one_line(assets, capsys, tmp_path, monkeypatch, err_no, match):
+    import os as _os
+
+    real = _os.fsync
+
+    def failing(fd):
+        raise OSError(err_no, _os.strerror(err_no))
+
+    monkeypatch.setattr(_os, "fsync", failing)
+    rc, _, err = _run(capsys, "convert", assets / "bvh/synthetic_bird.bvh", tmp_path / "o.glb")
+    monkeypatch.setattr(_os, "fsync", real)
+    assert rc == 2 and match in err and "o.glb" in err and len(err.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []  # no half-written file, no temp file
+
+
+def test_memory_errors_and_bugs_are_one_line(assets, capsys, tmp_path, monkeypatch):
+    import anymole_core.formats as fmt
+
+    def boom(*a, **k):
+        raise MemoryError
+
+    monkeypatch.setattr(fmt, "load_character", boom)
+    rc, _, err = _run(capsys, "inspect", assets / "bvh/synthetic_bird.bvh")
+    assert rc == 2 and "ran out of memory" in err and len(err.strip().splitlines()) == 1
+
+    def bug(*a, **k):
+        raise KeyError("oops")
+
+    monkeypatch.setattr(fmt, "load_character", bug)
+    rc, _, err = _run(capsys, "inspect", assets / "bvh/synthetic_bird.bvh")
+    assert rc == 2 and "internal error (KeyError" in err and len(err.strip().splitlines()) == 1
