@@ -41,3 +41,43 @@ def test_atomic_write_never_overwrites(tmp_path):
         atomic_write(p, b"two")
     assert p.read_bytes() == b"one"
     assert [x.name for x in tmp_path.iterdir()] == ["a.bin"]
+
+
+def _rewrite_with_fresh_checksum(cache, stage, key, tensors, metadata):
+    """What a buggy writer or an edited file looks like: a valid file and a matching .sum."""
+    from safetensors.torch import save
+
+    from anymole_core.cache import file_digest
+
+    p = cache.path(stage, key)
+    p.write_bytes(save(tensors, metadata=metadata))
+    p.with_suffix(".sum").write_text(file_digest(p))
+    return p
+
+
+def test_entries_are_verified_against_key_names_shapes_and_dtypes(tmp_path):
+    import json
+
+    c = StageCache(tmp_path)
+    good = {"w": torch.randn(4, 4), "b": torch.zeros(4)}
+    c.save("icadapt", "k1", good, {"steps": 3})
+    assert c.load("icadapt", "k1", expect=good) is not None
+    assert c.load("icadapt", "k1", expect={"w": ((4, 4), torch.float32)}) is None  # 'b' was not expected
+    c.save("icadapt", "k1", good)
+    assert c.load("icadapt", "k1", expect={"w": ((4, 5), None), "b": ((4,), None)}) is None
+    # a wrong-shaped tensor with a matching checksum and a stale manifest
+    c.save("icadapt", "k2", good)
+    from safetensors import safe_open
+
+    with safe_open(str(c.path("icadapt", "k2")), framework="pt") as f:
+        meta = dict(f.metadata())
+    _rewrite_with_fresh_checksum(c, "icadapt", "k2", {"w": torch.randn(4, 5), "b": torch.zeros(4)}, meta)
+    assert c.load("icadapt", "k2") is None and c.path("icadapt", "k2").with_suffix(".corrupt").exists()
+    # an entry copied under another key
+    c.save("icadapt", "k3", good)
+    (tmp_path / "icadapt" / "k4.safetensors").write_bytes(c.path("icadapt", "k3").read_bytes())
+    (tmp_path / "icadapt" / "k4.sum").write_bytes(c.path("icadapt", "k3").with_suffix(".sum").read_bytes())
+    assert c.load("icadapt", "k4") is None and c.load("icadapt", "k3") is not None
+    # an entry without a manifest (not written by this cache)
+    _rewrite_with_fresh_checksum(c, "icadapt", "k5", good, {"steps": json.dumps(3)})
+    assert c.load("icadapt", "k5") is None

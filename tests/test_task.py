@@ -112,3 +112,21 @@ def test_task_character_gets_part_colours_only_when_plain():
     assert make_task(ch, motion, 11, 10, num_keyframes=1, part_colours="off").character is ch
     fox, fm = load_character(sample_path("fox (glb, quadruped)"), clip="Walk")
     assert make_task(fox, fm, 11, 10, num_keyframes=1).character.meshes[0].texture is not None
+
+
+def test_huge_looped_task_is_refused_before_allocating():
+    import time
+
+    from anymole_core.limits import LimitExceeded
+    from anymole_core.samples.two_balls import make_two_balls
+    from anymole_core.task import make_task
+
+    char, motion = make_two_balls()
+    t0 = time.perf_counter()
+    with pytest.raises(LimitExceeded, match="ANYMOLE_MAX_FRAMES"):
+        make_task(char, motion, n_context=11, keyframes=[90, 10_000_000], loop=True)
+    with pytest.raises(LimitExceeded, match="ANYMOLE_MAX_"):
+        make_task(char, motion, n_context=11, keyframe_interval=10, num_keyframes=10 ** 12, loop=True)
+    with pytest.raises(TaskError, match="at least 1"):
+        make_task(char, motion, n_context=11, keyframe_interval=10, num_keyframes=-1)
+    assert time.perf_counter() - t0 < 5

@@ -1,3 +1,5 @@
+import os
+
 import pytest
 
 from anymole_core.graph.validate import ValidationError, find_issues, validate
@@ -148,3 +150,93 @@ def test_force_input_primitive_accepts_a_constant_in_api_format():
     api = {"1": {"class_type": "ShowText", "inputs": {"text": "hello"}}}   # forceInput STRING
     plan = validate(load_workflow(api, registry()), registry())
     assert plan.inputs["1"] == {"text": "hello"}
+
+
+# ----------------------------------------------------------------------------- issue 16: hostile workflows
+
+def test_duplicate_node_ids_are_errors_in_both_formats(tmp_path):
+    from graph_fakes import sum_workflow_ui
+
+    ui = sum_workflow_ui()
+    ui["nodes"].append(dict(ui["nodes"][0], type="MakeNumber", widgets_values=[9.0]))  # a second node 1
+    msgs = _by_node(_issues(ui))["1"]
+    assert any("node id 1 is used by more than one node" in m for m in msgs)
+    text = ('{"1": {"class_type": "MakeNumber", "inputs": {"value": 2.0}},'
+            ' "1": {"class_type": "MakeNumber", "inputs": {"value": 5.0}},'
+            ' "2": {"class_type": "ShowNumber", "inputs": {"number": ["1", 0], "number": ["1", 0]}}}')
+    path = tmp_path / "dup.json"
+    path.write_text(text)
+    by = _by_node(_issues(str(path)))
+    assert any("node id 1 is used more than once" in m for m in by["1"])
+    assert any("input 'number' is given more than once" in m for m in by["2"])
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf", "-inf", float("nan"), float("inf")])
+def test_nan_and_inf_are_not_numbers_a_widget_accepts(bad):
+    api = sum_workflow_api()
+    api["1"]["inputs"]["value"] = bad
+    msgs = _by_node(_issues(api))["1"]
+    assert any("finite" in m for m in msgs), msgs
+
+
+def test_nan_in_a_workflow_file_and_in_overrides_is_refused(tmp_path):
+    from anymole_core.graph.execute import OverrideError
+    from anymole_core.graph.runner import prepare
+
+    path = tmp_path / "nan.json"
+    path.write_text('{"1": {"class_type": "MakeNumber", "inputs": {"value": NaN}},'
+                    ' "4": {"class_type": "ShowNumber", "inputs": {"number": ["1", 0]}}}')
+    with pytest.raises(ValidationError, match="finite"):
+        prepare(str(path), registry=registry())
+    with pytest.raises(OverrideError, match="finite"):
+        prepare(sum_workflow_api(), ["1.value=nan"], registry=registry())
+
+
+@pytest.mark.parametrize("lid", ["2", 2.5, True, None, [1]])
+def test_link_ids_must_be_integers(lid):
+    from graph_fakes import sum_workflow_ui
+
+    ui = sum_workflow_ui()
+    ui["links"][0][0] = lid
+    ui["nodes"][2]["inputs"][0]["link"] = lid
+    if lid is None:
+        return  # an unconnected input: reported as a missing input, not a crash
+    issues = _issues(ui)
+    assert any("not an integer" in i.message for i in issues), issues
+
+
+def test_output_path_problems_are_found_before_anything_runs(tmp_path, monkeypatch):
+    from anymole_core.graph import outputs
+    from anymole_core.graph.runner import run_workflow
+
+    api = dict(sum_workflow_api())
+    api["5"] = {"class_type": "MakeImage", "inputs": {"width": 2, "height": 2, "batch": 1, "value": 0.5}}
+    api["6"] = {"class_type": "SaveImage", "inputs": {"images": ["5", 0], "filename_prefix": "../../escape"}}
+    with pytest.raises(ValidationError, match="node 6 .*points outside the output folder"):
+        run_workflow(api, tmp_path / "out", registry=registry())
+    (tmp_path / "out").mkdir()
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "out" / "link").symlink_to(tmp_path / "elsewhere")
+    api["6"]["inputs"]["filename_prefix"] = "link/x"
+    with pytest.raises(ValidationError, match="points outside the output folder"):
+        run_workflow(api, tmp_path / "out", registry=registry())
+    api["6"]["inputs"]["filename_prefix"] = "fine/x"
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValidationError, match="is not a folder"):
+        run_workflow(api, tmp_path / "file" / "out", registry=registry())
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, m: False if str(p) == str(tmp_path / "ro") else real_access(p, m))
+    (tmp_path / "ro").mkdir()
+    with pytest.raises(ValidationError, match="not writable"):
+        run_workflow(api, tmp_path / "ro" / "out", registry=registry())
+    assert list((tmp_path / "elsewhere").iterdir()) == [] and not (tmp_path / "ro" / "out").exists()
+    assert outputs.output_dir_problem(tmp_path / "new" / "deeper") is None
+
+
+def test_deep_json_workflow_is_a_message(tmp_path):
+    from anymole_core.errors import FormatError
+
+    path = tmp_path / "deep.json"
+    path.write_text('{"1": ' + "[" * 50_000 + "]" * 50_000 + "}")
+    with pytest.raises(FormatError, match="ANYMOLE_MAX_JSON_DEPTH"):
+        load_workflow(str(path), registry())
