@@ -180,7 +180,7 @@ def read_regular_file(path: os.PathLike | str, what: str = "file", max_bytes: in
                                  f"of {cap / limits.MB:,.0f} MB (set {limits.FILE_MB.env} to raise it)")
         with os.fdopen(fd, "rb", closefd=True) as f:
             fd = -1
-            data = f.read(cap + 1)
+            data = _read_capped(f, st.st_size, cap)
         if len(data) > cap:
             raise FormatError(p, f"{what} grew past the {limits.FILE_MB.name} limit while being read")
         return data
@@ -189,6 +189,16 @@ def read_regular_file(path: os.PathLike | str, what: str = "file", max_bytes: in
     finally:
         if fd >= 0:
             os.close(fd)
+
+
+def _read_capped(f, size: int, cap: int) -> bytes:
+    """Read to the end, but never more than cap + 1 bytes (read(n) allocates n bytes up front)."""
+    parts = [f.read(min(size, cap) + 1)]
+    total = len(parts[0])
+    while parts[-1] and total <= cap:  # the file was longer than stat said (growing, or /proc-like)
+        parts.append(f.read(min(1 << 20, cap + 1 - total)))
+        total += len(parts[-1])
+    return b"".join(parts)
 
 
 _JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"')

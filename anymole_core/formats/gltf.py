@@ -433,24 +433,31 @@ def _effective(g: _Graph, joints: list[int], chains: list[list[int]],
     return np.stack(outs_t, -2), np.stack(outs_r, -2), np.stack(outs_s, -2), aniso
 
 
-def _clip_rate(doc: _Doc, name: str, key_times: list[np.ndarray]) -> tuple[float, bool]:
-    """(frame rate, on_grid) of a clip's keys: the rate whose frames hit every key time when there is
-    one (Blender writes keys on its scene rate, sometimes skipping frames), else the densest key
-    spacing (capped at MAX_NATIVE_FPS) with a warning."""
+def _on_grid(rel: np.ndarray, ts: np.ndarray, rate: float) -> bool:
+    """Every key time (relative to the first) within float32 rounding of a frame at `rate`."""
+    tol = 2e-3 + 4.0 * np.spacing(np.abs(ts).astype(np.float32)).astype(np.float64) * rate
+    u = rel * rate
+    return bool(np.all(np.abs(u - np.round(u)) <= tol))
+
+
+def _clip_rate(doc: _Doc, name: str, key_times: list[np.ndarray], hint: Any = None) -> tuple[float, bool]:
+    """(frame rate, on_grid) of a clip's keys: the rate the writer recorded (`extras.fps`, which also
+    keeps the rate of a one-frame clip) when the keys agree, else the rate whose frames hit every
+    key time (Blender writes keys on its scene rate, sometimes skipping frames), else the densest
+    key spacing (capped at MAX_NATIVE_FPS) with a warning."""
     ts = np.unique(np.concatenate(key_times))
+    rel = ts - ts[0]
+    if isinstance(hint, (int, float)) and not isinstance(hint, bool) and math.isfinite(hint) and hint > 0:
+        if _on_grid(rel, ts, float(hint)):
+            return float(hint), True
     if len(ts) < 2:
         return DEFAULT_FPS, True
-    rel = ts - ts[0]
     step = float(np.diff(ts).min())
-    tol = 2e-3 + 4.0 * np.spacing(np.abs(ts).astype(np.float32)).astype(np.float64) / step
     for k in range(1, 9):  # keys may skip frames: try the key spacing, then its integer fractions
         rate = k / step
         r = round(rate)
         rate = float(r) if r > 0 and abs(rate - r) < 1e-3 * r else rate
-        if rate > MAX_NATIVE_FPS + 1e-6:
-            break
-        u = rel * rate
-        if np.all(np.abs(u - np.round(u)) <= tol * k):
+        if _on_grid(rel, ts, rate):
             return rate, True
     rate = min(1.0 / step, MAX_NATIVE_FPS)
     warnings.warn(f"{doc.path}: clip {name!r} has irregular key times; sampled at {rate:.6g} fps (its densest key "
@@ -502,7 +509,9 @@ def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]]
             continue
         t0 = min(c[2][0] for c in chans)
         t1 = max(c[2][-1] for c in chans)
-        rate, on_grid = (float(fps), False) if fps is not None else _clip_rate(doc, name, [c[2] for c in chans])
+        extras = an.get("extras") if isinstance(an.get("extras"), dict) else {}
+        rate, on_grid = (float(fps), False) if fps is not None else _clip_rate(doc, name, [c[2] for c in chans],
+                                                                               extras.get("fps"))
         span = (t1 - t0) * rate
         limits.check_motion(span + 1, len(relevant), f"{doc.path}: animation {name!r} ({t1 - t0:.6g} s at "
                                                       f"{rate:g} fps)")
@@ -959,7 +968,7 @@ def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tupl
             samplers.append({"input": tin, "interpolation": "LINEAR",
                              "output": b.accessor(q_normalize(q).astype(np.float32), "VEC4")})
             channels.append({"sampler": len(samplers) - 1, "target": {"node": j, "path": "rotation"}})
-        animations.append({"name": name, "samplers": samplers, "channels": channels})
+        animations.append({"name": name, "samplers": samplers, "channels": channels, "extras": {"fps": mo.fps}})
 
     doc: dict[str, Any] = {
         "asset": {"version": "2.0", "generator": "anymole-nodes"},
