@@ -270,3 +270,27 @@ def test_memory_errors_and_bugs_are_one_line(assets, capsys, tmp_path, monkeypat
     monkeypatch.setattr(fmt, "load_character", bug)
     rc, _, err = _run(capsys, "inspect", assets / "bvh/synthetic_bird.bvh")
     assert rc == 2 and "internal error (KeyError" in err and len(err.strip().splitlines()) == 1
+
+
+def test_frame_time_1e300_is_a_message_not_a_traceback(capsys, tmp_path):
+    src = _bvh_60fps(tmp_path / "slow.bvh", frames=3)
+    src.write_text(src.read_text().replace("Frame Time: 0.0166667", "Frame Time: 1e300"))
+    rc, _, err = _run(capsys, "convert", src, tmp_path / "o.glb")
+    assert rc == 2 and "cannot be stored" in err and not (tmp_path / "o.glb").exists()
+    rc, _, err = _run(capsys, "inspect", src, "--fps", "30")
+    assert rc == 2 and "ANYMOLE_MAX_FRAMES" in err
+
+
+def test_run_into_an_unusable_output_folder_fails_before_any_node(capsys, tmp_path):
+    wf = tmp_path / "wf.json"
+    wf.write_text(json.dumps({
+        "1": {"class_type": "LoadCharacter", "inputs": {"sample": "bird (bvh)", "path": "", "clip": "", "fps": 30.0}},
+        "2": {"class_type": "SaveMotion", "inputs": {"character": ["1", 0], "motion": ["1", 1],
+                                                     "filename_prefix": "m", "formats": "bvh"}}}))
+    (tmp_path / "afile").write_text("x")
+    rc, _, err = _run(capsys, "run", wf, "--out", tmp_path / "afile" / "out")
+    assert rc == 2 and "is not a folder" in err and "[1/" not in err
+    wf.write_text(wf.read_text().replace('"filename_prefix": "m"', '"filename_prefix": "../../m"'))
+    rc, _, err = _run(capsys, "run", wf, "--out", tmp_path / "out")
+    assert rc == 2 and "node 2 (SaveMotion)" in err and "outside the output folder" in err
+    assert not (tmp_path / "m_00001_.bvh").exists()
