@@ -399,14 +399,8 @@ def _fmt(v: float, digits: int) -> str:
     return "0" if s in ("-0", "0") else s
 
 
-def write_bvh(
-    path: str | os.PathLike,
-    skeleton: Skeleton,
-    motion: Motion,
-    order: str = "ZXY",
-    channels: Optional[Sequence[Sequence[str]]] = None,
-    overwrite: bool = False,
-) -> Path:
+def write_bvh(path: str | os.PathLike, skeleton: Skeleton, motion: Motion, order: str = "ZXY",
+              channels: Optional[Sequence[Sequence[str]]] = None, overwrite: bool = False) -> Path:
     """Write `motion` on `skeleton` as BVH (see `bvh_bytes`); returns the path. Never overwrites unless asked."""
     return atomic_write(path, bvh_bytes(path, skeleton, motion, order, channels), overwrite=overwrite)
 

@@ -19,23 +19,9 @@ from anymole_core import limits
 from anymole_core.errors import AnymoleError, FormatError
 from anymole_core.formats import load_character, read_bvh, read_gltf, save_motion, write_bvh, write_glb
 from anymole_core.rig.skeleton import Motion, Skeleton
+from test_bad_files import GOOD_BVH
 
-HEAD = """HIERARCHY
-ROOT hips
-{
-  OFFSET 0 0 0
-  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-  JOINT spine
-  {
-    OFFSET 0 1 0
-    CHANNELS 3 Zrotation Xrotation Yrotation
-    End Site
-    {
-      OFFSET 0 1 0
-    }
-  }
-}
-"""
+HEAD = GOOD_BVH[:GOOD_BVH.index("MOTION")]  # hips + spine, 9 channels
 
 
 def bvh_text(frames: int = 2, frame_time: str = "0.0333333", frames_line: str | None = None, row=None) -> str:
