@@ -2,11 +2,13 @@
 
 "Either a clean AnymoleError, or a result that round-trips": a motion file that reads must write
 to BVH and GLB (or be refused by the writer with a FormatError) and read back with the same joints,
-frames, rate and poses; a workflow that validates must survive its API form unchanged.
+frames, rate and poses, unless the reader or writer warned that it could not keep something
+("reported": e.g. a non-uniform scale, which BVH cannot store); a workflow that validates must survive its API form unchanged.
 """
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -14,9 +16,16 @@ import numpy as np
 from anymole_core.errors import FormatError
 
 
-def _same_motion(sa, a, sb, b, f32: bool) -> str | None:
+def _dfs_order(skeleton) -> list[int]:
+    """The joint order a BVH file has (depth-first): a glTF skin may list joints otherwise."""
+    from anymole_core.formats.bvh import _dfs_order as dfs
+
+    return dfs(skeleton)
+
+
+def _same_motion(sa, a, sb, b, f32: bool, perm: list[int]) -> str | None:
     """Same frames, rate, world joint positions and global rotations (BVH bakes scales into offsets,
-    so local translations may differ while the pose is the same)."""
+    so local translations may differ while the pose is the same), joints compared in `perm` order."""
     from anymole_core.rig.fk import fk_numpy
 
     if a.num_frames != b.num_frames:
@@ -24,6 +33,7 @@ def _same_motion(sa, a, sb, b, f32: bool) -> str | None:
     if abs(a.fps - b.fps) > 1e-6 * a.fps:
         return f"{a.fps} fps became {b.fps}"
     (pa, qa), (pb, qb) = fk_numpy(sa, a), fk_numpy(sb, b)
+    pa, qa = pa[:, perm], qa[:, perm]
     if not (np.isfinite(pa).all() and np.isfinite(qa).all()):
         return None  # the source pose itself overflows: nothing to compare against
     scale = max(1.0, float(np.abs(pa).max()))
@@ -39,13 +49,17 @@ def _same_motion(sa, a, sb, b, f32: bool) -> str | None:
 def motion_roundtrip(path: Path) -> tuple[str, str]:
     from anymole_core.formats import load_character, read_bvh, read_gltf, save_motion
 
-    char, motion = load_character(path, fps=None)
-    load_character(path, fps=30.0)  # resampling must be bounded too
+    with warnings.catch_warnings(record=True) as read_warnings:
+        warnings.simplefilter("always")
+        char, motion = load_character(path, fps=None)
+        load_character(path, fps=30.0)  # resampling must be bounded too
     out = path.parent.parent / "out"
     out.mkdir(exist_ok=True)
     for ext in (".bvh", ".glb"):
         try:
-            written = save_motion(out / f"rt{ext}", char, motion)
+            with warnings.catch_warnings(record=True) as write_warnings:
+                warnings.simplefilter("always")
+                written = save_motion(out / f"rt{ext}", char, motion)
         except FormatError:
             continue  # the writer refused what it cannot store: clean
         if ext == ".bvh":
@@ -55,9 +69,16 @@ def motion_roundtrip(path: Path) -> tuple[str, str]:
             back = back_char.clips["anymole"]
         if back_char.skeleton.num_joints != char.skeleton.num_joints:
             return "wrong", f"{ext}: {char.skeleton.num_joints} joints became {back_char.skeleton.num_joints}"
-        if list(back_char.skeleton.parents) != list(char.skeleton.parents):
+        perm = _dfs_order(char.skeleton) if ext == ".bvh" else list(range(char.skeleton.num_joints))
+        inv = {j: k for k, j in enumerate(perm)}
+        want = [inv[int(p)] if p >= 0 else -1 for p in char.skeleton.parents[perm]]
+        if list(back_char.skeleton.parents) != want:
             return "wrong", f"{ext}: the hierarchy changed"
-        problem = _same_motion(char.skeleton, motion, back_char.skeleton, back, f32=ext == ".glb")
+        problem = _same_motion(char.skeleton, motion, back_char.skeleton, back, f32=ext == ".glb", perm=perm)
+        said = [str(w.message) for w in read_warnings + write_warnings
+                if any(k in str(w.message) for k in ("cannot be stored", "approximate", "are ignored", "is ignored"))]
+        if problem and said:  # a lossy conversion the reader or writer announced (e.g. non-uniform scale)
+            return "reported", f"{ext}: {problem}; warned: {said[-1][:200]}"
         if problem:
             return "wrong", f"{ext}: {problem}"
     return "ok", f"{char.skeleton.num_joints} joints, {motion.num_frames} frames"

@@ -1,6 +1,7 @@
 """A forked worker that runs one hostile input at a time under a memory cap and a time budget.
 
-Each case is classified: "ok" (read and round-tripped), "clean" (an AnymoleError), "traceback"
+Each case is classified: "ok" (read and round-tripped), "clean" (an AnymoleError), "reported" (a
+lossy conversion the reader or writer warned about), "traceback"
 (any other exception), "wrong" (read but did not round-trip), "outside" (opened a file outside its
 folder), "cap" (hit the memory cap), "hang" (ran past the time budget), "crash" (the worker died).
 The worker is forked from the test process (torch already imported, one thread) so a case costs
@@ -154,6 +155,6 @@ def summary() -> str:
     kinds = sorted({k for k, _ in TALLY})
     rows = []
     for k in kinds:
-        counts = {s: TALLY[(k, s)] for s in ("ok", "clean") + BAD}
+        counts = {s: TALLY[(k, s)] for s in ("ok", "clean", "reported") + BAD}
         rows.append(f"{k}: {sum(counts.values())} cases, " + ", ".join(f"{s} {n}" for s, n in counts.items()))
     return "\n".join(rows)
