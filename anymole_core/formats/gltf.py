@@ -37,7 +37,8 @@ from .. import limits
 from ..errors import AnymoleError, FormatError
 from ..fileio import loads_json, read_regular_file
 from ..rig.skeleton import Character, Motion, Skeleton, SkinnedMesh
-from ._util import (FLOAT32_MAX, atomic_write, check_storable, decompose, q_continuity, q_mul, q_normalize, q_slerp, trs_matrix)
+from ._util import (atomic_write, check_storable, decompose, q_continuity, q_mul, q_normalize, q_slerp,
+                    trs_matrix)
 
 _GLB_MAGIC = b"glTF"
 _CHUNK_JSON = 0x4E4F534A
@@ -106,10 +107,13 @@ class _Doc:
         if (scheme and len(scheme) > 1) or os.path.isabs(rel) or not target.is_relative_to(root):
             raise self.err(f"{what}: URI {uri!r} points outside the glTF's folder; external buffers and images "
                            "must be files beside the .gltf (or embed them: export as .glb)")
+        if not os.path.lexists(target):
+            raise self.err(f"{what}: external file {uri!r} is missing (looked in {str(self.dir)!r})")
         try:
-            return read_regular_file(target, f"{what} ({uri!r})")
+            return read_regular_file(target, f"external file {uri!r}")
         except FormatError as e:
             raise self.err(f"{what}: {e.problem}") from None
+
     def _parse_glb(self, raw: bytes) -> dict:
         if len(raw) < 12:
             raise self.err("GLB file is truncated (no header)")

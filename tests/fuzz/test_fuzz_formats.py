@@ -176,8 +176,10 @@ def gltf_case(draw):
         elif op in ("field", "delete"):
             continue
         elif op in ("bytes", "keytime"):
-            buf = doc.get("buffers", [{}])
-            uri = buf[0].get("uri", "") if buf and isinstance(buf[0], dict) else ""
+            buf = doc.get("buffers")
+            if not (isinstance(buf, list) and buf and isinstance(buf[0], dict)):
+                continue
+            uri = buf[0].get("uri", "")
             blob = bytearray(rest[8:] if enc == "glb" else base64.b64decode(uri.partition(",")[2])
                              if str(uri).startswith("data:") else files.get(str(uri).replace("%20", " "), b""))
             if blob:
