@@ -24,7 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests" / "integration"), str(ROOT / "tests" / "workflows")]
 
-import harness  # noqa: E402
+import comfy_harness as harness  # noqa: E402
 
 RUNNABLE = ["baseline_compare", "anymole_cpu_tiny", "anymole_oracle", "two_balls"]
 

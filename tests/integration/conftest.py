@@ -18,7 +18,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "workflows"))
 
-import harness  # noqa: E402
+import comfy_harness as harness  # noqa: E402
 
 ARTIFACTS = Path(os.environ.get("ANYMOLE_TEST_ARTIFACTS", harness.ROOT / ".test_output"))
 

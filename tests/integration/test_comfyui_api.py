@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-import harness
+import comfy_harness as harness
 from fast import WF, fast_overrides
 
 pytestmark = pytest.mark.comfyui

@@ -17,7 +17,7 @@ import time
 
 import pytest
 
-import harness
+import comfy_harness as harness
 from cdp import Browser, find_chromium
 from fast import WF, fast_overrides
 
