@@ -5,6 +5,7 @@ that would shadow ComfyUI's own."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -26,8 +27,16 @@ def _run(cmd, **kw):
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("wheel")
-    _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", out, ROOT], timeout=600)
+    """The wheel of what a clean clone holds (tracked and new files, nothing ignored), built in a copy so
+    the checkout gets no build/ folder."""
+    src, out = tmp_path_factory.mktemp("src"), tmp_path_factory.mktemp("wheel")
+    listed = _run(["git", "-C", ROOT, "ls-files", "-z", "--cached", "--others", "--exclude-standard"]).stdout
+    for rel in filter(None, listed.split("\0")):
+        p = ROOT / rel
+        if p.is_file():
+            (src / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(p, src / rel)
+    _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", out, src], timeout=600)
     (whl,) = out.glob("comfyui_anymole-*.whl")
     return whl
 
