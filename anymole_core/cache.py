@@ -162,3 +162,35 @@ class StageCache:
         atomic_write_bytes(p, data, overwrite=True)
         atomic_write_bytes(p.with_suffix(".sum"), file_digest(p).encode(), overwrite=True)
         return p
+
+
+@dataclasses.dataclass(frozen=True)
+class StageResult:
+    """What `cached_stage` gives back: the stage's tensors and metadata, its key, and whether it came
+    from the cache."""
+
+    tensors: dict
+    meta: dict
+    key: str
+    cached: bool
+
+
+def stage_key(stage, *inputs: Any) -> str:
+    """The cache key of a stage result: its name, its code version and everything it depends on."""
+    return hash_inputs(stage.name, stage.version, *inputs)
+
+
+def cached_stage(cache: Optional[StageCache], stage, inputs: tuple, compute, *,
+                 expect: Optional[Mapping[str, Any]] = None) -> StageResult:
+    """The result of `compute() -> (tensors, metadata)` for `inputs`, from the cache when a verified entry
+    exists (keyed by `stage_key(stage, *inputs)`), else computed and stored. `stage` is a
+    `stages.Stage`; `expect` as in `StageCache.load`."""
+    key = stage_key(stage, *inputs)
+    if cache is not None:
+        hit = cache.load(stage.name, key, expect)
+        if hit is not None:
+            return StageResult(hit[0], hit[1], key, True)
+    tensors, meta = compute()
+    if cache is not None:
+        cache.save(stage.name, key, tensors, meta)
+    return StageResult(tensors, dict(meta or {}), key, False)

@@ -19,7 +19,7 @@ import sys
 import traceback
 import warnings
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 from .errors import AnymoleError
 
@@ -327,7 +327,9 @@ def _add_run_hook(sub) -> None:
     cli_run.add_run_subcommand(sub)
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Optional[Sequence[str]] = None, pack: Any = None) -> int:
+    """The command line. `pack`: the node pack `anymole run` runs workflows with (a module with
+    `prepare` and `run_workflow`, e.g. anymole_nodes.headless; the installed `anymole` passes it)."""
     parser = build_parser()
     try:
         args = parser.parse_args(list(argv) if argv is not None else None)
@@ -341,6 +343,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         from .graph import cli_run
 
         func = cli_run.cmd_run
+    args.pack = pack
     with warnings.catch_warnings():
         warnings.showwarning = _show_warning
         try:

@@ -61,7 +61,7 @@ def main() -> int:
     ap.add_argument("--fast", action="store_true", help="the test suite's fast settings instead of the shipped ones")
     ap.add_argument("--write", action="store_true", help="also write benchmarks/results/comfyui.json")
     args = ap.parse_args()
-    from anymole_core.graph.runner import default_registry
+    from nodes.headless import registry as default_registry
     from fast import fast_overrides
 
     reg = default_registry()

@@ -35,7 +35,7 @@ def main() -> int:
 
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
-    from anymole_core.graph.runner import run_workflow
+    from nodes.headless import run_workflow
 
     tmp = Path(tempfile.mkdtemp(prefix="anymole_bench_"))
     os.environ["ANYMOLE_CACHE_DIR"] = str(tmp / "cache")

@@ -329,15 +329,13 @@ def headless_settings(out_dir: os.PathLike | str | None = None,
                       models: os.PathLike | str | None = None) -> Iterator[None]:
     """Set the headless output/model folders for a run and restore the previous ones after."""
     global _models_dir
-    prev_out, prev_models = _outputs._output_dir, _models_dir
-    if out_dir is not None:
-        _outputs.set_output_dir(out_dir)
+    prev_models = _models_dir
     if models is not None:
         _models_dir = Path(models)
     try:
-        yield
+        with _outputs.using_output_dir(out_dir) if out_dir is not None else contextlib.nullcontext():
+            yield
     finally:
-        _outputs.set_output_dir(prev_out)
         _models_dir = prev_models
 
 

@@ -20,7 +20,7 @@ sys.path.insert(0, str(ROOT))
 
 from anymole_core.graph.build import (TITLE_H, NodeDesc as N, build_ui_workflow, estimated_size, group,  # noqa: E402
                                       overlaps)
-from anymole_core.graph.runner import default_registry  # noqa: E402
+from nodes.headless import registry as default_registry  # noqa: E402
 
 GAP_X, GAP_Y = 60.0, 40.0       # between columns, between stacked nodes (below a node, above the next title)
 PAD, GROUP_TITLE, TOP = 20.0, 44.0, 60.0

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from anymole_core.cli import main
+from nodes.cli import main
 
 BVH = ["cmu_08_01_walk.bvh", "synthetic_bird.bvh", "synthetic_snake.bvh"]
 GLTF = ["Fox.glb", "SimpleSkin.gltf", "spider_animated.gltf"]

@@ -56,9 +56,14 @@ EXIT_CANCELLED = 130
 
 def cmd_run(args: argparse.Namespace) -> int:
     from anymole_core.cli import failure_message
-    from anymole_core.graph.runner import prepare, run_workflow
 
     err = sys.stderr
+    pack = getattr(args, "pack", None)
+    if pack is None:
+        print("error: `anymole run` needs a node pack to run workflows with: use the `anymole` command the pack "
+              "installs (or `python -m anymole_nodes.cli run ...`)", file=err)
+        return EXIT_FAILED
+    prepare, run_workflow = pack.prepare, pack.run_workflow
     log = None if args.quiet else (lambda msg: print(msg, file=err, flush=True))
     try:
         if getattr(args, "check", False):
@@ -96,16 +101,3 @@ def cmd_run(args: argparse.Namespace) -> int:
     for f in res.files:
         print(f)
     return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Standalone entry (`python -m anymole_core.graph.cli_run run ...`), same as `anymole run`."""
-    parser = argparse.ArgumentParser(prog="anymole")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_run_subcommand(sub)
-    args = parser.parse_args(argv)
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -9,16 +9,17 @@ folder cannot send a file elsewhere (and every file written shows up in the fold
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Iterator, Mapping, Sequence
 
 from anymole_core.errors import AnymoleError
 from anymole_core.fileio import (OutputExists, atomic_path, atomic_write, atomic_write_bytes,  # noqa: F401
                                  atomic_write_text)  # re-exported: callers import them from here too
 
-__all__ = ["OutputExists", "atomic_path", "atomic_write", "atomic_write_bytes", "atomic_write_text", "set_output_dir",
+__all__ = ["OutputExists", "atomic_path", "atomic_write", "atomic_write_bytes", "atomic_write_text", "set_output_dir", "using_output_dir",
            "get_output_dir", "get_temp_dir", "split_prefix", "next_numbered_paths", "next_numbered_path",
            "write_numbered", "write_numbered_files", "output_dir_problem"]
 
@@ -34,6 +35,18 @@ def set_output_dir(path: os.PathLike | str | None) -> None:
     """Set the headless output folder (the runner sets it from --out); None restores the default."""
     global _output_dir
     _output_dir = None if path is None else Path(path)
+
+
+@contextlib.contextmanager
+def using_output_dir(path: os.PathLike | str | None) -> Iterator[None]:
+    """The headless output folder for the duration of a run (the previous one restored after)."""
+    global _output_dir
+    prev = _output_dir
+    set_output_dir(path)
+    try:
+        yield
+    finally:
+        _output_dir = prev
 
 
 def get_output_dir() -> Path:

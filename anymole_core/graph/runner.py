@@ -1,8 +1,9 @@
 """`run_workflow`: parse, override, validate, execute a workflow headless; report what it did.
 
-The registry defaults to the pack's NODE_CLASS_MAPPINGS plus the headless display nodes. The
-runner points the adapter (nodes/_comfy.py) at the run's output and model folders for the run's
-duration and makes Ctrl-C request a clean cancellation.
+The runner knows no node pack: the caller gives it the node registry (a pack's nodes plus the headless
+display nodes, graph/display.py) and, optionally, a `Host`: what the pack lends a run (its output and
+model folders, Ctrl-C as a clean cancellation, the cancellation check between nodes). The AnyMoLe pack
+does both in nodes/headless.py, which is what `anymole run` uses.
 """
 
 from __future__ import annotations
@@ -12,14 +13,29 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any, Callable, ContextManager, Iterable, Mapping, Optional
 
 from anymole_core.graph import outputs as _outputs
-from anymole_core.graph.display import DISPLAY_NODES
 from anymole_core.graph.execute import apply_overrides, execute
-from anymole_core.graph.pack import pack_adapter, pack_module
 from anymole_core.graph.validate import Plan, validate
 from anymole_core.graph.workflow import Graph, Registry, load_workflow
+
+
+@dataclass(frozen=True)
+class Host:
+    """What a node pack lends the runner for one run."""
+
+    folders: Callable[[Path, Optional[os.PathLike]], ContextManager]  # the run's output and model folders
+    interrupts: Callable[[], ContextManager] = contextlib.nullcontext   # e.g. Ctrl-C requests cancellation
+    cancel: Optional[Callable[[], None]] = None                         # raises to stop; called between nodes
+    reset: Callable[[], None] = lambda: None                            # forget a cancellation from before
+
+
+def _plain_folders(out: Path, _models: Optional[os.PathLike]) -> ContextManager:
+    return _outputs.using_output_dir(out)
+
+
+PLAIN = Host(_plain_folders)  # no pack: the display nodes write into the run's folder, nothing cancels
 
 
 @dataclass
@@ -44,25 +60,6 @@ class RunResult:
         return self.outputs[str(node_id)][index]
 
 
-def _adapter(load: bool = True):
-    """nodes/_comfy.py when the pack is present. With `load=False` only an already-imported adapter
-    is used: a run with a custom registry then does not import the pack's stage modules."""
-    return pack_adapter(load)
-
-
-def default_registry() -> dict[str, type]:
-    """The pack's nodes plus the headless display nodes (a name clash is a bug: raises)."""
-    reg: dict[str, type] = dict(DISPLAY_NODES)
-    pack = pack_module()
-    if pack is None:
-        return reg
-    for name, cls in getattr(pack, "NODE_CLASS_MAPPINGS", {}).items():
-        if name in reg:
-            raise RuntimeError(f"pack node '{name}' clashes with a ComfyUI core display node")
-        reg[name] = cls
-    return reg
-
-
 def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
     snap: dict[str, tuple[int, int]] = {}
     if not root.is_dir():
@@ -76,11 +73,17 @@ def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
     return snap
 
 
+def _need(registry: Optional[Registry]) -> Registry:
+    if registry is None:
+        raise TypeError("run_workflow/prepare need the node registry (e.g. anymole_nodes.headless.registry())")
+    return registry
+
+
 def prepare(workflow: os.PathLike | str | Mapping, overrides: Iterable[str] | Mapping[str, Any] | None = None,
             registry: Registry | None = None, out_dir: os.PathLike | str | None = None) -> Plan:
     """Parse, apply overrides and validate (raises ValidationError with the full report); with
     `out_dir`, the output folder and every filename prefix are checked too."""
-    reg = default_registry() if registry is None else registry
+    reg = _need(registry)
     graph = load_workflow(workflow, reg)
     graph = apply_overrides(graph, overrides, reg)
     return validate(graph, reg, out_dir)
@@ -88,35 +91,27 @@ def prepare(workflow: os.PathLike | str | Mapping, overrides: Iterable[str] | Ma
 
 def run_workflow(workflow: os.PathLike | str | Mapping, out_dir: os.PathLike | str | None = None,
                  overrides: Iterable[str] | Mapping[str, Any] | None = None, registry: Registry | None = None,
-                 *, models_dir: os.PathLike | str | None = None,
+                 *, host: Host | None = None, models_dir: os.PathLike | str | None = None,
                  log: Callable[[str], None] | None = None) -> RunResult:
-    """Run a workflow file/dict headless and return a RunResult.
+    """Run a workflow file/dict headless with the nodes of `registry` and return a RunResult.
 
     out_dir: where outputs go (default ./anymole_output); overrides: 'NODE_ID.INPUT=VALUE'
-    strings or {'NODE_ID.INPUT': value}; models_dir: headless model folder (else env/default).
-    Raises ValidationError (nothing ran), ExecutionError (a node failed), OverrideError.
+    strings or {'NODE_ID.INPUT': value}; host: the pack's folders and cancellation (default PLAIN);
+    models_dir: the model folder handed to the host. Raises ValidationError (nothing ran),
+    ExecutionError (a node failed), OverrideError.
     """
-    reg = default_registry() if registry is None else registry
+    reg = _need(registry)
+    host = host or PLAIN
     out = Path(out_dir) if out_dir is not None else Path(_outputs.DEFAULT_OUTPUT_DIR)
     plan = prepare(workflow, overrides, reg, out)
     say = log or (lambda _msg: None)
     for w in plan.graph.warnings:
         say(f"warning: {w}")
     out.mkdir(parents=True, exist_ok=True)
-    adapter = _adapter(load=registry is None)
     before = _snapshot(out)
-    prev_out = _outputs._output_dir
     t0 = time.perf_counter()
-    with contextlib.ExitStack() as stack:
-        cancel = None
-        if adapter is not None:
-            stack.enter_context(adapter.headless_settings(out, models_dir))
-            stack.enter_context(adapter.sigint_cancels())
-            adapter.clear_cancel()
-            cancel = adapter.check_cancel
-        else:
-            _outputs.set_output_dir(out)
-            stack.callback(_outputs.set_output_dir, prev_out)
+    with host.folders(out, models_dir), host.interrupts():
+        host.reset()
 
         def started(nid: str, ctype: str, k: int, n: int) -> None:
             say(f"[{k}/{n}] node {nid} {ctype} ...")
@@ -124,7 +119,7 @@ def run_workflow(workflow: os.PathLike | str | Mapping, out_dir: os.PathLike | s
         def done(nid: str, ctype: str, dt: float) -> None:
             say(f"[done] node {nid} {ctype} in {dt:.2f}s")
 
-        res = execute(plan, reg, cancel=cancel, on_start=started, on_done=done)
+        res = execute(plan, reg, cancel=host.cancel, on_start=started, on_done=done)
     after = _snapshot(out)
     files = sorted(Path(p) for p, sig in after.items() if before.get(p) != sig)
     return RunResult(res.outputs, res.ui, files, res.timings, res.order, out, plan.graph,

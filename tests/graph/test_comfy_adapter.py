@@ -14,6 +14,7 @@ from anymole_core.errors import Cancelled, ModelFileMissing
 from anymole_core.graph import outputs
 from anymole_core.graph.execute import ExecutionError
 from anymole_core.graph.runner import run_workflow
+from nodes.headless import HOST
 
 from nodes import _comfy
 
@@ -95,7 +96,7 @@ class LongLoop:
 def test_cancel_inside_a_node_stops_the_run(tmp_path):
     reg = dict(registry(), LongLoop=LongLoop)
     with pytest.raises(ExecutionError) as exc:
-        run_workflow({"1": {"class_type": "LongLoop", "inputs": {"steps": 5}}}, tmp_path, registry=reg)
+        run_workflow({"1": {"class_type": "LongLoop", "inputs": {"steps": 5}}}, tmp_path, registry=reg, host=HOST)
     assert exc.value.cancelled and "node 1 (LongLoop)" in str(exc.value)
 
 

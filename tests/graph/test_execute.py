@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from anymole_core.errors import AnymoleError
-from anymole_core.graph.cli_run import main as cli_main
+from nodes.cli import main as cli_main
 from anymole_core.graph.execute import ExecutionError, OverrideError, apply_overrides, execute, parse_override
 from anymole_core.graph.runner import run_workflow
 from anymole_core.graph.validate import ValidationError, validate

@@ -155,7 +155,7 @@ def _motion_workflow(prefix: str) -> dict:
 
 def test_pack_savers_use_the_numbered_writer_and_every_file_is_listed(tmp_path, monkeypatch):
     from anymole_core.graph import outputs
-    from anymole_core.graph.runner import run_workflow
+    from nodes.headless import run_workflow
 
     calls = []
     real = outputs.write_numbered_files
@@ -180,7 +180,7 @@ def _umask() -> int:
 def test_a_full_disk_during_a_run_is_one_message_naming_the_node(tmp_path, monkeypatch, capsys):
     import errno
 
-    from anymole_core.graph.cli_run import main as cli_main
+    from nodes.cli import main as cli_main
 
     wf = tmp_path / "wf.json"
     import json

@@ -65,6 +65,6 @@ def client(comfy_server) -> harness.Client:
 
 @pytest.fixture(scope="session")
 def registry():
-    from anymole_core.graph.runner import default_registry
+    from nodes.headless import registry
 
-    return default_registry()
+    return registry()

@@ -19,7 +19,7 @@ FAST = {
 
 def fast_overrides(name: str, registry=None) -> dict:
     """FAST restricted to the widgets the workflow `name` has."""
-    from anymole_core.graph.runner import default_registry
+    from nodes.headless import registry as default_registry
     from anymole_core.graph.spec import input_infos
 
     wf = json.loads((WF / f"{name}.json").read_text())

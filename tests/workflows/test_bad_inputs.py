@@ -8,7 +8,7 @@ import pytest
 
 from anymole_core.errors import AnymoleError
 from anymole_core.graph.execute import ExecutionError
-from anymole_core.graph.runner import run_workflow
+from nodes.headless import run_workflow
 from anymole_core.graph.validate import ValidationError
 
 ROOT = Path(__file__).resolve().parents[2]

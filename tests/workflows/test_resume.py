@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from anymole_core.errors import AnymoleError
-from anymole_core.graph.runner import run_workflow
+from nodes.headless import run_workflow
 
 ROOT = Path(__file__).resolve().parents[2]
 WF = ROOT / "workflows" / "anymole_cpu_tiny.json"

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from anymole_core.errors import ModelFileMissing
-from anymole_core.graph.runner import default_registry, run_workflow
+from nodes.headless import registry as default_registry, run_workflow
 from anymole_core.graph.workflow import ui_to_api
 from anymole_core.graph.validate import validate
 from anymole_core.graph.workflow import load_workflow
@@ -94,7 +94,7 @@ def test_full_workflow_needs_model_files_and_writes_nothing(tmp_path, monkeypatc
 
 
 def test_cli_says_plainly_it_is_the_smoke_configuration(tmp_path, capsys):
-    from anymole_core.cli import main
+    from nodes.cli import main
 
     sets = []
     for k, v in fast_overrides("anymole_cpu_tiny").items():
