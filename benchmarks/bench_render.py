@@ -28,7 +28,8 @@ import torch  # noqa: E402
 
 from anymole_core.formats import load_character  # noqa: E402
 from anymole_core.render.renderset import render_multiview  # noqa: E402
-from anymole_core.render.soft import SoftRenderer, motion_tensors  # noqa: E402
+from anymole_core.render.scene import motion_tensors  # noqa: E402
+from anymole_core.render.soft import SoftRenderer  # noqa: E402
 from anymole_core.task import make_task  # noqa: E402
 
 ASSETS = Path(os.environ.get("ANYMOLE_SHARED", ROOT.parent / "shared")) / "assets" / "gltf"

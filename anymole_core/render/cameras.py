@@ -201,6 +201,15 @@ def camera_stack(cameras: Sequence[Camera], dtype=torch.float32, device=None) ->
     return w2c, proj
 
 
+def project_joints(cameras: Sequence[Camera], joints_world) -> tuple[Tensor, Tensor]:
+    """Joint world positions [F,J,3] -> (pixels [V,F,J,2], NDC depth [V,F,J]) for every camera (float32,
+    projected in float64)."""
+    j = torch.as_tensor(np.asarray(joints_world), dtype=torch.float64)
+    w2c, proj = camera_stack(list(cameras), torch.float64)
+    xy, d = project_points(j[None], w2c[:, None], proj[:, None], cameras[0].width, cameras[0].height)
+    return xy.float(), d.float()
+
+
 # --- views and framing -----------------------------------------------------------------------------
 
 def resolve_views(views: str | Sequence = "paper", azimuth_offset_deg: float = 0.0) -> tuple[tuple[str, float], ...]:

@@ -19,9 +19,14 @@ from ..progress import CancelFn, ProgressFn
 from ..rig.skeleton import Character, Motion
 from ..fileio import atomic_path
 from ..task import Task
-from .cameras import Camera, auto_frame, camera_stack, check_size, project_points, resolve_views
-from .gl import render_frames
-from .soft import Floor, Lighting, SoftRenderer, SoftSettings, motion_tensors, skin_surfaces, surfaces_for
+from .cameras import Camera, auto_frame, check_size, project_joints, resolve_views
+from .gl import RenderedFrames, render_frames
+from .scene import Floor, Lighting, motion_points
+from .soft import SoftRenderer, SoftSettings
+
+# project_joints (cameras.py) and motion_points (scene.py) are imported from here by older callers
+__all__ = ["RenderSet", "RenderedFrames", "project_joints", "motion_points", "render_motion_frames",
+           "render_multiview", "save_animated_preview"]
 
 Tensor = torch.Tensor
 
@@ -111,7 +116,7 @@ class RenderSet:
                             floor=self.floor if floor else None, settings=settings, dtype=dtype, device=device)
 
     def render_motion(self, character: Character, motion: Motion, frames: Sequence[int],
-                      views: Optional[Sequence[int]] = None, cancel: Optional[CancelFn] = None) -> dict:
+                      views: Optional[Sequence[int]] = None, cancel: Optional[CancelFn] = None) -> RenderedFrames:
         """GL renders of any frames of any motion in this set's scene: the same cameras (all, or
         `views`), floor, light and centre (oracle videos, extra training poses, previews)."""
         cams = list(self.cameras) if views is None else [self.cameras[v] for v in views]
@@ -125,36 +130,14 @@ class RenderSet:
                 for n, a, c in zip(self.view_names, self.azimuths, self.cameras)]
 
 
-def project_joints(cameras: Sequence[Camera], joints_world) -> tuple[Tensor, Tensor]:
-    """Joint world positions [F,J,3] -> (pixels [V,F,J,2], NDC depth [V,F,J]) for every camera."""
-    j = torch.as_tensor(np.asarray(joints_world), dtype=torch.float64)
-    w2c, proj = camera_stack(list(cameras), torch.float64)
-    xy, d = project_points(j[None], w2c[:, None], proj[:, None], cameras[0].width, cameras[0].height)
-    return xy.float(), d.float()
-
-
-def motion_points(character: Character, motion: Motion, frames: Sequence[int]) -> np.ndarray:
-    """Joints and skinned vertices [F, N, 3] of the given frames (the volume to frame)."""
-    surfaces = surfaces_for(character, torch.float64)
-    rot, tr = motion_tensors(motion, frames, torch.float64)
-    with torch.no_grad():
-        verts, joints = skin_surfaces(character, surfaces, rot, tr)
-    return torch.cat([joints] + list(verts), 1).numpy()
-
-
 def render_motion_frames(character: Character, motion: Motion, frames: Sequence[int], cameras: Sequence[Camera],
                          size: Optional[tuple[int, int]] = None, floor: Optional[Floor] | bool = True,
-                         lighting: Lighting = Lighting(), centre=None, progress: Optional[ProgressFn] = None,
-                         cancel: Optional[CancelFn] = None) -> dict:
-    """GL renders of any frames of any motion under given cameras (oracle videos, previews).
-
-    Returns render_frames' dict plus images_f float32 [V,F,H,W,3] 0..1 and joints_px / joints_ndc_depth.
-    """
-    out = render_frames(character, motion, frames, cameras, size, floor=floor, lighting=lighting, centre=centre,
-                        progress=progress, cancel=cancel)
-    out["images_f"] = torch.from_numpy(out["images"]).float().div_(255.0)
-    out["joints_px"], out["joints_ndc_depth"] = project_joints(out["cameras"], out["joints"])
-    return out
+                         lighting: Lighting = Lighting(), centre: Optional[np.ndarray] = None,
+                         progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None) -> RenderedFrames:
+    """GL renders of any frames of any motion under given cameras (oracle videos, previews):
+    render_frames with the framing check on."""
+    return render_frames(character, motion, frames, cameras, size, floor=floor, lighting=lighting, centre=centre,
+                         progress=progress, cancel=cancel)
 
 
 def render_multiview(task: Task, views: str | Sequence = "paper", elevation_deg: float = 20.0,
@@ -181,10 +164,10 @@ def render_multiview(task: Task, views: str | Sequence = "paper", elevation_deg:
     kf = set(int(k) for k in task.keyframes)
     return RenderSet(
         view_names=tuple(n for n, _ in named), azimuths=tuple(a for _, a in named), elevation_deg=float(elevation_deg),
-        cameras=tuple(out["cameras"]), frames=np.asarray(frames, np.int64), frame_times=task.frame_times(frames),
-        fps=task.fps, images=out["images_f"], masks=torch.from_numpy(out["masks"]), joints_px=out["joints_px"],
-        joints_ndc_depth=out["joints_ndc_depth"], is_keyframe=np.array([int(f) in kf for f in frames]),
-        floor=out["floor"], lighting=lighting, centre=np.asarray(out["centre"]),
+        cameras=out.cameras, frames=np.asarray(frames, np.int64), frame_times=task.frame_times(frames),
+        fps=task.fps, images=out.images_f, masks=torch.from_numpy(out.masks), joints_px=out.joints_px,
+        joints_ndc_depth=out.joints_ndc_depth, is_keyframe=np.array([int(f) in kf for f in frames]),
+        floor=out.floor, lighting=lighting, centre=np.asarray(out.centre),
         joint_names=tuple(character.skeleton.names))
 
 

@@ -27,7 +27,7 @@ def _setup(size=(40, 56), views=(0.0, 90.0)):
 def test_render_images_masks_and_joints():
     ch, m, cams = _setup()
     out = render_motion_frames(ch, m, [0, 2], cams, floor=False)
-    img, mask = out["images"], out["masks"]
+    img, mask = out.images, out.masks
     assert img.shape == (2, 2, 40, 56, 3) and img.dtype == np.uint8 and mask.shape == (2, 2, 40, 56)
     assert mask.mean() > 0.05
     near = mask.copy()  # antialiased edge pixels may sit just outside the (pixel-centre) mask
@@ -37,7 +37,7 @@ def test_render_images_masks_and_joints():
     assert (img[~near] == 255).all()  # white background outside the character (no floor)
     assert (img[mask].astype(int).sum(-1) < 3 * 250).mean() > 0.9
     # joint pixels of the chain lie inside its silhouette
-    jp = out["joints_px"].numpy()
+    jp = out.joints_px.numpy()
     inside = [mask[v, f, int(jp[v, f, j, 1]), int(jp[v, f, j, 0])] for v in range(2) for f in range(2) for j in range(3)
               if 0 <= jp[v, f, j, 0] < 56 and 0 <= jp[v, f, j, 1] < 40]
     assert len(inside) >= 10 and np.mean(inside) > 0.8
@@ -54,13 +54,13 @@ def test_floor_and_point_landing_where_projected():
     ch = Character(sk, (mesh,))
     cam = Camera.looking_at([0.5, 0.8, 2.0], [0.0, 0.0, 0.0], width=96, height=64, fov_y=30.0, near=0.1, far=10)
     out = gl.render_frames(ch, sk.rest_pose(), [0], [cam], floor=False)
-    ys, xs = np.nonzero(out["masks"][0, 0])
+    ys, xs = np.nonzero(out.masks[0, 0])
     xy, _ = cam.project(torch.tensor([[0.3, 0.2, -0.1]], dtype=torch.float64))
     assert abs(xs.mean() + 0.5 - float(xy[0, 0])) < 0.5 and abs(ys.mean() + 0.5 - float(xy[0, 1])) < 0.5
     # with a floor: grey checker pixels appear outside the object, and the mask ignores the floor
     out2 = gl.render_frames(ch, sk.rest_pose(), [0], [cam], floor=True)
-    assert (out2["images"][0, 0][~out2["masks"][0, 0]] != 255).any()
-    assert (out2["masks"] == out["masks"]).all()
+    assert (out2.images[0, 0][~out2.masks[0, 0]] != 255).any()
+    assert (out2.masks == out.masks).all()
 
 
 def test_context_created_in_worker_thread():
@@ -77,7 +77,7 @@ def test_context_created_in_worker_thread():
     th.start()
     th.join(120)
     assert "err" not in result, result.get("err")
-    assert result["out"]["masks"].any()
+    assert result["out"].masks.any()
 
 
 def test_bad_input():

@@ -54,7 +54,7 @@ def test_renderset_contents(rs):
 @pytest.mark.gl
 def test_soft_renderer_from_renderset(rs):
     task, r = rs
-    from anymole_core.render.soft import motion_tensors
+    from anymole_core.render.scene import motion_tensors
 
     sr = r.soft_renderer(task.character)
     out = sr.render(*motion_tensors(task.motion, r.frames[:2]))

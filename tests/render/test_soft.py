@@ -6,7 +6,8 @@ import torch
 
 from anymole_core.render.cameras import auto_frame
 from anymole_core.render.renderset import motion_points, render_motion_frames
-from anymole_core.render.soft import SoftRenderer, motion_tensors
+from anymole_core.render.scene import motion_tensors
+from anymole_core.render.soft import SoftRenderer
 from anymole_core.rig.rotations import axis_angle_to_quat, quat_mul
 
 from synth import box_chain, wave_motion
@@ -16,14 +17,14 @@ def _compare(character, motion, frames, size=(96, 128), views=(0.0, 90.0, 200.0)
     pts = motion_points(character, motion, frames)
     cams = auto_frame(pts, views, 20.0, 40.0, size[1], size[0])
     gl = render_motion_frames(character, motion, frames, cams)
-    sr = SoftRenderer(character, cams, centre=gl["centre"], floor=gl["floor"])
+    sr = SoftRenderer(character, cams, centre=gl.centre, floor=gl.floor)
     r, t = motion_tensors(motion, frames)
     with torch.no_grad():
         res = sr.render(r, t)
     sil = res.silhouette.numpy() > 0.5
-    mask = gl["masks"]
+    mask = gl.masks
     iou = (sil & mask).sum() / max((sil | mask).sum(), 1)
-    diff = (res.rgb - gl["images_f"]).abs()
+    diff = (res.rgb - gl.images_f).abs()
     return float(iou), float(diff.mean()), float(diff[torch.from_numpy(mask)].mean()), res, gl
 
 
@@ -36,7 +37,7 @@ def test_soft_matches_pyrender_synthetic():
     assert iou >= 0.98
     assert mad < 0.03
     assert res.joints_px.shape == (3, 2, 3, 2)
-    assert torch.allclose(res.joints_px, gl["joints_px"], atol=1e-3)
+    assert torch.allclose(res.joints_px, gl.joints_px, atol=1e-3)
 
 
 @pytest.mark.gl

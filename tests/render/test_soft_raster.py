@@ -6,8 +6,8 @@ import torch
 
 from anymole_core.render.cameras import Camera, auto_frame, project_points
 from anymole_core.render.renderset import motion_points
-from anymole_core.render.soft import (SoftRenderer, SoftSettings, Topology, motion_tensors, skin_surfaces,
-                                      visibility)
+from anymole_core.render.scene import motion_tensors, skin_surfaces
+from anymole_core.render.soft import SoftRenderer, SoftSettings, Topology, visibility
 from anymole_core.rig.skeleton import Character, Skeleton, SkinnedMesh
 
 from synth import box_chain, wave_motion
