@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -25,6 +25,8 @@ import torch
 from ..errors import AnymoleError
 
 Tensor = torch.Tensor
+#: where tensors go (None: torch's default device)
+Device = Optional[Union[torch.device, str]]
 
 MAX_SIZE = 4096
 
@@ -137,7 +139,7 @@ class Camera:
         fy = 0.5 * self.height / math.tan(math.radians(self.fov_y) / 2.0)
         return fy, fy, 0.5 * self.width, 0.5 * self.height
 
-    def matrices(self, dtype=torch.float32, device=None) -> tuple[Tensor, Tensor]:
+    def matrices(self, dtype: torch.dtype = torch.float32, device: Device = None) -> tuple[Tensor, Tensor]:
         """(world_to_camera, projection) as torch tensors."""
         return (torch.tensor(self.world_to_camera, dtype=dtype, device=device),
                 torch.as_tensor(self.projection_matrix(), dtype=dtype, device=device))
@@ -189,7 +191,8 @@ def project_points(points: Tensor, world_to_camera: Tensor, projection: Tensor, 
     return torch.stack([x, y], -1), ndc[..., 2]
 
 
-def camera_stack(cameras: Sequence[Camera], dtype=torch.float32, device=None) -> tuple[Tensor, Tensor]:
+def camera_stack(cameras: Sequence[Camera], dtype: torch.dtype = torch.float32,
+                 device: Device = None) -> tuple[Tensor, Tensor]:
     """(world_to_camera [V,4,4], projection [V,4,4]) for a list of same-size cameras."""
     if not cameras:
         raise AnymoleError("no cameras given")

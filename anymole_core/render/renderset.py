@@ -19,7 +19,7 @@ from ..progress import CancelFn, ProgressFn
 from ..rig.skeleton import Character, Motion
 from ..fileio import atomic_path
 from ..task import Task
-from .cameras import Camera, auto_frame, check_size, project_joints, resolve_views
+from .cameras import Camera, Device, auto_frame, check_size, project_joints, resolve_views
 from .gl import RenderedFrames, render_frames
 from .scene import Floor, Lighting, motion_points
 from .soft import SoftRenderer, SoftSettings
@@ -110,7 +110,7 @@ class RenderSet:
         return imgs.permute(1, 2, 0, 3, 4).reshape(len(idx), self.height, self.num_views * self.width, 3)
 
     def soft_renderer(self, character: Character, floor: bool = True, settings: SoftSettings = SoftSettings(),
-                      dtype=torch.float32, device=None) -> SoftRenderer:
+                      dtype: torch.dtype = torch.float32, device: Device = None) -> SoftRenderer:
         """A differentiable renderer with the same cameras, light and (optionally) floor as these renders."""
         return SoftRenderer(character, self.cameras, centre=self.centre, lighting=self.lighting,
                             floor=self.floor if floor else None, settings=settings, dtype=dtype, device=device)

@@ -16,7 +16,7 @@ import torch
 from ..errors import AnymoleError
 from ..rig.fk import forward_kinematics, global_transforms, linear_blend_skinning, skinning_weights_dense
 from ..rig.skeleton import Character, Motion, SkinnedMesh
-from .cameras import Camera
+from .cameras import Camera, Device
 
 Tensor = torch.Tensor
 
@@ -57,7 +57,7 @@ class Floor:
     dark: tuple[float, float, float] = (0.45, 0.45, 0.45)
 
     @classmethod
-    def under(cls, points, squares_across_character: float = 8.0, n: int = 32) -> "Floor":
+    def under(cls, points: np.ndarray, squares_across_character: float = 8.0, n: int = 32) -> "Floor":
         """A floor at the lowest point of `points` [...,3], squares sized to the character."""
         p = np.asarray(points, np.float64).reshape(-1, 3)
         lo, hi = p.min(0), p.max(0)
@@ -120,10 +120,11 @@ class Surface:
     vertex_colors: Optional[Tensor]  # [N,3] multipliers or None
     uvs: Optional[Tensor]       # [N,2] glTF convention (v down from the image's top) or None
     texture: Optional[Tensor]   # [1,3,h,w] sRGB 0..1 or None
-    mesh: SkinnedMesh = field(repr=False, default=None)
+    mesh: Optional[SkinnedMesh] = field(repr=False, default=None)
 
 
-def surfaces_for(character: Character, dtype=torch.float32, device=None) -> list[Surface]:
+def surfaces_for(character: Character, dtype: torch.dtype = torch.float32, device: Device = None) -> list[Surface]:
+    """The character's drawable surfaces as tensors (vertex and texture colours kept where present)."""
     out = []
     J = character.skeleton.num_joints
     for m in character_meshes(character):
@@ -158,7 +159,9 @@ def skin_surfaces(character: Character, surfaces: Sequence[Surface], rotations: 
     return [linear_blend_skinning(s.vertices, s.weights, g, s.inverse_bind) for s in surfaces], fk.positions
 
 
-def motion_tensors(motion: Motion, frames: Sequence[int], dtype=torch.float32, device=None) -> tuple[Tensor, Tensor]:
+def motion_tensors(motion: Motion, frames: Sequence[int], dtype: torch.dtype = torch.float32,
+                   device: Device = None) -> tuple[Tensor, Tensor]:
+    """(rotations [F,J,4], translations [F,J,3]) of these frames of the motion, as tensors."""
     idx = np.asarray(frames, np.int64)
     if idx.size and (idx.min() < 0 or idx.max() >= motion.num_frames):
         raise AnymoleError(f"frame index out of range 0..{motion.num_frames - 1}: {idx.min()}..{idx.max()}")

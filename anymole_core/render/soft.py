@@ -40,7 +40,7 @@ import torch
 
 from ..errors import AnymoleError
 from ..rig.skeleton import Character
-from .cameras import Camera, camera_stack, project_points
+from .cameras import Camera, Device, camera_stack, project_points
 from .scene import Floor, Lighting, skin_surfaces, surfaces_for, vertex_normals
 
 Tensor = torch.Tensor
@@ -281,6 +281,90 @@ def segment_distance(px: Tensor, py: Tensor, ax: Tensor, ay: Tensor, bx: Tensor,
     return (ex * ex + ey * ey + 1e-12).sqrt()
 
 
+_NO_KEY = torch.iinfo(torch.int64).max     # an empty slot of the scatter-min key buffers
+
+
+def _zbuffer(txy: Tensor, drawn: Tensor, table: Tensor, height: int, width: int,
+             settings: SoftSettings) -> tuple[Tensor, Tensor]:
+    """(front [B*H*W] nearest drawn triangle at each pixel centre i + 0.5 or -1, its view depth or inf):
+    one scatter-min of (depth bits, triangle) keys over the pixels of each triangle's box."""
+    B, Fc = txy.shape[0], txy.shape[1]
+    dev, dt = txy.device, txy.dtype
+    HW = height * width
+    npx = B * HW
+    lo, hi = txy.min(2).values, txy.max(2).values
+    x0 = torch.ceil(lo[..., 0] - 0.5).clamp_min(0).long()
+    y0 = torch.ceil(lo[..., 1] - 0.5).clamp_min(0).long()
+    x1 = torch.floor(hi[..., 0] - 0.5).clamp_max(width - 1).long()
+    y1 = torch.floor(hi[..., 1] - 0.5).clamp_max(height - 1).long()
+    ids = torch.nonzero((drawn & (x1 >= x0) & (y1 >= y0)).reshape(-1))[:, 0]
+    x0, y0, x1, y1 = (v.reshape(-1).index_select(0, ids) for v in (x0, y0, x1, y1))
+    _check_pairs((x1 - x0 + 1) * (y1 - y0 + 1), settings)
+    zbuf = torch.full((npx + 1,), _NO_KEY, dtype=torch.int64, device=dev)    # slot npx: discarded
+    for item, px, py in _box_pixels(x0, y0, x1, y1):
+        bf = ids.index_select(0, item)
+        t = table.index_select(1, bf)
+        fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
+        inside = torch.minimum(torch.minimum(_planes(t, fx, fy, (0, 3, 6)), _planes(t, fx, fy, (1, 4, 7))),
+                               _planes(t, fx, fy, (2, 5, 8))) >= 0
+        izp = _planes(t, fx, fy, (9, 10, 11))
+        b_ = torch.div(bf, Fc, rounding_mode="floor")
+        pix = torch.where(inside, b_ * HW + py * width + px, npx)
+        zbits = (1.0 / izp.clamp_min(1e-30)).to(torch.float32).view(torch.int32).to(torch.int64)
+        zbuf.scatter_reduce_(0, pix, (zbits << 32) | (bf - b_ * Fc), reduce="amin")
+    zbuf = zbuf[:npx]
+    covered = zbuf != _NO_KEY
+    front = torch.where(covered, zbuf & 0xFFFFFFFF, -1)
+    front_depth = torch.where(covered, (zbuf >> 32).to(torch.int32).view(torch.float32).to(dt), torch.inf)
+    return front, front_depth
+
+
+def _band_pairs(txy: Tensor, area: Tensor, use: Tensor, r: float, height: int, width: int,
+                settings: SoftSettings) -> tuple[Tensor, Tensor, Tensor]:
+    """The (silhouette edge, pixel) pairs within r pixels: (eid [E] = (b*Fc + f)*3 + k of the used
+    edges, etab [7,E] per edge (end a, direction d, 1/|d|^2, outward unit normal), kept [5,P] rows
+    (edge item, px, py, distance * 2^20, segment parameter * 2^20))."""
+    dev, dt = txy.device, txy.dtype
+    p0 = txy
+    p1 = txy[:, :, [1, 2, 0]]                            # edges ab, bc, ca
+    x0 = torch.floor(torch.minimum(p0[..., 0], p1[..., 0]) - r - 0.5).add(1).clamp_min(0).long()
+    y0 = torch.floor(torch.minimum(p0[..., 1], p1[..., 1]) - r - 0.5).add(1).clamp_min(0).long()
+    x1 = torch.floor(torch.maximum(p0[..., 0], p1[..., 0]) + r - 0.5).clamp_max(width - 1).long()
+    y1 = torch.floor(torch.maximum(p0[..., 1], p1[..., 1]) + r - 0.5).clamp_max(height - 1).long()
+    use = use & (x1 >= x0) & (y1 >= y0)
+    eid = torch.nonzero(use.reshape(-1))[:, 0]           # (b*Fc + f)*3 + k
+    x0, y0, x1, y1 = (v.reshape(-1).index_select(0, eid) for v in (x0, y0, x1, y1))
+    _check_pairs((x1 - x0 + 1) * (y1 - y0 + 1), settings)
+    # per edge: end a, direction d, 1/|d|^2, outward unit normal (away from its triangle)
+    sgn = torch.where(area >= 0, 1.0, -1.0).to(dt)[..., None]        # [B,Fc,1]
+    d = p1 - p0
+    nrm = torch.stack([d[..., 1], -d[..., 0]], -1) * sgn[..., None]  # outward for either winding
+    nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    etab = torch.cat([p0, d, (1.0 / (d * d).sum(-1, keepdim=True).clamp_min(1e-12)), nrm], -1)
+    etab = etab.reshape(-1, 7).index_select(0, eid).T.contiguous()   # [7, E]
+    keep_l = []
+    for item, px, py in _box_pixels(x0, y0, x1, y1):
+        e = etab.index_select(1, item)
+        fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
+        rx, ry = fx - e[0], fy - e[1]
+        tt = ((rx * e[2] + ry * e[3]) * e[4]).clamp(0.0, 1.0)
+        ex, ey = rx - tt * e[2], ry - tt * e[3]
+        dist = (ex * ex + ey * ey).sqrt()
+        k = torch.nonzero(dist <= r)[:, 0]
+        keep_l.append(torch.stack([item.index_select(0, k), px.index_select(0, k), py.index_select(0, k),
+                                   (dist.index_select(0, k) * 2 ** 20).long(),
+                                   (tt.index_select(0, k) * 2 ** 20).long()], 0))
+    kp = torch.cat(keep_l, 1) if keep_l else torch.zeros(5, 0, dtype=torch.long, device=dev)
+    return eid, etab, kp
+
+
+def _nearest_pair(pix: Tensor, key: Tensor, where: Tensor, npx: int) -> Tensor:
+    """[npx] per pixel the pair (index into `pix`) of smallest key among those `where` holds; -1: none."""
+    buf = torch.full((npx + 1,), _NO_KEY, dtype=torch.int64, device=pix.device)
+    buf.scatter_reduce_(0, torch.where(where, pix, npx), key, reduce="amin")
+    return torch.where(buf[:npx] != _NO_KEY, buf[:npx] & 0xFFFFFFFF, -1)
+
+
 def visibility(xy: Tensor, depth: Tensor, faces: Tensor, height: int, width: int, near: Tensor,
                settings: SoftSettings, topology: Optional[Topology] = None, cull: bool = True) -> Visibility:
     """The z-buffer and the soft band of B images (no gradients; see Visibility).
@@ -295,7 +379,6 @@ def visibility(xy: Tensor, depth: Tensor, faces: Tensor, height: int, width: int
     HW = height * width
     npx = B * HW
     r = settings.radius * settings.sigma_px
-    big = torch.iinfo(torch.int64).max
     with torch.no_grad():
         xy, depth = xy.detach(), depth.detach()
         txy = xy[:, faces]                       # [B,Fc,3,2]
@@ -308,63 +391,9 @@ def visibility(xy: Tensor, depth: Tensor, faces: Tensor, height: int, width: int
         if cull and topology is not None and topology.facing is not None:
             drawn &= orient * topology.facing.to(orient.dtype) >= 0     # skip back faces of closed meshes
         table = _triangle_table(txy, tz).reshape(B * Fc, 12).T.contiguous()   # [12, B*Fc]
-        lo, hi = txy.min(2).values, txy.max(2).values
-        # --- z-buffer over pixel centres i + 0.5 inside each triangle ---------------------------------
-        x0 = torch.ceil(lo[..., 0] - 0.5).clamp_min(0).long()
-        y0 = torch.ceil(lo[..., 1] - 0.5).clamp_min(0).long()
-        x1 = torch.floor(hi[..., 0] - 0.5).clamp_max(width - 1).long()
-        y1 = torch.floor(hi[..., 1] - 0.5).clamp_max(height - 1).long()
-        ids = torch.nonzero((drawn & (x1 >= x0) & (y1 >= y0)).reshape(-1))[:, 0]
-        x0, y0, x1, y1 = (v.reshape(-1).index_select(0, ids) for v in (x0, y0, x1, y1))
-        _check_pairs((x1 - x0 + 1) * (y1 - y0 + 1), settings)
-        zbuf = torch.full((npx + 1,), big, dtype=torch.int64, device=dev)    # slot npx: discarded
-        for item, px, py in _box_pixels(x0, y0, x1, y1):
-            bf = ids.index_select(0, item)
-            t = table.index_select(1, bf)
-            fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
-            inside = torch.minimum(torch.minimum(_planes(t, fx, fy, (0, 3, 6)), _planes(t, fx, fy, (1, 4, 7))),
-                                   _planes(t, fx, fy, (2, 5, 8))) >= 0
-            izp = _planes(t, fx, fy, (9, 10, 11))
-            b_ = torch.div(bf, Fc, rounding_mode="floor")
-            pix = torch.where(inside, b_ * HW + py * width + px, npx)
-            zbits = (1.0 / izp.clamp_min(1e-30)).to(torch.float32).view(torch.int32).to(torch.int64)
-            zbuf.scatter_reduce_(0, pix, (zbits << 32) | (bf - b_ * Fc), reduce="amin")
-        zbuf = zbuf[:npx]
-        covered = zbuf != big
-        front = torch.where(covered, zbuf & 0xFFFFFFFF, -1)
-        front_depth = torch.where(covered, (zbuf >> 32).to(torch.int32).view(torch.float32).to(dt), torch.inf)
-        # --- soft band: pixels within r of a silhouette edge ------------------------------------------
-        p0 = txy
-        p1 = txy[:, :, [1, 2, 0]]                            # edges ab, bc, ca
-        use = drawn[..., None] & sil
-        x0 = torch.floor(torch.minimum(p0[..., 0], p1[..., 0]) - r - 0.5).add(1).clamp_min(0).long()
-        y0 = torch.floor(torch.minimum(p0[..., 1], p1[..., 1]) - r - 0.5).add(1).clamp_min(0).long()
-        x1 = torch.floor(torch.maximum(p0[..., 0], p1[..., 0]) + r - 0.5).clamp_max(width - 1).long()
-        y1 = torch.floor(torch.maximum(p0[..., 1], p1[..., 1]) + r - 0.5).clamp_max(height - 1).long()
-        use &= (x1 >= x0) & (y1 >= y0)
-        eid = torch.nonzero(use.reshape(-1))[:, 0]           # (b*Fc + f)*3 + k
-        x0, y0, x1, y1 = (v.reshape(-1).index_select(0, eid) for v in (x0, y0, x1, y1))
-        _check_pairs((x1 - x0 + 1) * (y1 - y0 + 1), settings)
-        # per edge: end a, direction d, 1/|d|^2, outward unit normal (away from its triangle)
-        sgn = torch.where(area >= 0, 1.0, -1.0).to(dt)[..., None]        # [B,Fc,1]
-        d = p1 - p0
-        nrm = torch.stack([d[..., 1], -d[..., 0]], -1) * sgn[..., None]  # outward for either winding
-        nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        etab = torch.cat([p0, d, (1.0 / (d * d).sum(-1, keepdim=True).clamp_min(1e-12)), nrm], -1)
-        etab = etab.reshape(-1, 7).index_select(0, eid).T.contiguous()   # [7, E]
-        keep_l = []
-        for item, px, py in _box_pixels(x0, y0, x1, y1):
-            e = etab.index_select(1, item)
-            fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
-            rx, ry = fx - e[0], fy - e[1]
-            tt = ((rx * e[2] + ry * e[3]) * e[4]).clamp(0.0, 1.0)
-            ex, ey = rx - tt * e[2], ry - tt * e[3]
-            dist = (ex * ex + ey * ey).sqrt()
-            k = torch.nonzero(dist <= r)[:, 0]
-            keep_l.append(torch.stack([item.index_select(0, k), px.index_select(0, k), py.index_select(0, k),
-                                       (dist.index_select(0, k) * 2 ** 20).long(),
-                                       (tt.index_select(0, k) * 2 ** 20).long()], 0))
-        kp = torch.cat(keep_l, 1) if keep_l else torch.zeros(5, 0, dtype=torch.long, device=dev)
+        front, front_depth = _zbuffer(txy, drawn, table, height, width, settings)
+        covered = front >= 0
+        eid, etab, kp = _band_pairs(txy, area, drawn[..., None] & sil, r, height, width, settings)
         item, px, py, dq = kp[0], kp[1], kp[2], kp[3]
         tt = kp[4].to(dt) / 2 ** 20
         e = etab.index_select(1, item)
@@ -383,18 +412,14 @@ def visibility(xy: Tensor, depth: Tensor, faces: Tensor, height: int, width: int
         outline = ~(inimg & covered[across])
         cov_p = covered[pix]
         key = (dq << 32) | torch.arange(len(pix), device=dev)
-        alpha_key = torch.full((npx + 1,), big, dtype=torch.int64, device=dev)
-        alpha_key.scatter_reduce_(0, torch.where(outline | ~cov_p, pix, npx), key, reduce="amin")
+        alpha_pair = _nearest_pair(pix, key, outline | ~cov_p, npx)
         # an occluding edge: the pixel outside the edge, covered by another triangle that is farther
         # than this edge's triangle (its plane extended to the pixel) by a margin
         outside = (fx - e[0]) * e[5] + (fy - e[1]) * e[6] > 0
         zp = 1.0 / _planes(table.index_select(1, bf), fx, fy, (9, 10, 11)).clamp_min(1e-30)
         zspan = float(depth.max() - depth.min()) if depth.numel() else 1.0
         occl = cov_p & outside & (front[pix] != f) & (zp < front_depth[pix] - settings.gamma * max(zspan, 1e-9))
-        edge_key = torch.full((npx + 1,), big, dtype=torch.int64, device=dev)
-        edge_key.scatter_reduce_(0, torch.where(occl, pix, npx), key, reduce="amin")
-        alpha_pair = torch.where(alpha_key[:npx] != big, alpha_key[:npx] & 0xFFFFFFFF, -1)
-        edge_pair = torch.where(edge_key[:npx] != big, edge_key[:npx] & 0xFFFFFFFF, -1)
+        edge_pair = _nearest_pair(pix, key, occl, npx)
         edge_pair = torch.where(covered, edge_pair, alpha_pair)   # uncovered: the colour of the nearest edge
     return Visibility(front=front, front_depth=front_depth, alpha_pair=alpha_pair, edge_pair=edge_pair,
                       pair_b=bi, pair_f=f, pair_k=kk, pair_px=px, pair_py=py)
@@ -469,7 +494,8 @@ MSAA4 = ((0.375, 0.125), (0.875, 0.375), (0.125, 0.625), (0.625, 0.875))
 
 
 def floor_background(floor: Optional[Floor], cameras: Sequence[Camera], centre: np.ndarray, lighting: Lighting,
-                     dtype=torch.float32, device=None, samples: Sequence[tuple[float, float]] = MSAA4) -> Tensor:
+                     dtype: torch.dtype = torch.float32, device: Device = None,
+                     samples: Sequence[tuple[float, float]] = MSAA4) -> Tensor:
     """[V,H,W,3] display-space background: the lit checkerboard floor by ray casting, white elsewhere,
     averaged over `samples` sub-pixel positions (as the GL render's multisample resolve does)."""
     H, W = cameras[0].height, cameras[0].width
@@ -523,9 +549,9 @@ class SoftRenderer:
     colour images with RenderMultiView's.
     """
 
-    def __init__(self, character: Character, cameras: Sequence[Camera], *, centre=None, lighting: Lighting = Lighting(),
-                 floor: Optional[Floor] = None, settings: SoftSettings = SoftSettings(), dtype=torch.float32,
-                 device=None, shade: bool = True):
+    def __init__(self, character: Character, cameras: Sequence[Camera], *, centre: Optional[np.ndarray] = None,
+                 lighting: Lighting = Lighting(), floor: Optional[Floor] = None, settings: SoftSettings = SoftSettings(),
+                 dtype: torch.dtype = torch.float32, device: Device = None, shade: bool = True):
         torch.set_flush_denormal(True)
         self.character = character
         self.cameras = list(cameras)
