@@ -405,6 +405,128 @@ def write_bvh(path: str | os.PathLike, skeleton: Skeleton, motion: Motion, order
     return atomic_write(path, bvh_bytes(path, skeleton, motion, order, channels), overwrite=overwrite)
 
 
+def _check_writable(path: Path, skeleton: Skeleton, motion: Motion, order: str,
+                    channels: Optional[Sequence[Sequence[str]]]) -> None:
+    if motion.num_joints != skeleton.num_joints:
+        raise FormatError(path, f"motion has {motion.num_joints} joints but the skeleton has {skeleton.num_joints}")
+    if len(order) != 3 or set(order) != {"X", "Y", "Z"}:
+        raise FormatError(path, f"BVH rotation order must be a permutation of XYZ, got {order!r}")
+    if motion.num_frames == 0:
+        raise FormatError(path, "motion has no frames")
+    J = skeleton.num_joints
+    if J == 0:
+        raise FormatError(path, "skeleton has no joints")
+    if channels is not None and len(channels) != J:
+        raise FormatError(path, f"channel layout has {len(channels)} joints but the skeleton has {J}")
+    check_storable(path, skeleton.offsets, "a joint OFFSET")
+    check_storable(path, motion.translations, "a joint translation")
+    check_storable(path, skeleton.rest_scales, "a joint scale")
+
+
+def _baked_scales(path: Path, skeleton: Skeleton, motion: Motion) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(accumulated scale per joint [J], scaled offsets [J,3], scaled translations [T,J,3]): BVH has no
+    scale channel, so a joint's translation is scaled by the accumulated scale of its ancestors."""
+    rs = skeleton.rest_scales
+    if not np.allclose(rs, 1.0, atol=1e-6):
+        if not np.allclose(rs, rs.mean(1, keepdims=True), rtol=1e-4):
+            warnings.warn(f"{path}: non-uniform joint scales cannot be stored in BVH; using their mean", stacklevel=3)
+    su = rs.mean(1)
+    cum = np.ones(skeleton.num_joints)
+    for j, p in enumerate(skeleton.parents):
+        cum[j] = su[j] * (cum[p] if p >= 0 else 1.0)
+    pscale = np.array([cum[p] if p >= 0 else 1.0 for p in skeleton.parents])
+    return cum, skeleton.offsets * pscale[:, None], motion.translations * pscale[None, :, None]
+
+
+def _channel_layout(skeleton: Skeleton, motion: Motion, order: str, channels: Optional[Sequence[Sequence[str]]],
+                    size: float) -> list[tuple[str, ...]]:
+    """Per joint its CHANNELS: the given layout where it can carry the motion, else position channels
+    (roots and joints with animated translations) then rotations in `order`."""
+    animated = np.abs(motion.translations - skeleton.offsets[None]).max(axis=(0, 2)) > 1e-7 * size
+    layout: list[tuple[str, ...]] = []
+    for j in range(skeleton.num_joints):
+        need_pos = skeleton.parents[j] < 0 or bool(animated[j])
+        chans = tuple(channels[j]) if channels is not None else ()
+        if chans and _usable_layout(chans) and (not need_pos or any(c.endswith("position") for c in chans)):
+            layout.append(chans)
+        else:
+            rot = tuple(f"{a}rotation" for a in order)
+            layout.append((("Xposition", "Yposition", "Zposition") if need_pos else ()) + rot)
+    return layout
+
+
+def _vec(v) -> str:
+    return " ".join(_fmt(float(x), 10) for x in v)
+
+
+def _end_site_lines(skeleton: Skeleton, j: int, ind: str, kids: list[list[int]], offsets: np.ndarray,
+                    cum: np.ndarray, size: float) -> list[str]:
+    """The End Site block below joint j: its own, or (BVH needs something below a leaf) a short stub
+    along the incoming bone."""
+    site = skeleton.end_sites.get(j) if isinstance(skeleton.end_sites, dict) else None
+    if site is None and not kids[j]:
+        o = np.asarray(offsets[j], np.float64)
+        n = np.linalg.norm(o)
+        site = o / n * max(0.25 * n, 1e-3 * size) if n > 1e-9 * size else np.array([0.0, 0.02 * size, 0.0])
+    elif site is not None:
+        site = np.asarray(site, np.float64).reshape(-1)[:3] * cum[j]
+    if site is None:
+        return []
+    return [f"{ind}\tEnd Site", f"{ind}\t{{", f"{ind}\t\tOFFSET {_vec(site)}", f"{ind}\t}}"]
+
+
+def _hierarchy_lines(skeleton: Skeleton, layout: list[tuple[str, ...]], offsets: np.ndarray, cum: np.ndarray,
+                     size: float) -> list[str]:
+    """The HIERARCHY section, depth-first with an explicit stack (no recursion on the skeleton's
+    depth): ("open", j, depth) writes a joint's header and schedules its children, ("close", j,
+    depth) its End Site and brace."""
+    kids = _children_lists(skeleton)
+    out: list[str] = ["HIERARCHY"]
+    todo: list[tuple[str, int, int]] = [("open", r, 0) for r in reversed(skeleton.roots)]
+    while todo:
+        op, j, depth = todo.pop()
+        ind = "\t" * depth
+        if op == "close":
+            out.extend(_end_site_lines(skeleton, j, ind, kids, offsets, cum, size))
+            out.append(f"{ind}}}")
+            continue
+        kw = "ROOT" if skeleton.parents[j] < 0 else "JOINT"
+        name = " ".join(t if t not in "{}" else "_" for t in skeleton.names[j].split()) or f"joint{j}"
+        out.extend([f"{ind}{kw} {name}", f"{ind}{{", f"{ind}\tOFFSET {_vec(offsets[j])}",
+                    f"{ind}\tCHANNELS {len(layout[j])} {' '.join(layout[j])}"])
+        todo.append(("close", j, depth))
+        todo.extend(("open", c, depth + 1) for c in reversed(kids[j]))
+    return out
+
+
+def _motion_lines(path: Path, skeleton: Skeleton, motion: Motion, layout: list[tuple[str, ...]],
+                  trans: np.ndarray) -> list[str]:
+    """The MOTION section: columns in DFS order, each joint's channels in its layout order (Euler
+    angles per joint in its own order)."""
+    q = torch.tensor(np.array(motion.rotations, np.float64))
+    euler: dict[str, np.ndarray] = {}
+    for o in {"".join(c[0] for c in ch if c.endswith("rotation")) for ch in layout}:
+        euler[o] = quat_to_euler(q, o, degrees=True).numpy()
+    cols = []
+    for j in _dfs_order(skeleton):
+        o = "".join(c[0] for c in layout[j] if c.endswith("rotation"))
+        k = 0
+        for c in layout[j]:
+            if c.endswith("position"):
+                cols.append(("%.9g", trans[:, j, _AX[c[0]]]))
+            else:
+                cols.append(("%.6f", euler[o][:, j, k]))
+                k += 1
+    T = motion.num_frames
+    out = ["MOTION", f"Frames: {T}", f"Frame Time: {_frame_time_text(path, motion.fps)}"]
+    fmt = " ".join(f for f, _ in cols)
+    mat = np.stack([c for _, c in cols], axis=1) if cols else np.zeros((T, 0))
+    mat = np.where(np.abs(mat) < 1e-12, 0.0, mat)
+    check_storable(path, mat, "the frame data")
+    out.extend(fmt % tuple(mat[t]) for t in range(T))
+    return out
+
+
 def bvh_bytes(
     path: str | os.PathLike,
     skeleton: Skeleton,
@@ -422,108 +544,10 @@ def bvh_bytes(
     depth-first order (the order `read_bvh` returns).
     """
     path = Path(path)
-    if motion.num_joints != skeleton.num_joints:
-        raise FormatError(path, f"motion has {motion.num_joints} joints but the skeleton has {skeleton.num_joints}")
     order = order.upper()
-    if len(order) != 3 or set(order) != {"X", "Y", "Z"}:
-        raise FormatError(path, f"BVH rotation order must be a permutation of XYZ, got {order!r}")
-    if motion.num_frames == 0:
-        raise FormatError(path, "motion has no frames")
-    J = skeleton.num_joints
-    if J == 0:
-        raise FormatError(path, "skeleton has no joints")
-    if channels is not None and len(channels) != J:
-        raise FormatError(path, f"channel layout has {len(channels)} joints but the skeleton has {J}")
-    check_storable(path, skeleton.offsets, "a joint OFFSET")
-    check_storable(path, motion.translations, "a joint translation")
-    check_storable(path, skeleton.rest_scales, "a joint scale")
+    _check_writable(path, skeleton, motion, order, channels)
     size = skeleton.size()
-
-    # Bake static scales: a joint's translation is scaled by the accumulated scale of its ancestors.
-    rs = skeleton.rest_scales
-    if not np.allclose(rs, 1.0, atol=1e-6):
-        if not np.allclose(rs, rs.mean(1, keepdims=True), rtol=1e-4):
-            warnings.warn(f"{path}: non-uniform joint scales cannot be stored in BVH; using their mean", stacklevel=2)
-    su = rs.mean(1)
-    cum = np.ones(J)
-    for j, p in enumerate(skeleton.parents):
-        cum[j] = su[j] * (cum[p] if p >= 0 else 1.0)
-    pscale = np.array([cum[p] if p >= 0 else 1.0 for p in skeleton.parents])
-    offsets = skeleton.offsets * pscale[:, None]
-    trans = motion.translations * pscale[None, :, None]
-
-    animated = np.abs(motion.translations - skeleton.offsets[None]).max(axis=(0, 2)) > 1e-7 * size
-    layout: list[tuple[str, ...]] = []
-    for j in range(J):
-        need_pos = skeleton.parents[j] < 0 or bool(animated[j])
-        chans = tuple(channels[j]) if channels is not None else ()
-        if chans and _usable_layout(chans) and (not need_pos or any(c.endswith("position") for c in chans)):
-            layout.append(chans)
-        else:
-            rot = tuple(f"{a}rotation" for a in order)
-            layout.append((("Xposition", "Yposition", "Zposition") if need_pos else ()) + rot)
-
-    # Euler angles per joint in its own order.
-    q = torch.tensor(np.array(motion.rotations, np.float64))
-    euler: dict[str, np.ndarray] = {}
-    for o in {"".join(c[0] for c in ch if c.endswith("rotation")) for ch in layout}:
-        euler[o] = quat_to_euler(q, o, degrees=True).numpy()
-
-    kids = _children_lists(skeleton)
-    out: list[str] = ["HIERARCHY"]
-
-    def vec(v) -> str:
-        return " ".join(_fmt(float(x), 10) for x in v)
-
-    def end_site(j: int, ind: str) -> None:
-        site = skeleton.end_sites.get(j) if isinstance(skeleton.end_sites, dict) else None
-        if site is None and not kids[j]:
-            # BVH needs something below a leaf: a short stub along the incoming bone.
-            o = np.asarray(offsets[j], np.float64)
-            n = np.linalg.norm(o)
-            site = o / n * max(0.25 * n, 1e-3 * size) if n > 1e-9 * size else np.array([0.0, 0.02 * size, 0.0])
-        elif site is not None:
-            site = np.asarray(site, np.float64).reshape(-1)[:3] * cum[j]
-        if site is not None:
-            out.extend([f"{ind}\tEnd Site", f"{ind}\t{{", f"{ind}\t\tOFFSET {vec(site)}", f"{ind}\t}}"])
-
-    # Depth-first with an explicit stack (no recursion on the skeleton's depth): ("open", j, depth)
-    # writes a joint's header and schedules its children, ("close", j, depth) its End Site and brace.
-    todo: list[tuple[str, int, int]] = [("open", r, 0) for r in reversed(skeleton.roots)]
-    while todo:
-        op, j, depth = todo.pop()
-        ind = "\t" * depth
-        if op == "close":
-            end_site(j, ind)
-            out.append(f"{ind}}}")
-            continue
-        kw = "ROOT" if skeleton.parents[j] < 0 else "JOINT"
-        name = " ".join(t if t not in "{}" else "_" for t in skeleton.names[j].split()) or f"joint{j}"
-        out.extend([f"{ind}{kw} {name}", f"{ind}{{", f"{ind}\tOFFSET {vec(offsets[j])}",
-                    f"{ind}\tCHANNELS {len(layout[j])} {' '.join(layout[j])}"])
-        todo.append(("close", j, depth))
-        todo.extend(("open", c, depth + 1) for c in reversed(kids[j]))
-    dfs = _dfs_order(skeleton)
-
-    # Frame block: columns in DFS order, each joint's channels in its layout order.
-    cols = []
-    for j in dfs:
-        o = "".join(c[0] for c in layout[j] if c.endswith("rotation"))
-        k = 0
-        for c in layout[j]:
-            if c.endswith("position"):
-                cols.append(("%.9g", trans[:, j, _AX[c[0]]]))
-            else:
-                cols.append(("%.6f", euler[o][:, j, k]))
-                k += 1
-    T = motion.num_frames
-    out.append("MOTION")
-    out.append(f"Frames: {T}")
-    out.append(f"Frame Time: {_frame_time_text(path, motion.fps)}")
-    fmt = " ".join(f for f, _ in cols)
-    mat = np.stack([c for _, c in cols], axis=1) if cols else np.zeros((T, 0))
-    mat = np.where(np.abs(mat) < 1e-12, 0.0, mat)
-    check_storable(path, mat, "the frame data")
-    for t in range(T):
-        out.append(fmt % tuple(mat[t]))
+    cum, offsets, trans = _baked_scales(path, skeleton, motion)
+    layout = _channel_layout(skeleton, motion, order, channels, size)
+    out = _hierarchy_lines(skeleton, layout, offsets, cum, size) + _motion_lines(path, skeleton, motion, layout, trans)
     return ("\n".join(out) + "\n").encode("utf-8")

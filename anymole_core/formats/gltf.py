@@ -586,8 +586,85 @@ def _faces(doc: _Doc, prim: dict, nverts: int, what: str) -> Optional[np.ndarray
     return None
 
 
+def _mesh_binding(doc: _Doc, g: _Graph, ni: int, mname: str, jidx: dict[int, int], num_joints: int
+                  ) -> Optional[tuple[np.ndarray, Optional[np.ndarray], Optional[int]]]:
+    """(inverse bind matrices [J,4,4], skin joint -> skeleton joint map or None, rigid parent joint or
+    None) of mesh node ni; None (with a warning) for a mesh neither skinned nor under a joint."""
+    nd = g.nodes[ni]
+    ibm = np.tile(np.eye(4), (num_joints, 1, 1))
+    if "skin" in nd:
+        skin = doc.item("skins", nd["skin"], f"node {ni}")
+        sj = skin.get("joints", []) or []
+        skin_map = np.array([jidx[n] for n in sj], np.int64)
+        if "inverseBindMatrices" in skin:
+            m = doc.floats(skin["inverseBindMatrices"], f"skin {nd['skin']} inverse bind matrices")
+            if m.shape[1] != 16 or m.shape[0] < len(sj):
+                raise doc.err(f"skin {nd['skin']}: {m.shape[0]} inverse bind matrices for {len(sj)} joints")
+            ibm[skin_map] = m[: len(sj)].reshape(-1, 4, 4).transpose(0, 2, 1)
+        return ibm, skin_map, None
+    anc = [ni] + g.ancestors(ni)
+    rigid = next((a for a in anc if a in jidx), None)
+    if rigid is None:
+        warnings.warn(f"{doc.path}: mesh {mname!r} is not skinned and not under any joint; skipped", stacklevel=4)
+        return None
+    ibm[jidx[rigid]] = np.linalg.inv(g.world[rigid]) @ g.world[ni]
+    return ibm, None, rigid
+
+
+def _influences(doc: _Doc, attrs: dict, what: str, nverts: int, skin_map: Optional[np.ndarray],
+                rigid_joint: Optional[int]) -> tuple[np.ndarray, np.ndarray]:
+    """(joints [V,K], weights [V,K]) of a primitive: every JOINTS_k/WEIGHTS_k set of its skin, or the
+    one joint a rigid mesh hangs under."""
+    if skin_map is None:
+        return np.full((nverts, 1), rigid_joint, np.int64), np.ones((nverts, 1))
+    js, ws = [], []
+    k = 0
+    while f"JOINTS_{k}" in attrs and f"WEIGHTS_{k}" in attrs:
+        jj = doc.accessor(attrs[f"JOINTS_{k}"], f"{what} JOINTS_{k}")
+        ww = doc.floats(attrs[f"WEIGHTS_{k}"], f"{what} WEIGHTS_{k}")
+        if len(jj) != nverts or len(ww) != nverts or jj.shape != ww.shape:
+            raise doc.err(f"{what}: JOINTS_{k}/WEIGHTS_{k} do not match the {nverts} vertices")
+        if jj.size and (jj.min() < 0 or jj.max() >= len(skin_map)):
+            raise doc.err(f"{what}: JOINTS_{k} references joint {jj.max()} but the skin has {len(skin_map)}")
+        js.append(skin_map[jj])
+        ws.append(ww)
+        k += 1
+    if not js:
+        raise doc.err(f"{what} belongs to a skin but has no JOINTS_0/WEIGHTS_0")
+    return np.concatenate(js, 1), np.concatenate(ws, 1)
+
+
+def _appearance(doc: _Doc, prim: dict, attrs: dict, what: str, images: dict[int, Optional[np.ndarray]]
+                ) -> tuple[tuple[float, ...], Optional[np.ndarray], Optional[np.ndarray]]:
+    """(base colour RGBA, base colour texture or None, its UVs or None) of a primitive's material;
+    decoded images are shared through `images`."""
+    base = (1.0, 1.0, 1.0, 1.0)
+    tex = uv = None
+    if "material" in prim:
+        mat = doc.item("materials", prim["material"], what)
+        pbr = mat.get("pbrMetallicRoughness", {}) or {}
+        bc = pbr.get("baseColorFactor", [1, 1, 1, 1])
+        if len(bc) == 4 and all(isinstance(x, (int, float)) for x in bc):
+            base = tuple(float(x) for x in bc)
+        bt = pbr.get("baseColorTexture")
+        if bt is not None:
+            texd = doc.item("textures", bt.get("index"), what + " base colour texture")
+            src = texd.get("source")
+            if src is not None:
+                if src not in images:
+                    images[src] = _decode_image(doc, src)
+                tex = images[src]
+                tc = f"TEXCOORD_{int(bt.get('texCoord', 0))}"
+                if tex is not None and tc in attrs:
+                    uv = doc.floats(attrs[tc], f"{what} {tc}")[:, :2]
+                elif tex is not None:
+                    tex = None
+    if uv is None and "TEXCOORD_0" in attrs:
+        uv = doc.floats(attrs["TEXCOORD_0"], f"{what} TEXCOORD_0")[:, :2]
+    return base, tex, uv
+
+
 def _read_meshes(doc: _Doc, g: _Graph, joints: list[int]) -> list[SkinnedMesh]:
-    J = len(joints)
     jidx = {n: k for k, n in enumerate(joints)}
     images: dict[int, Optional[np.ndarray]] = {}
     out: list[SkinnedMesh] = []
@@ -597,25 +674,10 @@ def _read_meshes(doc: _Doc, g: _Graph, joints: list[int]) -> list[SkinnedMesh]:
             continue
         mesh = doc.item("meshes", nd["mesh"], f"node {ni}")
         mname = str(mesh.get("name") or nd.get("name") or f"mesh{nd['mesh']}")
-        ibm = np.tile(np.eye(4), (J, 1, 1))
-        skin_map = None
-        rigid = None
-        if "skin" in nd:
-            skin = doc.item("skins", nd["skin"], f"node {ni}")
-            sj = skin.get("joints", []) or []
-            skin_map = np.array([jidx[n] for n in sj], np.int64)
-            if "inverseBindMatrices" in skin:
-                m = doc.floats(skin["inverseBindMatrices"], f"skin {nd['skin']} inverse bind matrices")
-                if m.shape[1] != 16 or m.shape[0] < len(sj):
-                    raise doc.err(f"skin {nd['skin']}: {m.shape[0]} inverse bind matrices for {len(sj)} joints")
-                ibm[skin_map] = m[: len(sj)].reshape(-1, 4, 4).transpose(0, 2, 1)
-        else:
-            anc = [ni] + g.ancestors(ni)
-            rigid = next((a for a in anc if a in jidx), None)
-            if rigid is None:
-                warnings.warn(f"{doc.path}: mesh {mname!r} is not skinned and not under any joint; skipped", stacklevel=3)
-                continue
-            ibm[jidx[rigid]] = np.linalg.inv(g.world[rigid]) @ g.world[ni]
+        binding = _mesh_binding(doc, g, ni, mname, jidx, len(joints))
+        if binding is None:
+            continue
+        ibm, skin_map, rigid = binding
         for pi, prim in enumerate(mesh.get("primitives", []) or []):
             what = f"mesh {mname!r} primitive {pi}"
             attrs = prim.get("attributes", {}) or {}
@@ -628,48 +690,8 @@ def _read_meshes(doc: _Doc, g: _Graph, joints: list[int]) -> list[SkinnedMesh]:
             if f is None:
                 warnings.warn(f"{doc.path}: {what} is points/lines (mode {prim.get('mode')}); skipped", stacklevel=3)
                 continue
-            if skin_map is not None:
-                js, ws = [], []
-                k = 0
-                while f"JOINTS_{k}" in attrs and f"WEIGHTS_{k}" in attrs:
-                    jj = doc.accessor(attrs[f"JOINTS_{k}"], f"{what} JOINTS_{k}")
-                    ww = doc.floats(attrs[f"WEIGHTS_{k}"], f"{what} WEIGHTS_{k}")
-                    if len(jj) != len(v) or len(ww) != len(v) or jj.shape != ww.shape:
-                        raise doc.err(f"{what}: JOINTS_{k}/WEIGHTS_{k} do not match the {len(v)} vertices")
-                    if jj.size and (jj.min() < 0 or jj.max() >= len(skin_map)):
-                        raise doc.err(f"{what}: JOINTS_{k} references joint {jj.max()} but the skin has {len(skin_map)}")
-                    js.append(skin_map[jj])
-                    ws.append(ww)
-                    k += 1
-                if not js:
-                    raise doc.err(f"{what} belongs to a skin but has no JOINTS_0/WEIGHTS_0")
-                jn, wt = np.concatenate(js, 1), np.concatenate(ws, 1)
-            else:
-                jn = np.full((len(v), 1), jidx[rigid], np.int64)
-                wt = np.ones((len(v), 1))
-            base = (1.0, 1.0, 1.0, 1.0)
-            tex = uv = None
-            if "material" in prim:
-                mat = doc.item("materials", prim["material"], what)
-                pbr = mat.get("pbrMetallicRoughness", {}) or {}
-                bc = pbr.get("baseColorFactor", [1, 1, 1, 1])
-                if len(bc) == 4 and all(isinstance(x, (int, float)) for x in bc):
-                    base = tuple(float(x) for x in bc)
-                bt = pbr.get("baseColorTexture")
-                if bt is not None:
-                    texd = doc.item("textures", bt.get("index"), what + " base colour texture")
-                    src = texd.get("source")
-                    if src is not None:
-                        if src not in images:
-                            images[src] = _decode_image(doc, src)
-                        tex = images[src]
-                        tc = f"TEXCOORD_{int(bt.get('texCoord', 0))}"
-                        if tex is not None and tc in attrs:
-                            uv = doc.floats(attrs[tc], f"{what} {tc}")[:, :2]
-                        elif tex is not None:
-                            tex = None
-            if uv is None and "TEXCOORD_0" in attrs:
-                uv = doc.floats(attrs["TEXCOORD_0"], f"{what} TEXCOORD_0")[:, :2]
+            jn, wt = _influences(doc, attrs, what, len(v), skin_map, None if rigid is None else jidx[rigid])
+            base, tex, uv = _appearance(doc, prim, attrs, what, images)
             vc = doc.floats(attrs["COLOR_0"], f"{what} COLOR_0") if "COLOR_0" in attrs else None
             try:
                 out.append(SkinnedMesh(vertices=v, faces=f, joints=jn, weights=wt, inverse_bind=ibm,
@@ -861,65 +883,72 @@ def _check_storable(character: Character, motions: list[tuple[str, Motion]]) -> 
             check_storable("", m.uvs, f"mesh {m.name!r} texture coordinates")
 
 
-def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tuple[dict, bytes]:
-    try:
-        _check_storable(character, motions)
-    except FormatError as e:
-        raise AnymoleError(e.problem) from None
-    sk = character.skeleton
-    J = sk.num_joints
-    b = _Bin()
-    nodes: list[dict] = []
-    for j in range(J):
-        nd: dict[str, Any] = {"name": sk.names[j]}
-        t = sk.offsets[j]
-        if np.any(t != 0):
-            nd["translation"] = [float(x) for x in t]
-        q = q_normalize(sk.rest_rotations[j])
-        if not np.allclose(q, [1, 0, 0, 0], atol=0):
-            nd["rotation"] = [float(q[1]), float(q[2]), float(q[3]), float(q[0])]
-        s = sk.rest_scales[j]
-        if not np.allclose(s, 1.0, atol=0):
-            nd["scale"] = [float(x) for x in s]
-        kids = sk.children(j)
-        if kids:
-            nd["children"] = kids
-        nodes.append(nd)
-    roots = list(sk.roots)
-    # A multi-object scene whose meshes each ride one object is written as plain animated nodes
-    # (no skin), which reads back as the same scene.
-    rigid = [_rigid_joint(m) for m in character.meshes]
-    as_objects = bool(character.objects and all(r is not None for r in rigid) and len(set(rigid)) == len(rigid))
-    if as_objects:
-        scene_nodes = list(roots)
-    elif len(roots) > 1:  # one common root keeps validators (and Blender's armature import) happy
-        nodes.append({"name": "Armature", "children": roots})
-        scene_nodes = [len(nodes) - 1]
-        skel_root = len(nodes) - 1
-    else:
-        scene_nodes = roots
-        skel_root = roots[0]
+def _joint_node(sk: Skeleton, j: int) -> dict[str, Any]:
+    """The glTF node of joint j: name, rest TRS where not identity, children."""
+    nd: dict[str, Any] = {"name": sk.names[j]}
+    t = sk.offsets[j]
+    if np.any(t != 0):
+        nd["translation"] = [float(x) for x in t]
+    q = q_normalize(sk.rest_rotations[j])
+    if not np.allclose(q, [1, 0, 0, 0], atol=0):
+        nd["rotation"] = [float(q[1]), float(q[2]), float(q[3]), float(q[0])]
+    s = sk.rest_scales[j]
+    if not np.allclose(s, 1.0, atol=0):
+        nd["scale"] = [float(x) for x in s]
+    kids = sk.children(j)
+    if kids:
+        nd["children"] = kids
+    return nd
 
-    # Skins: meshes sharing the same inverse bind matrices share a skin.
-    skins: list[dict] = []
-    skin_ibms: list[np.ndarray] = []
 
-    def skin_for(ibm: np.ndarray) -> int:
-        for k, m in enumerate(skin_ibms):
+class _GltfWriter:
+    """The glTF document of one character being assembled: nodes, skins, meshes, materials and
+    animations, their data appended to one binary buffer in the order they are added."""
+
+    def __init__(self, character: Character):
+        self.character = character
+        sk = self.sk = character.skeleton
+        self.J = sk.num_joints
+        self.b = _Bin()
+        self.nodes: list[dict] = [_joint_node(sk, j) for j in range(self.J)]
+        self.skins: list[dict] = []
+        self.skin_ibms: list[np.ndarray] = []
+        self.meshes, self.materials, self.textures, self.images = [], [], [], []
+        self.animations: list[dict] = []
+        roots = list(sk.roots)
+        # A multi-object scene whose meshes each ride one object is written as plain animated nodes
+        # (no skin), which reads back as the same scene.
+        self.rigid = [_rigid_joint(m) for m in character.meshes]
+        self.as_objects = bool(character.objects and all(r is not None for r in self.rigid)
+                               and len(set(self.rigid)) == len(self.rigid))
+        self.skel_root: Optional[int] = None
+        if self.as_objects:
+            self.scene_nodes = list(roots)
+        elif len(roots) > 1:  # one common root keeps validators (and Blender's armature import) happy
+            self.nodes.append({"name": "Armature", "children": roots})
+            self.scene_nodes = [len(self.nodes) - 1]
+            self.skel_root = len(self.nodes) - 1
+        else:
+            self.scene_nodes = roots
+            self.skel_root = roots[0]
+
+    def skin_for(self, ibm: np.ndarray) -> int:
+        """The skin with these inverse bind matrices (meshes sharing them share a skin)."""
+        for k, m in enumerate(self.skin_ibms):
             if m.shape == ibm.shape and np.allclose(m, ibm, atol=1e-9):
                 return k
-        mats = np.asarray(ibm, np.float64).transpose(0, 2, 1).reshape(J, 16).astype(np.float32)
-        skins.append({"joints": list(range(J)), "skeleton": skel_root,
-                      "inverseBindMatrices": b.accessor(mats, "MAT4")})
-        skin_ibms.append(np.asarray(ibm))
-        return len(skins) - 1
+        mats = np.asarray(ibm, np.float64).transpose(0, 2, 1).reshape(self.J, 16).astype(np.float32)
+        self.skins.append({"joints": list(range(self.J)), "skeleton": self.skel_root,
+                           "inverseBindMatrices": self.b.accessor(mats, "MAT4")})
+        self.skin_ibms.append(np.asarray(ibm))
+        return len(self.skins) - 1
 
-    meshes, materials, textures, images = [], [], [], []
-    for mi, m in enumerate(character.meshes):
+    def _attributes(self, mi: int, m: SkinnedMesh) -> dict[str, int]:
+        b = self.b
         attrs = {}
         verts = m.vertices
-        if as_objects:  # vertices in the object's own frame
-            ib = np.asarray(m.inverse_bind[rigid[mi]])
+        if self.as_objects:  # vertices in the object's own frame
+            ib = np.asarray(m.inverse_bind[self.rigid[mi]])
             verts = verts @ ib[:3, :3].T + ib[:3, 3]
         v = verts.astype(np.float32)
         attrs["POSITION"] = b.accessor(v, "VEC3", ARRAY_BUFFER, minmax=True)
@@ -929,36 +958,44 @@ def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tupl
         if m.vertex_colors is not None:
             vc = np.clip(np.asarray(m.vertex_colors, np.float32), 0, 1)
             attrs["COLOR_0"] = b.accessor(vc, "VEC4" if vc.shape[1] == 4 else "VEC3", ARRAY_BUFFER)
-        jn, w = _pack_influences(m, J) if not as_objects else (np.zeros((m.num_vertices, 0), np.int64), None)
+        jn, w = _pack_influences(m, self.J) if not self.as_objects else (np.zeros((m.num_vertices, 0), np.int64), None)
         for k in range(jn.shape[1] // 4):
             attrs[f"JOINTS_{k}"] = b.accessor(jn[:, 4 * k:4 * k + 4].astype(np.uint16), "VEC4", ARRAY_BUFFER)
             attrs[f"WEIGHTS_{k}"] = b.accessor(w[:, 4 * k:4 * k + 4].astype(np.float32), "VEC4", ARRAY_BUFFER)
-        idt = np.uint16 if m.num_vertices <= 65535 else np.uint32
-        prim: dict[str, Any] = {"attributes": attrs, "mode": 4,
-                                "indices": b.accessor(m.faces.reshape(-1).astype(idt), "SCALAR", ELEMENT_ARRAY_BUFFER)}
+        return attrs
+
+    def _material(self, mi: int, m: SkinnedMesh) -> int:
         pbr: dict[str, Any] = {"baseColorFactor": [float(np.clip(x, 0, 1)) for x in m.base_color],
                                "metallicFactor": 0.0, "roughnessFactor": 0.9}
         if m.texture is not None and m.uvs is not None:
-            images.append({"bufferView": b.view(_png(m.texture)), "mimeType": "image/png"})
-            textures.append({"sampler": 0, "source": len(images) - 1})
-            pbr["baseColorTexture"] = {"index": len(textures) - 1, "texCoord": 0}
-        materials.append({"name": (m.name or f"mesh{mi}") + "_material", "pbrMetallicRoughness": pbr,
-                          "doubleSided": True})
-        prim["material"] = len(materials) - 1
-        meshes.append({"name": m.name or f"mesh{mi}", "primitives": [prim]})
-        if as_objects:
-            nodes[rigid[mi]]["mesh"] = mi
-            continue
-        nodes.append({"name": m.name or f"mesh{mi}", "mesh": mi, "skin": skin_for(m.inverse_bind)})
-        scene_nodes.append(len(nodes) - 1)
-    if not skins and not character.objects:  # a bare skeleton still exports a skin so readers find the rig
-        skin_for(np.linalg.inv(_rest_globals(sk)))
+            self.images.append({"bufferView": self.b.view(_png(m.texture)), "mimeType": "image/png"})
+            self.textures.append({"sampler": 0, "source": len(self.images) - 1})
+            pbr["baseColorTexture"] = {"index": len(self.textures) - 1, "texCoord": 0}
+        self.materials.append({"name": (m.name or f"mesh{mi}") + "_material", "pbrMetallicRoughness": pbr,
+                               "doubleSided": True})
+        return len(self.materials) - 1
 
-    animations = []
-    size = sk.size()
-    for name, mo in motions:
+    def add_mesh(self, mi: int, m: SkinnedMesh) -> None:
+        """One primitive per mesh, on its object's node or on a node of its own with its skin."""
+        attrs = self._attributes(mi, m)
+        idt = np.uint16 if m.num_vertices <= 65535 else np.uint32
+        prim: dict[str, Any] = {"attributes": attrs, "mode": 4, "indices": self.b.accessor(
+            m.faces.reshape(-1).astype(idt), "SCALAR", ELEMENT_ARRAY_BUFFER)}
+        prim["material"] = self._material(mi, m)
+        self.meshes.append({"name": m.name or f"mesh{mi}", "primitives": [prim]})
+        if self.as_objects:
+            self.nodes[self.rigid[mi]]["mesh"] = mi
+            return
+        self.nodes.append({"name": m.name or f"mesh{mi}", "mesh": mi, "skin": self.skin_for(m.inverse_bind)})
+        self.scene_nodes.append(len(self.nodes) - 1)
+
+    def add_animation(self, name: str, mo: Motion) -> None:
+        """A clip: translation channels where they move off the rest offset (and on roots), rotations
+        for every joint (sign-continuous, so linear interpolation takes the short way)."""
+        sk, J, b = self.sk, self.J, self.b
         if mo.num_joints != J:
             raise AnymoleError(f"motion {name!r} has {mo.num_joints} joints but the character has {J}")
+        size = sk.size()
         tin = b.accessor(_key_times(name, mo), "SCALAR", minmax=True)
         samplers, channels = [], []
         rot = q_continuity(q_normalize(np.asarray(mo.rotations, np.float64)))
@@ -972,25 +1009,52 @@ def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tupl
             samplers.append({"input": tin, "interpolation": "LINEAR",
                              "output": b.accessor(q_normalize(q).astype(np.float32), "VEC4")})
             channels.append({"sampler": len(samplers) - 1, "target": {"node": j, "path": "rotation"}})
-        animations.append({"name": name, "samplers": samplers, "channels": channels, "extras": {"fps": mo.fps}})
+        self.animations.append({"name": name, "samplers": samplers, "channels": channels, "extras": {"fps": mo.fps}})
 
-    doc: dict[str, Any] = {
-        "asset": {"version": "2.0", "generator": "anymole-nodes"},
-        "scene": 0,
-        "scenes": [{"name": character.name or "scene", "nodes": scene_nodes}],
-        "nodes": nodes,
-    }
-    for key, val in (("meshes", meshes), ("skins", skins), ("animations", animations), ("materials", materials),
-                     ("textures", textures), ("images", images), ("accessors", b.accessors),
-                     ("bufferViews", b.views)):
-        if val:
-            doc[key] = val
-    if textures:
-        doc["samplers"] = [{"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497}]
-    data = bytes(b.data) + b"\x00" * ((4 - len(b.data) % 4) % 4)
-    if data:
-        doc["buffers"] = [{"byteLength": len(data)}]
-    return doc, data
+    def document(self) -> tuple[dict, bytes]:
+        """(the glTF JSON document, the binary buffer padded to 4 bytes)."""
+        b = self.b
+        doc: dict[str, Any] = {
+            "asset": {"version": "2.0", "generator": "anymole-nodes"},
+            "scene": 0,
+            "scenes": [{"name": self.character.name or "scene", "nodes": self.scene_nodes}],
+            "nodes": self.nodes,
+        }
+        for key, val in (("meshes", self.meshes), ("skins", self.skins), ("animations", self.animations),
+                         ("materials", self.materials), ("textures", self.textures), ("images", self.images),
+                         ("accessors", b.accessors), ("bufferViews", b.views)):
+            if val:
+                doc[key] = val
+        if self.textures:
+            doc["samplers"] = [{"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497}]
+        data = bytes(b.data) + b"\x00" * ((4 - len(b.data) % 4) % 4)
+        if data:
+            doc["buffers"] = [{"byteLength": len(data)}]
+        return doc, data
+
+
+def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tuple[dict, bytes]:
+    try:
+        _check_storable(character, motions)
+    except FormatError as e:
+        raise AnymoleError(e.problem) from None
+    w = _GltfWriter(character)
+    for mi, m in enumerate(character.meshes):
+        w.add_mesh(mi, m)
+    if not w.skins and not character.objects:  # a bare skeleton still exports a skin so readers find the rig
+        w.skin_for(np.linalg.inv(_rest_globals(character.skeleton)))
+    for name, mo in motions:
+        w.add_animation(name, mo)
+    return w.document()
+
+
+def _document(path: str | os.PathLike, character: Character, motion: Optional[Motion], clip_name: str,
+              keep_clips: bool) -> tuple[dict, bytes]:
+    """_build_gltf's document and buffer, its problems reported against `path`."""
+    try:
+        return _build_gltf(character, _motions_to_write(character, motion, clip_name, keep_clips))
+    except AnymoleError as e:
+        raise FormatError(path, str(e)) from None
 
 
 def _motions_to_write(character: Character, motion: Optional[Motion], clip_name: str, keep_clips: bool):
@@ -1014,10 +1078,7 @@ def glb_bytes(path: str | os.PathLike, character: Character, motion: Optional[Mo
 
     keep_clips also stores the character's own clips under their names. `path` names the file in messages.
     """
-    try:
-        doc, data = _build_gltf(character, _motions_to_write(character, motion, clip_name, keep_clips))
-    except AnymoleError as e:
-        raise FormatError(path, str(e)) from None
+    doc, data = _document(path, character, motion, clip_name, keep_clips)
     js = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode("utf-8")
     js += b" " * ((4 - len(js) % 4) % 4)
     chunks = struct.pack("<II", len(js), _CHUNK_JSON) + js
@@ -1029,10 +1090,7 @@ def glb_bytes(path: str | os.PathLike, character: Character, motion: Optional[Mo
 def gltf_bytes(path: str | os.PathLike, character: Character, motion: Optional[Motion] = None,
                clip_name: str = "anymole", keep_clips: bool = False) -> bytes:
     """Same content as glb_bytes, as one .gltf JSON text with an embedded base64 buffer."""
-    try:
-        doc, data = _build_gltf(character, _motions_to_write(character, motion, clip_name, keep_clips))
-    except AnymoleError as e:
-        raise FormatError(path, str(e)) from None
+    doc, data = _document(path, character, motion, clip_name, keep_clips)
     if data:
         doc["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(data).decode("ascii")
     return json.dumps(doc, indent=1, allow_nan=False).encode("utf-8")
