@@ -297,6 +297,48 @@ def _prepared(skeleton: Skeleton, motion: Motion, n: int, continuity: bool) -> t
     return np.asarray(m.rotations), glq, pos
 
 
+def _check_conventions(hemisphere: str, quat_space: str, npss_sequences: str) -> None:
+    if hemisphere not in HEMISPHERE_POLICIES:
+        raise AnymoleError(f"unknown hemisphere policy {hemisphere!r}; choose one of {', '.join(HEMISPHERE_POLICIES)}")
+    if quat_space not in QUAT_SPACES:
+        raise AnymoleError(f"quat_space must be 'global' or 'local', got {quat_space!r}")
+    if npss_sequences not in ("gaps", "all"):
+        raise AnymoleError(f"npss_sequences must be 'gaps' or 'all', got {npss_sequences!r}")
+
+
+def _l2p_stats(gt_known_pos: np.ndarray, l2p_mean: Optional[np.ndarray], l2p_std: Optional[np.ndarray],
+               floor: float) -> tuple[np.ndarray, np.ndarray, str, int]:
+    """(mean, std, where they came from, how many std coordinates were raised to `floor`): the given
+    stats, else those of the ground truth's known frames with tiny stds floored (a constant
+    coordinate would otherwise divide by zero); a given mean or std replaces its computed one."""
+    if l2p_mean is not None and l2p_std is not None:
+        return np.asarray(l2p_mean, np.float64), np.asarray(l2p_std, np.float64), "given", 0
+    mean, std = position_stats(gt_known_pos)
+    floored = int((std < floor).sum())
+    std = np.maximum(std, floor)
+    if l2p_mean is not None:
+        mean = np.asarray(l2p_mean, np.float64)
+    if l2p_std is not None:
+        std = np.asarray(l2p_std, np.float64)
+        floored = 0
+    return mean, std, "task known frames (context + keyframes) of the ground truth", floored
+
+
+def _per_joint_scores(task, pq: np.ndarray, gq: np.ndarray, pr_pos: np.ndarray, gt_pos: np.ndarray,
+                      hemisphere: str, H: list[int], h: float) -> dict:
+    """The per-joint family on the generated frames (the hemisphere policy anchored at the last
+    context frame)."""
+    gen = task.generated_frames
+    start = task.n_context - 1
+    pq_s, gq_s = apply_hemisphere(pq[start:], gq[start:], hemisphere)
+    sel = gen - start
+    pq_s, gq_s = pq_s[sel], gq_s[sel]
+    return {"l2q_joint": l2q_joint(pq_s, gq_s), "hl2q_joint": l2q_joint(pq_s, gq_s, H),
+            "l2q_joint_mse": l2q_joint_mse(pq_s, gq_s), "hl2q_joint_mse": l2q_joint_mse(pq_s, gq_s, H),
+            "l2p_joint": l2p_joint(pr_pos[gen], gt_pos[gen]),
+            "l2p_joint_height": l2p_joint(pr_pos[gen], gt_pos[gen], scale=h)}
+
+
 def evaluate_motion(
     task,
     pred_motion: Motion,
@@ -326,63 +368,28 @@ def evaluate_motion(
       quaternions, and the HL2Q depth cut. time_continuity anchors each sequence at the last context frame.
     - height: the L2P_joint normaliser (default: `character_height`).
     """
-    if hemisphere not in HEMISPHERE_POLICIES:
-        raise AnymoleError(f"unknown hemisphere policy {hemisphere!r}; choose one of {', '.join(HEMISPHERE_POLICIES)}")
-    if quat_space not in QUAT_SPACES:
-        raise AnymoleError(f"quat_space must be 'global' or 'local', got {quat_space!r}")
-    if npss_sequences not in ("gaps", "all"):
-        raise AnymoleError(f"npss_sequences must be 'gaps' or 'all', got {npss_sequences!r}")
+    _check_conventions(hemisphere, quat_space, npss_sequences)
     _check_pred(task, pred_motion)
     sk = task.character.skeleton
     n = task.num_frames
     gen = task.generated_frames
     gl_loc, gt_glq, gt_pos = _prepared(sk, task.motion, n, sign_continuity)
     pr_loc, pr_glq, pr_pos = _prepared(sk, pred_motion, n, sign_continuity)
+    h, h_src = character_height(task.character, up_axis) if height is None else (float(height), "given")
 
     # LaFAN1 family.
-    out: dict = {}
-    out["lafan1_l2q"] = l2q_lafan(pr_glq[gen], gt_glq[gen])
-    if height is None:
-        h, h_src = character_height(task.character, up_axis)
-    else:
-        h, h_src = float(height), "given"
-    floored = 0
-    if l2p_mean is None or l2p_std is None:
-        mean, std = position_stats(gt_pos[task.known_frames])
-        stats_src = "task known frames (context + keyframes) of the ground truth"
-        floor = std_floor_ratio * h
-        floored = int((std < floor).sum())
-        std = np.maximum(std, floor)
-        if l2p_mean is not None:
-            mean = np.asarray(l2p_mean, np.float64)
-        if l2p_std is not None:
-            std = np.asarray(l2p_std, np.float64)
-            floored = 0
-    else:
-        mean, std = np.asarray(l2p_mean, np.float64), np.asarray(l2p_std, np.float64)
-        stats_src = "given"
+    out: dict = {"lafan1_l2q": l2q_lafan(pr_glq[gen], gt_glq[gen])}
+    mean, std, stats_src, floored = _l2p_stats(gt_pos[task.known_frames], l2p_mean, l2p_std, std_floor_ratio * h)
     out["lafan1_l2p"] = l2p_lafan(pr_pos[gen], gt_pos[gen], mean, std)
-    if npss_sequences == "gaps":
-        seqs = [np.arange(a + 1, b) for a, b in task.gaps()]
-    else:
-        seqs = [gen]
+    seqs = [np.arange(a + 1, b) for a, b in task.gaps()] if npss_sequences == "gaps" else [gen]
     J = sk.num_joints
     out["lafan1_npss"] = npss([pr_glq[s].reshape(len(s), J * 4) for s in seqs],
                               [gt_glq[s].reshape(len(s), J * 4) for s in seqs])
 
     # Per-joint family.
     pq, gq = (pr_glq, gt_glq) if quat_space == "global" else (pr_loc, gl_loc)
-    start = task.n_context - 1
-    pq_s, gq_s = apply_hemisphere(pq[start:], gq[start:], hemisphere)
-    sel = gen - start
-    pq_s, gq_s = pq_s[sel], gq_s[sel]
     H = hierarchy_joints(sk.parents, hierarchy_ratio)
-    out["l2q_joint"] = l2q_joint(pq_s, gq_s)
-    out["hl2q_joint"] = l2q_joint(pq_s, gq_s, H)
-    out["l2q_joint_mse"] = l2q_joint_mse(pq_s, gq_s)
-    out["hl2q_joint_mse"] = l2q_joint_mse(pq_s, gq_s, H)
-    out["l2p_joint"] = l2p_joint(pr_pos[gen], gt_pos[gen])
-    out["l2p_joint_height"] = l2p_joint(pr_pos[gen], gt_pos[gen], scale=h)
+    out.update(_per_joint_scores(task, pq, gq, pr_pos, gt_pos, hemisphere, H, h))
     out["num_scored_frames"] = int(len(gen))
     out["conventions"] = {
         "scored_frames": [int(f) for f in gen],
