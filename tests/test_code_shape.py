@@ -1,0 +1,61 @@
+"""House rule: no function over 80 lines in anymole_core/ (a long function hides steps that want names
+and tests of their own). Lines are counted from `def` to the function's last line, decorators not
+included; nested functions count within their parent and on their own."""
+
+import ast
+from pathlib import Path
+
+CORE = Path(__file__).resolve().parents[1] / "anymole_core"
+MAX_LINES = 80
+
+# Functions still over the limit, each with why it is not split yet. Remove an entry when its
+# function is split (the test fails on entries that are no longer long, so the list only shrinks).
+ALLOWED = {
+    # issue 17.3: train_estimator is to take its settings object (EstimatorSettings) instead of 20
+    # keyword arguments; split together with that change (owned by the estimator work)
+    "estimator/train.py:train_estimator",
+    # issue 17.6: the DDIM sampler becomes a pure step function tested alone against the recorded
+    # trajectory; split there (owned by the video-stage work)
+    "video/ddim.py:ddim_sample",
+    # issue 17.6: ICAdapt moves behind the video-backbone interface; split there (video-stage work)
+    "video/icadapt.py:finetune",
+}
+
+
+def long_functions(root: Path = CORE, limit: int = MAX_LINES) -> dict[str, int]:
+    """{"relative/path.py:Qualified.name": lines} of every function longer than `limit` lines."""
+    out = {}
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root).as_posix()
+
+        def walk(node, prefix: str) -> None:
+            for ch in ast.iter_child_nodes(node):
+                if isinstance(ch, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    n = ch.end_lineno - ch.lineno + 1
+                    if n > limit:
+                        out[f"{rel}:{prefix}{ch.name}"] = n
+                    walk(ch, f"{prefix}{ch.name}.")
+                elif isinstance(ch, ast.ClassDef):
+                    walk(ch, f"{prefix}{ch.name}.")
+
+        walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path)), "")
+    return out
+
+
+def test_no_function_over_80_lines():
+    found = long_functions()
+    new = {k: v for k, v in found.items() if k not in ALLOWED}
+    assert not new, ("functions over 80 lines (split them into named steps): "
+                     + ", ".join(f"{k} ({v} lines)" for k, v in sorted(new.items())))
+
+
+def test_allow_list_only_holds_long_functions():
+    stale = sorted(ALLOWED - set(long_functions()))
+    assert not stale, f"no longer over 80 lines (or gone): remove from ALLOWED in tests/test_code_shape.py: {stale}"
+
+
+def test_counter_sees_a_long_function(tmp_path):
+    body = "\n".join(f"    x{i} = {i}" for i in range(MAX_LINES))
+    (tmp_path / "m.py").write_text(f"class A:\n    def f(self):\n    {body.replace(chr(10), chr(10) + '    ')}\n"
+                                   "def g():\n    return 1\n")
+    assert long_functions(tmp_path) == {"m.py:A.f": MAX_LINES + 1}
