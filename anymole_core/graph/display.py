@@ -124,19 +124,14 @@ class SaveImage:
         return {"ui": {"images": res}}
 
 
-class PreviewImage:
-    """Writes preview PNGs to the temp folder (out/temp headless), as ComfyUI's Preview Image."""
+class PreviewImage(SaveImage):
+    """Writes preview PNGs to the temp folder (out/temp headless), as ComfyUI's Preview Image (which
+    is its Save Image with another input list and target folder)."""
 
     @classmethod
     def INPUT_TYPES(cls):
         return {"required": {"images": ("IMAGE",)},
                 "hidden": {"prompt": "PROMPT", "extra_pnginfo": "EXTRA_PNGINFO"}}
-
-    RETURN_TYPES = ()
-    FUNCTION = "save_images"
-    OUTPUT_NODE = True
-    CATEGORY = "image"
-    DESCRIPTION = "Saves the input images to your ComfyUI output directory."
 
     def save_images(self, images, filename_prefix="ComfyUI", prompt=None, extra_pnginfo=None):
         tmp = outputs.get_temp_dir()

@@ -158,14 +158,6 @@ class RenderedFrames:
         """images as float32 [V,F,H,W,3] 0..1 (ComfyUI's IMAGE range), made once on first use."""
         return torch.from_numpy(self.images).float().div_(255.0)
 
-    @property
-    def num_views(self) -> int:
-        return int(self.images.shape[0])
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.images.shape[1])
-
     def __getitem__(self, key: str):
         """The old dict access (out["images_f"]); temporary, for callers not yet moved to attributes."""
         if key not in _RENDERED_KEYS:
