@@ -1,4 +1,4 @@
-"""In-betweening metrics, exactly as ../shared/docs/metrics.md defines them (two families, never mixed).
+"""In-betweening metrics, exactly as docs/metrics.md defines them (two families, never mixed).
 
 LaFAN1 family (parity with Harvey et al. 2020's benchmark code):
   L2Q  = mean over scored frames of || g_hat - g ||_2, one norm over all J*4 global quaternion numbers;

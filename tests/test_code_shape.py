@@ -1,8 +1,11 @@
-"""House rule: no function over 80 lines in anymole_core/ (a long function hides steps that want names
-and tests of their own). Lines are counted from `def` to the function's last line, decorators not
-included; nested functions count within their parent and on their own."""
+"""House rules on the code's shape.
+
+No function over 80 lines in anymole_core/ (a long function hides steps that want names and tests
+of their own); lines are counted from `def` to the function's last line, decorators not included,
+and nested functions count within their parent and on their own. References into docs/ resolve."""
 
 import ast
+import re
 from pathlib import Path
 
 CORE = Path(__file__).resolve().parents[1] / "anymole_core"
@@ -59,3 +62,32 @@ def test_counter_sees_a_long_function(tmp_path):
     (tmp_path / "m.py").write_text(f"class A:\n    def f(self):\n    {body.replace(chr(10), chr(10) + '    ')}\n"
                                    "def g():\n    return 1\n")
     assert long_functions(tmp_path) == {"m.py:A.f": MAX_LINES + 1}
+
+
+REPO = CORE.parent
+DOC_REF = re.compile(r"docs/([A-Za-z0-9_.-]+\.md)(?:#([A-Za-z0-9_-]+))?")
+
+
+def _anchors(md: str) -> set[str]:
+    """Explicit <a id="..."> anchors and GitHub-style heading slugs of a Markdown page."""
+    ids = set(re.findall(r'<a id="([^"]+)"></a>', md))
+    for line in md.splitlines():
+        if line.startswith("#"):
+            title = line.lstrip("#").strip().lower()
+            ids.add(re.sub(r"\s", "-", re.sub(r"[^\w\s-]", "", title)))
+    return ids
+
+
+def test_references_into_docs_resolve():
+    """Code and tests cite docs/<page>.md#<anchor>; every cited page and anchor must exist."""
+    sources = [p for d in ("anymole_core", "nodes", "tests", "benchmarks", "scripts") for p in (REPO / d).rglob("*.py")]
+    sources += [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+    missing = []
+    for src in sources:
+        for m in DOC_REF.finditer(src.read_text(encoding="utf-8")):
+            page = REPO / "docs" / m.group(1)
+            if not page.is_file():
+                missing.append(f"{src.relative_to(REPO)}: docs/{m.group(1)}")
+            elif m.group(2) and m.group(2) not in _anchors(page.read_text(encoding="utf-8")):
+                missing.append(f"{src.relative_to(REPO)}: docs/{m.group(1)}#{m.group(2)}")
+    assert not missing, "references to missing docs pages or anchors: " + "; ".join(missing)

@@ -125,8 +125,8 @@ def bone_mesh(skeleton: Skeleton, radius_scale: float = 0.14, segments: int = 10
     """A SkinnedMesh of ellipsoids along the skeleton's bones at the rest pose (rigid skinning).
 
     radius_scale: bone radius as a fraction of its length, clamped to min_radius..4% of the skeleton
-    size. min_radius 1.5% (was 0.5%) keeps a long chain of short bones (a snake: 23 bones, ~0.6%
-    each) a few pixels thick at CPU render sizes instead of a 1-px line the estimator cannot see.
+    size. A min_radius of 1.5 % keeps a long chain of short bones (a snake: 23 bones of ~0.6 % each)
+    a few pixels thick at CPU render sizes instead of a 1-px line the estimator cannot see.
     """
     from ..rig.fk import global_transforms, motion_fk
     import torch

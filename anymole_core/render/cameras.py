@@ -32,7 +32,7 @@ MAX_SIZE = 4096
 
 #: view presets: name -> ((view name, azimuth degrees), ...)
 VIEW_PRESETS: dict[str, tuple[tuple[str, float], ...]] = {
-    # the paper: front, left, right, back
+    # the paper: front, left, right, back (docs/method.md#render)
     "paper": (("front", 0.0), ("left", 90.0), ("right", -90.0), ("back", 180.0)),
     # the authors' research code: front, front +-5 deg, back at front - 179 deg
     "research": (("front", 0.0), ("front+5", 5.0), ("front-5", -5.0), ("back", -179.0)),

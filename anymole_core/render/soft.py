@@ -17,10 +17,9 @@ torch), not Gaussians on the surface and no longer a SoftRas-style sum over all 
   diffuse and specular terms are computed per vertex and interpolated (Gouraud; per-pixel shading
   is an option); base colour, vertex colours and UV textures as pyrender uses them (trilinear
   mipmaps with repeat wrap; the mip level from each triangle's texels per pixel).
-- Cost grows with covered pixels plus the outline band, not with pixels x triangles: Fox (576
-  triangles) forward+backward ~12 ms per 128x128 frame, ~55 ms at 320x512, on a shared 2-core CPU
-  (benchmarks/bench_render.py). With 2+ torch threads on a LOADED machine run with
-  OMP_WAIT_POLICY=PASSIVE: OpenMP's default spinning made every op 5-20x slower there.
+- Cost grows with covered pixels plus the outline band, not with pixels x triangles (timings:
+  benchmarks/bench_render.py, docs/EXPERIMENTS.md#soft-renderer-cost). Several torch threads on a
+  loaded machine need OMP_WAIT_POLICY=PASSIVE (the package sets it before torch loads).
   torch.set_flush_denormal(True) is set (sigmoid tails).
 Gradients reach vertices (hence root position and joint rotations through linear blend skinning)
 through coverage, barycentric interpolation and shading.
@@ -111,8 +110,8 @@ class SoftSettings:
     blends over a surface only when nearer than it by gamma x the depth range of the drawn
     vertices; max_pairs: limit on enumerated (pixel, triangle or edge) candidates per call (memory
     guard); per_pixel_shading: evaluate the lighting per pixel from interpolated normals (as
-    pyrender does) instead of per vertex (Gouraud: ~30 % faster at 320x512; colours within ~0.01
-    of per-pixel on the shared characters, more on very coarse meshes)."""
+    pyrender does) instead of per vertex (Gouraud: faster, and close to per-pixel except on very
+    coarse meshes; docs/EXPERIMENTS.md#soft-renderer-cost)."""
 
     sigma_px: float = 0.5
     radius: float = 5.0
