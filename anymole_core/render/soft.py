@@ -549,8 +549,9 @@ class SoftRenderer:
     """
 
     def __init__(self, character: Character, cameras: Sequence[Camera], *, centre: Optional[np.ndarray] = None,
-                 lighting: Lighting = Lighting(), floor: Optional[Floor] = None, settings: SoftSettings = SoftSettings(),
-                 dtype: torch.dtype = torch.float32, device: Device = None, shade: bool = True):
+                 lighting: Lighting = Lighting(), floor: Optional[Floor] = None,
+                 settings: SoftSettings = SoftSettings(), dtype: torch.dtype = torch.float32, device: Device = None,
+                 shade: bool = True):
         torch.set_flush_denormal(True)
         self.character = character
         self.cameras = list(cameras)
