@@ -1,5 +1,6 @@
 """pyrender offscreen rendering (EGL / OSMesa): images, masks, threads, bad input."""
 
+import dataclasses
 import threading
 
 import numpy as np
@@ -8,7 +9,7 @@ import torch
 
 from anymole_core.errors import AnymoleError
 from anymole_core.render import gl
-from anymole_core.render.cameras import Camera, auto_frame
+from anymole_core.render.cameras import Camera, auto_frame, project_joints
 from anymole_core.render.renderset import motion_points, render_motion_frames
 from anymole_core.rig.skeleton import Character, Skeleton, SkinnedMesh
 
@@ -41,6 +42,23 @@ def test_render_images_masks_and_joints():
     inside = [mask[v, f, int(jp[v, f, j, 1]), int(jp[v, f, j, 0])] for v in range(2) for f in range(2) for j in range(3)
               if 0 <= jp[v, f, j, 0] < 56 and 0 <= jp[v, f, j, 1] < 40]
     assert len(inside) >= 10 and np.mean(inside) > 0.8
+
+
+def test_rendered_frames_is_typed_and_frozen():
+    ch, m, cams = _setup(size=(24, 32))
+    out = gl.render_frames(ch, m, [1], cams, floor=True)
+    assert isinstance(out.cameras, tuple) and all(isinstance(c, Camera) for c in out.cameras)
+    assert out.background.shape == (2, 24, 32, 3) and 0.0 <= out.background.min() and out.background.max() <= 1.0
+    assert out.images_f is out.images_f  # made once
+    assert torch.equal(out.images_f, torch.from_numpy(out.images).float() / 255.0)
+    xy, d = project_joints(out.cameras, out.joints)
+    assert torch.equal(out.joints_px, xy) and torch.equal(out.joints_ndc_depth, d)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        out.floor = None
+    with pytest.warns(DeprecationWarning, match=r"\.masks"):
+        assert out["masks"] is out.masks  # the old dict access, kept for callers not yet moved
+    with pytest.raises(KeyError):
+        out["nope"]
 
 
 def test_floor_and_point_landing_where_projected():
