@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -25,12 +25,14 @@ import torch
 from ..errors import AnymoleError
 
 Tensor = torch.Tensor
+#: where tensors go (None: torch's default device)
+Device = Optional[Union[torch.device, str]]
 
 MAX_SIZE = 4096
 
 #: view presets: name -> ((view name, azimuth degrees), ...)
 VIEW_PRESETS: dict[str, tuple[tuple[str, float], ...]] = {
-    # the paper: front, left, right, back
+    # the paper: front, left, right, back (docs/method.md#render)
     "paper": (("front", 0.0), ("left", 90.0), ("right", -90.0), ("back", 180.0)),
     # the authors' research code: front, front +-5 deg, back at front - 179 deg
     "research": (("front", 0.0), ("front+5", 5.0), ("front-5", -5.0), ("back", -179.0)),
@@ -137,7 +139,7 @@ class Camera:
         fy = 0.5 * self.height / math.tan(math.radians(self.fov_y) / 2.0)
         return fy, fy, 0.5 * self.width, 0.5 * self.height
 
-    def matrices(self, dtype=torch.float32, device=None) -> tuple[Tensor, Tensor]:
+    def matrices(self, dtype: torch.dtype = torch.float32, device: Device = None) -> tuple[Tensor, Tensor]:
         """(world_to_camera, projection) as torch tensors."""
         return (torch.tensor(self.world_to_camera, dtype=dtype, device=device),
                 torch.as_tensor(self.projection_matrix(), dtype=dtype, device=device))
@@ -189,7 +191,8 @@ def project_points(points: Tensor, world_to_camera: Tensor, projection: Tensor, 
     return torch.stack([x, y], -1), ndc[..., 2]
 
 
-def camera_stack(cameras: Sequence[Camera], dtype=torch.float32, device=None) -> tuple[Tensor, Tensor]:
+def camera_stack(cameras: Sequence[Camera], dtype: torch.dtype = torch.float32,
+                 device: Device = None) -> tuple[Tensor, Tensor]:
     """(world_to_camera [V,4,4], projection [V,4,4]) for a list of same-size cameras."""
     if not cameras:
         raise AnymoleError("no cameras given")
@@ -199,6 +202,15 @@ def camera_stack(cameras: Sequence[Camera], dtype=torch.float32, device=None) ->
     w2c = torch.stack([torch.tensor(c.world_to_camera, dtype=dtype, device=device) for c in cameras])
     proj = torch.stack([torch.as_tensor(c.projection_matrix(), dtype=dtype, device=device) for c in cameras])
     return w2c, proj
+
+
+def project_joints(cameras: Sequence[Camera], joints_world) -> tuple[Tensor, Tensor]:
+    """Joint world positions [F,J,3] -> (pixels [V,F,J,2], NDC depth [V,F,J]) for every camera (float32,
+    projected in float64)."""
+    j = torch.as_tensor(np.asarray(joints_world), dtype=torch.float64)
+    w2c, proj = camera_stack(list(cameras), torch.float64)
+    xy, d = project_points(j[None], w2c[:, None], proj[:, None], cameras[0].width, cameras[0].height)
+    return xy.float(), d.float()
 
 
 # --- views and framing -----------------------------------------------------------------------------

@@ -17,195 +17,36 @@ torch), not Gaussians on the surface and no longer a SoftRas-style sum over all 
   diffuse and specular terms are computed per vertex and interpolated (Gouraud; per-pixel shading
   is an option); base colour, vertex colours and UV textures as pyrender uses them (trilinear
   mipmaps with repeat wrap; the mip level from each triangle's texels per pixel).
-- Cost grows with covered pixels plus the outline band, not with pixels x triangles: Fox (576
-  triangles) forward+backward ~12 ms per 128x128 frame, ~55 ms at 320x512, on a shared 2-core CPU
-  (benchmarks/bench_render.py). With 2+ torch threads on a LOADED machine run with
-  OMP_WAIT_POLICY=PASSIVE: OpenMP's default spinning made every op 5-20x slower there.
+- Cost grows with covered pixels plus the outline band, not with pixels x triangles (timings:
+  benchmarks/bench_render.py, docs/EXPERIMENTS.md#soft-renderer-cost). Several torch threads on a
+  loaded machine need OMP_WAIT_POLICY=PASSIVE (the package sets it before torch loads).
   torch.set_flush_denormal(True) is set (sigmoid tails).
 Gradients reach vertices (hence root position and joint rotations through linear blend skinning)
 through coverage, barycentric interpolation and shading.
 
-This module also holds what both renderers share: the surfaces to draw (meshes or the bone mesh),
-batched skinning, vertex normals, the headlight and the checkerboard floor.
+The scene it draws (surfaces, skinning, vertex normals, headlight, floor) is render/scene.py's, the
+same as the GL renderer's.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np
 import torch
 
 from ..errors import AnymoleError
-from ..rig.fk import forward_kinematics, global_transforms, linear_blend_skinning, skinning_weights_dense
-from ..rig.skeleton import Character, Motion, SkinnedMesh
-from .cameras import Camera, camera_stack, project_points
+from ..rig.skeleton import Character
+from .cameras import Camera, Device, camera_stack, project_points
+from .scene import Floor, Lighting, skin_surfaces, surfaces_for, vertex_normals
 
 Tensor = torch.Tensor
 BG_WHITE = (1.0, 1.0, 1.0)
 
 
-# --- scene shared by both renderers ---------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Lighting:
-    """One point light riding with each camera (a headlight, raised and to the right) plus ambient.
-
-    offset: light position relative to the eye in camera (right, up, back) axes, in units of the
-    eye-to-centre distance. strength: the light's radiance at the scene centre (intensity scaled by
-    the squared distance so the image brightness does not depend on the character's size).
-    """
-
-    ambient: float = 0.35
-    strength: float = 3.0
-    offset: tuple[float, float, float] = (0.35, 0.6, 0.0)
-
-    def light_for(self, camera: Camera, centre: np.ndarray) -> tuple[np.ndarray, float]:
-        """(light position [3], pyrender intensity) for this camera."""
-        eye = camera.eye
-        d = float(np.linalg.norm(eye - centre))
-        rot = camera.world_to_camera[:3, :3]
-        pos = eye + d * (rot.T @ np.asarray(self.offset, np.float64))
-        return pos, float(self.strength * np.sum((pos - centre) ** 2))
-
-
-@dataclass(frozen=True)
-class Floor:
-    """A checkerboard of n x n squares (side `square`) at height y, centred at (cx, cz), y up.
-    Colours are linear base colours (pyrender's baseColorFactor)."""
-
-    y: float
-    cx: float
-    cz: float
-    square: float
-    n: int = 24
-    light: tuple[float, float, float] = (0.85, 0.85, 0.85)
-    dark: tuple[float, float, float] = (0.45, 0.45, 0.45)
-
-    @classmethod
-    def under(cls, points, squares_across_character: float = 8.0, n: int = 32) -> "Floor":
-        """A floor at the lowest point of `points` [...,3], squares sized to the character."""
-        p = np.asarray(points, np.float64).reshape(-1, 3)
-        lo, hi = p.min(0), p.max(0)
-        size = float(max(np.ptp(p, axis=0).max(), 1e-6))
-        ext = float(max(hi[0] - lo[0], hi[2] - lo[2], 0.25 * size))
-        square = ext / squares_across_character
-        return cls(y=float(lo[1]) - 1e-3 * size, cx=float(0.5 * (lo[0] + hi[0])), cz=float(0.5 * (lo[2] + hi[2])),
-                   square=square, n=int(n))
-
-    @property
-    def half_extent(self) -> float:
-        return 0.5 * self.n * self.square
-
-    def quads(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(vertices, faces) of the light squares and of the dark squares (faces wound towards +y)."""
-        out = []
-        for parity in (0, 1):
-            vs, fs = [], []
-            for i in range(self.n):
-                for k in range(self.n):
-                    if (i + k) % 2 != parity:
-                        continue
-                    x0 = self.cx - self.half_extent + i * self.square
-                    z0 = self.cz - self.half_extent + k * self.square
-                    b = len(vs)
-                    vs += [[x0, self.y, z0], [x0, self.y, z0 + self.square], [x0 + self.square, self.y, z0 + self.square],
-                           [x0 + self.square, self.y, z0]]
-                    fs += [[b, b + 1, b + 2], [b, b + 2, b + 3]]
-            out += [np.asarray(vs, np.float64).reshape(-1, 3), np.asarray(fs, np.int64).reshape(-1, 3)]
-        return out[0], out[1], out[2], out[3]
-
-
-def character_meshes(character: Character) -> tuple[SkinnedMesh, ...]:
-    """The meshes to draw: the character's skinned meshes, or the generated bone mesh for a bare rig."""
-    meshes = tuple(m for m in character.meshes if m.num_faces > 0)
-    if meshes:
-        return meshes
-    if character.skeleton.num_joints == 0:
-        raise AnymoleError(f"character {character.name or character.source!r} has no mesh and no bones: nothing to render")
-    try:
-        from ..formats import bone_mesh  # noqa: WPS433 (written by the formats module)
-    except ImportError:
-        raise AnymoleError("this character has no mesh and the bone-mesh generator "
-                           "(anymole_core.formats.bone_mesh) is not available") from None
-    m = bone_mesh(character.skeleton)
-    if isinstance(m, SkinnedMesh):
-        return (m,)
-    return tuple(m)
-
-
-@dataclass(frozen=True, eq=False)
-class Surface:
-    """Torch-ready static data of one skinned mesh (built once, reused for every frame)."""
-
-    vertices: Tensor            # [N,3] bind pose
-    faces: Tensor               # [Fc,3] long
-    weights: Tensor             # [N,J] dense skinning weights
-    inverse_bind: Tensor        # [J,4,4]
-    base_color: Tensor          # [3] linear
-    vertex_colors: Optional[Tensor]  # [N,3] multipliers or None
-    uvs: Optional[Tensor]       # [N,2] glTF convention (v down from the image's top) or None
-    texture: Optional[Tensor]   # [1,3,h,w] sRGB 0..1 or None
-    mesh: SkinnedMesh = field(repr=False, default=None)
-
-
-def surfaces_for(character: Character, dtype=torch.float32, device=None) -> list[Surface]:
-    out = []
-    J = character.skeleton.num_joints
-    for m in character_meshes(character):
-        vc = None
-        if m.vertex_colors is not None:
-            vc = torch.as_tensor(np.asarray(m.vertex_colors, np.float64)[:, :3], dtype=dtype, device=device)
-        tex = uvs = None
-        if m.texture is not None and m.uvs is not None:
-            t = np.asarray(m.texture)
-            t = t.astype(np.float64) / 255.0 if np.issubdtype(t.dtype, np.integer) else t.astype(np.float64)
-            if t.ndim == 2:
-                t = np.repeat(t[..., None], 3, -1)
-            tex = torch.as_tensor(t[..., :3], dtype=dtype, device=device).permute(2, 0, 1)[None].contiguous()
-            uvs = torch.as_tensor(np.asarray(m.uvs, np.float64), dtype=dtype, device=device)
-        out.append(Surface(
-            vertices=torch.as_tensor(np.array(m.vertices), dtype=dtype, device=device),
-            faces=torch.tensor(m.faces, dtype=torch.long, device=device),
-            weights=skinning_weights_dense(m, J, dtype=dtype, device=device),
-            inverse_bind=torch.tensor(m.inverse_bind, dtype=dtype, device=device),
-            base_color=torch.as_tensor(m.base_color[:3], dtype=dtype, device=device),
-            vertex_colors=vc, uvs=uvs, texture=tex, mesh=m))
-    return out
-
-
-def skin_surfaces(character: Character, surfaces: Sequence[Surface], rotations: Tensor, translations: Tensor
-                  ) -> tuple[list[Tensor], Tensor]:
-    """Skinned vertices per surface [F,N,3] and joint positions [F,J,3] for poses [F,J,4] / [F,J,3]."""
-    sk = character.skeleton
-    scales = torch.tensor(sk.rest_scales, dtype=rotations.dtype, device=rotations.device)
-    fk = forward_kinematics(sk.parents, rotations, translations, scales)
-    g = global_transforms(fk)
-    return [linear_blend_skinning(s.vertices, s.weights, g, s.inverse_bind) for s in surfaces], fk.positions
-
-
-def motion_tensors(motion: Motion, frames: Sequence[int], dtype=torch.float32, device=None) -> tuple[Tensor, Tensor]:
-    idx = np.asarray(frames, np.int64)
-    if idx.size and (idx.min() < 0 or idx.max() >= motion.num_frames):
-        raise AnymoleError(f"frame index out of range 0..{motion.num_frames - 1}: {idx.min()}..{idx.max()}")
-    return (torch.as_tensor(motion.rotations[idx], dtype=dtype, device=device),
-            torch.as_tensor(motion.translations[idx], dtype=dtype, device=device))
-
-
-def vertex_normals(verts: Tensor, faces: Tensor) -> Tensor:
-    """Area-weighted vertex normals [...,N,3] (unit; zero-area neighbourhoods give +y)."""
-    a, b, c = verts[..., faces[:, 0], :], verts[..., faces[:, 1], :], verts[..., faces[:, 2], :]
-    fn = torch.linalg.cross(b - a, c - a, dim=-1)
-    n = torch.zeros_like(verts)
-    for k in range(3):
-        n = n.index_add(-2, faces[:, k], fn)
-    norm = n.norm(dim=-1, keepdim=True)
-    up = torch.zeros_like(n)
-    up[..., 1] = 1.0
-    return torch.where(norm > 1e-20, n / norm.clamp_min(1e-20), up)
-
+# --- shading: pyrender's mesh.frag in torch ---------------------------------------------------
 
 def srgb_to_linear(c: Tensor) -> Tensor:
     """pyrender's exact sRGB decode of base colour textures."""
@@ -269,8 +110,8 @@ class SoftSettings:
     blends over a surface only when nearer than it by gamma x the depth range of the drawn
     vertices; max_pairs: limit on enumerated (pixel, triangle or edge) candidates per call (memory
     guard); per_pixel_shading: evaluate the lighting per pixel from interpolated normals (as
-    pyrender does) instead of per vertex (Gouraud: ~30 % faster at 320x512; colours within ~0.01
-    of per-pixel on the shared characters, more on very coarse meshes)."""
+    pyrender does) instead of per vertex (Gouraud: faster, and close to per-pixel except on very
+    coarse meshes; docs/EXPERIMENTS.md#soft-renderer-cost)."""
 
     sigma_px: float = 0.5
     radius: float = 5.0
@@ -439,6 +280,90 @@ def segment_distance(px: Tensor, py: Tensor, ax: Tensor, ay: Tensor, bx: Tensor,
     return (ex * ex + ey * ey + 1e-12).sqrt()
 
 
+_NO_KEY = torch.iinfo(torch.int64).max     # an empty slot of the scatter-min key buffers
+
+
+def _zbuffer(txy: Tensor, drawn: Tensor, table: Tensor, height: int, width: int,
+             settings: SoftSettings) -> tuple[Tensor, Tensor]:
+    """(front [B*H*W] nearest drawn triangle at each pixel centre i + 0.5 or -1, its view depth or inf):
+    one scatter-min of (depth bits, triangle) keys over the pixels of each triangle's box."""
+    B, Fc = txy.shape[0], txy.shape[1]
+    dev, dt = txy.device, txy.dtype
+    HW = height * width
+    npx = B * HW
+    lo, hi = txy.min(2).values, txy.max(2).values
+    x0 = torch.ceil(lo[..., 0] - 0.5).clamp_min(0).long()
+    y0 = torch.ceil(lo[..., 1] - 0.5).clamp_min(0).long()
+    x1 = torch.floor(hi[..., 0] - 0.5).clamp_max(width - 1).long()
+    y1 = torch.floor(hi[..., 1] - 0.5).clamp_max(height - 1).long()
+    ids = torch.nonzero((drawn & (x1 >= x0) & (y1 >= y0)).reshape(-1))[:, 0]
+    x0, y0, x1, y1 = (v.reshape(-1).index_select(0, ids) for v in (x0, y0, x1, y1))
+    _check_pairs((x1 - x0 + 1) * (y1 - y0 + 1), settings)
+    zbuf = torch.full((npx + 1,), _NO_KEY, dtype=torch.int64, device=dev)    # slot npx: discarded
+    for item, px, py in _box_pixels(x0, y0, x1, y1):
+        bf = ids.index_select(0, item)
+        t = table.index_select(1, bf)
+        fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
+        inside = torch.minimum(torch.minimum(_planes(t, fx, fy, (0, 3, 6)), _planes(t, fx, fy, (1, 4, 7))),
+                               _planes(t, fx, fy, (2, 5, 8))) >= 0
+        izp = _planes(t, fx, fy, (9, 10, 11))
+        b_ = torch.div(bf, Fc, rounding_mode="floor")
+        pix = torch.where(inside, b_ * HW + py * width + px, npx)
+        zbits = (1.0 / izp.clamp_min(1e-30)).to(torch.float32).view(torch.int32).to(torch.int64)
+        zbuf.scatter_reduce_(0, pix, (zbits << 32) | (bf - b_ * Fc), reduce="amin")
+    zbuf = zbuf[:npx]
+    covered = zbuf != _NO_KEY
+    front = torch.where(covered, zbuf & 0xFFFFFFFF, -1)
+    front_depth = torch.where(covered, (zbuf >> 32).to(torch.int32).view(torch.float32).to(dt), torch.inf)
+    return front, front_depth
+
+
+def _band_pairs(txy: Tensor, area: Tensor, use: Tensor, r: float, height: int, width: int,
+                settings: SoftSettings) -> tuple[Tensor, Tensor, Tensor]:
+    """The (silhouette edge, pixel) pairs within r pixels: (eid [E] = (b*Fc + f)*3 + k of the used
+    edges, etab [7,E] per edge (end a, direction d, 1/|d|^2, outward unit normal), kept [5,P] rows
+    (edge item, px, py, distance * 2^20, segment parameter * 2^20))."""
+    dev, dt = txy.device, txy.dtype
+    p0 = txy
+    p1 = txy[:, :, [1, 2, 0]]                            # edges ab, bc, ca
+    x0 = torch.floor(torch.minimum(p0[..., 0], p1[..., 0]) - r - 0.5).add(1).clamp_min(0).long()
+    y0 = torch.floor(torch.minimum(p0[..., 1], p1[..., 1]) - r - 0.5).add(1).clamp_min(0).long()
+    x1 = torch.floor(torch.maximum(p0[..., 0], p1[..., 0]) + r - 0.5).clamp_max(width - 1).long()
+    y1 = torch.floor(torch.maximum(p0[..., 1], p1[..., 1]) + r - 0.5).clamp_max(height - 1).long()
+    use = use & (x1 >= x0) & (y1 >= y0)
+    eid = torch.nonzero(use.reshape(-1))[:, 0]           # (b*Fc + f)*3 + k
+    x0, y0, x1, y1 = (v.reshape(-1).index_select(0, eid) for v in (x0, y0, x1, y1))
+    _check_pairs((x1 - x0 + 1) * (y1 - y0 + 1), settings)
+    # per edge: end a, direction d, 1/|d|^2, outward unit normal (away from its triangle)
+    sgn = torch.where(area >= 0, 1.0, -1.0).to(dt)[..., None]        # [B,Fc,1]
+    d = p1 - p0
+    nrm = torch.stack([d[..., 1], -d[..., 0]], -1) * sgn[..., None]  # outward for either winding
+    nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    etab = torch.cat([p0, d, (1.0 / (d * d).sum(-1, keepdim=True).clamp_min(1e-12)), nrm], -1)
+    etab = etab.reshape(-1, 7).index_select(0, eid).T.contiguous()   # [7, E]
+    keep_l = []
+    for item, px, py in _box_pixels(x0, y0, x1, y1):
+        e = etab.index_select(1, item)
+        fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
+        rx, ry = fx - e[0], fy - e[1]
+        tt = ((rx * e[2] + ry * e[3]) * e[4]).clamp(0.0, 1.0)
+        ex, ey = rx - tt * e[2], ry - tt * e[3]
+        dist = (ex * ex + ey * ey).sqrt()
+        k = torch.nonzero(dist <= r)[:, 0]
+        keep_l.append(torch.stack([item.index_select(0, k), px.index_select(0, k), py.index_select(0, k),
+                                   (dist.index_select(0, k) * 2 ** 20).long(),
+                                   (tt.index_select(0, k) * 2 ** 20).long()], 0))
+    kp = torch.cat(keep_l, 1) if keep_l else torch.zeros(5, 0, dtype=torch.long, device=dev)
+    return eid, etab, kp
+
+
+def _nearest_pair(pix: Tensor, key: Tensor, where: Tensor, npx: int) -> Tensor:
+    """[npx] per pixel the pair (index into `pix`) of smallest key among those `where` holds; -1: none."""
+    buf = torch.full((npx + 1,), _NO_KEY, dtype=torch.int64, device=pix.device)
+    buf.scatter_reduce_(0, torch.where(where, pix, npx), key, reduce="amin")
+    return torch.where(buf[:npx] != _NO_KEY, buf[:npx] & 0xFFFFFFFF, -1)
+
+
 def visibility(xy: Tensor, depth: Tensor, faces: Tensor, height: int, width: int, near: Tensor,
                settings: SoftSettings, topology: Optional[Topology] = None, cull: bool = True) -> Visibility:
     """The z-buffer and the soft band of B images (no gradients; see Visibility).
@@ -453,7 +378,6 @@ def visibility(xy: Tensor, depth: Tensor, faces: Tensor, height: int, width: int
     HW = height * width
     npx = B * HW
     r = settings.radius * settings.sigma_px
-    big = torch.iinfo(torch.int64).max
     with torch.no_grad():
         xy, depth = xy.detach(), depth.detach()
         txy = xy[:, faces]                       # [B,Fc,3,2]
@@ -466,63 +390,9 @@ def visibility(xy: Tensor, depth: Tensor, faces: Tensor, height: int, width: int
         if cull and topology is not None and topology.facing is not None:
             drawn &= orient * topology.facing.to(orient.dtype) >= 0     # skip back faces of closed meshes
         table = _triangle_table(txy, tz).reshape(B * Fc, 12).T.contiguous()   # [12, B*Fc]
-        lo, hi = txy.min(2).values, txy.max(2).values
-        # --- z-buffer over pixel centres i + 0.5 inside each triangle ---------------------------------
-        x0 = torch.ceil(lo[..., 0] - 0.5).clamp_min(0).long()
-        y0 = torch.ceil(lo[..., 1] - 0.5).clamp_min(0).long()
-        x1 = torch.floor(hi[..., 0] - 0.5).clamp_max(width - 1).long()
-        y1 = torch.floor(hi[..., 1] - 0.5).clamp_max(height - 1).long()
-        ids = torch.nonzero((drawn & (x1 >= x0) & (y1 >= y0)).reshape(-1))[:, 0]
-        x0, y0, x1, y1 = (v.reshape(-1).index_select(0, ids) for v in (x0, y0, x1, y1))
-        _check_pairs((x1 - x0 + 1) * (y1 - y0 + 1), settings)
-        zbuf = torch.full((npx + 1,), big, dtype=torch.int64, device=dev)    # slot npx: discarded
-        for item, px, py in _box_pixels(x0, y0, x1, y1):
-            bf = ids.index_select(0, item)
-            t = table.index_select(1, bf)
-            fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
-            inside = torch.minimum(torch.minimum(_planes(t, fx, fy, (0, 3, 6)), _planes(t, fx, fy, (1, 4, 7))),
-                                   _planes(t, fx, fy, (2, 5, 8))) >= 0
-            izp = _planes(t, fx, fy, (9, 10, 11))
-            b_ = torch.div(bf, Fc, rounding_mode="floor")
-            pix = torch.where(inside, b_ * HW + py * width + px, npx)
-            zbits = (1.0 / izp.clamp_min(1e-30)).to(torch.float32).view(torch.int32).to(torch.int64)
-            zbuf.scatter_reduce_(0, pix, (zbits << 32) | (bf - b_ * Fc), reduce="amin")
-        zbuf = zbuf[:npx]
-        covered = zbuf != big
-        front = torch.where(covered, zbuf & 0xFFFFFFFF, -1)
-        front_depth = torch.where(covered, (zbuf >> 32).to(torch.int32).view(torch.float32).to(dt), torch.inf)
-        # --- soft band: pixels within r of a silhouette edge ------------------------------------------
-        p0 = txy
-        p1 = txy[:, :, [1, 2, 0]]                            # edges ab, bc, ca
-        use = drawn[..., None] & sil
-        x0 = torch.floor(torch.minimum(p0[..., 0], p1[..., 0]) - r - 0.5).add(1).clamp_min(0).long()
-        y0 = torch.floor(torch.minimum(p0[..., 1], p1[..., 1]) - r - 0.5).add(1).clamp_min(0).long()
-        x1 = torch.floor(torch.maximum(p0[..., 0], p1[..., 0]) + r - 0.5).clamp_max(width - 1).long()
-        y1 = torch.floor(torch.maximum(p0[..., 1], p1[..., 1]) + r - 0.5).clamp_max(height - 1).long()
-        use &= (x1 >= x0) & (y1 >= y0)
-        eid = torch.nonzero(use.reshape(-1))[:, 0]           # (b*Fc + f)*3 + k
-        x0, y0, x1, y1 = (v.reshape(-1).index_select(0, eid) for v in (x0, y0, x1, y1))
-        _check_pairs((x1 - x0 + 1) * (y1 - y0 + 1), settings)
-        # per edge: end a, direction d, 1/|d|^2, outward unit normal (away from its triangle)
-        sgn = torch.where(area >= 0, 1.0, -1.0).to(dt)[..., None]        # [B,Fc,1]
-        d = p1 - p0
-        nrm = torch.stack([d[..., 1], -d[..., 0]], -1) * sgn[..., None]  # outward for either winding
-        nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        etab = torch.cat([p0, d, (1.0 / (d * d).sum(-1, keepdim=True).clamp_min(1e-12)), nrm], -1)
-        etab = etab.reshape(-1, 7).index_select(0, eid).T.contiguous()   # [7, E]
-        keep_l = []
-        for item, px, py in _box_pixels(x0, y0, x1, y1):
-            e = etab.index_select(1, item)
-            fx, fy = px.to(dt) + 0.5, py.to(dt) + 0.5
-            rx, ry = fx - e[0], fy - e[1]
-            tt = ((rx * e[2] + ry * e[3]) * e[4]).clamp(0.0, 1.0)
-            ex, ey = rx - tt * e[2], ry - tt * e[3]
-            dist = (ex * ex + ey * ey).sqrt()
-            k = torch.nonzero(dist <= r)[:, 0]
-            keep_l.append(torch.stack([item.index_select(0, k), px.index_select(0, k), py.index_select(0, k),
-                                       (dist.index_select(0, k) * 2 ** 20).long(),
-                                       (tt.index_select(0, k) * 2 ** 20).long()], 0))
-        kp = torch.cat(keep_l, 1) if keep_l else torch.zeros(5, 0, dtype=torch.long, device=dev)
+        front, front_depth = _zbuffer(txy, drawn, table, height, width, settings)
+        covered = front >= 0
+        eid, etab, kp = _band_pairs(txy, area, drawn[..., None] & sil, r, height, width, settings)
         item, px, py, dq = kp[0], kp[1], kp[2], kp[3]
         tt = kp[4].to(dt) / 2 ** 20
         e = etab.index_select(1, item)
@@ -541,18 +411,14 @@ def visibility(xy: Tensor, depth: Tensor, faces: Tensor, height: int, width: int
         outline = ~(inimg & covered[across])
         cov_p = covered[pix]
         key = (dq << 32) | torch.arange(len(pix), device=dev)
-        alpha_key = torch.full((npx + 1,), big, dtype=torch.int64, device=dev)
-        alpha_key.scatter_reduce_(0, torch.where(outline | ~cov_p, pix, npx), key, reduce="amin")
+        alpha_pair = _nearest_pair(pix, key, outline | ~cov_p, npx)
         # an occluding edge: the pixel outside the edge, covered by another triangle that is farther
         # than this edge's triangle (its plane extended to the pixel) by a margin
         outside = (fx - e[0]) * e[5] + (fy - e[1]) * e[6] > 0
         zp = 1.0 / _planes(table.index_select(1, bf), fx, fy, (9, 10, 11)).clamp_min(1e-30)
         zspan = float(depth.max() - depth.min()) if depth.numel() else 1.0
         occl = cov_p & outside & (front[pix] != f) & (zp < front_depth[pix] - settings.gamma * max(zspan, 1e-9))
-        edge_key = torch.full((npx + 1,), big, dtype=torch.int64, device=dev)
-        edge_key.scatter_reduce_(0, torch.where(occl, pix, npx), key, reduce="amin")
-        alpha_pair = torch.where(alpha_key[:npx] != big, alpha_key[:npx] & 0xFFFFFFFF, -1)
-        edge_pair = torch.where(edge_key[:npx] != big, edge_key[:npx] & 0xFFFFFFFF, -1)
+        edge_pair = _nearest_pair(pix, key, occl, npx)
         edge_pair = torch.where(covered, edge_pair, alpha_pair)   # uncovered: the colour of the nearest edge
     return Visibility(front=front, front_depth=front_depth, alpha_pair=alpha_pair, edge_pair=edge_pair,
                       pair_b=bi, pair_f=f, pair_k=kk, pair_px=px, pair_py=py)
@@ -627,7 +493,8 @@ MSAA4 = ((0.375, 0.125), (0.875, 0.375), (0.125, 0.625), (0.625, 0.875))
 
 
 def floor_background(floor: Optional[Floor], cameras: Sequence[Camera], centre: np.ndarray, lighting: Lighting,
-                     dtype=torch.float32, device=None, samples: Sequence[tuple[float, float]] = MSAA4) -> Tensor:
+                     dtype: torch.dtype = torch.float32, device: Device = None,
+                     samples: Sequence[tuple[float, float]] = MSAA4) -> Tensor:
     """[V,H,W,3] display-space background: the lit checkerboard floor by ray casting, white elsewhere,
     averaged over `samples` sub-pixel positions (as the GL render's multisample resolve does)."""
     H, W = cameras[0].height, cameras[0].width
@@ -681,9 +548,10 @@ class SoftRenderer:
     colour images with RenderMultiView's.
     """
 
-    def __init__(self, character: Character, cameras: Sequence[Camera], *, centre=None, lighting: Lighting = Lighting(),
-                 floor: Optional[Floor] = None, settings: SoftSettings = SoftSettings(), dtype=torch.float32,
-                 device=None, shade: bool = True):
+    def __init__(self, character: Character, cameras: Sequence[Camera], *, centre: Optional[np.ndarray] = None,
+                 lighting: Lighting = Lighting(), floor: Optional[Floor] = None,
+                 settings: SoftSettings = SoftSettings(), dtype: torch.dtype = torch.float32, device: Device = None,
+                 shade: bool = True):
         torch.set_flush_denormal(True)
         self.character = character
         self.cameras = list(cameras)

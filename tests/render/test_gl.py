@@ -1,5 +1,6 @@
 """pyrender offscreen rendering (EGL / OSMesa): images, masks, threads, bad input."""
 
+import dataclasses
 import threading
 
 import numpy as np
@@ -8,7 +9,7 @@ import torch
 
 from anymole_core.errors import AnymoleError
 from anymole_core.render import gl
-from anymole_core.render.cameras import Camera, auto_frame
+from anymole_core.render.cameras import Camera, auto_frame, project_joints
 from anymole_core.render.renderset import motion_points, render_motion_frames
 from anymole_core.rig.skeleton import Character, Skeleton, SkinnedMesh
 
@@ -27,7 +28,7 @@ def _setup(size=(40, 56), views=(0.0, 90.0)):
 def test_render_images_masks_and_joints():
     ch, m, cams = _setup()
     out = render_motion_frames(ch, m, [0, 2], cams, floor=False)
-    img, mask = out["images"], out["masks"]
+    img, mask = out.images, out.masks
     assert img.shape == (2, 2, 40, 56, 3) and img.dtype == np.uint8 and mask.shape == (2, 2, 40, 56)
     assert mask.mean() > 0.05
     near = mask.copy()  # antialiased edge pixels may sit just outside the (pixel-centre) mask
@@ -37,10 +38,27 @@ def test_render_images_masks_and_joints():
     assert (img[~near] == 255).all()  # white background outside the character (no floor)
     assert (img[mask].astype(int).sum(-1) < 3 * 250).mean() > 0.9
     # joint pixels of the chain lie inside its silhouette
-    jp = out["joints_px"].numpy()
+    jp = out.joints_px.numpy()
     inside = [mask[v, f, int(jp[v, f, j, 1]), int(jp[v, f, j, 0])] for v in range(2) for f in range(2) for j in range(3)
               if 0 <= jp[v, f, j, 0] < 56 and 0 <= jp[v, f, j, 1] < 40]
     assert len(inside) >= 10 and np.mean(inside) > 0.8
+
+
+def test_rendered_frames_is_typed_and_frozen():
+    ch, m, cams = _setup(size=(24, 32))
+    out = gl.render_frames(ch, m, [1], cams, floor=True)
+    assert isinstance(out.cameras, tuple) and all(isinstance(c, Camera) for c in out.cameras)
+    assert out.background.shape == (2, 24, 32, 3) and 0.0 <= out.background.min() and out.background.max() <= 1.0
+    assert out.images_f is out.images_f  # made once
+    assert torch.equal(out.images_f, torch.from_numpy(out.images).float() / 255.0)
+    xy, d = project_joints(out.cameras, out.joints)
+    assert torch.equal(out.joints_px, xy) and torch.equal(out.joints_ndc_depth, d)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        out.floor = None
+    with pytest.warns(DeprecationWarning, match=r"\.masks"):
+        assert out["masks"] is out.masks  # the old dict access, kept for callers not yet moved
+    with pytest.raises(KeyError):
+        out["nope"]
 
 
 def test_floor_and_point_landing_where_projected():
@@ -54,13 +72,13 @@ def test_floor_and_point_landing_where_projected():
     ch = Character(sk, (mesh,))
     cam = Camera.looking_at([0.5, 0.8, 2.0], [0.0, 0.0, 0.0], width=96, height=64, fov_y=30.0, near=0.1, far=10)
     out = gl.render_frames(ch, sk.rest_pose(), [0], [cam], floor=False)
-    ys, xs = np.nonzero(out["masks"][0, 0])
+    ys, xs = np.nonzero(out.masks[0, 0])
     xy, _ = cam.project(torch.tensor([[0.3, 0.2, -0.1]], dtype=torch.float64))
     assert abs(xs.mean() + 0.5 - float(xy[0, 0])) < 0.5 and abs(ys.mean() + 0.5 - float(xy[0, 1])) < 0.5
     # with a floor: grey checker pixels appear outside the object, and the mask ignores the floor
     out2 = gl.render_frames(ch, sk.rest_pose(), [0], [cam], floor=True)
-    assert (out2["images"][0, 0][~out2["masks"][0, 0]] != 255).any()
-    assert (out2["masks"] == out["masks"]).all()
+    assert (out2.images[0, 0][~out2.masks[0, 0]] != 255).any()
+    assert (out2.masks == out.masks).all()
 
 
 def test_context_created_in_worker_thread():
@@ -77,7 +95,7 @@ def test_context_created_in_worker_thread():
     th.start()
     th.join(120)
     assert "err" not in result, result.get("err")
-    assert result["out"]["masks"].any()
+    assert result["out"].masks.any()
 
 
 def test_bad_input():
