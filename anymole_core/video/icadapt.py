@@ -10,6 +10,8 @@ CLIP tokens of every distinct rendered frame are encoded once and reused by all 
 from __future__ import annotations
 
 import math
+import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import Callable, Optional, Sequence
 
@@ -22,8 +24,14 @@ from ..cache import StageCache, hash_inputs
 from ..errors import AnymoleError, OptimisationError
 from ..progress import CancelFn, ProgressFn, check, report
 from .handle import VideoModelHandle
+from .lean_adamw import LeanAdamW, LeanSettings
 from .training import diffusion_loss, freeze_for_icadapt, sample_timesteps
 from .unet import icadapt_trainable
+
+
+MEMORY_MODES = ("standard", "lean-fp32", "lean-bf16", "lean-8bit")
+# (moments, gradient store) of the lean modes; "standard" is torch.optim.AdamW with p.grad
+_LEAN = {"lean-fp32": ("fp32", "fp32"), "lean-bf16": ("bf16", "bf16"), "lean-8bit": ("8bit", "bf16")}
 
 
 @dataclass(frozen=True)
@@ -35,9 +43,14 @@ class ICAdaptSettings:
     grad_clip: float = 0.5
     intervals: tuple[int, ...] = (1, 2, 3)
     uncond_prob: float = 0.2      # official conditioning dropout (text and image) for CFG
-    mixed_precision: bool = True  # bf16 autocast on CUDA (ignored on CPU)
-    gradient_checkpointing: bool = True
+    mixed_precision: bool = True  # bf16 autocast on CUDA, and on the CPU for bf16 weights
+    gradient_checkpointing: bool = True  # full-size model (any device) and CUDA
     seed: int = 0
+    memory: str = "standard"      # MEMORY_MODES: where gradients and AdamW moments live (lean_adamw.py)
+
+    def __post_init__(self):
+        if self.memory not in MEMORY_MODES:
+            raise AnymoleError(f"ICAdapt memory mode {self.memory!r} is not one of {list(MEMORY_MODES)}")
 
 
 @dataclass(frozen=True)
@@ -102,6 +115,147 @@ def encode_context(handle: VideoModelHandle, context_images: Tensor, generator: 
     return torch.stack(lat), torch.stack(tok)
 
 
+class _StandardOptimiser:
+    """torch.optim.AdamW after clip_grad_norm_, gradients accumulated in p.grad (the research code)."""
+
+    def __init__(self, params: list, settings: ICAdaptSettings):
+        self.params = params
+        self.clip = settings.grad_clip
+        self.opt = torch.optim.AdamW(params, lr=settings.lr)
+
+    @contextmanager
+    def attached(self):
+        yield self
+
+    def micro_batch(self, k: int, accum: int) -> None:
+        if k == 0:
+            self.opt.zero_grad(set_to_none=True)
+
+    def step(self) -> None:
+        if self.clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.params, self.clip)
+        self.opt.step()
+        self.opt.zero_grad(set_to_none=True)
+
+
+def make_optimiser(params: list, settings: ICAdaptSettings):
+    """The optimiser of a memory mode: both give AdamW after the global-norm clip."""
+    if settings.memory == "standard":
+        return _StandardOptimiser(params, settings)
+    moments, store = _LEAN[settings.memory]
+    return LeanAdamW(params, LeanSettings(lr=settings.lr, max_grad_norm=settings.grad_clip, moments=moments,
+                                          grad_store=store, seed=settings.seed))
+
+
+@dataclass
+class _Context:
+    """Everything a micro-batch draws from, encoded once."""
+
+    clips: list
+    latents: Tensor       # [V, F, 4, h, w]
+    tokens: Tensor        # [V, F, 257, C]
+    text: Tensor
+    uc_text: Tensor
+    uc_tokens: Tensor
+    fps: float
+
+
+def _encode_all(handle: VideoModelHandle, imgs: Tensor, prompt: str, fps: float, settings: ICAdaptSettings,
+                gen: torch.Generator, cancel: Optional[CancelFn]) -> _Context:
+    model = handle.model
+    dev = model.device
+    clips = build_clip_set(imgs.shape[1], range(imgs.shape[0]), settings.intervals, model.cfg.video_length)
+    latents, tokens = encode_context(handle, imgs, gen, cancel)
+    zero = torch.zeros(1, 3, *handle.size, device=dev, dtype=model.dtype)
+    return _Context(clips, latents, tokens, model.encode_text([prompt]).to(dev), model.encode_text([""]).to(dev),
+                    model.encode_clip_image(zero), fps)
+
+
+def _micro_batch_loss(model, ctx: _Context, settings: ICAdaptSettings, micro: int, gen: torch.Generator,
+                      amp: Optional[torch.dtype]) -> Tensor:
+    """The diffusion loss of `micro` random clips (conditioning dropout as the official trainer)."""
+    dev = model.device
+    idx = torch.randint(0, len(ctx.clips), (micro,), generator=gen).tolist()
+    batch = [ctx.clips[i] for i in idx]
+    x0 = torch.stack([ctx.latents[c.view, list(c.frames)] for c in batch]).permute(0, 2, 1, 3, 4)
+    x0 = x0.to(dev, torch.float32)
+    first_tok = torch.stack([ctx.tokens[c.view, c.frames[0]] for c in batch])
+    r = torch.rand(micro, generator=gen)
+    drop_text = (r < 2 * settings.uncond_prob).to(dev)
+    drop_img = ((r >= settings.uncond_prob) & (r < 3 * settings.uncond_prob)).to(dev)
+    tok = torch.where(drop_img[:, None, None], ctx.uc_tokens.expand_as(first_tok), first_tok)
+    txt = torch.where(drop_text[:, None, None], ctx.uc_text.expand(micro, -1, -1), ctx.text.expand(micro, -1, -1))
+    with torch.autocast(dev.type, dtype=amp or torch.bfloat16, enabled=amp is not None):
+        img_ctx = model.project_image_tokens(tok.to(dev))
+        context = torch.cat([txt.to(img_ctx.dtype), img_ctx], dim=1)
+        c_concat = torch.zeros_like(x0)
+        c_concat[:, :, 0] = x0[:, :, 0]
+        c_concat[:, :, -1] = x0[:, :, -1]
+        fs = torch.tensor([clip_fs(ctx.fps, c.interval) for c in batch], device=dev)
+        t = sample_timesteps(micro, model.schedule.num_timesteps, generator=gen).to(dev)
+        noise = torch.randn(x0.shape, generator=gen).to(dev)
+        return diffusion_loss(model.unet, model.schedule, x0, t, noise, context, c_concat, fs).loss
+
+
+def autocast_dtype(settings: ICAdaptSettings, model) -> Optional[torch.dtype]:
+    """bf16 autocast on CUDA, and on the CPU when the weights are bf16 (fp32 masters beside bf16
+    frozen layers need it); None = plain fp32."""
+    if not settings.mixed_precision:
+        return None
+    if model.device.type == "cuda" or model.dtype == torch.bfloat16:
+        return torch.bfloat16
+    return None
+
+
+@contextmanager
+def _fp32_masters(model, names: list[str]):
+    """Trained tensors as fp32 masters for the duration (lr-1e-5 updates vanish in bf16/fp16); the base
+    tensors are kept by reference (no copy) when a master is a new tensor, and restored on exit."""
+    params = dict(model.named_parameters())
+    originals: dict[str, Tensor] = {}
+    for k in names:
+        data = params[k].data
+        originals[k] = data if data.dtype != torch.float32 else data.clone()
+        params[k].data = data.float()
+    try:
+        yield params, {k: v.dtype for k, v in originals.items()}
+    finally:
+        with torch.no_grad():
+            for k, v in originals.items():
+                params[k].data = v
+
+
+def _train(model, ctx: _Context, settings: ICAdaptSettings, gen: torch.Generator, trainable: list,
+           progress, cancel, loss_callback) -> tuple[list[float], list[float]]:
+    """The optimisation loop; returns (loss per step, seconds per step)."""
+    micro = max(1, min(settings.micro_batch, settings.batch_size))
+    accum = max(1, math.ceil(settings.batch_size / micro))
+    amp = autocast_dtype(settings, model)
+    opt = make_optimiser(trainable, settings)
+    losses, seconds = [], []
+    with opt.attached():
+        for step in range(settings.steps):
+            t0 = time.perf_counter()
+            total = 0.0
+            for k in range(accum):
+                opt.micro_batch(k, accum)
+                loss = _micro_batch_loss(model, ctx, settings, micro, gen, amp) / accum
+                if not torch.isfinite(loss):
+                    raise OptimisationError(
+                        f"ICAdapt: the loss became {loss.item()} at step {step}; lower the learning rate "
+                        f"(now {settings.lr}) or disable mixed precision")
+                loss.backward()
+                total += float(loss.detach())
+            opt.step()
+            losses.append(total)
+            seconds.append(time.perf_counter() - t0)
+            if loss_callback is not None:
+                loss_callback(step, total)
+            report(progress, step + 1, settings.steps)
+            check(cancel)
+    return losses, seconds
+
+
 @trains
 def finetune(handle: VideoModelHandle, context_images: Tensor, fps: float, prompt: str,
              settings: ICAdaptSettings = ICAdaptSettings(), views: Optional[Sequence[int]] = None,
@@ -113,6 +267,7 @@ def finetune(handle: VideoModelHandle, context_images: Tensor, fps: float, promp
     context_images: [V,F,H,W,3] renders of the context frames. With a cache, the trained tensors are
     stored as safetensors named by the hash of (base weights, renders, prompt, settings); a second
     call with the same inputs loads them instead of training. The base model is left unchanged.
+    The adapted handle's info["icadapt_timing"] holds the encoding and per-step seconds.
     """
     views = list(range(context_images.shape[0])) if views is None else list(views)
     imgs = context_images[views]
@@ -124,87 +279,30 @@ def finetune(handle: VideoModelHandle, context_images: Tensor, fps: float, promp
             report(progress, settings.steps, settings.steps)
             return handle.with_delta(tensors, key, icadapt_cached=True), list(meta.get("losses", []))
     model = handle.model
-    dev = model.device
     gen = torch.Generator(device="cpu").manual_seed(settings.seed)
-    n_ctx = imgs.shape[1]
-    clips = build_clip_set(n_ctx, range(len(views)), settings.intervals, model.cfg.video_length)
-    latents, tokens = encode_context(handle, imgs, gen, cancel)
-    text = model.encode_text([prompt]).to(dev)
-    uc_text = model.encode_text([""]).to(dev)
-    zero = torch.zeros(1, 3, *handle.size, device=dev, dtype=model.dtype)
-    uc_tokens = model.encode_clip_image(zero)
-
+    t0 = time.perf_counter()
+    ctx = _encode_all(handle, imgs, prompt, fps, settings, gen, cancel)
+    encode_s = time.perf_counter() - t0
     names = trainable_keys(handle)
-    params = dict(model.named_parameters())
-    originals = {k: params[k].detach().clone() for k in names}
     unet, proj = model.unet, model.image_proj_model
     was_training = model.training
-    use_amp = settings.mixed_precision and dev.type == "cuda"
-    micro = max(1, min(settings.micro_batch, settings.batch_size))
-    accum = max(1, math.ceil(settings.batch_size / micro))
-    losses: list[float] = []
+    dev = model.device
     # dropout draws from the global generator: fork it and seed it, so a fixed seed gives the same
     # adaptation every time (the stage cache relies on that) and the caller's stream is left as it was
-    with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
+    with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []), _fp32_masters(model, names) as (params, dtypes):
         torch.manual_seed(settings.seed)
         try:
-            # fp32 master copies of the trained tensors when the model is held in half precision:
-            # updates of lr 1e-5 vanish in bf16/fp16 storage. autocast keeps the matmuls in bf16.
-            for k in names:
-                if params[k].dtype != torch.float32:
-                    params[k].data = params[k].data.float()
             trainable = freeze_for_icadapt(unet, proj)
-            opt = torch.optim.AdamW(trainable, lr=settings.lr)
             if hasattr(unet, "set_gradient_checkpointing"):
-                unet.set_gradient_checkpointing(settings.gradient_checkpointing and dev.type == "cuda")
+                unet.set_gradient_checkpointing(settings.gradient_checkpointing
+                                                and (dev.type == "cuda" or not handle.is_tiny))
             model.train()
-            model.first_stage_model.eval()
-            model.cond_stage_model.eval()
-            model.embedder.eval()
-            for step in range(settings.steps):
-                opt.zero_grad(set_to_none=True)
-                total = 0.0
-                for _ in range(accum):
-                    idx = torch.randint(0, len(clips), (micro,), generator=gen).tolist()
-                    batch = [clips[i] for i in idx]
-                    x0 = torch.stack([latents[c.view, list(c.frames)] for c in batch]).permute(0, 2, 1, 3, 4)
-                    x0 = x0.to(dev, torch.float32)
-                    first_tok = torch.stack([tokens[c.view, c.frames[0]] for c in batch])
-                    r = torch.rand(micro, generator=gen)
-                    drop_text = (r < 2 * settings.uncond_prob).to(dev)
-                    drop_img = ((r >= settings.uncond_prob) & (r < 3 * settings.uncond_prob)).to(dev)
-                    tok = torch.where(drop_img[:, None, None], uc_tokens.expand_as(first_tok), first_tok)
-                    txt = torch.where(drop_text[:, None, None], uc_text.expand(micro, -1, -1), text.expand(micro, -1, -1))
-                    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
-                        img_ctx = model.project_image_tokens(tok.to(dev))
-                        context = torch.cat([txt.to(img_ctx.dtype), img_ctx], dim=1)
-                        c_concat = torch.zeros_like(x0)
-                        c_concat[:, :, 0] = x0[:, :, 0]
-                        c_concat[:, :, -1] = x0[:, :, -1]
-                        fs = torch.tensor([clip_fs(fps, c.interval) for c in batch], device=dev)
-                        t = sample_timesteps(micro, model.schedule.num_timesteps, generator=gen).to(dev)
-                        noise = torch.randn(x0.shape, generator=gen).to(dev)
-                        terms = diffusion_loss(unet, model.schedule, x0, t, noise, context, c_concat, fs)
-                    loss = terms.loss / accum
-                    if not torch.isfinite(loss):
-                        raise OptimisationError(
-                            f"ICAdapt: the loss became {loss.item()} at step {step}; lower the learning rate "
-                            f"(now {settings.lr}) or disable mixed precision")
-                    loss.backward()
-                    total += float(loss.detach())
-                torch.nn.utils.clip_grad_norm_(trainable, settings.grad_clip)
-                opt.step()
-                losses.append(total)
-                if loss_callback is not None:
-                    loss_callback(step, total)
-                report(progress, step + 1, settings.steps)
-                check(cancel)
-            delta = {k: params[k].detach().to("cpu", originals[k].dtype).clone() for k in names}
+            for m in (model.first_stage_model, model.cond_stage_model, model.embedder):
+                m.eval()
+            losses, seconds = _train(model, ctx, settings, gen, trainable, progress, cancel, loss_callback)
+            del trainable
+            delta = {k: params[k].detach().to("cpu", dtypes[k], copy=True) for k in names}
         finally:
-            # put the base weights back and freeze everything again: the input handle stays unchanged
-            with torch.no_grad():
-                for k, v in originals.items():
-                    params[k].data = v
             model.requires_grad_(False)
             model.train(was_training)
             if hasattr(unet, "set_gradient_checkpointing"):
@@ -212,4 +310,5 @@ def finetune(handle: VideoModelHandle, context_images: Tensor, fps: float, promp
     if cache is not None:
         cache.save("icadapt", key, delta, {"losses": losses, "prompt": prompt, "settings": asdict(settings),
                                            "base": handle.weights_id})
-    return handle.with_delta(delta, key, icadapt_cached=False), losses
+    timing = {"encode_s": encode_s, "step_s": seconds, "clips_per_step": settings.batch_size}
+    return handle.with_delta(delta, key, icadapt_cached=False, icadapt_timing=timing), losses

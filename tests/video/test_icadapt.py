@@ -125,3 +125,28 @@ def test_plain_interpolation_gives_16_frames(handle):
     a, b = torch.rand(1, 40, 70, 3, generator=g), torch.rand(1, 40, 70, 3, generator=g)
     out = interpolate_images(handle, a, b, "x", fs=10, settings=SamplerSettings(steps=2))
     assert out.shape == (16, 32, 64, 3) and float(out.min()) >= 0 and float(out.max()) <= 1
+
+
+def test_bf16_weights_on_cpu_train_with_autocast_and_checkpointing(tmp_path):
+    """The full-size path on a small model: bf16 weights (fp32 masters + CPU bf16 autocast), gradient
+    checkpointing (on for every non-tiny model) and the lean optimiser's hooks. Checkpointing does not
+    change the result, and the bf16 base weights come back bit for bit."""
+    import dataclasses
+
+    model = tiny_random_model(3, dtype=torch.bfloat16)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    imgs = _context()
+    s = ICAdaptSettings(steps=2, batch_size=2, micro_batch=1, intervals=(1,), lr=1e-3, seed=1, memory="lean-fp32")
+    runs = {}
+    for ckpt in (False, True):
+        h = VideoModelHandle(model, weights_id="tiny-3-bf16", is_tiny=False, size=(32, 64))
+        runs[ckpt] = finetune(h, imgs, 30.0, "a thing moving", dataclasses.replace(s, gradient_checkpointing=ckpt))
+    (a, la), (b, lb) = runs[False], runs[True]
+    assert all(np.isfinite(la)) and la == lb
+    assert all(v.dtype == torch.bfloat16 for v in b.delta.values())
+    assert all(torch.equal(a.delta[k], b.delta[k]) for k in a.delta)
+    assert any(not torch.equal(b.delta[k], before[k]) for k in b.delta)
+    after = model.state_dict()
+    assert all(torch.equal(before[k], after[k]) and after[k].dtype == before[k].dtype for k in before)
+    assert not any(p.requires_grad for p in model.parameters())
+    assert b.info["icadapt_timing"]["step_s"] and len(b.info["icadapt_timing"]["step_s"]) == 2
