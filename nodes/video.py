@@ -14,6 +14,9 @@ PRUNED = "dynamicrafter/dynamicrafter_512_interp_fp16_pruned.safetensors"
 CLIP_VISION = "clip_vision/CLIP-ViT-H-14-laion2B-s32B-b79K.safetensors"
 CLIP_TEXT = "clip_text/open_clip_pytorch_model.bin"
 DEFAULT_PROMPT = "a 3D character moving smoothly, rendered on a white background"
+# ICAdaptSettings.memory's choices (anymole_core/video/icadapt.py MEMORY_MODES; not imported here so that
+# loading the node pack does not import torch)
+ICADAPT_MEMORY = ("standard", "lean-fp32", "lean-bf16", "lean-8bit")
 
 
 def _model_choices() -> list[str]:
@@ -141,18 +144,25 @@ def loss_curve_image(losses):
               Int("batch_size", 16, min=1, max=1024, tooltip="effective batch (micro-batch x gradient accumulation)"),
               Int("micro_batch", 4, min=1, max=256), Float("grad_clip", 0.5, min=0.0, max=100.0),
               Combo("views", ["all", "all but back", "front"], default="all"),
-              Int("seed", 0, min=0, max=2**31 - 1)],
+              Int("seed", 0, min=0, max=2**31 - 1),
+              Combo("memory", list(ICADAPT_MEMORY), default="standard",
+                    tooltip="where ICAdapt's gradients and AdamW moments live (full size, beside 3.75 GB of fp32 "
+                            "master weights). standard: torch AdamW, fp32 gradients + moments (11.3 GB); lean-fp32: "
+                            "the same numbers bit for bit, each gradient taken out of autograd as it is ready; "
+                            "lean-bf16: bf16 gradient store and moments, stochastic rounding (5.6 GB); lean-8bit: "
+                            "8-bit moments, bf16 gradient store (3.8 GB)")],
       outputs=[Out(ANYMOLE_VIDEO_MODEL, "video_model"), Out(IMAGE, "loss_curve")])
 class ICAdaptFinetune:
     """Adapt the video model's spatial layers to the character's context renders (cached by input hash)."""
 
-    def run(self, video_model, renders, prompt, steps, lr, batch_size, micro_batch, grad_clip, views, seed):
+    def run(self, video_model, renders, prompt, steps, lr, batch_size, micro_batch, grad_clip, views, seed,
+            memory="standard"):
         from anymole_core.video.icadapt import ICAdaptSettings, finetune
 
         if steps == 0:
             return _comfy.with_ui(_comfy.text_ui("ICAdapt skipped (0 steps)"), video_model, loss_curve_image([]))
         s = ICAdaptSettings(steps=steps, lr=lr, batch_size=batch_size, micro_batch=micro_batch, grad_clip=grad_clip,
-                            seed=seed)
+                            seed=seed, memory=memory)
         ctx = renders.images[:, renders.context_index]
         running = []
         prog = _comfy.progress_callback(steps, "ICAdapt")

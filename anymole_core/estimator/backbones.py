@@ -321,20 +321,24 @@ class VisionTransformer(nn.Module):
         for name, t in self.state_dict(keep_vars=True).items():
             if t.device.type == "meta":  # shape-only model: nothing to fill
                 continue
-            n = torch.randn(t.shape, generator=g)
-            last = name.rsplit(".", 1)[-1]
-            if name.endswith("gamma"):
-                v = 0.5 + 0.5 * torch.rand(t.shape, generator=g)
-            elif "norm" in name and last == "weight":
-                v = 1 + 0.2 * n
-            elif last == "bias":
-                v = 0.1 * n
-            elif last == "weight":
-                v = n / math.sqrt(max(1, math.prod(t.shape[1:])))
-            else:
-                v = 0.5 * n
-            t.copy_(v)
+            t.copy_(random_value(name, t.shape, g))
         return self
+
+
+def random_value(name: str, shape: torch.Size, g: torch.Generator) -> torch.Tensor:
+    """One tensor of the fixture's random rule (layerscale 0.5..1, norm weights 1 + 0.2n, biases 0.1n,
+    weights n / sqrt(fan_in), tokens and positions 0.5n): O(1) activations at any size."""
+    n = torch.randn(tuple(shape), generator=g)
+    last = name.rsplit(".", 1)[-1]
+    if name.endswith("gamma"):
+        return 0.5 + 0.5 * torch.rand(tuple(shape), generator=g)
+    if "norm" in name and last == "weight":
+        return 1 + 0.2 * n
+    if last == "bias":
+        return 0.1 * n
+    if last == "weight":
+        return n / math.sqrt(max(1, math.prod(shape[1:])))
+    return 0.5 * n
 
 
 def freeze(model: nn.Module) -> nn.Module:
@@ -357,15 +361,9 @@ def load_backbone(path: Union[str, Path], cfg: ViTConfig) -> VisionTransformer:
     if not p.is_file():
         folder = str(p.parent) if str(p.parent) not in ("", ".") else BACKBONE_FOLDER
         raise ModelFileMissing(p.name, folder, f"the standard folder is {BACKBONE_FOLDER}")
-    try:
-        sd = torch.load(str(p), map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any unreadable file is a user-fixable format problem
-        raise FormatError(p, f"cannot read as a PyTorch state_dict: {e}") from e
-    if isinstance(sd, dict) and "model" in sd and isinstance(sd["model"], dict):
-        sd = sd["model"]
-    if not isinstance(sd, dict):
-        raise FormatError(p, "not a state_dict (expected a dict of tensors)")
-    model = VisionTransformer(cfg)
+    sd, mapped = _read_state_dict(p)
+    with torch.device("meta"):
+        model = VisionTransformer(cfg)
     want = model.state_dict()
     missing = [k for k in want if k not in sd]
     extra = [k for k in sd if k not in want]
@@ -376,8 +374,40 @@ def load_backbone(path: Union[str, Path], cfg: ViTConfig) -> VisionTransformer:
             f"does not match the {cfg.layout} ViT (dim {cfg.embed_dim}, depth {cfg.depth}): "
             f"missing {missing[:5]}, unexpected {extra[:5]}, wrong shape {bad[:5]}",
         )
-    model.load_state_dict(sd, strict=True)
+    model.load_state_dict(_owned_float32(sd, mapped), strict=True, assign=True)
     return freeze(model)
+
+
+def _read_state_dict(p: Path) -> tuple[dict, bool]:
+    """(the checkpoint's tensors, whether they are mapped from the file rather than read): zip-format
+    files are mapped, legacy (pre-1.6) ones read whole."""
+    errors = []
+    for mapped in (True, False):
+        try:
+            sd = torch.load(str(p), map_location="cpu", weights_only=True, mmap=mapped)
+            break
+        except Exception as e:  # noqa: BLE001 - any unreadable file is a user-fixable format problem
+            errors.append(str(e)[:300])
+    else:
+        raise FormatError(p, f"cannot read as a PyTorch state_dict: {' | '.join(errors)}")
+    if isinstance(sd, dict) and "model" in sd and isinstance(sd["model"], dict):
+        sd = sd["model"]
+    if not isinstance(sd, dict):
+        raise FormatError(p, "not a state_dict (expected a dict of tensors)")
+    return sd, mapped
+
+
+def _owned_float32(sd: dict, mapped: bool) -> dict:
+    """Each mapped tensor copied to its own float32 memory, then its file pages released: the
+    model is built without a second full copy (no zero-initialised model, no whole-file read)."""
+    from anymole_core.video.weights import release_pages
+
+    out = {}
+    for k, t in sd.items():
+        out[k] = t.to(torch.float32, copy=True)
+        if mapped:
+            release_pages(t)
+    return out
 
 
 def config_with(cfg: ViTConfig, **changes) -> ViTConfig:

@@ -99,19 +99,26 @@ def adaptation_key(handle: VideoModelHandle, context_images: Tensor, prompt: str
 
 @torch.no_grad()
 def encode_context(handle: VideoModelHandle, context_images: Tensor, generator: torch.Generator,
-                   cancel: Optional[CancelFn] = None) -> tuple[Tensor, Tensor]:
-    """Latents [V,F,4,h,w] and CLIP tokens [V,F,257,C] of every context frame of every view (once)."""
+                   cancel: Optional[CancelFn] = None, timing: Optional[dict] = None) -> tuple[Tensor, Tensor]:
+    """Latents [V,F,4,h,w] and CLIP tokens [V,F,257,C] of every context frame of every view (once).
+    ``timing`` (optional) receives the seconds spent in the VAE and in the CLIP image encoder."""
     model = handle.model
     v, f = context_images.shape[:2]
     lat, tok = [], []
+    t_vae = t_clip = 0.0
     for i in range(v):
         x = to_model_input(context_images[i], handle.size).to(model.device, model.dtype)
+        t0 = time.perf_counter()
         z = torch.cat([model.encode_frames(x[j:j + 8], generator=generator)
                        for j in range(0, f, 8)])
+        t1 = time.perf_counter()
         check(cancel)
         t = torch.cat([model.encode_clip_image(x[j:j + 8]) for j in range(0, f, 8)])
+        t_vae, t_clip = t_vae + t1 - t0, t_clip + time.perf_counter() - t1
         lat.append(z)
         tok.append(t)
+    if timing is not None:
+        timing.update(encode_vae_s=t_vae, encode_clip_s=t_clip, encoded_frames=v * f)
     return torch.stack(lat), torch.stack(tok)
 
 
@@ -161,11 +168,11 @@ class _Context:
 
 
 def _encode_all(handle: VideoModelHandle, imgs: Tensor, prompt: str, fps: float, settings: ICAdaptSettings,
-                gen: torch.Generator, cancel: Optional[CancelFn]) -> _Context:
+                gen: torch.Generator, cancel: Optional[CancelFn], timing: dict) -> _Context:
     model = handle.model
     dev = model.device
     clips = build_clip_set(imgs.shape[1], range(imgs.shape[0]), settings.intervals, model.cfg.video_length)
-    latents, tokens = encode_context(handle, imgs, gen, cancel)
+    latents, tokens = encode_context(handle, imgs, gen, cancel, timing)
     zero = torch.zeros(1, 3, *handle.size, device=dev, dtype=model.dtype)
     return _Context(clips, latents, tokens, model.encode_text([prompt]).to(dev), model.encode_text([""]).to(dev),
                     model.encode_clip_image(zero), fps)
@@ -226,13 +233,14 @@ def _fp32_masters(model, names: list[str]):
 
 
 def _train(model, ctx: _Context, settings: ICAdaptSettings, gen: torch.Generator, trainable: list,
-           progress, cancel, loss_callback) -> tuple[list[float], list[float]]:
-    """The optimisation loop; returns (loss per step, seconds per step)."""
+           progress, cancel, loss_callback, timing: dict) -> list[float]:
+    """The optimisation loop; returns the loss per step. ``timing`` receives the seconds of every step
+    and of its optimiser step (the part that does not scale with the batch or the resolution)."""
     micro = max(1, min(settings.micro_batch, settings.batch_size))
     accum = max(1, math.ceil(settings.batch_size / micro))
     amp = autocast_dtype(settings, model)
     opt = make_optimiser(trainable, settings)
-    losses, seconds = [], []
+    losses, seconds, opt_seconds = [], [], []
     with opt.attached():
         for step in range(settings.steps):
             t0 = time.perf_counter()
@@ -246,14 +254,17 @@ def _train(model, ctx: _Context, settings: ICAdaptSettings, gen: torch.Generator
                         f"(now {settings.lr}) or disable mixed precision")
                 loss.backward()
                 total += float(loss.detach())
+            t1 = time.perf_counter()
             opt.step()
             losses.append(total)
             seconds.append(time.perf_counter() - t0)
+            opt_seconds.append(time.perf_counter() - t1)
             if loss_callback is not None:
                 loss_callback(step, total)
             report(progress, step + 1, settings.steps)
             check(cancel)
-    return losses, seconds
+    timing.update(step_s=seconds, optimiser_step_s=opt_seconds, clips_per_step=micro * accum)
+    return losses
 
 
 @trains
@@ -280,9 +291,10 @@ def finetune(handle: VideoModelHandle, context_images: Tensor, fps: float, promp
             return handle.with_delta(tensors, key, icadapt_cached=True), list(meta.get("losses", []))
     model = handle.model
     gen = torch.Generator(device="cpu").manual_seed(settings.seed)
+    timing: dict = {}
     t0 = time.perf_counter()
-    ctx = _encode_all(handle, imgs, prompt, fps, settings, gen, cancel)
-    encode_s = time.perf_counter() - t0
+    ctx = _encode_all(handle, imgs, prompt, fps, settings, gen, cancel, timing)
+    timing["encode_s"] = time.perf_counter() - t0
     names = trainable_keys(handle)
     unet, proj = model.unet, model.image_proj_model
     was_training = model.training
@@ -299,7 +311,7 @@ def finetune(handle: VideoModelHandle, context_images: Tensor, fps: float, promp
             model.train()
             for m in (model.first_stage_model, model.cond_stage_model, model.embedder):
                 m.eval()
-            losses, seconds = _train(model, ctx, settings, gen, trainable, progress, cancel, loss_callback)
+            losses = _train(model, ctx, settings, gen, trainable, progress, cancel, loss_callback, timing)
             del trainable
             delta = {k: params[k].detach().to("cpu", dtypes[k], copy=True) for k in names}
         finally:
@@ -310,5 +322,4 @@ def finetune(handle: VideoModelHandle, context_images: Tensor, fps: float, promp
     if cache is not None:
         cache.save("icadapt", key, delta, {"losses": losses, "prompt": prompt, "settings": asdict(settings),
                                            "base": handle.weights_id})
-    timing = {"encode_s": encode_s, "step_s": seconds, "clips_per_step": settings.batch_size}
     return handle.with_delta(delta, key, icadapt_cached=False, icadapt_timing=timing), losses

@@ -19,10 +19,13 @@ or unexpected raises ``WeightMismatch``.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import math
+import mmap
 import pickle
 import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Mapping
@@ -137,11 +140,13 @@ class _PickleModule:
         return _TensorOnlyUnpickler(f, **kw).load()
 
 
-def _torch_load(path: Path) -> Mapping[str, Tensor]:
+def _torch_load(path: Path) -> tuple[Mapping[str, Tensor], bool]:
+    """(tensors of the checkpoint, whether they are views of a read-only mmap of the file)."""
     errors = []
     for kw in ({"weights_only": True, "mmap": True}, {"weights_only": True}, {"weights_only": False, "pickle_module": _PickleModule, "mmap": True}, {"weights_only": False, "pickle_module": _PickleModule}):
         try:
             obj = torch.load(path, map_location="cpu", **kw)
+            mapped = bool(kw.get("mmap"))
             break
         except (pickle.UnpicklingError, RuntimeError, AttributeError, TypeError, ValueError, EOFError) as e:
             errors.append(f"{type(e).__name__}: {str(e)[:200]}")
@@ -151,7 +156,33 @@ def _torch_load(path: Path) -> Mapping[str, Tensor]:
         obj = obj["state_dict"]
     if not isinstance(obj, Mapping):
         raise FormatError(path, "no state dict in checkpoint")
-    return {k: v for k, v in obj.items() if isinstance(v, Tensor)}
+    return {k: v for k, v in obj.items() if isinstance(v, Tensor)}, mapped
+
+
+_MADV_DONTNEED = 4
+_libc = None
+
+
+def release_pages(t: Tensor) -> None:
+    """Drop the whole pages under ``t``'s storage from this process's resident set.
+
+    Only for storages that are views of a file mapping (torch.load(mmap=True)) which nothing
+    writes: the pages stay in the file and would be read again if touched. Converting a mapped
+    checkpoint tensor by tensor and releasing each source keeps the resident set at the model plus
+    one tensor, instead of the model plus every page of the file read so far. No-op off Linux."""
+    global _libc
+    if t.device.type != "cpu" or not sys.platform.startswith("linux"):
+        return
+    st = t.untyped_storage()
+    start, end = st.data_ptr(), st.data_ptr() + st.nbytes()
+    page = mmap.PAGESIZE
+    a, b = -(-start // page) * page, end // page * page
+    if b <= a:
+        return
+    if _libc is None:
+        _libc = ctypes.CDLL(None, use_errno=True)
+        _libc.madvise.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
+    _libc.madvise(a, b - a, _MADV_DONTNEED)
 
 
 _ST_DTYPES = {
@@ -202,6 +233,8 @@ class SafetensorsReader:
 class TensorSource:
     """Lazy name -> tensor access to one weights file (safetensors or torch pickle)."""
 
+    mapped = False  # tensors are views of a read-only file mapping (release them once converted)
+
     def __init__(self, path: str | Path, folder: str = CKPT_FOLDER):
         self.path = _check_file(path, folder)
         self.name = self.path.name
@@ -211,7 +244,7 @@ class TensorSource:
             self._dict = None
         else:
             self._st = None
-            self._dict = _torch_load(self.path)
+            self._dict, self.mapped = _torch_load(self.path)
             self._keys = list(self._dict.keys())
 
     @classmethod
@@ -237,6 +270,11 @@ class TensorSource:
 
     def get(self, key: str) -> Tensor:
         return self._st.get_tensor(key) if self._st is not None else self._dict[key]
+
+    def release(self, key: str) -> None:
+        """The caller has its own copy of ``key``: let the mapped pages go."""
+        if self.mapped:
+            release_pages(self._dict[key])
 
     def shape(self, key: str) -> tuple[int, ...]:
         return self._st.shape(key) if self._st is not None else tuple(self._dict[key].shape)
@@ -325,12 +363,32 @@ def openclip_text_to_hf(state: Mapping[str, Tensor], layers: int) -> dict[str, T
     return _invert(hf_text_key_map(layers), state)
 
 
-def _getter(src: TensorSource, keys: tuple[str, ...], how: str) -> Getter:
-    if how == "cat":
-        return lambda: torch.cat([src.get(k) for k in keys], dim=0)
-    if how == "t":
-        return lambda: src.get(keys[0]).t().contiguous()
-    return lambda: src.get(keys[0])
+@dataclass(frozen=True)
+class _Read:
+    """Reads (and combines) source tensors for one target key; `release` lets mapped pages go."""
+
+    src: TensorSource
+    keys: tuple[str, ...]
+    how: str = "id"
+
+    def __call__(self) -> Tensor:
+        if self.how == "cat":
+            return torch.cat([self.src.get(k) for k in self.keys], dim=0)
+        if self.how == "t":
+            return self.src.get(self.keys[0]).t().contiguous()
+        return self.src.get(self.keys[0])
+
+    @property
+    def mapped(self) -> bool:
+        return self.src.mapped
+
+    def release(self) -> None:
+        for k in self.keys:
+            self.src.release(k)
+
+
+def _getter(src: TensorSource, keys: tuple[str, ...], how: str) -> _Read:
+    return _Read(src, keys, how)
 
 
 def _find_prefix(keys: Iterable[str], suffix: str) -> str | None:
@@ -487,6 +545,15 @@ def _materialise(
             src.close()
 
 
+def _own_copy(t: Tensor, device: torch.device, dtype: torch.dtype, mapped: bool) -> Tensor:
+    """``t`` converted; for a ``mapped`` source always in memory of its own, never a view of the file
+    mapping (a file changed or deleted under a running model would corrupt or crash it)."""
+    out = t.to(device=device, dtype=dtype)
+    if mapped and out.device.type == "cpu" and out.untyped_storage().data_ptr() == t.untyped_storage().data_ptr():
+        out = out.clone()
+    return out
+
+
 def _materialise_open(
     model: VideoDiffusionModel,
     plan: _Plan,
@@ -528,8 +595,10 @@ def _materialise_open(
         if tuple(t.shape) != tuple(ref.shape):
             mismatch.append(f"{key} {tuple(t.shape)} != {tuple(ref.shape)}")
             continue
-        out[key] = t.to(device=device, dtype=want if t.is_floating_point() else t.dtype)
+        out[key] = _own_copy(t, device, want if t.is_floating_point() else t.dtype, getattr(getter, "mapped", False))
         del t
+        if isinstance(getter, _Read):
+            getter.release()
     for key, src in aliases.items():
         if src in out:
             out[key] = out[src]
@@ -637,7 +706,7 @@ def load_state_into(
 # random and fixture models
 
 
-def _random_tensor(key: str, shape: torch.Size, g: torch.Generator, device: torch.device) -> Tensor:
+def random_tensor(key: str, shape: torch.Size, g: torch.Generator, device: torch.device) -> Tensor:
     """The fixture's weight_init rule (tiny_config.json), first match wins."""
     x = torch.randn(tuple(shape), generator=g, dtype=torch.float32, device=device)
     if key.endswith("bias"):
@@ -672,7 +741,7 @@ def random_video_model(
         if key in BUFFER_NAMES:
             out[key] = ref.to(device=device, dtype=torch.float32)
         else:
-            out[key] = _random_tensor(key, ref.shape, g, device).to(dtype)
+            out[key] = random_tensor(key, ref.shape, g, device).to(dtype)
     model.load_state_dict(out, strict=True, assign=True)
     model.load_report = LoadReport(sources=(f"random(seed={seed})",), loaded=len(out))
     model.requires_grad_(False)

@@ -146,3 +146,10 @@ def test_icadapt_lean_modes_follow_standard_adamw(icadapt_runs, mode, loss_rtol,
     assert max(abs(a - b) / abs(b) for a, b in zip(losses, l_ref)) <= loss_rtol
     assert _update_difference(base, d_ref, d) <= update_rtol
     assert _update_difference(base, d_ref, {k: base[k] for k in d_ref}) == 1.0  # the update is not zero
+
+
+def test_node_offers_every_memory_mode():
+    from anymole_core.video.icadapt import MEMORY_MODES
+    from nodes.video import ICADAPT_MEMORY
+
+    assert tuple(ICADAPT_MEMORY) == tuple(MEMORY_MODES)
