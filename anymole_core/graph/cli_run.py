@@ -57,7 +57,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     log = None if args.quiet else (lambda msg: print(msg, file=err, flush=True))
     try:
         if getattr(args, "check", False):
-            plan = prepare(args.workflow, args.overrides)
+            plan = prepare(args.workflow, args.overrides, models_dir=args.models)
             for w in plan.graph.warnings:
                 print(f"warning: {w}", file=err)
             print(f"ok: {len(plan.order)} node(s) would run, outputs {', '.join(plan.outputs)}")

@@ -77,12 +77,15 @@ def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
 
 
 def prepare(workflow: os.PathLike | str | Mapping, overrides: Iterable[str] | Mapping[str, Any] | None = None,
-            registry: Registry | None = None) -> Plan:
-    """Parse, apply overrides and validate (raises ValidationError with the full report)."""
+            registry: Registry | None = None, models_dir: os.PathLike | str | None = None) -> Plan:
+    """Parse, apply overrides and validate (raises ValidationError with the full report). Model files
+    are looked for in `models_dir` when given (as the run will), else the env/default folder."""
     reg = default_registry() if registry is None else registry
     graph = load_workflow(workflow, reg)
     graph = apply_overrides(graph, overrides, reg)
-    return validate(graph, reg)
+    adapter = _adapter(load=registry is None) if models_dir is not None else None
+    with adapter.headless_settings(None, models_dir) if adapter is not None else contextlib.nullcontext():
+        return validate(graph, reg)
 
 
 def run_workflow(workflow: os.PathLike | str | Mapping, out_dir: os.PathLike | str | None = None,
@@ -97,7 +100,7 @@ def run_workflow(workflow: os.PathLike | str | Mapping, out_dir: os.PathLike | s
     """
     reg = default_registry() if registry is None else registry
     out = Path(out_dir) if out_dir is not None else Path(_outputs.DEFAULT_OUTPUT_DIR)
-    plan = prepare(workflow, overrides, reg)
+    plan = prepare(workflow, overrides, reg, models_dir=models_dir)
     say = log or (lambda _msg: None)
     for w in plan.graph.warnings:
         say(f"warning: {w}")

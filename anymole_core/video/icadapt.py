@@ -192,7 +192,9 @@ def _micro_batch_loss(model, ctx: _Context, settings: ICAdaptSettings, micro: in
     drop_img = ((r >= settings.uncond_prob) & (r < 3 * settings.uncond_prob)).to(dev)
     tok = torch.where(drop_img[:, None, None], ctx.uc_tokens.expand_as(first_tok), first_tok)
     txt = torch.where(drop_text[:, None, None], ctx.uc_text.expand(micro, -1, -1), ctx.text.expand(micro, -1, -1))
-    with torch.autocast(dev.type, dtype=amp or torch.bfloat16, enabled=amp is not None):
+    # no weight-cast cache: it would keep a bf16 copy of every trained weight (1.75 GiB at full size)
+    # until the forward ends; uncached, a cast lives for one op (or is saved by autograd as it would be)
+    with torch.autocast(dev.type, dtype=amp or torch.bfloat16, enabled=amp is not None, cache_enabled=False):
         img_ctx = model.project_image_tokens(tok.to(dev))
         context = torch.cat([txt.to(img_ctx.dtype), img_ctx], dim=1)
         c_concat = torch.zeros_like(x0)

@@ -33,7 +33,6 @@ CHUNK = 1 << 22     # values per update chunk (a multiple of BLOCK)
 BLOCK = 256         # values per 8-bit block (one fp32 scale each)
 F8 = torch.float8_e4m3fn
 F8_MAX = 448.0      # largest finite float8 e4m3fn
-F8_TOP_CODE = 126   # its bit pattern (127 is NaN)
 
 
 # ----------------------------------------------------------------------------- stochastic rounding
@@ -51,19 +50,17 @@ def round_bf16(x: Tensor, gen: torch.Generator) -> Tensor:
 
 
 def round_f8(y: Tensor, gen: torch.Generator) -> Tensor:
-    """fp32 with |y| <= 448 -> float8 e4m3fn, stochastically rounded between its two neighbours."""
+    """fp32 with |y| <= 448 -> float8 e4m3fn, stochastically rounded between its two neighbours.
+
+    In the binade [2^(e-1), 2^e) e4m3's spacing is 2^(e-4) (3 mantissa bits), 2^-9 below the
+    normal range; the lower neighbour is the value floored to that grid, the upper one a step above
+    (both exact in e4m3, so the final cast rounds nothing)."""
     a = y.abs()
-    near = a.to(F8)
-    code = near.view(torch.uint8).to(torch.int16)
-    nf = near.float()
-    above = nf > a
-    other = torch.where(above, code - 1, code + 1).clamp_(0, F8_TOP_CODE).to(torch.uint8).view(F8).float()
-    lo = torch.where(above, other, nf)
-    hi = torch.where(above, nf, other)
-    span = hi - lo
-    p = torch.where(span > 0, (a - lo) / torch.where(span > 0, span, 1.0), 0.0)
-    pick = torch.rand(a.shape, generator=gen, device=a.device) < p
-    return torch.where(pick, hi, lo).copysign(y).to(F8)
+    _, e = torch.frexp(a)
+    ulp = torch.ldexp(torch.ones_like(a), (e - 4).clamp_(min=-9))
+    lo = torch.floor(a / ulp) * ulp
+    up = torch.rand(a.shape, generator=gen, device=a.device) < (a - lo) / ulp
+    return torch.where(up, lo + ulp, lo).clamp_(max=F8_MAX).copysign(y).to(F8)
 
 
 # ----------------------------------------------------------------------------- stores
