@@ -6,8 +6,9 @@
 #
 # 1. writes full-size random weights (pruned fp16 DynamiCrafter + ComfyUI CLIP files + both backbones,
 #    10 GB; ANYMOLE_GPU_CHECK_CKPT=1 also writes and rehearses the 10.4 GB model.ckpt layout);
-# 2. ICAdapt memory at the paper's settings (320x512, micro-batch 4 x accumulation 4 = 16 clips, bf16
-#    autocast, checkpointing): two real optimisation steps per memory mode, peak CUDA memory each;
+# 2. ICAdapt memory at the paper's settings (320x512, 16 clips per step in micro-batches of 4 or 2, bf16
+#    autocast, checkpointing): two real optimisation steps per memory mode, peak CUDA memory each (beside
+#    the CPU-derived account of benchmarks/results/icadapt_memory.json);
 # 3. the rehearsal of workflows/anymole_full.json at the paper's resolution and task with few steps:
 #    per-stage seconds, peak CUDA memory and the full pipeline's time extrapolated to the paper's steps.
 # JSON results go to benchmarks/results/gpu_check_*.json (one line per stage is printed as it finishes).
@@ -20,7 +21,7 @@ export PYTHONUNBUFFERED=1
 if [ -n "${ANYMOLE_GPU_CHECK_DRY:-}" ]; then
     echo "== dry run on the CPU (tiny models; checks every step's code path, measures nothing)"
     "$PY" benchmarks/full_weights.py "$MODELS" --list
-    "$PY" benchmarks/icadapt_memory.py --step cpu --tiny --modes standard,lean-bf16 > /dev/null
+    "$PY" benchmarks/icadapt_memory.py --step cpu --tiny --configs standard@2,lean-8bit@1 > /dev/null
     "$PY" benchmarks/rehearse_full.py --models "$MODELS" --layout pruned --profile gpu \
         --set "4.model=tiny (CPU smoke test, random weights)" --set "8.backbones=tiny (CPU, random backbones + image CNN)" \
         --set 3.height=64 --set 3.width=128 --set 4.height=64 --set 4.width=128 --set 8.batch=4 --set 5.micro_batch=2 \
@@ -37,7 +38,8 @@ layouts="pruned,clip,backbones"
 echo "== 1/3 full-size random weights -> $MODELS"
 timeout 240 "$PY" benchmarks/full_weights.py "$MODELS" --layouts "$layouts"
 echo "== 2/3 ICAdapt memory per mode at the paper's settings"
-timeout 180 "$PY" benchmarks/icadapt_memory.py --step cuda --write gpu_check_icadapt_memory > /dev/null \
+timeout 180 "$PY" benchmarks/icadapt_memory.py --step cuda --reuse benchmarks/results/icadapt_memory.json \
+    --write gpu_check_icadapt_memory > /dev/null \
     || echo "ICAdapt memory check failed or timed out (see above)"
 echo "== 3/3 rehearsal at 320x512, the paper's task, few steps"
 timeout 300 "$PY" benchmarks/rehearse_full.py --models "$MODELS" --layout pruned --profile gpu \

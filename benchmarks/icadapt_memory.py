@@ -149,9 +149,9 @@ def measure_cpu(sizes: list[tuple[int, int]]) -> list[dict]:
     return out
 
 
-def extrapolate(measured: list[dict]) -> dict[str, dict]:
-    """Linear fit in clips x latent pixels, evaluated at the paper's micro-batch and size."""
-    target = PAPER_MICRO * PAPER_LATENT[0] * PAPER_LATENT[1]
+def extrapolate(measured: list[dict], micro: int = PAPER_MICRO) -> dict[str, dict]:
+    """Linear fit in clips x latent pixels, evaluated at `micro` clips of the paper's size."""
+    target = micro * PAPER_LATENT[0] * PAPER_LATENT[1]
     res = {}
     for ckpt in (True, False):
         rows = sorted((r["micro"] * r["latent"][0] * r["latent"][1], r) for r in measured if r["checkpointing"] == ckpt)
@@ -162,16 +162,25 @@ def extrapolate(measured: list[dict]) -> dict[str, dict]:
         for key in ("forward_end_gib", "peak_gib"):
             slope = (b[key] - a[key]) / (n1 - n0)
             fit[key] = round(a[key] + slope * (target - n0), 2)
-            fit[key.replace("_gib", "_per_clip_latent_px_kb")] = round(slope * 2 ** 20, 3)
+            fit[key[:-4] + "_kib_per_clip_latent_pixel"] = round(slope * 2 ** 20, 1)
         res["checkpointing" if ckpt else "no checkpointing"] = fit
     return res
+
+
+def account(result: dict) -> None:
+    """Activations and peaks at micro-batches 4 (shipped), 2 and 1 from the CPU measurements."""
+    result["activations_paper_gib"] = {f"micro-batch {m}": extrapolate(result["cpu_activations_measured"], m)
+                                       for m in (4, 2, 1)}
+    result["peak_gib"] = {f"micro-batch {m}": peaks(result["state_gib"], acts)
+                          for m, acts in zip((4, 2, 1), result["activations_paper_gib"].values())}
 
 
 # ----------------------------------------------------------------------------- a real step, any device
 
 
-def measure_steps(device: str, tiny: bool, modes=MODES, steps: int = 2) -> list[dict]:
-    """ICAdapt's own micro-batch loss and optimisers on UNet + Resampler at the paper's settings."""
+def measure_steps(device: str, tiny: bool, configs: list[tuple[str, int]], steps: int = 2) -> list[dict]:
+    """ICAdapt's optimisers on UNet + Resampler at the paper's settings, for (memory mode, micro-batch)
+    pairs (accumulation = 16 / micro-batch: the effective batch stays the paper's 16)."""
     import torch
 
     from anymole_core.video.config import VideoModelConfig
@@ -184,11 +193,11 @@ def measure_steps(device: str, tiny: bool, modes=MODES, steps: int = 2) -> list[
 
     cfg = VideoModelConfig.tiny() if tiny else VideoModelConfig.full()
     dev = torch.device(device)
-    micro, accum = (2, 2) if tiny else (PAPER_MICRO, PAPER_ACCUM)
     h, w = (8, 16) if tiny else PAPER_LATENT
     cuda = dev.type == "cuda"
     out = []
-    for mode in modes:
+    for mode, micro in configs:
+        accum = max(1, PAPER_MICRO * PAPER_ACCUM // micro) if not tiny else 2
         with torch.device("meta"):
             unet, proj = UNetModel(cfg.unet), Resampler(cfg.resampler)
         g = torch.Generator(device=dev).manual_seed(0)  # filled on the device: seconds, not minutes
@@ -240,9 +249,11 @@ def main(argv=None) -> int:
     ap.add_argument("--child", nargs=4, type=int, help=argparse.SUPPRESS)
     ap.add_argument("--measure-cpu", action="store_true")
     ap.add_argument("--sizes", default="8x16,16x32", help="latent sizes for --measure-cpu")
+    ap.add_argument("--reuse", default=None, metavar="JSON", help="take the CPU measurements from this result")
     ap.add_argument("--step", default=None, metavar="DEVICE", help="run real optimisation steps on DEVICE")
     ap.add_argument("--tiny", action="store_true", help="with --step: the tiny model (dry run)")
-    ap.add_argument("--modes", default=",".join(MODES))
+    ap.add_argument("--configs", default="standard@4,lean-fp32@4,lean-bf16@4,lean-8bit@4,standard@2,lean-bf16@2",
+                    help="MODE@MICRO_BATCH pairs for --step")
     ap.add_argument("--write", default=None, metavar="NAME")
     a = ap.parse_args(argv)
     if a.child:
@@ -259,10 +270,13 @@ def main(argv=None) -> int:
     if a.measure_cpu:
         lat = [tuple(int(v) for v in s.split("x")) for s in a.sizes.split(",")]
         result["cpu_activations_measured"] = measure_cpu(lat)
-        result["activations_paper_gib"] = extrapolate(result["cpu_activations_measured"])
-        result["peak_gib"] = peaks(result["state_gib"], result["activations_paper_gib"])
+    elif a.reuse:
+        result["cpu_activations_measured"] = json.loads(Path(a.reuse).read_text())["cpu_activations_measured"]
+    if "cpu_activations_measured" in result:
+        account(result)
     if a.step:
-        result["steps_measured"] = measure_steps(a.step, a.tiny, tuple(a.modes.split(",")))
+        configs = [(c.split("@")[0], int(c.split("@")[1])) for c in a.configs.split(",")]
+        result["steps_measured"] = measure_steps(a.step, a.tiny, configs)
     print(json.dumps(result, indent=1))
     if a.write:
         (ROOT / "benchmarks" / "results" / f"{a.write}.json").write_text(json.dumps(result, indent=1) + "\n")

@@ -171,20 +171,33 @@ def extrapolate(stage_type: str, seconds: float, run: dict, paper: dict, ctx: di
         steps = paper["steps"][node] / run["steps"][node]
         return seconds * steps * paper[key] / run[key] * flop, f"DDIM steps x {key} x UNet FLOP ratio"
     if stage_type == "TrainSceneEstimator":
-        passes_r = run["est_steps"] * run["est_batch"] + run["known"]
-        passes_p = paper["est_steps"] * paper["est_batch"] + paper["known"]
-        ctx["seconds_per_backbone_pass"] = seconds / passes_r
-        return seconds * passes_p / passes_r, "backbone passes at 560x896 (steps x batch + front-view frames)"
+        t_inf = ctx["estimator_seconds_per_frame"]
+        infer_r, infer_p = run["known"] * t_inf, paper["known"] * t_inf  # the node's front-view estimate
+        per_image = max(seconds - infer_r, 0.0) / (run["est_steps"] * run["est_batch"])
+        return per_image * paper["est_steps"] * paper["est_batch"] + infer_p, \
+            "training images x (backbones + head fwd/bwd at 560x896) + front-view frames x inference"
     if stage_type == "MotionMimic":
-        per_pass = ctx.get("seconds_per_backbone_pass", 0.0)
         frames_r = ctx.get("video_frames", run["generated"])
-        est_r = min(seconds, per_pass * frames_r)
+        est_r = min(seconds, ctx["estimator_seconds_per_frame"] * frames_r)
         est_p = est_r * paper["gaps"] / run["gaps"]
         opt_p = ((seconds - est_r) * paper["generated"] / run["generated"] * paper["mimic_iters"] / run["mimic_iters"]
                  * (rp if paper["w_image"] > 0 else 1.0))
-        return est_p + opt_p, ("estimator passes x video frames + optimisation x generated frames x iterations"
+        return est_p + opt_p, ("estimator inference x video frames + optimisation x generated frames x iterations"
                                + (" x pixels (image term)" if paper["w_image"] > 0 else ""))
     return seconds, "unchanged"
+
+
+def estimator_seconds_per_frame(estimator, frames, n: int = 2) -> float:
+    """One inference of the trained estimator (both backbones at 560x896 + head), per frame."""
+    import torch
+
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    estimator.estimate(frames[:n])
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+    return (time.perf_counter() - t0) / min(n, len(frames))
 
 
 def _setting_counts(graph, character, motion) -> dict:
@@ -221,9 +234,10 @@ def rehearse(models: Path, layout: str, profile: str, extra: list[str], out_dir:
     character, motion = res.output("1", 0), res.output("1", 1)
     run = _setting_counts(res.graph, character, motion)
     paper = _setting_counts(load_workflow(WORKFLOW, default_registry()), character, motion)
+    video = res.output("7", 0)
     ctx = {"flops_run": unet_flops(run["latent"]), "flops_paper": unet_flops(paper["latent"]),
-           "icadapt_timing": res.output("5", 0).info.get("icadapt_timing"),
-           "video_frames": res.output("7", 0).num_frames}
+           "icadapt_timing": res.output("5", 0).info.get("icadapt_timing"), "video_frames": video.num_frames,
+           "estimator_seconds_per_frame": estimator_seconds_per_frame(res.output("8", 0), video.images)}
     stages, total_p = [], 0.0
     for nid in res.order:
         st = meter.stages.get(nid, {"node": nid, "type": res.graph.nodes[nid].class_type, "seconds": res.timings[nid]})
@@ -241,9 +255,20 @@ def rehearse(models: Path, layout: str, profile: str, extra: list[str], out_dir:
         "peak_rss_resettable": meter.resettable, "stages": stages,
         "paper_settings_extrapolated_s": round(total_p, 1), "unet_flops_run_t": round(ctx["flops_run"] / 1e12, 3),
         "unet_flops_paper_t": round(ctx["flops_paper"] / 1e12, 3), "icadapt_timing": ctx["icadapt_timing"],
+        "estimator_seconds_per_frame": round(ctx["estimator_seconds_per_frame"], 2), "commit": _commit(),
         "run_counts": run, "paper_counts": paper, "files": files,
         "bvh_and_glb": any(f.endswith(".bvh") for f in files) and any(f.endswith(".glb") for f in files),
     }
+
+
+def _commit() -> str:
+    try:
+        import subprocess
+
+        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=False).stdout.strip()
+    except OSError:
+        return ""
 
 
 def main(argv=None) -> int:

@@ -36,11 +36,13 @@ def test_extrapolation_scales_the_counts():
            "generated": 14, "steps": {"6": 2, "7": 2}, "est_steps": 2, "est_batch": 2, "mimic_iters": 3, "w_image": 50.0}
     paper = dict(run, pixels=320 * 512, known=63, context=61, coarse_windows=2, gaps=2, generated=58,
                  steps={"6": 50, "7": 50}, est_steps=3500, est_batch=32, mimic_iters=100)
-    ctx = {"flops_run": 1.0, "flops_paper": 19.0}
+    ctx = {"flops_run": 1.0, "flops_paper": 19.0, "estimator_seconds_per_frame": 0.5, "video_frames": 16}
     coarse, _ = rf.extrapolate("CoarseInpaintGen", 10.0, run, paper, ctx)
     assert coarse == pytest.approx(10.0 * 25 * 2 * 19)
     est, _ = rf.extrapolate("TrainSceneEstimator", 21.0, run, paper, ctx)
-    assert est == pytest.approx(21.0 * (3500 * 32 + 63) / (2 * 2 + 17))
+    assert est == pytest.approx((21.0 - 17 * 0.5) / 4 * 3500 * 32 + 63 * 0.5)
+    mimic, _ = rf.extrapolate("MotionMimic", 10.0, run, paper, ctx)
+    assert mimic == pytest.approx(8.0 * 2 + 2.0 * 58 / 14 * 100 / 3 * 20)
 
 
 @pytest.mark.skipif(shutil.which("bash") is None, reason="no bash")
