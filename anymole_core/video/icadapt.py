@@ -43,7 +43,7 @@ class ICAdaptSettings:
     grad_clip: float = 0.5
     intervals: tuple[int, ...] = (1, 2, 3)
     uncond_prob: float = 0.2      # official conditioning dropout (text and image) for CFG
-    mixed_precision: bool = True  # bf16 autocast on CUDA, and on the CPU for bf16 weights
+    mixed_precision: bool = True  # bf16 autocast on CUDA (on the CPU half-precision weights always autocast)
     gradient_checkpointing: bool = True  # full-size model (any device) and CUDA
     seed: int = 0
     memory: str = "standard"      # MEMORY_MODES: where gradients and AdamW moments live (lean_adamw.py)
@@ -207,12 +207,12 @@ def _micro_batch_loss(model, ctx: _Context, settings: ICAdaptSettings, micro: in
 
 
 def autocast_dtype(settings: ICAdaptSettings, model) -> Optional[torch.dtype]:
-    """bf16 autocast on CUDA, and on the CPU when the weights are bf16 (fp32 masters beside bf16
-    frozen layers need it); None = plain fp32."""
-    if not settings.mixed_precision:
-        return None
-    if model.device.type == "cuda" or model.dtype == torch.bfloat16:
-        return torch.bfloat16
+    """bf16 autocast on CUDA; elsewhere the half-precision weights' own dtype (fp32 masters beside
+    half-precision frozen layers need it); None = plain fp32."""
+    if model.device.type == "cuda":
+        return torch.bfloat16 if settings.mixed_precision else None
+    if model.dtype in (torch.bfloat16, torch.float16):
+        return model.dtype  # needed whatever mixed_precision says: the layers' dtypes differ
     return None
 
 

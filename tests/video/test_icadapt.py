@@ -150,3 +150,12 @@ def test_bf16_weights_on_cpu_train_with_autocast_and_checkpointing(tmp_path):
     assert all(torch.equal(before[k], after[k]) and after[k].dtype == before[k].dtype for k in before)
     assert not any(p.requires_grad for p in model.parameters())
     assert b.info["icadapt_timing"]["step_s"] and len(b.info["icadapt_timing"]["step_s"]) == 2
+
+
+def test_fp16_weights_on_cpu_train():
+    """fp16 weights on the CPU autocast in fp16 (fp32 masters beside fp16 frozen layers)."""
+    model = tiny_random_model(3, dtype=torch.float16)
+    h = VideoModelHandle(model, weights_id="tiny-3-fp16", is_tiny=True, size=(32, 64))
+    s = ICAdaptSettings(steps=1, batch_size=1, micro_batch=1, intervals=(1,), lr=1e-3, seed=1, memory="lean-bf16")
+    adapted, losses = finetune(h, _context(), 30.0, "a thing moving", s)
+    assert np.isfinite(losses).all() and all(v.dtype == torch.float16 for v in adapted.delta.values())
