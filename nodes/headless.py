@@ -25,9 +25,9 @@ def registry() -> dict[str, type]:
     return {**DISPLAY_NODES, **NODE_CLASS_MAPPINGS}
 
 
-def prepare(workflow, overrides=None, registry_: dict | None = None, out_dir=None):
-    """`runner.prepare` with this pack's nodes."""
-    return _runner.prepare(workflow, overrides, registry_ or registry(), out_dir)
+def prepare(workflow, overrides=None, registry_: dict | None = None, out_dir=None, models_dir=None):
+    """`runner.prepare` with this pack's nodes and model folder."""
+    return _runner.prepare(workflow, overrides, registry_ or registry(), out_dir, host=HOST, models_dir=models_dir)
 
 
 def run_workflow(workflow, out_dir=None, overrides=None, registry_: dict | None = None, **kw: Any):

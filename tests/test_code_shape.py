@@ -20,8 +20,6 @@ ALLOWED = {
     # issue 17.6: the DDIM sampler becomes a pure step function tested alone against the recorded
     # trajectory; split there (owned by the video-stage work)
     "video/ddim.py:ddim_sample",
-    # issue 17.6: ICAdapt moves behind the video-backbone interface; split there (video-stage work)
-    "video/icadapt.py:finetune",
 }
 
 

@@ -80,13 +80,17 @@ def _need(registry: Optional[Registry]) -> Registry:
 
 
 def prepare(workflow: os.PathLike | str | Mapping, overrides: Iterable[str] | Mapping[str, Any] | None = None,
-            registry: Registry | None = None, out_dir: os.PathLike | str | None = None) -> Plan:
+            registry: Registry | None = None, out_dir: os.PathLike | str | None = None, *,
+            host: Host | None = None, models_dir: os.PathLike | str | None = None) -> Plan:
     """Parse, apply overrides and validate (raises ValidationError with the full report); with
-    `out_dir`, the output folder and every filename prefix are checked too."""
+    `out_dir`, the output folder and every filename prefix are checked too. Model files are looked for
+    in `models_dir` through the host's folders when given (as the run will), else the env/default folder."""
     reg = _need(registry)
     graph = load_workflow(workflow, reg)
     graph = apply_overrides(graph, overrides, reg)
-    return validate(graph, reg, out_dir)
+    folders = (host or PLAIN).folders(None, models_dir) if models_dir is not None else contextlib.nullcontext()
+    with folders:
+        return validate(graph, reg, out_dir)
 
 
 def run_workflow(workflow: os.PathLike | str | Mapping, out_dir: os.PathLike | str | None = None,
@@ -103,7 +107,7 @@ def run_workflow(workflow: os.PathLike | str | Mapping, out_dir: os.PathLike | s
     reg = _need(registry)
     host = host or PLAIN
     out = Path(out_dir) if out_dir is not None else Path(_outputs.DEFAULT_OUTPUT_DIR)
-    plan = prepare(workflow, overrides, reg, out)
+    plan = prepare(workflow, overrides, reg, out, host=host, models_dir=models_dir)
     say = log or (lambda _msg: None)
     for w in plan.graph.warnings:
         say(f"warning: {w}")
