@@ -33,11 +33,13 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from anymole_core.estimator.head import EstimatorConfig  # noqa: E402
 from anymole_core.estimator.scene import EstimatorSettings, marker_targets, train_scene_estimator  # noqa: E402
+from anymole_core.estimator.settings import ESTIMATOR_PRESETS  # noqa: E402
 from anymole_core.formats import load_character  # noqa: E402
 from anymole_core.render.renderset import render_motion_frames, render_multiview  # noqa: E402
 from anymole_core.render.soft import Lighting  # noqa: E402
 from anymole_core.rig.markers import character_markers  # noqa: E402
 from anymole_core.samples import sample_path  # noqa: E402
+from anymole_core.settings import resolve  # noqa: E402
 from anymole_core.task import make_task  # noqa: E402
 
 SAMPLES = {"fox": ("fox (glb, quadruped)", "Walk", True), "spider": ("spider (gltf, 8 legs)", None, False),
@@ -105,12 +107,11 @@ def run_character(name: str, args) -> dict:
     inputs = {"clean": clean["images_f"][0], "other_lighting": lit["images_f"][0],
               "blur_sigma1": blur(clean["images_f"][0], 1.0)}
     render_s = time.time() - t0
-    settings = EstimatorSettings(steps=args.steps, batch=args.batch, lr=args.lr,
-                                 synthetic_poses=args.synthetic, perturb_deg=args.perturb, seed=args.seed,
-                                 jitter=args.jitter, shift_px=args.shift,
-                                 depth_weight=args.depth_weight, pair_span=args.pair_span,
-                                 blend_extrapolate=args.extrapolate, depth_lr_mult=args.depth_lr,
-                                 bone_markers=args.markers, crop_margin=args.crop_margin or None)
+    settings = resolve(EstimatorSettings, ESTIMATOR_PRESETS, args.preset, dict(
+        steps=args.steps, batch=args.batch, lr=args.lr, synthetic_poses=args.synthetic, perturb_deg=args.perturb,
+        seed=args.seed, jitter=args.jitter, shift=args.shift, depth_weight=args.depth_weight,
+        pair_span=args.pair_span, blend_extrapolate=args.extrapolate, depth_lr_mult=args.depth_lr,
+        bone_markers=args.markers, crop_margin=args.crop_margin, gap_poses=args.gap_poses))
     markers = character_markers(task.character, args.markers)
     n_markers = markers.count
     cfg = EstimatorConfig.tiny(task.character.num_joints + n_markers, hw)
@@ -159,21 +160,24 @@ def main() -> None:
     ap.add_argument("--tag", default="default")
     ap.add_argument("--h", type=int, default=128)
     ap.add_argument("--w", type=int, default=208)
-    d = EstimatorSettings.tiny()
+    ap.add_argument("--preset", default="cpu", choices=sorted(ESTIMATOR_PRESETS), help="the flags' defaults")
+    pre = ap.parse_known_args()[0].preset
+    d = resolve(EstimatorSettings, ESTIMATOR_PRESETS, pre)
     ap.add_argument("--steps", type=int, default=d.steps)
     ap.add_argument("--batch", type=int, default=d.batch)
     ap.add_argument("--lr", type=float, default=d.lr)
     ap.add_argument("--synthetic", type=int, default=d.synthetic_poses)
     ap.add_argument("--perturb", type=float, default=d.perturb_deg)
     ap.add_argument("--jitter", type=float, default=d.jitter)
-    ap.add_argument("--shift", type=int, default=d.shift_px)
+    ap.add_argument("--shift", type=float, default=d.shift, help="pixel shifts, px per 320 rows")
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--depth-weight", type=float, default=d.depth_weight)
     ap.add_argument("--pair-span", type=int, default=d.pair_span, help="synthetic blend pairs; <= 0: any two poses")
     ap.add_argument("--extrapolate", type=float, default=d.blend_extrapolate)
     ap.add_argument("--depth-lr", type=float, default=d.depth_lr_mult, help="depth MLP lr multiplier")
     ap.add_argument("--depth-code", default="", help="index | onehot (default: the tiny config's)")
-    ap.add_argument("--crop-margin", type=float, default=d.crop_margin or 0.0,
+    ap.add_argument("--gap-poses", type=float, default=d.gap_poses, help="share of synthetic poses on the gaps")
+    ap.add_argument("--crop-margin", type=float, default=d.crop_margin,
                     help="read character-centred crops, box = margin x the character's extent (0 = off)")
     ap.add_argument("--vit", action="store_true", help="keep the tiny random ViT branches (default: CNN only)")
     ap.add_argument("--cnn", default="", help="CNN branch widths, e.g. 16,32,64")

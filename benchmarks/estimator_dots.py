@@ -20,6 +20,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from anymole_core.estimator.head import EstimatorConfig, JointEstimator  # noqa: E402
+from anymole_core.estimator.settings import EstimatorSettings  # noqa: E402
 from anymole_core.estimator.train import train_estimator  # noqa: E402
 
 COLOURS = torch.tensor([[1, 0, 0], [0, .7, 0], [0, 0, 1], [1, .6, 0], [.6, 0, .8], [0, .7, .8],
@@ -71,8 +72,10 @@ def main() -> None:
     xte, yte = dot_images(60, a.joints, hw, seed=2)
     m = JointEstimator(cfg)
     t0 = time.time()
-    m, curve = train_estimator(m, xtr, ytr, steps=a.steps, batch=a.batch, lr=a.lr, shift_px=a.shift,
-                               jitter=a.jitter, heatmap_weight=a.heatmap_weight)
+    st = EstimatorSettings(steps=a.steps, batch=a.batch, lr=a.lr, shift=a.shift * 320.0 / a.h, jitter=a.jitter,
+                           heatmap_weight=EstimatorSettings().heatmap_weight if a.heatmap_weight is None
+                           else a.heatmap_weight)
+    m, curve = train_estimator(m, xtr, ytr, settings=st)
     dt = time.time() - t0
     p = m.predict(xte)
     err = (p[..., :2] - yte[..., :2]).norm(dim=-1)

@@ -221,3 +221,89 @@ def collect_nodes(module: ModuleType) -> list[type]:
                 and obj.__module__ == module.__name__:
             found.append(obj)
     return found
+
+
+# --- settings dataclasses as node inputs ------------------------------------------------------------
+
+PRESET = "preset"
+OVERRIDES = "overrides"
+
+
+def _setting_input(info, default) -> Input:
+    """One typed widget for a settings field: range, choices and tooltip from the field itself."""
+    if info.choices is not None:
+        return Combo(info.name, list(info.choices), default=default, tooltip=info.help)
+    if info.type is bool:
+        return Bool(info.name, bool(default), tooltip=info.help)
+    if info.type is int:
+        return Int(info.name, int(default), min=None if info.lo is None else int(info.lo),
+                   max=int(info.hi) if info.hi is not None else 2**31 - 1, tooltip=info.help)
+    if info.type is float:
+        return Float(info.name, float(default), min=info.lo, max=info.hi if info.hi is not None else 1e12,
+                     step=info.step, round=False, tooltip=info.help)
+    return String(info.name, str(default), tooltip=info.help)
+
+
+@dataclass(frozen=True)
+class SettingsInputs:
+    """A node's view of a settings dataclass: a `preset` choice, typed widgets for a few fields (the
+    run's budget: steps, iterations, ...), and an `overrides` text for any field.
+
+    Resolution order: the preset's values over the dataclass defaults, then the widgets, then the
+    overrides text. A widget always applies, so its default (and a shipped workflow's value, see
+    `preset_widgets`) is the preset's value."""
+
+    cls: type
+    presets: Mapping[str, Any]
+    default_preset: str
+    widgets: tuple[str, ...] = ()
+
+    def _preset_values(self, preset: str):
+        from anymole_core.settings import resolve
+
+        return resolve(self.cls, self.presets, preset)
+
+    def inputs(self) -> list[Input]:
+        from anymole_core.settings import describe, info_of
+
+        base = self._preset_values(self.default_preset)
+        lines = [f"{p.name}: {p.help}" for p in self.presets.values()]
+        out = [Combo(PRESET, list(self.presets), default=self.default_preset,
+                     tooltip="settings preset (the widgets below and the overrides text replace its values): "
+                             + "; ".join(lines))]
+        out += [_setting_input(info_of(self.cls, n), getattr(base, n)) for n in self.widgets]
+        keys = [f"{i.name} ({i.type.__name__}{self._range(i)}): {i.help}" for i in describe(self.cls)
+                if i.name not in self.widgets]
+        out.append(String(OVERRIDES, "", multiline=True,
+                          tooltip="name=value pairs (comma, semicolon or new line between them) over the preset: "
+                                  + "; ".join(keys)))
+        return out
+
+    @staticmethod
+    def _range(info) -> str:
+        if info.choices is not None:
+            return ", one of " + "/".join(info.choices)
+        if info.lo is None and info.hi is None:
+            return ""
+        return f", {'' if info.lo is None else info.lo}..{'' if info.hi is None else info.hi}"
+
+    def names(self) -> tuple[str, ...]:
+        return (PRESET,) + self.widgets + (OVERRIDES,)
+
+    def resolve(self, values: Mapping[str, Any]):
+        """The settings object from a node call's arguments (preset, widgets, overrides)."""
+        from anymole_core.settings import apply, parse_overrides
+
+        obj = self._preset_values(values.get(PRESET, self.default_preset))
+        obj = apply(obj, {n: values[n] for n in self.widgets if n in values})
+        return apply(obj, parse_overrides(self.cls, values.get(OVERRIDES, "") or ""))
+
+    def preset_widgets(self, preset: str, **overrides: Any) -> dict:
+        """Widget values of a workflow that uses `preset`: the preset name, its values for the widgets,
+        and `overrides` (field values) as the overrides text or widget values."""
+        base = self._preset_values(preset)
+        out: dict[str, Any] = {PRESET: preset, **{n: getattr(base, n) for n in self.widgets}}
+        rest = {k: v for k, v in overrides.items() if k not in self.widgets}
+        out.update({k: v for k, v in overrides.items() if k in self.widgets})
+        out[OVERRIDES] = ", ".join(f"{k}={v}" for k, v in rest.items())
+        return out

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 from . import _comfy
-from ._base import (ANYMOLE_ESTIMATOR, ANYMOLE_RENDERS, ANYMOLE_TASK, IMAGE, STRING, Bool, Combo, Float, Int, Out,
-                    Socket, node)
+from ._base import ANYMOLE_ESTIMATOR, ANYMOLE_RENDERS, ANYMOLE_TASK, IMAGE, STRING, Combo, Out, Socket, node
 
 TINY = "tiny (CPU, random backbones + image CNN)"
 BACKBONE_FILES = ("backbones/dinov2_vitb14_reg4_pretrain.pth", "backbones/dinov2_reg_small_finetuned.pth")
@@ -28,26 +27,23 @@ def draw_joints(images, joints_px, colour=(1.0, 0.1, 0.1)):
     return out
 
 
+def _settings_inputs():
+    from anymole_core.estimator.settings import ESTIMATOR_PRESETS, EstimatorSettings
+
+    from ._base import SettingsInputs
+
+    return SettingsInputs(EstimatorSettings, ESTIMATOR_PRESETS, "cpu", ("steps", "batch", "synthetic_poses", "seed"))
+
+
+SETTINGS = _settings_inputs()
+
+
 @node(category="AnyMoLe/estimator", display="Train Scene Estimator (AnyMoLe)",
       inputs=[Socket("task", ANYMOLE_TASK), Socket("renders", ANYMOLE_RENDERS),
               Combo("backbones", [TINY, FULL], default=TINY,
-                    tooltip="published DINOv2 ViT-B/14-reg4 + FiT3D ViT-S/14-reg4 from models/anymole/backbones/"),
-              Int("steps", 3500, min=1, max=1000000), Int("batch", 32, min=1, max=1024),
-              Float("lr", 3e-4, min=1e-7, max=1.0, step=1e-5, round=False),
-              Float("keyframe_weight", 3.0, min=0.0, max=100.0),
-              Bool("exclude_back", True, tooltip="leave the back view out of training (paper)"),
-              Int("synthetic_poses", 0, min=0, max=100000,
-                  tooltip="extra training poses blended from known ones (rendered with exact labels, all views)"),
-              Float("jitter", 0.2, min=0.0, max=1.0, tooltip="colour jitter strength"),
-              Int("seed", 0, min=0, max=2**31 - 1),
-              Float("bone_markers", 0.0, min=0.0, max=2.0, step=0.05,
-                    tooltip="> 0: also learn points beside the bones (this fraction of a bone's length away), "
-                            "so MotionMimic can see each bone's twist and the leaf joints' rotation; 0 = joints "
-                            "only (the paper)"),
-              Float("crop_margin", 0.0, min=0.0, max=4.0, step=0.05,
-                    tooltip="> 0: read each frame in a crop around the character (found against the empty "
-                            "scene), this many times its extent, so a small or travelling character is seen "
-                            "large; 0 = whole frames (the paper)")],
+                    tooltip="published DINOv2 ViT-B/14-reg4 + FiT3D ViT-S/14-reg4 from models/anymole/backbones/ "
+                            "(use the 'paper' preset with them), or tiny random ones with an image CNN ('cpu')"),
+              *SETTINGS.inputs()],
       outputs=[Out(ANYMOLE_ESTIMATOR, "estimator"), Out(IMAGE, "preview"), Out(STRING, "report")])
 class TrainSceneEstimator:
     """Train the joint estimator on the render set (context + keyframes, keyframes weighted); cached by input hash."""
@@ -67,19 +63,16 @@ class TrainSceneEstimator:
                 return str(e)
         return True
 
-    def run(self, task, renders, backbones, steps, batch, lr, keyframe_weight, exclude_back, synthetic_poses, jitter,
-            seed, bone_markers=0.0, crop_margin=0.0):
-        import dataclasses
-
+    def run(self, task, renders, backbones, **settings):
         from anymole_core.estimator.head import EstimatorConfig
-        from anymole_core.estimator.scene import EstimatorSettings, train_scene_estimator
+        from anymole_core.estimator.scene import train_scene_estimator
+        from anymole_core.rig.markers import character_markers
 
         from .video import stage_cache
 
-        from anymole_core.rig.markers import character_markers
-
+        st = SETTINGS.resolve(settings)
         # keypoints: the joints, then the bone markers
-        nj = task.character.num_joints + character_markers(task.character, bone_markers).count
+        nj = task.character.num_joints + character_markers(task.character, st.bone_markers).count
         hw = (renders.height, renders.width)
         if backbones == FULL:
             cfg = EstimatorConfig.full(nj, hw)
@@ -87,13 +80,7 @@ class TrainSceneEstimator:
             _comfy.find_model_file("backbones/dinov2_reg_small_finetuned.pth", "FiT3D")
         else:
             cfg, bdir = EstimatorConfig.tiny(nj, hw), None
-        # the widgets override the measured settings of the chosen configuration; the rest (pose coverage,
-        # depth learning rate) stays as measured for it
-        base = EstimatorSettings.full() if backbones == FULL else EstimatorSettings.tiny()
-        st = dataclasses.replace(base, steps=steps, batch=batch, lr=lr, keyframe_weight=keyframe_weight,
-                                 exclude_back=exclude_back, synthetic_poses=synthetic_poses, jitter=jitter,
-                                 seed=seed, bone_markers=bone_markers, crop_margin=crop_margin or None)
-        prog = _comfy.progress_callback(steps, "estimator")
+        prog = _comfy.progress_callback(st.steps, "estimator")
         est = train_scene_estimator(task, renders, cfg, st, backbone_dir=bdir, cache=stage_cache(),
                                     device=_comfy.get_torch_device(), progress=prog, cancel=_comfy.cancel_callback())
         _comfy.soft_empty_cache()

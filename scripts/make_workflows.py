@@ -17,6 +17,8 @@ sys.path.insert(0, str(ROOT))
 
 from anymole_core.graph.build import NodeDesc as N, build_ui_workflow, group  # noqa: E402
 from anymole_core.graph.runner import default_registry  # noqa: E402
+from nodes.estimator import SETTINGS as ESTIMATOR  # noqa: E402
+from nodes.mimic import SETTINGS as MIMIC  # noqa: E402
 
 COL = 380  # column width of the layout
 
@@ -46,22 +48,22 @@ def baseline_compare() -> tuple[list, list, dict]:
 FULL = dict(
     sample="fox (glb, quadruped)", clip="Walk", loop=True, render=(320, 512), video_model="dynamicrafter/model.ckpt",
     video=(320, 512), icadapt=dict(steps=500, batch_size=16, micro_batch=4), sampler_steps=50,
-    estimator=dict(backbones="dinov2_vitb14_reg4 + fit3d (published weights)", steps=3500, synthetic_poses=0),
-    mimic=dict(iterations=100, w_image=50.0), note="AnyMoLe full pipeline (paper settings; needs the model files)")
+    estimator=dict(backbones="dinov2_vitb14_reg4 + fit3d (published weights)", **ESTIMATOR.preset_widgets("paper")),
+    mimic=MIMIC.preset_widgets("defaults"), note="AnyMoLe full pipeline (paper settings; needs the model files)")
 TINY = dict(
     sample="bird (bvh)", clip="", loop=False, render=(128, 192), video_model="tiny (CPU smoke test, random weights)",
     video=(64, 96), icadapt=dict(steps=8, batch_size=2, micro_batch=1), sampler_steps=6,
-    estimator=dict(backbones="tiny (CPU, random backbones + image CNN)", steps=200, batch=16, synthetic_poses=60),
-    mimic=dict(iterations=25, w_image=0.0),
+    estimator=dict(backbones="tiny (CPU, random backbones + image CNN)",
+                   **ESTIMATOR.preset_widgets("cpu", steps=200, batch=16, synthetic_poses=60, lr=3e-4)),
+    mimic=MIMIC.preset_widgets("defaults", iterations=25, w_image=0.0),
     note="SMOKE CONFIGURATION: tiny random video model and estimator backbone, few steps - it shows the pipeline "
          "runs end to end on a CPU, not the paper's quality")
 
-# the oracle (renders of the true motion as the video) with the lifting settings measured on it
-# (benchmarks/bench_mimic_oracle.py): character crops in the estimator, MimicConfig.tiny_estimator()
+# the oracle (renders of the true motion as the video) with the lifting preset measured on it
 ORACLE = dict(
-    TINY, estimator=dict(TINY["estimator"], crop_margin=1.25),
-    mimic=dict(TINY["mimic"], optimizer="lm", w_root=7e5, w_rot=3e3, free_reference="context", w_context=1e4,
-               root_from_context=True),
+    TINY, estimator=dict(TINY["estimator"], **ESTIMATOR.preset_widgets("cpu", steps=200, batch=16, synthetic_poses=60,
+                                                                         lr=3e-4, crop_margin=1.25)),
+    mimic=MIMIC.preset_widgets("cpu", iterations=25),
     note="oracle: the video is renders of the true motion; measures the 3D lifting (estimator + mimic) alone")
 
 

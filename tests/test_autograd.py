@@ -84,7 +84,7 @@ def test_icadapt_under_inference_mode_matches_a_normal_run():
 def test_mimic_under_inference_mode():
     import _synth as S
 
-    from anymole_core.mimic.objective import MimicConfig
+    from anymole_core.mimic.config import MimicConfig
     from anymole_core.mimic.optimize import mimic_motion
 
     task, cam = S.task(), S.camera()

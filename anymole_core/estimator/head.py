@@ -278,6 +278,9 @@ class JointEstimator(nn.Module):
         # spread of 0.06). Set from the training targets by `train_estimator`; saved with the head.
         self.register_buffer("depth_mean", torch.tensor(0.0))
         self.register_buffer("depth_std", torch.tensor(1.0))
+        # NHWC convolution weights: the images arrive as [B,H,W,3], and CPU convolutions run about
+        # 25-30 % faster in this layout (benchmarks/bench_estimator.py)
+        self.to(memory_format=torch.channels_last)
 
     # -- helpers ------------------------------------------------------------------------------
 

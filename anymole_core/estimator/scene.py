@@ -5,7 +5,15 @@ out by default), targets = the render set's joint pixels and NDC depth. Optional
 poses: blends of known poses (nearby pairs, or any two poses, optionally extrapolated a little past
 the pair) with random perturbations, rendered under the SAME cameras with exact labels; they cover
 the in-between poses the context never shows, which a from-scratch estimator otherwise cannot
-recognise (the snake: PCK@5% 0.12 -> 0.96 with any-pair blends, a thicker generated body, 128x208).
+recognise. A share of them (`gap_poses`) is carried onto the gaps: the body of a known pose on the
+root of the keyframe interpolation at a random time of a gap, so the estimator has seen the
+character where the video will show it and facing the way it will face (a turn between keyframes).
+Settings and presets: estimator/settings.py; figures: docs/EXPERIMENTS.md.
+
+A reading (`EstimatorHandle.read`) also says how sure the estimator is: the spread of its answers
+over small jitters of the crop box (or pixel shifts) drawn from its own training augmentation. A
+joint the head has really learnt does not move when the frame moves by a few pixels; one it guesses
+does.
 """
 
 from __future__ import annotations
@@ -25,52 +33,22 @@ from ..rig.fk import motion_fk
 from ..rig.markers import Markers, character_markers, keypoints
 from ..rig.rotations import quat_mul, quat_normalize, axis_angle_to_quat, slerp
 from ..rig.skeleton import Motion
-from .crop import boxes_from_masks, crop_images, foreground_mask, from_crop
+from .crop import boxes_from_masks, crop_images, foreground_mask, from_crop, jitter_boxes
 from .head import EstimatorConfig, JointEstimator, build_estimator
-from .train import train_estimator
+from .settings import ESTIMATOR_PRESETS, EstimatorSettings
+from .train import shift_batch, train_estimator
+
+__all__ = ["ESTIMATOR_PRESETS", "EstimatorSettings", "EstimatorHandle", "EstimatorReading", "train_scene_estimator"]
 
 
 @dataclass(frozen=True)
-class EstimatorSettings:
-    steps: int = 3500
-    batch: int = 32
-    lr: float = 3e-4
-    keyframe_weight: float = 3.0
-    exclude_back: bool = True
-    shift_px: Optional[int] = None       # None: +-30 px at 320 rows, scaled to the render height
-    jitter: float = 0.2
-    synthetic_poses: int = 0             # extra blended/perturbed poses rendered per view
-    perturb_deg: float = 8.0
-    pair_span: int = 3                   # synthetic blends: pairs 1..pair_span known frames apart; <= 0: any pair
-    blend_extrapolate: float = 0.0       # synthetic blend weight t in [-e, 1 + e]
-    seed: int = 0
-    depth_weight: float = 1.0            # scale of the depth coordinate in the loss (1 = the paper)
-    depth_lr_mult: float = 1.0           # depth MLP learning rate = lr * depth_lr_mult
-    bone_markers: float = 0.0            # > 0: also predict bone markers at this ratio of the bone length
-    crop_margin: Optional[float] = None  # read character-centred crops (estimator/crop.py): box = margin x extent
-    crop_max_fraction: float = 0.6       # ... unless the median box is at least this fraction of the frame
+class EstimatorReading:
+    """The estimator's answer on a batch of frames: joints [N,K,3] (x_px, y_px, ndc_depth) of the frames
+    as they are, and spread [N,K,3], the standard deviation of that answer over jittered copies of
+    each frame (same units; zeros when no jitter was asked for)."""
 
-    @staticmethod
-    def full() -> "EstimatorSettings":
-        """The paper's schedule (3,500 steps, lr 3e-4, no synthetic poses): for the published backbones."""
-        return EstimatorSettings()
-
-    @staticmethod
-    def tiny() -> "EstimatorSettings":
-        """Measured CPU settings for the tiny from-scratch estimator (benchmarks/bench_estimator.py,
-        results/bench_estimator.json, runs "v4_s600" and "v4_spider_s600"): 600 steps at lr 2e-3
-        (one-cycle), 600 synthetic poses per view blended from known poses at most 3 apart with 4 deg
-        perturbations (small perturbations keep the limbs' coordination, which is what tells where an
-        occluded limb is: the Fox's hind feet behind its front legs), depth MLP at 5x the rate.
-        At 128x208 on 2 cores: PCK@5% / mean px / train s = fox 0.989 / 1.27 / 444, spider 0.992 /
-        0.72 / 486, snake 0.978 / 2.46 / 472, bird 1.000 / 0.70 / 459 (800 steps: fox 0.992 / 1.01,
-        spider 0.997 / 0.59 but 736 s). Any-pair blends with 12 deg perturbations (run "final") gave
-        fox 0.938, spider 0.968 / 1.92 px. Character crops (crop_margin) are off here: they are measured
-        only on the oracle benchmark (bench_mimic_oracle.json run "v5_crop_s800": snake 2.41 -> 1.41 px
-        on its video at 800 steps, spider 0.61 -> 0.73 px when forced on a character that fills the
-        frame, which crop_max_fraction now prevents)."""
-        return EstimatorSettings(steps=600, lr=2e-3, synthetic_poses=600, perturb_deg=4.0, pair_span=3,
-                                 blend_extrapolate=0.0, depth_lr_mult=5.0)
+    joints: torch.Tensor
+    spread: torch.Tensor
 
 
 @dataclass(frozen=True, eq=False)
@@ -86,8 +64,10 @@ class EstimatorHandle:
     key: str = ""
     info: dict = field(default_factory=dict)
     markers: Markers = field(default_factory=Markers.none)
-    crop_margin: Optional[float] = None  # set: images are read in character-centred crops
+    crop_margin: float = 0.0  # > 0: images are read in character-centred crops
     backgrounds: Optional[torch.Tensor] = None  # [V,H,W,3] each view's scene without the character
+    shift_px: int = 0  # training pixel shift range (whole frames): the reading's jitter
+    box_jitter: tuple[float, float] = (0.15, 0.08)  # training crop jitter (log-scale, shift): the reading's
 
     @property
     def num_keypoints(self) -> int:
@@ -101,10 +81,7 @@ class EstimatorHandle:
         """Like `estimate`, the J joints only (no markers)."""
         return self.estimate(images, batch, view)[:, :self.num_joints]
 
-    def estimate(self, images: torch.Tensor, batch: int = 16, view: int = 0) -> torch.Tensor:
-        """IMAGE [N,H,W,3] (any size: resized to the training resolution, outputs in its pixels) ->
-        [N,J+M,3] (x_px, y_px, ndc_depth), M = 0 without markers. view: the camera the frames were
-        taken from (its background locates the character when the estimator reads crops)."""
+    def _prepared(self, images: torch.Tensor) -> torch.Tensor:
         if images.ndim != 4 or images.shape[-1] != 3:
             raise AnymoleError(f"the estimator takes IMAGE batches [N,H,W,3], got {tuple(images.shape)}")
         if images.shape[0] == 0:
@@ -114,13 +91,45 @@ class EstimatorHandle:
         if tuple(x.shape[1:3]) != (h, w):
             x = F.interpolate(x.permute(0, 3, 1, 2), size=(h, w), mode="bilinear", align_corners=False,
                               antialias=True).permute(0, 2, 3, 1)
-        x = x.clamp(0, 1)
-        if not self.crop_margin:
+        return x.clamp(0, 1)
+
+    def _predict(self, x: torch.Tensor, boxes: Optional[torch.Tensor], batch: int) -> torch.Tensor:
+        """Frames at the render size (in their boxes when reading crops) -> [N,K,3] in frame pixels."""
+        if boxes is None:
             return self.model.predict(x, batch=batch)
-        boxes = self.crop_boxes(x, view)
-        out = self.model.predict(crop_images(x, boxes, (h, w)), batch=batch)
-        out[..., :2] = from_crop(out[..., :2], boxes, (h, w))
+        hw = tuple(self.render_hw)
+        out = self.model.predict(crop_images(x, boxes, hw), batch=batch)
+        out[..., :2] = from_crop(out[..., :2], boxes, hw)
         return out
+
+    def estimate(self, images: torch.Tensor, batch: int = 16, view: int = 0) -> torch.Tensor:
+        """IMAGE [N,H,W,3] (any size: resized to the training resolution, outputs in its pixels) ->
+        [N,J+M,3] (x_px, y_px, ndc_depth), M = 0 without markers. view: the camera the frames were
+        taken from (its background locates the character when the estimator reads crops)."""
+        x = self._prepared(images)
+        return self._predict(x, self.crop_boxes(x, view) if self.crop_margin else None, batch)
+
+    def read(self, images: torch.Tensor, view: int = 0, samples: int = 8, batch: int = 16,
+             seed: int = 0) -> EstimatorReading:
+        """`estimate` plus the spread of the answer over `samples` jittered copies of every frame (crop
+        boxes scaled and moved, or whole frames shifted, within the training augmentation)."""
+        x = self._prepared(images)
+        boxes = self.crop_boxes(x, view) if self.crop_margin else None
+        joints = self._predict(x, boxes, batch)
+        if samples < 2:
+            return EstimatorReading(joints, torch.zeros_like(joints))
+        gen = torch.Generator().manual_seed(seed)
+        draws = []
+        for _ in range(samples):
+            if boxes is not None:
+                draws.append(self._predict(x, jitter_boxes(boxes, *self.box_jitter, gen), batch))
+                continue
+            zero = torch.zeros(x.shape[0], self.num_keypoints, 3)
+            xs, moved = shift_batch(x, zero, max(self.shift_px, 1), gen)
+            out = self._predict(xs, None, batch)
+            out[..., :2] -= moved[..., :2]  # back into the frame's own pixels
+            draws.append(out)
+        return EstimatorReading(joints, torch.stack(draws).std(0))
 
     def crop_boxes(self, images: torch.Tensor, view: int = 0) -> torch.Tensor:
         """[N,4] the character's box in each frame of `view` (what differs from that view's background)."""
@@ -179,6 +188,29 @@ def synthetic_pose_motion(motion: Motion, frames: Sequence[int], count: int, per
     return Motion(q.numpy(), p.numpy(), motion.fps, "synthetic poses")
 
 
+def carry_onto_gaps(poses: Motion, motion: Motion, gaps: Sequence[tuple[int, int]], roots: Sequence[int],
+                    count: int, seed: int) -> Motion:
+    """The first `count` poses with their roots' rotation and translation replaced by the keyframe
+    interpolation (slerp / lerp between the gap's two known frames) at a uniform random time of a
+    random gap: the known bodies where the gap will show them, facing the way it will face."""
+    count = min(int(count), poses.num_frames)
+    if count <= 0 or not gaps or not roots:
+        return poses
+    g = torch.Generator().manual_seed(seed + 1)
+    gi = torch.randint(0, len(gaps), (count,), generator=g)
+    s = torch.rand(count, generator=g, dtype=torch.float64)
+    a = torch.as_tensor([gaps[int(i)][0] for i in gi])
+    b = torch.as_tensor([gaps[int(i)][1] for i in gi])
+    r = list(roots)
+    rot = torch.tensor(motion.rotations, dtype=torch.float64)[:, r]
+    tr = torch.tensor(motion.translations, dtype=torch.float64)[:, r]
+    q, p = np.array(poses.rotations), np.array(poses.translations)
+    w = s[:, None, None]
+    q[:count, r] = slerp(rot[a], rot[b], w.expand(count, len(r), 1)).numpy()
+    p[:count, r] = (tr[a] + (tr[b] - tr[a]) * w).numpy()
+    return Motion(q, p, poses.fps, poses.name)
+
+
 def marker_targets(character, motion: Motion, frames: Sequence[int], cameras, markers: Markers) -> torch.Tensor:
     """[V,F,M,3] (x_px, y_px, ndc_depth) of the bone markers of `motion` at `frames` in every camera."""
     from ..render.renderset import project_joints
@@ -202,15 +234,63 @@ def estimator_key(renders, cfg: EstimatorConfig, settings: EstimatorSettings, fi
                        asdict(settings), fingerprint)
 
 
-@trains
-def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
-                          settings: EstimatorSettings = EstimatorSettings(), backbone_dir=None,
-                          cache: Optional[StageCache] = None, device: str | torch.device = "cpu",
-                          progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None) -> EstimatorHandle:
-    """Train (or load from the cache) the estimator for this render set's cameras."""
+def _synthetic_set(task, renders, views: Sequence[int], settings: EstimatorSettings, markers: Markers, cams,
+                   cancel: Optional[CancelFn]):
+    """(images, targets, weights) of the synthetic training poses rendered in the training views."""
+    s = settings
+    syn = synthetic_pose_motion(task.motion, renders.frames, s.synthetic_poses, s.perturb_deg, s.seed,
+                                task.character.objects, s.pair_span, s.blend_extrapolate)
+    if not task.character.objects:
+        syn = carry_onto_gaps(syn, task.motion, task.gaps(), task.character.skeleton.roots,
+                              int(round(s.gap_poses * s.synthetic_poses)), s.seed)
+    h, w = renders.height, renders.width
+    out = renders.render_motion(task.character, syn, list(range(syn.num_frames)), views=views, cancel=cancel)
+    si = out["images_f"].reshape(-1, h, w, 3)
+    st = torch.cat([out["joints_px"], out["joints_ndc_depth"][..., None]], -1)
+    if markers.count:
+        st = torch.cat([st, marker_targets(task.character, syn, range(syn.num_frames), cams, markers)], 2)
+    return si, st.reshape(si.shape[0], -1, 3).float(), torch.ones(len(si))
+
+
+def _training_set(task, renders, views: Sequence[int], settings: EstimatorSettings, markers: Markers,
+                  cancel: Optional[CancelFn]):
+    """(images [N,H,W,3], targets [N,K,3], weights [N]): the render set's views, then synthetic poses."""
+    images, targets, weights = renderset_training_data(renders, views, settings.keyframe_weight)
+    cams = [renders.cameras[v] for v in views]
+    if markers.count:
+        mt = marker_targets(task.character, task.motion, renders.frames, cams, markers)
+        targets = torch.cat([targets, mt.reshape(-1, markers.count, 3)], 1)
+    if settings.synthetic_poses > 0:
+        si, st, sw = _synthetic_set(task, renders, views, settings, markers, cams, cancel)
+        images, targets, weights = torch.cat([images, si]), torch.cat([targets, st]), torch.cat([weights, sw])
+    return images, targets, weights
+
+
+def _training_boxes(images: torch.Tensor, backgrounds: torch.Tensor, per_view: Sequence[int],
+                    settings: EstimatorSettings) -> Optional[torch.Tensor]:
+    """[N,4] character boxes of the (view-major) training images, or None when the character already
+    fills the frame (median box at least `crop_max_fraction` of the width: whole frames then)."""
+    h, w = images.shape[1:3]
+    view_of = torch.cat([torch.arange(len(backgrounds)).repeat_interleave(k) for k in per_view])
+    boxes = torch.cat([boxes_from_masks(foreground_mask(images[i:i + 256], backgrounds[view_of[i:i + 256]]), (h, w),
+                                        settings.crop_margin) for i in range(0, len(images), 256)])
+    frac = float(boxes[:, 2].median()) / w
+    return None if frac >= settings.crop_max_fraction else boxes
+
+
+def _handle_base(task, renders, settings: EstimatorSettings, key: str, markers: Markers) -> dict:
+    h = renders.height
+    base = dict(cameras=tuple(renders.cameras), view_names=tuple(renders.view_names), render_hw=(h, renders.width),
+                key=key, markers=markers, shift_px=settings.shift_px(h),
+                box_jitter=(settings.box_scale_jitter, settings.box_shift_jitter))
+    if settings.crop_margin > 0:
+        base.update(crop_margin=float(settings.crop_margin), backgrounds=scene_backgrounds(task, renders))
+    return base
+
+
+def _model_for(task, renders, cfg: Optional[EstimatorConfig], markers: Markers) -> EstimatorConfig:
     h, w = renders.height, renders.width
     nj = len(renders.joint_names) or task.character.num_joints
-    markers = character_markers(task.character, settings.bone_markers)
     nk = nj + markers.count
     cfg = cfg or EstimatorConfig.tiny(nk, (h, w))
     if tuple(cfg.render_hw) != (h, w):
@@ -219,56 +299,39 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
         what = f"{nj} joints" + (f" + {markers.count} bone markers" if markers.count else "")
         raise AnymoleError(f"the estimator is configured for {cfg.num_joints} keypoints but the rig has {what}; "
                            f"build its config with EstimatorConfig.tiny/full({nk}, ...)")
+    return cfg
+
+
+@trains
+def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
+                          settings: EstimatorSettings = EstimatorSettings(), backbone_dir=None,
+                          cache: Optional[StageCache] = None, device: str | torch.device = "cpu",
+                          progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None) -> EstimatorHandle:
+    """Train (or load from the cache) the estimator for this render set's cameras."""
+    markers = character_markers(task.character, settings.bone_markers)
+    cfg = _model_for(task, renders, cfg, markers)
     model = build_estimator(cfg, backbone_dir).to(device)
     key = estimator_key(renders, cfg, settings, model.backbone_fingerprint())
     views = training_views(renders.view_names, settings.exclude_back)
-    base = dict(cameras=tuple(renders.cameras), view_names=tuple(renders.view_names), render_hw=(h, w), key=key,
-                markers=markers)
-    if settings.crop_margin:
-        base.update(crop_margin=float(settings.crop_margin), backgrounds=scene_backgrounds(task, renders))
+    base = _handle_base(task, renders, settings, key, markers)
     if cache is not None:
         hit = cache.load("estimator", key)
         if hit is not None:
             tensors, meta = hit
             if not meta.get("crop", True):  # trained on whole frames (the character fills the frame)
-                base.update(crop_margin=None, backgrounds=None)
+                base.update(crop_margin=0.0, backgrounds=None)
             model.load_state_dict({**model.state_dict(), **{k: v.to(device) for k, v in tensors.items()}}, strict=True)
             report(progress, settings.steps, settings.steps)
             return EstimatorHandle(model.eval(), info={"cached": True, "losses": meta.get("losses", [])[-1:]}, **base)
-    images, targets, weights = renderset_training_data(renders, views, settings.keyframe_weight)
-    cams = [renders.cameras[v] for v in views]
-    if markers.count:
-        mt = marker_targets(task.character, task.motion, renders.frames, cams, markers)
-        targets = torch.cat([targets, mt.reshape(-1, markers.count, 3)], 1)
-    if settings.synthetic_poses > 0:
-        syn = synthetic_pose_motion(task.motion, renders.frames, settings.synthetic_poses, settings.perturb_deg,
-                                    settings.seed, task.character.objects, settings.pair_span,
-                                    settings.blend_extrapolate)
-        out = renders.render_motion(task.character, syn, list(range(syn.num_frames)), views=views, cancel=cancel)
-        si = out["images_f"].reshape(-1, h, w, 3)
-        st = torch.cat([out["joints_px"], out["joints_ndc_depth"][..., None]], -1)
-        if markers.count:
-            st = torch.cat([st, marker_targets(task.character, syn, range(syn.num_frames), cams, markers)], 2)
-        st = st.reshape(-1, nk, 3).float()
-        images = torch.cat([images, si])
-        targets = torch.cat([targets, st])
-        weights = torch.cat([weights, torch.ones(len(si))])
+    images, targets, weights = _training_set(task, renders, views, settings, markers, cancel)
     check(cancel)
     boxes = None
-    if settings.crop_margin:
-        bg = base["backgrounds"][views]  # training images are view-major: renders, then synthetic poses
+    if settings.crop_margin > 0:
         per_view = [renders.images.shape[1]] + ([settings.synthetic_poses] if settings.synthetic_poses > 0 else [])
-        view_of = torch.cat([torch.arange(len(views)).repeat_interleave(k) for k in per_view])  # each image's view
-        boxes = torch.cat([boxes_from_masks(foreground_mask(images[i:i + 256], bg[view_of[i:i + 256]]), (h, w),
-                                            settings.crop_margin) for i in range(0, len(images), 256)])
-        frac = float(boxes[:, 2].median()) / w
-        if frac >= settings.crop_max_fraction:  # the character already fills the frame: whole frames
-            boxes = None
-            base.update(crop_margin=None, backgrounds=None)
-    model, losses = train_estimator(model, images.to(device), targets.to(device), weights.to(device),
-                                    steps=settings.steps, batch=settings.batch, lr=settings.lr,
-                                    shift_px=settings.shift_px, jitter=settings.jitter, seed=settings.seed,
-                                    depth_weight=settings.depth_weight, depth_lr_mult=settings.depth_lr_mult,
+        boxes = _training_boxes(images, base["backgrounds"][views], per_view, settings)
+        if boxes is None:
+            base.update(crop_margin=0.0, backgrounds=None)
+    model, losses = train_estimator(model, images.to(device), targets.to(device), weights.to(device), settings,
                                     boxes=boxes, progress=progress, cancel=cancel)
     if not np.isfinite(losses[-1]):
         from ..errors import OptimisationError

@@ -5,8 +5,9 @@ Optional auxiliary heatmap cross-entropy (`heatmap_loss`, not in the paper; on b
 from-scratch tiny head), on the head's own heatmap grid with targets and sigma in render pixels.
 Before training the head's depth_mean/depth_std are set from the targets (its depth output is
 normalised). Adam with a one-cycle schedule (the depth MLP optionally at a multiple of the rate),
-grad-clip 4. Augmentation: integer shifts of +-shift_px (targets shifted by the same pixels; the
-uncovered border repeats the edge pixels) and colour jitter. Frozen
+grad-clip 4. Augmentation: integer shifts (targets shifted by the same pixels; the uncovered border
+repeats the edge pixels) or jittered character crops, and colour jitter. Settings:
+estimator/settings.py. Frozen
 backbone features are computed once and cached when no augmentation changes pixels.
 """
 
@@ -25,6 +26,7 @@ from anymole_core.errors import AnymoleError, FormatError, OptimisationError
 from anymole_core.fileio import atomic_path
 from anymole_core.estimator.head import EstimatorConfig, JointEstimator, grid_centres
 from anymole_core.estimator.crop import crop_images, jitter_boxes, to_crop
+from anymole_core.estimator.settings import EstimatorSettings
 from anymole_core.progress import CancelFn, ProgressFn, check, report
 
 
@@ -119,44 +121,9 @@ def colour_jitter(images: torch.Tensor, strength: float, gen: torch.Generator) -
     return x.clamp(0, 1)
 
 
-@trains
-def train_estimator(
-    model: JointEstimator,
-    images: torch.Tensor,
-    targets: torch.Tensor,
-    weights: Optional[torch.Tensor] = None,
-    *,
-    steps: int,
-    batch: int = 32,
-    lr: float = 3e-4,
-    pct_start: float = 0.3,
-    grad_clip: float = 4.0,
-    shift_px: Optional[int] = None,
-    jitter: float = 0.2,
-    heatmap_weight: Optional[float] = None,
-    heatmap_sigma: float = 2.0,
-    depth_weight: float = 1.0,
-    depth_lr_mult: float = 1.0,
-    seed: int = 0,
-    boxes: Optional[torch.Tensor] = None,
-    box_jitter: tuple[float, float] = (0.15, 0.08),
-    progress: Optional[ProgressFn] = None,
-    cancel: Optional[CancelFn] = None,
-) -> tuple[JointEstimator, list[float]]:
-    """Train the head of `model` in place on images [N,H,W,3] 0..1 and targets [N,J,3] (x_px, y_px, ndc).
-
-    `images` must be at the model's render resolution (targets are in its pixels). shift_px None means
-    the research code's +-30 px scaled to the render height (30 * H / 320); 0 turns shifts off. With
-    shift_px == 0 and jitter == 0 backbone features are computed once and cached.
-    heatmap_weight adds `heatmap_loss` (not in the paper); None means 10 when the model has the
-    from-scratch CNN branch (tiny CPU config: it converges much faster) and 0 otherwise (paper loss).
-    depth_lr_mult scales the depth MLP's learning rate (it sees a weak signal and few steps on the CPU).
-    Before training, the head's depth_mean/depth_std are set from the targets' depth.
-    boxes [N,4] (cx, cy, bw, bh): train on character-centred crops (estimator/crop.py) instead of whole
-    images; each batch jitters its boxes (box_jitter = (log-scale, centre shift as a fraction of the
-    box)), which replaces the pixel shifts.
-    Returns the model (left in eval mode) and the per-step loss.
-    """
+def _check_training_set(model: JointEstimator, images: torch.Tensor, targets: torch.Tensor,
+                        weights: Optional[torch.Tensor], boxes: Optional[torch.Tensor], steps: int) -> torch.Tensor:
+    """The per-image weights [N], after checking every input's shape."""
     cfg = model.cfg
     n, h, w, c = images.shape
     if (h, w) != tuple(cfg.render_hw) or c != 3:
@@ -165,41 +132,78 @@ def train_estimator(
         raise AnymoleError(f"targets {tuple(targets.shape)} do not match {n} images x {cfg.num_joints} joints x 3")
     if n == 0 or steps < 1:
         raise AnymoleError("training needs at least one image and one step")
-    weights = torch.ones(n) if weights is None else weights.reshape(n).float()
     if boxes is not None and tuple(boxes.shape) != (n, 4):
         raise AnymoleError(f"boxes {tuple(boxes.shape)} do not match {n} images x 4")
-    if shift_px is None:
-        shift_px = int(round(30 * h / 320))
-    if boxes is not None:
-        shift_px = 0
-    if heatmap_weight is None:
-        heatmap_weight = 10.0 if cfg.cnn_branch else 0.0
-    dev = next(p for p in model.parameters() if p.requires_grad).device
-    images = images.float()
-    targets = targets.float()
-    model.set_depth_normalisation(targets[..., 2])
-    gen = torch.Generator().manual_seed(seed)
+    return torch.ones(n) if weights is None else weights.reshape(n).float()
+
+
+def _optimiser(model: JointEstimator, s: EstimatorSettings):
+    """Adam over the head (the depth MLP at lr x depth_lr_mult) with a one-cycle schedule."""
     params = [p for p in model.parameters() if p.requires_grad]
     dparams = {id(p) for p in model.depth_mlp.parameters()}
-    groups = [{"params": [p for p in params if id(p) not in dparams], "lr": lr},
-              {"params": [p for p in params if id(p) in dparams], "lr": lr * depth_lr_mult}]
-    opt = torch.optim.Adam(groups, lr=lr)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=[lr, lr * depth_lr_mult], total_steps=steps,
-                                                pct_start=pct_start)
-    augment = shift_px > 0 or jitter > 0 or boxes is not None
-    cache = None
-    if not augment and model.branch_names:
-        chunks = []
-        for i in range(0, n, 16):
-            check(cancel)
-            chunks.append(model.backbone_features(images[i:i + 16].to(dev)))
-        cache = tuple(torch.cat([ch[k] for ch in chunks]) for k in range(len(model.branch_names)))
-    bsz = min(batch, n)
+    groups = [{"params": [p for p in params if id(p) not in dparams], "lr": s.lr},
+              {"params": [p for p in params if id(p) in dparams], "lr": s.lr * s.depth_lr_mult}]
+    opt = torch.optim.Adam(groups, lr=s.lr)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=[s.lr, s.lr * s.depth_lr_mult], total_steps=s.steps,
+                                                pct_start=s.pct_start)
+    return params, opt, sched
+
+
+def _feature_cache(model: JointEstimator, images: torch.Tensor, dev, cancel: Optional[CancelFn]):
+    """Frozen backbone features of every image (when no augmentation changes pixels)."""
+    chunks = []
+    for i in range(0, images.shape[0], 16):
+        check(cancel)
+        chunks.append(model.backbone_features(images[i:i + 16].to(dev)))
+    return tuple(torch.cat([ch[k] for ch in chunks]) for k in range(len(model.branch_names)))
+
+
+def _augment(x: torch.Tensor, t: torch.Tensor, boxes: Optional[torch.Tensor], s: EstimatorSettings,
+             shift_px: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """A batch's crops (jittered boxes) or pixel shifts, then colour jitter; targets follow the pixels."""
+    h, w = x.shape[1:3]
+    if boxes is not None:
+        jb = jitter_boxes(boxes, s.box_scale_jitter, s.box_shift_jitter, gen)
+        x = crop_images(x, jb, (h, w))
+        t = t.clone()
+        t[..., :2] = to_crop(t[..., :2], jb, (h, w))
+    x, t = shift_batch(x, t, shift_px, gen)
+    return colour_jitter(x, s.jitter, gen), t
+
+
+@trains
+def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.Tensor,
+                    weights: Optional[torch.Tensor] = None, settings: EstimatorSettings = EstimatorSettings(), *,
+                    boxes: Optional[torch.Tensor] = None, progress: Optional[ProgressFn] = None,
+                    cancel: Optional[CancelFn] = None) -> tuple[JointEstimator, list[float]]:
+    """Train the head of `model` in place on images [N,H,W,3] 0..1 and targets [N,J,3] (x_px, y_px, ndc).
+
+    `images` must be at the model's render resolution (targets are in its pixels). Without pixel
+    augmentation (shift 0, jitter 0, no boxes) backbone features are computed once and cached. The
+    heatmap loss applies to a head with the from-scratch CNN branch only (the tiny CPU config: it
+    converges much faster); the published-backbone head trains on the paper's loss. Before training,
+    the head's depth_mean/depth_std are set from the targets' depth. boxes [N,4] (cx, cy, bw, bh):
+    train on character-centred crops (estimator/crop.py) with jittered boxes instead of pixel shifts.
+    Returns the model (left in eval mode) and the per-step loss.
+    """
+    s = settings
+    cfg = model.cfg
+    weights = _check_training_set(model, images, targets, weights, boxes, s.steps)
+    n, h = images.shape[0], images.shape[1]
+    shift_px = 0 if boxes is not None else s.shift_px(h)
+    heatmap_weight = s.heatmap_weight if cfg.cnn_branch else 0.0
+    dev = next(p for p in model.parameters() if p.requires_grad).device
+    images, targets = images.float(), targets.float()
+    model.set_depth_normalisation(targets[..., 2])
+    gen = torch.Generator().manual_seed(s.seed)
+    params, opt, sched = _optimiser(model, s)
+    augment = shift_px > 0 or s.jitter > 0 or boxes is not None
+    cache = _feature_cache(model, images, dev, cancel) if not augment and model.branch_names else None
+    bsz = min(s.batch, n)
     curve: list[float] = []
-    order = torch.randperm(n, generator=gen)
-    pos = 0
+    order, pos = torch.randperm(n, generator=gen), 0
     model.train()
-    for step in range(steps):
+    for step in range(s.steps):
         check(cancel)
         if pos + bsz > n:
             order, pos = torch.randperm(n, generator=gen), 0
@@ -207,28 +211,23 @@ def train_estimator(
         pos += bsz
         x, t, wt = images[idx], targets[idx], weights[idx]
         if augment:
-            if boxes is not None:
-                jb = jitter_boxes(boxes[idx], box_jitter[0], box_jitter[1], gen)
-                x = crop_images(x, jb, (h, w))
-                t = t.clone()
-                t[..., :2] = to_crop(t[..., :2], jb, (h, w))
-            x, t = shift_batch(x, t, shift_px, gen)
-            x = colour_jitter(x, jitter, gen)
+            x, t = _augment(x, t, None if boxes is None else boxes[idx], s, shift_px, gen)
         x, t, wt = x.to(dev), t.to(dev), wt.to(dev)
         feats = tuple(f[idx.to(f.device)] for f in cache) if cache is not None else model.backbone_features(x)
         pred, hm = model.forward_parts(feats, x)
-        loss = estimator_loss(pred, t, wt, h, depth_weight)
+        loss = estimator_loss(pred, t, wt, h, s.depth_weight)
         if heatmap_weight > 0:
-            loss = loss + heatmap_weight * heatmap_loss(hm, t[..., :2], wt, heatmap_sigma, (h, w))
+            loss = loss + heatmap_weight * heatmap_loss(hm, t[..., :2], wt, s.heatmap_sigma, tuple(cfg.render_hw))
         if not torch.isfinite(loss):
             raise OptimisationError(f"estimator loss became {loss.item()} at step {step}; lower lr")
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, grad_clip)
+        if s.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(params, s.grad_clip)
         opt.step()
         sched.step()
         curve.append(float(loss.detach()))
-        report(progress, step + 1, steps)
+        report(progress, step + 1, s.steps)
     model.eval()
     return model, curve
 

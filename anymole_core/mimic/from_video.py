@@ -18,7 +18,7 @@ from ..errors import AnymoleError
 from ..progress import CancelFn, ProgressFn
 from ..rig.skeleton import Motion
 from ..task import Task
-from .objective import MimicConfig
+from .config import MimicConfig
 from .optimize import mimic_motion
 
 

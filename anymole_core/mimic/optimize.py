@@ -6,17 +6,10 @@ keyframes inwards, f frames per side per step; each new frame starts from its op
 start by the rotation term. Every gap and both sides share one batched optimisation per step, so the
 cost grows with the gap length, not with the number of gaps.
 
-The optimiser is Adam with a triangular cyclic learning rate, gradient clipping and best-state
-restarts, all *per frame*: each frame's clip norm, restart and moments are its own, so a frame's
-result does not depend on the other frames in the batch (batched and gap-by-gap runs agree).
-
-Rotation parameterisations (``MimicConfig.parameterisation``):
-- ``quaternion`` (default): raw 4 numbers normalised inside FK (the research code);
-- ``axis_angle_delta``: q = q_init * exp(d), d (half the axis-angle: the quaternion log) starts at 0;
-- ``rot6d``: the 6D representation of Zhou et al.
-Oracle benchmark (benchmarks/results/bench_mimic_oracle_params.json, perfect joint targets, joint
-term only): the three land within 5 % of each other on L2P/L2Q (Fox 2.18/2.27/2.23 L2P_joint,
-spider 0.0175/0.0194/0.0177), raw quaternions slightly best and the fastest per iteration.
+Each step's batch goes to the configured optimiser (mimic/adam.py, the paper's; mimic/lm.py,
+Levenberg-Marquardt), which minimises the objective of mimic/terms.py per frame: a frame's result
+does not depend on the other frames in the batch (batched and gap-by-gap runs agree). The typed
+state (problem, batch, gap curves) is in mimic/problem.py.
 
 With ``free_reference="context"`` the sweep runs twice: the first fit of every frame picks the known
 frames (context + keyframes) nearest it in observable pose (mimic/context_prior.py), and the second
@@ -30,8 +23,7 @@ not on the task grid. Context, keyframes and frames outside the gaps are copied 
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+import importlib
 from typing import Callable, Optional, Sequence
 
 import numpy as np
@@ -40,45 +32,19 @@ import torch
 from ..autograd import trains
 from ..errors import OptimisationError, TaskError
 from ..progress import CancelFn, ProgressFn, check, report
-from ..rig.fk import forward_kinematics
-from ..rig.markers import Markers, keypoints
-from ..rig.rotations import (axis_angle_to_quat, quat_conjugate, quat_mul, quat_normalize, quat_to_axis_angle,
-                             quat_to_rot6d, rot6d_to_quat, slerp)
+from ..rig.markers import Markers
+from ..rig.rotations import slerp
 from ..rig.skeleton import Motion
 from ..task import Task
-from .objective import (MimicConfig, cyclic_lr, free_axes, free_term, image_term, joint_scale, joint_term,
-                        pose_term, root_term, root_weight_scale, rotation_term)
+from .config import MimicConfig
+from .objective import joint_scale, root_weight_scale
+from .problem import Batch, GapCurve, Problem, Renderer, Side, gap_schedule
 
 Tensor = torch.Tensor
 
-#: renderer(rotations [B,J,4], translations [B,J,3]) -> RGB [B,H,W,3] in 0..1, differentiable.
-Renderer = Callable[[Tensor, Tensor], Tensor]
 EstimatorFn = Callable[[Tensor], Tensor]
 
 TIME_EPS = 1e-4  # seconds: a video frame this close to a keyframe time *is* that keyframe
-
-
-# --- schedule ------------------------------------------------------------------------------------
-
-def gap_schedule(n: int, f: int = 1) -> list[list[tuple[int, int]]]:
-    """Steps for n interior samples: each step a list of (sample index, side), side 0 = from the left
-    keyframe, 1 = from the right one, 2 = the single middle sample where both sides meet.
-
-    Left frames of a step start from the last optimised left sample (or the left keyframe), right ones
-    likewise; a single leftover sample in the middle starts from a blend of both sides.
-    """
-    steps: list[list[tuple[int, int]]] = []
-    lo, hi = 0, n - 1
-    while lo <= hi:
-        m = hi - lo + 1
-        if m == 1:
-            steps.append([(lo, 2)])
-            break
-        k = min(f, m // 2)
-        step = [(lo + i, 0) for i in range(k)] + [(hi - i, 1) for i in range(k)]
-        steps.append(step)
-        lo, hi = lo + k, hi - k
-    return steps
 
 
 # --- pure helpers on sample curves ----------------------------------------------------------------
@@ -135,210 +101,10 @@ def smooth_samples(times: np.ndarray, rotations: np.ndarray, translations: np.nd
 
 # --- the per-step batched optimisation ------------------------------------------------------------
 
-@dataclass
-class _Batch:
-    """Everything one optimisation step needs, for B frames."""
-
-    q_init: Tensor        # [B,J,4] start (and rotation-term target)
-    root_init: Tensor     # [B,R,3]
-    root_interp: Tensor   # [B,R,3] lerp of the gap's keyframe roots
-    translations: Tensor  # [B,J,3] non-root local translations (roots overwritten)
-    targets: Tensor       # [B,J,3] estimator (x_px, y_px, ndc_depth)
-    frames: Optional[Tensor]  # [B,H,W,3] video frames (image term)
-    scale: Tensor         # [B] pixel -> reference pixel factor of the frame's gap
-    q_ref: Optional[Tensor] = None  # [B,J,4] keyframe slerp at the frame's time (free-DOF prior)
-    context: bool = False  # q_ref is a retrieved context pose: the w_context term applies
-
-
-class _FrameAdam:
-    """Adam whose step counter, moments and gradient clipping are per frame (dim 0 of every param)."""
-
-    def __init__(self, params: list[Tensor], clip: float, betas=(0.9, 0.999), eps: float = 1e-8):
-        self.params, self.clip, self.betas, self.eps = params, clip, betas, eps
-        b = params[0].shape[0]
-        self.m = [torch.zeros_like(p) for p in params]
-        self.v = [torch.zeros_like(p) for p in params]
-        self.t = torch.zeros(b, dtype=params[0].dtype)
-
-    def reset(self, mask: Tensor) -> None:
-        for m, v in zip(self.m, self.v):
-            m[mask] = 0.0
-            v[mask] = 0.0
-        self.t[mask] = 0.0
-
-    @torch.no_grad()
-    def step(self, lr: float, active: Tensor) -> None:
-        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in self.params]
-        sq = sum(g.flatten(1).pow(2).sum(1) for g in grads)
-        scale = (self.clip / (sq.sqrt() + 1e-12)).clamp(max=1.0) if self.clip and self.clip > 0 else torch.ones_like(sq)
-        b1, b2 = self.betas
-        self.t += active.to(self.t)
-        t = self.t.clamp(min=1.0)
-        c1, c2 = 1.0 - b1 ** t, 1.0 - b2 ** t
-        for p, g, m, v in zip(self.params, grads, self.m, self.v):
-            shp = (-1,) + (1,) * (p.dim() - 1)
-            g = g * scale.view(shp)
-            a = active.view(shp).to(p)
-            m.mul_(1 - a * (1 - b1)).add_(a * (1 - b1) * g)
-            v.mul_(1 - a * (1 - b2)).add_(a * (1 - b2) * g * g)
-            upd = (m / c1.view(shp)) / ((v / c2.view(shp)).sqrt() + self.eps)
-            p.sub_(lr * a * upd)
-
-
-def _rot_param_init(q_init: Tensor, kind: str) -> Tensor:
-    if kind == "axis_angle_delta":
-        return torch.zeros(q_init.shape[:-1] + (3,), dtype=q_init.dtype)
-    if kind == "quaternion":
-        return q_init.clone()
-    return quat_to_rot6d(q_init)
-
-
-def _rot_from_param(p: Tensor, q_init: Tensor, kind: str) -> Tensor:
-    if kind == "axis_angle_delta":
-        return quat_mul(q_init, axis_angle_to_quat(2.0 * p))
-    if kind == "quaternion":
-        return quat_normalize(p)
-    return rot6d_to_quat(p)
-
-
-class _Problem:
-    """The fixed parts of the objective: rig, camera, weights, units."""
-
-    def __init__(self, task: Task, camera, config: MimicConfig, renderer: Optional[Renderer],
-                 image_height: float, size: float, dtype, markers: Optional[Markers] = None):
-        sk = task.character.skeleton
-        self.markers = markers if markers is not None else Markers.none()
-        self.parents = sk.parents
-        self.roots = list(sk.roots)
-        self.scales = torch.tensor(sk.rest_scales, dtype=dtype)
-        self.camera, self.cfg, self.renderer = camera, config, renderer
-        self.h, self.size, self.dtype = float(image_height), float(size), dtype
-        self.rotate = not task.character.objects
-        kind, child = free_axes(sk.parents, sk.offsets, sk.rest_scales)
-        self.free_kind = torch.as_tensor(kind)
-        self.nonroot = torch.as_tensor(np.asarray(sk.parents) >= 0)
-        self.free_child = torch.as_tensor(np.where(child >= 0, child, 0))
-        self.root_onehot = torch.zeros(sk.num_joints, len(self.roots), dtype=dtype)
-        for i, r in enumerate(self.roots):
-            self.root_onehot[r, i] = 1.0
-
-    def bone_axes(self, translations: Tensor) -> Tensor:
-        """[B,J,3] unit twist axes (child local translation x the joint's rest scale)."""
-        v = translations[:, self.free_child] * self.scales.to(translations)[None]
-        return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-
-    def keypoints(self, q: Tensor, tr: Tensor) -> Tensor:
-        """[B,J+M,3] world joints then markers."""
-        fk = forward_kinematics(self.parents, q, tr, self.scales)
-        return keypoints(fk.positions, fk.linear, self.markers)
-
-    def pose(self, rot_p: Optional[Tensor], root_p: Tensor, b: _Batch) -> tuple[Tensor, Tensor, Tensor]:
-        q = _rot_from_param(rot_p, b.q_init, self.cfg.parameterisation) if self.rotate else b.q_init
-        root = b.root_init + self.size * root_p
-        tr = b.translations.clone()
-        tr[:, self.roots] = root
-        return q, tr, root
-
-    def loss(self, rot_p: Optional[Tensor], root_p: Tensor, b: _Batch) -> Tensor:
-        """Per-frame total loss [B]."""
-        q, tr, root = self.pose(rot_p, root_p, b)
-        return self.loss_from_pose(q, tr, root, b)
-
-    def loss_from_pose(self, q: Tensor, tr: Tensor, root: Tensor, b: _Batch, with_image: bool = True) -> Tensor:
-        """Per-frame total loss [B] of a pose (rotations, translations with the roots, roots)."""
-        cfg = self.cfg
-        total = cfg.w_root * root_term(root, b.root_interp, self.size)
-        if self.rotate and cfg.w_rot:
-            total = total + cfg.w_rot * rotation_term(q, b.q_init)
-        if self.rotate and cfg.w_free and b.q_ref is not None:
-            total = total + cfg.w_free * free_term(q, b.q_ref, self.bone_axes(b.translations), self.free_kind)
-        if self.rotate and cfg.w_context and b.context:
-            total = total + cfg.w_context * pose_term(q, b.q_ref, self.nonroot)
-        if cfg.w_joint:
-            xy, depth = self.camera.project(self.keypoints(q, tr))
-            total = total + cfg.w_joint * joint_term(xy.to(self.dtype), depth.to(self.dtype), b.targets, self.h,
-                                                     b.scale, cfg.w_depth, cfg.joint_robust, cfg.relative_depth)
-        if with_image and self.renderer is not None and cfg.w_image and b.frames is not None:
-            img = self.renderer(q, tr)
-            total = total + cfg.w_image * image_term(img.to(self.dtype), b.frames)
-        return total
-
-
-def _optimise_batch(prob: _Problem, b: _Batch, stage: str, cancel: Optional[CancelFn]) -> tuple[Tensor, Tensor]:
-    """One step's frames: Levenberg-Marquardt (``optimizer="lm"``, then Adam only for the image term)
-    or Adam alone; returns the best (q [B,J,4], root [B,R,3])."""
-    cfg = prob.cfg
-    if cfg.optimizer == "adam":
-        return _optimise_adam(prob, b, stage, cancel)
-    from .lm import optimise_lm
-
-    q, root = optimise_lm(prob, b, cfg.lm_iterations, cancel)
-    if prob.renderer is None or not cfg.w_image or b.frames is None:
-        return q, root
-    return _optimise_adam(prob, b, stage, cancel, start=(q, root))
-
-
-def _start_param(q_init: Tensor, q_start: Tensor, kind: str) -> Tensor:
-    """The parameter of `kind` that gives rotations q_start (relative to q_init for the delta form)."""
-    if kind == "quaternion":
-        return q_start.clone()
-    if kind == "rot6d":
-        return quat_to_rot6d(q_start)
-    return 0.5 * quat_to_axis_angle(quat_mul(quat_conjugate(q_init), q_start))
-
-
-def _optimise_adam(prob: _Problem, b: _Batch, stage: str, cancel: Optional[CancelFn],
-                   start: Optional[tuple[Tensor, Tensor]] = None) -> tuple[Tensor, Tensor]:
-    """Adam + cyclic LR + per-frame best-state restart; returns the best (q [B,J,4], root [B,R,3]).
-    start: (q, root) to begin from instead of the frame's init (the rotation term still pulls
-    towards the init)."""
-    cfg = prob.cfg
-    nb = b.q_init.shape[0]
-    root_p = torch.zeros(b.root_init.shape, dtype=prob.dtype)
-    if start is not None:
-        root_p = (start[1].to(prob.dtype) - b.root_init) / prob.size
-    root_p.requires_grad_(True)
-    params = [root_p]
-    rot_p = None
-    if prob.rotate:
-        rot_p = (_rot_param_init(b.q_init, cfg.parameterisation) if start is None else
-                 _start_param(b.q_init, start[0].to(prob.dtype), cfg.parameterisation)).requires_grad_(True)
-        params.append(rot_p)
-    opt = _FrameAdam(params, cfg.grad_clip)
-    best = torch.full((nb,), math.inf, dtype=prob.dtype)
-    best_params = [p.detach().clone() for p in params]
-    since = torch.zeros(nb, dtype=torch.long)
-    for it in range(cfg.iterations + 1):
-        check(cancel)
-        for p in params:
-            p.grad = None
-        per_frame = prob.loss(rot_p, root_p, b)
-        if not torch.isfinite(per_frame).all():
-            raise OptimisationError(
-                f"MotionMimic ({stage}, iteration {it}): the loss became NaN/inf; lower lr_max "
-                f"(now {cfg.lr_max:g}) or the term weights, or check the renderer and camera")
-        lv = per_frame.detach()
-        with torch.no_grad():
-            better = lv < best
-            best = torch.where(better, lv, best)
-            for bp, p in zip(best_params, params):
-                bp[better] = p.detach()[better]
-            since = torch.where(better, torch.zeros_like(since), since + 1)
-        if it == cfg.iterations:
-            break
-        per_frame.sum().backward()
-        with torch.no_grad():
-            restart = (lv > cfg.restart_factor * best) | (since >= cfg.restart_stall)
-            if bool(restart.any()):
-                for bp, p in zip(best_params, params):
-                    p[restart] = bp[restart]
-                opt.reset(restart)
-                since[restart] = 0
-        opt.step(cyclic_lr(it, cfg.lr_min, cfg.lr_max, cfg.lr_cycle), ~restart)
-    with torch.no_grad():
-        q, _, root = prob.pose(best_params[1] if prob.rotate else None, best_params[0], b)
-        q = quat_normalize(q)
-    return q.detach(), root.detach()
+def _optimise_batch(prob: Problem, b: Batch, stage: str, cancel: Optional[CancelFn]) -> tuple[Tensor, Tensor]:
+    """One step's frames through the configured optimiser (mimic/<optimizer>.py: `optimise`)."""
+    module = importlib.import_module(f"{__package__}.{prob.cfg.optimizer}")
+    return module.optimise(prob, b, stage, cancel)
 
 
 def renderer_from_soft(soft, view: int = 0) -> Renderer:
@@ -421,95 +187,78 @@ def _gap_video_frames(task: Task, times: np.ndarray) -> list[tuple[int, int, np.
     return out
 
 
-def _init_from(c: dict, src: int, pos: int, roots: list[int], mode: str) -> tuple[Tensor, Tensor]:
-    """Start of sample `pos` from the optimised sample `src`: a copy ("neighbour", the paper), or the
-    neighbour carried along the keyframe interpolation ("carry": q_src * I_src^-1 * I_pos and
-    root_src + (I_pos - I_src)), so what the video cannot see follows the interpolation."""
-    q, r = c["q"][src], c["t"][src, roots]
-    if mode == "neighbour" or src == pos:
-        return q, r
-    qi = quat_mul(quat_mul(q, quat_conjugate(c["iq"][src])), c["iq"][pos])
-    return quat_normalize(qi), r + (c["ir"][pos] - c["ir"][src])
+def _row_inputs(prob: Problem, c: GapCurve, pos: int, side: Side, targets: Tensor,
+                frames_t: Optional[Tensor]) -> dict:
+    """One frame's part of a step's batch."""
+    cfg = prob.cfg
+    q0, r0 = c.start(pos, side, prob.roots, cfg)
+    vi = int(c.idx[pos - 1])
+    tgt = targets[vi] if cfg.w_joint else torch.zeros(targets.shape[1], 3, dtype=prob.dtype)
+    if c.idepth is not None:
+        dz = c.idepth[pos - 1]
+        if cfg.depth_source == "mean":  # two noisy depth reads with different failure modes
+            dz = 0.5 * (dz + tgt[:, 2])
+        tgt = torch.cat([tgt[:, :2], dz[:, None]], -1)
+    frame = frames_t[vi].to(prob.dtype) if frames_t is not None and prob.renderer is not None else None
+    return dict(q_init=q0, root_init=r0, root_interp=c.ir[pos], translations=c.t[pos], targets=tgt,
+                frames=frame, scale=torch.tensor(c.scale, dtype=prob.dtype), q_ref=c.qref[pos])
 
 
-def _solve_pass(prob: "_Problem", curves: list[dict], targets: Tensor, frames_t: Optional[Tensor],
+def _batch(rows: list[dict], context: bool) -> Batch:
+    """Stack per-frame inputs into one Batch."""
+    stack = {k: torch.stack([r[k] for r in rows]) for k in rows[0] if rows[0][k] is not None}
+    return Batch(frames=stack.pop("frames", None), context=context, **stack)
+
+
+def _solve_pass(prob: Problem, curves: list[GapCurve], targets: Tensor, frames_t: Optional[Tensor],
                 n_steps: int, offset: int, total: int, progress: Optional[ProgressFn],
                 cancel: Optional[CancelFn], context: bool = False) -> None:
     """One sweep of every gap from both keyframes inwards; writes the optimised samples into curves.
     context: the curves' references are retrieved context poses (the w_context term applies)."""
-    cfg, roots, dtype, renderer = prob.cfg, prob.roots, prob.dtype, prob.renderer
-    n_keypoints = curves[0]["q"].shape[1] + prob.markers.count
     for k in range(n_steps):
-        rows = []  # (curve, sample position in the curve, side)
-        for c in curves:
-            if k >= len(c["steps"]):
-                continue
-            for i, side in c["steps"][k]:
-                rows.append((c, i + 1, side))
-        q0, r0, ri, tr, tg, fr, sc, qref = [], [], [], [], [], [], [], []
-        for c, pos, side in rows:
-            if side == 0:
-                src = c["left"]
-            elif side == 1:
-                src = c["right"]
-            else:
-                src = None
-            if src is not None:
-                qi, rt = _init_from(c, src, pos, roots, cfg.init)
-            else:
-                w = cfg.middle_slerp
-                ql, rl = _init_from(c, c["left"], pos, roots, cfg.init)
-                qr, rr = _init_from(c, c["right"], pos, roots, cfg.init)
-                qi, rt = slerp(ql, qr, w), (1 - w) * rl + w * rr
-            q0.append(qi)
-            r0.append(rt)
-            ri.append(c["interp"][pos - 1])
-            qref.append(c["qref"][pos])
-            tr.append(c["t"][pos])
-            sc.append(c["scale"])
-            vi = int(c["idx"][pos - 1])
-            tgt = targets[vi] if cfg.w_joint else torch.zeros(n_keypoints, 3, dtype=dtype)
-            if c["idepth"] is not None:
-                dz = c["idepth"][pos - 1]
-                if cfg.depth_source == "mean":  # two noisy depth reads with different failure modes
-                    dz = 0.5 * (dz + tgt[:, 2])
-                tgt = torch.cat([tgt[:, :2], dz[:, None]], -1)
-            tg.append(tgt)
-            if frames_t is not None and renderer is not None:
-                fr.append(frames_t[vi])
-        batch = _Batch(torch.stack(q0), torch.stack(r0), torch.stack(ri), torch.stack(tr), torch.stack(tg),
-                       torch.stack(fr).to(dtype) if fr else None, torch.tensor(sc, dtype=dtype), torch.stack(qref),
-                       context=context)
+        rows = [(c, i + 1, side) for c in curves if k < len(c.steps) for i, side in c.steps[k]]
+        batch = _batch([_row_inputs(prob, c, pos, side, targets, frames_t) for c, pos, side in rows], context)
         q_opt, root_opt = _optimise_batch(prob, batch, f"step {k + 1}/{n_steps}", cancel)
         for j, (c, pos, side) in enumerate(rows):
-            c["q"][pos] = q_opt[j]
-            c["t"][pos, roots] = root_opt[j]
+            c.q[pos] = q_opt[j]
+            c.t[pos, prob.roots] = root_opt[j]
         for c in curves:  # advance each side's frontier after the whole step
-            if k < len(c["steps"]):
-                for i, side in c["steps"][k]:
-                    if side == 0:
-                        c["left"] = max(c["left"], i + 1)
-                    elif side == 1:
-                        c["right"] = min(c["right"], i + 1)
+            c.advance(k)
         report(progress, offset + k + 1, total)
 
 
-def _reset_curves(curves: list[dict]) -> None:
-    """Back to the state before the first step: frontiers at the keyframes (interior samples are
-    overwritten as the sweep reaches them)."""
-    for c in curves:
-        c["left"], c["right"] = 0, len(c["idx"]) + 1
-
-
-def _context_references(task: Task, prob: "_Problem", curves: list[dict], k: int) -> None:
+def _context_references(task: Task, prob: Problem, curves: list[GapCurve], k: int) -> None:
     """Replace each interior sample's free-DOF reference by the blend of the known frames nearest its
     first-pass fit in observable pose (mimic/context_prior.py)."""
     from .context_prior import retrieve_reference
 
     pool = torch.tensor(task.motion.rotations[task.known_frames], dtype=prob.dtype)
     for c in curves:
-        axes = prob.bone_axes(c["t"][:1])[0]
-        c["qref"][1:-1] = retrieve_reference(c["q"][1:-1], pool, axes, prob.free_kind, prob.parents, k)
+        axes = prob.bone_axes(c.t[:1])[0]
+        c.qref[1:-1] = retrieve_reference(c.q[1:-1], pool, axes, prob.free_kind, prob.parents, k)
+
+
+def _gap_curve(task: Task, prob: Problem, camera, a: int, b: int, idx: np.ndarray, times: np.ndarray) -> GapCurve:
+    """The gap's samples at its video frames' times: keyframes at both ends, the keyframe
+    interpolation (slerp / lerp) between them as the interior's reference."""
+    cfg, dtype = prob.cfg, prob.dtype
+    rot = torch.tensor(task.motion.rotations[[a, b]], dtype=dtype)
+    tr = torch.tensor(task.motion.translations[[a, b]], dtype=dtype)
+    n, nj = len(idx), rot.shape[1]
+    s = torch.as_tensor((times[idx] - a / task.fps) / ((b - a) / task.fps), dtype=dtype)[:, None, None]
+    q = torch.zeros(n + 2, nj, 4, dtype=dtype)
+    t = torch.zeros(n + 2, nj, 3, dtype=dtype)
+    q[0], q[-1], t[0], t[-1] = rot[0], rot[1], tr[0], tr[1]
+    t[1:-1] = (1 - s) * tr[0] + s * tr[1]  # non-root translations (and the roots' interpolation)
+    iq = q.clone()
+    iq[1:-1] = slerp(rot[0].expand(n, nj, 4), rot[1].expand(n, nj, 4), s.expand(n, nj, 1))
+    idepth = None
+    if cfg.depth_source in ("interpolation", "mean"):
+        with torch.no_grad():
+            idepth = camera.project(prob.keypoints(iq[1:-1], t[1:-1]))[1].to(dtype)
+    scale = joint_scale(_projected_extent(task, camera, (a, b)), cfg.joint_ref_extent)
+    return GapCurve(a, b, idx, q, t, iq, t[:, prob.roots].clone(), iq.clone(), scale, idepth,
+                    gap_schedule(n, cfg.frames_per_step), 0, n + 1)
 
 
 # --- entry point ----------------------------------------------------------------------------------
@@ -535,7 +284,7 @@ def mimic_samples(
     cfg = config or MimicConfig()
     times = np.asarray(frame_times, np.float64).reshape(-1)
     sk = task.character.skeleton
-    J, roots = sk.num_joints, list(sk.roots)
+    J = sk.num_joints
     targets = torch.as_tensor(targets, dtype=dtype)
     gaps = _gap_video_frames(task, times)
     used = sorted({int(i) for _, _, idx in gaps for i in idx})
@@ -552,47 +301,23 @@ def mimic_samples(
         roots_xyz = task.motion.translations[:, list(sk.roots)]
         cfg = cfg.with_(w_root=cfg.w_root * root_weight_scale(roots_xyz, task.n_context, window, size,
                                                               cfg.root_sigma0))
-    prob = _Problem(task, camera, cfg, renderer, h, size, dtype, markers)
+    prob = Problem(task, camera, cfg, renderer, h, size, dtype, markers)
     frames_t = None if video_frames is None else torch.as_tensor(video_frames)
-
-    mot_r = torch.tensor(task.motion.rotations, dtype=dtype)
-    mot_t = torch.tensor(task.motion.translations, dtype=dtype)
-    # per gap: sample arrays (index 0 = left keyframe, n+1 = right keyframe)
-    curves = []
-    for a, b, idx in gaps:
-        n = len(idx)
-        q = torch.zeros(n + 2, J, 4, dtype=dtype)
-        t = torch.zeros(n + 2, J, 3, dtype=dtype)
-        q[0], q[-1], t[0], t[-1] = mot_r[a], mot_r[b], mot_t[a], mot_t[b]
-        s = (times[idx] - a / task.fps) / ((b - a) / task.fps)
-        st = torch.as_tensor(s, dtype=dtype)[:, None, None]
-        t[1:-1] = (1 - st) * mot_t[a] + st * mot_t[b]  # non-root translations (and root interp)
-        scale = joint_scale(_projected_extent(task, camera, (a, b)), cfg.joint_ref_extent)
-        iq = torch.zeros_like(q)
-        iq[0], iq[-1] = q[0], q[-1]
-        iq[1:-1] = slerp(q[0].expand(n, J, 4), q[-1].expand(n, J, 4), st.expand(n, J, 1))
-        idepth = None
-        if cfg.depth_source in ("interpolation", "mean"):
-            with torch.no_grad():
-                idepth = camera.project(prob.keypoints(iq[1:-1], t[1:-1]))[1].to(dtype)
-        curves.append(dict(a=a, b=b, idx=idx, q=q, t=t, interp=t[1:-1, roots].clone(), scale=scale, iq=iq,
-                           qref=iq.clone(),
-                           idepth=idepth,
-                           ir=t[:, roots].clone(),
-                           steps=gap_schedule(n, cfg.frames_per_step), left=0, right=n + 1))
-    n_steps = max(len(c["steps"]) for c in curves)
+    curves = [_gap_curve(task, prob, camera, a, b, idx, times) for a, b, idx in gaps]
+    n_steps = max(len(c.steps) for c in curves)
     passes = 2 if cfg.free_reference == "context" and prob.rotate and (cfg.w_free or cfg.w_context) else 1
     report(progress, 0, passes * n_steps)
     for p in range(passes):
         if p == 1:  # second pass: unobservable parts follow the context frames nearest the first fit
-            _reset_curves(curves)
+            for c in curves:
+                c.reset()
             _context_references(task, prob, curves, cfg.context_neighbours)
         _solve_pass(prob, curves, targets, frames_t, n_steps, p * n_steps, passes * n_steps, progress, cancel,
                     context=p == 1)
     out = []
     for c in curves:
-        ts = np.concatenate([[c["a"] / task.fps], times[c["idx"]], [c["b"] / task.fps]])
-        out.append((ts, c["q"].numpy().astype(np.float64), c["t"].numpy().astype(np.float64)))
+        ts = np.concatenate([[c.a / task.fps], times[c.idx], [c.b / task.fps]])
+        out.append((ts, c.q.numpy().astype(np.float64), c.t.numpy().astype(np.float64)))
     return out
 
 

@@ -11,6 +11,7 @@ from anymole_core.errors import AnymoleError
 from anymole_core.estimator.crop import (boxes_from_masks, crop_images, foreground_mask, from_crop, jitter_boxes,
                                          to_crop)
 from anymole_core.estimator.scene import EstimatorHandle
+from anymole_core.estimator.settings import EstimatorSettings
 
 HW = (32, 52)
 
@@ -131,7 +132,7 @@ def test_scene_estimator_trains_on_crops_with_the_scene_background(tmp_path):
     assert fill >= 0.6
     st = EstimatorSettings(steps=2, batch=4, synthetic_poses=2, crop_margin=1.3)
     whole = train_scene_estimator(task, r, cfg, st)
-    assert whole.crop_margin is None and whole.backgrounds is None
+    assert whole.crop_margin == 0.0 and whole.backgrounds is None
     h = train_scene_estimator(task, r, cfg, dataclasses.replace(st, crop_max_fraction=1.01))
     assert h.crop_margin == 1.3 and h.backgrounds is not None
     boxes = h.crop_boxes(r.view_images(0)[:3])
@@ -189,7 +190,8 @@ def test_training_crops_move_images_and_targets_together(monkeypatch):
 
     monkeypatch.setattr(T, "estimator_loss", spy)
     monkeypatch.setattr(model, "forward_parts", parts)
-    T.train_estimator(model, images, targets, steps=2, batch=3, lr=1e-4, jitter=0.0, boxes=boxes)
+    T.train_estimator(model, images, targets, settings=EstimatorSettings(steps=2, batch=3, lr=1e-4, jitter=0.0),
+                      boxes=boxes)
     ys, xg = torch.meshgrid(torch.arange(HW[0]) + 0.5, torch.arange(HW[1]) + 0.5, indexing="ij")
     for x, t in zip(xs, seen):
         for i in range(x.shape[0]):
@@ -198,4 +200,4 @@ def test_training_crops_move_images_and_targets_together(monkeypatch):
             assert torch.allclose(c, t[i, 0, :2], atol=0.6), (c, t[i, 0, :2])
             assert m.sum() > 9 * 2.0  # zoomed in: the dot covers more than its 9 pixels
     with pytest.raises(AnymoleError, match="boxes"):
-        T.train_estimator(model, images, targets, steps=1, boxes=boxes[:2])
+        T.train_estimator(model, images, targets, settings=EstimatorSettings(steps=1), boxes=boxes[:2])

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from anymole_core.errors import AnymoleError, Cancelled, FormatError
+from anymole_core.estimator.settings import EstimatorSettings as ES
 from anymole_core.estimator.head import (
     EstimatorConfig, JointEstimator, sample_at_pixels, soft_argmax,
 )
@@ -137,7 +138,7 @@ def test_depth_normalisation_is_set_from_targets_and_saved(tmp_path):
     t[..., 2] = 0.99 + 0.004 * t[..., 2]
     m = JointEstimator(small_cfg(2))
     assert {"depth_mean", "depth_std"} <= set(m.head_state_dict())
-    train_estimator(m, img, t, steps=1, batch=4, shift_px=0, jitter=0.0)
+    train_estimator(m, img, t, settings=ES(steps=1, batch=4, shift=0, jitter=0.0))
     assert abs(m.depth_mean.item() - t[..., 2].mean().item()) < 1e-6
     assert abs(m.depth_std.item() - t[..., 2].std(unbiased=False).item()) < 1e-6
     with torch.no_grad():  # the output sits at the targets' scale from the start
@@ -244,8 +245,8 @@ def test_training_on_dots_reduces_loss_a_lot():
     m = JointEstimator(small_cfg(j))
     before = (m.predict(img)[..., :2] - t[..., :2]).norm(dim=-1).mean()
     calls = []
-    m, curve = train_estimator(m, img, t, torch.ones(64), steps=60, batch=16, lr=3e-3, shift_px=0,
-                               jitter=0.0, progress=lambda d, n: calls.append((d, n)))
+    m, curve = train_estimator(m, img, t, torch.ones(64), ES(steps=60, batch=16, lr=3e-3, shift=0, jitter=0.0),
+                               progress=lambda d, n: calls.append((d, n)))
     assert calls[-1] == (60, 60) and len(curve) == 60
     first, last = sum(curve[:5]) / 5, sum(curve[-5:]) / 5
     after = (m.predict(img)[..., :2] - t[..., :2]).norm(dim=-1).mean()
@@ -257,16 +258,16 @@ def test_training_on_dots_reduces_loss_a_lot():
 def test_training_with_augmentation_runs_and_cancel_interrupts():
     img, t = dot_images(8, 2, seed=2)
     m = JointEstimator(small_cfg(2))
-    _, curve = train_estimator(m, img, t, steps=3, batch=4, shift_px=3, jitter=0.2)
+    _, curve = train_estimator(m, img, t, settings=ES(steps=3, batch=4, shift=3 * 320 / HW[0], jitter=0.2))
     assert len(curve) == 3 and all(math.isfinite(c) for c in curve)
 
     def cancel():
         raise Cancelled("stop")
 
     with pytest.raises(Cancelled):
-        train_estimator(m, img, t, steps=3, cancel=cancel)
+        train_estimator(m, img, t, settings=ES(steps=3), cancel=cancel)
     with pytest.raises(AnymoleError):
-        train_estimator(m, img[:, :20], t, steps=1)
+        train_estimator(m, img[:, :20], t, settings=ES(steps=1))
 
 
 def test_depth_joint_code_options():
@@ -284,8 +285,8 @@ def test_depth_lr_multiplier_only_changes_the_depth_mlp_rate():
     img, t = dot_images(8, 2, seed=6)
     a = JointEstimator(small_cfg(2))
     b = JointEstimator(small_cfg(2))
-    train_estimator(a, img, t, steps=1, batch=4, shift_px=0, jitter=0.0, lr=1e-3)
-    train_estimator(b, img, t, steps=1, batch=4, shift_px=0, jitter=0.0, lr=1e-3, depth_lr_mult=10.0)
+    train_estimator(a, img, t, settings=ES(steps=1, batch=4, shift=0, jitter=0.0, lr=1e-3))
+    train_estimator(b, img, t, settings=ES(steps=1, batch=4, shift=0, jitter=0.0, lr=1e-3, depth_lr_mult=10.0))
     fresh = JointEstimator(small_cfg(2)).state_dict()
     sa, sb = a.state_dict(), b.state_dict()
     k_fuse = next(k for k in sa if k.startswith("fuse."))

@@ -11,7 +11,9 @@ from anymole_core.errors import AnymoleError
 from anymole_core.estimator.head import EstimatorConfig
 from anymole_core.estimator.scene import (EstimatorSettings, renderset_training_data, synthetic_pose_motion,
                                           train_scene_estimator, training_views)
+from anymole_core.estimator.settings import ESTIMATOR_PRESETS
 from anymole_core.rig.skeleton import Motion
+from anymole_core.settings import resolve
 
 HW = (32, 48)
 VIEWS = ("front", "left", "right", "back")
@@ -73,7 +75,7 @@ def test_synthetic_poses_are_unit_blends_of_known_frames():
 def test_handle_shapes_for_several_skeletons(j):
     r = fake_renders(j)
     h = train_scene_estimator(SimpleNamespace(character=None), r, small_cfg(j),
-                              EstimatorSettings(steps=2, batch=4, lr=1e-3, shift_px=1))
+                              EstimatorSettings(steps=2, batch=4, lr=1e-3, shift=320 / HW[0]))
     out = h.estimate(torch.rand(3, *HW, 3))
     assert out.shape == (3, j, 3) and torch.isfinite(out).all()
     assert h.num_joints == j and h.render_hw == HW
@@ -117,8 +119,8 @@ def test_depth_weight_scales_only_the_depth_term():
     q = t.clone()
     q[..., 0] = 2.0  # pixel error only: unaffected
     assert torch.isclose(estimator_loss(q, t, w, 100, depth_weight=10.0), estimator_loss(q, t, w, 100))
-    s = EstimatorSettings.tiny()
-    assert s.synthetic_poses > 0 and s.steps < EstimatorSettings.full().steps
+    s = resolve(EstimatorSettings, ESTIMATOR_PRESETS, "cpu")
+    assert s.synthetic_poses > 0 and s.steps < resolve(EstimatorSettings, ESTIMATOR_PRESETS, "paper").steps
 
 
 def test_synthetic_poses_from_any_pair_and_extrapolated():
@@ -141,11 +143,10 @@ def test_synthetic_poses_from_any_pair_and_extrapolated():
     assert np.allclose(np.linalg.norm(ext.rotations, axis=-1), 1.0, atol=1e-6)
 
 
-def test_node_keeps_the_measured_tiny_settings_it_does_not_expose(monkeypatch):
-    """The TrainSceneEstimator node's widgets override steps/lr/...; pose coverage and the depth learning
-    rate stay at EstimatorSettings.tiny() for the tiny backbones."""
+def test_node_settings_are_the_preset_then_the_widgets_then_the_overrides(monkeypatch):
+    """The TrainSceneEstimator node: the preset's values, its widgets (steps, batch, synthetic_poses, seed)
+    over them, then the overrides text; every other field keeps the preset's value."""
     import anymole_core.estimator.scene as scene_mod
-    from anymole_core.estimator.scene import EstimatorSettings
     from nodes.estimator import TINY, TrainSceneEstimator
 
     seen = {}
@@ -166,14 +167,15 @@ def test_node_keeps_the_measured_tiny_settings_it_does_not_expose(monkeypatch):
         class character:
             num_joints = 3
 
+    widgets = dict(preset="cpu", steps=7, batch=4, synthetic_poses=5, seed=2, overrides="")
     with pytest.raises(Stop):
-        TrainSceneEstimator().run(T, R, TINY, 7, 4, 1e-3, 3.0, True, 5, 0.1, 2)
-    st, tiny = seen["st"], EstimatorSettings.tiny()
-    assert (st.steps, st.batch, st.lr, st.synthetic_poses, st.jitter, st.seed) == (7, 4, 1e-3, 5, 0.1, 2)
-    assert (st.pair_span, st.blend_extrapolate, st.perturb_deg, st.depth_lr_mult) == (
-        tiny.pair_span, tiny.blend_extrapolate, tiny.perturb_deg, tiny.depth_lr_mult)
+        TrainSceneEstimator().run(T, R, TINY, **widgets)
+    st, cpu = seen["st"], resolve(EstimatorSettings, ESTIMATOR_PRESETS, "cpu")
+    assert (st.steps, st.batch, st.synthetic_poses, st.seed) == (7, 4, 5, 2)
+    assert (st.lr, st.pair_span, st.perturb_deg, st.depth_lr_mult, st.crop_margin, st.gap_poses) == (
+        cpu.lr, cpu.pair_span, cpu.perturb_deg, cpu.depth_lr_mult, cpu.crop_margin, cpu.gap_poses)
     assert st.bone_markers == 0.0 and seen["cfg"].num_joints == 3
-    # with bone markers the head gets one output per joint and per marker
+    # with bone markers (an override) the head gets one output per joint and per marker
     from anymole_core.rig.markers import bone_markers
     from anymole_core.rig.skeleton import Skeleton
 
@@ -185,12 +187,15 @@ def test_node_keeps_the_measured_tiny_settings_it_does_not_expose(monkeypatch):
             num_joints, objects, skeleton = 3, False, sk
 
     with pytest.raises(Stop):
-        TrainSceneEstimator().run(T2, R, TINY, 7, 4, 1e-3, 3.0, True, 5, 0.1, 2, 0.5)
+        TrainSceneEstimator().run(T2, R, TINY, **{**widgets, "overrides": "bone_markers=0.5; crop_margin=0"})
     assert seen["st"].bone_markers == 0.5 and seen["cfg"].num_joints == 3 + bone_markers(sk, 0.5).count == 7
-    assert seen["st"].crop_margin is None  # widget 0: whole frames
-    with pytest.raises(Stop):
-        TrainSceneEstimator().run(T2, R, TINY, 7, 4, 1e-3, 3.0, True, 5, 0.1, 2, 0.0, 1.25)
-    assert seen["st"].crop_margin == 1.25
+    assert seen["st"].crop_margin == 0.0  # whole frames
+    from anymole_core.settings import SettingsError
+
+    with pytest.raises(SettingsError, match="crop_margin"):
+        TrainSceneEstimator().run(T2, R, TINY, **{**widgets, "overrides": "crop_margin=-1"})
+    with pytest.raises(SettingsError, match="no setting"):
+        TrainSceneEstimator().run(T2, R, TINY, **{**widgets, "overrides": "crop=1"})
 
 
 @pytest.mark.gl

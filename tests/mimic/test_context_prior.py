@@ -15,7 +15,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _synth as S  # noqa: E402
 
 from anymole_core.mimic.context_prior import observable_features, retrieve_reference  # noqa: E402
-from anymole_core.mimic.objective import MimicConfig, free_axes, pose_residual  # noqa: E402
+from anymole_core.mimic.config import MimicConfig  # noqa: E402
+from anymole_core.mimic.objective import free_axes, pose_residual  # noqa: E402
 from anymole_core.mimic.optimize import mimic_motion, mimic_samples  # noqa: E402
 from anymole_core.rig.markers import free_axes as rig_free_axes  # noqa: E402
 from anymole_core.rig.rotations import axis_angle_to_quat, euler_to_quat, quat_mul, quat_normalize  # noqa: E402

@@ -13,10 +13,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _synth as S  # noqa: E402
 
-from anymole_core.mimic.objective import MimicConfig, free_axes, free_term, joint_term  # noqa: E402
+from anymole_core.mimic.config import MimicConfig  # noqa: E402
+from anymole_core.mimic.objective import free_axes, free_residual  # noqa: E402
 from anymole_core.mimic.optimize import mimic_motion  # noqa: E402
 from anymole_core.rig.fk import forward_kinematics, fk_numpy  # noqa: E402
 from anymole_core.rig.rotations import axis_angle_to_quat, quat_mul, quat_normalize  # noqa: E402
+
+
+def free_term(q, q_ref, axes, kind):
+    return (free_residual(q, q_ref, axes, kind) ** 2).sum(-1).mean(-1)
 
 
 def test_free_axes_kinds():
@@ -95,63 +100,18 @@ def test_free_prior_follows_the_interpolation_where_the_video_is_blind():
     assert e_on < 1.5 * e_off and e_on < 0.03 * sk.size()
 
 
-def test_robust_joint_term_matches_mse_near_zero_and_caps_outliers():
-    xy = torch.zeros(1, 4, 2, dtype=torch.float64)
-    d = torch.zeros(1, 4, dtype=torch.float64)
-    small = torch.zeros(1, 4, 3, dtype=torch.float64)
-    small[..., 0] = 0.01
-    assert float(joint_term(xy, d, small, 100.0, robust=25.0)) == pytest.approx(
-        float(joint_term(xy, d, small, 100.0)), rel=1e-6)
-    big = small.clone()
-    big[0, 0, 0] = 1000.0  # one joint misread by 1000 px
-    mse = float(joint_term(xy, d, big, 100.0))
-    rob = float(joint_term(xy, d, big, 100.0, robust=25.0))
-    assert rob < 1e-2 * mse
-    assert rob == pytest.approx(25.0 ** 2 * np.log1p(1000.0 ** 2 / 25.0 ** 2) / 12.0, rel=1e-3)
-
-
-def test_mimic_node_widgets_build_valid_configs():
-    """Every parameterisation the MotionMimic node offers is one MimicConfig accepts, and its defaults
-    are the core's defaults."""
-    from anymole_core.mimic.objective import PARAMETERISATIONS
+def test_mimic_node_widgets_come_from_the_settings():
+    """The MotionMimic node's inputs are the settings dataclass: a preset choice of MIMIC_PRESETS, typed
+    widgets with the fields' defaults (the default preset's values), and the overrides text."""
+    from anymole_core.mimic.config import MIMIC_PRESETS
+    from anymole_core.settings import resolve
     from nodes.mimic import MotionMimic
 
     req = MotionMimic.INPUT_TYPES()["required"]
-    choices = req["parameterisation"][0]
-    assert set(choices) <= set(PARAMETERISATIONS)
-    for c in choices:
-        MimicConfig(parameterisation=c)
-    d = MimicConfig()
-    assert req["w_free"][1]["default"] == d.w_free and req["joint_robust"][1]["default"] == d.joint_robust
-    assert req["parameterisation"][1]["default"] == d.parameterisation
-    assert req["depth_source"][1]["default"] == d.depth_source
-    from anymole_core.mimic.objective import DEPTH_SOURCES, OPTIMIZERS
-
-    assert tuple(req["depth_source"][0]) == DEPTH_SOURCES and tuple(req["optimizer"][0]) == OPTIMIZERS
-    assert req["optimizer"][1]["default"] == d.optimizer and req["lm_iterations"][1]["default"] == d.lm_iterations
-    assert req["w_rot"][1]["default"] == d.w_rot and req["smooth_sigma"][1]["default"] == d.smooth_sigma
-    from anymole_core.mimic.objective import FREE_REFERENCES
-
-    assert tuple(req["free_reference"][0]) == FREE_REFERENCES and req["free_reference"][1]["default"] == d.free_reference
-    assert req["w_context"][1]["default"] == d.w_context and req["w_depth"][1]["default"] == d.w_depth
-    # the measured preset for the tiny estimator is expressible with the node's widgets
-    t = MimicConfig.tiny_estimator()
-    for k in ("optimizer", "w_root", "w_rot", "w_depth", "free_reference", "w_context", "root_from_context"):
-        assert k in req, k
-    assert req["root_from_context"][1]["default"] == d.root_from_context
-    assert t.free_reference == "context" and t.optimizer in req["optimizer"][0]
-
-
-def test_relative_depth_ignores_a_common_depth_offset():
-    xy = torch.zeros(1, 3, 2, dtype=torch.float64)
-    d = torch.tensor([[0.1, 0.2, 0.3]], dtype=torch.float64)
-    tgt = torch.zeros(1, 3, 3, dtype=torch.float64)
-    tgt[0, :, 2] = d[0] + 0.05  # the whole character read 0.05 NDC too far
-    assert float(joint_term(xy, d, tgt, 100.0)) > 1.0
-    assert float(joint_term(xy, d, tgt, 100.0, relative_depth=True)) == pytest.approx(0.0, abs=1e-20)
-    tgt[0, 0, 2] += 0.02  # one joint off relative to the others still costs
-    # 0.02 NDC = 1 px at H = 100; relative to the mean: offsets (2/3, -1/3, -1/3) px -> mean square 2/27
-    assert float(joint_term(xy, d, tgt, 100.0, relative_depth=True)) == pytest.approx(2.0 / 27.0)
+    assert tuple(req["preset"][0]) == tuple(MIMIC_PRESETS)
+    cpu = resolve(MimicConfig, MIMIC_PRESETS, req["preset"][1]["default"])
+    assert req["iterations"][1]["default"] == cpu.iterations and req["lm_iterations"][1]["default"] == cpu.lm_iterations
+    assert "w_root" in req["overrides"][1]["tooltip"]
 
 
 def test_depth_source_interpolation_ignores_the_estimated_depth():

@@ -15,19 +15,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _synth as S  # noqa: E402
 
 from anymole_core.baselines import interpolate  # noqa: E402
-from anymole_core.mimic import lm  # noqa: E402
-from anymole_core.mimic.objective import MimicConfig  # noqa: E402
-from anymole_core.mimic.optimize import _Batch, _Problem, mimic_motion, mimic_samples  # noqa: E402
+from anymole_core.mimic import adam, lm  # noqa: E402
+from anymole_core.mimic.config import MimicConfig  # noqa: E402
+from anymole_core.mimic.optimize import mimic_motion, mimic_samples  # noqa: E402
+from anymole_core.mimic.problem import Batch, Problem  # noqa: E402
+from anymole_core.mimic.terms import frame_loss  # noqa: E402
 from anymole_core.rig.fk import fk_numpy  # noqa: E402
 from anymole_core.rig.rotations import quat_normalize, slerp  # noqa: E402
 from anymole_core.task import Task  # noqa: E402
 
 
 def _problem_and_batch(task, cam, cfg, nb=3, seed=0):
-    """A _Problem and a batch of nb frames starting 0.2 rad away from frames of the true motion."""
+    """A Problem and a batch of nb frames starting 0.2 rad away from frames of the true motion."""
     g = torch.Generator().manual_seed(seed)
     d = torch.float64
-    prob = _Problem(task, cam, cfg, None, float(cam.height), task.character.skeleton.size(), d)
+    prob = Problem(task, cam, cfg, None, float(cam.height), task.character.skeleton.size(), d)
     frames = [22, 25, 28][:nb]
     q_true = torch.tensor(task.motion.rotations[frames], dtype=d)
     tr = torch.tensor(task.motion.translations[frames], dtype=d)
@@ -39,36 +41,35 @@ def _problem_and_batch(task, cam, cfg, nb=3, seed=0):
     roots = list(task.character.skeleton.roots)
     root = tr[:, roots]
     q_ref = slerp(q0, q_true, 0.5)
-    b = _Batch(q0, root + 0.02, root.clone(), tr, targets, None, torch.full((nb,), 3.0, dtype=d), q_ref)
+    b = Batch(q0, root + 0.02, root.clone(), tr, targets, None, torch.full((nb,), 3.0, dtype=d), q_ref)
     return prob, b
 
 
-@pytest.mark.parametrize("robust,context", [(None, False), (None, True), (25.0, False)])
+@pytest.mark.parametrize("robust,context", [(0.0, False), (0.0, True), (25.0, False)])
 def test_residuals_square_to_the_objective(setup, robust, context):
     task, cam, _, _ = setup
     cfg = MimicConfig(joint_robust=robust, w_free=3e5, w_context=1e4 if context else 0.0)
     prob, b = _problem_and_batch(task, cam, cfg)
     b.context = context  # the second sweep of free_reference="context": the whole-pose pull applies
     x = torch.randn(3, 3 + 3 * task.character.num_joints, dtype=torch.float64) * 0.05
-    q, tr, root = lm._pose(prob, x, b)
-    loss = prob.loss_from_pose(q, tr, root, b)
-    if robust is None:
+    loss = frame_loss(prob, lm._pose(prob, x, b), b)
+    if not robust:
         r = lm.residuals(prob, x, b)
         assert torch.allclose((r ** 2).sum(-1), loss, rtol=1e-10)
     else:
         # IRLS: at the current point the weighted squares have the Cauchy loss's gradient
-        w = lm._joint_weights(prob, x, b)
+        w = lm._irls_weights(prob, x, b)
         xg = x.clone().requires_grad_(True)
-        g_true = torch.autograd.grad(prob.loss_from_pose(*lm._pose(prob, xg, b), b).sum(), xg)[0]
+        g_true = torch.autograd.grad(frame_loss(prob, lm._pose(prob, xg, b), b).sum(), xg)[0]
         xg2 = x.clone().requires_grad_(True)
         g_irls = torch.autograd.grad((lm.residuals(prob, xg2, b, w) ** 2).sum(), xg2)[0]
         assert torch.allclose(g_true, g_irls, rtol=1e-6, atol=1e-9)
-        assert bool((w < 1).all()) and bool((w > 0).all())
+        assert bool((w["joint"] < 1).all()) and bool((w["joint"] > 0).all())
 
 
 def test_jacobian_matches_autograd(setup):
     task, cam, _, _ = setup
-    prob, b = _problem_and_batch(task, cam, MimicConfig(joint_robust=None))
+    prob, b = _problem_and_batch(task, cam, MimicConfig(joint_robust=0.0))
     x = torch.randn(3, 3 + 3 * task.character.num_joints, dtype=torch.float64) * 0.05
     r, jac = lm._jacobian(prob, x, b, None)
     for i in range(3):
@@ -83,17 +84,13 @@ def test_jacobian_matches_autograd(setup):
 
 def test_lm_reaches_a_lower_loss_than_adam(setup):
     task, cam, _, _ = setup
-    cfg = MimicConfig(joint_robust=None)
+    cfg = MimicConfig(joint_robust=0.0)
     prob, b = _problem_and_batch(task, cam, cfg)
-    from anymole_core.mimic.optimize import _optimise_adam
-
-    q_a, r_a = _optimise_adam(prob, b, "test", None)
-    q_l, r_l = lm.optimise_lm(prob, b, 30)
+    q_a, r_a = adam.optimise(prob, b, "test", None)
+    q_l, r_l = lm.optimise(prob, b)
 
     def loss(q, root):
-        tr = b.translations.clone()
-        tr[:, prob.roots] = root
-        return prob.loss_from_pose(q, tr, root, b)
+        return frame_loss(prob, prob.pose(q, root, b), b)
 
     la, ll = loss(q_a, r_a), loss(q_l, r_l)
     start = loss(b.q_init, b.root_init)
@@ -130,16 +127,14 @@ def test_lm_batched_equals_gap_by_gap(setup):
 def test_lm_with_the_image_term_refines_with_adam(setup, monkeypatch):
     """With a renderer the LM result is handed to Adam, which starts from it (not from the init)."""
     task, cam, times, tg = setup
-    from anymole_core.mimic import optimize
-
     starts = []
-    real = optimize._optimise_adam
+    real = adam.optimise
 
     def spy(prob, b, stage, cancel, start=None):
         starts.append(start)
         return real(prob, b, stage, cancel, start=start)
 
-    monkeypatch.setattr(optimize, "_optimise_adam", spy)
+    monkeypatch.setattr(adam, "optimise", spy)
     flat = lambda q, t: torch.zeros(q.shape[0], 8, 8, 3, dtype=q.dtype) + q[:, :1, :1, None].mean()  # noqa: E731
     cfg = MimicConfig(optimizer="lm", lm_iterations=5, iterations=5, smooth_sigma=0.0)
     frames = torch.zeros(len(times), 8, 8, 3)

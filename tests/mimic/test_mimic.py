@@ -15,10 +15,11 @@ import _synth as S  # noqa: E402
 
 from anymole_core.baselines import interpolate  # noqa: E402
 from anymole_core.errors import Cancelled, OptimisationError  # noqa: E402
-from anymole_core.mimic.objective import (MimicConfig, cyclic_lr, joint_term, rotation_term,  # noqa: E402
-                                          root_term)
-from anymole_core.mimic.optimize import (gap_schedule, interpolate_samples, mimic_motion,  # noqa: E402
-                                         mimic_samples, smooth_samples)
+from anymole_core.mimic.adam import cyclic_lr  # noqa: E402
+from anymole_core.mimic.config import MIMIC_PRESETS, MimicConfig  # noqa: E402
+from anymole_core.mimic.objective import joint_residual, root_residual, rotation_residual  # noqa: E402
+from anymole_core.mimic.problem import gap_schedule  # noqa: E402
+from anymole_core.mimic.optimize import interpolate_samples, mimic_motion, mimic_samples, smooth_samples  # noqa: E402
 from anymole_core.rig.fk import fk_numpy  # noqa: E402
 from anymole_core.task import Task  # noqa: E402
 
@@ -39,19 +40,25 @@ def test_gap_schedule_meets_in_the_middle():
     assert sorted(i for st in gap_schedule(9, 3) for i, _ in st) == list(range(9))
 
 
+def _mean_sq(r):
+    return (r ** 2).flatten(1).mean(1)
+
+
 def test_objective_terms_units():
     xy = torch.zeros(2, 3, 2)
     d = torch.zeros(2, 3)
     tgt = torch.zeros(2, 3, 3)
     tgt[1, :, 0] = 2.0  # 2 px off in x for every joint of frame 1
-    jt = joint_term(xy, d, tgt, image_height=100.0, scale=torch.tensor([1.0, 0.5]))
+    jt = _mean_sq(joint_residual(xy, d, tgt, image_height=100.0, scale=torch.tensor([1.0, 0.5])))
     assert torch.allclose(jt, torch.tensor([0.0, 1.0 / 3.0]))
     tgt2 = torch.zeros(1, 1, 3)
     tgt2[..., 2] = 0.02  # depth is measured as ndc * H/2 = 1 px here
-    assert torch.allclose(joint_term(xy[:1, :1], d[:1, :1], tgt2, image_height=100.0), torch.tensor([1.0 / 3]))
-    assert torch.allclose(root_term(torch.ones(1, 1, 3), torch.zeros(1, 1, 3), size=2.0), torch.tensor([0.25]))
+    assert torch.allclose(_mean_sq(joint_residual(xy[:1, :1], d[:1, :1], tgt2, image_height=100.0)),
+                          torch.tensor([1.0 / 3]))
+    assert torch.allclose(_mean_sq(root_residual(torch.ones(1, 1, 3), torch.zeros(1, 1, 3), size=2.0)),
+                          torch.tensor([0.25]))
     q = torch.tensor([[[1.0, 0, 0, 0]]])
-    assert rotation_term(-q, q).item() == 0.0  # sign-invariant
+    assert _mean_sq(rotation_residual(-q, q)).item() == 0.0  # sign-invariant
     assert cyclic_lr(0, 1e-5, 2e-3, 20) == pytest.approx(1e-5) and cyclic_lr(10, 1e-5, 2e-3, 20) == pytest.approx(2e-3)
 
 
@@ -195,10 +202,11 @@ def test_objects_optimise_positions_only(setup):
     assert not np.allclose(m.translations[gen, 0], interpolate(task).translations[gen, 0])
 
 
-@pytest.mark.parametrize("kind", ["axis_angle_delta", "rot6d", "paper"])
-def test_other_parameterisations_run(setup, kind):
+def test_the_paper_preset_runs(setup):
     task, cam, times, tg = setup
-    cfg = FAST.with_(parameterisation=kind) if kind != "paper" else MimicConfig.paper().with_(iterations=25)
+    from anymole_core.settings import resolve
+
+    cfg = resolve(MimicConfig, MIMIC_PRESETS, "paper", "iterations=25")
     m = mimic_motion(task, None, times, cam, targets=tg, config=cfg)
     assert np.array_equal(m.rotations[task.known_frames], task.motion.rotations[task.known_frames])
     gen = task.generated_frames
@@ -207,15 +215,11 @@ def test_other_parameterisations_run(setup, kind):
 
 
 def test_joint_term_depth_weight():
-    import torch
-
-    from anymole_core.mimic.objective import joint_term
-
     xy = torch.zeros(1, 2, 2)
     depth = torch.zeros(1, 2)
     target = torch.zeros(1, 2, 3)
     target[..., 2] = 0.5  # depth differs, 2D agrees
-    full = joint_term(xy, depth, target, 100.0)
+    full = _mean_sq(joint_residual(xy, depth, target, 100.0))
     assert float(full) > 0
-    assert float(joint_term(xy, depth, target, 100.0, depth_weight=0.0)) == 0.0
-    assert torch.allclose(joint_term(xy, depth, target, 100.0, depth_weight=0.25), 0.25 * full)
+    assert float(_mean_sq(joint_residual(xy, depth, target, 100.0, depth_weight=0.0))) == 0.0
+    assert torch.allclose(_mean_sq(joint_residual(xy, depth, target, 100.0, depth_weight=0.25)), 0.25 * full)

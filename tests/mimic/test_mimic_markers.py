@@ -14,7 +14,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _synth as S  # noqa: E402
 
 from anymole_core.errors import OptimisationError  # noqa: E402
-from anymole_core.mimic.objective import MimicConfig, free_axes  # noqa: E402
+from anymole_core.mimic.config import MimicConfig  # noqa: E402
+from anymole_core.mimic.objective import free_axes  # noqa: E402
 from anymole_core.mimic.optimize import mimic_motion  # noqa: E402
 from anymole_core.rig.fk import fk_numpy, forward_kinematics  # noqa: E402
 from anymole_core.rig.markers import bone_markers, keypoints  # noqa: E402
@@ -68,4 +69,4 @@ def test_marker_count_mismatch_is_a_clear_error():
     markers = bone_markers(task.character.skeleton)
     with pytest.raises(OptimisationError, match="bone markers"):
         mimic_motion(task, None, times, cam, targets=S.projected_targets(task, times, cam),
-                     config=MimicConfig.tiny(), markers=markers)
+                     config=MimicConfig(iterations=30, lr_cycle=10, restart_stall=15), markers=markers)

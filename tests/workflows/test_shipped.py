@@ -125,18 +125,15 @@ def test_cli_says_plainly_it_is_the_smoke_configuration(tmp_path, capsys):
 
 
 def test_oracle_workflow_uses_the_measured_lifting_settings():
-    """The anymole_oracle workflow's MotionMimic widgets are MimicConfig.tiny_estimator(), and its
-    estimator reads character crops."""
+    """The anymole_oracle workflow's MotionMimic selects the 'cpu' preset (measured for the tiny
+    estimator) and its estimator reads character crops."""
     from anymole_core.graph.spec import input_infos
-    from anymole_core.mimic.objective import MimicConfig
 
     wf = json.loads((WF / "anymole_oracle.json").read_text())
     reg = default_registry()
     node = {n["type"]: n for n in wf["nodes"]}
     names = [i.name for i in input_infos(reg["MotionMimic"]) if i.is_widget]
-    vals = dict(zip(names, node["MotionMimic"]["widgets_values"]))
-    want = MimicConfig.tiny_estimator()
-    for k in ("optimizer", "w_root", "w_rot", "w_depth", "free_reference", "w_context", "root_from_context"):
-        assert vals[k] == getattr(want, k), k
+    assert dict(zip(names, node["MotionMimic"]["widgets_values"]))["preset"] == "cpu"
     est = [i.name for i in input_infos(reg["TrainSceneEstimator"]) if i.is_widget]
-    assert "crop_margin" in est
+    vals = dict(zip(est, [v for v in node["TrainSceneEstimator"]["widgets_values"] if v not in ("fixed", "randomize")]))
+    assert "crop_margin=1.25" in vals["overrides"]

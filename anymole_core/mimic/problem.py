@@ -1,0 +1,184 @@
+"""The typed state of the mimicking optimisation: the fixed problem, one step's batch of frames, a
+gap's sample curve, and a pose being evaluated.
+
+- `Problem`: what never changes during a run (rig, camera, settings, renderer, units, the rules of
+  which rotation parts no joint shows).
+- `Batch`: everything one optimisation step needs for its B frames.
+- `GapCurve`: one gap's samples at the video's times (index 0 = the left keyframe, n + 1 = the right
+  one), the keyframe interpolation at those times, and the two sweep frontiers.
+- `Pose`: rotations, translations and roots of B frames, with the keypoints' projections computed
+  once however many terms read them.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+from ..rig.fk import forward_kinematics
+from ..rig.markers import Markers, free_axes, keypoints
+from ..rig.rotations import quat_conjugate, quat_mul, quat_normalize, slerp
+from ..task import Task
+from .config import MimicConfig
+
+Tensor = torch.Tensor
+
+#: renderer(rotations [B,J,4], translations [B,J,3]) -> RGB [B,H,W,3] in 0..1, differentiable.
+Renderer = Callable[[Tensor, Tensor], Tensor]
+
+
+class Side(enum.IntEnum):
+    """Where a frame of a step starts from: its left neighbour, its right one, or both (the middle)."""
+
+    LEFT = 0
+    RIGHT = 1
+    MIDDLE = 2
+
+
+@dataclass
+class Batch:
+    """Everything one optimisation step needs, for B frames."""
+
+    q_init: Tensor        # [B,J,4] start (and rotation-term target)
+    root_init: Tensor     # [B,R,3]
+    root_interp: Tensor   # [B,R,3] lerp of the gap's keyframe roots
+    translations: Tensor  # [B,J,3] non-root local translations (roots overwritten)
+    targets: Tensor       # [B,K,3] estimator (x_px, y_px, ndc_depth)
+    frames: Optional[Tensor]  # [B,H,W,3] video frames (image term)
+    scale: Tensor         # [B] pixel -> reference pixel factor of the frame's gap
+    q_ref: Optional[Tensor] = None  # [B,J,4] reference of the free-DOF prior (keyframe slerp or context pose)
+    context: bool = False  # q_ref is a retrieved context pose: the w_context term applies
+
+
+class Problem:
+    """The fixed parts of the objective: rig, camera, weights, units."""
+
+    def __init__(self, task: Task, camera, config: MimicConfig, renderer: Optional[Renderer],
+                 image_height: float, size: float, dtype, markers: Optional[Markers] = None):
+        sk = task.character.skeleton
+        self.markers = markers if markers is not None else Markers.none()
+        self.parents = sk.parents
+        self.roots = list(sk.roots)
+        self.scales = torch.tensor(sk.rest_scales, dtype=dtype)
+        self.camera, self.cfg, self.renderer = camera, config, renderer
+        self.h, self.size, self.dtype = float(image_height), float(size), dtype
+        self.rotate = not task.character.objects
+        kind, child = free_axes(sk.parents, sk.offsets, sk.rest_scales)
+        self.free_kind = torch.as_tensor(kind)
+        self.nonroot = torch.as_tensor(np.asarray(sk.parents) >= 0)
+        self.free_child = torch.as_tensor(np.where(child >= 0, child, 0))
+        self.root_onehot = torch.zeros(sk.num_joints, len(self.roots), dtype=dtype)
+        for i, r in enumerate(self.roots):
+            self.root_onehot[r, i] = 1.0
+
+    def bone_axes(self, translations: Tensor) -> Tensor:
+        """[B,J,3] unit twist axes (child local translation x the joint's rest scale)."""
+        v = translations[:, self.free_child] * self.scales.to(translations)[None]
+        return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+    def keypoints(self, q: Tensor, tr: Tensor) -> Tensor:
+        """[B,J+M,3] world joints then markers."""
+        fk = forward_kinematics(self.parents, q, tr, self.scales)
+        return keypoints(fk.positions, fk.linear, self.markers)
+
+    def pose(self, q: Tensor, root: Tensor, b: Batch) -> "Pose":
+        """The pose with rotations q and roots `root` (no in-place writes: forward-mode AD runs through it)."""
+        onehot = self.root_onehot.to(root)  # [J,R]
+        keep = 1.0 - onehot.sum(-1)  # [J]
+        tr = b.translations.to(root) * keep[None, :, None] + torch.einsum("jr,brc->bjc", onehot, root)
+        return Pose(self, q, tr, root)
+
+
+@dataclass
+class Pose:
+    """B frames' rotations [B,J,4], local translations [B,J,3] (roots included) and roots [B,R,3]."""
+
+    prob: Problem
+    q: Tensor
+    tr: Tensor
+    root: Tensor
+
+    @cached_property
+    def projected(self) -> tuple[Tensor, Tensor]:
+        """(xy [B,K,2] pixels, ndc depth [B,K]) of the keypoints in the problem's camera."""
+        xy, depth = self.prob.camera.project(self.prob.keypoints(self.q, self.tr))
+        return xy.to(self.q.dtype), depth.to(self.q.dtype)
+
+
+def gap_schedule(n: int, f: int = 1) -> list[list[tuple[int, Side]]]:
+    """Steps for n interior samples: each step a list of (sample index, side). Left frames of a step
+    start from the last optimised left sample (or the left keyframe), right ones likewise; a single
+    leftover sample in the middle starts from a blend of both sides."""
+    steps: list[list[tuple[int, Side]]] = []
+    lo, hi = 0, n - 1
+    while lo <= hi:
+        m = hi - lo + 1
+        if m == 1:
+            steps.append([(lo, Side.MIDDLE)])
+            break
+        k = min(f, m // 2)
+        steps.append([(lo + i, Side.LEFT) for i in range(k)] + [(hi - i, Side.RIGHT) for i in range(k)])
+        lo, hi = lo + k, hi - k
+    return steps
+
+
+@dataclass
+class GapCurve:
+    """One gap (a, b): samples at its video frames' times (position 0 = keyframe a, n + 1 = keyframe b)."""
+
+    a: int
+    b: int
+    idx: np.ndarray       # [n] video frame indices, sorted by time
+    q: Tensor             # [n+2,J,4] sample rotations (interior ones written by the sweep)
+    t: Tensor             # [n+2,J,3] sample local translations
+    iq: Tensor            # [n+2,J,4] keyframe slerp at the samples' times
+    ir: Tensor            # [n+2,R,3] keyframe lerp of the roots at the samples' times
+    qref: Tensor          # [n+2,J,4] the free-DOF prior's reference
+    scale: float          # pixel -> reference pixel factor of the gap
+    idepth: Optional[Tensor] = None  # [n,K] NDC depth of the interpolation's keypoints (depth_source)
+    steps: list = field(default_factory=list)
+    left: int = 0
+    right: int = 0
+
+    @property
+    def n(self) -> int:
+        return len(self.idx)
+
+    def reset(self) -> None:
+        """Back to the state before the first step: frontiers at the keyframes."""
+        self.left, self.right = 0, self.n + 1
+
+    def advance(self, k: int) -> None:
+        """Move each side's frontier past the samples step k optimised."""
+        if k < len(self.steps):
+            for i, side in self.steps[k]:
+                if side == Side.LEFT:
+                    self.left = max(self.left, i + 1)
+                elif side == Side.RIGHT:
+                    self.right = min(self.right, i + 1)
+
+    def carried(self, src: int, pos: int, roots: list[int], mode: str) -> tuple[Tensor, Tensor]:
+        """Start of sample `pos` from the optimised sample `src`: a copy ("neighbour", the paper), or the
+        neighbour carried along the keyframe interpolation ("carry": q_src * I_src^-1 * I_pos and
+        root_src + (I_pos - I_src)), so what the video cannot see follows the interpolation."""
+        q, r = self.q[src], self.t[src, roots]
+        if mode == "neighbour" or src == pos:
+            return q, r
+        qi = quat_mul(quat_mul(q, quat_conjugate(self.iq[src])), self.iq[pos])
+        return quat_normalize(qi), r + (self.ir[pos] - self.ir[src])
+
+    def start(self, pos: int, side: Side, roots: list[int], cfg: MimicConfig) -> tuple[Tensor, Tensor]:
+        """(q [J,4], roots [R,3]) a step starts sample `pos` from."""
+        if side == Side.LEFT:
+            return self.carried(self.left, pos, roots, cfg.init)
+        if side == Side.RIGHT:
+            return self.carried(self.right, pos, roots, cfg.init)
+        w = cfg.middle_slerp
+        ql, rl = self.carried(self.left, pos, roots, cfg.init)
+        qr, rr = self.carried(self.right, pos, roots, cfg.init)
+        return slerp(ql, qr, w), (1 - w) * rl + w * rr

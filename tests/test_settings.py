@@ -1,0 +1,82 @@
+"""Settings dataclasses, presets as data and their node inputs (anymole_core/settings.py, nodes/_base.py)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pytest
+
+from anymole_core.settings import (Preset, SettingsError, apply, changed, check, describe, parse_overrides, presets,
+                                   resolve, setting)
+
+
+@dataclass(frozen=True)
+class Demo:
+    steps: int = setting(10, "training steps", lo=1, hi=100)
+    lr: float = setting(1e-3, "learning rate", lo=0.0)
+    mode: str = setting("a", "which mode", choices=("a", "b"))
+    crops: bool = setting(False, "read crops")
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+TABLE = presets(Preset("fast", "few steps", steps=2, mode="b"), Preset("paper", "the defaults"))
+
+
+def test_fields_declare_their_range_and_help():
+    info = {i.name: i for i in describe(Demo)}
+    assert info["steps"].type is int and info["steps"].lo == 1 and info["steps"].hi == 100
+    assert info["mode"].choices == ("a", "b") and info["lr"].help == "learning rate"
+    with pytest.raises(SettingsError, match="steps must be in 1 .. 100"):
+        Demo(steps=0)
+    with pytest.raises(SettingsError, match="mode must be one of"):
+        Demo(mode="c")
+
+
+def test_overrides_are_typed_and_checked():
+    assert parse_overrides(Demo, "steps=5, lr=2e-2; crops=on\nmode = b  # a comment") == dict(
+        steps=5, lr=0.02, crops=True, mode="b")
+    assert parse_overrides(Demo, "") == {}
+    with pytest.raises(SettingsError, match="no setting 'step'"):
+        parse_overrides(Demo, "step=5")
+    with pytest.raises(SettingsError, match="must be a int"):
+        parse_overrides(Demo, "steps=2.5")
+    with pytest.raises(SettingsError, match="name=value"):
+        parse_overrides(Demo, "steps")
+    with pytest.raises(SettingsError, match="must be a bool"):
+        parse_overrides(Demo, "crops=maybe")
+
+
+def test_presets_then_overrides():
+    fast = resolve(Demo, TABLE, "fast")
+    assert (fast.steps, fast.mode, fast.lr) == (2, "b", 1e-3)
+    assert changed(fast) == {"steps": 2, "mode": "b"}
+    assert resolve(Demo, TABLE, "fast", "steps=7").steps == 7
+    assert resolve(Demo, TABLE, "paper", {"lr": "0.5"}).lr == 0.5
+    assert apply(fast, {"crops": 1}).crops is True
+    with pytest.raises(SettingsError, match="presets: fast, paper"):
+        resolve(Demo, TABLE, "slow")
+    with pytest.raises(ValueError):  # a SettingsError is a ValueError too
+        resolve(Demo, TABLE, "fast", "steps=1000")
+
+
+def test_node_inputs_are_generated_from_the_fields():
+    from nodes._base import OVERRIDES, PRESET, SettingsInputs
+
+    si = SettingsInputs(Demo, TABLE, "fast", ("steps",))
+    inputs = {i.name: i for i in si.inputs()}
+    assert list(inputs) == [PRESET, "steps", OVERRIDES]
+    assert inputs[PRESET].type == ["fast", "paper"] and inputs[PRESET].opts["default"] == "fast"
+    assert "few steps" in inputs[PRESET].opts["tooltip"]
+    # the widget's default is the default preset's value; its range and tooltip are the field's
+    assert inputs["steps"].opts["default"] == 2 and inputs["steps"].opts["min"] == 1
+    assert inputs["steps"].opts["max"] == 100 and inputs["steps"].opts["tooltip"] == "training steps"
+    assert "lr (float, 0.0..)" in inputs[OVERRIDES].opts["tooltip"]
+    # resolution: the preset, then the widgets, then the overrides text
+    got = si.resolve({PRESET: "paper", "steps": 3, OVERRIDES: "mode=b"})
+    assert (got.steps, got.mode) == (3, "b")
+    assert si.resolve({PRESET: "paper", "steps": 3, OVERRIDES: "steps=4"}).steps == 4
+    # a workflow's values for a preset: the preset name, its widget values, the rest as overrides text
+    assert si.preset_widgets("paper", lr=0.1, steps=5) == {PRESET: "paper", "steps": 5, OVERRIDES: "lr=0.1"}
+    assert si.preset_widgets("fast") == {PRESET: "fast", "steps": 2, OVERRIDES: ""}
