@@ -1,28 +1,34 @@
-"""Oracle benchmark of MotionMimic (issue 8): the "generated video" is a render of the TRUE motion.
+"""Oracle benchmark of the 3D lifting: the SHIPPED workflows/anymole_oracle.json over the evaluation set.
 
-Per character (Fox Walk looped, spider, snake, bird), the paper's task layout (61 context frames, a
-keyframe every 30): the render set of the task's known frames ('paper' views, elevation 20, the CPU
-size) trains the scene estimator through `train_scene_estimator` (or a head saved by
-benchmarks/bench_estimator.py --save-head is reloaded: same render set, same cameras); the true motion
-rendered from the front at 15 fps over the gaps (`oracle_times`) is the video; the TRAINED estimator
-reads it; mimic; score the generated frames against the truth with anymole_core.metrics (per-joint
-and LaFAN1 families) next to the interpolation baseline.
-Variants: joint term only (default: the image term is off), joint + image term, image term only.
---oracle-targets replaces the estimator by the true projections (isolates the optimiser).
-Defaults = the measured configuration: 128x208, the tiny estimator trained for 800 steps on
-character crops (margin 1.25), MimicConfig.tiny_estimator(); `--variants joint,joint_image,image`
-adds the two ablations of the issue (image term on; joint term off).
+The "generated video" is renders of the true motion (OracleVideo), so what is measured is the
+lifting alone: the scene estimator trained on the task's known frames, then MotionMimic. Every case
+of benchmarks/characters.py runs the workflow file itself through the headless runner, changing
+only the character (LoadCharacter / DefineTask overrides), so every figure printed here is the
+figure of what a user runs with that file. Per case: L2P_joint and L2Q_joint of the mimic as
+ratios of the keyframe interpolation's, the LaFAN1 L2P / L2Q / NPSS of both, the estimator's pixel
+error on the video's generated frames, the farthest any generated frame's root leaves the known
+frames' range (in body sizes), and wall times (estimator training, mimic, whole run) with the load.
 
-Prints JSON to stdout and writes benchmarks/results/bench_mimic_oracle.json after every variant.
-Usage: python benchmarks/bench_mimic_oracle.py [--characters fox,spider,snake,bird] [--variants joint,...]
+Resumable: a case's result is keyed by the code revision (a hash of anymole_core/ and nodes/), the
+settings (the workflow file and the overrides) and the character file; a case with a matching key
+is skipped, one with another key is reported stale. Trained estimators are kept in the stage
+cache (--cache), so re-running after a mimic change retrains nothing.
+
+    python benchmarks/bench_mimic_oracle.py --cases all            # run what is missing or stale
+    python benchmarks/bench_mimic_oracle.py --cases bird,idle      # a subset (names or kinds)
+    python benchmarks/bench_mimic_oracle.py --status               # the table, stale cases; runs nothing
+    python benchmarks/bench_mimic_oracle.py --cases bird --set 9.overrides=optimizer=adam --tag adam
+
+Prints JSON (the summary) to stdout; results: benchmarks/results/bench_mimic_oracle_cases.json.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import hashlib
 import json
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -35,225 +41,285 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from bench_estimator import load_task  # noqa: E402
+from characters import CASES, DEFAULT_DIR, Case, select  # noqa: E402
 
-from anymole_core.baselines import interpolate  # noqa: E402
-from anymole_core.estimator.head import EstimatorConfig  # noqa: E402
-from anymole_core.estimator.scene import (EstimatorHandle, EstimatorSettings, marker_targets,  # noqa: E402
-                                          scene_backgrounds, train_scene_estimator)
-from anymole_core.estimator.train import load_head, save_head  # noqa: E402
-from anymole_core.metrics import evaluate_motion  # noqa: E402
-from anymole_core.mimic.objective import MimicConfig  # noqa: E402
-from anymole_core.mimic.optimize import mimic_motion, renderer_from_soft  # noqa: E402
-from anymole_core.mimic.oracle import oracle_times  # noqa: E402
-from anymole_core.render.renderset import render_motion_frames, render_multiview  # noqa: E402
-from anymole_core.render.soft import SoftRenderer  # noqa: E402
-from anymole_core.rig.markers import character_markers  # noqa: E402
-
-KEYS = ("l2p_joint", "l2p_joint_height", "l2q_joint", "hl2q_joint", "lafan1_l2p", "lafan1_l2q", "lafan1_npss")
+WORKFLOW = ROOT / "workflows" / "anymole_oracle.json"
+RESULTS = ROOT / "benchmarks" / "results" / "bench_mimic_oracle_cases.json"
+CACHE = ROOT / "benchmarks" / ".cache"
+LAFAN = ("lafan1_l2p", "lafan1_l2q", "lafan1_npss")
+TARGET_MEDIAN, TARGET_MAX = 0.6, 1.0
 
 
-PRESETS = {"tiny_estimator": MimicConfig.tiny_estimator, "defaults": MimicConfig, "paper": MimicConfig.paper}
+# --- keys -------------------------------------------------------------------------------------------
+
+def code_revision() -> dict:
+    """The git commit, and a hash of every tracked or untracked .py file under anymole_core/ and nodes/."""
+    h = hashlib.sha256()
+    for folder in ("anymole_core", "nodes"):
+        for p in sorted((ROOT / folder).rglob("*.py")):
+            h.update(str(p.relative_to(ROOT)).encode())
+            h.update(p.read_bytes())
+    try:
+        sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "anymole_core", "nodes"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        sha, dirty = "unknown", ""
+    return {"commit": sha + ("+dirty" if dirty else ""), "code_hash": h.hexdigest()[:16]}
 
 
-def scores(task, motion) -> dict:
-    r = evaluate_motion(task, motion)
-    return {k: float(r[k]) for k in KEYS}
+def settings_hash(workflow: Path, overrides: dict) -> str:
+    h = hashlib.sha256(workflow.read_bytes())
+    h.update(json.dumps(overrides, sort_keys=True, default=str).encode())
+    return h.hexdigest()[:16]
 
 
-def log(msg: str, t0: float) -> None:
-    print(f"[{time.time() - t0:7.1f}s] {msg}", file=sys.stderr, flush=True)
+def case_key(code: dict, settings: str, case: Case, folder: Path) -> str:
+    return hashlib.sha256(f"{code['code_hash']}|{settings}|{case.fingerprint(folder)}".encode()).hexdigest()[:16]
 
 
-def estimator_for(name: str, task, renders, args, markers) -> tuple[EstimatorHandle, dict]:
-    """A saved head of this character (bench_estimator.py --save-head) or a freshly trained one."""
-    path = Path(args.head_dir) / f"{name}_{args.head_tag}.safetensors" if args.head_dir else None
-    nk = task.character.num_joints + markers.count
-    base = dict(cameras=tuple(renders.cameras), view_names=tuple(renders.view_names),
-                render_hw=(renders.height, renders.width))
-    if path is not None and path.exists():  # a reused head reads crops only with --crop-margin > 0
-        model = load_head(path)
-        if model.cfg.num_joints != nk:
-            raise SystemExit(f"{path}: {model.cfg.num_joints} keypoints, expected {nk} (--markers must match)")
-        base["markers"] = markers
-        if args.crop_margin:
-            base.update(crop_margin=args.crop_margin, backgrounds=scene_backgrounds(task, renders))
-        return EstimatorHandle(model, **base), {"source": str(path), "train_s": 0.0, "crops": bool(args.crop_margin)}
-    cfg = EstimatorConfig.tiny(nk, (renders.height, renders.width))
-    if not args.vit:
-        cfg = cfg.with_(dinov2=None, fit3d=None)
-    # the measured tiny settings (pose coverage, depth rate), with the flags' steps / lr / poses
-    settings = dataclasses.replace(EstimatorSettings.tiny(), steps=args.estimator_steps, lr=args.estimator_lr,
-                                   synthetic_poses=args.synthetic,
-                                   bone_markers=args.marker_ratio if markers.count else 0.0,
-                                   crop_margin=args.crop_margin or None)
+# --- what a run produced ------------------------------------------------------------------------------
+
+def _ratio(a: float, b: float, size: float) -> float | None:
+    """a / b; None when both are ~0 (a character whose joints never move: no position error to compare)."""
+    eps = 1e-6 * max(size, 1e-12)
+    if b <= eps:
+        return None if a <= eps else float("inf")
+    return float(a / b)
+
+
+def estimator_error(res, task) -> dict:
+    """Mean / 95th percentile pixel error of the estimator on the video's generated frames."""
+    from anymole_core.mimic.from_video import frames_at_render_size
+    from anymole_core.rig.fk import fk_numpy
+
+    video = res.output(res.nodes_of_type("OracleVideo")[0], 0)
+    est = res.output(res.nodes_of_type("TrainSceneEstimator")[0], 0)
+    renders = res.output(res.nodes_of_type("RenderMultiView")[0], 0)
+    gen = video.generated_mask()
+    frames = frames_at_render_size(video, renders)[torch.from_numpy(gen)]
+    idx = np.asarray(video.frame_index)[gen]
+    pos, _ = fk_numpy(task.character.skeleton, task.motion.frames(idx))
+    with torch.no_grad():
+        xy, _ = video.camera.project(torch.as_tensor(pos))
+        pred = est.estimate_joints(frames, view=video.view)
+    err = (pred[..., :2].double() - xy.double()).norm(dim=-1)
+    return {"video_mean_px": round(float(err.mean()), 3), "video_p95_px": round(float(err.flatten().quantile(0.95)), 3),
+            "key": est.key, "cached": bool(est.info.get("cached")), "crops": bool(est.crop_margin),
+            "render_hw": [renders.height, renders.width]}
+
+
+def root_excursion(task, motion) -> float:
+    """How far (body sizes) any generated frame's roots leave the known frames' root range (0 = inside)."""
+    from anymole_core.rig.fk import fk_numpy
+
+    roots = list(task.character.skeleton.roots)
+    size = max(task.character.skeleton.size(), 1e-12)
+    known, _ = fk_numpy(task.character.skeleton, task.motion.frames(task.known_frames))
+    gen, _ = fk_numpy(task.character.skeleton, motion.frames(task.generated_frames))
+    lo, hi = known[:, roots].min(0), known[:, roots].max(0)
+    out = np.maximum(lo - gen[:, roots], gen[:, roots] - hi).max(-1)
+    return float(max(out.max(), 0.0) / size)
+
+
+class NodeCpu:
+    """CPU seconds of this process per node (all its threads), from the runner's start/done messages: a
+    figure the machine's other load does not inflate (one idle core runs a one-thread node in it)."""
+
+    def __init__(self) -> None:
+        self.start: dict[str, float] = {}
+        self.spent: dict[str, float] = {}
+
+    def log(self, msg: str) -> None:
+        parts = msg.split()
+        if len(parts) > 2 and parts[1] == "node" and parts[0].startswith("["):
+            nid = parts[2]
+            now = time.process_time()
+            if parts[0] == "[done]":
+                self.spent[nid] = now - self.start.get(nid, now)
+            else:
+                self.start[nid] = now
+
+    def of(self, nid: str) -> float:
+        return self.spent.get(str(nid), float("nan"))
+
+
+def metrics_of(res, label: str) -> dict:
+    for nid in res.nodes_of_type("EvaluateMotion"):
+        m = res.output(nid, 2)
+        if m.get("label") == label:
+            return m
+    raise SystemExit(f"the workflow has no EvaluateMotion labelled {label!r}")
+
+
+def run_case(case: Case, args, overrides: dict) -> dict:
+    from anymole_core.graph.runner import run_workflow
+
+    ov = {**case.overrides(Path(args.characters)), **overrides}
+    out = CACHE / "runs" / case.name
     load0 = os.getloadavg()
+    cpu = NodeCpu()
     t0 = time.time()
-    handle = train_scene_estimator(task, renders, cfg, settings)
-    info = {"source": "trained", "train_s": round(time.time() - t0, 1), "loadavg_before": list(load0),
-            "loadavg_after": list(os.getloadavg()),
-            "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__}, "vit": bool(args.vit),
-            "crops": bool(handle.crop_margin)}  # settings.crop_max_fraction may keep whole frames
-    if path is not None:
-        save_head(handle.model, path)
-    return handle, info
+    res = run_workflow(WORKFLOW, out, ov, log=cpu.log)
+    wall = time.time() - t0
+    task = res.output(res.nodes_of_type("DefineTask")[0], 0)
+    motion = res.output(res.nodes_of_type("MotionMimic")[0], 0)
+    mim, itp = metrics_of(res, "oracle mimic"), metrics_of(res, "interpolation")
+    size = max([task.character.skeleton.size()] + [float(np.ptp(m.vertices, 0).max()) for m in task.character.meshes])
+    t_est = res.timings[res.nodes_of_type("TrainSceneEstimator")[0]]
+    t_mim = res.timings[res.nodes_of_type("MotionMimic")[0]]
+    return {
+        "case": case.name, "kind": case.kind, "joints": task.character.num_joints,
+        "generated_frames": int(len(task.generated_frames)), "keyframes": list(task.keyframes),
+        "l2p_ratio": _ratio(mim["l2p_joint"], itp["l2p_joint"], size),
+        "l2q_ratio": _ratio(mim["l2q_joint"], itp["l2q_joint"], 1.0),
+        "mimic": {k: float(mim[k]) for k in ("l2p_joint", "l2q_joint") + LAFAN},
+        "interpolation": {k: float(itp[k]) for k in ("l2p_joint", "l2q_joint") + LAFAN},
+        "estimator": estimator_error(res, task),
+        "root_excursion_body_sizes": round(root_excursion(task, motion), 4),
+        "seconds": {"estimator": round(t_est, 1), "mimic": round(t_mim, 1), "run": round(wall, 1)},
+        "cpu_seconds": {"estimator": round(cpu.of(res.nodes_of_type("TrainSceneEstimator")[0]), 1),
+                        "mimic": round(cpu.of(res.nodes_of_type("MotionMimic")[0]), 1)},
+        "loadavg": {"before": [round(x, 2) for x in load0], "after": [round(x, 2) for x in os.getloadavg()]},
+        "threads": torch.get_num_threads(),
+    }
 
 
-def run_character(name: str, args, sink) -> dict:
-    t_start = time.time()
-    task = load_task(name)
-    hw = (args.h, args.w)
-    renders = render_multiview(task, "paper", 20.0, size=hw)
-    front = renders.view_index("front")
-    cam = renders.cameras[front]
-    times = oracle_times(task, 15.0)
-    vframes = [int(round(t * task.fps)) for t in times]
-    fl = renders.floor if renders.floor is not None else False
-    vid = render_motion_frames(task.character, task.motion, vframes, [cam], None, floor=fl,
-                               lighting=renders.lighting, centre=renders.centre)
-    video = vid["images_f"][0]
-    truth = torch.cat([vid["joints_px"][0], vid["joints_ndc_depth"][0][..., None]], -1).double()
-    log(f"{name}: {task.num_frames} frames, keyframes {task.keyframes}, video {len(vframes)} frames", t_start)
-    out = {"character": name, "joints": task.character.num_joints, "frames": task.num_frames,
-           "keyframes": list(task.keyframes), "generated_frames": int(len(task.generated_frames)),
-           "video_frames": len(vframes), "render_hw": list(hw),
-           "interpolation": scores(task, interpolate(task)), "mimic": {}}
-    sink(out)
-    markers = character_markers(task.character, args.marker_ratio if args.markers else 0.0)
-    truth_k = truth  # joints, then the markers' true projections
-    if markers.count:
-        mt = marker_targets(task.character, task.motion, vframes, [cam], markers)[0]
-        truth_k = torch.cat([truth, mt.double()], 1)
-        out["markers"] = markers.count
-    if args.oracle_targets:
-        targets, out["estimator"] = truth_k, {"source": "true projections"}
-    elif args.targets_file:
-        src = args.targets_file.format(character=name)
-        targets, out["estimator"] = torch.load(src)["targets"].double(), {"source": src}
-        err = (targets[..., :2] - truth[..., :2]).norm(dim=-1)
-        out["estimator"]["video_mean_px"] = round(float(err.mean()), 3)
-    else:
-        handle, out["estimator"] = estimator_for(name, task, renders, args, markers)
-        t0 = time.time()
-        targets = handle.estimate(video, view=front).double()
-        out["estimator"]["video_s"] = round(time.time() - t0, 2)
-        err = (targets[:, :truth.shape[1], :2] - truth[..., :2]).norm(dim=-1)
-        out["estimator"]["video_mean_px"] = round(float(err.mean()), 3)
-        out["estimator"]["video_pck5"] = round(float((err < 0.05 * hw[0]).float().mean()), 4)
-        if markers.count:
-            merr = (targets[:, truth.shape[1]:, :2] - truth_k[:, truth.shape[1]:, :2]).norm(dim=-1)
-            out["estimator"]["video_marker_mean_px"] = round(float(merr.mean()), 3)
-        log(f"estimator on the video: {out['estimator']['video_mean_px']} px mean", t_start)
-    soft = SoftRenderer(task.character, [cam], centre=renders.centre, lighting=renders.lighting,
-                        floor=renders.floor, dtype=torch.float32)
-    renderer = renderer_from_soft(soft, 0)
-    base = PRESETS[args.preset]()
-    flags = dict(iterations=args.iterations, w_depth=args.w_depth, w_free=args.w_free, w_root=args.w_root,
-                 joint_robust=None if args.joint_robust is None else (args.joint_robust or None),
-                 relative_depth=args.relative_depth or None, depth_source=args.depth_source,
-                 optimizer=args.optimizer, lm_iterations=args.lm_iterations, w_rot=args.w_rot,
-                 smooth_sigma=args.smooth, free_reference=args.free_reference, w_context=args.w_context,
-                 root_from_context=None if args.root_from_context is None else bool(args.root_from_context))
-    base = base.with_(**{k: v for k, v in flags.items() if v is not None})  # flags given override the preset
-    variants = {"joint": (base, None), "joint_image": (base, renderer),
-                "image": (base.with_(w_joint=0.0), renderer)}
-    names = [v.strip() for v in args.variants.split(",") if v.strip()]
-    for extra in json.loads(args.sweep) if args.sweep else []:  # joint-term variants with config overrides
-        extra = dict(extra)
-        vname = extra.pop("name")
-        with_image = extra.pop("image", False)
-        variants[vname] = (base.with_(**extra), renderer if with_image else None)
-        names.append(vname)
-    for vname in names:
-        cfg, rend = variants[vname]
-        load0 = os.getloadavg()
-        t0 = time.time()
-        m = mimic_motion(task, video, times, cam, targets=targets, renderer=rend, config=cfg, markers=markers)
-        res = scores(task, m)
-        res["seconds"] = round(time.time() - t0, 1)
-        res["config"] = {k: getattr(cfg, k) for k in ("optimizer", "lm_iterations", "iterations", "w_rot", "w_root",
-                                                      "w_free", "w_depth", "smooth_sigma", "joint_robust", "depth_source",
-                                                      "w_image", "free_reference", "w_context",
-                                                      "root_from_context")}
-        res["loadavg_before"] = [round(x, 2) for x in load0]
-        res["l2p_ratio"] = res["l2p_joint"] / max(out["interpolation"]["l2p_joint"], 1e-12)
-        res["l2q_ratio"] = res["l2q_joint"] / max(out["interpolation"]["l2q_joint"], 1e-12)
-        res["meets_target"] = bool(res["l2p_ratio"] <= 0.5 and res["l2q_ratio"] <= 0.5)
-        out["mimic"][vname] = res
-        out["seconds_total"] = round(time.time() - t_start, 1)
-        sink(out)
-        log(json.dumps({vname: {k: round(v, 4) if isinstance(v, float) else v for k, v in res.items()}}), t_start)
+# --- the table -------------------------------------------------------------------------------------
+
+def load_results(path: Path) -> dict:
+    data = json.loads(path.read_text()) if path.exists() else {}
+    if data.get("benchmark") != "mimic_oracle_cases":
+        data = {"benchmark": "mimic_oracle_cases", "tags": {}}
+    return data
+
+
+def _train_seconds(r: dict, table: dict, results: dict, what: str = "seconds") -> float:
+    """The estimator's training time (wall or CPU): this run's, or (a stage cache hit) the run that
+    trained it (any table of the results file)."""
+    est = r["estimator"]
+    if not est.get("cached"):
+        return r.get(what, {}).get("estimator", float("nan"))
+    for tab in [table] + list(results.get("tags", {}).values()):
+        for other in tab.values():
+            o = other.get("estimator", {})
+            if o.get("key") == est["key"] and not o.get("cached"):
+                return other.get(what, {}).get("estimator", float("nan"))
+    return float("nan")
+
+
+def summary(table: dict, keys: dict, results: dict) -> dict:
+    rows, stale = [], []
+    for name in CASES:
+        r = table.get(name)
+        if r is None:
+            continue
+        if r.get("key") != keys.get(name):
+            stale.append(name)
+        train = _train_seconds(r, table, results)
+        train_cpu = _train_seconds(r, table, results, "cpu_seconds")
+        rows.append({"case": name, "kind": r["kind"], "J": r["joints"], "l2p_ratio": r["l2p_ratio"],
+                     "l2q_ratio": r["l2q_ratio"], **{f"mimic_{k}": r["mimic"][k] for k in LAFAN},
+                     **{f"interp_{k}": r["interpolation"][k] for k in LAFAN},
+                     "est_px": r["estimator"]["video_mean_px"], "root_excursion": r["root_excursion_body_sizes"],
+                     "train_s": train, "mimic_s": r["seconds"]["mimic"], "budget_s": round(train + r["seconds"]["mimic"], 1),
+                     "train_cpu_s": train_cpu, "mimic_cpu_s": r.get("cpu_seconds", {}).get("mimic", float("nan")),
+                     "load1": r["loadavg"]["before"][0], "commit": r.get("commit", "")})
+    ratios = {m: [x[m] for x in rows if x[m] is not None] for m in ("l2p_ratio", "l2q_ratio")}
+    med = {m: (float(np.median(v)) if v else None) for m, v in ratios.items()}
+    worst = {m: (max(v) if v else None) for m, v in ratios.items()}
+    over = sorted({x["case"] for x in rows for m in ratios if x[m] is not None and x[m] > TARGET_MAX})
+    fly = [x["case"] for x in rows if x["root_excursion"] > 1.0]
+    met = (bool(rows) and all(v is not None and v <= TARGET_MEDIAN for v in med.values()) and not over
+           and not fly and not stale and len(rows) == len(CASES))
+    return {"cases": rows, "median": med, "max": worst, "above_1": over, "root_leaves_range": fly,
+            "stale": stale, "missing": [n for n in CASES if n not in table],
+            "met": met, "budget_over_900s": [x["case"] for x in rows if x["budget_s"] > 900],
+            "budget_over_900_cpu_s": [x["case"] for x in rows if x["train_cpu_s"] + x["mimic_cpu_s"] > 900]}
+
+
+def print_table(s: dict) -> None:
+    def f(v, d=3):
+        return "  n/a" if v is None else f"{v:.{d}f}"
+    print(f"{'case':16s} {'J':>3s} {'L2P':>6s} {'L2Q':>6s} {'est px':>6s} {'root':>5s} {'train s':>7s} "
+          f"{'mimic s':>7s} {'cpu s':>6s} {'load':>4s}", file=sys.stderr)
+    for x in s["cases"]:
+        mark = " STALE" if x["case"] in s["stale"] else ""
+        print(f"{x['case']:16s} {x['J']:3d} {f(x['l2p_ratio'])} {f(x['l2q_ratio'])} {x['est_px']:6.2f} "
+              f"{x['root_excursion']:5.2f} {x['train_s']:7.0f} {x['mimic_s']:7.1f} "
+              f"{x['train_cpu_s'] + x['mimic_cpu_s']:6.0f} {x['load1']:4.1f}{mark}",
+              file=sys.stderr)
+    print(f"median L2P {f(s['median']['l2p_ratio'])} L2Q {f(s['median']['l2q_ratio'])}; max L2P "
+          f"{f(s['max']['l2p_ratio'])} L2Q {f(s['max']['l2q_ratio'])}; above 1: {s['above_1'] or '-'}; "
+          f"stale: {s['stale'] or '-'}; missing: {s['missing'] or '-'}", file=sys.stderr)
+
+
+def parse_sets(items) -> dict:
+    out = {}
+    for it in items:
+        k, _, v = it.partition("=")
+        if not _:
+            raise SystemExit(f"--set wants NODE.INPUT=VALUE, got {it!r}")
+        out[k.strip()] = v
     return out
 
 
+def preload() -> None:
+    """Import every module of the pack now, so files edited while a long run goes on cannot change the
+    code a later case runs (the results are keyed by the code at start)."""
+    import importlib
+    import pkgutil
+
+    import anymole_core
+    import nodes
+
+    for pkg in (anymole_core, nodes):
+        for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."):
+            importlib.import_module(m.name)
+
+
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--characters", default="fox,spider,snake,bird")
-    ap.add_argument("--variants", default="joint", help="comma-separated: joint, joint_image, image")
-    ap.add_argument("--tag", default="default")
-    ap.add_argument("--h", type=int, default=128)
-    ap.add_argument("--w", type=int, default=208)
-    ap.add_argument("--preset", default="tiny_estimator", choices=sorted(PRESETS),
-                    help="base MimicConfig: tiny_estimator (measured for the tiny estimator; the default), "
-                         "defaults (MimicConfig()), paper; the flags below override it")
-    ap.add_argument("--iterations", type=int, default=None)
-    ap.add_argument("--w-depth", type=float, default=None, help="weight of estimated depth in the joint term")
-    ap.add_argument("--w-free", type=float, default=None,
-                    help="weight of the prior on rotation parts no joint position sees (0 = the paper)")
-    ap.add_argument("--w-root", type=float, default=None)
-    ap.add_argument("--joint-robust", type=float, default=None,
-                    help="Cauchy scale of the joint term in reference px (0 = plain squared error, the paper)")
-    ap.add_argument("--depth-source", default=None, choices=("estimator", "interpolation", "mean"),
-                    help="depth targets from the estimator (the paper), the keyframe interpolation, or their mean")
-    ap.add_argument("--relative-depth", action="store_true", help="joint term on depth relative to the joints' mean")
-    ap.add_argument("--targets-file", default="",
-                    help="precomputed estimator targets on the oracle video, torch file with 'targets' [N,J,3]; "
-                         "'{character}' in the path is replaced")
-    ap.add_argument("--oracle-targets", action="store_true", help="true projections instead of the estimator")
-    ap.add_argument("--optimizer", default=None, choices=("adam", "lm"))
-    ap.add_argument("--lm-iterations", type=int, default=None)
-    ap.add_argument("--w-rot", type=float, default=None)
-    ap.add_argument("--smooth", type=float, default=None, help="smooth_sigma (video frames)")
-    ap.add_argument("--free-reference", default=None, choices=("slerp", "context"))
-    ap.add_argument("--w-context", type=float, default=None)
-    ap.add_argument("--root-from-context", type=int, default=None, choices=(0, 1),
-                    help="scale w_root by how straight the context's root moves (1: the preset's)")
-    ap.add_argument("--sweep", default="", help='JSON list of extra variants: [{"name": "lm", "optimizer": "lm"}, ...]'
-                                                ' (MimicConfig overrides of the base; "image": true adds the renderer)')
-    ap.add_argument("--markers", action="store_true", help="bone markers as extra keypoints (rig.markers)")
-    ap.add_argument("--marker-ratio", type=float, default=0.5)
-    ap.add_argument("--head-dir", default="", help="reuse/save trained heads here ({character}_{head_tag})")
-    ap.add_argument("--head-tag", default="default")
-    d = EstimatorSettings.tiny()
-    # the oracle's budget is 15 min per character for training AND mimicking: 800 steps (tiny() has 600
-    # to keep the estimator alone under 10 min) and character crops (the snake is small in its frame)
-    ap.add_argument("--estimator-steps", type=int, default=800)
-    ap.add_argument("--estimator-lr", type=float, default=d.lr)
-    ap.add_argument("--synthetic", type=int, default=d.synthetic_poses)
-    ap.add_argument("--crop-margin", type=float, default=1.25,
-                    help="estimator reads character-centred crops, box = margin x the character's extent (0 = off)")
-    ap.add_argument("--vit", action="store_true", help="keep the tiny random ViT branches (default: CNN only)")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--out", default=str(ROOT / "benchmarks/results/bench_mimic_oracle.json"))
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cases", default="all", help="names or kinds, comma-separated (benchmarks/characters.py)")
+    ap.add_argument("--status", action="store_true", help="print the stored table and stale cases, run nothing")
+    ap.add_argument("--force", action="store_true", help="re-run cases whose stored key matches")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="NODE.INPUT=VALUE",
+                    help="extra workflow overrides (an experiment: use it with --tag)")
+    ap.add_argument("--tag", default="shipped", help="results table name (the shipped settings: 'shipped')")
+    ap.add_argument("--characters", default=str(DEFAULT_DIR), help="folder of the generated character files")
+    ap.add_argument("--cache", default=str(CACHE / "stages"), help="stage cache (trained estimators)")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (the shipped run: 2 cores)")
+    ap.add_argument("--out", default=str(RESULTS))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
-    path = Path(args.out) if args.out else None
-    results = json.loads(path.read_text()) if path and path.exists() else {}
-    if results.get("benchmark") != "mimic_oracle" or "runs" not in results:
-        results = {"benchmark": "mimic_oracle", "runs": {}}
-    run = results["runs"].setdefault(args.tag, {"characters": {}})
-    run["config"] = vars(args)
-
-    def sink(r: dict) -> None:
-        run["characters"][r["character"]] = r
-        if path:
+    os.environ["ANYMOLE_CACHE_DIR"] = args.cache
+    overrides = parse_sets(args.sets)
+    path = Path(args.out)
+    data = load_results(path)
+    table = data["tags"].setdefault(args.tag, {})
+    preload()
+    code, settings = code_revision(), settings_hash(WORKFLOW, overrides)
+    folder = Path(args.characters)
+    keys = {c.name: case_key(code, settings, c, folder) for c in CASES.values()}
+    if not args.status:
+        for case in select(args.cases):
+            if not args.force and table.get(case.name, {}).get("key") == keys[case.name]:
+                print(f"{case.name}: up to date", file=sys.stderr)
+                continue
+            print(f"{case.name}: running ({code['commit']})", file=sys.stderr, flush=True)
+            r = run_case(case, args, overrides)
+            r.update(key=keys[case.name], settings=settings, overrides=overrides, **code)
+            table[case.name] = r
             path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(results, indent=1))
-
-    for name in args.characters.split(","):
-        run_character(name.strip(), args, sink)
-    print(json.dumps(run, indent=1))
+            path.write_text(json.dumps(data, indent=1, default=str))
+            print(json.dumps({k: r[k] for k in ("case", "l2p_ratio", "l2q_ratio", "root_excursion_body_sizes")}
+                             | {"est_px": r["estimator"]["video_mean_px"], "seconds": r["seconds"]}),
+                  file=sys.stderr, flush=True)
+    s = summary(table, keys, data)
+    print_table(s)
+    print(json.dumps(s, indent=1, default=str))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,80 @@
+"""The oracle benchmark's evaluation set (benchmarks/characters.py): every case loads through the
+pipeline's own loader, fits the paper's layout, and the generated creatures are what they claim."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import characters as C  # noqa: E402
+
+from anymole_core.baselines import interpolate  # noqa: E402
+from anymole_core.formats import load_character  # noqa: E402
+from anymole_core.metrics import evaluate_motion  # noqa: E402
+from anymole_core.task import make_task  # noqa: E402
+
+GENERATED = [c for c in C.CASES.values() if c.make is not None and c.name != "cmu_walk"]
+
+
+def _task(case, folder):
+    from anymole_core.samples import sample_path
+
+    p = case.path(folder)
+    ch, m = load_character(p if p else sample_path(case.sample), clip=case.clip or None, fps=C.FPS)
+    ov = case.overrides(folder)
+    return make_task(ch, m, ov["2.context_frames"], ov["2.keyframe_interval"],
+                     num_keyframes=ov["2.num_keyframes"] or None, loop=ov["2.loop"])
+
+
+def test_the_set_covers_what_the_issue_lists():
+    names = set(C.CASES)
+    assert {"fox_walk", "fox_survey", "fox_run", "spider", "snake", "bird", "cmu_walk", "simple_skin"} <= names
+    creatures = {n.rsplit("_", 1)[0] for n in names if C.CASES[n].make is not None and n != "cmu_walk"}
+    assert creatures == {"centipede", "quadruped", "humanoid", "tentacle"}
+    for c in creatures:  # each with a near-static idle and a locomotion or dance
+        kinds = {C.CASES[n].kind for n in names if n.startswith(c + "_")}
+        assert "idle" in kinds and kinds & {"locomotion", "dance"}
+    assert [c.name for c in C.select("idle")] == [n for n in C.CASES if C.CASES[n].kind == "idle"]
+    with pytest.raises(SystemExit):
+        C.select("dragon")
+
+
+@pytest.mark.parametrize("case", GENERATED, ids=lambda c: c.name)
+def test_generated_creatures_load_with_a_body_and_fit_the_paper_layout(case, tmp_path):
+    task = _task(case, tmp_path)
+    ch = task.character
+    assert 8 <= ch.num_joints <= 80 and ch.meshes and ch.meshes[0].num_vertices > 0
+    assert task.n_context == 61 and task.keyframes == (90, 120, 150, 180) and task.fps == C.FPS
+    # deterministic: written twice, the same bytes
+    again = C.write_case(case, tmp_path / "again.bvh")
+    assert again.read_bytes() == case.path(tmp_path).read_bytes()
+    # idles stray little from the keyframe interpolation, the rest a lot (in the character's own size)
+    err = evaluate_motion(task, interpolate(task))["l2p_joint"] / ch.skeleton.size()
+    if case.kind == "idle":
+        assert err < 0.01, err
+    else:
+        assert err > 0.02, err
+
+
+def test_overrides_name_the_workflow_inputs(tmp_path):
+    ov = C.CASES["centipede_idle"].overrides(tmp_path)
+    assert ov["1.path"].endswith("centipede_idle.bvh") and Path(ov["1.path"]).exists()
+    fox = C.CASES["fox_walk"].overrides(tmp_path)
+    assert fox["1.sample"] == "fox (glb, quadruped)" and fox["1.clip"] == "Walk" and fox["2.loop"] is True
+    assert C.CASES["bird"].fingerprint(tmp_path) == C.CASES["bird"].fingerprint(tmp_path)
+
+
+def test_the_cmu_walk_becomes_a_loopable_gait_cycle(shared_dir, tmp_path):
+    task = _task(C.CASES["cmu_walk"], tmp_path)
+    assert task.character.num_joints == 43 and len(task.keyframes) == 4
+    m = load_character(C.CASES["cmu_walk"].path(tmp_path))[1]
+    assert 0.8 * C.FPS <= m.num_frames - 1 <= 1.6 * C.FPS
+    q = m.rotations[:, 1:]
+    d = np.abs((q[0] * q[-1]).sum(-1))
+    assert float(d.mean()) > 0.99 and float(d.min()) > 0.9  # the cycle closes: first pose ~ last pose
