@@ -255,6 +255,36 @@ def print_table(s: dict) -> None:
           f"stale: {s['stale'] or '-'}; missing: {s['missing'] or '-'}", file=sys.stderr)
 
 
+def cli_check(case: Case, args, overrides: dict, table: dict) -> dict:
+    """Run the case with `anymole run workflows/anymole_oracle.json --set ...` in a subprocess (the same
+    stage cache) and read the two EvaluateMotion files it writes: the workflow and the table agree?"""
+    import shutil
+
+    ov = {**case.overrides(Path(args.characters)), **overrides}
+    out = CACHE / "cli" / case.name
+    shutil.rmtree(out, ignore_errors=True)
+    cmd = [sys.executable, "-m", "anymole_core.cli", "run", str(WORKFLOW), "--out", str(out), "-q"]
+    for k, v in ov.items():
+        cmd += ["--set", f"{k}={v}"]
+    env = dict(os.environ, ANYMOLE_CACHE_DIR=args.cache)
+    t0 = time.time()
+    subprocess.run(cmd, check=True, cwd=str(ROOT), env=env, capture_output=True, text=True)
+    found = {}
+    for f in sorted(out.rglob("metrics_*.json")):
+        m = json.loads(f.read_text())
+        found[m.get("label")] = m
+    mim, itp = found["oracle mimic"], found["interpolation"]
+    r = {"case": case.name, "command": " ".join(cmd[1:]), "seconds": round(time.time() - t0, 1),
+         "l2p_ratio": mim["l2p_joint"] / itp["l2p_joint"] if itp["l2p_joint"] > 0 else None,
+         "l2q_ratio": mim["l2q_joint"] / itp["l2q_joint"],
+         **{f"mimic_{k}": mim[k] for k in LAFAN}, **{f"interp_{k}": itp[k] for k in LAFAN}}
+    bench = table.get(case.name)
+    if bench:
+        r["benchmark"] = {"l2p_ratio": bench["l2p_ratio"], "l2q_ratio": bench["l2q_ratio"],
+                          **{f"mimic_{k}": bench["mimic"][k] for k in LAFAN}}
+    return r
+
+
 def parse_sets(items) -> dict:
     out = {}
     for it in items:
@@ -286,6 +316,7 @@ def main() -> None:
     ap.add_argument("--force", action="store_true", help="re-run cases whose stored key matches")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="NODE.INPUT=VALUE",
                     help="extra workflow overrides (an experiment: use it with --tag)")
+    ap.add_argument("--cli", default="", help="cases to re-run with `anymole run` and compare with the table")
     ap.add_argument("--tag", default="shipped", help="results table name (the shipped settings: 'shipped')")
     ap.add_argument("--characters", default=str(DEFAULT_DIR), help="folder of the generated character files")
     ap.add_argument("--cache", default=str(CACHE / "stages"), help="stage cache (trained estimators)")
@@ -303,7 +334,7 @@ def main() -> None:
     code, settings = code_revision(), settings_hash(WORKFLOW, overrides)
     folder = Path(args.characters)
     keys = {c.name: case_key(code, settings, c, folder) for c in CASES.values()}
-    if not args.status:
+    if not args.status and not args.cli:
         for case in select(args.cases):
             if not args.force and table.get(case.name, {}).get("key") == keys[case.name]:
                 print(f"{case.name}: up to date", file=sys.stderr)
@@ -317,6 +348,12 @@ def main() -> None:
             print(json.dumps({k: r[k] for k in ("case", "l2p_ratio", "l2q_ratio", "root_excursion_body_sizes")}
                              | {"est_px": r["estimator"]["video_mean_px"], "seconds": r["seconds"]}),
                   file=sys.stderr, flush=True)
+    if args.cli:
+        checks = [cli_check(c, args, overrides, table) for c in select(args.cli)]
+        data.setdefault("cli_checks", {})[args.tag] = checks
+        path.write_text(json.dumps(data, indent=1, default=str))
+        print(json.dumps(checks, indent=1, default=str))
+        return
     s = summary(table, keys, data)
     print_table(s)
     print(json.dumps(s, indent=1, default=str))

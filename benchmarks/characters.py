@@ -61,6 +61,12 @@ class Rig:
         self.offsets.append(tuple(float(x) for x in offset))
         return name
 
+    def chain(self, parent: str, links) -> str:
+        """Joints (name, offset) each the child of the previous, from `parent`; returns the last name."""
+        for name, offset in links:
+            parent = self.add(name, parent, offset)
+        return parent
+
     def skeleton(self) -> Skeleton:
         return Skeleton(names=tuple(self.names), parents=np.array(self.parents), offsets=np.array(self.offsets))
 
@@ -97,6 +103,13 @@ class Poser:
         tr = np.tile(np.asarray(self.rig.offsets, np.float64)[None], (n, 1, 1))
         tr[:, 0] = self.root
         return Motion(q.reshape(n, j, 4).numpy(), tr, FPS, name)
+
+
+def creature(rig: Rig, pose, kind: str, name: str) -> tuple[Skeleton, Motion]:
+    """A generated creature's skeleton and motion: pose(poser, times, kind) writes the angle curves."""
+    p = Poser(rig)
+    pose(p, p.t, kind)
+    return rig.skeleton(), p.motion(f"{name} {kind}")
 
 
 def smoothstep(t: np.ndarray, t0: float, t1: float) -> np.ndarray:
@@ -137,10 +150,7 @@ def centipede_rig() -> Rig:
     return r
 
 
-def centipede(kind: str) -> tuple[Skeleton, Motion]:
-    r = centipede_rig()
-    p = Poser(r)
-    t = p.t
+def _centipede_motion(p: "Poser", t: np.ndarray, kind: str) -> None:
     if kind == "walk":
         w = 2 * np.pi * 1.6  # gait frequency
         heading = 0.4 * np.sin(2 * np.pi * t / 6.0) + 1.6 * smoothstep(t, 2.4, 4.6)  # turns ~90 deg after the context
@@ -160,36 +170,22 @@ def centipede(kind: str) -> tuple[Skeleton, Motion]:
         for s, sign in (("L", 1), ("R", -1)):
             p.turn(f"Antenna1.{s}", yaw=sign * breathe(t, 2.3, 0.08), pitch=breathe(t, 3.7, 0.05, sign))
             p.turn(f"Coxa3.{s}", yaw=0.06 * smoothstep(t, 3.5, 4.2) * sign)
-    return r.skeleton(), p.motion(f"centipede {kind}")
 
 
 def quadruped_rig() -> Rig:
     r = Rig()
     r.add("Pelvis", None, (0, 1.5, 0))
-    r.add("Spine1", "Pelvis", (0, 0.05, 0.35))
-    r.add("Spine2", "Spine1", (0, 0.05, 0.35))
-    r.add("Spine3", "Spine2", (0, 0.05, 0.3))
-    prev = "Spine3"
-    for i in range(1, 7):
-        prev = r.add(f"Neck{i}", prev, (0, 0.3, 0.12))
-    r.add("Head", prev, (0, 0.12, 0.15))
-    r.add("Jaw", "Head", (0, -0.05, 0.3))
-    prev = "Pelvis"
-    for i in range(1, 5):
-        prev = r.add(f"Tail{i}", prev, (0, -0.06, -0.22))
+    r.chain("Pelvis", [("Spine1", (0, 0.05, 0.35)), ("Spine2", (0, 0.05, 0.35)), ("Spine3", (0, 0.05, 0.3))]
+            + [(f"Neck{i}", (0, 0.3, 0.12)) for i in range(1, 7)] + [("Head", (0, 0.12, 0.15)), ("Jaw", (0, -0.05, 0.3))])
+    r.chain("Pelvis", [(f"Tail{i}", (0, -0.06, -0.22)) for i in range(1, 5)])
     for s, x in (("L", 1), ("R", -1)):
         for pre, parent in (("Front", "Spine3"), ("Hind", "Pelvis")):
-            r.add(f"{pre}Upper.{s}", parent, (0.22 * x, -0.1, 0))
-            r.add(f"{pre}Lower.{s}", f"{pre}Upper.{s}", (0, -0.6, 0.03))
-            r.add(f"{pre}Foot.{s}", f"{pre}Lower.{s}", (0, -0.65, -0.03))
-            r.add(f"{pre}Toe.{s}", f"{pre}Foot.{s}", (0, -0.05, 0.12))
+            r.chain(parent, [(f"{pre}Upper.{s}", (0.22 * x, -0.1, 0)), (f"{pre}Lower.{s}", (0, -0.6, 0.03)),
+                             (f"{pre}Foot.{s}", (0, -0.65, -0.03)), (f"{pre}Toe.{s}", (0, -0.05, 0.12))])
     return r
 
 
-def quadruped(kind: str) -> tuple[Skeleton, Motion]:
-    r = quadruped_rig()
-    p = Poser(r)
-    t = p.t
+def _quadruped_motion(p: "Poser", t: np.ndarray, kind: str) -> None:
     if kind == "walk":
         w = 2 * np.pi * 0.9
         heading = -2.0 * smoothstep(t, 2.3, 5.5)  # a wide turn of ~115 deg after the context
@@ -214,32 +210,21 @@ def quadruped(kind: str) -> tuple[Skeleton, Motion]:
         for i in range(1, 5):
             p.turn(f"Tail{i}", yaw=breathe(t, 2.8, 0.05, 0.6 * i))
         p.turn("Jaw", pitch=0.05 * np.maximum(0, np.sin(2 * np.pi * t / 2.2)))
-    return r.skeleton(), p.motion(f"quadruped {kind}")
 
 
 def humanoid_rig() -> Rig:
     r = Rig()
     r.add("Hips", None, (0, 0.8, 0))
-    r.add("Spine", "Hips", (0, 0.2, 0))
-    r.add("Chest", "Spine", (0, 0.25, 0))
-    r.add("Neck", "Chest", (0, 0.2, 0))
-    r.add("Head", "Neck", (0, 0.2, 0.03))
+    r.chain("Hips", [("Spine", (0, 0.2, 0)), ("Chest", (0, 0.25, 0)), ("Neck", (0, 0.2, 0)), ("Head", (0, 0.2, 0.03))])
     for s, x in (("Left", 1), ("Right", -1)):
-        r.add(f"{s}Clavicle", "Chest", (0.08 * x, 0.15, 0))
-        r.add(f"{s}UpperArm", f"{s}Clavicle", (0.2 * x, 0, 0))
-        r.add(f"{s}ForeArm", f"{s}UpperArm", (0.42 * x, 0, 0))  # long arms
-        r.add(f"{s}Hand", f"{s}ForeArm", (0.4 * x, 0, 0))
-        r.add(f"{s}UpLeg", "Hips", (0.12 * x, -0.05, 0))
-        r.add(f"{s}Leg", f"{s}UpLeg", (0, -0.35, 0))  # short legs
-        r.add(f"{s}Foot", f"{s}Leg", (0, -0.35, 0))
-        r.add(f"{s}Toe", f"{s}Foot", (0, -0.05, 0.12))
+        r.chain("Chest", [(f"{s}Clavicle", (0.08 * x, 0.15, 0)), (f"{s}UpperArm", (0.2 * x, 0, 0)),
+                          (f"{s}ForeArm", (0.42 * x, 0, 0)), (f"{s}Hand", (0.4 * x, 0, 0))])  # long arms
+        r.chain("Hips", [(f"{s}UpLeg", (0.12 * x, -0.05, 0)), (f"{s}Leg", (0, -0.35, 0)),
+                         (f"{s}Foot", (0, -0.35, 0)), (f"{s}Toe", (0, -0.05, 0.12))])  # short legs
     return r
 
 
-def humanoid(kind: str) -> tuple[Skeleton, Motion]:
-    r = humanoid_rig()
-    p = Poser(r)
-    t = p.t
+def _humanoid_motion(p: "Poser", t: np.ndarray, kind: str) -> None:
     if kind == "dance":
         w = 2 * np.pi * 1.0
         spin = 2 * np.pi * smoothstep(t, 2.2, 3.8) - 1.5 * smoothstep(t, 4.4, 5.6)  # a spin, then a half turn back
@@ -263,7 +248,6 @@ def humanoid(kind: str) -> tuple[Skeleton, Motion]:
             p.turn(f"{s}UpperArm", roll=-sign * (1.3 + breathe(t, 3.2, 0.02)), pitch=breathe(t, 4.0, 0.03, sign))
             p.turn(f"{s}ForeArm", yaw=-sign * 0.15)
             p.turn(f"{s}UpLeg", roll=sign * 0.02 * np.sin(2 * np.pi * t / 5.5))
-    return r.skeleton(), p.motion(f"humanoid {kind}")
 
 
 TENTACLE_JOINTS = 9
@@ -277,10 +261,7 @@ def tentacle_rig() -> Rig:
     return r
 
 
-def tentacle(kind: str) -> tuple[Skeleton, Motion]:
-    r = tentacle_rig()
-    p = Poser(r)
-    t = p.t
+def _tentacle_motion(p: "Poser", t: np.ndarray, kind: str) -> None:
     if kind == "dance":
         p.turn("Base", yaw=0.8 * np.sin(2 * np.pi * t / 4.0) + 2.5 * smoothstep(t, 2.2, 5.0))  # the base turns round
         for i in range(1, TENTACLE_JOINTS):
@@ -289,7 +270,16 @@ def tentacle(kind: str) -> tuple[Skeleton, Motion]:
     else:  # idle: a slow small sway
         for i in range(1, TENTACLE_JOINTS):
             p.turn(f"Seg{i}", roll=breathe(t, 4.0, 0.03, -0.4 * i), pitch=breathe(t, 5.7, 0.02, -0.3 * i))
-    return r.skeleton(), p.motion(f"tentacle {kind}")
+
+
+CREATURES = {"centipede": (centipede_rig, _centipede_motion), "quadruped": (quadruped_rig, _quadruped_motion),
+             "humanoid": (humanoid_rig, _humanoid_motion), "tentacle": (tentacle_rig, _tentacle_motion)}
+
+
+def generated(name: str, kind: str) -> tuple[Skeleton, Motion]:
+    """A generated creature (CREATURES) in one of its motions (idle, walk or dance)."""
+    rig, pose = CREATURES[name]
+    return creature(rig(), pose, kind, name)
 
 
 # --- the CMU walk as a loopable gait cycle ----------------------------------------------------------
@@ -379,14 +369,14 @@ CASES: dict[str, Case] = {c.name: c for c in [
     Case("bird", "locomotion", sample="bird (bvh)"),
     Case("cmu_walk", "locomotion", make=cmu_walk_cycle, loop=True),
     Case("simple_skin", "dance", file="gltf/SimpleSkin.gltf"),
-    Case("centipede_walk", "locomotion", make=lambda: centipede("walk")),
-    Case("centipede_idle", "idle", make=lambda: centipede("idle")),
-    Case("quadruped_walk", "locomotion", make=lambda: quadruped("walk")),
-    Case("quadruped_idle", "idle", make=lambda: quadruped("idle")),
-    Case("humanoid_dance", "dance", make=lambda: humanoid("dance")),
-    Case("humanoid_idle", "idle", make=lambda: humanoid("idle")),
-    Case("tentacle_dance", "dance", make=lambda: tentacle("dance")),
-    Case("tentacle_idle", "idle", make=lambda: tentacle("idle")),
+    Case("centipede_walk", "locomotion", make=lambda: generated("centipede", "walk")),
+    Case("centipede_idle", "idle", make=lambda: generated("centipede", "idle")),
+    Case("quadruped_walk", "locomotion", make=lambda: generated("quadruped", "walk")),
+    Case("quadruped_idle", "idle", make=lambda: generated("quadruped", "idle")),
+    Case("humanoid_dance", "dance", make=lambda: generated("humanoid", "dance")),
+    Case("humanoid_idle", "idle", make=lambda: generated("humanoid", "idle")),
+    Case("tentacle_dance", "dance", make=lambda: generated("tentacle", "dance")),
+    Case("tentacle_idle", "idle", make=lambda: generated("tentacle", "idle")),
 ]}
 
 

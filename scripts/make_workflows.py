@@ -54,16 +54,15 @@ TINY = dict(
     sample="bird (bvh)", clip="", loop=False, render=(128, 192), video_model="tiny (CPU smoke test, random weights)",
     video=(64, 96), icadapt=dict(steps=8, batch_size=2, micro_batch=1), sampler_steps=6,
     estimator=dict(backbones="tiny (CPU, random backbones + image CNN)",
-                   **ESTIMATOR.preset_widgets("cpu", steps=200, batch=16, synthetic_poses=60, lr=3e-4)),
-    mimic=MIMIC.preset_widgets("defaults", iterations=25, w_image=0.0),
+                   **ESTIMATOR.preset_widgets("cpu", steps=200, batch=16, synthetic_poses=60)),
+    mimic=MIMIC.preset_widgets("cpu", iterations=25),
     note="SMOKE CONFIGURATION: tiny random video model and estimator backbone, few steps - it shows the pipeline "
          "runs end to end on a CPU, not the paper's quality")
 
-# the oracle (renders of the true motion as the video) with the lifting preset measured on it
+# the oracle (renders of the true motion as the video) with the CPU presets as they are: what
+# benchmarks/bench_mimic_oracle.py runs and measures
 ORACLE = dict(
-    TINY, estimator=dict(TINY["estimator"], **ESTIMATOR.preset_widgets("cpu", steps=200, batch=16, synthetic_poses=60,
-                                                                         lr=3e-4, crop_margin=1.25)),
-    mimic=MIMIC.preset_widgets("cpu", iterations=25),
+    TINY, estimator=dict(TINY["estimator"], **ESTIMATOR.preset_widgets("cpu")), mimic=MIMIC.preset_widgets("cpu"),
     note="oracle: the video is renders of the true motion; measures the 3D lifting (estimator + mimic) alone")
 
 

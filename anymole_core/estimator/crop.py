@@ -1,7 +1,7 @@
 """Character-centred crops for the joint estimator (top-down pose estimation).
 
-The auto-framed camera keeps the whole motion in view, so a character that travels (the snake
-crosses the frame) covers a small part of it: 38 px of 208 at the CPU size, ~1.6 px per vertebra.
+The auto-framed camera keeps the whole motion in view, so a character that travels across the
+frame covers a small part of it (a few pixels per bone at the CPU size, docs/EXPERIMENTS.md).
 The estimator then reads the character at a fixed scale instead: each image is cropped to a box
 around the character (the box's larger side `margin` x the character's extent, the image's aspect
 ratio) and resampled to the estimator's input size; joint coordinates map back exactly.

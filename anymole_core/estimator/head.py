@@ -60,11 +60,10 @@ class EstimatorConfig:
     def tiny(num_joints: int, render_hw: tuple[int, int] = (128, 208)) -> "EstimatorConfig":
         """CPU default: tiny random backbones of the same code, plus the raw-image CNN branch.
 
-        Measured on synthetic discs (64x104, 150 steps): a stride-8 fusion grid reached 1.2 px mean
-        error against 5.8 px for stride 16; two upsamplings (heatmaps kept at half resolution, soft-argmax
-        scaled to render pixels) keep a training step cheap on 2 CPU cores even for many joints (spider,
-        57 joints, 300 steps at 96x160: 956 s -> 341 s). One-hot joint codes for the depth MLP (see
-        `depth`). Measured figures: benchmarks/results/bench_estimator.json, run "final".
+        A stride-8 fusion grid (a stride-16 one misses small parts), heatmaps kept at half the render
+        resolution with the soft-argmax scaled to render pixels (a training step stays cheap on 2 CPU
+        cores for many joints), one-hot joint codes for the depth MLP (see `depth`). The measurements
+        behind each choice: docs/EXPERIMENTS.md.
         """
         h, w = render_hw
         bh, bw = max(14, round(h / 14) * 14), max(14, round(w / 14) * 14)
@@ -366,8 +365,8 @@ class JointEstimator(nn.Module):
 
     def depth(self, fused: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
         """NDC depth from F sampled at the (detached) estimated joints + (x/W, y/H) + the joint's code:
-        j/(J-1) (paper) or a one-hot vector (measured on the bird's features: an MLP resolves per-joint
-        offsets from a single scalar only slowly; a one-hot code roughly halved its depth error)."""
+        j/(J-1) (paper) or a one-hot vector (an MLP resolves per-joint offsets from a single scalar only
+        slowly; docs/EXPERIMENTS.md)."""
         b, j, _ = xy.shape
         h, w = self.cfg.render_hw
         xy = xy.detach()

@@ -13,7 +13,7 @@ Settings and presets: estimator/settings.py; figures: docs/EXPERIMENTS.md.
 A reading (`EstimatorHandle.read`) also says how sure the estimator is: the spread of its answers
 over small jitters of the crop box (or pixel shifts) drawn from its own training augmentation. A
 joint the head has really learnt does not move when the frame moves by a few pixels; one it guesses
-does.
+does. MotionMimic weighs each joint by it (mimic/confidence.py).
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ from ..settings import Preset, check, presets, setting
 OPTIMIZERS = ("adam", "lm")  # each the name of a module of this package with an `optimise` function
 FREE_REFERENCES = ("slerp", "context")
 INITS = ("carry", "neighbour")
-DEPTH_SOURCES = ("estimator", "interpolation", "mean")
+WEIGHTINGS = ("fixed", "measured")
 
 
 @dataclass(frozen=True)
@@ -23,6 +23,10 @@ class MimicConfig:
     shape, METHOD.md section 5, with the measured changes listed in docs/EXPERIMENTS.md). Presets:
     MIMIC_PRESETS."""
 
+    weighting: str = setting("fixed", "fixed: every term in fixed units times its weight (the paper); measured: "
+                                      "every term divided by its standard deviation, measured on the task's context "
+                                      "and the estimator's own spread (mimic/confidence.py), the weights then "
+                                      "multiply a Gaussian model's (1 = the model)", choices=WEIGHTINGS)
     w_joint: float = setting(1.0, "weight of the joint term (projected FK joints vs the estimator's); 0 = off", lo=0.0)
     w_depth: float = setting(1.0, "weight of the depth component inside the joint term (1 = the paper)", lo=0.0,
                              hi=100.0, step=0.05)
@@ -32,10 +36,16 @@ class MimicConfig:
     w_rot: float = setting(30000.0, "weight of the pull of every rotation towards the frame's start", lo=0.0)
     w_free: float = setting(3e5, "pull what the video cannot show (twist about a bone, leaf joints) towards the "
                                  "reference pose (free_reference); 0 = off (the paper)", lo=0.0)
-    depth_source: str = setting("estimator", "depth targets of the joint term: the estimator's (the paper), the "
-                                             "keyframe interpolation's, or the mean of both", choices=DEPTH_SOURCES)
-    joint_robust: float = setting(25.0, "Cauchy scale of the joint term in reference px, so a misread joint cannot "
-                                        "drag the pose; 0 = plain squared error (the paper)", lo=0.0)
+    w_prior: float = setting(0.0, "measured weighting: pull of every keypoint's projection towards the keyframe "
+                                  "interpolation's, by how far the context strays from interpolation; 0 = off",
+                             lo=0.0)
+    joint_robust: float = setting(25.0, "Cauchy scale of the joint term (fixed weighting: reference px; measured: "
+                                        "standard deviations), so a misread joint cannot drag the pose; 0 = plain "
+                                        "squared error (the paper)", lo=0.0)
+    fallback: bool = setting(False, "measured weighting: blend a frame whose fit still disagrees with its readings "
+                                    "by more than joint_robust standard deviations back towards the interpolation")
+    read_samples: int = setting(8, "jittered copies of each frame the estimator reads for its spread (measured "
+                                   "weighting)", lo=0, hi=256)
     joint_ref_extent: float = setting(1000.0, "joint term pixels are rescaled so the character's on-screen extent "
                                               "is this many pixels; 0 = off (raw pixels)", lo=0.0)
     iterations: int = setting(100, "Adam iterations per step", lo=1, hi=100000)
@@ -63,10 +73,6 @@ class MimicConfig:
     context_neighbours: int = setting(4, "known frames blended into a context reference", lo=1, hi=64)
     w_context: float = setting(0.0, "second sweep only: pull of every non-root rotation towards the retrieved "
                                     "context pose; 0 = only the unseen parts", lo=0.0)
-    root_from_context: bool = setting(False, "scale w_root by how straight the root moves in the context "
-                                             "(objective.root_weight_scale)")
-    root_sigma0: float = setting(0.003, "root_from_context: deviations below this many body sizes count as "
-                                        "straight", lo=1e-9)
     estimator_batch: int = setting(8, "frames per estimator call", lo=1, hi=1024)
 
     def __post_init__(self) -> None:
@@ -77,11 +83,11 @@ class MimicConfig:
 
 
 MIMIC_PRESETS = presets(
-    Preset("cpu", "for the tiny CPU estimator's targets: Levenberg-Marquardt, a 100x heavier root term relaxed for a "
-                  "root that bobs in the context, a 10x lighter rotation term, the context reference with every "
-                  "rotation pulled towards the retrieved pose",
-           optimizer="lm", w_root=7e5, w_rot=3e3, free_reference="context", w_context=1e4, root_from_context=True,
-           w_image=0.0),
+    Preset("cpu", "for the tiny CPU estimator: the measured weighting (every term by its measured standard deviation, "
+                  "the keyframe interpolation as the prior, readings robust beyond 3 of theirs, the fallback), "
+                  "Levenberg-Marquardt, no smoothing (the prior already weighs each sample), no image term",
+           weighting="measured", optimizer="lm", w_root=1.0, w_rot=1.0, w_free=1.0, w_context=1.0, w_prior=1.0,
+           joint_robust=3.0, fallback=True, smooth_sigma=0.0, w_image=0.0),
     Preset("defaults", "the dataclass defaults: the paper's weights with the measured changes (Adam)"),
     Preset("paper", "the research code as documented: Adam on raw quaternions, copy-of-neighbour init, LR "
                     "1e-5..2e-3, middle frame slerp 0.3, no free-DOF prior, plain squared joint error",

@@ -18,7 +18,7 @@ Units (the weights' meaning depends on them, so they are fixed here):
   30000: one of 20 joints turned by 0.1 rad costs about 0.9.
 - free (not in the paper, `w_free`, 0 = off): what joint positions cannot see follows the keyframe
   slerp. Per joint, with d = q_ref^-1 q (q_ref the slerp of the gap's keyframes at the frame's time,
-  local rotations: the same prior on global rotations measured worse, bird 0.32 -> 0.65 L2Q ratio)
+  local rotations: the same prior on global rotations measured worse, docs/EXPERIMENTS.md)
   and v its vector part: (v . a)^2 for a joint whose children all lie along one bone axis a (its
   twist about the bone moves no joint), |v|^2 for a leaf (its rotation moves no joint), 0 otherwise;
   mean over joints. sin^2(angle/2) units: a 0.1 rad twist of one of 20 joints costs 1.25e-4 * w_free.
@@ -26,7 +26,6 @@ Units (the weights' meaning depends on them, so they are fixed here):
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from ..rig.markers import free_axes  # noqa: F401  (re-exported: the prior and the markers share the rule)
@@ -96,20 +95,3 @@ def pose_residual(q: Tensor, q_ref: Tensor, nonroot: Tensor) -> Tensor:
     retrieved context pose as a prior on the whole rotation (sin(angle/2) units)."""
     v = _relative_vector(q, q_ref)
     return v * nonroot.to(v)[None, :, None]
-
-
-def root_weight_scale(roots, n_context: int, window: int, size: float, sigma0: float) -> float:
-    """1 / (1 + s^2 / sigma0^2), s = RMS deviation (in body sizes) of the context's root positions
-    (roots [F,R,3], frames 0..n_context-1) from the chord of every `window`-frame stretch: the root
-    term keeps its weight for a root that moves in straight lines in the context (a snake, a walk
-    cycle in place) and relaxes for one that bobs (a spider's body, a bird's flaps), as a Gaussian
-    prior on the root's deviation from the keyframe line would."""
-    r = np.asarray(roots, np.float64)[:n_context]
-    window = int(min(max(window, 2), len(r) - 1))
-    if window < 2 or len(r) < 3:
-        return 1.0
-    t = np.linspace(0.0, 1.0, window + 1)[:, None, None]
-    dev = [((r[a:a + window + 1] - ((1 - t) * r[a] + t * r[a + window])) / max(size, 1e-12)) ** 2
-           for a in range(len(r) - window)]
-    s2 = float(np.mean(np.concatenate(dev)))
-    return 1.0 / (1.0 + s2 / max(sigma0, 1e-12) ** 2)

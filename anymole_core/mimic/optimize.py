@@ -37,7 +37,7 @@ from ..rig.rotations import slerp
 from ..rig.skeleton import Motion
 from ..task import Task
 from .config import MimicConfig
-from .objective import joint_scale, root_weight_scale
+from .objective import joint_scale
 from .problem import Batch, GapCurve, Problem, Renderer, Side, gap_schedule
 
 Tensor = torch.Tensor
@@ -148,6 +148,16 @@ def _check_targets(targets: Tensor, n_frames: int, n_joints: int, idx: Sequence[
             "the generated video frames are valid images")
 
 
+def _reading_sigma(target_sigma: Optional[Tensor], targets: Tensor, h: float, dtype) -> Tensor:
+    from .confidence import reading_sigma
+
+    spread = torch.zeros_like(targets) if target_sigma is None else torch.as_tensor(target_sigma, dtype=dtype)
+    if spread.shape != targets.shape:
+        raise TaskError(f"MotionMimic: target_sigma {tuple(spread.shape)} does not match the targets "
+                        f"{tuple(targets.shape)}")
+    return reading_sigma(spread, None, h).to(dtype)
+
+
 def _char_size(task: Task) -> float:
     from ..rig.fk import fk_numpy
 
@@ -187,21 +197,23 @@ def _gap_video_frames(task: Task, times: np.ndarray) -> list[tuple[int, int, np.
     return out
 
 
-def _row_inputs(prob: Problem, c: GapCurve, pos: int, side: Side, targets: Tensor,
+def _row_inputs(prob: Problem, c: GapCurve, pos: int, side: Side, targets: Tensor, sigma: Optional[Tensor],
                 frames_t: Optional[Tensor]) -> dict:
     """One frame's part of a step's batch."""
     cfg = prob.cfg
     q0, r0 = c.start(pos, side, prob.roots, cfg)
     vi = int(c.idx[pos - 1])
     tgt = targets[vi] if cfg.w_joint else torch.zeros(targets.shape[1], 3, dtype=prob.dtype)
-    if c.idepth is not None:
-        dz = c.idepth[pos - 1]
-        if cfg.depth_source == "mean":  # two noisy depth reads with different failure modes
-            dz = 0.5 * (dz + tgt[:, 2])
-        tgt = torch.cat([tgt[:, :2], dz[:, None]], -1)
     frame = frames_t[vi].to(prob.dtype) if frames_t is not None and prob.renderer is not None else None
-    return dict(q_init=q0, root_init=r0, root_interp=c.ir[pos], translations=c.t[pos], targets=tgt,
-                frames=frame, scale=torch.tensor(c.scale, dtype=prob.dtype), q_ref=c.qref[pos])
+    row = dict(q_init=q0, root_init=r0, root_interp=c.ir[pos], translations=c.t[pos], targets=tgt,
+               frames=frame, scale=torch.tensor(c.scale, dtype=prob.dtype), q_ref=c.qref[pos])
+    if prob.measured:
+        from .confidence import step_sigma
+
+        s_from = {Side.LEFT: c.s[c.left], Side.RIGHT: c.s[c.right]}.get(side, 0.5 * (c.s[c.left] + c.s[c.right]))
+        row.update(read_sigma=sigma[vi], prior_targets=c.prior_targets[pos], prior_sigma=c.prior_sigma[pos],
+                   root_sigma=c.root_sigma[pos], rot_sigma=step_sigma(prob.prior, s_from.view(1))[0])
+    return row
 
 
 def _batch(rows: list[dict], context: bool) -> Batch:
@@ -210,14 +222,14 @@ def _batch(rows: list[dict], context: bool) -> Batch:
     return Batch(frames=stack.pop("frames", None), context=context, **stack)
 
 
-def _solve_pass(prob: Problem, curves: list[GapCurve], targets: Tensor, frames_t: Optional[Tensor],
-                n_steps: int, offset: int, total: int, progress: Optional[ProgressFn],
+def _solve_pass(prob: Problem, curves: list[GapCurve], targets: Tensor, sigma: Optional[Tensor],
+                frames_t: Optional[Tensor], n_steps: int, offset: int, total: int, progress: Optional[ProgressFn],
                 cancel: Optional[CancelFn], context: bool = False) -> None:
     """One sweep of every gap from both keyframes inwards; writes the optimised samples into curves.
     context: the curves' references are retrieved context poses (the w_context term applies)."""
     for k in range(n_steps):
         rows = [(c, i + 1, side) for c in curves if k < len(c.steps) for i, side in c.steps[k]]
-        batch = _batch([_row_inputs(prob, c, pos, side, targets, frames_t) for c, pos, side in rows], context)
+        batch = _batch([_row_inputs(prob, c, pos, side, targets, sigma, frames_t) for c, pos, side in rows], context)
         q_opt, root_opt = _optimise_batch(prob, batch, f"step {k + 1}/{n_steps}", cancel)
         for j, (c, pos, side) in enumerate(rows):
             c.q[pos] = q_opt[j]
@@ -245,20 +257,60 @@ def _gap_curve(task: Task, prob: Problem, camera, a: int, b: int, idx: np.ndarra
     rot = torch.tensor(task.motion.rotations[[a, b]], dtype=dtype)
     tr = torch.tensor(task.motion.translations[[a, b]], dtype=dtype)
     n, nj = len(idx), rot.shape[1]
-    s = torch.as_tensor((times[idx] - a / task.fps) / ((b - a) / task.fps), dtype=dtype)[:, None, None]
-    q = torch.zeros(n + 2, nj, 4, dtype=dtype)
-    t = torch.zeros(n + 2, nj, 3, dtype=dtype)
-    q[0], q[-1], t[0], t[-1] = rot[0], rot[1], tr[0], tr[1]
-    t[1:-1] = (1 - s) * tr[0] + s * tr[1]  # non-root translations (and the roots' interpolation)
-    iq = q.clone()
-    iq[1:-1] = slerp(rot[0].expand(n, nj, 4), rot[1].expand(n, nj, 4), s.expand(n, nj, 1))
-    idepth = None
-    if cfg.depth_source in ("interpolation", "mean"):
-        with torch.no_grad():
-            idepth = camera.project(prob.keypoints(iq[1:-1], t[1:-1]))[1].to(dtype)
+    s = torch.as_tensor((times[idx] - a / task.fps) / ((b - a) / task.fps), dtype=dtype)
+    s = torch.cat([s.new_zeros(1), s, s.new_ones(1)])
+    w = s[:, None, None]
+    t = (1 - w) * tr[0] + w * tr[1]  # non-root translations (and the roots' interpolation)
+    iq = slerp(rot[0].expand(n + 2, nj, 4), rot[1].expand(n + 2, nj, 4), w.expand(n + 2, nj, 1))
+    iq[0], iq[-1], t[0], t[-1] = rot[0], rot[1], tr[0], tr[1]
     scale = joint_scale(_projected_extent(task, camera, (a, b)), cfg.joint_ref_extent)
-    return GapCurve(a, b, idx, q, t, iq, t[:, prob.roots].clone(), iq.clone(), scale, idepth,
-                    gap_schedule(n, cfg.frames_per_step), 0, n + 1)
+    return GapCurve(a, b, idx, iq.clone(), t, iq, t[:, prob.roots].clone(), iq.clone(), scale, s,
+                    steps=gap_schedule(n, cfg.frames_per_step), left=0, right=n + 1)
+
+
+def _measure(task: Task, prob: Problem, camera, curves: list[GapCurve], times: np.ndarray, targets: Tensor,
+             sigma: Tensor) -> None:
+    """Measured weighting: the prior's scales from the context (one per gap length) and the gap's own
+    readings, the interpolation's keypoints as the prior's targets, every standard deviation at the
+    curves' times."""
+    from .confidence import prior_scales, prior_sigma, rotation_sigmas, video_excess, video_step_frames
+
+    step = video_step_frames(times, task.fps)
+    scales = {}
+    for c in curves:
+        if c.b - c.a not in scales:
+            scales[c.b - c.a] = prior_scales(task, prob, c.b - c.a, step)
+        sc = scales[c.b - c.a]
+        with torch.no_grad():
+            xy, d = camera.project(prob.keypoints(c.iq, c.t))
+        c.prior_targets = torch.cat([xy, d[..., None]], -1).to(prob.dtype)
+        extent = _projected_extent(task, camera, (c.a, c.b))
+        kp = sc.keypoints
+        if prob.cfg.w_joint:
+            half = torch.tensor([1.0, 1.0, 0.5 * prob.h], dtype=prob.dtype)
+            seen = video_excess(targets[c.idx] * half, c.prior_targets[1:-1] * half, sigma[c.idx], c.s[1:-1])
+            kp = torch.maximum(kp, seen)
+        c.prior_sigma, c.root_sigma = prior_sigma(sc, c.s, extent, prob.size, kp)
+    prob.prior = scales[curves[0].b - curves[0].a]
+    prob.free_sigma, prob.pose_sigma = rotation_sigmas(prob.prior)
+
+
+def _fall_back(prob: Problem, curves: list[GapCurve], targets: Tensor, sigma: Tensor) -> None:
+    """Blend the samples whose fit still disagrees with their readings back towards the interpolation
+    (mimic/confidence.py: fallback_weights)."""
+    from .confidence import blend_towards, fallback_weights
+
+    for c in curves:
+        with torch.no_grad():
+            xy, d = prob.camera.project(prob.keypoints(c.q[1:-1], c.t[1:-1]))
+            fit = torch.cat([xy, (d * (0.5 * prob.h))[..., None]], -1).to(prob.dtype)
+            tg = targets[c.idx].clone()
+            tg[..., 2] = tg[..., 2] * (0.5 * prob.h)
+            z2 = (((fit - tg) / sigma[c.idx]) ** 2).sum(-1)
+            keep = fallback_weights(z2, prob.cfg.joint_robust)
+            ti = c.t[1:-1].clone()
+            ti[:, prob.roots] = c.ir[1:-1]
+            c.q[1:-1], c.t[1:-1] = blend_towards(c.q[1:-1], c.t[1:-1], c.iq[1:-1], ti, keep)
 
 
 # --- entry point ----------------------------------------------------------------------------------
@@ -277,10 +329,13 @@ def mimic_samples(
     image_height: Optional[float] = None,
     dtype=torch.float64,
     markers: Optional[Markers] = None,
+    target_sigma: Optional[Tensor] = None,
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """The optimisation at the video's rate. Returns per gap (times [S], rotations [S,J,4],
     translations [S,J,3]) with the two keyframes as first and last samples (not yet smoothed).
-    markers: the bone markers the targets carry after the J joints (targets [N,J+M,3])."""
+    markers: the bone markers the targets carry after the J joints (targets [N,J+M,3]).
+    target_sigma [N,K,3]: standard deviations of the targets (px; depth as NDC x H/2) for the measured
+    weighting (mimic/confidence.py: reading_sigma; None: the reading resolution alone)."""
     cfg = config or MimicConfig()
     times = np.asarray(frame_times, np.float64).reshape(-1)
     sk = task.character.skeleton
@@ -296,14 +351,13 @@ def mimic_samples(
     if cfg.w_joint and h <= 0:
         raise TaskError("MotionMimic: cannot tell the image height: pass a camera with .height or image_height")
     size = _char_size(task)
-    if cfg.root_from_context and cfg.w_root:
-        window = int(np.median([b - a for a, b in task.gaps()]))
-        roots_xyz = task.motion.translations[:, list(sk.roots)]
-        cfg = cfg.with_(w_root=cfg.w_root * root_weight_scale(roots_xyz, task.n_context, window, size,
-                                                              cfg.root_sigma0))
     prob = Problem(task, camera, cfg, renderer, h, size, dtype, markers)
     frames_t = None if video_frames is None else torch.as_tensor(video_frames)
     curves = [_gap_curve(task, prob, camera, a, b, idx, times) for a, b, idx in gaps]
+    sigma = None
+    if prob.measured:
+        sigma = _reading_sigma(target_sigma, targets, h, dtype)
+        _measure(task, prob, camera, curves, times, targets, sigma)
     n_steps = max(len(c.steps) for c in curves)
     passes = 2 if cfg.free_reference == "context" and prob.rotate and (cfg.w_free or cfg.w_context) else 1
     report(progress, 0, passes * n_steps)
@@ -312,8 +366,10 @@ def mimic_samples(
             for c in curves:
                 c.reset()
             _context_references(task, prob, curves, cfg.context_neighbours)
-        _solve_pass(prob, curves, targets, frames_t, n_steps, p * n_steps, passes * n_steps, progress, cancel,
-                    context=p == 1)
+        _solve_pass(prob, curves, targets, sigma, frames_t, n_steps, p * n_steps, passes * n_steps, progress,
+                    cancel, context=p == 1)
+    if prob.measured and cfg.fallback and cfg.w_joint and cfg.joint_robust:
+        _fall_back(prob, curves, targets, sigma)
     out = []
     for c in curves:
         ts = np.concatenate([[c.a / task.fps], times[c.idx], [c.b / task.fps]])
@@ -335,6 +391,7 @@ def mimic_motion(
     cancel: Optional[CancelFn] = None,
     image_height: Optional[float] = None,
     markers: Optional[Markers] = None,
+    target_sigma: Optional[Tensor | np.ndarray] = None,
 ) -> Motion:
     """Fit the rig to the generated in-between video; returns the motion at the task's fps.
 
@@ -343,7 +400,8 @@ def mimic_motion(
     camera: the view the video was generated from (``render.cameras.Camera``: ``project`` and
     ``height``). Joint targets: ``estimator_fn(images [B,H,W,3]) -> [B,J,3]`` (x_px, y_px, ndc_depth)
     or precomputed ``targets`` [N,J,3] (``[N,J+M,3]`` with M bone ``markers`` after the joints: they
-    make twist and leaf rotations visible to the joint term; ``rig.markers``).
+    make twist and leaf rotations visible to the joint term; ``rig.markers``), with their standard
+    deviations ``target_sigma`` (same shape; the measured weighting, mimic/confidence.py).
     renderer(rotations [B,J,4], translations [B,J,3]) ->
     RGB [B,H,W,3] enables the image term (None: joint term only). The result passes through every
     keyframe exactly; context and frames outside the gaps are the input's.
@@ -369,7 +427,8 @@ def mimic_motion(
     if targets is None:
         targets = torch.zeros(len(times), task.character.num_joints + (markers.count if markers else 0), 3)
     samples = mimic_samples(task, times, camera, torch.as_tensor(targets), frames_t, renderer, cfg, progress,
-                            cancel, image_height, markers=markers)
+                            cancel, image_height, markers=markers,
+                            target_sigma=None if target_sigma is None else torch.as_tensor(target_sigma))
     return assemble_motion(task, samples, cfg.smooth_sigma)
 
 

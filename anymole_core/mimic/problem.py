@@ -53,6 +53,12 @@ class Batch:
     scale: Tensor         # [B] pixel -> reference pixel factor of the frame's gap
     q_ref: Optional[Tensor] = None  # [B,J,4] reference of the free-DOF prior (keyframe slerp or context pose)
     context: bool = False  # q_ref is a retrieved context pose: the w_context term applies
+    # measured weighting (mimic/confidence.py): standard deviations of the terms, and the prior's targets
+    read_sigma: Optional[Tensor] = None    # [B,K,3] of the readings (px, ndc x H/2)
+    prior_targets: Optional[Tensor] = None  # [B,K,3] the interpolation's keypoints (x_px, y_px, ndc)
+    prior_sigma: Optional[Tensor] = None   # [B,K,3] of the truth around them (px, ndc x H/2)
+    root_sigma: Optional[Tensor] = None    # [B,R,3] of the roots around their interpolation (world units)
+    rot_sigma: Optional[Tensor] = None     # [B,J] of the rotation term, per quaternion component
 
 
 class Problem:
@@ -75,6 +81,14 @@ class Problem:
         self.root_onehot = torch.zeros(sk.num_joints, len(self.roots), dtype=dtype)
         for i, r in enumerate(self.roots):
             self.root_onehot[r, i] = 1.0
+        # measured weighting: per-joint standard deviations of the rotation terms (set by the caller)
+        self.prior = None  # confidence.PriorScales of the gaps' length (the rotation term's, per frame)
+        self.free_sigma: Optional[Tensor] = None  # [J] unseen rotation parts
+        self.pose_sigma: Optional[Tensor] = None  # [J] whole rotation (context term)
+
+    @property
+    def measured(self) -> bool:
+        return self.cfg.weighting == "measured"
 
     def bone_axes(self, translations: Tensor) -> Tensor:
         """[B,J,3] unit twist axes (child local translation x the joint's rest scale)."""
@@ -140,7 +154,10 @@ class GapCurve:
     ir: Tensor            # [n+2,R,3] keyframe lerp of the roots at the samples' times
     qref: Tensor          # [n+2,J,4] the free-DOF prior's reference
     scale: float          # pixel -> reference pixel factor of the gap
-    idepth: Optional[Tensor] = None  # [n,K] NDC depth of the interpolation's keypoints (depth_source)
+    s: Optional[Tensor] = None           # [n+2] times in the gap, 0 .. 1
+    prior_targets: Optional[Tensor] = None  # [n+2,K,3] the interpolation's keypoints (x_px, y_px, ndc)
+    prior_sigma: Optional[Tensor] = None    # [n+2,K,3] measured weighting: their standard deviations
+    root_sigma: Optional[Tensor] = None     # [n+2,R,3] ... and the roots'
     steps: list = field(default_factory=list)
     left: int = 0
     right: int = 0

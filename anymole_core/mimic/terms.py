@@ -5,8 +5,10 @@ weight, a guard (whether it applies to this problem and batch), and how it is re
 
     value per frame = weight / n * sum over groups g of rho(|r_g|^2)
 
-with n = G * C (a mean over the numbers) or n = G (a mean over the groups' squared norms), and rho
-the identity or, for a robust term, the Cauchy loss c^2 log(1 + x / c^2). Adam minimises the sum of
+with n = G * C (a mean over the numbers) or n = G (a mean over the groups' squared norms) in the
+fixed weighting, n = 1 in the measured one (residuals are z-scores: their sum of squares is the
+Gaussian model's negative log-likelihood, mimic/confidence.py), and rho the identity or, for a
+robust term, the Cauchy loss c^2 log(1 + x / c^2). Adam minimises the sum of
 the values; Levenberg-Marquardt (mimic/lm.py) stacks r * sqrt(weight / n) of the least-squares
 terms (the Cauchy ones reweighted at the current pose) and evaluates its steps on the same values.
 A new term is one entry in `TERMS` (and its weight in MimicConfig); every optimiser picks it up.
@@ -37,6 +39,8 @@ class Term:
     least_squares: bool = True  # False: Adam only (a residual too large for a Jacobian: the image term)
 
     def count(self, prob: Problem, r: Tensor) -> int:
+        if prob.measured:
+            return 1
         return r.shape[1] if self.per_group else r.shape[1] * r.shape[2]
 
     def value(self, prob: Problem, pose: Pose, b: Batch) -> Tensor:
@@ -66,27 +70,42 @@ class Term:
         return r.reshape(r.shape[0], -1)
 
 
-# --- the residuals ------------------------------------------------------------------------------
+# --- the residuals (measured weighting: divided by their standard deviations) -----------------------
 
 def _joint(prob: Problem, pose: Pose, b: Batch) -> Tensor:
     xy, depth = pose.projected
+    if prob.measured:
+        return joint_residual(xy, depth, b.targets.to(xy), prob.h, 1.0, prob.cfg.w_depth) / b.read_sigma.to(xy)
     return joint_residual(xy, depth, b.targets.to(xy), prob.h, b.scale, prob.cfg.w_depth)
 
 
+def _prior(prob: Problem, pose: Pose, b: Batch) -> Tensor:
+    xy, depth = pose.projected
+    return joint_residual(xy, depth, b.prior_targets.to(xy), prob.h) / b.prior_sigma.to(xy)
+
+
 def _root(prob: Problem, pose: Pose, b: Batch) -> Tensor:
+    if prob.measured:
+        return (pose.root - b.root_interp.to(pose.root)) / b.root_sigma.to(pose.root)
     return root_residual(pose.root, b.root_interp.to(pose.root), prob.size)
 
 
+def _per_joint(prob: Problem, r: Tensor, sigma: Optional[Tensor]) -> Tensor:
+    return r / sigma.to(r)[None, :, None] if prob.measured else r
+
+
 def _rotation(prob: Problem, pose: Pose, b: Batch) -> Tensor:
-    return rotation_residual(pose.q, b.q_init.to(pose.q))
+    r = rotation_residual(pose.q, b.q_init.to(pose.q))
+    return r / b.rot_sigma.to(r)[..., None] if prob.measured else r
 
 
 def _free(prob: Problem, pose: Pose, b: Batch) -> Tensor:
-    return free_residual(pose.q, b.q_ref, prob.bone_axes(b.translations), prob.free_kind)
+    r = free_residual(pose.q, b.q_ref, prob.bone_axes(b.translations), prob.free_kind)
+    return _per_joint(prob, r, prob.free_sigma)
 
 
 def _context(prob: Problem, pose: Pose, b: Batch) -> Tensor:
-    return pose_residual(pose.q, b.q_ref, prob.nonroot)
+    return _per_joint(prob, pose_residual(pose.q, b.q_ref, prob.nonroot), prob.pose_sigma)
 
 
 def _image(prob: Problem, pose: Pose, b: Batch) -> Tensor:
@@ -101,6 +120,8 @@ TERMS: tuple[Term, ...] = (
          applies=lambda p, b: p.rotate and p.cfg.w_free > 0 and b.q_ref is not None),
     Term("context", _context, lambda p: p.cfg.w_context, per_group=True,
          applies=lambda p, b: p.rotate and p.cfg.w_context > 0 and b.context),
+    Term("prior", _prior, lambda p: p.cfg.w_prior,
+         applies=lambda p, b: p.measured and p.cfg.w_prior > 0 and b.prior_targets is not None),
     Term("joint", _joint, lambda p: p.cfg.w_joint, lambda p, b: p.cfg.w_joint > 0,
          robust=lambda p: p.cfg.joint_robust),
     Term("image", _image, lambda p: p.cfg.w_image, least_squares=False,

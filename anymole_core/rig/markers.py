@@ -15,11 +15,10 @@ prior uses the same rule for what it pulls towards the keyframe interpolation):
   perpendicular to it, at `ratio` x the incoming bone's length;
 - every other joint: none (its children already pin its rotation).
 
-Measured on the Fox (benchmarks/bench_mimic_oracle.py, 128x208, L2Q ratio to interpolation's, LM):
-with true projections of joints only 0.42; of joints and markers, the free-DOF prior off, 0.12. With
-the tiny estimator (run "v4_markers05": markers read at 2.45 px mean, joints 1.57 px, 501 s of
-training) only 0.72 -> 0.69: a marker half a bone from its joint is a few pixels away at this size,
-so a 2-px misread is tens of degrees. Hence off by default (EstimatorSettings.bone_markers = 0).
+With exact readings markers pin the twists and leaves; read by the tiny CPU estimator they gain
+little, because a marker half a bone from its joint is a few pixels away at the CPU size, so a 2-px
+misread is tens of degrees (figures: docs/EXPERIMENTS.md). Hence off by default
+(EstimatorSettings.bone_markers = 0).
 """
 
 from __future__ import annotations
