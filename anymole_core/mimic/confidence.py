@@ -9,13 +9,15 @@ frame's fit therefore weighs two measured uncertainties against each other (Moti
   the gap is, and compared with what the context really does. Per keypoint and image coordinate
   (pixels of the video's camera, depth as NDC x H/2) this gives a variance that grows like
   4 s (1 - s) from the keyframes (s the time in the gap: the shape of a random walk pinned at both
-  ends), and per root coordinate the same in world units. A gap may move more than its context (a
-  bird that banks after flying straight): each keypoint's variance is at least what the gap's own
-  readings show beyond their noise (`video_excess`). The rotation terms get their scales the
-  same way: how much each joint's rotation departs from its neighbour's (one video frame earlier,
-  carried along the interpolation: what the rotation term penalises), and how far the unseen
-  rotation parts (a bone's twist, a leaf's rotation) stray from the slerp. An idle's context strays a fraction of a pixel
-  from interpolation, so its fit stays there; a walk's strays tens of pixels, so the video decides.
+  ends), and per root coordinate the same in world units. An idle's context strays a fraction of a
+  pixel from interpolation, so its fit stays there; a walk's strays tens of pixels, so the video
+  decides. A gap may move more than its context (a bird that banks after flying straight): each
+  keypoint's variance is at least what the gap's own readings show beyond their noise, taken as
+  medians over frames and over keypoints, so the whole body moving widens it and one misread
+  keypoint does not (`video_excess`). The rotation terms get their scales from the context too: how
+  much each joint's rotation departs from its neighbour's one video frame earlier, carried along
+  the interpolation (what the rotation term penalises), and how far the unseen rotation parts (a
+  bone's twist, a leaf's rotation) and whole rotations stray from the slerp.
 - The likelihood: how far the estimator's reading strays from the truth. Per frame and keypoint,
   the spread of its readings over jittered copies of the frame (estimator/scene.py: a joint the head
   has learnt does not move when the crop moves by a few pixels; a guess does), floored by the
@@ -158,15 +160,18 @@ def _free_part(prob, rel: Tensor, translations: Tensor) -> Tensor:
 def video_excess(readings: Tensor, interp: Tensor, sigma: Tensor, s: Tensor) -> Tensor:
     """[K,3] how far a gap's readings stray from the interpolation beyond their own noise, on the
     prior's scale: the median over the gap's middle samples (4 s (1 - s) >= 1/2, where the profile
-    does not amplify noise) of ((reading - interp)^2 - sigma^2) / (4 s (1 - s)), at least 0. A median,
-    so a few misread frames do not widen the prior. readings, interp, sigma [n,K,3] in the same
-    units (px; depth as NDC x H/2); s [n] gap times."""
+    does not amplify noise) of ((reading - interp)^2 - sigma^2) / (4 s (1 - s)), at least 0, and at
+    most the median of that over the keypoints: medians, so neither a few misread frames nor one
+    keypoint the estimator gets wrong throughout widen the prior, while the whole body moving more
+    than its context (a bank, a turn) does. readings, interp, sigma [n,K,3] in the same units (px;
+    depth as NDC x H/2); s [n] gap times."""
     p = PriorScales.profile(s).to(readings)
     mid = p >= 0.5
     if not bool(mid.any()):
         return torch.zeros_like(readings[0])
     excess = ((readings - interp) ** 2 - sigma ** 2)[mid] / p[mid].view(-1, 1, 1)
-    return excess.median(0).values.clamp_min(0.0)
+    per = excess.median(0).values.clamp_min(0.0)
+    return torch.minimum(per, per.median(0, keepdim=True).values)
 
 
 def prior_sigma(scales: PriorScales, s: Tensor, extent_px: float, size: float,
@@ -180,20 +185,11 @@ def prior_sigma(scales: PriorScales, s: Tensor, extent_px: float, size: float,
     return kp, rt
 
 
-def rotation_sigmas(scales: PriorScales) -> tuple[Tensor, Tensor]:
-    """(free-part std [J], whole-pose std [J]) at the middle of a gap, with their floor."""
+def rotation_sigmas(scales: PriorScales) -> tuple[Tensor, Tensor, Tensor]:
+    """(rotation-term std [J] per quaternion component, free-part std [J], whole-pose std [J] at the
+    middle of a gap), each with its floor."""
     f2 = ROTATION_FLOOR ** 2
-    return (scales.free + f2).sqrt(), (scales.pose + f2).sqrt()
-
-
-def step_sigma(scales: PriorScales, s_from: Tensor) -> Tensor:
-    """[B,J] std (per quaternion component) of the rotation term for frames that start from a
-    neighbour at gap time s_from [B]. The neighbour is itself an estimate: the term's variance is the
-    context's carried change plus the neighbour's own uncertainty, at most the prior's variance of a
-    whole rotation at its time (per component; 0 at a keyframe, which is exact): a Kalman
-    prediction step, so a chain of frames can drift as far as the prior allows."""
-    own = scales.pose[None] * PriorScales.profile(s_from)[:, None] / 4.0
-    return (scales.rotation[None] + own + ROTATION_FLOOR ** 2).sqrt()
+    return (scales.rotation + f2).sqrt(), (scales.free + f2).sqrt(), (scales.pose + f2).sqrt()
 
 
 def reading_sigma(spread: Tensor, known_error: Optional[Tensor], image_height: float) -> Tensor:

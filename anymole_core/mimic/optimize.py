@@ -208,11 +208,8 @@ def _row_inputs(prob: Problem, c: GapCurve, pos: int, side: Side, targets: Tenso
     row = dict(q_init=q0, root_init=r0, root_interp=c.ir[pos], translations=c.t[pos], targets=tgt,
                frames=frame, scale=torch.tensor(c.scale, dtype=prob.dtype), q_ref=c.qref[pos])
     if prob.measured:
-        from .confidence import step_sigma
-
-        s_from = {Side.LEFT: c.s[c.left], Side.RIGHT: c.s[c.right]}.get(side, 0.5 * (c.s[c.left] + c.s[c.right]))
         row.update(read_sigma=sigma[vi], prior_targets=c.prior_targets[pos], prior_sigma=c.prior_sigma[pos],
-                   root_sigma=c.root_sigma[pos], rot_sigma=step_sigma(prob.prior, s_from.view(1))[0])
+                   root_sigma=c.root_sigma[pos])
     return row
 
 
@@ -291,8 +288,7 @@ def _measure(task: Task, prob: Problem, camera, curves: list[GapCurve], times: n
             seen = video_excess(targets[c.idx] * half, c.prior_targets[1:-1] * half, sigma[c.idx], c.s[1:-1])
             kp = torch.maximum(kp, seen)
         c.prior_sigma, c.root_sigma = prior_sigma(sc, c.s, extent, prob.size, kp)
-    prob.prior = scales[curves[0].b - curves[0].a]
-    prob.free_sigma, prob.pose_sigma = rotation_sigmas(prob.prior)
+    prob.rot_sigma, prob.free_sigma, prob.pose_sigma = rotation_sigmas(scales[curves[0].b - curves[0].a])
 
 
 def _fall_back(prob: Problem, curves: list[GapCurve], targets: Tensor, sigma: Tensor) -> None:

@@ -58,7 +58,6 @@ class Batch:
     prior_targets: Optional[Tensor] = None  # [B,K,3] the interpolation's keypoints (x_px, y_px, ndc)
     prior_sigma: Optional[Tensor] = None   # [B,K,3] of the truth around them (px, ndc x H/2)
     root_sigma: Optional[Tensor] = None    # [B,R,3] of the roots around their interpolation (world units)
-    rot_sigma: Optional[Tensor] = None     # [B,J] of the rotation term, per quaternion component
 
 
 class Problem:
@@ -82,7 +81,7 @@ class Problem:
         for i, r in enumerate(self.roots):
             self.root_onehot[r, i] = 1.0
         # measured weighting: per-joint standard deviations of the rotation terms (set by the caller)
-        self.prior = None  # confidence.PriorScales of the gaps' length (the rotation term's, per frame)
+        self.rot_sigma: Optional[Tensor] = None   # [J] rotation term, per quaternion component
         self.free_sigma: Optional[Tensor] = None  # [J] unseen rotation parts
         self.pose_sigma: Optional[Tensor] = None  # [J] whole rotation (context term)
 

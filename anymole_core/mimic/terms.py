@@ -95,8 +95,7 @@ def _per_joint(prob: Problem, r: Tensor, sigma: Optional[Tensor]) -> Tensor:
 
 
 def _rotation(prob: Problem, pose: Pose, b: Batch) -> Tensor:
-    r = rotation_residual(pose.q, b.q_init.to(pose.q))
-    return r / b.rot_sigma.to(r)[..., None] if prob.measured else r
+    return _per_joint(prob, rotation_residual(pose.q, b.q_init.to(pose.q)), prob.rot_sigma)
 
 
 def _free(prob: Problem, pose: Pose, b: Batch) -> Tensor:

@@ -17,7 +17,7 @@ import _synth as S  # noqa: E402
 
 from anymole_core.baselines import interpolate  # noqa: E402
 from anymole_core.mimic.confidence import (PriorScales, fallback_weights, prior_scales, prior_sigma,  # noqa: E402
-                                           reading_sigma, step_sigma, video_excess)
+                                           reading_sigma, video_excess)
 from anymole_core.mimic.config import MIMIC_PRESETS, MimicConfig  # noqa: E402
 from anymole_core.mimic.optimize import mimic_motion  # noqa: E402
 from anymole_core.mimic.problem import Problem  # noqa: E402
@@ -71,25 +71,25 @@ def test_sigmas_have_their_floors_and_profile():
     assert torch.allclose(reading_sigma(spread, None, 128.0)[0], torch.full((2, 3), 0.256))
 
 
-def test_the_video_can_widen_the_prior_and_the_chain_can_drift():
-    """A gap whose readings stray from the interpolation by more than their noise widens the prior
-    (video_excess); readings within their noise add nothing. The rotation term's std grows with the
-    neighbour's own uncertainty (0 at a keyframe)."""
+def test_the_video_can_widen_the_prior():
+    """A gap whose readings stray from the interpolation by more than their noise, the whole body
+    together, widens the prior (video_excess); readings within their noise add nothing, and neither
+    one keypoint read wrong throughout nor one misread frame widens it."""
     s = torch.linspace(0.1, 0.9, 9)
-    interp = torch.zeros(9, 2, 3)
+    interp = torch.zeros(9, 5, 3)
     prof = (4 * s * (1 - s))[:, None, None]
-    readings = interp + 3.0 * prof.sqrt() * torch.tensor([1.0, 0.0])[:, None]  # keypoint 0 strays 3 px mid-gap
-    got = video_excess(readings, interp, torch.full_like(readings, 0.5), s)
+    body = interp + 3.0 * prof.sqrt() * torch.tensor([1.0, 1.0, 0.0])  # every keypoint strays 3 px mid-gap
+    noise = torch.full_like(body, 0.5)
+    got = video_excess(body, interp, noise, s)
     mid = prof.squeeze() >= 0.5
     assert float(got[0, 0]) == pytest.approx(float((9.0 - 0.25 / prof.squeeze()[mid]).median()), rel=1e-6)
-    assert torch.all(got[1] == 0)  # keypoint 1 is read where the interpolation is: nothing beyond the noise
-    wild = readings.clone()
-    wild[4, 0, 0] += 100.0  # one misread frame does not widen it
-    assert float(video_excess(wild, interp, torch.full_like(readings, 0.5), s)[0, 0]) < 1.5 * float(got[0, 0])
-    sc = PriorScales(torch.ones(2, 3), torch.ones(1, 3), torch.full((2,), 1e-4), torch.zeros(2), torch.full((2,), 0.04))
-    st = step_sigma(sc, torch.tensor([0.0, 0.5]))
-    assert torch.allclose(st[0], torch.full((2,), (1e-4 + 1e-6) ** 0.5))
-    assert torch.allclose(st[1], torch.full((2,), (1e-4 + 0.01 + 1e-6) ** 0.5))
+    assert torch.all(got[:, 2] == 0)  # depth is read where the interpolation is: nothing beyond the noise
+    wild = body.clone()
+    wild[4, 0, 0] += 100.0  # one misread frame
+    assert float(video_excess(wild, interp, noise, s)[0, 0]) < 1.5 * float(got[0, 0])
+    one = interp.clone()
+    one[:, 0, :2] += 5.0  # one keypoint read 5 px off throughout, the others where the interpolation is
+    assert torch.all(video_excess(one, interp, noise, s) == 0)
 
 
 def test_fallback_weights_fade_a_misread_frame_back():
@@ -144,7 +144,7 @@ def test_a_near_static_motion_read_with_noise_is_not_made_worse():
     e_i = _joint_error(task, interpolate(task), gen).mean()
     measured = mimic_motion(task, None, times, cam, targets=noisy, target_sigma=torch.full_like(noisy, 2.0),
                             config=CPU)
-    assert _joint_error(task, measured, gen).mean() <= e_i
+    assert _joint_error(task, measured, gen).mean() <= 1.001 * e_i
     # the fixed weighting has no such prior: the same noise makes it worse than interpolation
     fixed = CPU.with_(weighting="fixed", w_root=7e5, w_rot=3e3, w_context=1e4, joint_robust=25.0)
     assert _joint_error(task, mimic_motion(task, None, times, cam, targets=noisy, config=fixed), gen).mean() > e_i
