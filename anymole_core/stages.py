@@ -35,10 +35,10 @@ class Stage:
     sources: tuple[str, ...]
 
 
-ICADAPT = Stage("icadapt", "2", _VIDEO_NETWORK + ("video/icadapt.py", "video/training.py"))
-COARSE_VIDEO = Stage("coarse", "2", _VIDEO_NETWORK + ("video/generate.py", "video/ddim.py", "video/planning.py"))
-FINE_VIDEO = Stage("fine", "2", COARSE_VIDEO.sources)
-ESTIMATOR = Stage("estimator", "2", ("estimator", "render", "rig"))
+ICADAPT = Stage("icadapt", "3", _VIDEO_NETWORK + ("video/icadapt.py", "video/training.py"))
+COARSE_VIDEO = Stage("coarse", "3", _VIDEO_NETWORK + ("video/generate.py", "video/ddim.py", "video/planning.py"))
+FINE_VIDEO = Stage("fine", "3", COARSE_VIDEO.sources)
+ESTIMATOR = Stage("estimator", "3", ("estimator", "render", "rig"))
 
 STAGES: dict[str, Stage] = {s.name: s for s in (ICADAPT, COARSE_VIDEO, FINE_VIDEO, ESTIMATOR)}
 

@@ -188,19 +188,14 @@ def _video_preview(video, prefix):
 
 
 def _cached_video(kind: str, key_parts: tuple, make):
-    """Generated videos are cached on disk by a hash of their inputs (resume after a crash)."""
-    from anymole_core.cache import hash_inputs
-    from anymole_core.video.generate import video_from_tensors, video_to_tensors
+    """Generated videos are cached on disk by their stage's version and inputs (resume after a crash)."""
+    from anymole_core.stages import STAGES
+    from anymole_core.video.generate import cached_video
 
-    cache = stage_cache()
-    key = hash_inputs(kind, *key_parts)
-    hit = cache.load(kind, key)
-    if hit is not None:
-        return video_from_tensors(*hit), True
-    video = make()
-    _comfy.soft_empty_cache()
-    cache.save(kind, key, *video_to_tensors(video))
-    return video, False
+    video, cached = cached_video(stage_cache(), STAGES[kind], key_parts, make)
+    if not cached:
+        _comfy.soft_empty_cache()
+    return video, cached
 
 
 @node(category="AnyMoLe/video", display="Coarse Inpaint Gen (AnyMoLe)",

@@ -21,6 +21,8 @@ sys.path.insert(0, str(ROOT))
 from anymole_core.graph.build import (TITLE_H, NodeDesc as N, build_ui_workflow, estimated_size, group,  # noqa: E402
                                       overlaps)
 from nodes.headless import registry as default_registry  # noqa: E402
+from nodes.estimator import SETTINGS as ESTIMATOR  # noqa: E402
+from nodes.mimic import SETTINGS as MIMIC  # noqa: E402
 
 GAP_X, GAP_Y = 60.0, 40.0       # between columns, between stacked nodes (below a node, above the next title)
 PAD, GROUP_TITLE, TOP = 20.0, 44.0, 60.0
@@ -81,25 +83,26 @@ def baseline_compare(reg) -> tuple[list, list, dict]:
 
 
 # the paper's settings (real weights) and the CPU smoke settings of the same graph
+# full: ICAdapt's AdamW keeps its moments and gradients in bf16 (lean_adamw.py) so it fits a 24 GB
+# card (20.6 GiB at micro-batch 4; "standard" needs 25.8: benchmarks/results/icadapt_memory.json)
 FULL = dict(
     sample="fox (glb, quadruped)", clip="Walk", loop=True, render=(320, 512), video_model="dynamicrafter/model.ckpt",
-    video=(320, 512), icadapt=dict(steps=500, batch_size=16, micro_batch=4), sampler_steps=50,
-    estimator=dict(backbones="dinov2_vitb14_reg4 + fit3d (published weights)", steps=3500, synthetic_poses=0),
-    mimic=dict(iterations=100, w_image=50.0), note="AnyMoLe full pipeline (paper settings; needs the model files)")
+    video=(320, 512), icadapt=dict(steps=500, batch_size=16, micro_batch=4, memory="lean-bf16"), sampler_steps=50,
+    estimator=dict(backbones="dinov2_vitb14_reg4 + fit3d (published weights)", **ESTIMATOR.preset_widgets("paper")),
+    mimic=MIMIC.preset_widgets("defaults"), note="AnyMoLe full pipeline (paper settings; needs the model files)")
 TINY = dict(
     sample="bird (bvh)", clip="", loop=False, render=(128, 192), video_model="tiny (CPU smoke test, random weights)",
     video=(64, 96), icadapt=dict(steps=8, batch_size=2, micro_batch=1), sampler_steps=6,
-    estimator=dict(backbones="tiny (CPU, random backbones + image CNN)", steps=200, batch=16, synthetic_poses=60),
-    mimic=dict(iterations=25, w_image=0.0),
+    estimator=dict(backbones="tiny (CPU, random backbones + image CNN)",
+                   **ESTIMATOR.preset_widgets("cpu", steps=200, batch=16, synthetic_poses=60)),
+    mimic=MIMIC.preset_widgets("cpu", iterations=25),
     note="SMOKE CONFIGURATION: tiny random video model and estimator backbone, few steps - it shows the pipeline "
          "runs end to end on a CPU, not the paper's quality")
 
-# the oracle (renders of the true motion as the video) with the lifting settings measured on it
-# (benchmarks/bench_mimic_oracle.py): character crops in the estimator, MimicConfig.tiny_estimator()
+# the oracle (renders of the true motion as the video) with the CPU presets as they are: what
+# benchmarks/bench_mimic_oracle.py runs and measures
 ORACLE = dict(
-    TINY, estimator=dict(TINY["estimator"], crop_margin=1.25),
-    mimic=dict(TINY["mimic"], optimizer="lm", w_root=7e5, w_rot=3e3, free_reference="context", w_context=1e4,
-               root_from_context=True),
+    TINY, estimator=dict(TINY["estimator"], **ESTIMATOR.preset_widgets("cpu")), mimic=MIMIC.preset_widgets("cpu"),
     note="oracle: the video is renders of the true motion; measures the 3D lifting (estimator + mimic) alone")
 
 

@@ -25,6 +25,6 @@ def oracle_video(task, renders, video_fps: float = 15.0, view: int = 0) -> Gener
     out = renders.render_motion(task.character, task.motion, frames, views=[view])
     known = set(int(k) for k in task.keyframes)
     kinds = tuple(CONTEXT if f < task.n_context else KEYFRAME if f in known else NEW for f in frames)
-    return GeneratedVideo(images=out["images_f"][0], times=np.asarray(frames) / task.fps, kinds=kinds,
+    return GeneratedVideo(images=out.images_f[0], times=np.asarray(frames) / task.fps, kinds=kinds,
                           frame_index=np.asarray(frames), fps=video_fps, view=view, camera=renders.cameras[view],
                           stage="oracle", info={"oracle": True})

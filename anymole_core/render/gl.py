@@ -23,8 +23,7 @@ import ctypes.util
 import os
 import sys
 import threading
-import warnings
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import cached_property
 from typing import Optional, Sequence
 
@@ -157,17 +156,6 @@ class RenderedFrames:
     def images_f(self) -> Tensor:
         """images as float32 [V,F,H,W,3] 0..1 (ComfyUI's IMAGE range), made once on first use."""
         return torch.from_numpy(self.images).float().div_(255.0)
-
-    def __getitem__(self, key: str):
-        """The old dict access (out["images_f"]); temporary, for callers not yet moved to attributes."""
-        if key not in _RENDERED_KEYS:
-            raise KeyError(key)
-        warnings.warn(f'RenderedFrames[{key!r}] is deprecated: use the attribute .{key}', DeprecationWarning,
-                      stacklevel=2)
-        return getattr(self, key)
-
-
-_RENDERED_KEYS = frozenset(f.name for f in fields(RenderedFrames)) | {"images_f"}
 
 
 def _frame_cameras(cameras: Sequence[Camera], size: Optional[tuple[int, int]]) -> tuple[list[Camera], int, int]:

@@ -302,3 +302,18 @@ def interpolate_images(handle: VideoModelHandle, first: Tensor, last: Tensor, pr
                           fs=cond["fs"], generator=gen, cfg_batch=settings.cfg_batch, progress=progress, cancel=cancel)
         z = res.x[0].permute(1, 0, 2, 3)
         return _decode(model, z, cancel)
+
+
+def cached_video(cache, stage, inputs: tuple, make) -> tuple[GeneratedVideo, bool]:
+    """(video, from the cache?): `make()` once per (stage version, inputs), kept on disk so a crashed or
+    re-queued run resumes instead of sampling again."""
+    from ..cache import cached_stage
+
+    made: dict = {}
+
+    def compute():
+        made["video"] = make()
+        return video_to_tensors(made["video"])
+
+    res = cached_stage(cache, stage, inputs, compute)
+    return (video_from_tensors(res.tensors, res.meta) if res.cached else made["video"]), res.cached

@@ -20,9 +20,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..autograd import trains
-from ..cache import StageCache, hash_inputs
+from ..cache import StageCache, cached_stage
 from ..errors import AnymoleError, OptimisationError
 from ..progress import CancelFn, ProgressFn, check, report
+from ..stages import ICADAPT
 from .handle import VideoModelHandle
 from .lean_adamw import LeanAdamW, LeanSettings
 from .training import diffusion_loss, freeze_for_icadapt, sample_timesteps
@@ -91,10 +92,12 @@ def trainable_keys(handle: VideoModelHandle) -> list[str]:
     return [k for k, _ in handle.model.named_parameters() if icadapt_trainable(k)]
 
 
-def adaptation_key(handle: VideoModelHandle, context_images: Tensor, prompt: str, settings: ICAdaptSettings,
-                   fps: float, views: Sequence[int]) -> str:
-    return hash_inputs("icadapt", handle.weights_id, handle.size, context_images, prompt, asdict(settings), fps,
-                       list(views))
+def adaptation_inputs(handle: VideoModelHandle, context_images: Tensor, prompt: str, settings: ICAdaptSettings,
+                      fps: float, views: Sequence[int]) -> tuple:
+    """Everything the adaptation depends on: the base weights AND the delta it starts from, the renders,
+    the prompt, the settings, the frame rate and the views."""
+    return (handle.weights_id, handle.delta_id, handle.size, context_images, prompt, asdict(settings), fps,
+            list(views))
 
 
 @torch.no_grad()
@@ -278,22 +281,37 @@ def finetune(handle: VideoModelHandle, context_images: Tensor, fps: float, promp
     """Adapt the video model to the character; returns (adapted handle, loss curve).
 
     context_images: [V,F,H,W,3] renders of the context frames. With a cache, the trained tensors are
-    stored as safetensors named by the hash of (base weights, renders, prompt, settings); a second
+    stored as safetensors named by the hash of (base weights and the delta trained from, renders, prompt,
+    settings, the stage's code version); a second
     call with the same inputs loads them instead of training. The base model is left unchanged.
     The adapted handle's info["icadapt_timing"] holds the encoding and per-step seconds.
     """
     views = list(range(context_images.shape[0])) if views is None else list(views)
     imgs = context_images[views]
-    key = adaptation_key(handle, imgs, prompt, settings, fps, views)
-    if cache is not None:
-        hit = cache.load("icadapt", key)
-        if hit is not None:
-            tensors, meta = hit
-            report(progress, settings.steps, settings.steps)
-            return handle.with_delta(tensors, key, icadapt_cached=True), list(meta.get("losses", []))
+    timing: dict = {}
+
+    def compute():
+        delta, losses = _adapt(handle, imgs, prompt, fps, settings, progress, cancel, loss_callback, timing)
+        return delta, {"losses": losses, "prompt": prompt, "settings": asdict(settings), "base": handle.weights_id,
+                       "start": handle.delta_id}
+
+    params = dict(handle.model.named_parameters())
+    expect = {k: (tuple(params[k].shape), params[k].dtype) for k in trainable_keys(handle)}
+    res = cached_stage(cache, ICADAPT, adaptation_inputs(handle, imgs, prompt, settings, fps, views), compute,
+                       expect=expect)
+    losses = list(res.meta.get("losses", []))
+    if res.cached:
+        report(progress, settings.steps, settings.steps)
+        return handle.with_delta(res.tensors, res.key, icadapt_cached=True), losses
+    return handle.with_delta(res.tensors, res.key, icadapt_cached=False, icadapt_timing=timing), losses
+
+
+def _adapt(handle: VideoModelHandle, imgs: Tensor, prompt: str, fps: float, settings: ICAdaptSettings,
+           progress, cancel, loss_callback, timing: dict) -> tuple[dict, list[float]]:
+    """Train from the handle's weights (its delta applied, so a second adaptation continues the first);
+    returns (trained tensors by full-model key, loss per step). The handle's model is left as it was."""
     model = handle.model
     gen = torch.Generator(device="cpu").manual_seed(settings.seed)
-    timing: dict = {}
     t0 = time.perf_counter()
     ctx = _encode_all(handle, imgs, prompt, fps, settings, gen, cancel, timing)
     timing["encode_s"] = time.perf_counter() - t0
@@ -303,7 +321,8 @@ def finetune(handle: VideoModelHandle, context_images: Tensor, fps: float, promp
     dev = model.device
     # dropout draws from the global generator: fork it and seed it, so a fixed seed gives the same
     # adaptation every time (the stage cache relies on that) and the caller's stream is left as it was
-    with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []), _fp32_masters(model, names) as (params, dtypes):
+    with handle.applied(), torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []), \
+            _fp32_masters(model, names) as (params, dtypes):
         torch.manual_seed(settings.seed)
         try:
             trainable = freeze_for_icadapt(unet, proj)
@@ -321,7 +340,4 @@ def finetune(handle: VideoModelHandle, context_images: Tensor, fps: float, promp
             model.train(was_training)
             if hasattr(unet, "set_gradient_checkpointing"):
                 unet.set_gradient_checkpointing(False)
-    if cache is not None:
-        cache.save("icadapt", key, delta, {"losses": losses, "prompt": prompt, "settings": asdict(settings),
-                                           "base": handle.weights_id})
-    return handle.with_delta(delta, key, icadapt_cached=False, icadapt_timing=timing), losses
+    return delta, losses

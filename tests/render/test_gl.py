@@ -55,10 +55,8 @@ def test_rendered_frames_is_typed_and_frozen():
     assert torch.equal(out.joints_px, xy) and torch.equal(out.joints_ndc_depth, d)
     with pytest.raises(dataclasses.FrozenInstanceError):
         out.floor = None
-    with pytest.warns(DeprecationWarning, match=r"\.masks"):
-        assert out["masks"] is out.masks  # the old dict access, kept for callers not yet moved
-    with pytest.raises(KeyError):
-        out["nope"]
+    with pytest.raises(TypeError):
+        out["masks"]  # typed: attributes only (the old dict access is gone)
 
 
 def test_floor_and_point_landing_where_projected():

@@ -65,6 +65,26 @@ def test_finetune_trains_only_spatial_and_restores_base(handle, tmp_path):
     assert all(torch.equal(again.delta[k], adapted.delta[k]) for k in adapted.delta)
 
 
+def test_a_second_adaptation_continues_the_first_under_its_own_key(handle, tmp_path):
+    """ICAdapt on an adapted handle trains from its delta (not from the base weights) and is cached under
+    a key that names that delta: the same inputs from the base are a different result."""
+    imgs = _context(seed=3)
+    s = ICAdaptSettings(steps=2, batch_size=1, micro_batch=1, intervals=(1,), lr=1e-3, seed=1)
+    cache = StageCache(tmp_path)
+    base = {k: v.clone() for k, v in handle.model.named_parameters()}
+    first, _ = finetune(handle, imgs, 30.0, "x", s, cache=cache)
+    second, _ = finetune(first, imgs, 30.0, "x", s, cache=cache)
+    assert second.delta_id != first.delta_id and not second.info["icadapt_cached"]
+    assert all(torch.equal(base[k], v) for k, v in handle.model.named_parameters())  # base untouched
+
+    def moved(h):
+        return sum(((h.delta[k].float() - base[k].float()) ** 2).sum() for k in h.delta).sqrt()
+
+    assert moved(second) > 1.3 * moved(first)  # four steps from the base, not two
+    again, _ = finetune(first, imgs, 30.0, "x", s, cache=cache)
+    assert again.info["icadapt_cached"] and again.delta_id == second.delta_id
+
+
 def test_loss_falls_when_overfitting(handle):
     imgs = _context(f=16, seed=4)
     s = ICAdaptSettings(steps=30, batch_size=1, micro_batch=1, intervals=(1,), lr=3e-3, uncond_prob=0.0, seed=2)

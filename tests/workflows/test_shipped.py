@@ -105,22 +105,20 @@ def test_cli_says_plainly_it_is_the_smoke_configuration(tmp_path, capsys):
     assert any(line.endswith(".glb") for line in out.splitlines())
 
 
-def test_oracle_workflow_uses_the_measured_lifting_settings():
-    """The anymole_oracle workflow's MotionMimic widgets are MimicConfig.tiny_estimator(), and its
-    estimator reads character crops."""
+def test_oracle_workflow_uses_the_cpu_presets_as_they_are():
+    """The anymole_oracle workflow (what benchmarks/bench_mimic_oracle.py runs and measures) selects the
+    'cpu' presets of TrainSceneEstimator and MotionMimic with their own widget values and no overrides."""
     from anymole_core.graph.spec import input_infos
-    from anymole_core.mimic.objective import MimicConfig
+    from nodes.estimator import SETTINGS as EST
+    from nodes.mimic import SETTINGS as MIM
 
     wf = json.loads((WF / "anymole_oracle.json").read_text())
     reg = default_registry()
     node = {n["type"]: n for n in wf["nodes"]}
-    names = [i.name for i in input_infos(reg["MotionMimic"]) if i.is_widget]
-    vals = dict(zip(names, node["MotionMimic"]["widgets_values"]))
-    want = MimicConfig.tiny_estimator()
-    for k in ("optimizer", "w_root", "w_rot", "w_depth", "free_reference", "w_context", "root_from_context"):
-        assert vals[k] == getattr(want, k), k
-    est = [i.name for i in input_infos(reg["TrainSceneEstimator"]) if i.is_widget]
-    assert "crop_margin" in est
+    for typ, settings in (("TrainSceneEstimator", EST), ("MotionMimic", MIM)):
+        names = [i.name for i in input_infos(reg[typ]) if i.is_widget]
+        vals = dict(zip(names, [v for v in node[typ]["widgets_values"] if v not in ("fixed", "randomize")]))
+        assert {k: vals[k] for k in settings.names()} == settings.preset_widgets("cpu"), typ
 
 
 @pytest.mark.parametrize("name", SHIPPED)
