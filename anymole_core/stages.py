@@ -61,13 +61,19 @@ def _strip_docstrings(tree: ast.AST) -> ast.AST:
     return tree
 
 
-def source_digest(stage: Stage) -> str:
-    """A digest of the stage's code: the syntax trees of its source files, without docstrings."""
+def code_digest(files: list[Path], root: Path = CORE) -> str:
+    """A digest of Python files' code: their paths (relative to `root`) and syntax trees without
+    docstrings, so comments and docstrings do not count."""
     h = hashlib.blake2b(digest_size=16)
-    for f in _files(stage):
-        h.update(f.relative_to(CORE).as_posix().encode())
+    for f in files:
+        h.update(f.relative_to(root).as_posix().encode())
         h.update(ast.dump(_strip_docstrings(ast.parse(f.read_text(encoding="utf-8")))).encode())
     return h.hexdigest()
+
+
+def source_digest(stage: Stage) -> str:
+    """A digest of the stage's code (code_digest of its source files)."""
+    return code_digest(_files(stage))
 
 
 def read_record(path: Path = RECORD) -> dict:

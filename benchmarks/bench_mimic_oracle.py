@@ -53,12 +53,14 @@ TARGET_MEDIAN, TARGET_MAX = 0.6, 1.0
 # --- keys -------------------------------------------------------------------------------------------
 
 def code_revision() -> dict:
-    """The git commit, and a hash of every tracked or untracked .py file under anymole_core/ and nodes/."""
-    h = hashlib.sha256()
-    for folder in ("anymole_core", "nodes"):
-        for p in sorted((ROOT / folder).rglob("*.py")):
-            h.update(str(p.relative_to(ROOT)).encode())
-            h.update(p.read_bytes())
+    """The git commit, and a digest of the code the oracle workflow runs: every .py file under
+    anymole_core/ and nodes/ except the video model's (the oracle has none), by syntax tree, so a
+    comment or docstring does not make the stored results stale."""
+    from anymole_core.stages import code_digest
+
+    files = [p for folder in ("anymole_core", "nodes") for p in sorted((ROOT / folder).rglob("*.py"))
+             if not p.relative_to(ROOT).as_posix().startswith(("anymole_core/video/", "nodes/video.py"))]
+    digest = code_digest(files, ROOT)
     try:
         sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                              text=True, check=True).stdout.strip()
@@ -66,7 +68,7 @@ def code_revision() -> dict:
                                capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         sha, dirty = "unknown", ""
-    return {"commit": sha + ("+dirty" if dirty else ""), "code_hash": h.hexdigest()[:16]}
+    return {"commit": sha + ("+dirty" if dirty else ""), "code_hash": digest[:16]}
 
 
 def settings_hash(workflow: Path, overrides: dict) -> str:
