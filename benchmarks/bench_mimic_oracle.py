@@ -156,7 +156,7 @@ def metrics_of(res, label: str) -> dict:
 
 
 def run_case(case: Case, args, overrides: dict) -> dict:
-    from anymole_core.graph.runner import run_workflow
+    from nodes.headless import run_workflow
 
     ov = {**case.overrides(Path(args.characters)), **overrides}
     out = CACHE / "runs" / case.name
@@ -267,7 +267,7 @@ def cli_check(case: Case, args, overrides: dict, table: dict) -> dict:
     ov = {**case.overrides(Path(args.characters)), **overrides}
     out = CACHE / "cli" / case.name
     shutil.rmtree(out, ignore_errors=True)
-    cmd = [sys.executable, "-m", "anymole_core.cli", "run", str(WORKFLOW), "--out", str(out), "-q"]
+    cmd = [sys.executable, "-m", "nodes.cli", "run", str(WORKFLOW), "--out", str(out), "-q"]
     for k, v in ov.items():
         cmd += ["--set", f"{k}={v}"]
     env = dict(os.environ, ANYMOLE_CACHE_DIR=args.cache)
