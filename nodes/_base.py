@@ -136,6 +136,7 @@ class NodeSpec:
     function: str
     experimental: bool = False
     deprecated: bool = False
+    oom_advice: str = ""  # what to change when the node runs out of memory (the runner says it)
 
     def input_types(self) -> dict:
         decl: dict[str, dict] = {"required": {}}
@@ -170,7 +171,7 @@ def _check_signature(cls: type, spec: NodeSpec) -> None:
 def node(*, inputs: Sequence[Input] = (), outputs: Sequence[Out | str] = (), category: str = DEFAULT_CATEGORY,
          display: str | None = None, description: str | None = None, output_node: bool = False,
          function: str = "run", name: str | None = None, experimental: bool = False,
-         deprecated: bool = False) -> Callable[[type], type]:
+         deprecated: bool = False, oom_advice: str = "") -> Callable[[type], type]:
     """Class decorator: declare a node's inputs/outputs once; sets the classic ComfyUI attributes.
 
     `name` is the node type id saved in workflows (default: the class name); keep it stable.
@@ -193,6 +194,7 @@ def node(*, inputs: Sequence[Input] = (), outputs: Sequence[Out | str] = (), cat
             function=function,
             experimental=experimental,
             deprecated=deprecated,
+            oom_advice=oom_advice,
         )
         _check_signature(cls, spec)
         cls.NODE_SPEC = spec
@@ -204,6 +206,8 @@ def node(*, inputs: Sequence[Input] = (), outputs: Sequence[Out | str] = (), cat
         cls.CATEGORY = category
         cls.OUTPUT_NODE = output_node
         cls.DESCRIPTION = spec.description
+        if oom_advice:
+            cls.OOM_ADVICE = oom_advice  # read by the headless runner (anymole_core/graph/execute.py)
         if experimental:
             cls.EXPERIMENTAL = True
         if deprecated:

@@ -39,6 +39,7 @@ SETTINGS = _settings_inputs()
 
 
 @node(category="AnyMoLe/estimator", display="Train Scene Estimator (AnyMoLe)",
+      oom_advice="lower batch or synthetic_poses, or the render size",
       inputs=[Socket("task", ANYMOLE_TASK), Socket("renders", ANYMOLE_RENDERS),
               Combo("backbones", [TINY, FULL], default=TINY,
                     tooltip="published DINOv2 ViT-B/14-reg4 + FiT3D ViT-S/14-reg4 from models/anymole/backbones/ "

@@ -24,6 +24,7 @@ SETTINGS = _settings_inputs()
 
 
 @node(category="AnyMoLe/mimic", display="Motion Mimic (AnyMoLe)",
+      oom_advice="set w_image to 0 (no differentiable render) or lower the render size",
       inputs=[Socket("task", ANYMOLE_TASK), Socket("video", ANYMOLE_VIDEO), Socket("estimator", ANYMOLE_ESTIMATOR),
               Socket("renders", ANYMOLE_RENDERS), *SETTINGS.inputs()],
       outputs=[Out(ANYMOLE_MOTION, "motion"), Out(IMAGE, "preview")])

@@ -22,6 +22,7 @@ def parse_vec3(text: str):
 
 
 @node(category="AnyMoLe/render", display="Render Multi-View (AnyMoLe)",
+      oom_advice="lower the render size",
       inputs=[Socket("task", ANYMOLE_TASK),
               Combo("views", ["paper", "research", "front"], default="paper",
                     tooltip="paper: front/left/right/back at 90 deg; research: front, front +-5 deg, back at -179 deg"),

@@ -31,6 +31,7 @@ def stage_cache():
 
 
 @node(category="AnyMoLe/video", display="Load Video Model (AnyMoLe)",
+      oom_advice="load in bf16/fp16, or use the pruned fp16 file",
       inputs=[Combo("model", _model_choices, default=TINY,
                     tooltip="the real DynamiCrafter 512 interp weights (in models/anymole/dynamicrafter/), or the "
                             "tiny random model that runs the pipeline on a CPU"),
@@ -138,6 +139,8 @@ def loss_curve_image(losses):
 
 
 @node(category="AnyMoLe/video", display="ICAdapt Finetune (AnyMoLe)",
+      oom_advice="lower micro_batch (gradient accumulation keeps the effective batch), choose a lean memory "
+                 "mode, or lower the video model's working size",
       inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("renders", ANYMOLE_RENDERS),
               String("prompt", DEFAULT_PROMPT, multiline=True),
               Int("steps", 500, min=0, max=100000), Float("lr", 1e-5, min=0.0, max=1.0, step=1e-6, round=False),
@@ -199,6 +202,7 @@ def _cached_video(kind: str, key_parts: tuple, make):
 
 
 @node(category="AnyMoLe/video", display="Coarse Inpaint Gen (AnyMoLe)",
+      oom_advice="lower the video model's working size or load it in bf16/fp16",
       inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("renders", ANYMOLE_RENDERS), Socket("task", ANYMOLE_TASK),
               String("prompt", DEFAULT_PROMPT, multiline=True)] + _sampler_inputs(5.0, "coarse_fps"),
       outputs=[Out(ANYMOLE_VIDEO, "coarse_video"), Out(IMAGE, "frames")])
@@ -224,6 +228,7 @@ class CoarseInpaintGen:
 
 
 @node(category="AnyMoLe/video", display="Fine Inpaint Gen (AnyMoLe)",
+      oom_advice="lower batch_windows (gaps sampled together) or the video model's working size",
       inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("renders", ANYMOLE_RENDERS), Socket("task", ANYMOLE_TASK),
               Socket("coarse_video", ANYMOLE_VIDEO), String("prompt", DEFAULT_PROMPT, multiline=True)]
       + _sampler_inputs(15.0, "fine_fps")
@@ -253,6 +258,7 @@ class FineInpaintGen:
 
 
 @node(category="AnyMoLe/video", display="Video Interpolate (AnyMoLe)",
+      oom_advice="lower the video model's working size or load it in bf16/fp16",
       inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("first", IMAGE), Socket("last", IMAGE),
               String("prompt", DEFAULT_PROMPT, multiline=True), Int("fs", 10, min=1, max=60),
               Int("steps", 50, min=1, max=1000), Float("cfg", 7.5, min=1.0, max=30.0, step=0.5),

@@ -11,7 +11,7 @@ One plain-PyTorch ViT serves both published models. They differ only in paramete
 
 The sequence entering block 0 is [cls, registers, patch tokens row-major] in both layouts, and the
 positional grid is resampled with bicubic antialiased `interpolate(size=...)` exactly as both codebases do
-(see shared/fixtures/backbones/README.md, traps 1-5).
+(docs/parity.md#bb-trap-1 to #bb-trap-5).
 """
 
 from __future__ import annotations
@@ -81,12 +81,12 @@ def full_fit3d_small_reg4() -> ViTConfig:
 
 
 def tiny_dinov2() -> ViTConfig:
-    """The tiny DINOv2-layout model of shared/fixtures/backbones/tiny_config.json (random weights)."""
+    """The tiny DINOv2-layout model the parity fixtures were recorded with (random weights; docs/parity.md#backbones)."""
     return ViTConfig(98, 14, 64, 2, 2, 4.0, 4, "dinov2", normed_features=True, weight_file=DINOV2_FILE)
 
 
 def tiny_fit3d() -> ViTConfig:
-    """The tiny timm-layout model of shared/fixtures/backbones/tiny_config.json (random weights)."""
+    """The tiny timm-layout model the parity fixtures were recorded with (random weights; docs/parity.md#backbones)."""
     return ViTConfig(98, 14, 64, 2, 2, 4.0, 4, "timm", normed_features=False, weight_file=FIT3D_FILE)
 
 

@@ -1,6 +1,6 @@
 """The scene-specific joint estimator: frozen ViT features -> fusion -> heatmaps -> (x, y, NDC depth).
 
-Paper layout (METHOD.md section 4): DINOv2-B/14-reg4 and FiT3D-S/14-reg4 patch features at 40x64
+Paper layout (docs/method.md#estimator): DINOv2-B/14-reg4 and FiT3D-S/14-reg4 patch features at 40x64
 (input 560x896), a 3x3 conv per branch, concat, two 3x3 convs -> F (512 ch); three x2 upsamplings with
 residual blocks -> one heatmap per joint (kept at the head's output resolution, which is the render
 resolution in the paper's layout); soft-argmax -> render pixels;

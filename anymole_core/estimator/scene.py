@@ -1,4 +1,4 @@
-"""Training the scene-specific joint estimator on a render set (METHOD.md section 4), with a stage cache.
+"""Training the scene-specific joint estimator on a render set (docs/method.md#estimator), with a stage cache.
 
 Data: every view's context renders and keyframe renders (keyframes weighted w = 3, the back view left
 out by default), targets = the render set's joint pixels and NDC depth. Optional extra training

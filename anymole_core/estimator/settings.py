@@ -1,6 +1,6 @@
 """Training settings of the scene-specific joint estimator, and its named presets.
 
-The dataclass defaults are the paper's schedule (METHOD.md section 4: 3,500 steps, lr 3e-4, batch 32,
+The dataclass defaults are the paper's schedule (docs/method.md#estimator: 3,500 steps, lr 3e-4, batch 32,
 keyframes weighted 3, the back view left out, +-30 px shifts at 320 rows, colour jitter). The
 presets are the measured deviations; their figures are in docs/EXPERIMENTS.md.
 """

@@ -1,6 +1,6 @@
 """Training the estimator's head on plain tensors, and saving/loading the head as safetensors.
 
-Loss (METHOD.md section 4): MSE on (x_px, y_px, ndc_depth * H/2), weighted per sample (keyframes w=3).
+Loss (docs/method.md#estimator): MSE on (x_px, y_px, ndc_depth * H/2), weighted per sample (keyframes w=3).
 Optional auxiliary heatmap cross-entropy (`heatmap_loss`, not in the paper; on by default for the
 from-scratch tiny head), on the head's own heatmap grid with targets and sigma in render pixels.
 Before training the head's depth_mean/depth_std are set from the targets (its depth output is

@@ -107,21 +107,10 @@ def _normalise(result: Any, cls: type) -> tuple[tuple, dict | None]:
     return result, ui
 
 
-OOM_HINTS = {
-    "ICAdaptFinetune": "lower micro_batch (gradient accumulation keeps the effective batch), or the video model's "
-                       "working size",
-    "CoarseInpaintGen": "lower the video model's working size or load it in bf16/fp16",
-    "FineInpaintGen": "lower batch_windows (gaps sampled together) or the video model's working size",
-    "TrainSceneEstimator": "lower batch or synthetic_poses, or the render size",
-    "MotionMimic": "set w_image to 0 (no differentiable render) or lower the render size",
-    "RenderMultiView": "lower the render size",
-    "LoadVideoModel": "load in bf16/fp16, or use the pruned fp16 file",
-}
-
-
-def out_of_memory_advice(class_type: str) -> str:
-    """The message for an out-of-memory failure: the stage and what to change."""
-    hint = OOM_HINTS.get(class_type, "lower the sizes or batch settings of this node")
+def out_of_memory_advice(class_type: str, cls: type | None = None) -> str:
+    """The message for an out-of-memory failure: the stage and what to change (the node class's
+    OOM_ADVICE, which a pack declares with the node)."""
+    hint = getattr(cls, "OOM_ADVICE", "") or "lower the sizes or batch settings of this node"
     return f"ran out of memory in {class_type}: {hint}; finished stages are cached and a re-run resumes after them"
 
 
@@ -158,7 +147,7 @@ def execute(plan: Plan, registry: Registry, *, cancel: Callable[[], None] | None
             if isinstance(e, RuntimeError) and "out of memory" not in str(e).lower():
                 raise ExecutionError(nid, node.class_type, _short_cause(e), node.title, e,
                                      traceback.format_exc()) from e
-            raise ExecutionError(nid, node.class_type, out_of_memory_advice(node.class_type), node.title, e,
+            raise ExecutionError(nid, node.class_type, out_of_memory_advice(node.class_type, cls), node.title, e,
                                  traceback.format_exc()) from e
         except OSError as e:  # disk full, read-only or forbidden folder, a file gone: say which and why
             from anymole_core.fileio import os_error_message

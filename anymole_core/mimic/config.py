@@ -1,6 +1,6 @@
 """MotionMimic's settings (`MimicConfig`) and its named presets.
 
-Defaults: the paper's weights and schedule shape (METHOD.md section 5) with the measured changes
+Defaults: the paper's weights and schedule shape (docs/method.md#mimic) with the measured changes
 (docs/EXPERIMENTS.md): lr_max 1e-2 instead of 2e-3, the "carry" init, the free-DOF prior, a Cauchy
 joint term. What each weight means (units) is in mimic/objective.py and mimic/terms.py.
 """
@@ -20,7 +20,7 @@ WEIGHTINGS = ("fixed", "measured")
 @dataclass(frozen=True)
 class MimicConfig:
     """Weights and schedule of the mimicking optimisation (defaults: the paper's weights and schedule
-    shape, METHOD.md section 5, with the measured changes listed in docs/EXPERIMENTS.md). Presets:
+    shape, docs/method.md#mimic, with the measured changes listed in docs/EXPERIMENTS.md). Presets:
     MIMIC_PRESETS."""
 
     weighting: str = setting("fixed", "fixed: every term in fixed units times its weight (the paper); measured: "

@@ -1,4 +1,4 @@
-"""The residuals of the per-frame objective of motion-video mimicking (paper eq. 4, METHOD.md section 5).
+"""The residuals of the per-frame objective of motion-video mimicking (paper eq. 4, docs/method.md#mimic).
 
     L = w_joint * joint + w_image * image + w_root * root + w_rot * rot (+ w_free * free + ...)
 

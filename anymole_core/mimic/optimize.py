@@ -1,4 +1,4 @@
-"""Motion-video mimicking: lift the generated in-between video back onto the rig (METHOD.md section 5).
+"""Motion-video mimicking: lift the generated in-between video back onto the rig (docs/method.md#mimic).
 
 Per gap (a, b) of the task, the video frames strictly inside (t_a, t_b) are optimised from both
 keyframes inwards, f frames per side per step; each new frame starts from its optimised neighbour

@@ -70,6 +70,25 @@ def test_bug_shows_a_short_cause():
     assert "Traceback" in exc.value.traceback_text
 
 
+def test_out_of_memory_names_the_node_class_advice():
+    """The advice comes from the node class (its OOM_ADVICE), not from a table in the core."""
+
+    class Hungry(graph_fakes.Boom):
+        OOM_ADVICE = "lower the number of widgets"
+
+        def run(self, number, kind):
+            raise MemoryError()
+
+    api = sum_workflow_api()
+    api["3"] = {"class_type": "Hungry", "inputs": {"number": ["1", 0], "kind": "user"}}
+    reg = {**registry(), "Hungry": Hungry}
+    with pytest.raises(ExecutionError, match=r"ran out of memory in Hungry: lower the number of widgets; "):
+        execute(validate(load_workflow(api, reg), reg), reg)
+    Hungry.OOM_ADVICE = ""
+    with pytest.raises(ExecutionError, match=r"Hungry: lower the sizes or batch settings of this node"):
+        execute(validate(load_workflow(api, reg), reg), reg)
+
+
 def test_wrong_number_of_returned_values():
     api = {"1": {"class_type": "WrongCount", "inputs": {}},
            "2": {"class_type": "ShowNumber", "inputs": {"number": ["1", 1]}}}

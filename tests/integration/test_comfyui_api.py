@@ -170,8 +170,13 @@ def test_metrics_match_the_headless_runner(name, api_runs, registry, tmp_path, f
 
 @pytest.mark.parametrize("name", PIPELINES)
 def test_training_nodes_report_progress(name, api_runs):
+    """Every training node ComfyUI executed reported progress; one it served from its cache (the same
+    node with the same upstream in an earlier prompt: the oracle's estimator is cpu_tiny's at the fast
+    settings) ran nothing to report on. At least one of them trains in every workflow."""
     run = api_runs[name].first
-    assert TRAINING_NODES[name] <= run.progress_nodes()
+    executed = TRAINING_NODES[name] - set(run.cached_nodes)
+    assert executed and executed <= run.progress_nodes()
+    assert TRAINING_NODES[name] <= executed | set(run.cached_nodes)
 
 
 @pytest.mark.parametrize("name", RUNNABLE)
