@@ -26,18 +26,25 @@ from anymole_core.video.icadapt import MEMORY_MODES, ICAdaptSettings, finetune  
 from anymole_core.video.weights import tiny_random_model  # noqa: E402
 
 
-def compare(steps: int, lr: float) -> dict:
+def mode_runs(steps: int, lr: float, views: int = 2, frames: int = 24, intervals=(1, 2)) -> tuple[dict, dict]:
+    """(base weights, {memory mode: (trained delta, loss curve)}): ICAdapt on the tiny model from the
+    same weights and seed in every mode (effective batch 4 = 2 x accumulation 2, the clip active)."""
     handle = VideoModelHandle(tiny_random_model(3), weights_id="tiny-3", is_tiny=True, size=(32, 64))
     g = torch.Generator().manual_seed(0)
-    ramp = torch.linspace(0, 1, 24).view(1, 24, 1, 1, 1)
-    imgs = (torch.rand(2, 1, 32, 64, 3, generator=g) * 0.5 + 0.5 * ramp).clamp(0, 1)
+    ramp = torch.linspace(0, 1, frames).view(1, frames, 1, 1, 1)
+    imgs = (torch.rand(views, 1, 32, 64, 3, generator=g) * 0.5 + 0.5 * ramp).clamp(0, 1)
     base = {k: v.clone() for k, v in handle.model.named_parameters()}
     runs = {}
     for mode in MEMORY_MODES:
-        s = ICAdaptSettings(steps=steps, lr=lr, batch_size=4, micro_batch=2, grad_clip=0.5, intervals=(1, 2), seed=1,
-                            memory=mode)
+        s = ICAdaptSettings(steps=steps, lr=lr, batch_size=4, micro_batch=2, grad_clip=0.5, intervals=tuple(intervals),
+                            seed=1, memory=mode)
         adapted, losses = finetune(handle, imgs, 30.0, "a thing moving", s)
         runs[mode] = (adapted.delta, losses)
+    return base, runs
+
+
+def compare(steps: int, lr: float) -> dict:
+    base, runs = mode_runs(steps, lr)
     d0, l0 = runs["standard"]
     den = sum(((d0[k] - base[k]) ** 2).sum().item() for k in d0) ** 0.5
     out = {"steps": steps, "lr": lr, "loss_standard_first_last": [l0[0], l0[-1]]}

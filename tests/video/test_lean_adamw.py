@@ -6,10 +6,8 @@ import torch
 from torch import nn
 
 from anymole_core.errors import AnymoleError
-from anymole_core.video.handle import VideoModelHandle
-from anymole_core.video.icadapt import ICAdaptSettings, finetune
+from anymole_core.video.icadapt import ICAdaptSettings
 from anymole_core.video.lean_adamw import BLOCK, LeanAdamW, LeanSettings, Store, round_bf16, round_f8
-from anymole_core.video.weights import tiny_random_model
 
 
 def test_stochastic_rounding_is_unbiased_and_picks_neighbours():
@@ -114,18 +112,9 @@ def test_lean_refuses_half_precision_parameters():
 @pytest.fixture(scope="module")
 def icadapt_runs():
     """Five ICAdapt steps on the tiny model (accumulation 2, the global clip active) per memory mode."""
-    handle = VideoModelHandle(tiny_random_model(3), weights_id="tiny-3", is_tiny=True, size=(32, 64))
-    g = torch.Generator().manual_seed(0)
-    ramp = torch.linspace(0, 1, 18).view(1, 18, 1, 1, 1)
-    imgs = (torch.rand(1, 1, 32, 64, 3, generator=g) * 0.5 + 0.5 * ramp).clamp(0, 1)
-    base = {k: v.clone() for k, v in handle.model.named_parameters()}
-    out = {}
-    for mode in ("standard", "lean-fp32", "lean-bf16", "lean-8bit"):
-        s = ICAdaptSettings(steps=5, lr=1e-3, batch_size=4, micro_batch=2, grad_clip=0.5, intervals=(1,), seed=1,
-                            memory=mode)
-        adapted, losses = finetune(handle, imgs, 30.0, "a thing moving", s)
-        out[mode] = (adapted.delta, losses)
-    return base, out
+    from benchmarks.lean_adamw_curve import mode_runs
+
+    return mode_runs(5, 1e-3, views=1, frames=18, intervals=(1,))
 
 
 def _update_difference(base, ref, other):
