@@ -73,7 +73,7 @@ def code_digest(files: list[Path], root: Path = CORE) -> str:
 
 def source_digest(stage: Stage) -> str:
     """A digest of the stage's code (code_digest of its source files)."""
-    return code_digest(_files(stage))
+    return code_digest(_files(stage), CORE)
 
 
 def read_record(path: Path = RECORD) -> dict:

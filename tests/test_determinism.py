@@ -36,7 +36,7 @@ def test_motion_mimic_is_bitwise_repeatable(monkeypatch):
     sys.modules.pop("_synth", None)
     import _synth as S
 
-    from anymole_core.mimic.objective import MimicConfig
+    from anymole_core.mimic.config import MimicConfig
     from anymole_core.mimic.optimize import mimic_motion
 
     task, cam = S.task(), S.camera()
