@@ -22,7 +22,7 @@ RECORD = CORE.parent / "tests" / "stage_versions.json"
 
 _VIDEO_NETWORK = ("video/attention.py", "video/clip.py", "video/config.py", "video/model.py", "video/resampler.py",
                   "video/schedule.py", "video/tokenizer.py", "video/unet.py", "video/vae.py", "video/weights.py",
-                  "video/handle.py")
+                  "video/handle.py", "video/backbone.py", "video/conditioning.py")
 
 
 @dataclass(frozen=True)
@@ -35,9 +35,9 @@ class Stage:
     sources: tuple[str, ...]
 
 
-ICADAPT = Stage("icadapt", "3", _VIDEO_NETWORK + ("video/icadapt.py", "video/training.py"))
-COARSE_VIDEO = Stage("coarse", "3", _VIDEO_NETWORK + ("video/generate.py", "video/ddim.py", "video/planning.py"))
-FINE_VIDEO = Stage("fine", "3", COARSE_VIDEO.sources)
+ICADAPT = Stage("icadapt", "4", _VIDEO_NETWORK + ("video/icadapt.py", "video/training.py"))
+COARSE_VIDEO = Stage("coarse", "4", _VIDEO_NETWORK + ("video/generate.py", "video/ddim.py", "video/planning.py"))
+FINE_VIDEO = Stage("fine", "4", COARSE_VIDEO.sources)
 ESTIMATOR = Stage("estimator", "3", ("estimator", "render", "rig"))
 
 STAGES: dict[str, Stage] = {s.name: s for s in (ICADAPT, COARSE_VIDEO, FINE_VIDEO, ESTIMATOR)}

@@ -29,7 +29,8 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from anymole_core.video.ddim import Cond, ddim_sample  # noqa: E402
+from anymole_core.video.conditioning import Conditioning  # noqa: E402
+from anymole_core.video.ddim import ddim_sample  # noqa: E402
 from anymole_core.video.schedule import NoiseSchedule  # noqa: E402
 from anymole_core.video.training import diffusion_loss, freeze_for_icadapt, icadapt_optimizer  # noqa: E402
 from anymole_core.video.unet import UNetConfig, UNetModel, randomize_  # noqa: E402
@@ -90,7 +91,7 @@ def cpu_bench(threads: int) -> dict:
 
     def step():
         opt.zero_grad(set_to_none=True)
-        out = diffusion_loss(train_unet, sched, x, torch.tensor([600]), None, ctx, cc, torch.tensor([10]),
+        out = diffusion_loss(train_unet, sched, x, torch.tensor([600]), None, Conditioning(ctx, cc, torch.tensor([10])),
                              generator=torch.Generator().manual_seed(0))
         out.loss.backward()
         opt.step()
@@ -100,7 +101,7 @@ def cpu_bench(threads: int) -> dict:
 
     with torch.no_grad():
         t0 = time.perf_counter()
-        out = ddim_sample(unet, sched, x, Cond(ctx, cc), Cond(uctx, cc), steps=50, eta=1.0, guidance_scale=7.5,
+        out = ddim_sample(unet, sched, x, Conditioning(ctx, cc), Conditioning(uctx, cc), steps=50, eta=1.0, guidance_scale=7.5,
                           guidance_rescale=0.7, fs=5, generator=torch.Generator().manual_seed(0))
         res["ddim50_cfg_sample_s_16x8x16"] = time.perf_counter() - t0
         res["ddim50_unet_calls"] = out.unet_calls
@@ -133,10 +134,10 @@ def gpu_bench() -> dict:
     x, cc, ctx, uctx = inputs(cfg, 1, 16, 40, 64, device=dev)
     torch.cuda.reset_peak_memory_stats()
     with torch.no_grad():
-        ddim_sample(unet, sched, x, Cond(ctx, cc), Cond(uctx, cc), steps=2, eta=1.0)  # warm-up
+        ddim_sample(unet, sched, x, Conditioning(ctx, cc), Conditioning(uctx, cc), steps=2, eta=1.0)  # warm-up
         for batched in (False, True):
             torch.cuda.reset_peak_memory_stats()
-            t = timed(lambda: ddim_sample(unet, sched, x, Cond(ctx, cc), Cond(uctx, cc), steps=50, eta=1.0,
+            t = timed(lambda: ddim_sample(unet, sched, x, Conditioning(ctx, cc), Conditioning(uctx, cc), steps=50, eta=1.0,
                                           guidance_scale=7.5, guidance_rescale=0.7, fs=5, cfg_batch=batched,
                                           generator=torch.Generator(device=dev).manual_seed(0)), sync=sync)
             key = "ddim50_cfg_batched" if batched else "ddim50_cfg"
@@ -148,8 +149,8 @@ def gpu_bench() -> dict:
 
     def step():
         opt.zero_grad(set_to_none=True)
-        out = diffusion_loss(unet, sched, x, torch.tensor([600], device=dev), None, ctx, cc,
-                             torch.tensor([10], device=dev), generator=torch.Generator(device=dev).manual_seed(0))
+        out = diffusion_loss(unet, sched, x, torch.tensor([600], device=dev), None,
+                             Conditioning(ctx, cc, torch.tensor([10], device=dev)), generator=torch.Generator(device=dev).manual_seed(0))
         out.loss.backward()
         opt.step()
 

@@ -101,6 +101,7 @@ def child_activations(h: int, w: int, micro: int, checkpointing: bool) -> dict:
     import torch
 
     from anymole_core.video.schedule import NoiseSchedule
+    from anymole_core.video.conditioning import Conditioning
     from anymole_core.video.training import diffusion_loss, freeze_for_icadapt
     from anymole_core.video.unet import UNetConfig, UNetModel
     from anymole_core.video.weights import random_tensor
@@ -126,8 +127,8 @@ def child_activations(h: int, w: int, micro: int, checkpointing: bool) -> dict:
     reset_peak_rss()
     t0 = time.perf_counter()
     with torch.autocast("cpu", dtype=torch.bfloat16, cache_enabled=False):  # as ICAdapt
-        loss = diffusion_loss(unet, sched, x0, t, torch.randn(x0.shape, generator=g), ctx, cc,
-                              torch.full((micro,), 10)).loss
+        loss = diffusion_loss(unet, sched, x0, t, torch.randn(x0.shape, generator=g),
+                              Conditioning(ctx, cc, torch.full((micro,), 10))).loss
     after_forward = status_kb("VmRSS")
     loss.backward()
     return {"latent": [h, w], "micro": micro, "checkpointing": checkpointing,
@@ -187,6 +188,7 @@ def measure_steps(device: str, tiny: bool, configs: list[tuple[str, int]], steps
     from anymole_core.video.icadapt import ICAdaptSettings, make_optimiser
     from anymole_core.video.resampler import Resampler
     from anymole_core.video.schedule import NoiseSchedule
+    from anymole_core.video.conditioning import Conditioning
     from anymole_core.video.training import diffusion_loss, freeze_for_icadapt
     from anymole_core.video.unet import UNetModel
     from anymole_core.video.weights import random_tensor
@@ -226,8 +228,9 @@ def measure_steps(device: str, tiny: bool, configs: list[tuple[str, int]], steps
                     with torch.autocast(dev.type, dtype=torch.bfloat16, cache_enabled=False):  # as ICAdapt
                         ctx = torch.cat([torch.randn(micro, 77, cfg.unet.context_dim, device=dev), proj(tok)], 1)
                         loss = diffusion_loss(unet, sched, x0, torch.randint(0, 1000, (micro,), device=dev),
-                                              torch.randn_like(x0), ctx, torch.zeros_like(x0),
-                                              torch.full((micro,), 10, device=dev)).loss / accum
+                                              torch.randn_like(x0),
+                                              Conditioning(ctx, torch.zeros_like(x0),
+                                                           torch.full((micro,), 10, device=dev))).loss / accum
                     loss.backward()
                 opt.step()
         if cuda:

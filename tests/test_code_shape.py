@@ -13,11 +13,7 @@ MAX_LINES = 80
 
 # Functions still over the limit, each with why it is not split yet. Remove an entry when its
 # function is split (the test fails on entries that are no longer long, so the list only shrinks).
-ALLOWED = {
-    # issue 17.6: the DDIM sampler becomes a pure step function tested alone against the recorded
-    # trajectory; split there (owned by the video-stage work)
-    "video/ddim.py:ddim_sample",
-}
+ALLOWED: set[str] = set()
 
 
 def long_functions(root: Path = CORE, limit: int = MAX_LINES) -> dict[str, int]:

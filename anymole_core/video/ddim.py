@@ -1,61 +1,27 @@
 """DDIM sampling for DynamiCrafter, as the official `DDIMSampler` does it, plus known-frame injection.
 
-Step math (fixture README, "How the DDIM runs were made"): v-prediction, classifier-free guidance
-with two separate UNet calls, guidance rescale, the dynamic x0 rescale, and the float32 scalar
-arithmetic of the official sampler (trap 19). Known frames are injected RePaint-style before each
-UNet call: img = mask * q_sample(x0, t) + (1 - mask) * img; the mask may change with t, and
-optional RePaint resampling jumps re-noise and re-denoise a step.
+One step (`ddim_step`, a pure function: docs/parity.md#ddim-step): v-prediction, classifier-free
+guidance from two model outputs, guidance rescale, the dynamic x0 rescale, and the float32 scalar
+arithmetic of the official sampler (docs/parity.md#dc-trap-19). `ddim_sample` runs the steps: the
+model calls, known frames injected RePaint-style before each call
+(img = mask * q_sample(x0, t) + (1 - mask) * img; the mask may change with t), and optional RePaint
+resampling jumps that re-noise and re-denoise a step.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, List, Mapping, Optional, Sequence, Union
+from typing import Callable, List, Optional, Sequence, Union
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from anymole_core.errors import AnymoleError
 from anymole_core.progress import CancelFn, ProgressFn, check, report
+from anymole_core.video.conditioning import Conditioning, Denoiser, unet_denoiser
 from anymole_core.video.schedule import NoiseSchedule, ddim_timesteps
 
-# (x_t [B,4,T,H,W], t [B] long, context [B,L,D], c_concat [B,C,T,H,W] or None, fs [B] or None) -> v
-DenoiseFn = Callable[[Tensor, Tensor, Tensor, Optional[Tensor], Optional[Tensor]], Tensor]
 MaskFn = Callable[[int], Optional[Tensor]]
-
-
-@dataclass(frozen=True)
-class Cond:
-    """One branch's conditioning: cross-attention tokens and the channel-concat latent."""
-
-    context: Tensor
-    c_concat: Optional[Tensor] = None
-
-
-def as_cond(c: Union[Cond, Mapping, None]) -> Optional[Cond]:
-    """Accept a Cond or a dict with 'context' (or official 'c_crossattn') and 'c_concat'."""
-    if c is None or isinstance(c, Cond):
-        return c
-    ctx = c.get("context", c.get("c_crossattn"))
-    cc = c.get("c_concat")
-    if isinstance(ctx, (list, tuple)):
-        ctx = torch.cat(list(ctx), 1)
-    if isinstance(cc, (list, tuple)):
-        cc = torch.cat(list(cc), 1)
-    if ctx is None:
-        raise AnymoleError("conditioning needs a 'context' tensor")
-    return Cond(ctx, cc)
-
-
-def unet_denoiser(unet: nn.Module) -> DenoiseFn:
-    """Wrap a UNetModel as the hybrid-conditioned denoiser (x concatenated with c_concat)."""
-
-    def denoise(x: Tensor, t: Tensor, context: Tensor, c_concat: Optional[Tensor], fs: Optional[Tensor]) -> Tensor:
-        xc = x if c_concat is None else torch.cat([x, c_concat.to(x.dtype)], dim=1)
-        return unet(xc, t, context, fs)
-
-    return denoise
 
 
 @dataclass(frozen=True)
@@ -84,6 +50,79 @@ def make_ddim_schedule(schedule: NoiseSchedule, steps: int, spacing: str = "unif
         sc = schedule.scale_arr.detach().cpu().double()[idx]
         scp = torch.cat([sc[:1], sc[:-1]])
     return DDIMSchedule(ts, a, a_prev, sigmas, sc, scp)
+
+
+def _full(b: int, ndim: int, value, device) -> Tensor:
+    """torch.full scalar in float32 (what the official sampler's arithmetic runs in)."""
+    return torch.full((b,) + (1,) * (ndim - 1), float(value), dtype=torch.float32, device=device)
+
+
+@dataclass(frozen=True)
+class StepAlphas:
+    """The schedule at one step, as float32 [B,1,...] tensors: sqrt(abar_t) and sqrt(1 - abar_t) of the
+    1000-entry buffers, the DDIM alphas at t and t_prev, sigma (eta folded in) and the dynamic x0
+    rescale scale_arr[t_prev] / scale_arr[t] (None without dynamic rescale)."""
+
+    sqrt_abar: Tensor
+    sqrt_one_minus_abar: Tensor
+    a_t: Tensor
+    a_prev: Tensor
+    sigma: Tensor
+    rescale: Optional[Tensor] = None
+
+
+def step_alphas(sched: NoiseSchedule, ds: DDIMSchedule, index: int, b: int, ndim: int, device) -> StepAlphas:
+    """StepAlphas of DDIM index `index` (ascending order) for a batch of b tensors with ndim dims."""
+    t = int(ds.timesteps[index])
+    rescale = None
+    if ds.scale_arr is not None:
+        rescale = _full(b, ndim, ds.scale_arr_prev[index], device) / _full(b, ndim, ds.scale_arr[index], device)
+    return StepAlphas(_full(b, ndim, sched.sqrt_alphas_cumprod[t], device),
+                      _full(b, ndim, sched.sqrt_one_minus_alphas_cumprod[t], device),
+                      _full(b, ndim, ds.alphas[index], device), _full(b, ndim, ds.alphas_prev[index], device),
+                      _full(b, ndim, ds.sigmas[index], device), rescale)
+
+
+def rescale_noise_cfg(cfg_out: Tensor, cond_out: Tensor, guidance_rescale: float) -> Tensor:
+    """Mix the guided output with its copy rescaled to the conditional output's per-sample std."""
+    dims = list(range(1, cond_out.ndim))
+    std_c = cond_out.std(dim=dims, keepdim=True)
+    std_g = cfg_out.std(dim=dims, keepdim=True)
+    return guidance_rescale * (cfg_out * (std_c / std_g)) + (1 - guidance_rescale) * cfg_out
+
+
+def guided(v_cond: Tensor, v_uncond: Optional[Tensor], guidance_scale: float, guidance_rescale: float) -> Tensor:
+    """Classifier-free guidance of the two outputs, then the guidance rescale (v_cond alone without
+    an unconditional output)."""
+    if v_uncond is None:
+        return v_cond
+    v = v_uncond + guidance_scale * (v_cond - v_uncond)
+    return rescale_noise_cfg(v, v_cond, guidance_rescale) if guidance_rescale > 0.0 else v
+
+
+def ddim_step(x_t: Tensor, v_cond: Tensor, v_uncond: Optional[Tensor], alphas: StepAlphas, *,
+              guidance_scale: float = 7.5, guidance_rescale: float = 0.7,
+              noise: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
+    """One DDIM step of a v-predicting model: (x_prev, pred_x0) from x_t, the model outputs and the
+    schedule at t and t_prev; `noise` (needed when sigma > 0) is the step's Gaussian draw.
+    e_t is taken before the dynamic x0 rescale, as the official sampler does."""
+    v = guided(v_cond, v_uncond, guidance_scale, guidance_rescale)
+    e_t = alphas.sqrt_abar * v + alphas.sqrt_one_minus_abar * x_t
+    pred_x0 = alphas.sqrt_abar * x_t - alphas.sqrt_one_minus_abar * v
+    if alphas.rescale is not None:
+        pred_x0 = pred_x0 * alphas.rescale
+    dir_coef = (1.0 - alphas.a_prev - alphas.sigma ** 2).clamp_min(0.0).sqrt()
+    x_prev = alphas.a_prev.sqrt() * pred_x0 + dir_coef * e_t
+    if noise is not None:
+        x_prev = x_prev + alphas.sigma * noise
+    return x_prev, pred_x0
+
+
+def renoise(x_prev: Tensor, alphas: StepAlphas, noise: Tensor) -> Tensor:
+    """RePaint's way back from t_prev to t through q(x_t | x_prev), undoing the dynamic x0 rescale."""
+    ratio = alphas.a_t / alphas.a_prev
+    back = x_prev if alphas.rescale is None else x_prev / alphas.rescale
+    return ratio.sqrt() * back + (1.0 - ratio).sqrt() * noise
 
 
 @dataclass(frozen=True)
@@ -140,22 +179,9 @@ class DDIMResult:
     unet_calls: int = 0
 
 
-def rescale_noise_cfg(cfg_out: Tensor, cond_out: Tensor, guidance_rescale: float) -> Tensor:
-    """Mix the guided output with its copy rescaled to the conditional output's per-sample std."""
-    dims = list(range(1, cond_out.ndim))
-    std_c = cond_out.std(dim=dims, keepdim=True)
-    std_g = cfg_out.std(dim=dims, keepdim=True)
-    return guidance_rescale * (cfg_out * (std_c / std_g)) + (1 - guidance_rescale) * cfg_out
-
-
 def _randn(shape, generator: Optional[torch.Generator], device) -> Tensor:
     gdev = generator.device if generator is not None else device
     return torch.randn(shape, generator=generator, device=gdev, dtype=torch.float32).to(device)
-
-
-def _full(b: int, ndim: int, value: float, device) -> Tensor:
-    """torch.full scalar in float32 (what the official sampler's arithmetic runs in)."""
-    return torch.full((b,) + (1,) * (ndim - 1), float(value), dtype=torch.float32, device=device)
 
 
 def _noise_at(seq, i: int) -> Optional[Tensor]:
@@ -164,131 +190,115 @@ def _noise_at(seq, i: int) -> Optional[Tensor]:
     return seq(i) if callable(seq) else seq[i]
 
 
+@dataclass
+class _Run:
+    """What every step of one sampling run shares."""
+
+    denoise: Denoiser
+    sched: NoiseSchedule
+    cond: Conditioning
+    uncond: Optional[Conditioning]   # None: no guidance (one call per step)
+    cfg_batch: bool
+    known: Optional[KnownFrames]
+    generator: Optional[torch.Generator]
+    result: DDIMResult
+
+    def outputs(self, x: Tensor, ts: Tensor) -> tuple[Tensor, Optional[Tensor]]:
+        """(v_cond, v_uncond) at x, t: two calls, one stacked call (cfg_batch) or one without guidance."""
+        c, uc, b = self.cond, self.uncond, x.shape[0]
+        if uc is None:
+            self.result.unet_calls += 1
+            return self.denoise(x, ts, c).float(), None
+        if self.cfg_batch:
+            self.result.unet_calls += 1
+            out = self.denoise(torch.cat([x, x], 0), torch.cat([ts, ts], 0), c.stacked(uc)).float()
+            return out[:b], out[b:]
+        self.result.unet_calls += 2
+        return self.denoise(x, ts, c).float(), self.denoise(x, ts, uc).float()
+
+    def inject(self, x: Tensor, t: int, ts: Tensor, i: int) -> Tensor:
+        """x with the known frames of step i put in (noised to t unless `known.clean`)."""
+        mask = None if self.known is None else self.known.mask_for(t)
+        if mask is None:
+            return x
+        mask = mask.to(device=x.device, dtype=torch.float32)
+        x0 = self.known.x0.to(device=x.device, dtype=torch.float32)
+        if self.known.clean:
+            orig = x0
+        else:
+            noise = _noise_at(self.known.q_noise, i)
+            noise = _randn(x0.shape, self.generator, x.device) if noise is None else noise.to(x.device).float()
+            orig = self.sched.q_sample(x0, ts, noise)
+        return orig * mask + (1.0 - mask) * x
+
+
+def _branches(cond: Conditioning, uncond: Optional[Conditioning], fs, guidance_scale: float):
+    """The two branches with the fs condition on both (fs None: the conditional branch's own)."""
+    fs = cond.fs if fs is None else fs
+    c = cond.with_fs(fs)
+    uc = uncond.with_fs(c.fs) if uncond is not None and guidance_scale != 1.0 else None
+    return c, uc
+
+
 @torch.no_grad()
-def ddim_sample(
-    model: Union[nn.Module, DenoiseFn],
-    schedule: NoiseSchedule,
-    x_T: Tensor,
-    cond: Union[Cond, Mapping],
-    uncond: Union[Cond, Mapping, None] = None,
-    *,
-    steps: int = 50,
-    eta: float = 1.0,
-    guidance_scale: float = 7.5,
-    guidance_rescale: float = 0.7,
-    fs: Union[Tensor, int, None] = None,
-    timestep_spacing: str = "uniform_trailing",
-    generator: Optional[torch.Generator] = None,
-    step_noise: Union[Sequence[Tensor], Callable[[int], Tensor], None] = None,
-    known: Optional[KnownFrames] = None,
-    resample: Optional[Resample] = None,
-    cfg_batch: bool = False,
-    keep_intermediates: bool = False,
-    progress: Optional[ProgressFn] = None,
-    cancel: Optional[CancelFn] = None,
-    step_callback: Optional[Callable[[int, int, Tensor, Tensor], None]] = None,
-) -> DDIMResult:
+def ddim_sample(model: Union[nn.Module, Denoiser], schedule: NoiseSchedule, x_T: Tensor, cond: Conditioning,
+                uncond: Optional[Conditioning] = None, *, steps: int = 50, eta: float = 1.0,
+                guidance_scale: float = 7.5, guidance_rescale: float = 0.7, fs: Union[Tensor, int, None] = None,
+                timestep_spacing: str = "uniform_trailing", generator: Optional[torch.Generator] = None,
+                step_noise: Union[Sequence[Tensor], Callable[[int], Tensor], None] = None,
+                known: Optional[KnownFrames] = None, resample: Optional[Resample] = None, cfg_batch: bool = False,
+                keep_intermediates: bool = False, progress: Optional[ProgressFn] = None,
+                cancel: Optional[CancelFn] = None,
+                step_callback: Optional[Callable[[int, int, Tensor, Tensor], None]] = None) -> DDIMResult:
     """Sample latents from x_T [B, C, T, H, W] (used unscaled) with DDIM.
 
-    model: a UNetModel (called on cat([x, c_concat], 1)) or a DenoiseFn returning v.
+    model: a UNetModel (called on cat([x, c_concat], 1)) or a Denoiser returning v.
     cond/uncond: the two CFG branches; uncond None or guidance_scale == 1 -> one call per step.
     step_noise[i]: replaces the Gaussian draw of step i (eta > 0); q_sample noise comes from
     `known.q_noise`. Everything else is drawn from `generator` in a fixed order (deterministic).
     cfg_batch: run cond and uncond as one batch (faster on GPU; float-rounding differs slightly).
     step_callback(i, t, x_prev, pred_x0) after each step (previews); progress(i+1, S); cancel().
     """
-    denoise: DenoiseFn = unet_denoiser(model) if isinstance(model, nn.Module) else model
-    c = as_cond(cond)
-    uc = as_cond(uncond)
-    use_cfg = uc is not None and guidance_scale != 1.0
     device = x_T.device
     x = x_T.float()
     b, ndim = x.shape[0], x.ndim
     sched = schedule.to(device) if schedule.device != device else schedule
     ds = make_ddim_schedule(sched, steps, timestep_spacing, eta)
-    if isinstance(fs, int):
-        fs = torch.full((b,), fs, dtype=torch.long, device=device)
-    elif fs is not None:
-        fs = torch.as_tensor(fs, device=device).long().reshape(-1).expand(b)
+    c, uc = _branches(cond, uncond, fs, guidance_scale)
     resample = resample or Resample()
     result = DDIMResult(x=x)
-
-    def v_of(x_in: Tensor, ts: Tensor):
-        if not use_cfg:
-            result.unet_calls += 1
-            return denoise(x_in, ts, c.context, c.c_concat, fs).float(), None, None
-        if cfg_batch:
-            cc = None if c.c_concat is None else torch.cat([c.c_concat, uc.c_concat], 0)
-            fs2 = None if fs is None else torch.cat([fs, fs], 0)
-            out = denoise(torch.cat([x_in, x_in], 0), torch.cat([ts, ts], 0),
-                          torch.cat([c.context, uc.context.to(c.context.dtype)], 0), cc, fs2).float()
-            result.unet_calls += 1
-            v_c, v_u = out[:b], out[b:]
-        else:
-            v_c = denoise(x_in, ts, c.context, c.c_concat, fs).float()
-            v_u = denoise(x_in, ts, uc.context, uc.c_concat, fs).float()
-            result.unet_calls += 2
-        v = v_u + guidance_scale * (v_c - v_u)
-        if guidance_rescale > 0.0:
-            v = rescale_noise_cfg(v, v_c, guidance_rescale)
-        return v, v_c, v_u
-
-    def inject(x_in: Tensor, t: int, ts: Tensor, i: int) -> Tensor:
-        if known is None:
-            return x_in
-        mask = known.mask_for(t)
-        if mask is None:
-            return x_in
-        mask = mask.to(device=device, dtype=torch.float32)
-        x0 = known.x0.to(device=device, dtype=torch.float32)
-        if known.clean:
-            orig = x0
-        else:
-            noise = _noise_at(known.q_noise, i)
-            noise = _randn(x0.shape, generator, device) if noise is None else noise.to(device).float()
-            orig = sched.q_sample(x0, ts, noise)
-        return orig * mask + (1.0 - mask) * x_in
-
+    run = _Run(unet_denoiser(model) if isinstance(model, nn.Module) else model, sched, c, uc, cfg_batch, known,
+               generator, result)
+    guidance = dict(guidance_scale=guidance_scale, guidance_rescale=guidance_rescale)
     total = len(ds.timesteps)
     for i, index in enumerate(reversed(range(total))):
         check(cancel)
         t = int(ds.timesteps[index])
         ts = torch.full((b,), t, dtype=torch.long, device=device)
-        a_t = _full(b, ndim, ds.alphas[index], device)
-        a_prev = _full(b, ndim, ds.alphas_prev[index], device)
-        sigma_t = _full(b, ndim, ds.sigmas[index], device)
-        dir_coef = (1.0 - a_prev - sigma_t ** 2).clamp_min(0.0).sqrt()
-        rescale = None
-        if ds.scale_arr is not None:
-            rescale = _full(b, ndim, ds.scale_arr_prev[index], device) / _full(b, ndim, ds.scale_arr[index], device)
+        alphas = step_alphas(sched, ds, index, b, ndim, device)
         jumps = resample.jumps if (index > 0 and resample.t_min <= t <= resample.t_max) else 0
         for r in range(jumps + 1):
-            x = inject(x, t, ts, i)
-            v, v_c, v_u = v_of(x, ts)
-            e_t = sched.predict_eps_from_z_and_v(x, ts, v)
-            pred_x0 = sched.predict_start_from_z_and_v(x, ts, v)
-            if rescale is not None:
-                pred_x0 = pred_x0 * rescale
-            x_prev = a_prev.sqrt() * pred_x0 + dir_coef * e_t
+            x = run.inject(x, t, ts, i)
+            v_c, v_u = run.outputs(x, ts)
+            noise = None
             if float(ds.sigmas[index]) > 0.0:
                 noise = _noise_at(step_noise, i) if r == 0 else None
                 noise = _randn(x.shape, generator, device) if noise is None else noise.to(device).float()
-                x_prev = x_prev + sigma_t * noise
-            if r < jumps:  # RePaint: back to t through q(x_t | x_prev), undoing the x0 rescale
-                ratio = a_t / a_prev
-                back = x_prev if rescale is None else x_prev / rescale
-                x = ratio.sqrt() * back + (1.0 - ratio).sqrt() * _randn(x.shape, generator, device)
-            else:
-                x = x_prev
+            x_prev, pred_x0 = ddim_step(x, v_c, v_u, alphas, noise=noise, **guidance)
+            x = renoise(x_prev, alphas, _randn(x.shape, generator, device)) if r < jumps else x_prev
         result.timesteps.append(t)
         if keep_intermediates:
-            result.x_steps.append(x)
-            result.pred_x0_steps.append(pred_x0)
-            if v_c is not None:
-                result.v_cond_steps.append(v_c)
-                result.v_uncond_steps.append(v_u)
+            _keep(result, x, pred_x0, v_c, v_u)
         if step_callback is not None:
             step_callback(i, t, x, pred_x0)
         report(progress, i + 1, total)
     result.x = x
     return result
+
+
+def _keep(result: DDIMResult, x: Tensor, pred_x0: Tensor, v_c: Tensor, v_u: Optional[Tensor]) -> None:
+    result.x_steps.append(x)
+    result.pred_x0_steps.append(pred_x0)
+    if v_u is not None:
+        result.v_cond_steps.append(v_c)
+        result.v_uncond_steps.append(v_u)

@@ -1,11 +1,11 @@
-"""Two-stage in-between video generation (METHOD.md section 3): coarse autoregressive, then fine per gap.
+"""Two-stage in-between video generation (docs/method.md#generation): coarse autoregressive, then fine per gap.
 
 Coarse: windows of 16 latent frames at 5 fps, one per keyframe, each ending on it; slot 0 and the
 keyframe are the interpolation condition; known frames (context renders, keyframes, what earlier
 windows generated) are injected RePaint-style - all of them while t > 750, afterwards only the real
 renders. Fine: one window per gap at 15 fps, both ends as the condition, the coarse frames inside the
 gap injected as guidance while t > 750; all gaps are independent, so they are sampled as one batch.
-The slot <-> time mapping is `planning.py`.
+The slot <-> time mapping is `planning.py`. The model is used only through `backbone.VideoBackbone`.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from torch import Tensor
 
 from ..errors import AnymoleError
 from ..progress import CancelFn, ProgressFn, check, report
+from .conditioning import with_interp_slots
 from .ddim import KnownFrames, ddim_sample
 from .handle import VideoModelHandle
 from .icadapt import to_model_input
@@ -148,20 +149,19 @@ def _sample_windows(handle: VideoModelHandle, bank: _LatentBank, windows: Sequen
     model = handle.model
     dev = model.device
     b = len(windows)
-    tlen = model.cfg.video_length
+    tlen = model.video_length
     first = torch.cat([_condition_image(bank, model, w, fps, 0, cancel) for w in windows]).to(dev, model.dtype)
     last = torch.cat([_condition_image(bank, model, w, fps, tlen - 1, cancel) for w in windows]).to(dev, model.dtype)
     fs = torch.tensor([w.fs for w in windows], device=dev)
     cond, uncond = model.build_conditioning(first, last, prompt, fs, n_frames=tlen, generator=gen)
-    h, wd = cond["c_concat"].shape[-2:]
-    shape = (model.cfg.latent_channels, tlen, h, wd)
+    h, wd = cond.c_concat.shape[-2:]
+    shape = (model.latent_channels, tlen, h, wd)
     # the condition slots use the same latents in c_concat and in the injected x0
     ins = [_window_inputs(bank, w, fps, shape) for w in windows]
     x0 = torch.stack([i[0] for i in ins]).to(dev)
     m_known = torch.stack([i[1] for i in ins]).view(b, 1, tlen, 1, 1).to(dev)
     m_real = torch.stack([i[2] for i in ins]).view(b, 1, tlen, 1, 1).to(dev)
-    x0[:, :, 0] = cond["c_concat"][:, :, 0].float()
-    x0[:, :, -1] = cond["c_concat"][:, :, -1].float()
+    x0 = with_interp_slots(x0, cond.c_concat)
     gt = settings.guidance_t
     known = KnownFrames(x0=x0, mask_at=lambda t: m_known if t > gt else m_real)
     x_T = torch.randn((b,) + shape, generator=gen).to(dev)
@@ -169,7 +169,7 @@ def _sample_windows(handle: VideoModelHandle, bank: _LatentBank, windows: Sequen
     def prog(i, n):
         report(progress, step_offset + i, total_steps)
 
-    res = ddim_sample(model.unet, model.schedule, x_T, cond, uncond, steps=settings.steps, eta=settings.eta,
+    res = ddim_sample(model.denoise, model.schedule, x_T, cond, uncond, steps=settings.steps, eta=settings.eta,
                       guidance_scale=settings.guidance_scale, guidance_rescale=settings.guidance_rescale, fs=fs,
                       generator=gen, known=known if settings.inject_known else None, cfg_batch=settings.cfg_batch, progress=prog, cancel=cancel)
     return res.x
@@ -199,7 +199,7 @@ def coarse_generate(handle: VideoModelHandle, renders, n_context: int, keyframes
                     progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None) -> GeneratedVideo:
     """Autoregressive coarse video over the whole task in one view (front by default)."""
     model = handle.model
-    windows = plan_coarse_windows(n_context, keyframes, fps, coarse_fps, model.cfg.video_length)
+    windows = plan_coarse_windows(n_context, keyframes, fps, coarse_fps, model.video_length)
     gen = torch.Generator().manual_seed(settings.seed)
     images = renders.images[view]
     bank = _LatentBank(handle, images, np.asarray(renders.frames), gen)
@@ -231,7 +231,7 @@ def fine_generate(handle: VideoModelHandle, renders, coarse: Optional[GeneratedV
     model = handle.model
     view = coarse.view if coarse is not None else 0
     coarse_times = [] if coarse is None else [float(t) for t, k in zip(coarse.times, coarse.kinds) if k == NEW]
-    windows = plan_fine_windows(n_context, keyframes, fps, coarse_times, fine_fps, model.cfg.video_length)
+    windows = plan_fine_windows(n_context, keyframes, fps, coarse_times, fine_fps, model.video_length)
     if not windows:
         raise AnymoleError("the task has no gaps to fill (keyframes are adjacent)")
     gen = torch.Generator().manual_seed(settings.seed + 1)
@@ -294,12 +294,12 @@ def interpolate_images(handle: VideoModelHandle, first: Tensor, last: Tensor, pr
     gen = torch.Generator().manual_seed(settings.seed)
     with handle.applied():
         cond, uncond = model.build_conditioning(a, b, prompt, fs, generator=gen)
-        tlen = model.cfg.video_length
-        shape = (1, model.cfg.latent_channels, tlen) + tuple(cond["c_concat"].shape[-2:])
+        tlen = model.video_length
+        shape = (1, model.latent_channels, tlen) + tuple(cond.c_concat.shape[-2:])
         x_T = torch.randn(shape, generator=gen).to(dev)
-        res = ddim_sample(model.unet, model.schedule, x_T, cond, uncond, steps=settings.steps, eta=settings.eta,
+        res = ddim_sample(model.denoise, model.schedule, x_T, cond, uncond, steps=settings.steps, eta=settings.eta,
                           guidance_scale=settings.guidance_scale, guidance_rescale=settings.guidance_rescale,
-                          fs=cond["fs"], generator=gen, cfg_batch=settings.cfg_batch, progress=progress, cancel=cancel)
+                          fs=cond.fs, generator=gen, cfg_batch=settings.cfg_batch, progress=progress, cancel=cancel)
         z = res.x[0].permute(1, 0, 2, 3)
         return _decode(model, z, cancel)
 

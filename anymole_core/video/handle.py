@@ -15,12 +15,12 @@ from typing import Iterator, Optional
 import torch
 from torch import Tensor
 
-from .model import VideoDiffusionModel
+from .backbone import VideoBackbone
 
 
 @dataclass(frozen=True, eq=False)
 class VideoModelHandle:
-    model: VideoDiffusionModel
+    model: VideoBackbone                  # DynamiCrafter today (model.VideoDiffusionModel)
     weights_id: str                       # identifies the base weights (file + size + mtime, or tiny seed)
     is_tiny: bool = False
     delta: Optional[dict] = None          # full-model key -> trained tensor (ICAdapt), None = base model
@@ -30,7 +30,7 @@ class VideoModelHandle:
 
     @property
     def label(self) -> str:
-        kind = "tiny smoke model (random weights)" if self.is_tiny else "DynamiCrafter 512 interp"
+        kind = "tiny smoke model (random weights)" if self.is_tiny else self.model.label
         return kind + (f" + ICAdapt {self.delta_id}" if self.delta else "")
 
     def with_delta(self, delta: dict, delta_id: str, **info) -> "VideoModelHandle":
@@ -40,7 +40,7 @@ class VideoModelHandle:
         return (self.weights_id, self.delta_id, self.size)
 
     @contextmanager
-    def applied(self) -> Iterator[VideoDiffusionModel]:
+    def applied(self) -> Iterator[VideoBackbone]:
         """The model with the delta swapped in (restored on exit, also on error or cancellation)."""
         if not self.delta:
             yield self.model

@@ -1,10 +1,11 @@
-"""ICAdapt: inference-stage context adaptation of the video model to one character (METHOD.md section 2).
+"""ICAdapt: inference-stage context adaptation of the video model to one character (docs/method.md#icadapt).
 
 The context renders of every chosen view are cut into 16-frame clips at frame intervals 1, 2 and 3
 (fps condition = task fps / interval), one clip per start offset (372 clips for 61 frames x 4 views).
 First and last frame of each clip are the interpolation condition. Only the UNet's spatial parameters
 and the image projector train; every other tensor is frozen (and provably unchanged). Latents and
-CLIP tokens of every distinct rendered frame are encoded once and reused by all clips.
+CLIP tokens of every distinct rendered frame are encoded once and reused by all clips. The model is
+used only through `backbone.VideoBackbone`.
 """
 
 from __future__ import annotations
@@ -24,10 +25,10 @@ from ..cache import StageCache, cached_stage
 from ..errors import AnymoleError, OptimisationError
 from ..progress import CancelFn, ProgressFn, check, report
 from ..stages import ICADAPT
+from .conditioning import Conditioning, interp_slots
 from .handle import VideoModelHandle
 from .lean_adamw import LeanAdamW, LeanSettings
-from .training import diffusion_loss, freeze_for_icadapt, sample_timesteps
-from .unet import icadapt_trainable
+from .training import diffusion_loss, sample_timesteps
 
 
 MEMORY_MODES = ("standard", "lean-fp32", "lean-bf16", "lean-8bit")
@@ -89,7 +90,7 @@ def to_model_input(images: Tensor, size: tuple[int, int]) -> Tensor:
 
 
 def trainable_keys(handle: VideoModelHandle) -> list[str]:
-    return [k for k, _ in handle.model.named_parameters() if icadapt_trainable(k)]
+    return handle.model.adapted_keys()
 
 
 def adaptation_inputs(handle: VideoModelHandle, context_images: Tensor, prompt: str, settings: ICAdaptSettings,
@@ -174,7 +175,7 @@ def _encode_all(handle: VideoModelHandle, imgs: Tensor, prompt: str, fps: float,
                 gen: torch.Generator, cancel: Optional[CancelFn], timing: dict) -> _Context:
     model = handle.model
     dev = model.device
-    clips = build_clip_set(imgs.shape[1], range(imgs.shape[0]), settings.intervals, model.cfg.video_length)
+    clips = build_clip_set(imgs.shape[1], range(imgs.shape[0]), settings.intervals, model.video_length)
     latents, tokens = encode_context(handle, imgs, gen, cancel, timing)
     zero = torch.zeros(1, 3, *handle.size, device=dev, dtype=model.dtype)
     return _Context(clips, latents, tokens, model.encode_text([prompt]).to(dev), model.encode_text([""]).to(dev),
@@ -200,13 +201,12 @@ def _micro_batch_loss(model, ctx: _Context, settings: ICAdaptSettings, micro: in
     with torch.autocast(dev.type, dtype=amp or torch.bfloat16, enabled=amp is not None, cache_enabled=False):
         img_ctx = model.project_image_tokens(tok.to(dev))
         context = torch.cat([txt.to(img_ctx.dtype), img_ctx], dim=1)
-        c_concat = torch.zeros_like(x0)
-        c_concat[:, :, 0] = x0[:, :, 0]
-        c_concat[:, :, -1] = x0[:, :, -1]
-        fs = torch.tensor([clip_fs(ctx.fps, c.interval) for c in batch], device=dev)
-        t = sample_timesteps(micro, model.schedule.num_timesteps, generator=gen).to(dev)
+        cond = Conditioning(context, interp_slots(x0[:, :, 0], x0[:, :, -1], x0.shape[2], like=x0),
+                            torch.tensor([clip_fs(ctx.fps, c.interval) for c in batch], device=dev))
+        sched = model.schedule
+        t = sample_timesteps(micro, sched.num_timesteps, generator=gen).to(dev)
         noise = torch.randn(x0.shape, generator=gen).to(dev)
-        return diffusion_loss(model.unet, model.schedule, x0, t, noise, context, c_concat, fs).loss
+        return diffusion_loss(model.denoise, sched, x0, t, noise, cond).loss
 
 
 def autocast_dtype(settings: ICAdaptSettings, model) -> Optional[torch.dtype]:
@@ -316,28 +316,14 @@ def _adapt(handle: VideoModelHandle, imgs: Tensor, prompt: str, fps: float, sett
     ctx = _encode_all(handle, imgs, prompt, fps, settings, gen, cancel, timing)
     timing["encode_s"] = time.perf_counter() - t0
     names = trainable_keys(handle)
-    unet, proj = model.unet, model.image_proj_model
-    was_training = model.training
     dev = model.device
+    checkpointing = settings.gradient_checkpointing and (dev.type == "cuda" or not handle.is_tiny)
     # dropout draws from the global generator: fork it and seed it, so a fixed seed gives the same
     # adaptation every time (the stage cache relies on that) and the caller's stream is left as it was
     with handle.applied(), torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []), \
             _fp32_masters(model, names) as (params, dtypes):
         torch.manual_seed(settings.seed)
-        try:
-            trainable = freeze_for_icadapt(unet, proj)
-            if hasattr(unet, "set_gradient_checkpointing"):
-                unet.set_gradient_checkpointing(settings.gradient_checkpointing
-                                                and (dev.type == "cuda" or not handle.is_tiny))
-            model.train()
-            for m in (model.first_stage_model, model.cond_stage_model, model.embedder):
-                m.eval()
+        with model.adapting(checkpointing) as trainable:
             losses = _train(model, ctx, settings, gen, trainable, progress, cancel, loss_callback, timing)
-            del trainable
             delta = {k: params[k].detach().to("cpu", dtypes[k], copy=True) for k in names}
-        finally:
-            model.requires_grad_(False)
-            model.train(was_training)
-            if hasattr(unet, "set_gradient_checkpointing"):
-                unet.set_gradient_checkpointing(False)
     return delta, losses

@@ -2,8 +2,9 @@
 
 Its ``state_dict()`` keys are exactly the official checkpoint's (``model.diffusion_model.*``,
 ``first_stage_model.*``, ``cond_stage_model.*``, ``embedder.*``, ``image_proj_model.*`` and the 13
-un-prefixed schedule buffers), so official weights load with ``strict=True``. The methods wrap the
-official conditioning path for interpolation (README trap 20): context = [text 77 ; image 256],
+un-prefixed schedule buffers), so official weights load with ``strict=True``
+(docs/parity.md#dynamicrafter). It implements `backbone.VideoBackbone`, wrapping the official
+conditioning path for interpolation (docs/parity.md#dc-trap-20): context = [text 77 ; image 256],
 c_concat holds the first/last frame latents at slots 0 and T-1, and the unconditional branch uses the
 "" prompt and image tokens of a zero image with the same c_concat.
 """
@@ -17,11 +18,13 @@ import torch
 from torch import Tensor, nn
 
 from .clip import CLIPImageEncoder, CLIPTextEncoder
+from .conditioning import Conditioning, interp_slots, unet_denoiser
 from .config import VideoModelConfig
 from .resampler import Resampler
 from .schedule import BUFFER_NAMES, NoiseSchedule
 from .tokenizer import tokenize
-from .unet import UNetModel
+from .training import freeze_for_icadapt
+from .unet import UNetModel, icadapt_trainable
 from .vae import AutoencoderKL
 
 
@@ -58,6 +61,18 @@ class VideoDiffusionModel(nn.Module):
     @property
     def vae(self) -> AutoencoderKL:
         return self.first_stage_model
+
+    @property
+    def label(self) -> str:
+        return "DynamiCrafter 512 interp"
+
+    @property
+    def video_length(self) -> int:
+        return self.cfg.video_length
+
+    @property
+    def latent_channels(self) -> int:
+        return self.cfg.latent_channels
 
     @property
     def device(self) -> torch.device:
@@ -154,12 +169,30 @@ class VideoDiffusionModel(nn.Module):
         return x.float()
 
     # -- UNet ----------------------------------------------------------------------------------
-    def apply_model(self, x: Tensor, t: Tensor, cond: dict, fs: Tensor | int | None = None) -> Tensor:
-        """v prediction: UNet(cat([x, c_concat], 1), t, c_crossattn, fs) ("hybrid" conditioning)."""
-        if fs is None:
-            fs = cond.get("fs")
-        h = torch.cat([x, cond["c_concat"].to(x)], dim=1)
-        return self.unet(h, t, cond["c_crossattn"], fs)
+    def denoise(self, x: Tensor, t: Tensor, cond: Conditioning) -> Tensor:
+        """v prediction: UNet(cat([x, c_concat], 1), t, context, fs) ("hybrid" conditioning)."""
+        return unet_denoiser(self.unet)(x, t, cond)
+
+    # -- ICAdapt -------------------------------------------------------------------------------
+    def adapted_keys(self) -> list[str]:
+        """The spatial UNet parameters and the image projector (docs/method.md#icadapt)."""
+        return [k for k, _ in self.named_parameters() if icadapt_trainable(k)]
+
+    @contextmanager
+    def adapting(self, gradient_checkpointing: bool) -> Iterator[list[nn.Parameter]]:
+        """Train mode with only `adapted_keys` requiring grad; VAE and CLIP encoders stay in eval."""
+        was_training = self.training
+        try:
+            params = freeze_for_icadapt(self.unet, self.image_proj_model)
+            self.unet.set_gradient_checkpointing(gradient_checkpointing)
+            self.train()
+            for m in (self.first_stage_model, self.cond_stage_model, self.embedder):
+                m.eval()
+            yield params
+        finally:
+            self.requires_grad_(False)
+            self.train(was_training)
+            self.unet.set_gradient_checkpointing(False)
 
     # -- conditioning ----------------------------------------------------------------------------
     @torch.no_grad()
@@ -173,14 +206,14 @@ class VideoDiffusionModel(nn.Module):
         n_frames: int | None = None,
         vae_noise: tuple[Tensor, Tensor | None] | None = None,
         generator: torch.Generator | None = None,
-    ) -> tuple[dict, dict]:
+    ) -> tuple[Conditioning, Conditioning]:
         """Official interp conditioning for keyframes ``first``/``last`` ([B,3,H,W] in [-1, 1]).
 
-        Returns ``(cond, uncond)`` dicts with ``c_crossattn`` [B, 77+256, D], ``c_concat``
-        [B, 4, T, h, w] (z_first at slot 0, z_last at slot T-1, zeros elsewhere; shared by both) and
-        ``fs`` [B] int64. ``vae_noise`` = (noise for first, noise for last) [B,4,h,w] reproduces a
-        recorded posterior sample; otherwise it is drawn from ``generator``. ``last=None`` leaves
-        slot T-1 empty (image-to-video).
+        Returns ``(cond, uncond)``: contexts [B, 77+256, D], the same ``c_concat`` [B, 4, T, h, w]
+        (z_first at slot 0, z_last at slot T-1, zeros elsewhere) and ``fs`` [B] int64 on both.
+        ``vae_noise`` = (noise for first, noise for last) [B,4,h,w] reproduces a recorded posterior
+        sample; otherwise it is drawn from ``generator``. ``last=None`` leaves slot T-1 empty
+        (image-to-video).
         """
         b = first.shape[0]
         t = n_frames or self.cfg.video_length
@@ -194,11 +227,9 @@ class VideoDiffusionModel(nn.Module):
         n_first, n_last = vae_noise if vae_noise is not None else (None, None)
         z_first = self.encode_frames(first, noise=n_first, generator=generator)
         dev = z_first.device
-        c_concat = torch.zeros(b, z_first.shape[1], t, *z_first.shape[-2:], dtype=z_first.dtype, device=dev)
-        c_concat[:, :, 0] = z_first
-        if last is not None:
-            c_concat[:, :, -1] = self.encode_frames(last, noise=n_last, generator=generator).to(dev)
+        z_last = None if last is None else self.encode_frames(last, noise=n_last, generator=generator)
+        c_concat = interp_slots(z_first, z_last, t)
         fs_t = torch.as_tensor(fs, dtype=torch.long, device=dev).reshape(-1).expand(b).clone()
-        cond = {"c_crossattn": torch.cat([text.to(dev), img.to(dev)], dim=1), "c_concat": c_concat, "fs": fs_t}
-        uncond = {"c_crossattn": torch.cat([uc_text.to(dev), uc_img.to(dev)], dim=1), "c_concat": c_concat, "fs": fs_t}
+        cond = Conditioning(torch.cat([text.to(dev), img.to(dev)], dim=1), c_concat, fs_t)
+        uncond = Conditioning(torch.cat([uc_text.to(dev), uc_img.to(dev)], dim=1), c_concat, fs_t)
         return cond, uncond

@@ -1,8 +1,8 @@
 """The diffusion training loss of DynamiCrafter (`LatentDiffusion.forward` + `p_losses`), and the
 parameter selection ICAdapt fine-tunes.
 
-Trap 22 of the fixture README: x0 is multiplied by scale_arr[t] (dynamic rescale) before noising,
-the target is v, and the loss is the MSE averaged per sample over (c, t, h, w), then over the batch.
+x0 is multiplied by scale_arr[t] (dynamic rescale) before noising, the target is v, and the loss is
+the MSE averaged per sample over (c, t, h, w), then over the batch (docs/parity.md#dc-trap-22).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import Iterable, List, Optional, Union
 import torch
 from torch import Tensor, nn
 
-from anymole_core.video.ddim import DenoiseFn, unet_denoiser
+from anymole_core.video.conditioning import Conditioning, Denoiser, unet_denoiser
 from anymole_core.video.schedule import NoiseSchedule
 from anymole_core.video.unet import param_group
 
@@ -37,14 +37,15 @@ def sample_timesteps(batch: int, num_timesteps: int = 1000, generator: Optional[
     return torch.randint(0, num_timesteps, (batch,), generator=generator, device=gdev).to(device)
 
 
-def diffusion_loss(unet: Union[nn.Module, DenoiseFn], schedule: NoiseSchedule, x0_latent: Tensor, t: Tensor,
-                   noise: Optional[Tensor], context: Tensor, c_concat: Optional[Tensor],
-                   fs: Optional[Tensor] = None, generator: Optional[torch.Generator] = None) -> LossTerms:
+def diffusion_loss(unet: Union[nn.Module, Denoiser], schedule: NoiseSchedule, x0_latent: Tensor, t: Tensor,
+                   noise: Optional[Tensor], cond: Conditioning,
+                   generator: Optional[torch.Generator] = None) -> LossTerms:
     """v-prediction loss for clean latents x0_latent [B, 4, T, H, W] at timesteps t [B].
 
-    noise None -> drawn from `generator`. The loss has logvar 0 and no ELBO term, like upstream.
+    unet: a UNetModel (hybrid-conditioned) or a Denoiser. noise None -> drawn from `generator`.
+    The loss has logvar 0 and no ELBO term, like upstream.
     """
-    denoise: DenoiseFn = unet_denoiser(unet) if isinstance(unet, nn.Module) else unet
+    denoise: Denoiser = unet_denoiser(unet) if isinstance(unet, nn.Module) else unet
     sched = schedule.to(x0_latent.device) if schedule.device != x0_latent.device else schedule
     t = torch.as_tensor(t, device=x0_latent.device).long().reshape(-1)
     x_start = x0_latent
@@ -54,7 +55,7 @@ def diffusion_loss(unet: Union[nn.Module, DenoiseFn], schedule: NoiseSchedule, x
         gdev = generator.device if generator is not None else x0_latent.device
         noise = torch.randn(x_start.shape, generator=generator, device=gdev, dtype=x_start.dtype).to(x_start.device)
     x_noisy = sched.q_sample(x_start, t, noise)
-    model_out = denoise(x_noisy, t, context, c_concat, fs)
+    model_out = denoise(x_noisy, t, cond)
     if sched.cfg.parameterization == "v":
         target = sched.get_v(x_start, noise, t)
     else:

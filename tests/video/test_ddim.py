@@ -6,7 +6,9 @@ import pytest
 import torch
 
 from anymole_core.errors import Cancelled
-from anymole_core.video.ddim import (Cond, KnownFrames, Resample, ddim_sample, frame_mask, switch_mask)
+from anymole_core.video.conditioning import Conditioning
+from anymole_core.video.ddim import (KnownFrames, Resample, StepAlphas, ddim_sample, ddim_step, frame_mask,
+                                     switch_mask)
 from anymole_core.video.schedule import NoiseSchedule
 
 from ._dc_fixture import assert_close, fixture_tensors, tiny_unet
@@ -29,8 +31,8 @@ def _run(fx, unet, run: str):
         kw["known"] = KnownFrames(fx["ddim_mask.x0"], fx["ddim_mask.mask"], clean=run.endswith("clean"),
                                   q_noise=fx["ddim_mask.q_noise_steps"])
     return ddim_sample(unet, NoiseSchedule(), fx["ddim.x_T"],
-                       Cond(fx["ddim.cond_context"], fx["ddim.c_concat"]),
-                       {"c_crossattn": [fx["ddim.uncond_context"]], "c_concat": [fx["ddim.c_concat"]]},
+                       Conditioning(fx["ddim.cond_context"], fx["ddim.c_concat"]),
+                       Conditioning(fx["ddim.uncond_context"], fx["ddim.c_concat"]),
                        steps=5, eta=eta, guidance_scale=7.5, guidance_rescale=0.7, fs=fx["ddim.fs"],
                        keep_intermediates=True, **kw)
 
@@ -49,20 +51,65 @@ def test_matches_official_run(shared_dir, unet, run):
         assert_close(torch.stack(res.v_uncond_steps), fx["ddim.v_uncond_steps"], name="v_uncond", **TRAJ)
 
 
+def _recorded_alphas(fx, run: str, index: int, b: int) -> StepAlphas:
+    """The schedule at DDIM index `index` (ascending) from the recorded sampler buffers."""
+    t = int(fx["ddim.ddim_timesteps"][index])
+    s = NoiseSchedule()
+
+    def full(v):
+        return torch.full((b, 1, 1, 1, 1), float(v), dtype=torch.float32)
+
+    return StepAlphas(full(s.sqrt_alphas_cumprod[t]), full(s.sqrt_one_minus_alphas_cumprod[t]),
+                      full(fx["ddim.ddim_alphas"][index]), full(fx["ddim.ddim_alphas_prev"][index]),
+                      full(fx[f"{run}.ddim_sigmas"][index]),
+                      full(fx["ddim.ddim_scale_arr_prev"][index]) / full(fx["ddim.ddim_scale_arr"][index]))
+
+
+def test_step_alone_follows_recorded_trajectory(shared_dir):
+    """ddim_step, given the recorded x_t and UNet outputs of each step, gives the recorded x_prev and
+    pred_x0 (no UNet, no sampler loop): guidance, guidance rescale, dynamic rescale, eta 0."""
+    fx = fixture_tensors(shared_dir)
+    x = fx["ddim.x_T"]
+    for i, index in enumerate(reversed(range(5))):
+        alphas = _recorded_alphas(fx, "ddim", index, x.shape[0])
+        x_prev, pred_x0 = ddim_step(x, fx["ddim.v_cond_steps"][i], fx["ddim.v_uncond_steps"][i], alphas,
+                                    guidance_scale=7.5, guidance_rescale=0.7)
+        assert_close(x_prev, fx["ddim.x_steps"][i], name=f"x_steps[{i}]", **TRAJ)
+        assert_close(pred_x0, fx["ddim.pred_x0_steps"][i], name=f"pred_x0[{i}]", **TRAJ)
+        x = fx["ddim.x_steps"][i]  # the next step starts from the recorded latent, not ours
+
+
+def test_step_alone_adds_recorded_noise_at_eta1(shared_dir):
+    """At eta 1 (the interpolation setting) the step's noise term: the guided v of each step is
+    recovered from the recorded pred_x0, and the step with the recorded noise gives the recorded x_prev."""
+    fx = fixture_tensors(shared_dir)
+    x = fx["ddim.x_T"]
+    for i, index in enumerate(reversed(range(5))):
+        a = _recorded_alphas(fx, "ddim_eta1", index, x.shape[0])
+        assert float(a.sigma[0]) > 0
+        v = (a.sqrt_abar * x - fx["ddim_eta1.pred_x0_steps"][i] / a.rescale) / a.sqrt_one_minus_abar
+        x_prev, pred_x0 = ddim_step(x, v, None, a, noise=fx["ddim_eta1.step_noise"][i])
+        assert_close(pred_x0, fx["ddim_eta1.pred_x0_steps"][i], name=f"eta1 pred_x0[{i}]", **TRAJ)
+        assert_close(x_prev, fx["ddim_eta1.x_steps"][i], name=f"eta1 x_steps[{i}]", **TRAJ)
+        no_noise, _ = ddim_step(x, v, None, a)
+        assert (no_noise - x_prev).abs().max() > 1e-2  # the noise term matters
+        x = fx["ddim_eta1.x_steps"][i]
+
+
 class Recorder:
     """A cheap denoiser: v = 0.5 * x, recording every input."""
 
     def __init__(self):
         self.inputs = []
 
-    def __call__(self, x, t, context, c_concat, fs):
+    def __call__(self, x, t, cond):
         self.inputs.append((int(t[0]), x.clone()))
         return 0.5 * x
 
 
 def _toy(b=1, t=6, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return torch.randn(b, 4, t, 2, 3, generator=g), torch.randn(b, 4, t, 2, 3, generator=g), Cond(torch.zeros(b, 77, 8))
+    return torch.randn(b, 4, t, 2, 3, generator=g), torch.randn(b, 4, t, 2, 3, generator=g), Conditioning(torch.zeros(b, 77, 8))
 
 
 def test_mask_schedule_switches_injected_frames():
@@ -117,7 +164,7 @@ def test_progress_cancel_and_cfg_batch(shared_dir, unet):
     fx = fixture_tensors(shared_dir)
     x_T = fx["ddim.x_T"][:1, :, :, :4, :8]
     cc = fx["ddim.c_concat"][:1, :, :, :4, :8]
-    c, uc = Cond(fx["ddim.cond_context"][:1], cc), Cond(fx["ddim.uncond_context"][:1], cc)
+    c, uc = Conditioning(fx["ddim.cond_context"][:1], cc), Conditioning(fx["ddim.uncond_context"][:1], cc)
     seen = []
     a = ddim_sample(unet, NoiseSchedule(), x_T, c, uc, steps=3, eta=0.0, fs=5, progress=lambda i, n: seen.append((i, n)))
     assert seen == [(1, 3), (2, 3), (3, 3)]

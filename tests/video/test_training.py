@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from anymole_core.video.conditioning import Conditioning
 from anymole_core.video.schedule import NoiseSchedule
 from anymole_core.video.training import diffusion_loss, freeze_for_icadapt, icadapt_optimizer
 from anymole_core.video.unet import UNetConfig, UNetModel, param_group
@@ -34,8 +35,8 @@ def test_loss_and_grads_match_official(shared_dir):
         context = torch.cat([fx["ddim.text_emb"], rs(fx["ddim.clip_tokens"])], dim=1)
     else:  # the stored projector output: UNet gradients only depend on the context values
         context = torch.cat([fx["ddim.text_emb"], fx["ddim.img_emb"]], dim=1)
-    out = diffusion_loss(unet, NoiseSchedule(), fx["train.x0"], fx["train.t"], fx["train.noise"], context,
-                         fx["ddim.c_concat"], fx["train.fs"])
+    out = diffusion_loss(unet, NoiseSchedule(), fx["train.x0"], fx["train.t"], fx["train.noise"],
+                         Conditioning(context, fx["ddim.c_concat"], fx["train.fs"]))
     assert_close(out.x_start, fx["train.x_start"], name="x_start")
     assert_close(out.x_noisy, fx["train.x_noisy"], name="x_noisy")
     assert_close(out.target, fx["train.target"], name="target")
@@ -73,8 +74,8 @@ def test_icadapt_step_only_moves_spatial(shared_dir):
     before = {k: p.detach().clone() for k, p in unet.named_parameters()}
     sl = (slice(0, 1), slice(None), slice(None), slice(0, 4), slice(0, 8))
     ctx = torch.cat([fx["ddim.text_emb"][:1], fx["ddim.img_emb"][:1]], dim=1)
-    out = diffusion_loss(unet, NoiseSchedule(), fx["train.x0"][sl], torch.tensor([300]), None, ctx,
-                         fx["ddim.c_concat"][sl], torch.tensor([10]), generator=torch.Generator().manual_seed(0))
+    out = diffusion_loss(unet, NoiseSchedule(), fx["train.x0"][sl], torch.tensor([300]), None,
+                         Conditioning(ctx, fx["ddim.c_concat"][sl], torch.tensor([10])), generator=torch.Generator().manual_seed(0))
     out.loss.backward()
     opt.step()
     for k, p in unet.named_parameters():

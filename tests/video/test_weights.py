@@ -9,6 +9,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from anymole_core.errors import ModelFileMissing
+from anymole_core.video.conditioning import Conditioning
 from anymole_core.video.config import VideoModelConfig
 from anymole_core.video.schedule import BUFFER_NAMES
 from anymole_core.video.weights import (WeightMismatch, load_tiny_fixture, load_video_model, openclip_text_to_hf,
@@ -79,15 +80,15 @@ def test_composite_conditioning_matches_official(model, fx):
         cond, uncond = model.build_conditioning(first, last, prompts, fs=5,
                                                 vae_noise=(fx.get_tensor("ddim.vae_noise_first"),
                                                            fx.get_tensor("ddim.vae_noise_last")))
-    close(cond["c_crossattn"], fx.get_tensor("ddim.cond_context"), atol=1e-4, rel=0)
-    close(uncond["c_crossattn"], fx.get_tensor("ddim.uncond_context"), atol=1e-4, rel=0)
-    close(cond["c_concat"], fx.get_tensor("ddim.c_concat"))
-    assert uncond["c_concat"] is cond["c_concat"]
-    assert cond["fs"].tolist() == [5, 5]
+    close(cond.context, fx.get_tensor("ddim.cond_context"), atol=1e-4, rel=0)
+    close(uncond.context, fx.get_tensor("ddim.uncond_context"), atol=1e-4, rel=0)
+    close(cond.c_concat, fx.get_tensor("ddim.c_concat"))
+    assert uncond.c_concat is cond.c_concat
+    assert cond.fs.tolist() == [5, 5]
     with torch.no_grad():
-        v = model.apply_model(fx.get_tensor("unet.x"), fx.get_tensor("unet.t"),
-                              {"c_concat": fx.get_tensor("unet.c_concat"), "c_crossattn": fx.get_tensor("unet.context")},
-                              fx.get_tensor("unet.fs"))
+        v = model.denoise(fx.get_tensor("unet.x"), fx.get_tensor("unet.t"),
+                          Conditioning(fx.get_tensor("unet.context"), fx.get_tensor("unet.c_concat"),
+                                       fx.get_tensor("unet.fs")))
     close(v, fx.get_tensor("unet.out"))
 
 
