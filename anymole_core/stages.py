@@ -20,9 +20,8 @@ from pathlib import Path
 CORE = Path(__file__).resolve().parent
 RECORD = CORE.parent / "tests" / "stage_versions.json"
 
-_VIDEO_NETWORK = ("video/attention.py", "video/clip.py", "video/config.py", "video/model.py", "video/resampler.py",
-                  "video/schedule.py", "video/tokenizer.py", "video/unet.py", "video/vae.py", "video/weights.py",
-                  "video/handle.py", "video/backbone.py", "video/conditioning.py")
+_VIDEO_NETWORK = ("video/network", "video/sampling/schedule.py", "video/backbone.py", "video/conditioning.py",
+                  "video/handle.py")
 
 
 @dataclass(frozen=True)
@@ -35,10 +34,10 @@ class Stage:
     sources: tuple[str, ...]
 
 
-ICADAPT = Stage("icadapt", "4", _VIDEO_NETWORK + ("video/icadapt.py", "video/training.py"))
-COARSE_VIDEO = Stage("coarse", "4", _VIDEO_NETWORK + ("video/generate.py", "video/ddim.py", "video/planning.py"))
+ICADAPT = Stage("icadapt", "4", _VIDEO_NETWORK + ("video/adaptation/icadapt.py", "video/adaptation/training.py"))
+COARSE_VIDEO = Stage("coarse", "4", _VIDEO_NETWORK + ("video/generate.py", "video/sampling/ddim.py", "video/planning.py"))
 FINE_VIDEO = Stage("fine", "4", COARSE_VIDEO.sources)
-ESTIMATOR = Stage("estimator", "3", ("estimator", "render", "rig"))
+ESTIMATOR = Stage("estimator", "4", ("estimator", "render", "rig"))
 
 STAGES: dict[str, Stage] = {s.name: s for s in (ICADAPT, COARSE_VIDEO, FINE_VIDEO, ESTIMATOR)}
 

@@ -31,8 +31,8 @@ def _rss_mb() -> float:
 def child_meta() -> dict:
     import torch
 
-    from anymole_core.video.config import VideoModelConfig
-    from anymole_core.video.model import VideoDiffusionModel
+    from anymole_core.video.network.config import VideoModelConfig
+    from anymole_core.video.network.model import VideoDiffusionModel
 
     base = _rss_mb()
     t0 = time.perf_counter()
@@ -46,8 +46,8 @@ def child_meta() -> dict:
 def child_load(path: str) -> dict:
     import torch
 
-    from anymole_core.video.config import VideoModelConfig
-    from anymole_core.video.weights import SafetensorsReader, load_video_model
+    from anymole_core.video.network.config import VideoModelConfig
+    from anymole_core.video.network.weights import SafetensorsReader, load_video_model
 
     torch.set_num_threads(1)
     base = _rss_mb()
@@ -73,8 +73,8 @@ def write_random_safetensors(path: Path, seed: int = 0) -> dict:
     """Stream a full-size official-named fp16 state dict (schedule buffers fp32) to ``path``."""
     import torch
 
-    from anymole_core.video.config import VideoModelConfig
-    from anymole_core.video.model import VideoDiffusionModel
+    from anymole_core.video.network.config import VideoModelConfig
+    from anymole_core.video.network.model import VideoDiffusionModel
 
     with torch.device("meta"):
         model = VideoDiffusionModel(VideoModelConfig.full())

@@ -30,10 +30,10 @@ sys.path.insert(0, str(ROOT))
 import torch  # noqa: E402
 
 from anymole_core.video.conditioning import Conditioning  # noqa: E402
-from anymole_core.video.ddim import ddim_sample  # noqa: E402
-from anymole_core.video.schedule import NoiseSchedule  # noqa: E402
-from anymole_core.video.training import diffusion_loss, freeze_for_icadapt, icadapt_optimizer  # noqa: E402
-from anymole_core.video.unet import UNetConfig, UNetModel, randomize_  # noqa: E402
+from anymole_core.video.sampling.ddim import ddim_sample  # noqa: E402
+from anymole_core.video.sampling.schedule import NoiseSchedule  # noqa: E402
+from anymole_core.video.adaptation.training import diffusion_loss, freeze_for_icadapt, icadapt_optimizer  # noqa: E402
+from anymole_core.video.network.unet import UNetConfig, UNetModel, randomize_  # noqa: E402
 
 
 def inputs(cfg: UNetConfig, b: int, t: int, h: int, w: int, device="cpu", seed: int = 1):
@@ -60,7 +60,7 @@ META_CHILD = r"""
 import resource, sys, json
 sys.path.insert(0, sys.argv[1])
 import torch
-from anymole_core.video.unet import UNetConfig, UNetModel, randomize_
+from anymole_core.video.network.unet import UNetConfig, UNetModel, randomize_
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 import time; t0 = time.perf_counter()
 with torch.device('meta'):

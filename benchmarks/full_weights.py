@@ -45,10 +45,10 @@ import anymole_core  # noqa: E402,F401  (sets OMP_WAIT_POLICY before torch loads
 import torch  # noqa: E402
 
 from anymole_core.estimator import backbones as bb  # noqa: E402
-from anymole_core.video.config import VideoModelConfig  # noqa: E402
-from anymole_core.video.model import VideoDiffusionModel  # noqa: E402
-from anymole_core.video.schedule import BUFFER_NAMES  # noqa: E402
-from anymole_core.video.weights import hf_vision_key_map, random_tensor, release_pages  # noqa: E402
+from anymole_core.video.network.config import VideoModelConfig  # noqa: E402
+from anymole_core.video.network.model import VideoDiffusionModel  # noqa: E402
+from anymole_core.video.sampling.schedule import BUFFER_NAMES  # noqa: E402
+from anymole_core.video.network.weights import hf_vision_key_map, random_tensor, release_pages  # noqa: E402
 
 CKPT = "dynamicrafter/model.ckpt"
 PRUNED = "dynamicrafter/dynamicrafter_512_interp_fp16_pruned.safetensors"

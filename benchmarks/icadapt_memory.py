@@ -49,9 +49,9 @@ def component_sizes() -> dict[str, int]:
     """Elements per component of the full model (meta device, no memory)."""
     import torch
 
-    from anymole_core.video.config import VideoModelConfig
-    from anymole_core.video.model import VideoDiffusionModel
-    from anymole_core.video.unet import icadapt_trainable
+    from anymole_core.video.network.config import VideoModelConfig
+    from anymole_core.video.network.model import VideoDiffusionModel
+    from anymole_core.video.network.unet import icadapt_trainable
 
     with torch.device("meta"):
         m = VideoDiffusionModel(VideoModelConfig.full())
@@ -73,8 +73,8 @@ def component_sizes() -> dict[str, int]:
 
 def state_account(n_trained: int, n_frozen_unet: int, accum: int, clip: float) -> dict[str, dict[str, float]]:
     """GiB per component of each memory mode (weights in bf16, encoders offloaded to the CPU)."""
-    from anymole_core.video.icadapt import _LEAN
-    from anymole_core.video.lean_adamw import BLOCK, CHUNK
+    from anymole_core.video.adaptation.icadapt import _LEAN
+    from anymole_core.video.adaptation.lean_adamw import BLOCK, CHUNK
 
     out = {}
     for mode in MODES:
@@ -100,11 +100,11 @@ def child_activations(h: int, w: int, micro: int, checkpointing: bool) -> dict:
     """One full-size UNet forward + backward on the CPU; RSS over the weights (GiB)."""
     import torch
 
-    from anymole_core.video.schedule import NoiseSchedule
+    from anymole_core.video.sampling.schedule import NoiseSchedule
     from anymole_core.video.conditioning import Conditioning
-    from anymole_core.video.training import diffusion_loss, freeze_for_icadapt
-    from anymole_core.video.unet import UNetConfig, UNetModel
-    from anymole_core.video.weights import random_tensor
+    from anymole_core.video.adaptation.training import diffusion_loss, freeze_for_icadapt
+    from anymole_core.video.network.unet import UNetConfig, UNetModel
+    from anymole_core.video.network.weights import random_tensor
 
     torch.set_num_threads(2)
     with torch.device("meta"):
@@ -184,14 +184,14 @@ def measure_steps(device: str, tiny: bool, configs: list[tuple[str, int]], steps
     pairs (accumulation = 16 / micro-batch: the effective batch stays the paper's 16)."""
     import torch
 
-    from anymole_core.video.config import VideoModelConfig
-    from anymole_core.video.icadapt import ICAdaptSettings, make_optimiser
-    from anymole_core.video.resampler import Resampler
-    from anymole_core.video.schedule import NoiseSchedule
+    from anymole_core.video.network.config import VideoModelConfig
+    from anymole_core.video.adaptation.icadapt import ICAdaptSettings, make_optimiser
+    from anymole_core.video.network.resampler import Resampler
+    from anymole_core.video.sampling.schedule import NoiseSchedule
     from anymole_core.video.conditioning import Conditioning
-    from anymole_core.video.training import diffusion_loss, freeze_for_icadapt
-    from anymole_core.video.unet import UNetModel
-    from anymole_core.video.weights import random_tensor
+    from anymole_core.video.adaptation.training import diffusion_loss, freeze_for_icadapt
+    from anymole_core.video.network.unet import UNetModel
+    from anymole_core.video.network.weights import random_tensor
 
     cfg = VideoModelConfig.tiny() if tiny else VideoModelConfig.full()
     dev = torch.device(device)

@@ -22,8 +22,8 @@ import anymole_core  # noqa: E402,F401  (sets OMP_WAIT_POLICY before torch loads
 import torch  # noqa: E402
 
 from anymole_core.video.handle import VideoModelHandle  # noqa: E402
-from anymole_core.video.icadapt import MEMORY_MODES, ICAdaptSettings, finetune  # noqa: E402
-from anymole_core.video.weights import tiny_random_model  # noqa: E402
+from anymole_core.video.adaptation.icadapt import MEMORY_MODES, ICAdaptSettings, finetune  # noqa: E402
+from anymole_core.video.network.weights import tiny_random_model  # noqa: E402
 
 
 def compare(steps: int, lr: float) -> dict:

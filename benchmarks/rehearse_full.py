@@ -117,7 +117,7 @@ def unet_flops(latent_hw: tuple[int, int]) -> float:
         import torch
         from torch.utils.flop_counter import FlopCounterMode
 
-        from anymole_core.video.unet import UNetConfig, UNetModel
+        from anymole_core.video.network.unet import UNetConfig, UNetModel
 
         with torch.device("meta"):
             unet = UNetModel(UNetConfig.full()).to(torch.bfloat16).eval()

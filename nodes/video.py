@@ -14,7 +14,7 @@ PRUNED = "dynamicrafter/dynamicrafter_512_interp_fp16_pruned.safetensors"
 CLIP_VISION = "clip_vision/CLIP-ViT-H-14-laion2B-s32B-b79K.safetensors"
 CLIP_TEXT = "clip_text/open_clip_pytorch_model.bin"
 DEFAULT_PROMPT = "a 3D character moving smoothly, rendered on a white background"
-# ICAdaptSettings.memory's choices (anymole_core/video/icadapt.py MEMORY_MODES; not imported here so that
+# ICAdaptSettings.memory's choices (anymole_core/video/adaptation/icadapt.py MEMORY_MODES; not imported here so that
 # loading the node pack does not import torch)
 ICADAPT_MEMORY = ("standard", "lean-fp32", "lean-bf16", "lean-8bit")
 
@@ -70,7 +70,7 @@ class LoadVideoModel:
 
         from anymole_core.errors import AnymoleError
         from anymole_core.video.handle import VideoModelHandle
-        from anymole_core.video.weights import load_video_model, tiny_random_model
+        from anymole_core.video.network.weights import load_video_model, tiny_random_model
 
         device = _comfy.get_torch_device()
         if model == TINY:
@@ -157,7 +157,7 @@ class ICAdaptFinetune:
 
     def run(self, video_model, renders, prompt, steps, lr, batch_size, micro_batch, grad_clip, views, seed,
             memory="standard"):
-        from anymole_core.video.icadapt import ICAdaptSettings, finetune
+        from anymole_core.video.adaptation.icadapt import ICAdaptSettings, finetune
 
         if steps == 0:
             return _comfy.with_ui(_comfy.text_ui("ICAdapt skipped (0 steps)"), video_model, loss_curve_image([]))

@@ -67,8 +67,8 @@ def test_modules_made_outside_inference_can_be_trained_later():
 
 def test_icadapt_under_inference_mode_matches_a_normal_run():
     from anymole_core.video.handle import VideoModelHandle
-    from anymole_core.video.icadapt import ICAdaptSettings, finetune
-    from anymole_core.video.weights import tiny_random_model
+    from anymole_core.video.adaptation.icadapt import ICAdaptSettings, finetune
+    from anymole_core.video.network.weights import tiny_random_model
 
     s = ICAdaptSettings(steps=2, batch_size=1, micro_batch=1, intervals=(1,), lr=1e-3, seed=4)
     imgs = torch.rand(1, 17, 32, 64, 3, generator=torch.Generator().manual_seed(0))
@@ -103,7 +103,7 @@ def test_every_training_entry_point_is_wrapped():
     from anymole_core.estimator.train import train_estimator
     from anymole_core.mimic.from_video import mimic_video
     from anymole_core.mimic.optimize import mimic_motion, mimic_samples
-    from anymole_core.video.icadapt import finetune
+    from anymole_core.video.adaptation.icadapt import finetune
 
     for fn in (finetune, train_estimator, train_scene_estimator, mimic_motion, mimic_samples, mimic_video):
         assert getattr(fn, "__wrapped_trains__", False), fn.__qualname__

@@ -400,7 +400,7 @@ def _read_state_dict(p: Path) -> tuple[dict, bool]:
 def _owned_float32(sd: dict, mapped: bool) -> dict:
     """Each mapped tensor copied to its own float32 memory, then its file pages released: the
     model is built without a second full copy (no zero-initialised model, no whole-file read)."""
-    from anymole_core.video.weights import release_pages
+    from anymole_core.video.network.weights import release_pages
 
     out = {}
     for k, t in sd.items():

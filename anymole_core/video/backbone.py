@@ -14,7 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from .conditioning import Conditioning
-from .schedule import NoiseSchedule
+from .sampling.schedule import NoiseSchedule
 
 
 @runtime_checkable

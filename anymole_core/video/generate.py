@@ -19,11 +19,11 @@ from torch import Tensor
 
 from ..errors import AnymoleError
 from ..progress import CancelFn, ProgressFn, check, report
+from .adaptation.icadapt import to_model_input
 from .conditioning import with_interp_slots
-from .ddim import KnownFrames, ddim_sample
 from .handle import VideoModelHandle
-from .icadapt import to_model_input
 from .planning import GENERATED, NEW, Window, plan_coarse_windows, plan_fine_windows
+from .sampling.ddim import KnownFrames, ddim_sample
 
 
 @dataclass(frozen=True)

@@ -39,7 +39,7 @@ def assert_close(actual: torch.Tensor, ref: torch.Tensor, abs_tol: float = 1e-5,
 
 def tiny_unet(shared_dir: Path):
     """The tiny UNet with the fixture weights loaded strictly, in eval mode."""
-    from anymole_core.video.unet import UNetConfig, UNetModel, strip_unet_prefix
+    from anymole_core.video.network.unet import UNetConfig, UNetModel, strip_unet_prefix
 
     model = UNetModel(UNetConfig.tiny()).eval()
     model.load_state_dict(strip_unet_prefix(fixture_tensors(shared_dir)), strict=True)

@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from anymole_core.video.clip import (CLIPImageEncoder, CLIPTextConfig, CLIPTextEncoder, CLIPVisionConfig,
+from anymole_core.video.network.clip import (CLIPImageEncoder, CLIPTextConfig, CLIPTextEncoder, CLIPVisionConfig,
                                      antialias_resize, preprocess_for_clip)
 
 

@@ -7,9 +7,9 @@ import torch
 
 from anymole_core.errors import Cancelled
 from anymole_core.video.conditioning import Conditioning
-from anymole_core.video.ddim import (KnownFrames, Resample, StepAlphas, ddim_sample, ddim_step, frame_mask,
+from anymole_core.video.sampling.ddim import (KnownFrames, Resample, StepAlphas, ddim_sample, ddim_step, frame_mask,
                                      switch_mask)
-from anymole_core.video.schedule import NoiseSchedule
+from anymole_core.video.sampling.schedule import NoiseSchedule
 
 from ._dc_fixture import assert_close, fixture_tensors, tiny_unet
 

@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from anymole_core.estimator import backbones as bb
-from anymole_core.video.config import VideoModelConfig
-from anymole_core.video.schedule import BUFFER_NAMES
-from anymole_core.video.weights import TensorSource, load_video_model, release_pages
+from anymole_core.video.network.config import VideoModelConfig
+from anymole_core.video.sampling.schedule import BUFFER_NAMES
+from anymole_core.video.network.weights import TensorSource, load_video_model, release_pages
 from benchmarks import full_weights as fw
 
 

@@ -9,10 +9,10 @@ import torch
 from anymole_core.cache import StageCache
 from anymole_core.video.generate import SamplerSettings, coarse_generate, fine_generate
 from anymole_core.video.handle import VideoModelHandle
-from anymole_core.video.icadapt import ICAdaptSettings, build_clip_set, clip_fs, finetune
+from anymole_core.video.adaptation.icadapt import ICAdaptSettings, build_clip_set, clip_fs, finetune
 from anymole_core.video.planning import NEW
-from anymole_core.video.unet import icadapt_trainable
-from anymole_core.video.weights import tiny_random_model
+from anymole_core.video.network.unet import icadapt_trainable
+from anymole_core.video.network.weights import tiny_random_model
 
 
 def test_clip_set_paper_size():
@@ -124,7 +124,7 @@ def test_injected_known_frames_stay_close(handle):
     n_ctx, kfs, fps = 31, [46], 30
     frames = list(range(n_ctx)) + kfs
     r = _renders(len(frames), frames)
-    from anymole_core.video.icadapt import to_model_input
+    from anymole_core.video.adaptation.icadapt import to_model_input
 
     def known_error(inject):
         st = SamplerSettings(steps=20, seed=1, guidance_t=-1, inject_known=inject)

@@ -6,8 +6,8 @@ import pytest
 import torch
 from safetensors import safe_open
 
-from anymole_core.video.config import VideoModelConfig
-from anymole_core.video.model import VideoDiffusionModel
+from anymole_core.video.network.config import VideoModelConfig
+from anymole_core.video.network.model import VideoDiffusionModel
 
 
 @pytest.fixture(scope="module")

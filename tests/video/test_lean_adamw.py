@@ -7,9 +7,9 @@ from torch import nn
 
 from anymole_core.errors import AnymoleError
 from anymole_core.video.handle import VideoModelHandle
-from anymole_core.video.icadapt import ICAdaptSettings, finetune
-from anymole_core.video.lean_adamw import BLOCK, LeanAdamW, LeanSettings, Store, round_bf16, round_f8
-from anymole_core.video.weights import tiny_random_model
+from anymole_core.video.adaptation.icadapt import ICAdaptSettings, finetune
+from anymole_core.video.adaptation.lean_adamw import BLOCK, LeanAdamW, LeanSettings, Store, round_bf16, round_f8
+from anymole_core.video.network.weights import tiny_random_model
 
 
 def test_stochastic_rounding_is_unbiased_and_picks_neighbours():
@@ -149,7 +149,7 @@ def test_icadapt_lean_modes_follow_standard_adamw(icadapt_runs, mode, loss_rtol,
 
 
 def test_node_offers_every_memory_mode():
-    from anymole_core.video.icadapt import MEMORY_MODES
+    from anymole_core.video.adaptation.icadapt import MEMORY_MODES
     from nodes.video import ICADAPT_MEMORY
 
     assert tuple(ICADAPT_MEMORY) == tuple(MEMORY_MODES)

@@ -4,7 +4,7 @@
 import pytest
 import torch
 
-from anymole_core.video.resampler import Resampler, ResamplerConfig
+from anymole_core.video.network.resampler import Resampler, ResamplerConfig
 
 PREFIX = "image_proj_model."
 

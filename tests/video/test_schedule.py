@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from anymole_core.video.ddim import make_ddim_schedule
-from anymole_core.video.schedule import BUFFER_NAMES, DiffusionConfig, NoiseSchedule, ddim_timesteps
+from anymole_core.video.sampling.ddim import make_ddim_schedule
+from anymole_core.video.sampling.schedule import BUFFER_NAMES, DiffusionConfig, NoiseSchedule, ddim_timesteps
 
 from ._dc_fixture import fixture_json, fixture_tensors
 

@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from anymole_core.video.tokenizer import EOT_ID, SOT_ID, clean_text, get_tokenizer, tokenize
+from anymole_core.video.network.tokenizer import EOT_ID, SOT_ID, clean_text, get_tokenizer, tokenize
 
 
 @pytest.mark.parametrize("prompts,tokens", [

@@ -8,16 +8,16 @@ import pytest
 import torch
 
 from anymole_core.video.conditioning import Conditioning
-from anymole_core.video.schedule import NoiseSchedule
-from anymole_core.video.training import diffusion_loss, freeze_for_icadapt, icadapt_optimizer
-from anymole_core.video.unet import UNetConfig, UNetModel, param_group
+from anymole_core.video.sampling.schedule import NoiseSchedule
+from anymole_core.video.adaptation.training import diffusion_loss, freeze_for_icadapt, icadapt_optimizer
+from anymole_core.video.network.unet import UNetConfig, UNetModel, param_group
 
 from ._dc_fixture import assert_close, fixture_json, fixture_tensors, tiny_unet
 
 
 def _resampler(shared_dir, fx):
     try:
-        from anymole_core.video.resampler import Resampler, ResamplerConfig
+        from anymole_core.video.network.resampler import Resampler, ResamplerConfig
     except ImportError:
         return None
     params = fixture_json(shared_dir, "tiny_config.json")["model"]["params"]["image_proj_stage_config"]["params"]

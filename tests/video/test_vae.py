@@ -4,7 +4,7 @@
 import pytest
 import torch
 
-from anymole_core.video.vae import AutoencoderKL, VAEConfig
+from anymole_core.video.network.vae import AutoencoderKL, VAEConfig
 
 PREFIX = "first_stage_model."
 

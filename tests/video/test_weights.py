@@ -10,9 +10,9 @@ from safetensors.torch import save_file
 
 from anymole_core.errors import ModelFileMissing
 from anymole_core.video.conditioning import Conditioning
-from anymole_core.video.config import VideoModelConfig
-from anymole_core.video.schedule import BUFFER_NAMES
-from anymole_core.video.weights import (WeightMismatch, load_tiny_fixture, load_video_model, openclip_text_to_hf,
+from anymole_core.video.network.config import VideoModelConfig
+from anymole_core.video.sampling.schedule import BUFFER_NAMES
+from anymole_core.video.network.weights import (WeightMismatch, load_tiny_fixture, load_video_model, openclip_text_to_hf,
                                         openclip_visual_to_hf, tiny_random_model)
 
 

@@ -39,7 +39,7 @@ def test_crash_then_resume_and_corrupt_entry_rebuilt(tmp_path, monkeypatch):
     monkeypatch.setattr(scene, "train_estimator", real)
 
     calls = []
-    import anymole_core.video.icadapt as icadapt
+    import anymole_core.video.adaptation.icadapt as icadapt
     orig_encode = icadapt.encode_context
     monkeypatch.setattr(icadapt, "encode_context", lambda *a, **k: calls.append(1) or orig_encode(*a, **k))
     res = run_workflow(WF, tmp_path / "out2", FAST)

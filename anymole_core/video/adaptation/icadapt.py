@@ -20,13 +20,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..autograd import trains
-from ..cache import StageCache, cached_stage
-from ..errors import AnymoleError, OptimisationError
-from ..progress import CancelFn, ProgressFn, check, report
-from ..stages import ICADAPT
-from .conditioning import Conditioning, interp_slots
-from .handle import VideoModelHandle
+from ...autograd import trains
+from ...cache import StageCache, cached_stage
+from ...errors import AnymoleError, OptimisationError
+from ...progress import CancelFn, ProgressFn, check, report
+from ...stages import ICADAPT
+from ..conditioning import Conditioning, interp_slots
+from ..handle import VideoModelHandle
 from .lean_adamw import LeanAdamW, LeanSettings
 from .training import diffusion_loss, sample_timesteps
 

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 
 from anymole_core.progress import CancelFn, ProgressFn, check, report
 from anymole_core.video.conditioning import Conditioning, Denoiser, unet_denoiser
-from anymole_core.video.schedule import NoiseSchedule, ddim_timesteps
+from anymole_core.video.sampling.schedule import NoiseSchedule, ddim_timesteps
 
 MaskFn = Callable[[int], Optional[Tensor]]
 

@@ -17,13 +17,12 @@ from typing import Callable, Iterator, Sequence
 import torch
 from torch import Tensor, nn
 
+from ..conditioning import Conditioning, interp_slots, unet_denoiser
+from ..sampling.schedule import BUFFER_NAMES, NoiseSchedule
 from .clip import CLIPImageEncoder, CLIPTextEncoder
-from .conditioning import Conditioning, interp_slots, unet_denoiser
 from .config import VideoModelConfig
 from .resampler import Resampler
-from .schedule import BUFFER_NAMES, NoiseSchedule
 from .tokenizer import tokenize
-from .training import freeze_for_icadapt
 from .unet import UNetModel, icadapt_trainable
 from .vae import AutoencoderKL
 
@@ -183,7 +182,11 @@ class VideoDiffusionModel(nn.Module):
         """Train mode with only `adapted_keys` requiring grad; VAE and CLIP encoders stay in eval."""
         was_training = self.training
         try:
-            params = freeze_for_icadapt(self.unet, self.image_proj_model)
+            params = []
+            for name, p in self.named_parameters():  # UNet first, then the projector
+                p.requires_grad_(icadapt_trainable(name))
+                if p.requires_grad:
+                    params.append(p)
             self.unet.set_gradient_checkpointing(gradient_checkpointing)
             self.train()
             for m in (self.first_stage_model, self.cond_stage_model, self.embedder):

@@ -20,7 +20,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from anymole_core.errors import AnymoleError
-from anymole_core.video.attention import TEXT_CONTEXT_LEN, GroupNorm32, SpatialTransformer, TemporalTransformer
+from anymole_core.video.network.attention import TEXT_CONTEXT_LEN, GroupNorm32, SpatialTransformer, TemporalTransformer
 
 IMAGE_TOKENS_PER_FRAME = 16  # hard-coded in the official forward (context length 77 + 16*T)
 

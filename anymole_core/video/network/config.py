@@ -12,10 +12,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from ..errors import FormatError
+from ...errors import FormatError
+from ..sampling.schedule import DiffusionConfig
 from .clip import CLIPTextConfig, CLIPVisionConfig
 from .resampler import ResamplerConfig
-from .schedule import DiffusionConfig
 from .unet import UNetConfig
 from .vae import VAEConfig
 

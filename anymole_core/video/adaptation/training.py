@@ -14,8 +14,8 @@ import torch
 from torch import Tensor, nn
 
 from anymole_core.video.conditioning import Conditioning, Denoiser, unet_denoiser
-from anymole_core.video.schedule import NoiseSchedule
-from anymole_core.video.unet import param_group
+from anymole_core.video.sampling.schedule import NoiseSchedule
+from anymole_core.video.network.unet import param_group
 
 
 @dataclass

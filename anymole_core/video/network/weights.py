@@ -33,11 +33,11 @@ from typing import Callable, Iterable, Mapping
 import torch
 from torch import Tensor
 
-from ..autograd import outside_inference
-from ..errors import AnymoleError, FormatError, ModelFileMissing
+from ...autograd import outside_inference
+from ...errors import AnymoleError, FormatError, ModelFileMissing
+from ..sampling.schedule import BUFFER_NAMES
 from .config import VideoModelConfig
 from .model import VideoDiffusionModel
-from .schedule import BUFFER_NAMES
 
 CKPT_FOLDER = "models/checkpoints"
 CLIP_VISION_FOLDER = "models/clip_vision"
