@@ -2,7 +2,7 @@
 
 Parameter names follow the official checkpoint (`attn1`, `attn2`, `to_k_ip`, `ff.net.0.proj`, ...),
 so `load_state_dict(strict=True)` works on `model.diffusion_model.*` weights. Numerics follow the
-official code (fixture README traps 4, 5, 6, 9); the softmax attention itself runs through torch's
+official code (docs/parity.md#dc-trap-4, #dc-trap-5, #dc-trap-6, #dc-trap-9); the softmax attention itself runs through torch's
 `scaled_dot_product_attention`, which is the same maths (scale dim_head^-0.5, no mask).
 """
 
@@ -64,7 +64,7 @@ class CrossAttention(nn.Module):
 
     With `image_cross_attention`, tokens [:77] of the context are text (to_k/to_v) and the rest are
     image tokens (to_k_ip/to_v_ip): two separate softmaxes sharing to_q, summed with weight
-    `image_cross_attention_scale` (trap 4). Without it, a given context is cut to its text part.
+    `image_cross_attention_scale` (docs/parity.md#dc-trap-4). Without it, a given context is cut to its text part.
     """
 
     def __init__(self, query_dim: int, context_dim: Optional[int] = None, heads: int = 8, dim_head: int = 64,
@@ -108,7 +108,7 @@ class CrossAttention(nn.Module):
 
 
 class GEGLU(nn.Module):
-    """proj -> (value, gate) halves -> value * GELU(gate) with exact erf GELU (trap 9)."""
+    """proj -> (value, gate) halves -> value * GELU(gate) with exact erf GELU (docs/parity.md#dc-trap-9)."""
 
     def __init__(self, dim_in: int, dim_out: int):
         super().__init__()
@@ -198,11 +198,11 @@ class SpatialTransformer(nn.Module):
 
 
 class TemporalTransformer(nn.Module):
-    """Self-attention over frames at each pixel (trap 5): input/output [b, c, t, h, w].
+    """Self-attention over frames at each pixel (docs/parity.md#dc-trap-5): input/output [b, c, t, h, w].
 
     GroupNorm(32, eps 1e-6) on the 5-D tensor, so its statistics span all frames. Both attn1 and
     attn2 are self-attention (temporal_selfatt_only); no mask, no positional encoding. With
-    `use_linear=False` (init_attn, trap 6) proj_in/proj_out are Conv1d(k=1) over the frame axis.
+    `use_linear=False` (init_attn, docs/parity.md#dc-trap-6) proj_in/proj_out are Conv1d(k=1) over the frame axis.
     """
 
     def __init__(self, in_channels: int, n_heads: int, d_head: int, depth: int = 1, dropout: float = 0.0,

@@ -2,7 +2,7 @@
 
 Text: the "penultimate" conditioning (all resblocks but the last, causal mask, then ln_final; no
 text_projection). Image: all 257 tokens after the last visual resblock (no ln_post, no proj), after
-the kornia-style antialiased resize to 224x224 (README trap 14).
+the kornia-style antialiased resize to 224x224 (docs/parity.md#dc-trap-14).
 
 Parameter names follow the checkpoint under ``cond_stage_model.model.*`` and ``embedder.model.*``,
 including the tensors the official wrappers keep but never use (text side of the image embedder,
@@ -235,7 +235,7 @@ class VisionTransformer(nn.Module):
         self.ln_post = nn.LayerNorm(w)
 
     def tokens(self, x: torch.Tensor) -> torch.Tensor:
-        """[B, 3, 224, 224] normalised -> [B, 257, width] after the last resblock (trap 15)."""
+        """[B, 3, 224, 224] normalised -> [B, 257, width] after the last resblock (docs/parity.md#dc-trap-15)."""
         x = self.conv1(x)
         x = x.flatten(2).transpose(1, 2)
         cls = self.class_embedding.to(x.dtype).expand(x.shape[0], 1, -1)
@@ -303,7 +303,7 @@ def _blur_axis(x: torch.Tensor, taps: torch.Tensor, axis: int) -> torch.Tensor:
 
 
 def antialias_resize(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """Gaussian pre-blur when downscaling, then bicubic align_corners=True (trap 14)."""
+    """Gaussian pre-blur when downscaling, then bicubic align_corners=True (docs/parity.md#dc-trap-14)."""
     h, w = x.shape[-2:]
     fh, fw = h / size[0], w / size[1]
     if max(fh, fw) > 1:

@@ -1,8 +1,8 @@
 """The whole DynamiCrafter 512-interp configuration: UNet, VAE, CLIP text/vision, Resampler, diffusion.
 
 ``full()`` is the published model (configs/inference_512_v1.0.yaml + open_clip ViT-H-14);
-``from_tiny_json`` builds the tiny parity model from ``shared/fixtures/dynamicrafter/tiny_config.json``
-alone (the same structure as the official yaml, plus the open_clip architecture it names).
+``from_tiny_json`` builds the tiny parity model from the parity fixtures' ``tiny_config.json``
+(docs/parity.md#dynamicrafter) alone (the same structure as the official yaml, plus the open_clip architecture it names).
 """
 
 from __future__ import annotations

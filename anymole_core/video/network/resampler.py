@@ -1,6 +1,6 @@
 """Perceiver Resampler: CLIP image tokens [B, 257, 1280] -> 16 context tokens per frame [B, 256, 1024].
 
-Names follow ``image_proj_model.*`` in the checkpoint (README trap 16). The 256 learned queries are
+Names follow ``image_proj_model.*`` in the checkpoint (docs/parity.md#dc-trap-16). The 256 learned queries are
 frame-major (16 per frame x 16 frames), which the UNet's image cross-attention splits per frame.
 """
 

@@ -67,7 +67,7 @@ class UNetConfig:
 
     @staticmethod
     def tiny() -> "UNetConfig":
-        """The tiny parity model of shared/fixtures/dynamicrafter/tiny_config.json."""
+        """The tiny parity model (the parity fixtures' tiny_config.json, docs/parity.md#dynamicrafter)."""
         return UNetConfig(model_channels=32, attention_resolutions=(1, 2), channel_mult=(1, 2, 2),
                           num_head_channels=16, context_dim=64, use_checkpoint=False)
 
@@ -89,7 +89,7 @@ class UNetConfig:
 
 
 def timestep_embedding(timesteps: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
-    """Sinusoidal embedding [cos, sin] (cos first, trap 1), float32."""
+    """Sinusoidal embedding [cos, sin] (cos first, docs/parity.md#dc-trap-1), float32."""
     half = dim // 2
     freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=timesteps.device) / half)
     args = timesteps[:, None].float() * freqs[None]
@@ -100,7 +100,7 @@ def timestep_embedding(timesteps: Tensor, dim: int, max_period: float = 10000.0)
 
 
 class TemporalConvBlock(nn.Module):
-    """Four GN-SiLU-(Dropout)-Conv3d layers over frames with one residual (trap 7)."""
+    """Four GN-SiLU-(Dropout)-Conv3d layers over frames with one residual (docs/parity.md#dc-trap-7)."""
 
     def __init__(self, channels: int, dropout: float = 0.1, spatial_aware: bool = False):
         super().__init__()
@@ -119,7 +119,7 @@ class TemporalConvBlock(nn.Module):
 
 
 class ResBlock(nn.Module):
-    """2-D residual block with the timestep embedding added after in_layers (trap 8), then the
+    """2-D residual block with the timestep embedding added after in_layers (docs/parity.md#dc-trap-8), then the
     temporal conv block on [b, c, t, h, w]."""
 
     def __init__(self, channels: int, emb_channels: int, dropout: float, out_channels: Optional[int] = None,
@@ -158,7 +158,7 @@ class ResBlock(nn.Module):
 
 
 class Downsample(nn.Module):
-    """Conv 3x3, stride 2, symmetric padding 1 (trap 10)."""
+    """Conv 3x3, stride 2, symmetric padding 1 (docs/parity.md#dc-trap-10)."""
 
     def __init__(self, channels: int, out_channels: Optional[int] = None):
         super().__init__()
@@ -286,7 +286,7 @@ class UNetModel(nn.Module):
         return block(h, emb, context, b)
 
     def expand_context(self, context: Tensor, t: int) -> Tensor:
-        """[B, L, D] -> [(B T), L', D] per trap 3 (text repeated, image tokens split frame-major)."""
+        """[B, L, D] -> [(B T), L', D] per docs/parity.md#dc-trap-3 (text repeated, image tokens split frame-major)."""
         if context.shape[1] == TEXT_CONTEXT_LEN + IMAGE_TOKENS_PER_FRAME * t:
             text = context[:, :TEXT_CONTEXT_LEN].repeat_interleave(t, dim=0)
             img = context[:, TEXT_CONTEXT_LEN:].reshape(context.shape[0] * t, IMAGE_TOKENS_PER_FRAME, context.shape[2])

@@ -1,7 +1,8 @@
 """KL-f8 autoencoder (LDM ``AutoencoderKL``) with DynamiCrafter's per-frame latent scaling.
 
 Names follow the checkpoint (``first_stage_model.encoder.*`` etc.). The official interp path encodes
-with a posterior *sample* and the 0.18215 scale; decoding divides by the scale first (README trap 11).
+with a posterior *sample* and the 0.18215 scale; decoding divides by the scale first
+(docs/parity.md#dc-trap-11).
 Video tensors [B, C, T, H, W] are processed one frame (or a few frames) at a time, as ``perframe_ae``
 does, to bound activation memory at 320x512.
 """
@@ -107,7 +108,7 @@ class AttnBlock(nn.Module):
 
 
 class Downsample(nn.Module):
-    """Zero pad right/bottom by one, then 3x3 stride-2 conv without padding (LDM VAE, trap 10)."""
+    """Zero pad right/bottom by one, then 3x3 stride-2 conv without padding (LDM VAE, docs/parity.md#dc-trap-10)."""
 
     def __init__(self, c: int):
         super().__init__()

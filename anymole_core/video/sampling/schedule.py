@@ -1,7 +1,7 @@
 """DynamiCrafter's noise schedule: zero-terminal-SNR linear betas, v-parameterisation, dynamic rescale.
 
 Computed the way the official `DDPM.register_schedule` does it (float64 numpy, then float32
-buffers; fixture README traps 17 and 18), so the buffers are bitwise the checkpoint's.
+buffers; docs/parity.md#dc-trap-17 and #dc-trap-18), so the buffers are bitwise the checkpoint's.
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ def dynamic_scale_arr(timesteps: int, base_scale: float, turning_step: int) -> n
 
 
 def ddim_timesteps(steps: int, spacing: str = "uniform_trailing", num_train: int = 1000) -> np.ndarray:
-    """DDIM timesteps, ascending (official `make_ddim_timesteps`, trap 18).
+    """DDIM timesteps, ascending (official `make_ddim_timesteps`, docs/parity.md#dc-trap-18).
 
     'uniform_trailing': round(arange(T, 0, -T/S)) flipped, minus 1 -> [.., 999]; 'uniform': c*k + 1.
     """
