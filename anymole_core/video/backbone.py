@@ -49,8 +49,9 @@ class VideoBackbone(Protocol):
     def encode_clip_image(self, frames: Tensor) -> Tensor:
         """Images [B,3,H,W] in [-1, 1] -> the frozen image encoder's tokens."""
 
-    def project_image_tokens(self, clip_tokens: Tensor) -> Tensor:
-        """Image-encoder tokens -> cross-attention image context (trainable: no no_grad)."""
+    def training_context(self, text: Tensor, clip_tokens: Tensor) -> Tensor:
+        """Cross-attention context [B, L, D] of training clips from text tokens and image-encoder tokens
+        (through the trainable image projection: no no_grad)."""
 
     def build_conditioning(self, first: Tensor, last: Optional[Tensor], prompt: Union[str, Sequence[str]],
                            fs: Union[int, Tensor] = 5, *, n_frames: Optional[int] = None,

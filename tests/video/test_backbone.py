@@ -54,4 +54,5 @@ def test_icadapt_and_generation_through_the_interface_alone():
     assert video.images.shape[1:] == (32, 64, 3)
     out = interpolate_images(adapted, context[0, :1], context[0, -1:], "x", settings=SamplerSettings(steps=1))
     assert out.shape == (16, 32, 64, 3)
-    assert {"denoise", "schedule", "adapting", "build_conditioning", "encode_frames", "decode_latents"} <= only.used
+    assert {"denoise", "schedule", "adapting", "training_context", "build_conditioning", "encode_frames",
+            "decode_latents"} <= only.used

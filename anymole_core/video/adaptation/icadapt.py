@@ -199,9 +199,8 @@ def _micro_batch_loss(model, ctx: _Context, settings: ICAdaptSettings, micro: in
     # no weight-cast cache: it would keep a bf16 copy of every trained weight (1.75 GiB at full size)
     # until the forward ends; uncached, a cast lives for one op (or is saved by autograd as it would be)
     with torch.autocast(dev.type, dtype=amp or torch.bfloat16, enabled=amp is not None, cache_enabled=False):
-        img_ctx = model.project_image_tokens(tok.to(dev))
-        context = torch.cat([txt.to(img_ctx.dtype), img_ctx], dim=1)
-        cond = Conditioning(context, interp_slots(x0[:, :, 0], x0[:, :, -1], x0.shape[2], like=x0),
+        c_concat = interp_slots(x0[:, :, 0], x0[:, :, -1], x0.shape[2], like=x0)
+        cond = Conditioning(model.training_context(txt, tok), c_concat,
                             torch.tensor([clip_fs(ctx.fps, c.interval) for c in batch], device=dev))
         sched = model.schedule
         t = sample_timesteps(micro, sched.num_timesteps, generator=gen).to(dev)

@@ -135,6 +135,11 @@ class VideoDiffusionModel(nn.Module):
         with self._using(self.image_proj_model) as dev:
             return self.image_proj_model(clip_tokens.to(dev))
 
+    def training_context(self, text: Tensor, clip_tokens: Tensor) -> Tensor:
+        """[text 77 ; projected image 256] in the projection's dtype (bf16 under ICAdapt's autocast)."""
+        img = self.project_image_tokens(clip_tokens.to(self.device))
+        return torch.cat([text.to(img.dtype), img], dim=1)
+
     def encode_image_tokens(self, frames: Tensor) -> Tensor:
         """Images [B, 3, H, W] in [-1, 1] -> image context tokens [B, 256, context dim]."""
         return self.project_image_tokens(self.encode_clip_image(frames))
