@@ -83,7 +83,7 @@ def baseline_compare(reg) -> tuple[list, list, dict]:
 
 
 # the paper's settings (real weights) and the CPU smoke settings of the same graph
-# full: ICAdapt's AdamW keeps its moments and gradients in bf16 (lean_adamw.py) so it fits a 24 GB
+# full: ICAdapt's AdamW keeps its moments and gradients in bf16 (video/adaptation/lean_adamw.py) so it fits a 24 GB
 # card (20.6 GiB at micro-batch 4; "standard" needs 25.8: benchmarks/results/icadapt_memory.json)
 FULL = dict(
     sample="fox (glb, quadruped)", clip="Walk", loop=True, render=(320, 512), video_model="dynamicrafter/model.ckpt",
