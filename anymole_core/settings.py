@@ -3,7 +3,8 @@
 One place for each setting's default, range, choices and tooltip: the stage's dataclass. Node
 widgets, workflow values, override strings and presets are all read from it. A preset is data: a
 name and the field values it changes from the dataclass defaults. "Off" is spelled one way: 0 (a
-weight, a scale, a count); there is no None.
+weight, a scale, a count); there is no None. A `tuple[int, ...]` field is written as its numbers
+separated by spaces ("1 2 3"), since commas separate overrides.
 
     @dataclass(frozen=True)
     class MySettings:
@@ -70,7 +71,7 @@ def setting(default: Any, help: str, lo: Optional[float] = None, hi: Optional[fl
     return dataclasses.field(default=default, metadata=meta)
 
 
-_TYPES = {"int": int, "float": float, "bool": bool, "str": str}
+_TYPES = {"int": int, "float": float, "bool": bool, "str": str, "tuple[int, ...]": tuple}
 
 
 def describe(cls: type) -> list[SettingInfo]:
@@ -108,22 +109,38 @@ def coerce(info: SettingInfo, value: Any, where: str = "") -> Any:
             else:
                 value = bool(value)
         elif info.type is int:
-            f = float(value)
-            if f != int(f):
+            value = _integer(value)
+        elif info.type is tuple:  # of ints
+            items = value.split() if isinstance(value, str) else list(value)
+            value = tuple(_integer(v) for v in items)
+            if not value:
                 raise ValueError(value)
-            value = int(f)
         elif info.type is float:
             value = float(value)
         else:
             value = str(value).strip()
     except (TypeError, ValueError):
-        raise SettingsError(f"{what} must be a {info.type.__name__}, got {value!r} ({info.help})") from None
+        kind = "list of integers separated by spaces" if info.type is tuple else info.type.__name__
+        raise SettingsError(f"{what} must be a {kind}, got {value!r} ({info.help})") from None
     if info.choices is not None and value not in info.choices:
         raise SettingsError(f"{what} must be one of {list(info.choices)}, got {value!r}")
-    if info.lo is not None and value < info.lo or info.hi is not None and value > info.hi:
+    if any(info.lo is not None and v < info.lo or info.hi is not None and v > info.hi
+           for v in (value if isinstance(value, tuple) else (value,))):
         rng = f"{'' if info.lo is None else info.lo} .. {'' if info.hi is None else info.hi}"
         raise SettingsError(f"{what} must be in {rng}, got {value!r} ({info.help})")
     return value
+
+
+def _integer(value: Any) -> int:
+    f = float(value)
+    if f != int(f):
+        raise ValueError(value)
+    return int(f)
+
+
+def text_of(value: Any) -> str:
+    """A value as an override string writes it (a tuple of ints: its numbers separated by spaces)."""
+    return " ".join(str(v) for v in value) if isinstance(value, tuple) else str(value)
 
 
 def check(obj: Any) -> None:

@@ -34,9 +34,11 @@ class Stage:
     sources: tuple[str, ...]
 
 
-ICADAPT = Stage("icadapt", "4", _VIDEO_NETWORK + ("video/adaptation/icadapt.py", "video/adaptation/training.py"))
-COARSE_VIDEO = Stage("coarse", "4", _VIDEO_NETWORK + ("video/generate.py", "video/sampling/ddim.py", "video/planning.py"))
-FINE_VIDEO = Stage("fine", "4", COARSE_VIDEO.sources)
+ICADAPT = Stage("icadapt", "5", _VIDEO_NETWORK + ("video/adaptation/icadapt.py", "video/adaptation/settings.py",
+                                                  "video/adaptation/training.py"))
+COARSE_VIDEO = Stage("coarse", "5", _VIDEO_NETWORK + ("video/generate.py", "video/sampling/ddim.py",
+                                                     "video/sampling/settings.py", "video/planning.py"))
+FINE_VIDEO = Stage("fine", "5", COARSE_VIDEO.sources)
 ESTIMATOR = Stage("estimator", "4", ("estimator", "render", "rig"))
 
 STAGES: dict[str, Stage] = {s.name: s for s in (ICADAPT, COARSE_VIDEO, FINE_VIDEO, ESTIMATOR)}

@@ -201,12 +201,14 @@ def estimator_seconds_per_frame(estimator, frames, n: int = 2) -> float:
 
 
 def _setting_counts(graph, character, motion) -> dict:
+    from nodes.mimic import SETTINGS as MIMIC
+
     s = settings_of(graph)
     c = task_counts(character, motion, s["2"])
     c.update(pixels=s["3"]["height"] * s["3"]["width"], views=4 if s["3"]["views"] == "paper" else 3,
              latent=(s["4"]["height"] // 8, s["4"]["width"] // 8), steps={"6": s["6"]["steps"], "7": s["7"]["steps"]},
              est_steps=s["8"]["steps"], est_batch=s["8"]["batch"], mimic_iters=s["9"]["iterations"],
-             w_image=s["9"]["w_image"])
+             w_image=MIMIC.resolve(s["9"]).w_image)  # a setting without a widget: the preset's
     return c
 
 

@@ -245,7 +245,9 @@ def _setting_input(info, default) -> Input:
     if info.type is float:
         return Float(info.name, float(default), min=info.lo, max=info.hi if info.hi is not None else 1e12,
                      step=info.step, round=False, tooltip=info.help)
-    return String(info.name, str(default), tooltip=info.help)
+    from anymole_core.settings import text_of
+
+    return String(info.name, text_of(default), tooltip=info.help)
 
 
 @dataclass(frozen=True)
@@ -305,9 +307,11 @@ class SettingsInputs:
     def preset_widgets(self, preset: str, **overrides: Any) -> dict:
         """Widget values of a workflow that uses `preset`: the preset name, its values for the widgets,
         and `overrides` (field values) as the overrides text or widget values."""
+        from anymole_core.settings import text_of
+
         base = self._preset_values(preset)
         out: dict[str, Any] = {PRESET: preset, **{n: getattr(base, n) for n in self.widgets}}
         rest = {k: v for k, v in overrides.items() if k not in self.widgets}
         out.update({k: v for k, v in overrides.items() if k in self.widgets})
-        out[OVERRIDES] = ", ".join(f"{k}={v}" for k, v in rest.items())
+        out[OVERRIDES] = ", ".join(f"{k}={text_of(v)}" for k, v in rest.items())
         return out

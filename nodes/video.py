@@ -14,9 +14,26 @@ PRUNED = "dynamicrafter/dynamicrafter_512_interp_fp16_pruned.safetensors"
 CLIP_VISION = "clip_vision/CLIP-ViT-H-14-laion2B-s32B-b79K.safetensors"
 CLIP_TEXT = "clip_text/open_clip_pytorch_model.bin"
 DEFAULT_PROMPT = "a 3D character moving smoothly, rendered on a white background"
-# ICAdaptSettings.memory's choices (anymole_core/video/adaptation/icadapt.py MEMORY_MODES; not imported here so that
-# loading the node pack does not import torch)
-ICADAPT_MEMORY = ("standard", "lean-fp32", "lean-bf16", "lean-8bit")
+
+
+def _settings_inputs(which: str, widgets: tuple[str, ...]):
+    """The preset choice and widgets of a video stage's settings (torch-free modules of the core)."""
+    from ._base import SettingsInputs
+
+    if which == "icadapt":
+        from anymole_core.video.adaptation.settings import ICADAPT_PRESETS, ICAdaptSettings
+
+        return SettingsInputs(ICAdaptSettings, ICADAPT_PRESETS, "paper", widgets)
+    from anymole_core.video.sampling.settings import SAMPLER_PRESETS, SamplerSettings
+
+    return SettingsInputs(SamplerSettings, SAMPLER_PRESETS, "paper", widgets)
+
+
+ICADAPT = _settings_inputs("icadapt", ("steps", "lr", "batch_size", "micro_batch", "grad_clip", "seed", "memory"))
+_SAMPLER = ("steps", "eta", "guidance_scale", "guidance_rescale", "seed")
+COARSE = _settings_inputs("sampler", _SAMPLER)
+FINE = _settings_inputs("sampler", _SAMPLER + ("guidance_t",))
+INTERPOLATE = _settings_inputs("sampler", ("steps", "guidance_scale", "seed"))
 
 
 def _model_choices() -> list[str]:
@@ -140,35 +157,25 @@ def loss_curve_image(losses):
 
 @node(category="AnyMoLe/video", display="ICAdapt Finetune (AnyMoLe)",
       oom_advice="lower micro_batch (gradient accumulation keeps the effective batch), choose a lean memory "
-                 "mode, or lower the video model's working size",
+                 "mode (the '24gb' preset), or lower the video model's working size",
       inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("renders", ANYMOLE_RENDERS),
               String("prompt", DEFAULT_PROMPT, multiline=True),
-              Int("steps", 500, min=0, max=100000), Float("lr", 1e-5, min=0.0, max=1.0, step=1e-6, round=False),
-              Int("batch_size", 16, min=1, max=1024, tooltip="effective batch (micro-batch x gradient accumulation)"),
-              Int("micro_batch", 4, min=1, max=256), Float("grad_clip", 0.5, min=0.0, max=100.0),
-              Combo("views", ["all", "all but back", "front"], default="all"),
-              Int("seed", 0, min=0, max=2**31 - 1),
-              Combo("memory", list(ICADAPT_MEMORY), default="standard",
-                    tooltip="where ICAdapt's gradients and AdamW moments live (full size, beside 3.75 GB of fp32 "
-                            "master weights). standard: torch AdamW, fp32 gradients + moments (11.3 GB); lean-fp32: "
-                            "the same numbers bit for bit, each gradient taken out of autograd as it is ready; "
-                            "lean-bf16: bf16 gradient store and moments, stochastic rounding (5.6 GB); lean-8bit: "
-                            "8-bit moments, bf16 gradient store (3.8 GB)")],
+              Combo("views", ["all", "all but back", "front"], default="all",
+                    tooltip="the render views whose context frames ICAdapt trains on"),
+              *ICADAPT.inputs()],
       outputs=[Out(ANYMOLE_VIDEO_MODEL, "video_model"), Out(IMAGE, "loss_curve")])
 class ICAdaptFinetune:
     """Adapt the video model's spatial layers to the character's context renders (cached by input hash)."""
 
-    def run(self, video_model, renders, prompt, steps, lr, batch_size, micro_batch, grad_clip, views, seed,
-            memory="standard"):
-        from anymole_core.video.adaptation.icadapt import ICAdaptSettings, finetune
+    def run(self, video_model, renders, prompt, views, **settings):
+        from anymole_core.video.adaptation.icadapt import finetune
 
-        if steps == 0:
-            return _comfy.with_ui(_comfy.text_ui("ICAdapt skipped (0 steps)"), video_model, loss_curve_image([]))
-        s = ICAdaptSettings(steps=steps, lr=lr, batch_size=batch_size, micro_batch=micro_batch, grad_clip=grad_clip,
-                            seed=seed, memory=memory)
+        s = ICADAPT.resolve(settings)
+        if s.steps == 0:
+            return _comfy.with_ui(_comfy.text_ui("ICAdapt off (0 steps)"), video_model, loss_curve_image([]))
         ctx = renders.images[:, renders.context_index]
         running = []
-        prog = _comfy.progress_callback(steps, "ICAdapt")
+        prog = _comfy.progress_callback(s.steps, "ICAdapt")
         adapted, losses = finetune(video_model, ctx, renders.fps, prompt, s, views=_views(renders, views),
                                    cache=stage_cache(), progress=prog, cancel=_comfy.cancel_callback(),
                                    loss_callback=lambda i, l: running.append(l))
@@ -178,12 +185,6 @@ class ICAdaptFinetune:
         ui.update(_comfy.text_ui(f"ICAdapt {'loaded from cache' if adapted.info.get('icadapt_cached') else 'trained'}"
                                  f" ({adapted.delta_id}); final loss {losses[-1] if losses else float('nan'):.4f}"))
         return _comfy.with_ui(ui, adapted, curve)
-
-
-def _sampler_inputs(fs_default: float, name: str):
-    return [Float(name, fs_default, min=0.5, max=60.0, step=0.5), Int("steps", 50, min=1, max=1000),
-            Float("eta", 1.0, min=0.0, max=1.0, step=0.05), Float("cfg", 7.5, min=1.0, max=30.0, step=0.5),
-            Float("guidance_rescale", 0.7, min=0.0, max=1.0, step=0.05), Int("seed", 0, min=0, max=2**31 - 1)]
 
 
 def _video_preview(video, prefix):
@@ -204,18 +205,20 @@ def _cached_video(kind: str, key_parts: tuple, make):
 @node(category="AnyMoLe/video", display="Coarse Inpaint Gen (AnyMoLe)",
       oom_advice="lower the video model's working size or load it in bf16/fp16",
       inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("renders", ANYMOLE_RENDERS), Socket("task", ANYMOLE_TASK),
-              String("prompt", DEFAULT_PROMPT, multiline=True)] + _sampler_inputs(5.0, "coarse_fps"),
+              String("prompt", DEFAULT_PROMPT, multiline=True),
+              Float("coarse_fps", 5.0, min=0.5, max=60.0, step=0.5, tooltip="frame rate of the coarse video (the "
+                    "paper: 5)"), *COARSE.inputs()],
       outputs=[Out(ANYMOLE_VIDEO, "coarse_video"), Out(IMAGE, "frames")])
 class CoarseInpaintGen:
     """Autoregressive coarse video (5 fps) over the whole task in the front view, window by keyframe."""
 
-    def run(self, video_model, renders, task, prompt, coarse_fps, steps, eta, cfg, guidance_rescale, seed):
-        from anymole_core.video.generate import SamplerSettings, coarse_generate
+    def run(self, video_model, renders, task, prompt, coarse_fps, **settings):
+        from anymole_core.video.generate import coarse_generate
         from anymole_core.video.planning import plan_coarse_windows
 
-        st = SamplerSettings(steps=steps, eta=eta, guidance_scale=cfg, guidance_rescale=guidance_rescale, seed=seed)
+        st = COARSE.resolve(settings)
         n_win = len(plan_coarse_windows(task.n_context, task.keyframes, task.fps, coarse_fps))
-        prog = _comfy.progress_callback(steps * n_win, "coarse video")
+        prog = _comfy.progress_callback(st.steps * n_win, "coarse video")
         video, cached = _cached_video(
             "coarse", (video_model.cache_key(), renders.images[0], renders.frames, task.n_context, task.keyframes,
                        task.fps, prompt, coarse_fps, st),
@@ -230,22 +233,22 @@ class CoarseInpaintGen:
 @node(category="AnyMoLe/video", display="Fine Inpaint Gen (AnyMoLe)",
       oom_advice="lower batch_windows (gaps sampled together) or the video model's working size",
       inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("renders", ANYMOLE_RENDERS), Socket("task", ANYMOLE_TASK),
-              Socket("coarse_video", ANYMOLE_VIDEO), String("prompt", DEFAULT_PROMPT, multiline=True)]
-      + _sampler_inputs(15.0, "fine_fps")
-      + [Int("guidance_t", 750, min=-1, max=999, tooltip="coarse frames are injected while t > this"),
-         Int("batch_windows", 8, min=1, max=256, tooltip="gaps sampled together in one batch")],
+              Socket("coarse_video", ANYMOLE_VIDEO), String("prompt", DEFAULT_PROMPT, multiline=True),
+              Float("fine_fps", 15.0, min=0.5, max=60.0, step=0.5, tooltip="frame rate of the fine video (the "
+                    "paper: 15)"),
+              Int("batch_windows", 8, min=1, max=256, tooltip="gaps sampled together in one batch (lower it to fit "
+                  "memory; the result is the same)"),
+              *FINE.inputs()],
       outputs=[Out(ANYMOLE_VIDEO, "video"), Out(IMAGE, "frames")])
 class FineInpaintGen:
     """Fill every keyframe gap at 15 fps with both keyframes as the condition and the coarse frames as guidance."""
 
-    def run(self, video_model, renders, task, coarse_video, prompt, fine_fps, steps, eta, cfg, guidance_rescale, seed,
-            guidance_t, batch_windows):
-        from anymole_core.video.generate import SamplerSettings, fine_generate
+    def run(self, video_model, renders, task, coarse_video, prompt, fine_fps, batch_windows, **settings):
+        from anymole_core.video.generate import fine_generate
 
-        st = SamplerSettings(steps=steps, eta=eta, guidance_scale=cfg, guidance_rescale=guidance_rescale, seed=seed,
-                             guidance_t=guidance_t)
+        st = FINE.resolve(settings)
         n_groups = -(-len(task.gaps()) // batch_windows)
-        prog = _comfy.progress_callback(steps * max(n_groups, 1), "fine video")
+        prog = _comfy.progress_callback(st.steps * max(n_groups, 1), "fine video")
         video, cached = _cached_video(
             "fine", (video_model.cache_key(), renders.images[0], renders.frames, task.n_context, task.keyframes,
                      task.fps, prompt, fine_fps, st, coarse_video.latents, batch_windows),
@@ -260,18 +263,17 @@ class FineInpaintGen:
 @node(category="AnyMoLe/video", display="Video Interpolate (AnyMoLe)",
       oom_advice="lower the video model's working size or load it in bf16/fp16",
       inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("first", IMAGE), Socket("last", IMAGE),
-              String("prompt", DEFAULT_PROMPT, multiline=True), Int("fs", 10, min=1, max=60),
-              Int("steps", 50, min=1, max=1000), Float("cfg", 7.5, min=1.0, max=30.0, step=0.5),
-              Int("seed", 0, min=0, max=2**31 - 1)],
+              String("prompt", DEFAULT_PROMPT, multiline=True),
+              Int("fs", 10, min=1, max=60, tooltip="frame-rate condition of the 16 frames"), *INTERPOLATE.inputs()],
       outputs=[Out(IMAGE, "frames")])
 class VideoInterpolate:
     """First and last image -> 16 in-between frames (DynamiCrafter interpolation on its own)."""
 
-    def run(self, video_model, first, last, prompt, fs, steps, cfg, seed):
-        from anymole_core.video.generate import SamplerSettings, interpolate_images
+    def run(self, video_model, first, last, prompt, fs, **settings):
+        from anymole_core.video.generate import interpolate_images
 
-        prog = _comfy.progress_callback(steps, "interpolate")
-        frames = interpolate_images(video_model, first[:1], last[:1], prompt, fs,
-                                    SamplerSettings(steps=steps, guidance_scale=cfg, seed=seed), progress=prog,
+        st = INTERPOLATE.resolve(settings)
+        prog = _comfy.progress_callback(st.steps, "interpolate")
+        frames = interpolate_images(video_model, first[:1], last[:1], prompt, fs, st, progress=prog,
                                     cancel=_comfy.cancel_callback())
         return _comfy.with_ui(_comfy.preview_animation(frames, fps=8.0, prefix="anymole_interp"), frames)

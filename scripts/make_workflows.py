@@ -23,6 +23,7 @@ from anymole_core.graph.build import (TITLE_H, NodeDesc as N, build_ui_workflow,
 from nodes.headless import registry as default_registry  # noqa: E402
 from nodes.estimator import SETTINGS as ESTIMATOR  # noqa: E402
 from nodes.mimic import SETTINGS as MIMIC  # noqa: E402
+from nodes.video import COARSE, FINE, ICADAPT  # noqa: E402
 
 GAP_X, GAP_Y = 60.0, 40.0       # between columns, between stacked nodes (below a node, above the next title)
 PAD, GROUP_TITLE, TOP = 20.0, 44.0, 60.0
@@ -83,16 +84,18 @@ def baseline_compare(reg) -> tuple[list, list, dict]:
 
 
 # the paper's settings (real weights) and the CPU smoke settings of the same graph
-# full: ICAdapt's AdamW keeps its moments and gradients in bf16 (video/adaptation/lean_adamw.py) so it fits a 24 GB
-# card (20.6 GiB at micro-batch 4; "standard" needs 25.8: benchmarks/results/icadapt_memory.json)
+# full: ICAdapt's "24gb" preset keeps AdamW's moments and gradients in bf16 (video/adaptation/lean_adamw.py) so it
+# fits a 24 GB card (20.6 GiB at micro-batch 4; "paper" needs 25.8: benchmarks/results/icadapt_memory.json)
 FULL = dict(
     sample="fox (glb, quadruped)", clip="Walk", loop=True, render=(320, 512), video_model="dynamicrafter/model.ckpt",
-    video=(320, 512), icadapt=dict(steps=500, batch_size=16, micro_batch=4, memory="lean-bf16"), sampler_steps=50,
+    video=(320, 512), icadapt=ICADAPT.preset_widgets("24gb"), coarse=COARSE.preset_widgets("paper"),
+    fine=FINE.preset_widgets("paper"),
     estimator=dict(backbones="dinov2_vitb14_reg4 + fit3d (published weights)", **ESTIMATOR.preset_widgets("paper")),
     mimic=MIMIC.preset_widgets("defaults"), note="AnyMoLe full pipeline (paper settings; needs the model files)")
 TINY = dict(
     sample="bird (bvh)", clip="", loop=False, render=(128, 192), video_model="tiny (CPU smoke test, random weights)",
-    video=(64, 96), icadapt=dict(steps=8, batch_size=2, micro_batch=1), sampler_steps=6,
+    video=(64, 96), icadapt=ICADAPT.preset_widgets("cpu"), coarse=COARSE.preset_widgets("cpu"),
+    fine=FINE.preset_widgets("cpu"),
     estimator=dict(backbones="tiny (CPU, random backbones + image CNN)",
                    **ESTIMATOR.preset_widgets("cpu", steps=200, batch=16, synthetic_poses=60)),
     mimic=MIMIC.preset_widgets("cpu", iterations=25),
@@ -123,9 +126,9 @@ def pipeline(reg, p: dict, oracle: bool = False) -> tuple[list, list, dict]:
         icadapt = N(5, "ICAdaptFinetune", (0, 0), p["icadapt"], {"video_model": (4, 0), "renders": (3, 0)},
                     title="4. ICAdapt")
         loss = N(15, "SaveImage", (0, 0), {"filename_prefix": "anymole/icadapt_loss"}, {"images": (5, 1)})
-        coarse = N(6, "CoarseInpaintGen", (0, 0), {"steps": p["sampler_steps"]},
+        coarse = N(6, "CoarseInpaintGen", (0, 0), p["coarse"],
                    {"video_model": (5, 0), "renders": (3, 0), "task": (2, 0)}, title="5. Coarse video (5 fps)")
-        video = N(7, "FineInpaintGen", (0, 0), {"steps": p["sampler_steps"]},
+        video = N(7, "FineInpaintGen", (0, 0), p["fine"],
                   {"video_model": (5, 0), "renders": (3, 0), "task": (2, 0), "coarse_video": (6, 0)},
                   title="6. Fine video (15 fps)")
         stages = [Stage("Input", [[character, task], [render, model]]),

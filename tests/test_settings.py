@@ -80,3 +80,29 @@ def test_node_inputs_are_generated_from_the_fields():
     # a workflow's values for a preset: the preset name, its widget values, the rest as overrides text
     assert si.preset_widgets("paper", lr=0.1, steps=5) == {PRESET: "paper", "steps": 5, OVERRIDES: "lr=0.1"}
     assert si.preset_widgets("fast") == {PRESET: "fast", "steps": 2, OVERRIDES: ""}
+
+
+@dataclass(frozen=True)
+class WithTuple:
+    sizes: tuple[int, ...] = setting((1, 2), "sizes", lo=1, hi=9)
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+def test_a_tuple_field_is_integers_separated_by_spaces():
+    from nodes._base import OVERRIDES, SettingsInputs
+
+    assert parse_overrides(WithTuple, "sizes = 3 4 5") == {"sizes": (3, 4, 5)}
+    assert apply(WithTuple(), {"sizes": [2]}).sizes == (2,)
+    for bad, msg in (("sizes=", "list of integers"), ("sizes=1.5", "list of integers"), ("sizes=1 10", "1 .. 9")):
+        with pytest.raises(SettingsError, match=msg):
+            parse_overrides(WithTuple, bad)
+    with pytest.raises(SettingsError, match="1 .. 9"):
+        WithTuple(sizes=(0,))
+    si = SettingsInputs(WithTuple, presets(Preset("a", "a")), "a", ("sizes",))
+    assert si.inputs()[1].opts["default"] == "1 2"  # a text widget
+    assert si.resolve({"sizes": "4 5"}).sizes == (4, 5)
+    # written back the way an override reads it (a comma would split it)
+    wide = SettingsInputs(WithTuple, presets(Preset("a", "a")), "a")
+    assert wide.preset_widgets("a", sizes=(6, 7))[OVERRIDES] == "sizes=6 7"

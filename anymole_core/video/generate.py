@@ -24,18 +24,7 @@ from .conditioning import with_interp_slots
 from .handle import VideoModelHandle
 from .planning import GENERATED, NEW, Window, plan_coarse_windows, plan_fine_windows
 from .sampling.ddim import KnownFrames, ddim_sample
-
-
-@dataclass(frozen=True)
-class SamplerSettings:
-    steps: int = 50
-    eta: float = 1.0
-    guidance_scale: float = 7.5
-    guidance_rescale: float = 0.7
-    guidance_t: int = 750          # known-but-generated frames are injected only while t > guidance_t
-    cfg_batch: bool = False        # cond+uncond in one UNet batch (faster on GPU)
-    inject_known: bool = True      # RePaint-style known-frame injection (off only for ablations)
-    seed: int = 0
+from .sampling.settings import SAMPLER_PRESETS, SamplerSettings  # noqa: F401 (re-exported)
 
 
 @dataclass(frozen=True, eq=False)

@@ -105,20 +105,41 @@ def test_cli_says_plainly_it_is_the_smoke_configuration(tmp_path, capsys):
     assert any(line.endswith(".glb") for line in out.splitlines())
 
 
+def _settings_values(name: str, typ: str, settings) -> dict:
+    """The preset, settings widgets and overrides text a shipped workflow gives its node of type `typ`."""
+    from anymole_core.graph.spec import input_infos
+
+    wf = json.loads((WF / f"{name}.json").read_text())
+    node = next(n for n in wf["nodes"] if n["type"] == typ)
+    names = [i.name for i in input_infos(default_registry()[typ]) if i.is_widget]
+    vals = dict(zip(names, [v for v in node["widgets_values"] if v not in ("fixed", "randomize")]))
+    return {k: vals[k] for k in settings.names()}
+
+
 def test_oracle_workflow_uses_the_cpu_presets_as_they_are():
     """The anymole_oracle workflow (what benchmarks/bench_mimic_oracle.py runs and measures) selects the
     'cpu' presets of TrainSceneEstimator and MotionMimic with their own widget values and no overrides."""
-    from anymole_core.graph.spec import input_infos
     from nodes.estimator import SETTINGS as EST
     from nodes.mimic import SETTINGS as MIM
 
-    wf = json.loads((WF / "anymole_oracle.json").read_text())
-    reg = default_registry()
-    node = {n["type"]: n for n in wf["nodes"]}
     for typ, settings in (("TrainSceneEstimator", EST), ("MotionMimic", MIM)):
-        names = [i.name for i in input_infos(reg[typ]) if i.is_widget]
-        vals = dict(zip(names, [v for v in node[typ]["widgets_values"] if v not in ("fixed", "randomize")]))
-        assert {k: vals[k] for k in settings.names()} == settings.preset_widgets("cpu"), typ
+        assert _settings_values("anymole_oracle", typ, settings) == settings.preset_widgets("cpu"), typ
+
+
+@pytest.mark.parametrize("name,icadapt,sampler", [("anymole_full", "24gb", "paper"), ("anymole_cpu_tiny", "cpu", "cpu"),
+                                                  ("two_balls", "cpu", "cpu")])
+def test_video_stages_use_their_presets_as_they_are(name, icadapt, sampler):
+    """ICAdapt, coarse and fine generation of each generated-video workflow select a preset with its own
+    widget values and no overrides; the full workflow's ICAdapt is the paper's schedule in lean-bf16."""
+    from nodes.video import COARSE, FINE, ICADAPT
+
+    assert _settings_values(name, "ICAdaptFinetune", ICADAPT) == ICADAPT.preset_widgets(icadapt)
+    assert _settings_values(name, "CoarseInpaintGen", COARSE) == COARSE.preset_widgets(sampler)
+    assert _settings_values(name, "FineInpaintGen", FINE) == FINE.preset_widgets(sampler)
+    if name == "anymole_full":
+        s = ICADAPT.resolve(_settings_values(name, "ICAdaptFinetune", ICADAPT))
+        assert (s.steps, s.lr, s.batch_size, s.micro_batch, s.memory) == (500, 1e-5, 16, 4, "lean-bf16")
+        assert FINE.resolve(_settings_values(name, "FineInpaintGen", FINE)).steps == 50
 
 
 @pytest.mark.parametrize("name", SHIPPED)

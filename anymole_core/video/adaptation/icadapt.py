@@ -28,31 +28,12 @@ from ...stages import ICADAPT
 from ..conditioning import Conditioning, interp_slots
 from ..handle import VideoModelHandle
 from .lean_adamw import LeanAdamW, LeanSettings
+from .settings import ICADAPT_PRESETS, MEMORY_MODES, ICAdaptSettings  # noqa: F401 (re-exported)
 from .training import diffusion_loss, sample_timesteps
 
 
-MEMORY_MODES = ("standard", "lean-fp32", "lean-bf16", "lean-8bit")
 # (moments, gradient store) of the lean modes; "standard" is torch.optim.AdamW with p.grad
 _LEAN = {"lean-fp32": ("fp32", "fp32"), "lean-bf16": ("bf16", "bf16"), "lean-8bit": ("8bit", "bf16")}
-
-
-@dataclass(frozen=True)
-class ICAdaptSettings:
-    steps: int = 500
-    lr: float = 1e-5
-    batch_size: int = 16          # effective batch (micro_batch x accumulation)
-    micro_batch: int = 4
-    grad_clip: float = 0.5
-    intervals: tuple[int, ...] = (1, 2, 3)
-    uncond_prob: float = 0.2      # official conditioning dropout (text and image) for CFG
-    mixed_precision: bool = True  # bf16 autocast on CUDA (on the CPU half-precision weights always autocast)
-    gradient_checkpointing: bool = True  # full-size model (any device) and CUDA
-    seed: int = 0
-    memory: str = "standard"      # MEMORY_MODES: where gradients and AdamW moments live (lean_adamw.py)
-
-    def __post_init__(self):
-        if self.memory not in MEMORY_MODES:
-            raise AnymoleError(f"ICAdapt memory mode {self.memory!r} is not one of {list(MEMORY_MODES)}")
 
 
 @dataclass(frozen=True)
@@ -285,6 +266,8 @@ def finetune(handle: VideoModelHandle, context_images: Tensor, fps: float, promp
     call with the same inputs loads them instead of training. The base model is left unchanged.
     The adapted handle's info["icadapt_timing"] holds the encoding and per-step seconds.
     """
+    if settings.steps == 0:  # off: nothing to adapt, nothing to cache
+        return handle, []
     views = list(range(context_images.shape[0])) if views is None else list(views)
     imgs = context_images[views]
     timing: dict = {}
