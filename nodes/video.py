@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import os
 
+from anymole_core.video.adaptation.settings import ICADAPT_PRESETS, ICAdaptSettings
+from anymole_core.video.sampling.settings import SAMPLER_PRESETS, SamplerSettings
+
 from . import _comfy
 from ._base import (ANYMOLE_RENDERS, ANYMOLE_TASK, ANYMOLE_VIDEO, ANYMOLE_VIDEO_MODEL, IMAGE, Bool, Combo, Float, Int,
-                    Out, Socket, String, node)
+                    Out, SettingsInputs, Socket, String, node)
 
 TINY = "tiny (CPU smoke test, random weights)"
 FULL_CKPT = "dynamicrafter/model.ckpt"
@@ -16,24 +19,13 @@ CLIP_TEXT = "clip_text/open_clip_pytorch_model.bin"
 DEFAULT_PROMPT = "a 3D character moving smoothly, rendered on a white background"
 
 
-def _settings_inputs(which: str, widgets: tuple[str, ...]):
-    """The preset choice and widgets of a video stage's settings (torch-free modules of the core)."""
-    from ._base import SettingsInputs
-
-    if which == "icadapt":
-        from anymole_core.video.adaptation.settings import ICADAPT_PRESETS, ICAdaptSettings
-
-        return SettingsInputs(ICAdaptSettings, ICADAPT_PRESETS, "paper", widgets)
-    from anymole_core.video.sampling.settings import SAMPLER_PRESETS, SamplerSettings
-
-    return SettingsInputs(SamplerSettings, SAMPLER_PRESETS, "paper", widgets)
-
-
-ICADAPT = _settings_inputs("icadapt", ("steps", "lr", "batch_size", "micro_batch", "grad_clip", "seed", "memory"))
+# each stage's preset choice and widgets, from its settings dataclass (torch-free modules of the core)
+ICADAPT = SettingsInputs(ICAdaptSettings, ICADAPT_PRESETS, "paper",
+                         ("steps", "lr", "batch_size", "micro_batch", "grad_clip", "seed", "memory"))
 _SAMPLER = ("steps", "eta", "guidance_scale", "guidance_rescale", "seed")
-COARSE = _settings_inputs("sampler", _SAMPLER)
-FINE = _settings_inputs("sampler", _SAMPLER + ("guidance_t",))
-INTERPOLATE = _settings_inputs("sampler", ("steps", "guidance_scale", "seed"))
+COARSE = SettingsInputs(SamplerSettings, SAMPLER_PRESETS, "paper", _SAMPLER)
+FINE = SettingsInputs(SamplerSettings, SAMPLER_PRESETS, "paper", _SAMPLER + ("guidance_t",))
+INTERPOLATE = SettingsInputs(SamplerSettings, SAMPLER_PRESETS, "paper", ("steps", "guidance_scale", "seed"))
 
 
 def _model_choices() -> list[str]:

@@ -139,6 +139,6 @@ def test_icadapt_lean_modes_follow_standard_adamw(icadapt_runs, mode, loss_rtol,
 
 def test_node_offers_every_memory_mode():
     from anymole_core.video.adaptation.icadapt import MEMORY_MODES
-    from nodes.video import ICADAPT_MEMORY
+    from nodes.video import ICAdaptFinetune
 
-    assert tuple(ICADAPT_MEMORY) == tuple(MEMORY_MODES)
+    assert tuple(ICAdaptFinetune.INPUT_TYPES()["required"]["memory"][0]) == tuple(MEMORY_MODES)
