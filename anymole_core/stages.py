@@ -62,7 +62,7 @@ def _strip_docstrings(tree: ast.AST) -> ast.AST:
     return tree
 
 
-def code_digest(files: list[Path], root: Path = CORE) -> str:
+def code_digest(files: list[Path], root: Path) -> str:
     """A digest of Python files' code: their paths (relative to `root`) and syntax trees without
     docstrings, so comments and docstrings do not count."""
     h = hashlib.blake2b(digest_size=16)

@@ -262,8 +262,8 @@ def finetune(handle: VideoModelHandle, context_images: Tensor, fps: float, promp
 
     context_images: [V,F,H,W,3] renders of the context frames. With a cache, the trained tensors are
     stored as safetensors named by the hash of (base weights and the delta trained from, renders, prompt,
-    settings, the stage's code version); a second
-    call with the same inputs loads them instead of training. The base model is left unchanged.
+    settings, the stage's code version); a second call with the same inputs loads them instead of
+    training. The base model is left unchanged.
     The adapted handle's info["icadapt_timing"] holds the encoding and per-step seconds.
     """
     if settings.steps == 0:  # off: nothing to adapt, nothing to cache
