@@ -24,6 +24,17 @@ frame's fit therefore weighs two measured uncertainties against each other (Moti
   estimator's error on the video frames whose answer is known (the context frame and the keyframes
   the gaps start and end on) and by a reading resolution of 0.002 of the frame height.
 
+What no joint shows (a leaf's rotation, a bone's twist) has two estimates (free_reference
+"context"): the keyframe slerp, whose error grows like 4 s (1 - s) with the scale the context shows,
+and the known frame nearest in observable pose (mimic/context_prior.py), whose error is measured on the
+context the same way the gap meets it (`retrieval_scales`: a context stretch as long as the gap is
+withheld from the pool, its frames retrieve from the rest). The two are fused as Gaussians per joint
+and frame (`fuse_references`): a gait, whose context repeats its poses, takes the retrieved pose in the
+middle of a gap and the slerp near the keyframes; an idle, whose context barely strays from the slerp,
+keeps the slerp. The context term (w_context) pulls only the parts joints show towards the retrieved
+pose, with the larger of its measured error and its disagreement with the gap's first fit (the
+keypoint prior already holds the slerp's information there: no part is counted twice).
+
 Every term is its residual divided by its standard deviation, so the objective is a sum of squared
 z-scores with weights 1 (the Gaussian model), and the joint term is robust (Cauchy) beyond
 `joint_robust` standard deviations: a reading that disagrees with the rig and the prior by many
@@ -183,6 +194,58 @@ def prior_sigma(scales: PriorScales, s: Tensor, extent_px: float, size: float,
     kp = (a[None] * p + (PRIOR_FLOOR * extent_px) ** 2).sqrt()
     rt = (scales.roots[None] * p + (PRIOR_FLOOR * size) ** 2).sqrt()
     return kp, rt
+
+
+def retrieval_scales(task: Task, prob, window: int, k: int) -> tuple[Tensor, Tensor]:
+    """([J] free-part, [J] observed-part) variances of the context-pose reference around the truth,
+    measured on the context the way the gap uses it: every context stretch as long as the gap has its
+    interior withheld from the pool (the gap's frames are unknown too), each interior frame retrieves
+    its reference from the rest of the known frames by its own observable pose, and the unseen parts
+    and the rest of each rotation (objective.observed_residual) of that reference are compared with the
+    frame's. Units as PriorScales' free / pose; no profile (a retrieved pose is not pinned at the
+    keyframes)."""
+    from .context_prior import retrieve_reference
+
+    dtype = prob.dtype
+    known = np.asarray(task.known_frames)
+    rot = torch.tensor(task.motion.rotations, dtype=dtype)
+    tr = torch.tensor(task.motion.translations, dtype=dtype)
+    length, starts = _windows(task.n_context, window)
+    free, pose, n = torch.zeros(rot.shape[1], dtype=dtype), torch.zeros(rot.shape[1], dtype=dtype), 0
+    for a in starts:
+        inside = np.arange(a + 1, a + length)
+        pool = known[~np.isin(known, inside)]
+        if len(pool) == 0:
+            continue
+        axes = prob.bone_axes(tr[a:a + 1])[0]
+        ref = retrieve_reference(rot[inside], rot[pool], axes, prob.free_kind, prob.parents, k)
+        rel = _relative(rot[inside], ref)
+        f2 = _free_part(prob, rel, tr[inside]).pow(2).sum(-1)
+        free = free + f2.sum(0)
+        pose = pose + (rel.pow(2).sum(-1) - f2).clamp_min(0.0).sum(0)
+        n += len(inside)
+    if n == 0:
+        inf = torch.full((rot.shape[1],), float("inf"), dtype=dtype)
+        return inf, inf.clone()
+    return free / n, pose / n
+
+
+def fuse_references(q_slerp: Tensor, var_slerp: Tensor, q_ret: Tensor, var_ret: Tensor) -> tuple[Tensor, Tensor]:
+    """(reference [...,J,4], variance [...,J]): two independent estimates of the same rotations, each
+    with its variance per joint, combined as Gaussians are: the reference moves from the slerp towards
+    the retrieved pose by var_slerp / (var_slerp + var_ret) (all the way where the slerp knows nothing,
+    not at all where the retrieval does not), the variance is the harmonic combination. An idle, whose
+    context barely strays from the slerp, keeps the slerp; a gait, whose context repeats its poses,
+    takes the retrieved one in the middle of the gap and the slerp near the keyframes."""
+    total = (var_slerp + var_ret).clamp_min(1e-30)
+    w = (var_slerp / total).clamp(0.0, 1.0)
+    fused = slerp(q_slerp, q_ret.to(q_slerp), w[..., None].to(q_slerp))
+    return fused, var_slerp * var_ret / total
+
+
+def profiled_variance(scale: Tensor, s: Tensor, floor: float = ROTATION_FLOOR) -> Tensor:
+    """[N,J] a rotation variance scale [J] (at the middle of a gap) at gap times s [N], floored."""
+    return scale[None] * PriorScales.profile(s)[:, None].to(scale) + floor ** 2
 
 
 def rotation_sigmas(scales: PriorScales) -> tuple[Tensor, Tensor, Tensor]:

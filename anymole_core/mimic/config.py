@@ -68,11 +68,13 @@ class MimicConfig:
     init: str = setting("carry", "a new frame starts from its optimised neighbour moved along the keyframe "
                                  "interpolation (carry) or as a copy of it (neighbour, the paper)", choices=INITS)
     free_reference: str = setting("slerp", "what the unseen rotation parts follow: the keyframe slerp, or the "
-                                           "context frames nearest each frame's first fit (a second sweep)",
+                                           "context frames nearest each frame's first fit (a second sweep; "
+                                           "measured weighting: fused with the slerp by their measured errors)",
                                   choices=FREE_REFERENCES)
     context_neighbours: int = setting(4, "known frames blended into a context reference", lo=1, hi=64)
-    w_context: float = setting(0.0, "second sweep only: pull of every non-root rotation towards the retrieved "
-                                    "context pose; 0 = only the unseen parts", lo=0.0)
+    w_context: float = setting(0.0, "second sweep only: pull of every non-root rotation (measured weighting: of "
+                                    "the parts joints show) towards the retrieved context pose; 0 = only the "
+                                    "unseen parts", lo=0.0)
     estimator_batch: int = setting(8, "frames per estimator call", lo=1, hi=1024)
 
     def __post_init__(self) -> None:
@@ -85,9 +87,11 @@ class MimicConfig:
 MIMIC_PRESETS = presets(
     Preset("cpu", "for the tiny CPU estimator: the measured weighting (every term by its measured standard deviation, "
                   "the keyframe interpolation as the prior, readings robust beyond 3 of theirs, the fallback), "
-                  "Levenberg-Marquardt, no smoothing (the prior already weighs each sample), no image term",
-           weighting="measured", optimizer="lm", w_root=1.0, w_rot=1.0, w_free=1.0, w_context=1.0, w_prior=1.0,
-           joint_robust=3.0, fallback=True, smooth_sigma=0.0, w_image=0.0),
+                  "what the video cannot show from the slerp and the retrieved context pose fused by their "
+                  "measured errors, Levenberg-Marquardt, no smoothing (the prior already weighs each sample), "
+                  "no image term",
+           weighting="measured", optimizer="lm", w_root=1.0, w_rot=1.0, w_free=1.0, w_context=0.0, w_prior=1.0,
+           joint_robust=3.0, fallback=True, smooth_sigma=0.0, w_image=0.0, free_reference="context"),
     Preset("defaults", "the dataclass defaults: the paper's weights with the measured changes (Adam)"),
     Preset("paper", "the research code as documented: Adam on raw quaternions, copy-of-neighbour init, LR "
                     "1e-5..2e-3, middle frame slerp 0.3, no free-DOF prior, plain squared joint error",

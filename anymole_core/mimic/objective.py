@@ -90,6 +90,19 @@ def free_residual(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor) -> Tenso
     return torch.where(k == 1, twist3, torch.where(k == 2, v, torch.zeros_like(v)))
 
 
+def observed_residual(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor, nonroot: Tensor) -> Tensor:
+    """[B,J,3] the parts of the vector part v of q_ref^-1 q that joint positions show: v for a joint its
+    children pin (kind 0), v without its twist about the bone axis a (v - (v . a) a) for kind 1, 0 for a
+    leaf and for roots. The complement of free_residual: a prior on these and one on the free parts
+    never count the same part twice."""
+    v = _relative_vector(q, q_ref)
+    a = axes.to(v)
+    k = kind.to(q.device)[None, :, None]
+    swing = v - (v * a).sum(-1, keepdim=True) * a
+    out = torch.where(k == 1, swing, torch.where(k == 2, torch.zeros_like(v), v))
+    return out * nonroot.to(v)[None, :, None]
+
+
 def pose_residual(q: Tensor, q_ref: Tensor, nonroot: Tensor) -> Tensor:
     """[B,J,3] vector part of q_ref^-1 q for non-root joints (nonroot [J] bool), 0 for roots: the
     retrieved context pose as a prior on the whole rotation (sin(angle/2) units)."""

@@ -209,7 +209,9 @@ def _row_inputs(prob: Problem, c: GapCurve, pos: int, side: Side, targets: Tenso
                frames=frame, scale=torch.tensor(c.scale, dtype=prob.dtype), q_ref=c.qref[pos])
     if prob.measured:
         row.update(read_sigma=sigma[vi], prior_targets=c.prior_targets[pos], prior_sigma=c.prior_sigma[pos],
-                   root_sigma=c.root_sigma[pos])
+                   root_sigma=c.root_sigma[pos], free_sigma=c.free_sigma[pos])
+        if c.pose_ref is not None:
+            row.update(pose_ref=c.pose_ref[pos], pose_sigma=c.pose_sigma[pos])
     return row
 
 
@@ -238,13 +240,37 @@ def _solve_pass(prob: Problem, curves: list[GapCurve], targets: Tensor, sigma: O
 
 def _context_references(task: Task, prob: Problem, curves: list[GapCurve], k: int) -> None:
     """Replace each interior sample's free-DOF reference by the blend of the known frames nearest its
-    first-pass fit in observable pose (mimic/context_prior.py)."""
+    first-pass fit in observable pose (mimic/context_prior.py). Measured weighting: for the unseen
+    parts the retrieved pose and the keyframe slerp are two estimates, each with its variance measured
+    on the context (confidence.retrieval_scales, PriorScales.free), fused per joint and frame
+    (confidence.fuse_references); the context term pulls the parts joints show towards the retrieved
+    pose alone, with its own measured variance (the keypoint prior already holds the slerp's)."""
+    from .confidence import ROTATION_FLOOR, fuse_references, profiled_variance, retrieval_scales
     from .context_prior import retrieve_reference
+    from .objective import observed_residual
 
     pool = torch.tensor(task.motion.rotations[task.known_frames], dtype=prob.dtype)
+    measured = {}
     for c in curves:
         axes = prob.bone_axes(c.t[:1])[0]
-        c.qref[1:-1] = retrieve_reference(c.q[1:-1], pool, axes, prob.free_kind, prob.parents, k)
+        ret = retrieve_reference(c.q[1:-1], pool, axes, prob.free_kind, prob.parents, k)
+        if not prob.measured:
+            c.qref[1:-1] = ret
+            continue
+        gap = c.b - c.a
+        if gap not in measured:
+            measured[gap] = retrieval_scales(task, prob, gap, k)
+        free_ret, seen_ret = (v + ROTATION_FLOOR ** 2 for v in measured[gap])
+        s = c.s[1:-1]
+        c.qref[1:-1], free_var = fuse_references(c.iq[1:-1], profiled_variance(prob.prior_scales[gap].free, s), ret,
+                                                 free_ret[None])
+        c.free_sigma[1:-1] = free_var.sqrt()
+        # the context term: at least as far off as the gap's own first fit (its readings) says it is
+        fit_gap = observed_residual(c.q[1:-1], ret, prob.bone_axes(c.t[1:-1]), prob.free_kind, prob.nonroot)
+        seen_var = torch.maximum(seen_ret, fit_gap.pow(2).sum(-1).median(0).values)
+        c.pose_ref = c.iq.clone()
+        c.pose_ref[1:-1] = ret
+        c.pose_sigma = seen_var.sqrt()[None].expand(len(c.s), -1).clone()
 
 
 def _gap_curve(task: Task, prob: Problem, camera, a: int, b: int, idx: np.ndarray, times: np.ndarray) -> GapCurve:
@@ -270,7 +296,8 @@ def _measure(task: Task, prob: Problem, camera, curves: list[GapCurve], times: n
     """Measured weighting: the prior's scales from the context (one per gap length) and the gap's own
     readings, the interpolation's keypoints as the prior's targets, every standard deviation at the
     curves' times."""
-    from .confidence import prior_scales, prior_sigma, rotation_sigmas, video_excess, video_step_frames
+    from .confidence import (profiled_variance, prior_scales, prior_sigma, rotation_sigmas, video_excess,
+                             video_step_frames)
 
     step = video_step_frames(times, task.fps)
     scales = {}
@@ -288,6 +315,8 @@ def _measure(task: Task, prob: Problem, camera, curves: list[GapCurve], times: n
             seen = video_excess(targets[c.idx] * half, c.prior_targets[1:-1] * half, sigma[c.idx], c.s[1:-1])
             kp = torch.maximum(kp, seen)
         c.prior_sigma, c.root_sigma = prior_sigma(sc, c.s, extent, prob.size, kp)
+        c.free_sigma = profiled_variance(sc.free, c.s).sqrt()
+    prob.prior_scales = scales
     prob.rot_sigma, prob.free_sigma, prob.pose_sigma = rotation_sigmas(scales[curves[0].b - curves[0].a])
 
 

@@ -58,6 +58,9 @@ class Batch:
     prior_targets: Optional[Tensor] = None  # [B,K,3] the interpolation's keypoints (x_px, y_px, ndc)
     prior_sigma: Optional[Tensor] = None   # [B,K,3] of the truth around them (px, ndc x H/2)
     root_sigma: Optional[Tensor] = None    # [B,R,3] of the roots around their interpolation (world units)
+    free_sigma: Optional[Tensor] = None    # [B,J] of the unseen rotation parts around q_ref
+    pose_ref: Optional[Tensor] = None      # [B,J,4] the context term's reference (fused; None: q_ref)
+    pose_sigma: Optional[Tensor] = None    # [B,J] of the whole rotations around pose_ref
 
 
 class Problem:
@@ -84,6 +87,7 @@ class Problem:
         self.rot_sigma: Optional[Tensor] = None   # [J] rotation term, per quaternion component
         self.free_sigma: Optional[Tensor] = None  # [J] unseen rotation parts
         self.pose_sigma: Optional[Tensor] = None  # [J] whole rotation (context term)
+        self.prior_scales: dict = {}  # gap length -> confidence.PriorScales measured on the context
 
     @property
     def measured(self) -> bool:
@@ -157,6 +161,9 @@ class GapCurve:
     prior_targets: Optional[Tensor] = None  # [n+2,K,3] the interpolation's keypoints (x_px, y_px, ndc)
     prior_sigma: Optional[Tensor] = None    # [n+2,K,3] measured weighting: their standard deviations
     root_sigma: Optional[Tensor] = None     # [n+2,R,3] ... and the roots'
+    free_sigma: Optional[Tensor] = None     # [n+2,J] ... and the unseen rotation parts' around qref
+    pose_ref: Optional[Tensor] = None       # [n+2,J,4] second sweep: the context term's (fused) reference
+    pose_sigma: Optional[Tensor] = None     # [n+2,J] ... and the whole rotations' around it
     steps: list = field(default_factory=list)
     left: int = 0
     right: int = 0

@@ -22,7 +22,8 @@ from typing import Callable, Optional, Sequence
 
 import torch
 
-from .objective import free_residual, joint_residual, pose_residual, root_residual, rotation_residual
+from .objective import (free_residual, joint_residual, observed_residual, pose_residual, root_residual,
+                        rotation_residual)
 from .problem import Batch, Pose, Problem
 
 Tensor = torch.Tensor
@@ -90,8 +91,14 @@ def _root(prob: Problem, pose: Pose, b: Batch) -> Tensor:
     return root_residual(pose.root, b.root_interp.to(pose.root), prob.size)
 
 
-def _per_joint(prob: Problem, r: Tensor, sigma: Optional[Tensor]) -> Tensor:
-    return r / sigma.to(r)[None, :, None] if prob.measured else r
+def _per_joint(prob: Problem, r: Tensor, sigma: Optional[Tensor], row: Optional[Tensor] = None) -> Tensor:
+    """r [B,J,C] over its standard deviation (measured weighting): per frame and joint (row [B,J]) where
+    the batch carries one, else per joint (sigma [J])."""
+    if not prob.measured:
+        return r
+    if row is not None:
+        return r / row.to(r)[..., None]
+    return r / sigma.to(r)[None, :, None]
 
 
 def _rotation(prob: Problem, pose: Pose, b: Batch) -> Tensor:
@@ -100,10 +107,13 @@ def _rotation(prob: Problem, pose: Pose, b: Batch) -> Tensor:
 
 def _free(prob: Problem, pose: Pose, b: Batch) -> Tensor:
     r = free_residual(pose.q, b.q_ref, prob.bone_axes(b.translations), prob.free_kind)
-    return _per_joint(prob, r, prob.free_sigma)
+    return _per_joint(prob, r, prob.free_sigma, b.free_sigma)
 
 
 def _context(prob: Problem, pose: Pose, b: Batch) -> Tensor:
+    if prob.measured and b.pose_ref is not None:  # the retrieved pose on what the free term leaves out
+        r = observed_residual(pose.q, b.pose_ref, prob.bone_axes(b.translations), prob.free_kind, prob.nonroot)
+        return _per_joint(prob, r, prob.pose_sigma, b.pose_sigma)
     return _per_joint(prob, pose_residual(pose.q, b.q_ref, prob.nonroot), prob.pose_sigma)
 
 

@@ -89,11 +89,12 @@ def test_pose_residual_zero_at_reference_and_ignores_roots():
     assert float(r[:, 2].norm(dim=-1).max()) == pytest.approx(np.sin(0.2), rel=1e-6)
 
 
-def _cyclic_task():
+def _cyclic_task(periods: int = 1):
     """A gait-like motion: every joint swings with a 1 s period, keyframes a whole period apart (the
-    slerp between them is a constant pose), the leaves' rotations locked to observable joints."""
+    slerp between them is a constant pose), the leaves' rotations locked to observable joints; a
+    context of `periods` periods."""
     sk = S.skeleton()
-    fps, n = 30.0, 91
+    fps, n = 30.0, 30 * periods + 61
     t = np.arange(n) / fps
     rng = np.random.default_rng(3)
     phase = rng.uniform(0, 2 * np.pi, (sk.num_joints, 3))
@@ -105,7 +106,7 @@ def _cyclic_task():
     tr = np.tile(sk.offsets[None], (n, 1, 1))
     tr[:, 0, 0] = 0.3 * t
     m = Motion(q, tr, fps, "cyclic")
-    return make_task(S.character(), m, n_context=31, keyframes=[60, 90])
+    return make_task(S.character(), m, n_context=30 * periods + 1, keyframes=[30 * periods + 30, 30 * periods + 60])
 
 
 def test_context_reference_recovers_leaves_the_slerp_cannot():
@@ -150,3 +151,109 @@ def test_context_passes_report_progress():
     assert one[-1] * 2 == n
     with pytest.raises(ValueError, match="free_reference"):
         MimicConfig(free_reference="dataset")
+
+
+# --- the measured weighting's fusion of the two references (mimic/confidence.py) --------------------
+
+def test_observed_and_free_parts_split_the_whole_rotation():
+    """|pose residual|^2 = |observed part|^2 + |free part|^2 per non-root joint: the context term and the
+    free term never weigh the same part of a rotation twice."""
+    from anymole_core.mimic.objective import free_residual, observed_residual
+
+    sk = S.skeleton()
+    axes, kind = _axes(sk)
+    q = torch.tensor(S.true_motion(4).rotations)
+    q2 = quat_normalize(q + 0.2 * torch.tensor(S.true_motion(4, seed=5).rotations))
+    nonroot = torch.as_tensor(np.asarray(sk.parents) >= 0)
+    ax = axes.expand(4, -1, -1)
+    whole = pose_residual(q2, q, nonroot).pow(2).sum(-1)
+    seen = observed_residual(q2, q, ax, kind, nonroot).pow(2).sum(-1)
+    free = free_residual(q2, q, ax, kind).pow(2).sum(-1) * nonroot
+    assert torch.allclose(whole, seen + free, atol=1e-12)
+    assert float(seen[:, kind == 2].abs().max()) == 0.0 and float(free[:, kind == 0].abs().max()) == 0.0
+    # what positions cannot see moves no observed part
+    assert observed_residual(_perturb_unobservable(q, sk), q, ax, kind, nonroot).abs().max() < 1e-9
+
+
+def test_fusion_follows_the_estimate_with_the_smaller_error():
+    from anymole_core.mimic.confidence import fuse_references
+
+    a = torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 3, dtype=torch.float64)
+    b = axis_angle_to_quat(torch.tensor([[0.0, 0.8, 0.0]] * 3, dtype=torch.float64))
+    va = torch.tensor([1e-8, 1.0, 1e8], dtype=torch.float64)
+    fused, var = fuse_references(a, va, b, torch.ones(3, dtype=torch.float64))
+    angle = 2 * torch.acos((fused * a).sum(-1).abs().clamp(max=1.0))
+    assert float(angle[0]) < 1e-6 and abs(float(angle[1]) - 0.4) < 1e-6 and abs(float(angle[2]) - 0.8) < 1e-6
+    assert torch.allclose(var, va / (va + 1.0))
+
+
+def test_retrieval_error_is_measured_on_the_context():
+    """On a gait whose leaves follow the observable joints the retrieved pose's unseen parts are far
+    closer to the truth than the slerp's (measured with the gap's frames withheld); on an idle whose
+    context barely moves the slerp is the closer one, so the fusion keeps it."""
+    from anymole_core.mimic.confidence import prior_scales, retrieval_scales
+    from anymole_core.mimic.config import MIMIC_PRESETS
+    from anymole_core.mimic.problem import Problem
+    from anymole_core.settings import resolve
+
+    cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "")
+    cam = S.camera()
+    for task, retrieval_wins in ((_cyclic_task(2), True), (_idle_task(), False)):
+        prob = Problem(task, cam, cfg, None, float(cam.height), task.character.skeleton.size(), torch.float64)
+        free_ret, seen_ret = retrieval_scales(task, prob, 30, cfg.context_neighbours)
+        free_slerp = prior_scales(task, prob, 30, 2.0).free
+        leaves = prob.free_kind == 2
+        assert free_ret.shape == seen_ret.shape == (task.character.num_joints,)
+        if retrieval_wins:
+            assert float(free_ret[leaves].mean()) < 0.2 * float(free_slerp[leaves].mean())
+        else:
+            assert float(free_ret[leaves].mean()) > float(free_slerp[leaves].mean())
+
+
+def _idle_task():
+    """Small breathing-like moves: a slow 0.3 Hz sway at a twentieth of the gait's amplitude."""
+    sk = S.skeleton()
+    fps, n = 30.0, 121
+    t = np.arange(n) / fps
+    phase = np.random.default_rng(4).uniform(0, 2 * np.pi, (sk.num_joints, 3))
+    rng = np.random.default_rng(5)
+    ang = 0.02 * np.sin(2 * np.pi * 0.3 * t[:, None, None] + phase[None]) + 0.002 * rng.standard_normal((n, sk.num_joints, 3))
+    q = euler_to_quat(torch.as_tensor(ang), "ZXY").numpy()
+    tr = np.tile(sk.offsets[None], (n, 1, 1))
+    return make_task(S.character(), Motion(q, tr, fps, "idle"), n_context=61, keyframes=[90, 120])
+
+
+def test_measured_weighting_takes_the_context_pose_where_it_is_better():
+    """The cpu preset (measured weighting, fused references) on the gait: the leaves follow the
+    retrieved pose (well below the slerp reference's error); on the idle it is no worse than
+    interpolation."""
+    from anymole_core.baselines import interpolate
+    from anymole_core.mimic.config import MIMIC_PRESETS
+    from anymole_core.settings import resolve
+
+    cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "lm_iterations=15")
+    assert cfg.free_reference == "context"
+    cam = S.camera()
+    task = _cyclic_task(2)
+    times = S.video_times(task)
+    tg = S.projected_targets(task, times, cam)
+    sk = task.character.skeleton
+    kind, _ = rig_free_axes(sk.parents, sk.offsets)
+    leaves, gen = np.nonzero(kind == 2)[0], task.generated_frames
+
+    def leaf_err(m, t):
+        d = np.abs((m.rotations[gen][:, leaves] * t.motion.rotations[gen][:, leaves]).sum(-1))
+        return float(np.mean(2.0 * np.arccos(np.clip(d, 0.0, 1.0))))
+
+    sigma = torch.full_like(tg, 0.3)
+    fused = mimic_motion(task, None, times, cam, targets=tg, target_sigma=sigma, config=cfg)
+    slerp_only = mimic_motion(task, None, times, cam, targets=tg, target_sigma=sigma,
+                              config=cfg.with_(free_reference="slerp"))
+    assert leaf_err(fused, task) < 0.5 * leaf_err(slerp_only, task), (leaf_err(fused, task), leaf_err(slerp_only, task))
+    idle = _idle_task()
+    it = S.video_times(idle)
+    m = mimic_motion(idle, None, it, cam, targets=S.projected_targets(idle, it, cam),
+                     target_sigma=torch.full((len(it), sk.num_joints, 3), 0.3, dtype=torch.float64), config=cfg)
+    gi = idle.generated_frames
+    err = lambda mo: float(np.abs(mo.rotations[gi] - idle.motion.rotations[gi]).sum(-1).mean())  # noqa: E731
+    assert err(m) <= 1.001 * err(interpolate(idle))
