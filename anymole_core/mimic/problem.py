@@ -59,8 +59,8 @@ class Batch:
     prior_sigma: Optional[Tensor] = None   # [B,K,3] of the truth around them (px, ndc x H/2)
     root_sigma: Optional[Tensor] = None    # [B,R,3] of the roots around their interpolation (world units)
     free_sigma: Optional[Tensor] = None    # [B,J] of the unseen rotation parts around q_ref
-    pose_ref: Optional[Tensor] = None      # [B,J,4] the context term's reference (fused; None: q_ref)
-    pose_sigma: Optional[Tensor] = None    # [B,J] of the whole rotations around pose_ref
+    pose_ref: Optional[Tensor] = None      # [B,J,4] the context term's reference (retrieved; None: q_ref)
+    pose_sigma: Optional[Tensor] = None    # [B,J] of the parts joints show around pose_ref
 
 
 class Problem:
@@ -162,8 +162,8 @@ class GapCurve:
     prior_sigma: Optional[Tensor] = None    # [n+2,K,3] measured weighting: their standard deviations
     root_sigma: Optional[Tensor] = None     # [n+2,R,3] ... and the roots'
     free_sigma: Optional[Tensor] = None     # [n+2,J] ... and the unseen rotation parts' around qref
-    pose_ref: Optional[Tensor] = None       # [n+2,J,4] second sweep: the context term's (fused) reference
-    pose_sigma: Optional[Tensor] = None     # [n+2,J] ... and the whole rotations' around it
+    pose_ref: Optional[Tensor] = None       # [n+2,J,4] second sweep: the context term's (retrieved) reference
+    pose_sigma: Optional[Tensor] = None     # [n+2,J] ... and the observed parts' around it
     steps: list = field(default_factory=list)
     left: int = 0
     right: int = 0
