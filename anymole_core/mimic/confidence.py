@@ -28,7 +28,9 @@ What no joint shows (a leaf's rotation, a bone's twist) has two estimates (free_
 "context"): the keyframe slerp, whose error grows like 4 s (1 - s) with the scale the context shows,
 and the known frame nearest in observable pose (mimic/context_prior.py), whose error is measured on the
 context the same way the gap meets it (`retrieval_scales`: a context stretch as long as the gap is
-withheld from the pool, its frames retrieve from the rest). The two are fused as Gaussians per joint
+withheld from the pool, its frames retrieve from the rest, querying with their rotations turned by
+as much as a first fit's are off, `query_noise`: the readings' spread over the bone's on-screen
+length). The two are fused as Gaussians per joint
 and frame (`fuse_references`): a gait, whose context repeats its poses, takes the retrieved pose in the
 middle of a gap and the slerp near the keyframes; an idle, whose context barely strays from the slerp,
 keeps the slerp. The context term (w_context) pulls only the parts joints show towards the retrieved
@@ -196,14 +198,51 @@ def prior_sigma(scales: PriorScales, s: Tensor, extent_px: float, size: float,
     return kp, rt
 
 
-def retrieval_scales(task: Task, prob, window: int, k: int) -> tuple[Tensor, Tensor]:
+def query_noise(task: Task, prob, sigma: Tensor) -> Tensor:
+    """[J] how far (radians) a first fit's rotation of each joint is off: the readings' spread at its
+    farthest child (median over the video frames, sigma [N,K,3] px) over that child's on-screen distance
+    from it (median over the context): 1 px of reading error on a 10 px bone turns it by 0.1 rad. 0 for
+    leaves (no child: nothing to read)."""
+    parents = np.asarray(prob.parents)
+    offsets = np.asarray(task.character.skeleton.offsets, np.float64)
+    child = np.full(len(parents), -1)
+    for j in range(len(parents)):
+        kids = np.nonzero(parents == j)[0]
+        if len(kids):
+            child[j] = kids[np.argmax(np.linalg.norm(offsets[kids], axis=-1))]
+    nc = task.n_context
+    rot = torch.tensor(task.motion.rotations[:nc], dtype=prob.dtype)
+    tr = torch.tensor(task.motion.translations[:nc], dtype=prob.dtype)
+    with torch.no_grad():
+        xy, _ = prob.camera.project(prob.keypoints(rot, tr))
+    has = torch.as_tensor(child >= 0)
+    c = torch.as_tensor(np.where(child >= 0, child, 0))
+    length = (xy[:, c] - xy[:, :len(parents)]).norm(dim=-1).median(0).values.to(prob.dtype)
+    read = sigma[:, c, :2].to(prob.dtype).mean(-1).median(0).values
+    return torch.where(has, (read / length.clamp_min(1e-6)).clamp(max=1.0), torch.zeros_like(read))
+
+
+def _perturbed(q: Tensor, noise: Tensor, draws: int, gen: torch.Generator) -> Tensor:
+    """[draws*N,J,4] copies of q [N,J,4], each joint turned about a random axis by N(0, noise[j]) radians."""
+    from ..rig.rotations import axis_angle_to_quat, quat_mul, quat_normalize
+
+    qq = q.repeat(draws, 1, 1)
+    axis = torch.randn(qq.shape[:-1] + (3,), generator=gen, dtype=q.dtype)
+    axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    angle = torch.randn(qq.shape[:-1] + (1,), generator=gen, dtype=q.dtype) * noise.to(q)[None, :, None]
+    return quat_normalize(quat_mul(qq, axis_angle_to_quat(axis * angle)))
+
+
+def retrieval_scales(task: Task, prob, window: int, k: int, noise: Optional[Tensor] = None,
+                     draws: int = 4) -> tuple[Tensor, Tensor]:
     """([J] free-part, [J] observed-part) variances of the context-pose reference around the truth,
     measured on the context the way the gap uses it: every context stretch as long as the gap has its
     interior withheld from the pool (the gap's frames are unknown too), each interior frame retrieves
     its reference from the rest of the known frames by its own observable pose, and the unseen parts
     and the rest of each rotation (objective.observed_residual) of that reference are compared with the
     frame's. Units as PriorScales' free / pose; no profile (a retrieved pose is not pinned at the
-    keyframes)."""
+    keyframes). noise [J] (query_noise): the gap retrieves from a first fit, not from the truth, so
+    each frame queries `draws` times with its rotations turned by that much (a fixed seed)."""
     from .context_prior import retrieve_reference
 
     dtype = prob.dtype
@@ -212,18 +251,22 @@ def retrieval_scales(task: Task, prob, window: int, k: int) -> tuple[Tensor, Ten
     tr = torch.tensor(task.motion.translations, dtype=dtype)
     length, starts = _windows(task.n_context, window)
     free, pose, n = torch.zeros(rot.shape[1], dtype=dtype), torch.zeros(rot.shape[1], dtype=dtype), 0
+    gen = torch.Generator().manual_seed(0)
+    reps = draws if noise is not None else 1
     for a in starts:
         inside = np.arange(a + 1, a + length)
         pool = known[~np.isin(known, inside)]
         if len(pool) == 0:
             continue
         axes = prob.bone_axes(tr[a:a + 1])[0]
-        ref = retrieve_reference(rot[inside], rot[pool], axes, prob.free_kind, prob.parents, k)
-        rel = _relative(rot[inside], ref)
-        f2 = _free_part(prob, rel, tr[inside]).pow(2).sum(-1)
+        truth = rot[inside].repeat(reps, 1, 1)
+        query = truth if noise is None else _perturbed(rot[inside], noise, draws, gen)
+        ref = retrieve_reference(query, rot[pool], axes, prob.free_kind, prob.parents, k)
+        rel = _relative(truth, ref)
+        f2 = _free_part(prob, rel, tr[inside].repeat(reps, 1, 1)).pow(2).sum(-1)
         free = free + f2.sum(0)
         pose = pose + (rel.pow(2).sum(-1) - f2).clamp_min(0.0).sum(0)
-        n += len(inside)
+        n += len(truth)
     if n == 0:
         inf = torch.full((rot.shape[1],), float("inf"), dtype=dtype)
         return inf, inf.clone()

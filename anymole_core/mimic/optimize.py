@@ -238,19 +238,24 @@ def _solve_pass(prob: Problem, curves: list[GapCurve], targets: Tensor, sigma: O
         report(progress, offset + k + 1, total)
 
 
-def _context_references(task: Task, prob: Problem, curves: list[GapCurve], k: int) -> None:
+def _context_references(task: Task, prob: Problem, curves: list[GapCurve], k: int,
+                         sigma: Optional[Tensor] = None) -> None:
     """Replace each interior sample's free-DOF reference by the blend of the known frames nearest its
     first-pass fit in observable pose (mimic/context_prior.py). Measured weighting: for the unseen
     parts the retrieved pose and the keyframe slerp are two estimates, each with its variance measured
     on the context (confidence.retrieval_scales, PriorScales.free), fused per joint and frame
     (confidence.fuse_references); the context term pulls the parts joints show towards the retrieved
     pose alone, with its own measured variance (the keypoint prior already holds the slerp's)."""
-    from .confidence import ROTATION_FLOOR, fuse_references, profiled_variance, retrieval_scales
+    from .confidence import ROTATION_FLOOR, fuse_references, profiled_variance, query_noise, retrieval_scales
     from .context_prior import retrieve_reference
     from .objective import observed_residual
 
     pool = torch.tensor(task.motion.rotations[task.known_frames], dtype=prob.dtype)
     measured = {}
+    noise = None
+    if prob.measured and sigma is not None:
+        used = sorted({int(i) for c in curves for i in c.idx})
+        noise = query_noise(task, prob, sigma[used])
     for c in curves:
         axes = prob.bone_axes(c.t[:1])[0]
         ret = retrieve_reference(c.q[1:-1], pool, axes, prob.free_kind, prob.parents, k)
@@ -259,7 +264,7 @@ def _context_references(task: Task, prob: Problem, curves: list[GapCurve], k: in
             continue
         gap = c.b - c.a
         if gap not in measured:
-            measured[gap] = retrieval_scales(task, prob, gap, k)
+            measured[gap] = retrieval_scales(task, prob, gap, k, noise)
         free_ret, seen_ret = (v + ROTATION_FLOOR ** 2 for v in measured[gap])
         s = c.s[1:-1]
         c.qref[1:-1], free_var = fuse_references(c.iq[1:-1], profiled_variance(prob.prior_scales[gap].free, s), ret,
@@ -390,7 +395,7 @@ def mimic_samples(
         if p == 1:  # second pass: unobservable parts follow the context frames nearest the first fit
             for c in curves:
                 c.reset()
-            _context_references(task, prob, curves, cfg.context_neighbours)
+            _context_references(task, prob, curves, cfg.context_neighbours, sigma)
         _solve_pass(prob, curves, targets, sigma, frames_t, n_steps, p * n_steps, passes * n_steps, progress,
                     cancel, context=p == 1)
     if prob.measured and cfg.fallback and cfg.w_joint and cfg.joint_robust:

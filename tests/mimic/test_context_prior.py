@@ -210,6 +210,32 @@ def test_retrieval_error_is_measured_on_the_context():
             assert float(free_ret[leaves].mean()) > float(free_slerp[leaves].mean())
 
 
+def test_a_noisy_first_fit_makes_the_retrieval_measured_worse():
+    """The gap retrieves from a first fit, not from the truth: queries turned by the readings' error
+    (query_noise: spread over the child's on-screen distance) find worse neighbours, so the measured
+    retrieval error grows with the noise, and on an idle, whose poses differ by less than that, the
+    noiseless figure is the optimistic one."""
+    from anymole_core.mimic.confidence import query_noise, retrieval_scales
+    from anymole_core.mimic.config import MIMIC_PRESETS
+    from anymole_core.mimic.problem import Problem
+    from anymole_core.settings import resolve
+
+    cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "")
+    cam = S.camera()
+    task = _idle_task()
+    prob = Problem(task, cam, cfg, None, float(cam.height), task.character.skeleton.size(), torch.float64)
+    J = task.character.num_joints
+    one = query_noise(task, prob, torch.full((5, J, 3), 1.0, dtype=torch.float64))
+    two = query_noise(task, prob, torch.full((5, J, 3), 2.0, dtype=torch.float64))
+    leaves = prob.free_kind == 2
+    assert float(one[leaves].abs().max()) == 0.0 and bool((one[~leaves] > 0).all())
+    assert torch.allclose(two[~leaves], torch.minimum(2 * one[~leaves], torch.ones_like(one[~leaves])))
+    exact = retrieval_scales(task, prob, 30, 4)
+    noisy = retrieval_scales(task, prob, 30, 4, noise=two)
+    assert float(noisy[0][leaves].mean()) > 1.5 * float(exact[0][leaves].mean())
+    assert torch.equal(noisy[0], retrieval_scales(task, prob, 30, 4, noise=two)[0])  # a fixed seed
+
+
 def _idle_task():
     """Small breathing-like moves: a slow 0.3 Hz sway at a twentieth of the gait's amplitude."""
     sk = S.skeleton()
