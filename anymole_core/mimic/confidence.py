@@ -203,13 +203,10 @@ def query_noise(task: Task, prob, sigma: Tensor) -> Tensor:
     farthest child (median over the video frames, sigma [N,K,3] px) over that child's on-screen distance
     from it (median over the context): 1 px of reading error on a 10 px bone turns it by 0.1 rad. 0 for
     leaves (no child: nothing to read)."""
-    parents = np.asarray(prob.parents)
-    offsets = np.asarray(task.character.skeleton.offsets, np.float64)
-    child = np.full(len(parents), -1)
-    for j in range(len(parents)):
-        kids = np.nonzero(parents == j)[0]
-        if len(kids):
-            child[j] = kids[np.argmax(np.linalg.norm(offsets[kids], axis=-1))]
+    sk = task.character.skeleton
+    lengths = np.linalg.norm(np.asarray(sk.offsets, np.float64), axis=-1)
+    child = np.array([max(kids, key=lambda c: lengths[c]) if (kids := sk.children(j)) else -1
+                      for j in range(sk.num_joints)])
     nc = task.n_context
     rot = torch.tensor(task.motion.rotations[:nc], dtype=prob.dtype)
     tr = torch.tensor(task.motion.translations[:nc], dtype=prob.dtype)
@@ -217,7 +214,7 @@ def query_noise(task: Task, prob, sigma: Tensor) -> Tensor:
         xy, _ = prob.camera.project(prob.keypoints(rot, tr))
     has = torch.as_tensor(child >= 0)
     c = torch.as_tensor(np.where(child >= 0, child, 0))
-    length = (xy[:, c] - xy[:, :len(parents)]).norm(dim=-1).median(0).values.to(prob.dtype)
+    length = (xy[:, c] - xy[:, :sk.num_joints]).norm(dim=-1).median(0).values.to(prob.dtype)
     read = sigma[:, c, :2].to(prob.dtype).mean(-1).median(0).values
     return torch.where(has, (read / length.clamp_min(1e-6)).clamp(max=1.0), torch.zeros_like(read))
 
@@ -255,9 +252,7 @@ def retrieval_scales(task: Task, prob, window: int, k: int, noise: Optional[Tens
     reps = draws if noise is not None else 1
     for a in starts:
         inside = np.arange(a + 1, a + length)
-        pool = known[~np.isin(known, inside)]
-        if len(pool) == 0:
-            continue
+        pool = known[~np.isin(known, inside)]  # never empty: it holds frame a
         axes = prob.bone_axes(tr[a:a + 1])[0]
         truth = rot[inside].repeat(reps, 1, 1)
         query = truth if noise is None else _perturbed(rot[inside], noise, draws, gen)
@@ -267,9 +262,6 @@ def retrieval_scales(task: Task, prob, window: int, k: int, noise: Optional[Tens
         free = free + f2.sum(0)
         pose = pose + (rel.pow(2).sum(-1) - f2).clamp_min(0.0).sum(0)
         n += len(truth)
-    if n == 0:
-        inf = torch.full((rot.shape[1],), float("inf"), dtype=dtype)
-        return inf, inf.clone()
     return free / n, pose / n
 
 
