@@ -17,7 +17,12 @@ frame's fit therefore weighs two measured uncertainties against each other (Moti
   keypoint does not (`video_excess`). The rotation terms get their scales from the context too: how
   much each joint's rotation departs from its neighbour's one video frame earlier, carried along
   the interpolation (what the rotation term penalises), and how far the unseen rotation parts (a
-  bone's twist, a leaf's rotation) and whole rotations stray from the slerp.
+  bone's twist, a leaf's rotation) and whole rotations stray from the slerp. The rotation term
+  chains every sample to its neighbour, so its variance is at least what that chain (a random walk
+  pinned at both keyframes) needs to stray as far as the context does in the middle of a gap
+  (`bridge_step_variance`: a smooth motion's steps are correlated and add up to more than their
+  sizes say), plus the error of the optimised neighbour each step starts from, its Laplace
+  posterior (mimic/lm.py: rotation_variance).
 - The likelihood: how far the estimator's reading strays from the truth. Per frame and keypoint,
   the spread of its readings over jittered copies of the frame (estimator/scene.py: a joint the head
   has learnt does not move when the crop moves by a few pixels; a guess does), floored by the
@@ -288,6 +293,19 @@ def rotation_sigmas(scales: PriorScales) -> tuple[Tensor, Tensor, Tensor]:
     middle of a gap), each with its floor."""
     f2 = ROTATION_FLOOR ** 2
     return (scales.rotation + f2).sqrt(), (scales.free + f2).sqrt(), (scales.pose + f2).sqrt()
+
+
+def bridge_step_variance(scales: PriorScales, steps: int) -> Tensor:
+    """[J] the rotation term's variance per quaternion component for a gap of `steps` video steps,
+    floored.
+
+    The term chains each sample to its neighbour, a random walk pinned at both keyframes (a bridge):
+    with step variance v the middle of the gap strays by v steps / 4 per component. A smooth motion's
+    steps are correlated, so its middle strays further than its step-to-step changes add up to, and the
+    measured step variance alone would hold every frame near the interpolation. The variance is
+    therefore at least the one whose bridge strays as far as the context does in the middle of a gap
+    (`pose`, the squared vector part, over 4 components): pose / steps."""
+    return torch.maximum(scales.rotation, scales.pose / max(int(steps), 1)) + ROTATION_FLOOR ** 2
 
 
 def reading_sigma(spread: Tensor, known_error: Optional[Tensor], image_height: float) -> Tensor:

@@ -15,6 +15,7 @@ OPTIMIZERS = ("adam", "lm")  # each the name of a module of this package with an
 FREE_REFERENCES = ("slerp", "context")
 INITS = ("carry", "neighbour")
 WEIGHTINGS = ("fixed", "measured")
+ARCS = ("shortest", "video")
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,12 @@ class MimicConfig:
                                            "context frames nearest each frame's first fit (a second sweep; "
                                            "measured weighting: fused with the slerp by their measured errors)",
                                   choices=FREE_REFERENCES)
+    carry_variance: bool = setting(True, "measured weighting: the rotation term's variance is the context's change "
+                                         "between two video frames plus the error of the optimised neighbour it "
+                                         "starts from (its Laplace posterior); off: the context's change alone")
+    keyframe_arc: str = setting("video", "measured weighting: which way each root turns between two keyframes: the "
+                                         "shortest arc (the slerp's convention) or whichever of the two arcs the "
+                                         "gap's readings agree with better (mimic/arcs.py)", choices=ARCS)
     context_neighbours: int = setting(4, "known frames blended into a context reference", lo=1, hi=64)
     w_context: float = setting(0.0, "second sweep only: pull of every non-root rotation (measured weighting: of "
                                     "the parts joints show) towards the retrieved context pose; 0 = only the "

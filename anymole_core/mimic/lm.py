@@ -25,7 +25,7 @@ from typing import Optional
 import torch
 
 from ..progress import CancelFn, check
-from ..rig.rotations import quat_mul, quat_normalize
+from ..rig.rotations import quat_conjugate, quat_mul, quat_normalize
 from .problem import Batch, Pose, Problem
 from .terms import active_terms, frame_loss
 
@@ -145,3 +145,27 @@ def _levenberg_marquardt(prob: Problem, b: Batch, iterations: int, cancel: Optio
     with torch.no_grad():
         pose = _pose(prob, x, b)
     return quat_normalize(pose.q).detach(), pose.root.detach()
+
+
+def rotation_variance(prob: Problem, b: Batch, q: Tensor, root: Tensor) -> Tensor:
+    """[B,J] the Laplace approximation of each joint's rotation variance, per quaternion component, at
+    a solution (q [B,J,4], root [B,R,3]) of batch b, whichever optimiser found it: the inverse of the
+    Gauss-Newton normal matrix (in the measured weighting the objective is a sum of squared z-scores,
+    so J^T J is the posterior precision; a robust term enters with its IRLS weights there), its 3x3
+    rotation blocks' traces over 4 (q = normalize(q_init * (1, d)) moves the unit quaternion by |dd|).
+    A frame whose normal matrix is singular gets inf."""
+    nr = len(prob.roots)
+    rel = quat_mul(quat_conjugate(b.q_init.to(q)), q)
+    rel = torch.where(rel[..., :1] < 0, -rel, rel)
+    d = rel[..., 1:] / rel[..., :1].clamp_min(1e-6)
+    x = torch.cat([((root - b.root_init.to(root)) / prob.size).flatten(1), d.flatten(1)], -1).to(prob.dtype)
+    w = _irls_weights(prob, x, b)
+    with torch.no_grad():
+        _, jac = _jacobian(prob, x, b, w)
+        a = jac.transpose(1, 2) @ jac
+        eye = torch.eye(a.shape[-1], dtype=a.dtype)
+        chol, info = torch.linalg.cholesky_ex(a + 1e-12 * eye)
+        ok = info == 0
+        cov = torch.cholesky_inverse(torch.where(ok[:, None, None], chol, eye.expand_as(chol)))
+        var = torch.diagonal(cov, dim1=1, dim2=2)[:, 3 * nr:].reshape(q.shape[0], -1, 3).sum(-1) / 4.0
+    return torch.where(ok[:, None], var, torch.full_like(var, float("inf")))

@@ -16,6 +16,12 @@ frames (context + keyframes) nearest it in observable pose (mimic/context_prior.
 sweep pulls the rotation parts no joint shows (and, with ``w_context``, every rotation) towards their
 blend instead of the keyframe slerp; progress counts both sweeps.
 
+Measured weighting: before the sweep, each root is put on whichever of the two arcs between its
+keyframes its readings agree with (mimic/arcs.py: the slerp's shortest arc is only a convention,
+and a spin past half a turn goes the long way); each sample's rotation variance as optimised
+(mimic/lm.py: rotation_variance) widens the rotation term of the step that starts from it
+(mimic/confidence.py).
+
 Output: samples at the video's times, optionally Gaussian-smoothed (anchors fixed), then read at the
 task's frame times by lerp / slerp between the bracketing samples, which handles video times that are
 not on the task grid. Context, keyframes and frames outside the gaps are copied from the input.
@@ -212,6 +218,9 @@ def _row_inputs(prob: Problem, c: GapCurve, pos: int, side: Side, targets: Tenso
                    root_sigma=c.root_sigma[pos], free_sigma=c.free_sigma[pos])
         if c.pose_ref is not None:
             row.update(pose_ref=c.pose_ref[pos], pose_sigma=c.pose_sigma[pos])
+        if c.rot_var is not None:
+            var = c.rot_var + (c.start_variance(side, cfg) if c.fit_var is not None else 0.0)
+            row.update(rot_sigma=var.sqrt())
     return row
 
 
@@ -230,9 +239,16 @@ def _solve_pass(prob: Problem, curves: list[GapCurve], targets: Tensor, sigma: O
         rows = [(c, i + 1, side) for c in curves if k < len(c.steps) for i, side in c.steps[k]]
         batch = _batch([_row_inputs(prob, c, pos, side, targets, sigma, frames_t) for c, pos, side in rows], context)
         q_opt, root_opt = _optimise_batch(prob, batch, f"step {k + 1}/{n_steps}", cancel)
+        var = None
+        if batch.rot_sigma is not None and prob.cfg.carry_variance:
+            from .lm import rotation_variance
+
+            var = rotation_variance(prob, batch, q_opt, root_opt)
         for j, (c, pos, side) in enumerate(rows):
             c.q[pos] = q_opt[j]
             c.t[pos, prob.roots] = root_opt[j]
+            if var is not None:
+                c.fit_var[pos] = var[j]
         for c in curves:  # advance each side's frontier after the whole step
             c.advance(k)
         report(progress, offset + k + 1, total)
@@ -301,8 +317,8 @@ def _measure(task: Task, prob: Problem, camera, curves: list[GapCurve], times: n
     """Measured weighting: the prior's scales from the context (one per gap length) and the gap's own
     readings, the interpolation's keypoints as the prior's targets, every standard deviation at the
     curves' times."""
-    from .confidence import (profiled_variance, prior_scales, prior_sigma, rotation_sigmas, video_excess,
-                             video_step_frames)
+    from .confidence import (bridge_step_variance, profiled_variance, prior_scales, prior_sigma, rotation_sigmas,
+                             video_excess, video_step_frames)
 
     step = video_step_frames(times, task.fps)
     scales = {}
@@ -321,6 +337,9 @@ def _measure(task: Task, prob: Problem, camera, curves: list[GapCurve], times: n
             kp = torch.maximum(kp, seen)
         c.prior_sigma, c.root_sigma = prior_sigma(sc, c.s, extent, prob.size, kp)
         c.free_sigma = profiled_variance(sc.free, c.s).sqrt()
+        c.rot_var = bridge_step_variance(sc, c.n + 1)
+        if prob.cfg.carry_variance:
+            c.fit_var = torch.zeros(len(c.s), len(prob.parents), dtype=prob.dtype)
     prob.prior_scales = scales
     prob.rot_sigma, prob.free_sigma, prob.pose_sigma = rotation_sigmas(scales[curves[0].b - curves[0].a])
 
@@ -387,6 +406,11 @@ def mimic_samples(
     sigma = None
     if prob.measured:
         sigma = _reading_sigma(target_sigma, targets, h, dtype)
+        if cfg.keyframe_arc == "video" and cfg.w_joint and prob.rotate:
+            from .arcs import choose_arcs
+
+            for c in curves:
+                choose_arcs(prob, c, targets, sigma)
         _measure(task, prob, camera, curves, times, targets, sigma)
     n_steps = max(len(c.steps) for c in curves)
     passes = 2 if cfg.free_reference == "context" and prob.rotate and (cfg.w_free or cfg.w_context) else 1

@@ -61,6 +61,7 @@ class Batch:
     free_sigma: Optional[Tensor] = None    # [B,J] of the unseen rotation parts around q_ref
     pose_ref: Optional[Tensor] = None      # [B,J,4] the context term's reference (retrieved; None: q_ref)
     pose_sigma: Optional[Tensor] = None    # [B,J] of the parts joints show around pose_ref
+    rot_sigma: Optional[Tensor] = None     # [B,J] of the rotation term (its start's own error included)
 
 
 class Problem:
@@ -164,6 +165,9 @@ class GapCurve:
     free_sigma: Optional[Tensor] = None     # [n+2,J] ... and the unseen rotation parts' around qref
     pose_ref: Optional[Tensor] = None       # [n+2,J,4] second sweep: the context term's (retrieved) reference
     pose_sigma: Optional[Tensor] = None     # [n+2,J] ... and the observed parts' around it
+    rot_var: Optional[Tensor] = None        # [J] measured weighting: the rotation term's variance in this gap
+    fit_var: Optional[Tensor] = None        # [n+2,J] measured weighting: each sample's rotation variance
+                                            # as optimised (0 at the keyframes; lm.rotation_variance)
     steps: list = field(default_factory=list)
     left: int = 0
     right: int = 0
@@ -175,6 +179,8 @@ class GapCurve:
     def reset(self) -> None:
         """Back to the state before the first step: frontiers at the keyframes."""
         self.left, self.right = 0, self.n + 1
+        if self.fit_var is not None:
+            self.fit_var.zero_()
 
     def advance(self, k: int) -> None:
         """Move each side's frontier past the samples step k optimised."""
@@ -194,6 +200,15 @@ class GapCurve:
             return q, r
         qi = quat_mul(quat_mul(q, quat_conjugate(self.iq[src])), self.iq[pos])
         return quat_normalize(qi), r + (self.ir[pos] - self.ir[src])
+
+    def start_variance(self, side: Side, cfg: MimicConfig) -> Tensor:
+        """[J] the rotation variance of the sample(s) a step on this side starts from (fit_var)."""
+        if side == Side.LEFT:
+            return self.fit_var[self.left]
+        if side == Side.RIGHT:
+            return self.fit_var[self.right]
+        w = cfg.middle_slerp
+        return (1 - w) * self.fit_var[self.left] + w * self.fit_var[self.right]
 
     def start(self, pos: int, side: Side, roots: list[int], cfg: MimicConfig) -> tuple[Tensor, Tensor]:
         """(q [J,4], roots [R,3]) a step starts sample `pos` from."""

@@ -102,7 +102,7 @@ def _per_joint(prob: Problem, r: Tensor, sigma: Optional[Tensor], row: Optional[
 
 
 def _rotation(prob: Problem, pose: Pose, b: Batch) -> Tensor:
-    return _per_joint(prob, rotation_residual(pose.q, b.q_init.to(pose.q)), prob.rot_sigma)
+    return _per_joint(prob, rotation_residual(pose.q, b.q_init.to(pose.q)), prob.rot_sigma, b.rot_sigma)
 
 
 def _free(prob: Problem, pose: Pose, b: Batch) -> Tensor:

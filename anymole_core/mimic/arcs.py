@@ -1,0 +1,78 @@
+"""Which way a root turns between two keyframes: the short arc or the long one, as the video shows.
+
+The keyframe slerp takes the shortest arc, which is only a convention: two keyframes whose headings
+differ by 180 degrees (half a spin) are as well joined by turning left as right, and a character that
+spins 240 degrees between them turns the long way. Every other part of the lifting starts from the
+interpolation (each frame's start carried along it, the keypoint prior around its keypoints, the
+unseen rotation parts' reference), so an interpolation that turns the wrong way holds the fit on
+the wrong side: half a turn off in the middle of the gap, where the readings are then many of their
+standard deviations away and the robust joint term no longer pulls.
+
+Both arcs interpolate the same keyframes, so the choice is the video's: per gap and root, the arc
+whose keypoints (the rest of the pose on its slerp) agree better with the gap's readings, on the
+joint term's own robust cost (Cauchy at `joint_robust` standard deviations of the readings). The long
+arc of one root at a time, the others on the short arc: a character's roots are separate bodies (two
+bouncing balls) whose keypoints do not overlap. Nothing here is a tuned constant: the readings'
+standard deviations are the ones the joint term uses, and a tie keeps the short arc.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..rig.rotations import quat_dot, slerp
+
+Tensor = torch.Tensor
+
+SAME_ROTATION = 1e-9  # |dot| above 1 - this: the keyframes agree, and the long arc (a full spin) has no axis
+
+
+def far_end(q0: Tensor, q1: Tensor) -> Tensor:
+    """q1 or -q1 (the same rotation), whichever lies in the other hemisphere from q0: the long arc's end."""
+    return -q1 if float(quat_dot(q0, q1)) >= 0 else q1
+
+
+def long_arc(q0: Tensor, q1: Tensor, s: Tensor) -> Tensor:
+    """[n,4] the slerp from q0 [4] to q1 [4] the long way round, at gap times s [n], sign-continuous
+    from q0 to far_end(q0, q1)."""
+    end = far_end(q0, q1)
+    return slerp(q0.expand(len(s), 4), end.expand(len(s), 4), s[:, None], shortest=False)
+
+
+def reading_cost(prob, q: Tensor, t: Tensor, targets: Tensor, sigma: Tensor) -> Tensor:
+    """Scalar: the joint term's robust cost (sum over frames and keypoints of c^2 log(1 + z^2 / c^2),
+    z^2 the squared z-score summed over x, y, depth; plain z^2 when joint_robust is 0) of the poses
+    q [n,J,4], t [n,J,3] against readings targets [n,K,3] (depth in NDC) with sigma [n,K,3]."""
+    with torch.no_grad():
+        xy, d = prob.camera.project(prob.keypoints(q, t))
+        fit = torch.cat([xy, (d * (0.5 * prob.h))[..., None]], -1).to(sigma)
+        tg = targets.clone()
+        tg[..., 2] = tg[..., 2] * (0.5 * prob.h)
+        z2 = (((fit - tg) / sigma) ** 2).sum(-1)
+    c = prob.cfg.joint_robust
+    return (c ** 2 * torch.log1p(z2 / c ** 2)).sum() if c else z2.sum()
+
+
+def choose_arcs(prob, curve, targets: Tensor, sigma: Tensor) -> list[int]:
+    """Put each root of the gap `curve` on the arc its readings favour (in place: the interpolation
+    iq, the start q and the free reference qref). targets / sigma [N,K,3]: every video frame's
+    readings and their standard deviations. Returns the roots turned the long way."""
+    idx = torch.as_tensor(curve.idx)
+    tg, sg = targets[idx], sigma[idx]
+    inner = slice(1, curve.n + 1)
+    base = reading_cost(prob, curve.iq[inner], curve.t[inner], tg, sg)
+    turned = []
+    for r in prob.roots:
+        q0, q1 = curve.iq[0, r], curve.iq[-1, r]
+        if float(quat_dot(q0, q1).abs()) > 1.0 - SAME_ROTATION:
+            continue
+        alt = curve.iq.clone()
+        alt[inner, r] = long_arc(q0, q1, curve.s[inner]).to(alt)
+        alt[-1, r] = far_end(q0, q1)
+        cost = reading_cost(prob, alt[inner], curve.t[inner], tg, sg)
+        if cost < base:
+            curve.iq, base = alt, cost
+            turned.append(r)
+    if turned:
+        curve.q, curve.qref = curve.iq.clone(), curve.iq.clone()
+    return turned
