@@ -12,8 +12,12 @@ Both arcs interpolate the same keyframes, so the choice is the video's: per gap 
 whose keypoints (the rest of the pose on its slerp) agree better with the gap's readings, on the
 joint term's own robust cost (Cauchy at `joint_robust` standard deviations of the readings). The long
 arc of one root at a time, the others on the short arc: a character's roots are separate bodies (two
-bouncing balls) whose keypoints do not overlap. Nothing here is a tuned constant: the readings'
-standard deviations are the ones the joint term uses, and a tie keeps the short arc.
+bouncing balls) whose keypoints do not overlap. Only a root whose whole rotation the joints show
+(children in more than one direction, `rig.markers.free_axes` kind 0) is chosen for: the two arcs of
+a root with one child (a tentacle's base) differ in the twist about that bone as much as in what is
+seen, and the readings would pick an arc for its visible part and take along a twist nothing
+supports. Nothing here is a tuned constant: the readings' standard deviations are the ones the joint
+term uses, and a tie keeps the short arc.
 """
 
 from __future__ import annotations
@@ -63,6 +67,8 @@ def choose_arcs(prob, curve, targets: Tensor, sigma: Tensor) -> list[int]:
     base = reading_cost(prob, curve.iq[inner], curve.t[inner], tg, sg)
     turned = []
     for r in prob.roots:
+        if int(prob.free_kind[r]) != 0:
+            continue
         q0, q1 = curve.iq[0, r], curve.iq[-1, r]
         if float(quat_dot(q0, q1).abs()) > 1.0 - SAME_ROTATION:
             continue

@@ -89,3 +89,45 @@ def test_a_turn_the_short_way_keeps_the_short_arc():
     a, b = _run(task, "video"), _run(task, "shortest")
     assert np.array_equal(a.rotations, b.rotations)
     assert _heading_error(a, task) < _heading_error(interpolate(task), task) + 1.0
+
+
+def test_a_root_with_one_child_is_never_put_on_the_long_arc():
+    """A chain's base (a tentacle's): its twist about the one bone is unseen, so its arc is not chosen
+    even where the readings of its swing would favour the long one."""
+    from anymole_core.mimic.arcs import choose_arcs
+    from anymole_core.mimic.optimize import _gap_curve, _gap_video_frames, _reading_sigma
+    from anymole_core.mimic.problem import Problem
+    from anymole_core.rig.skeleton import Character, Skeleton
+
+    sk = Skeleton(names=("a", "b", "c", "d"), parents=np.array([-1, 0, 1, 2]),
+                  offsets=np.array([[0, 1.0, 0], [0.5, 0, 0], [0.5, 0, 0], [0.5, 0, 0]]))
+    n = 41
+    t = np.clip((np.arange(n) - 10) / 30.0, 0.0, 1.0)
+    q = np.tile(np.array([1.0, 0, 0, 0]), (n, 4, 1))
+    q[:, 0] = _yaw(240.0 * (3 * t ** 2 - 2 * t ** 3)).numpy()
+    tr = np.tile(sk.offsets[None], (n, 1, 1))
+    task = make_task(Character(sk, name="chain"), Motion(q, tr, 30.0, "spin"), n_context=11, keyframes=[40])
+    cam = S.camera()
+    times = S.video_times(task)
+    tg = S.projected_targets(task, times, cam)
+    cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "")
+    prob = Problem(task, cam, cfg, None, float(cam.height), sk.size(), torch.float64)
+    sigma = _reading_sigma(torch.full_like(tg, 0.3), tg, float(cam.height), torch.float64)
+    (a, b, idx), = _gap_video_frames(task, times)
+    curve = _gap_curve(task, prob, cam, a, b, idx, times)
+    assert int(prob.free_kind[0]) == 1
+    before = curve.iq.clone()
+    assert choose_arcs(prob, curve, tg, sigma) == []
+    assert torch.equal(curve.iq, before)
+    # the same chain with a second child on the base (its rotation then fully seen) turns the long way
+    sk2 = Skeleton(names=("a", "b", "c", "d", "e"), parents=np.array([-1, 0, 1, 2, 0]),
+                   offsets=np.array([[0, 1.0, 0], [0.5, 0, 0], [0.5, 0, 0], [0.5, 0, 0], [0, 0, 0.4]]))
+    q2 = np.concatenate([q, np.tile(np.array([1.0, 0, 0, 0]), (n, 1, 1))], 1)
+    tr2 = np.tile(sk2.offsets[None], (n, 1, 1))
+    task2 = make_task(Character(sk2, name="chain2"), Motion(q2, tr2, 30.0, "spin"), n_context=11, keyframes=[40])
+    tg2 = S.projected_targets(task2, times, cam)
+    prob2 = Problem(task2, cam, cfg, None, float(cam.height), sk2.size(), torch.float64)
+    sigma2 = _reading_sigma(torch.full_like(tg2, 0.3), tg2, float(cam.height), torch.float64)
+    curve2 = _gap_curve(task2, prob2, cam, a, b, idx, times)
+    assert int(prob2.free_kind[0]) == 0
+    assert choose_arcs(prob2, curve2, tg2, sigma2) == [0]
