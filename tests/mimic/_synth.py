@@ -68,3 +68,21 @@ def projected_targets(task, times: np.ndarray, cam: Camera, motion=None) -> torc
     pos, _ = fk_numpy(task.character.skeleton, m)
     xy, d = cam.project(torch.as_tensor(pos))
     return torch.cat([xy, d[..., None]], -1)
+
+
+def true_batch(cfg, offset_px: float = 0.0):
+    """A Problem on the synthetic creature and a 2-frame Batch at true poses (frames 22 and 25), the
+    targets their exact projections moved by offset_px in x: (task, camera, problem, batch)."""
+    from anymole_core.mimic.problem import Batch, Problem
+
+    tk, cam = task(), camera()
+    d = torch.float64
+    prob = Problem(tk, cam, cfg, None, float(cam.height), tk.character.skeleton.size(), d)
+    frames = [22, 25]
+    q = torch.tensor(tk.motion.rotations[frames], dtype=d)
+    tr = torch.tensor(tk.motion.translations[frames], dtype=d)
+    xy, dz = cam.project(torch.tensor(fk_numpy(tk.character.skeleton, tk.motion)[0][frames]))
+    targets = torch.cat([xy, dz[..., None]], -1)
+    targets[..., 0] += offset_px
+    root = tr[:, prob.roots]
+    return tk, cam, prob, Batch(q, root, root.clone(), tr, targets, None, torch.ones(2, dtype=d), q.clone())

@@ -5,6 +5,7 @@ of the optimised neighbour each step starts from."""
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -16,8 +17,7 @@ import _synth as S  # noqa: E402
 from anymole_core.mimic import lm  # noqa: E402
 from anymole_core.mimic.confidence import ROTATION_FLOOR, PriorScales, bridge_step_variance  # noqa: E402
 from anymole_core.mimic.config import MIMIC_PRESETS, MimicConfig  # noqa: E402
-from anymole_core.mimic.problem import Batch, Problem  # noqa: E402
-from anymole_core.rig.fk import fk_numpy  # noqa: E402
+from anymole_core.mimic.problem import Batch  # noqa: E402
 from anymole_core.settings import resolve  # noqa: E402
 
 
@@ -37,29 +37,21 @@ def test_a_rough_motion_keeps_its_step_variance_a_smooth_one_widens_to_its_bridg
     assert torch.allclose(smooth, torch.tensor([v * steps, v]) + ROTATION_FLOOR ** 2)
 
 
-def _batch(task, cam, sigma):
+def _batch(sigma):
     cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "w_rot=0, w_free=0, w_prior=0, joint_robust=0")
-    d = torch.float64
-    prob = Problem(task, cam, cfg, None, float(cam.height), task.character.skeleton.size(), d)
-    frames = [22, 25]
-    q = torch.tensor(task.motion.rotations[frames], dtype=d)
-    tr = torch.tensor(task.motion.translations[frames], dtype=d)
-    xy, dz = cam.project(torch.tensor(fk_numpy(task.character.skeleton, task.motion)[0][frames]))
-    targets = torch.cat([xy, dz[..., None]], -1)
-    root = tr[:, list(task.character.skeleton.roots)]
-    n, k = targets.shape[:2]
-    b = Batch(q, root, root.clone(), tr, targets, None, torch.ones(n, dtype=d), q,
-              read_sigma=torch.full((n, k, 3), sigma, dtype=d), root_sigma=torch.full((n, 1, 3), 1.0, dtype=d))
-    return prob, b, q, root
+    _, _, prob, b = S.true_batch(cfg)
+    n, k = b.targets.shape[:2]
+    b = replace(b, read_sigma=torch.full((n, k, 3), sigma, dtype=torch.float64),
+                root_sigma=torch.full((n, 1, 3), 1.0, dtype=torch.float64))
+    return prob, b, b.q_init, b.root_init
 
 
 def test_the_laplace_variance_follows_the_readings_precision():
     """Only the readings (and a loose root prior) pin the pose: twice their standard deviation, four
     times each seen joint's variance; the answer does not depend on the batch's other frames."""
-    task, cam = S.task(), S.camera()
-    prob, b, q, root = _batch(task, cam, 0.5)
+    prob, b, q, root = _batch(0.5)
     v1 = lm.rotation_variance(prob, b, q, root)
-    prob, b2, _, _ = _batch(task, cam, 1.0)
+    prob, b2, _, _ = _batch(1.0)
     v2 = lm.rotation_variance(prob, b2, q, root)
     assert v1.shape == q.shape[:2] and torch.isfinite(v1).all() and (v1 > 0).all()
     seen = v1[0] < 1.0  # a twist about a single bone and a leaf are pinned by nothing here

@@ -15,24 +15,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _synth as S  # noqa: E402
 
 from anymole_core.mimic.config import MimicConfig  # noqa: E402
-from anymole_core.mimic.problem import Batch, Problem  # noqa: E402
 from anymole_core.mimic.terms import TERMS, Term, active_terms, frame_loss  # noqa: E402
-from anymole_core.rig.fk import fk_numpy  # noqa: E402
 
 
 def _setup(cfg, offset_px=0.0):
     """A Problem on the synthetic creature and a 2-frame batch at true poses, targets moved by offset_px in x."""
-    task, cam = S.task(), S.camera()
-    d = torch.float64
-    prob = Problem(task, cam, cfg, None, float(cam.height), task.character.skeleton.size(), d)
-    frames = [22, 25]
-    q = torch.tensor(task.motion.rotations[frames], dtype=d)
-    tr = torch.tensor(task.motion.translations[frames], dtype=d)
-    xy, dz = cam.project(torch.tensor(fk_numpy(task.character.skeleton, task.motion)[0][frames]))
-    targets = torch.cat([xy, dz[..., None]], -1)
-    targets[..., 0] += offset_px
-    root = tr[:, prob.roots]
-    b = Batch(q, root, root.clone(), tr, targets, None, torch.ones(2, dtype=d), q.clone())
+    _, _, prob, b = S.true_batch(cfg, offset_px)
     return prob, b
 
 
