@@ -68,12 +68,13 @@ def test_cancellation_raises_cancelled():
 
 
 def test_sigint_requests_cancellation_instead_of_killing():
+    before = signal.getsignal(signal.SIGINT)  # default_int_handler; SIG_IGN under nohup or a shell's `&`
     with _comfy.sigint_cancels():
         os.kill(os.getpid(), signal.SIGINT)
         assert _comfy.cancel_requested()
         with pytest.raises(Cancelled):
             _comfy.check_cancel()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 class LongLoop:
