@@ -25,6 +25,8 @@ from __future__ import annotations
 import torch
 
 from ..rig.rotations import quat_dot, slerp
+from .confidence import reading_z2
+from .terms import robust_loss
 
 Tensor = torch.Tensor
 
@@ -44,17 +46,10 @@ def long_arc(q0: Tensor, q1: Tensor, s: Tensor) -> Tensor:
 
 
 def reading_cost(prob, q: Tensor, t: Tensor, targets: Tensor, sigma: Tensor) -> Tensor:
-    """Scalar: the joint term's robust cost (sum over frames and keypoints of c^2 log(1 + z^2 / c^2),
-    z^2 the squared z-score summed over x, y, depth; plain z^2 when joint_robust is 0) of the poses
-    q [n,J,4], t [n,J,3] against readings targets [n,K,3] (depth in NDC) with sigma [n,K,3]."""
-    with torch.no_grad():
-        xy, d = prob.camera.project(prob.keypoints(q, t))
-        fit = torch.cat([xy, (d * (0.5 * prob.h))[..., None]], -1).to(sigma)
-        tg = targets.clone()
-        tg[..., 2] = tg[..., 2] * (0.5 * prob.h)
-        z2 = (((fit - tg) / sigma) ** 2).sum(-1)
-    c = prob.cfg.joint_robust
-    return (c ** 2 * torch.log1p(z2 / c ** 2)).sum() if c else z2.sum()
+    """Scalar: the joint term's robust cost (terms.robust_loss at joint_robust, summed over frames and
+    keypoints) of the poses q [n,J,4], t [n,J,3] against readings targets [n,K,3] (depth in NDC) with
+    sigma [n,K,3]."""
+    return robust_loss(reading_z2(prob, q, t, targets, sigma), prob.cfg.joint_robust).sum()
 
 
 def choose_arcs(prob, curve, targets: Tensor, sigma: Tensor) -> list[int]:

@@ -347,15 +347,11 @@ def _measure(task: Task, prob: Problem, camera, curves: list[GapCurve], times: n
 def _fall_back(prob: Problem, curves: list[GapCurve], targets: Tensor, sigma: Tensor) -> None:
     """Blend the samples whose fit still disagrees with their readings back towards the interpolation
     (mimic/confidence.py: fallback_weights)."""
-    from .confidence import blend_towards, fallback_weights
+    from .confidence import blend_towards, fallback_weights, reading_z2
 
     for c in curves:
+        z2 = reading_z2(prob, c.q[1:-1], c.t[1:-1], targets[c.idx], sigma[c.idx])
         with torch.no_grad():
-            xy, d = prob.camera.project(prob.keypoints(c.q[1:-1], c.t[1:-1]))
-            fit = torch.cat([xy, (d * (0.5 * prob.h))[..., None]], -1).to(prob.dtype)
-            tg = targets[c.idx].clone()
-            tg[..., 2] = tg[..., 2] * (0.5 * prob.h)
-            z2 = (((fit - tg) / sigma[c.idx]) ** 2).sum(-1)
             keep = fallback_weights(z2, prob.cfg.joint_robust)
             ti = c.t[1:-1].clone()
             ti[:, prob.roots] = c.ir[1:-1]

@@ -29,6 +29,11 @@ from .problem import Batch, Pose, Problem
 Tensor = torch.Tensor
 
 
+def robust_loss(sq: Tensor, c: float) -> Tensor:
+    """The Cauchy loss c^2 log(1 + sq / c^2) of squared norms sq; sq itself when c is 0."""
+    return c ** 2 * torch.log1p(sq / c ** 2) if c else sq
+
+
 @dataclass(frozen=True)
 class Term:
     name: str
@@ -47,10 +52,7 @@ class Term:
     def value(self, prob: Problem, pose: Pose, b: Batch) -> Tensor:
         """Per-frame [B] weighted value."""
         r = self.residual(prob, pose, b)
-        sq = (r ** 2).sum(-1)  # [B,G]
-        c = self.robust(prob)
-        if c:
-            sq = c ** 2 * torch.log1p(sq / c ** 2)
+        sq = robust_loss((r ** 2).sum(-1), self.robust(prob))  # [B,G]
         return self.weight(prob) * sq.sum(-1) / self.count(prob, r)
 
     def irls_weights(self, prob: Problem, pose: Pose, b: Batch) -> Optional[Tensor]:
