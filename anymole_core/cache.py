@@ -176,7 +176,8 @@ class StageResult:
 
 
 def stage_key(stage, *inputs: Any) -> str:
-    """The cache key of a stage result: its name, its code version and everything it depends on."""
+    """The cache key of a stage result: its name, its code version (stages.Stage.version, a digest of the
+    code that decides it) and everything it depends on."""
     return hash_inputs(stage.name, stage.version, *inputs)
 
 
