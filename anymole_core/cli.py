@@ -313,6 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_evaluate)
 
     _add_run_hook(sub)
+    from .graph.batch_ray import add_batch_subcommand
+
+    add_batch_subcommand(sub)
     return parser
 
 
