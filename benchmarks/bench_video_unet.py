@@ -32,6 +32,7 @@ import torch  # noqa: E402
 from anymole_core.video.conditioning import Conditioning  # noqa: E402
 from anymole_core.video.sampling.ddim import ddim_sample  # noqa: E402
 from anymole_core.video.sampling.schedule import NoiseSchedule  # noqa: E402
+from anymole_core.video.sampling.settings import SamplerSettings  # noqa: E402
 from anymole_core.video.adaptation.training import diffusion_loss, freeze_for_icadapt, icadapt_optimizer  # noqa: E402
 from anymole_core.video.network.unet import UNetConfig, UNetModel, randomize_  # noqa: E402
 
@@ -101,8 +102,8 @@ def cpu_bench(threads: int) -> dict:
 
     with torch.no_grad():
         t0 = time.perf_counter()
-        out = ddim_sample(unet, sched, x, Conditioning(ctx, cc), Conditioning(uctx, cc), steps=50, eta=1.0, guidance_scale=7.5,
-                          guidance_rescale=0.7, fs=5, generator=torch.Generator().manual_seed(0))
+        out = ddim_sample(unet, sched, x, Conditioning(ctx, cc), Conditioning(uctx, cc), settings=SamplerSettings(steps=50, eta=1.0, guidance_scale=7.5,
+                          guidance_rescale=0.7), fs=5, generator=torch.Generator().manual_seed(0))
         res["ddim50_cfg_sample_s_16x8x16"] = time.perf_counter() - t0
         res["ddim50_unet_calls"] = out.unet_calls
 
@@ -134,11 +135,11 @@ def gpu_bench() -> dict:
     x, cc, ctx, uctx = inputs(cfg, 1, 16, 40, 64, device=dev)
     torch.cuda.reset_peak_memory_stats()
     with torch.no_grad():
-        ddim_sample(unet, sched, x, Conditioning(ctx, cc), Conditioning(uctx, cc), steps=2, eta=1.0)  # warm-up
+        ddim_sample(unet, sched, x, Conditioning(ctx, cc), Conditioning(uctx, cc), settings=SamplerSettings(steps=2, eta=1.0))  # warm-up
         for batched in (False, True):
             torch.cuda.reset_peak_memory_stats()
-            t = timed(lambda: ddim_sample(unet, sched, x, Conditioning(ctx, cc), Conditioning(uctx, cc), steps=50, eta=1.0,
-                                          guidance_scale=7.5, guidance_rescale=0.7, fs=5, cfg_batch=batched,
+            t = timed(lambda: ddim_sample(unet, sched, x, Conditioning(ctx, cc), Conditioning(uctx, cc), settings=SamplerSettings(
+                                          steps=50, eta=1.0, guidance_scale=7.5, guidance_rescale=0.7, cfg_batch=batched), fs=5,
                                           generator=torch.Generator(device=dev).manual_seed(0)), sync=sync)
             key = "ddim50_cfg_batched" if batched else "ddim50_cfg"
             res[key + "_s"] = t

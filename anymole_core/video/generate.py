@@ -158,9 +158,8 @@ def _sample_windows(handle: VideoModelHandle, bank: _LatentBank, windows: Sequen
     def prog(i, n):
         report(progress, step_offset + i, total_steps)
 
-    res = ddim_sample(model.denoise, model.schedule, x_T, cond, uncond, steps=settings.steps, eta=settings.eta,
-                      guidance_scale=settings.guidance_scale, guidance_rescale=settings.guidance_rescale, fs=fs,
-                      generator=gen, known=known if settings.inject_known else None, cfg_batch=settings.cfg_batch, progress=prog, cancel=cancel)
+    res = ddim_sample(model.denoise, model.schedule, x_T, cond, uncond, settings=settings, fs=fs, generator=gen,
+                      known=known if settings.inject_known else None, progress=prog, cancel=cancel)
     return res.x
 
 
@@ -286,9 +285,8 @@ def interpolate_images(handle: VideoModelHandle, first: Tensor, last: Tensor, pr
         tlen = model.video_length
         shape = (1, model.latent_channels, tlen) + tuple(cond.c_concat.shape[-2:])
         x_T = torch.randn(shape, generator=gen).to(dev)
-        res = ddim_sample(model.denoise, model.schedule, x_T, cond, uncond, steps=settings.steps, eta=settings.eta,
-                          guidance_scale=settings.guidance_scale, guidance_rescale=settings.guidance_rescale,
-                          fs=cond.fs, generator=gen, cfg_batch=settings.cfg_batch, progress=progress, cancel=cancel)
+        res = ddim_sample(model.denoise, model.schedule, x_T, cond, uncond, settings=settings, fs=cond.fs, generator=gen,
+                          progress=progress, cancel=cancel)
         z = res.x[0].permute(1, 0, 2, 3)
         return _decode(model, z, cancel)
 

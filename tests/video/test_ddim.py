@@ -10,6 +10,7 @@ from anymole_core.video.conditioning import Conditioning
 from anymole_core.video.sampling.ddim import (KnownFrames, Resample, StepAlphas, ddim_sample, ddim_step, frame_mask,
                                      switch_mask)
 from anymole_core.video.sampling.schedule import NoiseSchedule
+from anymole_core.video.sampling.settings import SamplerSettings
 
 from ._dc_fixture import assert_close, fixture_tensors, tiny_unet
 
@@ -33,7 +34,7 @@ def _run(fx, unet, run: str):
     return ddim_sample(unet, NoiseSchedule(), fx["ddim.x_T"],
                        Conditioning(fx["ddim.cond_context"], fx["ddim.c_concat"]),
                        Conditioning(fx["ddim.uncond_context"], fx["ddim.c_concat"]),
-                       steps=5, eta=eta, guidance_scale=7.5, guidance_rescale=0.7, fs=fx["ddim.fs"],
+                       settings=SamplerSettings(steps=5, eta=eta, guidance_scale=7.5, guidance_rescale=0.7), fs=fx["ddim.fs"],
                        keep_intermediates=True, **kw)
 
 
@@ -117,7 +118,7 @@ def test_mask_schedule_switches_injected_frames():
     early, late = frame_mask([0, 1, 2, 5], 6), frame_mask([0, 5], 6)
     rec = Recorder()
     known = KnownFrames(x0, mask_at=switch_mask(early, late, t_switch=750), clean=True)
-    ddim_sample(rec, NoiseSchedule(), x_T, c, steps=5, eta=0.0, known=known)
+    ddim_sample(rec, NoiseSchedule(), x_T, c, settings=SamplerSettings(steps=5, eta=0.0), known=known)
     assert [t for t, _ in rec.inputs] == [999, 799, 599, 399, 199]
     for t, x in rec.inputs:
         injected = [0, 1, 2, 5] if t > 750 else [0, 5]
@@ -126,10 +127,10 @@ def test_mask_schedule_switches_injected_frames():
         assert (x[:, :, free] - x0[:, :, free]).abs().min() > 0
     # mask_at returning None skips injection
     rec2 = Recorder()
-    ddim_sample(rec2, NoiseSchedule(), x_T, c, steps=5, eta=0.0,
+    ddim_sample(rec2, NoiseSchedule(), x_T, c, settings=SamplerSettings(steps=5, eta=0.0),
                 known=KnownFrames(x0, mask_at=lambda t: None, clean=True))
     rec3 = Recorder()
-    ddim_sample(rec3, NoiseSchedule(), x_T, c, steps=5, eta=0.0)
+    ddim_sample(rec3, NoiseSchedule(), x_T, c, settings=SamplerSettings(steps=5, eta=0.0))
     for (_, a), (_, b) in zip(rec2.inputs, rec3.inputs):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
 
@@ -137,7 +138,7 @@ def test_mask_schedule_switches_injected_frames():
 def test_noisy_injection_uses_generator_deterministically():
     x_T, x0, c = _toy(seed=1)
     known = KnownFrames(x0, frame_mask([0], 6))
-    outs = [ddim_sample(Recorder(), NoiseSchedule(), x_T, c, steps=4, eta=1.0, known=known,
+    outs = [ddim_sample(Recorder(), NoiseSchedule(), x_T, c, settings=SamplerSettings(steps=4, eta=1.0), known=known,
                         generator=torch.Generator().manual_seed(s)).x for s in (7, 7, 8)]
     torch.testing.assert_close(outs[0], outs[1], rtol=0, atol=0)
     assert (outs[0] - outs[2]).abs().max() > 1e-3
@@ -147,12 +148,12 @@ def test_repaint_resampling():
     x_T, x0, c = _toy(seed=2)
     known = KnownFrames(x0, frame_mask([0, 5], 6))
     s = NoiseSchedule()
-    base = ddim_sample(Recorder(), s, x_T, c, steps=5, eta=0.0, known=known, generator=torch.Generator().manual_seed(0))
-    off = ddim_sample(Recorder(), s, x_T, c, steps=5, eta=0.0, known=known, resample=Resample(0),
+    base = ddim_sample(Recorder(), s, x_T, c, settings=SamplerSettings(steps=5, eta=0.0), known=known, generator=torch.Generator().manual_seed(0))
+    off = ddim_sample(Recorder(), s, x_T, c, settings=SamplerSettings(steps=5, eta=0.0), known=known, resample=Resample(0),
                       generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(base.x, off.x, rtol=0, atol=0)
     rec = Recorder()
-    on = ddim_sample(rec, s, x_T, c, steps=5, eta=0.0, known=known, resample=Resample(jumps=2, t_min=300),
+    on = ddim_sample(rec, s, x_T, c, settings=SamplerSettings(steps=5, eta=0.0), known=known, resample=Resample(jumps=2, t_min=300),
                      generator=torch.Generator().manual_seed(0))
     # steps at t = 999, 799, 599, 399 are resampled twice (3 calls each), the last (199) once
     assert [t for t, _ in rec.inputs] == [999] * 3 + [799] * 3 + [599] * 3 + [399] * 3 + [199]
@@ -166,9 +167,9 @@ def test_progress_cancel_and_cfg_batch(shared_dir, unet):
     cc = fx["ddim.c_concat"][:1, :, :, :4, :8]
     c, uc = Conditioning(fx["ddim.cond_context"][:1], cc), Conditioning(fx["ddim.uncond_context"][:1], cc)
     seen = []
-    a = ddim_sample(unet, NoiseSchedule(), x_T, c, uc, steps=3, eta=0.0, fs=5, progress=lambda i, n: seen.append((i, n)))
+    a = ddim_sample(unet, NoiseSchedule(), x_T, c, uc, settings=SamplerSettings(steps=3, eta=0.0), fs=5, progress=lambda i, n: seen.append((i, n)))
     assert seen == [(1, 3), (2, 3), (3, 3)]
-    b = ddim_sample(unet, NoiseSchedule(), x_T, c, uc, steps=3, eta=0.0, fs=5, cfg_batch=True)
+    b = ddim_sample(unet, NoiseSchedule(), x_T, c, uc, settings=SamplerSettings(steps=3, eta=0.0, cfg_batch=True), fs=5)
     assert b.unet_calls == 3 and a.unet_calls == 6
     torch.testing.assert_close(a.x, b.x, rtol=1e-4, atol=1e-4)
 
@@ -180,4 +181,4 @@ def test_progress_cancel_and_cfg_batch(shared_dir, unet):
             raise Cancelled("stop")
 
     with pytest.raises(Cancelled):
-        ddim_sample(Recorder(), NoiseSchedule(), x_T, c, steps=5, eta=0.0, cancel=cancel)
+        ddim_sample(Recorder(), NoiseSchedule(), x_T, c, settings=SamplerSettings(steps=5, eta=0.0), cancel=cancel)

@@ -20,6 +20,7 @@ from torch import Tensor, nn
 from anymole_core.progress import CancelFn, ProgressFn, check, report
 from anymole_core.video.conditioning import Conditioning, Denoiser, unet_denoiser
 from anymole_core.video.sampling.schedule import NoiseSchedule, ddim_timesteps
+from anymole_core.video.sampling.settings import SamplerSettings
 
 MaskFn = Callable[[int], Optional[Tensor]]
 
@@ -100,8 +101,11 @@ def guided(v_cond: Tensor, v_uncond: Optional[Tensor], guidance_scale: float, gu
     return rescale_noise_cfg(v, v_cond, guidance_rescale) if guidance_rescale > 0.0 else v
 
 
+_PAPER = SamplerSettings()  # the defaults' one home
+
+
 def ddim_step(x_t: Tensor, v_cond: Tensor, v_uncond: Optional[Tensor], alphas: StepAlphas, *,
-              guidance_scale: float = 7.5, guidance_rescale: float = 0.7,
+              guidance_scale: float = _PAPER.guidance_scale, guidance_rescale: float = _PAPER.guidance_rescale,
               noise: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
     """One DDIM step of a v-predicting model: (x_prev, pred_x0) from x_t, the model outputs and the
     schedule at t and t_prev; `noise` (needed when sigma > 0) is the step's Gaussian draw.
@@ -242,11 +246,11 @@ def _branches(cond: Conditioning, uncond: Optional[Conditioning], fs, guidance_s
 
 @torch.no_grad()
 def ddim_sample(model: Union[nn.Module, Denoiser], schedule: NoiseSchedule, x_T: Tensor, cond: Conditioning,
-                uncond: Optional[Conditioning] = None, *, steps: int = 50, eta: float = 1.0,
-                guidance_scale: float = 7.5, guidance_rescale: float = 0.7, fs: Union[Tensor, int, None] = None,
+                uncond: Optional[Conditioning] = None, *, settings: SamplerSettings = _PAPER,
+                fs: Union[Tensor, int, None] = None,
                 timestep_spacing: str = "uniform_trailing", generator: Optional[torch.Generator] = None,
                 step_noise: Union[Sequence[Tensor], Callable[[int], Tensor], None] = None,
-                known: Optional[KnownFrames] = None, resample: Optional[Resample] = None, cfg_batch: bool = False,
+                known: Optional[KnownFrames] = None, resample: Optional[Resample] = None,
                 keep_intermediates: bool = False, progress: Optional[ProgressFn] = None,
                 cancel: Optional[CancelFn] = None,
                 step_callback: Optional[Callable[[int, int, Tensor, Tensor], None]] = None) -> DDIMResult:
@@ -256,20 +260,21 @@ def ddim_sample(model: Union[nn.Module, Denoiser], schedule: NoiseSchedule, x_T:
     cond/uncond: the two CFG branches; uncond None or guidance_scale == 1 -> one call per step.
     step_noise[i]: replaces the Gaussian draw of step i (eta > 0); q_sample noise comes from
     `known.q_noise`. Everything else is drawn from `generator` in a fixed order (deterministic).
-    cfg_batch: run cond and uncond as one batch (faster on GPU; float-rounding differs slightly).
+    settings: steps, eta, guidance scale and rescale, cfg_batch (cond and uncond as one batch: faster on a
+    GPU; float rounding differs slightly); guidance_t and inject_known are the caller's (they shape `known`).
     step_callback(i, t, x_prev, pred_x0) after each step (previews); progress(i+1, S); cancel().
     """
     device = x_T.device
     x = x_T.float()
     b, ndim = x.shape[0], x.ndim
     sched = schedule.to(device) if schedule.device != device else schedule
-    ds = make_ddim_schedule(sched, steps, timestep_spacing, eta)
-    c, uc = _branches(cond, uncond, fs, guidance_scale)
+    ds = make_ddim_schedule(sched, settings.steps, timestep_spacing, settings.eta)
+    c, uc = _branches(cond, uncond, fs, settings.guidance_scale)
     resample = resample or Resample()
     result = DDIMResult(x=x)
-    run = _Run(unet_denoiser(model) if isinstance(model, nn.Module) else model, sched, c, uc, cfg_batch, known,
-               generator, result)
-    guidance = dict(guidance_scale=guidance_scale, guidance_rescale=guidance_rescale)
+    run = _Run(unet_denoiser(model) if isinstance(model, nn.Module) else model, sched, c, uc, settings.cfg_batch,
+               known, generator, result)
+    guidance = dict(guidance_scale=settings.guidance_scale, guidance_rescale=settings.guidance_rescale)
     total = len(ds.timesteps)
     for i, index in enumerate(reversed(range(total))):
         check(cancel)
