@@ -12,13 +12,14 @@ import hashlib
 import json
 import logging
 import os
+import time
 from pathlib import Path
 from typing import Any, Mapping, Optional
 
 import numpy as np
 import torch
 
-from .fileio import atomic_write_bytes
+from .fileio import OutputExists, atomic_write_bytes
 
 log = logging.getLogger("anymole.cache")
 
@@ -78,6 +79,16 @@ def file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
+WRITING_GRACE_S = 600.0  # an entry without its checksum this young is still being written by its writer
+
+
+def _being_written(p: Path) -> bool:
+    try:
+        return time.time() - p.stat().st_mtime < WRITING_GRACE_S
+    except OSError:
+        return False
+
+
 _MANIFEST = "__anymole_entry__"  # metadata key: stage, key and every tensor's shape and dtype
 
 
@@ -131,6 +142,8 @@ class StageCache:
         sum_path = p.with_suffix(".sum")
         try:
             expected = sum_path.read_text().strip() if sum_path.exists() else None
+            if expected is None and _being_written(p):
+                return None  # its writer has not written the checksum yet: a miss, not a corrupt entry
             if expected is None or expected != file_digest(p):
                 raise ValueError("checksum missing or different")
             tensors = load_file(str(p))
@@ -151,7 +164,11 @@ class StageCache:
             return None
 
     def save(self, stage: str, key: str, tensors: dict, metadata: Optional[dict] = None) -> Path:
-        """Atomically write an entry (tensors contiguous on the CPU), its manifest and its checksum."""
+        """Atomically write an entry (tensors contiguous on the CPU), its manifest and its checksum.
+
+        The entry is created only if absent: when processes (or machines sharing the cache folder) race
+        for one key, the first complete writer's entry stays and the others keep theirs to themselves,
+        so an entry and its checksum always come from the same writer."""
         from safetensors.torch import save
 
         p = self.path(stage, key)
@@ -159,8 +176,12 @@ class StageCache:
         meta = {k: json.dumps(v) for k, v in (metadata or {}).items()}
         meta[_MANIFEST] = json.dumps(_manifest(stage, key, cpu))
         data = save(cpu, metadata=meta)
-        atomic_write_bytes(p, data, overwrite=True)
-        atomic_write_bytes(p.with_suffix(".sum"), file_digest(p).encode(), overwrite=True)
+        try:
+            atomic_write_bytes(p, data, overwrite=False)
+        except OutputExists:
+            return p  # another writer's entry for the same key
+        atomic_write_bytes(p.with_suffix(".sum"), hashlib.blake2b(data, digest_size=32).hexdigest().encode(),
+                           overwrite=True)
         return p
 
 
