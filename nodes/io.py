@@ -17,13 +17,14 @@ def _sample_choices() -> list[str]:
 @node(category="AnyMoLe/io", display="Load Character (AnyMoLe)",
       inputs=[Combo("sample", _sample_choices, default="fox (glb, quadruped)",
                     tooltip="a bundled sample, or the file path below"),
-              String("path", "", tooltip="a .glb, .gltf or .bvh file (used when sample is the file-path choice "
+              String("path", "", tooltip="a .glb, .gltf, .bvh or .fbx file (used when sample is the file-path choice "
                                          "or when filled in)"),
-              String("clip", "", tooltip="animation clip name (glTF); empty = the first clip (Fox: Survey, Walk, Run)"),
+              String("clip", "", tooltip="animation clip name (glTF animation, FBX take/stack); empty = the first clip "
+                                         "(Fox: Survey, Walk, Run)"),
               Float("fps", 30.0, min=1.0, max=240.0, step=1.0, tooltip="frame rate the motion is resampled to")],
       outputs=[Out(ANYMOLE_CHARACTER, "character"), Out(ANYMOLE_MOTION, "motion"), Out(STRING, "info")])
 class LoadCharacter:
-    """A rigged character and one of its motions from a glTF/GLB/BVH file or a bundled sample."""
+    """A rigged character and one of its motions from a glTF/GLB/BVH/FBX file or a bundled sample."""
 
     def run(self, sample, path, clip, fps):
         from anymole_core.formats import load_character
@@ -34,7 +35,7 @@ class LoadCharacter:
             if not path:
                 from anymole_core.errors import AnymoleError
 
-                raise AnymoleError("choose a bundled sample or give a file path (.glb, .gltf, .bvh)")
+                raise AnymoleError("choose a bundled sample or give a file path (.glb, .gltf, .bvh, .fbx)")
             character, motion = load_character(path, clip=clip or None, fps=fps)
         elif sample in GENERATED:
             from anymole_core.rig.resample import resample_motion

@@ -1,4 +1,5 @@
-"""Character and motion files: BVH and glTF 2.0 (.gltf/.glb), read and written without any SDK.
+"""Character and motion files: BVH and glTF 2.0 (.gltf/.glb), read and written without any SDK; FBX read
+through ufbx in a child process (the optional extra `fbx`).
 
 `load_character` / `save_motion` dispatch on the extension; every problem with a file is a
 `FormatError` naming the file and what is wrong.
@@ -20,26 +21,29 @@ from ._util import atomic_write
 from .bvh import BvhLayout, bvh_bytes, read_bvh, read_bvh_layout, write_bvh
 from .gltf import glb_bytes, gltf_bytes, read_gltf, write_glb, write_gltf
 
-SUPPORTED = (".bvh", ".gltf", ".glb")
-_HINT = "supported: .bvh .gltf .glb; convert FBX to GLB in Blender (File > Export > glTF 2.0)"
+SUPPORTED = (".bvh", ".gltf", ".glb", ".fbx")
+WRITABLE = (".bvh", ".gltf", ".glb")
+_HINT = "supported: .bvh .gltf .glb .fbx (FBX is read only)"
 
 __all__ = [
     "load_character", "save_motion", "encode_motion", "read_bvh", "write_bvh", "read_bvh_layout", "BvhLayout",
     "read_gltf", "write_glb", "write_gltf", "bone_mesh", "joint_side", "part_color",
-    "SUPPORTED",
+    "SUPPORTED", "WRITABLE",
 ]
 
 
-def _ext(path: Path) -> str:
+def _ext(path: Path, allowed: tuple[str, ...] = SUPPORTED) -> str:
     ext = path.suffix.lower()
-    if ext not in SUPPORTED:
+    if ext == ".fbx" and ".fbx" not in allowed:
+        raise FormatError(path, "FBX is read only; write .glb (or .gltf / .bvh) instead")
+    if ext not in allowed:
         raise FormatError(path, f"unsupported file type {ext or '(no extension)'!r}; {_HINT}")
     return ext
 
 
 def load_character(path: str | os.PathLike, clip: Optional[str] = None,
                    fps: Optional[float] = 30.0) -> tuple[Character, Motion]:
-    """Load a character and one motion from .bvh/.gltf/.glb.
+    """Load a character and one motion from .bvh/.gltf/.glb/.fbx.
 
     BVH characters get a generated bone mesh. The motion (and every glTF clip) is resampled to `fps`;
     None keeps the file's own rate (BVH's Frame Time, a glTF clip's key grid). `clip` picks one by
@@ -60,7 +64,12 @@ def load_character(path: str | os.PathLike, clip: Optional[str] = None,
         char = Character(skeleton=char.skeleton, meshes=(bone_mesh(char.skeleton),), name=char.name,
                          source=char.source, clips={"bvh": motion})
         return char, motion
-    char = read_gltf(path, fps=fps)
+    if ext == ".fbx":
+        from .fbx import read_fbx
+
+        char = read_fbx(path, fps=fps)
+    else:
+        char = read_gltf(path, fps=fps)
     if not char.clips:
         if clip not in (None, ""):
             raise FormatError(path, f"no clip named {clip!r}: the file has no animation")
@@ -93,7 +102,7 @@ def encode_motion(path: str | os.PathLike, character: Character, motion: Optiona
     character's own clips under their names (motion=None: only those).
     """
     path = Path(path)
-    ext = _ext(path)
+    ext = _ext(path, WRITABLE)
     if ext == ".bvh":
         if motion is None:
             raise FormatError(path, "a BVH file needs a motion")

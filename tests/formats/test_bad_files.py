@@ -171,12 +171,16 @@ def test_gltf_garbage_fields_never_raise_raw_errors(tmp_path):
 
 
 def test_unsupported_and_missing(tmp_path):
-    msg = _expect(_bad(tmp_path, "model.fbx", b"Kaydara FBX Binary"), "unsupported")
-    assert ".bvh .gltf .glb" in msg and "Blender" in msg
+    msg = _expect(_bad(tmp_path, "model.obj", b"v 0 0 0\n"), "unsupported")
+    assert ".bvh .gltf .glb .fbx" in msg
+    _expect(_bad(tmp_path, "model.fbx", b"Kaydara FBX Binary"), "not a readable FBX")
+    _expect(tmp_path / "nope.fbx", "not found")
     _expect(tmp_path / "nope.bvh", "not found")
     _expect(tmp_path / "nope.glb", "not found")
     char, motion = load_character(_bad(tmp_path, "ok.bvh", GOOD_BVH))
     with pytest.raises(FormatError, match="unsupported"):
+        save_motion(tmp_path / "out.obj", char, motion)
+    with pytest.raises(FormatError, match="FBX is read only"):
         save_motion(tmp_path / "out.fbx", char, motion)
     with pytest.raises(FormatError, match="no clip named"):
         load_character(tmp_path / "ok.bvh", clip="Walk")

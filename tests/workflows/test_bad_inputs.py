@@ -40,7 +40,8 @@ def _fails(wf, out, overrides, *needles):
 
 
 @pytest.mark.parametrize("overrides,needles", [
-    ({"1.path": "character.fbx"}, ["unsupported file type", "GLB"]),
+    ({"1.path": "character.obj"}, ["unsupported file type", "GLB"]),
+    ({"1.path": "/nonexistent/character.fbx"}, ["character.fbx", "not found"]),
     ({"1.path": "/nonexistent/walk.bvh"}, ["walk.bvh"]),
     ({"2.context_frames": 170}, ["needs", "frames", "motion has 181"]),
     ({"2.keyframes": "90,120,400"}, ["400"]),

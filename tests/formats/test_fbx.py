@@ -1,0 +1,160 @@
+"""FBX input: the shared files load with their clips, units and meshes; bad files and a crashing loader
+are clear errors, never a crash of the test process."""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from anymole_core.errors import FormatError
+from anymole_core.formats import encode_motion, fbx, load_character
+from anymole_core.formats.fbx import read_fbx
+from anymole_core.rig.fk import fk_numpy, motion_fk, skin_character_meshes
+from fbx_synth import ascii_fbx
+
+# (file, joints, meshes, {clip: duration in s at the file's rate})
+SHARED_FBX = [
+    ("mixamo_beta.fbx", 65, 2, {"Take 001": 100 / 30, "mixamo.com": 505 / 30}),
+    ("Fox.fbx", 24, 1, {"root|Run": 27 / 24, "root|Survey": 82 / 24, "root|Walk": 17 / 24}),
+    ("spider_animated.fbx", 57, 1, {"Armature|ArmatureAction": 119 / 24}),
+    ("synthetic_bird.fbx", 16, 0, {"synthetic_bird|synthetic_bird": 180 / 24}),
+]
+
+
+def _load(path, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Fox's texture is not embedded: a warning, tested below
+        return read_fbx(path, **kw)
+
+
+@pytest.fixture(scope="module")
+def loaded(shared_dir):
+    return {name: _load(shared_dir / "assets" / "fbx" / name, fps=None) for name, *_ in SHARED_FBX}
+
+
+@pytest.mark.parametrize("name,joints,meshes,clips", SHARED_FBX)
+def test_shared_fbx_loads_with_every_stack(loaded, name, joints, meshes, clips):
+    ch = loaded[name]
+    assert ch.num_joints == joints and len(ch.meshes) == meshes
+    assert list(ch.clips) == list(clips)
+    for cname, dur in clips.items():
+        mo = ch.clips[cname]
+        assert mo.name == cname and mo.num_joints == joints
+        assert mo.duration == pytest.approx(dur, abs=1e-9)
+    for m in ch.meshes:
+        assert m.num_faces > 0 and m.joints.max() < joints
+        np.testing.assert_allclose(m.weights.sum(1), 1.0, atol=1e-9)
+
+
+def test_mixamo_is_in_metres_and_y_up(loaded):
+    ch = loaded["mixamo_beta.fbx"]
+    sk = ch.skeleton
+    pos = fk_numpy(sk, sk.rest_pose())[0][0]
+    height = pos[:, 1].max() - pos[:, 1].min()
+    assert 1.4 < height < 2.1  # a person, from centimetres (unit 0.01) to metres
+    assert pos[sk.index("mixamorig:Head"), 1] > pos[sk.index("mixamorig:Hips"), 1] > pos[sk.index("mixamorig:LeftFoot"), 1]
+    # left is +X for a Mixamo character facing +Z
+    assert pos[sk.index("mixamorig:LeftHand"), 0] > 0.3 > -0.3 > pos[sk.index("mixamorig:RightHand"), 0]
+
+
+def test_fox_fbx_matches_the_glb_it_was_made_from(loaded, shared_dir):
+    """Blender exported Fox.fbx from Fox.glb: same joints, motion and skinned surface."""
+    cf = loaded["Fox.fbx"]
+    cg = load_character(shared_dir / "assets" / "gltf" / "Fox.glb", fps=24)[0]  # the FBX keys: 24 fps
+    size = cg.skeleton.size()
+    for g_clip, f_clip in (("Survey", "root|Survey"), ("Run", "root|Run")):
+        mg, mf = cg.clips[g_clip], cf.clips[f_clip]
+        T = min(mg.num_frames, mf.num_frames)
+        pg = fk_numpy(cg.skeleton, mg.frames(slice(0, T)))[0]
+        pf = fk_numpy(cf.skeleton, mf.frames(slice(0, T)))[0]
+        idx = [cf.skeleton.index(n) for n in cg.skeleton.names]
+        assert np.linalg.norm(pg - pf[:, idx], axis=-1).max() < 0.01 * size
+        with torch.no_grad():
+            vf = skin_character_meshes(cf.skeleton, cf.meshes, motion_fk(cf.skeleton, mf.frames([0, T - 1])))[0]
+            vg = skin_character_meshes(cg.skeleton, cg.meshes, motion_fk(cg.skeleton, mg.frames([0, T - 1])))[0]
+        for k in range(2):
+            np.testing.assert_allclose(vf[k].numpy().min(0), vg[k].numpy().min(0), atol=0.01 * size)
+            np.testing.assert_allclose(vf[k].numpy().max(0), vg[k].numpy().max(0), atol=0.01 * size)
+
+
+def test_missing_texture_is_a_warning_naming_it(shared_dir):
+    with pytest.warns(UserWarning, match="texture .* not embedded"):
+        ch = read_fbx(shared_dir / "assets" / "fbx" / "Fox.fbx")
+    assert ch.meshes[0].texture is None
+
+
+def test_load_character_resamples_and_picks_clips(shared_dir):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ch, mo = load_character(shared_dir / "assets" / "fbx" / "Fox.fbx", clip="root|Walk", fps=30)
+        with pytest.raises(FormatError, match="no clip named 'Walk'.*root\\|Run"):
+            load_character(shared_dir / "assets" / "fbx" / "Fox.fbx", clip="Walk")
+    assert mo.name == "root|Walk" and mo.fps == 30 and mo.duration == pytest.approx(17 / 24, abs=1 / 30)
+
+
+def test_ascii_fbx_loads(tmp_path):
+    p = tmp_path / "tiny.fbx"
+    p.write_text(ascii_fbx([("Hips", -1, (0, 100, 0)), ("LeftLeg", 0, (10, -50, 0)), ("Spine", 0, (0, 20, 0))]))
+    ch, mo = load_character(p)
+    assert ch.skeleton.names == ("Hips", "LeftLeg", "Spine") and list(ch.skeleton.parents) == [-1, 0, 0]
+    np.testing.assert_allclose(fk_numpy(ch.skeleton, mo)[0][0], [[0, 1, 0], [0.1, 0.5, 0], [0, 1.2, 0]], atol=1e-9)
+    assert mo.name == "rest" and mo.num_frames == 1
+
+
+@pytest.mark.parametrize("content,match", [
+    (b"", "not a readable FBX"),
+    (b"Kaydara FBX Binary  \x00\x1a\x00" + b"\xff" * 64, "not a readable FBX"),
+    (b"this is not an fbx file at all\n" * 10, "not a readable FBX|no skeleton"),
+])
+def test_bad_files_are_clear_errors(tmp_path, content, match):
+    p = tmp_path / "bad.fbx"
+    p.write_bytes(content)
+    with pytest.raises(FormatError, match=match):
+        read_fbx(p)
+
+
+def test_truncated_file_is_an_error_not_a_crash(tmp_path, shared_dir):
+    raw = (shared_dir / "assets" / "fbx" / "spider_animated.fbx").read_bytes()
+    p = tmp_path / "cut.fbx"
+    p.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(FormatError):
+        read_fbx(p)
+
+
+def test_a_crash_of_the_loader_is_an_error_here(tmp_path, monkeypatch, shared_dir):
+    crasher = tmp_path / "crash.py"
+    crasher.write_text("import os, signal\nos.kill(os.getpid(), signal.SIGSEGV)\n")
+    monkeypatch.setattr(fbx, "CHILD", crasher)
+    with pytest.raises(FormatError, match="crashed on this file \\(signal 11\\)"):
+        read_fbx(shared_dir / "assets" / "fbx" / "synthetic_bird.fbx")
+
+
+def test_a_hanging_loader_is_stopped(tmp_path, monkeypatch, shared_dir):
+    sleeper = tmp_path / "hang.py"
+    sleeper.write_text("import time\ntime.sleep(60)\n")
+    monkeypatch.setattr(fbx, "CHILD", sleeper)
+    with pytest.raises(FormatError, match="longer than 1 s"):
+        read_fbx(shared_dir / "assets" / "fbx" / "synthetic_bird.fbx", timeout=1.0)
+
+
+def test_missing_extra_names_it(monkeypatch, shared_dir):
+    monkeypatch.setattr(fbx, "ufbx_available", lambda: False)
+    with pytest.raises(FormatError, match=r"comfyui-anymole\[fbx\]"):
+        load_character(shared_dir / "assets" / "fbx" / "synthetic_bird.fbx")
+
+
+def test_fbx_is_read_only(loaded, tmp_path):
+    ch = loaded["synthetic_bird.fbx"]
+    with pytest.raises(FormatError, match="FBX is read only"):
+        encode_motion(tmp_path / "out.fbx", ch, next(iter(ch.clips.values())))
+
+
+def test_the_child_imports_nothing_of_the_pack():
+    """It runs with only NumPy and ufbx, wherever the parent's interpreter is (ComfyUI's too)."""
+    src = fbx.CHILD.read_text()
+    assert "anymole" not in "".join(line for line in src.splitlines() if line.startswith(("import", "from")))
+    assert os.path.isfile(fbx.CHILD)
