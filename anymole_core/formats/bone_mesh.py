@@ -2,7 +2,7 @@
 
 Each bone (parent joint -> child joint, or joint -> End Site) becomes an ellipsoid spanning it,
 bound with weight 1 to the parent joint, so posing the skeleton poses the body exactly. Roots and
-leaves get a sphere. Colours come per part from the joint name and its place along the chain: left
+leaves get a sphere. Colours come per part from the joint's side (from the rest pose, rig.sides) and its place along the chain: left
 and right sides in clearly different hue bands (warm vs cool, centre in between) so an image-based
 pose estimator can tell a mirrored pose from the real one, and hue/brightness changing monotonically
 from the root outwards so the ends of a long chain (a snake's head and tail) differ too.
@@ -13,6 +13,7 @@ from __future__ import annotations
 import colorsys
 import re
 import zlib
+from typing import Optional
 
 import numpy as np
 
@@ -27,9 +28,10 @@ _PARTS = ("hip", "femur", "tibia", "foot", "toe", "clavicle", "humerus", "radius
 def joint_side(name: str) -> int:
     """+1 for a left-side joint, -1 for right, 0 for centre, guessed from common naming schemes.
 
-    Recognises 'Left'/'Right' anywhere, '.L' '_L' ' L' '-L' suffixes, 'L_' 'L.' prefixes, a capital
-    L/R before another capital ('LWing', 'RLeg') and lower-case l/r before a body part ('lShldr',
-    'lfemur', CMU style).
+    Recognises 'Left'/'Right' anywhere, '.L' '_L' ' L' '-L' suffixes, 'L_' 'L.' prefixes, '_L_' between
+    separators (3ds Max Biped), a capital L/R ending a word ('UpperArmL'), a capital L/R before another
+    capital ('LWing', 'RLeg') and lower-case l/r before a body part ('lShldr', 'lfemur', CMU style).
+    Names only break ties: the side a joint gets is `rig.sides.joint_sides`, from the rest pose.
     """
     n = name.strip()
     low = n.lower()
@@ -43,6 +45,12 @@ def joint_side(name: str) -> int:
     m = re.match(r"^(?:[A-Za-z]+[_:|])?([LlRr])[._\-]", n)  # 'L_arm', 'mixamorig:L_x', 'l.hand'
     if m:
         return 1 if m.group(1) in "Ll" else -1
+    m = re.search(r"[._\-\s]([LR])[._\-\s]", n)  # 'Bip01_L_Thigh', 'Bip01 R Calf' (3ds Max Biped)
+    if m:
+        return 1 if m.group(1) == "L" else -1
+    m = re.search(r"[a-z]([LR])\d*$", n)  # 'UpperArmL', 'FootR' (suffix without a separator)
+    if m:
+        return 1 if m.group(1) == "L" else -1
     m = re.match(r"^([LR])[A-Z]", n)
     if m:
         return 1 if m.group(1) == "L" else -1
@@ -52,6 +60,13 @@ def joint_side(name: str) -> int:
     return 0
 
 
+def skeleton_sides(skeleton: Skeleton) -> np.ndarray:
+    """[J] sides from the rest pose, the names breaking ties (see rig.sides)."""
+    from ..rig.sides import joint_sides
+
+    return joint_sides(skeleton, [joint_side(n) for n in skeleton.names])
+
+
 def _strip_side(name: str) -> str:
     s = re.sub(r"(?i)left|right", "", name)
     s = re.sub(r"[._\-\s][LlRr](?=[._\-\s]?\d*$)", "", s)
@@ -59,7 +74,7 @@ def _strip_side(name: str) -> str:
     return s.lower()
 
 
-def part_color(name: str, depth: int = 0, max_depth: int = 0) -> tuple[float, float, float]:
+def part_color(name: str, depth: int = 0, max_depth: int = 0, side: Optional[int] = None) -> tuple[float, float, float]:
     """RGB in 0..1 for a body part: left in reds/oranges, right in blues/cyans, centre in greens/yellows.
 
     With `max_depth` > 0 the part's position along its chain, f = depth / max_depth, sets most of the
@@ -68,9 +83,10 @@ def part_color(name: str, depth: int = 0, max_depth: int = 0) -> tuple[float, fl
     and tail) look different; saturation alternates with the depth's parity, striping neighbouring
     segments. A hash of the side-less name adds a small hue offset, so mirrored parts get matching
     shades of different bands and same-depth parts on one side still differ. With max_depth = 0 (no
-    chain information) hue and brightness come from the name hash alone.
+    chain information) hue and brightness come from the name hash alone. `side` (+1/-1/0, from
+    `rig.sides.joint_sides`) sets the band; None falls back to the name alone.
     """
-    side = joint_side(name)
+    side = joint_side(name) if side is None else int(side)
     h = zlib.crc32(_strip_side(name).encode("utf-8")) / 2**32
     band = {1: (-0.03, 0.10), -1: (0.52, 0.66), 0: (0.17, 0.38)}[side]
     if max_depth > 0:
@@ -140,6 +156,7 @@ def bone_mesh(skeleton: Skeleton, radius_scale: float = 0.14, segments: int = 10
     rmin = min(min_radius * size, rmax)
     depth = skeleton.depths()
     max_depth = int(depth.max()) if J else 0
+    sides = skeleton_sides(skeleton)
     sv, sf = unit_sphere(segments, rings)
     V, F, JN, COL = [], [], [], []
     nv = 0
@@ -170,7 +187,7 @@ def bone_mesh(skeleton: Skeleton, radius_scale: float = 0.14, segments: int = 10
         r = float(np.clip(radius_scale * L, rmin, rmax))
         radius_of[joint] = max(radius_of[joint], r)
         add((a + b) / 2, _frame(d), np.array([r, r, 0.5 * L * 1.04]), joint,
-            part_color(skeleton.names[joint], int(depth[joint]), max_depth))
+            part_color(skeleton.names[joint], int(depth[joint]), max_depth, int(sides[joint])))
     kids = np.zeros(J, int)
     for p in skeleton.parents:
         if p >= 0:
@@ -180,7 +197,8 @@ def bone_mesh(skeleton: Skeleton, radius_scale: float = 0.14, segments: int = 10
             p = int(skeleton.parents[j])
             r = radius_of[j] or (radius_of[p] if p >= 0 else 0.0) or 2 * rmin
             r = float(np.clip(1.3 * r, rmin, rmax * 1.5))
-            add(pos[j], np.eye(3), np.array([r, r, r]), j, part_color(skeleton.names[j], int(depth[j]), max_depth))
+            add(pos[j], np.eye(3), np.array([r, r, r]), j,
+                part_color(skeleton.names[j], int(depth[j]), max_depth, int(sides[j])))
     verts = np.concatenate(V, 0)
     ibm = np.linalg.inv(g)
     return SkinnedMesh(

@@ -131,7 +131,8 @@ def read_fbx(path: str | os.PathLike, fps: Optional[float] = 30.0, timeout: floa
     """Read an .fbx file: skeleton (its bone nodes), skinned meshes, every animation stack as a clip.
 
     Clips are sampled at the file's frame rate from the stack's start to its end, then resampled to
-    `fps` (None keeps the file's rate). The rest pose is the nodes' own (unanimated) transforms.
+    `fps` (None keeps the file's rate). The rest pose is the bind pose where the file has one (Blender
+    writes its current pose as the nodes' transforms), else the nodes' own transforms.
     """
     path = Path(path)
     if fps is not None and not (fps > 0 and math.isfinite(fps)):

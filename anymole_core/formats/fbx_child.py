@@ -10,8 +10,8 @@ never a crash of the parent.
 Everything is converted by ufbx to Y up, metres, right-handed (the pack's frame, as glTF). Joints are
 the file's bone nodes (LimbNode); their world matrices come from chaining each node's local transform
 (ufbx bakes pre/post rotations, pivots, offsets and the rotation order into it) up to the scene root,
-for the rest pose and for every frame of every animation stack, so the parent only has to take them
-apart. Exit codes: 0 written, 3 the file could not be read (message on stderr).
+for every frame of every animation stack, so the parent only has to take them apart. The rest pose
+is the bind pose (skin clusters, then bind Pose elements) where the file has one. Exit codes: 0 written, 3 the file could not be read (message on stderr).
 """
 
 from __future__ import annotations
@@ -78,6 +78,29 @@ def _chain_worlds(nodes, order, locals_of) -> dict:
         loc = locals_of(nd)
         world[nd["id"]] = loc if nd["root"] else world[nd["parent"]] @ loc
     return world
+
+
+def _bind_worlds(scene) -> dict:
+    """Node id -> world matrix at bind time, from the skins' clusters, then the bind poses.
+
+    Blender writes its current pose as the nodes' transforms and the rest pose only here."""
+    out = {}
+    for skin in scene.skin_deformers:
+        _KEEP.append(skin)
+        for cl in skin.clusters:
+            bone = cl.bone_node
+            _KEEP.extend([cl, bone])
+            if bone is not None:
+                out.setdefault(int(bone.element_id), _mat(cl.bind_to_world))
+    for pose in scene.poses:
+        _KEEP.append(pose)
+        if not pose.is_bind_pose:
+            continue
+        for bp in pose.bone_poses:
+            node = bp.bone_node
+            _KEEP.extend([bp, node])
+            out.setdefault(int(node.element_id), _mat(bp.bone_to_world))
+    return out
 
 
 def _rigid_joint(mesh, joint_ids: dict, nodes: list, index: dict):
@@ -229,7 +252,11 @@ def extract(path: str, out: str) -> None:
         while p is not None and p not in joint_ids:
             p = nodes[index[p]]["parent"]
         parents.append(-1 if p is None else joint_ids[p])
-    rest = _chain_worlds(nodes, order, lambda nd: nd["local"])
+    bind = _bind_worlds(scene)
+    rest = {}
+    for k in order:  # the bind pose where the file has one, else the nodes' own transforms
+        nd = nodes[k]
+        rest[nd["id"]] = bind.get(nd["id"], nd["local"] if nd["root"] else rest[nd["parent"]] @ nd["local"])
     rest_world = np.array([rest[nodes[k]["id"]] for k in joints]).reshape(-1, 4, 4)
     ufbx_world = np.array([nodes[k]["world"] for k in joints]).reshape(-1, 4, 4)
     needed = set()

@@ -2,7 +2,8 @@
 
 A plain white mesh renders every leg alike, so neither a video model nor the scene estimator can tell
 left from right or one leg from the next. Painting each vertex with the colour of the joints that skin
-it (`bone_mesh.part_color`: left reds, right blues, centre greens, shades by part) makes the parts
+it (`bone_mesh.part_color`: left reds, right blues, centre greens, shades by part; the side from the
+rest pose, `rig.sides`) makes the parts
 distinguishable; the same colours go to every renderer (GL, differentiable), so renders, the generated
 video and the image term stay consistent. Measured in benchmarks/bench_estimator.py (spider).
 """
@@ -14,7 +15,7 @@ from dataclasses import replace
 import numpy as np
 
 from ..rig.skeleton import Character, SkinnedMesh
-from .bone_mesh import part_color
+from .bone_mesh import part_color, skeleton_sides
 
 MODES = ("auto", "on", "off")
 
@@ -47,7 +48,8 @@ def colour_parts(character: Character, mode: str = "auto") -> Character:
         return character
     sk = character.skeleton
     depth = sk.depths()
-    jc = np.array([part_color(n, int(d)) for n, d in zip(sk.names, depth)], np.float64)
+    sides = skeleton_sides(sk)
+    jc = np.array([part_color(n, int(d), side=int(s)) for n, d, s in zip(sk.names, depth, sides)], np.float64)
     meshes, changed = [], False
     for m in character.meshes:
         if mode == "on" or is_plain(m):
