@@ -19,6 +19,7 @@ from ..rig.resample import resample_motion
 from .bone_mesh import bone_mesh, joint_side, part_color
 from ._util import atomic_write
 from .bvh import BvhLayout, bvh_bytes, read_bvh, read_bvh_layout, write_bvh
+from .morph import morph_only_clips
 from .gltf import glb_bytes, gltf_bytes, read_gltf, write_glb, write_gltf
 
 SUPPORTED = (".bvh", ".gltf", ".glb", ".fbx")
@@ -70,6 +71,13 @@ def load_character(path: str | os.PathLike, clip: Optional[str] = None,
         char = read_fbx(path, fps=fps)
     else:
         char = read_gltf(path, fps=fps)
+        if char.objects and not char.clips:
+            morphs = morph_only_clips(path)
+            if morphs:
+                raise FormatError(path, f"its only animation is morph targets (blend-shape weights: "
+                                        f"{', '.join(map(repr, morphs))}) on meshes without a skeleton; AnyMoLe "
+                                        "animates rigs: give the character an armature and skin, and bake the "
+                                        "motion to its bones")
     if not char.clips:
         if clip not in (None, ""):
             raise FormatError(path, f"no clip named {clip!r}: the file has no animation")
