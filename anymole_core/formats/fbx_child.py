@@ -10,7 +10,8 @@ never a crash of the parent.
 Everything is converted by ufbx to Y up, metres, right-handed (the pack's frame, as glTF). Joints are
 the file's bone nodes (LimbNode); their world matrices come from chaining each node's local transform
 (ufbx bakes pre/post rotations, pivots, offsets and the rotation order into it) up to the scene root,
-for every frame of every animation stack, so the parent only has to take them apart. The rest pose
+for every frame of every animation stack that animates something (a take without curves, like the
+FBX SDK's bind-pose 'Take 001', is no clip, as in Blender), so the parent only has to take them apart. The rest pose
 is the bind pose (skin clusters, then bind Pose elements) where the file has one. Exit codes: 0 written, 3 the file could not be read (message on stderr).
 """
 
@@ -274,7 +275,15 @@ def extract(path: str, out: str) -> None:
               "parents": np.asarray(parents, np.int64), "rest_world": rest_world, "ufbx_world": ufbx_world}
     stacks = []
     fps = meta["fps"] if meta["fps"] > 0 else 30.0
-    for si, stack in enumerate(scene.anim_stacks):
+    static = []
+    for stack in scene.anim_stacks:
+        _KEEP.append(stack)
+        layers = list(stack.layers)
+        _KEEP.append(layers)
+        if not sum(len(layer.anim_props) for layer in layers):
+            static.append(str(stack.name))  # a take that animates nothing (the SDK's bind-pose 'Take 001')
+            continue
+        si = len(stacks)
         t0, t1 = float(stack.time_begin), float(stack.time_end)
         n = max(int(math.floor((t1 - t0) * fps + 1e-6)), 0) + 1
         times = t0 + np.arange(n) / fps
@@ -292,7 +301,7 @@ def extract(path: str, out: str) -> None:
         for key in ("vertices", "faces", "joints", "weights", "color", "uvs", "texture", "bind_joints", "bind"):
             if key in m:
                 arrays[f"mesh{mi}_{key}"] = m[key]
-    meta.update(stacks=stacks, meshes=[m["name"] for m in meshes], notes=notes,
+    meta.update(stacks=stacks, static_stacks=static, meshes=[m["name"] for m in meshes], notes=notes,
                 inherit=[nodes[k]["inherit"] for k in joints])
     arrays["meta"] = np.array(json.dumps(meta))
     tmp = out + ".part"

@@ -18,7 +18,7 @@ from fbx_synth import ascii_fbx
 
 # (file, joints, meshes, {clip: duration in s at the file's rate})
 SHARED_FBX = [
-    ("mixamo_beta.fbx", 65, 2, {"Take 001": 100 / 30, "mixamo.com": 505 / 30}),
+    ("mixamo_beta.fbx", 65, 2, {"mixamo.com": 505 / 30}),  # 'Take 001' animates nothing: no clip
     ("Fox.fbx", 24, 1, {"root|Run": 27 / 24, "root|Survey": 82 / 24, "root|Walk": 17 / 24}),
     ("spider_animated.fbx", 57, 1, {"Armature|ArmatureAction": 119 / 24}),
     ("synthetic_bird.fbx", 16, 0, {"synthetic_bird|synthetic_bird": 180 / 24}),
