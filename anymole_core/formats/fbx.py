@@ -128,7 +128,8 @@ def _texture(path: Path, data: Optional[np.ndarray], what: str) -> Optional[np.n
 
 
 def read_fbx(path: str | os.PathLike, fps: Optional[float] = 30.0, timeout: float = TIMEOUT_S) -> Character:
-    """Read an .fbx file: skeleton (its bone nodes), skinned meshes, every animation stack as a clip.
+    """Read an .fbx file: skeleton (its bone nodes), skinned meshes (a bone mesh for a bare armature),
+    every animation stack that animates something as a clip.
 
     Clips are sampled at the file's frame rate from the stack's start to its end, then resampled to
     `fps` (None keeps the file's rate). The rest pose is the bind pose where the file has one (Blender
@@ -138,6 +139,12 @@ def read_fbx(path: str | os.PathLike, fps: Optional[float] = 30.0, timeout: floa
     if fps is not None and not (fps > 0 and math.isfinite(fps)):
         raise FormatError(path, f"fps must be a positive finite number, got {fps}")
     meta, a = read_fbx_arrays(path, timeout=timeout)
+    return character_from_arrays(path, meta, a, fps)
+
+
+def character_from_arrays(path: str | os.PathLike, meta: dict, a: dict, fps: Optional[float] = 30.0) -> Character:
+    """The Character for what `read_fbx_arrays` returned (clips resampled to `fps`, None: the file's)."""
+    path = Path(path)
     try:
         return _character(path, meta, a, fps)
     except FormatError:
@@ -197,6 +204,10 @@ def _character(path: Path, meta: dict, a: dict, fps: Optional[float]) -> Charact
                                   uvs=a.get(k + "uvs") if tex is not None else None, texture=tex, name=mname))
     for note in meta.get("notes", []):
         warnings.warn(f"{path}: {note}", stacklevel=3)
+    if not meshes:  # a bare armature renders as a body of bones, as a BVH skeleton does
+        from .bone_mesh import bone_mesh
+
+        meshes.append(bone_mesh(sk))
     return Character(skeleton=sk, meshes=tuple(meshes), name=path.stem, source=str(path), clips=clips)
 
 

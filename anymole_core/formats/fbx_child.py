@@ -224,6 +224,18 @@ def _material(m, base_dir: str, notes: list):
     return colour, (np.frombuffer(data, np.uint8) if data else None)
 
 
+def _peak_rss_kb() -> int:
+    """This process's peak RSS (Linux VmHWM; getrusage would count the parent's pages before exec)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
 def extract(path: str, out: str) -> None:
     gc.disable()  # the binding's objects crash the cyclic collector; this process is short-lived
     ufbx = _ufbx()
@@ -303,6 +315,7 @@ def extract(path: str, out: str) -> None:
                 arrays[f"mesh{mi}_{key}"] = m[key]
     meta.update(stacks=stacks, static_stacks=static, meshes=[m["name"] for m in meshes], notes=notes,
                 inherit=[nodes[k]["inherit"] for k in joints])
+    meta["peak_rss_kb"] = _peak_rss_kb()
     arrays["meta"] = np.array(json.dumps(meta))
     tmp = out + ".part"
     with open(tmp, "wb") as fh:

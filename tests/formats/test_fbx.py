@@ -21,7 +21,7 @@ SHARED_FBX = [
     ("mixamo_beta.fbx", 65, 2, {"mixamo.com": 505 / 30}),  # 'Take 001' animates nothing: no clip
     ("Fox.fbx", 24, 1, {"root|Run": 27 / 24, "root|Survey": 82 / 24, "root|Walk": 17 / 24}),
     ("spider_animated.fbx", 57, 1, {"Armature|ArmatureAction": 119 / 24}),
-    ("synthetic_bird.fbx", 16, 0, {"synthetic_bird|synthetic_bird": 180 / 24}),
+    ("synthetic_bird.fbx", 16, 1, {"synthetic_bird|synthetic_bird": 180 / 24}),  # a bone mesh
 ]
 
 
@@ -101,6 +101,7 @@ def test_ascii_fbx_loads(tmp_path):
     p.write_text(ascii_fbx([("Hips", -1, (0, 100, 0)), ("LeftLeg", 0, (10, -50, 0)), ("Spine", 0, (0, 20, 0))]))
     ch, mo = load_character(p)
     assert ch.skeleton.names == ("Hips", "LeftLeg", "Spine") and list(ch.skeleton.parents) == [-1, 0, 0]
+    assert [m.name for m in ch.meshes] == ["bones"]
     np.testing.assert_allclose(fk_numpy(ch.skeleton, mo)[0][0], [[0, 1, 0], [0.1, 0.5, 0], [0, 1.2, 0]], atol=1e-9)
     assert mo.name == "rest" and mo.num_frames == 1
 
@@ -158,3 +159,16 @@ def test_the_child_imports_nothing_of_the_pack():
     src = fbx.CHILD.read_text()
     assert "anymole" not in "".join(line for line in src.splitlines() if line.startswith(("import", "from")))
     assert os.path.isfile(fbx.CHILD)
+
+
+def test_stress_damaged_files_never_crash_the_loading_process():
+    """A small run of benchmarks/fbx_stress.py: every damaged or good file is a Character or a FormatError."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+    from benchmarks.fbx_stress import stress
+
+    res = stress(8, seed=1, sources=("synthetic_bird.fbx", "spider_animated.fbx"), damaged_share=0.75)
+    assert res["loaded"] + res["format_error"] + res["crashed_child"] + res["timed_out"] == 8
+    assert res["loaded"] >= 1 and res["format_error"] >= 1 and res["timed_out"] == 0
