@@ -113,3 +113,35 @@ def test_bone_mesh_colours_follow_the_body_not_the_names(shared_dir):
         cl = mesh.vertex_colors[mesh.joints[:, 0] == sk.index(left)][0]
         cr = mesh.vertex_colors[mesh.joints[:, 0] == sk.index(right)][0]
         assert cl[0] > cl[2] and cr[2] > cr[0], (left, right)  # warm left, cool right
+
+
+def test_renders_colour_left_and_right_apart_with_anonymous_names(shared_dir):
+    """Every shared character, names replaced by joint_N, painted by part: vertices bound to a left
+    joint are warm, to a right joint cool (what the renders show)."""
+    from dataclasses import replace
+
+    from anymole_core.formats.part_colours import colour_parts
+
+    for path in _rigs(shared_dir):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ch = load_character(path)[0]
+        if ch.objects:
+            continue
+        anon = replace(ch, skeleton=_anonymous(ch.skeleton))
+        sides = skeleton_sides(anon.skeleton)
+        if not (sides != 0).any():
+            continue  # a snake, a two-bone strip: nothing is left or right
+        painted = colour_parts(anon, mode="on")
+        seen = set()
+        for m in painted.meshes:
+            main = m.joints[np.arange(m.num_vertices), np.argmax(m.weights, 1)]
+            firm = m.weights.max(1) > 0.95
+            col = np.asarray(m.vertex_colors)[:, :3]
+            for s in (1, -1):
+                sel = firm & (sides[main] == s)
+                if sel.any():
+                    seen.add(s)
+                    warm = col[sel, 0] > col[sel, 2]
+                    assert (warm if s == 1 else ~warm).all(), (path, s)
+        assert seen == {1, -1}, path
