@@ -34,7 +34,7 @@ from .. import limits
 from ..errors import AnymoleError, FormatError
 from ..rig.resample import resample_motion
 from ..rig.skeleton import Character, Motion, Skeleton, SkinnedMesh
-from ._util import decompose, q_continuity
+from ._util import decompose, q_continuity, q_mul, q_to_mat
 
 EXTRA_HINT = "FBX support is an optional extra: pip install 'comfyui-anymole[fbx]' (installs ufbx)"
 CHILD = Path(__file__).with_name("fbx_child.py")
@@ -98,8 +98,6 @@ def _rigid(world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _locals(parents: np.ndarray, pos: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World positions/rotations [...,J,*] -> local translations and rotations under the parents."""
-    from ._util import q_mul, q_to_mat
-
     t = pos.copy()
     q = quat.copy()
     for j, p in enumerate(parents):
@@ -155,6 +153,28 @@ def character_from_arrays(path: str | os.PathLike, meta: dict, a: dict, fps: Opt
         raise FormatError(path, f"unexpected FBX content ({type(e).__name__}: {e})") from None
 
 
+def _matrices(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
+    """[N,4,4] rigid transforms from positions and rotations."""
+    m = np.tile(np.eye(4), (len(pos), 1, 1))
+    m[:, :3, :3] = q_to_mat(quat)
+    m[:, :3, 3] = pos
+    return m
+
+
+def _mesh(path: Path, a: dict, k: str, name: str, rigid_rest: np.ndarray) -> SkinnedMesh:
+    """One mesh part: inverse binds of the rigid bind transforms (the rest pose for unbound joints)."""
+    ibm = np.linalg.inv(rigid_rest)
+    bj = a[k + "bind_joints"]
+    if len(bj):
+        ibm[bj] = np.linalg.inv(_matrices(*_rigid(a[k + "bind"])))
+    tex = _texture(path, a.get(k + "texture"), f"mesh {name!r}")
+    colour = tuple(float(x) for x in a[k + "color"])
+    return SkinnedMesh(vertices=a[k + "vertices"], faces=a[k + "faces"], joints=a[k + "joints"],
+                       weights=a[k + "weights"], inverse_bind=ibm,
+                       base_color=(1.0, 1.0, 1.0, colour[3]) if tex is not None else colour,
+                       uvs=a.get(k + "uvs") if tex is not None else None, texture=tex, name=name)
+
+
 def _character(path: Path, meta: dict, a: dict, fps: Optional[float]) -> Character:
     names = tuple(str(n) for n in a["names"])
     if not names:
@@ -181,27 +201,8 @@ def _character(path: Path, meta: dict, a: dict, fps: Optional[float]) -> Charact
                                 f"{path}: resampling {mo.duration:.6g} s to {fps:g} fps")
             mo = resample_motion(mo, float(fps))
         clips[name] = mo
-    meshes = []
-    for mi, mname in enumerate(meta["meshes"]):
-        k = f"mesh{mi}_"
-        ibm = np.tile(np.eye(4), (len(names), 1, 1))
-        rigid_rest = np.tile(np.eye(4), (len(names), 1, 1))
-        rigid_rest[:, :3, :3] = _quat_mats(rest_q)
-        rigid_rest[:, :3, 3] = rest_p
-        ibm[:] = np.linalg.inv(rigid_rest)
-        bj = a[k + "bind_joints"]
-        if len(bj):
-            bp, bq = _rigid(a[k + "bind"])
-            m = np.tile(np.eye(4), (len(bj), 1, 1))
-            m[:, :3, :3] = _quat_mats(bq)
-            m[:, :3, 3] = bp
-            ibm[bj] = np.linalg.inv(m)
-        tex = _texture(path, a.get(k + "texture"), f"mesh {mname!r}")
-        colour = tuple(float(x) for x in a[k + "color"])
-        meshes.append(SkinnedMesh(vertices=a[k + "vertices"], faces=a[k + "faces"], joints=a[k + "joints"],
-                                  weights=a[k + "weights"], inverse_bind=ibm,
-                                  base_color=(1.0, 1.0, 1.0, colour[3]) if tex is not None else colour,
-                                  uvs=a.get(k + "uvs") if tex is not None else None, texture=tex, name=mname))
+    meshes = [_mesh(path, a, f"mesh{mi}_", mname, _matrices(rest_p, rest_q))
+              for mi, mname in enumerate(meta["meshes"])]
     for note in meta.get("notes", []):
         warnings.warn(f"{path}: {note}", stacklevel=3)
     if not meshes:  # a bare armature renders as a body of bones, as a BVH skeleton does
@@ -210,8 +211,3 @@ def _character(path: Path, meta: dict, a: dict, fps: Optional[float]) -> Charact
         meshes.append(bone_mesh(sk))
     return Character(skeleton=sk, meshes=tuple(meshes), name=path.stem, source=str(path), clips=clips)
 
-
-def _quat_mats(q: np.ndarray) -> np.ndarray:
-    from ._util import q_to_mat
-
-    return q_to_mat(q)

@@ -59,7 +59,7 @@ def _nodes(scene):
             "id": int(n.element_id), "name": str(n.name), "root": root,
             "parent": None if root else int(n.parent.element_id),
             "bone": n.attrib_type == _ufbx().ElementType.BONE,
-            "local": _trs(n.local_transform), "world": _mat(n.node_to_world), "node": n,
+            "local": _trs(n.local_transform), "node": n,
             "inherit": int(n.inherit_mode),
         })
     return out
@@ -236,6 +236,58 @@ def _peak_rss_kb() -> int:
     return 0
 
 
+def _hierarchy(nodes: list, index: dict) -> tuple[list, list, dict, list, list]:
+    """(every node parents first, the bone nodes, bone id -> joint, joint parents, the bones and their
+    ancestors: what the joints' world transforms depend on)."""
+    depth = {}
+    for k, nd in enumerate(nodes):
+        d, p = 0, nd["parent"]
+        while p is not None:
+            d += 1
+            p = nodes[index[p]]["parent"]
+        depth[k] = d
+    order = sorted(range(len(nodes)), key=lambda k: (depth[k], k))
+    joints = [k for k in order if nodes[k]["bone"]]
+    joint_ids = {nodes[k]["id"]: j for j, k in enumerate(joints)}
+    parents, needed = [], set()
+    for k in joints:
+        p = nodes[k]["parent"]
+        while p is not None and p not in joint_ids:
+            p = nodes[index[p]]["parent"]
+        parents.append(-1 if p is None else joint_ids[p])
+        i = k
+        while nodes[i]["id"] not in needed:
+            needed.add(nodes[i]["id"])
+            if nodes[i]["parent"] is None:
+                break
+            i = index[nodes[i]["parent"]]
+    return order, joints, joint_ids, parents, [k for k in order if nodes[k]["id"] in needed]
+
+
+def _sample_stacks(scene, nodes: list, sub: list, joints: list, fps: float, arrays: dict) -> tuple[list, list]:
+    """Joint world matrices at every frame of every stack that animates something (arrays['clipN'])."""
+    stacks, static = [], []
+    for stack in scene.anim_stacks:
+        _KEEP.append(stack)
+        layers = list(stack.layers)
+        _KEEP.append(layers)
+        if not sum(len(layer.anim_props) for layer in layers):
+            static.append(str(stack.name))  # a take that animates nothing (the SDK's bind-pose 'Take 001')
+            continue
+        t0, t1 = float(stack.time_begin), float(stack.time_end)
+        n = max(int(math.floor((t1 - t0) * fps + 1e-6)), 0) + 1
+        anim = stack.anim
+        _KEEP.append(anim)
+        frames = np.zeros((n, len(joints), 4, 4))
+        for f, t in enumerate(t0 + np.arange(n) / fps):
+            w = _chain_worlds(nodes, sub, lambda nd: nd["local"] if nd["root"]
+                              else _trs(nd["node"].evaluate_transform(anim, float(t))))
+            frames[f] = [w[nodes[k]["id"]] for k in joints]
+        arrays[f"clip{len(stacks)}"] = frames
+        stacks.append({"name": str(stack.name), "begin": t0, "end": t1, "frames": n})
+    return stacks, static
+
+
 def extract(path: str, out: str) -> None:
     gc.disable()  # the binding's objects crash the cyclic collector; this process is short-lived
     ufbx = _ufbx()
@@ -248,74 +300,24 @@ def extract(path: str, out: str) -> None:
     nodes = _nodes(scene)
     _KEEP.extend([scene, nodes])  # nothing of ufbx's may be deallocated before os._exit
     index = {nd["id"]: k for k, nd in enumerate(nodes)}
-    # parents before children (ufbx lists them so; sort by depth to be sure)
-    depth = {}
-    for k, nd in enumerate(nodes):
-        d, p = 0, nd["parent"]
-        while p is not None:
-            d += 1
-            p = nodes[index[p]]["parent"]
-        depth[k] = d
-    order = sorted(range(len(nodes)), key=lambda k: (depth[k], k))
-    joints = [k for k in order if nodes[k]["bone"]]
-    joint_ids = {nodes[k]["id"]: j for j, k in enumerate(joints)}
-    parents = []
-    for k in joints:
-        p = nodes[k]["parent"]
-        while p is not None and p not in joint_ids:
-            p = nodes[index[p]]["parent"]
-        parents.append(-1 if p is None else joint_ids[p])
+    order, joints, joint_ids, parents, sub = _hierarchy(nodes, index)
     bind = _bind_worlds(scene)
     rest = {}
     for k in order:  # the bind pose where the file has one, else the nodes' own transforms
         nd = nodes[k]
         rest[nd["id"]] = bind.get(nd["id"], nd["local"] if nd["root"] else rest[nd["parent"]] @ nd["local"])
-    rest_world = np.array([rest[nodes[k]["id"]] for k in joints]).reshape(-1, 4, 4)
-    ufbx_world = np.array([nodes[k]["world"] for k in joints]).reshape(-1, 4, 4)
-    needed = set()
-    for k in joints:  # the joints and every ancestor: what the joints' worlds depend on
-        i = k
-        while True:
-            if nodes[i]["id"] in needed:
-                break
-            needed.add(nodes[i]["id"])
-            if nodes[i]["parent"] is None:
-                break
-            i = index[nodes[i]["parent"]]
-    sub = [k for k in order if nodes[k]["id"] in needed]
     arrays = {"names": np.array([nodes[k]["name"] for k in joints], dtype=str),
-              "parents": np.asarray(parents, np.int64), "rest_world": rest_world, "ufbx_world": ufbx_world}
-    stacks = []
+              "parents": np.asarray(parents, np.int64),
+              "rest_world": np.array([rest[nodes[k]["id"]] for k in joints]).reshape(-1, 4, 4)}
     fps = meta["fps"] if meta["fps"] > 0 else 30.0
-    static = []
-    for stack in scene.anim_stacks:
-        _KEEP.append(stack)
-        layers = list(stack.layers)
-        _KEEP.append(layers)
-        if not sum(len(layer.anim_props) for layer in layers):
-            static.append(str(stack.name))  # a take that animates nothing (the SDK's bind-pose 'Take 001')
-            continue
-        si = len(stacks)
-        t0, t1 = float(stack.time_begin), float(stack.time_end)
-        n = max(int(math.floor((t1 - t0) * fps + 1e-6)), 0) + 1
-        times = t0 + np.arange(n) / fps
-        anim = stack.anim
-        _KEEP.extend([stack, anim])
-        frames = np.zeros((n, len(joints), 4, 4))
-        for f, t in enumerate(times):
-            w = _chain_worlds(nodes, sub, lambda nd: nd["local"] if nd["root"]
-                              else _trs(nd["node"].evaluate_transform(anim, float(t))))
-            frames[f] = [w[nodes[k]["id"]] for k in joints]
-        arrays[f"clip{si}"] = frames
-        stacks.append({"name": str(stack.name), "begin": t0, "end": t1, "frames": n})
+    stacks, static = _sample_stacks(scene, nodes, sub, joints, fps, arrays)
     meshes, notes = _meshes(scene, joint_ids, os.path.dirname(os.path.abspath(path)), nodes, index, rest)
     for mi, m in enumerate(meshes):
         for key in ("vertices", "faces", "joints", "weights", "color", "uvs", "texture", "bind_joints", "bind"):
             if key in m:
                 arrays[f"mesh{mi}_{key}"] = m[key]
     meta.update(stacks=stacks, static_stacks=static, meshes=[m["name"] for m in meshes], notes=notes,
-                inherit=[nodes[k]["inherit"] for k in joints])
-    meta["peak_rss_kb"] = _peak_rss_kb()
+                inherit=[nodes[k]["inherit"] for k in joints], peak_rss_kb=_peak_rss_kb())
     arrays["meta"] = np.array(json.dumps(meta))
     tmp = out + ".part"
     with open(tmp, "wb") as fh:

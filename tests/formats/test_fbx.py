@@ -172,3 +172,26 @@ def test_stress_damaged_files_never_crash_the_loading_process():
     res = stress(8, seed=1, sources=("synthetic_bird.fbx", "spider_animated.fbx"), damaged_share=0.75)
     assert res["loaded"] + res["format_error"] + res["crashed_child"] + res["timed_out"] == 8
     assert res["loaded"] >= 1 and res["format_error"] >= 1 and res["timed_out"] == 0
+
+
+def _rot(axis: str, deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    c, s = np.cos(a), np.sin(a)
+    i, j = {"x": (1, 2), "y": (2, 0), "z": (0, 1)}[axis]
+    m = np.eye(3)
+    m[i, i], m[i, j], m[j, i], m[j, j] = c, -s, s, c
+    return m
+
+
+@pytest.mark.parametrize("order", [0, 5])  # eEulerXYZ, eEulerZYX
+def test_pre_rotation_and_rotation_order_are_baked(tmp_path, order):
+    rot = (30.0, 50.0, 70.0)
+    p = tmp_path / f"rot{order}.fbx"
+    p.write_text(ascii_fbx([("Hips", -1, (0, 100, 0), {"RotationActive": 1, "PreRotation": (0, 0, 90),
+                                                        "Lcl Rotation": rot, "RotationOrder": order}),
+                            ("Tip", 0, (10, 0, 0))]))
+    ch, mo = load_character(p)
+    rx, ry, rz = _rot("x", rot[0]), _rot("y", rot[1]), _rot("z", rot[2])
+    euler = rz @ ry @ rx if order == 0 else rx @ ry @ rz  # XYZ: X applied first
+    want = np.array([0.0, 1.0, 0.0]) + _rot("z", 90) @ euler @ np.array([0.1, 0.0, 0.0])
+    np.testing.assert_allclose(fk_numpy(ch.skeleton, mo)[0][0][1], want, atol=1e-9)
