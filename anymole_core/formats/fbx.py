@@ -51,13 +51,21 @@ def ufbx_available() -> bool:
 def _run_child(path: Path, out: Path, timeout: float) -> None:
     env = dict(os.environ)
     env.setdefault("OMP_NUM_THREADS", "1")
+    bounds = [str(limits.FRAMES.value), str(limits.MEMORY_MB.value * limits.MB)]  # checked before sampling
     try:
-        proc = subprocess.run([sys.executable, "-X", "faulthandler", str(CHILD), str(path), str(out)],
+        proc = subprocess.run([sys.executable, "-X", "faulthandler", str(CHILD), str(path), str(out), *bounds],
                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                               timeout=timeout, env=env, close_fds=True)
     except subprocess.TimeoutExpired:
         raise FormatError(path, f"reading the FBX file took longer than {timeout:g} s; it was stopped") from None
     err = proc.stderr.decode("utf-8", "replace").strip()
+    if proc.returncode == 5:
+        info = json.loads(err.splitlines()[-1])
+        try:
+            limits.check_motion(info["frames"], info["joints"], f"stack {info['stack']!r}")
+        except AnymoleError as e:
+            raise FormatError(path, str(e)) from None
+        raise FormatError(path, f"stack {info['stack']!r} is too long to sample")
     if proc.returncode == 4:
         raise FormatError(path, f"{EXTRA_HINT}; {err}")
     if proc.returncode == 3:

@@ -1,6 +1,7 @@
 """The FBX reading that runs in a child process: ufbx in, plain NumPy arrays out (an .npz file).
 
-Run as a script (`python fbx_child.py IN.fbx OUT.npz FPS_OR_0`); it imports only the standard library,
+Run as a script (`python fbx_child.py IN.fbx OUT.npz MAX_FRAMES MAX_BYTES`, the bounds from the
+parent's limits); it imports only the standard library,
 NumPy and ufbx, so it works wherever the parent's interpreter does (ComfyUI's included) without the
 pack on its path. ufbx 0.0.5's Python binding crashes the interpreter on some accesses (a root node's
 `parent`, indexing a list, freeing a scene), so this process never frees anything (it ends with
@@ -12,7 +13,8 @@ the file's bone nodes (LimbNode); their world matrices come from chaining each n
 (ufbx bakes pre/post rotations, pivots, offsets and the rotation order into it) up to the scene root,
 for every frame of every animation stack that animates something (a take without curves, like the
 FBX SDK's bind-pose 'Take 001', is no clip, as in Blender), so the parent only has to take them apart. The rest pose
-is the bind pose (skin clusters, then bind Pose elements) where the file has one. Exit codes: 0 written, 3 the file could not be read (message on stderr).
+is the bind pose (skin clusters, then bind Pose elements) where the file has one. Exit codes: 0 written, 3 the file could not be read (message on stderr), 4 no ufbx, 5 a stack over
+the bounds (JSON on stderr: stack, frames, joints), before anything is sampled.
 """
 
 from __future__ import annotations
@@ -27,6 +29,15 @@ import numpy as np
 
 
 _KEEP: list = []
+_BOUNDS = {"frames": math.inf, "bytes": math.inf}  # set from the parent's limits (argv)
+
+
+class TooBig(Exception):
+    """A stack longer than the parent's frame / memory limits: reported, nothing sampled."""
+
+    def __init__(self, stack: str, frames: float, joints: int):
+        super().__init__(stack)
+        self.info = {"stack": stack, "frames": frames if math.isfinite(frames) else 1e300, "joints": joints}
 
 
 def _mat(m) -> np.ndarray:
@@ -275,7 +286,10 @@ def _sample_stacks(scene, nodes: list, sub: list, joints: list, fps: float, arra
             static.append(str(stack.name))  # a take that animates nothing (the SDK's bind-pose 'Take 001')
             continue
         t0, t1 = float(stack.time_begin), float(stack.time_end)
-        n = max(int(math.floor((t1 - t0) * fps + 1e-6)), 0) + 1
+        span = (t1 - t0) * fps
+        n = max(int(math.floor(span + 1e-6)), 0) + 1 if math.isfinite(span) else math.inf
+        if not (n <= _BOUNDS["frames"] and n * max(len(joints), 1) * 16 * 8 <= _BOUNDS["bytes"]):
+            raise TooBig(str(stack.name), n, len(joints))
         anim = stack.anim
         _KEEP.append(anim)
         frames = np.zeros((n, len(joints), 4, 4))
@@ -326,8 +340,13 @@ def extract(path: str, out: str) -> None:
 
 
 def main(argv: list[str]) -> int:
+    if len(argv) > 4:
+        _BOUNDS.update(frames=float(argv[3]), bytes=float(argv[4]))
     try:
         extract(argv[1], argv[2])
+    except TooBig as e:
+        print(json.dumps(e.info), file=sys.stderr)
+        return 5
     except ImportError as e:
         print(f"ufbx is not importable: {e}", file=sys.stderr)
         return 4

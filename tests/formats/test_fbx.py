@@ -195,3 +195,9 @@ def test_pre_rotation_and_rotation_order_are_baked(tmp_path, order):
     euler = rz @ ry @ rx if order == 0 else rx @ ry @ rz  # XYZ: X applied first
     want = np.array([0.0, 1.0, 0.0]) + _rot("z", 90) @ euler @ np.array([0.1, 0.0, 0.0])
     np.testing.assert_allclose(fk_numpy(ch.skeleton, mo)[0][0][1], want, atol=1e-9)
+
+
+def test_a_stack_over_the_frame_limit_is_refused_before_sampling(monkeypatch, shared_dir):
+    monkeypatch.setenv("ANYMOLE_MAX_FRAMES", "50")
+    with pytest.raises(FormatError, match="stack 'root\\|Survey'.*83 frames.*ANYMOLE_MAX_FRAMES"):
+        read_fbx(shared_dir / "assets" / "fbx" / "Fox.fbx", fps=None)
