@@ -201,3 +201,28 @@ def test_a_stack_over_the_frame_limit_is_refused_before_sampling(monkeypatch, sh
     monkeypatch.setenv("ANYMOLE_MAX_FRAMES", "50")
     with pytest.raises(FormatError, match="stack 'root\\|Survey'.*83 frames.*ANYMOLE_MAX_FRAMES"):
         read_fbx(shared_dir / "assets" / "fbx" / "Fox.fbx", fps=None)
+
+
+def test_a_texture_beside_the_file_is_read_with_its_uvs(tmp_path, shared_dir):
+    """Fox.fbx names its texture by a relative path (Blender did not embed it): put one there."""
+    from PIL import Image
+
+    fox = tmp_path / "Fox.fbx"
+    fox.write_bytes((shared_dir / "assets" / "fbx" / "Fox.fbx").read_bytes())
+    img = np.zeros((8, 16, 3), np.uint8)
+    img[:, :8] = (255, 0, 0)
+    (tmp_path / "textures" / "packed").mkdir(parents=True)
+    Image.fromarray(img).save(tmp_path / "textures" / "packed" / "Image_0", format="PNG")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # found: no warning
+        ch = read_fbx(fox)
+    m = ch.meshes[0]
+    assert m.texture is not None and m.texture.shape == (8, 16, 3) and m.texture[0, 0].tolist() == [255, 0, 0]
+    assert m.uvs.shape == (m.num_vertices, 2) and 0.0 <= m.uvs.min() and m.uvs.max() <= 1.0
+    glb = load_character(shared_dir / "assets" / "gltf" / "Fox.glb")[0].meshes[0]
+    # each vertex has the UV the glTF it came from gives the same point (image rows down in both)
+    d = np.linalg.norm(m.vertices[:, None] - glb.vertices[None], axis=-1)
+    same = d < 1e-4 * ch.skeleton.size()
+    assert same.any(1).all()
+    uv_err = np.where(same, np.linalg.norm(m.uvs[:, None] - glb.uvs[None], axis=-1), np.inf).min(1)
+    assert uv_err.max() < 1e-4
