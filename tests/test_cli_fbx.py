@@ -6,9 +6,12 @@ import warnings
 import numpy as np
 import pytest
 
-from anymole_core.formats import load_character
+from anymole_core.formats import fbx, load_character
 from anymole_core.rig.fk import fk_numpy
 from nodes.cli import main
+
+if not fbx.ufbx_available():
+    pytest.skip("ufbx is not installed (pip install -e '.[fbx]'; scripts/setup.sh does)", allow_module_level=True)
 
 FBX = ["mixamo_beta.fbx", "Fox.fbx", "spider_animated.fbx", "synthetic_bird.fbx"]
 

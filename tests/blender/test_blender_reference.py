@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from anymole_core.cli import main as cli_main
-from anymole_core.formats import encode_motion, load_character
+from anymole_core.formats import encode_motion, fbx, load_character
 from anymole_core.rig.fk import fk_numpy
 
 pytestmark = pytest.mark.blender
@@ -53,6 +53,8 @@ def blender(shared_dir, tmp_path_factory):
     {name: (file, what the pack has for it: {clip: Motion}, character, Blender's npz)}."""
     if not BLENDER_PY.exists():
         pytest.skip(f"Blender's Python (bpy 5.0.1) not found at {BLENDER_PY}: run scripts/setup.sh")
+    if not fbx.ufbx_available():
+        pytest.skip("ufbx is not installed (pip install -e '.[fbx]'; scripts/setup.sh does)")
     tmp = tmp_path_factory.mktemp("blender")
     cases = {}
     for name in FBX:

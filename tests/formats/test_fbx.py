@@ -16,6 +16,9 @@ from anymole_core.formats.fbx import read_fbx
 from anymole_core.rig.fk import fk_numpy, motion_fk, skin_character_meshes
 from fbx_synth import ascii_fbx
 
+if not fbx.ufbx_available():
+    pytest.skip("ufbx is not installed (pip install -e '.[fbx]'; scripts/setup.sh does)", allow_module_level=True)
+
 # (file, joints, meshes, {clip: duration in s at the file's rate})
 SHARED_FBX = [
     ("mixamo_beta.fbx", 65, 2, {"mixamo.com": 505 / 30}),  # 'Take 001' animates nothing: no clip

@@ -17,7 +17,10 @@ SAMPLES = Path(__file__).resolve().parents[2] / "anymole_core" / "samples"
 
 
 def _rigs(shared: Path) -> list[Path]:
-    files = [p for sub in ("gltf", "bvh", "fbx") for p in sorted((shared / "assets" / sub).glob("*.*"))]
+    from anymole_core.formats.fbx import ufbx_available
+
+    subs = ("gltf", "bvh", "fbx") if ufbx_available() else ("gltf", "bvh")  # CI installs ufbx: all there
+    files = [p for sub in subs for p in sorted((shared / "assets" / sub).glob("*.*"))]
     return files + sorted(p for p in SAMPLES.iterdir() if p.suffix in (".glb", ".gltf", ".bvh"))
 
 
