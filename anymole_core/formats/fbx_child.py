@@ -250,14 +250,14 @@ def _peak_rss_kb() -> int:
 def _hierarchy(nodes: list, index: dict) -> tuple[list, list, dict, list, list]:
     """(every node parents first, the bone nodes, bone id -> joint, joint parents, the bones and their
     ancestors: what the joints' world transforms depend on)."""
-    depth = {}
+    kids: dict = {None: []}
     for k, nd in enumerate(nodes):
-        d, p = 0, nd["parent"]
-        while p is not None:
-            d += 1
-            p = nodes[index[p]]["parent"]
-        depth[k] = d
-    order = sorted(range(len(nodes)), key=lambda k: (depth[k], k))
+        kids.setdefault(nd["parent"], []).append(k)
+    order, stack = [], list(reversed(kids[None]))
+    while stack:  # depth first, children in file order: a chain stays together (as glTF and Blender list it)
+        k = stack.pop()
+        order.append(k)
+        stack.extend(reversed(kids.get(nodes[k]["id"], [])))
     joints = [k for k in order if nodes[k]["bone"]]
     joint_ids = {nodes[k]["id"]: j for j, k in enumerate(joints)}
     parents, needed = [], set()

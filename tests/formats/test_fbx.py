@@ -69,6 +69,7 @@ def test_fox_fbx_matches_the_glb_it_was_made_from(loaded, shared_dir):
     cf = loaded["Fox.fbx"]
     cg = load_character(shared_dir / "assets" / "gltf" / "Fox.glb", fps=24)[0]  # the FBX keys: 24 fps
     size = cg.skeleton.size()
+    assert cf.skeleton.names == cg.skeleton.names  # depth first, in file order, as the glTF lists them
     for g_clip, f_clip in (("Survey", "root|Survey"), ("Run", "root|Run")):
         mg, mf = cg.clips[g_clip], cf.clips[f_clip]
         T = min(mg.num_frames, mf.num_frames)
