@@ -123,8 +123,11 @@ def _run_on_ray(todo, wf: Path, out: Path, pack_module: str, s: BatchSettings, l
     started_here = not ray.is_initialized()
     if started_here:
         try:
-            ray.init(address=s.address, include_dashboard=False, log_to_driver=False,
-                     logging_level="ERROR", configure_logging=True)
+            # no address: always a fresh local instance on the loopback interface, never a cluster some
+            # earlier `ray start` left recorded on this machine
+            where = {"address": s.address} if s.address else {"address": "local", "_node_ip_address": "127.0.0.1"}
+            ray.init(**where, include_dashboard=False, log_to_driver=False, logging_level="ERROR",
+                     configure_logging=True)
         except Exception as e:  # noqa: BLE001 - no cluster at that address, or Ray cannot start here
             where = f"the Ray cluster at {s.address}" if s.address else "a local Ray instance"
             raise BatchError(f"cannot start or join {where}: {str(e).splitlines()[0] if str(e) else type(e).__name__}"

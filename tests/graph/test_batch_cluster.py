@@ -141,3 +141,12 @@ def test_a_killed_worker_is_retried_and_its_item_finishes_once(cluster, tmp_path
     t0 = time.perf_counter()
     _, err2, rc2 = _batch(m, "anymole_cpu_tiny.json", out, None, *sets)
     assert rc2 == 0 and "0 done, 2 skipped" in err2 and time.perf_counter() - t0 < 30
+
+
+def test_without_an_address_a_fresh_local_instance_runs_it(cluster, tmp_path):
+    """With a cluster running on this machine (and recorded by `ray start`), a batch without --address
+    still starts its own local instance on the loopback interface, as the default promises."""
+    m = tmp_path / "m.csv"
+    m.write_text('name,character\nlocal,"snake (bvh)"\n')
+    _, err, rc = _batch(m, "baseline_compare.json", tmp_path / "out", None)
+    assert rc == 0 and "1 done, 0 skipped, 0 failed of 1" in err, err
