@@ -26,6 +26,7 @@ from .rig.skeleton import Character, Motion, Skeleton, joint_depths  # noqa: F40
 
 HEMISPHERE_POLICIES = ("none", "time_continuity", "align_to_gt")
 QUAT_SPACES = ("global", "local")
+FRAME0_HEMISPHERE = "ground truth w >= 0; prediction in the ground truth's frame-0 hemisphere"
 UNAVAILABLE_LPIPS = "unavailable (no local LPIPS weights; not computed)"
 UNAVAILABLE_CLIP = "unavailable (no local CLIP weights for image similarity; not computed)"
 
@@ -287,14 +288,24 @@ def _check_pred(task, pred: Motion) -> None:
         raise TaskError("the task has no generated frames to score (keyframes follow each other directly)")
 
 
-def _prepared(skeleton: Skeleton, motion: Motion, n: int, continuity: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(local quats, global quats, global positions) of frames 0..n-1."""
+def _anchored(rotations: np.ndarray, anchor: Optional[np.ndarray]) -> np.ndarray:
+    """Local quaternions [T,J,4] sign-continuous in time, each joint's frame 0 in the hemisphere of
+    `anchor` [J,4] (None: w >= 0). The prediction is anchored at the ground truth's frame 0 (a
+    context frame, the same pose in both), so neither a per-frame sign flip nor an Euler re-wrap of
+    either motion changes a number, and a rotation near 180 degrees at frame 0 cannot split them."""
+    r = quat_continuity(np.asarray(rotations, np.float64))
+    ref = np.tile([1.0, 0.0, 0.0, 0.0], (r.shape[1], 1)) if anchor is None else anchor
+    return r * np.where((r[0] * ref).sum(-1) < 0, -1.0, 1.0)[None, :, None]
+
+
+def _prepared(skeleton: Skeleton, motion: Motion, n: int, continuity: bool,
+              anchor: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(local quats, global quats, global positions) of frames 0..n-1; with `continuity` the local
+    quaternions are sign-continuous from frame 0, anchored as `_anchored` says."""
     m = motion.frames(slice(0, n))
-    if continuity:
-        r = quat_continuity(torch.tensor(m.rotations), dim=0).numpy()
-        m = Motion(r, m.translations, m.fps, m.name)
-    pos, glq = fk_numpy(skeleton, m)
-    return np.asarray(m.rotations), glq, pos
+    r = _anchored(m.rotations, anchor) if continuity else np.asarray(m.rotations)
+    pos, glq = fk_numpy(skeleton, Motion(r, m.translations, m.fps, m.name))
+    return r, glq, pos
 
 
 def _check_conventions(hemisphere: str, quat_space: str, npss_sequences: str) -> None:
@@ -339,6 +350,39 @@ def _per_joint_scores(task, pq: np.ndarray, gq: np.ndarray, pr_pos: np.ndarray, 
             "l2p_joint_height": l2p_joint(pr_pos[gen], gt_pos[gen], scale=h)}
 
 
+def _conventions(task, sign_continuity: bool, stats_src: str, floor: float, floored: int, npss_sequences: str,
+                 hemisphere: str, quat_space: str, hierarchy_ratio: float, hierarchy_names: list[str],
+                 h: float, h_src: str) -> dict:
+    """The result's "conventions" entry: every choice the numbers depend on, in words."""
+    return {
+        "scored_frames": [int(f) for f in task.generated_frames],
+        "context_frames": int(task.n_context),
+        "keyframes": [int(k) for k in task.keyframes],
+        "fps": float(task.fps),
+        "lafan1": {
+            "quaternions": "global, (w,x,y,z), one norm over J*4 numbers per frame, no alignment at scoring",
+            "sign_continuity_before_fk": bool(sign_continuity),
+            "frame0_hemisphere": FRAME0_HEMISPHERE if sign_continuity else "as given",
+            "l2p_stats": stats_src,
+            "l2p_std_ddof": 0,
+            "l2p_std_floor": (float(floor) if stats_src != "given" else None),
+            "l2p_std_floored_coordinates": floored,
+            "npss_sequences": npss_sequences,
+            "npss_zero_power": "a zero-power dimension's CDF is taken as 1 (all power in bin 0); "
+                               "zero-power GT dimensions have weight 0",
+        },
+        "per_joint": {
+            "hemisphere": hemisphere,
+            "quat_space": quat_space,
+            "hierarchy_ratio": float(hierarchy_ratio),
+            "hierarchy_joints": hierarchy_names,
+            "mse": "mean of squared component differences over frames, joints and w,x,y,z",
+            "height": float(h),
+            "height_source": h_src,
+        },
+    }
+
+
 def evaluate_motion(
     task,
     pred_motion: Motion,
@@ -358,7 +402,8 @@ def evaluate_motion(
 
     Conventions (echoed in the result's "conventions" entry):
     - sign_continuity: make both motions' local quaternions sign-continuous along time before FK
-      (LaFAN1's data preparation); no alignment happens at LaFAN1 scoring time.
+      (LaFAN1's data preparation; frame 0 anchored as `_anchored` says, so no sign flip or Euler
+      re-wrap of either motion changes a number); no alignment happens at LaFAN1 scoring time.
     - l2p_mean/l2p_std: LaFAN1 z-score stats (J*3 vectors). Default: computed from the ground truth's
       known frames (context + keyframes) of this task, with any std below std_floor_ratio * height
       raised to that floor (a constant coordinate would otherwise divide by zero).
@@ -374,7 +419,7 @@ def evaluate_motion(
     n = task.num_frames
     gen = task.generated_frames
     gl_loc, gt_glq, gt_pos = _prepared(sk, task.motion, n, sign_continuity)
-    pr_loc, pr_glq, pr_pos = _prepared(sk, pred_motion, n, sign_continuity)
+    pr_loc, pr_glq, pr_pos = _prepared(sk, pred_motion, n, sign_continuity, gl_loc[0])
     h, h_src = character_height(task.character, up_axis) if height is None else (float(height), "given")
 
     # LaFAN1 family.
@@ -391,30 +436,7 @@ def evaluate_motion(
     H = hierarchy_joints(sk.parents, hierarchy_ratio)
     out.update(_per_joint_scores(task, pq, gq, pr_pos, gt_pos, hemisphere, H, h))
     out["num_scored_frames"] = int(len(gen))
-    out["conventions"] = {
-        "scored_frames": [int(f) for f in gen],
-        "context_frames": int(task.n_context),
-        "keyframes": [int(k) for k in task.keyframes],
-        "fps": float(task.fps),
-        "lafan1": {
-            "quaternions": "global, (w,x,y,z), one norm over J*4 numbers per frame, no alignment at scoring",
-            "sign_continuity_before_fk": bool(sign_continuity),
-            "l2p_stats": stats_src,
-            "l2p_std_ddof": 0,
-            "l2p_std_floor": (float(std_floor_ratio * h) if stats_src != "given" else None),
-            "l2p_std_floored_coordinates": floored,
-            "npss_sequences": npss_sequences,
-            "npss_zero_power": "a zero-power dimension's CDF is taken as 1 (all power in bin 0); "
-                               "zero-power GT dimensions have weight 0",
-        },
-        "per_joint": {
-            "hemisphere": hemisphere,
-            "quat_space": quat_space,
-            "hierarchy_ratio": float(hierarchy_ratio),
-            "hierarchy_joints": [sk.names[j] for j in H],
-            "mse": "mean of squared component differences over frames, joints and w,x,y,z",
-            "height": float(h),
-            "height_source": h_src,
-        },
-    }
+    out["conventions"] = _conventions(task, sign_continuity, stats_src, std_floor_ratio * h, floored,
+                                      npss_sequences, hemisphere, quat_space, hierarchy_ratio,
+                                      [sk.names[j] for j in H], h, h_src)
     return out

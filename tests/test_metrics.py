@@ -232,19 +232,74 @@ def test_evaluate_sign_flips_and_policies():
     pred = interpolate(task)
     rot = np.array(pred.rotations)
     rot[15] = -rot[15]
-    flipped = Motion(rot, pred.translations, pred.fps)
-    ref = evaluate_motion(task, pred, sign_continuity=False)
-    # Raw per-joint error sees the flip, alignment removes it; continuity (before FK) removes it too.
-    raw = evaluate_motion(task, flipped, sign_continuity=False, quat_space="local")
-    assert raw["l2q_joint"] > ref["l2q_joint"] + 0.01
-    al = evaluate_motion(task, flipped, sign_continuity=False, quat_space="local", hemisphere="align_to_gt")
-    ref_al = evaluate_motion(task, pred, sign_continuity=False, quat_space="local", hemisphere="align_to_gt")
-    assert al["l2q_joint"] == pytest.approx(ref_al["l2q_joint"])
-    tc = evaluate_motion(task, flipped, sign_continuity=False, quat_space="local", hemisphere="time_continuity")
-    ref_tc = evaluate_motion(task, pred, sign_continuity=False, quat_space="local", hemisphere="time_continuity")
-    assert tc["l2q_joint"] == pytest.approx(ref_tc["l2q_joint"])
-    cont = evaluate_motion(task, flipped)
-    assert cont["lafan1_l2q"] == pytest.approx(evaluate_motion(task, pred)["lafan1_l2q"])
+    # A Motion cannot hold a flip in time: it is made sign-continuous (rig.rotations.quat_continuity).
+    assert np.array_equal(Motion(rot, pred.translations, pred.fps).rotations, pred.rotations)
+    # On arrays, the raw per-joint error sees the flip, and either policy removes it.
+    n, gen = task.num_frames, task.generated_frames
+    gq, pq, fq = task.motion.rotations[:n], pred.rotations[:n], rot[:n]
+    assert l2q_joint(fq[gen], gq[gen]) > l2q_joint(pq[gen], gq[gen]) + 0.01
+    for policy in ("align_to_gt", "time_continuity"):
+        ref = l2q_joint(*(a[gen] for a in apply_hemisphere(pq, gq, policy)))
+        assert l2q_joint(*(a[gen] for a in apply_hemisphere(fq, gq, policy))) == pytest.approx(ref)
+
+
+def _turning_task(T=60, seed=1):
+    """The chain with its root turning 1.5 turns about y (its w changes sign twice) and joint 3 near
+    half a turn at frame 0, so the hemisphere a quaternion is written in matters."""
+    task = _chain_task(T=T, n_context=10, keyframes=(20, 30, 45), seed=seed)
+    m = task.motion
+    yaw = np.linspace(0.0, 3.0 * np.pi, T)
+    turn = axis_angle_to_quat(torch.as_tensor(np.stack([0 * yaw, yaw, 0 * yaw], -1))).numpy()
+    from anymole_core.rig.rotations import quat_mul
+    rot = np.array(m.rotations)
+    rot[:, 0] = quat_mul(torch.as_tensor(turn), torch.as_tensor(rot[:, 0])).numpy()
+    half = axis_angle_to_quat(torch.as_tensor([[0.0, 0.0, 3.1]])).numpy()
+    rot[:, 3] = quat_mul(torch.as_tensor(half), torch.as_tensor(rot[:, 3])).numpy()
+    return make_task(task.character, Motion(rot, m.translations, m.fps, "turn"), n_context=10,
+                     keyframes=[20, 30, 45])
+
+
+def _resigned(motion: Motion, rng) -> Motion:
+    """The same poses with each frame's and joint's quaternion sign drawn at random."""
+    s = np.where(rng.random(motion.rotations.shape[:2] + (1,)) < 0.5, -1.0, 1.0)
+    return motion.replace(rotations=motion.rotations * s)
+
+
+def _rewrapped(motion: Motion, rng, order="ZXY") -> Motion:
+    """The same poses read back from Euler angles re-wrapped at random: the other triple of the
+    rotation (a + pi, pi - b, c + pi) on half the entries, plus random multiples of 2 pi."""
+    from anymole_core.rig.rotations import euler_to_quat, quat_to_euler
+    e = quat_to_euler(torch.tensor(np.array(motion.rotations)), order)
+    alt = e * torch.tensor([1.0, -1.0, 1.0], dtype=e.dtype) + np.pi
+    pick = torch.as_tensor(rng.random(e.shape[:2] + (1,)) < 0.5)
+    e = torch.where(pick, alt, e) + 2 * np.pi * torch.as_tensor(rng.integers(-2, 3, e.shape)).to(e)
+    return motion.replace(rotations=euler_to_quat(e, order).numpy())
+
+
+SIGN_FREE = ("lafan1_l2q", "lafan1_l2p", "lafan1_npss", "l2q_joint", "hl2q_joint", "l2q_joint_mse", "l2p_joint")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("quat_space", ["global", "local"])
+@pytest.mark.parametrize("hemisphere", ["none", "time_continuity", "align_to_gt"])
+def test_metrics_do_not_see_quaternion_signs_or_euler_wraps(seed, quat_space, hemisphere):
+    """LaFAN1 L2Q and L2Q_joint (every hemisphere policy) are functions of the poses: random per-frame
+    sign flips and Euler re-wraps of the prediction, of the ground truth, or of both, change nothing."""
+    rng = np.random.default_rng(seed)
+    task = _turning_task()
+    pred = interpolate(task)
+    kw = dict(quat_space=quat_space, hemisphere=hemisphere)
+    ref = evaluate_motion(task, pred, **kw)
+    assert ref["lafan1_l2q"] > 0.05 and ref["l2q_joint"] > 0.01
+    variants = [(task, _resigned(pred, rng)), (task, _rewrapped(pred, rng)),
+                (make_task(task.character, _resigned(task.motion, rng), n_context=10, keyframes=[20, 30, 45]),
+                 _rewrapped(pred, rng)),
+                (make_task(task.character, _rewrapped(task.motion, rng), n_context=10, keyframes=[20, 30, 45]),
+                 pred)]
+    for t2, p2 in variants:
+        got = evaluate_motion(t2, p2, **kw)
+        for k in SIGN_FREE:
+            assert got[k] == pytest.approx(ref[k], rel=1e-9, abs=1e-9), k
 
 
 def test_evaluate_rejects_bad_predictions():
@@ -321,3 +376,20 @@ def test_ssim_shape_mismatch_and_unavailable_metrics():
     m = image_metrics(np.zeros((1, 8, 8, 3)), np.zeros((1, 8, 8, 3)))
     assert m["ssim"] == pytest.approx(1.0)
     assert m["lpips"].startswith("unavailable") and m["clip_similarity"].startswith("unavailable")
+
+
+@pytest.mark.parametrize("which", ["interpolation", "zero-velocity", "truth"])
+def test_a_bvh_round_trip_keeps_the_metrics(tmp_path, which):
+    """Written as BVH (Euler angles, 6 decimals of a degree) and read back, a motion scores the same:
+    the file's quaternion signs and Euler wraps are its own, the metrics see only the poses."""
+    from anymole_core.formats import read_bvh, write_bvh
+
+    task = _turning_task()
+    pred = {"interpolation": interpolate, "zero-velocity": zero_velocity}.get(which, lambda t: t.motion)(task)
+    pred = pred.frames(slice(0, task.num_frames))
+    _, back = read_bvh(write_bvh(tmp_path / "m.bvh", task.character.skeleton, pred))
+    for hemisphere in ("none", "align_to_gt"):
+        a = evaluate_motion(task, pred, hemisphere=hemisphere)
+        b = evaluate_motion(task, back, hemisphere=hemisphere)
+        for k in SIGN_FREE:
+            assert b[k] == pytest.approx(a[k], abs=1e-6), (k, hemisphere)

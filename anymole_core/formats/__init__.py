@@ -17,14 +17,14 @@ from ..rig.skeleton import Character, Motion
 from ..rig.resample import resample_motion
 from .bone_mesh import bone_mesh, joint_side, part_color
 from ._util import atomic_write
-from .bvh import BvhLayout, bvh_bytes, read_bvh, read_bvh_layout, write_bvh
+from .bvh import BvhLayout, bvh_bytes, read_bvh, read_bvh_frames, read_bvh_layout, write_bvh
 from .gltf import glb_bytes, gltf_bytes, read_gltf, write_glb, write_gltf
 
 SUPPORTED = (".bvh", ".gltf", ".glb")
 _HINT = "supported: .bvh .gltf .glb; convert FBX to GLB in Blender (File > Export > glTF 2.0)"
 
 __all__ = [
-    "load_character", "save_motion", "encode_motion", "read_bvh", "write_bvh", "read_bvh_layout", "BvhLayout",
+    "load_character", "save_motion", "encode_motion", "read_bvh", "write_bvh", "read_bvh_layout", "read_bvh_frames", "BvhLayout",
     "read_gltf", "write_glb", "write_gltf", "bone_mesh", "joint_side", "part_color",
     "SUPPORTED",
 ]

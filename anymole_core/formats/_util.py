@@ -15,6 +15,7 @@ import torch
 from ..errors import FormatError
 from ..fileio import OutputExists, atomic_write_bytes
 from ..rig.rotations import matrix_to_quat
+from ..rig.rotations import quat_continuity as q_continuity  # noqa: F401  (the one sign helper; formats call it by this name)
 
 
 FLOAT32_MAX = float(np.finfo(np.float32).max)
@@ -91,15 +92,6 @@ def q_to_mat(q: np.ndarray) -> np.ndarray:
 
 def mat_to_q(m: np.ndarray) -> np.ndarray:
     return matrix_to_quat(torch.tensor(np.array(m, np.float64))).numpy()
-
-
-def q_continuity(q: np.ndarray) -> np.ndarray:
-    """Flip signs along axis 0 (time) so consecutive quaternions have non-negative dot products."""
-    if q.shape[0] < 2:
-        return q
-    dots = (q[1:] * q[:-1]).sum(-1)
-    signs = np.concatenate([np.ones_like(dots[:1]), np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=0)], 0)
-    return q * signs[..., None]
 
 
 def q_slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -24,9 +24,9 @@ import torch
 from .. import limits
 from ..errors import FormatError
 from ..fileio import read_regular_file
-from ..rig.rotations import quat_to_euler
+from ..rig.rotations import euler_filter, quat_to_euler
 from ..rig.skeleton import Character, Motion, Skeleton
-from ._util import FLOAT32_MAX, atomic_write, check_storable, q_axis, q_continuity, q_mul, q_normalize
+from ._util import FLOAT32_MAX, atomic_write, check_storable, q_axis, q_mul, q_normalize
 
 _AX = {"X": 0, "Y": 1, "Z": 2}
 _POS = {"xposition": "Xposition", "yposition": "Yposition", "zposition": "Zposition"}
@@ -315,6 +315,13 @@ def read_bvh_layout(path: str | os.PathLike) -> BvhLayout:
     return BvhLayout(channels=list(channels), frame_time=ft, names=tuple(names))
 
 
+def read_bvh_frames(path: str | os.PathLike) -> tuple[list[tuple[str, str]], np.ndarray]:
+    """The MOTION block as written: (joint name, channel) per column, and the values [T, columns]
+    (degrees for rotations), e.g. to check how far a channel jumps between frames."""
+    names, _, _, channels, _, _, data = _parse(Path(path))
+    return [(names[j], c) for j, chans in enumerate(channels) for c in chans], data
+
+
 def read_bvh(path: str | os.PathLike) -> tuple[Character, Motion]:
     """Read a BVH file: a Character (skeleton only, clip "bvh") and its Motion at the file's frame rate."""
     path = Path(path)
@@ -348,7 +355,7 @@ def read_bvh(path: str | os.PathLike) -> tuple[Character, Motion]:
                 col += 1
             if q is not None:
                 rots[:, j] = q_normalize(q)
-        motion = Motion(q_continuity(rots), trans, fps, path.stem)
+        motion = Motion(rots, trans, fps, path.stem)  # made sign-continuous by Motion
     char = Character(skeleton=skel, meshes=(), name=path.stem, source=str(path), clips={"bvh": motion})
     return char, motion
 
@@ -502,11 +509,12 @@ def _hierarchy_lines(skeleton: Skeleton, layout: list[tuple[str, ...]], offsets:
 def _motion_lines(path: Path, skeleton: Skeleton, motion: Motion, layout: list[tuple[str, ...]],
                   trans: np.ndarray) -> list[str]:
     """The MOTION section: columns in DFS order, each joint's channels in its layout order (Euler
-    angles per joint in its own order)."""
+    angles per joint in its own order, each frame's triple the one nearest the previous frame's:
+    rig.rotations.euler_filter, so a channel jumps only as far as the rotation moves)."""
     q = torch.tensor(np.array(motion.rotations, np.float64))
     euler: dict[str, np.ndarray] = {}
     for o in {"".join(c[0] for c in ch if c.endswith("rotation")) for ch in layout}:
-        euler[o] = quat_to_euler(q, o, degrees=True).numpy()
+        euler[o] = euler_filter(quat_to_euler(q, o, degrees=True), o, degrees=True).numpy()
     cols = []
     for j in _dfs_order(skeleton):
         o = "".join(c[0] for c in layout[j] if c.endswith("rotation"))

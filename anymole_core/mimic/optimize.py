@@ -39,7 +39,7 @@ from ..autograd import trains
 from ..errors import OptimisationError, TaskError
 from ..progress import CancelFn, ProgressFn, check, report
 from ..rig.markers import Markers
-from ..rig.rotations import slerp
+from ..rig.rotations import quat_continuity, slerp
 from ..rig.skeleton import Motion
 from ..task import Task
 from .config import MimicConfig
@@ -491,9 +491,7 @@ def assemble_motion(task: Task, samples: list[tuple[np.ndarray, np.ndarray, np.n
     rot = np.array(task.motion.rotations, np.float64)
     tr = np.array(task.motion.translations, np.float64)
     for (a, b), (ts, q, t) in zip(task.gaps(), samples):
-        q = np.array(q)
-        for i in range(1, len(q)):  # sign continuity along the curve before filtering/slerp
-            q[i] = _align(q[i], q[i - 1])
+        q = quat_continuity(q)  # sign continuity along the curve before filtering/slerp
         q, t = smooth_samples(ts, q, t, smooth_sigma)
         frames = np.arange(a + 1, b)
         rq, rt = interpolate_samples(ts, q, t, frames / task.fps)

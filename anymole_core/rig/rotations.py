@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -228,8 +229,15 @@ def slerp(q0: Tensor, q1: Tensor, t: Tensor | float, shortest: bool = True) -> T
     return quat_normalize(w0 * q0 + w1 * q1)
 
 
-def quat_continuity(q: Tensor, dim: int = 0) -> Tensor:
-    """Flip signs along `dim` (time) so consecutive quaternions have a non-negative dot product."""
+def quat_continuity(q, dim: int = 0):
+    """Flip signs along `dim` (time) so consecutive quaternions have a non-negative dot product.
+
+    The one sign-alignment helper of the pack: every Motion is made with it (rig.skeleton.Motion), so
+    each joint's quaternions move continuously in time (q and -q are the same rotation; a jump between
+    them is a spin to a curve editor, a slerp or a metric). The first entry keeps its sign. Takes a
+    tensor, or a NumPy array (returns one)."""
+    if not torch.is_tensor(q):
+        return quat_continuity(torch.from_numpy(np.array(q, np.float64)), dim).numpy()
     q = q.movedim(dim, 0)
     if q.shape[0] < 2:
         return q.movedim(0, dim)
@@ -237,6 +245,36 @@ def quat_continuity(q: Tensor, dim: int = 0) -> Tensor:
     flips = torch.cumprod(torch.where(dots < 0, -1.0, 1.0).to(q.dtype), dim=0)
     signs = torch.cat([torch.ones_like(flips[:1]), flips], dim=0)
     return (q * signs[..., None]).movedim(0, dim)
+
+
+def euler_filter(angles: Tensor, order: str = "ZXY", degrees: bool = False) -> Tensor:
+    """Euler angles [T,...,3] (intrinsic, Tait-Bryan `order`) re-expressed frame by frame as the
+    equivalent triple nearest the previous frame's, so no channel jumps more than the rotation moved.
+
+    A rotation has two triples, (a, b, c) and (a + pi, pi - b, c + pi), each angle up to multiples
+    of 2 pi; frame 0 is kept, each later frame takes the candidate with the smallest squared distance
+    to its predecessor (the result is no longer wrapped to [-pi, pi]: a spin keeps counting)."""
+    order = _check_order(order)
+    if len(set(order)) != 3:
+        raise ValueError("euler_filter supports Tait-Bryan orders (three distinct axes)")
+    x = torch.as_tensor(angles)
+    if x.shape[0] < 2:
+        return x.clone()
+    period = 360.0 if degrees else 2.0 * math.pi
+    half = 0.5 * period
+    flip = torch.tensor([half, -half, half], dtype=x.dtype, device=x.device)
+    mirror = torch.tensor([1.0, -1.0, 1.0], dtype=x.dtype, device=x.device)
+    out = [x[0]]
+    for t in range(1, x.shape[0]):
+        prev = out[-1]
+        best, best_d = None, None
+        for cand in (x[t], x[t] * mirror + flip):
+            cand = cand + period * torch.round((prev - cand) / period)
+            d = ((cand - prev) ** 2).sum(-1, keepdim=True)
+            best, best_d = (cand, d) if best is None else (torch.where(d < best_d, cand, best),
+                                                           torch.minimum(d, best_d))
+        out.append(best)
+    return torch.stack(out)
 
 
 def quat_angle(a: Tensor, b: Tensor) -> Tensor:

@@ -13,6 +13,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..errors import AnymoleError
+from .rotations import quat_continuity
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
@@ -104,7 +105,9 @@ class Motion:
 
     translations hold every joint's local translation: for most joints the skeleton offset, for roots
     (and any joint with animated position channels) the animated value. `root_positions` reads the
-    roots' rows. fps is the frame rate.
+    roots' rows. fps is the frame rate. Rotations are made sign-continuous in time per joint
+    (rig.rotations.quat_continuity, frame 0 keeps its sign), whoever makes the motion: q and -q are
+    the same pose, but a jump between them reads as a spin to a slerp, a curve editor or a metric.
     """
 
     rotations: np.ndarray
@@ -123,7 +126,7 @@ class Motion:
             raise AnymoleError("motion contains NaN or infinite values")
         if not self.fps > 0:
             raise AnymoleError(f"motion fps must be positive, got {self.fps}")
-        object.__setattr__(self, "rotations", _ro(r))
+        object.__setattr__(self, "rotations", _ro(quat_continuity(r)))
         object.__setattr__(self, "translations", _ro(t))
         object.__setattr__(self, "fps", float(self.fps))
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from anymole_core.errors import FormatError
-from anymole_core.formats import read_bvh, read_bvh_layout, write_bvh
+from anymole_core.formats import read_bvh, read_bvh_frames, read_bvh_layout, write_bvh
 from anymole_core.rig.fk import fk_numpy
 from anymole_core.rig.skeleton import Motion, Skeleton
 
@@ -269,3 +269,47 @@ def test_gltf_skeleton_to_bvh(shared_dir, tmp_path, name):
     assert c2.skeleton.names == c.skeleton.names
     err = np.abs(_positions(c2, m2) - _positions(c, motion)).max()
     assert err < 1e-4 * c.skeleton.size(), err
+
+
+def _spinning_chain(T: int = 120, turns: float = 2.5):
+    """A 3-joint chain whose root turns `turns` times about y while tilting, its joints wobbling."""
+    import torch
+
+    from anymole_core.rig.rotations import axis_angle_to_quat, quat_mul
+
+    sk = Skeleton(names=("root", "mid", "tip"), parents=np.array([-1, 0, 1]),
+                  offsets=np.array([[0, 1.0, 0], [0, 1.0, 0], [0.5, 0.5, 0]]))
+    t = torch.linspace(0, 1, T, dtype=torch.float64)
+    yaw = axis_angle_to_quat(torch.stack([0 * t, 2 * np.pi * turns * t, 0 * t], -1))
+    tilt = axis_angle_to_quat(torch.stack([0.3 * torch.sin(5 * t), 0 * t, 0.2 * torch.cos(3 * t)], -1))
+    q = torch.stack([quat_mul(yaw, tilt),
+                     axis_angle_to_quat(torch.stack([2.5 * torch.sin(4 * t), 0 * t, 0 * t], -1)),
+                     axis_angle_to_quat(torch.stack([0 * t, 0 * t, 3.0 * torch.cos(2 * t)], -1))], 1)
+    tr = np.tile(sk.offsets[None], (T, 1, 1))
+    tr[:, 0] = np.stack([np.linspace(0, 3, T), np.ones(T), np.zeros(T)], -1)
+    return sk, Motion(q.numpy(), tr, 30.0, "spin")
+
+
+@pytest.mark.parametrize("order", ["ZXY", "YXZ", "XZY"])
+def test_written_euler_channels_never_jump_more_than_the_rotation_moves(tmp_path, order):
+    """The writer's Euler filter: a root spinning 2.5 turns (and joints swinging past 180 degrees)
+    is written with every channel continuous; what is read back is the same motion."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bvh_jumps import unexplained_jumps
+
+    from anymole_core.rig.rotations import quat_to_euler
+    import torch
+
+    sk, motion = _spinning_chain()
+    raw = quat_to_euler(torch.tensor(np.array(motion.rotations)), order, degrees=True).numpy()
+    assert np.abs(np.diff(raw, axis=0)).max() > 300.0  # wrapped to [-180, 180], the channels would jump
+    out = write_bvh(tmp_path / "spin.bvh", sk, motion, order=order)
+    assert unexplained_jumps(out, limit_deg=0.0) == []  # every step at most twice the rotation's own
+    _, data = read_bvh_frames(out)
+    assert np.abs(np.diff(data, axis=0)).max() < 60.0
+    _, back = read_bvh(out)
+    assert np.allclose(np.abs((back.rotations * motion.rotations).sum(-1)), 1.0, atol=1e-9)
+    assert ((back.rotations[1:] * back.rotations[:-1]).sum(-1) >= 0).all()

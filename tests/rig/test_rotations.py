@@ -215,3 +215,58 @@ def test_float32_works():
     assert R.matrix_to_quat(R.quat_to_matrix(q)).dtype == torch.float32
     assert R.euler_to_quat(torch.zeros(5, 3), "XYZ").dtype == torch.float32
 
+
+
+def test_quat_continuity_takes_numpy_and_keeps_frame_0():
+    q = _rand_quat(30, seed=3).reshape(10, 3, 4)
+    signs = torch.where(torch.rand(10, 3, 1, generator=torch.Generator().manual_seed(1)) < 0.5, -1.0, 1.0)
+    flipped = (q * signs.to(D)).numpy()
+    out = R.quat_continuity(flipped)
+    assert isinstance(out, np.ndarray)
+    assert np.array_equal(out[0], flipped[0])
+    assert ((out[1:] * out[:-1]).sum(-1) >= 0).all()
+    assert np.allclose(np.abs((out * q.numpy()).sum(-1)), 1.0)  # the same rotations
+
+
+@pytest.mark.parametrize("order", ["XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX"])
+def test_the_second_euler_triple_is_the_same_rotation(order):
+    a = torch.tensor([[0.3, 0.4, -1.2], [2.9, -1.1, 0.2]], dtype=D)
+    b = a * torch.tensor([1.0, -1.0, 1.0], dtype=D) + torch.tensor([math.pi, math.pi, math.pi], dtype=D)
+    assert torch.allclose(R.quat_angle(R.euler_to_quat(a, order), R.euler_to_quat(b, order)),
+                          torch.zeros(2, dtype=D), atol=1e-6)
+
+
+@pytest.mark.parametrize("order", ["ZXY", "YZX", "YXZ", "XZY"])
+def test_euler_filter_follows_a_spin_without_jumps(order):
+    """A root spinning 3 turns about a tilted (mostly vertical) axis, plus a wobble: the wrapped angles
+    jump by up to 360 degrees, the filtered ones by no more than the rotation moves, and they are the
+    same rotations. (Orders whose middle axis is the spin's pass through gimbal lock, where no
+    choice of triple keeps the outer two angles from swinging.)"""
+    T = 240
+    t = torch.linspace(0, 1, T, dtype=D)
+    axis = torch.nn.functional.normalize(torch.tensor([0.2, 1.0, 0.1], dtype=D), dim=0)
+    spin = R.axis_angle_to_quat(axis * (6 * math.pi * t)[:, None])
+    wob = R.axis_angle_to_quat(torch.stack([0.3 * torch.sin(9 * t), 0 * t, 0.4 * torch.cos(7 * t)], -1))
+    q = R.quat_mul(spin, wob)
+    raw = R.quat_to_euler(q, order, degrees=True)
+    filt = R.euler_filter(raw, order, degrees=True)
+    moved = torch.rad2deg(R.quat_angle(q[1:], q[:-1]))
+    assert (raw[1:] - raw[:-1]).abs().max() > 180.0  # the wrapped angles do jump
+    jump = (filt[1:] - filt[:-1]).abs().max(-1).values
+    assert (jump <= 2.0 * moved + 1e-6).all(), (jump.max(), moved.max())
+    assert torch.allclose(R.quat_angle(R.euler_to_quat(filt, order, degrees=True), q), torch.zeros(T, dtype=D),
+                          atol=1e-6)
+    assert torch.equal(filt[0], raw[0])
+
+
+def test_euler_filter_undoes_rewraps_and_flipped_triples():
+    g = torch.Generator().manual_seed(0)
+    T = 50
+    smooth = torch.cumsum(0.05 * torch.randn(T, 4, 3, generator=g, dtype=D), 0)
+    smooth[..., 1] = smooth[..., 1].clamp(-1.2, 1.2)  # away from gimbal lock
+    k = torch.randint(-2, 3, (T, 4, 3), generator=g).to(D)
+    other = torch.rand(T, 4, 1, generator=g) < 0.5
+    alt = smooth * torch.tensor([1.0, -1.0, 1.0], dtype=D) + math.pi
+    messy = torch.where(other, alt, smooth) + 2 * math.pi * k
+    messy[0] = smooth[0]
+    assert torch.allclose(R.euler_filter(messy, "ZXY"), smooth, atol=1e-9)

@@ -1,0 +1,28 @@
+"""How far a BVH file's Euler channels jump between frames, against how far the rotations move."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from anymole_core.formats import read_bvh, read_bvh_frames
+from anymole_core.rig.rotations import quat_angle
+
+
+def unexplained_jumps(path, limit_deg: float = 180.0) -> list[tuple[str, str, int, float, float]]:
+    """(joint, channel, frame, jump, rotation moved) in degrees for every rotation channel that jumps
+    by more than `limit_deg` between frames t-1 and t while the joint's rotation itself moved by less
+    than half of it: a wrap or a switch of Euler triple, not a motion."""
+    cols, data = read_bvh_frames(path)
+    char, motion = read_bvh(path)
+    q = torch.tensor(np.array(motion.rotations))
+    moved = np.degrees(quat_angle(q[1:], q[:-1]).numpy())  # [T-1, J]
+    index = {n: j for j, n in enumerate(char.skeleton.names)}
+    out = []
+    for k, (name, chan) in enumerate(cols):
+        if not chan.lower().endswith("rotation"):
+            continue
+        jump = np.abs(np.diff(data[:, k]))
+        for t in np.nonzero((jump > limit_deg) & (moved[:, index[name]] < 0.5 * jump))[0]:
+            out.append((name, chan, int(t) + 1, float(jump[t]), float(moved[t, index[name]])))
+    return out
