@@ -16,8 +16,18 @@ bouncing balls) whose keypoints do not overlap. Only a root whose whole rotation
 (children in more than one direction, `rig.markers.free_axes` kind 0) is chosen for: the two arcs of
 a root with one child (a tentacle's base) differ in the twist about that bone as much as in what is
 seen, and the readings would pick an arc for its visible part and take along a twist nothing
-supports. Nothing here is a tuned constant: the readings' standard deviations are the ones the joint
-term uses, and a tie keeps the short arc.
+supports.
+
+The short arc is the default, and the long one is taken only when the readings leave no doubt, on
+two counts. (1) Its cost must be lower by more than the comparison's own spread: the standard
+error of the summed per-frame differences (sqrt(n) times their standard deviation over the gap's
+n frames), so an arc that wins by what reading noise alone moves the sum is not taken. (2) The
+readings' depth, the one part of them that tells a body from its mirror image, must not favour the
+short arc by more than its own spread (the same test on the depth channel's cost alone): a body seen from behind, read as if seen from the front (its left and right swapped),
+projects like the body turned half a turn, which is where the long arc of a small turn is in the
+middle of the gap; only the joints' depths, i.e. their 3D positions, show which of the two it is.
+Nothing here is a tuned constant: the readings' standard deviations are the ones the joint term
+uses, the margin is the score's own spread, and a tie keeps the short arc.
 """
 
 from __future__ import annotations
@@ -25,7 +35,7 @@ from __future__ import annotations
 import torch
 
 from ..rig.rotations import quat_dot, slerp
-from .confidence import reading_z2
+from .confidence import reading_z
 from .terms import robust_loss
 
 Tensor = torch.Tensor
@@ -45,21 +55,37 @@ def long_arc(q0: Tensor, q1: Tensor, s: Tensor) -> Tensor:
     return slerp(q0.expand(len(s), 4), end.expand(len(s), 4), s[:, None], shortest=False)
 
 
+def reading_costs(prob, q: Tensor, t: Tensor, targets: Tensor, sigma: Tensor) -> tuple[Tensor, Tensor]:
+    """([n], [n]) per frame: the joint term's robust cost (terms.robust_loss at joint_robust, summed
+    over keypoints) of the poses q [n,J,4], t [n,J,3] against readings targets [n,K,3] (depth in NDC)
+    with sigma [n,K,3], and the same cost of the depth channel alone."""
+    z = reading_z(prob, q, t, targets, sigma)
+    c = prob.cfg.joint_robust
+    return robust_loss(z.pow(2).sum(-1), c).sum(-1), robust_loss(z[..., 2].pow(2), c).sum(-1)
+
+
 def reading_cost(prob, q: Tensor, t: Tensor, targets: Tensor, sigma: Tensor) -> Tensor:
-    """Scalar: the joint term's robust cost (terms.robust_loss at joint_robust, summed over frames and
-    keypoints) of the poses q [n,J,4], t [n,J,3] against readings targets [n,K,3] (depth in NDC) with
-    sigma [n,K,3]."""
-    return robust_loss(reading_z2(prob, q, t, targets, sigma), prob.cfg.joint_robust).sum()
+    """Scalar: `reading_costs`' per-frame cost summed over the frames."""
+    return reading_costs(prob, q, t, targets, sigma)[0].sum()
+
+
+def beats(per_frame: Tensor, base_frames: Tensor) -> bool:
+    """Whether costs per_frame [n] are lower than base_frames [n] by more than the standard error of
+    the sum of their differences (sqrt(n) x their standard deviation): never with one frame."""
+    d = per_frame - base_frames
+    if len(d) < 2:
+        return False
+    return bool(d.sum() < -(len(d) ** 0.5) * d.std())
 
 
 def choose_arcs(prob, curve, targets: Tensor, sigma: Tensor) -> list[int]:
-    """Put each root of the gap `curve` on the arc its readings favour (in place: the interpolation
-    iq, the start q and the free reference qref). targets / sigma [N,K,3]: every video frame's
-    readings and their standard deviations. Returns the roots turned the long way."""
+    """Put each root of the gap `curve` on the arc its readings favour beyond doubt (module doc; in
+    place: the interpolation iq, the start q and the free reference qref). targets / sigma [N,K,3]:
+    every video frame's readings and their standard deviations. Returns the roots turned the long way."""
     idx = torch.as_tensor(curve.idx)
     tg, sg = targets[idx], sigma[idx]
     inner = slice(1, curve.n + 1)
-    base = reading_cost(prob, curve.iq[inner], curve.t[inner], tg, sg)
+    base, base_depth = reading_costs(prob, curve.iq[inner], curve.t[inner], tg, sg)
     turned = []
     for r in prob.roots:
         if int(prob.free_kind[r]) != 0:
@@ -70,9 +96,9 @@ def choose_arcs(prob, curve, targets: Tensor, sigma: Tensor) -> list[int]:
         alt = curve.iq.clone()
         alt[inner, r] = long_arc(q0, q1, curve.s[inner]).to(alt)
         alt[-1, r] = far_end(q0, q1)
-        cost = reading_cost(prob, alt[inner], curve.t[inner], tg, sg)
-        if cost < base:
-            curve.iq, base = alt, cost
+        cost, depth = reading_costs(prob, alt[inner], curve.t[inner], tg, sg)
+        if beats(cost, base) and not beats(base_depth, depth):
+            curve.iq, base, base_depth = alt, cost, depth
             turned.append(r)
     if turned:
         curve.q, curve.qref = curve.iq.clone(), curve.iq.clone()

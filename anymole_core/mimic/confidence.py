@@ -323,16 +323,21 @@ def known_frame_error(readings: Tensor, truth: Tensor) -> Tensor:
     return ((readings - truth) ** 2).mean(0).sqrt()
 
 
-def reading_z2(prob, q: Tensor, t: Tensor, targets: Tensor, sigma: Tensor) -> Tensor:
-    """[n,K] squared z-scores (summed over x, y, depth) of the poses q [n,J,4], t [n,J,3] projected
-    against readings targets [n,K,3] (depth in NDC) with standard deviations sigma [n,K,3] (depth as
-    NDC x H/2). No gradient."""
+def reading_z(prob, q: Tensor, t: Tensor, targets: Tensor, sigma: Tensor) -> Tensor:
+    """[n,K,3] z-scores (x, y, depth) of the poses q [n,J,4], t [n,J,3] projected against readings
+    targets [n,K,3] (depth in NDC) with standard deviations sigma [n,K,3] (depth as NDC x H/2).
+    No gradient."""
     with torch.no_grad():
         xy, d = prob.camera.project(prob.keypoints(q, t))
         fit = torch.cat([xy, (d * (0.5 * prob.h))[..., None]], -1).to(prob.dtype)
         tg = targets.clone()
         tg[..., 2] = tg[..., 2] * (0.5 * prob.h)
-        return (((fit - tg) / sigma) ** 2).sum(-1)
+        return (fit - tg) / sigma
+
+
+def reading_z2(prob, q: Tensor, t: Tensor, targets: Tensor, sigma: Tensor) -> Tensor:
+    """[n,K] squared z-scores of `reading_z`, summed over x, y and depth."""
+    return reading_z(prob, q, t, targets, sigma).pow(2).sum(-1)
 
 
 def fallback_weights(z2: Tensor, limit: float, sigma_frames: float = 1.0) -> Tensor:

@@ -131,3 +131,87 @@ def test_a_root_with_one_child_is_never_put_on_the_long_arc():
     curve2 = _gap_curve(task2, prob2, cam, a, b, idx, times)
     assert int(prob2.free_kind[0]) == 0
     assert choose_arcs(prob2, curve2, tg2, sigma2) == [0]
+
+
+# --- the long arc only beyond doubt -------------------------------------------------------------
+
+LEFT_RIGHT = [0, 1, 2, 4, 3, 5, 7, 6]  # _synth's creature with its arms and hands swapped
+
+
+def _turn_task(start: float, turn: float):
+    """_spin_task's creature facing `start` degrees (180: its back to the camera) and turning `turn`
+    degrees in the gap."""
+    base = S.true_motion(41, amp=0.15)
+    t = np.clip((np.arange(41) - 10) / 30.0, 0.0, 1.0)
+    q = base.rotations.copy()
+    q[:, 0] = quat_mul(_yaw(start + turn * (3 * t ** 2 - 2 * t ** 3)), torch.as_tensor(q[:, 0])).numpy()
+    tr = base.translations.copy()
+    tr[:, 0, 0] = 0.0
+    return make_task(S.character(), Motion(q, tr, base.fps, "turn"), n_context=11, keyframes=[40])
+
+
+def _read_as_if_from_the_front(task, times, cam):
+    """Exact readings, except that while the body faces away from the camera its left and right
+    are swapped (an estimator reading a back as a front): in x and y they are then the projection of
+    the body turned half a turn; only their depth says otherwise."""
+    from anymole_core.rig.resample import sample_motion
+
+    tg = S.projected_targets(task, times, cam)
+    q = sample_motion(task.motion, times).rotations[:, 0]
+    away = torch.as_tensor(1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2) < 0)  # the body's +z points away
+    assert bool(away.all())
+    return torch.where(away[:, None, None], tg[:, LEFT_RIGHT], tg)
+
+
+def _arc_choice(task, tg, spread: float):
+    from anymole_core.mimic.arcs import choose_arcs
+    from anymole_core.mimic.optimize import _gap_curve, _gap_video_frames, _reading_sigma
+    from anymole_core.mimic.problem import Problem
+
+    cam, times = S.camera(), S.video_times(task)
+    cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "")
+    prob = Problem(task, cam, cfg, None, float(cam.height), task.character.skeleton.size(), torch.float64)
+    sigma = _reading_sigma(torch.full_like(tg, spread), tg, float(cam.height), torch.float64)
+    (a, b, idx), = _gap_video_frames(task, times)
+    return choose_arcs(prob, _gap_curve(task, prob, cam, a, b, idx, times), tg, sigma)
+
+
+def test_a_small_turn_seen_from_behind_is_not_sent_the_long_way():
+    """Issue 30's spin: 40 degrees of turn with the back to the camera, read as a front. In x and y
+    the long arc (facing the camera mid-gap) fits those readings better than the true short turn;
+    the depths do not, so the short arc is kept and the lifting never turns the body round."""
+    task = _turn_task(160.0, 40.0)
+    cam, times = S.camera(), S.video_times(task)
+    tg = _read_as_if_from_the_front(task, times, cam)
+    assert _arc_choice(task, tg, 0.3) == []
+    cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "lm_iterations=15")
+    out = mimic_motion(task, None, times, cam, targets=tg, target_sigma=torch.full_like(tg, 0.3), config=cfg)
+    gen = task.generated_frames
+    d = _heading(out.rotations[gen, 0]) - _heading(task.motion.rotations[gen, 0])
+    err = np.abs((d + 180.0) % 360.0 - 180.0)
+    assert err.max() < 45.0, err
+    assert ((out.rotations[1:] * out.rotations[:-1]).sum(-1) >= 0).all()  # sign-continuous output
+
+
+def test_reading_noise_alone_never_sends_a_small_turn_the_long_way():
+    """Very noisy readings (40 px on a 128 px image, and said to be so): the long arc's cost sometimes
+    comes out a little lower by chance; never by more than the comparison's own spread."""
+    task = _turn_task(0.0, 40.0)
+    cam, times = S.camera(), S.video_times(task)
+    exact = S.projected_targets(task, times, cam)
+    for seed in range(20):
+        tg = exact.clone()
+        g = torch.Generator().manual_seed(seed)
+        tg[..., :2] += 40.0 * torch.randn(tg[..., :2].shape, generator=g, dtype=tg.dtype)
+        assert _arc_choice(task, tg, 40.0) == [], seed
+
+
+def test_beats_needs_more_than_the_spread_of_the_differences():
+    from anymole_core.mimic.arcs import beats
+
+    base = torch.full((10,), 5.0, dtype=torch.float64)
+    assert beats(base - 1.0, base)                                      # better on every frame
+    assert not beats(base + 1.0, base) and not beats(base, base)        # worse, tie
+    wobble = torch.tensor([-3.0, 2.8] * 5, dtype=torch.float64)         # lower in sum, by chance
+    assert float(wobble.sum()) < 0 and not beats(base + wobble, base)
+    assert not beats(base[:1] - 1.0, base[:1])                          # one frame: no spread to judge by
