@@ -15,6 +15,8 @@ from anymole_core.graph.workflow import load_workflow
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fast import FAST, ROOT, WF, fast_overrides  # noqa: E402,F401
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "formats"))
+from bvh_jumps import unexplained_jumps  # noqa: E402
 
 SHIPPED = sorted(p.stem for p in WF.glob("*.json"))
 
@@ -48,6 +50,14 @@ def _files(res, suffix):
     return [p for p in res.files if p.suffix == suffix]
 
 
+def _assert_channels_follow_the_rotations(bvh: Path) -> None:
+    """No Euler channel of a saved BVH jumps by more than 180 degrees between frames unless the
+    rotation itself moved that far (a wrap or a switch of Euler triple would be a spin to a curve
+    editor; issue 30)."""
+    bad = unexplained_jumps(bvh, limit_deg=180.0)
+    assert not bad, f"{bvh.name}: (joint, channel, frame, jump, moved) {bad[:5]}"
+
+
 def test_baseline_compare_both_formats(tmp_path):
     reg = default_registry()
     ui = json.loads((WF / "baseline_compare.json").read_text())
@@ -58,6 +68,7 @@ def test_baseline_compare_both_formats(tmp_path):
         metrics = [json.loads(p.read_text()) for p in _files(r, ".json")]
         assert {m["label"] for m in metrics} == {"interpolation", "zero-velocity"}
         assert all(m["l2p_joint"] > 0 and m["num_scored_frames"] == 116 for m in metrics)
+        _assert_channels_follow_the_rotations(_files(r, ".bvh")[0])
     a = json.loads(_files(r1, ".json")[0].read_text())
     b = json.loads(_files(r2, ".json")[0].read_text())
     assert a["l2q_joint"] == b["l2q_joint"]
@@ -68,6 +79,7 @@ def test_pipeline_workflows_run_end_to_end(name, tmp_path):
     res = run_workflow(WF / f"{name}.json", tmp_path, fast_overrides(name))
     glb, bvh = _files(res, ".glb"), _files(res, ".bvh")
     assert len(glb) == 1 and len(bvh) == 1 and glb[0].stat().st_size > 1000
+    _assert_channels_follow_the_rotations(bvh[0])
     metrics = [json.loads(p.read_text()) for p in _files(res, ".json")]
     assert len(metrics) == 2 and all("l2q_joint" in m for m in metrics)
     # previews were written (animated WebP of renders, videos, mimic result)
