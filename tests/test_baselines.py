@@ -78,3 +78,26 @@ def test_multi_root_and_run_baseline():
     np.testing.assert_allclose(out.translations[3:9], np.repeat(tr[2:3], 6, 0))
     with pytest.raises(TaskError, match="interp"):
         run_baseline(task, "cubic")
+
+
+@pytest.mark.parametrize("fn", [zero_velocity, interpolate])
+def test_baselines_are_sign_continuous_where_a_gap_turns_past_half_a_turn(fn):
+    """A joint turning 189 degrees in a gap: the slerp's shortest arc ends in the other hemisphere
+    from the keyframe as stored; the motion made of them is still sign-continuous per joint (Motion
+    makes every motion so, rig.rotations.quat_continuity), and keeps its poses."""
+    task = _task(keyframes=(12, 45), n_context=6, T=50)
+    q = task.motion.rotations
+    assert (q[45, 1] * q[12, 1]).sum() < 0  # the keyframes lie in opposite hemispheres
+    out = fn(task)
+    assert ((out.rotations[1:] * out.rotations[:-1]).sum(-1) >= 0).all()
+    k = task.known_frames
+    assert np.allclose(np.abs((out.rotations[k] * q[k]).sum(-1)), 1.0)
+
+
+def test_a_motion_is_made_sign_continuous_and_keeps_frame_0():
+    task = _task()
+    q = np.array(task.motion.rotations)
+    signs = np.where(np.random.default_rng(0).random(q.shape[:2] + (1,)) < 0.5, -1.0, 1.0)
+    m = Motion(q * signs, task.motion.translations, 30.0)
+    assert np.array_equal(m.rotations[0], (q * signs)[0])
+    assert np.allclose(m.rotations, q * signs[0])
