@@ -486,7 +486,9 @@ def assemble_motion(task: Task, samples: list[tuple[np.ndarray, np.ndarray, np.n
                     smooth_sigma: float = 0.0) -> Motion:
     """Video-rate samples per gap -> the task-rate motion (smoothing, then lerp/slerp at task times).
 
-    Only the generated frames of each gap are written; every other frame is the input's, bit for bit.
+    Only the generated frames of each gap are written; every other frame is the input's, bit for bit
+    (a keyframe after a gap turned the long way round keeps its pose with the opposite quaternion
+    sign: Motion makes the whole motion sign-continuous).
     """
     rot = np.array(task.motion.rotations, np.float64)
     tr = np.array(task.motion.translations, np.float64)

@@ -298,7 +298,7 @@ def test_written_euler_channels_never_jump_more_than_the_rotation_moves(tmp_path
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from bvh_jumps import unexplained_jumps
+    from continuity_checks import unexplained_jumps
 
     from anymole_core.rig.rotations import quat_to_euler
     import torch
@@ -313,3 +313,22 @@ def test_written_euler_channels_never_jump_more_than_the_rotation_moves(tmp_path
     _, back = read_bvh(out)
     assert np.allclose(np.abs((back.rotations * motion.rotations).sum(-1)), 1.0, atol=1e-9)
     assert ((back.rotations[1:] * back.rotations[:-1]).sum(-1) >= 0).all()
+
+
+def test_a_spinning_motion_saved_as_glb_keeps_its_rotation_keys_continuous(tmp_path):
+    """The GLB writer's rotation keys are sign-continuous too (formats/gltf.py calls the same
+    helper): the motion read back from the BVH, whose Euler angles give each frame's quaternion
+    sign afresh, is written without a hemisphere flip between keys."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from continuity_checks import glb_sign_breaks
+
+    from anymole_core.formats import write_glb
+    from anymole_core.rig.skeleton import Character
+
+    sk, motion = _spinning_chain()
+    _, back = read_bvh(write_bvh(tmp_path / "spin.bvh", sk, motion))
+    out = write_glb(tmp_path / "spin.glb", Character(sk, name="spin"), back)
+    assert glb_sign_breaks(out) == []

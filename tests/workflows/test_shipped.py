@@ -16,7 +16,7 @@ from anymole_core.graph.workflow import load_workflow
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fast import FAST, ROOT, WF, fast_overrides  # noqa: E402,F401
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "formats"))
-from bvh_jumps import unexplained_jumps  # noqa: E402
+from continuity_checks import glb_sign_breaks, unexplained_jumps  # noqa: E402
 
 SHIPPED = sorted(p.stem for p in WF.glob("*.json"))
 
@@ -69,6 +69,7 @@ def test_baseline_compare_both_formats(tmp_path):
         assert {m["label"] for m in metrics} == {"interpolation", "zero-velocity"}
         assert all(m["l2p_joint"] > 0 and m["num_scored_frames"] == 116 for m in metrics)
         _assert_channels_follow_the_rotations(_files(r, ".bvh")[0])
+        assert glb_sign_breaks(_files(r, ".glb")[0]) == []
     a = json.loads(_files(r1, ".json")[0].read_text())
     b = json.loads(_files(r2, ".json")[0].read_text())
     assert a["l2q_joint"] == b["l2q_joint"]
@@ -80,6 +81,7 @@ def test_pipeline_workflows_run_end_to_end(name, tmp_path):
     glb, bvh = _files(res, ".glb"), _files(res, ".bvh")
     assert len(glb) == 1 and len(bvh) == 1 and glb[0].stat().st_size > 1000
     _assert_channels_follow_the_rotations(bvh[0])
+    assert glb_sign_breaks(glb[0]) == []  # rotation keys sign-continuous (LINEAR takes the short way)
     metrics = [json.loads(p.read_text()) for p in _files(res, ".json")]
     assert len(metrics) == 2 and all("l2q_joint" in m for m in metrics)
     # previews were written (animated WebP of renders, videos, mimic result)
