@@ -76,8 +76,9 @@ class MimicConfig:
                                          "between two video frames plus the error of the optimised neighbour it "
                                          "starts from (its Laplace posterior); off: the context's change alone")
     keyframe_arc: str = setting("video", "measured weighting: which way each root turns between two keyframes: the "
-                                         "shortest arc (the slerp's convention) or whichever of the two arcs the "
-                                         "gap's readings agree with better (mimic/arcs.py)", choices=ARCS)
+                                         "shortest arc (the slerp's convention) or the long one where the gap's "
+                                         "readings favour it beyond their spread, depths included (mimic/arcs.py)",
+                          choices=ARCS)
     context_neighbours: int = setting(4, "known frames blended into a context reference", lo=1, hi=64)
     w_context: float = setting(0.0, "second sweep only: pull of every non-root rotation (measured weighting: of "
                                     "the parts joints show) towards the retrieved context pose; 0 = only the "
