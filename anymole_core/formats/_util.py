@@ -15,7 +15,8 @@ import torch
 from ..errors import FormatError
 from ..fileio import OutputExists, atomic_write_bytes
 from ..rig.rotations import matrix_to_quat
-from ..rig.rotations import quat_continuity as q_continuity  # noqa: F401  (the one sign helper; formats call it by this name)
+# the one sign-continuity helper of the pack, under the name the formats call it by
+from ..rig.rotations import quat_continuity as q_continuity  # noqa: F401
 
 
 FLOAT32_MAX = float(np.finfo(np.float32).max)

@@ -23,9 +23,10 @@ two counts. (1) Its cost must be lower by more than the comparison's own spread:
 error of the summed per-frame differences (sqrt(n) times their standard deviation over the gap's
 n frames), so an arc that wins by what reading noise alone moves the sum is not taken. (2) The
 readings' depth, the one part of them that tells a body from its mirror image, must not favour the
-short arc by more than its own spread (the same test on the depth channel's cost alone): a body seen from behind, read as if seen from the front (its left and right swapped),
-projects like the body turned half a turn, which is where the long arc of a small turn is in the
-middle of the gap; only the joints' depths, i.e. their 3D positions, show which of the two it is.
+short arc beyond its own spread (the same test on the depth channel's cost alone). A body seen
+from behind and read as if seen from the front (left and right swapped) projects like the body
+turned half a turn, which is where the long arc of a small turn is in the middle of the gap; only
+the joints' depths, i.e. their 3D positions, show which of the two it is.
 Nothing here is a tuned constant: the readings' standard deviations are the ones the joint term
 uses, the margin is the score's own spread, and a tie keeps the short arc.
 """
@@ -62,11 +63,6 @@ def reading_costs(prob, q: Tensor, t: Tensor, targets: Tensor, sigma: Tensor) ->
     z = reading_z(prob, q, t, targets, sigma)
     c = prob.cfg.joint_robust
     return robust_loss(z.pow(2).sum(-1), c).sum(-1), robust_loss(z[..., 2].pow(2), c).sum(-1)
-
-
-def reading_cost(prob, q: Tensor, t: Tensor, targets: Tensor, sigma: Tensor) -> Tensor:
-    """Scalar: `reading_costs`' per-frame cost summed over the frames."""
-    return reading_costs(prob, q, t, targets, sigma)[0].sum()
 
 
 def beats(per_frame: Tensor, base_frames: Tensor) -> bool:
