@@ -18,7 +18,7 @@ from typing import Any, Mapping, Optional
 import numpy as np
 import torch
 
-from .fileio import atomic_write_bytes
+from .fileio import atomic_write_bytes, confined
 
 log = logging.getLogger("anymole.cache")
 
@@ -116,7 +116,8 @@ class StageCache:
         self.root = Path(root)
 
     def path(self, stage: str, key: str) -> Path:
-        return self.root / stage / f"{key}.safetensors"
+        """The entry's file, confined to the cache folder (a stage folder linked elsewhere is refused)."""
+        return confined(self.root, f"{stage}/{key}.safetensors", "stage cache entry", "the stage cache folder")
 
     def load(self, stage: str, key: str, expect: Optional[Mapping[str, Any]] = None) -> Optional[tuple[dict, dict]]:
         """(tensors, metadata) if a verified entry exists, else None. A corrupt entry is moved aside.

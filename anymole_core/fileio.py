@@ -9,11 +9,20 @@ full, read-only or forbidden folder) is an `OutputWriteError` naming the file an
 Reading: `read_regular_file` refuses anything but a regular file (a FIFO would hang, /dev/zero never
 ends) and files over the size limit; `loads_json` bounds the nesting depth before parsing (the
 parser recurses) so a hostile file is a message, not a RecursionError.
+
+Confinement: `confined(root, name)` is the one check every place that makes a path from a name it was
+given (outputs, previews, the stage cache, model files) calls: a relative name without `..` or NUL
+whose resolved location (symbolic links followed) stays inside `root`. It decides from the name and
+the links alone, never from whether the target exists, so its refusal probes nothing.
+
+Each committed write is also recorded (`recording_writes`), so a run reports the files it wrote
+itself, not what a listing of a folder shared with another run shows.
 """
 
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import errno
 import json
 import os
@@ -68,8 +77,90 @@ def os_error_message(err: OSError) -> str:
     return f"{where}{reason}" + (f" ({name})" if name else "")
 
 
+# ----------------------------------------------------------------------------- confinement
+
+class PathOutside(AnymoleError):
+    """A name that would make a path outside the folder it belongs in (absolute, `..`, a link out)."""
+
+
+# Room a file name needs beyond its stem: the counter "_00001_", the extension and the temp name
+# ".{name}.{8 hex}.tmp{ext}" the atomic writer uses beside it, within the usual 255-byte NAME_MAX.
+NAME_MAX = 255
+PATH_MAX = 4095
+STEM_ROOM = 40
+
+
+def name_problem(name: str, what: str, stem_room: int = 0) -> str | None:
+    """Why `name` (a '/'-separated relative path) cannot be a file name, or None: a NUL byte, a
+    component over NAME_MAX bytes (the last one less `stem_room`), the whole over PATH_MAX bytes."""
+    if "\x00" in name:
+        return f"{what} contains a NUL byte; remove it"
+    raw = name.encode("utf-8", "surrogateescape")
+    if len(raw) > PATH_MAX:
+        return f"{what} is {len(raw):,} bytes long; paths are limited to {PATH_MAX:,} bytes: shorten it"
+    parts = name.replace("\\", "/").split("/")
+    for k, part in enumerate(parts):
+        cap = NAME_MAX - (stem_room if k == len(parts) - 1 else 0)
+        n = len(part.encode("utf-8", "surrogateescape"))
+        if n > cap:
+            return (f"{what} has a {n}-byte part '{part[:24]}...'; a file or folder name is limited to {cap} bytes"
+                    + (" (255 less room for the counter and extension)" if stem_room and k == len(parts) - 1 else "")
+                    + ": shorten it")
+    return None
+
+
+def confined(root: os.PathLike | str, name: os.PathLike | str, what: str = "path", folder: str = "") -> Path:
+    """`root / name`, refused (PathOutside) unless `name` is relative, has no `..` part or NUL byte,
+    and resolves (every symbolic link followed, existing or not) to a place inside `root`.
+
+    `folder` names root in the message ("the model folder"). The message is the same whether or not
+    the target exists: the check never looks at the target itself.
+    """
+    text = os.fspath(name)
+    where = f"{folder or 'the folder'} '{root}'"
+    if "\x00" in text:
+        raise PathOutside(f"{what} {text!r} contains a NUL byte; remove it")
+    norm = text.replace("\\", "/")
+    if os.path.isabs(text) or norm.startswith("/") or re.match(r"^[A-Za-z]:", norm):
+        raise PathOutside(f"{what} '{text}' points outside {where}: give a path relative to it (no absolute paths)")
+    if ".." in norm.split("/"):
+        raise PathOutside(f"{what} '{text}' points outside {where}: '..' is not allowed")
+    full = Path(root) / norm if norm else Path(root)
+    real_root = os.path.realpath(root)
+    if os.path.commonpath([real_root, os.path.realpath(full)]) != real_root:
+        raise PathOutside(f"{what} '{text}' points outside {where} through a symbolic link; "
+                          "use a real folder or file inside it")
+    return full
+
+
+# ----------------------------------------------------------------------------- recording writes
+
+_recorders: contextvars.ContextVar[tuple[list, ...]] = contextvars.ContextVar("anymole_write_recorders", default=())
+
+
+@contextlib.contextmanager
+def recording_writes() -> Iterator[list[Path]]:
+    """Collect the path of every file this thread (context) commits while active, in order."""
+    got: list[Path] = []
+    token = _recorders.set(_recorders.get() + (got,))
+    try:
+        yield got
+    finally:
+        _recorders.reset(token)
+
+
+def _record(path: Path) -> None:
+    for rec in _recorders.get():
+        rec.append(path)
+
+
 def _commit(tmp: str, final: Path, overwrite: bool) -> None:
     """Move a finished temp file into place; without `overwrite`, never replace an existing file."""
+    _commit_file(tmp, final, overwrite)
+    _record(final)
+
+
+def _commit_file(tmp: str, final: Path, overwrite: bool) -> None:
     if overwrite:
         os.replace(tmp, final)
         return

@@ -271,17 +271,36 @@ def list_model_files(suffixes: Sequence[str] | None = None) -> list[str]:
     return sorted(names)
 
 
-def find_model_file(name: str, hint: str = "") -> Path:
-    """Full path of a model file, or ModelFileMissing naming the file and the folder to put it in."""
+def _model_folders() -> list[Path]:
     svc = comfy()
     if svc is not None:
+        paths = list(svc.folder_paths.get_folder_paths(MODEL_FOLDER) or [])
+        return [Path(p) for p in paths] or [models_dir()]
+    return [models_dir()]
+
+
+def find_model_file(name: str, hint: str = "") -> Path:
+    """Full path of a model file, or ModelFileMissing naming the file and the folder to put it in.
+
+    The name must be relative to the model folder (no absolute path, no '..', no symbolic link out of
+    it: fileio.confined); that is checked before anything is looked up, so the answer for a name
+    outside the folder is the same whether or not such a file exists.
+    """
+    from anymole_core.fileio import confined
+
+    folders = _model_folders()
+    for folder in folders:
+        confined(folder, name, "model file", "the model folder")
+    svc = comfy()
+    if svc is not None:  # ComfyUI's own lookup (extra_model_paths too), on a name already confined
         full = svc.folder_paths.get_full_path(MODEL_FOLDER, name)
         if full:
             return Path(full)
     else:
-        cand = models_dir() / name
-        if cand.is_file():
-            return cand
+        for folder in folders:
+            cand = folder / name
+            if cand.is_file():
+                return cand
     raise ModelFileMissing(name, str(models_dir()), hint)
 
 
@@ -300,10 +319,52 @@ def output_dir() -> Path:
 
 
 def temp_dir() -> Path:
+    """Where previews go: ComfyUI's temp folder, or `temp/` inside the headless output folder (refused
+    when that is a symbolic link out of it)."""
     svc = comfy()
     if svc is not None:
         return Path(svc.folder_paths.get_temp_directory())
     return _outputs.get_temp_dir()
+
+
+CACHE_ENV = "ANYMOLE_CACHE_DIR"
+CACHE_FOLDER = ".anymole_cache"
+
+
+def cache_dir() -> Path:
+    """The stage cache: $ANYMOLE_CACHE_DIR when set (the user's own choice), else `.anymole_cache` in the
+    output folder, refused when that is a symbolic link out of it."""
+    from anymole_core.fileio import confined
+
+    env = os.environ.get(CACHE_ENV)
+    if env:
+        return Path(env)
+    return confined(output_dir(), CACHE_FOLDER, "stage cache folder", "the output folder")
+
+
+def cache_dir_problem() -> str | None:
+    """Why the stage cache cannot be used (checked at validation), or None: outside the output folder,
+    not a folder, or not writable."""
+    from anymole_core.errors import AnymoleError
+
+    try:
+        root = cache_dir()
+    except AnymoleError as e:
+        return str(e)
+    how = f"set {CACHE_ENV} to another folder" if os.environ.get(CACHE_ENV) else \
+        f"remove it or set {CACHE_ENV} to another folder"
+    if os.path.lexists(root):
+        if not root.is_dir():
+            return f"stage cache folder '{root}' is not a folder: {how}"
+        if not os.access(root, os.W_OK | os.X_OK):
+            return f"stage cache folder '{root}' is not writable: {how}"
+        return None
+    probe = root.parent
+    while not os.path.lexists(probe) and probe.parent != probe:
+        probe = probe.parent
+    if probe.is_dir() and not os.access(probe, os.W_OK | os.X_OK):
+        return f"stage cache folder '{root}' cannot be created ('{probe}' is not writable): set {CACHE_ENV}"
+    return None
 
 
 def save_paths(prefix: str, exts: Sequence[str]) -> list[Path]:

@@ -52,7 +52,7 @@ class TrainSceneEstimator:
     @classmethod
     def VALIDATE_INPUTS(cls, backbones):
         """The published backbone files are checked before anything runs."""
-        from anymole_core.errors import ModelFileMissing
+        from anymole_core.errors import AnymoleError
 
         if backbones not in (TINY, FULL):
             return f"backbones {backbones!r} is not one of {[TINY, FULL]}"
@@ -60,7 +60,7 @@ class TrainSceneEstimator:
             try:
                 for f in BACKBONE_FILES:
                     _comfy.find_model_file(f, "published DINOv2 / FiT3D weights")
-            except ModelFileMissing as e:
+            except AnymoleError as e:
                 return str(e)
         return True
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from . import _comfy
-from ._base import (ANYMOLE_CHARACTER, ANYMOLE_MOTION, STRING, Combo, Float, Out, Socket, String, node)
+from ._base import (ANYMOLE_CHARACTER, ANYMOLE_MOTION, STRING, Bool, Combo, Float, Out, Socket, String, node)
 
 FILE_CHOICE = "(file path below)"
 
@@ -52,22 +52,53 @@ class LoadCharacter:
         return _comfy.with_ui(_comfy.text_ui(info), character, motion, info)
 
 
+def inbetween_clip_name(character, motion) -> str:
+    """The GLB clip name of a saved motion: a clip the character came with keeps its own name; an
+    in-between is named after its source clip with `_inbetween` ('Walk[mimic]' -> 'Walk_inbetween')."""
+    if any(m is motion for m in character.clips.values()):
+        return motion.name or "clip"
+    base = (motion.name or "").split("[")[0].strip() or "motion"
+    return f"{base}_inbetween"
+
+
 @node(category="AnyMoLe/io", display="Save Motion (AnyMoLe)", output_node=True,
       inputs=[Socket("character", ANYMOLE_CHARACTER), Socket("motion", ANYMOLE_MOTION),
               String("filename_prefix", "anymole/motion"),
-              Combo("formats", ["bvh+glb", "glb", "bvh"], default="bvh+glb")],
+              Combo("formats", ["bvh+glb", "glb", "bvh"], default="bvh+glb"),
+              Bool("keep_clips", True, optional=True, tooltip="GLB: keep every clip the character came with beside the new one "
+                                               "(named e.g. Walk_inbetween); off: only the new clip")],
       outputs=[Out(STRING, "glb_path", "GLB path relative to the output folder (connect to Preview 3D - Animation)"),
                Out(STRING, "bvh_path", "BVH path relative to the output folder")])
 class SaveMotion:
-    """Write the motion as BVH and/or GLB (character + motion as a clip) with numbered names; never overwrites."""
+    """Write the motion as BVH and/or GLB (character, its own clips and the motion as a clip) with numbered
+    names; never overwrites."""
 
-    def run(self, character, motion, filename_prefix, formats):
+    @classmethod
+    def VALIDATE_INPUTS(cls, filename_prefix):
+        """The prefix is checked before anything runs: inside the output folder, no NUL, names not too long."""
+        from anymole_core.errors import AnymoleError
+        from anymole_core.graph.outputs import split_prefix
+
+        if not isinstance(filename_prefix, str):  # linked: checked when it arrives
+            return True
+        try:
+            split_prefix(_comfy.output_dir(), filename_prefix)
+        except AnymoleError as e:
+            return str(e)
+        return True
+
+    def run(self, character, motion, filename_prefix, formats, keep_clips=True):
         from anymole_core.formats import encode_motion
         from anymole_core.graph.outputs import write_numbered_files
 
         exts = {"bvh+glb": [".bvh", ".glb"], "glb": [".glb"], "bvh": [".bvh"]}[formats]
-        files = {ext: encode_motion(f"{filename_prefix}{ext}", character, motion) for ext in exts}
+        clip = inbetween_clip_name(character, motion)
+        files = {ext: encode_motion(f"{filename_prefix}{ext}", character, motion, clip_name=clip,
+                                    keep_clips=bool(keep_clips)) for ext in exts}
         paths = write_numbered_files(_comfy.output_dir(), filename_prefix, files)
         written = {ext: _comfy.output_relpath(p) for ext, p in zip(exts, paths)}
         lines = [f"saved {v}" for v in written.values()]
+        if ".glb" in written:
+            kept = [n for n in character.clips if keep_clips and character.clips[n] is not motion]
+            lines.append(f"GLB clips: {', '.join(kept + [clip])}")
         return _comfy.with_ui(_comfy.text_ui(*lines), written.get(".glb", ""), written.get(".bvh", ""))

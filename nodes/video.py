@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-
 from anymole_core.video.adaptation.settings import ICADAPT_PRESETS, ICAdaptSettings
 from anymole_core.video.sampling.settings import SAMPLER_PRESETS, SamplerSettings
 
@@ -35,8 +33,7 @@ def _model_choices() -> list[str]:
 def stage_cache():
     from anymole_core.cache import StageCache
 
-    root = os.environ.get("ANYMOLE_CACHE_DIR") or str(_comfy.output_dir() / ".anymole_cache")
-    return StageCache(root)
+    return StageCache(_comfy.cache_dir())
 
 
 @node(category="AnyMoLe/video", display="Load Video Model (AnyMoLe)",
@@ -60,7 +57,7 @@ class LoadVideoModel:
     def VALIDATE_INPUTS(cls, model, clip_vision, clip_text):
         """Missing weight files are reported before anything runs (taking `model` here exempts it from the
         option check, so that is done here too)."""
-        from anymole_core.errors import ModelFileMissing
+        from anymole_core.errors import AnymoleError
 
         if model not in _model_choices():
             return f"model {model!r} is not one of {_model_choices()}"
@@ -71,7 +68,7 @@ class LoadVideoModel:
             if model == PRUNED:
                 _comfy.find_model_file(clip_vision, "CLIP ViT-H-14 image encoder")
                 _comfy.find_model_file(clip_text, "OpenCLIP ViT-H-14 text encoder")
-        except ModelFileMissing as e:
+        except AnymoleError as e:  # missing, or a name outside the model folder
             return str(e)
         return True
 

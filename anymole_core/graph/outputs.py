@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Iterator, Mapping, Sequence
 
 from anymole_core.errors import AnymoleError
+from anymole_core.fileio import STEM_ROOM, confined, name_problem
 from anymole_core.fileio import (OutputExists, atomic_path, atomic_write, atomic_write_bytes,  # noqa: F401
                                  atomic_write_text)  # re-exported: callers import them from here too
 
@@ -55,8 +56,9 @@ def get_output_dir() -> Path:
 
 
 def get_temp_dir() -> Path:
-    """Where headless previews go: a `temp` subfolder of the output folder (ComfyUI's temp/)."""
-    return get_output_dir() / "temp"
+    """Where headless previews go: a `temp` subfolder of the output folder (ComfyUI's temp/), refused
+    when it is a symbolic link out of the output folder."""
+    return confined(get_output_dir(), "temp", "preview folder", "the output folder")
 
 
 # ----------------------------------------------------------------------------- numbered names
@@ -83,17 +85,19 @@ def _norm_ext(ext: str) -> str:
 
 
 def split_prefix(directory: os.PathLike | str, prefix: str) -> tuple[Path, str]:
-    """Split a prefix like 'motion/walk' into (directory/motion, 'walk'); refuse escaping the folder."""
+    """Split a prefix like 'motion/walk' into (directory/motion, 'walk'); refuse escaping the folder
+    (absolute, '..', a symbolic link out: fileio.confined), NUL bytes and names too long to write."""
     base = Path(directory)
+    if not isinstance(prefix, str):
+        raise AnymoleError(f"filename prefix must be text, got {type(prefix).__name__}")
+    problem = name_problem(prefix, f"filename prefix '{prefix[:60]}{'...' if len(prefix) > 60 else ''}'",
+                           stem_room=STEM_ROOM)
+    if problem:
+        raise AnymoleError(problem)
     sub, _, stem = prefix.replace("\\", "/").rpartition("/")
-    folder = (base / sub) if sub else base
-    root = os.path.realpath(base)
-    if os.path.isabs(sub) or os.path.commonpath([root, os.path.realpath(folder)]) != root:
-        raise AnymoleError(f"filename prefix '{prefix}' points outside the output folder '{base}'")
-    if stem in (".", ".."):
+    if stem in (".", "..") or not stem:
         raise AnymoleError(f"filename prefix '{prefix}' has no file name part")
-    if not stem:
-        raise AnymoleError(f"filename prefix '{prefix}' has no file name part")
+    folder = confined(base, sub, f"filename prefix '{prefix}'", "the output folder") if sub else base
     return folder, stem
 
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, ContextManager, Iterable, Mapping, Optional
 
+from anymole_core.fileio import recording_writes
 from anymole_core.graph import outputs as _outputs
 from anymole_core.graph.execute import apply_overrides, execute
 from anymole_core.graph.validate import Plan, validate
@@ -60,17 +61,16 @@ class RunResult:
         return self.outputs[str(node_id)][index]
 
 
-def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
-    snap: dict[str, tuple[int, int]] = {}
-    if not root.is_dir():
-        return snap
-    for dirpath, _dirs, files in os.walk(root):
-        for f in files:
-            p = os.path.join(dirpath, f)
-            with contextlib.suppress(OSError):
-                st = os.stat(p)
-                snap[p] = (st.st_size, st.st_mtime_ns)
-    return snap
+def _own_files(written: list[Path], out: Path) -> list[Path]:
+    """The files this run committed inside its output folder (each once), from its own record of
+    writes: a listing of the folder would also show what a concurrent run into it wrote."""
+    root = os.path.realpath(out)
+    mine: dict[str, Path] = {}
+    for p in written:
+        rp = os.path.realpath(p)
+        if os.path.commonpath([root, rp]) == root and os.path.isfile(rp):
+            mine.setdefault(rp, Path(p))
+    return sorted(mine.values())
 
 
 def _need(registry: Optional[Registry]) -> Registry:
@@ -88,7 +88,10 @@ def prepare(workflow: os.PathLike | str | Mapping, overrides: Iterable[str] | Ma
     reg = _need(registry)
     graph = load_workflow(workflow, reg)
     graph = apply_overrides(graph, overrides, reg)
-    folders = (host or PLAIN).folders(None, models_dir) if models_dir is not None else contextlib.nullcontext()
+    # the run's folders are in place while validating, so nodes' VALIDATE_INPUTS check the folders the run uses
+    use = out_dir is not None or models_dir is not None
+    folders = (host or PLAIN).folders(Path(out_dir) if out_dir is not None else None, models_dir) if use \
+        else contextlib.nullcontext()
     with folders:
         return validate(graph, reg, out_dir)
 
@@ -112,9 +115,8 @@ def run_workflow(workflow: os.PathLike | str | Mapping, out_dir: os.PathLike | s
     for w in plan.graph.warnings:
         say(f"warning: {w}")
     out.mkdir(parents=True, exist_ok=True)
-    before = _snapshot(out)
     t0 = time.perf_counter()
-    with host.folders(out, models_dir), host.interrupts():
+    with recording_writes() as written, host.folders(out, models_dir), host.interrupts():
         host.reset()
 
         def started(nid: str, ctype: str, k: int, n: int) -> None:
@@ -124,7 +126,6 @@ def run_workflow(workflow: os.PathLike | str | Mapping, out_dir: os.PathLike | s
             say(f"[done] node {nid} {ctype} in {dt:.2f}s")
 
         res = execute(plan, reg, cancel=host.cancel, on_start=started, on_done=done)
-    after = _snapshot(out)
-    files = sorted(Path(p) for p, sig in after.items() if before.get(p) != sig)
+    files = _own_files(written, out)
     return RunResult(res.outputs, res.ui, files, res.timings, res.order, out, plan.graph,
                      list(plan.graph.warnings), time.perf_counter() - t0)
