@@ -469,10 +469,34 @@ def _clip_rate(doc: _Doc, name: str, key_times: list[np.ndarray], hint: Any = No
     return rate, False
 
 
+_PATHS = ("translation", "rotation", "scale", "weights")
+
+
+def _channel_target(doc: _Doc, name: str, ci: int, c: Any) -> tuple[int, str]:
+    """(node, path) of a channel; a target that names no node of the file or an unknown path is refused."""
+    tgt = c.get("target") if isinstance(c, dict) else None
+    if not isinstance(tgt, dict):
+        raise doc.err(f"animation {name!r} channel {ci} has no target object")
+    node, path_ = tgt.get("node"), tgt.get("path")
+    if path_ == "pointer" and "KHR_animation_pointer" in (doc.json.get("extensionsUsed") or []):
+        return -1, path_  # the extension's own target (a JSON pointer): not a node transform, not read
+    if path_ not in _PATHS:
+        raise doc.err(f"animation {name!r} channel {ci} targets the unknown path {path_!r} "
+                      f"(glTF allows {', '.join(_PATHS)})")
+    nn = len(doc.items("nodes"))
+    if isinstance(node, bool) or not isinstance(node, int) or not 0 <= node < nn:
+        raise doc.err(f"animation {name!r} channel {ci} targets node {node!r}, which is not in the file "
+                      f"({nn} node(s))")
+    return node, path_
+
+
 def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]], fps: Optional[float],
-                rest_scales: np.ndarray, influential: np.ndarray) -> dict[str, Motion]:
+                rest_scales: np.ndarray, influential: np.ndarray, node_meshes: dict[int, list[int]],
+                meshes: list[SkinnedMesh]) -> tuple[dict[str, Motion], dict[str, dict[int, np.ndarray]]]:
+    """Every clip as a Motion, and its morph weights {mesh index: [frames, targets]} on the same frames."""
     relevant = set(joints) | {n for ch in chains for n in ch}
     clips: dict[str, Motion] = {}
+    clip_weights: dict[str, dict[int, np.ndarray]] = {}
     for ai, an in enumerate(doc.items("animations")):
         name = str(an.get("name") or f"clip{ai}")
         base, k = name, 2
@@ -480,11 +504,17 @@ def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]]
             name = f"{base}_{k}"
             k += 1
         samplers = an.get("samplers", []) or []
-        chans = []
+        chans, wchans = [], []
         for ci, c in enumerate(an.get("channels", []) or []):
-            tgt = c.get("target", {}) or {}
-            node, path_ = tgt.get("node"), tgt.get("path")
-            if node not in relevant or path_ not in ("translation", "rotation", "scale"):
+            node, path_ = _channel_target(doc, name, ci, c)
+            if path_ == "weights":
+                if not node_meshes.get(node):
+                    mesh = g.nodes[node].get("mesh")
+                    if mesh is None:
+                        raise doc.err(f"animation {name!r} channel {ci} animates the morph weights of node {node}, "
+                                      "which has no mesh")
+                    continue  # a mesh that is not read (skipped with a warning) or has no targets
+            elif node not in relevant or path_ not in ("translation", "rotation", "scale"):
                 continue
             si = c.get("sampler")
             if not isinstance(si, int) or not 0 <= si < len(samplers):
@@ -500,7 +530,8 @@ def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]]
                 continue
             if np.any(np.diff(times) < 0):
                 raise doc.err(f"{what}: key times are not increasing")
-            k = 4 if path_ == "rotation" else 3
+            k = {"rotation": 4, "weights": meshes[node_meshes[node][0]].num_targets if path_ == "weights"
+                 else 0}.get(path_, 3)
             mult = 3 if interp == "CUBICSPLINE" else 1
             if vals.size != len(times) * mult * k:
                 raise doc.err(f"{what}: {len(times)} key times but {vals.size} values "
@@ -508,14 +539,14 @@ def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]]
             vals = vals.reshape(len(times) * mult, k)
             if path_ == "rotation":
                 vals = vals[:, [3, 0, 1, 2]]
-            chans.append((node, path_, times, vals, interp))
-        if not chans:
+            (wchans if path_ == "weights" else chans).append((node, path_, times, vals, interp))
+        if not chans and not wchans:
             continue
-        t0 = min(c[2][0] for c in chans)
-        t1 = max(c[2][-1] for c in chans)
+        t0 = min(c[2][0] for c in chans + wchans)
+        t1 = max(c[2][-1] for c in chans + wchans)
         extras = an.get("extras") if isinstance(an.get("extras"), dict) else {}
-        rate, on_grid = (float(fps), False) if fps is not None else _clip_rate(doc, name, [c[2] for c in chans],
-                                                                               extras.get("fps"))
+        rate, on_grid = (float(fps), False) if fps is not None else _clip_rate(
+            doc, name, [c[2] for c in chans + wchans], extras.get("fps"))
         span = (t1 - t0) * rate
         limits.check_motion(span + 1, len(relevant), f"{doc.path}: animation {name!r} ({t1 - t0:.6g} s at "
                                                       f"{rate:g} fps)")
@@ -528,6 +559,11 @@ def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]]
         for node, path_, times, vals, interp in chans:
             v = _sample(times, vals, interp, ts, path_ == "rotation")
             {"translation": T, "rotation": R, "scale": S}[path_][node] = v
+        weights: dict[int, np.ndarray] = {}
+        for node, _p, times, vals, interp in wchans:
+            w = _sample(times, vals, interp, ts, False)
+            for mi in node_meshes[node]:
+                weights[mi] = w
         tr, rot, sc, _ = _effective(g, joints, chains, T, R, S)
         dev = np.abs(sc - rest_scales[None]).max(axis=(0, 2)) > 1e-3 * np.maximum(1.0, np.abs(rest_scales).max(1))
         dev &= influential
@@ -536,7 +572,9 @@ def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]]
             warnings.warn(f"{doc.path}: clip {name!r} animates the scale of {', '.join(who)}"
                           f"{' ...' if dev.sum() > 5 else ''}; animated scale is ignored", stacklevel=3)
         clips[name] = Motion(q_continuity(rot), tr, rate, name)
-    return clips
+        if weights:
+            clip_weights[name] = weights
+    return clips, clip_weights
 
 
 # ============================================================================ reading: meshes
@@ -664,10 +702,39 @@ def _appearance(doc: _Doc, prim: dict, attrs: dict, what: str, images: dict[int,
     return base, tex, uv
 
 
-def _read_meshes(doc: _Doc, g: _Graph, joints: list[int]) -> list[SkinnedMesh]:
+def _morphs(doc: _Doc, mesh: dict, prim: dict, nverts: int, what: str
+            ) -> tuple[Optional[np.ndarray], Optional[np.ndarray], tuple]:
+    """(position offsets [T,V,3], default weights [T], names) of a primitive's morph targets, or Nones."""
+    targets = prim.get("targets")
+    if not targets:
+        return None, None, ()
+    if not isinstance(targets, list) or not all(isinstance(t, dict) for t in targets):
+        raise doc.err(f"{what}: 'targets' must be a list of objects")
+    deltas = np.zeros((len(targets), nverts, 3))
+    for k, t in enumerate(targets):
+        if "POSITION" in t:
+            d = doc.floats(t["POSITION"], f"{what} morph target {k} POSITION")
+            if d.shape != (nverts, 3):
+                raise doc.err(f"{what}: morph target {k} has {d.shape[0]} positions for {nverts} vertices")
+            deltas[k] = d
+    w = mesh.get("weights")
+    if w is None:
+        w = [0.0] * len(targets)
+    if not isinstance(w, list) or len(w) != len(targets) or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in w):
+        raise doc.err(f"{what}: mesh 'weights' must be {len(targets)} finite numbers, one per morph target")
+    extras = mesh.get("extras") if isinstance(mesh.get("extras"), dict) else {}
+    names = extras.get("targetNames") if isinstance(extras.get("targetNames"), list) else []
+    return deltas, np.asarray(w, np.float64), tuple(str(n) for n in names[:len(targets)])
+
+
+def _read_meshes(doc: _Doc, g: _Graph, joints: list[int]) -> tuple[list[SkinnedMesh], dict[int, list[int]]]:
+    """The meshes, and for each mesh node the indices of the meshes read from it (its morph weights
+    animate all of them)."""
     jidx = {n: k for k, n in enumerate(joints)}
     images: dict[int, Optional[np.ndarray]] = {}
     out: list[SkinnedMesh] = []
+    node_meshes: dict[int, list[int]] = {}
     for ni in g.order:
         nd = g.nodes[ni]
         if "mesh" not in nd:
@@ -693,13 +760,17 @@ def _read_meshes(doc: _Doc, g: _Graph, joints: list[int]) -> list[SkinnedMesh]:
             jn, wt = _influences(doc, attrs, what, len(v), skin_map, None if rigid is None else jidx[rigid])
             base, tex, uv = _appearance(doc, prim, attrs, what, images)
             vc = doc.floats(attrs["COLOR_0"], f"{what} COLOR_0") if "COLOR_0" in attrs else None
+            mt, mw, mn = _morphs(doc, mesh, prim, len(v), what)
             try:
                 out.append(SkinnedMesh(vertices=v, faces=f, joints=jn, weights=wt, inverse_bind=ibm,
                                        base_color=base, vertex_colors=vc, uvs=uv, texture=tex,
-                                       name=mname if len(mesh.get("primitives", [])) == 1 else f"{mname}.{pi}"))
+                                       name=mname if len(mesh.get("primitives", [])) == 1 else f"{mname}.{pi}",
+                                       morph_targets=mt, morph_weights=mw, morph_names=mn))
+                if mt is not None:
+                    node_meshes.setdefault(ni, []).append(len(out) - 1)
             except AnymoleError as e:
                 raise doc.err(f"{what}: {e}") from None
-    return out
+    return out, node_meshes
 
 
 def read_gltf(path: str | os.PathLike, fps: Optional[float] = 30.0) -> Character:
@@ -734,7 +805,7 @@ def read_gltf(path: str | os.PathLike, fps: Optional[float] = 30.0) -> Character
                           stacklevel=2)
         names = [str(g.nodes[n].get("name") or f"node{n}") for n in joints]
         skel = Skeleton(names=tuple(names), parents=np.asarray(parents), offsets=off, rest_rotations=rr, rest_scales=rs)
-        meshes = _read_meshes(doc, g, joints)
+        meshes, node_meshes = _read_meshes(doc, g, joints)
         # Joints that move vertices (directly or through descendants): only their scale matters.
         infl = np.zeros(len(joints), bool) if meshes else np.ones(len(joints), bool)
         for m in meshes:
@@ -742,9 +813,10 @@ def read_gltf(path: str | os.PathLike, fps: Optional[float] = 30.0) -> Character
         for k in range(len(joints) - 1, -1, -1):
             if infl[k] and parents[k] >= 0:
                 infl[parents[k]] = True
-        clips = _read_clips(doc, g, joints, chains, None if fps is None else float(fps), rs, infl)
+        clips, clip_weights = _read_clips(doc, g, joints, chains, None if fps is None else float(fps), rs, infl,
+                                          node_meshes, meshes)
         return Character(skeleton=skel, meshes=tuple(meshes), name=path.stem, source=str(path),
-                         clips=clips, objects=objects)
+                         clips=clips, objects=objects, clip_weights=clip_weights)
     except FormatError:
         raise
     except AnymoleError as e:
@@ -915,6 +987,7 @@ class _GltfWriter:
         self.skin_ibms: list[np.ndarray] = []
         self.meshes, self.materials, self.textures, self.images = [], [], [], []
         self.animations: list[dict] = []
+        self.mesh_node: dict[int, int] = {}  # mesh index -> the node that carries it (and its morph weights)
         roots = list(sk.roots)
         # A multi-object scene whose meshes each ride one object is written as plain animated nodes
         # (no skin), which reads back as the same scene.
@@ -982,16 +1055,26 @@ class _GltfWriter:
         prim: dict[str, Any] = {"attributes": attrs, "mode": 4, "indices": self.b.accessor(
             m.faces.reshape(-1).astype(idt), "SCALAR", ELEMENT_ARRAY_BUFFER)}
         prim["material"] = self._material(mi, m)
-        self.meshes.append({"name": m.name or f"mesh{mi}", "primitives": [prim]})
+        mesh: dict[str, Any] = {"name": m.name or f"mesh{mi}", "primitives": [prim]}
+        if m.num_targets:
+            prim["targets"] = [{"POSITION": self.b.accessor(d.astype(np.float32), "VEC3", ARRAY_BUFFER, minmax=True)}
+                               for d in m.morph_targets]
+            mesh["weights"] = [float(x) for x in m.morph_weights]
+            if m.morph_names:
+                mesh["extras"] = {"targetNames": list(m.morph_names)}
+        self.meshes.append(mesh)
         if self.as_objects:
             self.nodes[self.rigid[mi]]["mesh"] = mi
+            self.mesh_node[mi] = self.rigid[mi]
             return
         self.nodes.append({"name": m.name or f"mesh{mi}", "mesh": mi, "skin": self.skin_for(m.inverse_bind)})
         self.scene_nodes.append(len(self.nodes) - 1)
+        self.mesh_node[mi] = len(self.nodes) - 1
 
-    def add_animation(self, name: str, mo: Motion) -> None:
+    def add_animation(self, name: str, mo: Motion, weights: Optional[dict] = None) -> None:
         """A clip: translation channels where they move off the rest offset (and on roots), rotations
-        for every joint (sign-continuous, so linear interpolation takes the short way)."""
+        for every joint (sign-continuous, so linear interpolation takes the short way), and the morph
+        weights {mesh index: [frames, targets]} of the meshes that have them."""
         sk, J, b = self.sk, self.J, self.b
         if mo.num_joints != J:
             raise AnymoleError(f"motion {name!r} has {mo.num_joints} joints but the character has {J}")
@@ -1009,6 +1092,15 @@ class _GltfWriter:
             samplers.append({"input": tin, "interpolation": "LINEAR",
                              "output": b.accessor(q_normalize(q).astype(np.float32), "VEC4")})
             channels.append({"sampler": len(samplers) - 1, "target": {"node": j, "path": "rotation"}})
+        for mi, w in sorted((weights or {}).items()):
+            m = self.character.meshes[mi] if 0 <= mi < len(self.character.meshes) else None
+            w = np.asarray(w, np.float64)
+            if m is None or mi not in self.mesh_node or w.shape != (mo.num_frames, m.num_targets):
+                continue  # weights that no longer fit the mesh or the clip: the mesh's defaults apply
+            check_storable("", w, f"motion {name!r} morph weights")
+            samplers.append({"input": tin, "interpolation": "LINEAR",
+                             "output": b.accessor(w.reshape(-1).astype(np.float32), "SCALAR")})
+            channels.append({"sampler": len(samplers) - 1, "target": {"node": self.mesh_node[mi], "path": "weights"}})
         self.animations.append({"name": name, "samplers": samplers, "channels": channels, "extras": {"fps": mo.fps}})
 
     def document(self) -> tuple[dict, bytes]:
@@ -1033,7 +1125,11 @@ class _GltfWriter:
         return doc, data
 
 
-def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tuple[dict, bytes]:
+def _build_gltf(character: Character, motions: list[tuple[str, Motion]],
+                weights: Optional[dict] = None) -> tuple[dict, bytes]:
+    """The document of `character` with `motions` as clips; `weights` {clip name: {mesh: [F,T]}} animates
+    the morph targets of each clip."""
+    weights = weights or {}
     try:
         _check_storable(character, motions)
     except FormatError as e:
@@ -1044,7 +1140,7 @@ def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tupl
     if not w.skins and not character.objects:  # a bare skeleton still exports a skin so readers find the rig
         w.skin_for(np.linalg.inv(_rest_globals(character.skeleton)))
     for name, mo in motions:
-        w.add_animation(name, mo)
+        w.add_animation(name, mo, weights.get(name))
     return w.document()
 
 
@@ -1052,7 +1148,13 @@ def _document(path: str | os.PathLike, character: Character, motion: Optional[Mo
               keep_clips: bool) -> tuple[dict, bytes]:
     """_build_gltf's document and buffer, its problems reported against `path`."""
     try:
-        return _build_gltf(character, _motions_to_write(character, motion, clip_name, keep_clips))
+        motions = _motions_to_write(character, motion, clip_name, keep_clips)
+        weights = {n: character.clip_weights[src] for (n, m), src in zip(motions, _sources(character, motions))
+                   if src in character.clip_weights}
+        if motion is not None and motions and motions[-1][1] is motion and not any(
+                m is motion for m in character.clips.values()):
+            weights[motions[-1][0]] = inbetween_weights(character, motion)
+        return _build_gltf(character, motions, weights)
     except AnymoleError as e:
         raise FormatError(path, str(e)) from None
 
@@ -1069,6 +1171,38 @@ def _motions_to_write(character: Character, motion: Optional[Motion], clip_name:
             name = f"{clip_name}_{k}"
             k += 1
         out.append((name, motion))
+    return out
+
+
+def _sources(character: Character, motions: list[tuple[str, Motion]]) -> list[Optional[str]]:
+    """The character's own clip name each motion to write is (by identity), or None."""
+    own = {id(m): n for n, m in character.clips.items()}
+    return [own.get(id(m)) for _, m in motions]
+
+
+def inbetween_weights(character: Character, motion: Motion) -> dict[int, np.ndarray]:
+    """Morph weights for an in-between of one of the character's clips (named '<clip>[method]').
+
+    Frames the in-betweener kept from the source clip (pose identical) keep that clip's weights; the
+    generated frames between them get the weights interpolated linearly between the nearest kept frames
+    (held at the ends). A motion whose source clip is unknown or of another length gets none (the
+    meshes' default weights hold throughout).
+    """
+    base = (motion.name or "").split("[")[0].strip()
+    src, w = character.clips.get(base), character.clip_weights.get(base)
+    if src is None or not w or src.num_frames != motion.num_frames or src.num_joints != motion.num_joints:
+        return {}
+    size = max(float(character.skeleton.size()), 1e-9)
+    same_r = np.abs(np.abs((src.rotations * motion.rotations).sum(-1)) - 1.0).max(axis=1) < 1e-9
+    same_t = np.abs(src.translations - motion.translations).max(axis=(1, 2)) < 1e-9 * size
+    kept = np.flatnonzero(same_r & same_t)
+    if kept.size == 0:
+        return {}
+    frames = np.arange(motion.num_frames)
+    out = {}
+    for mi, ws in w.items():
+        ws = np.asarray(ws, np.float64)
+        out[mi] = np.stack([np.interp(frames, kept, ws[kept, t]) for t in range(ws.shape[1])], axis=1)
     return out
 
 

@@ -162,7 +162,8 @@ class SkinnedMesh:
 
     vertices [V,3] in the bind pose (model space); joints/weights [V,K] index skeleton joints;
     inverse_bind [J,4,4] for every skeleton joint (identity where unused); colours as RGBA 0..1;
-    optional per-vertex colours [V,3|4], UVs [V,2] and texture image (uint8 [H,W,3|4]).
+    optional per-vertex colours [V,3|4], UVs [V,2] and texture image (uint8 [H,W,3|4]); optional morph
+    targets [T,V,3] (position offsets), their default weights [T] and names.
     """
 
     vertices: np.ndarray
@@ -175,9 +176,22 @@ class SkinnedMesh:
     uvs: Optional[np.ndarray] = None
     texture: Optional[np.ndarray] = None
     name: str = ""
+    morph_targets: Optional[np.ndarray] = None
+    morph_weights: Optional[np.ndarray] = None
+    morph_names: tuple = ()
 
     def __post_init__(self) -> None:
         v = np.asarray(self.vertices, np.float64).reshape(-1, 3)
+        if self.morph_targets is not None:
+            mt = np.asarray(self.morph_targets, np.float64)
+            if mt.ndim != 3 or mt.shape[1:] != v.shape:
+                raise AnymoleError(f"mesh {self.name!r}: morph targets {mt.shape} do not match {v.shape[0]} vertices")
+            mw = np.zeros(len(mt)) if self.morph_weights is None else np.asarray(self.morph_weights, np.float64)
+            if mw.shape != (len(mt),) or not (np.isfinite(mt).all() and np.isfinite(mw).all()):
+                raise AnymoleError(f"mesh {self.name!r}: {len(mt)} morph targets need as many finite default weights")
+            object.__setattr__(self, "morph_targets", _ro(mt))
+            object.__setattr__(self, "morph_weights", _ro(mw))
+            object.__setattr__(self, "morph_names", tuple(str(n) for n in self.morph_names)[:len(mt)])
         f = np.asarray(self.faces, np.int64).reshape(-1, 3)
         jn = np.asarray(self.joints, np.int64)
         w = np.asarray(self.weights, np.float64)
@@ -192,6 +206,10 @@ class SkinnedMesh:
         object.__setattr__(self, "joints", _ro(jn))
         object.__setattr__(self, "weights", _ro(w))
         object.__setattr__(self, "inverse_bind", _ro(np.asarray(self.inverse_bind, np.float64)))
+
+    @property
+    def num_targets(self) -> int:
+        return 0 if self.morph_targets is None else int(self.morph_targets.shape[0])
 
     @property
     def num_vertices(self) -> int:
@@ -212,6 +230,7 @@ class Character:
     source: str = ""
     clips: dict = field(default_factory=dict)  # name -> Motion
     objects: bool = False  # True for multi-object scenes (balls): only root positions are meaningful
+    clip_weights: dict = field(default_factory=dict)  # clip name -> {mesh index: morph weights [frames, T]}
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "meshes", tuple(self.meshes))

@@ -24,7 +24,7 @@ def _inbetween(motion):
     """A motion as an in-betweener returns it: the source clip's frames, the middle ones changed."""
     rot = np.array(motion.rotations)
     mid = slice(len(rot) // 3, 2 * len(rot) // 3)
-    rot[mid] = rot[mid][:, :, [0, 2, 1, 3]] * [1, 1, 1, 1]
+    rot[mid] = rot[mid][:, :, [1, 0, 2, 3]] + [0.0, 0.3, 0.0, 0.0]
     rot /= np.linalg.norm(rot, axis=-1, keepdims=True)
     return motion.replace(rotations=rot, name=motion.name + "[mimic]")
 
@@ -55,3 +55,71 @@ def test_saving_a_clip_the_character_came_with_keeps_its_name(shared_dir, headle
     char, run = load_character(shared_dir / "assets" / "gltf" / "Fox.glb", clip="Run")
     res = SaveMotion().run(char, run, "fox/same", "glb", True)
     assert list(read_gltf(headless_out / res["result"][0]).clips) == ["Survey", "Walk", "Run"]
+
+
+def _morph_character():
+    """Two joints, a quad skinned to them with two morph targets, one clip animating pose and weights."""
+    from anymole_core.rig.skeleton import Character, Motion, Skeleton, SkinnedMesh
+
+    sk = Skeleton(names=("root", "tip"), parents=np.array([-1, 0]), offsets=np.array([[0.0, 0, 0], [0, 1, 0]]),
+                  rest_rotations=np.tile([1.0, 0, 0, 0], (2, 1)), rest_scales=np.ones((2, 3)))
+    verts = np.array([[0, 0, 0], [1, 0, 0], [1, 2, 0], [0, 2, 0]], float)
+    targets = np.zeros((2, 4, 3))
+    targets[0, 2] = [0, 0.5, 0]
+    targets[1, :, 2] = 0.25
+    mesh = SkinnedMesh(vertices=verts, faces=np.array([[0, 1, 2], [0, 2, 3]]), joints=np.array([[0], [0], [1], [1]]),
+                       weights=np.ones((4, 1)), inverse_bind=np.linalg.inv(np.stack([np.eye(4), np.eye(4)])),
+                       name="face", morph_targets=targets, morph_weights=np.array([0.1, 0.0]),
+                       morph_names=("smile", "puff"))
+    mesh.inverse_bind  # noqa: B018
+    F = 12
+    ang = np.linspace(0, 1, F)
+    rot = np.zeros((F, 2, 4))
+    rot[:, :, 0] = np.cos(ang / 2)[:, None]
+    rot[:, :, 3] = np.sin(ang / 2)[:, None]
+    tr = np.tile(sk.offsets, (F, 1, 1))
+    talk = Motion(rot, tr, 30.0, "Talk")
+    w = np.stack([np.sin(np.arange(F) / 3) ** 2, np.linspace(0, 1, F)], axis=1)
+    return Character(skeleton=sk, meshes=(mesh,), name="morph", clips={"Talk": talk},
+                     clip_weights={"Talk": {0: w}})
+
+
+def _check_morphs(char, back):
+    m0, m1 = char.meshes[0], back.meshes[0]
+    assert m1.num_targets == 2 and m1.morph_names == ("smile", "puff")
+    assert np.allclose(m1.morph_targets, m0.morph_targets, atol=1e-6)
+    assert np.allclose(m1.morph_weights, m0.morph_weights)
+    assert np.allclose(back.clip_weights["Talk"][0], char.clip_weights["Talk"][0], atol=1e-6)
+
+
+def test_morph_targets_and_weight_animations_survive_glb_to_glb(tmp_path, capsys):
+    from anymole_core.formats import write_glb
+    from nodes.cli import main
+
+    char = _morph_character()
+    src = write_glb(tmp_path / "src.glb", char, None, keep_clips=True)
+    back = read_gltf(src, fps=None)
+    _check_morphs(char, back)
+    assert main(["convert", str(src), str(tmp_path / "conv.glb")]) == 0
+    capsys.readouterr()
+    _check_morphs(char, read_gltf(tmp_path / "conv.glb", fps=None))
+
+
+def test_save_motion_interpolates_the_weights_over_the_generated_frames(headless_out):
+    from nodes.io import SaveMotion
+
+    char = _morph_character()
+    talk = char.clips["Talk"]
+    new = _inbetween(talk)
+    gen = np.flatnonzero(np.abs(new.rotations - talk.rotations).max(axis=(1, 2)) > 1e-6)
+    assert gen.size
+    res = SaveMotion().run(char, new, "morph/m", "glb", True)
+    back = read_gltf(headless_out / res["result"][0], fps=None)
+    assert list(back.clips) == ["Talk", "Talk_inbetween"]
+    _check_morphs(char, back)
+    w, src = back.clip_weights["Talk_inbetween"][0], char.clip_weights["Talk"][0]
+    kept = np.setdiff1d(np.arange(talk.num_frames), gen)
+    assert np.allclose(w[kept], src[kept], atol=1e-6)
+    a, b = gen[0] - 1, gen[-1] + 1
+    u = (gen - a) / (b - a)
+    assert np.allclose(w[gen], src[a] * (1 - u[:, None]) + src[b] * u[:, None], atol=1e-6)
