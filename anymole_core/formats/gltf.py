@@ -37,7 +37,7 @@ from .. import limits
 from ..errors import AnymoleError, FormatError
 from ..fileio import loads_json, read_regular_file
 from ..rig.skeleton import Character, Motion, Skeleton, SkinnedMesh
-from ._util import (atomic_write, check_storable, decompose, q_continuity, q_mul, q_normalize, q_slerp,
+from ._util import (FLOAT32_MAX, atomic_write, check_storable, decompose, q_continuity, q_mul, q_normalize, q_slerp,
                     trs_matrix)
 
 _GLB_MAGIC = b"glTF"
@@ -49,6 +49,12 @@ _NORM = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
 # Extensions whose data we cannot decode: a file that requires one cannot be read correctly.
 _UNSUPPORTED_REQUIRED = {"KHR_draco_mesh_compression": "Draco mesh compression",
                          "EXT_meshopt_compression": "meshopt compression"}
+# Required extensions a file may name: quantized attributes are decoded (normalized integers), and the
+# rest change only how a material looks, which the motion does not depend on.
+_SUPPORTED_REQUIRED = {"KHR_mesh_quantization", "KHR_materials_unlit", "KHR_texture_transform",
+                       "KHR_materials_emissive_strength", "KHR_materials_ior", "KHR_materials_specular",
+                       "KHR_materials_transmission", "KHR_materials_volume", "KHR_materials_clearcoat",
+                       "KHR_materials_sheen", "EXT_texture_webp"}
 DEFAULT_FPS = 30.0
 MAX_NATIVE_FPS = 1000.0  # a clip's own rate is at most this (denser keys are sampled at it)
 ARRAY_BUFFER = 34962
@@ -78,13 +84,26 @@ class _Doc:
         ver = str((self.json.get("asset") or {}).get("version", ""))
         if not ver.startswith("2"):
             raise FormatError(path, f"unsupported glTF version {ver!r} (only glTF 2.0 is supported)")
-        for ext in self.json.get("extensionsRequired", []) or []:
-            if ext in _UNSUPPORTED_REQUIRED:
-                raise FormatError(path, f"the file requires {ext} ({_UNSUPPORTED_REQUIRED[ext]}), which is not "
-                                        "supported; re-export it from Blender without compression")
+        self._check_required()
 
     def err(self, problem: str) -> FormatError:
         return FormatError(self.path, problem)
+
+    def _check_required(self) -> None:
+        """`extensionsRequired` must be a list of names; each must be one this reader handles (the spec:
+        a loader that does not support a required extension must refuse the file)."""
+        req = self.json.get("extensionsRequired", [])
+        if req is None:
+            return
+        if not isinstance(req, list) or not all(isinstance(e, str) for e in req):
+            raise self.err(f"'extensionsRequired' must be a list of extension names, got {req!r:.80}")
+        for ext in req:
+            if ext in _UNSUPPORTED_REQUIRED:
+                raise self.err(f"the file requires {ext} ({_UNSUPPORTED_REQUIRED[ext]}), which is not "
+                               "supported; re-export it from Blender without compression")
+            if ext not in _SUPPORTED_REQUIRED:
+                raise self.err(f"the file requires the extension {ext!r}, which this reader does not support "
+                               f"(supported: {', '.join(sorted(_SUPPORTED_REQUIRED))}); re-export it without it")
 
     def _loads(self, raw: bytes, what: str) -> Any:
         if raw[:3] == b"\xef\xbb\xbf":  # a byte-order mark (not allowed by the spec, written by some tools)
@@ -289,6 +308,7 @@ def _node_trs(doc: _Doc, n: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             raise doc.err(f"node {n.get('name', '')!r} has an invalid matrix") from None
         if m.shape != (16,) or not np.isfinite(m).all():
             raise doc.err(f"node {n.get('name', '')!r} has an invalid matrix")
+        _float32_values(doc, n, "matrix", m)
         return decompose(m.reshape(4, 4).T)
     try:
         t = np.asarray(n.get("translation", [0, 0, 0]), np.float64)
@@ -299,7 +319,18 @@ def _node_trs(doc: _Doc, n: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if t.shape != (3,) or r.shape != (4,) or s.shape != (3,) or not (
             np.isfinite(t).all() and np.isfinite(r).all() and np.isfinite(s).all()):
         raise doc.err(f"node {n.get('name', '')!r} has an invalid translation/rotation/scale")
+    for what, v in (("translation", t), ("rotation", r), ("scale", s)):
+        _float32_values(doc, n, what, v)
     return t, q_normalize(np.array([r[3], r[0], r[1], r[2]])), s
+
+
+def _float32_values(doc: _Doc, n: dict, what: str, v: np.ndarray) -> None:
+    """glTF numbers are 32-bit floats: a value beyond their range (1e39) is refused when read, not
+    carried to a writer that cannot store it."""
+    big = np.abs(v) > FLOAT32_MAX
+    if big.any():
+        raise doc.err(f"node {n.get('name', '')!r} {what} value {float(v[big][0]):.3g} is beyond the 32-bit float "
+                      f"range glTF stores (about 3.4e38)")
 
 
 class _Graph:

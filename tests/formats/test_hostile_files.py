@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import re
 import struct
 import threading
 import time
@@ -300,3 +301,56 @@ def test_limits_name_their_variable_and_can_be_raised(monkeypatch):
     monkeypatch.setenv("ANYMOLE_MAX_FRAMES", "nope")
     with pytest.raises(AnymoleError, match="ANYMOLE_MAX_FRAMES"):
         limits.FRAMES.value
+
+
+# ----------------------------------------------------------------------------- round two (issue 29)
+
+def _skin_doc(tmp_path, shared_dir):
+    """A small valid skinned file written by the pack itself, as a dict to edit."""
+    import json as _json
+    import struct as _struct
+
+    char, motion = load_character(shared_dir / "assets" / "gltf" / "SimpleSkin.gltf")
+    raw = write_glb(tmp_path / "base.glb", char, motion).read_bytes()
+    n = _struct.unpack_from("<I", raw, 12)[0]
+    return _json.loads(raw[20:20 + n]), raw[20 + n + 8:]
+
+
+def _write_glb_doc(path, doc, binary):
+    import json as _json
+    import struct as _struct
+
+    js = _json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    body = _struct.pack("<II", len(js), 0x4E4F534A) + js + _struct.pack("<II", len(binary), 0x004E4942) + binary
+    path.write_bytes(_struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body)
+    return path
+
+
+STRICT = [
+    (lambda d: d.update(extensionsRequired=["EXT_future_thing"]), "requires the extension 'EXT_future_thing'"),
+    (lambda d: d.update(extensionsRequired="KHR_mesh_quantization"), "'extensionsRequired' must be a list"),
+    (lambda d: d.update(extensionsRequired=[3]), "'extensionsRequired' must be a list"),
+    (lambda d: d["animations"][0]["channels"][0]["target"].update(node=999), "targets node 999, which is not in"),
+    (lambda d: d["animations"][0]["channels"][0]["target"].update(node="0"), "targets node '0', which is not in"),
+    (lambda d: d["animations"][0]["channels"][0]["target"].update(path="bogus"), "unknown path 'bogus'"),
+    (lambda d: d["animations"][0]["channels"][0].update(target=None), "has no target"),
+    (lambda d: d["nodes"][0].update(translation=[1e39, 0, 0]), "beyond the 32-bit float range"),
+    (lambda d: d["nodes"][0].update(scale=[1, -1e39, 1]), "beyond the 32-bit float range"),
+]
+
+
+@pytest.mark.parametrize("edit,message", STRICT)
+def test_gltf_strictness_where_the_spec_is_strict(tmp_path, shared_dir, edit, message):
+    doc, binary = _skin_doc(tmp_path, shared_dir)
+    edit(doc)
+    path = _write_glb_doc(tmp_path / "edited.glb", doc, binary)
+    with pytest.raises(FormatError, match=re.escape(message)):
+        read_gltf(path)
+
+
+def test_supported_required_extensions_still_read(tmp_path, shared_dir):
+    doc, binary = _skin_doc(tmp_path, shared_dir)
+    doc["extensionsRequired"] = ["KHR_materials_unlit"]
+    doc["extensionsUsed"] = ["KHR_materials_unlit"]
+    assert read_gltf(_write_glb_doc(tmp_path / "ok.glb", doc, binary)).skeleton.num_joints > 0

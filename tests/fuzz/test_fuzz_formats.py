@@ -120,7 +120,9 @@ TEMPLATES = _templates()
 HOSTILE_VALUES = [None, -1, 0, 1, 3, 2 ** 31, 2 ** 63, 10 ** 12, 1.5, -0.0, 1e308, "x", "", True, [], {}, [[[[]]]],
                   "../secret.bin", "../../secret.bin", "/etc/passwd", "file:///etc/passwd", "/dev/zero",
                   "data:application/octet-stream;base64,AAAA", "%2e%2e/%2e%2e/secret.bin", "LINEAR", "CUBICSPLINE",
-                  "STEP", "rotation", "scale", "SCALAR", "MAT4", 5126, 5121, 4, 5]
+                  "STEP", "rotation", "scale", "SCALAR", "MAT4", 5126, 5121, 4, 5,
+                  "weights", "bogus", 999, 1e39, -1e39, [1e39, 0, 0]]
+REQUIRED = [["EXT_future_thing"], "KHR_mesh_quantization", [1], ["KHR_materials_unlit"], None, {}, ["KHR_draco_mesh_compression"]]
 
 
 def _paths(obj, prefix=()):
@@ -169,7 +171,10 @@ def gltf_case(draw):
     else:
         doc, rest = json.loads(files[main]), b""
     for _ in range(draw(st.integers(1, 4))):
-        op = draw(st.sampled_from(["field", "field", "field", "delete", "bytes", "keytime", "deep"]))
+        op = draw(st.sampled_from(["field", "field", "field", "delete", "bytes", "keytime", "deep", "required"]))
+        if op == "required":
+            doc["extensionsRequired"] = draw(st.sampled_from(REQUIRED))
+            continue
         if op in ("field", "delete") and len(_paths(doc)) > 1:
             path = draw(st.sampled_from(_paths(doc)[1:]))
             _set(doc, path, _DELETE if op == "delete" else draw(st.sampled_from(HOSTILE_VALUES)))
