@@ -222,6 +222,11 @@ class _Const:
     value: Any
 
 
+@dataclass(frozen=True)
+class _Next:
+    link_id: Any  # resolution goes on through this link
+
+
 def _links_table(ui: Mapping, problems: list[tuple[str, str, str]]) -> dict[int, _UILink]:
     table: dict[int, _UILink] = {}
     links = ui.get("links") or []
@@ -271,24 +276,32 @@ class _UIParser:
         self.subgraph_ids = {str(s.get("id")) for s in subgraphs if isinstance(s, Mapping)}
         self.warnings: list[str] = []
 
-    # -- link resolution through frontend-only and disabled nodes
-    def resolve(self, link_id: Any, seen: frozenset = frozenset()) -> Link | _Const | None:
-        if link_id is None:
-            return None
-        if _int_id(link_id) is None:
-            self.problems.append((None, None, f"an input names link {link_id!r}, which is not an integer link id"))
-            return None
-        link = self.links.get(link_id)
-        if link is None:
-            self.warnings.append(f"link {link_id} is not in the links table; input left unconnected")
-            return None
-        return self.resolve_origin(link.origin, link.origin_slot, seen)
+    # -- link resolution through frontend-only and disabled nodes (a loop, not recursion: a chain of
+    # thousands of Reroutes is as deep as the workflow-size limit allows)
+    def resolve(self, link_id: Any) -> Link | _Const | None:
+        seen: set[str] = set()
+        while True:
+            if link_id is None:
+                return None
+            if _int_id(link_id) is None:
+                self.problems.append((None, None, f"an input names link {link_id!r}, which is not an integer link id"))
+                return None
+            link = self.links.get(link_id)
+            if link is None:
+                self.warnings.append(f"link {link_id} is not in the links table; input left unconnected")
+                return None
+            step = self._step(link.origin, link.origin_slot, seen)
+            if not isinstance(step, _Next):
+                return step
+            link_id = step.link_id
 
-    def resolve_origin(self, nid: str, slot: int, seen: frozenset) -> Link | _Const | None:
+    def _step(self, nid: str, slot: int, seen: set[str]) -> "Link | _Const | _Next | None":
+        """What the output `slot` of node `nid` is: a real link, a constant, nothing, or the link to follow
+        on (through a Reroute or a bypassed node)."""
         if nid in seen:
             self.warnings.append(f"reroute/bypass loop through node {nid}")
             return None
-        seen = seen | {nid}
+        seen.add(nid)
         node = self.raw.get(nid)
         if node is None:
             return Link(nid, slot)  # validator reports the missing node
@@ -296,7 +309,7 @@ class _UIParser:
         mode = node.get("mode", MODE_ALWAYS)
         if ntype == "Reroute":
             ins = node.get("inputs") or []
-            return self.resolve(ins[0].get("link") if ins else None, seen)
+            return _Next(ins[0].get("link") if ins and isinstance(ins[0], Mapping) else None)
         if ntype == "PrimitiveNode":
             vals = node.get("widgets_values") or []
             return _Const(vals[0]) if vals else None
@@ -309,7 +322,7 @@ class _UIParser:
             order = ([ins[slot]] if slot < len(ins) else []) + ins
             for inp in order:
                 if inp.get("link") is not None and types_match(inp.get("type", "*"), out_type):
-                    return self.resolve(inp.get("link"), seen)
+                    return _Next(inp.get("link"))
             return None
         return Link(nid, slot)
 
