@@ -13,7 +13,7 @@ import json
 import logging
 import os
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Any, Callable, Mapping, Optional
 
 import numpy as np
 import torch
@@ -103,12 +103,17 @@ def _check_entry(stage: str, key: str, tensors: dict, manifest: Any, expect: Opt
         raise ValueError(f"unexpected tensors {sorted(set(tensors) - set(expect))[:5]}")
 
 
+Verify = Callable[[dict, dict], Optional[str]]
+
+
 class StageCache:
     """Cache of stage results under `root/<stage>/<key>.safetensors` with a `.sum` checksum beside each.
 
     An entry is used only when its checksum matches and it records the same stage, key and tensor
-    names, shapes and dtypes it holds (and, when the caller passes `expect`, the ones it needs):
-    a file copied under another key, or one rewritten with a fresh checksum, is rebuilt, not used.
+    names, shapes and dtypes it holds, and the ones the stage needs: `expect` (exact shapes known
+    before) or `verify` (shapes that follow from the entry's own contents, e.g. a video's frame count
+    and the model's working size). A file copied under another key, or one rewritten with a fresh
+    checksum and manifest, is rebuilt, not used.
     """
 
     def __init__(self, root: Optional[os.PathLike] = None):
@@ -119,10 +124,12 @@ class StageCache:
         """The entry's file, confined to the cache folder (a stage folder linked elsewhere is refused)."""
         return confined(self.root, f"{stage}/{key}.safetensors", "stage cache entry", "the stage cache folder")
 
-    def load(self, stage: str, key: str, expect: Optional[Mapping[str, Any]] = None) -> Optional[tuple[dict, dict]]:
+    def load(self, stage: str, key: str, expect: Optional[Mapping[str, Any]] = None,
+             verify: Optional[Verify] = None) -> Optional[tuple[dict, dict]]:
         """(tensors, metadata) if a verified entry exists, else None. A corrupt entry is moved aside.
 
-        expect: {name: tensor, or (shape, dtype or None)} the caller needs, checked exactly.
+        expect: {name: tensor, or (shape, dtype or None)} the caller needs, checked exactly;
+        verify(tensors, metadata): what is wrong with the entry for this stage, or None.
         """
         from safetensors.torch import load_file, safe_open
 
@@ -139,6 +146,9 @@ class StageCache:
                 meta = dict(f.metadata() or {})
             meta = {k: json.loads(v) for k, v in meta.items()}
             _check_entry(stage, key, tensors, meta.pop(_MANIFEST, None), expect)
+            problem = verify(tensors, meta) if verify is not None else None
+            if problem:
+                raise ValueError(problem)
             return tensors, meta
         except Exception as exc:  # corrupt: never use it, keep it aside for inspection, rebuild
             bad = p.with_suffix(".corrupt")
@@ -182,13 +192,13 @@ def stage_key(stage, *inputs: Any) -> str:
 
 
 def cached_stage(cache: Optional[StageCache], stage, inputs: tuple, compute, *,
-                 expect: Optional[Mapping[str, Any]] = None) -> StageResult:
+                 expect: Optional[Mapping[str, Any]] = None, verify: Optional[Verify] = None) -> StageResult:
     """The result of `compute() -> (tensors, metadata)` for `inputs`, from the cache when a verified entry
     exists (keyed by `stage_key(stage, *inputs)`), else computed and stored. `stage` is a
-    `stages.Stage`; `expect` as in `StageCache.load`."""
+    `stages.Stage`; `expect` and `verify` as in `StageCache.load` (every stage passes one of them)."""
     key = stage_key(stage, *inputs)
     if cache is not None:
-        hit = cache.load(stage.name, key, expect)
+        hit = cache.load(stage.name, key, expect, verify)
         if hit is not None:
             return StageResult(hit[0], hit[1], key, True)
     tensors, meta = compute()

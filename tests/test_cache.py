@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -81,3 +83,58 @@ def test_entries_are_verified_against_key_names_shapes_and_dtypes(tmp_path):
     # an entry without a manifest (not written by this cache)
     _rewrite_with_fresh_checksum(c, "icadapt", "k5", good, {"steps": json.dumps(3)})
     assert c.load("icadapt", "k5") is None
+
+
+def _video(n=6, h=16, w=24):
+    import numpy as np
+
+    from anymole_core.video.generate import GeneratedVideo
+
+    return GeneratedVideo(images=torch.rand(n, h, w, 3), times=np.arange(n) / 5.0, kinds=("context",) * n,
+                          frame_index=np.arange(n) * 6, fps=5.0, view=0, camera=None,
+                          latents=torch.randn(n, 4, h // 8, w // 8), stage="fine")
+
+
+@pytest.mark.parametrize("forge", ["transpose", "more_frames", "size", "latents"])
+def test_video_entries_of_another_shape_are_rebuilt(tmp_path, forge):
+    """A fine-video entry with the right byte size but another shape, its manifest and checksum
+    rewritten to match, is rebuilt, not used."""
+    from anymole_core.stages import FINE_VIDEO
+    from anymole_core.video.generate import cached_video
+
+    cache = StageCache(tmp_path)
+    calls = []
+
+    def make():
+        calls.append(1)
+        return _video()
+
+    cached_video(cache, FINE_VIDEO, ("inputs",), make, (16, 24))
+    v, hit = cached_video(cache, FINE_VIDEO, ("inputs",), make, (16, 24))
+    assert hit and calls == [1] and v.images.shape == (6, 16, 24, 3)
+    path = next((tmp_path / "fine").glob("*.safetensors"))
+    key = path.stem
+    from safetensors.torch import load_file
+
+    t = load_file(str(path))
+    meta = {k: json.loads(v) for k, v in _meta(path).items() if k != "__anymole_entry__"}
+    if forge == "transpose":
+        t["images"] = t["images"].reshape(6, 24, 16, 3)
+    elif forge == "more_frames":
+        t["images"] = t["images"].reshape(12, 8, 24, 3)
+    elif forge == "size":
+        t["images"] = t["images"].reshape(6, 8, 48, 3)
+    else:
+        t["latents"] = t["latents"].reshape(6, 4, 3, 2)
+    cache.save("fine", key, t, meta)  # a fresh manifest and checksum for the forged shapes
+    assert path.stat().st_size > 0
+    v, hit = cached_video(cache, FINE_VIDEO, ("inputs",), make, (16, 24))
+    assert not hit and calls == [1, 1] and v.images.shape == (6, 16, 24, 3)
+    assert list((tmp_path / "fine").glob("*.corrupt"))
+
+
+def _meta(path):
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return dict(f.metadata())

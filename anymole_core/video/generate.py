@@ -293,9 +293,34 @@ def interpolate_images(handle: VideoModelHandle, first: Tensor, last: Tensor, pr
         return _decode(model, z, cancel)
 
 
-def cached_video(cache, stage, inputs: tuple, make) -> tuple[GeneratedVideo, bool]:
+def video_entry_problem(tensors: dict, meta: dict, size: Optional[tuple[int, int]]) -> Optional[str]:
+    """What is wrong with a cached video for a model working at `size` (H, W), or None: images
+    [N,H,W,3] float, N times, frame indices and kinds, latents [N,C,h,w] at one scale of the images."""
+    img, times, fidx = tensors.get("images"), tensors.get("times"), tensors.get("frame_index")
+    if img is None or times is None or fidx is None:
+        return "a video entry needs images, times and frame_index"
+    n = int(times.shape[0]) if times.ndim == 1 else -1
+    if img.ndim != 4 or img.shape[-1] != 3 or not img.is_floating_point() or img.shape[0] != n:
+        return f"images {tuple(img.shape)} {img.dtype} do not fit {n} frames of [H,W,3] floats"
+    if size is not None and tuple(img.shape[1:3]) != tuple(size):
+        return f"images are {tuple(img.shape[1:3])}, the model works at {tuple(size)}"
+    if tuple(fidx.shape) != (n,) or len(meta.get("kinds") or ()) != n:
+        return f"frame indices {tuple(fidx.shape)} or kinds do not match {n} frames"
+    lat = tensors.get("latents")
+    if lat is not None:
+        if lat.ndim != 4 or lat.shape[0] != n or lat.shape[2] <= 0 or lat.shape[3] <= 0:
+            return f"latents {tuple(lat.shape)} do not match {n} frames"
+        fy, fx = img.shape[1] / lat.shape[2], img.shape[2] / lat.shape[3]
+        if fy != fx or fy != int(fy):
+            return f"latents {tuple(lat.shape[2:])} are not one scale of the images {tuple(img.shape[1:3])}"
+    return None
+
+
+def cached_video(cache, stage, inputs: tuple, make, size: Optional[tuple[int, int]] = None
+                 ) -> tuple[GeneratedVideo, bool]:
     """(video, from the cache?): `make()` once per (stage version, inputs), kept on disk so a crashed or
-    re-queued run resumes instead of sampling again."""
+    re-queued run resumes instead of sampling again; an entry of another shape (`size`: the model's
+    working size) is rebuilt."""
     from ..cache import cached_stage
 
     made: dict = {}
@@ -304,5 +329,5 @@ def cached_video(cache, stage, inputs: tuple, make) -> tuple[GeneratedVideo, boo
         made["video"] = make()
         return video_to_tensors(made["video"])
 
-    res = cached_stage(cache, stage, inputs, compute)
+    res = cached_stage(cache, stage, inputs, compute, verify=lambda t, m: video_entry_problem(t, m, size))
     return (video_from_tensors(res.tensors, res.meta) if res.cached else made["video"]), res.cached
