@@ -382,9 +382,8 @@ def failure_message(e: BaseException) -> str:
         return "the input is nested too deeply to process"
     if os.environ.get("ANYMOLE_TRACEBACK"):
         traceback.print_exception(e, file=sys.stderr)
-    where = traceback.extract_tb(e.__traceback__)[-1:] if e.__traceback__ else []
-    at = f" at {Path(where[0].filename).name}:{where[0].lineno}" if where else ""
-    return (f"internal error ({type(e).__name__}: {e}{at}); please report it "
+    text = str(e).strip().splitlines()[0][:300] if str(e).strip() else "no details"
+    return (f"internal error: {text}; not a problem with the input, please report it "
             "(set ANYMOLE_TRACEBACK=1 to see the traceback)")
 
 

@@ -33,7 +33,12 @@ class ModelFileMissing(AnymoleError):
 
 
 class Cancelled(AnymoleError):
-    """The user interrupted a long computation."""
+    """The user interrupted a long computation (Ctrl-C, SIGTERM, ComfyUI's cancel); `exit_code` is what
+    the command line exits with (130 for Ctrl-C, 143 for SIGTERM)."""
+
+    def __init__(self, message: str = "cancelled", exit_code: int = 130):
+        self.exit_code = exit_code
+        super().__init__(message)
 
 
 class OptimisationError(AnymoleError):

@@ -143,15 +143,19 @@ def progress_callback(total: int, label: str = "") -> Callable[[int, int], None]
 # ----------------------------------------------------------------------------- cancellation
 
 _cancel_flag = threading.Event()
+_cancel_signal: list[int] = []  # the signal that asked for the cancellation, if one did
 
 
-def request_cancel() -> None:
-    """Ask the headless run to stop at the next check (the SIGINT handler calls this)."""
+def request_cancel(signum: int | None = None) -> None:
+    """Ask the headless run to stop at the next check (the SIGINT / SIGTERM handler calls this)."""
+    if signum is not None and not _cancel_signal:
+        _cancel_signal.append(int(signum))
     _cancel_flag.set()
 
 
 def clear_cancel() -> None:
     _cancel_flag.clear()
+    _cancel_signal.clear()
 
 
 def cancel_requested() -> bool:
@@ -165,7 +169,10 @@ def check_cancel() -> None:
         svc.mm.throw_exception_if_processing_interrupted()
         return
     if _cancel_flag.is_set():
-        raise Cancelled("cancelled by the user")
+        if _cancel_signal and _cancel_signal[0] == signal.SIGTERM:
+            raise Cancelled("terminated (SIGTERM); finished stages are kept in the cache and a re-run resumes "
+                            "after them", exit_code=128 + signal.SIGTERM)
+        raise Cancelled("cancelled by the user; finished stages are kept in the cache and a re-run resumes after them")
 
 
 def cancel_callback() -> Callable[[], None]:
@@ -175,23 +182,28 @@ def cancel_callback() -> Callable[[], None]:
 
 @contextlib.contextmanager
 def sigint_cancels() -> Iterator[None]:
-    """While active (headless, main thread), Ctrl-C requests cancellation; a second one aborts."""
+    """While active (headless, main thread), Ctrl-C or SIGTERM requests cancellation (the node stops at
+    its next check, finished stages stay in the cache); a second one aborts."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.getsignal(signal.SIGINT)
+    signums = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.getsignal(s) for s in signums}
 
     def handler(signum, frame):
         if _cancel_flag.is_set():
             raise KeyboardInterrupt
-        sys.stderr.write("\ninterrupt: stopping at the next check (Ctrl-C again to abort)\n")
-        request_cancel()
+        what = "terminate (SIGTERM)" if signum == signal.SIGTERM else "interrupt"
+        sys.stderr.write(f"\n{what}: stopping at the next check (send it again to abort)\n")
+        request_cancel(signum)
 
-    signal.signal(signal.SIGINT, handler)
+    for s in signums:
+        signal.signal(s, handler)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for s in signums:
+            signal.signal(s, previous[s])
 
 
 # ----------------------------------------------------------------------------- devices
@@ -362,8 +374,24 @@ def cache_dir_problem() -> str | None:
     probe = root.parent
     while not os.path.lexists(probe) and probe.parent != probe:
         probe = probe.parent
-    if probe.is_dir() and not os.access(probe, os.W_OK | os.X_OK):
-        return f"stage cache folder '{root}' cannot be created ('{probe}' is not writable): set {CACHE_ENV}"
+    if not probe.is_dir():
+        return f"stage cache folder '{root}' cannot be created ('{probe}' is not a folder): {how}"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        return f"stage cache folder '{root}' cannot be created ('{probe}' is not writable): {how}"
+    return None
+
+
+def prefix_problem(prefix: Any) -> str | None:
+    """Why a saver's filename prefix cannot be used in the output folder (checked at validation): it
+    leaves the folder, has a NUL byte, or a name too long to write. None when fine or linked (None)."""
+    from anymole_core.errors import AnymoleError
+
+    if not isinstance(prefix, str):
+        return None
+    try:
+        _outputs.split_prefix(output_dir(), prefix)
+    except AnymoleError as e:
+        return str(e)
     return None
 
 

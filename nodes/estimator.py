@@ -56,6 +56,9 @@ class TrainSceneEstimator:
 
         if backbones not in (TINY, FULL):
             return f"backbones {backbones!r} is not one of {[TINY, FULL]}"
+        problem = _comfy.cache_dir_problem()
+        if problem:
+            return problem
         if backbones == FULL:
             try:
                 for f in BACKBONE_FILES:

@@ -36,6 +36,11 @@ def format_metrics(label: str, m: dict) -> str:
 class EvaluateMotion:
     """All metrics (LaFAN1 and per-joint families) on the generated frames; text, JSON and a saved .json file."""
 
+    @classmethod
+    def VALIDATE_INPUTS(cls, filename_prefix):
+        """The prefix is checked before anything runs (inside the output folder, no NUL, not too long)."""
+        return _comfy.prefix_problem(filename_prefix) or True
+
     def run(self, task, motion, label, hemisphere, quat_space, filename_prefix):
         from anymole_core.errors import AnymoleError
         from anymole_core.graph.outputs import write_numbered

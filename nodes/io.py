@@ -76,16 +76,7 @@ class SaveMotion:
     @classmethod
     def VALIDATE_INPUTS(cls, filename_prefix):
         """The prefix is checked before anything runs: inside the output folder, no NUL, names not too long."""
-        from anymole_core.errors import AnymoleError
-        from anymole_core.graph.outputs import split_prefix
-
-        if not isinstance(filename_prefix, str):  # linked: checked when it arrives
-            return True
-        try:
-            split_prefix(_comfy.output_dir(), filename_prefix)
-        except AnymoleError as e:
-            return str(e)
-        return True
+        return _comfy.prefix_problem(filename_prefix) or True
 
     def run(self, character, motion, filename_prefix, formats, keep_clips=True):
         from anymole_core.formats import encode_motion

@@ -54,15 +54,23 @@ class LoadVideoModel:
     """DynamiCrafter 512 interpolation (UNet, VAE, CLIP encoders, Resampler), or its tiny CPU configuration."""
 
     @classmethod
-    def VALIDATE_INPUTS(cls, model, clip_vision, clip_text):
-        """Missing weight files are reported before anything runs (taking `model` here exempts it from the
-        option check, so that is done here too)."""
+    def VALIDATE_INPUTS(cls, model, clip_vision, clip_text, height=320, width=512):
+        """Missing weight files and the full model's size rule are reported before anything runs (taking
+        `model`, `height` and `width` here exempts them from the option and range checks, so those are
+        done here too)."""
         from anymole_core.errors import AnymoleError
 
         if model not in _model_choices():
             return f"model {model!r} is not one of {_model_choices()}"
+        for name, v in (("height", height), ("width", width)):
+            if v is None:  # linked: checked when it arrives
+                continue
+            if isinstance(v, bool) or not isinstance(v, int) or not 64 <= v <= 2048:
+                return f"{name} must be a whole number from 64 to 2048, got {v!r}"
         if model == TINY:
             return True
+        if isinstance(height, int) and isinstance(width, int) and (height % 64 or width % 64):
+            return f"the full model needs a size divisible by 64, got {height}x{width} (paper: 320x512)"
         try:
             _comfy.find_model_file(model, "DynamiCrafter_512_Interp from Doubiiu/DynamiCrafter_512_Interp")
             if model == PRUNED:
@@ -156,6 +164,11 @@ def loss_curve_image(losses):
 class ICAdaptFinetune:
     """Adapt the video model's spatial layers to the character's context renders (cached by input hash)."""
 
+    @classmethod
+    def VALIDATE_INPUTS(cls):
+        """The stage cache folder is checked before anything runs."""
+        return _comfy.cache_dir_problem() or True
+
     def run(self, video_model, renders, prompt, views, **settings):
         from anymole_core.video.adaptation.icadapt import finetune
 
@@ -180,12 +193,13 @@ def _video_preview(video, prefix):
     return _comfy.preview_animation(video.images, fps=min(video.fps, 15.0), prefix=prefix)
 
 
-def _cached_video(kind: str, key_parts: tuple, make):
-    """Generated videos are cached on disk by their stage's version and inputs (resume after a crash)."""
+def _cached_video(kind: str, key_parts: tuple, make, size=None):
+    """Generated videos are cached on disk by their stage's version and inputs (resume after a crash);
+    an entry not at the model's working `size` is rebuilt."""
     from anymole_core.stages import STAGES
     from anymole_core.video.generate import cached_video
 
-    video, cached = cached_video(stage_cache(), STAGES[kind], key_parts, make)
+    video, cached = cached_video(stage_cache(), STAGES[kind], key_parts, make, size)
     if not cached:
         _comfy.soft_empty_cache()
     return video, cached
@@ -201,6 +215,11 @@ def _cached_video(kind: str, key_parts: tuple, make):
 class CoarseInpaintGen:
     """Autoregressive coarse video (5 fps) over the whole task in the front view, window by keyframe."""
 
+    @classmethod
+    def VALIDATE_INPUTS(cls):
+        """The stage cache folder is checked before anything runs."""
+        return _comfy.cache_dir_problem() or True
+
     def run(self, video_model, renders, task, prompt, coarse_fps, **settings):
         from anymole_core.video.generate import coarse_generate
         from anymole_core.video.planning import plan_coarse_windows
@@ -212,7 +231,8 @@ class CoarseInpaintGen:
             "coarse", (video_model.cache_key(), renders.images[0], renders.frames, task.n_context, task.keyframes,
                        task.fps, prompt, coarse_fps, st),
             lambda: coarse_generate(video_model, renders, task.n_context, task.keyframes, task.fps, prompt,
-                                    coarse_fps=coarse_fps, settings=st, progress=prog, cancel=_comfy.cancel_callback()))
+                                    coarse_fps=coarse_fps, settings=st, progress=prog, cancel=_comfy.cancel_callback()),
+            getattr(video_model, "size", None))
         ui = _video_preview(video, "anymole_coarse")
         ui.update(_comfy.text_ui(f"coarse video: {video.num_frames} frames at {coarse_fps:g} fps"
                                  + (" (cached)" if cached else "")))
@@ -232,6 +252,11 @@ class CoarseInpaintGen:
 class FineInpaintGen:
     """Fill every keyframe gap at 15 fps with both keyframes as the condition and the coarse frames as guidance."""
 
+    @classmethod
+    def VALIDATE_INPUTS(cls):
+        """The stage cache folder is checked before anything runs."""
+        return _comfy.cache_dir_problem() or True
+
     def run(self, video_model, renders, task, coarse_video, prompt, fine_fps, batch_windows, **settings):
         from anymole_core.video.generate import fine_generate
 
@@ -243,7 +268,8 @@ class FineInpaintGen:
                      task.fps, prompt, fine_fps, st, coarse_video.latents, batch_windows),
             lambda: fine_generate(video_model, renders, coarse_video, task.n_context, task.keyframes, task.fps, prompt,
                                   fine_fps=fine_fps, settings=st, batch_windows=batch_windows, progress=prog,
-                                  cancel=_comfy.cancel_callback()))
+                                  cancel=_comfy.cancel_callback()),
+            getattr(video_model, "size", None))
         ui = _video_preview(video, "anymole_fine")
         ui.update(_comfy.text_ui(f"fine video: {video.num_frames} frames at {fine_fps:g} fps" + (" (cached)" if cached else "")))
         return _comfy.with_ui(ui, video, video.images)

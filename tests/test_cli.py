@@ -269,7 +269,8 @@ def test_memory_errors_and_bugs_are_one_line(assets, capsys, tmp_path, monkeypat
 
     monkeypatch.setattr(fmt, "load_character", bug)
     rc, _, err = _run(capsys, "inspect", assets / "bvh/synthetic_bird.bvh")
-    assert rc == 2 and "internal error (KeyError" in err and len(err.strip().splitlines()) == 1
+    assert rc == 2 and "internal error: 'oops'" in err and len(err.strip().splitlines()) == 1
+    assert "KeyError" not in err and ".py" not in err
 
 
 def test_frame_time_1e300_is_a_message_not_a_traceback(capsys, tmp_path):

@@ -278,6 +278,9 @@ def _parse(path: Path):
     mline = next((i for i, l in enumerate(lines) if l.strip().upper().startswith("MOTION")), None)
     tk = _Tokens(path, lines if mline is None else lines[:mline])
     if not tk.toks:
+        if mline is not None:
+            raise FormatError(path, "no HIERARCHY section: the file has a MOTION block but no skeleton (a BVH file "
+                                    "starts with HIERARCHY and a ROOT joint, then MOTION)")
         raise FormatError(path, "file is empty")
     names, parents, offsets, channels, end_sites = _parse_hierarchy(tk)
     if tk.peek() is not None:

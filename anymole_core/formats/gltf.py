@@ -25,6 +25,7 @@ import io
 import json
 import math
 import os
+import re
 import struct
 import urllib.parse
 import warnings
@@ -113,6 +114,19 @@ class _Doc:
         except FormatError as e:
             raise self.err(f"invalid {what}: {e.problem}; the file may be truncated") from None
 
+    def _base64(self, payload: str, what: str) -> bytes:
+        """The bytes of a base64 data URI payload; what is wrong with it when it is not base64."""
+        text = re.sub(r"\s+", "", urllib.parse.unquote(payload))
+        bad = re.search(r"[^A-Za-z0-9+/=]", text)
+        if bad:
+            raise self.err(f"{what}: the data URI is not valid base64 (character {bad.group()!r} at position "
+                           f"{bad.start()})")
+        body = text.rstrip("=")
+        if "=" in body or len(text) - len(body) > 2 or len(body) % 4 == 1:
+            raise self.err(f"{what}: the data URI is not valid base64 ({len(text)} characters with "
+                           f"{len(text) - len(body)} padding '=' cannot be whole bytes)")
+        return base64.b64decode(body + "=" * (-len(body) % 4))
+
     def external(self, uri: str, what: str) -> bytes:
         """An external file named by a relative URI: only a regular file inside the glTF's own folder.
 
@@ -192,10 +206,7 @@ class _Doc:
             if ";base64" not in head:
                 data = urllib.parse.unquote_to_bytes(payload)
             else:
-                try:
-                    data = base64.b64decode(payload, validate=False)
-                except (ValueError, TypeError) as e:
-                    raise self.err(f"buffer {i}: base64 data URI is invalid or truncated ({e})") from None
+                data = self._base64(payload, f"buffer {i}")
         elif isinstance(uri, str):
             data = self.external(uri, f"buffer {i}")
         else:
@@ -854,7 +865,7 @@ def read_gltf(path: str | os.PathLike, fps: Optional[float] = 30.0) -> Character
         raise FormatError(path, str(e)) from None
     except (KeyError, IndexError, TypeError, ValueError, AttributeError, struct.error, OverflowError,
             RecursionError) as e:
-        raise FormatError(path, f"malformed glTF ({type(e).__name__}: {e})") from None
+        raise FormatError(path, f"malformed glTF: a field is missing or of the wrong type ({e})") from None
 
 
 # ============================================================================ writing

@@ -81,7 +81,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(e.traceback_text, file=err)
         if e.cancelled:
             print(f"cancelled: {e}", file=err)
-            return EXIT_CANCELLED
+            return getattr(e.cause, "exit_code", EXIT_CANCELLED)
         print(f"error: {e}", file=err)
         return EXIT_FAILED
     except KeyboardInterrupt:

@@ -61,13 +61,10 @@ class ExecutionResult:
 
 
 def _short_cause(e: BaseException) -> str:
-    """'ValueError: bad shape (at foo.py:12 in bar)': enough to find a bug without a traceback."""
-    msg = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
-    frames = traceback.extract_tb(e.__traceback__)
-    if frames:
-        f = frames[-1]
-        msg += f" (at {f.filename.rsplit('/', 1)[-1]}:{f.lineno} in {f.name})"
-    return msg
+    """A failure that is not the input's (a bug): what it said, and where to look; the exception's class
+    and source line stay in the traceback (`--traceback`), out of the message."""
+    text = str(e).strip().splitlines()[0][:300] if str(e).strip() else "no details"
+    return f"internal error: {text} (not a problem with the input: run with --traceback to see where, and please report it)"
 
 
 def _hidden_values(cls: type, nid: str, graph: Graph) -> dict[str, Any]:

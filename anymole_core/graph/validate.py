@@ -130,7 +130,7 @@ def _check_node(graph: Graph, nid: str, registry: Registry, issues: list[Issue])
     try:
         infos = input_infos(cls)
     except Exception as e:  # noqa: BLE001
-        bad(f"INPUT_TYPES() failed: {type(e).__name__}: {e}")
+        bad(f"the node's INPUT_TYPES() failed: {e or 'no details'} (a bug in the node pack)")
         return {}
     if getattr(cls, "INPUT_IS_LIST", False) or any(getattr(cls, "OUTPUT_IS_LIST", ()) or ()):
         bad("list-mapped nodes (INPUT_IS_LIST / OUTPUT_IS_LIST) are not supported by the headless runner")
@@ -213,7 +213,7 @@ def _call_validate_inputs(cls, node, converted, graph, registry, v_args, v_kwarg
             fn = getattr(cls(), "VALIDATE_INPUTS")
         verdict = fn(**kwargs)
     except Exception as e:  # noqa: BLE001 - a crashing check is a reported problem
-        bad(f"VALIDATE_INPUTS raised {type(e).__name__}: {e}")
+        bad(f"the node's own input check failed to run: {e or 'no details'} (a bug in the node pack)")
         return
     if verdict is not True:
         bad(f"custom validation failed: {verdict}")

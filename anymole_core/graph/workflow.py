@@ -151,7 +151,7 @@ def load_workflow(workflow: os.PathLike | str | Mapping, registry: Registry) -> 
         return parse_api(body)
     except (TypeError, AttributeError, ValueError, KeyError, IndexError) as e:  # a field of the wrong shape
         where = f"{workflow}: " if isinstance(workflow, (str, os.PathLike)) else ""
-        raise WorkflowError(f"{where}malformed {fmt.upper()} workflow ({type(e).__name__}: {e})") from None
+        raise WorkflowError(f"{where}malformed {fmt.upper()} workflow: a field is missing or of the wrong type ({e})") from None
 
 
 def ui_to_api(ui_json: Mapping, registry: Registry) -> dict:
@@ -354,7 +354,7 @@ class _UIParser:
         try:
             infos = input_infos(cls)
         except Exception as e:  # noqa: BLE001 - a broken INPUT_TYPES is reported, not raised
-            self.problems.append((nid, ntype, f"INPUT_TYPES() failed: {type(e).__name__}: {e}"))
+            self.problems.append((nid, ntype, f"the node's INPUT_TYPES() failed: {e or 'no details'} (a bug in the node pack)"))
             return GraphNode(nid, ntype, {}, title)
         values = node.get("widgets_values")
         by_name = values if isinstance(values, Mapping) else None

@@ -60,14 +60,15 @@ def test_user_error_names_node_and_message():
     assert graph_fakes.CALLS["ShowNumber"] == 0  # the run stopped there
 
 
-def test_bug_shows_a_short_cause():
+def test_bug_shows_a_short_cause_without_class_or_source_line():
     api = sum_workflow_api()
     api["3"] = {"class_type": "Boom", "inputs": {"number": ["1", 0], "kind": "bug"}}
     with pytest.raises(ExecutionError) as exc:
         _run(api)
     msg = str(exc.value)
-    assert msg.startswith("node 3 (Boom) failed: ZeroDivisionError: float division by zero (at graph_fakes.py:")
-    assert "Traceback" in exc.value.traceback_text
+    assert msg.startswith("node 3 (Boom) failed: internal error: float division by zero")
+    assert "ZeroDivisionError" not in msg and ".py" not in msg and "--traceback" in msg
+    assert "Traceback" in exc.value.traceback_text and "ZeroDivisionError" in exc.value.traceback_text
 
 
 def test_out_of_memory_names_the_node_class_advice():

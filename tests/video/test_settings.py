@@ -90,7 +90,7 @@ def test_video_nodes_resolve_their_sampler_settings(monkeypatch):
 
     seen = {}
 
-    def fake(kind, key_parts, make):
+    def fake(kind, key_parts, make, size=None):
         seen[kind] = next(p for p in key_parts if isinstance(p, SamplerSettings))
         raise _Stop
 

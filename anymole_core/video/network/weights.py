@@ -140,6 +140,15 @@ class _PickleModule:
         return _TensorOnlyUnpickler(f, **kw).load()
 
 
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+def _first_line(e: BaseException) -> str:
+    """torch's error without its colour codes and multi-line advice: the first line, shortened."""
+    lines = [l.strip() for l in _ANSI.sub("", str(e)).splitlines() if l.strip()]
+    return lines[0][:200] if lines else "no details"
+
+
 def _torch_load(path: Path) -> tuple[Mapping[str, Tensor], bool]:
     """(tensors of the checkpoint, whether they are views of a read-only mmap of the file)."""
     errors = []
@@ -149,9 +158,10 @@ def _torch_load(path: Path) -> tuple[Mapping[str, Tensor], bool]:
             mapped = bool(kw.get("mmap"))
             break
         except (pickle.UnpicklingError, RuntimeError, AttributeError, TypeError, ValueError, EOFError) as e:
-            errors.append(f"{type(e).__name__}: {str(e)[:200]}")
+            errors.append(_first_line(e))
     else:
-        raise FormatError(path, "cannot read checkpoint: " + " | ".join(errors))
+        raise FormatError(path, "cannot read checkpoint (a torch.save file of tensors is expected; the file is damaged "
+                                f"or another kind of file): {errors[-1]}")
     if isinstance(obj, Mapping) and isinstance(obj.get("state_dict"), Mapping):
         obj = obj["state_dict"]
     if not isinstance(obj, Mapping):

@@ -1,0 +1,99 @@
+"""Limits checked at validation, before any node runs (issue 29): each case is refused by `--check` /
+`prepare` naming the node, and a run of it writes nothing."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+import harness
+from anymole_core.graph.validate import ValidationError
+from nodes.headless import prepare, run_workflow
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ROOT / "workflows" / "anymole_cpu_tiny.json"
+FULL = ROOT / "workflows" / "anymole_full.json"
+MODEL_FILES = ("dynamicrafter/model.ckpt", "backbones/dinov2_vitb14_reg4_pretrain.pth",
+               "backbones/dinov2_reg_small_finetuned.pth")
+
+
+@pytest.fixture
+def env(tmp_path, monkeypatch):
+    monkeypatch.setenv("ANYMOLE_HEADLESS", "1")
+    monkeypatch.delenv("ANYMOLE_CACHE_DIR", raising=False)
+    models = tmp_path / "models"
+    for f in MODEL_FILES:
+        (models / f).parent.mkdir(parents=True, exist_ok=True)
+        (models / f).write_bytes(b"")
+    return tmp_path, models
+
+
+def _save_motion_api(prefix: str) -> dict:
+    return {"1": {"class_type": "LoadCharacter", "inputs": {"sample": "bird (bvh)", "path": "", "clip": "", "fps": 30.0}},
+            "2": {"class_type": "SaveMotion", "inputs": {"character": ["1", 0], "motion": ["1", 1],
+                                                         "filename_prefix": prefix, "formats": "bvh"}}}
+
+
+def _refused(workflow, out, overrides=(), models=None) -> str:
+    with pytest.raises(ValidationError) as e:
+        prepare(workflow, list(overrides), out_dir=out, models_dir=models)
+    text = str(e.value)
+    assert "Error" not in text.replace("ValidationError", "") and "Traceback" not in text
+    harness.TALLY[("checks before work", "clean")] += 1
+    return text
+
+
+@pytest.mark.parametrize("prefix,why", [("p" * 5000, "paths are limited to 4,095 bytes"),
+                                        ("d/" + "q" * 250, "limited to 215 bytes"),
+                                        ("m\x00x", "NUL byte"), ("../../m", "points outside the output folder")])
+def test_save_prefix_problems_are_refused_before_any_node_runs(env, prefix, why):
+    tmp, _ = env
+    text = _refused(_save_motion_api(prefix), tmp / "out")
+    assert "node 2 (SaveMotion)" in text and why in text
+    with pytest.raises(ValidationError):
+        run_workflow(_save_motion_api(prefix), tmp / "out")
+    assert not any(f for _, _, f in os.walk(tmp / "out")) if (tmp / "out").exists() else True
+
+
+def test_evaluate_prefix_is_refused_at_validation(env):
+    tmp, models = env
+    text = _refused(TINY, tmp / "out", ["12.filename_prefix=m\x00x"], models)
+    assert "node 12 (EvaluateMotion)" in text and "NUL byte" in text
+
+
+@pytest.mark.parametrize("kind", ["file", "parent_file", "link_out"])
+def test_an_unusable_stage_cache_folder_is_refused_at_validation(env, monkeypatch, kind):
+    tmp, models = env
+    out = tmp / "out"
+    out.mkdir()
+    if kind == "file":
+        (out / ".anymole_cache").write_text("not a folder")
+        why = "is not a folder"
+    elif kind == "parent_file":
+        (tmp / "afile").write_text("x")
+        monkeypatch.setenv("ANYMOLE_CACHE_DIR", str(tmp / "afile" / "cache"))
+        why = "cannot be created"
+    else:
+        (tmp / "elsewhere").mkdir()
+        (out / ".anymole_cache").symlink_to(tmp / "elsewhere")
+        why = "points outside the output folder"
+    text = _refused(TINY, out, [], models)
+    assert why in text
+    for node in ("ICAdaptFinetune", "CoarseInpaintGen", "FineInpaintGen", "TrainSceneEstimator"):
+        assert f"({node})" in text, node
+
+
+@pytest.mark.parametrize("h,w", [(96, 512), (320, 500)])
+def test_the_full_models_size_rule_is_checked_at_validation(env, h, w):
+    tmp, models = env
+    text = _refused(FULL, tmp / "out", [f"4.height={h}", f"4.width={w}"], models)
+    assert "node 4 (LoadVideoModel)" in text and "divisible by 64" in text
+
+
+def test_the_tiny_model_takes_any_size_in_range(env):
+    tmp, models = env
+    prepare(TINY, ["4.height=96", "4.width=100"], out_dir=tmp / "out", models_dir=models)
+    text = _refused(TINY, tmp / "out", ["4.height=5000"], models)
+    assert "height must be a whole number from 64 to 2048" in text
