@@ -138,3 +138,40 @@ def test_an_internal_error_message_names_no_class_or_line():
     assert "internal error" in text and "--traceback" in text
     _clean(text, "messages")
     assert isinstance(Cancelled("x"), AnymoleError)
+
+
+def _st_file(path, header: bytes, n: int | None = None, data: bytes = b""):
+    path.write_bytes((len(header) if n is None else n).to_bytes(8, "little") + header + data)
+    return path
+
+
+@pytest.mark.parametrize("case", ["huge_length", "short", "not_json", "not_object", "offsets_past_end",
+                                  "shape_mismatch", "bad_dtype"])
+def test_a_corrupt_safetensors_header_is_refused_without_a_huge_read(tmp_path, case):
+    import json
+
+    from anymole_core.video.network.weights import SafetensorsReader
+
+    p = tmp_path / "w.safetensors"
+    good = {"w": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]}}
+    if case == "huge_length":
+        _st_file(p, b"{}", n=2 ** 40)
+    elif case == "short":
+        p.write_bytes(b"\x01\x02")
+    elif case == "not_json":
+        _st_file(p, b"{nope")
+    elif case == "not_object":
+        _st_file(p, b"[1, 2]")
+    elif case == "offsets_past_end":
+        _st_file(p, json.dumps({"w": {"dtype": "F32", "shape": [2 ** 38], "data_offsets": [0, 2 ** 40]}}).encode())
+    elif case == "shape_mismatch":
+        _st_file(p, json.dumps({"w": {"dtype": "F32", "shape": [3], "data_offsets": [0, 8]}}).encode(), data=b"\0" * 8)
+    else:
+        _st_file(p, json.dumps({"w": {"dtype": "Q4", "shape": [2], "data_offsets": [0, 8]}}).encode(), data=b"\0" * 8)
+    with pytest.raises(FormatError) as e:
+        SafetensorsReader(p)
+    assert "corrupt header" in str(e.value) and "bf16" not in str(e.value)
+    _clean(str(e.value), "model file")
+    r = SafetensorsReader(_st_file(tmp_path / "ok.safetensors", json.dumps(good).encode(), data=b"\0" * 8))
+    assert r.get_tensor("w").shape == (2,)
+    r.close()

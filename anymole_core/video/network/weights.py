@@ -23,6 +23,7 @@ import ctypes
 import json
 import math
 import mmap
+import os
 import pickle
 import re
 import sys
@@ -35,6 +36,7 @@ from torch import Tensor
 
 from ...autograd import outside_inference
 from ...errors import AnymoleError, FormatError, ModelFileMissing
+from ...fileio import os_error_message
 from ..sampling.schedule import BUFFER_NAMES
 from .config import VideoModelConfig
 from .model import VideoDiffusionModel
@@ -201,21 +203,55 @@ _ST_DTYPES = {
 }
 
 
+MAX_HEADER_BYTES = 100 * 1024 * 1024  # the safetensors format's own bound on the JSON header
+
+
+def read_safetensors_header(path: Path) -> tuple[dict, dict, int]:
+    """(metadata, {name: entry}, data start) of a safetensors file, every length and offset checked
+    against the file before anything of that size is read or allocated ("corrupt header" otherwise)."""
+    try:
+        size = os.path.getsize(path)
+        with open(path, "rb") as f:
+            head = f.read(8)
+            if len(head) < 8:
+                raise FormatError(path, f"corrupt header: the file is {size} bytes, too short for a safetensors file")
+            n = int.from_bytes(head, "little")
+            if n > min(size - 8, MAX_HEADER_BYTES):
+                raise FormatError(path, f"corrupt header: it declares a {n:,}-byte header but the file is {size:,} "
+                                        "bytes (damaged, or not a safetensors file)")
+            raw = f.read(n)
+    except OSError as e:
+        raise FormatError(path, f"cannot read safetensors header: {os_error_message(e)}") from None
+    try:
+        header = json.loads(raw)
+    except (ValueError, UnicodeDecodeError):
+        raise FormatError(path, "corrupt header: it is not valid JSON (damaged, or not a safetensors file)") from None
+    if not isinstance(header, dict):
+        raise FormatError(path, "corrupt header: it is not a JSON object")
+    meta = header.pop("__metadata__", None) or {}
+    data_len = size - 8 - n
+    for key, e in header.items():
+        ok = (isinstance(e, dict) and e.get("dtype") in _ST_DTYPES and isinstance(e.get("shape"), list)
+              and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in e["shape"])
+              and isinstance(e.get("data_offsets"), list) and len(e["data_offsets"]) == 2
+              and all(isinstance(o, int) and not isinstance(o, bool) for o in e["data_offsets"]))
+        if ok:
+            b, end = e["data_offsets"]
+            itemsize = torch.empty(0, dtype=_ST_DTYPES[e["dtype"]]).element_size()
+            ok = 0 <= b <= end <= data_len and end - b == math.prod(e["shape"]) * itemsize
+        if not ok:
+            raise FormatError(path, f"corrupt header: tensor {str(key)[:80]!r} has a dtype, shape or data range that "
+                                    f"does not fit the file's {data_len:,} data bytes")
+    return meta if isinstance(meta, dict) else {}, header, 8 + n
+
+
 class SafetensorsReader:
     """Reads one tensor at a time with plain file reads (no mmap), so resident memory is only
     what the caller keeps: loading never holds the file and the model at once."""
 
     def __init__(self, path: Path):
         self.path = path
-        try:
-            with open(path, "rb") as f:
-                n = int.from_bytes(f.read(8), "little")
-                header = json.loads(f.read(n))
-        except (OSError, ValueError) as e:
-            raise FormatError(path, f"cannot read safetensors header: {e}") from e
-        self.meta: dict[str, str] = header.pop("__metadata__", None) or {}
-        self.entries: dict[str, dict] = header
-        self.data_start = 8 + n
+        self.meta, self.entries, self.data_start = read_safetensors_header(path)
         self._f = open(path, "rb")
 
     def keys(self) -> list[str]:
