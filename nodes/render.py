@@ -36,6 +36,23 @@ def parse_vec3(text: str):
 class RenderMultiView:
     """Render context frames and keyframes from N views (pyrender offscreen) with joint pixels, depth and masks."""
 
+    @classmethod
+    def VALIDATE_INPUTS(cls, views, height, width):
+        """The render buffers at this size are estimated against ANYMOLE_MAX_MEMORY_MB before anything runs
+        (one frame: the task's frame count comes later, and is checked again before rendering). Taking
+        these inputs exempts them from the option and range checks, so those are done here too."""
+        from anymole_core.memory import check_render, problem
+        from anymole_core.render.cameras import resolve_views
+
+        if views not in ("paper", "research", "front"):
+            return f"views {views!r} is not one of ['paper', 'research', 'front']"
+        for name, v in (("height", height), ("width", width)):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or not 16 <= v <= 4096):
+                return f"{name} must be a whole number from 16 to 4096, got {v!r}"
+        if height is None or width is None:
+            return True
+        return problem(check_render, len(resolve_views(views)), 1, height, width, at_least=True) or True
+
     def run(self, task, views, elevation_deg, height, width, distance, fov_deg, look_at):
         from anymole_core.render.renderset import render_multiview
 

@@ -67,6 +67,12 @@ class LoadVideoModel:
                 continue
             if isinstance(v, bool) or not isinstance(v, int) or not 64 <= v <= 2048:
                 return f"{name} must be a whole number from 64 to 2048, got {v!r}"
+        if isinstance(height, int) and isinstance(width, int):
+            from anymole_core.memory import check_video, problem
+
+            p = problem(check_video, 16, height, width, "one 16-frame video window")
+            if p:
+                return p
         if model == TINY:
             return True
         if isinstance(height, int) and isinstance(width, int) and (height % 64 or width % 64):

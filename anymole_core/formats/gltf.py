@@ -532,6 +532,48 @@ def _channel_target(doc: _Doc, name: str, ci: int, c: Any) -> tuple[int, str]:
     return node, path_
 
 
+def _read_channels(doc: _Doc, g: _Graph, an: dict, name: str, relevant: set, node_meshes: dict[int, list[int]],
+                   meshes: list[SkinnedMesh]) -> tuple[list, list]:
+    """A clip's (joint transform channels, morph weight channels) as (node, path, key times, values, interpolation)."""
+    samplers = an.get("samplers", []) or []
+    chans, wchans = [], []
+    for ci, c in enumerate(an.get("channels", []) or []):
+        node, path_ = _channel_target(doc, name, ci, c)
+        if path_ == "weights":
+            if not node_meshes.get(node):
+                mesh = g.nodes[node].get("mesh")
+                if mesh is None:
+                    raise doc.err(f"animation {name!r} channel {ci} animates the morph weights of node {node}, "
+                                  "which has no mesh")
+                continue  # a mesh that is not read (skipped with a warning) or has no targets
+        elif node not in relevant or path_ not in ("translation", "rotation", "scale"):
+            continue
+        si = c.get("sampler")
+        if not isinstance(si, int) or not 0 <= si < len(samplers):
+            raise doc.err(f"animation {name!r} channel {ci} uses sampler {si!r}, which does not exist")
+        s = samplers[si]
+        interp = s.get("interpolation", "LINEAR")
+        if interp not in ("LINEAR", "STEP", "CUBICSPLINE"):
+            raise doc.err(f"animation {name!r}: unknown interpolation {interp!r}")
+        what = f"animation {name!r} channel {ci} ({path_} of node {node})"
+        times = doc.floats(s.get("input"), what + " key times")[:, 0]
+        vals = doc.floats(s.get("output"), what + " key values")
+        if len(times) == 0:
+            continue
+        if np.any(np.diff(times) < 0):
+            raise doc.err(f"{what}: key times are not increasing")
+        k = 4 if path_ == "rotation" else meshes[node_meshes[node][0]].num_targets if path_ == "weights" else 3
+        mult = 3 if interp == "CUBICSPLINE" else 1
+        if vals.size != len(times) * mult * k:
+            raise doc.err(f"{what}: {len(times)} key times but {vals.size} values "
+                          f"(expected {len(times) * mult * k} for {interp})")
+        vals = vals.reshape(len(times) * mult, k)
+        if path_ == "rotation":
+            vals = vals[:, [3, 0, 1, 2]]
+        (wchans if path_ == "weights" else chans).append((node, path_, times, vals, interp))
+    return chans, wchans
+
+
 def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]], fps: Optional[float],
                 rest_scales: np.ndarray, influential: np.ndarray, node_meshes: dict[int, list[int]],
                 meshes: list[SkinnedMesh]) -> tuple[dict[str, Motion], dict[str, dict[int, np.ndarray]]]:
@@ -545,43 +587,7 @@ def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]]
         while name in clips:
             name = f"{base}_{k}"
             k += 1
-        samplers = an.get("samplers", []) or []
-        chans, wchans = [], []
-        for ci, c in enumerate(an.get("channels", []) or []):
-            node, path_ = _channel_target(doc, name, ci, c)
-            if path_ == "weights":
-                if not node_meshes.get(node):
-                    mesh = g.nodes[node].get("mesh")
-                    if mesh is None:
-                        raise doc.err(f"animation {name!r} channel {ci} animates the morph weights of node {node}, "
-                                      "which has no mesh")
-                    continue  # a mesh that is not read (skipped with a warning) or has no targets
-            elif node not in relevant or path_ not in ("translation", "rotation", "scale"):
-                continue
-            si = c.get("sampler")
-            if not isinstance(si, int) or not 0 <= si < len(samplers):
-                raise doc.err(f"animation {name!r} channel {ci} uses sampler {si!r}, which does not exist")
-            s = samplers[si]
-            interp = s.get("interpolation", "LINEAR")
-            if interp not in ("LINEAR", "STEP", "CUBICSPLINE"):
-                raise doc.err(f"animation {name!r}: unknown interpolation {interp!r}")
-            what = f"animation {name!r} channel {ci} ({path_} of node {node})"
-            times = doc.floats(s.get("input"), what + " key times")[:, 0]
-            vals = doc.floats(s.get("output"), what + " key values")
-            if len(times) == 0:
-                continue
-            if np.any(np.diff(times) < 0):
-                raise doc.err(f"{what}: key times are not increasing")
-            k = {"rotation": 4, "weights": meshes[node_meshes[node][0]].num_targets if path_ == "weights"
-                 else 0}.get(path_, 3)
-            mult = 3 if interp == "CUBICSPLINE" else 1
-            if vals.size != len(times) * mult * k:
-                raise doc.err(f"{what}: {len(times)} key times but {vals.size} values "
-                              f"(expected {len(times) * mult * k} for {interp})")
-            vals = vals.reshape(len(times) * mult, k)
-            if path_ == "rotation":
-                vals = vals[:, [3, 0, 1, 2]]
-            (wchans if path_ == "weights" else chans).append((node, path_, times, vals, interp))
+        chans, wchans = _read_channels(doc, g, an, name, relevant, node_meshes, meshes)
         if not chans and not wchans:
             continue
         t0 = min(c[2][0] for c in chans + wchans)

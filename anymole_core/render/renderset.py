@@ -18,6 +18,7 @@ from ..errors import AnymoleError
 from ..progress import CancelFn, ProgressFn
 from ..rig.skeleton import Character, Motion
 from ..fileio import atomic_path
+from ..memory import check_render
 from ..task import Task
 from .cameras import Camera, Device, auto_frame, check_size, project_joints, resolve_views
 from .gl import RenderedFrames, render_frames
@@ -154,6 +155,7 @@ def render_multiview(task: Task, views: str | Sequence = "paper", elevation_deg:
     check_size(w, h)
     named = resolve_views(views, azimuth_offset_deg)
     frames = task.known_frames
+    check_render(len(named), len(frames), h, w)  # before anything is rendered
     character, motion = task.character, task.motion
     pts = motion_points(character, motion, frames)
     cams = auto_frame(pts, [a for _, a in named], elevation_deg, 40.0 if fov_deg is None else float(fov_deg), w, h,

@@ -164,6 +164,14 @@ def _sample_windows(handle: VideoModelHandle, bank: _LatentBank, windows: Sequen
     return res.x
 
 
+def _check_video_memory(windows, handle: VideoModelHandle, what: str) -> None:
+    """The frames the video will hold at the model's working size, against ANYMOLE_MAX_MEMORY_MB, before sampling."""
+    from ..memory import check_video
+
+    frames = len({round(s.time, 6) for w in windows for s in w.slots})
+    check_video(frames, int(handle.size[0]), int(handle.size[1]), what)
+
+
 def _to_video(handle, windows, latents_by_time: dict, fps_video: float, view: int, camera, stage: str, cancel,
               task_fps: float, extra: dict) -> GeneratedVideo:
     times = sorted(latents_by_time)
@@ -189,6 +197,7 @@ def coarse_generate(handle: VideoModelHandle, renders, n_context: int, keyframes
     """Autoregressive coarse video over the whole task in one view (front by default)."""
     model = handle.model
     windows = plan_coarse_windows(n_context, keyframes, fps, coarse_fps, model.video_length)
+    _check_video_memory(windows, handle, "the coarse video")
     gen = torch.Generator().manual_seed(settings.seed)
     images = renders.images[view]
     bank = _LatentBank(handle, images, np.asarray(renders.frames), gen)
@@ -221,6 +230,7 @@ def fine_generate(handle: VideoModelHandle, renders, coarse: Optional[GeneratedV
     view = coarse.view if coarse is not None else 0
     coarse_times = [] if coarse is None else [float(t) for t, k in zip(coarse.times, coarse.kinds) if k == NEW]
     windows = plan_fine_windows(n_context, keyframes, fps, coarse_times, fine_fps, model.video_length)
+    _check_video_memory(windows, handle, "the fine video")
     if not windows:
         raise AnymoleError("the task has no gaps to fill (keyframes are adjacent)")
     gen = torch.Generator().manual_seed(settings.seed + 1)

@@ -97,3 +97,41 @@ def test_the_tiny_model_takes_any_size_in_range(env):
     prepare(TINY, ["4.height=96", "4.width=100"], out_dir=tmp / "out", models_dir=models)
     text = _refused(TINY, tmp / "out", ["4.height=5000"], models)
     assert "height must be a whole number from 64 to 2048" in text
+
+
+def test_render_memory_is_estimated_at_validation(env, monkeypatch):
+    tmp, models = env
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "64")
+    text = _refused(TINY, tmp / "out", ["3.views=research", "3.height=4096", "3.width=4096"], models)
+    assert "node 3 (RenderMultiView)" in text and "ANYMOLE_MAX_MEMORY_MB" in text and "at least 1 frame" in text
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "512")
+    text = _refused(TINY, tmp / "out", ["4.height=2048", "4.width=2048"], models)
+    assert "node 4 (LoadVideoModel)" in text and "ANYMOLE_MAX_MEMORY_MB" in text
+
+
+def test_render_memory_with_the_tasks_frames_is_checked_before_rendering(env, monkeypatch):
+    import anymole_core.render.renderset as rs
+    from anymole_core.graph.execute import ExecutionError
+
+    tmp, models = env
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "2")  # one frame fits, the task's frames do not
+    rendered = []
+    monkeypatch.setattr(rs, "render_motion_frames", lambda *a, **k: rendered.append(1))
+    with pytest.raises(ExecutionError) as e:
+        run_workflow(TINY, tmp / "out", ["3.height=64", "3.width=96"], models_dir=models)
+    assert "node 3 (RenderMultiView" in str(e.value) and "ANYMOLE_MAX_MEMORY_MB" in str(e.value)
+    assert rendered == []
+    harness.TALLY[("checks before work", "clean")] += 1
+
+
+@pytest.mark.parametrize("fn,args", [("check_estimator", (5000, 512, 512)), ("check_video", (400, 1024, 1024)),
+                                     ("check_render", (4, 100, 2048, 2048))])
+def test_stage_memory_estimates_name_the_variable(monkeypatch, fn, args):
+    from anymole_core import memory
+    from anymole_core.limits import LimitExceeded
+
+    with pytest.raises(LimitExceeded, match="set ANYMOLE_MAX_MEMORY_MB to raise it"):
+        getattr(memory, fn)(*args)
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", str(10 ** 7))
+    getattr(memory, fn)(*args)
+    harness.TALLY[("checks before work", "clean")] += 1
