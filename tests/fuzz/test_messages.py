@@ -9,6 +9,8 @@ import re
 import signal
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 import harness
 from anymole_core.errors import AnymoleError, Cancelled, FormatError
@@ -175,3 +177,51 @@ def test_a_corrupt_safetensors_header_is_refused_without_a_huge_read(tmp_path, c
     r = SafetensorsReader(_st_file(tmp_path / "ok.safetensors", json.dumps(good).encode(), data=b"\0" * 8))
     assert r.get_tensor("w").shape == (2,)
     r.close()
+
+
+@given(st.text(alphabet="AQgw+/=!- \n%", max_size=24))
+def test_base64_payloads_decode_or_say_why(payload):
+    import base64
+    import binascii
+
+    from anymole_core.formats.gltf import _Doc
+
+    d = _Doc.__new__(_Doc)
+    d.path = "x.gltf"
+    try:
+        got = d._base64(payload, "buffer 0")
+    except FormatError as e:
+        assert "not valid base64" in str(e) and "truncated" not in str(e)
+        harness.TALLY[("base64", "clean")] += 1
+        return
+    text = "".join(payload.split())
+    body = text.rstrip("=")
+    try:
+        want = base64.b64decode(body + "=" * (-len(body) % 4), validate=True)
+    except binascii.Error:
+        pytest.fail(f"accepted {payload!r}, which is not base64")
+    assert got == want
+    harness.TALLY[("base64", "ok")] += 1
+
+
+@given(n=st.integers(0, 2 ** 64 - 1), body=st.binary(max_size=64), k=st.integers(0, 6), valid=st.booleans(),
+       cut=st.integers(0, 3))
+def test_safetensors_headers_read_or_are_corrupt(tmp_path_factory, n, body, k, valid, cut):
+    import json
+
+    from anymole_core.video.network.weights import read_safetensors_header
+
+    if valid:  # a real header, its length exact, its data possibly cut short
+        head = json.dumps({"w": {"dtype": "U8", "shape": [k], "data_offsets": [0, k]}}).encode()
+        n, body = len(head), head + b"\0" * max(k - cut, 0)
+    p = tmp_path_factory.mktemp("st") / "w.safetensors"
+    p.write_bytes(n.to_bytes(8, "little") + body)
+    try:
+        read_safetensors_header(p)
+    except FormatError as e:
+        assert "corrupt header" in str(e)
+        assert not (valid and (cut == 0 or k == 0)), str(e)
+        harness.TALLY[("safetensors header", "clean")] += 1
+        return
+    assert valid
+    harness.TALLY[("safetensors header", "ok")] += 1
