@@ -291,6 +291,18 @@ def _model_folders() -> list[Path]:
     return [models_dir()]
 
 
+def model_name_problem(name: str) -> str | None:
+    """Why `name` cannot name a model file (outside the model folder), or None; looks nothing up."""
+    from anymole_core.fileio import PathOutside, confined
+
+    try:
+        for folder in _model_folders():
+            confined(folder, name, "model file", "the model folder")
+    except PathOutside as e:
+        return str(e)
+    return None
+
+
 def find_model_file(name: str, hint: str = "") -> Path:
     """Full path of a model file, or ModelFileMissing naming the file and the folder to put it in.
 

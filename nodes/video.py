@@ -77,6 +77,11 @@ class LoadVideoModel:
             return True
         if isinstance(height, int) and isinstance(width, int) and (height % 64 or width % 64):
             return f"the full model needs a size divisible by 64, got {height}x{width} (paper: 320x512)"
+        names = [model] + ([clip_vision, clip_text] if model == PRUNED else [])
+        for name in names:  # every name is confined before any is looked up
+            p = _comfy.model_name_problem(name) if isinstance(name, str) else None
+            if p:
+                return p
         try:
             _comfy.find_model_file(model, "DynamiCrafter_512_Interp from Doubiiu/DynamiCrafter_512_Interp")
             if model == PRUNED:
