@@ -138,3 +138,18 @@ def _meta(path):
 
     with safe_open(str(path), framework="pt") as f:
         return dict(f.metadata())
+
+
+def test_every_stage_verifies_its_entries_against_what_it_needs():
+    """Each cached stage of the core passes `expect` or `verify`: none trusts an entry's own manifest."""
+    import ast
+    from pathlib import Path
+
+    core = Path(__file__).resolve().parents[1] / "anymole_core"
+    calls = []
+    for path in core.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", "")) == "cached_stage":
+                calls.append((path.name, {k.arg for k in node.keywords}))
+    assert len(calls) >= 3, calls
+    assert all(kw & {"expect", "verify"} for _, kw in calls), calls
