@@ -84,7 +84,7 @@ def _renderer(width: int, height: int):
         except Exception as e:  # noqa: BLE001 (platform errors come in many types)
             raise AnymoleError(
                 f"could not create an offscreen OpenGL context with PYOPENGL_PLATFORM="
-                f"{os.environ.get('PYOPENGL_PLATFORM')!r} ({type(e).__name__}: {e}). Install Mesa EGL "
+                f"{os.environ.get('PYOPENGL_PLATFORM')!r} ({str(e).strip().splitlines()[0] if str(e).strip() else 'no details'}). Install Mesa EGL "
                 "(libegl1 libegl-mesa0 libgl1-mesa-dri) or OSMesa (libosmesa6) and set PYOPENGL_PLATFORM "
                 "before starting") from e
         _local.renderer = r
