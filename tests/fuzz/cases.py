@@ -46,6 +46,25 @@ def _same_motion(sa, a, sb, b, f32: bool, perm: list[int]) -> str | None:
     return None
 
 
+def _same_morphs(char, motion, back_char, back_weights) -> str | None:
+    """The morph targets of every mesh and the clip's weight animation came back (32-bit precision)."""
+    if [m.num_targets for m in char.meshes] != [m.num_targets for m in back_char.meshes]:
+        return "morph target counts changed"
+    for a, b in zip(char.meshes, back_char.meshes):
+        if a.num_targets and not np.allclose(a.morph_targets, b.morph_targets, rtol=1e-6,
+                                             atol=1e-6 * max(1.0, float(np.abs(a.morph_targets).max()))):
+            return f"mesh {a.name!r}: morph targets changed"
+    src = next((n for n, m in char.clips.items() if m is motion), None)
+    want = char.clip_weights.get(src, {}) if src is not None else {}
+    if set(want) != set(back_weights):
+        return f"morph weight animations of meshes {sorted(want)} became {sorted(back_weights)}"
+    for k, w in want.items():
+        if back_weights[k].shape != w.shape or not np.allclose(back_weights[k], w, rtol=1e-6,
+                                                                atol=1e-6 * max(1.0, float(np.abs(w).max()))):
+            return f"mesh {k}: morph weights changed"
+    return None
+
+
 def motion_roundtrip(path: Path) -> tuple[str, str]:
     from anymole_core.formats import load_character, read_bvh, read_gltf, save_motion
 
@@ -75,6 +94,8 @@ def motion_roundtrip(path: Path) -> tuple[str, str]:
         if list(back_char.skeleton.parents) != want:
             return "wrong", f"{ext}: the hierarchy changed"
         problem = _same_motion(char.skeleton, motion, back_char.skeleton, back, f32=ext == ".glb", perm=perm)
+        if ext == ".glb" and not problem:
+            problem = _same_morphs(char, motion, back_char, back_char.clip_weights.get("anymole", {}))
         said = [str(w.message) for w in read_warnings + write_warnings
                 if any(k in str(w.message) for k in ("cannot be stored", "approximate", "are ignored", "is ignored"))]
         if problem and said:  # a lossy conversion the reader or writer announced (e.g. non-uniform scale)

@@ -113,6 +113,12 @@ def _templates():
             p = gs.build(Path(d) / enc, enc)
             files = {q.name: q.read_bytes() for q in p.parent.iterdir()}
             out[enc] = (files, p.name)
+        from test_nothing_lost import _morph_character  # morph targets and weight animations
+
+        from anymole_core.formats import write_glb
+
+        p = write_glb(Path(d) / "morph.glb", _morph_character(), None, keep_clips=True)
+        out["glb_morph"] = ({p.name: p.read_bytes()}, p.name)
     return out
 
 
@@ -166,7 +172,7 @@ def _join_glb(doc, rest: bytes) -> bytes:
 def gltf_case(draw):
     enc = draw(st.sampled_from(sorted(TEMPLATES)))
     files, main = dict(TEMPLATES[enc][0]), TEMPLATES[enc][1]
-    if enc == "glb":
+    if enc.startswith("glb"):
         doc, rest = _split_glb(files[main])
     else:
         doc, rest = json.loads(files[main]), b""
@@ -185,13 +191,13 @@ def gltf_case(draw):
             if not (isinstance(buf, list) and buf and isinstance(buf[0], dict)):
                 continue
             uri = buf[0].get("uri", "")
-            blob = bytearray(rest[8:] if enc == "glb" else base64.b64decode(uri.partition(",")[2])
+            blob = bytearray(rest[8:] if enc.startswith("glb") else base64.b64decode(uri.partition(",")[2])
                              if str(uri).startswith("data:") else files.get(str(uri).replace("%20", " "), b""))
             if blob:
                 at = draw(st.integers(0, max(len(blob) - 4, 0))) & ~3
                 value = draw(st.sampled_from([float("nan"), float("inf"), 1e38, -1e38, 33333.0, 1e-30, -1.0]))
                 struct.pack_into("<f", blob, at, value)
-                if enc == "glb":
+                if enc.startswith("glb"):
                     rest = rest[:8] + bytes(blob)
                 elif str(uri).startswith("data:"):
                     buf[0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(bytes(blob)).decode()
@@ -201,8 +207,8 @@ def gltf_case(draw):
             d = draw(st.integers(2, 5000))
             doc.setdefault("extras", None)
             doc["extras"] = json.loads("[" * min(d, 900) + "]" * min(d, 900))
-    files[main] = _join_glb(doc, rest) if enc == "glb" else json.dumps(doc).encode()
-    if enc == "glb" and draw(st.booleans()):  # damage the container itself
+    files[main] = _join_glb(doc, rest) if enc.startswith("glb") else json.dumps(doc).encode()
+    if enc.startswith("glb") and draw(st.booleans()):  # damage the container itself
         data = bytearray(files[main])
         at = draw(st.sampled_from([4, 8, 12, 16, 20 + len(json.dumps(doc)) // 2]))
         if at + 4 <= len(data):
