@@ -71,7 +71,6 @@ def _morph_character():
                        weights=np.ones((4, 1)), inverse_bind=np.linalg.inv(np.stack([np.eye(4), np.eye(4)])),
                        name="face", morph_targets=targets, morph_weights=np.array([0.1, 0.0]),
                        morph_names=("smile", "puff"))
-    mesh.inverse_bind  # noqa: B018
     F = 12
     ang = np.linspace(0, 1, F)
     rot = np.zeros((F, 2, 4))
