@@ -2,6 +2,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 import torch
 
 from anymole_core.cache import StageCache, hash_inputs
@@ -153,3 +155,33 @@ def test_every_stage_verifies_its_entries_against_what_it_needs():
                 calls.append((path.name, {k.arg for k in node.keywords}))
     assert len(calls) >= 3, calls
     assert all(kw & {"expect", "verify"} for _, kw in calls), calls
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(shape=st.sampled_from([(6, 16, 24, 3), (6, 24, 16, 3), (12, 8, 24, 3), (3, 32, 24, 3), (6, 8, 48, 3),
+                              (6, 48, 8, 3), (2, 16, 72, 3), (18, 16, 8, 3)]),
+       lat=st.sampled_from([(6, 4, 2, 3), (6, 4, 3, 2), (12, 4, 1, 3), (6, 2, 4, 3), (3, 4, 4, 3)]))
+def test_forged_video_shapes_of_the_same_size_are_never_used(tmp_path_factory, shape, lat):
+    from anymole_core.stages import FINE_VIDEO
+    from anymole_core.video.generate import cached_video
+
+    root = tmp_path_factory.mktemp("cache")
+    cache = StageCache(root)
+    calls = []
+
+    def make():
+        calls.append(1)
+        return _video()
+
+    cached_video(cache, FINE_VIDEO, ("in",), make, (16, 24))
+    path = next((root / "fine").glob("*.safetensors"))
+    from safetensors.torch import load_file
+
+    t = load_file(str(path))
+    meta = {k: json.loads(v) for k, v in _meta(path).items() if k != "__anymole_entry__"}
+    t["images"], t["latents"] = t["images"].reshape(shape), t["latents"].reshape(lat)
+    cache.save("fine", path.stem, t, meta)
+    v, hit = cached_video(cache, FINE_VIDEO, ("in",), make, (16, 24))
+    genuine = shape == (6, 16, 24, 3) and lat == (6, 4, 2, 3)
+    assert hit == genuine and v.images.shape == (6, 16, 24, 3)
+    assert len(calls) == (1 if genuine else 2)
