@@ -233,3 +233,19 @@ def test_bone_markers_are_trained_and_returned_after_the_joints():
     assert h.estimate(x).shape == (2, j + mk.count, 3) and h.estimate_joints(x).shape == (2, j, 3)
     with pytest.raises(AnymoleError, match="bone markers"):
         train_scene_estimator(task, r, small_cfg(j), st)
+
+
+def test_the_training_set_memory_is_estimated_before_training(tmp_path, monkeypatch):
+    """ANYMOLE_MAX_MEMORY_MB bounds the training images (views x (frames + synthetic poses) x pixels):
+    refused naming the variable before any training step."""
+    import anymole_core.estimator.scene as scene
+    from anymole_core.limits import LimitExceeded
+
+    trained = []
+    monkeypatch.setattr(scene, "train_estimator", lambda *a, **k: trained.append(1))
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "1")
+    s = EstimatorSettings(steps=3, batch=4, lr=1e-3, synthetic_poses=200)
+    with pytest.raises(LimitExceeded, match=r"training set \(612 images at 32x48\).*ANYMOLE_MAX_MEMORY_MB"):
+        train_scene_estimator(SimpleNamespace(character=None), fake_renders(4), small_cfg(4), s,
+                              cache=StageCache(tmp_path))
+    assert trained == []
