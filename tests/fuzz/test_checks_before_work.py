@@ -135,3 +135,20 @@ def test_stage_memory_estimates_name_the_variable(monkeypatch, fn, args):
     monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", str(10 ** 7))
     getattr(memory, fn)(*args)
     harness.TALLY[("checks before work", "clean")] += 1
+
+
+def test_video_memory_counts_each_generated_time_once(monkeypatch):
+    from types import SimpleNamespace as NS
+
+    from anymole_core.limits import LimitExceeded
+    from anymole_core.video.generate import _check_video_memory
+
+    # two overlapping 16-frame windows share 6 times: 26 frames at 512x512 ~ 104 MB
+    windows = [NS(slots=[NS(time=(k + 10 * w) / 15.0) for k in range(16)]) for w in range(2)]
+    handle = NS(size=(512, 512))
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "110")
+    _check_video_memory(windows, handle, "the fine video")
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "100")
+    with pytest.raises(LimitExceeded, match=r"the fine video \(26 frames at 512x512\).*ANYMOLE_MAX_MEMORY_MB"):
+        _check_video_memory(windows, handle, "the fine video")
+    harness.TALLY[("checks before work", "clean")] += 1
