@@ -393,6 +393,23 @@ def cache_dir_problem() -> str | None:
     return None
 
 
+def declared_problem(cls: type, **values: Any) -> str | None:
+    """The option and min/max check of each input as the node declares it (what ComfyUI skips for the
+    inputs a VALIDATE_INPUTS takes), or None; linked inputs (None) are skipped."""
+    from anymole_core.graph.spec import bounds_problem, input_info
+
+    for name, value in values.items():
+        info = input_info(cls, name)
+        if value is None or info is None:
+            continue
+        if info.options is None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            return f"{name} must be a number, got {value!r}"
+        p = bounds_problem(info, value)
+        if p:
+            return f"{name}: {p}"
+    return None
+
+
 def prefix_problem(prefix: Any) -> str | None:
     """Why a saver's filename prefix cannot be used in the output folder (checked at validation): it
     leaves the folder, has a NUL byte, or a name too long to write. None when fine or linked (None)."""

@@ -44,12 +44,10 @@ class RenderMultiView:
         from anymole_core.memory import check_render, problem
         from anymole_core.render.cameras import resolve_views
 
-        if views not in ("paper", "research", "front"):
-            return f"views {views!r} is not one of ['paper', 'research', 'front']"
-        for name, v in (("height", height), ("width", width)):
-            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or not 16 <= v <= 4096):
-                return f"{name} must be a whole number from 16 to 4096, got {v!r}"
-        if height is None or width is None:
+        declared = _comfy.declared_problem(cls, views=views, height=height, width=width)
+        if declared:
+            return declared
+        if views is None or height is None or width is None:
             return True
         return problem(check_render, len(resolve_views(views)), 1, height, width, at_least=True) or True
 

@@ -62,11 +62,9 @@ class LoadVideoModel:
 
         if model not in _model_choices():
             return f"model {model!r} is not one of {_model_choices()}"
-        for name, v in (("height", height), ("width", width)):
-            if v is None:  # linked: checked when it arrives
-                continue
-            if isinstance(v, bool) or not isinstance(v, int) or not 64 <= v <= 2048:
-                return f"{name} must be a whole number from 64 to 2048, got {v!r}"
+        declared = _comfy.declared_problem(cls, height=height, width=width)
+        if declared:
+            return declared
         if isinstance(height, int) and isinstance(width, int):
             from anymole_core.memory import check_video, problem
 

@@ -96,7 +96,7 @@ def test_the_tiny_model_takes_any_size_in_range(env):
     tmp, models = env
     prepare(TINY, ["4.height=96", "4.width=100"], out_dir=tmp / "out", models_dir=models)
     text = _refused(TINY, tmp / "out", ["4.height=5000"], models)
-    assert "height must be a whole number from 64 to 2048" in text
+    assert "height: value 5000 is bigger than max 2048" in text
 
 
 def test_render_memory_is_estimated_at_validation(env, monkeypatch):
