@@ -143,15 +143,19 @@ def progress_callback(total: int, label: str = "") -> Callable[[int, int], None]
 # ----------------------------------------------------------------------------- cancellation
 
 _cancel_flag = threading.Event()
+_cancel_signal: list[int] = []  # the signal that asked for the cancellation, if one did
 
 
-def request_cancel() -> None:
-    """Ask the headless run to stop at the next check (the SIGINT handler calls this)."""
+def request_cancel(signum: int | None = None) -> None:
+    """Ask the headless run to stop at the next check (the SIGINT / SIGTERM handler calls this)."""
+    if signum is not None and not _cancel_signal:
+        _cancel_signal.append(int(signum))
     _cancel_flag.set()
 
 
 def clear_cancel() -> None:
     _cancel_flag.clear()
+    _cancel_signal.clear()
 
 
 def cancel_requested() -> bool:
@@ -165,7 +169,10 @@ def check_cancel() -> None:
         svc.mm.throw_exception_if_processing_interrupted()
         return
     if _cancel_flag.is_set():
-        raise Cancelled("cancelled by the user")
+        if _cancel_signal and _cancel_signal[0] == signal.SIGTERM:
+            raise Cancelled("terminated (SIGTERM); finished stages are kept in the cache and a re-run resumes "
+                            "after them", exit_code=128 + signal.SIGTERM)
+        raise Cancelled("cancelled by the user; finished stages are kept in the cache and a re-run resumes after them")
 
 
 def cancel_callback() -> Callable[[], None]:
@@ -175,23 +182,28 @@ def cancel_callback() -> Callable[[], None]:
 
 @contextlib.contextmanager
 def sigint_cancels() -> Iterator[None]:
-    """While active (headless, main thread), Ctrl-C requests cancellation; a second one aborts."""
+    """While active (headless, main thread), Ctrl-C or SIGTERM requests cancellation (the node stops at
+    its next check, finished stages stay in the cache); a second one aborts."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.getsignal(signal.SIGINT)
+    signums = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.getsignal(s) for s in signums}
 
     def handler(signum, frame):
         if _cancel_flag.is_set():
             raise KeyboardInterrupt
-        sys.stderr.write("\ninterrupt: stopping at the next check (Ctrl-C again to abort)\n")
-        request_cancel()
+        what = "terminate (SIGTERM)" if signum == signal.SIGTERM else "interrupt"
+        sys.stderr.write(f"\n{what}: stopping at the next check (send it again to abort)\n")
+        request_cancel(signum)
 
-    signal.signal(signal.SIGINT, handler)
+    for s in signums:
+        signal.signal(s, handler)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for s in signums:
+            signal.signal(s, previous[s])
 
 
 # ----------------------------------------------------------------------------- devices
@@ -271,17 +283,48 @@ def list_model_files(suffixes: Sequence[str] | None = None) -> list[str]:
     return sorted(names)
 
 
-def find_model_file(name: str, hint: str = "") -> Path:
-    """Full path of a model file, or ModelFileMissing naming the file and the folder to put it in."""
+def _model_folders() -> list[Path]:
     svc = comfy()
     if svc is not None:
+        paths = list(svc.folder_paths.get_folder_paths(MODEL_FOLDER) or [])
+        return [Path(p) for p in paths] or [models_dir()]
+    return [models_dir()]
+
+
+def model_name_problem(name: str) -> str | None:
+    """Why `name` cannot name a model file (outside the model folder), or None; looks nothing up."""
+    from anymole_core.fileio import PathOutside, confined
+
+    try:
+        for folder in _model_folders():
+            confined(folder, name, "model file", "the model folder")
+    except PathOutside as e:
+        return str(e)
+    return None
+
+
+def find_model_file(name: str, hint: str = "") -> Path:
+    """Full path of a model file, or ModelFileMissing naming the file and the folder to put it in.
+
+    The name must be relative to the model folder (no absolute path, no '..', no symbolic link out of
+    it: fileio.confined); that is checked before anything is looked up, so the answer for a name
+    outside the folder is the same whether or not such a file exists.
+    """
+    from anymole_core.fileio import confined
+
+    folders = _model_folders()
+    for folder in folders:
+        confined(folder, name, "model file", "the model folder")
+    svc = comfy()
+    if svc is not None:  # ComfyUI's own lookup (extra_model_paths too), on a name already confined
         full = svc.folder_paths.get_full_path(MODEL_FOLDER, name)
         if full:
             return Path(full)
     else:
-        cand = models_dir() / name
-        if cand.is_file():
-            return cand
+        for folder in folders:
+            cand = folder / name
+            if cand.is_file():
+                return cand
     raise ModelFileMissing(name, str(models_dir()), hint)
 
 
@@ -300,10 +343,85 @@ def output_dir() -> Path:
 
 
 def temp_dir() -> Path:
+    """Where previews go: ComfyUI's temp folder, or `temp/` inside the headless output folder (refused
+    when that is a symbolic link out of it)."""
     svc = comfy()
     if svc is not None:
         return Path(svc.folder_paths.get_temp_directory())
     return _outputs.get_temp_dir()
+
+
+CACHE_ENV = "ANYMOLE_CACHE_DIR"
+CACHE_FOLDER = ".anymole_cache"
+
+
+def cache_dir() -> Path:
+    """The stage cache: $ANYMOLE_CACHE_DIR when set (the user's own choice), else `.anymole_cache` in the
+    output folder, refused when that is a symbolic link out of it."""
+    from anymole_core.fileio import confined
+
+    env = os.environ.get(CACHE_ENV)
+    if env:
+        return Path(env)
+    return confined(output_dir(), CACHE_FOLDER, "stage cache folder", "the output folder")
+
+
+def cache_dir_problem() -> str | None:
+    """Why the stage cache cannot be used (checked at validation), or None: outside the output folder,
+    not a folder, or not writable."""
+    from anymole_core.errors import AnymoleError
+
+    try:
+        root = cache_dir()
+    except AnymoleError as e:
+        return str(e)
+    how = f"set {CACHE_ENV} to another folder" if os.environ.get(CACHE_ENV) else \
+        f"remove it or set {CACHE_ENV} to another folder"
+    if os.path.lexists(root):
+        if not root.is_dir():
+            return f"stage cache folder '{root}' is not a folder: {how}"
+        if not os.access(root, os.W_OK | os.X_OK):
+            return f"stage cache folder '{root}' is not writable: {how}"
+        return None
+    probe = root.parent
+    while not os.path.lexists(probe) and probe.parent != probe:
+        probe = probe.parent
+    if not probe.is_dir():
+        return f"stage cache folder '{root}' cannot be created ('{probe}' is not a folder): {how}"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        return f"stage cache folder '{root}' cannot be created ('{probe}' is not writable): {how}"
+    return None
+
+
+def declared_problem(cls: type, **values: Any) -> str | None:
+    """The option and min/max check of each input as the node declares it (what ComfyUI skips for the
+    inputs a VALIDATE_INPUTS takes), or None; linked inputs (None) are skipped."""
+    from anymole_core.graph.spec import bounds_problem, input_info
+
+    for name, value in values.items():
+        info = input_info(cls, name)
+        if value is None or info is None:
+            continue
+        if info.options is None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            return f"{name} must be a number, got {value!r}"
+        p = bounds_problem(info, value)
+        if p:
+            return f"{name}: {p}"
+    return None
+
+
+def prefix_problem(prefix: Any) -> str | None:
+    """Why a saver's filename prefix cannot be used in the output folder (checked at validation): it
+    leaves the folder, has a NUL byte, or a name too long to write. None when fine or linked (None)."""
+    from anymole_core.errors import AnymoleError
+
+    if not isinstance(prefix, str):
+        return None
+    try:
+        _outputs.split_prefix(output_dir(), prefix)
+    except AnymoleError as e:
+        return str(e)
+    return None
 
 
 def save_paths(prefix: str, exts: Sequence[str]) -> list[Path]:

@@ -1,5 +1,9 @@
+import json
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 import torch
 
 from anymole_core.cache import StageCache, hash_inputs
@@ -81,3 +85,103 @@ def test_entries_are_verified_against_key_names_shapes_and_dtypes(tmp_path):
     # an entry without a manifest (not written by this cache)
     _rewrite_with_fresh_checksum(c, "icadapt", "k5", good, {"steps": json.dumps(3)})
     assert c.load("icadapt", "k5") is None
+
+
+def _video(n=6, h=16, w=24):
+    import numpy as np
+
+    from anymole_core.video.generate import GeneratedVideo
+
+    return GeneratedVideo(images=torch.rand(n, h, w, 3), times=np.arange(n) / 5.0, kinds=("context",) * n,
+                          frame_index=np.arange(n) * 6, fps=5.0, view=0, camera=None,
+                          latents=torch.randn(n, 4, h // 8, w // 8), stage="fine")
+
+
+@pytest.mark.parametrize("forge", ["transpose", "more_frames", "size", "latents"])
+def test_video_entries_of_another_shape_are_rebuilt(tmp_path, forge):
+    """A fine-video entry with the right byte size but another shape, its manifest and checksum
+    rewritten to match, is rebuilt, not used."""
+    from anymole_core.stages import FINE_VIDEO
+    from anymole_core.video.generate import cached_video
+
+    cache = StageCache(tmp_path)
+    calls = []
+
+    def make():
+        calls.append(1)
+        return _video()
+
+    cached_video(cache, FINE_VIDEO, ("inputs",), make, (16, 24))
+    v, hit = cached_video(cache, FINE_VIDEO, ("inputs",), make, (16, 24))
+    assert hit and calls == [1] and v.images.shape == (6, 16, 24, 3)
+    path = next((tmp_path / "fine").glob("*.safetensors"))
+    key = path.stem
+    from safetensors.torch import load_file
+
+    t = load_file(str(path))
+    meta = {k: json.loads(v) for k, v in _meta(path).items() if k != "__anymole_entry__"}
+    if forge == "transpose":
+        t["images"] = t["images"].reshape(6, 24, 16, 3)
+    elif forge == "more_frames":
+        t["images"] = t["images"].reshape(12, 8, 24, 3)
+    elif forge == "size":
+        t["images"] = t["images"].reshape(6, 8, 48, 3)
+    else:
+        t["latents"] = t["latents"].reshape(6, 4, 3, 2)
+    cache.save("fine", key, t, meta)  # a fresh manifest and checksum for the forged shapes
+    assert path.stat().st_size > 0
+    v, hit = cached_video(cache, FINE_VIDEO, ("inputs",), make, (16, 24))
+    assert not hit and calls == [1, 1] and v.images.shape == (6, 16, 24, 3)
+    assert list((tmp_path / "fine").glob("*.corrupt"))
+
+
+def _meta(path):
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return dict(f.metadata())
+
+
+def test_every_stage_verifies_its_entries_against_what_it_needs():
+    """Each cached stage of the core passes `expect` or `verify`: none trusts an entry's own manifest."""
+    import ast
+    from pathlib import Path
+
+    core = Path(__file__).resolve().parents[1] / "anymole_core"
+    calls = []
+    for path in core.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", "")) == "cached_stage":
+                calls.append((path.name, {k.arg for k in node.keywords}))
+    assert len(calls) >= 3, calls
+    assert all(kw & {"expect", "verify"} for _, kw in calls), calls
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(shape=st.sampled_from([(6, 16, 24, 3), (6, 24, 16, 3), (12, 8, 24, 3), (3, 32, 24, 3), (6, 8, 48, 3),
+                              (6, 48, 8, 3), (2, 16, 72, 3), (18, 16, 8, 3)]),
+       lat=st.sampled_from([(6, 4, 2, 3), (6, 4, 3, 2), (12, 4, 1, 3), (6, 2, 4, 3), (3, 4, 4, 3)]))
+def test_forged_video_shapes_of_the_same_size_are_never_used(tmp_path_factory, shape, lat):
+    from anymole_core.stages import FINE_VIDEO
+    from anymole_core.video.generate import cached_video
+
+    root = tmp_path_factory.mktemp("cache")
+    cache = StageCache(root)
+    calls = []
+
+    def make():
+        calls.append(1)
+        return _video()
+
+    cached_video(cache, FINE_VIDEO, ("in",), make, (16, 24))
+    path = next((root / "fine").glob("*.safetensors"))
+    from safetensors.torch import load_file
+
+    t = load_file(str(path))
+    meta = {k: json.loads(v) for k, v in _meta(path).items() if k != "__anymole_entry__"}
+    t["images"], t["latents"] = t["images"].reshape(shape), t["latents"].reshape(lat)
+    cache.save("fine", path.stem, t, meta)
+    v, hit = cached_video(cache, FINE_VIDEO, ("in",), make, (16, 24))
+    genuine = shape == (6, 16, 24, 3) and lat == (6, 4, 2, 3)
+    assert hit == genuine and v.images.shape == (6, 16, 24, 3)
+    assert len(calls) == (1 if genuine else 2)

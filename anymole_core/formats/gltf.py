@@ -25,6 +25,7 @@ import io
 import json
 import math
 import os
+import re
 import struct
 import urllib.parse
 import warnings
@@ -37,7 +38,7 @@ from .. import limits
 from ..errors import AnymoleError, FormatError
 from ..fileio import loads_json, read_regular_file
 from ..rig.skeleton import Character, Motion, Skeleton, SkinnedMesh
-from ._util import (atomic_write, check_storable, decompose, q_continuity, q_mul, q_normalize, q_slerp,
+from ._util import (FLOAT32_MAX, atomic_write, check_storable, decompose, q_continuity, q_mul, q_normalize, q_slerp,
                     trs_matrix)
 
 _GLB_MAGIC = b"glTF"
@@ -49,6 +50,12 @@ _NORM = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
 # Extensions whose data we cannot decode: a file that requires one cannot be read correctly.
 _UNSUPPORTED_REQUIRED = {"KHR_draco_mesh_compression": "Draco mesh compression",
                          "EXT_meshopt_compression": "meshopt compression"}
+# Required extensions a file may name: quantized attributes are decoded (normalized integers), and the
+# rest change only how a material looks, which the motion does not depend on.
+_SUPPORTED_REQUIRED = {"KHR_mesh_quantization", "KHR_materials_unlit", "KHR_texture_transform",
+                       "KHR_materials_emissive_strength", "KHR_materials_ior", "KHR_materials_specular",
+                       "KHR_materials_transmission", "KHR_materials_volume", "KHR_materials_clearcoat",
+                       "KHR_materials_sheen", "EXT_texture_webp"}
 DEFAULT_FPS = 30.0
 MAX_NATIVE_FPS = 1000.0  # a clip's own rate is at most this (denser keys are sampled at it)
 ARRAY_BUFFER = 34962
@@ -78,13 +85,26 @@ class _Doc:
         ver = str((self.json.get("asset") or {}).get("version", ""))
         if not ver.startswith("2"):
             raise FormatError(path, f"unsupported glTF version {ver!r} (only glTF 2.0 is supported)")
-        for ext in self.json.get("extensionsRequired", []) or []:
-            if ext in _UNSUPPORTED_REQUIRED:
-                raise FormatError(path, f"the file requires {ext} ({_UNSUPPORTED_REQUIRED[ext]}), which is not "
-                                        "supported; re-export it from Blender without compression")
+        self._check_required()
 
     def err(self, problem: str) -> FormatError:
         return FormatError(self.path, problem)
+
+    def _check_required(self) -> None:
+        """`extensionsRequired` must be a list of names; each must be one this reader handles (the spec:
+        a loader that does not support a required extension must refuse the file)."""
+        req = self.json.get("extensionsRequired", [])
+        if req is None:
+            return
+        if not isinstance(req, list) or not all(isinstance(e, str) for e in req):
+            raise self.err(f"'extensionsRequired' must be a list of extension names, got {req!r:.80}")
+        for ext in req:
+            if ext in _UNSUPPORTED_REQUIRED:
+                raise self.err(f"the file requires {ext} ({_UNSUPPORTED_REQUIRED[ext]}), which is not "
+                               "supported; re-export it from Blender without compression")
+            if ext not in _SUPPORTED_REQUIRED:
+                raise self.err(f"the file requires the extension {ext!r}, which this reader does not support "
+                               f"(supported: {', '.join(sorted(_SUPPORTED_REQUIRED))}); re-export it without it")
 
     def _loads(self, raw: bytes, what: str) -> Any:
         if raw[:3] == b"\xef\xbb\xbf":  # a byte-order mark (not allowed by the spec, written by some tools)
@@ -93,6 +113,19 @@ class _Doc:
             return loads_json(raw, self.path)
         except FormatError as e:
             raise self.err(f"invalid {what}: {e.problem}; the file may be truncated") from None
+
+    def _base64(self, payload: str, what: str) -> bytes:
+        """The bytes of a base64 data URI payload; what is wrong with it when it is not base64."""
+        text = re.sub(r"\s+", "", urllib.parse.unquote(payload))
+        bad = re.search(r"[^A-Za-z0-9+/=]", text)
+        if bad:
+            raise self.err(f"{what}: the data URI is not valid base64 (character {bad.group()!r} at position "
+                           f"{bad.start()})")
+        body = text.rstrip("=")
+        if "=" in body or len(text) - len(body) > 2 or len(body) % 4 == 1:
+            raise self.err(f"{what}: the data URI is not valid base64 ({len(text)} characters with "
+                           f"{len(text) - len(body)} padding '=' cannot be whole bytes)")
+        return base64.b64decode(body + "=" * (-len(body) % 4))
 
     def external(self, uri: str, what: str) -> bytes:
         """An external file named by a relative URI: only a regular file inside the glTF's own folder.
@@ -173,10 +206,7 @@ class _Doc:
             if ";base64" not in head:
                 data = urllib.parse.unquote_to_bytes(payload)
             else:
-                try:
-                    data = base64.b64decode(payload, validate=False)
-                except (ValueError, TypeError) as e:
-                    raise self.err(f"buffer {i}: base64 data URI is invalid or truncated ({e})") from None
+                data = self._base64(payload, f"buffer {i}")
         elif isinstance(uri, str):
             data = self.external(uri, f"buffer {i}")
         else:
@@ -289,6 +319,7 @@ def _node_trs(doc: _Doc, n: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             raise doc.err(f"node {n.get('name', '')!r} has an invalid matrix") from None
         if m.shape != (16,) or not np.isfinite(m).all():
             raise doc.err(f"node {n.get('name', '')!r} has an invalid matrix")
+        _float32_values(doc, n, "matrix", m)
         return decompose(m.reshape(4, 4).T)
     try:
         t = np.asarray(n.get("translation", [0, 0, 0]), np.float64)
@@ -299,7 +330,18 @@ def _node_trs(doc: _Doc, n: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if t.shape != (3,) or r.shape != (4,) or s.shape != (3,) or not (
             np.isfinite(t).all() and np.isfinite(r).all() and np.isfinite(s).all()):
         raise doc.err(f"node {n.get('name', '')!r} has an invalid translation/rotation/scale")
+    for what, v in (("translation", t), ("rotation", r), ("scale", s)):
+        _float32_values(doc, n, what, v)
     return t, q_normalize(np.array([r[3], r[0], r[1], r[2]])), s
+
+
+def _float32_values(doc: _Doc, n: dict, what: str, v: np.ndarray) -> None:
+    """glTF numbers are 32-bit floats: a value beyond their range (1e39) is refused when read, not
+    carried to a writer that cannot store it."""
+    big = np.abs(v) > FLOAT32_MAX
+    if big.any():
+        raise doc.err(f"node {n.get('name', '')!r} {what} value {float(v[big][0]):.3g} is beyond the 32-bit float "
+                      f"range glTF stores (about 3.4e38)")
 
 
 class _Graph:
@@ -469,53 +511,90 @@ def _clip_rate(doc: _Doc, name: str, key_times: list[np.ndarray], hint: Any = No
     return rate, False
 
 
+_PATHS = ("translation", "rotation", "scale", "weights")
+
+
+def _channel_target(doc: _Doc, name: str, ci: int, c: Any) -> tuple[int, str]:
+    """(node, path) of a channel; a target that names no node of the file or an unknown path is refused."""
+    tgt = c.get("target") if isinstance(c, dict) else None
+    if not isinstance(tgt, dict):
+        raise doc.err(f"animation {name!r} channel {ci} has no target object")
+    node, path_ = tgt.get("node"), tgt.get("path")
+    if path_ == "pointer" and "KHR_animation_pointer" in (doc.json.get("extensionsUsed") or []):
+        return -1, path_  # the extension's own target (a JSON pointer): not a node transform, not read
+    if path_ not in _PATHS:
+        raise doc.err(f"animation {name!r} channel {ci} targets the unknown path {path_!r} "
+                      f"(glTF allows {', '.join(_PATHS)})")
+    nn = len(doc.items("nodes"))
+    if isinstance(node, bool) or not isinstance(node, int) or not 0 <= node < nn:
+        raise doc.err(f"animation {name!r} channel {ci} targets node {node!r}, which is not in the file "
+                      f"({nn} node(s))")
+    return node, path_
+
+
+def _read_channels(doc: _Doc, g: _Graph, an: dict, name: str, relevant: set, node_meshes: dict[int, list[int]],
+                   meshes: list[SkinnedMesh]) -> tuple[list, list]:
+    """A clip's (joint transform channels, morph weight channels) as (node, path, key times, values, interpolation)."""
+    samplers = an.get("samplers", []) or []
+    chans, wchans = [], []
+    for ci, c in enumerate(an.get("channels", []) or []):
+        node, path_ = _channel_target(doc, name, ci, c)
+        if path_ == "weights":
+            if not node_meshes.get(node):
+                mesh = g.nodes[node].get("mesh")
+                if mesh is None:
+                    raise doc.err(f"animation {name!r} channel {ci} animates the morph weights of node {node}, "
+                                  "which has no mesh")
+                continue  # a mesh that is not read (skipped with a warning) or has no targets
+        elif node not in relevant or path_ not in ("translation", "rotation", "scale"):
+            continue
+        si = c.get("sampler")
+        if not isinstance(si, int) or not 0 <= si < len(samplers):
+            raise doc.err(f"animation {name!r} channel {ci} uses sampler {si!r}, which does not exist")
+        s = samplers[si]
+        interp = s.get("interpolation", "LINEAR")
+        if interp not in ("LINEAR", "STEP", "CUBICSPLINE"):
+            raise doc.err(f"animation {name!r}: unknown interpolation {interp!r}")
+        what = f"animation {name!r} channel {ci} ({path_} of node {node})"
+        times = doc.floats(s.get("input"), what + " key times")[:, 0]
+        vals = doc.floats(s.get("output"), what + " key values")
+        if len(times) == 0:
+            continue
+        if np.any(np.diff(times) < 0):
+            raise doc.err(f"{what}: key times are not increasing")
+        k = 4 if path_ == "rotation" else meshes[node_meshes[node][0]].num_targets if path_ == "weights" else 3
+        mult = 3 if interp == "CUBICSPLINE" else 1
+        if vals.size != len(times) * mult * k:
+            raise doc.err(f"{what}: {len(times)} key times but {vals.size} values "
+                          f"(expected {len(times) * mult * k} for {interp})")
+        vals = vals.reshape(len(times) * mult, k)
+        if path_ == "rotation":
+            vals = vals[:, [3, 0, 1, 2]]
+        (wchans if path_ == "weights" else chans).append((node, path_, times, vals, interp))
+    return chans, wchans
+
+
 def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]], fps: Optional[float],
-                rest_scales: np.ndarray, influential: np.ndarray) -> dict[str, Motion]:
+                rest_scales: np.ndarray, influential: np.ndarray, node_meshes: dict[int, list[int]],
+                meshes: list[SkinnedMesh]) -> tuple[dict[str, Motion], dict[str, dict[int, np.ndarray]]]:
+    """Every clip as a Motion, and its morph weights {mesh index: [frames, targets]} on the same frames."""
     relevant = set(joints) | {n for ch in chains for n in ch}
     clips: dict[str, Motion] = {}
+    clip_weights: dict[str, dict[int, np.ndarray]] = {}
     for ai, an in enumerate(doc.items("animations")):
         name = str(an.get("name") or f"clip{ai}")
         base, k = name, 2
         while name in clips:
             name = f"{base}_{k}"
             k += 1
-        samplers = an.get("samplers", []) or []
-        chans = []
-        for ci, c in enumerate(an.get("channels", []) or []):
-            tgt = c.get("target", {}) or {}
-            node, path_ = tgt.get("node"), tgt.get("path")
-            if node not in relevant or path_ not in ("translation", "rotation", "scale"):
-                continue
-            si = c.get("sampler")
-            if not isinstance(si, int) or not 0 <= si < len(samplers):
-                raise doc.err(f"animation {name!r} channel {ci} uses sampler {si!r}, which does not exist")
-            s = samplers[si]
-            interp = s.get("interpolation", "LINEAR")
-            if interp not in ("LINEAR", "STEP", "CUBICSPLINE"):
-                raise doc.err(f"animation {name!r}: unknown interpolation {interp!r}")
-            what = f"animation {name!r} channel {ci} ({path_} of node {node})"
-            times = doc.floats(s.get("input"), what + " key times")[:, 0]
-            vals = doc.floats(s.get("output"), what + " key values")
-            if len(times) == 0:
-                continue
-            if np.any(np.diff(times) < 0):
-                raise doc.err(f"{what}: key times are not increasing")
-            k = 4 if path_ == "rotation" else 3
-            mult = 3 if interp == "CUBICSPLINE" else 1
-            if vals.size != len(times) * mult * k:
-                raise doc.err(f"{what}: {len(times)} key times but {vals.size} values "
-                              f"(expected {len(times) * mult * k} for {interp})")
-            vals = vals.reshape(len(times) * mult, k)
-            if path_ == "rotation":
-                vals = vals[:, [3, 0, 1, 2]]
-            chans.append((node, path_, times, vals, interp))
-        if not chans:
+        chans, wchans = _read_channels(doc, g, an, name, relevant, node_meshes, meshes)
+        if not chans and not wchans:
             continue
-        t0 = min(c[2][0] for c in chans)
-        t1 = max(c[2][-1] for c in chans)
+        t0 = min(c[2][0] for c in chans + wchans)
+        t1 = max(c[2][-1] for c in chans + wchans)
         extras = an.get("extras") if isinstance(an.get("extras"), dict) else {}
-        rate, on_grid = (float(fps), False) if fps is not None else _clip_rate(doc, name, [c[2] for c in chans],
-                                                                               extras.get("fps"))
+        rate, on_grid = (float(fps), False) if fps is not None else _clip_rate(
+            doc, name, [c[2] for c in chans + wchans], extras.get("fps"))
         span = (t1 - t0) * rate
         limits.check_motion(span + 1, len(relevant), f"{doc.path}: animation {name!r} ({t1 - t0:.6g} s at "
                                                       f"{rate:g} fps)")
@@ -528,6 +607,11 @@ def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]]
         for node, path_, times, vals, interp in chans:
             v = _sample(times, vals, interp, ts, path_ == "rotation")
             {"translation": T, "rotation": R, "scale": S}[path_][node] = v
+        weights: dict[int, np.ndarray] = {}
+        for node, _p, times, vals, interp in wchans:
+            w = _sample(times, vals, interp, ts, False)
+            for mi in node_meshes[node]:
+                weights[mi] = w
         tr, rot, sc, _ = _effective(g, joints, chains, T, R, S)
         dev = np.abs(sc - rest_scales[None]).max(axis=(0, 2)) > 1e-3 * np.maximum(1.0, np.abs(rest_scales).max(1))
         dev &= influential
@@ -536,7 +620,9 @@ def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]]
             warnings.warn(f"{doc.path}: clip {name!r} animates the scale of {', '.join(who)}"
                           f"{' ...' if dev.sum() > 5 else ''}; animated scale is ignored", stacklevel=3)
         clips[name] = Motion(q_continuity(rot), tr, rate, name)
-    return clips
+        if weights:
+            clip_weights[name] = weights
+    return clips, clip_weights
 
 
 # ============================================================================ reading: meshes
@@ -664,10 +750,39 @@ def _appearance(doc: _Doc, prim: dict, attrs: dict, what: str, images: dict[int,
     return base, tex, uv
 
 
-def _read_meshes(doc: _Doc, g: _Graph, joints: list[int]) -> list[SkinnedMesh]:
+def _morphs(doc: _Doc, mesh: dict, prim: dict, nverts: int, what: str
+            ) -> tuple[Optional[np.ndarray], Optional[np.ndarray], tuple]:
+    """(position offsets [T,V,3], default weights [T], names) of a primitive's morph targets, or Nones."""
+    targets = prim.get("targets")
+    if not targets:
+        return None, None, ()
+    if not isinstance(targets, list) or not all(isinstance(t, dict) for t in targets):
+        raise doc.err(f"{what}: 'targets' must be a list of objects")
+    deltas = np.zeros((len(targets), nverts, 3))
+    for k, t in enumerate(targets):
+        if "POSITION" in t:
+            d = doc.floats(t["POSITION"], f"{what} morph target {k} POSITION")
+            if d.shape != (nverts, 3):
+                raise doc.err(f"{what}: morph target {k} has {d.shape[0]} positions for {nverts} vertices")
+            deltas[k] = d
+    w = mesh.get("weights")
+    if w is None:
+        w = [0.0] * len(targets)
+    if not isinstance(w, list) or len(w) != len(targets) or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in w):
+        raise doc.err(f"{what}: mesh 'weights' must be {len(targets)} finite numbers, one per morph target")
+    extras = mesh.get("extras") if isinstance(mesh.get("extras"), dict) else {}
+    names = extras.get("targetNames") if isinstance(extras.get("targetNames"), list) else []
+    return deltas, np.asarray(w, np.float64), tuple(str(n) for n in names[:len(targets)])
+
+
+def _read_meshes(doc: _Doc, g: _Graph, joints: list[int]) -> tuple[list[SkinnedMesh], dict[int, list[int]]]:
+    """The meshes, and for each mesh node the indices of the meshes read from it (its morph weights
+    animate all of them)."""
     jidx = {n: k for k, n in enumerate(joints)}
     images: dict[int, Optional[np.ndarray]] = {}
     out: list[SkinnedMesh] = []
+    node_meshes: dict[int, list[int]] = {}
     for ni in g.order:
         nd = g.nodes[ni]
         if "mesh" not in nd:
@@ -693,13 +808,17 @@ def _read_meshes(doc: _Doc, g: _Graph, joints: list[int]) -> list[SkinnedMesh]:
             jn, wt = _influences(doc, attrs, what, len(v), skin_map, None if rigid is None else jidx[rigid])
             base, tex, uv = _appearance(doc, prim, attrs, what, images)
             vc = doc.floats(attrs["COLOR_0"], f"{what} COLOR_0") if "COLOR_0" in attrs else None
+            mt, mw, mn = _morphs(doc, mesh, prim, len(v), what)
             try:
                 out.append(SkinnedMesh(vertices=v, faces=f, joints=jn, weights=wt, inverse_bind=ibm,
                                        base_color=base, vertex_colors=vc, uvs=uv, texture=tex,
-                                       name=mname if len(mesh.get("primitives", [])) == 1 else f"{mname}.{pi}"))
+                                       name=mname if len(mesh.get("primitives", [])) == 1 else f"{mname}.{pi}",
+                                       morph_targets=mt, morph_weights=mw, morph_names=mn))
+                if mt is not None:
+                    node_meshes.setdefault(ni, []).append(len(out) - 1)
             except AnymoleError as e:
                 raise doc.err(f"{what}: {e}") from None
-    return out
+    return out, node_meshes
 
 
 def read_gltf(path: str | os.PathLike, fps: Optional[float] = 30.0) -> Character:
@@ -734,7 +853,7 @@ def read_gltf(path: str | os.PathLike, fps: Optional[float] = 30.0) -> Character
                           stacklevel=2)
         names = [str(g.nodes[n].get("name") or f"node{n}") for n in joints]
         skel = Skeleton(names=tuple(names), parents=np.asarray(parents), offsets=off, rest_rotations=rr, rest_scales=rs)
-        meshes = _read_meshes(doc, g, joints)
+        meshes, node_meshes = _read_meshes(doc, g, joints)
         # Joints that move vertices (directly or through descendants): only their scale matters.
         infl = np.zeros(len(joints), bool) if meshes else np.ones(len(joints), bool)
         for m in meshes:
@@ -742,16 +861,17 @@ def read_gltf(path: str | os.PathLike, fps: Optional[float] = 30.0) -> Character
         for k in range(len(joints) - 1, -1, -1):
             if infl[k] and parents[k] >= 0:
                 infl[parents[k]] = True
-        clips = _read_clips(doc, g, joints, chains, None if fps is None else float(fps), rs, infl)
+        clips, clip_weights = _read_clips(doc, g, joints, chains, None if fps is None else float(fps), rs, infl,
+                                          node_meshes, meshes)
         return Character(skeleton=skel, meshes=tuple(meshes), name=path.stem, source=str(path),
-                         clips=clips, objects=objects)
+                         clips=clips, objects=objects, clip_weights=clip_weights)
     except FormatError:
         raise
     except AnymoleError as e:
         raise FormatError(path, str(e)) from None
     except (KeyError, IndexError, TypeError, ValueError, AttributeError, struct.error, OverflowError,
             RecursionError) as e:
-        raise FormatError(path, f"malformed glTF ({type(e).__name__}: {e})") from None
+        raise FormatError(path, f"malformed glTF: a field is missing or of the wrong type ({e})") from None
 
 
 # ============================================================================ writing
@@ -915,6 +1035,7 @@ class _GltfWriter:
         self.skin_ibms: list[np.ndarray] = []
         self.meshes, self.materials, self.textures, self.images = [], [], [], []
         self.animations: list[dict] = []
+        self.mesh_node: dict[int, int] = {}  # mesh index -> the node that carries it (and its morph weights)
         roots = list(sk.roots)
         # A multi-object scene whose meshes each ride one object is written as plain animated nodes
         # (no skin), which reads back as the same scene.
@@ -982,16 +1103,26 @@ class _GltfWriter:
         prim: dict[str, Any] = {"attributes": attrs, "mode": 4, "indices": self.b.accessor(
             m.faces.reshape(-1).astype(idt), "SCALAR", ELEMENT_ARRAY_BUFFER)}
         prim["material"] = self._material(mi, m)
-        self.meshes.append({"name": m.name or f"mesh{mi}", "primitives": [prim]})
+        mesh: dict[str, Any] = {"name": m.name or f"mesh{mi}", "primitives": [prim]}
+        if m.num_targets:
+            prim["targets"] = [{"POSITION": self.b.accessor(d.astype(np.float32), "VEC3", ARRAY_BUFFER, minmax=True)}
+                               for d in m.morph_targets]
+            mesh["weights"] = [float(x) for x in m.morph_weights]
+            if m.morph_names:
+                mesh["extras"] = {"targetNames": list(m.morph_names)}
+        self.meshes.append(mesh)
         if self.as_objects:
             self.nodes[self.rigid[mi]]["mesh"] = mi
+            self.mesh_node[mi] = self.rigid[mi]
             return
         self.nodes.append({"name": m.name or f"mesh{mi}", "mesh": mi, "skin": self.skin_for(m.inverse_bind)})
         self.scene_nodes.append(len(self.nodes) - 1)
+        self.mesh_node[mi] = len(self.nodes) - 1
 
-    def add_animation(self, name: str, mo: Motion) -> None:
+    def add_animation(self, name: str, mo: Motion, weights: Optional[dict] = None) -> None:
         """A clip: translation channels where they move off the rest offset (and on roots), rotations
-        for every joint (sign-continuous, so linear interpolation takes the short way)."""
+        for every joint (sign-continuous, so linear interpolation takes the short way), and the morph
+        weights {mesh index: [frames, targets]} of the meshes that have them."""
         sk, J, b = self.sk, self.J, self.b
         if mo.num_joints != J:
             raise AnymoleError(f"motion {name!r} has {mo.num_joints} joints but the character has {J}")
@@ -1009,6 +1140,15 @@ class _GltfWriter:
             samplers.append({"input": tin, "interpolation": "LINEAR",
                              "output": b.accessor(q_normalize(q).astype(np.float32), "VEC4")})
             channels.append({"sampler": len(samplers) - 1, "target": {"node": j, "path": "rotation"}})
+        for mi, w in sorted((weights or {}).items()):
+            m = self.character.meshes[mi] if 0 <= mi < len(self.character.meshes) else None
+            w = np.asarray(w, np.float64)
+            if m is None or mi not in self.mesh_node or w.shape != (mo.num_frames, m.num_targets):
+                continue  # weights that no longer fit the mesh or the clip: the mesh's defaults apply
+            check_storable("", w, f"motion {name!r} morph weights")
+            samplers.append({"input": tin, "interpolation": "LINEAR",
+                             "output": b.accessor(w.reshape(-1).astype(np.float32), "SCALAR")})
+            channels.append({"sampler": len(samplers) - 1, "target": {"node": self.mesh_node[mi], "path": "weights"}})
         self.animations.append({"name": name, "samplers": samplers, "channels": channels, "extras": {"fps": mo.fps}})
 
     def document(self) -> tuple[dict, bytes]:
@@ -1033,7 +1173,11 @@ class _GltfWriter:
         return doc, data
 
 
-def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tuple[dict, bytes]:
+def _build_gltf(character: Character, motions: list[tuple[str, Motion]],
+                weights: Optional[dict] = None) -> tuple[dict, bytes]:
+    """The document of `character` with `motions` as clips; `weights` {clip name: {mesh: [F,T]}} animates
+    the morph targets of each clip."""
+    weights = weights or {}
     try:
         _check_storable(character, motions)
     except FormatError as e:
@@ -1044,7 +1188,7 @@ def _build_gltf(character: Character, motions: list[tuple[str, Motion]]) -> tupl
     if not w.skins and not character.objects:  # a bare skeleton still exports a skin so readers find the rig
         w.skin_for(np.linalg.inv(_rest_globals(character.skeleton)))
     for name, mo in motions:
-        w.add_animation(name, mo)
+        w.add_animation(name, mo, weights.get(name))
     return w.document()
 
 
@@ -1052,7 +1196,13 @@ def _document(path: str | os.PathLike, character: Character, motion: Optional[Mo
               keep_clips: bool) -> tuple[dict, bytes]:
     """_build_gltf's document and buffer, its problems reported against `path`."""
     try:
-        return _build_gltf(character, _motions_to_write(character, motion, clip_name, keep_clips))
+        motions = _motions_to_write(character, motion, clip_name, keep_clips)
+        weights = {n: character.clip_weights[src] for (n, m), src in zip(motions, _sources(character, motions))
+                   if src in character.clip_weights}
+        if motion is not None and motions and motions[-1][1] is motion and not any(
+                m is motion for m in character.clips.values()):
+            weights[motions[-1][0]] = inbetween_weights(character, motion)
+        return _build_gltf(character, motions, weights)
     except AnymoleError as e:
         raise FormatError(path, str(e)) from None
 
@@ -1069,6 +1219,38 @@ def _motions_to_write(character: Character, motion: Optional[Motion], clip_name:
             name = f"{clip_name}_{k}"
             k += 1
         out.append((name, motion))
+    return out
+
+
+def _sources(character: Character, motions: list[tuple[str, Motion]]) -> list[Optional[str]]:
+    """The character's own clip name each motion to write is (by identity), or None."""
+    own = {id(m): n for n, m in character.clips.items()}
+    return [own.get(id(m)) for _, m in motions]
+
+
+def inbetween_weights(character: Character, motion: Motion) -> dict[int, np.ndarray]:
+    """Morph weights for an in-between of one of the character's clips (named '<clip>[method]').
+
+    Frames the in-betweener kept from the source clip (pose identical) keep that clip's weights; the
+    generated frames between them get the weights interpolated linearly between the nearest kept frames
+    (held at the ends). A motion whose source clip is unknown or of another length gets none (the
+    meshes' default weights hold throughout).
+    """
+    base = (motion.name or "").split("[")[0].strip()
+    src, w = character.clips.get(base), character.clip_weights.get(base)
+    if src is None or not w or src.num_frames != motion.num_frames or src.num_joints != motion.num_joints:
+        return {}
+    size = max(float(character.skeleton.size()), 1e-9)
+    same_r = np.abs(np.abs((src.rotations * motion.rotations).sum(-1)) - 1.0).max(axis=1) < 1e-9
+    same_t = np.abs(src.translations - motion.translations).max(axis=(1, 2)) < 1e-9 * size
+    kept = np.flatnonzero(same_r & same_t)
+    if kept.size == 0:
+        return {}
+    frames = np.arange(motion.num_frames)
+    out = {}
+    for mi, ws in w.items():
+        ws = np.asarray(ws, np.float64)
+        out[mi] = np.stack([np.interp(frames, kept, ws[kept, t]) for t in range(ws.shape[1])], axis=1)
     return out
 
 

@@ -113,6 +113,12 @@ def _templates():
             p = gs.build(Path(d) / enc, enc)
             files = {q.name: q.read_bytes() for q in p.parent.iterdir()}
             out[enc] = (files, p.name)
+        from test_nothing_lost import _morph_character  # morph targets and weight animations
+
+        from anymole_core.formats import write_glb
+
+        p = write_glb(Path(d) / "morph.glb", _morph_character(), None, keep_clips=True)
+        out["glb_morph"] = ({p.name: p.read_bytes()}, p.name)
     return out
 
 
@@ -120,7 +126,9 @@ TEMPLATES = _templates()
 HOSTILE_VALUES = [None, -1, 0, 1, 3, 2 ** 31, 2 ** 63, 10 ** 12, 1.5, -0.0, 1e308, "x", "", True, [], {}, [[[[]]]],
                   "../secret.bin", "../../secret.bin", "/etc/passwd", "file:///etc/passwd", "/dev/zero",
                   "data:application/octet-stream;base64,AAAA", "%2e%2e/%2e%2e/secret.bin", "LINEAR", "CUBICSPLINE",
-                  "STEP", "rotation", "scale", "SCALAR", "MAT4", 5126, 5121, 4, 5]
+                  "STEP", "rotation", "scale", "SCALAR", "MAT4", 5126, 5121, 4, 5,
+                  "weights", "bogus", 999, 1e39, -1e39, [1e39, 0, 0]]
+REQUIRED = [["EXT_future_thing"], "KHR_mesh_quantization", [1], ["KHR_materials_unlit"], None, {}, ["KHR_draco_mesh_compression"]]
 
 
 def _paths(obj, prefix=()):
@@ -164,12 +172,15 @@ def _join_glb(doc, rest: bytes) -> bytes:
 def gltf_case(draw):
     enc = draw(st.sampled_from(sorted(TEMPLATES)))
     files, main = dict(TEMPLATES[enc][0]), TEMPLATES[enc][1]
-    if enc == "glb":
+    if enc.startswith("glb"):
         doc, rest = _split_glb(files[main])
     else:
         doc, rest = json.loads(files[main]), b""
     for _ in range(draw(st.integers(1, 4))):
-        op = draw(st.sampled_from(["field", "field", "field", "delete", "bytes", "keytime", "deep"]))
+        op = draw(st.sampled_from(["field", "field", "field", "delete", "bytes", "keytime", "deep", "required"]))
+        if op == "required":
+            doc["extensionsRequired"] = draw(st.sampled_from(REQUIRED))
+            continue
         if op in ("field", "delete") and len(_paths(doc)) > 1:
             path = draw(st.sampled_from(_paths(doc)[1:]))
             _set(doc, path, _DELETE if op == "delete" else draw(st.sampled_from(HOSTILE_VALUES)))
@@ -180,13 +191,13 @@ def gltf_case(draw):
             if not (isinstance(buf, list) and buf and isinstance(buf[0], dict)):
                 continue
             uri = buf[0].get("uri", "")
-            blob = bytearray(rest[8:] if enc == "glb" else base64.b64decode(uri.partition(",")[2])
+            blob = bytearray(rest[8:] if enc.startswith("glb") else base64.b64decode(uri.partition(",")[2])
                              if str(uri).startswith("data:") else files.get(str(uri).replace("%20", " "), b""))
             if blob:
                 at = draw(st.integers(0, max(len(blob) - 4, 0))) & ~3
                 value = draw(st.sampled_from([float("nan"), float("inf"), 1e38, -1e38, 33333.0, 1e-30, -1.0]))
                 struct.pack_into("<f", blob, at, value)
-                if enc == "glb":
+                if enc.startswith("glb"):
                     rest = rest[:8] + bytes(blob)
                 elif str(uri).startswith("data:"):
                     buf[0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(bytes(blob)).decode()
@@ -196,8 +207,8 @@ def gltf_case(draw):
             d = draw(st.integers(2, 5000))
             doc.setdefault("extras", None)
             doc["extras"] = json.loads("[" * min(d, 900) + "]" * min(d, 900))
-    files[main] = _join_glb(doc, rest) if enc == "glb" else json.dumps(doc).encode()
-    if enc == "glb" and draw(st.booleans()):  # damage the container itself
+    files[main] = _join_glb(doc, rest) if enc.startswith("glb") else json.dumps(doc).encode()
+    if enc.startswith("glb") and draw(st.booleans()):  # damage the container itself
         data = bytearray(files[main])
         at = draw(st.sampled_from([4, 8, 12, 16, 20 + len(json.dumps(doc)) // 2]))
         if at + 4 <= len(data):
