@@ -128,6 +128,7 @@ def test_video_entries_of_another_shape_are_rebuilt(tmp_path, forge):
         t["images"] = t["images"].reshape(6, 8, 48, 3)
     else:
         t["latents"] = t["latents"].reshape(6, 4, 3, 2)
+    path.unlink()  # the cache creates entries only if absent: forge in place of the good one
     cache.save("fine", key, t, meta)  # a fresh manifest and checksum for the forged shapes
     assert path.stat().st_size > 0
     v, hit = cached_video(cache, FINE_VIDEO, ("inputs",), make, (16, 24))
@@ -180,6 +181,7 @@ def test_forged_video_shapes_of_the_same_size_are_never_used(tmp_path_factory, s
     t = load_file(str(path))
     meta = {k: json.loads(v) for k, v in _meta(path).items() if k != "__anymole_entry__"}
     t["images"], t["latents"] = t["images"].reshape(shape), t["latents"].reshape(lat)
+    path.unlink()  # forged in place of the good entry (entries are created only if absent)
     cache.save("fine", path.stem, t, meta)
     v, hit = cached_video(cache, FINE_VIDEO, ("in",), make, (16, 24))
     genuine = shape == (6, 16, 24, 3) and lat == (6, 4, 2, 3)
