@@ -21,6 +21,7 @@ separated by spaces ("1 2 3"), since commas separate overrides.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Optional, Sequence
 
@@ -96,9 +97,53 @@ def names(cls: type) -> list[str]:
     return [f.name for f in dataclasses.fields(cls)]
 
 
+INT_MAX = 2**31 - 1  # the bound of an int field that declares none (the widget's max too)
+INT_MIN = -(2**31)
+
+
+def bounds(info: SettingInfo) -> tuple[Optional[float], Optional[float]]:
+    """The range a value of the field must lie in: its declared one; an int field without a bound gets
+    the widget's 32-bit one, so no integer reaches the stages too large for them."""
+    lo, hi = info.lo, info.hi
+    if info.type in (int, tuple):
+        lo = INT_MIN if lo is None else lo
+        hi = INT_MAX if hi is None else hi
+    return lo, hi
+
+
+def range_text(info: SettingInfo) -> str:
+    """The allowed values of a field as its messages and docs write them, after 'must be': 'in 1 .. 100',
+    '0 or more', 'at most 5', 'one of a/b'."""
+    if info.choices is not None:
+        return "one of " + "/".join(info.choices)
+    if info.type is bool:
+        return "true or false"
+    if info.type is str:
+        return "text"
+    lo, hi = bounds(info)
+    if lo is None and hi is None:
+        return "finite"
+    if hi is None:
+        return f"{_num(lo)} or more"
+    if lo is None:
+        return f"at most {_num(hi)}"
+    return f"in {_num(lo)} .. {_num(hi)}"
+
+
+def _num(v: float) -> str:
+    return str(int(v)) if float(v).is_integer() and abs(v) < 1e15 else f"{v:g}"
+
+
 def coerce(info: SettingInfo, value: Any, where: str = "") -> Any:
-    """`value` (a Python value or its text) as the field's type, checked against its range/choices."""
+    """`value` (a Python value or its text) as the field's type, checked against its range/choices.
+
+    Non-finite numbers (inf, nan, 1e400) are refused for every numeric field, and integers must lie in
+    the field's range (32-bit where it declares none), each with the field's own message."""
     what = f"{where}{info.name}"
+    kind = "a list of integers separated by spaces" if info.type is tuple else {int: "an integer", float: "a finite number"}.get(
+        info.type, f"a {info.type.__name__}")
+    rng = range_text(info)
+    given = value
     try:
         if info.type is bool:
             if isinstance(value, str):
@@ -116,24 +161,38 @@ def coerce(info: SettingInfo, value: Any, where: str = "") -> Any:
             if not value:
                 raise ValueError(value)
         elif info.type is float:
+            if isinstance(value, bool):
+                raise ValueError(value)
             value = float(value)
+            if not math.isfinite(value):
+                raise ValueError(value)
         else:
             value = str(value).strip()
-    except (TypeError, ValueError):
-        kind = "list of integers separated by spaces" if info.type is tuple else info.type.__name__
-        raise SettingsError(f"{what} must be a {kind}, got {value!r} ({info.help})") from None
+    except (TypeError, ValueError, OverflowError):
+        raise SettingsError(f"{what} must be {kind}, {rng}, got {given!r} ({info.help})") from None
     if info.choices is not None and value not in info.choices:
         raise SettingsError(f"{what} must be one of {list(info.choices)}, got {value!r}")
-    if any(info.lo is not None and v < info.lo or info.hi is not None and v > info.hi
+    lo, hi = bounds(info)
+    if any(lo is not None and v < lo or hi is not None and v > hi
            for v in (value if isinstance(value, tuple) else (value,))):
-        rng = f"{'' if info.lo is None else info.lo} .. {'' if info.hi is None else info.hi}"
-        raise SettingsError(f"{what} must be in {rng}, got {value!r} ({info.help})")
+        raise SettingsError(f"{what} must be {rng}, got {value!r} ({info.help})")
     return value
 
 
 def _integer(value: Any) -> int:
+    """An integer from an int, an integral finite float or their text (not a bool; not inf/nan/1e400)."""
+    if isinstance(value, bool):
+        raise ValueError(value)
+    if isinstance(value, int):
+        return value
+    if isinstance(value, str):
+        text = value.strip()
+        try:
+            return int(text)
+        except ValueError:
+            value = float(text)
     f = float(value)
-    if f != int(f):
+    if not math.isfinite(f) or f != int(f):
         raise ValueError(value)
     return int(f)
 
@@ -149,6 +208,13 @@ def check(obj: Any) -> None:
         coerce(info, getattr(obj, info.name), f"{type(obj).__name__}.")
 
 
+def example(cls: type) -> str:
+    """A real override of `cls` for a hint: its first numeric field at its default ('iterations=40')."""
+    infos = describe(cls)
+    pick = next((i for i in infos if i.type in (int, float) and i.choices is None), infos[0])
+    return f"{pick.name}={text_of(pick.default)}"
+
+
 def parse_overrides(cls: type, text: str) -> dict[str, Any]:
     """'name=value' pairs separated by commas, semicolons or new lines -> {name: typed value}."""
     out: dict[str, Any] = {}
@@ -157,7 +223,8 @@ def parse_overrides(cls: type, text: str) -> dict[str, Any]:
         if not part:
             continue
         if "=" not in part:
-            raise SettingsError(f"override {part!r} is not name=value (e.g. 'steps=400')")
+            raise SettingsError(f"override {part!r} is not name=value (e.g. '{example(cls)}'; settings: "
+                                f"{', '.join(names(cls))})")
         k, v = (s.strip() for s in part.split("=", 1))
         out[k] = coerce(info_of(cls, k), v)
     return out

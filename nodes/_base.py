@@ -54,6 +54,7 @@ class Input:
     optional: bool = False
     hidden: bool = False
     opts: Mapping[str, Any] = field(default_factory=dict)
+    group: Any = field(default=None, compare=False, repr=False)  # the SettingsInputs it belongs to, if any
 
     def spec(self) -> Any:
         if self.hidden:
@@ -197,6 +198,9 @@ def node(*, inputs: Sequence[Input] = (), outputs: Sequence[Out | str] = (), cat
             oom_advice=oom_advice,
         )
         _check_signature(cls, spec)
+        groups = list({id(i.group): i.group for i in inputs if i.group is not None}.values())
+        if groups:
+            _install_settings(cls, spec, groups)
         cls.NODE_SPEC = spec
         cls.INPUT_TYPES = classmethod(lambda c: c.NODE_SPEC.input_types())
         cls.RETURN_TYPES = tuple(o.type for o in outs)
@@ -231,23 +235,41 @@ def collect_nodes(module: ModuleType) -> list[type]:
 
 PRESET = "preset"
 OVERRIDES = "overrides"
+PRESET_VALUES = "anymole_preset_values"  # option of the preset widget: {preset: {widget: value}} (web/anymole.js)
+TOOLTIP_MAX = 160
 
 
-def _setting_input(info, default) -> Input:
+def short_help(text: str, limit: int = TOOLTIP_MAX) -> str:
+    """A tooltip from a field's help: the whole help when short, else its first clause (the rest is in the
+    node's documentation)."""
+    text = " ".join(str(text).split())
+    if len(text) <= limit:
+        return text
+    for sep in (". ", "; ", ": "):
+        cut = text.find(sep)
+        if 0 < cut <= limit:
+            return text[:cut] + " (more in the node's help)"
+    return text[:limit - 3].rsplit(" ", 1)[0] + "... (more in the node's help)"
+
+
+def _setting_input(info, default, group) -> Input:
     """One typed widget for a settings field: range, choices and tooltip from the field itself."""
-    if info.choices is not None:
-        return Combo(info.name, list(info.choices), default=default, tooltip=info.help)
-    if info.type is bool:
-        return Bool(info.name, bool(default), tooltip=info.help)
-    if info.type is int:
-        return Int(info.name, int(default), min=None if info.lo is None else int(info.lo),
-                   max=int(info.hi) if info.hi is not None else 2**31 - 1, tooltip=info.help)
-    if info.type is float:
-        return Float(info.name, float(default), min=info.lo, max=info.hi if info.hi is not None else 1e12,
-                     step=info.step, round=False, tooltip=info.help)
-    from anymole_core.settings import text_of
+    from anymole_core.settings import INT_MAX, bounds, text_of
 
-    return String(info.name, text_of(default), tooltip=info.help)
+    tip = short_help(info.help)
+    if info.choices is not None:
+        return Input(info.name, list(info.choices), opts=_opts(default=default, tooltip=tip), group=group)
+    if info.type is bool:
+        return Input(info.name, BOOLEAN, opts=_opts(default=bool(default), tooltip=tip), group=group)
+    if info.type is int:
+        lo, hi = bounds(info)
+        return Input(info.name, INT, opts=_opts(default=int(default), min=None if info.lo is None else int(lo),
+                                                 max=int(hi) if hi is not None else INT_MAX, tooltip=tip), group=group)
+    if info.type is float:
+        return Input(info.name, FLOAT, opts=_opts(default=float(default), min=info.lo,
+                                                   max=info.hi if info.hi is not None else 1e12, step=info.step,
+                                                   round=False, tooltip=tip), group=group)
+    return Input(info.name, STRING, opts=_opts(default=text_of(default), tooltip=tip), group=group)
 
 
 @dataclass(frozen=True)
@@ -255,9 +277,11 @@ class SettingsInputs:
     """A node's view of a settings dataclass: a `preset` choice, typed widgets for a few fields (the
     run's budget: steps, iterations, ...), and an `overrides` text for any field.
 
-    Resolution order: the preset's values over the dataclass defaults, then the widgets, then the
-    overrides text. A widget always applies, so its default (and a shipped workflow's value, see
-    `preset_widgets`) is the preset's value."""
+    The widgets hold the values the node runs with, and a saved workflow records them. Choosing a preset
+    SETS the widgets to the preset's values (the frontend extension does it in the page, `anymole run
+    --set N.preset=P` through the node's WIDGET_LINKS, the workflow generator through `preset_widgets`);
+    the artist may then edit a widget. Resolution at run time: the preset's values over the dataclass
+    defaults (for the fields without a widget), then the widgets, then the overrides text."""
 
     cls: type
     presets: Mapping[str, Any]
@@ -269,40 +293,95 @@ class SettingsInputs:
 
         return resolve(self.cls, self.presets, preset)
 
+    def widget_values(self, preset: str) -> dict[str, Any]:
+        """What choosing `preset` sets each widget to (tuples as their text, as the widget holds them)."""
+        from anymole_core.settings import text_of
+
+        base = self._preset_values(preset)
+        return {n: text_of(v) if isinstance(v, tuple) else v for n in self.widgets for v in (getattr(base, n),)}
+
     def inputs(self) -> list[Input]:
         from anymole_core.settings import describe, info_of
 
         base = self._preset_values(self.default_preset)
-        lines = [f"{p.name}: {p.help}" for p in self.presets.values()]
-        out = [Combo(PRESET, list(self.presets), default=self.default_preset,
-                     tooltip="settings preset (the widgets below and the overrides text replace its values): "
-                             + "; ".join(lines))]
-        out += [_setting_input(info_of(self.cls, n), getattr(base, n)) for n in self.widgets]
-        keys = [f"{i.name} ({i.type.__name__}{self._range(i)}): {i.help}" for i in describe(self.cls)
-                if i.name not in self.widgets]
-        out.append(String(OVERRIDES, "", multiline=True,
-                          tooltip="name=value pairs (comma, semicolon or new line between them) over the preset: "
-                                  + "; ".join(keys)))
+        out = [Input(PRESET, list(self.presets), opts=_opts(
+            default=self.default_preset,
+            tooltip=f"settings preset ({', '.join(self.presets)}): choosing one sets the widgets below to its values "
+                    "(each preset's values are in the node's help)",
+            **{PRESET_VALUES: {p: self.widget_values(p) for p in self.presets}}), group=self)]
+        out += [_setting_input(info_of(self.cls, n), getattr(base, n), self) for n in self.widgets]
+        rest = [i.name for i in describe(self.cls) if i.name not in self.widgets]
+        out.append(Input(OVERRIDES, STRING, opts=_opts(
+            default="", multiline=True,
+            tooltip=f"name=value pairs over the preset and the widgets, e.g. '{self.example()}' (every key with its "
+                    "range is in the node's help)"), group=self))
+        assert rest or self.widgets
         return out
+
+    def example(self) -> str:
+        """A real override of this node, for hints (a field without a widget where there is one)."""
+        from anymole_core.settings import describe, text_of
+
+        infos = [i for i in describe(self.cls) if i.name not in self.widgets] or describe(self.cls)
+        pick = next((i for i in infos if i.type in (int, float) and i.choices is None), infos[0])
+        return f"{pick.name}={text_of(pick.default)}"
 
     @staticmethod
     def _range(info) -> str:
-        if info.choices is not None:
-            return ", one of " + "/".join(info.choices)
-        if info.lo is None and info.hi is None:
-            return ""
-        return f", {'' if info.lo is None else info.lo}..{'' if info.hi is None else info.hi}"
+        from anymole_core.settings import range_text
+
+        return range_text(info)
 
     def names(self) -> tuple[str, ...]:
         return (PRESET,) + self.widgets + (OVERRIDES,)
 
     def resolve(self, values: Mapping[str, Any]):
-        """The settings object from a node call's arguments (preset, widgets, overrides)."""
+        """The settings object from a node call's arguments: the preset's values over the dataclass defaults
+        (the fields without a widget), then the widgets' values, then the overrides text."""
         from anymole_core.settings import apply, parse_overrides
 
         obj = self._preset_values(values.get(PRESET, self.default_preset))
         obj = apply(obj, {n: values[n] for n in self.widgets if n in values})
         return apply(obj, parse_overrides(self.cls, values.get(OVERRIDES, "") or ""))
+
+    def problem(self, values: Mapping[str, Any]) -> str | None:
+        """What is wrong with these widget values and overrides text (None when they resolve): the field,
+        its allowed range, and for a malformed override a real setting of this node as the example."""
+        from anymole_core.settings import SettingsError, names
+
+        text = values.get(OVERRIDES)
+        if text is not None and not isinstance(text, str):
+            return f"overrides must be text, got {text!r:.60}"
+        for part in (text or "").replace(";", "\n").replace(",", "\n").splitlines():
+            part = part.split("#", 1)[0].strip()
+            if part and "=" not in part:
+                return (f"overrides: {part!r:.60} is not name=value (e.g. '{self.example()}'; settings: "
+                        f"{', '.join(names(self.cls))})")
+        preset = values.get(PRESET)
+        if preset is not None and preset not in self.presets:
+            return f"preset {preset!r} is not one of {', '.join(self.presets)}"
+        known = {k: v for k, v in values.items() if k in self.names() and v is not None}
+        try:
+            self.resolve(known)
+        except SettingsError as e:
+            where = "overrides: " if self._in_overrides(e, text) else ""
+            return f"{where}{e}"
+        return None
+
+    def _in_overrides(self, err: Exception, text: str | None) -> bool:
+        from anymole_core.settings import SettingsError, parse_overrides
+
+        try:
+            parse_overrides(self.cls, text or "")
+        except SettingsError:
+            return True
+        return False
+
+    def linked(self, name: str, value: Any) -> dict[str, Any]:
+        """The widget values that follow when `name` is set to `value`: a preset's values for its widgets."""
+        if name == PRESET and value in self.presets:
+            return self.widget_values(value)
+        return {}
 
     def preset_widgets(self, preset: str, **overrides: Any) -> dict:
         """Widget values of a workflow that uses `preset`: the preset name, its values for the widgets,
@@ -315,3 +394,64 @@ class SettingsInputs:
         out.update({k: v for k, v in overrides.items() if k in self.widgets})
         out[OVERRIDES] = ", ".join(f"{k}={text_of(v)}" for k, v in rest.items())
         return out
+
+    def doc(self) -> str:
+        """The settings part of the node's help (markdown), generated from the dataclass and its presets:
+        each preset's values, then every field with its type, range, default and help."""
+        from anymole_core.settings import changed, describe, text_of
+
+        lines = ["## Presets", "",
+                 "Choosing a preset sets the widgets to its values; the fields without a widget follow the preset; "
+                 "the `overrides` text (`name=value` pairs, comma, semicolon or new line between them) applies last.",
+                 ""]
+        for p in self.presets.values():
+            obj = self._preset_values(p.name)
+            vals = {**{n: getattr(obj, n) for n in self.widgets}, **changed(obj)}
+            shown = ", ".join(f"`{k}={text_of(v)}`" for k, v in vals.items()) or "the defaults"
+            lines.append(f"- **{p.name}**: {p.help}. Values: {shown}.")
+        lines += ["", "## Settings", "", "| setting | type | allowed | default | what |", "|---|---|---|---|---|"]
+        for i in describe(self.cls):
+            kind = "list of integers" if i.type is tuple else i.type.__name__
+            where = " (widget)" if i.name in self.widgets else ""
+            help_ = str(i.help).replace("|", "\\|")
+            lines.append(f"| `{i.name}`{where} | {kind} | {self._range(i)} | `{text_of(i.default)}` | {help_} |")
+        return "\n".join(lines) + "\n"
+
+
+def _install_settings(cls: type, spec: "NodeSpec", groups: list[SettingsInputs]) -> None:
+    """Give a node with settings inputs its hooks: VALIDATE_INPUTS checks the overrides text (and keeps the
+    node's own checks), WIDGET_LINKS tells the headless runner what a preset sets, NODE_DOC its help."""
+    own = cls.__dict__.get("VALIDATE_INPUTS")
+    own_fn = getattr(cls, "VALIDATE_INPUTS", None) if own is not None else None
+    own_spec = inspect.getfullargspec(own_fn) if own_fn is not None else None
+    own_args = [a for a in (own_spec.args if own_spec else []) if a not in ("cls", "self", "s")]
+    # only the overrides text is taken: ComfyUI keeps checking the widgets' min/max/options itself, and it
+    # repeats a failed verdict once per argument taken
+    mine = [OVERRIDES]
+    params = [inspect.Parameter("cls", inspect.Parameter.POSITIONAL_OR_KEYWORD)]
+    params += [inspect.Parameter(n, inspect.Parameter.POSITIONAL_OR_KEYWORD, default=None)
+               for n in dict.fromkeys(mine + own_args)]
+
+    def VALIDATE_INPUTS(klass, **kw):
+        for g in groups:
+            problem = g.problem({n: kw.get(n) for n in g.names() if n in kw})
+            if problem:
+                return f"{spec.display_name}: {problem}"
+        if own_fn is not None:
+            args = kw if own_spec.varkw else {k: v for k, v in kw.items() if k in own_args}
+            return own_fn(**args)
+        return True
+
+    VALIDATE_INPUTS.__signature__ = inspect.Signature(params)
+    VALIDATE_INPUTS.__doc__ = ("The overrides text is parsed by the settings' own parser before anything runs"
+                               + (f"; then: {inspect.getdoc(own_fn)}" if own_fn is not None and own_fn.__doc__ else ""))
+    cls.VALIDATE_INPUTS = classmethod(VALIDATE_INPUTS)
+
+    def WIDGET_LINKS(klass, name: str, value: Any) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for g in groups:
+            out.update(g.linked(name, value))
+        return out
+
+    cls.WIDGET_LINKS = classmethod(WIDGET_LINKS)
+    cls.NODE_DOC = "\n".join(g.doc() for g in groups)

@@ -285,6 +285,21 @@ def find_model_file(name: str, hint: str = "") -> Path:
     raise ModelFileMissing(name, str(models_dir()), hint)
 
 
+def missing_model_files(files: Sequence[tuple[str, str]]) -> str | None:
+    """One message naming every missing file of `files` ((name, what it is) pairs) and the folder they go
+    in, or None when all are there (a node's VALIDATE_INPUTS returns it, so it is read before any run)."""
+    missing = []
+    for name, hint in files:
+        try:
+            find_model_file(name, hint)
+        except ModelFileMissing:
+            missing.append(f"'{name}'" + (f" ({hint})" if hint else ""))
+    if not missing:
+        return None
+    what = "model file" if len(missing) == 1 else f"{len(missing)} model files"
+    return f"{what} not found: {'; '.join(missing)}; put {'it' if len(missing) == 1 else 'them'} in '{models_dir()}'"
+
+
 # ----------------------------------------------------------------------------- output folders
 
 def set_output_dir(path: os.PathLike | str | None) -> None:

@@ -52,16 +52,11 @@ class TrainSceneEstimator:
     @classmethod
     def VALIDATE_INPUTS(cls, backbones):
         """The published backbone files are checked before anything runs."""
-        from anymole_core.errors import ModelFileMissing
-
         if backbones not in (TINY, FULL):
             return f"backbones {backbones!r} is not one of {[TINY, FULL]}"
         if backbones == FULL:
-            try:
-                for f in BACKBONE_FILES:
-                    _comfy.find_model_file(f, "published DINOv2 / FiT3D weights")
-            except ModelFileMissing as e:
-                return str(e)
+            return _comfy.missing_model_files(list(zip(BACKBONE_FILES, ("torch.hub DINOv2 ViT-B/14 reg4",
+                                                                         "FiT3D ViT-S/14 reg4")))) or True
         return True
 
     def run(self, task, renders, backbones, **settings):

@@ -60,20 +60,14 @@ class LoadVideoModel:
     def VALIDATE_INPUTS(cls, model, clip_vision, clip_text):
         """Missing weight files are reported before anything runs (taking `model` here exempts it from the
         option check, so that is done here too)."""
-        from anymole_core.errors import ModelFileMissing
-
         if model not in _model_choices():
             return f"model {model!r} is not one of {_model_choices()}"
         if model == TINY:
             return True
-        try:
-            _comfy.find_model_file(model, "DynamiCrafter_512_Interp from Doubiiu/DynamiCrafter_512_Interp")
-            if model == PRUNED:
-                _comfy.find_model_file(clip_vision, "CLIP ViT-H-14 image encoder")
-                _comfy.find_model_file(clip_text, "OpenCLIP ViT-H-14 text encoder")
-        except ModelFileMissing as e:
-            return str(e)
-        return True
+        files = [(model, "DynamiCrafter_512_Interp from Doubiiu/DynamiCrafter_512_Interp")]
+        if model == PRUNED:
+            files += [(clip_vision, "CLIP ViT-H-14 image encoder"), (clip_text, "OpenCLIP ViT-H-14 text encoder")]
+        return _comfy.missing_model_files(files) or True
 
     def run(self, model, dtype, height, width, clip_vision, clip_text, tiny_seed, offload_encoders):
         import torch

@@ -40,7 +40,7 @@ def test_overrides_are_typed_and_checked():
     assert parse_overrides(Demo, "") == {}
     with pytest.raises(SettingsError, match="no setting 'step'"):
         parse_overrides(Demo, "step=5")
-    with pytest.raises(SettingsError, match="must be a int"):
+    with pytest.raises(SettingsError, match="must be an integer, in 1 .. 100"):
         parse_overrides(Demo, "steps=2.5")
     with pytest.raises(SettingsError, match="name=value"):
         parse_overrides(Demo, "steps")
@@ -68,11 +68,11 @@ def test_node_inputs_are_generated_from_the_fields():
     inputs = {i.name: i for i in si.inputs()}
     assert list(inputs) == [PRESET, "steps", OVERRIDES]
     assert inputs[PRESET].type == ["fast", "paper"] and inputs[PRESET].opts["default"] == "fast"
-    assert "few steps" in inputs[PRESET].opts["tooltip"]
+    assert "(fast, paper): choosing one sets the widgets" in inputs[PRESET].opts["tooltip"]
     # the widget's default is the default preset's value; its range and tooltip are the field's
     assert inputs["steps"].opts["default"] == 2 and inputs["steps"].opts["min"] == 1
     assert inputs["steps"].opts["max"] == 100 and inputs["steps"].opts["tooltip"] == "training steps"
-    assert "lr (float, 0.0..)" in inputs[OVERRIDES].opts["tooltip"]
+    assert "e.g. 'lr=0.001'" in inputs[OVERRIDES].opts["tooltip"]  # a real setting, without a widget
     # resolution: the preset, then the widgets, then the overrides text
     got = si.resolve({PRESET: "paper", "steps": 3, OVERRIDES: "mode=b"})
     assert (got.steps, got.mode) == (3, "b")
@@ -106,3 +106,77 @@ def test_a_tuple_field_is_integers_separated_by_spaces():
     # written back the way an override reads it (a comma would split it)
     wide = SettingsInputs(WithTuple, presets(Preset("a", "a")), "a")
     assert wide.preset_widgets("a", sizes=(6, 7))[OVERRIDES] == "sizes=6 7"
+
+
+@pytest.mark.parametrize("text, field, message", [
+    ("lr=inf", "lr", "lr must be a finite number, 0 or more, got 'inf'"),
+    ("lr=nan", "lr", "lr must be a finite number, 0 or more, got 'nan'"),
+    ("lr=1e400", "lr", "got '1e400'"),
+    ("lr=-inf", "lr", "0 or more"),
+    ("steps=inf", "steps", "steps must be an integer, in 1 .. 100, got 'inf'"),
+    ("steps=1e400", "steps", "steps must be an integer, in 1 .. 100"),
+    ("steps=nan", "steps", "steps must be an integer"),
+    ("steps=99999999999999999999999", "steps", "steps must be in 1 .. 100"),
+    ("big=2147483648", "big", "big must be in -2147483648 .. 2147483647"),
+    ("big=1e10", "big", "big must be in -2147483648 .. 2147483647"),
+])
+def test_non_finite_numbers_and_out_of_range_integers_are_refused_with_the_fields_message(text, field, message):
+    @dataclass(frozen=True)
+    class Wide:
+        steps: int = setting(10, "training steps", lo=1, hi=100)
+        lr: float = setting(1e-3, "learning rate", lo=0.0)
+        big: int = setting(0, "an unbounded count")
+
+    with pytest.raises(SettingsError) as e:
+        parse_overrides(Wide, text)
+    assert message in str(e.value) and str(e.value).startswith(field)
+    with pytest.raises(SettingsError):  # the same parser for values given as numbers
+        apply(Wide(), {field: float(text.split("=")[1])})
+    assert parse_overrides(Wide, "big=2147483647, steps=1e1, lr=0") == {"big": 2**31 - 1, "steps": 10, "lr": 0.0}
+
+
+def test_a_malformed_override_names_a_real_setting_of_the_class():
+    with pytest.raises(SettingsError, match=r"e.g. 'steps=10'; settings: steps, lr, mode, crops"):
+        parse_overrides(Demo, "nonsense")
+
+
+def test_the_node_validates_overrides_before_running_and_a_preset_sets_its_widgets():
+    import inspect
+
+    from nodes._base import OVERRIDES, PRESET, PRESET_VALUES, SettingsInputs, node
+
+    si = SettingsInputs(Demo, TABLE, "fast", ("steps",))
+
+    @node(inputs=[*si.inputs()], display="Demo Node")
+    class DemoNode:
+        """A node with settings."""
+
+        @classmethod
+        def VALIDATE_INPUTS(cls, steps):
+            return True if steps != 13 else "13 is unlucky"
+
+        def run(self, **settings):
+            return (si.resolve(settings),)
+
+    # ComfyUI reads the argument names: only the overrides text (ComfyUI checks the widgets' ranges itself,
+    # and repeats a failed verdict once per argument) plus the node's own arguments
+    assert inspect.getfullargspec(DemoNode.VALIDATE_INPUTS).args == ["cls", OVERRIDES, "steps"]
+    assert DemoNode.VALIDATE_INPUTS(overrides="lr=0.5", steps=3) is True
+    assert DemoNode.VALIDATE_INPUTS(overrides="", steps=13) == "13 is unlucky"  # the node's own check is kept
+    for text, piece in (("lr=abc", "overrides: lr must be a finite number, 0 or more, got 'abc'"),
+                        ("lr=nan", "got 'nan'"), ("nonsense", "e.g. 'lr=0.001'"),
+                        ("mode=c", "mode must be one of ['a', 'b']"), ("steps=0", "steps must be in 1 .. 100"),
+                        ("what=1", "no setting 'what'")):
+        verdict = DemoNode.VALIDATE_INPUTS(overrides=text, steps=3)
+        assert verdict.startswith("Demo Node: ") and piece in verdict, (text, verdict)
+    # a linked (not yet computed) overrides text is not judged
+    assert DemoNode.VALIDATE_INPUTS(overrides=None, steps=3) is True
+    # a preset sets the widgets it defines: in the page (the values ride on the preset widget's options)
+    # and headless (WIDGET_LINKS, applied by `anymole run --set N.preset=P`)
+    spec = DemoNode.INPUT_TYPES()["required"][PRESET][1]
+    assert spec[PRESET_VALUES] == {"fast": {"steps": 2}, "paper": {"steps": 10}}
+    assert DemoNode.WIDGET_LINKS(PRESET, "paper") == {"steps": 10} and DemoNode.WIDGET_LINKS("steps", 3) == {}
+    # the node's help lists each preset's values and every setting with its range, from the dataclass
+    assert "**fast**: few steps. Values: `steps=2`, `mode=b`." in DemoNode.NODE_DOC
+    assert "| `steps` (widget) | int | in 1 .. 100 | `10` | training steps |" in DemoNode.NODE_DOC
+    assert "| `mode` | str | one of a/b | `a` | which mode |" in DemoNode.NODE_DOC

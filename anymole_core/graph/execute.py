@@ -215,6 +215,7 @@ def apply_overrides(graph: Graph, overrides: Iterable[str] | Mapping[str, Any] |
     else:
         items = [parse_override(t) for t in overrides]
     g = graph.copy()
+    explicit = {(_find_node(g, ref), name) for ref, name, _ in items}
     for ref, name, value in items:
         nid = _find_node(g, ref)
         node = g.nodes[nid]
@@ -233,4 +234,10 @@ def apply_overrides(graph: Graph, overrides: Iterable[str] | Mapping[str, Any] |
             node.inputs[name] = coerce(info, value)
         except ValueProblem as e:
             raise OverrideError(f"override {ref}.{name}={value!r}: {e}") from None
+        # what follows from this widget as it does in the page (a preset choice sets the widgets it defines),
+        # unless set explicitly too; a widget fed by a link keeps its link
+        links = getattr(cls, "WIDGET_LINKS", None)
+        for other, v in (links(name, node.inputs[name]) if callable(links) else {}).items():
+            if (nid, other) not in explicit and other in infos and not isinstance(node.inputs.get(other), Link):
+                node.inputs[other] = coerce(infos[other], v)
     return g
