@@ -17,6 +17,6 @@ setup(
         "anymole_core.video.data": ["*.gz", "*.txt"],
         "anymole_core.samples": ["*.glb", "*.gltf", "*.bvh", "*.bin", "*.png", "*.md"],
         "anymole_nodes.workflows": ["*.json", "*.jpg"],
-        "anymole_nodes.web": ["*.js"],
+        "anymole_nodes.web": ["*.js", "docs/*.md"],
     },
 )

@@ -74,13 +74,28 @@ class Out:
     tooltip: str | None = None
 
 
+# What each socket type carries: the tooltip of every socket and output of that type that gives none.
+SOCKET_HELP = {
+    ANYMOLE_CHARACTER: "the rigged character (skeleton, meshes, materials), from Load Character",
+    ANYMOLE_MOTION: "a motion of the character: root positions and joint rotations per frame",
+    ANYMOLE_TASK: "the in-betweening task from Define Task: the motion, its known context frames and keyframes",
+    ANYMOLE_RENDERS: "the known frames rendered from several views (images, joint pixels, depth, masks, cameras)",
+    ANYMOLE_VIDEO_MODEL: "the DynamiCrafter video model, as loaded or as adapted by ICAdapt",
+    ANYMOLE_VIDEO: "a video over the task's frames, generated or rendered from the true motion (oracle)",
+    ANYMOLE_ESTIMATOR: "the scene-specific joint estimator trained on the renders",
+    ANYMOLE_METRICS: "the metrics as a dictionary (LaFAN1 and per-joint families)",
+    IMAGE: "a batch of images (the frames of a video)",
+}
+
+
 def _opts(**kw: Any) -> dict:
     return {k: v for k, v in kw.items() if v is not None}
 
 
 def Socket(name: str, type: str, tooltip: str | None = None, optional: bool = False, **extra: Any) -> Input:
-    """A linked input of any type (custom ANYMOLE_* handles, IMAGE, ...)."""
-    return Input(name, type, optional, False, _opts(tooltip=tooltip, **extra))
+    """A linked input of any type (custom ANYMOLE_* handles, IMAGE, ...); its tooltip defaults to what the
+    type carries (SOCKET_HELP)."""
+    return Input(name, type, optional, False, _opts(tooltip=tooltip or SOCKET_HELP.get(type), **extra))
 
 
 def Int(name: str, default: int = 0, min: int | None = None, max: int | None = None, step: int | None = None,
@@ -205,7 +220,7 @@ def node(*, inputs: Sequence[Input] = (), outputs: Sequence[Out | str] = (), cat
         cls.INPUT_TYPES = classmethod(lambda c: c.NODE_SPEC.input_types())
         cls.RETURN_TYPES = tuple(o.type for o in outs)
         cls.RETURN_NAMES = tuple(o.name or o.type.lower() for o in outs)
-        cls.OUTPUT_TOOLTIPS = tuple(o.tooltip or "" for o in outs)
+        cls.OUTPUT_TOOLTIPS = tuple(o.tooltip or SOCKET_HELP.get(o.type, "") for o in outs)
         cls.FUNCTION = function
         cls.CATEGORY = category
         cls.OUTPUT_NODE = output_node
@@ -219,6 +234,27 @@ def node(*, inputs: Sequence[Input] = (), outputs: Sequence[Out | str] = (), cat
         return cls
 
     return wrap
+
+
+def node_help(cls: type) -> str:
+    """The node's help page (markdown; the frontend's node help panel reads web/docs/<node id>.md): what it
+    does, every input and output with its tooltip, and for settings nodes each preset's values and every
+    setting with its range (generated from the settings dataclasses, never retyped)."""
+    spec: NodeSpec = cls.NODE_SPEC
+    doc = inspect.getdoc(cls) or spec.description
+    lines = [f"# {spec.display_name}", "", doc, "", "## Inputs", ""]
+    for i in spec.inputs:
+        if i.hidden:
+            continue
+        typ = i.type() if callable(i.type) else i.type
+        kind = "choice" if isinstance(typ, (list, tuple)) else str(typ)
+        lines.append(f"- **{i.name}** ({kind}): {i.opts.get('tooltip', '')}")
+    lines += ["", "## Outputs", ""]
+    for name, typ, tip in zip(cls.RETURN_NAMES, cls.RETURN_TYPES, cls.OUTPUT_TOOLTIPS):
+        lines.append(f"- **{name}** ({typ}): {tip}")
+    if getattr(cls, "NODE_DOC", ""):
+        lines += ["", cls.NODE_DOC.rstrip()]
+    return "\n".join(lines) + "\n"
 
 
 def collect_nodes(module: ModuleType) -> list[type]:

@@ -45,7 +45,9 @@ SETTINGS = _settings_inputs()
                     tooltip="published DINOv2 ViT-B/14-reg4 + FiT3D ViT-S/14-reg4 from models/anymole/backbones/ "
                             "(use the 'paper' preset with them), or tiny random ones with an image CNN ('cpu')"),
               *SETTINGS.inputs()],
-      outputs=[Out(ANYMOLE_ESTIMATOR, "estimator"), Out(IMAGE, "preview"), Out(STRING, "report")])
+      outputs=[Out(ANYMOLE_ESTIMATOR, "estimator"),
+               Out(IMAGE, "preview", "the front view with the estimated joints drawn on it"),
+               Out(STRING, "report", "training summary: cache, error on the training frames, final loss")])
 class TrainSceneEstimator:
     """Train the joint estimator on the render set (context + keyframes, keyframes weighted); cached by input hash."""
 

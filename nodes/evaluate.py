@@ -28,11 +28,18 @@ def format_metrics(label: str, m: dict) -> str:
 
 
 @node(category="AnyMoLe/evaluate", display="Evaluate Motion (AnyMoLe)", output_node=True,
-      inputs=[Socket("task", ANYMOLE_TASK), Socket("motion", ANYMOLE_MOTION), String("label", ""),
-              Combo("hemisphere", ["none", "time_continuity", "align_to_gt"], default="none"),
-              Combo("quat_space", ["global", "local"], default="global"),
-              String("filename_prefix", "anymole/metrics")],
-      outputs=[Out(STRING, "text"), Out(STRING, "json"), Out(ANYMOLE_METRICS, "metrics")])
+      inputs=[Socket("task", ANYMOLE_TASK), Socket("motion", ANYMOLE_MOTION, "the motion to score against the task's "
+                                                                             "ground truth"),
+              String("label", "", tooltip="a name for this motion in the text and the saved file"),
+              Combo("hemisphere", ["none", "time_continuity", "align_to_gt"], default="none",
+                    tooltip="quaternion sign handling before the rotation errors: none, continuous in time, or "
+                            "aligned to the ground truth"),
+              Combo("quat_space", ["global", "local"], default="global",
+                    tooltip="rotation errors on global (LaFAN1) or local joint rotations"),
+              String("filename_prefix", "anymole/metrics", tooltip="file name start of the saved .json in the output "
+                     "folder; a number is added, nothing is overwritten")],
+      outputs=[Out(STRING, "text", "the metrics in one line of text"), Out(STRING, "json", "the metrics as JSON text"),
+               Out(ANYMOLE_METRICS, "metrics")])
 class EvaluateMotion:
     """All metrics (LaFAN1 and per-joint families) on the generated frames; text, JSON and a saved .json file."""
 

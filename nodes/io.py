@@ -21,7 +21,8 @@ def _sample_choices() -> list[str]:
                                          "or when filled in)"),
               String("clip", "", tooltip="animation clip name (glTF); empty = the first clip (Fox: Survey, Walk, Run)"),
               Float("fps", 30.0, min=1.0, max=240.0, step=1.0, tooltip="frame rate the motion is resampled to")],
-      outputs=[Out(ANYMOLE_CHARACTER, "character"), Out(ANYMOLE_MOTION, "motion"), Out(STRING, "info")])
+      outputs=[Out(ANYMOLE_CHARACTER, "character"), Out(ANYMOLE_MOTION, "motion"),
+               Out(STRING, "info", "the character and its clip in one line of text (joints, meshes, frames, clips)")])
 class LoadCharacter:
     """A rigged character and one of its motions from a glTF/GLB/BVH file or a bundled sample."""
 
@@ -54,8 +55,10 @@ class LoadCharacter:
 
 @node(category="AnyMoLe/io", display="Save Motion (AnyMoLe)", output_node=True,
       inputs=[Socket("character", ANYMOLE_CHARACTER), Socket("motion", ANYMOLE_MOTION),
-              String("filename_prefix", "anymole/motion"),
-              Combo("formats", ["bvh+glb", "glb", "bvh"], default="bvh+glb")],
+              String("filename_prefix", "anymole/motion", tooltip="file name start in the output folder (a '/' makes "
+                     "a subfolder); a number is added, nothing is overwritten"),
+              Combo("formats", ["bvh+glb", "glb", "bvh"], default="bvh+glb",
+                    tooltip="BVH (skeleton and motion), GLB (the character with the motion as a clip), or both")],
       outputs=[Out(STRING, "glb_path", "GLB path relative to the output folder (connect to Preview 3D - Animation)"),
                Out(STRING, "bvh_path", "BVH path relative to the output folder")])
 class SaveMotion:

@@ -27,7 +27,8 @@ SETTINGS = _settings_inputs()
       oom_advice="set w_image to 0 (no differentiable render) or lower the render size",
       inputs=[Socket("task", ANYMOLE_TASK), Socket("video", ANYMOLE_VIDEO), Socket("estimator", ANYMOLE_ESTIMATOR),
               Socket("renders", ANYMOLE_RENDERS), *SETTINGS.inputs()],
-      outputs=[Out(ANYMOLE_MOTION, "motion"), Out(IMAGE, "preview")])
+      outputs=[Out(ANYMOLE_MOTION, "motion"),
+               Out(IMAGE, "preview", "the video's frames beside the result rendered in the same camera")])
 class MotionMimic:
     """Optimise root and joint rotations frame by frame from both keyframes inwards to match the video."""
 
@@ -51,8 +52,9 @@ class MotionMimic:
 
 @node(category="AnyMoLe/mimic", display="Oracle Video (AnyMoLe)",
       inputs=[Socket("task", ANYMOLE_TASK), Socket("renders", ANYMOLE_RENDERS),
-              Float("video_fps", 15.0, min=1.0, max=120.0)],
-      outputs=[Out(ANYMOLE_VIDEO, "video"), Out(IMAGE, "frames")])
+              Float("video_fps", 15.0, min=1.0, max=120.0, tooltip="frame rate of the stand-in video (the fine "
+                    "video's: 15)")],
+      outputs=[Out(ANYMOLE_VIDEO, "video"), Out(IMAGE, "frames", "the renders of the true motion")])
 class OracleVideo:
     """Renders of the TRUE motion in the front view at the video rate, standing in for the generated video."""
 
@@ -67,7 +69,7 @@ class OracleVideo:
 @node(category="AnyMoLe/mimic", display="Preview Motion (AnyMoLe)", output_node=True,
       inputs=[Socket("task", ANYMOLE_TASK), Socket("motion", ANYMOLE_MOTION), Socket("renders", ANYMOLE_RENDERS),
               Int("stride", 2, min=1, max=30, tooltip="render every Nth frame")],
-      outputs=[Out(IMAGE, "frames")])
+      outputs=[Out(IMAGE, "frames", "the rendered frames (the ground truth on the right when there is one)")])
 class PreviewMotion:
     """The motion rendered in the front camera over the whole task (ground truth next to it when there is one)."""
 

@@ -28,11 +28,14 @@ def parse_vec3(text: str):
                     tooltip="paper: front/left/right/back at 90 deg; research: front, front +-5 deg, back at -179 deg"),
               Float("elevation_deg", 20.0, min=-89.0, max=89.0, step=1.0,
                     tooltip="camera elevation (a snake seen level shows its wave edge-on)"),
-              Int("height", 320, min=16, max=4096, step=8), Int("width", 512, min=16, max=4096, step=8),
+              Int("height", 320, min=16, max=4096, step=8, tooltip="render height in pixels (the paper: 320)"),
+              Int("width", 512, min=16, max=4096, step=8, tooltip="render width in pixels (the paper: 512)"),
               Float("distance", 0.0, min=0.0, max=1e6, tooltip="0 = automatic framing"),
               Float("fov_deg", 0.0, min=0.0, max=170.0, tooltip="0 = 40 degrees"),
               String("look_at", "", tooltip="x,y,z; empty = centre of the motion's bounding volume")],
-      outputs=[Out(ANYMOLE_RENDERS, "renders"), Out(IMAGE, "views_side_by_side"), Out(IMAGE, "front")])
+      outputs=[Out(ANYMOLE_RENDERS, "renders"),
+               Out(IMAGE, "views_side_by_side", "every view of each known frame, side by side"),
+               Out(IMAGE, "front", "the front view of each known frame")])
 class RenderMultiView:
     """Render context frames and keyframes from N views (pyrender offscreen) with joint pixels, depth and masks."""
 

@@ -26,10 +26,10 @@ def parse_int_list(text: str) -> list[int]:
               String("keyframes", "", tooltip="explicit keyframe list, e.g. 90,120,150 (overrides the interval)"),
               Bool("loop", False, tooltip="repeat a cyclic clip (Fox Walk/Run) to reach the needed length"),
               Combo("part_colours", ["auto", "on", "off"], default="auto",
-                    tooltip="paint body parts in distinct colours for rendering (left reds, right blues) so the "
-                            "video model and the estimator can tell legs apart; auto = only untextured, "
-                            "single-colour meshes; the saved character keeps its own look")],
-      outputs=[Out(ANYMOLE_TASK, "task"), Out(STRING, "summary")])
+                    tooltip="paint body parts in colours for rendering (left reds, right blues) so legs can be told "
+                            "apart; auto = untextured single-colour meshes only")],
+      outputs=[Out(ANYMOLE_TASK, "task"),
+               Out(STRING, "summary", "the known and generated frames in one line of text")])
 class DefineTask:
     """Which frames are known (context + keyframes) and which are generated."""
 

@@ -17,6 +17,7 @@ PRUNED = "dynamicrafter/dynamicrafter_512_interp_fp16_pruned.safetensors"
 CLIP_VISION = "clip_vision/CLIP-ViT-H-14-laion2B-s32B-b79K.safetensors"
 CLIP_TEXT = "clip_text/open_clip_pytorch_model.bin"
 DEFAULT_PROMPT = "a 3D character moving smoothly, rendered on a white background"
+PROMPT_HELP = "the text condition of the video model (keep it the same across the video nodes)"
 
 
 # each stage's preset choice and widgets, from its settings dataclass (torch-free modules of the core)
@@ -47,7 +48,7 @@ def stage_cache():
               Combo("dtype", ["auto", "bf16", "fp16", "fp32"], default="auto",
                     tooltip="auto: bf16 on a GPU that supports it, else fp16 on GPU, fp32 on CPU"),
               Int("height", 320, min=64, max=2048, step=64, tooltip="working resolution of the video model"),
-              Int("width", 512, min=64, max=2048, step=64),
+              Int("width", 512, min=64, max=2048, step=64, tooltip="working width of the video model"),
               String("clip_vision", CLIP_VISION, tooltip="only with the pruned file: CLIP ViT-H image encoder"),
               String("clip_text", CLIP_TEXT, tooltip="only with the pruned file: OpenCLIP ViT-H text encoder"),
               Int("tiny_seed", 0, min=0, max=2**31 - 1, tooltip="seed of the tiny model's random weights"),
@@ -145,11 +146,11 @@ def loss_curve_image(losses):
       oom_advice="lower micro_batch (gradient accumulation keeps the effective batch), choose a lean memory "
                  "mode (the '24gb' preset), or lower the video model's working size",
       inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("renders", ANYMOLE_RENDERS),
-              String("prompt", DEFAULT_PROMPT, multiline=True),
+              String("prompt", DEFAULT_PROMPT, multiline=True, tooltip=PROMPT_HELP),
               Combo("views", ["all", "all but back", "front"], default="all",
                     tooltip="the render views whose context frames ICAdapt trains on"),
               *ICADAPT.inputs()],
-      outputs=[Out(ANYMOLE_VIDEO_MODEL, "video_model"), Out(IMAGE, "loss_curve")])
+      outputs=[Out(ANYMOLE_VIDEO_MODEL, "video_model"), Out(IMAGE, "loss_curve", "the training loss curve as an image")])
 class ICAdaptFinetune:
     """Adapt the video model's spatial layers to the character's context renders (cached by input hash)."""
 
@@ -191,10 +192,10 @@ def _cached_video(kind: str, key_parts: tuple, make):
 @node(category="AnyMoLe/video", display="Coarse Inpaint Gen (AnyMoLe)",
       oom_advice="lower the video model's working size or load it in bf16/fp16",
       inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("renders", ANYMOLE_RENDERS), Socket("task", ANYMOLE_TASK),
-              String("prompt", DEFAULT_PROMPT, multiline=True),
+              String("prompt", DEFAULT_PROMPT, multiline=True, tooltip=PROMPT_HELP),
               Float("coarse_fps", 5.0, min=0.5, max=60.0, step=0.5, tooltip="frame rate of the coarse video (the "
                     "paper: 5)"), *COARSE.inputs()],
-      outputs=[Out(ANYMOLE_VIDEO, "coarse_video"), Out(IMAGE, "frames")])
+      outputs=[Out(ANYMOLE_VIDEO, "coarse_video"), Out(IMAGE, "frames", "the coarse video's frames")])
 class CoarseInpaintGen:
     """Autoregressive coarse video (5 fps) over the whole task in the front view, window by keyframe."""
 
@@ -219,13 +220,13 @@ class CoarseInpaintGen:
 @node(category="AnyMoLe/video", display="Fine Inpaint Gen (AnyMoLe)",
       oom_advice="lower batch_windows (gaps sampled together) or the video model's working size",
       inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("renders", ANYMOLE_RENDERS), Socket("task", ANYMOLE_TASK),
-              Socket("coarse_video", ANYMOLE_VIDEO), String("prompt", DEFAULT_PROMPT, multiline=True),
+              Socket("coarse_video", ANYMOLE_VIDEO), String("prompt", DEFAULT_PROMPT, multiline=True, tooltip=PROMPT_HELP),
               Float("fine_fps", 15.0, min=0.5, max=60.0, step=0.5, tooltip="frame rate of the fine video (the "
                     "paper: 15)"),
               Int("batch_windows", 8, min=1, max=256, tooltip="gaps sampled together in one batch (lower it to fit "
                   "memory; the result is the same)"),
               *FINE.inputs()],
-      outputs=[Out(ANYMOLE_VIDEO, "video"), Out(IMAGE, "frames")])
+      outputs=[Out(ANYMOLE_VIDEO, "video"), Out(IMAGE, "frames", "the fine video's frames")])
 class FineInpaintGen:
     """Fill every keyframe gap at 15 fps with both keyframes as the condition and the coarse frames as guidance."""
 
@@ -248,10 +249,11 @@ class FineInpaintGen:
 
 @node(category="AnyMoLe/video", display="Video Interpolate (AnyMoLe)",
       oom_advice="lower the video model's working size or load it in bf16/fp16",
-      inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("first", IMAGE), Socket("last", IMAGE),
-              String("prompt", DEFAULT_PROMPT, multiline=True),
+      inputs=[Socket("video_model", ANYMOLE_VIDEO_MODEL), Socket("first", IMAGE, "the first frame (its first image)"),
+              Socket("last", IMAGE, "the last frame (its first image)"),
+              String("prompt", DEFAULT_PROMPT, multiline=True, tooltip=PROMPT_HELP),
               Int("fs", 10, min=1, max=60, tooltip="frame-rate condition of the 16 frames"), *INTERPOLATE.inputs()],
-      outputs=[Out(IMAGE, "frames")])
+      outputs=[Out(IMAGE, "frames", "the 16 interpolated frames")])
 class VideoInterpolate:
     """First and last image -> 16 in-between frames (DynamiCrafter interpolation on its own)."""
 

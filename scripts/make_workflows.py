@@ -4,7 +4,8 @@
 
 The JSON files are what users load (and what ComfyUI's template browser lists, with the <name>.jpg
 thumbnails this script renders); it keeps their widget order in step with the nodes' INPUT_TYPES and
-lays the nodes out from the sizes the frontend gives them, so no two nodes or groups overlap.
+lays the nodes out from the sizes the frontend gives them, so no two nodes or groups overlap. It also
+writes each node's help page (web/docs/<node id>.md) from the node declarations.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ sys.path.insert(0, str(ROOT))
 
 from anymole_core.graph.build import (TITLE_H, NodeDesc as N, build_ui_workflow, estimated_size, group,  # noqa: E402
                                       overlaps)
+from nodes import NODE_CLASS_MAPPINGS  # noqa: E402
+from nodes._base import node_help  # noqa: E402
 from nodes.headless import registry as default_registry  # noqa: E402
 from nodes.estimator import SETTINGS as ESTIMATOR  # noqa: E402
 from nodes.mimic import SETTINGS as MIMIC  # noqa: E402
@@ -209,6 +212,21 @@ def _as_output(cls):
     return type(cls.__name__, (cls,), {"OUTPUT_NODE": True})
 
 
+DOCS = ROOT / "web" / "docs"
+
+
+def write_docs(folder: Path = DOCS) -> list[Path]:
+    """Each node's help page (web/docs/<node id>.md, what the frontend's node help panel shows),
+    generated from the node declarations and settings dataclasses."""
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for node_id, cls in sorted(NODE_CLASS_MAPPINGS.items()):
+        path = folder / f"{node_id}.md"
+        path.write_text(node_help(cls))
+        written.append(path)
+    return written
+
+
 def main(argv: list[str] | None = None) -> int:
     args = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     args.add_argument("--no-thumbnails", action="store_true", help="skip rendering the template pictures")
@@ -230,6 +248,7 @@ def main(argv: list[str] | None = None) -> int:
         if not opts.no_thumbnails:
             thumbnail(wf, name, out / f"{name}.jpg")
         print(f"wrote workflows/{name}.json ({len(nodes)} nodes)")
+    print(f"wrote {len(write_docs())} node help pages in web/docs/")
     return 0
 
 

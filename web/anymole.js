@@ -1,97 +1,355 @@
-// AnyMoLe frontend extension: every AnyMoLe node shows its text results on the canvas.
+// AnyMoLe frontend extension: results that stay on every AnyMoLe node, presets that set their widgets,
+// and validation problems shown on the node they belong to.
 //
-// The pack's nodes return their human-readable results (metrics, character info, task summary,
-// saved paths, the smoke-configuration notice) as `ui.text`, which the stock frontend shows nowhere.
-// Each AnyMoLe node gets a read-only text box, "results", made when the node is created (so the
-// layout does not jump when results arrive) and filled from the node's `executed` message.
-// Validation problems that ComfyUI reports for a queued prompt (node_errors, e.g. a missing model
-// file) are written into the same box of the node concerned, so an artist reads them there.
-// The box is never saved into the workflow nor sent with the prompt.
+// The pack's nodes return their human-readable results (metrics, character info, task summary, saved
+// paths, the smoke-configuration notice) as `ui.text`, which the stock frontend shows nowhere. Each
+// AnyMoLe node gets a read-only text box, "results", made when the node is created (so the layout does
+// not jump when results arrive). It is filled
+//   - from the node's `executed` message (a node that ran, or one ComfyUI served from its cache),
+//   - from the node outputs the frontend keeps per workflow (`onNodeOutputsUpdated`: switching tabs),
+//   - from the server's execution history of this workflow (a reload, a new tab).
+// Validation problems of a queued prompt (node_errors: a bad overrides text, a missing model file) go
+// into the box of the node concerned, once each, in red, and into a toast; a new run clears them.
+// Choosing a preset sets the widgets it defines to its values (they ride on the preset widget's options,
+// `anymole_preset_values`, generated from the settings dataclasses); the artist may then edit them.
+// The box is never saved into the workflow nor sent with the prompt. Only the frontend's public
+// extension API is used (app/api modules, registerExtension hooks, addDOMWidget, toast).
 import { app } from "../../scripts/app.js";
 import { api } from "../../scripts/api.js";
-import { ComfyWidgets } from "../../scripts/widgets.js";
 
+const NAME = "anymole.results";
 const CATEGORY = "AnyMoLe";
 const BOX = "results";
 const PLACEHOLDER = "(results appear here after a run)";
+const PRESET = "preset";
+const PRESET_VALUES = "anymole_preset_values";
+const SMOKE = "SMOKE CONFIGURATION";
+const SMOKE_LINE = "SMOKE CONFIGURATION upstream (tiny random models): this shows the pipeline runs, not the paper's quality";
+const HISTORY_ITEMS = 64;
 
 function isOurs(node) {
   return Boolean(node?.constructor?.nodeData?.category?.startsWith(CATEGORY));
 }
 
+function ourNodes() {
+  return (app.graph?._nodes || app.graph?.nodes || []).filter(isOurs);
+}
+
+// ------------------------------------------------------------------------------------------ the box
+
 function resultBox(node) {
   let w = node.widgets?.find((x) => x.name === BOX);
-  if (!w) {
-    w = ComfyWidgets.STRING(node, BOX, ["STRING", { multiline: true }], app).widget;
-    w.serialize = false; // not part of widgets_values (the saved workflow)
-    w.options = { ...(w.options || {}), serialize: false }; // not part of the prompt
-    if (w.inputEl) {
-      w.inputEl.readOnly = true;
-      w.inputEl.placeholder = PLACEHOLDER;
-      w.inputEl.style.opacity = "0.85";
-      w.inputEl.dataset.anymole = "results";
-    }
-    w.value = "";
-  }
+  if (w) return w;
+  const el = document.createElement("textarea");
+  el.className = "comfy-multiline-input anymole-results";
+  el.readOnly = true;
+  el.placeholder = PLACEHOLDER;
+  el.spellcheck = false;
+  el.dataset.anymole = "results";
+  el.dataset.kind = "";
+  Object.assign(el.style, { opacity: "0.9", overflowY: "auto", whiteSpace: "pre-wrap", resize: "none",
+                            fontSize: "11px", lineHeight: "1.3" });
+  w = node.addDOMWidget(BOX, "anymole_results", el, {
+    getValue: () => el.value,
+    setValue: () => {}, // results come from runs, never from a saved workflow
+    serialize: false,
+  });
+  w.serialize = false; // not part of widgets_values (the saved workflow)
+  w.options = { ...(w.options || {}), serialize: false }; // not part of the prompt
+  w.anymole = { el, lines: [], kind: "" };
   return w;
+}
+
+function render(node) {
+  const w = resultBox(node);
+  const { el, lines, kind } = w.anymole;
+  const smoke = kind === "result" && node.constructor?.nodeData?.output_node && smokeUpstream(node)
+    && !lines.some((l) => String(l).includes(SMOKE));
+  const text = (smoke ? [SMOKE_LINE, ...lines] : lines).map(String).join("\n");
+  el.value = text;
+  el.title = text; // the whole text on hover, even where the box scrolls
+  el.dataset.kind = kind;
+  el.style.color = kind === "error" ? "#ff6b6b" : "";
+  node.setDirtyCanvas?.(true, true);
 }
 
 function show(node, lines, kind) {
   const w = resultBox(node);
-  const text = (lines || []).map(String).join("\n");
-  w.value = text;
-  if (w.inputEl) {
-    w.inputEl.value = text;
-    w.inputEl.dataset.kind = kind;
-    w.inputEl.style.color = kind === "error" ? "#ff8080" : "";
-  }
-  node.setDirtyCanvas?.(true, true);
+  w.anymole.lines = [...new Set((lines || []).map(String))];
+  w.anymole.kind = lines?.length ? kind : "";
+  render(node);
+  if (kind === "result") for (const n of ourNodes()) if (n !== node && n.constructor?.nodeData?.output_node) render(n);
 }
+
+function boxKind(node) {
+  return node.widgets?.find((x) => x.name === BOX)?.anymole?.kind || "";
+}
+
+function linkOf(id) {
+  const links = app.graph?.links;
+  return links?.get ? links.get(id) : links?.[id];
+}
+
+function smokeUpstream(node) {
+  const seen = new Set();
+  const stack = [node];
+  while (stack.length) {
+    const n = stack.pop();
+    for (const inp of n.inputs || []) {
+      const l = inp.link == null ? null : linkOf(inp.link);
+      const src = l ? app.graph.getNodeById(l.origin_id) : null;
+      if (!src || seen.has(src.id)) continue;
+      seen.add(src.id);
+      const lines = src.widgets?.find((x) => x.name === BOX)?.anymole?.lines || [];
+      if (lines.some((t) => String(t).includes(SMOKE))) return true;
+      stack.push(src);
+    }
+  }
+  return false;
+}
+
+// ------------------------------------------------------------------------------------------ results
+
+function showOutputs(outputs, onlyEmpty) {
+  for (const node of ourNodes()) {
+    const out = outputs?.[String(node.id)];
+    if (!out?.text) continue;
+    if (onlyEmpty && boxKind(node)) continue;
+    show(node, out.text, "result");
+  }
+}
+
+function workflowId() {
+  try {
+    return app.graph?.id || app.graph?.serialize?.()?.id || null;
+  } catch {
+    return null;
+  }
+}
+
+// The last completed runs of this workflow (the server's history, newest first) fill the boxes still
+// empty: after a reload or in a new tab the frontend keeps no node outputs of its own.
+async function restoreFromHistory() {
+  const id = workflowId();
+  if (!id) return;
+  let data;
+  try {
+    const res = await api.fetchApi(`/history?max_items=${HISTORY_ITEMS}`);
+    data = await res.json();
+  } catch {
+    return;
+  }
+  if (workflowId() !== id) return; // another workflow was opened meanwhile
+  const items = Object.values(data || {})
+    .filter((h) => h?.prompt?.[3]?.extra_pnginfo?.workflow?.id === id)
+    .sort((a, b) => (b.prompt[0] ?? 0) - (a.prompt[0] ?? 0));
+  for (const node of ourNodes()) {
+    if (boxKind(node)) continue;
+    for (const h of items) {
+      const id = String(node.id);
+      if (h.prompt?.[2]?.[id]?.class_type !== node.type) continue;
+      const text = h.outputs?.[id]?.text;
+      if (text) {
+        show(node, text, "result");
+      } else if (h.status?.status_str === "success") {
+        const cached = new Set((h.status.messages || []).filter((m) => m?.[0] === "execution_cached")
+          .flatMap((m) => (m[1]?.nodes || []).map(String)));
+        const how = cached.has(id) ? CACHED : RAN;
+        show(node, [h.outputs?.[id]?.images?.length ? `${how}; ${PREVIEW}` : how], "result");
+      } else {
+        continue;
+      }
+      break;
+    }
+  }
+}
+
+// Nodes that report no text of their own (a baseline, a render, the mimic, a preview) still say that they
+// ran, or that ComfyUI served them from its cache, once their prompt has finished.
+const RAN = "done: ran in the last run";
+const CACHED = "done: served from ComfyUI's cache in the last run (inputs unchanged)";
+const PREVIEW = "its preview is on the node";
+const ours = new Set(); // prompt ids queued from this page
+let current = null; // { id, ran: Set, cached: Set }
+
+async function historyOf(promptId) {
+  // the history entry is stored just after execution_success is sent: wait for it a little
+  for (let i = 0; i < 20; i++) {
+    try {
+      const res = await api.fetchApi(`/history/${encodeURIComponent(promptId)}`);
+      const entry = (await res.json())?.[promptId];
+      if (entry) return entry;
+    } catch {
+      return null;
+    }
+    await new Promise((r) => setTimeout(r, 250));
+  }
+  return null;
+}
+
+// ComfyUI sends no `executed` message for a cached node that is not an output node, but the prompt's
+// history holds its outputs: those fill its box; the others say they ran or were cached.
+async function markDone(c) {
+  const silent = ourNodes().map((n) => String(n.id)).filter((id) => !c.texted.has(id));
+  const needHistory = silent.some((id) => c.cached.has(id));
+  const outputs = needHistory ? (await historyOf(c.id))?.outputs || {} : {};
+  for (const node of ourNodes()) {
+    const id = String(node.id);
+    if (c.texted.has(id)) continue; // it said what it did
+    const text = outputs[id]?.text;
+    if (text?.length) {
+      show(node, text, "result");
+      continue;
+    }
+    const how = c.ran.has(id) ? RAN : c.cached.has(id) ? CACHED : null;
+    const images = c.images.has(id) || outputs[id]?.images?.length;
+    if (how) show(node, [images ? `${how}; ${PREVIEW}` : how], "result");
+  }
+}
+
+function trackExecution() {
+  api.addEventListener("execution_start", ({ detail }) => {
+    current = { id: detail?.prompt_id, ran: new Set(), cached: new Set(), images: new Set(), texted: new Set() };
+  });
+  api.addEventListener("execution_cached", ({ detail }) => {
+    if (current?.id === detail?.prompt_id) for (const n of detail?.nodes || []) current.cached.add(String(n));
+  });
+  api.addEventListener("executing", ({ detail }) => {
+    const id = typeof detail === "object" && detail !== null ? detail.display_node ?? detail.node : detail;
+    if (current && id != null) current.ran.add(String(id));
+  });
+  api.addEventListener("executed", ({ detail }) => {
+    const id = String(detail?.display_node ?? detail?.node);
+    if (current && detail?.output?.images?.length) current.images.add(id);
+    if (current && detail?.output?.text?.length) current.texted.add(id);
+  });
+  api.addEventListener("execution_success", ({ detail }) => {
+    if (!current || current.id !== detail?.prompt_id || !ours.has(current.id)) return;
+    markDone(current);
+  });
+}
+
+// ------------------------------------------------------------------------------------------ errors
 
 function nodeErrorLines(entry) {
   return (entry?.errors || []).map((e) => {
-    const where = e?.extra_info?.input_name ? ` (${e.extra_info.input_name})` : "";
-    const details = e?.details ? `: ${e.details}` : "";
-    return `problem${where}: ${e?.message || "invalid"}${details}`;
+    // ComfyUI repeats a failed VALIDATE_INPUTS verdict once per input the check takes: "input - text"
+    let details = String(e?.details || "");
+    const name = e?.extra_info?.input_name;
+    if (e?.type === "custom_validation_failed" && name && details.startsWith(`${name} - `)) {
+      return `problem: ${details.slice(name.length + 3)}`;
+    }
+    const where = name ? ` (${name})` : "";
+    return `problem${where}: ${e?.message || "invalid"}${details ? `: ${details}` : ""}`;
   });
 }
 
 function showNodeErrors(nodeErrors) {
+  const shown = [];
   for (const [id, entry] of Object.entries(nodeErrors || {})) {
     const node = app.graph?.getNodeById?.(Number(id)) ?? app.graph?.getNodeById?.(id);
-    if (node && isOurs(node)) show(node, nodeErrorLines(entry), "error");
+    if (!node || !isOurs(node)) continue;
+    const lines = nodeErrorLines(entry);
+    show(node, lines, "error");
+    shown.push(`${node.title || node.type}: ${[...new Set(lines)].join("; ")}`);
+  }
+  if (shown.length) {
+    app.extensionManager?.toast?.add?.({ severity: "error", summary: "AnyMoLe: the workflow cannot run as it is",
+                                         detail: shown.join("\n"), life: 15000 });
   }
 }
 
-app.registerExtension({
-  name: "anymole.results",
+function clearErrors() {
+  for (const node of ourNodes()) if (boxKind(node) === "error") show(node, [], "");
+}
 
-  async beforeRegisterNodeDef(nodeType, nodeData) {
-    if (!nodeData?.category?.startsWith(CATEGORY)) return;
-    const onExecuted = nodeType.prototype.onExecuted;
-    nodeType.prototype.onExecuted = function (message) {
-      onExecuted?.apply(this, arguments);
-      if (message?.text) show(this, message.text, "result");
-    };
-  },
+// ------------------------------------------------------------------------------------------ presets
 
-  nodeCreated(node) {
-    if (isOurs(node)) resultBox(node);
-  },
+function presetValues(nodeData) {
+  const spec = nodeData?.input?.required?.[PRESET] || nodeData?.input?.optional?.[PRESET];
+  return spec?.[1]?.[PRESET_VALUES] || null;
+}
 
-  setup() {
-    // the node errors of a queued prompt: in the response (some outputs valid, the rest ran) or in
-    // the rejection (nothing valid)
-    const queuePrompt = api.queuePrompt.bind(api);
-    api.queuePrompt = async function (...args) {
-      try {
-        const res = await queuePrompt(...args);
-        showNodeErrors(res?.node_errors);
-        return res;
-      } catch (err) {
-        showNodeErrors(err?.response?.node_errors);
-        throw err;
-      }
-    };
-  },
-});
+function applyPreset(node, table, preset) {
+  const values = table?.[preset];
+  if (!values) return;
+  for (const [name, value] of Object.entries(values)) {
+    const linked = node.inputs?.some((i) => (i.widget?.name === name || i.name === name) && i.link != null);
+    const w = node.widgets?.find((x) => x.name === name);
+    if (!w || linked) continue;
+    w.value = value;
+  }
+  node.setDirtyCanvas?.(true, true);
+  app.graph?.setDirtyCanvas?.(true, true);
+}
+
+function hookPreset(node) {
+  const table = presetValues(node.constructor?.nodeData);
+  const w = node.widgets?.find((x) => x.name === PRESET);
+  if (!table || !w || w.anymolePreset) return;
+  w.anymolePreset = true;
+  const callback = w.callback;
+  w.callback = function (value, ...rest) {
+    const r = callback?.apply(this, [value, ...rest]);
+    applyPreset(node, table, value ?? w.value);
+    return r;
+  };
+}
+
+// ------------------------------------------------------------------------------------------ extension
+
+if (!globalThis.__anymoleResultsRegistered) { // served twice (another folder name): register once
+  globalThis.__anymoleResultsRegistered = true;
+  app.registerExtension({
+    name: NAME,
+
+    async beforeRegisterNodeDef(nodeType, nodeData) {
+      if (!nodeData?.category?.startsWith(CATEGORY)) return;
+      const onExecuted = nodeType.prototype.onExecuted;
+      nodeType.prototype.onExecuted = function (message) {
+        onExecuted?.apply(this, arguments);
+        if (message?.text) show(this, message.text, "result");
+      };
+    },
+
+    nodeCreated(node) {
+      if (!isOurs(node)) return;
+      resultBox(node);
+      hookPreset(node);
+    },
+
+    // switching workflow tabs (and opening a run from the queue): the outputs the frontend kept
+    onNodeOutputsUpdated(outputs) {
+      showOutputs(outputs, false);
+    },
+
+    async afterConfigureGraph() {
+      for (const node of ourNodes()) hookPreset(node);
+      setTimeout(() => restoreFromHistory(), 0);
+    },
+
+    setup() {
+      trackExecution();
+      api.addEventListener("execution_error", ({ detail }) => {
+        const node = app.graph?.getNodeById?.(Number(detail?.node_id));
+        if (node && isOurs(node)) show(node, [`failed: ${detail?.exception_message || "error"}`], "error");
+      });
+      // the node errors of a queued prompt: in the response (some outputs valid, the rest ran) or in
+      // the rejection (nothing valid); a new queueing clears the problems shown before
+      const queuePrompt = api.queuePrompt.bind(api);
+      api.queuePrompt = async function (...args) {
+        clearErrors();
+        try {
+          const res = await queuePrompt(...args);
+          if (res?.prompt_id) ours.add(res.prompt_id);
+          showNodeErrors(res?.node_errors);
+          return res;
+        } catch (err) {
+          showNodeErrors(err?.response?.node_errors);
+          throw err;
+        }
+      };
+      setTimeout(() => restoreFromHistory(), 0);
+    },
+  });
+}

@@ -116,3 +116,34 @@ def test_pack_assembles_stage_modules_and_missing_ones_are_fine(tmp_path):
 def test_a_stage_module_that_fails_to_import_raises(tmp_path):
     r = _make_pack(tmp_path, "import not_a_real_module_xyz\n")
     assert r.returncode != 0 and "not_a_real_module_xyz" in r.stderr
+
+
+def test_every_widget_socket_and_output_has_a_short_tooltip():
+    """One sentence on hover; the long detail (override keys, presets) is in the node's help page."""
+    from nodes import NODE_CLASS_MAPPINGS
+
+    for node_id, cls in NODE_CLASS_MAPPINGS.items():
+        for i in cls.NODE_SPEC.inputs:
+            if i.hidden:
+                continue
+            tip = i.opts.get("tooltip") or ""
+            assert 10 <= len(tip) <= 200, (node_id, i.name, tip)
+        for name, tip in zip(cls.RETURN_NAMES, cls.OUTPUT_TOOLTIPS):
+            assert 10 <= len(tip) <= 200, (node_id, name, tip)
+
+
+def test_the_help_pages_are_generated_from_the_declarations_and_current():
+    """web/docs/<node id>.md (the frontend's node help panel) equal what the declarations give now:
+    regenerate them with scripts/make_workflows.py after changing a node or a setting."""
+    from nodes import NODE_CLASS_MAPPINGS
+    from nodes._base import node_help
+    from nodes.mimic import SETTINGS
+
+    docs = ROOT / "web" / "docs"
+    assert sorted(p.stem for p in docs.glob("*.md")) == sorted(NODE_CLASS_MAPPINGS)
+    for node_id, cls in NODE_CLASS_MAPPINGS.items():
+        assert (docs / f"{node_id}.md").read_text() == node_help(cls), node_id
+    page = (docs / "MotionMimic.md").read_text()
+    for info in SETTINGS.cls.__dataclass_fields__:  # every setting, with the presets
+        assert f"| `{info}`" in page
+    assert "- **paper**:" in page and "- **cpu**:" in page

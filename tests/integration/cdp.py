@@ -11,6 +11,7 @@ import base64
 import json
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -47,7 +48,7 @@ class Browser:
         self.proc = subprocess.Popen(
             [executable, *FLAGS, f"--user-data-dir={self.profile}", "--remote-debugging-port=0",
              f"--window-size={width},{height}", "about:blank"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         self.port = self._wait_port(timeout)
         self.ws = websocket.create_connection(self._page_ws(), timeout=timeout, suppress_origin=True)
         self._id = 0
@@ -134,15 +135,26 @@ class Browser:
         return out
 
     def close(self) -> None:
+        # Debian's /usr/bin/chromium is a shell script that runs the browser as its child: stop the whole
+        # process group it leads (its own session), or the browser outlives the test
         try:
             self.ws.close()
         finally:
-            self.proc.terminate()
+            self._signal_group(signal.SIGTERM)
             try:
                 self.proc.wait(10)
             except subprocess.TimeoutExpired:
-                self.proc.kill()
+                self._signal_group(signal.SIGKILL)
+                self.proc.wait(10)
+            time.sleep(0.5)
+            self._signal_group(signal.SIGKILL)  # anything of the browser's still there
             shutil.rmtree(self.profile, ignore_errors=True)
+
+    def _signal_group(self, sig: int) -> None:
+        try:
+            os.killpg(self.proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
 
     def __enter__(self) -> "Browser":
         return self
