@@ -14,8 +14,13 @@ if _HERE not in sys.path:
 
 if __package__:  # imported as a package: ComfyUI's loader (or a tool walking up from tests/)
     from .nodes import NODE_CLASS_MAPPINGS, NODE_DISPLAY_NAME_MAPPINGS
+    from .nodes import _comfy
 else:  # imported as a plain module by path (a test collector, never ComfyUI): the folder is on sys.path
     from nodes import NODE_CLASS_MAPPINGS, NODE_DISPLAY_NAME_MAPPINGS
+    from nodes import _comfy
+
+# a workflow with a bad AnyMoLe setting or a missing model file runs nothing (not even its other branches)
+_comfy.install_prompt_check(NODE_CLASS_MAPPINGS)
 
 # the frontend extension (served under /extensions/<this folder>/): text results on every AnyMoLe node
 WEB_DIRECTORY = "./web"

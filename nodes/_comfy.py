@@ -382,5 +382,99 @@ def text_ui(*lines: str) -> dict:
     return {"text": list(lines)}
 
 
+# ----------------------------------------------------------------------------- whole-prompt validation
+
+def node_problem(cls: type, inputs: dict) -> str | None:
+    """What is wrong with a pack node's constant inputs (an API prompt's), or None: a widget outside its
+    range or options, a non-finite number, the node's own VALIDATE_INPUTS (overrides, model files). The
+    same checks ComfyUI and the headless validator run; links are not judged here."""
+    from anymole_core.graph.spec import ValueProblem, bounds_problem, coerce, input_infos, validate_inputs_args
+
+    consts = {k: v for k, v in inputs.items() if not (isinstance(v, list) and len(v) == 2 and isinstance(v[0], str))}
+    v_args, v_kwargs = validate_inputs_args(cls)
+    for info in input_infos(cls):
+        if info.name not in consts or info.is_socket:
+            continue
+        try:
+            value = coerce(info, consts[info.name])
+        except ValueProblem as e:
+            return f"input '{info.name}' {e}"
+        problem = None if info.name in v_args or v_kwargs else bounds_problem(info, value)
+        if problem:
+            return f"input '{info.name}': {problem}"
+    if hasattr(cls, "VALIDATE_INPUTS"):
+        args = dict(consts) if v_kwargs else {k: consts[k] for k in v_args if k in consts}
+        verdict = cls.VALIDATE_INPUTS(**args)
+        if verdict is not True:
+            return str(verdict)
+    return None
+
+
+def blocked_outputs(prompt: dict, registry: dict) -> tuple[list[str], dict[str, str]]:
+    """The output nodes of an API prompt that depend on a pack node with a problem, and the problems by
+    node id: a workflow with a bad setting runs nothing (ComfyUI alone would run its other branches,
+    minutes of training, before the artist reads the error)."""
+    problems = {}
+    for nid, node in prompt.items():
+        cls = registry.get(node.get("class_type")) if isinstance(node, dict) else None
+        if cls is not None and getattr(cls, "NODE_SPEC", None) is not None:
+            problem = node_problem(cls, dict(node.get("inputs") or {}))
+            if problem:
+                problems[str(nid)] = problem
+    if not problems:
+        return [], {}
+    blocked = []
+    for nid, node in prompt.items():
+        cls = registry.get(node.get("class_type")) if isinstance(node, dict) else None
+        if cls is None or not getattr(cls, "OUTPUT_NODE", False):
+            continue
+        seen, stack = set(), [str(nid)]
+        while stack:
+            cur = stack.pop()
+            if cur in seen or cur not in prompt:
+                continue
+            seen.add(cur)
+            for v in (prompt[cur].get("inputs") or {}).values():
+                if isinstance(v, list) and len(v) == 2 and isinstance(v[0], str):
+                    stack.append(v[0])
+        if seen & set(problems):
+            blocked.append(str(nid))
+    return blocked, problems
+
+
+def refuse_whole_prompt(json_data: dict, registry: dict) -> dict:
+    """ComfyUI on_prompt handler: when a pack node has a problem, narrow the prompt's execution targets to
+    the outputs that depend on it, so ComfyUI's own validation refuses the whole prompt (HTTP 400, the
+    node errors listed) and nothing runs. A prompt without problems passes unchanged."""
+    prompt = json_data.get("prompt") if isinstance(json_data, dict) else None
+    if not isinstance(prompt, dict):
+        return json_data
+    blocked, _ = blocked_outputs(prompt, registry)
+    chosen = json_data.get("partial_execution_targets")
+    if chosen is not None:
+        blocked = [o for o in blocked if o in {str(c) for c in chosen}]
+    if blocked:
+        json_data = dict(json_data, partial_execution_targets=blocked)
+    return json_data
+
+
+def install_prompt_check(registry: dict) -> bool:
+    """Register `refuse_whole_prompt` with ComfyUI's server (inside ComfyUI only); True when installed."""
+    try:
+        server = importlib.import_module("server")
+        instance = server.PromptServer.instance
+    except Exception:  # noqa: BLE001 - not inside a running ComfyUI server
+        return False
+
+    def handler(data: dict) -> dict:
+        # every node class ComfyUI knows (its own output nodes too: a SaveImage fed by a faulty node is
+        # blocked as well); only the pack's nodes are judged
+        everything = getattr(sys.modules.get("nodes"), "NODE_CLASS_MAPPINGS", None) or {}
+        return refuse_whole_prompt(data, {**everything, **registry})
+
+    instance.add_on_prompt_handler(handler)
+    return True
+
+
 # Probe once at import: inside ComfyUI this registers models/anymole before any dropdown is built.
 comfy()

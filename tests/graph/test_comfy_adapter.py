@@ -1,4 +1,5 @@
 import io
+import json
 import os
 import signal
 import subprocess
@@ -267,3 +268,42 @@ def test_templates_come_from_one_folder_with_a_thumbnail_each():
 
         with Image.open(thumb) as im:
             assert im.format == "JPEG" and min(im.size) >= 128
+
+
+def test_a_bad_setting_makes_comfyui_refuse_the_whole_prompt(monkeypatch, tmp_path):
+    """ComfyUI runs the valid branches of a prompt with a faulty node; the pack's on_prompt handler narrows
+    the execution targets to the outputs that depend on the faulty AnyMoLe node, so ComfyUI's own
+    validation refuses the whole prompt (nothing runs) and lists the node's errors."""
+    monkeypatch.setenv("ANYMOLE_HEADLESS", "1")
+    monkeypatch.setenv("ANYMOLE_MODELS_DIR", str(tmp_path / "models"))
+    from anymole_core.graph.workflow import load_workflow
+    from nodes._comfy import blocked_outputs, refuse_whole_prompt
+    from nodes.headless import registry
+
+    reg = registry()
+    prompt = load_workflow(json.loads((ROOT / "workflows" / "anymole_cpu_tiny.json").read_text()), reg).to_api()
+    ok = {"prompt": prompt, "client_id": "x"}
+    assert refuse_whole_prompt(ok, reg) == ok  # nothing wrong: unchanged
+    bad = json.loads(json.dumps(prompt))
+    bad["9"]["inputs"]["overrides"] = "w_rot=abc"
+    blocked, problems = blocked_outputs(bad, reg)
+    assert set(problems) == {"9"} and "w_rot must be a finite number" in problems["9"]
+    # the outputs fed by the mimic (save, evaluate, preview), not the loss image or the baseline's evaluation
+    assert sorted(blocked) == ["10", "11", "12", "16"]  # save, its 3D view, evaluate, preview
+    assert refuse_whole_prompt({"prompt": bad}, reg)["partial_execution_targets"] == blocked
+    # a widget out of range (ComfyUI's own check) and a non-finite number count too
+    bad2 = json.loads(json.dumps(prompt))
+    bad2["5"]["inputs"]["steps"] = -3
+    assert "5" in blocked_outputs(bad2, reg)[1]
+    bad2["5"]["inputs"]["steps"] = 2
+    bad2["5"]["inputs"]["lr"] = float("nan")
+    assert "finite" in blocked_outputs(bad2, reg)[1]["5"]
+    # the artist queued only some outputs: those that do not depend on the fault run as chosen
+    kept = refuse_whole_prompt({"prompt": bad, "partial_execution_targets": ["14"]}, reg)
+    assert kept["partial_execution_targets"] == ["14"]
+    # missing model files: the full workflow runs nothing, not even its baseline branch
+    full = load_workflow(json.loads((ROOT / "workflows" / "anymole_full.json").read_text()), reg).to_api()
+    blocked, problems = blocked_outputs(full, reg)
+    assert {"4", "8"} <= set(problems) and "model file" in problems["4"]
+    assert "14" not in blocked  # the baseline's evaluation does not depend on them ...
+    assert refuse_whole_prompt({"prompt": full}, reg)["partial_execution_targets"] == blocked  # ... and is left out

@@ -190,20 +190,53 @@ def test_a_second_queueing_is_served_from_comfyui_cache(name, api_runs, registry
 
 
 def test_full_workflow_is_refused_at_validation_naming_the_file_and_folder(client, registry, comfy_server):
+    """Without model files the whole prompt is refused (the pack's on_prompt check): its independent
+    baseline branch does not run either, and every missing file is named once per node, with the folder."""
     prompt = api_prompt("anymole_full", registry)
-    try:
-        body = client.queue(prompt)
-    except harness.PromptRejected as e:
-        body = e.body
-    errors = body.get("node_errors") or {}
+    with pytest.raises(harness.PromptRejected) as e:
+        client.queue(prompt)
+    errors = e.value.body.get("node_errors") or {}
     text = json.dumps(errors)
     assert "LoadVideoModel" in text and "dynamicrafter/model.ckpt" in text
     assert str(Path("models") / "anymole") in text  # the folder to put it in
-    assert "TrainSceneEstimator" in text and "dinov2_vitb14_reg4_pretrain.pth" in text
-    if body.get("prompt_id"):  # ComfyUI runs the branches that are valid (here: the interpolation baseline)
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and body["prompt_id"] not in client.get(f"/history/{body['prompt_id']}"):
-            time.sleep(0.5)
+    est = " ".join(x["details"] for x in errors["8"]["errors"])
+    for f in ("dinov2_vitb14_reg4_pretrain.pth", "dinov2_reg_small_finetuned.pth"):  # DINOv2 and FiT3D
+        assert f in est, est
+
+
+@pytest.mark.parametrize("override, field, allowed", [
+    ("w_rot=abc", "w_rot", "0 or more"), ("w_joint=inf", "w_joint", "0 or more"),
+    ("iterations=1e400", "iterations", "in 1 .. 100000"), ("nonsense", "'nonsense' is not name=value", "e.g. 'w_joint=")])
+def test_a_bad_override_is_refused_before_any_node_runs(override, field, allowed, client, registry, comfy_server,
+                                                        figures):
+    """POST /prompt with a bad overrides text on the mimic: HTTP 400 at once, naming the node, the field and
+    its allowed range; no node of it runs (not even the branches that do not depend on the mimic)."""
+    prompt = api_prompt("anymole_cpu_tiny", registry, {**fast_overrides("anymole_cpu_tiny", registry),
+                                                       "9.overrides": override})
+    ws = harness.websocket.create_connection(f"ws://127.0.0.1:{comfy_server.port}/ws?clientId={client.client_id}",
+                                             timeout=5)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(harness.PromptRejected) as e:
+            client.queue(prompt)
+        figures.setdefault("comfyui_bad_override_rejected_s", {})[override] = round(time.monotonic() - t0, 3)
+        time.sleep(1.0)
+        seen = []
+        ws.settimeout(0.5)
+        try:
+            while True:
+                raw = ws.recv()
+                if isinstance(raw, str):
+                    seen.append(json.loads(raw).get("type"))
+        except Exception:  # noqa: BLE001 - nothing more to read
+            pass
+    finally:
+        ws.close()
+    assert not {"execution_start", "executing", "executed"} & set(seen), seen
+    errors = e.value.body["node_errors"]
+    assert set(errors) == {"9"} and errors["9"]["class_type"] == "MotionMimic"
+    details = " ".join(x["details"] for x in errors["9"]["errors"])
+    assert "Motion Mimic (AnyMoLe): " in details and field in details and allowed in details, details
 
 
 def test_cancel_button_stops_training(client, registry, comfy_server):
