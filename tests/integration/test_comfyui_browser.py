@@ -54,7 +54,16 @@ window.__anymole = (() => {
       groups: g._groups.map((gr) => ({ title: gr.title, bounding: rect(gr._bounding || gr.bounding) })),
     };
   }
+  async function closeDialogs() {  // e.g. the frontend's own "prompt outputs failed validation" dialog
+    for (let i = 0; i < 5 && document.querySelector('.p-dialog'); i++) {
+      const btn = document.querySelector('.p-dialog .p-dialog-close-button, .p-dialog [aria-label="Close"]');
+      if (btn) btn.click();
+      else document.dispatchEvent(new KeyboardEvent('keydown', { key: 'Escape', bubbles: true }));
+      await sleep(300);
+    }
+  }
   async function openTemplate(module, name) {
+    await closeDialogs();
     await app.extensionManager.command.execute('Comfy.BrowseTemplates');
     const item = await until(() => [...document.querySelectorAll('li')].find((e) => e.textContent.trim() === module));
     item.click();
@@ -87,12 +96,74 @@ window.__anymole = (() => {
   }
   function results(id) {
     const w = app.graph.getNodeById(Number(id))?.widgets?.find((x) => x.name === 'results');
-    return w ? { value: w.value, kind: w.inputEl?.dataset?.kind || '' } : null;
+    const el = w?.element || w?.inputEl || null;
+    return w ? { value: w.value, kind: el?.dataset?.kind || '', readOnly: Boolean(el?.readOnly),
+                 color: el ? getComputedStyle(el).color : '',
+                 scrolls: el ? el.scrollHeight <= el.clientHeight + 1 || getComputedStyle(el).overflowY !== 'hidden' : false }
+             : null;
   }
-  return { readGraph, openTemplate, setWidgets, queueAndWait, results, status };
+  function allResults() {
+    const out = {};
+    for (const n of app.graph._nodes) {
+      const w = n.widgets?.find((x) => x.name === 'results');
+      if (w) out[n.id] = w.value;
+    }
+    return out;
+  }
+  function choose(id, name, value) {  // what the combo menu does: set the value, then the widget's callback
+    const node = app.graph.getNodeById(Number(id));
+    const w = node.widgets.find((x) => x.name === name);
+    if (w.setValue) w.setValue(value, { node, canvas: app.canvas });
+    else { w.value = value; w.callback?.(value, app.canvas, node); }
+    return Object.fromEntries(node.widgets.filter((x) => x.name !== 'results').map((x) => [x.name, x.value]));
+  }
+  async function switchTab(command) {
+    const before = app.extensionManager.workflow.activeWorkflow?.path;
+    await app.extensionManager.command.execute(command);
+    await until(() => app.extensionManager.workflow.activeWorkflow?.path !== before && app.graph._nodes.length > 0);
+    await sleep(1500);
+    return app.extensionManager.workflow.activeWorkflow.path;
+  }
+  return { readGraph, openTemplate, setWidgets, queueAndWait, results, allResults, choose, switchTab, status };
 })();
 true
 """
+
+
+def _pack_errors(events: list[dict]) -> list[str]:
+    """Exceptions and console errors raised from the pack's own script: the top frame is anymole.js (not
+    the frontend logging a refused prompt, whose stack passes through the extension's queue hook)."""
+    out = []
+    for e in events:
+        params = e.get("params") or {}
+        if e.get("method") == "Runtime.exceptionThrown":
+            d = params.get("exceptionDetails") or {}
+            frames = [f.get("url", "") for f in (d.get("stackTrace") or {}).get("callFrames", [])][:1] or [d.get("url", "")]
+            text = str((d.get("exception") or {}).get("description") or d.get("text"))
+        elif e.get("method") == "Runtime.consoleAPICalled" and params.get("type") == "error":
+            frames = [f.get("url", "") for f in (params.get("stackTrace") or {}).get("callFrames", [])][:1]
+            text = " ".join(str(a.get("value", a.get("description", ""))) for a in params.get("args", []))
+        else:
+            continue
+        if any("anymole.js" in f for f in frames):
+            out.append(text)
+    return out
+
+
+READY = ("window.app && app.graph && app.canvas && window.LiteGraph && "
+         "LiteGraph.registered_node_types['MotionMimic']")
+
+
+def _load(b, url: str | None = None) -> None:
+    """Open (or, without a url, reload) the page and install the helpers."""
+    if url is None:
+        b.call("Page.reload")
+        time.sleep(1.0)
+        b.wait_for("document.readyState === 'complete'", 120)
+    else:
+        b.goto(url)
+    b.wait_for(READY, 180)
+    b.evaluate(HELPERS)
 
 
 @pytest.fixture(scope="module")
@@ -101,13 +172,14 @@ def page(comfy_server, artifacts):
     if exe is None:
         harness.skip_or_fail("no Chromium for the browser tests (apt-get install chromium)")
     with Browser(exe) as b:
-        b.goto(comfy_server.url + "/")
-        b.wait_for("window.app && app.graph && app.canvas && window.LiteGraph && "
-                   "LiteGraph.registered_node_types['MotionMimic']", 120)
-        b.evaluate(HELPERS)
+        _load(b, comfy_server.url + "/")
         yield b
-        errors = [e for e in b.console_errors() if "anymole" in e.lower()]
-        assert not errors, errors  # nothing the pack's extension did threw in the page
+        errors = _pack_errors(b.events)
+        assert not errors, errors  # nothing the pack's extension did threw or logged as an error in the page
+        logs = [e for e in b.events if e.get("method") == "Runtime.consoleAPICalled"]
+        text = [" ".join(str(a.get("value", "")) for a in e["params"]["args"]) for e in logs]
+        pack = [t for t in text if "anymole" in t.lower() and ("deprecat" in t.lower() or "already registered" in t)]
+        assert not pack, pack  # no deprecation of what the extension uses, registered once
 
 
 def _js(page, expr: str, timeout: float = 120.0):
@@ -190,13 +262,20 @@ def _declared(prompt: dict, registry) -> dict:
     return out
 
 
+SMOKE = "SMOKE CONFIGURATION"
+RAN = "done: ran in the last run"
 EXPECTED_TEXT = {  # node id -> a piece of the text its results box must show after the run
-    "baseline_compare": {"1": "joints", "2": "frames", "5": "interpolation: lafan1_l2q", "7": "saved anymole/"},
-    "anymole_cpu_tiny": {"1": "joints", "4": "SMOKE CONFIGURATION", "5": "final loss", "8": "estimator",
-                         "10": "saved anymole/", "12": "anymole: lafan1_l2q", "14": "interpolation: lafan1_l2q"},
-    "anymole_oracle": {"1": "joints", "8": "estimator", "10": "saved anymole/", "12": "oracle mimic: lafan1_l2q"},
-    "two_balls": {"1": "joints", "4": "SMOKE CONFIGURATION", "10": "saved anymole/two_balls"},
+    "baseline_compare": {"1": "joints", "2": "frames", "3": RAN, "4": RAN, "5": "interpolation: lafan1_l2q",
+                         "7": "saved anymole/"},
+    "anymole_cpu_tiny": {"1": "joints", "2": "frames", "3": RAN, "4": SMOKE, "5": "final loss", "6": "coarse video",
+                         "7": "fine video", "8": "estimator", "9": RAN, "10": "saved anymole/",
+                         "12": "anymole: lafan1_l2q", "13": RAN, "14": "interpolation: lafan1_l2q", "16": RAN},
+    "anymole_oracle": {"1": "joints", "3": RAN, "7": RAN, "8": "estimator", "9": RAN, "10": "saved anymole/",
+                       "12": "oracle mimic: lafan1_l2q", "16": RAN},
+    "two_balls": {"1": "joints", "4": SMOKE, "9": RAN, "10": "saved anymole/two_balls"},
 }
+# the output nodes fed by the smoke configuration say so themselves
+SMOKE_OUTPUTS = {"anymole_cpu_tiny": ["10", "12", "16"], "two_balls": ["10", "12", "16"]}
 
 
 @pytest.mark.parametrize("name", RUNNABLE)
@@ -212,6 +291,11 @@ def test_queued_from_the_page_it_runs_and_shows_its_results(name, page, client, 
     for nid, piece in EXPECTED_TEXT[name].items():
         box = _js(page, f"__anymole.results({json.dumps(nid)})")
         assert box and piece in box["value"], (name, nid, box)
+        assert box["readOnly"] and box["scrolls"], (name, nid, box)
+    for nid in SMOKE_OUTPUTS.get(name, []):
+        assert _js(page, f"__anymole.results({json.dumps(nid)})")["value"].startswith(SMOKE), (name, nid)
+    shown = _js(page, "__anymole.allResults()")
+    (artifacts / "browser" / f"{name}_results.json").write_text(json.dumps(shown, indent=2))
     # the previews that arrived did not make nodes grow into each other
     g = _js(page, "__anymole.readGraph()")
     assert _overlapping([(f"node {n['id']} {n['type']}", n["bounding"]) for n in g["nodes"]]) == []
@@ -226,10 +310,89 @@ def test_queued_from_the_page_it_runs_and_shows_its_results(name, page, client, 
 
 
 def test_missing_model_files_are_shown_on_the_node(page):
+    """Each node names all its missing files and the folder, once, in red; a toast says it; nothing runs
+    (not even the baseline branch, which needs no model)."""
     _js(page, f"__anymole.openTemplate({json.dumps(harness.PACK_NAME)}, 'anymole_full')")
-    _js(page, "app.queuePrompt(0, 1).catch(() => null)")
+    _js(page, "(__anymole.status.last = null, app.queuePrompt(0, 1).catch(() => null))")
     page.wait_for("__anymole.results('4') && __anymole.results('4').kind === 'error'", 60)
     box = _js(page, "__anymole.results('4')")
     assert "dynamicrafter/model.ckpt" in box["value"] and "anymole" in box["value"], box
+    assert box["value"].count("dynamicrafter/model.ckpt") == 1, box  # once, not once per input checked
     est = _js(page, "__anymole.results('8')")
-    assert est["kind"] == "error" and "dinov2_vitb14_reg4_pretrain.pth" in est["value"], est
+    assert est["kind"] == "error", est
+    for f in ("dinov2_vitb14_reg4_pretrain.pth", "dinov2_reg_small_finetuned.pth"):
+        assert est["value"].count(f) == 1, est
+    toast = _js(page, "[...document.querySelectorAll('.p-toast-message')].map((t) => t.innerText).join(' | ')")
+    assert "AnyMoLe" in toast and "model.ckpt" in toast, toast
+    time.sleep(2.0)
+    assert _js(page, "__anymole.status.last") is None  # no execution started
+
+
+def test_choosing_a_preset_sets_its_widgets_and_the_artist_can_edit_them(page, registry):
+    from nodes.video import ICADAPT
+
+    _js(page, f"__anymole.openTemplate({json.dumps(harness.PACK_NAME)}, 'anymole_cpu_tiny')")
+    assert _js(page, "__anymole.choose('5', 'preset', 'cpu')")["steps"] == ICADAPT.widget_values("cpu")["steps"]
+    got = _js(page, "__anymole.choose('5', 'preset', 'paper')")
+    assert {k: got[k] for k in ICADAPT.widgets} == ICADAPT.widget_values("paper")
+    got = _js(page, "__anymole.choose('5', 'preset', '24gb')")
+    assert got["memory"] == "lean-bf16" and got["steps"] == 500
+    page.evaluate("__anymole.setWidgets({'5.steps': 3})")  # the artist edits a widget after the preset
+    prompt = _js(page, "app.graphToPrompt().then((p) => p.output)")
+    assert prompt["5"]["inputs"]["preset"] == "24gb" and prompt["5"]["inputs"]["steps"] == 3
+    saved = _js(page, "app.graph.serialize().nodes.find((n) => n.id === 5).widgets_values")
+    assert "24gb" in saved and 3 in saved and "lean-bf16" in saved  # the saved workflow records what runs
+
+
+def test_a_bad_override_is_refused_before_anything_runs(page, registry, figures):
+    _js(page, f"__anymole.openTemplate({json.dumps(harness.PACK_NAME)}, 'anymole_cpu_tiny')")
+    page.evaluate(f"__anymole.setWidgets({json.dumps(fast_overrides('anymole_cpu_tiny', registry))})")
+    page.evaluate("__anymole.setWidgets({'9.overrides': 'w_rot=abc'})")
+    t = _js(page, """(async () => {
+      __anymole.status.last = null;
+      const t0 = performance.now();
+      await app.queuePrompt(0, 1).catch(() => null);
+      const end = Date.now() + 30000;
+      while (Date.now() < end && __anymole.results('9').kind !== 'error') await new Promise((r) => setTimeout(r, 20));
+      return performance.now() - t0;
+    })()""", timeout=60)
+    figures["browser_bad_override_rejected_ms"] = round(t, 1)
+    box = _js(page, "__anymole.results('9')")
+    assert box["kind"] == "error" and "w_rot must be a finite number, 0 or more, got 'abc'" in box["value"], box
+    assert box["value"].count("w_rot must be") == 1  # once, not once per input the check takes
+    assert "rgb(255, 107, 107)" in box["color"]  # red
+    time.sleep(2.0)
+    assert _js(page, "__anymole.status.last") is None  # no execution started
+    assert _js(page, "__anymole.results('5')")["value"] == ""  # ICAdapt (a branch without the fault) did not run
+    # fixed, the next run clears the message (and runs)
+    page.evaluate("__anymole.setWidgets({'9.overrides': ''})")
+    out = _js(page, "__anymole.queueAndWait(900000)", timeout=960)
+    assert out["status"] == "execution_success"
+    assert _js(page, "__anymole.results('9')")["kind"] != "error"
+
+
+def test_results_stay_after_a_tab_switch_a_reload_and_in_a_new_tab(page, comfy_server, client):
+    _js(page, f"__anymole.openTemplate({json.dumps(harness.PACK_NAME)}, 'baseline_compare')")
+    client.post("/free", {"free_memory": True})
+    assert _js(page, "__anymole.queueAndWait(300000)", timeout=320)["status"] == "execution_success"
+    time.sleep(1.0)
+    after_run = _js(page, "__anymole.allResults()")
+    assert all(after_run[str(i)] for i in range(1, 8)), after_run
+    _js(page, f"__anymole.openTemplate({json.dumps(harness.PACK_NAME)}, 'two_balls')")  # another tab
+    assert not any(_js(page, "__anymole.allResults()").values())
+    assert _js(page, "__anymole.switchTab('Workspace.PreviousOpenedWorkflow')").endswith("baseline_compare.json")
+    assert _js(page, "__anymole.allResults()") == after_run
+    _load(page)  # a reload: the frontend keeps no outputs, the server's history has them
+    page.wait_for("__anymole.results('5') && __anymole.results('5').value !== ''", 30)
+    assert _js(page, "__anymole.allResults()") == after_run
+    page.evaluate("sessionStorage.clear()")  # a new tab: only what the browser keeps for every tab
+    _load(page)
+    page.wait_for("__anymole.results('5') && __anymole.results('5').value !== ''", 30)
+    assert _js(page, "__anymole.allResults()") == after_run
+    # queued again in the fresh page, everything is served from ComfyUI's cache and still says what it did
+    assert _js(page, "__anymole.queueAndWait(300000)", timeout=320)["status"] == "execution_success"
+    page.wait_for("__anymole.results('3').value.includes('cache')", 30)
+    again = _js(page, "__anymole.allResults()")
+    for nid in ("1", "2", "5", "6", "7"):
+        assert again[nid] == after_run[nid], (nid, again[nid])
+    assert "served from ComfyUI's cache" in again["3"]
