@@ -147,3 +147,17 @@ def test_the_help_pages_are_generated_from_the_declarations_and_current():
     for info in SETTINGS.cls.__dataclass_fields__:  # every setting, with the presets
         assert f"| `{info}`" in page
     assert "- **paper**:" in page and "- **cpu**:" in page
+
+
+def test_the_web_folder_is_registered_once_whatever_the_folder_is_called():
+    """ComfyUI serves `[tool.comfy] web` under the project's name and WEB_DIRECTORY under the folder's name:
+    both at once load the extension twice when the folder is not called like the project. The pack keeps
+    WEB_DIRECTORY only (and the script registers itself once even if served twice)."""
+    import tomllib
+
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert "web" not in config["tool"]["comfy"]
+    assert 'WEB_DIRECTORY = "./web"' in (ROOT / "__init__.py").read_text()
+    js = (ROOT / "web" / "anymole.js").read_text()
+    assert "globalThis.__anymoleResultsRegistered" in js and js.count("registerExtension(") == 1
+    assert "scripts/widgets.js" not in js and "inputEl" not in js  # internal module / deprecated property

@@ -116,6 +116,16 @@ class Server:
             return ""
 
 
+FRONTEND_ENV = "ANYMOLE_FRONTEND_ROOT"  # another frontend's static folder (e.g. a newer comfyui-frontend-package)
+
+
+def frontend_args() -> list[str]:
+    """`--front-end-root DIR` when $ANYMOLE_FRONTEND_ROOT names a frontend build (the browser tests then
+    run against it); by default ComfyUI serves the frontend package it pins (1.27.10)."""
+    root = os.environ.get(FRONTEND_ENV)
+    return ["--front-end-root", root] if root else []
+
+
 def start(home: Path, base: Path, python: Path, threads: int = 1, timeout: float = 180.0) -> Server:
     """Start the server with its own folders under `base`; wait until it answers."""
     for sub in ("output", "temp", "input", "user/default", "cache"):
@@ -133,7 +143,7 @@ def start(home: Path, base: Path, python: Path, threads: int = 1, timeout: float
         [str(python), "main.py", "--cpu", "--listen", "127.0.0.1", "--port", str(port),
          "--output-directory", str(base / "output"), "--temp-directory", str(base / "temp"),
          "--input-directory", str(base / "input"), "--user-directory", str(base / "user"),
-         "--database-url", "sqlite:///:memory:", "--disable-auto-launch"],
+         "--database-url", "sqlite:///:memory:", "--disable-auto-launch", *frontend_args()],
         cwd=home / "ComfyUI", env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT)
     server = Server(home, base, port, proc, log, env=env)
     end = t0 + timeout

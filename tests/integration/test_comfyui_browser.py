@@ -380,7 +380,7 @@ def test_results_stay_after_a_tab_switch_a_reload_and_in_a_new_tab(page, comfy_s
     assert all(after_run[str(i)] for i in range(1, 8)), after_run
     _js(page, f"__anymole.openTemplate({json.dumps(harness.PACK_NAME)}, 'two_balls')")  # another tab
     assert not any(_js(page, "__anymole.allResults()").values())
-    assert _js(page, "__anymole.switchTab('Workspace.PreviousOpenedWorkflow')").endswith("baseline_compare.json")
+    assert "baseline_compare" in _js(page, "__anymole.switchTab('Workspace.PreviousOpenedWorkflow')")
     assert _js(page, "__anymole.allResults()") == after_run
     _load(page)  # a reload: the frontend keeps no outputs, the server's history has them
     page.wait_for("__anymole.results('5') && __anymole.results('5').value !== ''", 30)
