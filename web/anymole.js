@@ -169,7 +169,7 @@ async function restoreFromHistory() {
 const RAN = "done: ran in the last run";
 const CACHED = "done: served from ComfyUI's cache in the last run (inputs unchanged)";
 const PREVIEW = "its preview is on the node";
-const ours = new Set(); // prompt ids queued from this page
+const queuedFrom = new Map(); // prompt id -> the workflow it was queued from (this page)
 let current = null; // { id, ran: Set, cached: Set }
 
 async function historyOf(promptId) {
@@ -209,7 +209,8 @@ async function markDone(c) {
 
 function trackExecution() {
   api.addEventListener("execution_start", ({ detail }) => {
-    current = { id: detail?.prompt_id, ran: new Set(), cached: new Set(), images: new Set(), texted: new Set() };
+    current = { id: detail?.prompt_id, ran: new Set(), cached: new Set(), images: new Set(), texted: new Set(),
+                workflow: workflowId() };
   });
   api.addEventListener("execution_cached", ({ detail }) => {
     if (current?.id === detail?.prompt_id) for (const n of detail?.nodes || []) current.cached.add(String(n));
@@ -224,7 +225,9 @@ function trackExecution() {
     if (current && detail?.output?.text?.length) current.texted.add(id);
   });
   api.addEventListener("execution_success", ({ detail }) => {
-    if (!current || current.id !== detail?.prompt_id || !ours.has(current.id)) return;
+    // a fully cached prompt can end before its queue request returns: then the workflow at its start counts
+    if (!current || current.id !== detail?.prompt_id) return;
+    if ((queuedFrom.get(current.id) ?? current.workflow) !== workflowId()) return; // another tab is open now
     markDone(current);
   });
 }
@@ -338,10 +341,11 @@ if (!globalThis.__anymoleResultsRegistered) { // served twice (another folder na
       // the rejection (nothing valid); a new queueing clears the problems shown before
       const queuePrompt = api.queuePrompt.bind(api);
       api.queuePrompt = async function (...args) {
+        const workflow = workflowId();
         clearErrors();
         try {
           const res = await queuePrompt(...args);
-          if (res?.prompt_id) ours.add(res.prompt_id);
+          if (res?.prompt_id) queuedFrom.set(res.prompt_id, workflow);
           showNodeErrors(res?.node_errors);
           return res;
         } catch (err) {
