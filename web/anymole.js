@@ -24,7 +24,7 @@ const PLACEHOLDER = "(results appear here after a run)";
 const PRESET = "preset";
 const PRESET_VALUES = "anymole_preset_values";
 const SMOKE = "SMOKE CONFIGURATION";
-const SMOKE_LINE = "SMOKE CONFIGURATION upstream (tiny random models): this shows the pipeline runs, not the paper's quality";
+const SMOKE_LINE = "SMOKE CONFIGURATION (tiny random models)"; // one line: the box keeps room for the results
 const HISTORY_ITEMS = 64;
 
 function isOurs(node) {
