@@ -45,26 +45,23 @@ SETTINGS = _settings_inputs()
                     tooltip="published DINOv2 ViT-B/14-reg4 + FiT3D ViT-S/14-reg4 from models/anymole/backbones/ "
                             "(use the 'paper' preset with them), or tiny random ones with an image CNN ('cpu')"),
               *SETTINGS.inputs()],
-      outputs=[Out(ANYMOLE_ESTIMATOR, "estimator"), Out(IMAGE, "preview"), Out(STRING, "report")])
+      outputs=[Out(ANYMOLE_ESTIMATOR, "estimator"),
+               Out(IMAGE, "preview", "the front view with the estimated joints drawn on it"),
+               Out(STRING, "report", "training summary: cache, error on the training frames, final loss")])
 class TrainSceneEstimator:
     """Train the joint estimator on the render set (context + keyframes, keyframes weighted); cached by input hash."""
 
     @classmethod
     def VALIDATE_INPUTS(cls, backbones):
         """The published backbone files are checked before anything runs."""
-        from anymole_core.errors import AnymoleError
-
         if backbones not in (TINY, FULL):
             return f"backbones {backbones!r} is not one of {[TINY, FULL]}"
         problem = _comfy.cache_dir_problem()
         if problem:
             return problem
         if backbones == FULL:
-            try:
-                for f in BACKBONE_FILES:
-                    _comfy.find_model_file(f, "published DINOv2 / FiT3D weights")
-            except AnymoleError as e:
-                return str(e)
+            return _comfy.missing_model_files(list(zip(BACKBONE_FILES, ("torch.hub DINOv2 ViT-B/14 reg4",
+                                                                         "FiT3D ViT-S/14 reg4")))) or True
         return True
 
     def run(self, task, renders, backbones, **settings):

@@ -22,7 +22,8 @@ def _sample_choices() -> list[str]:
               String("clip", "", tooltip="animation clip name (glTF animation, FBX take/stack); empty = the first clip "
                                          "(Fox: Survey, Walk, Run)"),
               Float("fps", 30.0, min=1.0, max=240.0, step=1.0, tooltip="frame rate the motion is resampled to")],
-      outputs=[Out(ANYMOLE_CHARACTER, "character"), Out(ANYMOLE_MOTION, "motion"), Out(STRING, "info")])
+      outputs=[Out(ANYMOLE_CHARACTER, "character"), Out(ANYMOLE_MOTION, "motion"),
+               Out(STRING, "info", "the character and its clip in one line of text (joints, meshes, frames, clips)")])
 class LoadCharacter:
     """A rigged character and one of its motions from a glTF/GLB/BVH/FBX file or a bundled sample."""
 
@@ -64,10 +65,12 @@ def inbetween_clip_name(character, motion) -> str:
 
 @node(category="AnyMoLe/io", display="Save Motion (AnyMoLe)", output_node=True,
       inputs=[Socket("character", ANYMOLE_CHARACTER), Socket("motion", ANYMOLE_MOTION),
-              String("filename_prefix", "anymole/motion"),
-              Combo("formats", ["bvh+glb", "glb", "bvh"], default="bvh+glb"),
-              Bool("keep_clips", True, optional=True, tooltip="GLB: keep every clip the character came with beside the new one "
-                                               "(named e.g. Walk_inbetween); off: only the new clip")],
+              String("filename_prefix", "anymole/motion", tooltip="file name start in the output folder (a '/' makes "
+                     "a subfolder); a number is added, nothing is overwritten"),
+              Combo("formats", ["bvh+glb", "glb", "bvh"], default="bvh+glb",
+                    tooltip="BVH (skeleton and motion), GLB (the character with the motion as a clip), or both"),
+              Bool("keep_clips", True, optional=True, tooltip="GLB: keep every clip the character came with beside the "
+                                                              "new one (e.g. Walk_inbetween); off: only the new clip")],
       outputs=[Out(STRING, "glb_path", "GLB path relative to the output folder (connect to Preview 3D - Animation)"),
                Out(STRING, "bvh_path", "BVH path relative to the output folder")])
 class SaveMotion:
