@@ -71,7 +71,7 @@ def load_character(path: str | os.PathLike, clip: Optional[str] = None,
         char = read_fbx(path, fps=fps)
     else:
         char = read_gltf(path, fps=fps)
-        if char.objects and not char.clips:
+        if char.objects:  # no skin: a file whose animations only drive morph weights moves nothing we animate
             morphs = morph_only_clips(path)
             if morphs:
                 raise FormatError(path, f"its only animation is morph targets (blend-shape weights: "

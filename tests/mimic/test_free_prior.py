@@ -111,4 +111,6 @@ def test_mimic_node_widgets_come_from_the_settings():
     assert tuple(req["preset"][0]) == tuple(MIMIC_PRESETS)
     cpu = resolve(MimicConfig, MIMIC_PRESETS, req["preset"][1]["default"])
     assert req["iterations"][1]["default"] == cpu.iterations and req["lm_iterations"][1]["default"] == cpu.lm_iterations
-    assert "w_root" in req["overrides"][1]["tooltip"]
+    from nodes._base import node_help
+
+    assert "`w_root` | float" in node_help(MotionMimic)  # every override key with its range, in the help

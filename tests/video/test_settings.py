@@ -34,7 +34,7 @@ def test_fields_are_range_checked_and_intervals_are_numbers_separated_by_spaces(
         ICAdaptSettings(micro_batch=0)
     with pytest.raises(SettingsError, match="memory must be one of"):
         ICAdaptSettings(memory="fp4")
-    with pytest.raises(SettingsError, match="guidance_scale must be in 1.0"):
+    with pytest.raises(SettingsError, match="guidance_scale must be in 1 .. 30"):
         SamplerSettings(guidance_scale=0.5)
     assert parse_overrides(ICAdaptSettings, "intervals=1 2; uncond_prob=0") == {"intervals": (1, 2),
                                                                               "uncond_prob": 0.0}
@@ -70,7 +70,9 @@ def test_icadapt_node_resolves_the_preset_then_the_widgets_then_the_overrides(mo
     assert tuple(req["preset"][0]) == tuple(ICADAPT_PRESETS) and req["preset"][1]["default"] == "paper"
     assert req["memory"][0] == ["standard", "lean-fp32", "lean-bf16", "lean-8bit"]
     assert req["steps"][1]["default"] == 500 and req["lr"][1]["step"] == 1e-6
-    assert "intervals (tuple, 1..16)" in req["overrides"][1]["tooltip"]
+    from nodes._base import node_help
+
+    assert "| `intervals` | list of integers | in 1 .. 16 |" in node_help(ICAdaptFinetune)
     renders = SimpleNamespace(images=torch.zeros(1, 3, 4, 4, 3), context_index=[0, 1], fps=30.0,
                               view_names=("front",))
     widgets = dict(preset="24gb", steps=3, lr=1e-4, batch_size=4, micro_batch=2, grad_clip=0.5, seed=7,
