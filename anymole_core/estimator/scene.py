@@ -299,7 +299,7 @@ def _model_for(task, renders, cfg: Optional[EstimatorConfig], markers: Markers) 
 
 
 def _train(task, renders, model, views, settings: EstimatorSettings, markers: Markers, base: dict, device,
-           progress: Optional[ProgressFn], cancel: Optional[CancelFn]) -> tuple[list, int, bool]:
+           progress: Optional[ProgressFn], cancel: Optional[CancelFn], watch=None) -> tuple[list, int, bool]:
     """Train `model` in place on the render set (and synthetic poses): (losses, images, trained on crops)."""
     images, targets, weights = _training_set(task, renders, views, settings, markers, cancel)
     check(cancel)
@@ -308,7 +308,7 @@ def _train(task, renders, model, views, settings: EstimatorSettings, markers: Ma
         per_view = [renders.images.shape[1]] + ([settings.synthetic_poses] if settings.synthetic_poses > 0 else [])
         boxes = _training_boxes(images, base["backgrounds"][views], per_view, settings)
     model, losses = train_estimator(model, images.to(device), targets.to(device), weights.to(device), settings,
-                                    boxes=boxes, progress=progress, cancel=cancel)
+                                    boxes=boxes, progress=progress, cancel=cancel, watch=watch)
     if not np.isfinite(losses[-1]):
         from ..errors import OptimisationError
 

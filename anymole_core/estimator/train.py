@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional, Union
+from typing import Callable, Optional, Union
 
 import torch
 from safetensors import safe_open
@@ -28,6 +28,8 @@ from anymole_core.estimator.head import EstimatorConfig, JointEstimator, grid_ce
 from anymole_core.estimator.crop import crop_images, jitter_boxes, to_crop
 from anymole_core.estimator.settings import EstimatorSettings
 from anymole_core.progress import CancelFn, ProgressFn, check, report
+
+WatchFn = Callable[[int, JointEstimator], bool]  # (steps done, model in eval mode) -> stop now?
 
 
 def estimator_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor, render_h: int,
@@ -175,7 +177,8 @@ def _augment(x: torch.Tensor, t: torch.Tensor, boxes: Optional[torch.Tensor], s:
 def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.Tensor,
                     weights: Optional[torch.Tensor] = None, settings: EstimatorSettings = EstimatorSettings(), *,
                     boxes: Optional[torch.Tensor] = None, progress: Optional[ProgressFn] = None,
-                    cancel: Optional[CancelFn] = None) -> tuple[JointEstimator, list[float]]:
+                    cancel: Optional[CancelFn] = None, watch: Optional[WatchFn] = None,
+                    watch_every: int = 50) -> tuple[JointEstimator, list[float]]:
     """Train the head of `model` in place on images [N,H,W,3] 0..1 and targets [N,J,3] (x_px, y_px, ndc).
 
     `images` must be at the model's render resolution (targets are in its pixels). Without pixel
@@ -184,7 +187,9 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
     converges much faster); the published-backbone head trains on the paper's loss. Before training,
     the head's depth_mean/depth_std are set from the targets' depth. boxes [N,4] (cx, cy, bw, bh):
     train on character-centred crops (estimator/crop.py) with jittered boxes instead of pixel shifts.
-    Returns the model (left in eval mode) and the per-step loss.
+    watch(step, model), with the model in eval mode, every `watch_every` steps and after the last:
+    a True answer ends training there (early stopping; the watcher may load other weights into the
+    model, e.g. its best so far). Returns the model (left in eval mode) and the per-step loss.
     """
     s = settings
     cfg = model.cfg
@@ -228,6 +233,13 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
         sched.step()
         curve.append(float(loss.detach()))
         report(progress, step + 1, s.steps)
+        if watch is not None and ((step + 1) % max(1, watch_every) == 0 or step + 1 == s.steps):
+            model.eval()
+            stop = bool(watch(step + 1, model))
+            model.train()
+            if stop:
+                report(progress, s.steps, s.steps)
+                break
     model.eval()
     return model, curve
 
