@@ -355,8 +355,9 @@ class JointEstimator(nn.Module):
     def heatmaps(self, fused: torch.Tensor) -> torch.Tensor:
         """F -> [B,J,h,w] logits at the head's output resolution (fusion grid x 2**len(head_channels);
         the render size in the full config, half of it in the tiny one). They cover the whole render
-        frame: use `soft_argmax(hm, cfg.render_hw)` for render pixels."""
-        return self.to_heatmap(self.up(fused))
+        frame: use `soft_argmax(hm, cfg.render_hw)` for render pixels. Contiguous (not channels-last):
+        the soft-argmax and the heatmap loss flatten each map, which would copy it each time."""
+        return self.to_heatmap(self.up(fused)).contiguous()
 
     def heatmap_hw(self) -> tuple[int, int]:
         s = 2 ** len(self.cfg.head_channels)

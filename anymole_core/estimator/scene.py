@@ -18,7 +18,7 @@ does. MotionMimic weighs each joint by it (mimic/confidence.py).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Optional, Sequence
 
 import numpy as np
@@ -36,6 +36,7 @@ from ..rig.skeleton import Motion
 from ..stages import ESTIMATOR
 from .crop import boxes_from_masks, crop_images, foreground_mask, from_crop, jitter_boxes
 from .head import EstimatorConfig, JointEstimator, build_estimator
+from .heldout import EarlyStop, HeldOut
 from .settings import ESTIMATOR_PRESETS, EstimatorSettings
 from .train import shift_batch, train_estimator
 
@@ -298,23 +299,48 @@ def _model_for(task, renders, cfg: Optional[EstimatorConfig], markers: Markers) 
     return cfg
 
 
+HELDOUT_SEED = 7919  # added to the settings' seed: the held-out poses are never the training poses
+
+
+def heldout_set(task, renders, views: Sequence[int], settings: EstimatorSettings, markers: Markers,
+                backgrounds: Optional[torch.Tensor], crops: bool, cancel: Optional[CancelFn]) -> HeldOut:
+    """`heldout_poses` poses per training view, drawn and rendered like the synthetic training poses
+    (another seed), read as a video frame is: the un-jittered character box, or the whole frame."""
+    s = replace(settings, synthetic_poses=settings.heldout_poses, seed=settings.seed + HELDOUT_SEED)
+    cams = [renders.cameras[v] for v in views]
+    images, targets, _ = _synthetic_set(task, renders, views, s, markers, cams, cancel)
+    boxes = None
+    if crops:
+        view_of = torch.arange(len(views)).repeat_interleave(s.synthetic_poses)
+        boxes = boxes_from_masks(foreground_mask(images, backgrounds[view_of]), (renders.height, renders.width),
+                                 settings.crop_margin)
+    return HeldOut(images, targets, boxes)
+
+
 def _train(task, renders, model, views, settings: EstimatorSettings, markers: Markers, base: dict, device,
-           progress: Optional[ProgressFn], cancel: Optional[CancelFn], watch=None) -> tuple[list, int, bool]:
-    """Train `model` in place on the render set (and synthetic poses): (losses, images, trained on crops)."""
+           progress: Optional[ProgressFn], cancel: Optional[CancelFn]) -> tuple[list, int, bool, dict]:
+    """Train `model` in place on the render set (and synthetic poses): (losses, images, trained on
+    crops, early-stopping summary or {})."""
     images, targets, weights = _training_set(task, renders, views, settings, markers, cancel)
     check(cancel)
     boxes = None
     if settings.crop_margin > 0:
         per_view = [renders.images.shape[1]] + ([settings.synthetic_poses] if settings.synthetic_poses > 0 else [])
         boxes = _training_boxes(images, base["backgrounds"][views], per_view, settings)
+    stopper = None
+    if settings.heldout_poses > 0:
+        bgs = base["backgrounds"][views] if boxes is not None else None
+        held = heldout_set(task, renders, views, settings, markers, bgs, boxes is not None, cancel)
+        stopper = EarlyStop(held, settings.steps, settings.patience, settings.min_gain)
     model, losses = train_estimator(model, images.to(device), targets.to(device), weights.to(device), settings,
-                                    boxes=boxes, progress=progress, cancel=cancel, watch=watch)
+                                    boxes=boxes, progress=progress, cancel=cancel, watch=stopper,
+                                    watch_every=settings.check_every)
     if not np.isfinite(losses[-1]):
         from ..errors import OptimisationError
 
         raise OptimisationError(f"estimator training diverged (loss {losses[-1]}); lower the learning rate "
                                 f"(now {settings.lr})")
-    return losses, len(images), boxes is not None
+    return losses, len(images), boxes is not None, (stopper.summary() if stopper is not None else {})
 
 
 @trains
@@ -333,10 +359,10 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
     trained: dict = {}
 
     def compute():
-        losses, n, crop = _train(task, renders, model, views, settings, markers, base, device, progress, cancel)
-        trained.update(losses=losses, num_images=n)
+        losses, n, crop, stop = _train(task, renders, model, views, settings, markers, base, device, progress, cancel)
+        trained.update(losses=losses, num_images=n, steps_trained=len(losses), **stop)
         return model.head_state_dict(), {"losses": [float(x) for x in losses[-50:]], "config": cfg.to_dict(),
-                                         "crop": crop}
+                                         "crop": crop, "steps_trained": len(losses), **stop}
 
     expect = {k: (tuple(v.shape), v.dtype) for k, v in model.head_state_dict().items()}
     res = cached_stage(cache, ESTIMATOR, inputs, compute, expect=expect)
@@ -346,4 +372,6 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
         return EstimatorHandle(model.eval(), info={"cached": False, **trained}, **base)
     model.load_state_dict({**model.state_dict(), **{k: v.to(device) for k, v in res.tensors.items()}}, strict=True)
     report(progress, settings.steps, settings.steps)
-    return EstimatorHandle(model.eval(), info={"cached": True, "losses": res.meta.get("losses", [])[-1:]}, **base)
+    stop = {k: res.meta[k] for k in ("steps_trained", "heldout_best_px", "best_step", "stopped_at") if k in res.meta}
+    return EstimatorHandle(model.eval(), info={"cached": True, "losses": res.meta.get("losses", [])[-1:], **stop},
+                           **base)

@@ -53,6 +53,15 @@ class EstimatorSettings:
                                        lo=0.0, hi=2.0)
     box_scale_jitter: float = setting(0.15, "crop training: each box is scaled by exp(U(-s, s))", lo=0.0, hi=1.0)
     box_shift_jitter: float = setting(0.08, "crop training: each box moves by U(-s, s) of its size", lo=0.0, hi=1.0)
+    heldout_poses: int = setting(0, "early stopping (estimator/heldout.py): poses per view rendered like the synthetic "
+                                    "ones with another seed and never trained on; their error is read every "
+                                    "check_every steps; 0 = off (all the steps)", lo=0, hi=10_000)
+    check_every: int = setting(50, "early stopping: steps between two readings of the held-out error", lo=1,
+                               hi=100_000)
+    patience: int = setting(3, "early stopping: stop after this many readings in a row without a gain of min_gain "
+                               "on the best; the head of the best reading is kept", lo=1, hi=1000)
+    min_gain: float = setting(0.02, "early stopping: the relative fall of the held-out error that counts as a gain",
+                              lo=0.0, hi=1.0)
 
     def __post_init__(self) -> None:
         check(self)

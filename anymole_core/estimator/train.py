@@ -92,13 +92,11 @@ def shift_batch(images: torch.Tensor, targets: torch.Tensor, max_px: int, gen: t
         return images, targets
     b, h, w, _ = images.shape
     d = torch.randint(-max_px, max_px + 1, (b, 2), generator=gen)
-    out = torch.empty_like(images)
-    for i in range(b):
-        dx, dy = int(d[i, 0]), int(d[i, 1])
-        # source index of each output pixel, clamped: the border repeats the edge
-        ys = (torch.arange(h) - dy).clamp(0, h - 1)
-        xs = (torch.arange(w) - dx).clamp(0, w - 1)
-        out[i] = images[i].index_select(0, ys.to(images.device)).index_select(1, xs.to(images.device))
+    # source index of each output pixel, clamped (the border repeats the edge): one gather for the batch
+    dev = images.device
+    ys = (torch.arange(h)[None] - d[:, 1, None]).clamp(0, h - 1).to(dev)
+    xs = (torch.arange(w)[None] - d[:, 0, None]).clamp(0, w - 1).to(dev)
+    out = images[torch.arange(b, device=dev)[:, None, None], ys[:, :, None], xs[:, None, :]]
     t = targets.clone()
     t[..., 0] += d[:, 0, None].to(t)
     t[..., 1] += d[:, 1, None].to(t)
@@ -145,7 +143,8 @@ def _optimiser(model: JointEstimator, s: EstimatorSettings):
     dparams = {id(p) for p in model.depth_mlp.parameters()}
     groups = [{"params": [p for p in params if id(p) not in dparams], "lr": s.lr},
               {"params": [p for p in params if id(p) in dparams], "lr": s.lr * s.depth_lr_mult}]
-    opt = torch.optim.Adam(groups, lr=s.lr)
+    # fused: one kernel per step for all parameters instead of a dozen passes over each (CPU and GPU)
+    opt = torch.optim.Adam(groups, lr=s.lr, fused=True)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=[s.lr, s.lr * s.depth_lr_mult], total_steps=s.steps,
                                                 pct_start=s.pct_start)
     return params, opt, sched

@@ -1,0 +1,76 @@
+"""Early stopping of the estimator's training on a held-out set of rendered frames.
+
+The held-out set is rendered like the synthetic training poses (same recipe, another seed), so its
+labels are exact and no image of it is ever trained on; it is read the way a video frame is read
+(the character's un-jittered box from the background difference, or the whole frame). Every
+`check_every` steps the mean 2D error of its keypoints (render pixels) is read; the rule, one for
+every character: stop once `patience` readings in a row have not lowered the best error by at least
+`min_gain` of it, and keep the head of the best reading (also when the schedule runs out).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import torch
+
+from .crop import crop_images, from_crop
+from .head import JointEstimator
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """Held-out frames [N,H,W,3], their keypoints [N,K,3] in frame pixels, and their reading boxes
+    [N,4] (None: whole frames)."""
+
+    images: torch.Tensor
+    targets: torch.Tensor
+    boxes: Optional[torch.Tensor] = None
+
+    def error(self, model: JointEstimator, batch: int = 32) -> float:
+        """Mean 2D keypoint error (frame pixels) of `model` on the held-out frames."""
+        hw = tuple(model.cfg.render_hw)
+        x = self.images if self.boxes is None else crop_images(self.images, self.boxes, hw)
+        pred = model.predict(x, batch=batch)
+        if self.boxes is not None:
+            pred[..., :2] = from_crop(pred[..., :2], self.boxes, hw)
+        return float((pred[..., :2] - self.targets[..., :2].to(pred)).norm(dim=-1).mean())
+
+
+@dataclass
+class EarlyStop:
+    """The watcher `train_estimator` calls: reads the held-out error, keeps the best head, says stop."""
+
+    heldout: HeldOut
+    steps: int  # the schedule's length: at its end the best head is restored too
+    patience: int = 3
+    min_gain: float = 0.02
+    readings: list = field(default_factory=list)  # (step, error)
+    best: float = float("inf")
+    best_step: int = 0
+    stopped_at: int = 0
+    _mark: float = float("inf")  # the error a reading must beat by min_gain to count as a gain
+    _since: int = 0
+    _state: Optional[dict] = None
+
+    def __call__(self, step: int, model: JointEstimator) -> bool:
+        err = self.heldout.error(model)
+        self.readings.append((int(step), round(err, 4)))
+        if err < self.best:
+            self.best, self.best_step = err, int(step)
+            self._state = {k: v.detach().clone() for k, v in model.head_state_dict().items()}
+        if len(self.readings) == 1 or err <= self._mark * (1.0 - self.min_gain):
+            self._mark, self._since = err, 0
+        else:
+            self._since += 1
+        stop = self._since >= self.patience
+        if stop or step >= self.steps:
+            self.stopped_at = int(step)
+            if self._state is not None and self.best_step != step:
+                model.load_state_dict({**model.state_dict(), **self._state}, strict=True)
+        return stop
+
+    def summary(self) -> dict:
+        return {"heldout_readings": self.readings, "heldout_best_px": round(self.best, 4),
+                "best_step": self.best_step, "stopped_at": self.stopped_at}
