@@ -174,6 +174,10 @@ def profile(task, renders, s, steps: int, curve: bool, every: int) -> dict:
         loss = train.estimator_loss(pred, t, wt, h, s.depth_weight)
         return loss + hmw * train.heatmap_loss(hm, t[..., :2], wt, s.heatmap_sigma, hw) if hmw > 0 else loss
 
+    cache, t_cache = None, 0.0
+    if s.backbone_once and model.branch_names:
+        views_ = images if boxes is None else train._crops(images, train.base_boxes(boxes, s), hw)
+        cache, t_cache = timed(train._feature_cache, model, views_, "cpu", None)
     phases = {k: 0.0 for k in ("index", "augment", "backbones", "head_fwd", "loss", "backward", "optimiser")}
     model.train()
     with torch.enable_grad():
@@ -182,9 +186,12 @@ def profile(task, renders, s, steps: int, curve: bool, every: int) -> dict:
             idx = torch.randint(0, n, (bsz,), generator=gen)
             x, t, wt = images[idx], targets[idx], weights[idx]
             t1 = time.perf_counter()
-            x, t = train._augment(x, t, None if boxes is None else boxes[idx], s, shift_px, gen)
+            x, t, theta = train._augment(x, t, None if boxes is None else boxes[idx], s, shift_px, gen)
             t2 = time.perf_counter()
-            feats = model.backbone_features(x)
+            if cache is not None:
+                feats = train.warp_features(tuple(f[idx] for f in cache), theta)
+            else:
+                feats = model.backbone_features(x)
             t3 = time.perf_counter()
             pred, hm = model.forward_parts(feats, x)
             t4 = time.perf_counter()
@@ -210,7 +217,7 @@ def profile(task, renders, s, steps: int, curve: bool, every: int) -> dict:
         "settings": {k: v for k, v in asdict(s).items()}, "config": {"render_hw": list(hw), "joints": cfg.num_joints},
         "training_images": int(n), "views": len(views), "crops": boxes is not None,
         "one_time_s": {"backgrounds": round(t_bg, 2), "training_set_incl_synthetic_render": round(t_set, 2),
-                       "boxes": round(t_box, 2)},
+                       "boxes": round(t_box, 2), "backbone_once_features": round(t_cache, 2)},
         "per_step_s": {k: round(v, 4) for k, v in per.items()} | {"total": round(total, 4)},
         "per_step_share": {k: round(v / total, 3) for k, v in per.items()},
         "schedule_s": round(total * s.steps, 1),
@@ -238,11 +245,28 @@ def heldout_curve(task, renders, s, views, every: int, model, images, targets, w
     rows: list[dict] = []
     t0 = time.perf_counter()
 
+    stopper = None
+    if s.heldout_poses > 0:  # the estimator's own early stopping, read beside the true in-between frames
+        from anymole_core.estimator.heldout import EarlyStop
+        from anymole_core.estimator.scene import heldout_set
+        from anymole_core.rig.markers import character_markers
+
+        bgs = base["backgrounds"][views] if boxes is not None else None
+        held = heldout_set(task, renders, views, s, character_markers(task.character, s.bone_markers), bgs,
+                           boxes is not None, None)
+        stopper = EarlyStop(held, s.steps, s.patience, s.min_gain)
+        every = s.check_every
+
     def watch(step, m):
-        rows.append({"step": step, "heldout_px": round(heldout_error(EstimatorHandle(m, **base), himg, hjoints, views), 3),
-                     "s": round(time.perf_counter() - t0, 1)})
+        row = {"step": step, "heldout_px": round(heldout_error(EstimatorHandle(m, **base), himg, hjoints, views), 3)}
+        stop = stopper(step, m) if stopper is not None else False
+        if stopper is not None:
+            row.update(own_heldout_px=stopper.readings[-1][1], stop=stop)
+            if stop or step == s.steps:  # the head it keeps (its best reading's)
+                row["kept_heldout_px"] = round(heldout_error(EstimatorHandle(m, **base), himg, hjoints, views), 3)
+        rows.append(row | {"s": round(time.perf_counter() - t0, 1)})
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-        return False
+        return stop
 
     train_estimator(model, images, targets, weights, s, boxes=boxes, watch=watch, watch_every=every)
     return rows

@@ -53,6 +53,10 @@ class EstimatorSettings:
                                        lo=0.0, hi=2.0)
     box_scale_jitter: float = setting(0.15, "crop training: each box is scaled by exp(U(-s, s))", lo=0.0, hi=1.0)
     box_shift_jitter: float = setting(0.08, "crop training: each box moves by U(-s, s) of its size", lo=0.0, hi=1.0)
+    backbone_once: bool = setting(False, "with augmentation on: the frozen backbones see each training image once, "
+                                         "un-augmented (crops: in a box holding every jittered one), and each step "
+                                         "warps their features by the step's shift or crop jitter (the image CNN "
+                                         "still sees the augmented pixels); their cost once instead of every step")
     heldout_poses: int = setting(0, "early stopping (estimator/heldout.py): poses per view rendered like the synthetic "
                                     "ones with another seed and never trained on; their error is read every "
                                     "check_every steps; 0 = off (all the steps)", lo=0, hi=10_000)

@@ -7,8 +7,10 @@ Before training the head's depth_mean/depth_std are set from the targets (its de
 normalised). Adam with a one-cycle schedule (the depth MLP optionally at a multiple of the rate),
 grad-clip 4. Augmentation: integer shifts (targets shifted by the same pixels; the uncovered border
 repeats the edge pixels) or jittered character crops, and colour jitter. Settings:
-estimator/settings.py. Frozen
-backbone features are computed once and cached when no augmentation changes pixels.
+estimator/settings.py. Frozen backbone features are computed once and cached when no augmentation
+changes pixels, or with `backbone_once`: then the backbones see each image once, un-augmented (a
+crop in a box that holds every jittered box), and each step resamples those features into the
+augmented image's frame (`warp_features`), so their cost is paid once instead of every step.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pathlib import Path
 from typing import Callable, Optional, Union
 
 import torch
+import torch.nn.functional as F
 from safetensors import safe_open
 from safetensors.torch import save_file
 
@@ -150,26 +153,84 @@ def _optimiser(model: JointEstimator, s: EstimatorSettings):
     return params, opt, sched
 
 
-def _feature_cache(model: JointEstimator, images: torch.Tensor, dev, cancel: Optional[CancelFn]):
-    """Frozen backbone features of every image (when no augmentation changes pixels)."""
+def _feature_cache(model: JointEstimator, images, dev, cancel: Optional[CancelFn]):
+    """Frozen backbone features of every image (no augmentation, or `backbone_once`); `images` is a
+    tensor or a function of a slice giving those images."""
     chunks = []
-    for i in range(0, images.shape[0], 16):
+    n = images.shape[0] if isinstance(images, torch.Tensor) else images.n
+    for i in range(0, n, 16):
         check(cancel)
-        chunks.append(model.backbone_features(images[i:i + 16].to(dev)))
+        chunk = images[i:i + 16]
+        chunks.append(model.backbone_features(chunk.to(dev)))
     return tuple(torch.cat([ch[k] for ch in chunks]) for k in range(len(model.branch_names)))
 
 
+class _crops:
+    """Crops of `images` in `boxes`, made a slice at a time (the whole set need not be held twice)."""
+
+    def __init__(self, images: torch.Tensor, boxes: torch.Tensor, hw: tuple[int, int]):
+        self.images, self.boxes, self.hw, self.n = images, boxes, hw, images.shape[0]
+
+    def __getitem__(self, sl: slice) -> torch.Tensor:
+        return crop_images(self.images[sl], self.boxes[sl], self.hw)
+
+
 def _augment(x: torch.Tensor, t: torch.Tensor, boxes: Optional[torch.Tensor], s: EstimatorSettings,
-             shift_px: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """A batch's crops (jittered boxes) or pixel shifts, then colour jitter; targets follow the pixels."""
+             shift_px: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A batch's crops (jittered boxes) or pixel shifts, then colour jitter; targets follow the pixels.
+    Also returns where each augmented image lies in its un-augmented view (`view_theta`)."""
     h, w = x.shape[1:3]
+    jb = None
     if boxes is not None:
         jb = jitter_boxes(boxes, s.box_scale_jitter, s.box_shift_jitter, gen)
         x = crop_images(x, jb, (h, w))
         t = t.clone()
         t[..., :2] = to_crop(t[..., :2], jb, (h, w))
-    x, t = shift_batch(x, t, shift_px, gen)
-    return colour_jitter(x, s.jitter, gen), t
+    x, t2 = shift_batch(x, t, shift_px, gen)
+    if jb is not None:
+        theta = view_theta(base_boxes(boxes, s), jb)
+    else:  # integer shifts: the targets moved by exactly the image's shift
+        theta = shift_theta((t2 - t)[:, 0, :2], (h, w))
+    return colour_jitter(x, s.jitter, gen), t2, theta
+
+
+def base_boxes(boxes: torch.Tensor, s: EstimatorSettings) -> torch.Tensor:
+    """Each box enlarged to hold every jittered box drawn from it (scale x exp(scale), centre +- shift):
+    the view the frozen backbones see once when `backbone_once` is on."""
+    out = boxes.clone().float()
+    out[:, 2:] *= float(torch.exp(torch.tensor(s.box_scale_jitter))) * (1.0 + 2.0 * s.box_shift_jitter)
+    return out
+
+
+def view_theta(base: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
+    """[B,2,3] affine maps (affine_grid's, align_corners=False) from a crop of `box` to the normalised
+    coordinates of the crop of `base` (boxes cx, cy, bw, bh in frame pixels)."""
+    b0, b1 = base.float(), box.float()
+    th = torch.zeros(len(b0), 2, 3)
+    th[:, 0, 0] = b1[:, 2] / b0[:, 2]
+    th[:, 1, 1] = b1[:, 3] / b0[:, 3]
+    th[:, 0, 2] = 2.0 * (b1[:, 0] - b0[:, 0]) / b0[:, 2]
+    th[:, 1, 2] = 2.0 * (b1[:, 1] - b0[:, 1]) / b0[:, 3]
+    return th
+
+
+def shift_theta(d: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+    """[B,2,3] affine maps of images shifted by d [B,2] (dx, dy) px into the unshifted frames."""
+    th = torch.zeros(len(d), 2, 3)
+    th[:, 0, 0] = th[:, 1, 1] = 1.0
+    th[:, 0, 2] = -2.0 * d[:, 0].float() / hw[1]
+    th[:, 1, 2] = -2.0 * d[:, 1].float() / hw[0]
+    return th
+
+
+def warp_features(feats: tuple[torch.Tensor, ...], theta: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Resample feature maps [B,C,h,w] of the un-augmented views into the augmented images' frames
+    (bilinear; outside the view the border repeats, as the pixels do)."""
+    out = []
+    for f in feats:
+        grid = F.affine_grid(theta.to(f.device, f.dtype), list(f.shape), align_corners=False)
+        out.append(F.grid_sample(f, grid, mode="bilinear", padding_mode="border", align_corners=False))
+    return tuple(out)
 
 
 @trains
@@ -202,7 +263,11 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
     gen = torch.Generator().manual_seed(s.seed)
     params, opt, sched = _optimiser(model, s)
     augment = shift_px > 0 or s.jitter > 0 or boxes is not None
-    cache = _feature_cache(model, images, dev, cancel) if not augment and model.branch_names else None
+    cache, warp = None, False
+    if model.branch_names and (not augment or s.backbone_once):
+        warp = augment
+        views = images if boxes is None else _crops(images, base_boxes(boxes, s), tuple(cfg.render_hw))
+        cache = _feature_cache(model, views, dev, cancel)
     bsz = min(s.batch, n)
     curve: list[float] = []
     order, pos = torch.randperm(n, generator=gen), 0
@@ -215,9 +280,13 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
         pos += bsz
         x, t, wt = images[idx], targets[idx], weights[idx]
         if augment:
-            x, t = _augment(x, t, None if boxes is None else boxes[idx], s, shift_px, gen)
+            x, t, theta = _augment(x, t, None if boxes is None else boxes[idx], s, shift_px, gen)
         x, t, wt = x.to(dev), t.to(dev), wt.to(dev)
-        feats = tuple(f[idx.to(f.device)] for f in cache) if cache is not None else model.backbone_features(x)
+        if cache is None:
+            feats = model.backbone_features(x)
+        else:
+            feats = tuple(f[idx.to(f.device)] for f in cache)
+            feats = warp_features(feats, theta) if warp else feats
         pred, hm = model.forward_parts(feats, x)
         loss = estimator_loss(pred, t, wt, h, s.depth_weight)
         if heatmap_weight > 0:

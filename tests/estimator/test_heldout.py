@@ -115,3 +115,59 @@ def test_scene_estimator_stops_early_on_its_held_out_renders():
     # min_gain 1 means no reading is ever a gain: the first reading after the first stops it
     assert h.info["steps_trained"] == 4 and h.info["stopped_at"] == 4
     assert [s for s, _ in h.info["heldout_readings"]] == [2, 4] and h.info["best_step"] in (2, 4)
+
+
+# --- backbone_once: the frozen backbones' features computed once, warped by each step's augmentation
+
+
+def smooth_images(n: int, hw=HW):
+    ys, xs = torch.meshgrid(torch.linspace(0, 1, hw[0]), torch.linspace(0, 1, hw[1]), indexing="ij")
+    ph = torch.arange(n, dtype=torch.float32)[:, None, None, None]
+    base = torch.stack([xs, ys, 0.5 + 0.5 * torch.sin(3 * xs + 2 * ys)], -1)[None]
+    return (0.7 * base + 0.3 * torch.sin(base * 2 + ph)).clamp(0, 1)
+
+
+def test_shift_warp_equals_the_shifted_pixels():
+    from anymole_core.estimator.train import shift_theta, warp_features
+
+    img = torch.rand(3, *HW, 3)
+    out, t = shift_batch(img, torch.zeros(3, 1, 3), 5, torch.Generator().manual_seed(2))
+    warped = warp_features((img.permute(0, 3, 1, 2),), shift_theta(t[:, 0, :2], HW))[0].permute(0, 2, 3, 1)
+    assert torch.allclose(warped, out, atol=1e-5)
+
+
+def test_crop_warp_of_the_base_view_equals_the_jittered_crop():
+    from anymole_core.estimator.crop import crop_images, jitter_boxes
+    from anymole_core.estimator.train import base_boxes, view_theta, warp_features
+
+    s = EstimatorSettings()
+    img = smooth_images(4, (64, 96))
+    boxes = torch.tensor([[48.0, 32.0, 40.0, 40 * 2 / 3], [30.0, 20.0, 50.0, 50 * 2 / 3]]).repeat(2, 1)
+    jb = jitter_boxes(boxes, s.box_scale_jitter, s.box_shift_jitter, torch.Generator().manual_seed(0))
+    b0 = base_boxes(boxes, s)
+    # every jittered box lies inside its base box
+    assert torch.all((jb[:, :2] - jb[:, 2:] / 2) >= (b0[:, :2] - b0[:, 2:] / 2) - 1e-4)
+    assert torch.all((jb[:, :2] + jb[:, 2:] / 2) <= (b0[:, :2] + b0[:, 2:] / 2) + 1e-4)
+    hw = (64, 96)
+    base = crop_images(img, b0, hw).permute(0, 3, 1, 2)
+    warped = warp_features((base,), view_theta(b0, jb))[0].permute(0, 2, 3, 1)
+    direct = crop_images(img, jb, hw)
+    assert (warped - direct).abs().mean() < 5e-3
+
+
+@pytest.mark.parametrize("crops", [False, True])
+def test_backbone_once_runs_the_backbones_once_per_image(crops):
+    img, t = frames(n=20)
+    cfg = EstimatorConfig.tiny(3, HW).with_(cnn_channels=(8, 8, 16), branch_channels=8, fused_channels=16,
+                                           head_channels=(8, 8), depth_hidden=(8,))
+    m = build_estimator(cfg)
+    calls = []
+    inner = m.backbone_features
+    m.backbone_features = lambda x: calls.append(len(x)) or inner(x)
+    boxes = torch.tensor([[24.0, 16.0, 30.0, 20.0]]).repeat(20, 1) if crops else None
+    st = EstimatorSettings(steps=6, batch=4, backbone_once=True, synthetic_poses=0)
+    _, curve = train_estimator(m, img, t, settings=st, boxes=boxes)
+    assert sum(calls) == 20 and len(curve) == 6 and all(torch.isfinite(torch.tensor(curve)))
+    calls.clear()
+    train_estimator(m, img, t, settings=EstimatorSettings(steps=6, batch=4, synthetic_poses=0), boxes=boxes)
+    assert sum(calls) == 24  # off: every step's batch
