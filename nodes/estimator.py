@@ -93,6 +93,8 @@ class TrainSceneEstimator:
         rep = (f"estimator {'loaded from cache' if est.info.get('cached') else 'trained'} ({est.key}); "
                + (f"{est.markers.count} bone markers; " if est.markers.count else "")
                + f"front-view training-frame error {err:.2f} px"
+               + (f"; early stop: {est.info['steps_trained']} of {st.steps} steps, held-out error "
+                  f"{est.info['heldout_best_px']:.2f} px" if "heldout_best_px" in est.info else "")
                + (f"; final loss {losses[-1]:.3f}" if losses else ""))
         prev = draw_joints(front, pred)
         if est.markers.count:  # bone markers in blue beside the red joints
