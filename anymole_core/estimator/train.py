@@ -155,7 +155,7 @@ def _optimiser(model: JointEstimator, s: EstimatorSettings):
 
 def _feature_cache(model: JointEstimator, images, dev, cancel: Optional[CancelFn]):
     """Frozen backbone features of every image (no augmentation, or `backbone_once`); `images` is a
-    tensor or a function of a slice giving those images."""
+    tensor, or `_crops` (sliced like one, made a slice at a time)."""
     chunks = []
     n = images.shape[0] if isinstance(images, torch.Tensor) else images.n
     for i in range(0, n, 16):
@@ -206,7 +206,7 @@ def view_theta(base: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
     """[B,2,3] affine maps (affine_grid's, align_corners=False) from a crop of `box` to the normalised
     coordinates of the crop of `base` (boxes cx, cy, bw, bh in frame pixels)."""
     b0, b1 = base.float(), box.float()
-    th = torch.zeros(len(b0), 2, 3)
+    th = torch.zeros(len(b0), 2, 3, device=b1.device)
     th[:, 0, 0] = b1[:, 2] / b0[:, 2]
     th[:, 1, 1] = b1[:, 3] / b0[:, 3]
     th[:, 0, 2] = 2.0 * (b1[:, 0] - b0[:, 0]) / b0[:, 2]
@@ -216,7 +216,7 @@ def view_theta(base: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
 
 def shift_theta(d: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
     """[B,2,3] affine maps of images shifted by d [B,2] (dx, dy) px into the unshifted frames."""
-    th = torch.zeros(len(d), 2, 3)
+    th = torch.zeros(len(d), 2, 3, device=d.device)
     th[:, 0, 0] = th[:, 1, 1] = 1.0
     th[:, 0, 2] = -2.0 * d[:, 0].float() / hw[1]
     th[:, 1, 2] = -2.0 * d[:, 1].float() / hw[0]
