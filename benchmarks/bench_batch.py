@@ -52,6 +52,8 @@ def _batch(workflow: str, n: int, cpus: float, sets: list[str]) -> dict:
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True, env=_env(tmp))
     wall = time.perf_counter() - t0
+    if not (tmp / "out" / "batch_results.json").is_file():
+        raise SystemExit(f"the batch wrote no results (exit {p.returncode}):\n{p.stderr[-3000:]}")
     summary = json.loads((tmp / "out" / "batch_results.json").read_text())["summary"]
     items = json.loads((tmp / "out" / "batch_results.json").read_text())["items"]
     return {"wall_s": round(wall, 2), "rc": p.returncode, "done": summary["done"], "failed": summary["failed"],

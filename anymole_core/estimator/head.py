@@ -20,7 +20,6 @@ x = i + 0.5; so x = 0 is the left image edge and x = W the right edge (same for 
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import asdict, dataclass, field, replace
 from typing import Optional, Sequence
 
@@ -421,7 +420,3 @@ def build_estimator(cfg: EstimatorConfig, backbone_dir=None) -> JointEstimator:
     if backbone_dir is not None:
         loaded = {n: bb.load_backbone(backbone_dir, c) for n, c in cfg.backbone_cfgs().items()}
     return JointEstimator(cfg, loaded)
-
-
-def config_json(cfg: EstimatorConfig) -> str:
-    return json.dumps(cfg.to_dict(), sort_keys=True)

@@ -14,7 +14,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Callable, Optional
 
 from .batch import (BatchError, BatchItem, ItemResult, STAGING, code_digest_of_pack, finished, item_key,
                     item_overrides, read_manifest, run_item, summarise, summary_line, write_results)

@@ -113,15 +113,6 @@ def _optimise_batch(prob: Problem, b: Batch, stage: str, cancel: Optional[Cancel
     return module.optimise(prob, b, stage, cancel)
 
 
-def renderer_from_soft(soft, view: int = 0) -> Renderer:
-    """Adapt a ``render.soft.SoftRenderer`` (built for the video's camera, floor and lighting) to the
-    image term's renderer(rotations, translations) -> RGB [B,H,W,3]."""
-    def render(q: Tensor, t: Tensor) -> Tensor:
-        return soft.render(q.to(soft.dtype), t.to(soft.dtype)).rgb[view]
-
-    return render
-
-
 # --- inputs ---------------------------------------------------------------------------------------
 
 def _estimate(estimator_fn: EstimatorFn, frames: Tensor, batch: int, cancel: Optional[CancelFn]) -> Tensor:

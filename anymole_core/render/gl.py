@@ -93,14 +93,6 @@ def _renderer(width: int, height: int):
     return r
 
 
-def release_renderer() -> None:
-    """Free this thread's GL context (call from the thread that rendered)."""
-    r = getattr(_local, "renderer", None)
-    if r is not None:
-        r.delete()
-        _local.renderer = None
-
-
 def _material(mesh, pyrender):
     """pyrender material for a SkinnedMesh: base colour factor and base colour texture, double sided."""
     tex = None

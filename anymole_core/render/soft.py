@@ -720,10 +720,3 @@ class SoftRenderer:
         if self.has_vcol:
             lin = lin * val[:, c:c + 3]
         return to_display(lin)
-
-
-def soft_render(character: Character, cameras: Sequence[Camera], rotations: Tensor, translations: Tensor,
-                **kw) -> SoftRender:
-    """One-shot convenience wrapper around SoftRenderer (build it once when rendering repeatedly)."""
-    return SoftRenderer(character, cameras, dtype=rotations.dtype if rotations.is_floating_point() else torch.float32,
-                        device=rotations.device, **kw).render(rotations, translations)

@@ -279,9 +279,3 @@ class LeanAdamW:
                 w.addcdiv_(mc, (vc.sqrt() / bc2_sqrt).add_(s.eps), value=-step_size)
                 m.put(lo, hi, mc, self.gen)
                 v.put(lo, hi, vc, self.gen)
-
-
-def state_bytes_per_value(moments: Precision, grad_store: str) -> dict[str, float]:
-    """Bytes per trained value of each part of the optimiser's state (for the memory account)."""
-    mom = {"fp32": 8.0, "bf16": 4.0, "8bit": 2.0 + 2 * 4.0 / BLOCK}[moments]
-    return {"master": 4.0, "moments": mom, "grad_store": 4.0 if grad_store == "fp32" else 2.0}

@@ -64,14 +64,6 @@ def diffusion_loss(unet: Union[nn.Module, Denoiser], schedule: NoiseSchedule, x0
     return LossTerms(per_sample.mean(), per_sample, model_out, target, x_noisy, x_start)
 
 
-def unet_param_groups(unet: nn.Module) -> dict:
-    """{'spatial': [...], 'temporal': [...], 'embed': [...]} lists of (name, parameter)."""
-    groups: dict = {"spatial": [], "temporal": [], "embed": []}
-    for name, p in unet.named_parameters():
-        groups[param_group(name)].append((name, p))
-    return groups
-
-
 def freeze_for_icadapt(unet: nn.Module, image_proj: Optional[nn.Module] = None) -> List[nn.Parameter]:
     """Set requires_grad: spatial UNet parameters (and the image projector) train, the rest is
     frozen. Returns the trainable parameters (UNet first, then the projector)."""

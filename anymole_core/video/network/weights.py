@@ -729,25 +729,6 @@ def load_video_model(
     return _finish(model, report, device)
 
 
-@outside_inference()  # the weights must be trainable by ICAdapt even when loaded inside ComfyUI
-def load_state_into(
-    config: VideoModelConfig,
-    state: Mapping[str, Tensor],
-    *,
-    dtype: torch.dtype = torch.float32,
-    device: torch.device | str = "cpu",
-    strict: bool = True,
-    fill_unused: bool = False,
-    name: str = "<state dict>",
-) -> VideoDiffusionModel:
-    """Same as ``load_video_model`` from an in-memory official-named state dict."""
-    model = _empty_model(config)
-    plan = _Plan()
-    plan.add_full(TensorSource.from_dict(state, name), set(model.state_dict().keys()))
-    report = _materialise(model, plan, dtype, torch.device(device), strict, fill_unused)
-    return _finish(model, report, torch.device(device))
-
-
 # ---------------------------------------------------------------------------------------------
 # random and fixture models
 
