@@ -93,11 +93,9 @@ def main() -> int:
             # scheduling and the worker's moves, spread over the items
             "ray_overhead_per_item_s": round((one["wall_s"] - plain["wall_s"]) / args.items, 2),
         }
-    out["load_avg_1min_at_end"] = os.getloadavg()[0]
-    text = json.dumps(out, indent=2)
-    print(text)
-    if args.write:
-        (ROOT / "benchmarks" / "results" / "bench_batch.json").write_text(text + "\n")
+    from report import emit
+
+    emit(out, "bench_batch", args.write)
     return 0
 
 

@@ -92,11 +92,9 @@ def main() -> int:
                 p.unlink()  # the next workflow's metrics are its own
     finally:
         server.stop()
-    result["load_avg_1min_at_end"] = round(os.getloadavg()[0], 2)
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.write:
-        (ROOT / "benchmarks" / "results" / "comfyui.json").write_text(text + "\n")
+    from report import emit
+
+    emit(result, "comfyui", args.write)
     return 0
 
 

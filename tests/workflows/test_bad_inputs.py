@@ -15,11 +15,7 @@ ROOT = Path(__file__).resolve().parents[2]
 WF = ROOT / "workflows"
 
 
-@pytest.fixture(autouse=True)
-def _env(tmp_path, monkeypatch):
-    monkeypatch.setenv("ANYMOLE_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.setenv("ANYMOLE_MODELS_DIR", str(tmp_path / "models"))
-    monkeypatch.setenv("ANYMOLE_HEADLESS", "1")
+pytestmark = pytest.mark.usefixtures("isolated_env")
 
 
 def _existing_output(out: Path) -> Path:

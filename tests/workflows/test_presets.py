@@ -19,11 +19,7 @@ WF = ROOT / "workflows"
 TINY = WF / "anymole_cpu_tiny.json"
 
 
-@pytest.fixture(autouse=True)
-def _env(tmp_path, monkeypatch):
-    monkeypatch.setenv("ANYMOLE_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.setenv("ANYMOLE_MODELS_DIR", str(tmp_path / "models"))
-    monkeypatch.setenv("ANYMOLE_HEADLESS", "1")
+pytestmark = pytest.mark.usefixtures("isolated_env")
 
 
 def test_choosing_a_preset_sets_the_widgets_it_defines():
