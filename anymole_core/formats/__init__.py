@@ -71,7 +71,8 @@ def load_character(path: str | os.PathLike, clip: Optional[str] = None,
         char = read_fbx(path, fps=fps)
     else:
         char = read_gltf(path, fps=fps)
-        if char.objects:  # no skin: a file whose animations only drive morph weights moves nothing we animate
+        # no skin, and every clip drives morph weights: if none of them moves a node, nothing we animate moves
+        if char.objects and set(char.clips) <= set(char.clip_weights):
             morphs = morph_only_clips(path)
             if morphs:
                 raise FormatError(path, f"its only animation is morph targets (blend-shape weights: "
