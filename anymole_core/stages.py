@@ -62,36 +62,42 @@ def _strip_docstrings(tree: ast.AST) -> ast.AST:
     return tree
 
 
-def _imports(tree: ast.AST, module: str, is_package: bool) -> list[tuple[str, tuple[str, ...]]]:
-    """(module, imported names) for every import statement anywhere in the file (function-local ones
-    included), relative imports resolved against `module`."""
-    out: list[tuple[str, tuple[str, ...]]] = []
+def _raw_imports(tree: ast.AST) -> list[tuple[int, str, tuple[str, ...]]]:
+    """(level, module, imported names) for every import statement anywhere in the file (function-local
+    ones included); level > 0 for a relative import."""
+    out: list[tuple[int, str, tuple[str, ...]]] = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            out += [(a.name, ()) for a in node.names]
+            out += [(0, a.name, ()) for a in node.names]
         elif isinstance(node, ast.ImportFrom):
-            if node.level:
-                base = module.split(".")
-                base = base if is_package else base[:-1]
-                base = base[:len(base) - (node.level - 1)]
-                target = ".".join(base + ([node.module] if node.module else []))
-            else:
-                target = node.module or ""
-            out.append((target, tuple(a.name for a in node.names)))
+            out.append((node.level, node.module or "", tuple(a.name for a in node.names)))
     return out
 
 
 @lru_cache(maxsize=4096)
-def _parsed(path: str, mtime_ns: int, size: int, module: str, is_package: bool) -> tuple[str, tuple]:
-    """(digest of the file's code without docstrings, its imports); cached per file version."""
+def _parsed(path: str, mtime_ns: int, size: int) -> tuple[str, tuple]:
+    """(digest of the file's code without docstrings, its raw imports); parsed once per file version."""
     tree = _strip_docstrings(ast.parse(Path(path).read_text(encoding="utf-8")))
     digest = hashlib.blake2b(ast.dump(tree).encode(), digest_size=16).hexdigest()
-    return digest, tuple(_imports(tree, module, is_package))
+    return digest, tuple(_raw_imports(tree))
 
 
-def _file_info(path: Path, module: str) -> tuple[str, tuple]:
+def _file_info(path: Path) -> tuple[str, tuple]:
     st = path.stat()
-    return _parsed(str(path), st.st_mtime_ns, st.st_size, module, path.name == "__init__.py")
+    return _parsed(str(path), st.st_mtime_ns, st.st_size)
+
+
+def _imports(path: Path, module: str) -> list[tuple[str, tuple[str, ...]]]:
+    """(module, imported names) of the file of `module`, relative imports resolved against it."""
+    out = []
+    for level, target, names in _file_info(path)[1]:
+        if level:
+            base = module.split(".")
+            base = base if path.name == "__init__.py" else base[:-1]
+            base = base[:len(base) - (level - 1)]
+            target = ".".join(base + ([target] if target else []))
+        out.append((target, names))
+    return out
 
 
 # --- the closure --------------------------------------------------------------------------------------
@@ -123,7 +129,7 @@ def import_closure(entries: tuple[str, ...], root: Path) -> list[Path]:
         seen[mod] = path
         parts = mod.split(".")
         todo += [".".join(parts[:i]) for i in range(1, len(parts))]  # parent packages run first
-        for target, names in _file_info(path, mod)[1]:
+        for target, names in _imports(path, mod):
             todo.append(target)
             todo += [f"{target}.{n}" for n in names if n != "*"]  # `from pkg import submodule`
     return sorted(seen.values())
@@ -143,7 +149,7 @@ def code_digest(files: list[Path], root: Path) -> str:
     h = hashlib.blake2b(digest_size=16)
     for f in files:
         h.update(f.relative_to(root).as_posix().encode())
-        h.update(_file_info(f, "")[0].encode())
+        h.update(_file_info(f)[0].encode())
     return h.hexdigest()
 
 
