@@ -97,6 +97,35 @@ def _video(n=6, h=16, w=24):
                           latents=torch.randn(n, 4, h // 8, w // 8), stage="fine")
 
 
+def _stored_fine_video(root, inputs):
+    """(cache, make, calls, entry path) after one fine video was made and stored for `inputs`."""
+    from anymole_core.stages import FINE_VIDEO
+    from anymole_core.video.generate import cached_video
+
+    cache = StageCache(root)
+    calls = []
+
+    def make():
+        calls.append(1)
+        return _video()
+
+    cached_video(cache, FINE_VIDEO, inputs, make, (16, 24))
+    return cache, make, calls, next((root / "fine").glob("*.safetensors"))
+
+
+def _forge(cache, path, shapes):
+    """Rewrite the entry at `path` with its tensors reshaped to `shapes`, with a fresh manifest and checksum
+    (removed first: the cache creates entries only if absent)."""
+    from safetensors.torch import load_file
+
+    t = load_file(str(path))
+    meta = {k: json.loads(v) for k, v in _meta(path).items() if k != "__anymole_entry__"}
+    for name, shape in shapes.items():
+        t[name] = t[name].reshape(shape)
+    path.unlink()
+    cache.save("fine", path.stem, t, meta)
+
+
 @pytest.mark.parametrize("forge", ["transpose", "more_frames", "size", "latents"])
 def test_video_entries_of_another_shape_are_rebuilt(tmp_path, forge):
     """A fine-video entry with the right byte size but another shape, its manifest and checksum
@@ -104,32 +133,12 @@ def test_video_entries_of_another_shape_are_rebuilt(tmp_path, forge):
     from anymole_core.stages import FINE_VIDEO
     from anymole_core.video.generate import cached_video
 
-    cache = StageCache(tmp_path)
-    calls = []
-
-    def make():
-        calls.append(1)
-        return _video()
-
-    cached_video(cache, FINE_VIDEO, ("inputs",), make, (16, 24))
+    cache, make, calls, path = _stored_fine_video(tmp_path, ("inputs",))
     v, hit = cached_video(cache, FINE_VIDEO, ("inputs",), make, (16, 24))
     assert hit and calls == [1] and v.images.shape == (6, 16, 24, 3)
-    path = next((tmp_path / "fine").glob("*.safetensors"))
-    key = path.stem
-    from safetensors.torch import load_file
-
-    t = load_file(str(path))
-    meta = {k: json.loads(v) for k, v in _meta(path).items() if k != "__anymole_entry__"}
-    if forge == "transpose":
-        t["images"] = t["images"].reshape(6, 24, 16, 3)
-    elif forge == "more_frames":
-        t["images"] = t["images"].reshape(12, 8, 24, 3)
-    elif forge == "size":
-        t["images"] = t["images"].reshape(6, 8, 48, 3)
-    else:
-        t["latents"] = t["latents"].reshape(6, 4, 3, 2)
-    path.unlink()  # the cache creates entries only if absent: forge in place of the good one
-    cache.save("fine", key, t, meta)  # a fresh manifest and checksum for the forged shapes
+    shapes = {"transpose": {"images": (6, 24, 16, 3)}, "more_frames": {"images": (12, 8, 24, 3)},
+              "size": {"images": (6, 8, 48, 3)}, "latents": {"latents": (6, 4, 3, 2)}}[forge]
+    _forge(cache, path, shapes)
     assert path.stat().st_size > 0
     v, hit = cached_video(cache, FINE_VIDEO, ("inputs",), make, (16, 24))
     assert not hit and calls == [1, 1] and v.images.shape == (6, 16, 24, 3)
@@ -166,23 +175,8 @@ def test_forged_video_shapes_of_the_same_size_are_never_used(tmp_path_factory, s
     from anymole_core.stages import FINE_VIDEO
     from anymole_core.video.generate import cached_video
 
-    root = tmp_path_factory.mktemp("cache")
-    cache = StageCache(root)
-    calls = []
-
-    def make():
-        calls.append(1)
-        return _video()
-
-    cached_video(cache, FINE_VIDEO, ("in",), make, (16, 24))
-    path = next((root / "fine").glob("*.safetensors"))
-    from safetensors.torch import load_file
-
-    t = load_file(str(path))
-    meta = {k: json.loads(v) for k, v in _meta(path).items() if k != "__anymole_entry__"}
-    t["images"], t["latents"] = t["images"].reshape(shape), t["latents"].reshape(lat)
-    path.unlink()  # forged in place of the good entry (entries are created only if absent)
-    cache.save("fine", path.stem, t, meta)
+    cache, make, calls, path = _stored_fine_video(tmp_path_factory.mktemp("cache"), ("in",))
+    _forge(cache, path, {"images": shape, "latents": lat})
     v, hit = cached_video(cache, FINE_VIDEO, ("in",), make, (16, 24))
     genuine = shape == (6, 16, 24, 3) and lat == (6, 4, 2, 3)
     assert hit == genuine and v.images.shape == (6, 16, 24, 3)
