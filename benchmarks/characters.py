@@ -377,6 +377,8 @@ CASES: dict[str, Case] = {c.name: c for c in [
     Case("humanoid_idle", "idle", make=lambda: generated("humanoid", "idle")),
     Case("tentacle_dance", "dance", make=lambda: generated("tentacle", "dance")),
     Case("tentacle_idle", "idle", make=lambda: generated("tentacle", "idle")),
+    # A Mixamo character as Mixamo gives it (FBX SDK 2020.2, centimetres, 65 joints with fingers).
+    Case("mixamo_fbx", "fbx", file="fbx/mixamo_beta.fbx", clip="mixamo.com"),
 ]}
 
 
@@ -386,7 +388,7 @@ def select(spec: str) -> list[Case]:
     for part in [p.strip() for p in (spec or "all").split(",") if p.strip()]:
         hit = list(CASES.values()) if part == "all" else [c for c in CASES.values() if part in (c.name, c.kind)]
         if not hit:
-            raise SystemExit(f"no case {part!r}; cases: {', '.join(CASES)}, or a kind: idle, locomotion, dance")
+            raise SystemExit(f"no case {part!r}; cases: {', '.join(CASES)}, or a kind: idle, locomotion, dance, fbx")
         out += [c for c in hit if c not in out]
     return out
 
