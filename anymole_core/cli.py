@@ -16,12 +16,11 @@ import json
 import math
 import os
 import sys
-import traceback
 import warnings
 from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
-from .errors import AnymoleError
+from .errors import AnymoleError, failure_message
 
 EXIT_USER_ERROR = 2
 EXIT_CANCELLED = 130
@@ -368,26 +367,6 @@ def main(argv: Optional[Sequence[str]] = None, pack: Any = None) -> int:
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     print(f"anymole: warning: {message}", file=sys.stderr)
-
-
-def failure_message(e: BaseException) -> str:
-    """One line for any failure: the error's own message, or what the OS / memory / a bug says."""
-    from .fileio import os_error_message
-
-    if isinstance(e, AnymoleError):
-        return str(e)
-    if isinstance(e, OSError):
-        return os_error_message(e)
-    if isinstance(e, MemoryError):
-        return ("ran out of memory; the input is larger than this machine can hold (lower the limits in "
-                "anymole_core/limits.py via their environment variables to fail earlier, or use a smaller input)")
-    if isinstance(e, RecursionError):
-        return "the input is nested too deeply to process"
-    if os.environ.get("ANYMOLE_TRACEBACK"):
-        traceback.print_exception(e, file=sys.stderr)
-    text = str(e).strip().splitlines()[0][:300] if str(e).strip() else "no details"
-    return (f"internal error: {text}; not a problem with the input, please report it "
-            "(set ANYMOLE_TRACEBACK=1 to see the traceback)")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import errno
+import os
+import sys
+import traceback
+
 
 class AnymoleError(Exception):
     """A problem the user can fix (bad file, bad task, missing weights). Shown without a traceback."""
@@ -43,3 +48,43 @@ class Cancelled(AnymoleError):
 
 class OptimisationError(AnymoleError):
     """A numerical failure (NaN, divergence, out of memory) during a stage, with what to change."""
+
+
+# ----------------------------------------------------------------------------- one line for any failure
+
+ERRNO_HINTS = {
+    errno.ENOSPC: "the disk is full: free some space or choose another output folder",
+    errno.EDQUOT: "the disk quota is exhausted: free some space or choose another output folder",
+    errno.EROFS: "the folder is on a read-only file system: choose another output folder",
+    errno.EACCES: "permission denied: choose a folder you can write to",
+    errno.EPERM: "permission denied: choose a folder you can write to",
+    errno.ENOENT: "the folder does not exist",
+    errno.ENOTDIR: "a part of the path is a file, not a folder",
+    errno.ENAMETOOLONG: "the file name is too long",
+}
+
+
+def os_error_message(err: OSError) -> str:
+    """One line for an OSError: the file, the reason and what to do."""
+    where = f"'{err.filename}': " if err.filename else ""
+    reason = ERRNO_HINTS.get(err.errno) or (err.strerror or str(err))
+    name = errno.errorcode.get(err.errno or 0, "")
+    return f"{where}{reason}" + (f" ({name})" if name else "")
+
+
+def failure_message(e: BaseException) -> str:
+    """One line for any failure: the error's own message, or what the OS / memory / a bug says."""
+    if isinstance(e, AnymoleError):
+        return str(e)
+    if isinstance(e, OSError):
+        return os_error_message(e)
+    if isinstance(e, MemoryError):
+        return ("ran out of memory; the input is larger than this machine can hold (lower the limits in "
+                "anymole_core/limits.py via their environment variables to fail earlier, or use a smaller input)")
+    if isinstance(e, RecursionError):
+        return "the input is nested too deeply to process"
+    if os.environ.get("ANYMOLE_TRACEBACK"):
+        traceback.print_exception(e, file=sys.stderr)
+    text = str(e).strip().splitlines()[0][:300] if str(e).strip() else "no details"
+    return (f"internal error: {text}; not a problem with the input, please report it "
+            "(set ANYMOLE_TRACEBACK=1 to see the traceback)")

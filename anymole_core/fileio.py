@@ -35,7 +35,7 @@ from typing import IO, Any, Iterator
 import numpy as np
 
 from . import limits
-from .errors import AnymoleError, FormatError
+from .errors import ERRNO_HINTS, AnymoleError, FormatError, os_error_message
 
 
 class OutputExists(AnymoleError, FileExistsError):
@@ -46,35 +46,15 @@ class OutputExists(AnymoleError, FileExistsError):
         super().__init__(f"refusing to overwrite existing file '{self.path}'")
 
 
-_ERRNO_HINTS = {
-    errno.ENOSPC: "the disk is full: free some space or choose another output folder",
-    errno.EDQUOT: "the disk quota is exhausted: free some space or choose another output folder",
-    errno.EROFS: "the folder is on a read-only file system: choose another output folder",
-    errno.EACCES: "permission denied: choose a folder you can write to",
-    errno.EPERM: "permission denied: choose a folder you can write to",
-    errno.ENOENT: "the folder does not exist",
-    errno.ENOTDIR: "a part of the path is a file, not a folder",
-    errno.ENAMETOOLONG: "the file name is too long",
-}
-
-
 class OutputWriteError(AnymoleError):
     """Writing an output failed at the operating-system level (ENOSPC, EROFS, EACCES, ...)."""
 
     def __init__(self, path: os.PathLike | str, err: OSError):
         self.path = str(path)
         self.errno = err.errno
-        reason = _ERRNO_HINTS.get(err.errno) or (err.strerror or str(err))
+        reason = ERRNO_HINTS.get(err.errno) or (err.strerror or str(err))
         name = errno.errorcode.get(err.errno or 0, "")
         super().__init__(f"cannot write '{self.path}': {reason}" + (f" ({name})" if name else ""))
-
-
-def os_error_message(err: OSError) -> str:
-    """One line for an OSError: the file, the reason and what to do."""
-    where = f"'{err.filename}': " if err.filename else ""
-    reason = _ERRNO_HINTS.get(err.errno) or (err.strerror or str(err))
-    name = errno.errorcode.get(err.errno or 0, "")
-    return f"{where}{reason}" + (f" ({name})" if name else "")
 
 
 # ----------------------------------------------------------------------------- confinement

@@ -54,12 +54,14 @@ TARGET_MEDIAN, TARGET_MAX = 0.6, 1.0
 
 def code_revision() -> dict:
     """The git commit, and a digest of the code the oracle workflow runs: every .py file under
-    anymole_core/ and nodes/ except the video model's (the oracle has none), by syntax tree, so a
-    comment or docstring does not make the stored results stale."""
+    anymole_core/ and nodes/ except the video model's (the oracle has none; the oracle video itself,
+    video/oracle.py, counts), by syntax tree, so a comment or docstring does not make the stored
+    results stale."""
     from anymole_core.stages import code_digest
 
     files = [p for folder in ("anymole_core", "nodes") for p in sorted((ROOT / folder).rglob("*.py"))
-             if not p.relative_to(ROOT).as_posix().startswith(("anymole_core/video/", "nodes/video.py"))]
+             if p.relative_to(ROOT).as_posix() == "anymole_core/video/oracle.py"
+             or not p.relative_to(ROOT).as_posix().startswith(("anymole_core/video/", "nodes/video.py"))]
     digest = code_digest(files, ROOT)
     try:
         sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,

@@ -59,7 +59,7 @@ class OracleVideo:
     """Renders of the TRUE motion in the front view at the video rate, standing in for the generated video."""
 
     def run(self, task, renders, video_fps):
-        from anymole_core.mimic.oracle import oracle_video
+        from anymole_core.video.oracle import oracle_video
 
         video = oracle_video(task, renders, video_fps)
         return _comfy.with_ui(_comfy.preview_animation(video.images, fps=min(video_fps, 15.0), prefix="anymole_oracle"),

@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from anymole_core.errors import FormatError, ModelFileMissing
+from anymole_core.pages import release_pages
 
 BACKBONE_FOLDER = "models/anymole/backbones"
 DINOV2_FILE = "dinov2_vitb14_reg4_pretrain.pth"
@@ -400,8 +401,6 @@ def _read_state_dict(p: Path) -> tuple[dict, bool]:
 def _owned_float32(sd: dict, mapped: bool) -> dict:
     """Each mapped tensor copied to its own float32 memory, then its file pages released: the
     model is built without a second full copy (no zero-initialised model, no whole-file read)."""
-    from anymole_core.video.network.weights import release_pages
-
     out = {}
     for k, t in sd.items():
         out[k] = t.to(torch.float32, copy=True)

@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Optional, Sequence
 
-from ..errors import AnymoleError
+from ..errors import AnymoleError, failure_message
 from ..fileio import atomic_write_bytes
 
 RECORD = "anymole_item.json"
@@ -315,8 +315,6 @@ def run_item(item: BatchItem, workflow: str, overrides: Sequence[str], out_dir: 
     (bad file, bad keyframes, a node's error) is returned as status 'failed' with its message, not
     raised, so only a worker that dies is retried."""
     import importlib
-
-    from ..cli import failure_message
 
     out = Path(out_dir)
     t0 = time.perf_counter()

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
+from ..errors import failure_message
 from .batch import (BatchError, BatchItem, ItemResult, STAGING, code_digest_of_pack, finished, item_key,
                     item_overrides, read_manifest, run_item, summarise, summary_line, write_results)
 
@@ -178,8 +179,6 @@ def pack_folder(pack_module: str) -> Optional[Path]:
 
 def cmd_batch(args) -> int:
     """`anymole batch MANIFEST --workflow W.json --out DIR [...]`: 0 all done or skipped, 2 any failed."""
-    from ..cli import failure_message
-
     pack = getattr(args, "pack", None)
     if pack is None:
         print("error: `anymole batch` needs the node pack: use the `anymole` command the pack installs", file=sys.stderr)

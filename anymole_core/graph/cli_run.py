@@ -11,6 +11,7 @@ import argparse
 import sys
 from typing import Sequence
 
+from anymole_core.errors import failure_message
 from anymole_core.graph.execute import ExecutionError
 from anymole_core.graph.outputs import DEFAULT_OUTPUT_DIR
 
@@ -55,8 +56,6 @@ EXIT_CANCELLED = 130
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from anymole_core.cli import failure_message
-
     err = sys.stderr
     pack = getattr(args, "pack", None)
     if pack is None:

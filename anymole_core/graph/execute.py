@@ -147,7 +147,7 @@ def execute(plan: Plan, registry: Registry, *, cancel: Callable[[], None] | None
             raise ExecutionError(nid, node.class_type, out_of_memory_advice(node.class_type, cls), node.title, e,
                                  traceback.format_exc()) from e
         except OSError as e:  # disk full, read-only or forbidden folder, a file gone: say which and why
-            from anymole_core.fileio import os_error_message
+            from anymole_core.errors import os_error_message
 
             raise ExecutionError(nid, node.class_type, os_error_message(e), node.title, e,
                                  traceback.format_exc()) from e

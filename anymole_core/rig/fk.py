@@ -7,14 +7,16 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import numpy as np
 import torch
 
 from ..autograd import outside_inference
 from .rotations import matrix_to_quat, quat_mul, quat_normalize, quat_to_matrix
-from .skeleton import Motion, Skeleton, SkinnedMesh
+
+if TYPE_CHECKING:  # annotations only: skeleton.py imports this module (Skeleton.size runs FK)
+    from .skeleton import Motion, Skeleton, SkinnedMesh
 
 Tensor = torch.Tensor
 

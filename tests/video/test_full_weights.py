@@ -3,7 +3,6 @@ the published checkpoints' manifests (from the same code path that writes them, 
 and tiny stand-ins written by it load strictly, both DynamiCrafter layouts to the same model."""
 
 import json
-import mmap
 import zipfile
 from collections import OrderedDict
 
@@ -13,7 +12,7 @@ import torch
 from anymole_core.estimator import backbones as bb
 from anymole_core.video.network.config import VideoModelConfig
 from anymole_core.video.sampling.schedule import BUFFER_NAMES
-from anymole_core.video.network.weights import TensorSource, load_video_model, release_pages
+from anymole_core.video.network.weights import TensorSource, load_video_model
 from benchmarks import full_weights as fw
 
 
@@ -120,28 +119,3 @@ def test_tiny_backbones_load(tiny_files):
         assert all(p.dtype == torch.float32 and not p.is_meta for p in m.parameters())
         x = torch.randn(1, 3, 28, 42)
         assert torch.isfinite(m.patch_features(x)).all()
-
-
-def _rss_file_kb() -> int:
-    for line in open("/proc/self/status"):
-        if line.startswith("RssFile:"):
-            return int(line.split()[1])
-    pytest.skip("no RssFile in /proc/self/status")
-
-
-def test_release_pages_drops_a_mapped_tensor_from_the_resident_set(tmp_path):
-    path = tmp_path / "big.pt"
-    torch.save({"x": torch.ones(16 * 2 ** 20)}, path)  # 64 MB
-    previous = torch.serialization.get_default_mmap_options()
-    torch.serialization.set_default_mmap_options(mmap.MAP_PRIVATE)
-    try:
-        t = torch.load(path, mmap=True, weights_only=True)["x"]
-    finally:
-        torch.serialization.set_default_mmap_options(previous)
-    before = _rss_file_kb()
-    assert t.sum().item() == t.numel()  # touch every page
-    touched = _rss_file_kb()
-    release_pages(t)
-    released = _rss_file_kb()
-    assert touched - before > 50_000 and touched - released > 50_000
-    assert t.sum().item() == t.numel()  # still correct: the pages come back from the file

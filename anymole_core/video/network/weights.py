@@ -19,14 +19,11 @@ or unexpected raises ``WeightMismatch``.
 
 from __future__ import annotations
 
-import ctypes
 import json
 import math
-import mmap
 import os
 import pickle
 import re
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Mapping
@@ -35,8 +32,8 @@ import torch
 from torch import Tensor
 
 from ...autograd import outside_inference
-from ...errors import AnymoleError, FormatError, ModelFileMissing
-from ...fileio import os_error_message
+from ...errors import AnymoleError, FormatError, ModelFileMissing, os_error_message
+from ...pages import release_pages
 from ..sampling.schedule import BUFFER_NAMES
 from .config import VideoModelConfig
 from .model import VideoDiffusionModel
@@ -169,32 +166,6 @@ def _torch_load(path: Path) -> tuple[Mapping[str, Tensor], bool]:
     if not isinstance(obj, Mapping):
         raise FormatError(path, "no state dict in checkpoint")
     return {k: v for k, v in obj.items() if isinstance(v, Tensor)}, mapped
-
-
-_MADV_DONTNEED = 4
-_libc = None
-
-
-def release_pages(t: Tensor) -> None:
-    """Drop the whole pages under ``t``'s storage from this process's resident set.
-
-    Only for storages that are views of a file mapping (torch.load(mmap=True)) which nothing
-    writes: the pages stay in the file and would be read again if touched. Converting a mapped
-    checkpoint tensor by tensor and releasing each source keeps the resident set at the model plus
-    one tensor, instead of the model plus every page of the file read so far. No-op off Linux."""
-    global _libc
-    if t.device.type != "cpu" or not sys.platform.startswith("linux"):
-        return
-    st = t.untyped_storage()
-    start, end = st.data_ptr(), st.data_ptr() + st.nbytes()
-    page = mmap.PAGESIZE
-    a, b = -(-start // page) * page, end // page * page
-    if b <= a:
-        return
-    if _libc is None:
-        _libc = ctypes.CDLL(None, use_errno=True)
-        _libc.madvise.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
-    _libc.madvise(a, b - a, _MADV_DONTNEED)
 
 
 _ST_DTYPES = {

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..video.generate import GeneratedVideo
-from ..video.planning import CONTEXT, KEYFRAME, NEW
+from .generate import GeneratedVideo
+from .planning import CONTEXT, KEYFRAME, NEW
 
 
 def oracle_times(task, video_fps: float = 15.0) -> np.ndarray:
