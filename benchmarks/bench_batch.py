@@ -1,10 +1,10 @@
 """Batch throughput on this machine: items per hour of `anymole batch` with 1 and 2 workers, and Ray's
 overhead per item over a plain `anymole run` of the same item.
 
-    .venv/bin/python benchmarks/bench_batch.py [--items 4] [--workflows baseline_compare,anymole_cpu_tiny]
+    .venv/bin/python -m benchmarks.bench_batch [--items 4] [--workflows baseline_compare,anymole_cpu_tiny]
                                                [--write]
 
-Each workflow runs with the settings the tests use for it (tests/workflows/fast.py: the shipped graph with
+Each workflow runs with the settings the tests use for it (tests/_support/fast.py: the shipped graph with
 fewer steps and smaller images; baseline_compare has none to shorten) on `--items` items of the bundled
 samples. "1 worker" is one item at a time with every CPU (--cpus-per-item = all cores), "2 workers" two at a
 time with half each. The plain figure runs the same items one after another with `anymole run`. Every
@@ -23,13 +23,16 @@ import tempfile
 import time
 from pathlib import Path
 
+from tests._support.roles import by_role
+
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
+
 SAMPLES = ("bird (bvh)", "snake (bvh)", "fox (glb, quadruped)", "spider (gltf, 8 legs)")
 
 
 def _fast_sets(workflow: str) -> list[str]:
-    from tests.workflows.fast import fast_overrides
+    from tests._support.fast import fast_overrides
 
     return [f"{k}={v}" for k, v in fast_overrides(workflow).items()]
 
@@ -64,9 +67,11 @@ def _batch(workflow: str, n: int, cpus: float, sets: list[str]) -> dict:
 def _plain(workflow: str, n: int, sets: list[str]) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="anymole_bench_plain_"))
     t0 = time.perf_counter()
+    wf = ROOT / "workflows" / f"{workflow}.json"
     for k in range(n):
-        cmd = [str(BIN / "anymole"), "run", str(ROOT / "workflows" / f"{workflow}.json"), "--out", str(tmp / f"item{k}"),
-               "-q", "--set", f"1.sample={SAMPLES[k % len(SAMPLES)]}", "--set", "1.path="]
+        load = by_role(wf, {"LoadCharacter.sample": SAMPLES[k % len(SAMPLES)], "LoadCharacter.path": ""})
+        cmd = [str(BIN / "anymole"), "run", str(wf), "--out", str(tmp / f"item{k}"), "-q"]
+        cmd += [a for key, v in load.items() for a in ("--set", f"{key}={v}")]
         subprocess.run(cmd + [a for s in sets for a in ("--set", s)], capture_output=True, text=True, env=_env(tmp),
                        check=True)
     wall = time.perf_counter() - t0
@@ -79,7 +84,6 @@ def main() -> int:
     ap.add_argument("--workflows", default="baseline_compare,anymole_cpu_tiny")
     ap.add_argument("--write", action="store_true")
     args = ap.parse_args()
-    sys.path.insert(0, str(ROOT))
     cores = os.cpu_count() or 1
     out = {"benchmark": "batch", "cores": cores, "items": args.items, "workflows": {}}
     for wf in args.workflows.split(","):
@@ -93,7 +97,7 @@ def main() -> int:
             # scheduling and the worker's moves, spread over the items
             "ray_overhead_per_item_s": round((one["wall_s"] - plain["wall_s"]) / args.items, 2),
         }
-    from report import emit
+    from benchmarks.report import emit
 
     emit(out, "bench_batch", args.write)
     return 0

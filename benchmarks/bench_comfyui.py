@@ -1,6 +1,6 @@
 """The shipped workflows inside a real ComfyUI (0.3.64, ../shared/comfyui) against the headless runner.
 
-    .venv/bin/python benchmarks/bench_comfyui.py [--workflow NAME ...] [--threads 2] [--fast] [--write]
+    .venv/bin/python -m benchmarks.bench_comfyui [--workflow NAME ...] [--threads 2] [--fast] [--write]
 
 Prints JSON: ComfyUI's start time (process start to the API answering), and per workflow the wall
 time of one run through ComfyUI's API (queued, followed over the websocket to execution_success) and
@@ -22,9 +22,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests" / "integration"), str(ROOT / "tests" / "workflows")]
 
-import comfy_harness as harness  # noqa: E402
+from tests._support import comfy_harness as harness
 
 RUNNABLE = ["baseline_compare", "anymole_cpu_tiny", "anymole_oracle", "two_balls"]
 
@@ -62,7 +61,7 @@ def main() -> int:
     ap.add_argument("--write", action="store_true", help="also write benchmarks/results/comfyui.json")
     args = ap.parse_args()
     from nodes.headless import registry as default_registry
-    from fast import fast_overrides
+    from tests._support.fast import fast_overrides
 
     reg = default_registry()
     home = harness.comfyui_home()
@@ -92,7 +91,7 @@ def main() -> int:
                 p.unlink()  # the next workflow's metrics are its own
     finally:
         server.stop()
-    from report import emit
+    from benchmarks.report import emit
 
     emit(result, "comfyui", args.write)
     return 0

@@ -11,7 +11,7 @@ slight blur (the real input is a generated video, not a clean render).
 
 Prints JSON to stdout and merges it into benchmarks/results/bench_estimator.json (written after each
 character so partial results survive), keyed by --tag.
-Usage: python benchmarks/bench_estimator.py [--characters fox,spider,snake,bird] [--steps 400] ...
+Usage: python -m benchmarks.bench_estimator [--characters fox,spider,snake,bird] [--steps 400] ...
 """
 
 from __future__ import annotations
@@ -28,7 +28,6 @@ import torch
 import torch.nn.functional as F
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from anymole_core.estimator.head import EstimatorConfig  # noqa: E402

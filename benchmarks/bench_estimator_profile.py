@@ -18,8 +18,8 @@ character and task of the file, or of an evaluation case with --case): run the u
   background difference).
 
 Prints JSON; merges it into benchmarks/results/bench_estimator_profile.json under --tag.
-    python benchmarks/bench_estimator_profile.py --workflows anymole_cpu_tiny,anymole_oracle --steps 20
-    python benchmarks/bench_estimator_profile.py --workflows anymole_oracle --case fox_walk --curve
+    python -m benchmarks.bench_estimator_profile --workflows anymole_cpu_tiny,anymole_oracle --steps 20
+    python -m benchmarks.bench_estimator_profile --workflows anymole_oracle --case fox_walk --curve
 """
 
 from __future__ import annotations
@@ -36,8 +36,6 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 RESULTS = ROOT / "benchmarks" / "results" / "bench_estimator_profile.json"
@@ -273,7 +271,8 @@ def heldout_curve(task, renders, s, views, every: int, model, images, targets, w
 
 
 def main() -> None:
-    from characters import CASES, DEFAULT_DIR
+    from benchmarks.characters import CASES, DEFAULT_DIR
+    from tests._support.roles import by_role
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--workflows", default="anymole_cpu_tiny,anymole_oracle")
@@ -295,9 +294,10 @@ def main() -> None:
     data = json.loads(path.read_text()) if path.exists() else {"benchmark": "estimator_profile", "tags": {}}
     for name in args.workflows.split(","):
         wf = ROOT / "workflows" / f"{name}.json"
-        task, renders, s, est_in = upstream(wf, overrides)
+        ov = by_role(wf, overrides)
+        task, renders, s, est_in = upstream(wf, ov)
         r = profile(task, renders, s, args.steps, args.curve, args.every)
-        r.update(workflow=name, case=args.case or "(file's own)", node_inputs=est_in, overrides=overrides)
+        r.update(workflow=name, case=args.case or "(file's own)", node_inputs=est_in, overrides=ov)
         key = f"{name}:{args.case or 'file'}"
         data["tags"].setdefault(args.tag, {})[key] = r
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -2,7 +2,7 @@
 16 joints, 128x192, preset 'cpu', batch 32), one thread (a figure the machine's other load inflates
 little), with or without `backbone_once` and crops. To compare two code revisions, run it with
 PYTHONPATH pointing at the other revision's anymole_core (e.g. `git archive REV anymole_core | tar -x
--C /tmp/old`). Prints one JSON line.
+-C /tmp/old`), by path rather than with -m (which puts this checkout first). Prints one JSON line.
 
     python benchmarks/bench_estimator_step.py after 8 0 1     # label, steps, backbone_once, crops
 """

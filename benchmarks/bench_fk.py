@@ -2,7 +2,7 @@
 
 Prints JSON. Wall-clock figures on a shared machine are noisy: the minimum over runs is the best
 estimate of the cost, the median shows the contention. Usage:
-    python benchmarks/bench_fk.py [--threads 2 1] [--repeats 20] [--write]
+    python -m benchmarks.bench_fk [--threads 2 1] [--repeats 20] [--write]
 """
 
 from __future__ import annotations
@@ -15,13 +15,10 @@ import json
 import os
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from anymole_core.rig.fk import forward_kinematics  # noqa: E402
 from anymole_core.rig.rotations import quat_normalize  # noqa: E402

@@ -14,10 +14,10 @@ settings (the workflow file and the overrides) and the character file; a case wi
 is skipped, one with another key is reported stale. Trained estimators are kept in the stage
 cache (--cache), so re-running after a mimic change retrains nothing.
 
-    python benchmarks/bench_mimic_oracle.py --cases all            # run what is missing or stale
-    python benchmarks/bench_mimic_oracle.py --cases bird,idle      # a subset (names or kinds)
-    python benchmarks/bench_mimic_oracle.py --status               # the table, stale cases; runs nothing
-    python benchmarks/bench_mimic_oracle.py --cases bird --set 9.overrides=optimizer=adam --tag adam
+    python -m benchmarks.bench_mimic_oracle --cases all            # run what is missing or stale
+    python -m benchmarks.bench_mimic_oracle --cases bird,idle      # a subset (names or kinds)
+    python -m benchmarks.bench_mimic_oracle --status               # the table, stale cases; runs nothing
+    python -m benchmarks.bench_mimic_oracle --cases bird --set MotionMimic.overrides=optimizer=adam --tag adam
 
 Prints JSON (the summary) to stdout; results: benchmarks/results/bench_mimic_oracle_cases.json.
 """
@@ -37,11 +37,10 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from characters import CASES, DEFAULT_DIR, Case, select  # noqa: E402
+from benchmarks.characters import CASES, DEFAULT_DIR, Case, select  # noqa: E402
+from tests._support.roles import by_role  # noqa: E402
 
 WORKFLOW = ROOT / "workflows" / "anymole_oracle.json"
 RESULTS = ROOT / "benchmarks" / "results" / "bench_mimic_oracle_cases.json"
@@ -160,7 +159,7 @@ def metrics_of(res, label: str) -> dict:
 def run_case(case: Case, args, overrides: dict) -> dict:
     from nodes.headless import run_workflow
 
-    ov = {**case.overrides(Path(args.characters)), **overrides}
+    ov = by_role(WORKFLOW, {**case.overrides(Path(args.characters)), **overrides})
     out = CACHE / "runs" / case.name
     load0 = os.getloadavg()
     cpu = NodeCpu()
@@ -266,7 +265,7 @@ def cli_check(case: Case, args, overrides: dict, table: dict) -> dict:
     stage cache) and read the two EvaluateMotion files it writes: the workflow and the table agree?"""
     import shutil
 
-    ov = {**case.overrides(Path(args.characters)), **overrides}
+    ov = by_role(WORKFLOW, {**case.overrides(Path(args.characters)), **overrides})
     out = CACHE / "cli" / case.name
     shutil.rmtree(out, ignore_errors=True)
     cmd = [sys.executable, "-m", "nodes.cli", "run", str(WORKFLOW), "--out", str(out), "-q"]
@@ -321,7 +320,8 @@ def main() -> None:
     ap.add_argument("--status", action="store_true", help="print the stored table and stale cases, run nothing")
     ap.add_argument("--force", action="store_true", help="re-run cases whose stored key matches")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="NODE.INPUT=VALUE",
-                    help="extra workflow overrides (an experiment: use it with --tag)")
+                    help="extra workflow overrides, NODE a node class (MotionMimic), id or title (an experiment: use "
+                         "it with --tag)")
     ap.add_argument("--cli", default="", help="cases to re-run with `anymole run` and compare with the table")
     ap.add_argument("--tag", default="shipped", help="results table name (the shipped settings: 'shipped')")
     ap.add_argument("--characters", default=str(DEFAULT_DIR), help="folder of the generated character files")
@@ -332,7 +332,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     os.environ["ANYMOLE_CACHE_DIR"] = args.cache
-    overrides = parse_sets(args.sets)
+    overrides = by_role(WORKFLOW, parse_sets(args.sets))  # node ids, as the results have always stored them
     path = Path(args.out)
     data = load_results(path)
     table = data["tags"].setdefault(args.tag, {})

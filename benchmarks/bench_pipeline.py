@@ -1,6 +1,6 @@
 """End-to-end figures for a shipped workflow (default anymole_cpu_tiny): wall time, peak memory, each stage's share.
 
-    .venv/bin/python benchmarks/bench_pipeline.py [--workflow NAME] [--set N.INPUT=V ...] [--threads 2]
+    .venv/bin/python -m benchmarks.bench_pipeline [--workflow NAME] [--set N.INPUT=V ...] [--threads 2]
 
 Prints JSON (and writes benchmarks/results/pipeline_<name>.json with --write). A fresh cache folder is
 used so every stage really runs; a second run in the same process shows the cache hits (resume).
@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import anymole_core  # noqa: E402,F401  (sets OMP_WAIT_POLICY before torch loads)
 

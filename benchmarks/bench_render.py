@@ -1,7 +1,7 @@
 """RenderMultiView seconds / images per second (paper default task, 4 views, 320x512) and the soft
 renderer's forward+backward ms per frame (128x128, 256x256, 320x512).
 
-Usage: python benchmarks/bench_render.py [--quick] [--threads N] [--frames F] [--no-write]
+Usage: python -m benchmarks.bench_render [--quick] [--threads N] [--frames F] [--no-write]
 Prints JSON; writes benchmarks/results/bench_render.json unless --no-write.
 
 Timings on a shared machine vary a lot: each figure carries the 1-minute load average measured
@@ -15,14 +15,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 

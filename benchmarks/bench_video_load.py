@@ -5,7 +5,7 @@ Each measurement runs in a fresh subprocess (ru_maxrss is per process). The file
 temporary folder one tensor at a time (the writer never holds the state dict) and deleted afterwards.
 Prints JSON; ``--save`` also writes benchmarks/results/bench_video_load.json.
 
-    python benchmarks/bench_video_load.py [--save] [--tmpdir DIR] [--keep PATH]
+    python -m benchmarks.bench_video_load [--save] [--tmpdir DIR] [--keep PATH]
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 def _rss_mb() -> float:

@@ -9,7 +9,7 @@ GPU (`--gpu-full`): the full configuration, random bf16 weights, 320x512x16 (40x
   a 50-step CFG sample and a spatial-only training step with gradient checkpointing; time and
   peak memory. Official figure for the sample: 20 s and 12.8 GB on an A100.
 
-Usage: python benchmarks/bench_video_unet.py [--threads N] [--gpu-full] [--out results/NAME.json]
+Usage: python -m benchmarks.bench_video_unet [--threads N] [--gpu-full] [--out results/NAME.json]
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
@@ -58,8 +57,7 @@ def timed(fn, repeat: int = 1, sync=lambda: None) -> float:
 
 
 META_CHILD = r"""
-import resource, sys, json
-sys.path.insert(0, sys.argv[1])
+import resource, json
 import torch
 from anymole_core.video.network.unet import UNetConfig, UNetModel, randomize_
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -107,7 +105,7 @@ def cpu_bench(threads: int) -> dict:
         res["ddim50_cfg_sample_s_16x8x16"] = time.perf_counter() - t0
         res["ddim50_unet_calls"] = out.unet_calls
 
-    child = subprocess.run([sys.executable, "-c", META_CHILD, str(ROOT)], capture_output=True, text=True, check=True)
+    child = subprocess.run([sys.executable, "-c", META_CHILD], capture_output=True, text=True, check=True)
     meta = json.loads(child.stdout.strip().splitlines()[-1])
     res["full_unet_meta_build"] = meta
     return res

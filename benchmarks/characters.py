@@ -12,11 +12,11 @@ Every case has the paper's layout (61 context frames, a keyframe every 30 frames
 The creatures are written as BVH files (bone meshes come from formats/bone_mesh.py when loaded), so
 any of them runs through the shipped workflow:
 
-    python benchmarks/characters.py --write benchmarks/.cache/characters
+    python -m benchmarks.characters --write benchmarks/.cache/characters
     anymole run workflows/anymole_oracle.json --set 1.path=benchmarks/.cache/characters/centipede_walk.bvh
 
-`Case.overrides(path)` gives the workflow overrides of a case (node 1 = LoadCharacter, node 2 =
-DefineTask in the shipped pipeline workflows).
+`Case.overrides(path)` gives the workflow overrides of a case, addressed by node role (LoadCharacter,
+DefineTask: tests/_support/roles.py gives them a workflow's node ids).
 """
 
 from __future__ import annotations
@@ -33,7 +33,6 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 from anymole_core.formats.bvh import write_bvh  # noqa: E402
 from anymole_core.rig.rotations import axis_angle_to_quat, quat_mul  # noqa: E402
@@ -334,11 +333,13 @@ class Case:
         return p
 
     def overrides(self, folder: Path = DEFAULT_DIR) -> dict:
-        """Workflow overrides (node 1 LoadCharacter, node 2 DefineTask) that run this case."""
+        """Workflow overrides (of the LoadCharacter and DefineTask nodes, by role) that run this case."""
         p = self.path(folder)
-        out = {"1.sample": self.sample, "1.path": ""} if self.sample else {"1.path": str(p)}
-        out.update({"1.clip": self.clip, "1.fps": FPS, "2.context_frames": 61, "2.keyframe_interval": 30,
-                    "2.loop": self.loop, "2.num_keyframes": 4 if self.loop else 0, "2.keyframes": ""})
+        load, task = "LoadCharacter", "DefineTask"
+        out = {f"{load}.sample": self.sample, f"{load}.path": ""} if self.sample else {f"{load}.path": str(p)}
+        out.update({f"{load}.clip": self.clip, f"{load}.fps": FPS, f"{task}.context_frames": 61,
+                    f"{task}.keyframe_interval": 30, f"{task}.loop": self.loop,
+                    f"{task}.num_keyframes": 4 if self.loop else 0, f"{task}.keyframes": ""})
         return out
 
     def fingerprint(self, folder: Path = DEFAULT_DIR) -> str:

@@ -1,7 +1,7 @@
 """Synthetic check of the tiny CPU joint estimator: coloured discs whose centres are the joints.
 
 Trains on N images and evaluates on unseen ones; prints JSON (mean px error, PCK@5%/10% of H, depth
-error, training time). Usage: python benchmarks/estimator_dots.py [--steps 300] [--no-cnn] ...
+error, training time). Usage: python -m benchmarks.estimator_dots [--steps 300] [--no-cnn] ...
 """
 
 from __future__ import annotations
@@ -11,13 +11,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: busy-
 
 import argparse
 import json
-import sys
 import time
-from pathlib import Path
 
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from anymole_core.estimator.head import EstimatorConfig, JointEstimator  # noqa: E402
 from anymole_core.estimator.settings import EstimatorSettings  # noqa: E402

@@ -5,14 +5,13 @@ plus random bytes and empty files. Every load must give a Character or a FormatE
 (another exception, or this process dying) is a failure. Prints JSON: loads, outcomes, time per load,
 peak memory of this process and of the largest successful loader child.
 
-    .venv/bin/python benchmarks/fbx_stress.py --loads 200 [--out benchmarks/results/fbx_stress.json]
+    .venv/bin/python -m benchmarks.fbx_stress --loads 200 [--out benchmarks/results/fbx_stress.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 import time
 import warnings
@@ -21,7 +20,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 from anymole_core.errors import FormatError  # noqa: E402
 from anymole_core.formats.fbx import character_from_arrays, read_fbx_arrays  # noqa: E402

@@ -1,6 +1,6 @@
 """Full-size random weights in every published layout, generated here (nothing is downloaded).
 
-    python benchmarks/full_weights.py DIR [--layouts ckpt,pruned,clip,backbones] [--seed 0] [--list]
+    python -m benchmarks.full_weights DIR [--layouts ckpt,pruned,clip,backbones] [--seed 0] [--list]
 
 Writes, under DIR (what `anymole run --models DIR` and ComfyUI's models/anymole/ expect):
 
@@ -39,7 +39,6 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import anymole_core  # noqa: E402,F401  (sets OMP_WAIT_POLICY before torch loads)
 import torch  # noqa: E402

@@ -20,9 +20,9 @@ export PYTHONUNBUFFERED=1
 
 if [ -n "${ANYMOLE_GPU_CHECK_DRY:-}" ]; then
     echo "== dry run on the CPU (tiny models; checks every step's code path, measures nothing)"
-    "$PY" benchmarks/full_weights.py "$MODELS" --list
-    "$PY" benchmarks/icadapt_memory.py --step cpu --tiny --configs standard@2,lean-8bit@1 > /dev/null
-    "$PY" benchmarks/rehearse_full.py --models "$MODELS" --layout pruned --profile gpu \
+    "$PY" -m benchmarks.full_weights "$MODELS" --list
+    "$PY" -m benchmarks.icadapt_memory --step cpu --tiny --configs standard@2,lean-8bit@1 > /dev/null
+    "$PY" -m benchmarks.rehearse_full --models "$MODELS" --layout pruned --profile gpu \
         --set "4.model=tiny (CPU smoke test, random weights)" --set "8.backbones=tiny (CPU, random backbones + image CNN)" \
         --set 3.height=64 --set 3.width=128 --set 4.height=64 --set 4.width=128 --set 8.batch=4 --set 5.micro_batch=2 \
         --set 5.batch_size=4 > /dev/null
@@ -36,16 +36,16 @@ t0=$(date +%s)
 layouts="pruned,clip,backbones"
 [ -n "${ANYMOLE_GPU_CHECK_CKPT:-}" ] && layouts="ckpt,$layouts"
 echo "== 1/3 full-size random weights -> $MODELS"
-timeout 240 "$PY" benchmarks/full_weights.py "$MODELS" --layouts "$layouts"
+timeout 240 "$PY" -m benchmarks.full_weights "$MODELS" --layouts "$layouts"
 echo "== 2/3 ICAdapt memory per mode at the paper's settings"
-timeout 180 "$PY" benchmarks/icadapt_memory.py --step cuda --reuse benchmarks/results/icadapt_memory.json \
+timeout 180 "$PY" -m benchmarks.icadapt_memory --step cuda --reuse benchmarks/results/icadapt_memory.json \
     --write gpu_check_icadapt_memory > /dev/null \
     || echo "ICAdapt memory check failed or timed out (see above)"
 echo "== 3/3 rehearsal at 320x512, the paper's task, few steps"
-timeout 300 "$PY" benchmarks/rehearse_full.py --models "$MODELS" --layout pruned --profile gpu \
+timeout 300 "$PY" -m benchmarks.rehearse_full --models "$MODELS" --layout pruned --profile gpu \
     --threads "$(nproc)" --write gpu_check_rehearsal_pruned | grep -E '^\{"stage"|equivalent|"paper_settings_extrapolated_s"|"wall_s"'
 if [ -n "${ANYMOLE_GPU_CHECK_CKPT:-}" ]; then
-    timeout 300 "$PY" benchmarks/rehearse_full.py --models "$MODELS" --layout ckpt --profile gpu \
+    timeout 300 "$PY" -m benchmarks.rehearse_full --models "$MODELS" --layout ckpt --profile gpu \
         --threads "$(nproc)" --write gpu_check_rehearsal_ckpt | grep -E '^\{"stage"|"paper_settings_extrapolated_s"|"wall_s"'
 fi
 echo "gpu check done in $(( $(date +%s) - t0 )) s; results: benchmarks/results/gpu_check_*.json"

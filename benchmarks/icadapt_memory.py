@@ -1,6 +1,6 @@
 """Memory of full-size ICAdapt at the paper's settings, per component, standard vs lean AdamW.
 
-    python benchmarks/icadapt_memory.py [--measure-cpu] [--step DEVICE] [--write NAME]
+    python -m benchmarks.icadapt_memory [--measure-cpu] [--step DEVICE] [--write NAME]
 
 - always: the exact parameter and optimiser-state bytes of every component (from the full model on the
   meta device and the optimisers' storage rules), for each memory mode of ICAdaptSettings;
@@ -32,7 +32,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import anymole_core  # noqa: E402,F401  (sets OMP_WAIT_POLICY before torch loads)
 from benchmarks.memstat import reset_peak_rss, status_kb  # noqa: E402

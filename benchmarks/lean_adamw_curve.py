@@ -1,6 +1,6 @@
 """Loss curves of ICAdapt's lean memory modes against torch.optim.AdamW (the "standard" mode).
 
-    python benchmarks/lean_adamw_curve.py [--steps 40] [--lr 1e-5 --lr 1e-3] [--write NAME]
+    python -m benchmarks.lean_adamw_curve [--steps 40] [--lr 1e-5 --lr 1e-3] [--write NAME]
 
 ICAdapt's own loop on the tiny model (two views, intervals 1 and 2, effective batch 4 = micro-batches
 of 2 x accumulation 2, the global-norm clip 0.5 active), the same seed in every mode. Prints, per lean
@@ -16,7 +16,6 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import anymole_core  # noqa: E402,F401  (sets OMP_WAIT_POLICY before torch loads)
 import torch  # noqa: E402

@@ -1,7 +1,7 @@
 """The full configuration rehearsed end to end: workflows/anymole_full.json on full-size weights.
 
-    python benchmarks/full_weights.py DIR                  # once: ~20 GB of random weights, both layouts
-    python benchmarks/rehearse_full.py --models DIR --layout ckpt|pruned [--profile cpu|gpu] [--write]
+    python -m benchmarks.full_weights DIR                  # once: ~20 GB of random weights, both layouts
+    python -m benchmarks.rehearse_full --models DIR --layout ckpt|pruned [--profile cpu|gpu] [--write]
 
 Runs the shipped workflow through the headless runner (the same path as `anymole run --models DIR`;
 the command is printed) with --set overrides that shrink sizes and step counts, never the code path:
@@ -35,30 +35,33 @@ from pathlib import Path
 from typing import Any, Callable, Optional
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import anymole_core  # noqa: E402,F401  (sets OMP_WAIT_POLICY before torch loads)
 from benchmarks.memstat import reset_peak_rss, status_kb, trim_heap  # noqa: E402
+from tests._support.roles import by_role  # noqa: E402
 
 WORKFLOW = ROOT / "workflows" / "anymole_full.json"
 FULL_CKPT = "dynamicrafter/model.ckpt"
 PRUNED = "dynamicrafter/dynamicrafter_512_interp_fp16_pruned.safetensors"
 PAPER = {"icadapt_steps": 500, "icadapt_batch": 16}
 
-PROFILES: dict[str, dict[str, Any]] = {
-    "cpu": {"2.context_frames": 16, "2.keyframe_interval": 15, "2.num_keyframes": 1,
-            "3.height": 64, "3.width": 128, "4.dtype": "bf16", "4.height": 64, "4.width": 128,
-            "5.steps": 2, "5.batch_size": 2, "5.micro_batch": 1, "5.memory": "lean-8bit",
-            "6.steps": 2, "7.steps": 2, "8.steps": 2, "8.batch": 2, "9.iterations": 3},
-    "gpu": {"5.steps": 2, "5.memory": "lean-bf16", "6.steps": 3, "7.steps": 3, "8.steps": 3,
-            "9.iterations": 5},
+_TASK, _RENDER, _MODEL, _ICADAPT = "DefineTask", "RenderMultiView", "LoadVideoModel", "ICAdaptFinetune"
+_COARSE, _FINE, _EST, _MIMIC = "CoarseInpaintGen", "FineInpaintGen", "TrainSceneEstimator", "MotionMimic"
+PROFILES: dict[str, dict[str, Any]] = {  # by node role (tests/_support/roles.py)
+    "cpu": {f"{_TASK}.context_frames": 16, f"{_TASK}.keyframe_interval": 15, f"{_TASK}.num_keyframes": 1,
+            f"{_RENDER}.height": 64, f"{_RENDER}.width": 128,
+            f"{_MODEL}.dtype": "bf16", f"{_MODEL}.height": 64, f"{_MODEL}.width": 128,
+            f"{_ICADAPT}.steps": 2, f"{_ICADAPT}.batch_size": 2, f"{_ICADAPT}.micro_batch": 1,
+            f"{_ICADAPT}.memory": "lean-8bit", f"{_COARSE}.steps": 2, f"{_FINE}.steps": 2, f"{_EST}.steps": 2,
+            f"{_EST}.batch": 2, f"{_MIMIC}.iterations": 3},
+    "gpu": {f"{_ICADAPT}.steps": 2, f"{_ICADAPT}.memory": "lean-bf16", f"{_COARSE}.steps": 3, f"{_FINE}.steps": 3,
+            f"{_EST}.steps": 3, f"{_MIMIC}.iterations": 5},
 }
 LAYOUTS = {"ckpt": FULL_CKPT, "pruned": PRUNED}
 
 
 def overrides(profile: str, layout: str, extra: list[str]) -> list[str]:
-    vals = dict(PROFILES[profile])
-    vals["4.model"] = LAYOUTS[layout]
+    vals = by_role(WORKFLOW, {**PROFILES[profile], f"{_MODEL}.model": LAYOUTS[layout]})
     out = [f"{k}={v}" for k, v in vals.items()]
     return out + list(extra)
 

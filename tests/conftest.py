@@ -1,5 +1,4 @@
 import os
-import sys
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: see anymole_core/__init__.py
@@ -9,7 +8,6 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("ANYMOLE_SHARED", ROOT.parent / "shared"))
-sys.path.insert(0, str(ROOT))
 
 torch.set_flush_denormal(True)
 torch.set_num_threads(int(os.environ.get("ANYMOLE_TEST_THREADS", "1")))

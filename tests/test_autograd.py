@@ -3,16 +3,12 @@ their inputs were made in inference mode, and they are called in it."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
 from anymole_core.autograd import autograd_on, normal, outside_inference, trains
 
-sys.path.insert(0, str(Path(__file__).resolve().parent / "mimic"))
 
 
 def test_normal_copies_only_inference_tensors():
@@ -82,7 +78,7 @@ def test_icadapt_under_inference_mode_matches_a_normal_run():
 
 
 def test_mimic_under_inference_mode():
-    import _synth as S
+    from tests._support import mimic_synth as S
 
     from anymole_core.mimic.config import MimicConfig
     from anymole_core.mimic.optimize import mimic_motion

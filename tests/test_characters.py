@@ -3,16 +3,15 @@ pipeline's own loader, fits the paper's layout, and the generated creatures are 
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import characters as C  # noqa: E402
+from benchmarks import characters as C  # noqa: E402
+from tests._support.roles import by_role  # noqa: E402
 
 from anymole_core.baselines import interpolate  # noqa: E402
 from anymole_core.formats import load_character  # noqa: E402
@@ -28,8 +27,8 @@ def _task(case, folder):
     p = case.path(folder)
     ch, m = load_character(p if p else sample_path(case.sample), clip=case.clip or None, fps=C.FPS)
     ov = case.overrides(folder)
-    return make_task(ch, m, ov["2.context_frames"], ov["2.keyframe_interval"],
-                     num_keyframes=ov["2.num_keyframes"] or None, loop=ov["2.loop"])
+    return make_task(ch, m, ov["DefineTask.context_frames"], ov["DefineTask.keyframe_interval"],
+                     num_keyframes=ov["DefineTask.num_keyframes"] or None, loop=ov["DefineTask.loop"])
 
 
 def test_the_set_covers_what_the_issue_lists():
@@ -64,9 +63,13 @@ def test_generated_creatures_load_with_a_body_and_fit_the_paper_layout(case, tmp
 
 def test_overrides_name_the_workflow_inputs(tmp_path):
     ov = C.CASES["centipede_idle"].overrides(tmp_path)
-    assert ov["1.path"].endswith("centipede_idle.bvh") and Path(ov["1.path"]).exists()
+    assert ov["LoadCharacter.path"].endswith("centipede_idle.bvh") and Path(ov["LoadCharacter.path"]).exists()
     fox = C.CASES["fox_walk"].overrides(tmp_path)
-    assert fox["1.sample"] == "fox (glb, quadruped)" and fox["1.clip"] == "Walk" and fox["2.loop"] is True
+    assert fox["LoadCharacter.sample"] == "fox (glb, quadruped)" and fox["LoadCharacter.clip"] == "Walk"
+    assert fox["DefineTask.loop"] is True
+    # given the oracle workflow's ids, as the benchmark runs it (nodes 1 and 2)
+    ids = by_role(C.ROOT / "workflows" / "anymole_oracle.json", fox)
+    assert ids["1.sample"] == "fox (glb, quadruped)" and ids["2.loop"] is True and len(ids) == len(fox)
     assert C.CASES["bird"].fingerprint(tmp_path) == C.CASES["bird"].fingerprint(tmp_path)
 
 

@@ -190,10 +190,7 @@ def test_glb_to_glb_keeps_every_clip_and_its_name(assets, capsys, tmp_path):
 
 
 def test_glb_to_glb_keeps_all_14_clips_of_a_many_clip_file(capsys, tmp_path, monkeypatch):
-    from pathlib import Path
-
-    monkeypatch.syspath_prepend(str(Path(__file__).parent / "formats"))
-    import gltf_synth as gs
+    from tests._support import gltf_synth as gs
 
     src = gs.build(tmp_path / "src", "glb", "robot")
     data = src.read_bytes()

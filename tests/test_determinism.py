@@ -4,7 +4,6 @@ What is and is not reproducible across machines: docs/reproducibility.md."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -15,8 +14,7 @@ HERE = Path(__file__).resolve().parent
 
 
 def test_estimator_training_is_bitwise_repeatable(monkeypatch):
-    monkeypatch.syspath_prepend(str(HERE / "estimator"))
-    from test_scene import fake_renders, small_cfg
+    from tests.estimator.test_scene import fake_renders, small_cfg
 
     from anymole_core.estimator.scene import EstimatorSettings, train_scene_estimator
 
@@ -32,9 +30,7 @@ def test_estimator_training_is_bitwise_repeatable(monkeypatch):
 
 
 def test_motion_mimic_is_bitwise_repeatable(monkeypatch):
-    monkeypatch.syspath_prepend(str(HERE / "mimic"))
-    sys.modules.pop("_synth", None)
-    import _synth as S
+    from tests._support import mimic_synth as S
 
     from anymole_core.mimic.config import MimicConfig
     from anymole_core.mimic.optimize import mimic_motion

@@ -102,11 +102,8 @@ def test_handle_reads_the_crop_around_the_character_and_maps_back():
 @pytest.mark.gl
 def test_scene_estimator_trains_on_crops_with_the_scene_background(tmp_path):
     import dataclasses
-    import sys
-    from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "render"))
-    from synth import box_chain, wave_motion
+    from tests._support.render_synth import box_chain, wave_motion
 
     from anymole_core.estimator.head import EstimatorConfig
     from anymole_core.estimator.scene import EstimatorSettings, scene_backgrounds, train_scene_estimator

@@ -96,11 +96,7 @@ def test_batched_shift_repeats_the_edge_pixels():
 
 @pytest.mark.gl
 def test_scene_estimator_stops_early_on_its_held_out_renders():
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "render"))
-    from synth import box_chain, wave_motion
+    from tests._support.render_synth import box_chain, wave_motion
 
     from anymole_core.estimator.scene import train_scene_estimator
     from anymole_core.render.renderset import render_multiview

@@ -202,11 +202,7 @@ def test_node_settings_are_the_preset_then_the_widgets_then_the_overrides(monkey
 def test_bone_markers_are_trained_and_returned_after_the_joints():
     """With settings.bone_markers the estimator predicts J joints then M markers; the marker labels
     are the markers' true projections (checked against the render set's own joint labels' camera)."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "render"))
-    from synth import box_chain, wave_motion
+    from tests._support.render_synth import box_chain, wave_motion
 
     from anymole_core.estimator.scene import marker_targets
     from anymole_core.render.renderset import render_multiview

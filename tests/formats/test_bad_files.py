@@ -7,7 +7,7 @@ import struct
 
 import pytest
 
-import gltf_synth as gs
+from tests._support import gltf_synth as gs
 from anymole_core.errors import AnymoleError, FormatError
 from anymole_core.formats import load_character, read_bvh, read_gltf, save_motion
 

@@ -294,11 +294,7 @@ def _spinning_chain(T: int = 120, turns: float = 2.5):
 def test_written_euler_channels_never_jump_more_than_the_rotation_moves(tmp_path, order):
     """The writer's Euler filter: a root spinning 2.5 turns (and joints swinging past 180 degrees)
     is written with every channel continuous; what is read back is the same motion."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from continuity_checks import unexplained_jumps
+    from tests._support.continuity_checks import unexplained_jumps
 
     from anymole_core.rig.rotations import quat_to_euler
     import torch
@@ -319,11 +315,7 @@ def test_a_spinning_motion_saved_as_glb_keeps_its_rotation_keys_continuous(tmp_p
     """The GLB writer's rotation keys are sign-continuous too (formats/gltf.py calls the same
     helper): the motion read back from the BVH, whose Euler angles give each frame's quaternion
     sign afresh, is written without a hemisphere flip between keys."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from continuity_checks import glb_sign_breaks
+    from tests._support.continuity_checks import glb_sign_breaks
 
     from anymole_core.formats import write_glb
     from anymole_core.rig.skeleton import Character

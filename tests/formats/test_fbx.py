@@ -14,7 +14,7 @@ from anymole_core.errors import FormatError
 from anymole_core.formats import encode_motion, fbx, load_character
 from anymole_core.formats.fbx import read_fbx
 from anymole_core.rig.fk import fk_numpy, motion_fk, skin_character_meshes
-from fbx_synth import ascii_fbx
+from tests.formats.fbx_synth import ascii_fbx
 
 if not fbx.ufbx_available():
     pytest.skip("ufbx is not installed (pip install -e '.[fbx]'; scripts/setup.sh does)", allow_module_level=True)
@@ -167,10 +167,6 @@ def test_the_child_imports_nothing_of_the_pack():
 
 def test_stress_damaged_files_never_crash_the_loading_process():
     """A small run of benchmarks/fbx_stress.py: every damaged or good file is a Character or a FormatError."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
     from benchmarks.fbx_stress import stress
 
     res = stress(8, seed=1, sources=("synthetic_bird.fbx", "spider_animated.fbx"), damaged_share=0.75)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-import gltf_synth as gs
+from tests._support import gltf_synth as gs
 from anymole_core.errors import FormatError
 from anymole_core.formats import load_character, read_gltf, save_motion, write_glb
 from anymole_core.rig.fk import fk_numpy, motion_fk, skin_character_meshes

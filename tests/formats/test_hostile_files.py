@@ -15,12 +15,12 @@ import warnings
 import numpy as np
 import pytest
 
-import gltf_synth as gs
+from tests._support import gltf_synth as gs
 from anymole_core import limits
 from anymole_core.errors import AnymoleError, FormatError
 from anymole_core.formats import load_character, read_bvh, read_gltf, save_motion, write_bvh, write_glb
 from anymole_core.rig.skeleton import Motion, Skeleton
-from test_bad_files import GOOD_BVH
+from tests.formats.test_bad_files import GOOD_BVH
 
 HEAD = GOOD_BVH[:GOOD_BVH.index("MOTION")]  # hips + spine, 9 channels
 

@@ -6,7 +6,7 @@ import pytest
 
 from anymole_core.errors import FormatError
 from anymole_core.formats import load_character
-from morph_synth import morph_only_gltf
+from tests.formats.morph_synth import morph_only_gltf
 
 
 def test_morph_only_animation_is_a_clear_error(tmp_path):

@@ -8,7 +8,6 @@ examples per test, a couple of minutes in all. ANYMOLE_FUZZ_EXAMPLES=N runs N pe
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 import pytest
@@ -17,9 +16,6 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, settings  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-sys.path.insert(0, str(HERE.parent / "formats"))
-sys.path.insert(0, str(HERE.parent / "graph"))
 
 _common = dict(deadline=None, database=None, print_blob=True,
                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much])
@@ -30,7 +26,7 @@ settings.load_profile("deep" if os.environ.get("ANYMOLE_FUZZ_EXAMPLES") else "ci
 
 
 def pytest_terminal_summary(terminalreporter):
-    import harness
+    from tests.fuzz import harness
 
     if harness.TALLY:
         terminalreporter.write_sep("-", "fuzz tally (issue 16)")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-import harness
+from tests.fuzz import harness
 from anymole_core.graph.validate import ValidationError
 from nodes.headless import prepare, run_workflow
 

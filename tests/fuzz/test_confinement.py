@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-import harness
+from tests.fuzz import harness
 from anymole_core.errors import AnymoleError
 from anymole_core.fileio import PathOutside, confined
 

@@ -15,8 +15,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-import cases
-import harness
+from tests.fuzz import cases
+from tests.fuzz import harness
 
 HOSTILE_TOKENS = ["nan", "inf", "-inf", "1e308", "-1e308", "1e-320", "1.5", "-1", "0", "{", "}", "JOINT", "ROOT",
                   "End", "Site", "CHANNELS", "OFFSET", "MOTION", "99999999", "0x10", "\u00e9", "Frames:", "1e300"]
@@ -105,7 +105,7 @@ def _templates():
     import tempfile
     from pathlib import Path
 
-    import gltf_synth as gs
+    from tests._support import gltf_synth as gs
 
     out = {}
     with tempfile.TemporaryDirectory() as d:
@@ -113,7 +113,7 @@ def _templates():
             p = gs.build(Path(d) / enc, enc)
             files = {q.name: q.read_bytes() for q in p.parent.iterdir()}
             out[enc] = (files, p.name)
-        from test_nothing_lost import _morph_character  # morph targets and weight animations
+        from tests.formats.test_nothing_lost import _morph_character  # morph targets and weight animations
 
         from anymole_core.formats import write_glb
 

@@ -10,13 +10,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-import cases
-import harness
-from test_fuzz_formats import HOSTILE_VALUES, _DELETE, _paths, _set
+from tests.fuzz import cases
+from tests.fuzz import harness
+from tests.fuzz.test_fuzz_formats import HOSTILE_VALUES, _DELETE, _paths, _set
 
 
 def _fake_registry():
-    from graph_fakes import registry
+    from tests._support.graph_fakes import registry
 
     return registry()
 
@@ -29,7 +29,7 @@ def worker():
 
 
 def _templates():
-    from graph_fakes import sum_workflow_api, sum_workflow_ui
+    from tests._support.graph_fakes import sum_workflow_api, sum_workflow_ui
 
     api = sum_workflow_api()
     api["5"] = {"class_type": "MakeImage", "inputs": {"width": 2, "height": 2, "batch": 1, "value": 0.5}}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-import harness
+from tests.fuzz import harness
 
 
 def _outside(path):

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-import harness
+from tests.fuzz import harness
 from anymole_core.errors import AnymoleError, Cancelled, FormatError
 
 CLASS_NAMES = re.compile(r"\b[A-Z][a-zA-Z]*(Error|Exception)\b|\.py\b|:\d+ in |\x1b\[")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-import harness
+from tests.fuzz import harness
 from anymole_core.fileio import atomic_write_bytes
 from nodes.headless import run_workflow
 

@@ -17,7 +17,7 @@ import pytest
 
 pytest.importorskip("ray")
 
-from tests.workflows.fast import fast_overrides  # noqa: E402
+from tests._support.fast import fast_overrides  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent

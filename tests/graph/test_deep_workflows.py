@@ -7,7 +7,7 @@ import pytest
 
 from anymole_core.graph.validate import validate
 from anymole_core.graph.workflow import load_workflow
-from graph_fakes import UI
+from tests._support.graph_fakes import UI
 
 
 def _chain_workflow(n: int, bypass_every: int = 0) -> dict:

@@ -10,8 +10,8 @@ from anymole_core.graph.runner import run_workflow
 from anymole_core.graph.validate import ValidationError, validate
 from anymole_core.graph.workflow import Link, load_workflow
 
-import graph_fakes
-from graph_fakes import registry, sum_workflow_api, sum_workflow_ui
+from tests._support import graph_fakes
+from tests._support.graph_fakes import registry, sum_workflow_api, sum_workflow_ui
 
 
 @pytest.fixture(autouse=True)

@@ -5,7 +5,7 @@ import pytest
 from anymole_core.graph.validate import ValidationError, find_issues, validate
 from anymole_core.graph.workflow import load_workflow
 
-from graph_fakes import UI, registry, sum_workflow_api
+from tests._support.graph_fakes import UI, registry, sum_workflow_api
 
 
 def _issues(api):
@@ -155,7 +155,7 @@ def test_force_input_primitive_accepts_a_constant_in_api_format():
 # ----------------------------------------------------------------------------- issue 16: hostile workflows
 
 def test_duplicate_node_ids_are_errors_in_both_formats(tmp_path):
-    from graph_fakes import sum_workflow_ui
+    from tests._support.graph_fakes import sum_workflow_ui
 
     ui = sum_workflow_ui()
     ui["nodes"].append(dict(ui["nodes"][0], type="MakeNumber", widgets_values=[9.0]))  # a second node 1
@@ -194,7 +194,7 @@ def test_nan_in_a_workflow_file_and_in_overrides_is_refused(tmp_path):
 
 @pytest.mark.parametrize("lid", ["2", 2.5, True, None, [1]])
 def test_link_ids_must_be_integers(lid):
-    from graph_fakes import sum_workflow_ui
+    from tests._support.graph_fakes import sum_workflow_ui
 
     ui = sum_workflow_ui()
     ui["links"][0][0] = lid

@@ -8,17 +8,14 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-sys.path.insert(0, str(HERE.parent / "workflows"))
 
-import comfy_harness as harness  # noqa: E402
+from tests._support import comfy_harness as harness
 
 ARTIFACTS = Path(os.environ.get("ANYMOLE_TEST_ARTIFACTS", harness.ROOT / ".test_output"))
 

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import pytest
 
-import comfy_harness as harness
-from fast import WF, fast_overrides
+from tests._support import comfy_harness as harness
+from tests._support.fast import WF, fast_overrides
 
 pytestmark = pytest.mark.comfyui
 

@@ -17,9 +17,9 @@ import time
 
 import pytest
 
-import comfy_harness as harness
-from cdp import Browser, find_chromium
-from fast import WF, fast_overrides
+from tests._support import comfy_harness as harness
+from tests.integration.cdp import Browser, find_chromium
+from tests._support.fast import WF, fast_overrides
 
 pytestmark = [pytest.mark.comfyui, pytest.mark.browser]
 

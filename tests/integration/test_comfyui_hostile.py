@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-import comfy_harness as harness
-from fast import WF
+from tests._support import comfy_harness as harness
+from tests._support.fast import WF
 
 pytestmark = pytest.mark.comfyui
 

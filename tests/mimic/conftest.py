@@ -2,14 +2,9 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import _synth as S  # noqa: E402
+from tests._support import mimic_synth as S
 
 
 @pytest.fixture(scope="module")

@@ -4,15 +4,11 @@ of the optimised neighbour each step starts from."""
 
 from __future__ import annotations
 
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import _synth as S  # noqa: E402
+from tests._support import mimic_synth as S
 
 from anymole_core.mimic import lm  # noqa: E402
 from anymole_core.mimic.confidence import ROTATION_FLOOR, PriorScales, bridge_step_variance  # noqa: E402

@@ -3,16 +3,11 @@ known frames nearest the first-pass fit."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import _synth as S  # noqa: E402
+from tests._support import mimic_synth as S
 
 from anymole_core.mimic.context_prior import observable_features, retrieve_reference  # noqa: E402
 from anymole_core.mimic.config import MimicConfig  # noqa: E402

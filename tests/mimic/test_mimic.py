@@ -2,16 +2,11 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import _synth as S  # noqa: E402
+from tests._support import mimic_synth as S
 
 from anymole_core.baselines import interpolate  # noqa: E402
 from anymole_core.errors import Cancelled, OptimisationError  # noqa: E402

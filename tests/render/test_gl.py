@@ -13,7 +13,7 @@ from anymole_core.render.cameras import Camera, auto_frame, project_joints
 from anymole_core.render.renderset import motion_points, render_motion_frames
 from anymole_core.rig.skeleton import Character, Skeleton, SkinnedMesh
 
-from synth import box_chain, wave_motion
+from tests._support.render_synth import box_chain, wave_motion
 
 pytestmark = pytest.mark.gl
 

@@ -10,7 +10,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 CODE = """
-import sys; sys.path.insert(0, {root!r})
 from anymole_core.render.gl import ensure_gl_platform
 from anymole_core.formats import load_character
 from anymole_core.samples import sample_path
@@ -29,7 +28,7 @@ def test_platform_renders(platform):
     env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
     if platform:
         env["PYOPENGL_PLATFORM"] = platform
-    out = subprocess.run([sys.executable, "-c", CODE.format(root=str(ROOT))], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True,
                          env=env, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     plat, lo, hi, mask = out.stdout.split()

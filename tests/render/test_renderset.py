@@ -9,7 +9,7 @@ from anymole_core.errors import AnymoleError
 from anymole_core.render.renderset import RenderSet, render_multiview, save_animated_preview
 from anymole_core.task import make_task
 
-from synth import box_chain, wave_motion
+from tests._support.render_synth import box_chain, wave_motion
 
 
 @pytest.fixture(scope="module")

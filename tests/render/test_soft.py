@@ -10,7 +10,7 @@ from anymole_core.render.scene import motion_tensors
 from anymole_core.render.soft import SoftRenderer
 from anymole_core.rig.rotations import axis_angle_to_quat, quat_mul
 
-from synth import box_chain, wave_motion
+from tests._support.render_synth import box_chain, wave_motion
 
 
 def _compare(character, motion, frames, size=(96, 128), views=(0.0, 90.0, 200.0)):

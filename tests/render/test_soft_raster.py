@@ -10,7 +10,7 @@ from anymole_core.render.scene import motion_tensors, skin_surfaces
 from anymole_core.render.soft import SoftRenderer, SoftSettings, Topology, visibility
 from anymole_core.rig.skeleton import Character, Skeleton, SkinnedMesh
 
-from synth import box_chain, wave_motion
+from tests._support.render_synth import box_chain, wave_motion
 
 
 def _setup(size=(40, 56), views=(0.0, 90.0), frames=(0, 1)):

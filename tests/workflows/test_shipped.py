@@ -2,7 +2,6 @@
 
 import json
 import os
-import sys
 from pathlib import Path
 
 import pytest
@@ -13,10 +12,8 @@ from anymole_core.graph.workflow import ui_to_api
 from anymole_core.graph.validate import validate
 from anymole_core.graph.workflow import load_workflow
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fast import FAST, ROOT, WF, fast_overrides  # noqa: E402,F401
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "formats"))
-from continuity_checks import glb_sign_breaks, unexplained_jumps  # noqa: E402
+from tests._support.fast import FAST, ROOT, WF, fast_overrides  # noqa: E402,F401
+from tests._support.continuity_checks import glb_sign_breaks, unexplained_jumps  # noqa: E402
 
 SHIPPED = sorted(p.stem for p in WF.glob("*.json"))
 

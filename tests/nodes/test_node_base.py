@@ -13,7 +13,7 @@ from anymole_core.graph.runner import run_workflow
 from anymole_core.graph.display import DISPLAY_NODES
 from anymole_core.graph.workflow import ui_to_api
 
-from graph_fakes import UI
+from tests._support.graph_fakes import UI
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -99,10 +99,10 @@ def _make_pack(tmp_path, io_source):
     shutil.copy(ROOT / "nodes" / "__init__.py", pkg / "__init__.py")
     shutil.copy(ROOT / "nodes" / "_base.py", pkg / "_base.py")
     (pkg / "io.py").write_text(io_source)
-    code = (f"import sys; sys.path[:0] = [{str(tmp_path)!r}, {str(ROOT)!r}]\n"
-            "import fakepack; print(sorted(fakepack.NODE_CLASS_MAPPINGS.items()))\n"
+    code = ("import fakepack; print(sorted(fakepack.NODE_CLASS_MAPPINGS.items()))\n"
             "print(fakepack.NODE_DISPLAY_NAME_MAPPINGS)")
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          cwd=tmp_path)
 
 
 def test_pack_assembles_stage_modules_and_missing_ones_are_fine(tmp_path):

@@ -8,7 +8,7 @@ import torch
 from anymole_core.video.sampling.ddim import make_ddim_schedule
 from anymole_core.video.sampling.schedule import BUFFER_NAMES, DiffusionConfig, NoiseSchedule, ddim_timesteps
 
-from ._dc_fixture import fixture_json, fixture_tensors
+from tests._support.dc_fixture import fixture_json, fixture_tensors
 
 
 def test_config_from_official(shared_dir):

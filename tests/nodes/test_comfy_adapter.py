@@ -19,7 +19,7 @@ from nodes.headless import HOST
 
 from nodes import _comfy
 
-from graph_fakes import registry
+from tests._support.graph_fakes import registry
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -12,7 +12,7 @@ from anymole_core.video.sampling.ddim import (KnownFrames, Resample, StepAlphas,
 from anymole_core.video.sampling.schedule import NoiseSchedule
 from anymole_core.video.sampling.settings import SamplerSettings
 
-from ._dc_fixture import assert_close, fixture_tensors, tiny_unet
+from tests._support.dc_fixture import assert_close, fixture_tensors, tiny_unet
 
 # DDIM trajectories: |diff| <= 1e-4 + 1e-5 * max|ref| (README: 1e-4; the 2-thread re-run moves them by <= 5.5e-5)
 TRAJ = dict(abs_tol=1e-4, rel_tol=1e-5)

@@ -12,7 +12,7 @@ from anymole_core.video.sampling.schedule import NoiseSchedule
 from anymole_core.video.adaptation.training import diffusion_loss, freeze_for_icadapt, icadapt_optimizer
 from anymole_core.video.network.unet import UNetConfig, UNetModel, param_group
 
-from ._dc_fixture import assert_close, fixture_json, fixture_tensors, tiny_unet
+from tests._support.dc_fixture import assert_close, fixture_json, fixture_tensors, tiny_unet
 
 
 def _resampler(shared_dir, fx):

@@ -11,7 +11,7 @@ from anymole_core.errors import AnymoleError
 from anymole_core.video.network.unet import (UNetConfig, UNetModel, icadapt_trainable, param_group, randomize_,
                                      strip_unet_prefix)
 
-from ._dc_fixture import assert_close, fixture_json, fixture_tensors, tiny_unet
+from tests._support.dc_fixture import assert_close, fixture_json, fixture_tensors, tiny_unet
 
 
 def test_configs_from_official_json(shared_dir):

@@ -281,6 +281,6 @@ def python_of(home: Path) -> Path:
     return home / "venv" / "bin" / "python"
 
 
-if __name__ == "__main__":  # manual use: python tests/integration/harness.py HOME -> set up and print
+if __name__ == "__main__":  # manual use: python -m tests._support.comfy_harness HOME -> set up and print
     h = Path(sys.argv[1]) if len(sys.argv) > 1 else comfyui_home()
     print(set_up(h, h / "setup.log"))
