@@ -207,68 +207,6 @@ def character_height(character: Character, up_axis: int = 1) -> tuple[float, str
 # Image metrics
 # ----------------------------------------------------------------------------------------------
 
-def _to_float_images(x) -> tuple[torch.Tensor, float]:
-    t = torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x)
-    if t.dtype == torch.uint8:
-        return t.to(torch.float64) / 255.0, 1.0
-    return t.to(torch.float64), 1.0
-
-
-def ssim_per_image(images_a, images_b, data_range: Optional[float] = None, window: int = 11,
-                   sigma: float = 1.5, k1: float = 0.01, k2: float = 0.03) -> np.ndarray:
-    """Gaussian-window SSIM (Wang et al. 2004) per image of two batches [B, H, W, 3].
-
-    uint8 images are scaled to [0, 1]; floats are taken as [0, 1] unless `data_range` says otherwise.
-    Channels are scored separately and averaged; the mean is over 'valid' window positions.
-    """
-    a, rng_a = _to_float_images(images_a)
-    b, _ = _to_float_images(images_b)
-    if a.shape != b.shape:
-        raise AnymoleError(f"SSIM needs image batches of the same shape, got {tuple(a.shape)} and {tuple(b.shape)}")
-    if a.dim() == 3:
-        a, b = a[None], b[None]
-    if a.dim() != 4:
-        raise AnymoleError(f"SSIM expects images [B, H, W, C], got {tuple(a.shape)}")
-    L = float(data_range) if data_range is not None else rng_a
-    a = a.permute(0, 3, 1, 2)
-    b = b.permute(0, 3, 1, 2)
-    C = a.shape[1]
-    win = min(window, a.shape[2], a.shape[3])
-    if win % 2 == 0:
-        win -= 1
-    if win < 1:
-        raise AnymoleError("SSIM needs non-empty images")
-    x = torch.arange(win, dtype=torch.float64) - (win - 1) / 2.0
-    g = torch.exp(-(x * x) / (2 * sigma * sigma))
-    g = g / g.sum()
-    kh = g.view(1, 1, win, 1).repeat(C, 1, 1, 1)
-    kw = g.view(1, 1, 1, win).repeat(C, 1, 1, 1)
-
-    def blur(z):
-        return torch.nn.functional.conv2d(torch.nn.functional.conv2d(z, kh, groups=C), kw, groups=C)
-
-    c1, c2 = (k1 * L) ** 2, (k2 * L) ** 2
-    mu_a, mu_b = blur(a), blur(b)
-    saa = blur(a * a) - mu_a * mu_a
-    sbb = blur(b * b) - mu_b * mu_b
-    sab = blur(a * b) - mu_a * mu_b
-    s = ((2 * mu_a * mu_b + c1) * (2 * sab + c2)) / ((mu_a * mu_a + mu_b * mu_b + c1) * (saa + sbb + c2))
-    return s.mean(dim=(1, 2, 3)).numpy()
-
-
-def ssim(images_a, images_b, **kw) -> float:
-    """Mean SSIM over a batch of image pairs [B, H, W, 3] (see `ssim_per_image`); 1.0 for identical images."""
-    return float(ssim_per_image(images_a, images_b, **kw).mean())
-
-
-def image_metrics(pred_images, gt_images) -> dict:
-    """Image metrics between renders of prediction and GT from the same camera.
-
-    SSIM always; LPIPS and CLIP similarity need weights that are not shipped, so they are reported as
-    unavailable rather than approximated.
-    """
-    return {"ssim": ssim(pred_images, gt_images), "lpips": UNAVAILABLE_LPIPS, "clip_similarity": UNAVAILABLE_CLIP}
-
 
 # ----------------------------------------------------------------------------------------------
 # Whole-task evaluation

@@ -448,10 +448,6 @@ def save_paths(prefix: str, exts: Sequence[str]) -> list[Path]:
     return _outputs.next_numbered_paths(output_dir(), prefix, exts)
 
 
-def save_path(prefix: str, ext: str) -> Path:
-    return save_paths(prefix, [ext])[0]
-
-
 def output_relpath(path: os.PathLike | str) -> str:
     """A path as ComfyUI's viewers want it: relative to the output folder, '/' separated."""
     p = Path(path)

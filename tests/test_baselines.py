@@ -4,7 +4,8 @@ import torch
 
 from anymole_core.baselines import interpolate, run_baseline, zero_velocity
 from anymole_core.errors import TaskError
-from anymole_core.rig.rotations import axis_angle_to_quat, quat_angle
+from anymole_core.rig.rotations import axis_angle_to_quat
+from tests._support.rotations import quat_angle
 from anymole_core.rig.skeleton import Character, Motion, Skeleton
 from anymole_core.task import make_task
 

@@ -1,4 +1,4 @@
-"""The shared test vectors T1-T13 of docs/metrics.md, plus evaluate_motion and SSIM checks."""
+"""The shared test vectors T1-T13 of docs/metrics.md, plus evaluate_motion."""
 
 import math
 
@@ -9,8 +9,8 @@ import torch
 from anymole_core.baselines import interpolate, zero_velocity
 from anymole_core.errors import AnymoleError, TaskError
 from anymole_core.metrics import (
-    apply_hemisphere, evaluate_motion, hierarchy_joints, hl2q_joint, image_metrics, joint_depths,
-    l2p_joint, l2p_lafan, l2q_joint, l2q_joint_mse, l2q_lafan, npss, ssim, ssim_per_image)
+    apply_hemisphere, evaluate_motion, hierarchy_joints, hl2q_joint, joint_depths,
+    l2p_joint, l2p_lafan, l2q_joint, l2q_joint_mse, l2q_lafan, npss)
 from anymole_core.rig.fk import forward_kinematics
 from anymole_core.rig.rotations import axis_angle_to_quat, slerp
 from anymole_core.rig.skeleton import Character, Motion, Skeleton
@@ -268,7 +268,8 @@ def _resigned(motion: Motion, rng) -> Motion:
 def _rewrapped(motion: Motion, rng, order="ZXY") -> Motion:
     """The same poses read back from Euler angles re-wrapped at random: the other triple of the
     rotation (a + pi, pi - b, c + pi) on half the entries, plus random multiples of 2 pi."""
-    from anymole_core.rig.rotations import euler_to_quat, quat_to_euler
+    from anymole_core.rig.rotations import quat_to_euler
+    from tests._support.rotations import euler_to_quat
     e = quat_to_euler(torch.tensor(np.array(motion.rotations)), order)
     alt = e * torch.tensor([1.0, -1.0, 1.0], dtype=e.dtype) + np.pi
     pick = torch.as_tensor(rng.random(e.shape[:2] + (1,)) < 0.5)
@@ -346,36 +347,6 @@ def test_constant_coordinate_std_is_floored():
 
 
 # ---------------------------------------------------------------------------- SSIM
-
-def test_ssim_identity_and_noise():
-    rng = np.random.default_rng(0)
-    img = rng.uniform(size=(2, 32, 32, 3))
-    assert ssim(img, img) == pytest.approx(1.0, abs=1e-9)
-    prev = 1.0
-    for sigma in (0.02, 0.1, 0.3):
-        noisy = np.clip(img + rng.normal(scale=sigma, size=img.shape), 0, 1)
-        s = ssim(img, noisy)
-        assert s < prev
-        prev = s
-    u8 = (img * 255).astype(np.uint8)
-    assert ssim(u8, u8) == pytest.approx(1.0, abs=1e-9)
-    assert ssim_per_image(img, img).shape == (2,)
-
-
-def test_ssim_known_value_constant_images():
-    # Two constant images a, b: SSIM = (2ab + C1) / (a^2 + b^2 + C1) (the structure term is 1).
-    a = np.full((1, 16, 16, 3), 0.2)
-    b = np.full((1, 16, 16, 3), 0.6)
-    c1 = (0.01) ** 2
-    assert ssim(a, b) == pytest.approx((2 * 0.2 * 0.6 + c1) / (0.04 + 0.36 + c1))
-
-
-def test_ssim_shape_mismatch_and_unavailable_metrics():
-    with pytest.raises(AnymoleError):
-        ssim(np.zeros((1, 8, 8, 3)), np.zeros((1, 8, 9, 3)))
-    m = image_metrics(np.zeros((1, 8, 8, 3)), np.zeros((1, 8, 8, 3)))
-    assert m["ssim"] == pytest.approx(1.0)
-    assert m["lpips"].startswith("unavailable") and m["clip_similarity"].startswith("unavailable")
 
 
 @pytest.mark.parametrize("which", ["interpolation", "zero-velocity", "truth"])

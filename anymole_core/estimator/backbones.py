@@ -17,7 +17,7 @@ positional grid is resampled with bicubic antialiased `interpolate(size=...)` ex
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional, Union
 
@@ -61,10 +61,6 @@ class ViTConfig:
     @property
     def grid(self) -> int:
         return self.img_size // self.patch
-
-    @property
-    def head_dim(self) -> int:
-        return self.embed_dim // self.heads
 
 
 def full_dinov2_vitb14_reg4() -> ViTConfig:
@@ -409,6 +405,3 @@ def _owned_float32(sd: dict, mapped: bool) -> dict:
     return out
 
 
-def config_with(cfg: ViTConfig, **changes) -> ViTConfig:
-    """A copy of `cfg` with some fields changed (configs are frozen)."""
-    return replace(cfg, **changes)

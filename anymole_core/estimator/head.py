@@ -288,8 +288,6 @@ class JointEstimator(nn.Module):
             getattr(self, n).eval()  # frozen backbones stay in eval mode
         return self
 
-    def backbone_modules(self) -> dict[str, bb.VisionTransformer]:
-        return {n: getattr(self, n) for n in self.branch_names}
 
     def head_state_dict(self) -> dict[str, torch.Tensor]:
         """Trainable part only (what `save_head` writes)."""

@@ -53,10 +53,6 @@ class ValidationError(AnymoleError):
         self.issues = list(issues)
         super().__init__(format_report(self.issues))
 
-    @property
-    def node_ids(self) -> set[str]:
-        return {i.node_id for i in self.issues if i.node_id is not None}
-
 
 @dataclass(frozen=True)
 class Plan:

@@ -154,11 +154,6 @@ def load_workflow(workflow: os.PathLike | str | Mapping, registry: Registry) -> 
         raise WorkflowError(f"{where}malformed {fmt.upper()} workflow: a field is missing or of the wrong type ({e})") from None
 
 
-def ui_to_api(ui_json: Mapping, registry: Registry) -> dict:
-    """Convert an editor (UI) workflow to the API prompt format, as ComfyUI's front end does."""
-    return parse_ui(ui_json, registry).to_api()
-
-
 # ----------------------------------------------------------------------------- API format
 
 def _as_link(value: Any) -> Link | None:

@@ -85,7 +85,7 @@ def perspective_matrix(fov_y_deg: float, aspect: float, near: float, far: float)
 @dataclass(frozen=True, eq=False)
 class Camera:
     """A pinhole camera: image size in pixels, vertical field of view (degrees), world_to_camera 4x4
-    (OpenGL camera frame), near/far clip distances. Build with `Camera.looking_at(...)`."""
+    (OpenGL camera frame), near/far clip distances (`auto_frame` places them around a motion)."""
 
     width: int
     height: int
@@ -106,10 +106,6 @@ class Camera:
         object.__setattr__(self, "width", int(self.width))
         object.__setattr__(self, "height", int(self.height))
 
-    @classmethod
-    def looking_at(cls, eye, look_at, up=(0.0, 1.0, 0.0), *, width: int, height: int, fov_y: float = 40.0,
-                   near: float = 0.05, far: float = 100.0) -> "Camera":
-        return cls(width, height, fov_y, look_at_matrix(eye, look_at, up), near, far)
 
     # --- geometry ---------------------------------------------------------------------------------
     @property
@@ -152,10 +148,6 @@ class Camera:
         w2c, proj = self.matrices(pts.dtype, pts.device)
         return project_points(pts, w2c, proj, self.width, self.height)
 
-    def ndc_to_view_depth(self, ndc_depth):
-        """Distance along the viewing axis (positive) for an NDC depth."""
-        n, f = self.near, self.far
-        return 2.0 * n * f / (f + n - ndc_depth * (f - n))
 
     def replace(self, **kw) -> "Camera":
         import dataclasses

@@ -20,10 +20,9 @@ from ..rig.skeleton import Character, Motion
 from ..fileio import atomic_path
 from ..memory import check_render
 from ..task import Task
-from .cameras import Camera, Device, auto_frame, check_size, project_joints, resolve_views
+from .cameras import Camera, auto_frame, check_size, project_joints, resolve_views
 from .gl import RenderedFrames, render_frames
 from .scene import Floor, Lighting, motion_points
-from .soft import SoftRenderer, SoftSettings
 
 # project_joints (cameras.py) and motion_points (scene.py) are imported from here by older callers
 __all__ = ["RenderSet", "RenderedFrames", "project_joints", "motion_points", "render_motion_frames",
@@ -79,9 +78,6 @@ class RenderSet:
         """Positions (into the F axis) of the context frames."""
         return np.nonzero(~self.is_keyframe)[0]
 
-    @property
-    def keyframe_index(self) -> np.ndarray:
-        return np.nonzero(self.is_keyframe)[0]
 
     def view_index(self, view: int | str) -> int:
         if isinstance(view, str):
@@ -96,12 +92,6 @@ class RenderSet:
         """ComfyUI IMAGE batch [F,H,W,3] float32 0..1 of one view."""
         return self.images[self.view_index(view)]
 
-    def frame_position(self, frame: int) -> int:
-        """Position in the F axis of a motion frame index."""
-        hit = np.nonzero(self.frames == int(frame))[0]
-        if len(hit) == 0:
-            raise AnymoleError(f"frame {frame} was not rendered")
-        return int(hit[0])
 
     def side_by_side(self, frame_subset: Optional[Sequence[int]] = None) -> Tensor:
         """[F',H,V*W,3]: the views next to each other for each position in `frame_subset` (F-axis
@@ -110,11 +100,6 @@ class RenderSet:
         imgs = self.images[:, idx]                   # [V,F',H,W,3]
         return imgs.permute(1, 2, 0, 3, 4).reshape(len(idx), self.height, self.num_views * self.width, 3)
 
-    def soft_renderer(self, character: Character, floor: bool = True, settings: SoftSettings = SoftSettings(),
-                      dtype: torch.dtype = torch.float32, device: Device = None) -> SoftRenderer:
-        """A differentiable renderer with the same cameras, light and (optionally) floor as these renders."""
-        return SoftRenderer(character, self.cameras, centre=self.centre, lighting=self.lighting,
-                            floor=self.floor if floor else None, settings=settings, dtype=dtype, device=device)
 
     def render_motion(self, character: Character, motion: Motion, frames: Sequence[int],
                       views: Optional[Sequence[int]] = None, cancel: Optional[CancelFn] = None) -> RenderedFrames:

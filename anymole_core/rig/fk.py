@@ -153,13 +153,3 @@ def linear_blend_skinning(
     return (blended[..., :3] @ v[..., None])[..., 0] + blended[..., 3]
 
 
-def skin_character_meshes(skeleton: Skeleton, meshes, fk: FKResult) -> list[Tensor]:
-    """Skinned vertices of every mesh for the poses in `fk`."""
-    g = global_transforms(fk)
-    out = []
-    for mesh in meshes:
-        w = skinning_weights_dense(mesh, skeleton.num_joints, dtype=g.dtype, device=g.device)
-        v = torch.tensor(mesh.vertices, dtype=g.dtype, device=g.device)
-        ib = torch.tensor(mesh.inverse_bind, dtype=g.dtype, device=g.device)
-        out.append(linear_blend_skinning(v, w, g, ib))
-    return out

@@ -28,13 +28,6 @@ def resample_times(duration: float, fps: float) -> np.ndarray:
     return np.arange(n, dtype=np.float64) / float(fps)
 
 
-def upsample_times(num_frames: int, src_fps: float, dst_fps: float) -> np.ndarray:
-    """Times (seconds) at dst_fps covering a clip of num_frames at src_fps (e.g. 15 fps video -> 30 fps)."""
-    if num_frames < 1:
-        raise AnymoleError("cannot resample an empty clip")
-    return resample_times((num_frames - 1) / float(src_fps), dst_fps)
-
-
 def sample_motion(motion: Motion, times: np.ndarray | list[float], fps: float | None = None) -> Motion:
     """Read `motion` at arbitrary times (seconds): lerp translations, slerp rotations (shortest arc).
 

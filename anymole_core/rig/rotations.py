@@ -13,17 +13,10 @@ import math
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 Tensor = torch.Tensor
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
-
-
-def quat_identity(shape: tuple[int, ...] = (), dtype=torch.float32, device=None) -> Tensor:
-    q = torch.zeros(*shape, 4, dtype=dtype, device=device)
-    q[..., 0] = 1.0
-    return q
 
 
 def quat_normalize(q: Tensor, eps: float = 1e-12) -> Tensor:
@@ -32,11 +25,6 @@ def quat_normalize(q: Tensor, eps: float = 1e-12) -> Tensor:
 
 def quat_conjugate(q: Tensor) -> Tensor:
     return torch.cat([q[..., :1], -q[..., 1:]], dim=-1)
-
-
-def quat_inverse(q: Tensor) -> Tensor:
-    """Inverse of any non-zero quaternion (conjugate over squared norm)."""
-    return quat_conjugate(q) / (q * q).sum(-1, keepdim=True).clamp_min(1e-24)
 
 
 def quat_mul(a: Tensor, b: Tensor) -> Tensor:
@@ -114,47 +102,6 @@ def axis_angle_to_quat(aa: Tensor) -> Tensor:
     return torch.cat([torch.cos(half), aa * k], dim=-1)
 
 
-def quat_to_axis_angle(q: Tensor) -> Tensor:
-    """Unit quaternion -> axis-angle [...,3] with angle in [0, pi] (shortest representative)."""
-    q = quat_normalize(q)
-    q = torch.where(q[..., :1] < 0, -q, q)
-    v = q[..., 1:]
-    s = v.norm(dim=-1, keepdim=True)
-    angle = 2.0 * torch.atan2(s, q[..., :1])
-    small = s < 1e-8
-    k = torch.where(small, 2.0 / q[..., :1].clamp_min(1e-12), angle / torch.where(small, torch.ones_like(s), s))
-    return v * k
-
-
-def rot6d_to_matrix(d6: Tensor) -> Tensor:
-    """6D rotation (first two matrix columns, Zhou et al. 2019) -> rotation matrix by Gram-Schmidt."""
-    a1, a2 = d6[..., :3], d6[..., 3:]
-    b1 = F.normalize(a1, dim=-1)
-    b2 = F.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1)
-    b3 = torch.linalg.cross(b1, b2, dim=-1)
-    return torch.stack([b1, b2, b3], dim=-1)
-
-
-def matrix_to_rot6d(m: Tensor) -> Tensor:
-    return torch.cat([m[..., :, 0], m[..., :, 1]], dim=-1)
-
-
-def quat_to_rot6d(q: Tensor) -> Tensor:
-    return matrix_to_rot6d(quat_to_matrix(q))
-
-
-def rot6d_to_quat(d6: Tensor) -> Tensor:
-    return matrix_to_quat(rot6d_to_matrix(d6))
-
-
-def _axis_quat(axis: int, angle: Tensor) -> Tensor:
-    half = 0.5 * angle
-    q = torch.zeros(angle.shape + (4,), dtype=angle.dtype, device=angle.device)
-    q[..., 0] = torch.cos(half)
-    q[..., 1 + axis] = torch.sin(half)
-    return q
-
-
 def _check_order(order: str) -> str:
     order = order.upper()
     if len(order) != 3 or any(c not in _AXES for c in order):
@@ -162,22 +109,8 @@ def _check_order(order: str) -> str:
     return order
 
 
-def euler_to_quat(angles: Tensor, order: str = "ZXY", degrees: bool = False) -> Tensor:
-    """Intrinsic Euler angles [...,3] (angles[...,i] about axis order[i]) -> quaternion.
-
-    R = R_order[0](a0) @ R_order[1](a1) @ R_order[2](a2); any order, including repeated axes (ZXZ).
-    """
-    order = _check_order(order)
-    if degrees:
-        angles = angles * (math.pi / 180.0)
-    q = _axis_quat(_AXES[order[0]], angles[..., 0])
-    for i in (1, 2):
-        q = quat_mul(q, _axis_quat(_AXES[order[i]], angles[..., i]))
-    return q
-
-
 def quat_to_euler(q: Tensor, order: str = "ZXY", degrees: bool = False) -> Tensor:
-    """Quaternion -> intrinsic Euler angles in `order` (inverse of euler_to_quat for Tait-Bryan orders).
+    """Quaternion -> intrinsic Euler angles in `order` (Tait-Bryan orders only).
 
     Uses the rotation matrix; at gimbal lock the third angle is set to 0 and the first absorbs it.
     """
@@ -277,7 +210,3 @@ def euler_filter(angles: Tensor, order: str = "ZXY", degrees: bool = False) -> T
     return torch.stack(out)
 
 
-def quat_angle(a: Tensor, b: Tensor) -> Tensor:
-    """Geodesic angle (radians) between rotations a and b, sign-invariant."""
-    d = quat_dot(quat_normalize(a), quat_normalize(b)).abs().clamp(max=1.0)
-    return 2.0 * torch.acos(d)

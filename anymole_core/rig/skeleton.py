@@ -104,8 +104,7 @@ class Motion:
     """Per-frame local transforms: rotations [T,J,4] (w,x,y,z) and translations [T,J,3].
 
     translations hold every joint's local translation: for most joints the skeleton offset, for roots
-    (and any joint with animated position channels) the animated value. `root_positions` reads the
-    roots' rows. fps is the frame rate. Rotations are made sign-continuous in time per joint
+    (and any joint with animated position channels) the animated value. fps is the frame rate. Rotations are made sign-continuous in time per joint
     (rig.rotations.quat_continuity, frame 0 keeps its sign), whoever makes the motion: q and -q are
     the same pose, but a jump between them reads as a spin to a slerp, a curve editor or a metric.
     """
@@ -142,9 +141,6 @@ class Motion:
     def duration(self) -> float:
         return (self.num_frames - 1) / self.fps
 
-    def root_positions(self, skeleton: Skeleton) -> np.ndarray:
-        """[T,R,3] local translations of the skeleton's roots."""
-        return self.translations[:, list(skeleton.roots)]
 
     def replace(self, **kw) -> "Motion":
         return dataclasses.replace(self, **kw)
@@ -255,5 +251,3 @@ class Character:
             raise AnymoleError(f"{self.source or self.name}: no clip named {name!r}; clips: {', '.join(self.clips)}")
         return self.clips[name]
 
-    def with_meshes(self, meshes: Sequence[SkinnedMesh]) -> "Character":
-        return dataclasses.replace(self, meshes=tuple(meshes))

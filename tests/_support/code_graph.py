@@ -124,10 +124,19 @@ class Definition:
     path: Path
     first: int  # its lines, decorators included
     last: int
+    decorators: tuple[str, ...] = ()  # the decorators' names (`node` for `@node(...)`)
 
     @property
     def name(self) -> str:
         return self.qualname.rpartition(".")[2]
+
+
+def _decorator_names(node) -> tuple[str, ...]:
+    out = []
+    for d in node.decorator_list:
+        d = d.func if isinstance(d, ast.Call) else d
+        out.append(d.attr if isinstance(d, ast.Attribute) else getattr(d, "id", ""))
+    return tuple(out)
 
 
 def definitions(mods: dict[str, Path]) -> list[Definition]:
@@ -137,12 +146,13 @@ def definitions(mods: dict[str, Path]) -> list[Definition]:
             if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
                 continue
             first = min([node.lineno] + [d.lineno for d in node.decorator_list])
-            out.append(Definition(mod, node.name, path, first, node.end_lineno))
+            out.append(Definition(mod, node.name, path, first, node.end_lineno, _decorator_names(node)))
             if isinstance(node, ast.ClassDef):
                 for m in node.body:
                     if isinstance(m, (ast.FunctionDef, ast.AsyncFunctionDef)):
                         mfirst = min([m.lineno] + [d.lineno for d in m.decorator_list])
-                        out.append(Definition(mod, f"{node.name}.{m.name}", path, mfirst, m.end_lineno))
+                        out.append(Definition(mod, f"{node.name}.{m.name}", path, mfirst, m.end_lineno,
+                                              _decorator_names(m)))
     return out
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from anymole_core.formats import read_bvh, read_bvh_frames
-from anymole_core.rig.rotations import quat_angle
+from tests._support.rotations import quat_angle
 
 
 def unexplained_jumps(path, limit_deg: float = 180.0) -> list[tuple[str, str, int, float, float]]:

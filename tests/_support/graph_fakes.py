@@ -241,3 +241,10 @@ def sum_workflow_api() -> dict:
         "3": {"class_type": "Add", "inputs": {"a": ["1", 0], "b": ["2", 0], "scale": 2.0}},
         "4": {"class_type": "ShowNumber", "inputs": {"number": ["3", 0]}},
     }
+
+
+def ui_to_api(ui_json, registry) -> dict:
+    """Convert an editor (UI) workflow to the API prompt format, as ComfyUI's front end does."""
+    from anymole_core.graph.workflow import parse_ui
+
+    return parse_ui(ui_json, registry).to_api()

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from tests._support.render_synth import looking_at
 from anymole_core.render.cameras import Camera
 from anymole_core.rig.fk import fk_numpy
-from anymole_core.rig.rotations import euler_to_quat
+from tests._support.rotations import euler_to_quat
 from anymole_core.rig.skeleton import Character, Motion, Skeleton
 from anymole_core.task import make_task
 
@@ -49,7 +50,7 @@ def task(n_frames: int = 41, n_context: int = 11, keyframes=(20, 30, 40), motion
 
 
 def camera(width: int = 208, height: int = 128) -> Camera:
-    return Camera.looking_at((0.3, 1.2, 6.0), (0.3, 1.2, 0.0), width=width, height=height, fov_y=40.0,
+    return looking_at((0.3, 1.2, 6.0), (0.3, 1.2, 0.0), width=width, height=height, fov_y=40.0,
                              near=0.1, far=30.0)
 
 

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+import torch
+
+from anymole_core.render.cameras import Camera, look_at_matrix
+from anymole_core.render.soft import SoftRenderer, SoftSettings
 from anymole_core.rig.skeleton import Character, Motion, Skeleton, SkinnedMesh
 
 
@@ -73,3 +77,16 @@ def wave_motion(character: Character, n_frames: int = 8, amplitude_deg: float = 
             rot[t, j] = [np.cos(a / 2), 0.0, np.sin(a / 2), 0.0]
         tr[t, 0, 2] += walk * t / max(n_frames - 1, 1)
     return Motion(rot, tr, fps=30.0)
+
+
+def looking_at(eye, look_at, up=(0.0, 1.0, 0.0), *, width: int, height: int, fov_y: float = 40.0,
+               near: float = 0.05, far: float = 100.0) -> Camera:
+    """A camera at `eye` looking at `look_at` (the tests place cameras by hand; the pack frames them)."""
+    return Camera(width, height, fov_y, look_at_matrix(eye, look_at, up), near, far)
+
+
+def soft_renderer(renders, character: Character, floor: bool = True, settings: SoftSettings = SoftSettings(),
+                  dtype: torch.dtype = torch.float32, device=None) -> SoftRenderer:
+    """A differentiable renderer with the same cameras, light and (optionally) floor as the render set."""
+    return SoftRenderer(character, renders.cameras, centre=renders.centre, lighting=renders.lighting,
+                        floor=renders.floor if floor else None, settings=settings, dtype=dtype, device=device)

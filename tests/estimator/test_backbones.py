@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -97,7 +98,7 @@ def test_full_grid_pos_embed_interpolation_40x64(fx):
     m = bb.VisionTransformer(cfg)
     m.pos_embed.copy_(fx["in.pos_embed_full"])
     _close(m.interpolated_pos_embed(560, 896), fx["out.dinov2.pos_embed_interp_full_40x64"])
-    t = bb.VisionTransformer(bb.config_with(cfg, layout="timm"))
+    t = bb.VisionTransformer(dataclasses.replace(cfg, layout="timm"))
     t.pos_embed.copy_(fx["in.pos_embed_full"][:, 1:])
     _close(t.interpolated_pos_embed(560, 896), fx["out.fit3d.pos_embed_interp_full_40x64"])
     # antialias matters (trap 1): the plain bicubic kernel is far off

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from anymole_core.formats import bone_mesh, joint_side, load_character, part_color, read_bvh
-from anymole_core.rig.fk import fk_numpy, motion_fk, skin_character_meshes
+from anymole_core.rig.fk import fk_numpy, motion_fk
+from tests._support.skinning import skin_character_meshes
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,8 @@ import torch
 from anymole_core.errors import FormatError
 from anymole_core.formats import encode_motion, fbx, load_character
 from anymole_core.formats.fbx import read_fbx
-from anymole_core.rig.fk import fk_numpy, motion_fk, skin_character_meshes
+from anymole_core.rig.fk import fk_numpy, motion_fk
+from tests._support.skinning import skin_character_meshes
 from tests.formats.fbx_synth import ascii_fbx
 
 if not fbx.ufbx_available():

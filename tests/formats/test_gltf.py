@@ -14,7 +14,8 @@ import torch
 from tests._support import gltf_synth as gs
 from anymole_core.errors import FormatError
 from anymole_core.formats import load_character, read_gltf, save_motion, write_glb
-from anymole_core.rig.fk import fk_numpy, motion_fk, skin_character_meshes
+from anymole_core.rig.fk import fk_numpy, motion_fk
+from tests._support.skinning import skin_character_meshes
 from anymole_core.rig.skeleton import Motion
 
 

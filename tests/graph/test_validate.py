@@ -44,7 +44,7 @@ def test_one_report_lists_every_faulty_node():
     with pytest.raises(ValidationError) as exc:
         validate(load_workflow(api, registry()), registry())
     err = exc.value
-    assert err.node_ids == {"1", "2", "3", "4", "5", "7", "8"}
+    assert {i.node_id for i in err.issues if i.node_id is not None} == {"1", "2", "3", "4", "5", "7", "8"}
     by = _by_node(err.issues)
     assert "value 500.0 is bigger than max 100.0" in by["1"][0]
     assert "'offset' expects FLOAT" in by["2"][0]

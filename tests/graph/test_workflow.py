@@ -4,9 +4,9 @@ import pytest
 
 from anymole_core.errors import FormatError
 from anymole_core.graph.validate import ValidationError, validate
-from anymole_core.graph.workflow import Link, WorkflowError, load_workflow, parse_api, ui_to_api
+from anymole_core.graph.workflow import Link, WorkflowError, load_workflow, parse_api
 
-from tests._support.graph_fakes import UI, registry, sum_workflow_api, sum_workflow_ui
+from tests._support.graph_fakes import UI, registry, sum_workflow_api, sum_workflow_ui, ui_to_api
 
 
 def _inputs(api):

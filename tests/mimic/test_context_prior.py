@@ -14,7 +14,8 @@ from anymole_core.mimic.config import MimicConfig  # noqa: E402
 from anymole_core.mimic.objective import free_axes, pose_residual  # noqa: E402
 from anymole_core.mimic.optimize import mimic_motion, mimic_samples  # noqa: E402
 from anymole_core.rig.markers import free_axes as rig_free_axes  # noqa: E402
-from anymole_core.rig.rotations import axis_angle_to_quat, euler_to_quat, quat_mul, quat_normalize  # noqa: E402
+from anymole_core.rig.rotations import axis_angle_to_quat, quat_mul, quat_normalize  # noqa: E402
+from tests._support.rotations import euler_to_quat  # noqa: E402
 from anymole_core.rig.skeleton import Motion  # noqa: E402
 from anymole_core.task import make_task  # noqa: E402
 

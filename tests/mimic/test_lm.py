@@ -146,7 +146,7 @@ def test_optimizer_name_is_checked():
 def test_lm_on_a_long_chain_with_many_parameters():
     """A 40-joint chain (123 parameters per frame, a spider-sized system: batched LU solves of this
     size fail inside MKL in some CPU torch builds, so the damped system is solved by Cholesky)."""
-    from anymole_core.rig.rotations import euler_to_quat
+    from tests._support.rotations import euler_to_quat
     from anymole_core.rig.skeleton import Character, Motion, Skeleton
     from anymole_core.task import make_task
 

@@ -11,7 +11,7 @@ from nodes._base import (
 
 from anymole_core.graph.runner import run_workflow
 from anymole_core.graph.display import DISPLAY_NODES
-from anymole_core.graph.workflow import ui_to_api
+from tests._support.graph_fakes import ui_to_api
 
 from tests._support.graph_fakes import UI
 

@@ -5,12 +5,13 @@ import pytest
 import torch
 
 from anymole_core.errors import AnymoleError
-from anymole_core.render.cameras import (VIEW_PRESETS, Camera, auto_frame, points_in_view, resolve_views,
+from tests._support.render_synth import looking_at
+from anymole_core.render.cameras import (VIEW_PRESETS, auto_frame, points_in_view, resolve_views,
                                          view_axes)
 
 
 def _cam(w=64, h=48, fov=40.0):
-    return Camera.looking_at([0.5, 1.0, 4.0], [0.0, 0.3, 0.0], width=w, height=h, fov_y=fov, near=0.1, far=20.0)
+    return looking_at([0.5, 1.0, 4.0], [0.0, 0.3, 0.0], width=w, height=h, fov_y=fov, near=0.1, far=20.0)
 
 
 def test_projection_matches_pyrender():
@@ -36,7 +37,6 @@ def test_pixel_convention_and_depth():
     far_pt = c2w[:3, :3] @ np.array([0.0, 0.0, -20.0]) + c2w[:3, 3]
     _, dd = cam.project(torch.tensor(np.stack([near_pt, far_pt])))
     assert dd.tolist() == pytest.approx([-1.0, 1.0])
-    assert cam.ndc_to_view_depth(float(d[0])) == pytest.approx(3.0)
 
 
 def test_project_is_differentiable():

@@ -13,7 +13,7 @@ from anymole_core.render.cameras import Camera, auto_frame, project_joints
 from anymole_core.render.renderset import motion_points, render_motion_frames
 from anymole_core.rig.skeleton import Character, Skeleton, SkinnedMesh
 
-from tests._support.render_synth import box_chain, wave_motion
+from tests._support.render_synth import box_chain, looking_at, wave_motion
 
 pytestmark = pytest.mark.gl
 
@@ -68,7 +68,7 @@ def test_floor_and_point_landing_where_projected():
     sk = Skeleton(["root"], [-1], [[0.0, 0.0, 0.0]])
     mesh = SkinnedMesh(v, f, np.zeros((8, 1), int), np.ones((8, 1)), np.eye(4)[None])
     ch = Character(sk, (mesh,))
-    cam = Camera.looking_at([0.5, 0.8, 2.0], [0.0, 0.0, 0.0], width=96, height=64, fov_y=30.0, near=0.1, far=10)
+    cam = looking_at([0.5, 0.8, 2.0], [0.0, 0.0, 0.0], width=96, height=64, fov_y=30.0, near=0.1, far=10)
     out = gl.render_frames(ch, sk.rest_pose(), [0], [cam], floor=False)
     ys, xs = np.nonzero(out.masks[0, 0])
     xy, _ = cam.project(torch.tensor([[0.3, 0.2, -0.1]], dtype=torch.float64))
@@ -101,7 +101,7 @@ def test_bad_input():
     empty = Character(Skeleton([], np.zeros(0, int), np.zeros((0, 3))), ())
     with pytest.raises(AnymoleError, match="no mesh and no bones"):
         gl.render_frames(empty, Motion0(), [0], cams)
-    away = Camera.looking_at([0, 0.5, 10.0], [0, 0.5, 20.0], width=32, height=24)  # looking away
+    away = looking_at([0, 0.5, 10.0], [0, 0.5, 20.0], width=32, height=24)  # looking away
     with pytest.raises(AnymoleError, match="frames nothing"):
         gl.render_frames(ch, m, [0], [away])
     for size in ((0, 32), (24, 5000)):

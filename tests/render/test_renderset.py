@@ -9,7 +9,7 @@ from anymole_core.errors import AnymoleError
 from anymole_core.render.renderset import RenderSet, render_multiview, save_animated_preview
 from anymole_core.task import make_task
 
-from tests._support.render_synth import box_chain, wave_motion
+from tests._support.render_synth import box_chain, soft_renderer, wave_motion
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def test_renderset_contents(rs):
     assert r.view_names == ("front", "left", "right", "back") and r.azimuths == (0.0, 90.0, -90.0, 180.0)
     assert r.frames.tolist() == [0, 1, 2, 3, 7, 11]
     assert r.is_keyframe.tolist() == [False] * 4 + [True, True]
-    assert r.context_index.tolist() == [0, 1, 2, 3] and r.keyframe_index.tolist() == [4, 5]
+    assert r.context_index.tolist() == [0, 1, 2, 3] and np.nonzero(r.is_keyframe)[0].tolist() == [4, 5]
     assert np.allclose(r.frame_times, r.frames / 30.0) and r.fps == 30.0
     assert r.images.shape == (4, 6, 32, 48, 3) and r.images.dtype == torch.float32
     assert 0.0 <= float(r.images.min()) and float(r.images.max()) <= 1.0
@@ -56,7 +56,7 @@ def test_soft_renderer_from_renderset(rs):
     task, r = rs
     from anymole_core.render.scene import motion_tensors
 
-    sr = r.soft_renderer(task.character)
+    sr = soft_renderer(r, task.character)
     out = sr.render(*motion_tensors(task.motion, r.frames[:2]))
     sil = out.silhouette > 0.5
     m = r.masks[:, :2]

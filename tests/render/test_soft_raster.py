@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from anymole_core.render.cameras import Camera, auto_frame, project_points
+from anymole_core.render.cameras import auto_frame, project_points
 from anymole_core.render.renderset import motion_points
 from anymole_core.render.scene import motion_tensors, skin_surfaces
 from anymole_core.render.soft import SoftRenderer, SoftSettings, Topology, visibility
 from anymole_core.rig.skeleton import Character, Skeleton, SkinnedMesh
 
-from tests._support.render_synth import box_chain, wave_motion
+from tests._support.render_synth import box_chain, looking_at, wave_motion
 
 
 def _setup(size=(40, 56), views=(0.0, 90.0), frames=(0, 1)):
@@ -55,7 +55,7 @@ def test_open_mesh_draws_both_sides():
     sk = Skeleton(["root"], [-1], [[0.0, 0.0, 0.0]])
     ch = Character(sk, (SkinnedMesh(v, f, np.zeros((4, 1), int), np.ones((4, 1)), np.eye(4)[None]),))
     for z in (3.0, -3.0):  # in front of the winding, then behind it
-        cam = Camera.looking_at([0.0, 0.5, z], [0.0, 0.5, 0.0], width=32, height=24, fov_y=40.0, near=0.1, far=10.0)
+        cam = looking_at([0.0, 0.5, z], [0.0, 0.5, 0.0], width=32, height=24, fov_y=40.0, near=0.1, far=10.0)
         out = SoftRenderer(ch, [cam]).render(*motion_tensors(sk.rest_pose(), [0]))
         assert (out.silhouette > 0.5).float().mean() > 0.1
 
@@ -115,7 +115,7 @@ def test_occluding_edge_gets_gradient():
     small = SkinnedMesh(vs, fs, np.ones((8, 1), int), np.ones((8, 1)), np.tile(np.eye(4), (2, 1, 1)),
                         base_color=(0.1, 0.1, 0.8, 1.0))
     ch = Character(sk, (big, small))
-    cam = Camera.looking_at([0.0, 0.0, 6.0], [0.0, 0.0, 0.0], width=48, height=48, fov_y=30.0, near=0.1, far=20.0)
+    cam = looking_at([0.0, 0.0, 6.0], [0.0, 0.0, 0.0], width=48, height=48, fov_y=30.0, near=0.1, far=20.0)
     sr = SoftRenderer(ch, [cam])
     r, t = motion_tensors(sk.rest_pose(), [0])
     t = t.clone().requires_grad_(True)

@@ -5,10 +5,11 @@ import pytest
 import torch
 
 from anymole_core.rig.fk import (
-    fk_numpy, forward_kinematics, global_transforms, linear_blend_skinning, motion_fk, skin_character_meshes,
+    fk_numpy, forward_kinematics, global_transforms, linear_blend_skinning, motion_fk,
     skinning_weights_dense)
 from anymole_core.rig.rotations import axis_angle_to_quat, quat_normalize, quat_to_matrix
 from anymole_core.rig.skeleton import Motion, Skeleton, SkinnedMesh
+from tests._support.skinning import skin_character_meshes
 
 D = torch.float64
 PARENTS = [-1, 0, 1, 1, 3, -1, 5]  # two roots, a branch

@@ -5,8 +5,9 @@ import pytest
 import torch
 
 from anymole_core.errors import AnymoleError
-from anymole_core.rig.resample import resample_motion, resample_times, sample_motion, upsample_times
-from anymole_core.rig.rotations import axis_angle_to_quat, quat_angle
+from anymole_core.rig.resample import resample_motion, resample_times, sample_motion
+from anymole_core.rig.rotations import axis_angle_to_quat
+from tests._support.rotations import quat_angle
 from anymole_core.rig.skeleton import Motion
 
 
@@ -24,7 +25,6 @@ def _motion(T, fps, rate=0.5):
 def test_resample_times_keeps_duration():
     assert np.allclose(resample_times(2.0, 30), np.arange(61) / 30)
     assert len(resample_times(267 / 120, 30)) == 67  # 2.225 s -> 0..2.2 s
-    assert len(upsample_times(11, 5, 30)) == 61
     with pytest.raises(AnymoleError):
         resample_times(1.0, 0)
 

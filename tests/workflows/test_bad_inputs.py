@@ -79,7 +79,7 @@ def test_wrong_socket_types_are_a_validation_error(tmp_path):
             n["widgets_values"][0] = "cubic"
     with pytest.raises(ValidationError) as exc:
         run_workflow(bad, tmp_path / "out")
-    assert {"3", "5"} <= set(exc.value.node_ids)
+    assert {"3", "5"} <= {i.node_id for i in exc.value.issues}
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").rglob("*.*"))
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from anymole_core.errors import ModelFileMissing
 from nodes.headless import registry as default_registry, run_workflow
-from anymole_core.graph.workflow import ui_to_api
+from tests._support.graph_fakes import ui_to_api
 from anymole_core.graph.validate import validate
 from anymole_core.graph.workflow import load_workflow
 

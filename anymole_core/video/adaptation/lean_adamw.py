@@ -203,10 +203,6 @@ class LeanAdamW:
             self.sq_norms.clear()
         self.k, self.accum = k, accum
 
-    def state_bytes(self) -> dict[str, int]:
-        """Bytes held now: moments and the gradient store."""
-        mom = sum(s.nbytes for s in self.m + self.v)
-        return {"moments": mom, "grad_store": sum(s.nbytes for s in self.grads.values())}
 
     # -- hooks ------------------------------------------------------------------------------------
     def _hook(self, p: nn.Parameter) -> None:

@@ -1,15 +1,13 @@
 """The whole DynamiCrafter 512-interp configuration: UNet, VAE, CLIP text/vision, Resampler, diffusion.
 
 ``full()`` is the published model (configs/inference_512_v1.0.yaml + open_clip ViT-H-14);
-``from_tiny_json`` builds the tiny parity model from the parity fixtures' ``tiny_config.json``
-(docs/parity.md#dynamicrafter) alone (the same structure as the official yaml, plus the open_clip architecture it names).
+``from_official`` reads the official yaml's model section, as the parity fixtures' ``tiny_config.json``
+(docs/parity.md#dynamicrafter) also holds it (the same structure, plus the open_clip architecture it names).
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Mapping
 
 from ...errors import FormatError
@@ -46,9 +44,6 @@ class VideoModelConfig:
     def latent_channels(self) -> int:
         return self.vae.embed_dim
 
-    @property
-    def downsample_factor(self) -> int:
-        return self.vae.downsample_factor
 
     @classmethod
     def full(cls) -> "VideoModelConfig":
@@ -85,15 +80,6 @@ class VideoModelConfig:
             video_length=int(unet_p.get("temporal_length", 16)),
         )
 
-    @classmethod
-    def from_tiny_json(cls, path: str | Path) -> "VideoModelConfig":
-        """The tiny parity model described by tiny_config.json (no other input)."""
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, ValueError) as e:
-            raise FormatError(path, f"cannot read tiny model config: {e}") from e
-        return cls.from_official(data["model"], data.get("open_clip_model_configs"))
 
     @classmethod
     def tiny(cls) -> "VideoModelConfig":

@@ -346,12 +346,6 @@ def icadapt_trainable(full_key: str) -> bool:
     return full_key.startswith("image_proj_model.")
 
 
-def strip_unet_prefix(state: Mapping[str, Tensor]) -> dict:
-    """The `model.diffusion_model.*` entries of a full state dict, prefix removed."""
-    n = len(UNET_PREFIX)
-    return {k[n:]: v for k, v in state.items() if k.startswith(UNET_PREFIX)}
-
-
 def randomize_(model: nn.Module, seed: int = 0) -> nn.Module:
     """O(1) random weights in every parameter, in place (the official init zeroes several output
     layers, which would hide whole paths from tests and timings)."""

@@ -60,10 +60,6 @@ class VAEConfig:
             scale_factor=scale_factor,
         )
 
-    @property
-    def downsample_factor(self) -> int:
-        return 2 ** (len(self.ch_mult) - 1)
-
 
 def _norm(c: int) -> nn.GroupNorm:
     return nn.GroupNorm(32, c, eps=1e-6, affine=True)

@@ -354,32 +354,6 @@ def hf_text_key_map(layers: int) -> dict[str, tuple[tuple[str, ...], str]]:
     return m
 
 
-def _invert(key_map: Mapping[str, tuple[tuple[str, ...], str]], state: Mapping[str, Tensor]) -> dict[str, Tensor]:
-    out: dict[str, Tensor] = {}
-    for ours, (srcs, how) in key_map.items():
-        if ours not in state:
-            continue
-        t = state[ours]
-        if how == "t":
-            out[srcs[0]] = t.t().contiguous()
-        elif how == "cat":
-            for s, part in zip(srcs, t.chunk(3, dim=0)):
-                out[s] = part.clone()
-        else:
-            out[srcs[0]] = t.clone()
-    return out
-
-
-def openclip_visual_to_hf(state: Mapping[str, Tensor], layers: int) -> dict[str, Tensor]:
-    """Our/open_clip ``visual.*`` tensors -> HF CLIPVisionModelWithProjection names (for export/tests)."""
-    return _invert(hf_vision_key_map(layers), state)
-
-
-def openclip_text_to_hf(state: Mapping[str, Tensor], layers: int) -> dict[str, Tensor]:
-    """Our/open_clip text-tower tensors -> HF CLIPTextModelWithProjection names."""
-    return _invert(hf_text_key_map(layers), state)
-
-
 @dataclass(frozen=True)
 class _Read:
     """Reads (and combines) source tensors for one target key; `release` lets mapped pages go."""
@@ -751,25 +725,3 @@ def tiny_random_model(seed: int = 0, *, dtype: torch.dtype = torch.float32, devi
     return random_video_model(VideoModelConfig.tiny(), seed, dtype=dtype, device=device)
 
 
-@outside_inference()  # the weights must be trainable by ICAdapt even when loaded inside ComfyUI
-def load_tiny_fixture(path: str | Path, *, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu") -> VideoDiffusionModel:
-    """The tiny parity model from ``tiny_parity.safetensors`` (config from the sibling tiny_config.json
-    when present); only the metadata's ``weight_keys`` are loaded, strictly."""
-    path = _check_file(path, "shared/fixtures/dynamicrafter")
-    cfg_path = path.with_name("tiny_config.json")
-    config = VideoModelConfig.from_tiny_json(cfg_path) if cfg_path.is_file() else VideoModelConfig.tiny()
-    src = TensorSource(path)
-    meta = src.metadata
-    if "weight_keys" not in meta:
-        raise FormatError(path, "no 'weight_keys' in the safetensors metadata")
-    weight_keys = json.loads(meta["weight_keys"])
-    model = _empty_model(config)
-    targets = set(model.state_dict().keys())
-    plan = _Plan()
-    plan.use(src)
-    for k in weight_keys:
-        plan.add(k, _getter(src, (k,), "id"), src.name, k, targets)
-    report = _materialise(model, plan, dtype, torch.device(device), strict=True, fill_unused=False)
-    if report.computed:
-        raise WeightMismatch(LoadReport(report.sources, report.loaded, missing=report.computed))
-    return _finish(model, report, torch.device(device))

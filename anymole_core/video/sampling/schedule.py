@@ -151,11 +151,6 @@ class NoiseSchedule:
         self.alphas_cumprod_f64 = torch.from_numpy(np.ascontiguousarray(abar))
         self._buf = {k: torch.tensor(v, dtype=torch.float32, device=device) for k, v in arrays.items()}
 
-    @staticmethod
-    def from_buffers(cfg: DiffusionConfig, buffers: Dict[str, Tensor],
-                     device: Union[str, torch.device] = "cpu") -> "NoiseSchedule":
-        """Wrap existing schedule buffers (e.g. loaded from a checkpoint) without recomputing them."""
-        return NoiseSchedule(cfg, device, _buffers=dict(buffers))
 
     def __getattr__(self, name: str) -> Tensor:
         buf = self.__dict__.get("_buf")

@@ -8,6 +8,7 @@ from safetensors import safe_open
 
 from anymole_core.video.network.config import VideoModelConfig
 from anymole_core.video.network.model import VideoDiffusionModel
+from tests._support.dc_fixture import tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +53,7 @@ def test_tiny_keys_match_fixture(shared_dir):
     if not path.exists():
         pytest.skip("tiny parity fixture missing")
     weight_keys = json.loads(safe_open(str(path), "pt").metadata()["weight_keys"])
-    cfg = VideoModelConfig.from_tiny_json(shared_dir / "fixtures/dynamicrafter/tiny_config.json")
+    cfg = tiny_config(shared_dir / "fixtures/dynamicrafter/tiny_config.json")
     assert cfg == VideoModelConfig.tiny()
     with torch.device("meta"):
         model = VideoDiffusionModel(cfg)

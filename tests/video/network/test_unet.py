@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from anymole_core.errors import AnymoleError
-from anymole_core.video.network.unet import (UNetConfig, UNetModel, icadapt_trainable, param_group, randomize_,
-                                     strip_unet_prefix)
+from anymole_core.video.network.unet import UNetConfig, UNetModel, icadapt_trainable, param_group, randomize_
+from tests._support.dc_fixture import strip_unet_prefix
 
 from tests._support.dc_fixture import assert_close, fixture_json, fixture_tensors, tiny_unet
 

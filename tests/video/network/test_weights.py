@@ -12,8 +12,8 @@ from anymole_core.errors import ModelFileMissing
 from anymole_core.video.conditioning import Conditioning
 from anymole_core.video.network.config import VideoModelConfig
 from anymole_core.video.sampling.schedule import BUFFER_NAMES
-from anymole_core.video.network.weights import (WeightMismatch, load_tiny_fixture, load_video_model, openclip_text_to_hf,
-                                        openclip_visual_to_hf, tiny_random_model)
+from anymole_core.video.network.weights import WeightMismatch, load_video_model, tiny_random_model
+from tests._support.dc_fixture import load_tiny_fixture, openclip_text_to_hf, openclip_visual_to_hf
 
 
 class Hparams:  # a non-tensor object inside a Lightning-style pickle
