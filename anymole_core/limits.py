@@ -2,7 +2,7 @@
 
 Why: a small hostile or broken file (a BVH with Frame Time 1000, a glTF key at 33,333 s, an accessor
 with no data and a huge count, 100k joints) must fail with a message, not take the machine's memory.
-Readers and the task builder estimate what they are about to allocate and call `check` /
+Readers and the task builder estimate what they are about to allocate and call `enforce` /
 `check_memory` first. Each limit has an environment variable; the message names it.
 """
 
@@ -69,7 +69,7 @@ MB = 1 << 20
 MOTION_BYTES_PER_JOINT_FRAME = 7 * 8 * 8
 
 
-def check(limit: Limit, got: float, what: str) -> None:
+def enforce(limit: Limit, got: float, what: str) -> None:
     """Raise LimitExceeded when `got` is above `limit` (NaN counts as above)."""
     if not got <= limit.value:
         raise LimitExceeded(limit, got, what)
@@ -88,5 +88,5 @@ def check_memory(nbytes: float, what: str) -> None:
 
 def check_motion(frames: float, joints: int, what: str) -> None:
     """A motion of `frames` x `joints` about to be built: frame limit, then the memory estimate."""
-    check(FRAMES, frames, what)
+    enforce(FRAMES, frames, what)
     check_memory(float(frames) * max(int(joints), 1) * MOTION_BYTES_PER_JOINT_FRAME, what)

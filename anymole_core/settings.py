@@ -134,7 +134,7 @@ def _num(v: float) -> str:
     return str(int(v)) if float(v).is_integer() and abs(v) < 1e15 else f"{v:g}"
 
 
-def coerce(info: SettingInfo, value: Any, where: str = "") -> Any:
+def coerce_setting(info: SettingInfo, value: Any, where: str = "") -> Any:
     """`value` (a Python value or its text) as the field's type, checked against its range/choices.
 
     Non-finite numbers (inf, nan, 1e400) are refused for every numeric field, and integers must lie in
@@ -205,7 +205,7 @@ def text_of(value: Any) -> str:
 def check(obj: Any) -> None:
     """Raise SettingsError if a field of `obj` is outside what it declares (call in __post_init__)."""
     for info in describe(type(obj)):
-        coerce(info, getattr(obj, info.name), f"{type(obj).__name__}.")
+        coerce_setting(info, getattr(obj, info.name), f"{type(obj).__name__}.")
 
 
 def example(cls: type) -> str:
@@ -226,14 +226,14 @@ def parse_overrides(cls: type, text: str) -> dict[str, Any]:
             raise SettingsError(f"override {part!r} is not name=value (e.g. '{example(cls)}'; settings: "
                                 f"{', '.join(names(cls))})")
         k, v = (s.strip() for s in part.split("=", 1))
-        out[k] = coerce(info_of(cls, k), v)
+        out[k] = coerce_setting(info_of(cls, k), v)
     return out
 
 
 def apply(base: Any, changes: Mapping[str, Any]) -> Any:
     """`base` with `changes` (field name -> value or text), every value type-checked and range-checked."""
     cls = type(base)
-    typed = {k: coerce(info_of(cls, k), v) for k, v in changes.items()}
+    typed = {k: coerce_setting(info_of(cls, k), v) for k, v in changes.items()}
     return dataclasses.replace(base, **typed)
 
 

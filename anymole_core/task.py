@@ -128,7 +128,7 @@ def _interval_keyframes(n_context: int, interval: Optional[int], num_keyframes: 
     if loop:
         limits.check_motion(last + 1, joints, f"the looped motion (frames 0..{last})")
     else:
-        limits.check(limits.FRAMES, last + 1, f"the task (frames 0..{last})")
+        limits.enforce(limits.FRAMES, last + 1, f"the task (frames 0..{last})")
     return list(range(start + interval, last + 1, interval))
 
 

@@ -32,7 +32,7 @@ from anymole_core.video.conditioning import Conditioning  # noqa: E402
 from anymole_core.video.sampling.ddim import ddim_sample  # noqa: E402
 from anymole_core.video.sampling.schedule import NoiseSchedule  # noqa: E402
 from anymole_core.video.sampling.settings import SamplerSettings  # noqa: E402
-from anymole_core.video.adaptation.training import diffusion_loss, freeze_for_icadapt, icadapt_optimizer  # noqa: E402
+from anymole_core.video.adaptation.training import diffusion_loss, freeze_for_icadapt, icadapt_optimiser  # noqa: E402
 from anymole_core.video.network.unet import UNetConfig, UNetModel, randomize_  # noqa: E402
 
 
@@ -86,7 +86,7 @@ def cpu_bench(threads: int) -> dict:
 
     x, cc, ctx, uctx = inputs(cfg, 1, 16, 8, 16)
     train_unet = randomize_(UNetModel(cfg)).train()
-    opt = icadapt_optimizer(freeze_for_icadapt(train_unet), lr=1e-5)
+    opt = icadapt_optimiser(freeze_for_icadapt(train_unet), lr=1e-5)
 
     def step():
         opt.zero_grad(set_to_none=True)
@@ -144,7 +144,7 @@ def gpu_bench() -> dict:
             res[key + "_peak_gb"] = torch.cuda.max_memory_allocated() / 1e9
     unet.train()
     unet.set_gradient_checkpointing(True)
-    opt = icadapt_optimizer(freeze_for_icadapt(unet), lr=1e-5)
+    opt = icadapt_optimiser(freeze_for_icadapt(unet), lr=1e-5)
 
     def step():
         opt.zero_grad(set_to_none=True)

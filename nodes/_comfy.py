@@ -506,7 +506,7 @@ def node_problem(cls: type, inputs: dict) -> str | None:
     """What is wrong with a pack node's constant inputs (an API prompt's), or None: a widget outside its
     range or options, a non-finite number, the node's own VALIDATE_INPUTS (overrides, model files). The
     same checks ComfyUI and the headless validator run; links are not judged here."""
-    from anymole_core.graph.spec import ValueProblem, bounds_problem, coerce, input_infos, validate_inputs_args
+    from anymole_core.graph.spec import ValueProblem, bounds_problem, coerce_input, input_infos, validate_inputs_args
 
     consts = {k: v for k, v in inputs.items() if not (isinstance(v, list) and len(v) == 2 and isinstance(v[0], str))}
     v_args, v_kwargs = validate_inputs_args(cls)
@@ -514,7 +514,7 @@ def node_problem(cls: type, inputs: dict) -> str | None:
         if info.name not in consts or info.is_socket:
             continue
         try:
-            value = coerce(info, consts[info.name])
+            value = coerce_input(info, consts[info.name])
         except ValueProblem as e:
             return f"input '{info.name}' {e}"
         problem = None if info.name in v_args or v_kwargs else bounds_problem(info, value)

@@ -235,7 +235,7 @@ def _header(path: Path, lines: list[str], mline: int) -> tuple[int, float, int]:
 
 def _frame_block(path: Path, lines: list[str], body_start: int, frames: int, nch: int) -> np.ndarray:
     """The [frames, channels] values; every line-count problem named precisely."""
-    limits.check(limits.FRAMES, frames, f"{path}: 'Frames:'")
+    limits.enforce(limits.FRAMES, frames, f"{path}: 'Frames:'")
     limits.check_memory(float(frames) * max(nch, 1) * 80, f"{path}: {frames:,} frames x {nch} channels")
     rows = [l for l in lines[body_start:] if l.strip()]
     flat = " ".join(rows).split()

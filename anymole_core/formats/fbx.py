@@ -188,7 +188,7 @@ def _character(path: Path, meta: dict, a: dict, fps: Optional[float]) -> Charact
     if not names:
         raise FormatError(path, "the FBX file has no skeleton (no bone / LimbNode nodes); only rigged "
                                 "characters can be loaded")
-    limits.check(limits.JOINTS, len(names), f"{path}: the skeleton")
+    limits.enforce(limits.JOINTS, len(names), f"{path}: the skeleton")
     parents = np.asarray(a["parents"], np.int64)
     rest_p, rest_q = _rigid(a["rest_world"])
     off, rr = _locals(parents, rest_p, rest_q)

@@ -265,7 +265,7 @@ class _Doc:
             raise self.err(f"{what}: accessor {i} has an invalid componentType/type/count "
                            f"({comp!r}, {type_!r}, {count!r})")
         n = _NCOMP[type_]
-        limits.check(limits.ACCESSOR_ELEMENTS, count, f"{self.path}: {what} (accessor {i})")
+        limits.enforce(limits.ACCESSOR_ELEMENTS, count, f"{self.path}: {what} (accessor {i})")
         # float64 result + the raw copy + a cast: what decoding this accessor holds at once.
         limits.check_memory(float(count) * n * (np.dtype(_COMP[comp]).itemsize + 16),
                             f"{self.path}: {what} (accessor {i}, {count:,} x {type_})")
@@ -835,7 +835,7 @@ def read_gltf(path: str | os.PathLike, fps: Optional[float] = 30.0) -> Character
         joints, objects = _joint_order(doc, g)
         if not joints:
             raise doc.err("the file has no nodes")
-        limits.check(limits.JOINTS, len(joints), f"{path}: the skeleton")
+        limits.enforce(limits.JOINTS, len(joints), f"{path}: the skeleton")
         jset = set(joints)
         jpos = {n: k for k, n in enumerate(joints)}
         parents, chains = [], []

@@ -24,7 +24,7 @@ from typing import Any, Callable, Iterable, Mapping
 import torch
 
 from anymole_core.errors import AnymoleError, Cancelled
-from anymole_core.graph.spec import ValueProblem, coerce, input_infos, return_types
+from anymole_core.graph.spec import ValueProblem, coerce_input, input_infos, return_types
 from anymole_core.graph.validate import Plan
 from anymole_core.graph.workflow import Graph, Link, Registry
 
@@ -228,7 +228,7 @@ def apply_overrides(graph: Graph, overrides: Iterable[str] | Mapping[str, Any] |
             raise OverrideError(f"override {ref}.{name}: '{name}' is a {info.type_name} socket; "
                                 "only widget values can be set")
         try:
-            node.inputs[name] = coerce(info, value)
+            node.inputs[name] = coerce_input(info, value)
         except ValueProblem as e:
             raise OverrideError(f"override {ref}.{name}={value!r}: {e}") from None
         # what follows from this widget as it does in the page (a preset choice sets the widgets it defines),
@@ -236,5 +236,5 @@ def apply_overrides(graph: Graph, overrides: Iterable[str] | Mapping[str, Any] |
         links = getattr(cls, "WIDGET_LINKS", None)
         for other, v in (links(name, node.inputs[name]) if callable(links) else {}).items():
             if (nid, other) not in explicit and other in infos and not isinstance(node.inputs.get(other), Link):
-                node.inputs[other] = coerce(infos[other], v)
+                node.inputs[other] = coerce_input(infos[other], v)
     return g

@@ -140,7 +140,7 @@ def _describe(value: Any) -> str:
     return f"{type(value).__name__} {text}"
 
 
-def coerce(info: InputInfo, value: Any) -> Any:
+def coerce_input(info: InputInfo, value: Any) -> Any:
     """Convert a constant to the input's type (strings from `--set` included); raise ValueProblem."""
     typ = info.type
     if isinstance(value, Mapping) and "__value__" in value:

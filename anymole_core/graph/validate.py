@@ -18,7 +18,7 @@ from typing import Any, Mapping
 
 from anymole_core.errors import AnymoleError
 from anymole_core.graph.spec import (
-    PRIMITIVE_TYPES, ValueProblem, bounds_problem, coerce, input_infos, is_output_node, return_types, sorted_ids,
+    PRIMITIVE_TYPES, ValueProblem, bounds_problem, coerce_input, input_infos, is_output_node, return_types, sorted_ids,
     types_match, validate_inputs_args,
 )
 from anymole_core.graph.workflow import Graph, Link, Registry
@@ -172,7 +172,7 @@ def _check_node(graph: Graph, nid: str, registry: Registry, issues: list[Issue])
             ok = False
             continue
         try:
-            value = coerce(info, value)
+            value = coerce_input(info, value)
         except ValueProblem as e:
             bad(f"input '{info.name}' {e}", info.name)
             ok = False

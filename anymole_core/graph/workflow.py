@@ -143,7 +143,7 @@ def load_workflow(workflow: os.PathLike | str | Mapping, registry: Registry) -> 
         raise WorkflowError("a workflow must be a JSON object")
     fmt = detect_format(data)
     n = len(data["nodes"]) if fmt == "ui" else len(data["prompt"] if isinstance(data.get("prompt"), dict) else data)
-    limits.check(limits.WORKFLOW_NODES, n, "workflow")
+    limits.enforce(limits.WORKFLOW_NODES, n, "workflow")
     try:
         if fmt == "ui":
             return parse_ui(data, registry)
@@ -273,7 +273,7 @@ class _UIParser:
 
     # -- link resolution through frontend-only and disabled nodes (a loop, not recursion: a chain of
     # thousands of Reroutes is as deep as the workflow-size limit allows)
-    def resolve(self, link_id: Any) -> Link | _Const | None:
+    def link_source(self, link_id: Any) -> Link | _Const | None:
         seen: set[str] = set()
         while True:
             if link_id is None:
@@ -342,7 +342,7 @@ class _UIParser:
         inputs: dict[str, Any] = {}
         if cls is None:  # unknown type: keep its links so the report can still name it
             for name, entry in ui_inputs.items():
-                r = self.resolve(entry.get("link"))
+                r = self.link_source(entry.get("link"))
                 if isinstance(r, Link):
                     inputs[name] = r
             return GraphNode(nid, ntype, inputs, title)
@@ -374,7 +374,7 @@ class _UIParser:
                                          f"using its default {info.extra['default']!r}")
             entry = ui_inputs.get(info.name)
             if entry is not None and entry.get("link") is not None:
-                r = self.resolve(entry.get("link"))
+                r = self.link_source(entry.get("link"))
                 if isinstance(r, _Const):
                     inputs[info.name] = r.value
                 elif isinstance(r, Link):

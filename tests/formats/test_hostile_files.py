@@ -297,7 +297,7 @@ def test_limits_name_their_variable_and_can_be_raised(monkeypatch):
     monkeypatch.setenv("ANYMOLE_MAX_FRAMES", "10")
     with pytest.raises(limits.LimitExceeded, match=r"11 frames is over the frame count limit of 10 frames "
                                                    r"\(set ANYMOLE_MAX_FRAMES to raise it\)"):
-        limits.check(limits.FRAMES, 11, "x")
+        limits.enforce(limits.FRAMES, 11, "x")
     monkeypatch.setenv("ANYMOLE_MAX_FRAMES", "nope")
     with pytest.raises(AnymoleError, match="ANYMOLE_MAX_FRAMES"):
         limits.FRAMES.value

@@ -79,6 +79,6 @@ def freeze_for_icadapt(unet: nn.Module, image_proj: Optional[nn.Module] = None) 
     return train
 
 
-def icadapt_optimizer(params: Iterable[nn.Parameter], lr: float = 1e-5) -> torch.optim.Optimizer:
+def icadapt_optimiser(params: Iterable[nn.Parameter], lr: float = 1e-5) -> torch.optim.Optimizer:
     """AdamW with torch defaults (betas 0.9/0.999, eps 1e-8, weight_decay 0.01), as the research code."""
     return torch.optim.AdamW([p for p in params if p.requires_grad], lr=lr)

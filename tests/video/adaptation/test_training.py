@@ -9,7 +9,7 @@ import torch
 
 from anymole_core.video.conditioning import Conditioning
 from anymole_core.video.sampling.schedule import NoiseSchedule
-from anymole_core.video.adaptation.training import diffusion_loss, freeze_for_icadapt, icadapt_optimizer
+from anymole_core.video.adaptation.training import diffusion_loss, freeze_for_icadapt, icadapt_optimiser
 from anymole_core.video.network.unet import UNetConfig, UNetModel, param_group
 
 from tests._support.dc_fixture import assert_close, fixture_json, fixture_tensors, tiny_unet
@@ -70,7 +70,7 @@ def test_icadapt_step_only_moves_spatial(shared_dir):
     unet.load_state_dict({k[22:]: v for k, v in fx.items() if k.startswith("model.diffusion_model.")})
     unet.eval()
     params = freeze_for_icadapt(unet)
-    opt = icadapt_optimizer(params, lr=1e-3)
+    opt = icadapt_optimiser(params, lr=1e-3)
     before = {k: p.detach().clone() for k, p in unet.named_parameters()}
     sl = (slice(0, 1), slice(None), slice(None), slice(0, 4), slice(0, 8))
     ctx = torch.cat([fx["ddim.text_emb"][:1], fx["ddim.img_emb"][:1]], dim=1)
