@@ -448,10 +448,6 @@ def save_paths(prefix: str, exts: Sequence[str]) -> list[Path]:
     return _outputs.next_numbered_paths(output_dir(), prefix, exts)
 
 
-def save_path(prefix: str, ext: str) -> Path:
-    return save_paths(prefix, [ext])[0]
-
-
 def output_relpath(path: os.PathLike | str) -> str:
     """A path as ComfyUI's viewers want it: relative to the output folder, '/' separated."""
     p = Path(path)
@@ -510,7 +506,7 @@ def node_problem(cls: type, inputs: dict) -> str | None:
     """What is wrong with a pack node's constant inputs (an API prompt's), or None: a widget outside its
     range or options, a non-finite number, the node's own VALIDATE_INPUTS (overrides, model files). The
     same checks ComfyUI and the headless validator run; links are not judged here."""
-    from anymole_core.graph.spec import ValueProblem, bounds_problem, coerce, input_infos, validate_inputs_args
+    from anymole_core.graph.spec import ValueProblem, bounds_problem, coerce_input, input_infos, validate_inputs_args
 
     consts = {k: v for k, v in inputs.items() if not (isinstance(v, list) and len(v) == 2 and isinstance(v[0], str))}
     v_args, v_kwargs = validate_inputs_args(cls)
@@ -518,7 +514,7 @@ def node_problem(cls: type, inputs: dict) -> str | None:
         if info.name not in consts or info.is_socket:
             continue
         try:
-            value = coerce(info, consts[info.name])
+            value = coerce_input(info, consts[info.name])
         except ValueProblem as e:
             return f"input '{info.name}' {e}"
         problem = None if info.name in v_args or v_kwargs else bounds_problem(info, value)

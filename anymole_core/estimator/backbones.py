@@ -17,7 +17,7 @@ positional grid is resampled with bicubic antialiased `interpolate(size=...)` ex
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional, Union
 
@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from anymole_core.errors import FormatError, ModelFileMissing
+from anymole_core.pages import release_pages
 
 BACKBONE_FOLDER = "models/anymole/backbones"
 DINOV2_FILE = "dinov2_vitb14_reg4_pretrain.pth"
@@ -60,10 +61,6 @@ class ViTConfig:
     @property
     def grid(self) -> int:
         return self.img_size // self.patch
-
-    @property
-    def head_dim(self) -> int:
-        return self.embed_dim // self.heads
 
 
 def full_dinov2_vitb14_reg4() -> ViTConfig:
@@ -400,8 +397,6 @@ def _read_state_dict(p: Path) -> tuple[dict, bool]:
 def _owned_float32(sd: dict, mapped: bool) -> dict:
     """Each mapped tensor copied to its own float32 memory, then its file pages released: the
     model is built without a second full copy (no zero-initialised model, no whole-file read)."""
-    from anymole_core.video.network.weights import release_pages
-
     out = {}
     for k, t in sd.items():
         out[k] = t.to(torch.float32, copy=True)
@@ -410,6 +405,3 @@ def _owned_float32(sd: dict, mapped: bool) -> dict:
     return out
 
 
-def config_with(cfg: ViTConfig, **changes) -> ViTConfig:
-    """A copy of `cfg` with some fields changed (configs are frozen)."""
-    return replace(cfg, **changes)

@@ -18,7 +18,7 @@ from typing import Any, Mapping
 
 from anymole_core.errors import AnymoleError
 from anymole_core.graph.spec import (
-    PRIMITIVE_TYPES, ValueProblem, bounds_problem, coerce, input_infos, is_output_node, return_types, sorted_ids,
+    PRIMITIVE_TYPES, ValueProblem, bounds_problem, coerce_input, input_infos, is_output_node, return_types, sorted_ids,
     types_match, validate_inputs_args,
 )
 from anymole_core.graph.workflow import Graph, Link, Registry
@@ -52,10 +52,6 @@ class ValidationError(AnymoleError):
     def __init__(self, issues: list[Issue]):
         self.issues = list(issues)
         super().__init__(format_report(self.issues))
-
-    @property
-    def node_ids(self) -> set[str]:
-        return {i.node_id for i in self.issues if i.node_id is not None}
 
 
 @dataclass(frozen=True)
@@ -176,7 +172,7 @@ def _check_node(graph: Graph, nid: str, registry: Registry, issues: list[Issue])
             ok = False
             continue
         try:
-            value = coerce(info, value)
+            value = coerce_input(info, value)
         except ValueProblem as e:
             bad(f"input '{info.name}' {e}", info.name)
             ok = False

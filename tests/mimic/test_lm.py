@@ -3,16 +3,11 @@ batch independence, the image term still refined by Adam."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import _synth as S  # noqa: E402
+from tests._support import mimic_synth as S
 
 from anymole_core.baselines import interpolate  # noqa: E402
 from anymole_core.mimic import adam, lm  # noqa: E402
@@ -151,7 +146,7 @@ def test_optimizer_name_is_checked():
 def test_lm_on_a_long_chain_with_many_parameters():
     """A 40-joint chain (123 parameters per frame, a spider-sized system: batched LU solves of this
     size fail inside MKL in some CPU torch builds, so the damped system is solved by Cholesky)."""
-    from anymole_core.rig.rotations import euler_to_quat
+    from tests._support.rotations import euler_to_quat
     from anymole_core.rig.skeleton import Character, Motion, Skeleton
     from anymole_core.task import make_task
 

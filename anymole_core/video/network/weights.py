@@ -19,14 +19,11 @@ or unexpected raises ``WeightMismatch``.
 
 from __future__ import annotations
 
-import ctypes
 import json
 import math
-import mmap
 import os
 import pickle
 import re
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Mapping
@@ -35,8 +32,8 @@ import torch
 from torch import Tensor
 
 from ...autograd import outside_inference
-from ...errors import AnymoleError, FormatError, ModelFileMissing
-from ...fileio import os_error_message
+from ...errors import AnymoleError, FormatError, ModelFileMissing, os_error_message
+from ...pages import release_pages
 from ..sampling.schedule import BUFFER_NAMES
 from .config import VideoModelConfig
 from .model import VideoDiffusionModel
@@ -169,32 +166,6 @@ def _torch_load(path: Path) -> tuple[Mapping[str, Tensor], bool]:
     if not isinstance(obj, Mapping):
         raise FormatError(path, "no state dict in checkpoint")
     return {k: v for k, v in obj.items() if isinstance(v, Tensor)}, mapped
-
-
-_MADV_DONTNEED = 4
-_libc = None
-
-
-def release_pages(t: Tensor) -> None:
-    """Drop the whole pages under ``t``'s storage from this process's resident set.
-
-    Only for storages that are views of a file mapping (torch.load(mmap=True)) which nothing
-    writes: the pages stay in the file and would be read again if touched. Converting a mapped
-    checkpoint tensor by tensor and releasing each source keeps the resident set at the model plus
-    one tensor, instead of the model plus every page of the file read so far. No-op off Linux."""
-    global _libc
-    if t.device.type != "cpu" or not sys.platform.startswith("linux"):
-        return
-    st = t.untyped_storage()
-    start, end = st.data_ptr(), st.data_ptr() + st.nbytes()
-    page = mmap.PAGESIZE
-    a, b = -(-start // page) * page, end // page * page
-    if b <= a:
-        return
-    if _libc is None:
-        _libc = ctypes.CDLL(None, use_errno=True)
-        _libc.madvise.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
-    _libc.madvise(a, b - a, _MADV_DONTNEED)
 
 
 _ST_DTYPES = {
@@ -381,32 +352,6 @@ def hf_text_key_map(layers: int) -> dict[str, tuple[tuple[str, ...], str]]:
         for ours, src in _hf_layer_map("text_model.encoder", "transformer", n).items():
             m[ours] = (src, "cat" if len(src) == 3 else "id")
     return m
-
-
-def _invert(key_map: Mapping[str, tuple[tuple[str, ...], str]], state: Mapping[str, Tensor]) -> dict[str, Tensor]:
-    out: dict[str, Tensor] = {}
-    for ours, (srcs, how) in key_map.items():
-        if ours not in state:
-            continue
-        t = state[ours]
-        if how == "t":
-            out[srcs[0]] = t.t().contiguous()
-        elif how == "cat":
-            for s, part in zip(srcs, t.chunk(3, dim=0)):
-                out[s] = part.clone()
-        else:
-            out[srcs[0]] = t.clone()
-    return out
-
-
-def openclip_visual_to_hf(state: Mapping[str, Tensor], layers: int) -> dict[str, Tensor]:
-    """Our/open_clip ``visual.*`` tensors -> HF CLIPVisionModelWithProjection names (for export/tests)."""
-    return _invert(hf_vision_key_map(layers), state)
-
-
-def openclip_text_to_hf(state: Mapping[str, Tensor], layers: int) -> dict[str, Tensor]:
-    """Our/open_clip text-tower tensors -> HF CLIPTextModelWithProjection names."""
-    return _invert(hf_text_key_map(layers), state)
 
 
 @dataclass(frozen=True)
@@ -780,25 +725,3 @@ def tiny_random_model(seed: int = 0, *, dtype: torch.dtype = torch.float32, devi
     return random_video_model(VideoModelConfig.tiny(), seed, dtype=dtype, device=device)
 
 
-@outside_inference()  # the weights must be trainable by ICAdapt even when loaded inside ComfyUI
-def load_tiny_fixture(path: str | Path, *, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu") -> VideoDiffusionModel:
-    """The tiny parity model from ``tiny_parity.safetensors`` (config from the sibling tiny_config.json
-    when present); only the metadata's ``weight_keys`` are loaded, strictly."""
-    path = _check_file(path, "shared/fixtures/dynamicrafter")
-    cfg_path = path.with_name("tiny_config.json")
-    config = VideoModelConfig.from_tiny_json(cfg_path) if cfg_path.is_file() else VideoModelConfig.tiny()
-    src = TensorSource(path)
-    meta = src.metadata
-    if "weight_keys" not in meta:
-        raise FormatError(path, "no 'weight_keys' in the safetensors metadata")
-    weight_keys = json.loads(meta["weight_keys"])
-    model = _empty_model(config)
-    targets = set(model.state_dict().keys())
-    plan = _Plan()
-    plan.use(src)
-    for k in weight_keys:
-        plan.add(k, _getter(src, (k,), "id"), src.name, k, targets)
-    report = _materialise(model, plan, dtype, torch.device(device), strict=True, fill_unused=False)
-    if report.computed:
-        raise WeightMismatch(LoadReport(report.sources, report.loaded, missing=report.computed))
-    return _finish(model, report, torch.device(device))
