@@ -133,6 +133,24 @@ def confined(root: os.PathLike | str, name: os.PathLike | str, what: str = "path
     return full
 
 
+def can_write_in(folder: os.PathLike | str) -> bool:
+    """Whether a file can be made in the existing folder `folder`: os.access, then a real try with a
+    probe file removed at once. Root passes os.access where /proc, /sys or a file system that refuses
+    the write still say no; the try asks the file system itself."""
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return False
+    import tempfile
+
+    try:
+        fd, name = tempfile.mkstemp(prefix=".anymole-probe-", dir=folder)
+    except OSError:
+        return False
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(name)
+    return True
+
+
 # ----------------------------------------------------------------------------- recording writes
 
 _recorders: contextvars.ContextVar[tuple[list, ...]] = contextvars.ContextVar("anymole_write_recorders", default=())

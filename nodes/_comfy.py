@@ -389,6 +389,7 @@ def cache_dir_problem() -> str | None:
     """Why the stage cache cannot be used (checked at validation), or None: outside the output folder,
     not a folder, or not writable."""
     from anymole_core.errors import AnymoleError
+    from anymole_core.fileio import can_write_in
 
     try:
         root = cache_dir()
@@ -399,7 +400,7 @@ def cache_dir_problem() -> str | None:
     if os.path.lexists(root):
         if not root.is_dir():
             return f"stage cache folder '{root}' is not a folder: {how}"
-        if not os.access(root, os.W_OK | os.X_OK):
+        if not can_write_in(root):
             return f"stage cache folder '{root}' is not writable: {how}"
         return None
     probe = root.parent
@@ -407,7 +408,7 @@ def cache_dir_problem() -> str | None:
         probe = probe.parent
     if not probe.is_dir():
         return f"stage cache folder '{root}' cannot be created ('{probe}' is not a folder): {how}"
-    if not os.access(probe, os.W_OK | os.X_OK):
+    if not can_write_in(probe):
         return f"stage cache folder '{root}' cannot be created ('{probe}' is not writable): {how}"
     return None
 
@@ -506,6 +507,12 @@ def text_ui(*lines: str) -> dict:
 
 # ----------------------------------------------------------------------------- whole-prompt validation
 
+# A node with a VALIDATE_GRAPH check declares this hidden input: the prompt check writes what it found
+# there, and the node's VALIDATE_INPUTS returns it, so ComfyUI's own validation refuses the prompt naming
+# the node (ComfyUI calls VALIDATE_INPUTS with the node's constants only, never with its neighbours').
+GRAPH_PROBLEM = "anymole_graph_problem"
+GRAPH_PROBLEM_KIND = "ANYMOLE_GRAPH_PROBLEM"
+
 def node_problem(cls: type, inputs: dict) -> str | None:
     """What is wrong with a pack node's constant inputs (an API prompt's), or None: a widget outside its
     range or options, a non-finite number, the node's own VALIDATE_INPUTS (overrides, model files). The
@@ -532,6 +539,37 @@ def node_problem(cls: type, inputs: dict) -> str | None:
     return None
 
 
+def _is_link(v: Any) -> bool:
+    return isinstance(v, list) and len(v) == 2 and isinstance(v[0], str)
+
+
+def graph_problems(prompt: dict, registry: dict, faulty: set) -> dict[str, str]:
+    """VALIDATE_GRAPH of the pack nodes not in `faulty`, with the constants of the nodes feeding them."""
+    from anymole_core.graph.validate import graph_check_problem
+
+    def consts(node: dict) -> dict:
+        inputs = node.get("inputs") or {}
+        return {k: v for k, v in inputs.items() if not _is_link(v) and k != GRAPH_PROBLEM}
+
+    out = {}
+    for nid, node in prompt.items():
+        cls = registry.get(node.get("class_type")) if isinstance(node, dict) else None
+        if cls is None or getattr(cls, "NODE_SPEC", None) is None or str(nid) in faulty:
+            continue
+
+        def upstream(name: str, node=node):
+            link = (node.get("inputs") or {}).get(name)
+            src = prompt.get(link[0]) if _is_link(link) else None
+            if not isinstance(src, dict) or link[0] in faulty:
+                return None
+            return src.get("class_type"), consts(src)
+
+        problem = graph_check_problem(cls, consts(node), upstream)
+        if problem:
+            out[str(nid)] = problem
+    return out
+
+
 def blocked_outputs(prompt: dict, registry: dict) -> tuple[list[str], dict[str, str]]:
     """The output nodes of an API prompt that depend on a pack node with a problem, and the problems by
     node id: a workflow with a bad setting runs nothing (ComfyUI alone would run its other branches,
@@ -540,9 +578,10 @@ def blocked_outputs(prompt: dict, registry: dict) -> tuple[list[str], dict[str, 
     for nid, node in prompt.items():
         cls = registry.get(node.get("class_type")) if isinstance(node, dict) else None
         if cls is not None and getattr(cls, "NODE_SPEC", None) is not None:
-            problem = node_problem(cls, dict(node.get("inputs") or {}))
+            problem = node_problem(cls, {k: v for k, v in (node.get("inputs") or {}).items() if k != GRAPH_PROBLEM})
             if problem:
                 problems[str(nid)] = problem
+    problems.update(graph_problems(prompt, registry, set(problems)))
     if not problems:
         return [], {}
     blocked = []
@@ -571,12 +610,19 @@ def refuse_whole_prompt(json_data: dict, registry: dict) -> dict:
     prompt = json_data.get("prompt") if isinstance(json_data, dict) else None
     if not isinstance(prompt, dict):
         return json_data
-    blocked, _ = blocked_outputs(prompt, registry)
+    blocked, problems = blocked_outputs(prompt, registry)
     chosen = json_data.get("partial_execution_targets")
     if chosen is not None:
         blocked = [o for o in blocked if o in {str(c) for c in chosen}]
     if blocked:
         json_data = dict(json_data, partial_execution_targets=blocked)
+        stamped = dict(prompt)
+        for nid, problem in problems.items():  # the graph checks' verdicts, for the nodes' VALIDATE_INPUTS
+            node = prompt.get(nid)
+            cls = registry.get(node.get("class_type")) if isinstance(node, dict) else None
+            if cls is not None and GRAPH_PROBLEM in (cls.INPUT_TYPES().get("hidden") or {}):
+                stamped[nid] = dict(node, inputs={**(node.get("inputs") or {}), GRAPH_PROBLEM: problem})
+        json_data["prompt"] = stamped
     return json_data
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from . import _comfy
-from ._base import ANYMOLE_ESTIMATOR, ANYMOLE_RENDERS, ANYMOLE_TASK, IMAGE, STRING, Combo, Out, Socket, node
+from ._base import ANYMOLE_ESTIMATOR, ANYMOLE_RENDERS, ANYMOLE_TASK, IMAGE, STRING, Combo, Hidden, Out, Socket, node
 
 TINY = "tiny (CPU, random backbones + image CNN)"
 BACKBONE_FILES = ("backbones/dinov2_vitb14_reg4_pretrain.pth", "backbones/dinov2_reg_small_finetuned.pth")
@@ -27,6 +27,23 @@ def draw_joints(images, joints_px, colour=(1.0, 0.1, 0.1)):
     return out
 
 
+def known_frames_at_least(task_node) -> int:
+    """The fewest known frames (context + keyframes) a Define Task node's widgets allow (its motion is
+    read later): the context, and its keyframe count, list, or at least one."""
+    from .task import parse_int_list
+
+    if task_node is None or task_node[0] != "DefineTask":
+        return 1
+    w = task_node[1]
+    ctx = w.get("context_frames") if isinstance(w.get("context_frames"), int) else 2
+    try:
+        listed = len(parse_int_list(w.get("keyframes") or ""))
+    except Exception:  # noqa: BLE001 - Define Task reports its own bad list
+        listed = 0
+    count = w.get("num_keyframes") if isinstance(w.get("num_keyframes"), int) else 0
+    return ctx + max(listed or count, 1)
+
+
 def _settings_inputs():
     from anymole_core.estimator.settings import ESTIMATOR_PRESETS, EstimatorSettings
 
@@ -44,7 +61,7 @@ SETTINGS = _settings_inputs()
               Combo("backbones", [TINY, FULL], default=TINY,
                     tooltip="published DINOv2 ViT-B/14-reg4 + FiT3D ViT-S/14-reg4 from models/anymole/backbones/ "
                             "(use the 'paper' preset with them), or tiny random ones with an image CNN ('cpu')"),
-              *SETTINGS.inputs()],
+              *SETTINGS.inputs(), Hidden(_comfy.GRAPH_PROBLEM, _comfy.GRAPH_PROBLEM_KIND)],
       outputs=[Out(ANYMOLE_ESTIMATOR, "estimator"),
                Out(IMAGE, "preview", "the front view with the estimated joints drawn on it"),
                Out(STRING, "report", "training summary: cache, error on the training frames, final loss")])
@@ -52,8 +69,11 @@ class TrainSceneEstimator:
     """Train the joint estimator on the render set (context + keyframes, keyframes weighted); cached by input hash."""
 
     @classmethod
-    def VALIDATE_INPUTS(cls, backbones):
-        """The published backbone files are checked before anything runs."""
+    def VALIDATE_INPUTS(cls, backbones, anymole_graph_problem=None):
+        """The published backbone files are checked before anything runs (and, inside ComfyUI, what the
+        pack's prompt check found with the nodes upstream: VALIDATE_GRAPH)."""
+        if anymole_graph_problem:
+            return str(anymole_graph_problem)
         if backbones not in (TINY, FULL):
             return f"backbones {backbones!r} is not one of {[TINY, FULL]}"
         problem = _comfy.cache_dir_problem()
@@ -64,7 +84,33 @@ class TrainSceneEstimator:
                                                                          "FiT3D ViT-S/14 reg4")))) or True
         return True
 
-    def run(self, task, renders, backbones, **settings):
+    @classmethod
+    def VALIDATE_GRAPH(cls, inputs, upstream):
+        """The estimator's memory (estimator/footprint.py) at the render size and views of the Render
+        Multi-View node feeding it, with at least the context frames of the Define Task node and one
+        keypoint (the character's joints come later: checked again with the real counts before training)."""
+        from anymole_core.estimator.footprint import check_estimator
+        from anymole_core.estimator.head import EstimatorConfig
+        from anymole_core.estimator.scene import training_views
+        from anymole_core.memory import problem
+        from anymole_core.render.cameras import resolve_views
+
+        render = upstream("renders")
+        if render is None or render[0] != "RenderMultiView":
+            return True
+        views, h, w = (render[1].get(k) for k in ("views", "height", "width"))
+        if not (isinstance(views, str) and isinstance(h, int) and isinstance(w, int)):
+            return True
+        try:
+            st = SETTINGS.resolve(inputs)
+        except Exception:  # noqa: BLE001 - VALIDATE_INPUTS reports a bad setting itself
+            return True
+        names = [n for n, _ in resolve_views(views)]
+        cfg = (EstimatorConfig.full if inputs.get("backbones") == FULL else EstimatorConfig.tiny)(1, (h, w))
+        return problem(check_estimator, cfg, st, len(training_views(names, st.exclude_back)),
+                       known_frames_at_least(upstream("task")), at_least=True) or True
+
+    def run(self, task, renders, backbones, anymole_graph_problem=None, **settings):
         from anymole_core.estimator.head import EstimatorConfig
         from anymole_core.estimator.scene import train_scene_estimator
         from anymole_core.rig.markers import character_markers

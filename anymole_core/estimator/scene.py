@@ -359,10 +359,9 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
     trained: dict = {}
 
     def compute():
-        from ..memory import check_estimator
+        from .footprint import check_estimator
 
-        check_estimator(len(views) * (renders.images.shape[1] + max(settings.synthetic_poses, 0)),
-                        int(renders.images.shape[2]), int(renders.images.shape[3]))
+        check_estimator(cfg, settings, len(views), int(renders.images.shape[1]))
         losses, n, crop, stop = _train(task, renders, model, views, settings, markers, base, device, progress, cancel)
         trained.update(losses=losses, num_images=n, steps_trained=len(losses), **stop)
         return model.head_state_dict(), {"losses": [float(x) for x in losses[-50:]], "config": cfg.to_dict(),

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Iterator, Mapping, Sequence
 
 from anymole_core.errors import AnymoleError
-from anymole_core.fileio import STEM_ROOM, confined, name_problem
+from anymole_core.fileio import STEM_ROOM, can_write_in, confined, name_problem
 from anymole_core.fileio import (OutputExists, atomic_path, atomic_write, atomic_write_bytes,  # noqa: F401
                                  atomic_write_text)  # re-exported: callers import them from here too
 
@@ -166,7 +166,7 @@ def output_dir_problem(directory: os.PathLike | str) -> str | None:
         probe = probe.parent
     if not probe.is_dir():
         return f"output folder '{p}': '{probe}' is not a folder"
-    if not os.access(probe, os.W_OK | os.X_OK):
+    if not can_write_in(probe):
         return f"output folder '{p}': '{probe}' is not writable (read-only or no permission); choose another with --out"
     try:
         st = os.statvfs(probe)

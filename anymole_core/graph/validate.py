@@ -4,7 +4,9 @@ Checks: unknown node types (anywhere), then for the nodes that will run (output 
 they depend on): missing required inputs, links to missing nodes/outputs, link type mismatches
 ('*' and comma-separated unions as ComfyUI), constants of the wrong type, values outside min/max
 or not among the options (unless VALIDATE_INPUTS takes that input, ComfyUI's exemption), constants
-given to socket inputs, VALIDATE_INPUTS's own verdict, cycles, and that an output node exists.
+given to socket inputs, VALIDATE_INPUTS's own verdict, cycles, and that an output node exists; then
+a node's VALIDATE_GRAPH, for checks that need the widget values of the nodes feeding it (the
+estimator's memory at the render size its Render Multi-View node gives).
 Given the run's output folder, also that it can be written and that no `filename_prefix` leaves it
 (so a read-only folder or an escaping prefix fails before any node runs, not after an hour).
 """
@@ -219,6 +221,48 @@ def _call_validate_inputs(cls, node, converted, graph, registry, v_args, v_kwarg
         bad(f"custom validation failed: {verdict}")
 
 
+GRAPH_CHECK = "VALIDATE_GRAPH"  # cls.VALIDATE_GRAPH(inputs, upstream) -> True | message
+
+
+def graph_check_problem(cls: type, inputs: Mapping[str, Any], upstream) -> str | None:
+    """A node's VALIDATE_GRAPH verdict, or None: `inputs` are its constant inputs, `upstream(name)` gives
+    (class type, constant inputs) of the node linked to input `name`, or None where that is not known.
+    Shared by the headless validator and the pack's ComfyUI prompt check."""
+    fn = getattr(cls, GRAPH_CHECK, None)
+    if fn is None:
+        return None
+    try:
+        verdict = fn(dict(inputs), upstream)
+    except Exception as e:  # noqa: BLE001 - a crashing check is a reported problem
+        return f"the node's own input check failed to run: {e or 'no details'} (a bug in the node pack)"
+    return None if verdict is True else str(verdict)
+
+
+def _graph_issues(graph: Graph, registry: Registry, inputs: Mapping[str, Mapping[str, Any]],
+                  faulty: set) -> list[Issue]:
+    """VALIDATE_GRAPH of every node that passed its own checks, upstream values from nodes that did too."""
+    def consts(nid: str) -> dict[str, Any]:
+        return {k: v for k, v in inputs.get(nid, {}).items() if not isinstance(v, Link)}
+
+    issues = []
+    for nid in sorted_ids(list(inputs)):
+        node = graph.nodes[nid]
+        cls = registry[node.class_type]
+        if nid in faulty or not hasattr(cls, GRAPH_CHECK):
+            continue
+
+        def upstream(name: str, node=node):
+            link = node.inputs.get(name)
+            if not isinstance(link, Link) or link.node_id not in inputs or link.node_id in faulty:
+                return None
+            return graph.nodes[link.node_id].class_type, consts(link.node_id)
+
+        problem = graph_check_problem(cls, consts(nid), upstream)
+        if problem:
+            issues.append(Issue(nid, node.class_type, f"custom validation failed: {problem}"))
+    return issues
+
+
 def find_issues(graph: Graph, registry: Registry) -> tuple[list[Issue], Plan | None]:
     """Every problem in the graph, and the Plan when there are none."""
     issues: list[Issue] = [Issue(nid, ct, msg) for nid, ct, msg in graph.problems]
@@ -244,6 +288,7 @@ def find_issues(graph: Graph, registry: Registry) -> tuple[list[Issue], Plan | N
     for nid in sorted_ids(list(needed)):
         if graph.nodes[nid].class_type in registry:
             inputs[nid] = _check_node(graph, nid, registry, issues)
+    issues += _graph_issues(graph, registry, inputs, {i.node_id for i in issues})
     if issues:
         return issues, None
     return [], Plan(graph, tuple(order), tuple(outputs), inputs)

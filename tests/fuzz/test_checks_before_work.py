@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -63,7 +65,45 @@ def test_evaluate_prefix_is_refused_at_validation(env):
     assert "node 12 (EvaluateMotion)" in text and "NUL byte" in text
 
 
-@pytest.mark.parametrize("kind", ["file", "parent_file", "link_out"])
+@contextlib.contextmanager
+def _unwritable(folder: Path):
+    """`folder` made unwritable, for root too: the immutable attribute (root cannot write into an
+    immutable folder; chattr needs CAP_LINUX_IMMUTABLE), else the permission bits (not root)."""
+    if os.geteuid() == 0:
+        if subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode != 0:
+            pytest.skip("running as root without chattr +i (CAP_LINUX_IMMUTABLE): no way to make a folder unwritable")
+        undo = ["chattr", "-i", str(folder)]
+    else:
+        folder.chmod(0o555)
+        undo = None
+    try:
+        with pytest.raises(OSError):
+            (folder / "probe").write_text("x")
+        yield
+    finally:
+        subprocess.run(undo, check=True) if undo else folder.chmod(0o755)
+
+
+@pytest.mark.parametrize("where", ["/proc/anymole_cache", "/sys/anymole_cache"])
+def test_a_cache_folder_the_kernel_refuses_is_refused_at_validation(env, monkeypatch, where):
+    """/proc and /sys say 'writable' to os.access as root yet refuse every new entry."""
+    tmp, models = env
+    if not Path(where).parent.is_dir() or os.path.lexists(where):
+        pytest.skip(f"no {Path(where).parent} here")
+    monkeypatch.setenv("ANYMOLE_CACHE_DIR", where)
+    text = _refused(TINY, tmp / "out", [], models)
+    assert f"stage cache folder '{where}' cannot be created" in text and "(TrainSceneEstimator)" in text, text
+
+
+@pytest.mark.parametrize("where", ["/proc/anymole_out", "/sys/anymole_out"])
+def test_an_output_folder_the_kernel_refuses_is_refused_at_validation(env, where):
+    if not Path(where).parent.is_dir() or os.path.lexists(where):
+        pytest.skip(f"no {Path(where).parent} here")
+    text = _refused(_save_motion_api("m"), Path(where))
+    assert f"output folder '{where}'" in text and "is not writable" in text, text
+
+
+@pytest.mark.parametrize("kind", ["file", "parent_file", "link_out", "unwritable", "unwritable_parent"])
 def test_an_unusable_stage_cache_folder_is_refused_at_validation(env, monkeypatch, kind):
     tmp, models = env
     out = tmp / "out"
@@ -75,11 +115,20 @@ def test_an_unusable_stage_cache_folder_is_refused_at_validation(env, monkeypatc
         (tmp / "afile").write_text("x")
         monkeypatch.setenv("ANYMOLE_CACHE_DIR", str(tmp / "afile" / "cache"))
         why = "cannot be created"
-    else:
+    elif kind == "link_out":
         (tmp / "elsewhere").mkdir()
         (out / ".anymole_cache").symlink_to(tmp / "elsewhere")
         why = "points outside the output folder"
-    text = _refused(TINY, out, [], models)
+    elif kind == "unwritable":
+        (out / ".anymole_cache").mkdir()
+        why = "is not writable"
+    else:
+        (tmp / "locked").mkdir()
+        monkeypatch.setenv("ANYMOLE_CACHE_DIR", str(tmp / "locked" / "cache"))
+        why = "cannot be created"
+    locked = {"unwritable": out / ".anymole_cache", "unwritable_parent": tmp / "locked"}.get(kind)
+    with _unwritable(locked) if locked else contextlib.nullcontext():
+        text = _refused(TINY, out, [], models)
     assert why in text
     for node in ("ICAdaptFinetune", "CoarseInpaintGen", "FineInpaintGen", "TrainSceneEstimator"):
         assert f"({node})" in text, node
@@ -124,7 +173,81 @@ def test_render_memory_with_the_tasks_frames_is_checked_before_rendering(env, mo
     harness.TALLY[("checks before work", "clean")] += 1
 
 
-@pytest.mark.parametrize("fn,args", [("check_estimator", (5000, 512, 512)), ("check_video", (400, 1024, 1024)),
+def _nothing_written(out: Path) -> bool:
+    return not out.exists() or not any(f for _, _, f in os.walk(out))
+
+
+def test_estimator_memory_is_estimated_at_validation_before_any_node_runs(env, monkeypatch):
+    """The estimate follows the estimator's widgets and the render size of the Render Multi-View node
+    upstream; `--check` and `run` refuse before anything is rendered, trained or cached."""
+    tmp, models = env
+    out = tmp / "out"
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "100")  # the render and video checks pass at this size
+    text = _refused(TINY, out, [], models)
+    assert "node 8 (TrainSceneEstimator)" in text and "ANYMOLE_MAX_MEMORY_MB" in text, text
+    assert "lower batch" in text and "128x192" in text and "node 3" not in text and "node 4" not in text, text
+    with pytest.raises(ValidationError, match="TrainSceneEstimator"):
+        run_workflow(TINY, out, [], models_dir=models)
+    assert _nothing_written(out), list(os.walk(out))
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "1000")
+    prepare(TINY, [], out_dir=out, models_dir=models)
+
+
+@pytest.mark.parametrize("overrides,lower", [(["8.batch=256"], "lower batch"),
+                                             (["8.synthetic_poses=4000"], "lower synthetic_poses"),
+                                             (["8.overrides=heldout_poses=4000"], "lower heldout_poses"),
+                                             (["3.height=512", "3.width=768"], "lower batch or the render size"),
+                                             (["8.backbones=dinov2_vitb14_reg4 + fit3d (published weights)",
+                                               "8.preset=paper"], "lower batch")])
+def test_each_estimator_setting_moves_the_estimate_and_is_named(env, monkeypatch, overrides, lower):
+    tmp, models = env
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "1000")  # the shipped settings fit (about 311 MB)
+    text = _refused(TINY, tmp / "out", overrides, models)
+    assert "node 8 (TrainSceneEstimator)" in text and lower in text and "ANYMOLE_MAX_MEMORY_MB" in text, text
+
+
+def test_an_estimator_fed_by_another_renderer_is_checked_when_it_starts(env, monkeypatch):
+    """Only a Render Multi-View node's widgets give the render size at validation; without one the check
+    comes at the stage's start (tested by the stage itself), and validation does not guess."""
+    from nodes.estimator import TrainSceneEstimator, known_frames_at_least
+
+    assert TrainSceneEstimator.VALIDATE_GRAPH({"backbones": "x"}, lambda name: None) is True
+    assert TrainSceneEstimator.VALIDATE_GRAPH({}, lambda name: ("SomeRenderer", {"height": 4096})) is True
+    assert known_frames_at_least(("DefineTask", {"context_frames": 61, "keyframes": "90,120,150"})) == 64
+    assert known_frames_at_least(("DefineTask", {"context_frames": 61, "num_keyframes": 0, "keyframes": ""})) == 62
+    assert known_frames_at_least(None) == 1
+
+
+def test_estimator_memory_with_the_real_counts_is_checked_before_training(monkeypatch):
+    """At the stage's start, with the character's keypoints and the task's frames: nothing is trained."""
+    import anymole_core.estimator.scene as scene
+    from anymole_core.estimator.footprint import estimator_footprint
+    from anymole_core.estimator.head import EstimatorConfig
+    from anymole_core.estimator.settings import EstimatorSettings
+    from anymole_core.formats import load_character
+    from anymole_core.limits import LimitExceeded
+    from anymole_core.render.renderset import render_multiview
+    from anymole_core.samples import sample_path
+    from anymole_core.task import make_task
+
+    ch, m = load_character(sample_path("bird (bvh)"), fps=30.0)
+    task = make_task(ch, m, 61, 30)
+    renders = render_multiview(task, "paper", size=(32, 48))
+    st = EstimatorSettings(batch=8, steps=1)
+    frames = len(renders.frames)
+    lo = estimator_footprint(EstimatorConfig.tiny(1, (32, 48)), st, 3, 62).peak  # what validation can know
+    hi = estimator_footprint(EstimatorConfig.tiny(ch.num_joints, (32, 48)), st, 3, frames).peak
+    assert hi > lo and frames > 62 and ch.num_joints > 1  # validation's figure is a lower bound
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", f"{(lo + hi) / 2 / 2 ** 20:.4f}")
+    trained = []
+    monkeypatch.setattr(scene, "_train", lambda *a, **k: trained.append(1))
+    with pytest.raises(LimitExceeded, match=f"{frames} known frames.*{ch.num_joints} keypoints.*ANYMOLE_MAX_MEMORY_MB"):
+        scene.train_scene_estimator(task, renders, None, st, cache=None)
+    assert trained == []
+    harness.TALLY[("checks before work", "clean")] += 1
+
+
+@pytest.mark.parametrize("fn,args", [("check_video", (400, 1024, 1024)),
                                      ("check_render", (4, 100, 2048, 2048))])
 def test_stage_memory_estimates_name_the_variable(monkeypatch, fn, args):
     from anymole_core import memory

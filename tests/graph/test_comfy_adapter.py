@@ -307,3 +307,34 @@ def test_a_bad_setting_makes_comfyui_refuse_the_whole_prompt(monkeypatch, tmp_pa
     assert {"4", "8"} <= set(problems) and "model file" in problems["4"]
     assert "14" not in blocked  # the baseline's evaluation does not depend on them ...
     assert refuse_whole_prompt({"prompt": full}, reg)["partial_execution_targets"] == blocked  # ... and is left out
+
+
+def test_the_estimators_memory_at_the_upstream_render_size_makes_comfyui_refuse(monkeypatch, tmp_path):
+    """ComfyUI gives VALIDATE_INPUTS a node's own constants only; the estimator's memory needs the render
+    size of the Render Multi-View node feeding it. The prompt check finds it (VALIDATE_GRAPH) and writes
+    the verdict into the estimator's hidden input, which its VALIDATE_INPUTS returns: ComfyUI's own
+    validation then refuses the prompt naming node 8."""
+    monkeypatch.setenv("ANYMOLE_HEADLESS", "1")
+    monkeypatch.setenv("ANYMOLE_MODELS_DIR", str(tmp_path / "models"))
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "1000")
+    from anymole_core.graph.workflow import load_workflow
+    from nodes._comfy import GRAPH_PROBLEM, blocked_outputs, node_problem, refuse_whole_prompt
+    from nodes.headless import registry
+
+    reg = registry()
+    prompt = load_workflow(json.loads((ROOT / "workflows" / "anymole_cpu_tiny.json").read_text()), reg).to_api()
+    assert blocked_outputs(prompt, reg) == ([], {})
+    big = json.loads(json.dumps(prompt))
+    big["3"]["inputs"].update(height=512, width=768)  # the estimator's own widgets are unchanged
+    assert node_problem(reg["TrainSceneEstimator"], big["8"]["inputs"]) is None
+    blocked, problems = blocked_outputs(big, reg)
+    assert set(problems) == {"8"} and "ANYMOLE_MAX_MEMORY_MB" in problems["8"] and "512x768" in problems["8"]
+    out = refuse_whole_prompt({"prompt": big}, reg)
+    assert out["partial_execution_targets"] == blocked
+    stamped = out["prompt"]["8"]["inputs"]
+    assert stamped[GRAPH_PROBLEM] == problems["8"] and GRAPH_PROBLEM not in big["8"]["inputs"]  # a copy
+    verdict = reg["TrainSceneEstimator"].VALIDATE_INPUTS(backbones=stamped["backbones"],
+                                                         **{GRAPH_PROBLEM: stamped[GRAPH_PROBLEM]})
+    assert verdict == problems["8"]
+    # a prompt someone stamped by hand is judged on its own inputs, not on the stamp
+    assert blocked_outputs(dict(prompt, **{"8": out["prompt"]["8"]}), reg) == ([], {})
