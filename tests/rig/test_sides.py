@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import warnings
 from pathlib import Path
 
@@ -148,3 +149,102 @@ def test_renders_colour_left_and_right_apart_with_anonymous_names(shared_dir):
                     warm = col[sel, 0] > col[sel, 2]
                     assert (warm if s == 1 else ~warm).all(), (path, s)
         assert seen == {1, -1}, path
+
+
+# --- what the renders show --------------------------------------------------------------------------
+
+ARTIFACTS = Path(os.environ.get("ANYMOLE_TEST_ARTIFACTS", SAMPLES.parents[1] / ".test_output")) / "sides"
+LEFT_HUES, RIGHT_HUES = (0.93, 0.14), (0.47, 0.72)  # part_color's bands (left reds, right blues) with shading room
+
+
+def _hue_sat(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Hue (0..1) and saturation of uint8 RGB pixels."""
+    x = img.astype(np.float64) / 255.0
+    mx, mn = x.max(-1), x.min(-1)
+    d = mx - mn
+    sat = np.where(mx > 0, d / np.maximum(mx, 1e-9), 0.0)
+    hue = np.zeros_like(mx)
+    m = d > 1e-9
+    r, g = (mx == x[..., 0]) & m, (mx == x[..., 1]) & m & ~(mx == x[..., 0])
+    b = m & ~r & ~g
+    hue[r] = ((x[..., 1] - x[..., 2])[r] / d[r]) % 6
+    hue[g] = (x[..., 2] - x[..., 0])[g] / d[g] + 2
+    hue[b] = (x[..., 0] - x[..., 1])[b] / d[b] + 4
+    return hue / 6.0, sat
+
+
+def _bands(img: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The character's pixels painted in the left band and in the right band."""
+    hue, sat = _hue_sat(img)
+    painted = mask & (sat > 0.25)
+    left = painted & ((hue > LEFT_HUES[0]) | (hue < LEFT_HUES[1]))
+    return left, painted & (hue > RIGHT_HUES[0]) & (hue < RIGHT_HUES[1])
+
+
+def _shared_characters(shared: Path):
+    """(name, character) of every shared and bundled character with a body, and a Biped-named quadruped
+    (3ds Max names, as Truebones ships them) as bone meshes."""
+    from anymole_core.rig.skeleton import Character
+
+    for path in _rigs(shared):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ch = load_character(path)[0]
+        if not ch.objects:
+            yield f"{path.parent.name}_{path.name}", ch
+    quad = _quadruped({})
+    yield "biped_named_quadruped", Character(skeleton=quad, meshes=(bone_mesh(quad),), name="quadruped")
+
+
+def _anonymous_character(ch):
+    """`ch` as it loads from a file whose joints are named joint_N: bone meshes built from the anonymous
+    skeleton (as the readers build them), skinned meshes painted by part ('on': textures too)."""
+    from dataclasses import replace
+
+    from anymole_core.formats.part_colours import colour_parts
+
+    sk = _anonymous(ch.skeleton)
+    meshes = tuple(bone_mesh(sk) if m.name == "bones" else m for m in ch.meshes)
+    return colour_parts(replace(ch, skeleton=sk, meshes=meshes), "on")
+
+
+def test_renders_of_every_shared_character_show_left_and_right_in_their_bands_with_joint_n_names(shared_dir):
+    """Rendered in the paper's four views at the rest pose, names replaced by joint_N: in every view where
+    the left and right joints lie apart across the image, the pixels in the left band gather on the left
+    joints' side and those in the right band on the right joints' side. The images go to .test_output/sides/ for a person to look at."""
+    from PIL import Image
+
+    from anymole_core.render.cameras import auto_frame, resolve_views
+    from anymole_core.render.renderset import render_motion_frames
+    from anymole_core.render.scene import motion_points
+
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    h, w = 96, 128
+    views = resolve_views("paper")
+    checked = []
+    for name, ch in _shared_characters(shared_dir):
+        anon = _anonymous_character(ch)
+        sides = skeleton_sides(anon.skeleton)
+        if not (sides != 0).any():
+            continue  # a snake, a two-bone strip: nothing is left or right
+        rest = anon.skeleton.rest_pose()
+        cams = auto_frame(motion_points(anon, rest, [0]), [a for _, a in views], 20.0, 40.0, w, h)
+        out = render_motion_frames(anon, rest, [0], cams, None, floor=False)
+        Image.fromarray(np.concatenate(list(out.images[:, 0]), 1)).save(ARTIFACTS / f"{name}.png")
+        apart = 0
+        for v, (view, _) in enumerate(views):
+            joints = out.joints_px[v, 0].numpy()
+            jl, jr = joints[sides == 1].mean(0), joints[sides == -1].mean(0)
+            if abs(jl[0] - jr[0]) < 0.1 * w:
+                continue  # left and right behind one another: seen from the side
+            apart += 1
+            mask = out.masks[v, 0]
+            left, right = _bands(out.images[v, 0], mask)
+            for band, own, other, side in ((left, jl, jr, "left"), (right, jr, jl, "right")):
+                assert band.sum() > 0.02 * mask.sum(), (name, view, side, "band missing")
+                x = np.nonzero(band)[1].mean() + 0.5  # across the image: where the two sides lie apart
+                assert abs(x - own[0]) < abs(x - other[0]), (name, view, side, x, own, other)
+        assert apart >= 1, name
+        checked.append(name)
+    assert "fbx_mixamo_beta.fbx" in checked or not any("fbx" in c for c in checked)
+    assert "biped_named_quadruped" in checked and len(checked) >= 8, checked
