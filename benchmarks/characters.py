@@ -7,7 +7,10 @@ Every case has the paper's layout (61 context frames, a keyframe every 30 frames
 - SimpleSkin (../shared/assets/gltf): a two-joint skinned strip;
 - four procedurally generated creatures, each with a near-static idle (breathing-like moves of a
   few degrees) and a locomotion or dance with turns: a centipede (14 legs, 56 joints), a long-necked
-  quadruped (32 joints), a long-armed two-armed humanoid (21 joints) and a tentacle (9 joints).
+  quadruped (32 joints), a long-armed two-armed humanoid (21 joints) and a tentacle (9 joints);
+- roots that turn (kind 'turn'): the shared Mixamo character's skeleton (65 joints, fingers included,
+  read through the pack's FBX loader) walking a full circle over ten gaps, generated at 60 fps and read
+  at 30, and the generated humanoid spinning on the spot through 450 degrees over six gaps.
 
 The creatures are written as BVH files (bone meshes come from formats/bone_mesh.py when loaded), so
 any of them runs through the shipped workflow:
@@ -83,9 +86,9 @@ def _axis_quat(axis: int, angle: np.ndarray) -> torch.Tensor:
 class Poser:
     """Per-joint yaw (Y), pitch (X) and roll (Z) curves in radians, root position; -> Motion."""
 
-    def __init__(self, rig: Rig, n: int = FRAMES):
-        self.rig, self.n = rig, n
-        self.t = np.arange(n) / FPS
+    def __init__(self, rig: Rig, n: int = FRAMES, fps: float = FPS):
+        self.rig, self.n, self.fps = rig, n, fps
+        self.t = np.arange(n) / fps
         j = len(rig.names)
         self.ang = np.zeros((n, j, 3))  # yaw, pitch, roll
         self.root = np.tile(np.asarray(rig.offsets[0]), (n, 1))
@@ -102,7 +105,7 @@ class Poser:
         q = quat_mul(quat_mul(_axis_quat(1, a[:, 0]), _axis_quat(0, a[:, 1])), _axis_quat(2, a[:, 2]))
         tr = np.tile(np.asarray(self.rig.offsets, np.float64)[None], (n, 1, 1))
         tr[:, 0] = self.root
-        return Motion(q.reshape(n, j, 4).numpy(), tr, FPS, name)
+        return Motion(q.reshape(n, j, 4).numpy(), tr, self.fps, name)
 
 
 def creature(rig: Rig, pose, kind: str, name: str) -> tuple[Skeleton, Motion]:
@@ -119,7 +122,7 @@ def smoothstep(t: np.ndarray, t0: float, t1: float) -> np.ndarray:
 
 def travel(p: Poser, speed: np.ndarray, heading: np.ndarray) -> None:
     """Root moves `speed` (units/s, per frame) along `heading` (yaw, per frame); the root yaws with it."""
-    step = speed / FPS
+    step = speed / p.fps
     p.root[:, 0] += np.cumsum(step * np.sin(heading)) - step[0] * np.sin(heading[0])
     p.root[:, 2] += np.cumsum(step * np.cos(heading)) - step[0] * np.cos(heading[0])
     p.ang[:, 0, 0] += heading
@@ -282,6 +285,104 @@ def generated(name: str, kind: str) -> tuple[Skeleton, Motion]:
     return creature(rig(), pose, kind, name)
 
 
+# --- turning humanoids: a full circle over many gaps, a spin on the spot (issue 30) ------------------
+
+CIRCLE_S, CIRCLE_FPS = 12.0, 60.0  # ten gaps after the context at 30 fps; written at 60 fps, read at 30
+SPIN_FRAMES, SPIN_TURNS = 241, 1.25  # six gaps; 450 degrees, most of it inside them
+
+
+def total_turn_deg(motion: Motion) -> float:
+    """The root's heading change over the motion (degrees, unwrapped): the yaw of its forward axis."""
+    from anymole_core.rig.rotations import quat_rotate
+
+    q = torch.tensor(motion.rotations[:, 0], dtype=torch.float64)
+    fwd = quat_rotate(q, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(len(q), 3)).numpy()
+    yaw = np.unwrap(np.arctan2(fwd[:, 0], fwd[:, 2]))
+    return float(np.degrees(yaw[-1] - yaw[0]))
+
+
+def rig_of(skeleton: Skeleton) -> Rig:
+    r = Rig()
+    r.names, r.parents, r.offsets = list(skeleton.names), [int(x) for x in skeleton.parents], \
+        [tuple(float(x) for x in o) for o in skeleton.offsets]
+    return r
+
+
+def rest_aligned(skeleton: Skeleton, motion: Motion) -> Motion:
+    """A Poser's motion (rotations about the body's axes: yaw Y, pitch X, roll Z, as on the generated
+    rigs, whose rest rotations are the identity) on a rig with rest rotations: each joint's rotation is
+    its rest rotation times the same rotation seen in the joint's rest frame, so the pose changes by it
+    exactly as a generated rig's would."""
+    from anymole_core.rig.fk import fk_numpy
+    from anymole_core.rig.rotations import quat_inverse
+
+    g = torch.tensor(fk_numpy(skeleton, skeleton.rest_pose())[1][0], dtype=torch.float64)  # [J,4]
+    d = torch.tensor(motion.rotations, dtype=torch.float64)
+    rest = torch.tensor(skeleton.rest_rotations, dtype=torch.float64)
+    q = quat_mul(rest.expand_as(d), quat_mul(quat_inverse(g).expand_as(d), quat_mul(d, g.expand_as(d))))
+    return Motion(q.numpy(), motion.translations, motion.fps, motion.name)
+
+
+def mixamo_skeleton() -> Skeleton:
+    """The shared Mixamo character's skeleton (65 joints, fingers included) through the pack's loader."""
+    from anymole_core.formats import load_character
+
+    return load_character(SHARED / "fbx" / "mixamo_beta.fbx", clip="mixamo.com")[0].skeleton
+
+
+def _mixamo_walk(p: Poser, hip: float, side_names: dict) -> None:
+    """A walk whose heading turns steadily through one full circle over the clip (a circle of 1.5 hip
+    heights' radius), arms hanging and swinging, fingers curling and uncurling."""
+    t = p.t
+    w = 2 * np.pi * 0.9  # one stride per leg every 1.1 s
+    heading = 2 * np.pi * t / t[-1]
+    travel(p, np.full_like(t, 2 * np.pi * 1.5 * hip / t[-1]), heading)
+    p.root[:, 1] += 0.02 * hip * np.sin(2 * w * t)
+    p.turn("mixamorig:Spine", yaw=0.08 * np.sin(w * t))
+    p.turn("mixamorig:Head", yaw=0.15 * np.sin(2 * np.pi * t / 5.0))
+    for s, sign in side_names.items():
+        ph = w * t + (0 if s == "Left" else np.pi)
+        p.turn(f"mixamorig:{s}UpLeg", pitch=0.45 * np.sin(ph))
+        p.turn(f"mixamorig:{s}Leg", pitch=0.6 * np.maximum(0, np.sin(ph + 1.2)))
+        p.turn(f"mixamorig:{s}Foot", pitch=-0.25 * np.maximum(0, np.sin(ph + 2.0)))
+        p.turn(f"mixamorig:{s}Arm", roll=-sign * 1.25, pitch=-0.35 * np.sin(ph))
+        p.turn(f"mixamorig:{s}ForeArm", yaw=-sign * (0.35 + 0.15 * np.sin(ph)))
+        for k, finger in enumerate(("Thumb", "Index", "Middle", "Ring", "Pinky")):
+            for seg in (1, 2, 3):
+                curl = 0.3 + 0.25 * np.sin(2 * np.pi * 0.4 * t - 0.5 * k + sign)
+                p.turn(f"mixamorig:{s}Hand{finger}{seg}", roll=-sign * curl)
+
+
+def mixamo_circle_walk() -> tuple[Skeleton, Motion]:
+    """The Mixamo skeleton walking a full circle over ten gaps, 60 fps (issue 30's case, generated)."""
+    sk = mixamo_skeleton()
+    p = Poser(rig_of(sk), int(round(CIRCLE_S * CIRCLE_FPS)) + 1, CIRCLE_FPS)
+    from anymole_core.rig.fk import fk_numpy
+
+    hip = float(fk_numpy(sk, sk.rest_pose())[0][0, 0, 1])
+    _mixamo_walk(p, hip, {"Left": 1, "Right": -1})
+    return sk, rest_aligned(sk, p.motion("mixamo circle walk"))
+
+
+def humanoid_spin() -> tuple[Skeleton, Motion]:
+    """The generated humanoid turning on the spot through 450 degrees over six gaps, stepping in place,
+    arms out."""
+    rig = humanoid_rig()
+    p = Poser(rig, SPIN_FRAMES)
+    t = p.t
+    w = 2 * np.pi * 1.2
+    p.ang[:, 0, 0] += 2 * np.pi * SPIN_TURNS * smoothstep(t, 1.8, t[-1] - 0.3)
+    p.root[:, 1] += 0.015 * np.abs(np.sin(w * t))
+    p.turn("Chest", yaw=0.1 * np.sin(w * t))
+    for s, sign in (("Left", 1), ("Right", -1)):
+        ph = w * t + (0 if s == "Left" else np.pi)
+        p.turn(f"{s}UpperArm", roll=-sign * (0.35 + 0.4 * np.sin(ph)))  # arms out, pumping as it spins
+        p.turn(f"{s}ForeArm", yaw=-sign * 0.5 * (1 + np.sin(ph + 1.0)))
+        p.turn(f"{s}UpLeg", pitch=-0.35 * np.maximum(0, np.sin(ph)))
+        p.turn(f"{s}Leg", pitch=0.7 * np.maximum(0, np.sin(ph)))
+    return rig.skeleton(), p.motion("humanoid spin")
+
+
 # --- the CMU walk as a loopable gait cycle ----------------------------------------------------------
 
 def gait_cycle(motion: Motion, min_s: float = 0.8, max_s: float = 1.6) -> tuple[int, int]:
@@ -379,6 +480,10 @@ CASES: dict[str, Case] = {c.name: c for c in [
     Case("tentacle_idle", "idle", make=lambda: generated("tentacle", "idle")),
     # A Mixamo character as Mixamo gives it (FBX SDK 2020.2, centimetres, 65 joints with fingers).
     Case("mixamo_fbx", "fbx", file="fbx/mixamo_beta.fbx", clip="mixamo.com"),
+    # Roots that turn (issue 30): a full circle over ten gaps on the Mixamo skeleton (fingers, 60 fps
+    # read at 30), and a spin on the spot through 450 degrees over six gaps.
+    Case("mixamo_circle_walk", "turn", make=mixamo_circle_walk),
+    Case("humanoid_spin", "turn", make=humanoid_spin),
 ]}
 
 
@@ -388,7 +493,8 @@ def select(spec: str) -> list[Case]:
     for part in [p.strip() for p in (spec or "all").split(",") if p.strip()]:
         hit = list(CASES.values()) if part == "all" else [c for c in CASES.values() if part in (c.name, c.kind)]
         if not hit:
-            raise SystemExit(f"no case {part!r}; cases: {', '.join(CASES)}, or a kind: idle, locomotion, dance, fbx")
+            raise SystemExit(f"no case {part!r}; cases: {', '.join(CASES)}, or a kind: idle, locomotion, dance, fbx, "
+                             "turn")
         out += [c for c in hit if c not in out]
     return out
 

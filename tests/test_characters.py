@@ -19,7 +19,8 @@ from anymole_core.formats import load_character  # noqa: E402
 from anymole_core.metrics import evaluate_motion  # noqa: E402
 from anymole_core.task import make_task  # noqa: E402
 
-GENERATED = [c for c in C.CASES.values() if c.make is not None and c.name != "cmu_walk"]
+GENERATED = [c for c in C.CASES.values() if c.make is not None and c.name != "cmu_walk" and c.kind != "turn"]
+TURNS = [c for c in C.CASES.values() if c.kind == "turn"]
 
 
 def _task(case, folder):
@@ -35,7 +36,7 @@ def _task(case, folder):
 def test_the_set_covers_what_the_issue_lists():
     names = set(C.CASES)
     assert {"fox_walk", "fox_survey", "fox_run", "spider", "snake", "bird", "cmu_walk", "simple_skin"} <= names
-    creatures = {n.rsplit("_", 1)[0] for n in names if C.CASES[n].make is not None and n != "cmu_walk"}
+    creatures = {n.rsplit("_", 1)[0] for n in names if C.CASES[n] in GENERATED}
     assert creatures == {"centipede", "quadruped", "humanoid", "tentacle"}
     for c in creatures:  # each with a near-static idle and a locomotion or dance
         kinds = {C.CASES[n].kind for n in names if n.startswith(c + "_")}
@@ -78,3 +79,47 @@ def test_the_cmu_walk_becomes_a_loopable_gait_cycle(shared_dir, tmp_path):
     q = m.rotations[:, 1:]
     d = np.abs((q[0] * q[-1]).sum(-1))
     assert float(d.mean()) > 0.99 and float(d.min()) > 0.9  # the cycle closes: first pose ~ last pose
+
+
+def _needs_fbx(case):
+    from anymole_core.formats.fbx import ufbx_available
+
+    if case.name.startswith("mixamo") and not ufbx_available():
+        pytest.skip("the Mixamo skeleton is read from FBX: install the fbx extra")
+
+
+@pytest.mark.parametrize("case", TURNS, ids=lambda c: c.name)
+def test_turning_cases_turn_as_they_claim_and_survive_the_loader(case, tmp_path, shared_dir):
+    """Issue 30's cases: a full circle over ten gaps on the Mixamo skeleton (fingers, 60 fps read at 30),
+    a spin on the spot through more than 360 degrees over six gaps; the written BVH reads back as made."""
+    from anymole_core.rig.fk import fk_numpy
+
+    _needs_fbx(case)
+    sk, made = case.make()
+    task = _task(case, tmp_path)
+    m = task.motion
+    size = task.character.skeleton.size()
+    gaps = task.gaps()
+    turn = C.total_turn_deg(m)
+    root = fk_numpy(task.character.skeleton, m)[0][:, 0]
+    if case.name == "mixamo_circle_walk":
+        assert made.fps == 60.0 and task.fps == C.FPS and len(gaps) == 10
+        assert task.character.num_joints == 65 and sum("Index" in n for n in sk.names) == 8  # fingers
+        assert abs(turn - 360.0) < 5.0, turn
+        path = np.linalg.norm(root[-1, [0, 2]] - root[0, [0, 2]])
+        assert path < 0.05 * size < 0.5 * np.ptp(root[:, 0])  # round a circle, back where it started
+        per_gap = [C.total_turn_deg(m.frames(slice(a, b + 1))) for a, b in gaps]
+        assert min(per_gap) > 20.0 and max(per_gap) < 60.0, per_gap  # a little per gap, steadily
+    else:
+        assert len(gaps) == 6 and 400.0 < turn < 500.0, turn
+        assert np.ptp(root[:, [0, 2]], axis=0).max() < 0.02 * size  # on the spot
+        inside = C.total_turn_deg(m.frames(slice(gaps[0][0], gaps[-1][1] + 1)))
+        assert inside > 360.0, inside  # more than a full turn inside the gaps
+    # the loader round trip: the BVH the case writes reads back with the made motion's joint positions
+    ch, back = load_character(case.path(tmp_path), fps=None)
+    assert back.num_frames == made.num_frames and back.fps == made.fps
+    order = [ch.skeleton.names.index(n) for n in sk.names]  # BVH keeps the joints depth-first
+    pa, pb = fk_numpy(sk, made)[0], fk_numpy(ch.skeleton, back)[0][:, order]
+    assert np.abs(pa - pb).max() < 1e-4 * size
+    err = evaluate_motion(task, interpolate(task))["l2p_joint"] / size
+    assert err > 0.02, err  # the keyframe interpolation is far from it: something to in-between
