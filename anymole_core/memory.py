@@ -17,6 +17,9 @@ from . import limits
 # bytes per pixel of one rendered view-frame held at once: the float RGB image (12), its mask (1), the
 # read-back RGBA and depth of the renderer (8) and the side-by-side preview's copy of the image (12)
 RENDER_BYTES_PER_PIXEL = 12 + 1 + 8 + 12
+# a frame rendered for another stage (no preview): the read-back uint8 RGB kept (3), its mask (1) and its
+# float copy (12); the GL read-back buffers are one frame's at a time
+RENDERED_BYTES_PER_PIXEL = 3 + 1 + 12
 # a generated video frame: the decoded float RGB frame (12), its preview's uint8 copy (3), the latent
 # (4 channels at 1/8 size, float: 16 / 64 per pixel) and its coarse guidance twin
 VIDEO_BYTES_PER_PIXEL = 12 + 3 + 2 * 16 / 64
@@ -24,6 +27,10 @@ VIDEO_BYTES_PER_PIXEL = 12 + 3 + 2 * 16 / 64
 
 def render_bytes(views: int, frames: int, height: int, width: int) -> float:
     return float(views) * frames * height * width * RENDER_BYTES_PER_PIXEL
+
+
+def rendered_bytes(views: int, frames: int, height: int, width: int) -> float:
+    return float(views) * frames * height * width * RENDERED_BYTES_PER_PIXEL
 
 
 def video_bytes(frames: int, height: int, width: int) -> float:

@@ -86,8 +86,8 @@ class TrainSceneEstimator:
 
     @classmethod
     def VALIDATE_GRAPH(cls, inputs, upstream):
-        """The estimator's memory (estimator/footprint.py) at the render size and views of the Render
-        Multi-View node feeding it, with at least the context frames of the Define Task node and one
+        """The estimator's memory in the host (estimator/footprint.py; on a GPU its network and steps are
+        the device's) at the render size and views of the Render Multi-View node feeding it, with at least the context frames of the Define Task node and one
         keypoint (the character's joints come later: checked again with the real counts before training)."""
         from anymole_core.estimator.footprint import check_estimator
         from anymole_core.estimator.head import EstimatorConfig
@@ -108,7 +108,8 @@ class TrainSceneEstimator:
         names = [n for n, _ in resolve_views(views)]
         cfg = (EstimatorConfig.full if inputs.get("backbones") == FULL else EstimatorConfig.tiny)(1, (h, w))
         return problem(check_estimator, cfg, st, len(training_views(names, st.exclude_back)),
-                       known_frames_at_least(upstream("task")), at_least=True) or True
+                       known_frames_at_least(upstream("task")), at_least=True,
+                       device=_comfy.get_torch_device().type) or True
 
     def run(self, task, renders, backbones, anymole_graph_problem=None, **settings):
         from anymole_core.estimator.head import EstimatorConfig

@@ -5,15 +5,17 @@ upstream stages run, naming ANYMOLE_MAX_MEMORY_MB and the setting to lower, not 
 rendering when the allocator fails. The stage goes through three phases; its peak is the largest:
 
 - assembly: the stacked training set, the render set's views copied into it, and the synthetic
-  poses' renders before they are stacked (memory.render_bytes);
-- held-out: the training set and the held-out poses' renders (early stopping);
+  poses' float images before they are stacked (their renders' other buffers are freed by then);
+- held-out: the training set and the held-out poses' renders (memory.rendered_bytes; early stopping);
 - training: the training set, the held-out images, the frozen backbones' cached features, the
   network's weights (frozen once; trainable with gradient and Adam's two moments), and one step's
   batch: what autograd saves for backward, counted by tracing one image through the network on the
   meta device (no memory, the real shapes), plus the gradient of the largest saved tensor in backward
   and the batch's augmented copies.
 
-Figures against measured peaks: benchmarks/estimator_memory.py.
+ANYMOLE_MAX_MEMORY_MB caps the host's memory: on a GPU the weights, the step and the feature cache
+live on the device and are left out of the check. Figures against measured peaks:
+benchmarks/estimator_memory.py.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ class EstimatorFootprint:
         return max(self.phases.values())
 
     def largest(self) -> tuple[str, str]:
-        """The part that weighs most in the peak phase, and its setting."""
+        """The part that weighs most, and the setting that sizes it."""
         name = max(self.parts, key=lambda k: self.parts[k][0])
         return name, self.parts[name][1]
 
@@ -104,8 +106,13 @@ def feature_cache_used(cfg: EstimatorConfig, s: EstimatorSettings) -> bool:
     return bool(cfg.backbone_cfgs()) and (not augment or s.backbone_once)
 
 
-def estimator_footprint(cfg: EstimatorConfig, s: EstimatorSettings, views: int, frames: int) -> EstimatorFootprint:
-    """The stage's memory for `views` training views of a render set of `frames` known frames."""
+DEVICE_PARTS = ("the backbone feature cache", "the network's weights", "a training step")  # on a GPU, there
+
+
+def estimator_footprint(cfg: EstimatorConfig, s: EstimatorSettings, views: int, frames: int,
+                        host_only: bool = False) -> EstimatorFootprint:
+    """The stage's memory for `views` training views of a render set of `frames` known frames; with
+    `host_only` (a GPU), what stays in the host's memory."""
     h, w = cfg.render_hw
     px = float(h) * w
     syn, held = max(s.synthetic_poses, 0), max(s.heldout_poses, 0)
@@ -115,15 +122,17 @@ def estimator_footprint(cfg: EstimatorConfig, s: EstimatorSettings, views: int, 
     size = "or the render size (Render Multi-View's height and width)"
     parts = {
         "the training set": (IMAGE_BYTES_PER_PIXEL * px * n, f"lower synthetic_poses {size}"),
-        "the synthetic poses' renders": (memory.render_bytes(views, syn, h, w), f"lower synthetic_poses {size}"),
-        "the held-out poses": (memory.render_bytes(views, held, h, w), f"lower heldout_poses {size}"),
+        "the synthetic poses' renders": (IMAGE_BYTES_PER_PIXEL * px * views * syn, f"lower synthetic_poses {size}"),
+        "the held-out poses": (memory.rendered_bytes(views, held, h, w), f"lower heldout_poses {size}"),
         "the backbone feature cache": (step.features * n if feature_cache_used(cfg, s) else 0.0,
                                        "turn backbone_once off or lower synthetic_poses"),
         "the network's weights": (frozen_b + ADAM_COPIES * train_b, "use the tiny backbones"),
         "a training step": (batch * (step.saved + step.largest + AUGMENT_COPIES * IMAGE_BYTES_PER_PIXEL * px),
                             f"lower batch {size}"),
     }
-    b = {k: v[0] for k, v in parts.items()}
+    if host_only:
+        parts = {k: v for k, v in parts.items() if k not in DEVICE_PARTS}
+    b = {k: parts.get(k, (0.0, ""))[0] for k in (*parts, *DEVICE_PARTS)}
     own = IMAGE_BYTES_PER_PIXEL * px * views * frames
     phases = {
         "assembly": b["the training set"] + own + b["the synthetic poses' renders"],
@@ -135,12 +144,13 @@ def estimator_footprint(cfg: EstimatorConfig, s: EstimatorSettings, views: int, 
 
 
 def check_estimator(cfg: EstimatorConfig, s: EstimatorSettings, views: int, frames: int,
-                    at_least: bool = False) -> None:
-    """Refuse an estimator whose footprint is estimated above ANYMOLE_MAX_MEMORY_MB, naming the setting
-    that weighs most. at_least: the frame and keypoint counts are lower bounds (at validation)."""
+                    at_least: bool = False, device: str = "cpu") -> None:
+    """Refuse an estimator whose footprint in the host's memory is estimated above ANYMOLE_MAX_MEMORY_MB,
+    naming the setting that weighs most. at_least: the frame and keypoint counts are lower bounds (at
+    validation); device: the compute device's type ('cpu': everything is in the host's memory)."""
     from ..limits import LimitExceeded
 
-    fp = estimator_footprint(cfg, s, views, frames)
+    fp = estimator_footprint(cfg, s, views, frames, host_only=str(device) != "cpu")
     part, lower = fp.largest()
     h, w = cfg.render_hw
     n = f"at least {frames}" if at_least else str(frames)

@@ -361,7 +361,7 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
     def compute():
         from .footprint import check_estimator
 
-        check_estimator(cfg, settings, len(views), int(renders.images.shape[1]))
+        check_estimator(cfg, settings, len(views), int(renders.images.shape[1]), device=torch.device(device).type)
         losses, n, crop, stop = _train(task, renders, model, views, settings, markers, base, device, progress, cancel)
         trained.update(losses=losses, num_images=n, steps_trained=len(losses), **stop)
         return model.head_state_dict(), {"losses": [float(x) for x in losses[-50:]], "config": cfg.to_dict(),

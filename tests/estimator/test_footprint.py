@@ -49,7 +49,7 @@ def test_the_estimate_never_falls_when_a_setting_grows(batch, syn, held, views, 
 def test_the_message_names_the_variable_and_the_largest_part(monkeypatch):
     monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "10")
     cfg = EstimatorConfig.tiny(8, (64, 96))
-    with pytest.raises(LimitExceeded, match="ANYMOLE_MAX_MEMORY_MB.*most of it is the synthetic poses' renders.*"
+    with pytest.raises(LimitExceeded, match="ANYMOLE_MAX_MEMORY_MB.*most of it is the training set.*"
                                             "lower synthetic_poses"):
         check_estimator(cfg, EstimatorSettings(batch=1, synthetic_poses=3000), 3, 62)
     monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "100000")

@@ -164,6 +164,10 @@ def test_render_memory_with_the_tasks_frames_is_checked_before_rendering(env, mo
 
     tmp, models = env
     monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "2")  # one frame fits, the task's frames do not
+    from nodes.estimator import TrainSceneEstimator
+
+    # the estimator's own check at validation would stop the run first: this test is the render stage's
+    monkeypatch.setattr(TrainSceneEstimator, "VALIDATE_GRAPH", classmethod(lambda cls, inputs, upstream: True))
     rendered = []
     monkeypatch.setattr(rs, "render_motion_frames", lambda *a, **k: rendered.append(1))
     with pytest.raises(ExecutionError) as e:
@@ -204,6 +208,19 @@ def test_each_estimator_setting_moves_the_estimate_and_is_named(env, monkeypatch
     monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "1000")  # the shipped settings fit (about 311 MB)
     text = _refused(TINY, tmp / "out", overrides, models)
     assert "node 8 (TrainSceneEstimator)" in text and lower in text and "ANYMOLE_MAX_MEMORY_MB" in text, text
+
+
+def test_the_full_estimator_counts_its_network_in_the_hosts_memory_only_on_a_cpu(env, monkeypatch):
+    """At the default cap the paper's estimator (published backbones, batch 32 at 320x512: about 22 GB of
+    activations) is refused on a CPU; on a GPU its network and steps are the device's, and what stays in
+    the host's memory (the training set and renders) fits."""
+    tmp, models = env
+    monkeypatch.delenv("ANYMOLE_MAX_MEMORY_MB", raising=False)
+    monkeypatch.setenv("ANYMOLE_DEVICE", "cpu")
+    text = _refused(FULL, tmp / "out", [], models)
+    assert "node 8 (TrainSceneEstimator)" in text and "a training step" in text and "lower batch" in text, text
+    monkeypatch.setenv("ANYMOLE_DEVICE", "cuda")  # validation only: nothing runs
+    prepare(FULL, [], out_dir=tmp / "out", models_dir=models)
 
 
 def test_an_estimator_fed_by_another_renderer_is_checked_when_it_starts(env, monkeypatch):

@@ -18,6 +18,7 @@ def test_validation_uses_the_models_folder(tmp_path, monkeypatch):
     monkeypatch.setenv("ANYMOLE_HEADLESS", "1")
     monkeypatch.delenv("ANYMOLE_MODELS_DIR", raising=False)
     monkeypatch.chdir(tmp_path)  # no ./models/anymole here
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "100000")  # the paper's estimator on a CPU: about 22 GB
     _comfy.reset_detection()
     _comfy.set_models_dir(None)
     root = tmp_path / "models_elsewhere"
