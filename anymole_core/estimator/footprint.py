@@ -106,7 +106,8 @@ def feature_cache_used(cfg: EstimatorConfig, s: EstimatorSettings) -> bool:
     return bool(cfg.backbone_cfgs()) and (not augment or s.backbone_once)
 
 
-DEVICE_PARTS = ("the backbone feature cache", "the network's weights", "a training step")  # on a GPU, there
+# what lives on the compute device: on a GPU, not in the host's memory
+DEVICE_PARTS = ("the backbone feature cache", "the network's weights", "a training step")
 
 
 def estimator_footprint(cfg: EstimatorConfig, s: EstimatorSettings, views: int, frames: int,
@@ -121,7 +122,9 @@ def estimator_footprint(cfg: EstimatorConfig, s: EstimatorSettings, views: int, 
     batch = min(s.batch, max(n, 1))
     size = "or the render size (Render Multi-View's height and width)"
     parts = {
-        "the training set": (IMAGE_BYTES_PER_PIXEL * px * n, f"lower synthetic_poses {size}"),
+        "the training set": (IMAGE_BYTES_PER_PIXEL * px * n,
+                             f"lower synthetic_poses {size}" if syn else "lower the render size (Render Multi-View's "
+                                                                         "height and width) or the context"),
         "the synthetic poses' renders": (IMAGE_BYTES_PER_PIXEL * px * views * syn, f"lower synthetic_poses {size}"),
         "the held-out poses": (memory.rendered_bytes(views, held, h, w), f"lower heldout_poses {size}"),
         "the backbone feature cache": (step.features * n if feature_cache_used(cfg, s) else 0.0,
