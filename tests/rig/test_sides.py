@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import warnings
 from pathlib import Path
@@ -25,6 +26,12 @@ def _rigs(shared: Path) -> list[Path]:
     return files + sorted(p for p in SAMPLES.iterdir() if p.suffix in (".glb", ".gltf", ".bvh"))
 
 
+@functools.lru_cache(maxsize=None)
+def _loaded(path: Path):
+    """Each rig read once for the tests of this module (the FBX files load in a child process)."""
+    return load_character(path)[0]
+
+
 def _anonymous(sk: Skeleton) -> Skeleton:
     return Skeleton(names=tuple(f"joint_{i}" for i in range(sk.num_joints)), parents=sk.parents,
                     offsets=sk.offsets, rest_rotations=sk.rest_rotations, rest_scales=sk.rest_scales)
@@ -36,7 +43,7 @@ def test_every_shared_rig_gets_the_same_sides_without_its_names(shared_dir):
     for path in rigs:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            sk = load_character(path)[0].skeleton
+            sk = _loaded(path).skeleton
         named = skeleton_sides(sk)
         anon = skeleton_sides(_anonymous(sk))
         np.testing.assert_array_equal(named, anon, err_msg=str(path))
@@ -129,7 +136,7 @@ def test_renders_colour_left_and_right_apart_with_anonymous_names(shared_dir):
     for path in _rigs(shared_dir):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            ch = load_character(path)[0]
+            ch = _loaded(path)
         if ch.objects:
             continue
         anon = replace(ch, skeleton=_anonymous(ch.skeleton))
@@ -189,7 +196,7 @@ def _shared_characters(shared: Path):
     for path in _rigs(shared):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            ch = load_character(path)[0]
+            ch = _loaded(path)
         if not ch.objects:
             yield f"{path.parent.name}_{path.name}", ch
     quad = _quadruped({})
