@@ -192,7 +192,8 @@ def test_estimator_memory_is_estimated_at_validation_before_any_node_runs(env, m
     assert "lower batch" in text and "128x192" in text and "node 3" not in text and "node 4" not in text, text
     with pytest.raises(ValidationError, match="TrainSceneEstimator"):
         run_workflow(TINY, out, [], models_dir=models)
-    assert _nothing_written(out), list(os.walk(out))
+    assert _nothing_written(out) and not (out / ".anymole_cache").exists(), list(os.walk(out))
+    assert not any(p.name.startswith(".anymole-probe-") for p in tmp.iterdir())  # the writability probe is gone
     monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "1000")
     prepare(TINY, [], out_dir=out, models_dir=models)
 
