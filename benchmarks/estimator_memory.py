@@ -1,6 +1,6 @@
 """The scene estimator's memory estimate (estimator/footprint.py) against its measured peak, on a CPU.
 
-    python benchmarks/estimator_memory.py [--steps 3]
+    python -m benchmarks.estimator_memory [--steps 3]
 
 Each case trains the tiny estimator for a few steps (the footprint does not grow with steps) on the
 bird sample's render set, in a fresh process: the peak resident set over what the process held
@@ -18,7 +18,6 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import anymole_core  # noqa: E402,F401  (sets OMP_WAIT_POLICY before torch loads)
 from benchmarks.memstat import reset_peak_rss, status_kb, trim_heap  # noqa: E402
@@ -75,8 +74,8 @@ def main() -> int:
         return 0
     env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", MALLOC_TRIM_THRESHOLD_="65536", ANYMOLE_MAX_MEMORY_MB="100000")
     for case in CASES:
-        out = subprocess.run([sys.executable, __file__, "--steps", str(a.steps), "--case", ",".join(map(str, case))],
-                             env=env, capture_output=True, text=True)
+        out = subprocess.run([sys.executable, "-m", "benchmarks.estimator_memory", "--steps", str(a.steps), "--case", ",".join(map(str, case))],
+                             env=env, cwd=str(ROOT), capture_output=True, text=True)
         print(out.stdout.strip().splitlines()[-1] if out.returncode == 0 else json.dumps(
             {"case": case, "error": out.stderr.strip().splitlines()[-1:]}), flush=True)
     return 0

@@ -32,7 +32,6 @@ PENDING = {
     "anymole_core.video.sampling.ddim:switch_mask": "video stages",
     "anymole_core.video.sampling.schedule:NoiseSchedule.predict_start_from_z_and_v": "video stages (parity only)",
     "anymole_core.video.sampling.schedule:NoiseSchedule.predict_eps_from_z_and_v": "video stages (parity only)",
-    "nodes._base:Hidden": "nodes (UI)",
     "nodes._comfy:in_comfyui": "nodes (UI)",
     "nodes._comfy:reset_detection": "nodes (UI; a test hook)",
     "nodes._comfy:cancel_requested": "nodes (UI)",
