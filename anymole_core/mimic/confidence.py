@@ -62,8 +62,10 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from ..rig.rotations import quat_conjugate, quat_mul, slerp
+from ..rig.rotations import axis_angle_to_quat, quat_align, quat_conjugate, quat_mul, quat_normalize, slerp
 from ..task import Task
+from .context_prior import retrieve_reference
+from .objective import free_part, joint_residual, relative_vector
 
 Tensor = torch.Tensor
 
@@ -116,12 +118,6 @@ def _per_unit_profile(dev2: Tensor, s: Tensor) -> Tensor:
     return (dev2 * p).sum((0, 1)) / (p ** 2).sum((0, 1)).clamp_min(1e-12) / dev2.shape[0]
 
 
-def _relative(q: Tensor, ref: Tensor) -> Tensor:
-    """Vector part of ref^-1 q (sign-aligned): sin(angle/2) x axis."""
-    d = quat_mul(quat_conjugate(ref), q)
-    return torch.where(d[..., :1] < 0, -d, d)[..., 1:]
-
-
 def prior_scales(task: Task, prob, window: int, video_step: float) -> PriorScales:
     """Measure the prior's variances on the context (see the module docstring).
 
@@ -142,7 +138,7 @@ def prior_scales(task: Task, prob, window: int, video_step: float) -> PriorScale
     dev = torch.cat([xy_t - xy_i, ((d_t - d_i) * (0.5 * prob.h))[..., None]], -1).to(dtype)
     keyp = _per_unit_profile(dev.reshape(nw, no, -1, 3) ** 2, s)
     roots = _per_unit_profile((tt[:, :, prob.roots] - ti[:, :, prob.roots]) ** 2, s)
-    rel = _relative(qt, qi)  # [W,L-1,J,3]
+    rel = relative_vector(qt, qi)  # [W,L-1,J,3]
     free = _per_unit_profile(_free_part(prob, rel, tt).pow(2).sum(-1), s)
     pose = _per_unit_profile(rel.pow(2).sum(-1), s)
     rotation = _carried_change(rot[torch.as_tensor(starts)], qt, qi, int(round(video_step)))
@@ -161,18 +157,15 @@ def _carried_change(q0: Tensor, qt: Tensor, qi: Tensor, step: int) -> Tensor:
         return torch.zeros(qt.shape[-2], dtype=qt.dtype)
     prev, cur = true[:, :-step], true[:, step:]
     carried = quat_mul(quat_mul(prev, quat_conjugate(interp[:, :-step])), interp[:, step:])
-    carried = torch.where((carried * cur).sum(-1, keepdim=True) < 0, -carried, carried)
+    carried = quat_align(carried, cur)
     return ((cur - carried) ** 2).mean((0, 1, 3))
 
 
 def _free_part(prob, rel: Tensor, translations: Tensor) -> Tensor:
-    """The unseen components of relative rotations rel [...,J,3] (objective.free_residual's rule)."""
-    shape = rel.shape
-    axes = prob.bone_axes(translations.reshape(-1, shape[-2], 3)).reshape(shape)
-    k = prob.free_kind.to(rel.device).view(*([1] * (len(shape) - 2)), -1, 1)
-    twist = (rel * axes).sum(-1, keepdim=True)
-    twist3 = torch.cat([twist, torch.zeros_like(rel[..., :2])], -1)
-    return torch.where(k == 1, twist3, torch.where(k == 2, rel, torch.zeros_like(rel)))
+    """The unseen components (objective.free_part) of relative rotations rel [...,J,3] of poses with
+    local translations [...,J,3]."""
+    axes = prob.bone_axes(translations.reshape(-1, rel.shape[-2], 3)).reshape(rel.shape)
+    return free_part(rel, axes, prob.free_kind)
 
 
 def video_excess(readings: Tensor, interp: Tensor, sigma: Tensor, s: Tensor) -> Tensor:
@@ -226,8 +219,6 @@ def query_noise(task: Task, prob, sigma: Tensor) -> Tensor:
 
 def _perturbed(q: Tensor, noise: Tensor, draws: int, gen: torch.Generator) -> Tensor:
     """[draws*N,J,4] copies of q [N,J,4], each joint turned about a random axis by N(0, noise[j]) radians."""
-    from ..rig.rotations import axis_angle_to_quat, quat_mul, quat_normalize
-
     qq = q.repeat(draws, 1, 1)
     axis = torch.randn(qq.shape[:-1] + (3,), generator=gen, dtype=q.dtype)
     axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
@@ -245,8 +236,6 @@ def retrieval_scales(task: Task, prob, window: int, k: int, noise: Optional[Tens
     frame's. Units as PriorScales' free / pose; no profile (a retrieved pose is not pinned at the
     keyframes). noise [J] (query_noise): the gap retrieves from a first fit, not from the truth, so
     each frame queries `draws` times with its rotations turned by that much (a fixed seed)."""
-    from .context_prior import retrieve_reference
-
     dtype = prob.dtype
     known = np.asarray(task.known_frames)
     rot = torch.tensor(task.motion.rotations, dtype=dtype)
@@ -262,7 +251,7 @@ def retrieval_scales(task: Task, prob, window: int, k: int, noise: Optional[Tens
         truth = rot[inside].repeat(reps, 1, 1)
         query = truth if noise is None else _perturbed(rot[inside], noise, draws, gen)
         ref = retrieve_reference(query, rot[pool], axes, prob.free_kind, prob.parents, k)
-        rel = _relative(truth, ref)
+        rel = relative_vector(truth, ref)
         f2 = _free_part(prob, rel, tr[inside].repeat(reps, 1, 1)).pow(2).sum(-1)
         free = free + f2.sum(0)
         pose = pose + (rel.pow(2).sum(-1) - f2).clamp_min(0.0).sum(0)
@@ -325,14 +314,11 @@ def known_frame_error(readings: Tensor, truth: Tensor) -> Tensor:
 
 def reading_z(prob, q: Tensor, t: Tensor, targets: Tensor, sigma: Tensor) -> Tensor:
     """[n,K,3] z-scores (x, y, depth) of the poses q [n,J,4], t [n,J,3] projected against readings
-    targets [n,K,3] (depth in NDC) with standard deviations sigma [n,K,3] (depth as NDC x H/2).
-    No gradient."""
+    targets [n,K,3] (depth in NDC) with standard deviations sigma [n,K,3] (depth as NDC x H/2): the
+    measured joint term's residual (w_depth included). No gradient."""
     with torch.no_grad():
         xy, d = prob.camera.project(prob.keypoints(q, t))
-        fit = torch.cat([xy, (d * (0.5 * prob.h))[..., None]], -1).to(prob.dtype)
-        tg = targets.clone()
-        tg[..., 2] = tg[..., 2] * (0.5 * prob.h)
-        return (fit - tg) / sigma
+        return joint_residual(xy.to(prob.dtype), d.to(prob.dtype), targets, prob.h, 1.0, prob.cfg.w_depth) / sigma
 
 
 def reading_z2(prob, q: Tensor, t: Tensor, targets: Tensor, sigma: Tensor) -> Tensor:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..rig.rotations import quat_rotate, quat_to_matrix
+from ..rig.rotations import quat_align, quat_rotate, quat_to_matrix
 
 Tensor = torch.Tensor
 
@@ -53,7 +53,6 @@ def retrieve_reference(query: Tensor, pool: Tensor, axes: Tensor, kind: Tensor, 
     dist, idx = d2.topk(k, dim=1, largest=False)
     w = 1.0 / (dist + 1e-9)
     w = w / w.sum(1, keepdim=True)  # [N,k]
-    cand = pool.to(query)[idx]  # [N,k,J,4]
-    sign = torch.where((cand * query[:, None]).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(query)
-    m = (w[..., None, None] * cand * sign).sum(1)
+    cand = quat_align(pool.to(query)[idx], query[:, None])  # [N,k,J,4]
+    m = (w[..., None, None] * cand).sum(1)
     return m / m.norm(dim=-1, keepdim=True).clamp_min(1e-12)

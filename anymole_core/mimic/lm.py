@@ -25,7 +25,7 @@ from typing import Optional
 import torch
 
 from ..progress import CancelFn, check
-from ..rig.rotations import quat_conjugate, quat_mul, quat_normalize
+from ..rig.rotations import quat_align, quat_conjugate, quat_mul, quat_normalize
 from .problem import Batch, Pose, Problem
 from .terms import active_terms, frame_loss
 
@@ -155,8 +155,7 @@ def rotation_variance(prob: Problem, b: Batch, q: Tensor, root: Tensor) -> Tenso
     rotation blocks' traces over 4 (q = normalize(q_init * (1, d)) moves the unit quaternion by |dd|).
     A frame whose normal matrix is singular gets inf."""
     nr = len(prob.roots)
-    rel = quat_mul(quat_conjugate(b.q_init.to(q)), q)
-    rel = torch.where(rel[..., :1] < 0, -rel, rel)
+    rel = quat_align(quat_mul(quat_conjugate(b.q_init.to(q)), q))
     d = rel[..., 1:] / rel[..., :1].clamp_min(1e-6)
     x = torch.cat([((root - b.root_init.to(root)) / prob.size).flatten(1), d.flatten(1)], -1).to(prob.dtype)
     w = _irls_weights(prob, x, b)

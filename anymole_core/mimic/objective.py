@@ -29,7 +29,7 @@ from __future__ import annotations
 import torch
 
 from ..rig.markers import free_axes  # noqa: F401  (re-exported: the prior and the markers share the rule)
-from ..rig.rotations import quat_conjugate, quat_mul
+from ..rig.rotations import quat_align, quat_conjugate, quat_mul, quat_normalize
 
 Tensor = torch.Tensor
 
@@ -65,29 +65,36 @@ def root_residual(root: Tensor, root_interp: Tensor, size: float) -> Tensor:
 def rotation_residual(q: Tensor, q_prev: Tensor) -> Tensor:
     """[B,J,4] normalised q minus the initialising neighbour (sign-aligned to q; the sign is not
     differentiated)."""
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    sign = torch.where((q * q_prev).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(q)
-    return q - sign * q_prev
+    q = quat_normalize(q)
+    return q - quat_align(q_prev, q)
+
+
+def relative_vector(q: Tensor, q_ref: Tensor) -> Tensor:
+    """[...,3] vector part of q_ref^-1 q: sin(angle/2) x the axis of the rotation from q_ref to q (its
+    sign is the quaternions' own: every use squares it or pulls it to 0)."""
+    return quat_mul(quat_conjugate(q_ref), q)[..., 1:]
 
 
 def _relative_vector(q: Tensor, q_ref: Tensor) -> Tensor:
-    """[...,3] vector part of q_ref^-1 normalize(q): sin(angle/2) x the axis of the rotation from q_ref to q."""
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    return quat_mul(quat_conjugate(q_ref.to(q)), q)[..., 1:]
+    """relative_vector of normalize(q): the optimisers' rotations are not unit."""
+    q = quat_normalize(q)
+    return relative_vector(q, q_ref.to(q))
+
+
+def free_part(v: Tensor, axes: Tensor, kind: Tensor) -> Tensor:
+    """[...,J,3] the unobservable parts of relative rotations' vector parts v [...,J,3] (see the module
+    docstring): (v . a, 0, 0) for a twist-free joint (kind 1), v for a leaf (kind 2), 0 otherwise.
+    axes [...,J,3] unit bone axes in the joint's rotated frame (ignored where kind != 1); kind [J]
+    from `free_axes`."""
+    k = kind.to(v.device).view(-1, 1)
+    twist = (v * axes.to(v)).sum(-1, keepdim=True)
+    twist3 = torch.cat([twist, torch.zeros_like(v[..., :2])], -1)
+    return torch.where(k == 1, twist3, torch.where(k == 2, v, torch.zeros_like(v)))
 
 
 def free_residual(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor) -> Tensor:
-    """[B,J,3] the unobservable rotation parts (see the module docstring): with v the vector part of
-    q_ref^-1 q, (v . a, 0, 0) for a twist-free joint (kind 1), v for a leaf (kind 2), 0 otherwise.
-
-    q, q_ref [B,J,4]; axes [B,J,3] unit bone axes in the joint's rotated frame (ignored where kind != 1);
-    kind [J] from `free_axes`.
-    """
-    v = _relative_vector(q, q_ref)
-    k = kind.to(q.device)[None, :, None]
-    twist = (v * axes.to(q)).sum(-1, keepdim=True)
-    twist3 = torch.cat([twist, torch.zeros_like(v[..., :2])], -1)
-    return torch.where(k == 1, twist3, torch.where(k == 2, v, torch.zeros_like(v)))
+    """[B,J,3] the unobservable rotation parts of q [B,J,4] relative to q_ref [B,J,4] (`free_part`)."""
+    return free_part(_relative_vector(q, q_ref), axes, kind)
 
 
 def observed_residual(q: Tensor, q_ref: Tensor, axes: Tensor, kind: Tensor, nonroot: Tensor) -> Tensor:

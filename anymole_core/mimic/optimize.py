@@ -39,7 +39,7 @@ from ..autograd import trains
 from ..errors import OptimisationError, TaskError
 from ..progress import CancelFn, ProgressFn, check, report
 from ..rig.markers import Markers
-from ..rig.rotations import quat_continuity, slerp
+from ..rig.rotations import quat_align, quat_continuity, slerp
 from ..rig.skeleton import Motion
 from ..task import Task
 from .config import MimicConfig
@@ -54,10 +54,6 @@ TIME_EPS = 1e-4  # seconds: a video frame this close to a keyframe time *is* tha
 
 
 # --- pure helpers on sample curves ----------------------------------------------------------------
-
-def _align(q: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    return np.where((q * ref).sum(-1, keepdims=True) < 0, -q, q)
-
 
 def interpolate_samples(times: np.ndarray, rotations: np.ndarray, translations: np.ndarray,
                         query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -99,7 +95,7 @@ def smooth_samples(times: np.ndarray, rotations: np.ndarray, translations: np.nd
         w[np.abs(times - times[i]) > 3.0 * st] = 0.0
         w = w / w.sum()
         tr_out[i] = np.tensordot(w, translations, axes=1)
-        q = _align(rotations, rotations[i][None])
+        q = quat_align(rotations, rotations[i][None])
         m = np.tensordot(w, q, axes=1)
         rot_out[i] = m / np.maximum(np.linalg.norm(m, axis=-1, keepdims=True), 1e-12)
     return rot_out, tr_out

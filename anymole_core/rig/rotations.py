@@ -99,8 +99,7 @@ def matrix_to_quat(m: Tensor) -> Tensor:
     score = torch.stack([m00 + m11 + m22, m00 - m11 - m22, m11 - m00 - m22, m22 - m00 - m11], -1)
     idx = score.argmax(-1)
     q = torch.gather(cands, -2, idx[..., None, None].expand(idx.shape + (1, 4))).squeeze(-2)
-    q = quat_normalize(q)
-    return torch.where(q[..., :1] < 0, -q, q)
+    return quat_align(quat_normalize(q))
 
 
 def axis_angle_to_quat(aa: Tensor) -> Tensor:
@@ -116,8 +115,7 @@ def axis_angle_to_quat(aa: Tensor) -> Tensor:
 
 def quat_to_axis_angle(q: Tensor) -> Tensor:
     """Unit quaternion -> axis-angle [...,3] with angle in [0, pi] (shortest representative)."""
-    q = quat_normalize(q)
-    q = torch.where(q[..., :1] < 0, -q, q)
+    q = quat_align(quat_normalize(q))
     v = q[..., 1:]
     s = v.norm(dim=-1, keepdim=True)
     angle = 2.0 * torch.atan2(s, q[..., :1])
@@ -208,6 +206,18 @@ def quat_dot(a: Tensor, b: Tensor) -> Tensor:
     return (a * b).sum(-1)
 
 
+def quat_align(q, ref=None):
+    """q or -q (the same rotation), whichever has a non-negative dot product with ref (None: the
+    hemisphere w >= 0), per quaternion: the one sign alignment every difference, blend or comparison
+    of quaternions needs (`quat_continuity` aligns a whole sequence with it). A tensor, or a NumPy
+    array (returns one); ref broadcasts against q."""
+    if not torch.is_tensor(q):
+        dot = q[..., :1] if ref is None else (q * ref).sum(-1, keepdims=True)
+        return np.where(dot < 0, -q, q)
+    dot = q[..., :1] if ref is None else (q * ref).sum(-1, keepdim=True)
+    return torch.where(dot < 0, -q, q)
+
+
 def slerp(q0: Tensor, q1: Tensor, t: Tensor | float, shortest: bool = True) -> Tensor:
     """Spherical linear interpolation along the shortest arc (q and -q are the same rotation)."""
     q0 = quat_normalize(q0)
@@ -217,7 +227,7 @@ def slerp(q0: Tensor, q1: Tensor, t: Tensor | float, shortest: bool = True) -> T
         t = t[..., None]
     d = quat_dot(q0, q1)[..., None]
     if shortest:
-        q1 = torch.where(d < 0, -q1, q1)
+        q1 = quat_align(q1, q0)
         d = d.abs()
     d = d.clamp(-1.0, 1.0)
     theta = torch.acos(d)
@@ -232,10 +242,10 @@ def slerp(q0: Tensor, q1: Tensor, t: Tensor | float, shortest: bool = True) -> T
 def quat_continuity(q, dim: int = 0):
     """Flip signs along `dim` (time) so consecutive quaternions have a non-negative dot product.
 
-    The one sign-alignment helper of the pack: every Motion is made with it (rig.skeleton.Motion), so
-    each joint's quaternions move continuously in time (q and -q are the same rotation; a jump between
-    them is a spin to a curve editor, a slerp or a metric). The first entry keeps its sign. Takes a
-    tensor, or a NumPy array (returns one)."""
+    The sign alignment of a sequence (`quat_align` of each to its predecessor, cumulated): every Motion
+    is made with it (rig.skeleton.Motion), so each joint's quaternions move continuously in time (q and
+    -q are the same rotation; a jump between them is a spin to a curve editor, a slerp or a metric).
+    The first entry keeps its sign. Takes a tensor, or a NumPy array (returns one)."""
     if not torch.is_tensor(q):
         return quat_continuity(torch.from_numpy(np.array(q, np.float64)), dim).numpy()
     q = q.movedim(dim, 0)

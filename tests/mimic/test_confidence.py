@@ -148,3 +148,27 @@ def test_a_near_static_motion_read_with_noise_is_not_made_worse():
     # the fixed weighting has no such prior: the same noise makes it worse than interpolation
     fixed = CPU.with_(weighting="fixed", w_root=7e5, w_rot=3e3, w_context=1e4, joint_robust=25.0)
     assert _joint_error(task, mimic_motion(task, None, times, cam, targets=noisy, config=fixed), gen).mean() > e_i
+
+
+def test_the_reading_cost_is_the_joint_terms_cost_whatever_w_depth():
+    """The arc choice and the fallback judge a frame by the joint term's own cost, depth weight included."""
+    from dataclasses import replace
+
+    from anymole_core.mimic.arcs import reading_costs
+    from anymole_core.mimic.confidence import reading_z2
+    from anymole_core.mimic.terms import TERMS
+
+    joint = next(t for t in TERMS if t.name == "joint")
+    costs = {}
+    for w_depth in (0.3, 1.0):
+        _, _, prob, b = S.true_batch(CPU.with_(w_depth=w_depth, joint_robust=3.0), offset_px=2.0)
+        b.targets[..., 2] += 0.02  # the depth disagrees too, so its weight matters
+        sigma = torch.full(b.targets.shape, 0.7, dtype=torch.float64)
+        b = replace(b, read_sigma=sigma)
+        pose = prob.pose(b.q_init, b.root_init, b)
+        cost, _ = reading_costs(prob, b.q_init, pose.tr, b.targets, sigma)
+        assert torch.allclose(cost, joint.value(prob, pose, b), rtol=1e-12, atol=0)
+        z2 = reading_z2(prob, b.q_init, pose.tr, b.targets, sigma)
+        assert torch.allclose(z2, joint.residual(prob, pose, b).pow(2).sum(-1), rtol=1e-12, atol=0)
+        costs[w_depth] = cost
+    assert (costs[0.3] < costs[1.0]).all()
