@@ -19,7 +19,8 @@ from anymole_core.mimic.adam import cyclic_lr  # noqa: E402
 from anymole_core.mimic.config import MIMIC_PRESETS, MimicConfig  # noqa: E402
 from anymole_core.mimic.objective import joint_residual, root_residual, rotation_residual  # noqa: E402
 from anymole_core.mimic.problem import gap_schedule  # noqa: E402
-from anymole_core.mimic.optimize import interpolate_samples, mimic_motion, mimic_samples, smooth_samples  # noqa: E402
+from anymole_core.mimic.curve import interpolate_samples, smooth_samples  # noqa: E402
+from anymole_core.mimic.optimize import mimic_motion, mimic_samples  # noqa: E402
 from anymole_core.rig.fk import fk_numpy  # noqa: E402
 from anymole_core.task import Task  # noqa: E402
 
