@@ -65,7 +65,8 @@ import torch
 from ..rig.rotations import axis_angle_to_quat, quat_align, quat_conjugate, quat_mul, quat_normalize, slerp
 from ..task import Task
 from .context_prior import retrieve_reference
-from .objective import free_part, joint_residual, relative_vector
+from .objective import free_part, relative_vector
+from .terms import joint_difference
 
 Tensor = torch.Tensor
 
@@ -315,10 +316,10 @@ def known_frame_error(readings: Tensor, truth: Tensor) -> Tensor:
 def reading_z(prob, q: Tensor, t: Tensor, targets: Tensor, sigma: Tensor) -> Tensor:
     """[n,K,3] z-scores (x, y, depth) of the poses q [n,J,4], t [n,J,3] projected against readings
     targets [n,K,3] (depth in NDC) with standard deviations sigma [n,K,3] (depth as NDC x H/2): the
-    measured joint term's residual (w_depth included). No gradient."""
+    measured joint term's residual (terms.joint_difference, w_depth included, over sigma). No gradient."""
     with torch.no_grad():
         xy, d = prob.camera.project(prob.keypoints(q, t))
-        return joint_residual(xy.to(prob.dtype), d.to(prob.dtype), targets, prob.h, 1.0, prob.cfg.w_depth) / sigma
+        return joint_difference(prob, xy.to(prob.dtype), d.to(prob.dtype), targets) / sigma
 
 
 def reading_z2(prob, q: Tensor, t: Tensor, targets: Tensor, sigma: Tensor) -> Tensor:

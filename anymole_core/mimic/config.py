@@ -11,10 +11,10 @@ from dataclasses import dataclass, replace
 
 from ..settings import Preset, check, presets, setting
 
-OPTIMIZERS = ("adam", "lm")  # each the name of a module of this package with an `optimise` function
+OPTIMIZERS = ("adam", "lm")  # the keys of mimic/registry.OPTIMISERS (a test checks they agree)
 FREE_REFERENCES = ("slerp", "context")
 INITS = ("carry", "neighbour")
-WEIGHTINGS = ("fixed", "measured")
+WEIGHTINGS = ("fixed", "measured")  # the keys of mimic/registry.WEIGHTINGS
 ARCS = ("shortest", "video")
 
 

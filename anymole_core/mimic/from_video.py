@@ -19,10 +19,14 @@ import torch.nn.functional as F
 from ..autograd import trains
 from ..errors import AnymoleError
 from ..progress import CancelFn, ProgressFn
+from ..render.soft import SoftRenderer
+from ..rig.fk import fk_numpy
 from ..rig.skeleton import Motion
 from ..task import Task
+from .confidence import known_frame_error, reading_sigma
 from .config import MimicConfig
 from .optimize import mimic_motion
+from .registry import weighting
 
 
 def frames_at_render_size(video, renders) -> torch.Tensor:
@@ -42,8 +46,6 @@ def frames_at_render_size(video, renders) -> torch.Tensor:
 def known_truth(task: Task, video, camera) -> tuple[np.ndarray, Optional[torch.Tensor]]:
     """(indices of the video frames whose task frame is known: context or keyframe, their true keypoint
     projections [F,J,3] (x_px, y_px, ndc)), or None when the video has none."""
-    from ..rig.fk import fk_numpy
-
     fidx = np.asarray(getattr(video, "frame_index", np.full(len(video.times), -1)))
     known = set(int(k) for k in task.known_frames)
     rows = np.array([i for i, f in enumerate(fidx) if int(f) in known], dtype=np.int64)
@@ -60,8 +62,6 @@ def read_video(task: Task, video, estimator, frames: torch.Tensor, camera, sampl
     """The estimator's targets [N,K,3] on every video frame and their standard deviations [N,K,3] (px,
     depth as NDC x H/2): the spread over jittered copies, floored by the error on the frames whose
     answer is known (mimic/confidence.py: reading_sigma)."""
-    from .confidence import known_frame_error, reading_sigma
-
     h = float(camera.height)
     if not hasattr(estimator, "read"):  # a plain estimator function-like object: no spread
         t = estimator.estimate(frames).double()
@@ -82,15 +82,13 @@ def read_video(task: Task, video, estimator, frames: torch.Tensor, camera, sampl
 def mimic_video(task: Task, video, estimator, renders, config: Optional[MimicConfig] = None,
                 progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None) -> tuple[Motion, torch.Tensor]:
     """Fit the rig to the generated frames of `video`; returns (motion at the task's fps, the frames used)."""
-    from ..render.soft import SoftRenderer
-
     cfg = config or MimicConfig()
     camera = renders.cameras[0]
     all_frames = frames_at_render_size(video, renders)
     gen = torch.from_numpy(video.generated_mask())
     targets = sigma = None
     if cfg.w_joint:
-        samples = cfg.read_samples if cfg.weighting == "measured" else 0
+        samples = weighting(cfg.weighting).read_samples(cfg)
         targets, sigma = read_video(task, video, estimator, all_frames, camera, samples, cfg.estimator_batch)
         targets, sigma = targets[gen], sigma[gen]
     times = video.times[gen.numpy()]

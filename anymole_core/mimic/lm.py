@@ -20,14 +20,16 @@ Figures (Adam vs LM on the oracle benchmark): docs/EXPERIMENTS.md.
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 from typing import Optional
 
 import torch
 
 from ..progress import CancelFn, check
 from ..rig.rotations import quat_align, quat_conjugate, quat_mul, quat_normalize
+from . import adam
 from .problem import Batch, Pose, Problem
-from .terms import active_terms, frame_loss
+from .terms import Term, active_terms, frame_loss
 
 Tensor = torch.Tensor
 
@@ -46,26 +48,32 @@ def _pose(prob: Problem, x: Tensor, b: Batch) -> Pose:
     return prob.pose(q, root, b)
 
 
-def residuals(prob: Problem, x: Tensor, b: Batch, irls: Optional[dict[str, Tensor]] = None) -> Tensor:
+@dataclass(frozen=True)
+class Reweighting:
+    """The least-squares terms of a batch with their IRLS weights [B,G] at one pose (None: plain squares)."""
+
+    terms: tuple[Term, ...]
+    weights: tuple[Optional[Tensor], ...]
+
+
+def residuals(prob: Problem, x: Tensor, b: Batch, irls: Optional[Reweighting] = None) -> Tensor:
     """[B,N] residuals whose squared sum per frame is the objective without the Adam-only terms (a
-    robust term's residuals weighted by `irls` [B,G], its IRLS weights; None = plain squares)."""
+    robust term's residuals weighted by its IRLS weights in `irls`; None = plain squares)."""
     pose = _pose(prob, x, b)
-    parts = [t.scaled(prob, pose, b, (irls or {}).get(t.name)) for t in active_terms(prob, b, True)]
-    return torch.cat(parts, -1)
+    if irls is None:
+        terms = tuple(active_terms(prob, b, True))
+        irls = Reweighting(terms, (None,) * len(terms))
+    return torch.cat([t.scaled(prob, pose, b, w) for t, w in zip(irls.terms, irls.weights)], -1)
 
 
-def _irls_weights(prob: Problem, x: Tensor, b: Batch) -> dict[str, Tensor]:
-    """IRLS weights [B,G] of every robust term at x."""
+def _irls_weights(prob: Problem, x: Tensor, b: Batch) -> Reweighting:
+    """Every least-squares term with its IRLS weights at x."""
     pose = _pose(prob, x, b)
-    out = {}
-    for t in active_terms(prob, b, True):
-        w = t.irls_weights(prob, pose, b)
-        if w is not None:
-            out[t.name] = w
-    return out
+    terms = tuple(active_terms(prob, b, True))
+    return Reweighting(terms, tuple(t.irls_weights(prob, pose, b) for t in terms))
 
 
-def _jacobian(prob: Problem, x: Tensor, b: Batch, irls: Optional[dict[str, Tensor]]) -> tuple[Tensor, Tensor]:
+def _jacobian(prob: Problem, x: Tensor, b: Batch, irls: Optional[Reweighting]) -> tuple[Tensor, Tensor]:
     """(r [B,N], J [B,N,P]) by forward-mode AD. Frames are independent, so one tangent per parameter
     index, set in every frame at once, gives every frame's Jacobian column: P products, not B x P."""
     f = lambda z: residuals(prob, z, b, irls)  # noqa: E731
@@ -87,8 +95,6 @@ def optimise(prob: Problem, b: Batch, stage: str = "", cancel: Optional[CancelFn
     q, root = _levenberg_marquardt(prob, b, prob.cfg.lm_iterations, cancel, tol)
     if len(active_terms(prob, b)) == len(active_terms(prob, b, True)):
         return q, root
-    from . import adam
-
     return adam.optimise(prob, b, stage, cancel, start=(q, root))
 
 

@@ -6,8 +6,8 @@ keyframes inwards, f frames per side per step; each new frame starts from its op
 start by the rotation term. Every gap and both sides share one batched optimisation per step, so the
 cost grows with the gap length, not with the number of gaps.
 
-Each step's batch goes to the configured optimiser (mimic/adam.py, the paper's; mimic/lm.py,
-Levenberg-Marquardt), which minimises the objective of mimic/terms.py per frame: a frame's result
+Each step's batch goes to the configured optimiser (mimic/registry.py: mimic/adam.py, the paper's;
+mimic/lm.py, Levenberg-Marquardt), which minimises the objective of mimic/terms.py per frame: a frame's result
 does not depend on the other frames in the batch (batched and gap-by-gap runs agree). The typed
 state (problem, batch, gap curves) is in mimic/problem.py.
 
@@ -16,18 +16,16 @@ frames (context + keyframes) nearest it in observable pose (mimic/context_prior.
 sweep pulls the rotation parts no joint shows (and, with ``w_context``, every rotation) towards their
 blend instead of the keyframe slerp; progress counts both sweeps.
 
-Measured weighting: before the sweep, each root is put on whichever of the two arcs between its
-keyframes its readings agree with (mimic/arcs.py: the slerp's shortest arc is only a convention,
-and a spin past half a turn goes the long way); each sample's rotation variance as optimised
-(mimic/lm.py: rotation_variance) widens the rotation term of the step that starts from it
-(mimic/confidence.py).
+The run's weighting (mimic/weighting.py; mimic/fixed.py or mimic/measured.py, by
+``MimicConfig.weighting``) owns every standard deviation: it sets them up before the sweep, hands each
+step its frames' rows, learns from each step's result, sets the second sweep's references and may
+revise the result at the end.
 
 Output: samples at the video's times, assembled into the task-rate motion by mimic/curve.py.
 """
 
 from __future__ import annotations
 
-import importlib
 from typing import Callable, Optional, Sequence
 
 import numpy as np
@@ -36,28 +34,23 @@ import torch
 from ..autograd import trains
 from ..errors import OptimisationError, TaskError
 from ..progress import CancelFn, ProgressFn, check, report
+from ..rig.fk import fk_numpy
 from ..rig.markers import Markers
 from ..rig.rotations import slerp
 from ..rig.skeleton import Motion
 from ..task import Task
 from .config import MimicConfig
+from .context_prior import retrieve_reference
 from .curve import assemble_motion
-from .objective import joint_scale
-from .problem import Batch, GapCurve, Problem, Renderer, Side, gap_schedule
+from .problem import Batch, GapCurve, Problem, Renderer, gap_schedule
+from .registry import optimiser, weighting
+from .weighting import Row, Weighting
 
 Tensor = torch.Tensor
 
 EstimatorFn = Callable[[Tensor], Tensor]
 
 TIME_EPS = 1e-4  # seconds: a video frame this close to a keyframe time *is* that keyframe
-
-
-# --- the per-step batched optimisation ------------------------------------------------------------
-
-def _optimise_batch(prob: Problem, b: Batch, stage: str, cancel: Optional[CancelFn]) -> tuple[Tensor, Tensor]:
-    """One step's frames through the configured optimiser (mimic/<optimizer>.py: `optimise`)."""
-    module = importlib.import_module(f"{__package__}.{prob.cfg.optimizer}")
-    return module.optimise(prob, b, stage, cancel)
 
 
 # --- inputs ---------------------------------------------------------------------------------------
@@ -92,37 +85,11 @@ def _check_targets(targets: Tensor, n_frames: int, n_joints: int, idx: Sequence[
             "the generated video frames are valid images")
 
 
-def _reading_sigma(target_sigma: Optional[Tensor], targets: Tensor, h: float, dtype) -> Tensor:
-    from .confidence import reading_sigma
-
-    spread = torch.zeros_like(targets) if target_sigma is None else torch.as_tensor(target_sigma, dtype=dtype)
-    if spread.shape != targets.shape:
-        raise TaskError(f"MotionMimic: target_sigma {tuple(spread.shape)} does not match the targets "
-                        f"{tuple(targets.shape)}")
-    return reading_sigma(spread, None, h).to(dtype)
-
-
 def _char_size(task: Task) -> float:
-    from ..rig.fk import fk_numpy
-
     size = task.character.skeleton.size()
     pos, _ = fk_numpy(task.character.skeleton, task.motion.frames(task.known_frames))
     ext = float(np.linalg.norm(pos.max((0, 1)) - pos.min((0, 1))))
     return max(size, 1e-3 * ext, 1e-6) if not task.character.objects else max(ext, size, 1e-6)
-
-
-def _projected_extent(task: Task, camera, frames: Sequence[int]) -> float:
-    """Mean on-screen extent (px, larger side of the joints' bounding box) of these frames (a gap's
-    two keyframes: per gap, so a frame's objective never depends on the other gaps)."""
-    from ..rig.fk import fk_numpy
-
-    frames = list(frames)
-    pos, _ = fk_numpy(task.character.skeleton, task.motion.frames(frames))
-    with torch.no_grad():
-        xy, _ = camera.project(torch.as_tensor(pos))
-    xy = xy.numpy()
-    ext = np.maximum(np.ptp(xy[..., 0], axis=1), np.ptp(xy[..., 1], axis=1))
-    return float(np.mean(ext)) if len(ext) else 1.0
 
 
 def _gap_video_frames(task: Task, times: np.ndarray) -> list[tuple[int, int, np.ndarray]]:
@@ -141,98 +108,51 @@ def _gap_video_frames(task: Task, times: np.ndarray) -> list[tuple[int, int, np.
     return out
 
 
-def _row_inputs(prob: Problem, c: GapCurve, pos: int, side: Side, targets: Tensor, sigma: Optional[Tensor],
-                frames_t: Optional[Tensor]) -> dict:
-    """One frame's part of a step's batch."""
+def _step_batch(prob: Problem, w: Weighting, curves: list[GapCurve], rows: list[Row], targets: Tensor,
+                frames_t: Optional[Tensor], context: bool) -> Batch:
+    """One step's batch: each row's start, references, readings and standard deviations."""
     cfg = prob.cfg
-    q0, r0 = c.start(pos, side, prob.roots, cfg)
-    vi = int(c.idx[pos - 1])
-    tgt = targets[vi] if cfg.w_joint else torch.zeros(targets.shape[1], 3, dtype=prob.dtype)
-    frame = frames_t[vi].to(prob.dtype) if frames_t is not None and prob.renderer is not None else None
-    row = dict(q_init=q0, root_init=r0, root_interp=c.ir[pos], translations=c.t[pos], targets=tgt,
-               frames=frame, scale=torch.tensor(c.scale, dtype=prob.dtype), q_ref=c.qref[pos])
-    if prob.measured:
-        row.update(read_sigma=sigma[vi], prior_targets=c.prior_targets[pos], prior_sigma=c.prior_sigma[pos],
-                   root_sigma=c.root_sigma[pos], free_sigma=c.free_sigma[pos])
-        if c.pose_ref is not None:
-            row.update(pose_ref=c.pose_ref[pos], pose_sigma=c.pose_sigma[pos])
-        if c.rot_var is not None:
-            var = c.rot_var + (c.start_variance(side, cfg) if c.fit_var is not None else 0.0)
-            row.update(rot_sigma=var.sqrt())
-    return row
+    starts = [curves[g].start(pos, side, prob.roots, cfg) for g, pos, side in rows]
+    vi = [int(curves[g].idx[pos - 1]) for g, pos, _ in rows]
+    tgt = targets[vi] if cfg.w_joint else torch.zeros(len(rows), targets.shape[1], 3, dtype=prob.dtype)
+    frames = frames_t[vi].to(prob.dtype) if frames_t is not None and prob.renderer is not None else None
+
+    def stack(field: str) -> Tensor:
+        return torch.stack([getattr(curves[g], field)[pos] for g, pos, _ in rows])
+
+    pose_ref = stack("pose_ref") if all(curves[g].pose_ref is not None for g, _, _ in rows) else None
+    return Batch(torch.stack([q for q, _ in starts]), torch.stack([r for _, r in starts]), stack("ir"), stack("t"),
+                 tgt, frames, w.step(rows, curves), stack("qref"), pose_ref, context)
 
 
-def _batch(rows: list[dict], context: bool) -> Batch:
-    """Stack per-frame inputs into one Batch."""
-    stack = {k: torch.stack([r[k] for r in rows]) for k in rows[0] if rows[0][k] is not None}
-    return Batch(frames=stack.pop("frames", None), context=context, **stack)
-
-
-def _solve_pass(prob: Problem, curves: list[GapCurve], targets: Tensor, sigma: Optional[Tensor],
-                frames_t: Optional[Tensor], n_steps: int, offset: int, total: int, progress: Optional[ProgressFn],
-                cancel: Optional[CancelFn], context: bool = False) -> None:
+def _solve_pass(prob: Problem, w: Weighting, curves: list[GapCurve], targets: Tensor, frames_t: Optional[Tensor],
+                n_steps: int, offset: int, total: int, progress: Optional[ProgressFn], cancel: Optional[CancelFn],
+                context: bool = False) -> None:
     """One sweep of every gap from both keyframes inwards; writes the optimised samples into curves.
     context: the curves' references are retrieved context poses (the w_context term applies)."""
+    optimise = optimiser(prob.cfg.optimizer)
     for k in range(n_steps):
-        rows = [(c, i + 1, side) for c in curves if k < len(c.steps) for i, side in c.steps[k]]
-        batch = _batch([_row_inputs(prob, c, pos, side, targets, sigma, frames_t) for c, pos, side in rows], context)
-        q_opt, root_opt = _optimise_batch(prob, batch, f"step {k + 1}/{n_steps}", cancel)
-        var = None
-        if batch.rot_sigma is not None and prob.cfg.carry_variance:
-            from .lm import rotation_variance
-
-            var = rotation_variance(prob, batch, q_opt, root_opt)
-        for j, (c, pos, side) in enumerate(rows):
-            c.q[pos] = q_opt[j]
-            c.t[pos, prob.roots] = root_opt[j]
-            if var is not None:
-                c.fit_var[pos] = var[j]
+        rows = [(g, i + 1, side) for g, c in enumerate(curves) if k < len(c.steps) for i, side in c.steps[k]]
+        batch = _step_batch(prob, w, curves, rows, targets, frames_t, context)
+        q_opt, root_opt = optimise(prob, batch, f"step {k + 1}/{n_steps}", cancel)
+        w.after_step(batch, rows, q_opt, root_opt)
+        for j, (g, pos, _) in enumerate(rows):
+            curves[g].q[pos] = q_opt[j]
+            curves[g].t[pos, prob.roots] = root_opt[j]
         for c in curves:  # advance each side's frontier after the whole step
             c.advance(k)
         report(progress, offset + k + 1, total)
 
 
-def _context_references(task: Task, prob: Problem, curves: list[GapCurve], k: int,
-                         sigma: Optional[Tensor] = None) -> None:
-    """Replace each interior sample's free-DOF reference by the blend of the known frames nearest its
-    first-pass fit in observable pose (mimic/context_prior.py). Measured weighting: for the unseen
-    parts the retrieved pose and the keyframe slerp are two estimates, each with its variance measured
-    on the context (confidence.retrieval_scales, PriorScales.free), fused per joint and frame
-    (confidence.fuse_references); the context term pulls the parts joints show towards the retrieved
-    pose alone, with its own measured variance (the keypoint prior already holds the slerp's)."""
-    from .confidence import ROTATION_FLOOR, fuse_references, profiled_variance, query_noise, retrieval_scales
-    from .context_prior import retrieve_reference
-    from .objective import observed_residual
-
+def _retrieved(task: Task, prob: Problem, curves: list[GapCurve]) -> list[Tensor]:
+    """[n,J,4] per curve the blend of the known frames nearest each interior sample's first-pass fit in
+    observable pose (mimic/context_prior.py): the second sweep's references."""
     pool = torch.tensor(task.motion.rotations[task.known_frames], dtype=prob.dtype)
-    measured = {}
-    noise = None
-    if prob.measured and sigma is not None:
-        used = sorted({int(i) for c in curves for i in c.idx})
-        noise = query_noise(task, prob, sigma[used])
-    for c in curves:
-        axes = prob.bone_axes(c.t[:1])[0]
-        ret = retrieve_reference(c.q[1:-1], pool, axes, prob.free_kind, prob.parents, k)
-        if not prob.measured:
-            c.qref[1:-1] = ret
-            continue
-        gap = c.b - c.a
-        if gap not in measured:
-            measured[gap] = retrieval_scales(task, prob, gap, k, noise)
-        free_ret, seen_ret = (v + ROTATION_FLOOR ** 2 for v in measured[gap])
-        s = c.s[1:-1]
-        c.qref[1:-1], free_var = fuse_references(c.iq[1:-1], profiled_variance(prob.prior_scales[gap].free, s), ret,
-                                                 free_ret[None])
-        c.free_sigma[1:-1] = free_var.sqrt()
-        # the context term: at least as far off as the gap's own first fit (its readings) says it is
-        fit_gap = observed_residual(c.q[1:-1], ret, prob.bone_axes(c.t[1:-1]), prob.free_kind, prob.nonroot)
-        seen_var = torch.maximum(seen_ret, fit_gap.pow(2).sum(-1).median(0).values)
-        c.pose_ref = c.iq.clone()
-        c.pose_ref[1:-1] = ret
-        c.pose_sigma = seen_var.sqrt()[None].expand(len(c.s), -1).clone()
+    return [retrieve_reference(c.q[1:-1], pool, prob.bone_axes(c.t[:1])[0], prob.free_kind, prob.parents,
+                               prob.cfg.context_neighbours) for c in curves]
 
 
-def _gap_curve(task: Task, prob: Problem, camera, a: int, b: int, idx: np.ndarray, times: np.ndarray) -> GapCurve:
+def _gap_curve(task: Task, prob: Problem, a: int, b: int, idx: np.ndarray, times: np.ndarray) -> GapCurve:
     """The gap's samples at its video frames' times: keyframes at both ends, the keyframe
     interpolation (slerp / lerp) between them as the interior's reference."""
     cfg, dtype = prob.cfg, prob.dtype
@@ -245,55 +165,8 @@ def _gap_curve(task: Task, prob: Problem, camera, a: int, b: int, idx: np.ndarra
     t = (1 - w) * tr[0] + w * tr[1]  # non-root translations (and the roots' interpolation)
     iq = slerp(rot[0].expand(n + 2, nj, 4), rot[1].expand(n + 2, nj, 4), w.expand(n + 2, nj, 1))
     iq[0], iq[-1], t[0], t[-1] = rot[0], rot[1], tr[0], tr[1]
-    scale = joint_scale(_projected_extent(task, camera, (a, b)), cfg.joint_ref_extent)
-    return GapCurve(a, b, idx, iq.clone(), t, iq, t[:, prob.roots].clone(), iq.clone(), scale, s,
+    return GapCurve(a, b, idx, iq.clone(), t, iq, t[:, prob.roots].clone(), iq.clone(), s,
                     steps=gap_schedule(n, cfg.frames_per_step), left=0, right=n + 1)
-
-
-def _measure(task: Task, prob: Problem, camera, curves: list[GapCurve], times: np.ndarray, targets: Tensor,
-             sigma: Tensor) -> None:
-    """Measured weighting: the prior's scales from the context (one per gap length) and the gap's own
-    readings, the interpolation's keypoints as the prior's targets, every standard deviation at the
-    curves' times."""
-    from .confidence import (bridge_step_variance, profiled_variance, prior_scales, prior_sigma, rotation_sigmas,
-                             video_excess, video_step_frames)
-
-    step = video_step_frames(times, task.fps)
-    scales = {}
-    for c in curves:
-        if c.b - c.a not in scales:
-            scales[c.b - c.a] = prior_scales(task, prob, c.b - c.a, step)
-        sc = scales[c.b - c.a]
-        with torch.no_grad():
-            xy, d = camera.project(prob.keypoints(c.iq, c.t))
-        c.prior_targets = torch.cat([xy, d[..., None]], -1).to(prob.dtype)
-        extent = _projected_extent(task, camera, (c.a, c.b))
-        kp = sc.keypoints
-        if prob.cfg.w_joint:
-            half = torch.tensor([1.0, 1.0, 0.5 * prob.h], dtype=prob.dtype)
-            seen = video_excess(targets[c.idx] * half, c.prior_targets[1:-1] * half, sigma[c.idx], c.s[1:-1])
-            kp = torch.maximum(kp, seen)
-        c.prior_sigma, c.root_sigma = prior_sigma(sc, c.s, extent, prob.size, kp)
-        c.free_sigma = profiled_variance(sc.free, c.s).sqrt()
-        c.rot_var = bridge_step_variance(sc, c.n + 1)
-        if prob.cfg.carry_variance:
-            c.fit_var = torch.zeros(len(c.s), len(prob.parents), dtype=prob.dtype)
-    prob.prior_scales = scales
-    prob.rot_sigma, prob.free_sigma, prob.pose_sigma = rotation_sigmas(scales[curves[0].b - curves[0].a])
-
-
-def _fall_back(prob: Problem, curves: list[GapCurve], targets: Tensor, sigma: Tensor) -> None:
-    """Blend the samples whose fit still disagrees with their readings back towards the interpolation
-    (mimic/confidence.py: fallback_weights)."""
-    from .confidence import blend_towards, fallback_weights, reading_z2
-
-    for c in curves:
-        z2 = reading_z2(prob, c.q[1:-1], c.t[1:-1], targets[c.idx], sigma[c.idx])
-        with torch.no_grad():
-            keep = fallback_weights(z2, prob.cfg.joint_robust)
-            ti = c.t[1:-1].clone()
-            ti[:, prob.roots] = c.ir[1:-1]
-            c.q[1:-1], c.t[1:-1] = blend_towards(c.q[1:-1], c.t[1:-1], c.iq[1:-1], ti, keep)
 
 
 # --- entry point ----------------------------------------------------------------------------------
@@ -336,16 +209,9 @@ def mimic_samples(
     size = _char_size(task)
     prob = Problem(task, camera, cfg, renderer, h, size, dtype, markers)
     frames_t = None if video_frames is None else torch.as_tensor(video_frames)
-    curves = [_gap_curve(task, prob, camera, a, b, idx, times) for a, b, idx in gaps]
-    sigma = None
-    if prob.measured:
-        sigma = _reading_sigma(target_sigma, targets, h, dtype)
-        if cfg.keyframe_arc == "video" and cfg.w_joint and prob.rotate:
-            from .arcs import choose_arcs
-
-            for c in curves:
-                choose_arcs(prob, c, targets, sigma)
-        _measure(task, prob, camera, curves, times, targets, sigma)
+    curves = [_gap_curve(task, prob, a, b, idx, times) for a, b, idx in gaps]
+    w = weighting(cfg.weighting)(prob, targets, target_sigma)
+    w.set_up(task, curves, times)
     n_steps = max(len(c.steps) for c in curves)
     passes = 2 if cfg.free_reference == "context" and prob.rotate and (cfg.w_free or cfg.w_context) else 1
     report(progress, 0, passes * n_steps)
@@ -353,11 +219,11 @@ def mimic_samples(
         if p == 1:  # second pass: unobservable parts follow the context frames nearest the first fit
             for c in curves:
                 c.reset()
-            _context_references(task, prob, curves, cfg.context_neighbours, sigma)
-        _solve_pass(prob, curves, targets, sigma, frames_t, n_steps, p * n_steps, passes * n_steps, progress,
+            w.reset()
+            w.context(task, curves, _retrieved(task, prob, curves))
+        _solve_pass(prob, w, curves, targets, frames_t, n_steps, p * n_steps, passes * n_steps, progress,
                     cancel, context=p == 1)
-    if prob.measured and cfg.fallback and cfg.w_joint and cfg.joint_robust:
-        _fall_back(prob, curves, targets, sigma)
+    w.finish(curves)
     out = []
     for c in curves:
         ts = np.concatenate([[c.a / task.fps], times[c.idx], [c.b / task.fps]])

@@ -2,8 +2,9 @@
 gap's sample curve, and a pose being evaluated.
 
 - `Problem`: what never changes during a run (rig, camera, settings, renderer, units, the rules of
-  which rotation parts no joint shows).
-- `Batch`: everything one optimisation step needs for its B frames.
+  which rotation parts no joint shows); frozen.
+- `Batch`: everything one optimisation step needs for its B frames, its standard deviations as the
+  run's weighting hands them out (mimic/weighting.py: the one owner of every standard deviation).
 - `GapCurve`: one gap's samples at the video's times (index 0 = the left keyframe, n + 1 = the right
   one), the keyframe interpolation at those times, and the two sweep frontiers.
 - `Pose`: rotations, translations and roots of B frames, with the keypoints' projections computed
@@ -15,7 +16,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Callable, Optional
+from typing import Any, Callable, Optional, Protocol
 
 import numpy as np
 import torch
@@ -40,7 +41,22 @@ class Side(enum.IntEnum):
     MIDDLE = 2
 
 
-@dataclass
+class StepWeights(Protocol):
+    """The standard deviations of one step's B frames as the terms read them (mimic/weighting.py)."""
+
+    prior_targets: Optional[Tensor]  # [B,K,3] the keypoint prior's targets (x_px, y_px, ndc); None: no prior
+
+    def provides(self, sigma: Optional[str]) -> bool:
+        """Whether a term dividing by `sigma` (None: by nothing) can be weighed here."""
+
+    def whiten(self, sigma: Optional[str], r: Tensor) -> Tensor:
+        """A term's residual r [B,G,C] over its standard deviation `sigma`."""
+
+    def count(self, r: Tensor, per_group: bool) -> int:
+        """The number a term's summed (robust) squares are divided by."""
+
+
+@dataclass(frozen=True, eq=False)
 class Batch:
     """Everything one optimisation step needs, for B frames."""
 
@@ -50,49 +66,48 @@ class Batch:
     translations: Tensor  # [B,J,3] non-root local translations (roots overwritten)
     targets: Tensor       # [B,K,3] estimator (x_px, y_px, ndc_depth)
     frames: Optional[Tensor]  # [B,H,W,3] video frames (image term)
-    scale: Tensor         # [B] pixel -> reference pixel factor of the frame's gap
+    weights: StepWeights  # the frames' standard deviations (mimic/weighting.py)
     q_ref: Optional[Tensor] = None  # [B,J,4] reference of the free-DOF prior (keyframe slerp or context pose)
-    context: bool = False  # q_ref is a retrieved context pose: the w_context term applies
-    # measured weighting (mimic/confidence.py): standard deviations of the terms, and the prior's targets
-    read_sigma: Optional[Tensor] = None    # [B,K,3] of the readings (px, ndc x H/2)
-    prior_targets: Optional[Tensor] = None  # [B,K,3] the interpolation's keypoints (x_px, y_px, ndc)
-    prior_sigma: Optional[Tensor] = None   # [B,K,3] of the truth around them (px, ndc x H/2)
-    root_sigma: Optional[Tensor] = None    # [B,R,3] of the roots around their interpolation (world units)
-    free_sigma: Optional[Tensor] = None    # [B,J] of the unseen rotation parts around q_ref
-    pose_ref: Optional[Tensor] = None      # [B,J,4] the context term's reference (retrieved; None: q_ref)
-    pose_sigma: Optional[Tensor] = None    # [B,J] of the parts joints show around pose_ref
-    rot_sigma: Optional[Tensor] = None     # [B,J] of the rotation term (its start's own error included)
+    pose_ref: Optional[Tensor] = None  # [B,J,4] the context term's own reference where it is not q_ref
+    context: bool = False  # the references are retrieved context poses: the w_context term applies
 
 
+@dataclass(frozen=True, init=False, eq=False)
 class Problem:
-    """The fixed parts of the objective: rig, camera, weights, units."""
+    """The fixed parts of the objective: rig, camera, settings, units. Never changes during a run."""
+
+    markers: Markers
+    parents: np.ndarray
+    roots: list[int]
+    scales: Tensor         # [J,3] rest scales
+    camera: Any
+    cfg: MimicConfig
+    renderer: Optional[Renderer]
+    h: float               # image height (px)
+    size: float            # the character's length scale
+    dtype: torch.dtype
+    rotate: bool           # joints rotate (not a scene of rigid objects)
+    free_kind: Tensor      # [J] rig.markers.free_axes kinds
+    nonroot: Tensor        # [J] bool
+    free_child: Tensor     # [J] the child whose bone is each joint's twist axis
+    root_onehot: Tensor    # [J,R]
 
     def __init__(self, task: Task, camera, config: MimicConfig, renderer: Optional[Renderer],
                  image_height: float, size: float, dtype, markers: Optional[Markers] = None):
         sk = task.character.skeleton
-        self.markers = markers if markers is not None else Markers.none()
-        self.parents = sk.parents
-        self.roots = list(sk.roots)
-        self.scales = torch.tensor(sk.rest_scales, dtype=dtype)
-        self.camera, self.cfg, self.renderer = camera, config, renderer
-        self.h, self.size, self.dtype = float(image_height), float(size), dtype
-        self.rotate = not task.character.objects
         kind, child = free_axes(sk.parents, sk.offsets, sk.rest_scales)
-        self.free_kind = torch.as_tensor(kind)
-        self.nonroot = torch.as_tensor(np.asarray(sk.parents) >= 0)
-        self.free_child = torch.as_tensor(np.where(child >= 0, child, 0))
-        self.root_onehot = torch.zeros(sk.num_joints, len(self.roots), dtype=dtype)
-        for i, r in enumerate(self.roots):
-            self.root_onehot[r, i] = 1.0
-        # measured weighting: per-joint standard deviations of the rotation terms (set by the caller)
-        self.rot_sigma: Optional[Tensor] = None   # [J] rotation term, per quaternion component
-        self.free_sigma: Optional[Tensor] = None  # [J] unseen rotation parts
-        self.pose_sigma: Optional[Tensor] = None  # [J] whole rotation (context term)
-        self.prior_scales: dict = {}  # gap length -> confidence.PriorScales measured on the context
-
-    @property
-    def measured(self) -> bool:
-        return self.cfg.weighting == "measured"
+        roots = list(sk.roots)
+        onehot = torch.zeros(sk.num_joints, len(roots), dtype=dtype)
+        for i, r in enumerate(roots):
+            onehot[r, i] = 1.0
+        values = dict(markers=markers if markers is not None else Markers.none(), parents=sk.parents, roots=roots,
+                      scales=torch.tensor(sk.rest_scales, dtype=dtype), camera=camera, cfg=config,
+                      renderer=renderer, h=float(image_height), size=float(size), dtype=dtype,
+                      rotate=not task.character.objects, free_kind=torch.as_tensor(kind),
+                      nonroot=torch.as_tensor(np.asarray(sk.parents) >= 0),
+                      free_child=torch.as_tensor(np.where(child >= 0, child, 0)), root_onehot=onehot)
+        for name, value in values.items():
+            object.__setattr__(self, name, value)
 
     def bone_axes(self, translations: Tensor) -> Tensor:
         """[B,J,3] unit twist axes (child local translation x the joint's rest scale)."""
@@ -157,17 +172,8 @@ class GapCurve:
     iq: Tensor            # [n+2,J,4] keyframe slerp at the samples' times
     ir: Tensor            # [n+2,R,3] keyframe lerp of the roots at the samples' times
     qref: Tensor          # [n+2,J,4] the free-DOF prior's reference
-    scale: float          # pixel -> reference pixel factor of the gap
-    s: Optional[Tensor] = None           # [n+2] times in the gap, 0 .. 1
-    prior_targets: Optional[Tensor] = None  # [n+2,K,3] the interpolation's keypoints (x_px, y_px, ndc)
-    prior_sigma: Optional[Tensor] = None    # [n+2,K,3] measured weighting: their standard deviations
-    root_sigma: Optional[Tensor] = None     # [n+2,R,3] ... and the roots'
-    free_sigma: Optional[Tensor] = None     # [n+2,J] ... and the unseen rotation parts' around qref
-    pose_ref: Optional[Tensor] = None       # [n+2,J,4] second sweep: the context term's (retrieved) reference
-    pose_sigma: Optional[Tensor] = None     # [n+2,J] ... and the observed parts' around it
-    rot_var: Optional[Tensor] = None        # [J] measured weighting: the rotation term's variance in this gap
-    fit_var: Optional[Tensor] = None        # [n+2,J] measured weighting: each sample's rotation variance
-                                            # as optimised (0 at the keyframes; lm.rotation_variance)
+    s: Tensor             # [n+2] times in the gap, 0 .. 1
+    pose_ref: Optional[Tensor] = None  # [n+2,J,4] second sweep: the context term's own reference (measured)
     steps: list = field(default_factory=list)
     left: int = 0
     right: int = 0
@@ -179,8 +185,6 @@ class GapCurve:
     def reset(self) -> None:
         """Back to the state before the first step: frontiers at the keyframes."""
         self.left, self.right = 0, self.n + 1
-        if self.fit_var is not None:
-            self.fit_var.zero_()
 
     def advance(self, k: int) -> None:
         """Move each side's frontier past the samples step k optimised."""
@@ -200,15 +204,6 @@ class GapCurve:
             return q, r
         qi = quat_mul(quat_mul(q, quat_conjugate(self.iq[src])), self.iq[pos])
         return quat_normalize(qi), r + (self.ir[pos] - self.ir[src])
-
-    def start_variance(self, side: Side, cfg: MimicConfig) -> Tensor:
-        """[J] the rotation variance of the sample(s) a step on this side starts from (fit_var)."""
-        if side == Side.LEFT:
-            return self.fit_var[self.left]
-        if side == Side.RIGHT:
-            return self.fit_var[self.right]
-        w = cfg.middle_slerp
-        return (1 - w) * self.fit_var[self.left] + w * self.fit_var[self.right]
 
     def start(self, pos: int, side: Side, roots: list[int], cfg: MimicConfig) -> tuple[Tensor, Tensor]:
         """(q [J,4], roots [R,3]) a step starts sample `pos` from."""

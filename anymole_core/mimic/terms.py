@@ -1,17 +1,20 @@
 """The mimicking objective as a list of terms that every optimiser consumes.
 
-A term is a residual function (a pose and a batch -> r [B,G,C]: G groups of C numbers per frame), a
-weight, a guard (whether it applies to this problem and batch), and how it is reduced:
+A term is a residual function (a pose and a batch -> r [B,G,C]: G groups of C numbers per frame, in
+the term's own units), the settings field of its weight, the standard deviation it is divided by
+(`sigma`, one of weighting.SIGMAS: the step's weighting divides it), a guard (whether it applies to
+this problem and batch), and how it is reduced:
 
-    value per frame = weight / n * sum over groups g of rho(|r_g|^2)
+    value per frame = weight / n * sum over groups g of rho(|r_g / sigma_g|^2)
 
-with n = G * C (a mean over the numbers) or n = G (a mean over the groups' squared norms) in the
-fixed weighting, n = 1 in the measured one (residuals are z-scores: their sum of squares is the
-Gaussian model's negative log-likelihood, mimic/confidence.py), and rho the identity or, for a
-robust term, the Cauchy loss c^2 log(1 + x / c^2). Adam minimises the sum of
-the values; Levenberg-Marquardt (mimic/lm.py) stacks r * sqrt(weight / n) of the least-squares
-terms (the Cauchy ones reweighted at the current pose) and evaluates its steps on the same values.
-A new term is one entry in `TERMS` (and its weight in MimicConfig); every optimiser picks it up.
+with n the weighting's count (fixed: G * C, a mean over the numbers, or G, a mean over the groups'
+squared norms; measured: 1, residuals are z-scores whose sum of squares is the Gaussian model's
+negative log-likelihood, mimic/confidence.py), and rho the identity or, for a robust term, the Cauchy
+loss c^2 log(1 + x / c^2). Adam minimises the sum of the values; Levenberg-Marquardt (mimic/lm.py)
+stacks r * sqrt(weight / n) of the least-squares terms (the Cauchy ones reweighted at the current
+pose) and evaluates its steps on the same values. A new term is one entry in `TERMS` and its weight
+field in MimicConfig; every optimiser and every weighting picks it up (a new kind of standard
+deviation: a name in weighting.SIGMAS that each weighting provides).
 """
 
 from __future__ import annotations
@@ -22,8 +25,7 @@ from typing import Callable, Optional, Sequence
 
 import torch
 
-from .objective import (free_residual, joint_residual, observed_residual, pose_residual, root_residual,
-                        rotation_residual)
+from .objective import free_residual, joint_residual, observed_residual, pose_residual, rotation_residual
 from .problem import Batch, Pose, Problem
 
 Tensor = torch.Tensor
@@ -37,86 +39,86 @@ def robust_loss(sq: Tensor, c: float) -> Tensor:
 @dataclass(frozen=True)
 class Term:
     name: str
-    residual: Callable[[Problem, Pose, Batch], Tensor]  # -> [B,G,C]
-    weight: Callable[[Problem], float]
-    applies: Callable[[Problem, Batch], bool]
-    per_group: bool = False  # normalise by the number of groups (else by the number of entries)
-    robust: Callable[[Problem], float] = lambda prob: 0.0  # Cauchy scale on |r_g|^2; 0 = plain squares
+    residual: Callable[[Problem, Pose, Batch], Tensor]  # -> [B,G,C] in the term's own units
+    weight: str            # the MimicConfig field of its weight
+    sigma: Optional[str]   # the standard deviation it is divided by (weighting.SIGMAS; None: none)
+    applies: Callable[[Problem, Batch], bool] = lambda prob, b: True  # besides a weight > 0
+    per_group: bool = False  # fixed weighting: normalise by the number of groups (else of entries)
+    robust: Optional[str] = None  # the MimicConfig field of its Cauchy scale on |r_g|^2 (0 = plain squares)
     least_squares: bool = True  # False: Adam only (a residual too large for a Jacobian: the image term)
 
-    def count(self, prob: Problem, r: Tensor) -> int:
-        if prob.measured:
-            return 1
-        return r.shape[1] if self.per_group else r.shape[1] * r.shape[2]
+    def weight_of(self, prob: Problem) -> float:
+        return getattr(prob.cfg, self.weight)
+
+    def robust_scale(self, prob: Problem) -> float:
+        return getattr(prob.cfg, self.robust) if self.robust else 0.0
+
+    def active(self, prob: Problem, b: Batch) -> bool:
+        return self.weight_of(prob) > 0 and b.weights.provides(self.sigma) and self.applies(prob, b)
+
+    def whitened(self, prob: Problem, pose: Pose, b: Batch) -> Tensor:
+        """[B,G,C] the residual over its standard deviation."""
+        return b.weights.whiten(self.sigma, self.residual(prob, pose, b))
 
     def value(self, prob: Problem, pose: Pose, b: Batch) -> Tensor:
         """Per-frame [B] weighted value."""
-        r = self.residual(prob, pose, b)
-        sq = robust_loss((r ** 2).sum(-1), self.robust(prob))  # [B,G]
-        return self.weight(prob) * sq.sum(-1) / self.count(prob, r)
+        r = self.whitened(prob, pose, b)
+        sq = robust_loss((r ** 2).sum(-1), self.robust_scale(prob))  # [B,G]
+        return self.weight_of(prob) * sq.sum(-1) / b.weights.count(r, self.per_group)
 
     def irls_weights(self, prob: Problem, pose: Pose, b: Batch) -> Optional[Tensor]:
         """[B,G] weights whose weighted squares have the Cauchy loss's gradient at this pose (None: plain)."""
-        c = self.robust(prob)
+        c = self.robust_scale(prob)
         if not c:
             return None
         with torch.no_grad():
-            e2 = (self.residual(prob, pose, b) ** 2).sum(-1)
+            e2 = (self.whitened(prob, pose, b) ** 2).sum(-1)
             return 1.0 / (1.0 + e2 / c ** 2)
 
     def scaled(self, prob: Problem, pose: Pose, b: Batch, irls: Optional[Tensor] = None) -> Tensor:
         """[B,G*C] residuals whose squared sum per frame is the value (IRLS-weighted when robust)."""
-        r = self.residual(prob, pose, b)
-        r = r * math.sqrt(self.weight(prob) / self.count(prob, r))
+        r = self.whitened(prob, pose, b)
+        r = r * math.sqrt(self.weight_of(prob) / b.weights.count(r, self.per_group))
         if irls is not None:
             r = r * irls.to(r).sqrt()[..., None]
         return r.reshape(r.shape[0], -1)
 
 
-# --- the residuals (measured weighting: divided by their standard deviations) -----------------------
+# --- the residuals, each in its own units (the weighting divides them by their standard deviations) ---
+
+def joint_difference(prob: Problem, xy: Tensor, depth: Tensor, targets: Tensor) -> Tensor:
+    """[B,K,3] projected keypoints (xy px, ndc depth) minus readings (x_px, y_px, ndc) on (x, y, ndc x H/2),
+    the depth scaled by sqrt(w_depth): the joint term's residual, and (over the readings' standard
+    deviations) what the arc choice and the fallback judge a frame by (confidence.reading_z)."""
+    return joint_residual(xy, depth, targets, prob.h, 1.0, prob.cfg.w_depth)
+
 
 def _joint(prob: Problem, pose: Pose, b: Batch) -> Tensor:
     xy, depth = pose.projected
-    if prob.measured:
-        return joint_residual(xy, depth, b.targets.to(xy), prob.h, 1.0, prob.cfg.w_depth) / b.read_sigma.to(xy)
-    return joint_residual(xy, depth, b.targets.to(xy), prob.h, b.scale, prob.cfg.w_depth)
+    return joint_difference(prob, xy, depth, b.targets.to(xy))
 
 
 def _prior(prob: Problem, pose: Pose, b: Batch) -> Tensor:
     xy, depth = pose.projected
-    return joint_residual(xy, depth, b.prior_targets.to(xy), prob.h) / b.prior_sigma.to(xy)
+    return joint_residual(xy, depth, b.weights.prior_targets.to(xy), prob.h)
 
 
 def _root(prob: Problem, pose: Pose, b: Batch) -> Tensor:
-    if prob.measured:
-        return (pose.root - b.root_interp.to(pose.root)) / b.root_sigma.to(pose.root)
-    return root_residual(pose.root, b.root_interp.to(pose.root), prob.size)
-
-
-def _per_joint(prob: Problem, r: Tensor, sigma: Optional[Tensor], row: Optional[Tensor] = None) -> Tensor:
-    """r [B,J,C] over its standard deviation (measured weighting): per frame and joint (row [B,J]) where
-    the batch carries one, else per joint (sigma [J])."""
-    if not prob.measured:
-        return r
-    if row is not None:
-        return r / row.to(r)[..., None]
-    return r / sigma.to(r)[None, :, None]
+    return pose.root - b.root_interp.to(pose.root)
 
 
 def _rotation(prob: Problem, pose: Pose, b: Batch) -> Tensor:
-    return _per_joint(prob, rotation_residual(pose.q, b.q_init.to(pose.q)), prob.rot_sigma, b.rot_sigma)
+    return rotation_residual(pose.q, b.q_init.to(pose.q))
 
 
 def _free(prob: Problem, pose: Pose, b: Batch) -> Tensor:
-    r = free_residual(pose.q, b.q_ref, prob.bone_axes(b.translations), prob.free_kind)
-    return _per_joint(prob, r, prob.free_sigma, b.free_sigma)
+    return free_residual(pose.q, b.q_ref, prob.bone_axes(b.translations), prob.free_kind)
 
 
 def _context(prob: Problem, pose: Pose, b: Batch) -> Tensor:
-    if prob.measured and b.pose_ref is not None:  # the retrieved pose on what the free term leaves out
-        r = observed_residual(pose.q, b.pose_ref, prob.bone_axes(b.translations), prob.free_kind, prob.nonroot)
-        return _per_joint(prob, r, prob.pose_sigma, b.pose_sigma)
-    return _per_joint(prob, pose_residual(pose.q, b.q_ref, prob.nonroot), prob.pose_sigma)
+    if b.pose_ref is not None:  # its own reference: q_ref fuses it with the slerp for the unseen parts
+        return observed_residual(pose.q, b.pose_ref, prob.bone_axes(b.translations), prob.free_kind, prob.nonroot)
+    return pose_residual(pose.q, b.q_ref, prob.nonroot)
 
 
 def _image(prob: Problem, pose: Pose, b: Batch) -> Tensor:
@@ -125,24 +127,20 @@ def _image(prob: Problem, pose: Pose, b: Batch) -> Tensor:
 
 
 TERMS: tuple[Term, ...] = (
-    Term("root", _root, lambda p: p.cfg.w_root, lambda p, b: p.cfg.w_root > 0),
-    Term("rotation", _rotation, lambda p: p.cfg.w_rot, lambda p, b: p.rotate and p.cfg.w_rot > 0),
-    Term("free", _free, lambda p: p.cfg.w_free, per_group=True,
-         applies=lambda p, b: p.rotate and p.cfg.w_free > 0 and b.q_ref is not None),
-    Term("context", _context, lambda p: p.cfg.w_context, per_group=True,
-         applies=lambda p, b: p.rotate and p.cfg.w_context > 0 and b.context),
-    Term("prior", _prior, lambda p: p.cfg.w_prior,
-         applies=lambda p, b: p.measured and p.cfg.w_prior > 0 and b.prior_targets is not None),
-    Term("joint", _joint, lambda p: p.cfg.w_joint, lambda p, b: p.cfg.w_joint > 0,
-         robust=lambda p: p.cfg.joint_robust),
-    Term("image", _image, lambda p: p.cfg.w_image, least_squares=False,
-         applies=lambda p, b: p.renderer is not None and p.cfg.w_image > 0 and b.frames is not None),
+    Term("root", _root, "w_root", "root"),
+    Term("rotation", _rotation, "w_rot", "rotation", lambda p, b: p.rotate),
+    Term("free", _free, "w_free", "free", lambda p, b: p.rotate and b.q_ref is not None, per_group=True),
+    Term("context", _context, "w_context", "pose", lambda p, b: p.rotate and b.context, per_group=True),
+    Term("prior", _prior, "w_prior", "prior"),
+    Term("joint", _joint, "w_joint", "reading", robust="joint_robust"),
+    Term("image", _image, "w_image", None, lambda p, b: p.renderer is not None and b.frames is not None,
+         least_squares=False),
 )
 
 
 def active_terms(prob: Problem, b: Batch, least_squares_only: bool = False,
                  terms: Sequence[Term] = TERMS) -> list[Term]:
-    return [t for t in terms if t.applies(prob, b) and (t.least_squares or not least_squares_only)]
+    return [t for t in terms if t.active(prob, b) and (t.least_squares or not least_squares_only)]
 
 
 def frame_loss(prob: Problem, pose: Pose, b: Batch, least_squares_only: bool = False) -> Tensor:

@@ -73,6 +73,7 @@ def projected_targets(task, times: np.ndarray, cam: Camera, motion=None) -> torc
 def true_batch(cfg, offset_px: float = 0.0):
     """A Problem on the synthetic creature and a 2-frame Batch at true poses (frames 22 and 25), the
     targets their exact projections moved by offset_px in x: (task, camera, problem, batch)."""
+    from anymole_core.mimic.fixed import FixedStep
     from anymole_core.mimic.problem import Batch, Problem
 
     tk, cam = task(), camera()
@@ -85,4 +86,22 @@ def true_batch(cfg, offset_px: float = 0.0):
     targets = torch.cat([xy, dz[..., None]], -1)
     targets[..., 0] += offset_px
     root = tr[:, prob.roots]
-    return tk, cam, prob, Batch(q, root, root.clone(), tr, targets, None, torch.ones(2, dtype=d), q.clone())
+    weights = FixedStep(torch.ones(2, dtype=d), prob.size)
+    return tk, cam, prob, Batch(q, root, root.clone(), tr, targets, None, weights, q.clone())
+
+
+def measured_weights(b, reading: float = 1.0, root: float = 1.0, rotation: float = 1.0, free: float = 1.0,
+                     pose=None):
+    """MeasuredStep for batch b with every standard deviation the given constant (prior targets: b's
+    targets, prior sigma 1)."""
+    from anymole_core.mimic.measured import MeasuredStep
+
+    n, k = b.targets.shape[:2]
+    d = torch.float64
+    nj, nr = b.q_init.shape[1], b.root_init.shape[1]
+
+    def full(shape, v):
+        return torch.full(shape, float(v), dtype=d)
+
+    return MeasuredStep(full((n, k, 3), reading), b.targets.clone(), full((n, k, 3), 1.0), full((n, nr, 3), root),
+                        full((n, nj), rotation), full((n, nj), free), None if pose is None else full((n, nj), pose))

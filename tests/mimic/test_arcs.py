@@ -95,7 +95,8 @@ def test_a_root_with_one_child_is_never_put_on_the_long_arc():
     """A chain's base (a tentacle's): its twist about the one bone is unseen, so its arc is not chosen
     even where the readings of its swing would favour the long one."""
     from anymole_core.mimic.arcs import choose_arcs
-    from anymole_core.mimic.optimize import _gap_curve, _gap_video_frames, _reading_sigma
+    from anymole_core.mimic.measured import measured_readings
+    from anymole_core.mimic.optimize import _gap_curve, _gap_video_frames
     from anymole_core.mimic.problem import Problem
     from anymole_core.rig.skeleton import Character, Skeleton
 
@@ -112,9 +113,9 @@ def test_a_root_with_one_child_is_never_put_on_the_long_arc():
     tg = S.projected_targets(task, times, cam)
     cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "")
     prob = Problem(task, cam, cfg, None, float(cam.height), sk.size(), torch.float64)
-    sigma = _reading_sigma(torch.full_like(tg, 0.3), tg, float(cam.height), torch.float64)
+    sigma = measured_readings(torch.full_like(tg, 0.3), tg, float(cam.height), torch.float64)
     (a, b, idx), = _gap_video_frames(task, times)
-    curve = _gap_curve(task, prob, cam, a, b, idx, times)
+    curve = _gap_curve(task, prob, a, b, idx, times)
     assert int(prob.free_kind[0]) == 1
     before = curve.iq.clone()
     assert choose_arcs(prob, curve, tg, sigma) == []
@@ -127,8 +128,8 @@ def test_a_root_with_one_child_is_never_put_on_the_long_arc():
     task2 = make_task(Character(sk2, name="chain2"), Motion(q2, tr2, 30.0, "spin"), n_context=11, keyframes=[40])
     tg2 = S.projected_targets(task2, times, cam)
     prob2 = Problem(task2, cam, cfg, None, float(cam.height), sk2.size(), torch.float64)
-    sigma2 = _reading_sigma(torch.full_like(tg2, 0.3), tg2, float(cam.height), torch.float64)
-    curve2 = _gap_curve(task2, prob2, cam, a, b, idx, times)
+    sigma2 = measured_readings(torch.full_like(tg2, 0.3), tg2, float(cam.height), torch.float64)
+    curve2 = _gap_curve(task2, prob2, a, b, idx, times)
     assert int(prob2.free_kind[0]) == 0
     assert choose_arcs(prob2, curve2, tg2, sigma2) == [0]
 
@@ -165,15 +166,16 @@ def _read_as_if_from_the_front(task, times, cam):
 
 def _arc_choice(task, tg, spread: float):
     from anymole_core.mimic.arcs import choose_arcs
-    from anymole_core.mimic.optimize import _gap_curve, _gap_video_frames, _reading_sigma
+    from anymole_core.mimic.measured import measured_readings
+    from anymole_core.mimic.optimize import _gap_curve, _gap_video_frames
     from anymole_core.mimic.problem import Problem
 
     cam, times = S.camera(), S.video_times(task)
     cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "")
     prob = Problem(task, cam, cfg, None, float(cam.height), task.character.skeleton.size(), torch.float64)
-    sigma = _reading_sigma(torch.full_like(tg, spread), tg, float(cam.height), torch.float64)
+    sigma = measured_readings(torch.full_like(tg, spread), tg, float(cam.height), torch.float64)
     (a, b, idx), = _gap_video_frames(task, times)
-    return choose_arcs(prob, _gap_curve(task, prob, cam, a, b, idx, times), tg, sigma)
+    return choose_arcs(prob, _gap_curve(task, prob, a, b, idx, times), tg, sigma)
 
 
 def test_a_small_turn_seen_from_behind_is_not_sent_the_long_way():

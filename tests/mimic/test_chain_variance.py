@@ -40,9 +40,7 @@ def test_a_rough_motion_keeps_its_step_variance_a_smooth_one_widens_to_its_bridg
 def _batch(sigma):
     cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "w_rot=0, w_free=0, w_prior=0, joint_robust=0")
     _, _, prob, b = S.true_batch(cfg)
-    n, k = b.targets.shape[:2]
-    b = replace(b, read_sigma=torch.full((n, k, 3), sigma, dtype=torch.float64),
-                root_sigma=torch.full((n, 1, 3), 1.0, dtype=torch.float64))
+    b = replace(b, weights=S.measured_weights(b, reading=sigma, root=1.0))
     return prob, b, b.q_init, b.root_init
 
 
@@ -59,4 +57,5 @@ def test_the_laplace_variance_follows_the_readings_precision():
     assert torch.allclose(v2[:, seen] / v1[:, seen], torch.full_like(v1[:, seen], 4.0), rtol=0.05)
     one = Batch(**{f: (getattr(b, f)[:1] if isinstance(getattr(b, f), torch.Tensor) else getattr(b, f))
                    for f in b.__dataclass_fields__})
+    one = replace(one, weights=S.measured_weights(one, reading=0.5, root=1.0))
     assert torch.allclose(lm.rotation_variance(prob, one, q[:1], root[:1])[0], v1[0], rtol=1e-8)

@@ -163,12 +163,12 @@ def test_the_reading_cost_is_the_joint_terms_cost_whatever_w_depth():
     for w_depth in (0.3, 1.0):
         _, _, prob, b = S.true_batch(CPU.with_(w_depth=w_depth, joint_robust=3.0), offset_px=2.0)
         b.targets[..., 2] += 0.02  # the depth disagrees too, so its weight matters
-        sigma = torch.full(b.targets.shape, 0.7, dtype=torch.float64)
-        b = replace(b, read_sigma=sigma)
+        b = replace(b, weights=S.measured_weights(b, reading=0.7))
+        sigma = b.weights.reading
         pose = prob.pose(b.q_init, b.root_init, b)
         cost, _ = reading_costs(prob, b.q_init, pose.tr, b.targets, sigma)
         assert torch.allclose(cost, joint.value(prob, pose, b), rtol=1e-12, atol=0)
         z2 = reading_z2(prob, b.q_init, pose.tr, b.targets, sigma)
-        assert torch.allclose(z2, joint.residual(prob, pose, b).pow(2).sum(-1), rtol=1e-12, atol=0)
+        assert torch.allclose(z2, joint.whitened(prob, pose, b).pow(2).sum(-1), rtol=1e-12, atol=0)
         costs[w_depth] = cost
     assert (costs[0.3] < costs[1.0]).all()

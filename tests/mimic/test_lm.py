@@ -4,6 +4,7 @@ batch independence, the image term still refined by Adam."""
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,7 @@ import _synth as S  # noqa: E402
 from anymole_core.baselines import interpolate  # noqa: E402
 from anymole_core.mimic import adam, lm  # noqa: E402
 from anymole_core.mimic.config import MimicConfig  # noqa: E402
+from anymole_core.mimic.fixed import FixedStep  # noqa: E402
 from anymole_core.mimic.optimize import mimic_motion, mimic_samples  # noqa: E402
 from anymole_core.mimic.problem import Batch, Problem  # noqa: E402
 from anymole_core.mimic.terms import frame_loss  # noqa: E402
@@ -41,7 +43,8 @@ def _problem_and_batch(task, cam, cfg, nb=3, seed=0):
     roots = list(task.character.skeleton.roots)
     root = tr[:, roots]
     q_ref = slerp(q0, q_true, 0.5)
-    b = Batch(q0, root + 0.02, root.clone(), tr, targets, None, torch.full((nb,), 3.0, dtype=d), q_ref)
+    b = Batch(q0, root + 0.02, root.clone(), tr, targets, None, FixedStep(torch.full((nb,), 3.0, dtype=d), prob.size),
+              q_ref)
     return prob, b
 
 
@@ -50,7 +53,7 @@ def test_residuals_square_to_the_objective(setup, robust, context):
     task, cam, _, _ = setup
     cfg = MimicConfig(joint_robust=robust, w_free=3e5, w_context=1e4 if context else 0.0)
     prob, b = _problem_and_batch(task, cam, cfg)
-    b.context = context  # the second sweep of free_reference="context": the whole-pose pull applies
+    b = replace(b, context=context)  # the second sweep of free_reference="context": the whole-pose pull applies
     x = torch.randn(3, 3 + 3 * task.character.num_joints, dtype=torch.float64) * 0.05
     loss = frame_loss(prob, lm._pose(prob, x, b), b)
     if not robust:
@@ -64,7 +67,8 @@ def test_residuals_square_to_the_objective(setup, robust, context):
         xg2 = x.clone().requires_grad_(True)
         g_irls = torch.autograd.grad((lm.residuals(prob, xg2, b, w) ** 2).sum(), xg2)[0]
         assert torch.allclose(g_true, g_irls, rtol=1e-6, atol=1e-9)
-        assert bool((w["joint"] < 1).all()) and bool((w["joint"] > 0).all())
+        joint = w.weights[[t.name for t in w.terms].index("joint")]
+        assert bool((joint < 1).all()) and bool((joint > 0).all())
 
 
 def test_jacobian_matches_autograd(setup):

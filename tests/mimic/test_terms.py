@@ -4,6 +4,7 @@ optimisers' two views of it (Adam's values, LM's stacked residuals) agree."""
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,11 +26,11 @@ def _setup(cfg, offset_px=0.0):
 
 
 def test_a_term_is_a_mean_of_squares_or_a_robust_mean():
-    prob, b = _setup(MimicConfig())
+    prob, b = _setup(MimicConfig(w_joint=2.0, joint_robust=5.0))
     r = torch.tensor([[[3.0, 4.0], [0.0, 0.0]]])  # one frame, two groups of two numbers
-    entries = Term("t", lambda p, pose, b: r, lambda p: 2.0, lambda p, b: True)
-    groups = Term("t", lambda p, pose, b: r, lambda p: 2.0, lambda p, b: True, per_group=True)
-    cauchy = Term("t", lambda p, pose, b: r, lambda p: 2.0, lambda p, b: True, robust=lambda p: 5.0)
+    entries = Term("t", lambda p, pose, b: r, "w_joint", None)
+    groups = Term("t", lambda p, pose, b: r, "w_joint", None, per_group=True)
+    cauchy = Term("t", lambda p, pose, b: r, "w_joint", None, robust="joint_robust")
     assert float(entries.value(prob, None, b)) == pytest.approx(2.0 * 25.0 / 4)
     assert float(groups.value(prob, None, b)) == pytest.approx(2.0 * 25.0 / 2)
     assert float(cauchy.value(prob, None, b)) == pytest.approx(2.0 * 25.0 * np.log1p(1.0) / 4)
@@ -54,7 +55,7 @@ def test_terms_apply_by_their_guards():
     prob, b = _setup(MimicConfig(w_free=0.0, w_context=1e4))
     names = [t.name for t in active_terms(prob, b)]
     assert names == ["root", "rotation", "joint"]  # no free prior (off), no context (not a context batch)
-    b.context = True
+    b = replace(b, context=True)
     assert [t.name for t in active_terms(prob, b)] == ["root", "rotation", "context", "joint"]
     assert {t.name for t in TERMS} >= {"root", "rotation", "free", "context", "joint", "image"}
     # at the true pose with exact targets only nothing costs
