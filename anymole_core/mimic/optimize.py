@@ -172,21 +172,12 @@ def _gap_curve(task: Task, prob: Problem, a: int, b: int, idx: np.ndarray, times
 # --- entry point ----------------------------------------------------------------------------------
 
 @trains
-def mimic_samples(
-    task: Task,
-    frame_times: Sequence[float] | np.ndarray,
-    camera,
-    targets: Tensor,
-    video_frames: Optional[Tensor] = None,
-    renderer: Optional[Renderer] = None,
-    config: Optional[MimicConfig] = None,
-    progress: Optional[ProgressFn] = None,
-    cancel: Optional[CancelFn] = None,
-    image_height: Optional[float] = None,
-    dtype=torch.float64,
-    markers: Optional[Markers] = None,
-    target_sigma: Optional[Tensor] = None,
-) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def mimic_samples(task: Task, frame_times: Sequence[float] | np.ndarray, camera, targets: Tensor,
+                  video_frames: Optional[Tensor] = None, renderer: Optional[Renderer] = None,
+                  config: Optional[MimicConfig] = None, progress: Optional[ProgressFn] = None,
+                  cancel: Optional[CancelFn] = None, image_height: Optional[float] = None, dtype=torch.float64,
+                  markers: Optional[Markers] = None, target_sigma: Optional[Tensor] = None,
+                  ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """The optimisation at the video's rate. Returns per gap (times [S], rotations [S,J,4],
     translations [S,J,3]) with the two keyframes as first and last samples (not yet smoothed).
     markers: the bone markers the targets carry after the J joints (targets [N,J+M,3]).
@@ -232,21 +223,12 @@ def mimic_samples(
 
 
 @trains
-def mimic_motion(
-    task: Task,
-    video_frames: Optional[Tensor | np.ndarray],
-    frame_times: Sequence[float] | np.ndarray,
-    camera,
-    estimator_fn: Optional[EstimatorFn] = None,
-    targets: Optional[Tensor | np.ndarray] = None,
-    renderer: Optional[Renderer] = None,
-    config: Optional[MimicConfig] = None,
-    progress: Optional[ProgressFn] = None,
-    cancel: Optional[CancelFn] = None,
-    image_height: Optional[float] = None,
-    markers: Optional[Markers] = None,
-    target_sigma: Optional[Tensor | np.ndarray] = None,
-) -> Motion:
+def mimic_motion(task: Task, video_frames: Optional[Tensor | np.ndarray], frame_times: Sequence[float] | np.ndarray,
+                 camera, estimator_fn: Optional[EstimatorFn] = None, targets: Optional[Tensor | np.ndarray] = None,
+                 renderer: Optional[Renderer] = None, config: Optional[MimicConfig] = None,
+                 progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None,
+                 image_height: Optional[float] = None, markers: Optional[Markers] = None,
+                 target_sigma: Optional[Tensor | np.ndarray] = None) -> Motion:
     """Fit the rig to the generated in-between video; returns the motion at the task's fps.
 
     video_frames [N,H,W,3] in 0..1 (needed for the estimator and the image term), frame_times [N]
