@@ -278,13 +278,6 @@ def profiled_variance(scale: Tensor, s: Tensor, floor: float = ROTATION_FLOOR) -
     return scale[None] * PriorScales.profile(s)[:, None].to(scale) + floor ** 2
 
 
-def rotation_sigmas(scales: PriorScales) -> tuple[Tensor, Tensor, Tensor]:
-    """(rotation-term std [J] per quaternion component, free-part std [J], whole-pose std [J] at the
-    middle of a gap), each with its floor."""
-    f2 = ROTATION_FLOOR ** 2
-    return (scales.rotation + f2).sqrt(), (scales.free + f2).sqrt(), (scales.pose + f2).sqrt()
-
-
 def bridge_step_variance(scales: PriorScales, steps: int) -> Tensor:
     """[J] the rotation term's variance per quaternion component for a gap of `steps` video steps,
     floored.

@@ -6,7 +6,8 @@ Each function here returns a term's residual per frame; mimic/terms.py reduces t
 per frame ([B]) and is the list both optimisers consume, so a frame's gradient never depends on
 which other frames share the batch (batched and one-gap-at-a-time runs agree).
 
-Units (the weights' meaning depends on them, so they are fixed here):
+Units of the fixed weighting (the weights' meaning depends on them; mimic/fixed.py applies the joint
+term's reference pixels and the roots' body sizes, the measured weighting divides by measured sigmas):
 - joint: mean over joints and the three coordinates of squared error on (x_px, y_px, ndc_depth * H/2)
   -- the estimator's own loss -- with pixels rescaled so the character's on-screen extent (larger
   side of the keyframe joints' bounding box) is `joint_ref_extent` pixels; the weights then keep
@@ -55,11 +56,6 @@ def joint_scale(projected_extent_px: float, ref_extent: float) -> float:
     if not ref_extent:
         return 1.0
     return float(ref_extent) / max(float(projected_extent_px), 1e-6)
-
-
-def root_residual(root: Tensor, root_interp: Tensor, size: float) -> Tensor:
-    """[B,R,3] root offsets from the keyframes' interpolation, in body sizes."""
-    return (root - root_interp) / size
 
 
 def rotation_residual(q: Tensor, q_prev: Tensor) -> Tensor:

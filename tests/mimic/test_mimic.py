@@ -17,7 +17,8 @@ from anymole_core.baselines import interpolate  # noqa: E402
 from anymole_core.errors import Cancelled, OptimisationError  # noqa: E402
 from anymole_core.mimic.adam import cyclic_lr  # noqa: E402
 from anymole_core.mimic.config import MIMIC_PRESETS, MimicConfig  # noqa: E402
-from anymole_core.mimic.objective import joint_residual, root_residual, rotation_residual  # noqa: E402
+from anymole_core.mimic.fixed import FixedStep  # noqa: E402
+from anymole_core.mimic.objective import joint_residual, rotation_residual  # noqa: E402
 from anymole_core.mimic.problem import gap_schedule  # noqa: E402
 from anymole_core.mimic.curve import interpolate_samples, smooth_samples  # noqa: E402
 from anymole_core.mimic.optimize import mimic_motion, mimic_samples  # noqa: E402
@@ -56,8 +57,8 @@ def test_objective_terms_units():
     tgt2[..., 2] = 0.02  # depth is measured as ndc * H/2 = 1 px here
     assert torch.allclose(_mean_sq(joint_residual(xy[:1, :1], d[:1, :1], tgt2, image_height=100.0)),
                           torch.tensor([1.0 / 3]))
-    assert torch.allclose(_mean_sq(root_residual(torch.ones(1, 1, 3), torch.zeros(1, 1, 3), size=2.0)),
-                          torch.tensor([0.25]))
+    roots_in_body_sizes = FixedStep(torch.ones(1), size=2.0).whiten("root", torch.ones(1, 1, 3))
+    assert torch.allclose(_mean_sq(roots_in_body_sizes), torch.tensor([0.25]))
     q = torch.tensor([[[1.0, 0, 0, 0]]])
     assert _mean_sq(rotation_residual(-q, q)).item() == 0.0  # sign-invariant
     assert cyclic_lr(0, 1e-5, 2e-3, 20) == pytest.approx(1e-5) and cyclic_lr(10, 1e-5, 2e-3, 20) == pytest.approx(2e-3)
