@@ -270,3 +270,15 @@ def test_euler_filter_undoes_rewraps_and_flipped_triples():
     messy = torch.where(other, alt, smooth) + 2 * math.pi * k
     messy[0] = smooth[0]
     assert torch.allclose(R.euler_filter(messy, "ZXY"), smooth, atol=1e-9)
+
+
+def test_quat_align_flips_to_the_reference_hemisphere_for_tensors_and_arrays():
+    from anymole_core.rig.rotations import quat_align
+
+    q = torch.tensor([[0.6, 0.8, 0.0, 0.0], [-0.6, 0.0, 0.8, 0.0]], dtype=torch.float64)
+    ref = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+    expect = torch.tensor([[0.6, 0.8, 0.0, 0.0], [0.6, 0.0, -0.8, 0.0]], dtype=torch.float64)
+    assert torch.equal(quat_align(q, ref), expect) and torch.equal(quat_align(q), expect)  # None: w >= 0
+    assert torch.equal(quat_align(q, -ref), -expect)
+    out = quat_align(q.numpy(), ref.numpy())
+    assert isinstance(out, np.ndarray) and np.array_equal(out, expect.numpy())
