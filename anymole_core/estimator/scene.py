@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from ..autograd import trains
-from ..cache import StageCache, cached_stage, stage_key
+from ..cache import StageCache, StageResult, cached_stage, stage_key
 from ..errors import AnymoleError
 from ..progress import CancelFn, ProgressFn, check, report
 from ..rig.fk import motion_fk
@@ -37,6 +37,8 @@ from ..stages import ESTIMATOR
 from .crop import boxes_from_masks, crop_images, foreground_mask, from_crop, jitter_boxes
 from .head import EstimatorConfig, JointEstimator, build_estimator
 from .heldout import EarlyStop, HeldOut
+from .incremental import (Parent, changed_fraction, keyed_settings, latest, lineage_key, pose_digests, record,
+                          steps_needed)
 from .settings import ESTIMATOR_PRESETS, EstimatorSettings
 from .train import shift_batch, train_estimator
 
@@ -231,15 +233,22 @@ def scene_backgrounds(task, renders) -> torch.Tensor:
     return torch.as_tensor(out.background, dtype=torch.float32)
 
 
-def _synthetic_set(task, renders, views: Sequence[int], settings: EstimatorSettings, markers: Markers, cams,
-                   cancel: Optional[CancelFn]):
-    """(images, targets, weights) of the synthetic training poses rendered in the training views."""
+def synthetic_motion(task, renders, settings: EstimatorSettings) -> Motion:
+    """The synthetic training poses of these settings: blends of the known frames, a share of them
+    carried onto the gaps."""
     s = settings
     syn = synthetic_pose_motion(task.motion, renders.frames, s.synthetic_poses, s.perturb_deg, s.seed,
                                 task.character.objects, s.pair_span, s.blend_extrapolate)
     if not task.character.objects:
         syn = carry_onto_gaps(syn, task.motion, task.gaps(), task.character.skeleton.roots,
                               int(round(s.gap_poses * s.synthetic_poses)), s.seed)
+    return syn
+
+
+def _synthetic_set(task, renders, views: Sequence[int], settings: EstimatorSettings, markers: Markers, cams,
+                   cancel: Optional[CancelFn]):
+    """(images, targets, weights) of the synthetic training poses rendered in the training views."""
+    syn = synthetic_motion(task, renders, settings)
     h, w = renders.height, renders.width
     out = renders.render_motion(task.character, syn, list(range(syn.num_frames)), views=views, cancel=cancel)
     si = out.images_f.reshape(-1, h, w, 3)
@@ -317,6 +326,34 @@ def heldout_set(task, renders, views: Sequence[int], settings: EstimatorSettings
     return HeldOut(images, targets, boxes)
 
 
+def training_pose_digests(task, renders, settings: EstimatorSettings) -> tuple[list[str], np.ndarray]:
+    """(a digest per training pose, its loss weight): the render set's known frames, then the synthetic
+    poses; what an incremental run compares with its parent's (estimator/incremental.py)."""
+    frames = np.asarray(renders.frames)
+    rot, tr = np.asarray(task.motion.rotations)[frames], np.asarray(task.motion.translations)[frames]
+    w = np.where(np.asarray(renders.is_keyframe), float(settings.keyframe_weight), 1.0)
+    if settings.synthetic_poses > 0:
+        syn = synthetic_motion(task, renders, settings)
+        rot, tr = np.concatenate([rot, syn.rotations]), np.concatenate([tr, syn.translations])
+        w = np.concatenate([w, np.ones(syn.num_frames)])
+    return pose_digests(rot, tr, w), w
+
+
+def _continue_from(task, renders, model, settings: EstimatorSettings, parent: Optional[Parent], device
+                   ) -> tuple[EstimatorSettings, dict, list]:
+    """(the settings of this run, what it continued from, its poses' digests): with a parent, its head
+    loaded into `model` and the schedule shortened to the changed fraction of the training set."""
+    if getattr(task, "motion", None) is None:
+        return settings, {}, []
+    digests, weights = training_pose_digests(task, renders, settings)
+    if parent is None:
+        return settings, {}, digests
+    f = changed_fraction(digests, weights, parent.digests)
+    model.load_state_dict({**model.state_dict(), **{k: v.to(device) for k, v in parent.tensors.items()}}, strict=True)
+    return (replace(settings, steps=steps_needed(f, settings.steps)),
+            {"continued_from": parent.key, "changed_fraction": round(f, 4)}, digests)
+
+
 def _train(task, renders, model, views, settings: EstimatorSettings, markers: Markers, base: dict, device,
            progress: Optional[ProgressFn], cancel: Optional[CancelFn]) -> tuple[list, int, bool, dict]:
     """Train `model` in place on the render set (and synthetic poses): (losses, images, trained on
@@ -343,19 +380,40 @@ def _train(task, renders, model, views, settings: EstimatorSettings, markers: Ma
     return losses, len(images), boxes is not None, (stopper.summary() if stopper is not None else {})
 
 
+def _fresh_or_continued(cache: Optional[StageCache], inputs: tuple, lineage: Optional[str], expect: dict
+                        ) -> tuple[tuple, Optional[Parent], Optional[Parent]]:
+    """(the cache inputs of this run, the parent it continues, an entry of exactly this task to serve):
+    a fresh entry of these inputs first, then the lineage's latest entry (estimator/incremental.py)."""
+    fresh = stage_key(ESTIMATOR, *inputs)
+    if cache is None or lineage is None or cache.load(ESTIMATOR.name, fresh, expect) is not None:
+        return inputs, None, None
+    parent = latest(cache, lineage, expect)
+    if parent is None or parent.digests is None:
+        return inputs, None, None
+    if parent.meta.get("fresh_key") == fresh:  # the lineage's latest is this very task, continued
+        return inputs, None, parent
+    return inputs + (("continued_from", parent.key),), parent, None
+
+
 @trains
 def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
                           settings: EstimatorSettings = EstimatorSettings(), backbone_dir=None,
                           cache: Optional[StageCache] = None, device: str | torch.device = "cpu",
                           progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None) -> EstimatorHandle:
-    """Train (or load from the cache) the estimator for this render set's cameras."""
+    """Train (or load from the cache) the estimator for this render set's cameras. With `incremental`
+    on, a task edited since an earlier run continues that run's head (estimator/incremental.py)."""
     markers = character_markers(task.character, settings.bone_markers)
     cfg = _model_for(task, renders, cfg, markers)
     model = build_estimator(cfg, backbone_dir).to(device)
-    inputs = (renders.images, renders.joints_px, renders.joints_ndc_depth, cfg.to_dict(), asdict(settings),
+    inputs = (renders.images, renders.joints_px, renders.joints_ndc_depth, cfg.to_dict(), keyed_settings(settings),
               model.backbone_fingerprint())
     views = training_views(renders.view_names, settings.exclude_back)
-    base = _handle_base(task, renders, settings, stage_key(ESTIMATOR, *inputs), markers)
+    fresh_key = stage_key(ESTIMATOR, *inputs)
+    base = _handle_base(task, renders, settings, fresh_key, markers)
+    expect = {k: (tuple(v.shape), v.dtype) for k, v in model.head_state_dict().items()}
+    lineage = (lineage_key(task, renders, cfg.to_dict(), settings, model.backbone_fingerprint())
+               if settings.incremental and cache is not None else None)
+    inputs, parent, own = _fresh_or_continued(cache, inputs, lineage, expect)
     trained: dict = {}
 
     def compute():
@@ -363,19 +421,26 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
 
         check_estimator(len(views) * (renders.images.shape[1] + max(settings.synthetic_poses, 0)),
                         int(renders.images.shape[2]), int(renders.images.shape[3]))
-        losses, n, crop, stop = _train(task, renders, model, views, settings, markers, base, device, progress, cancel)
-        trained.update(losses=losses, num_images=n, steps_trained=len(losses), **stop)
+        run, cont, digests = _continue_from(task, renders, model, settings, parent, device)
+        losses, n, crop, stop = _train(task, renders, model, views, run, markers, base, device, progress, cancel)
+        trained.update(losses=losses, num_images=n, steps_trained=len(losses), **stop, **cont)
         return model.head_state_dict(), {"losses": [float(x) for x in losses[-50:]], "config": cfg.to_dict(),
-                                         "crop": crop, "steps_trained": len(losses), **stop}
+                                         "crop": crop, "steps_trained": len(losses), **stop, **cont,
+                                         "fresh_key": fresh_key, "pose_digests": digests}
 
-    expect = {k: (tuple(v.shape), v.dtype) for k, v in model.head_state_dict().items()}
-    res = cached_stage(cache, ESTIMATOR, inputs, compute, expect=expect)
+    if own is not None:
+        res = StageResult(own.tensors, own.meta, own.key, True)
+    else:
+        res = cached_stage(cache, ESTIMATOR, inputs, compute, expect=expect)
+    record(cache, lineage, res.key)
+    base["key"] = res.key
     if not res.meta.get("crop", True):  # trained on whole frames (the character fills the frame)
         base.update(crop_margin=0.0, backgrounds=None)
     if not res.cached:
         return EstimatorHandle(model.eval(), info={"cached": False, **trained}, **base)
     model.load_state_dict({**model.state_dict(), **{k: v.to(device) for k, v in res.tensors.items()}}, strict=True)
     report(progress, settings.steps, settings.steps)
-    stop = {k: res.meta[k] for k in ("steps_trained", "heldout_best_px", "best_step", "stopped_at") if k in res.meta}
+    kept = ("steps_trained", "heldout_best_px", "best_step", "stopped_at", "continued_from", "changed_fraction")
+    stop = {k: res.meta[k] for k in kept if k in res.meta}
     return EstimatorHandle(model.eval(), info={"cached": True, "losses": res.meta.get("losses", [])[-1:], **stop},
                            **base)

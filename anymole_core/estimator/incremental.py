@@ -1,0 +1,143 @@
+"""Incremental re-runs of the scene estimator: after an edit of the task, continue from the previous head.
+
+An artist moves a keyframe, adds or removes one, or changes the context, and runs again. Most of the
+estimator's training set (the known frames' renders and the synthetic poses drawn from them) is the
+same, so the head trained before is a far better start than random weights. The rules:
+
+- **Lineage.** Runs whose estimators may continue one another: the same code (the estimator stage's
+  digest), character (skeleton, meshes), source motion, render settings (views, elevation, size,
+  light, floor), estimator config, settings (but `incremental`) and backbones; they differ only in
+  the task. The cameras are not part of it: they are framed from the known frames, so an edit moves
+  them a little, and the continued training re-learns every image under the new cameras.
+- **Parent.** The most recent estimator entry of the lineage. An index beside the cache
+  (`<cache>/index/estimator/<lineage>.json`, written atomically) records its key, and nothing else: the
+  head and the digests of the poses it was trained on are read from the parent's own cache entry,
+  verified like every entry (checksum, manifest, the head's tensor names, shapes and dtypes). A
+  missing, unreadable, corrupt or foreign parent means a fresh training, never an error.
+- **Key.** A continued head is cached under the fresh key's inputs plus the parent's key; the parent's
+  key names its own parent in turn, and every stage key holds the code digest, so a key never serves a
+  head of other code or another history. A fresh entry for the same inputs, when one exists, is
+  served first (a full training is never worse than a continued one).
+- **Steps.** The changed fraction f of the training set: the weight (keyframes count
+  `keyframe_weight`) of the training poses that are not among the parent's, over the total weight,
+  poses compared by their exact joint rotations and translations (pixels are not compared: a camera
+  re-framed by the edit changes every pixel a little, not what there is to learn). The continued run
+  takes ceil(f x steps) steps (at least one), the settings' one-cycle schedule over them; with
+  held-out early stopping on, the same rule stops it. A moved keyframe changes its own pose, the
+  synthetic blends that use it and the poses carried onto its two gaps; an added or removed known
+  frame redraws every synthetic pose (they are drawn by position among the known frames), so f is
+  then near 1 and the run is nearly a fresh one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+from dataclasses import asdict, dataclass
+from typing import Any, Mapping, Optional
+
+import numpy as np
+
+from ..cache import StageCache, hash_inputs
+from ..fileio import atomic_write_bytes, confined
+from ..stages import ESTIMATOR
+
+log = logging.getLogger("anymole.estimator")
+
+INDEX_FOLDER = "index"
+UNKEYED = ("incremental",)  # settings that choose how a head is reached, not what it is
+
+
+def keyed_settings(settings) -> dict:
+    """The settings as they enter the estimator's keys: every field but the ones in UNKEYED."""
+    return {k: v for k, v in asdict(settings).items() if k not in UNKEYED}
+
+
+def lineage_key(task, renders, cfg: dict, settings, fingerprint: str) -> Optional[str]:
+    """The lineage of an estimator run (module docstring), or None when the task carries no character
+    and motion to name one by (then there is nothing to continue from)."""
+    ch, motion = getattr(task, "character", None), getattr(task, "motion", None)
+    if ch is None or motion is None or not hasattr(renders, "azimuths"):
+        return None
+    return hash_inputs("estimator lineage", ESTIMATOR.version, ch.skeleton, tuple(ch.meshes), bool(ch.objects),
+                       np.asarray(motion.rotations), np.asarray(motion.translations), float(motion.fps),
+                       tuple(renders.view_names), tuple(renders.azimuths), float(renders.elevation_deg),
+                       (int(renders.height), int(renders.width)), renders.lighting, renders.floor is not None,
+                       cfg, keyed_settings(settings), fingerprint)
+
+
+def pose_digests(rotations: np.ndarray, translations: np.ndarray, weights: np.ndarray) -> list[str]:
+    """A short digest per training pose: its exact rotations [N,J,4], translations [N,J,3] and weight."""
+    rot = np.ascontiguousarray(rotations, np.float64)
+    tr = np.ascontiguousarray(translations, np.float64)
+    w = np.asarray(weights, np.float64)
+    out = []
+    for i in range(len(rot)):
+        h = hashlib.blake2b(digest_size=8)
+        h.update(rot[i].tobytes())
+        h.update(tr[i].tobytes())
+        h.update(w[i].tobytes())
+        out.append(h.hexdigest())
+    return out
+
+
+def changed_fraction(digests: list[str], weights: np.ndarray, parent: list[str]) -> float:
+    """The weight of the poses in `digests` not among `parent`'s, over the total weight."""
+    known = set(parent)
+    w = np.asarray(weights, np.float64)
+    new = np.array([d not in known for d in digests])
+    total = float(w.sum())
+    return float(w[new].sum() / total) if total > 0 else 1.0
+
+
+def steps_needed(fraction: float, steps: int) -> int:
+    """The continued run's steps: the changed fraction of the schedule, at least one, at most all."""
+    return int(min(max(math.ceil(fraction * steps - 1e-9), 1), steps))
+
+
+@dataclass(frozen=True)
+class Parent:
+    """A verified estimator entry of the lineage: its key, head tensors and metadata."""
+
+    key: str
+    tensors: dict
+    meta: dict
+
+    @property
+    def digests(self) -> Optional[list]:
+        d = self.meta.get("pose_digests")
+        return d if isinstance(d, list) and all(isinstance(x, str) for x in d) else None
+
+
+def _index_path(cache: StageCache, lineage: str):
+    return confined(cache.root, f"{INDEX_FOLDER}/{ESTIMATOR.name}/{lineage}.json", "estimator index",
+                    "the stage cache folder")
+
+
+def latest(cache: Optional[StageCache], lineage: Optional[str], expect: Mapping[str, Any]) -> Optional[Parent]:
+    """The lineage's most recent entry, verified, or None (no index, no entry, or a bad one)."""
+    if cache is None or lineage is None:
+        return None
+    path = _index_path(cache, lineage)
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+        key = record["key"] if record.get("lineage") == lineage else None
+    except (OSError, ValueError, TypeError, KeyError, AttributeError):
+        return None
+    if not isinstance(key, str) or not key.isalnum():
+        return None
+    hit = cache.load(ESTIMATOR.name, key, expect)
+    if hit is None:
+        log.warning("estimator index %s names %s, which is missing or corrupt: training afresh", path, key)
+        return None
+    return Parent(key, hit[0], hit[1])
+
+
+def record(cache: Optional[StageCache], lineage: Optional[str], key: str) -> None:
+    """Make `key` the lineage's most recent entry (an atomic replace of the index record)."""
+    if cache is None or lineage is None:
+        return
+    data = json.dumps({"lineage": lineage, "key": key}).encode()
+    atomic_write_bytes(_index_path(cache, lineage), data, overwrite=True)

@@ -1,0 +1,133 @@
+"""Incremental re-runs of the scene estimator (anymole_core/estimator/incremental.py): an edited task
+continues the latest head of its lineage, under a key naming that parent."""
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from anymole_core.cache import StageCache
+from anymole_core.estimator.head import EstimatorConfig
+from anymole_core.estimator.incremental import changed_fraction, keyed_settings, pose_digests, steps_needed
+from anymole_core.estimator.settings import EstimatorSettings
+
+HW = (32, 48)
+STEPS = 40
+SETTINGS = EstimatorSettings(steps=STEPS, batch=4, lr=2e-3, synthetic_poses=24, pair_span=3, gap_poses=0.5,
+                             perturb_deg=4.0)
+
+
+def test_changed_fraction_weighs_the_poses_not_in_the_parent():
+    rot = np.random.default_rng(0).normal(size=(5, 2, 4))
+    tr = np.zeros((5, 2, 3))
+    w = np.array([1.0, 1.0, 1.0, 3.0, 1.0])
+    d = pose_digests(rot, tr, w)
+    assert changed_fraction(d, w, d) == 0.0
+    rot2 = rot.copy()
+    rot2[3] += 0.1  # the keyframe (weight 3) moved
+    d2 = pose_digests(rot2, tr, w)
+    assert changed_fraction(d2, w, d) == pytest.approx(3.0 / 7.0)
+    assert changed_fraction(d2, w, []) == 1.0
+    assert steps_needed(0.0, 800) == 1 and steps_needed(3.0 / 7.0, 800) == 343 and steps_needed(1.0, 800) == 800
+
+
+def test_incremental_is_not_part_of_the_key():
+    assert keyed_settings(SETTINGS) == keyed_settings(dataclasses.replace(SETTINGS, incremental=False))
+    assert "incremental" not in keyed_settings(SETTINGS)
+
+
+# --- end to end on a small rendered chain -------------------------------------------------------------
+
+def _chain():
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "render"))
+    from synth import box_chain, wave_motion
+
+    ch = box_chain()
+    return ch, wave_motion(ch, 24, walk=0.4)
+
+
+def _cfg(j):
+    return EstimatorConfig.tiny(j, HW).with_(dinov2=None, fit3d=None, cnn_channels=(8, 8, 16), branch_channels=8,
+                                            fused_channels=16, head_channels=(8, 8), depth_hidden=(8,))
+
+
+def _run(ch, motion, keyframes, cache, settings=SETTINGS, n_context=6):
+    from anymole_core.estimator.scene import train_scene_estimator
+    from anymole_core.render.renderset import render_multiview
+    from anymole_core.task import make_task
+
+    task = make_task(ch, motion, n_context=n_context, keyframes=list(keyframes))
+    r = render_multiview(task, views="paper", size=HW)
+    return train_scene_estimator(task, r, _cfg(ch.num_joints), settings, cache=cache)
+
+
+@pytest.mark.gl
+def test_moved_keyframe_continues_the_parent_and_chains(tmp_path):
+    ch, motion = _chain()
+    cache = StageCache(tmp_path / "cache")
+    a = _run(ch, motion, [11, 16, 23], cache)
+    assert a.info["cached"] is False and "continued_from" not in a.info and a.info["steps_trained"] == STEPS
+    # one keyframe moved: the child names its parent and trains the changed fraction of the schedule
+    b = _run(ch, motion, [11, 18, 23], cache)
+    assert b.info["continued_from"] == a.key and b.key != a.key
+    assert 0 < b.info["changed_fraction"] < 1
+    assert b.info["steps_trained"] == steps_needed(b.info["changed_fraction"], STEPS) < STEPS
+    # the same edited task again: served from the cache, the same head
+    b2 = _run(ch, motion, [11, 18, 23], cache)
+    assert b2.info["cached"] is True and b2.key == b.key and b2.info["continued_from"] == a.key
+    x = torch.rand(2, *HW, 3)
+    assert torch.equal(b.estimate(x), b2.estimate(x))
+    # a second edit continues the first edit's head (the chain), not the first run's
+    c = _run(ch, motion, [11, 18, 21], cache)
+    assert c.info["continued_from"] == b.key and c.key not in (a.key, b.key)
+    # back to the first task: its fresh entry is served
+    a2 = _run(ch, motion, [11, 16, 23], cache)
+    assert a2.info["cached"] is True and a2.key == a.key
+
+
+@pytest.mark.gl
+def test_added_and_removed_keyframes_continue_too(tmp_path):
+    ch, motion = _chain()
+    cache = StageCache(tmp_path / "cache")
+    a = _run(ch, motion, [11, 16, 23], cache)
+    b = _run(ch, motion, [11, 14, 18, 23], cache)  # added
+    assert b.info["continued_from"] == a.key and 0 < b.info["changed_fraction"] <= 1
+    c = _run(ch, motion, [11, 23], cache)  # removed two
+    assert c.info["continued_from"] == b.key and c.info["steps_trained"] >= 1
+    d = _run(ch, motion, [11, 23], cache, n_context=4)  # another context
+    assert d.info["continued_from"] == c.key
+    assert torch.isfinite(d.estimate(torch.rand(2, *HW, 3))).all()
+
+
+@pytest.mark.gl
+def test_corrupt_parent_falls_back_to_a_fresh_training(tmp_path):
+    ch, motion = _chain()
+    cache = StageCache(tmp_path / "cache")
+    a = _run(ch, motion, [11, 16, 23], cache)
+    entry = cache.path("estimator", a.key)
+    data = bytearray(entry.read_bytes())
+    data[-10] ^= 0xFF
+    entry.write_bytes(bytes(data))
+    b = _run(ch, motion, [11, 18, 23], cache)
+    assert b.info["cached"] is False and "continued_from" not in b.info and b.info["steps_trained"] == STEPS
+    # an index record that is not JSON is no parent either
+    (index,) = (tmp_path / "cache" / "index" / "estimator").glob("*.json")
+    index.write_text("{not json")
+    c = _run(ch, motion, [11, 18, 21], cache)
+    assert "continued_from" not in c.info and c.info["steps_trained"] == STEPS
+
+
+@pytest.mark.gl
+def test_incremental_off_trains_from_scratch(tmp_path):
+    ch, motion = _chain()
+    cache = StageCache(tmp_path / "cache")
+    off = dataclasses.replace(SETTINGS, incremental=False)
+    a = _run(ch, motion, [11, 16, 23], cache)
+    b = _run(ch, motion, [11, 18, 23], cache, off)
+    assert "continued_from" not in b.info and b.info["steps_trained"] == STEPS
+    # its key is the fresh one: the same task with incremental on is served that entry
+    b2 = _run(ch, motion, [11, 18, 23], cache)
+    assert b2.info["cached"] is True and b2.key == b.key and a.key != b.key
