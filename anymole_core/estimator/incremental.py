@@ -27,6 +27,15 @@ same, so the head trained before is a far better start than random weights. The 
   synthetic blends that use it and the poses carried onto its two gaps; an added or removed known
   frame redraws every synthetic pose (they are drawn by position among the known frames), so f is
   then near 1 and the run is nearly a fresh one.
+
+What else an edit redoes. A continued head differs from its parent, so every reading of every gap
+changes, and the mimic's measured weighting reads the estimator's error on all the known frames of
+the video: Motion Mimic re-lifts every gap with the new head (about 2 % of an oracle run) rather than
+reuse an earlier gap's result read by another head. The oracle video is re-rendered (renders of the
+true motion, cheaper than a cache round trip). The coarse and fine videos stay cached per task: the
+coarse windows are autoregressive (each injects what the earlier windows generated) and the fine
+windows of a batch draw their noise from one generator in turn, so a gap's video depends on the
+other gaps' and per-gap entries would not reproduce a fresh run.
 """
 
 from __future__ import annotations

@@ -1,0 +1,103 @@
+"""Edit benchmark (issue 25.4): a finished anymole_oracle run, one keyframe moved by 5 frames, re-run.
+
+Three runs of the SHIPPED workflows/anymole_oracle.json on one case of benchmarks/characters.py (the
+bird sample by default), through the headless runner: (1) the case fresh, into an empty stage cache;
+(2) the same cache, one keyframe moved (`--keyframe`, by `--by` frames): the incremental re-run; (3)
+the moved task fresh, into another empty cache. Per run the wall time, the estimator's time, how it
+was reached (fresh, continued from which parent, the changed fraction, the steps trained) and the
+L2P / L2Q ratios to the keyframe interpolation; then the incremental run's time over the fresh run's of
+the same edited task (issue 25: at most 0.25) and its ratios against the fresh ones (within 5 %).
+
+    python benchmarks/bench_edit.py                     # the shipped settings (about an hour on 2 cores)
+    python benchmarks/bench_edit.py --fast --write      # smaller renders, estimator cut: NOT the default
+
+Prints JSON (benchmarks/report.py); --write puts it into benchmarks/results/bench_edit.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_mimic_oracle import CACHE, WORKFLOW, _ratio, metrics_of  # noqa: E402
+from characters import DEFAULT_DIR, select  # noqa: E402
+from report import emit  # noqa: E402
+
+# --fast: half-size renders, the estimator's schedule, batch and synthetic poses cut, to fit a shared CPU; the
+# figures are then not the shipped settings' (the JSON says so)
+FAST = {"3.height": 64, "3.width": 96, "8.steps": 60, "8.synthetic_poses": 120, "8.batch": 16}
+
+
+def run_once(overrides: dict, cache: Path, out: Path) -> dict:
+    """One run of the oracle workflow into `out` with the stage cache `cache`: times, estimator, ratios."""
+    from nodes.headless import run_workflow
+
+    os.environ["ANYMOLE_CACHE_DIR"] = str(cache)
+    load0 = os.getloadavg()
+    t0 = time.time()
+    res = run_workflow(WORKFLOW, out, overrides)
+    wall = time.time() - t0
+    task = res.output(res.nodes_of_type("DefineTask")[0], 0)
+    est_id = res.nodes_of_type("TrainSceneEstimator")[0]
+    est = res.output(est_id, 0)
+    mim, itp = metrics_of(res, "oracle mimic"), metrics_of(res, "interpolation")
+    size = max([task.character.skeleton.size()] + [float(abs(m.vertices.max(0) - m.vertices.min(0)).max())
+                                                     for m in task.character.meshes])
+    info = {k: est.info[k] for k in ("cached", "steps_trained", "continued_from", "changed_fraction") if k in est.info}
+    return {"keyframes": list(task.keyframes), "wall_s": round(wall, 1),
+            "estimator_s": round(res.timings[est_id], 1),
+            "mimic_s": round(res.timings[res.nodes_of_type("MotionMimic")[0]], 1),
+            "estimator": {"key": est.key, **info},
+            "l2p_ratio": _ratio(mim["l2p_joint"], itp["l2p_joint"], size),
+            "l2q_ratio": _ratio(mim["l2q_joint"], itp["l2q_joint"], 1.0),
+            "loadavg": {"before": [round(x, 2) for x in load0], "after": [round(x, 2) for x in os.getloadavg()]}}
+
+
+def _rel(a, b):
+    return None if a is None or b in (None, 0) else round(a / b, 4)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--case", default="bird", help="a case of benchmarks/characters.py")
+    ap.add_argument("--keyframe", type=int, default=1, help="which keyframe to move (index into the task's)")
+    ap.add_argument("--by", type=int, default=5, help="frames to move it by")
+    ap.add_argument("--fast", action="store_true", help=f"cut the estimator ({FAST}): not the shipped figure")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--write", action="store_true", help="write benchmarks/results/bench_edit.json")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    (case,) = select(args.case)
+    base = {**case.overrides(DEFAULT_DIR), **(FAST if args.fast else {})}
+    work = CACHE / "edit"
+    shutil.rmtree(work, ignore_errors=True)
+    first = run_once(base, work / "cache", work / "out1")
+    kf = list(first["keyframes"])
+    kf[args.keyframe] += args.by
+    edited = {**base, "2.keyframes": ",".join(str(k) for k in kf)}
+    incremental = run_once(edited, work / "cache", work / "out2")
+    fresh = run_once(edited, work / "cache_fresh", work / "out3")
+    result = {
+        "benchmark": "edit", "case": case.name, "workflow": WORKFLOW.name,
+        "default_settings": not args.fast, "overrides_beyond_the_case": FAST if args.fast else {},
+        "edit": f"keyframe {args.keyframe} ({first['keyframes'][args.keyframe]}) moved by {args.by} frames",
+        "threads": torch.get_num_threads(),
+        "runs": {"first_fresh": first, "edited_incremental": incremental, "edited_fresh": fresh},
+        "incremental_over_fresh": {"wall": _rel(incremental["wall_s"], fresh["wall_s"]),
+                                   "estimator": _rel(incremental["estimator_s"], fresh["estimator_s"])},
+        "ratios_incremental_over_fresh": {"l2p": _rel(incremental["l2p_ratio"], fresh["l2p_ratio"]),
+                                          "l2q": _rel(incremental["l2q_ratio"], fresh["l2q_ratio"])},
+    }
+    emit(result, "bench_edit", args.write)
+
+
+if __name__ == "__main__":
+    main()
