@@ -7,9 +7,13 @@ the moved task fresh, into another empty cache. Per run the wall time, the estim
 was reached (fresh, continued from which parent, the changed fraction, the steps trained) and the
 L2P / L2Q ratios to the keyframe interpolation; then the incremental run's time over the fresh run's of
 the same edited task (issue 25: at most 0.25) and its ratios against the fresh ones (within 5 %).
+CPU seconds of this process (per node and in all) are given beside the wall times: on a shared CPU
+they are the figures the other load does not inflate. `--part chain` (runs 1 and 2) and `--part fresh`
+(run 3) can run side by side; whichever ends last prints the whole result.
 
     python benchmarks/bench_edit.py                     # the shipped settings (about an hour on 2 cores)
     python benchmarks/bench_edit.py --fast --write      # smaller renders, estimator cut: NOT the default
+    python benchmarks/bench_edit.py --fast --write --part chain & python benchmarks/bench_edit.py --fast --write --part fresh
 
 Prints JSON (benchmarks/report.py); --write puts it into benchmarks/results/bench_edit.json.
 """
@@ -17,6 +21,7 @@ Prints JSON (benchmarks/report.py); --write puts it into benchmarks/results/benc
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import sys
@@ -27,7 +32,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_mimic_oracle import CACHE, WORKFLOW, _ratio, metrics_of  # noqa: E402
+from bench_mimic_oracle import CACHE, WORKFLOW, NodeCpu, _ratio, metrics_of  # noqa: E402
 from characters import DEFAULT_DIR, select  # noqa: E402
 from report import emit  # noqa: E402
 
@@ -42,9 +47,10 @@ def run_once(overrides: dict, cache: Path, out: Path) -> dict:
 
     os.environ["ANYMOLE_CACHE_DIR"] = str(cache)
     load0 = os.getloadavg()
-    t0 = time.time()
-    res = run_workflow(WORKFLOW, out, overrides)
-    wall = time.time() - t0
+    cpu = NodeCpu()
+    t0, c0 = time.time(), time.process_time()
+    res = run_workflow(WORKFLOW, out, overrides, log=cpu.log)
+    wall, cpu_s = time.time() - t0, time.process_time() - c0
     task = res.output(res.nodes_of_type("DefineTask")[0], 0)
     est_id = res.nodes_of_type("TrainSceneEstimator")[0]
     est = res.output(est_id, 0)
@@ -55,14 +61,47 @@ def run_once(overrides: dict, cache: Path, out: Path) -> dict:
     return {"keyframes": list(task.keyframes), "wall_s": round(wall, 1),
             "estimator_s": round(res.timings[est_id], 1),
             "mimic_s": round(res.timings[res.nodes_of_type("MotionMimic")[0]], 1),
+            "cpu_s": {"run": round(cpu_s, 1), "estimator": round(cpu.of(est_id), 1),
+                      "mimic": round(cpu.of(res.nodes_of_type("MotionMimic")[0]), 1)},
             "estimator": {"key": est.key, **info},
             "l2p_ratio": _ratio(mim["l2p_joint"], itp["l2p_joint"], size),
             "l2q_ratio": _ratio(mim["l2q_joint"], itp["l2q_joint"], 1.0),
             "loadavg": {"before": [round(x, 2) for x in load0], "after": [round(x, 2) for x in os.getloadavg()]}}
 
 
-def _rel(a, b):
-    return None if a is None or b in (None, 0) else round(a / b, 4)
+def edited_keyframes(overrides: dict, index: int, by: int) -> list[int]:
+    """The task's keyframes (as DefineTask makes them from the case's overrides) with one moved."""
+    from anymole_core.formats import load_character
+    from anymole_core.samples import sample_path
+    from anymole_core.task import make_task
+
+    path = overrides.get("1.path") or sample_path(overrides["1.sample"])
+    ch, motion = load_character(Path(path), clip=overrides.get("1.clip") or None, fps=overrides["1.fps"])
+    task = make_task(ch, motion, n_context=overrides["2.context_frames"], keyframe_interval=overrides["2.keyframe_interval"],
+                     num_keyframes=overrides["2.num_keyframes"] or None, loop=overrides["2.loop"])
+    kf = list(task.keyframes)
+    kf[index] += by
+    return kf
+
+
+def _summary(args, case, parts: dict) -> dict:
+    first, incremental, fresh = parts["first_fresh"], parts["edited_incremental"], parts["edited_fresh"]
+
+    def rel(a, b):
+        return None if a is None or b in (None, 0) else round(a / b, 4)
+
+    return {
+        "benchmark": "edit", "case": case.name, "workflow": WORKFLOW.name,
+        "default_settings": not args.fast, "overrides_beyond_the_case": FAST if args.fast else {},
+        "edit": f"keyframe {args.keyframe} moved by {args.by} frames: {first['keyframes']} -> {fresh['keyframes']}",
+        "threads": torch.get_num_threads(), "runs": parts,
+        "incremental_over_fresh": {"wall": rel(incremental["wall_s"], fresh["wall_s"]),
+                                   "estimator_wall": rel(incremental["estimator_s"], fresh["estimator_s"]),
+                                   "cpu": rel(incremental["cpu_s"]["run"], fresh["cpu_s"]["run"]),
+                                   "estimator_cpu": rel(incremental["cpu_s"]["estimator"], fresh["cpu_s"]["estimator"])},
+        "ratios_incremental_over_fresh": {"l2p": rel(incremental["l2p_ratio"], fresh["l2p_ratio"]),
+                                          "l2q": rel(incremental["l2q_ratio"], fresh["l2q_ratio"])},
+    }
 
 
 def main() -> None:
@@ -71,32 +110,32 @@ def main() -> None:
     ap.add_argument("--keyframe", type=int, default=1, help="which keyframe to move (index into the task's)")
     ap.add_argument("--by", type=int, default=5, help="frames to move it by")
     ap.add_argument("--fast", action="store_true", help=f"cut the estimator ({FAST}): not the shipped figure")
+    ap.add_argument("--part", choices=("all", "chain", "fresh"), default="all",
+                    help="chain: the first run and the incremental re-run; fresh: the edited task fresh")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--write", action="store_true", help="write benchmarks/results/bench_edit.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     (case,) = select(args.case)
     base = {**case.overrides(DEFAULT_DIR), **(FAST if args.fast else {})}
+    edited = {**base, "2.keyframes": ",".join(str(k) for k in edited_keyframes(base, args.keyframe, args.by))}
     work = CACHE / "edit"
-    shutil.rmtree(work, ignore_errors=True)
-    first = run_once(base, work / "cache", work / "out1")
-    kf = list(first["keyframes"])
-    kf[args.keyframe] += args.by
-    edited = {**base, "2.keyframes": ",".join(str(k) for k in kf)}
-    incremental = run_once(edited, work / "cache", work / "out2")
-    fresh = run_once(edited, work / "cache_fresh", work / "out3")
-    result = {
-        "benchmark": "edit", "case": case.name, "workflow": WORKFLOW.name,
-        "default_settings": not args.fast, "overrides_beyond_the_case": FAST if args.fast else {},
-        "edit": f"keyframe {args.keyframe} ({first['keyframes'][args.keyframe]}) moved by {args.by} frames",
-        "threads": torch.get_num_threads(),
-        "runs": {"first_fresh": first, "edited_incremental": incremental, "edited_fresh": fresh},
-        "incremental_over_fresh": {"wall": _rel(incremental["wall_s"], fresh["wall_s"]),
-                                   "estimator": _rel(incremental["estimator_s"], fresh["estimator_s"])},
-        "ratios_incremental_over_fresh": {"l2p": _rel(incremental["l2p_ratio"], fresh["l2p_ratio"]),
-                                          "l2q": _rel(incremental["l2q_ratio"], fresh["l2q_ratio"])},
-    }
-    emit(result, "bench_edit", args.write)
+    parts: dict = {}
+    if args.part in ("all", "chain"):
+        shutil.rmtree(work / "chain", ignore_errors=True)
+        parts["first_fresh"] = run_once(base, work / "chain" / "cache", work / "chain" / "out1")
+        parts["edited_incremental"] = run_once(edited, work / "chain" / "cache", work / "chain" / "out2")
+    if args.part in ("all", "fresh"):
+        shutil.rmtree(work / "fresh", ignore_errors=True)
+        parts["edited_fresh"] = run_once(edited, work / "fresh" / "cache", work / "fresh" / "out")
+    if args.part != "all":  # the other part's figures, when it has finished
+        (work / f"{args.part}.json").write_text(json.dumps(parts))
+        other = work / ("fresh.json" if args.part == "chain" else "chain.json")
+        if not other.exists():
+            print(json.dumps(parts, indent=2))
+            return
+        parts.update(json.loads(other.read_text()))
+    emit(_summary(args, case, parts), "bench_edit", args.write)
 
 
 if __name__ == "__main__":
