@@ -36,9 +36,10 @@ from bench_mimic_oracle import CACHE, WORKFLOW, NodeCpu, _ratio, metrics_of  # n
 from characters import DEFAULT_DIR, select  # noqa: E402
 from report import emit  # noqa: E402
 
-# --fast: half-size renders, the estimator's schedule, batch and synthetic poses cut, to fit a shared CPU; the
-# figures are then not the shipped settings' (the JSON says so)
-FAST = {"3.height": 64, "3.width": 96, "8.steps": 60, "8.synthetic_poses": 120, "8.batch": 16}
+# --fast: half-size renders, the estimator's schedule, batch and synthetic poses and the mimic's iterations
+# cut, to fit a heavily shared CPU; the figures are then not the shipped settings' (the JSON says so)
+FAST = {"3.height": 64, "3.width": 96, "8.steps": 24, "8.synthetic_poses": 48, "8.batch": 8, "9.iterations": 20,
+        "9.lm_iterations": 6}
 
 
 def run_once(overrides: dict, cache: Path, out: Path) -> dict:
