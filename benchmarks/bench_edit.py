@@ -119,6 +119,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     (case,) = select(args.case)
     base = {**case.overrides(DEFAULT_DIR), **(FAST if args.fast else {})}
+    base["8.overrides"] = "incremental=true"  # the setting is off by default
     edited = {**base, "2.keyframes": ",".join(str(k) for k in edited_keyframes(base, args.keyframe, args.by))}
     work = CACHE / "edit"
     parts: dict = {}

@@ -17,7 +17,7 @@ from anymole_core.estimator.settings import EstimatorSettings
 HW = (32, 48)
 STEPS = 40
 SETTINGS = EstimatorSettings(steps=STEPS, batch=4, lr=2e-3, synthetic_poses=24, pair_span=3, gap_poses=0.5,
-                             perturb_deg=4.0)
+                             perturb_deg=4.0, incremental=True)
 
 
 def test_changed_fraction_weighs_the_poses_not_in_the_parent():
