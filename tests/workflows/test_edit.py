@@ -14,6 +14,7 @@ def test_moved_keyframe_continues_the_estimator(tmp_path, monkeypatch):
     monkeypatch.setenv("ANYMOLE_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setenv("ANYMOLE_HEADLESS", "1")
     fast = {k: v for k, v in {**FAST, "8.steps": 8, "9.lm_iterations": 2}.items() if k.split(".")[0] in ("3", "8", "9", "16")}
+    fast["8.overrides"] = "incremental=true"
     first = run_workflow(WF, tmp_path / "out1", fast)
     task = first.output(first.nodes_of_type("DefineTask")[0], 0)
     est = first.output("8", 0)
