@@ -564,14 +564,17 @@ def blocked_outputs(prompt: dict, registry: dict) -> tuple[list[str], dict[str, 
     return blocked, problems
 
 
-def refuse_whole_prompt(json_data: dict, registry: dict) -> dict:
+def refuse_whole_prompt(json_data: dict, registry: dict, report=None) -> dict:
     """ComfyUI on_prompt handler: when a pack node has a problem, narrow the prompt's execution targets to
     the outputs that depend on it, so ComfyUI's own validation refuses the whole prompt (HTTP 400, the
-    node errors listed) and nothing runs. A prompt without problems passes unchanged."""
+    node errors listed) and nothing runs. A prompt without problems passes unchanged. `report` (when
+    given) is called with the problems by node id, empty ones included, for every prompt checked."""
     prompt = json_data.get("prompt") if isinstance(json_data, dict) else None
     if not isinstance(prompt, dict):
         return json_data
-    blocked, _ = blocked_outputs(prompt, registry)
+    blocked, problems = blocked_outputs(prompt, registry)
+    if report is not None:
+        report(problems)
     chosen = json_data.get("partial_execution_targets")
     if chosen is not None:
         blocked = [o for o in blocked if o in {str(c) for c in chosen}]
@@ -580,8 +583,14 @@ def refuse_whole_prompt(json_data: dict, registry: dict) -> dict:
     return json_data
 
 
+PROBLEMS_EVENT = "anymole.problems"  # the websocket message web/anymole.js listens for (api.addEventListener)
+
+
 def install_prompt_check(registry: dict) -> bool:
-    """Register `refuse_whole_prompt` with ComfyUI's server (inside ComfyUI only); True when installed."""
+    """Register `refuse_whole_prompt` with ComfyUI's server (inside ComfyUI only); True when installed.
+    Each queued prompt's problems (none: an empty table) go to the client that queued it as a websocket
+    message, so the frontend extension shows them, and clears the old ones, through the frontend's public
+    event API instead of wrapping its queue call (frontend 1.27 has no public hook on the /prompt answer)."""
     try:
         server = importlib.import_module("server")
         instance = server.PromptServer.instance
@@ -592,7 +601,13 @@ def install_prompt_check(registry: dict) -> bool:
         # every node class ComfyUI knows (its own output nodes too: a SaveImage fed by a faulty node is
         # blocked as well); only the pack's nodes are judged
         everything = getattr(sys.modules.get("nodes"), "NODE_CLASS_MAPPINGS", None) or {}
-        return refuse_whole_prompt(data, {**everything, **registry})
+        client = data.get("client_id") if isinstance(data, dict) else None
+
+        def report(problems: dict) -> None:
+            if client:
+                instance.send_sync(PROBLEMS_EVENT, {"problems": problems}, client)
+
+        return refuse_whole_prompt(data, {**everything, **registry}, report)
 
     instance.add_on_prompt_handler(handler)
     return True

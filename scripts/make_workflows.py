@@ -5,7 +5,8 @@
 The JSON files are what users load (and what ComfyUI's template browser lists, with the <name>.jpg
 thumbnails this script renders); it keeps their widget order in step with the nodes' INPUT_TYPES and
 lays the nodes out from the sizes the frontend gives them, so no two nodes or groups overlap. It also
-writes each node's help page (web/docs/<node id>.md) from the node declarations.
+writes each node's help page (web/docs/<node id>.md) from the node declarations, and the template
+browser's name for the pack's category (locales/en/main.json).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 from anymole_core.graph.build import (TITLE_H, NodeDesc as N, build_ui_workflow, estimated_size, group,  # noqa: E402
                                       overlaps)
 from nodes import NODE_CLASS_MAPPINGS  # noqa: E402
-from nodes._base import node_help  # noqa: E402
+from nodes._base import DEFAULT_CATEGORY, node_help  # noqa: E402
 from nodes.headless import registry as default_registry  # noqa: E402
 from nodes.estimator import SETTINGS as ESTIMATOR  # noqa: E402
 from nodes.mimic import SETTINGS as MIMIC  # noqa: E402
@@ -213,6 +214,22 @@ def _as_output(cls):
 
 
 DOCS = ROOT / "web" / "docs"
+LOCALE = ROOT / "locales" / "en" / "main.json"
+
+def pack_folder() -> str:
+    """The folder the README's install command clones into: the project's name in pyproject.toml."""
+    import tomllib
+
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["name"]
+
+
+def write_locale(path: Path = LOCALE) -> Path:
+    """ComfyUI 0.3.64 lists a pack's templates under its folder name (GET /workflow_templates keys them so)
+    and serves every pack's locales/<lang>/main.json merged at GET /i18n; the frontend titles the category
+    `templateWorkflows.category.<folder>` from those messages, falling back to the folder name."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"templateWorkflows": {"category": {pack_folder(): DEFAULT_CATEGORY}}}, indent=2) + "\n")
+    return path
 
 
 def write_docs(folder: Path = DOCS) -> list[Path]:
@@ -249,6 +266,7 @@ def main(argv: list[str] | None = None) -> int:
             thumbnail(wf, name, out / f"{name}.jpg")
         print(f"wrote workflows/{name}.json ({len(nodes)} nodes)")
     print(f"wrote {len(write_docs())} node help pages in web/docs/")
+    print(f"wrote {write_locale().relative_to(ROOT)}")
     return 0
 
 

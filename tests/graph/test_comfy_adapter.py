@@ -268,6 +268,22 @@ def test_templates_come_from_one_folder_with_a_thumbnail_each():
 
         with Image.open(thumb) as im:
             assert im.format == "JPEG" and min(im.size) >= 128
+    # every card its own picture
+    pictures = [p.read_bytes() for p in (ROOT / "workflows").glob("*.jpg")]
+    assert len(set(pictures)) == len(pictures)
+
+
+def test_the_template_category_is_titled_with_the_pack_name_where_the_readme_installs_it():
+    """ComfyUI keys the category by the folder under custom_nodes/; the pack's locale (merged by ComfyUI at
+    GET /i18n) titles that key, the README's clone folder, with the nodes' category name, as generated."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import make_workflows
+
+    from nodes._base import DEFAULT_CATEGORY
+
+    messages = json.loads((ROOT / "locales" / "en" / "main.json").read_text())
+    assert messages == {"templateWorkflows": {"category": {make_workflows.pack_folder(): DEFAULT_CATEGORY}}}
+    assert f"git clone <this repository> {make_workflows.pack_folder()}" in (ROOT / "README.md").read_text()
 
 
 def test_a_bad_setting_makes_comfyui_refuse_the_whole_prompt(monkeypatch, tmp_path):
@@ -291,6 +307,11 @@ def test_a_bad_setting_makes_comfyui_refuse_the_whole_prompt(monkeypatch, tmp_pa
     # the outputs fed by the mimic (save, evaluate, preview), not the loss image or the baseline's evaluation
     assert sorted(blocked) == ["10", "11", "12", "16"]  # save, its 3D view, evaluate, preview
     assert refuse_whole_prompt({"prompt": bad}, reg)["partial_execution_targets"] == blocked
+    # every checked prompt reports its problems (the frontend's box shows them, or clears old ones)
+    reported = []
+    refuse_whole_prompt({"prompt": bad}, reg, reported.append)
+    refuse_whole_prompt(ok, reg, reported.append)
+    assert reported == [problems, {}]
     # a widget out of range (ComfyUI's own check) and a non-finite number count too
     bad2 = json.loads(json.dumps(prompt))
     bad2["5"]["inputs"]["steps"] = -3
