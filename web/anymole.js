@@ -8,12 +8,14 @@
 //   - from the node's `executed` message (a node that ran, or one ComfyUI served from its cache),
 //   - from the node outputs the frontend keeps per workflow (`onNodeOutputsUpdated`: switching tabs),
 //   - from the server's execution history of this workflow (a reload, a new tab).
-// Validation problems of a queued prompt (node_errors: a bad overrides text, a missing model file) go
-// into the box of the node concerned, once each, in red, and into a toast; a new run clears them.
+// Validation problems of a queued prompt (a bad overrides text, a missing model file) go into the box of
+// the node concerned, once each, in red, and into a toast; a new run clears them. The pack's server-side
+// prompt check sends them to the queueing page as its own websocket message ("anymole.problems", for
+// every prompt, empty when nothing is wrong), so the extension needs no hook on the frontend's queue call.
 // Choosing a preset sets the widgets it defines to its values (they ride on the preset widget's options,
 // `anymole_preset_values`, generated from the settings dataclasses); the artist may then edit them.
 // The box is never saved into the workflow nor sent with the prompt. Only the frontend's public
-// extension API is used (app/api modules, registerExtension hooks, addDOMWidget, toast).
+// extension API is used (app/api modules, registerExtension hooks, api events, addDOMWidget, toast).
 import { app } from "../../scripts/app.js";
 import { api } from "../../scripts/api.js";
 
@@ -26,6 +28,7 @@ const PRESET_VALUES = "anymole_preset_values";
 const SMOKE = "SMOKE CONFIGURATION";
 const SMOKE_LINE = "SMOKE CONFIGURATION (tiny random models)"; // one line: the box keeps room for the results
 const HISTORY_ITEMS = 64;
+const PROBLEMS_EVENT = "anymole.problems"; // nodes/_comfy.py PROBLEMS_EVENT
 
 function isOurs(node) {
   return Boolean(node?.constructor?.nodeData?.category?.startsWith(CATEGORY));
@@ -169,7 +172,6 @@ async function restoreFromHistory() {
 const RAN = "done: ran in the last run";
 const CACHED = "done: served from ComfyUI's cache in the last run (inputs unchanged)";
 const PREVIEW = "its preview is on the node";
-const queuedFrom = new Map(); // prompt id -> the workflow it was queued from (this page)
 let current = null; // { id, ran: Set, cached: Set }
 
 async function historyOf(promptId) {
@@ -225,36 +227,21 @@ function trackExecution() {
     if (current && detail?.output?.text?.length) current.texted.add(id);
   });
   api.addEventListener("execution_success", ({ detail }) => {
-    // a fully cached prompt can end before its queue request returns: then the workflow at its start counts
     if (!current || current.id !== detail?.prompt_id) return;
-    if ((queuedFrom.get(current.id) ?? current.workflow) !== workflowId()) return; // another tab is open now
+    if (current.workflow !== workflowId()) return; // another workflow tab is open now
     markDone(current);
   });
 }
 
 // ------------------------------------------------------------------------------------------ errors
 
-function nodeErrorLines(entry) {
-  return (entry?.errors || []).map((e) => {
-    // ComfyUI repeats a failed VALIDATE_INPUTS verdict once per input the check takes: "input - text"
-    let details = String(e?.details || "");
-    const name = e?.extra_info?.input_name;
-    if (e?.type === "custom_validation_failed" && name && details.startsWith(`${name} - `)) {
-      return `problem: ${details.slice(name.length + 3)}`;
-    }
-    const where = name ? ` (${name})` : "";
-    return `problem${where}: ${e?.message || "invalid"}${details ? `: ${details}` : ""}`;
-  });
-}
-
-function showNodeErrors(nodeErrors) {
+function showProblems(problems) {
   const shown = [];
-  for (const [id, entry] of Object.entries(nodeErrors || {})) {
+  for (const [id, text] of Object.entries(problems || {})) {
     const node = app.graph?.getNodeById?.(Number(id)) ?? app.graph?.getNodeById?.(id);
     if (!node || !isOurs(node)) continue;
-    const lines = nodeErrorLines(entry);
-    show(node, lines, "error");
-    shown.push(`${node.title || node.type}: ${[...new Set(lines)].join("; ")}`);
+    show(node, [`problem: ${text}`], "error");
+    shown.push(`${node.title || node.type}: ${text}`);
   }
   if (shown.length) {
     app.extensionManager?.toast?.add?.({ severity: "error", summary: "AnyMoLe: the workflow cannot run as it is",
@@ -337,22 +324,11 @@ if (!globalThis.__anymoleResultsRegistered) { // served twice (another folder na
         const node = app.graph?.getNodeById?.(Number(detail?.node_id));
         if (node && isOurs(node)) show(node, [`failed: ${detail?.exception_message || "error"}`], "error");
       });
-      // the node errors of a queued prompt: in the response (some outputs valid, the rest ran) or in
-      // the rejection (nothing valid); a new queueing clears the problems shown before
-      const queuePrompt = api.queuePrompt.bind(api);
-      api.queuePrompt = async function (...args) {
-        const workflow = workflowId();
+      // the pack's check of each prompt this page queues: a new queueing clears the problems shown before
+      api.addEventListener(PROBLEMS_EVENT, ({ detail }) => {
         clearErrors();
-        try {
-          const res = await queuePrompt(...args);
-          if (res?.prompt_id) queuedFrom.set(res.prompt_id, workflow);
-          showNodeErrors(res?.node_errors);
-          return res;
-        } catch (err) {
-          showNodeErrors(err?.response?.node_errors);
-          throw err;
-        }
-      };
+        showProblems(detail?.problems);
+      });
       setTimeout(() => restoreFromHistory(), 0);
     },
   });

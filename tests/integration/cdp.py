@@ -111,8 +111,8 @@ class Browser:
         last = None
         while time.monotonic() < end:
             try:
-                last = self.evaluate(f"Boolean({condition})", timeout=10)
-            except JSError:
+                last = self.evaluate(f"Boolean({condition})", timeout=30)
+            except (JSError, websocket.WebSocketTimeoutException):  # not yet, or a page too busy to answer
                 last = None
             if last:
                 return last

@@ -117,16 +117,39 @@ class Server:
 
 
 FRONTEND_ENV = "ANYMOLE_FRONTEND_ROOT"  # another frontend's static folder (e.g. a newer comfyui-frontend-package)
+PINNED_FRONTEND = "1.27.10"  # what ComfyUI 0.3.64's requirements.txt installs into its venv
+# The newest comfyui-frontend-package on the index whose queue and history still use ComfyUI 0.3.64's
+# /queue and /history routes: from 1.38.4 on they call /jobs (fetchJobs.ts), which 0.3.64 answers with
+# 404, so the queue panel and the history stay empty (README, "Tested with").
+NEWER_FRONTEND = "1.38.3"
+FRONTENDS = (PINNED_FRONTEND, NEWER_FRONTEND)
 
 
-def frontend_args() -> list[str]:
-    """`--front-end-root DIR` when $ANYMOLE_FRONTEND_ROOT names a frontend build (the browser tests then
-    run against it); by default ComfyUI serves the frontend package it pins (1.27.10)."""
-    root = os.environ.get(FRONTEND_ENV)
-    return ["--front-end-root", root] if root else []
+def frontend_root(home: Path, version: str, log: Optional[Path] = None) -> Optional[Path]:
+    """The static folder of `comfyui-frontend-package==version`, pip-installed from the package index into
+    `home/frontends/<version>` on first use (ComfyUI's `--front-end-root` serves it); None for the pinned
+    one, which ComfyUI serves from its own venv."""
+    if version == PINNED_FRONTEND:
+        return None
+    target = home / "frontends" / version
+    static = target / "comfyui_frontend_package" / "static"
+    if not (static / "index.html").is_file():
+        with open(log or os.devnull, "a") as f:
+            subprocess.run([str(python_of(home)), "-m", "pip", "install", "-q", "--no-deps", "--upgrade",
+                            "--target", str(target), f"comfyui-frontend-package=={version}"],
+                           stdout=f, stderr=subprocess.STDOUT, check=True, timeout=600)
+    return static
 
 
-def start(home: Path, base: Path, python: Path, threads: int = 1, timeout: float = 180.0) -> Server:
+def frontend_args(root: Optional[Path] = None) -> list[str]:
+    """`--front-end-root DIR` for a frontend build (`root`, or $ANYMOLE_FRONTEND_ROOT); by default ComfyUI
+    serves the frontend package it pins (1.27.10)."""
+    root = root or os.environ.get(FRONTEND_ENV)
+    return ["--front-end-root", str(root)] if root else []
+
+
+def start(home: Path, base: Path, python: Path, threads: int = 1, timeout: float = 180.0,
+          frontend: Optional[Path] = None) -> Server:
     """Start the server with its own folders under `base`; wait until it answers."""
     for sub in ("output", "temp", "input", "user/default", "cache"):
         (base / sub).mkdir(parents=True, exist_ok=True)
@@ -143,7 +166,7 @@ def start(home: Path, base: Path, python: Path, threads: int = 1, timeout: float
         [str(python), "main.py", "--cpu", "--listen", "127.0.0.1", "--port", str(port),
          "--output-directory", str(base / "output"), "--temp-directory", str(base / "temp"),
          "--input-directory", str(base / "input"), "--user-directory", str(base / "user"),
-         "--database-url", "sqlite:///:memory:", "--disable-auto-launch", *frontend_args()],
+         "--database-url", "sqlite:///:memory:", "--disable-auto-launch", *frontend_args(frontend)],
         cwd=home / "ComfyUI", env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT)
     server = Server(home, base, port, proc, log, env=env)
     end = t0 + timeout
