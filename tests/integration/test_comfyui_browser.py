@@ -72,11 +72,14 @@ window.__anymole = (() => {
     await closeDialogs();
     await app.extensionManager.command.execute('Comfy.BrowseTemplates');
     // the category's entry in the dialog's list (1.27: a list item; 1.38: a navigation entry), innermost
-    const item = await until(() => [...document.querySelectorAll('.p-dialog li, .p-dialog div, .p-dialog span')]
-      .filter((e) => e.textContent.trim() === module && ![...e.children].some((c) => c.textContent.trim() === module))
-      .pop());
+    const entry = (text) => [...document.querySelectorAll('.p-dialog li, .p-dialog div, .p-dialog span')]
+      .filter((e) => e.textContent.trim() === text && ![...e.children].some((c) => c.textContent.trim() === text)).pop();
+    const item = await until(() => entry(module));
+    const findCard = () => [...document.querySelectorAll('img')].find((i) => i.alt === name);
     item.click();
-    const card = await until(() => [...document.querySelectorAll('img')].find((i) => i.alt === name));
+    let card = await until(findCard, 15000).catch(() => null);
+    if (!card && item.closest('li')) item.closest('li').click();  // 1.27's list selects on its item
+    card = card || await until(findCard);
     const dialog = card.closest('.p-dialog') || document;
     const cards = [...dialog.querySelectorAll('img')].filter((i) => i.alt && !/logo/i.test(i.alt));
     await until(() => card.complete && card.naturalWidth > 0, 15000).catch(() => null);
@@ -452,7 +455,7 @@ def test_results_stay_after_a_tab_switch_a_reload_and_in_a_new_tab(ui, page):
     _open(page, 'baseline_compare')
     ui.client.post("/free", {"free_memory": True})
     assert _js(page, "__anymole.queueAndWait(300000)", timeout=320)["status"] == "execution_success"
-    time.sleep(1.0)
+    page.wait_for("[1, 2, 3, 4, 5, 6, 7].every((i) => __anymole.allResults()[i])", 60)
     after_run = _js(page, "__anymole.allResults()")
     assert all(after_run[str(i)] for i in range(1, 8)), after_run
     _open(page, 'two_balls')  # another tab
