@@ -11,9 +11,9 @@ CPU seconds of this process (per node and in all) are given beside the wall time
 they are the figures the other load does not inflate. `--part chain` (runs 1 and 2) and `--part fresh`
 (run 3) can run side by side; whichever ends last prints the whole result.
 
-    python benchmarks/bench_edit.py                     # the shipped settings (about an hour on 2 cores)
-    python benchmarks/bench_edit.py --fast --write      # smaller renders, estimator cut: NOT the default
-    python benchmarks/bench_edit.py --fast --write --part chain & python benchmarks/bench_edit.py --fast --write --part fresh
+    python -m benchmarks.bench_edit                     # the shipped settings (about an hour on 2 cores)
+    python -m benchmarks.bench_edit --fast --write      # smaller renders, estimator cut: NOT the default
+    python -m benchmarks.bench_edit --fast --write --part chain & python -m benchmarks.bench_edit --fast --write --part fresh
 
 Prints JSON (benchmarks/report.py); --write puts it into benchmarks/results/bench_edit.json.
 """
@@ -30,11 +30,9 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from bench_mimic_oracle import CACHE, WORKFLOW, NodeCpu, _ratio, metrics_of  # noqa: E402
-from characters import DEFAULT_DIR, select  # noqa: E402
-from report import emit  # noqa: E402
+from benchmarks.bench_mimic_oracle import CACHE, WORKFLOW, NodeCpu, _ratio, metrics_of
+from benchmarks.characters import DEFAULT_DIR, select
+from benchmarks.report import emit
 
 # --fast: half-size renders, the estimator's schedule, batch and synthetic poses and the mimic's iterations
 # cut, to fit a heavily shared CPU; the figures are then not the shipped settings' (the JSON says so)

@@ -2,8 +2,6 @@
 continues the latest head of its lineage, under a key naming that parent."""
 
 import dataclasses
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -42,8 +40,7 @@ def test_incremental_is_not_part_of_the_key():
 # --- end to end on a small rendered chain -------------------------------------------------------------
 
 def _chain():
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "render"))
-    from synth import box_chain, wave_motion
+    from tests._support.render_synth import box_chain, wave_motion
 
     ch = box_chain()
     return ch, wave_motion(ch, 24, walk=0.4)

@@ -273,11 +273,15 @@ def test_templates_come_from_one_folder_with_a_thumbnail_each():
     assert len(set(pictures)) == len(pictures)
 
 
-def test_the_template_category_is_titled_with_the_pack_name_where_the_readme_installs_it():
+def test_the_template_category_is_titled_with_the_pack_name_where_the_readme_installs_it(monkeypatch):
     """ComfyUI keys the category by the folder under custom_nodes/; the pack's locale (merged by ComfyUI at
     GET /i18n) titles that key, the README's clone folder, with the nodes' category name, as generated."""
-    sys.path.insert(0, str(ROOT / "scripts"))
-    import make_workflows
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_workflows", ROOT / "scripts" / "make_workflows.py")
+    make_workflows = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "make_workflows", make_workflows)  # its dataclasses look themselves up
+    spec.loader.exec_module(make_workflows)
 
     from nodes._base import DEFAULT_CATEGORY
 
