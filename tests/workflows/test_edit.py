@@ -5,7 +5,7 @@ from pathlib import Path
 
 from nodes.headless import run_workflow
 
-from test_resume import FAST, _texts
+from tests.workflows.test_resume import FAST, _texts
 
 WF = Path(__file__).resolve().parents[2] / "workflows" / "anymole_oracle.json"
 
