@@ -241,7 +241,7 @@ def test_the_training_set_memory_is_estimated_before_training(tmp_path, monkeypa
     monkeypatch.setattr(scene, "train_estimator", lambda *a, **k: trained.append(1))
     monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "1")
     s = EstimatorSettings(steps=3, batch=4, lr=1e-3, synthetic_poses=200)
-    with pytest.raises(LimitExceeded, match=r"training set \(612 images at 32x48\).*ANYMOLE_MAX_MEMORY_MB"):
+    with pytest.raises(LimitExceeded, match=r"3 view\(s\) x \(4 known frames \+ 200 synthetic poses\) at 32x48.*ANYMOLE_MAX_MEMORY_MB"):
         train_scene_estimator(SimpleNamespace(character=None), fake_renders(4), small_cfg(4), s,
                               cache=StageCache(tmp_path))
     assert trained == []

@@ -35,6 +35,9 @@ def test_every_workflow_validates_in_both_formats(name, tmp_path, monkeypatch):
         (tmp_path / "models" / f).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / "models" / f).write_bytes(b"")
     monkeypatch.setenv("ANYMOLE_MODELS_DIR", str(tmp_path / "models"))
+    # the structure is under test here, not this machine's memory: on a CPU the full estimator (about 23 GB
+    # at the paper's batch) is refused at the default cap, naming the variable (the limit: tests/estimator/test_footprint.py)
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "65536")
     reg = default_registry()
     ui = json.loads((WF / f"{name}.json").read_text())
     assert ui["version"] == 0.4 and ui["groups"], "UI format with stage groups"
