@@ -339,6 +339,11 @@ def training_pose_digests(task, renders, settings: EstimatorSettings) -> tuple[l
     return pose_digests(rot, tr, w), w
 
 
+def _load_head(model, head: dict, device) -> None:
+    """Put a cached head's tensors into `model` (its frozen backbones kept), every name checked."""
+    model.load_state_dict({**model.state_dict(), **{k: v.to(device) for k, v in head.items()}}, strict=True)
+
+
 def _continue_from(task, renders, model, settings: EstimatorSettings, parent: Optional[Parent], device
                    ) -> tuple[EstimatorSettings, dict, list]:
     """(the settings of this run, what it continued from, its poses' digests): with a parent, its head
@@ -349,7 +354,7 @@ def _continue_from(task, renders, model, settings: EstimatorSettings, parent: Op
     if parent is None:
         return settings, {}, digests
     f = changed_fraction(digests, weights, parent.digests)
-    model.load_state_dict({**model.state_dict(), **{k: v.to(device) for k, v in parent.tensors.items()}}, strict=True)
+    _load_head(model, parent.tensors, device)
     return (replace(settings, steps=steps_needed(f, settings.steps)),
             {"continued_from": parent.key, "changed_fraction": round(f, 4)}, digests)
 
@@ -385,8 +390,11 @@ def _fresh_or_continued(cache: Optional[StageCache], inputs: tuple, lineage: Opt
     """(the cache inputs of this run, the parent it continues, an entry of exactly this task to serve):
     a fresh entry of these inputs first, then the lineage's latest entry (estimator/incremental.py)."""
     fresh = stage_key(ESTIMATOR, *inputs)
-    if cache is None or lineage is None or cache.load(ESTIMATOR.name, fresh, expect) is not None:
+    if cache is None or lineage is None:
         return inputs, None, None
+    hit = cache.load(ESTIMATOR.name, fresh, expect)
+    if hit is not None:  # served as it is: loaded (and verified) once
+        return inputs, None, Parent(fresh, hit[0], hit[1])
     parent = latest(cache, lineage, expect)
     if parent is None or parent.digests is None:
         return inputs, None, None
@@ -437,7 +445,7 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
         base.update(crop_margin=0.0, backgrounds=None)
     if not res.cached:
         return EstimatorHandle(model.eval(), info={"cached": False, **trained}, **base)
-    model.load_state_dict({**model.state_dict(), **{k: v.to(device) for k, v in res.tensors.items()}}, strict=True)
+    _load_head(model, res.tensors, device)
     report(progress, settings.steps, settings.steps)
     kept = ("steps_trained", "heldout_best_px", "best_step", "stopped_at", "continued_from", "changed_fraction")
     stop = {k: res.meta[k] for k in kept if k in res.meta}
