@@ -503,6 +503,11 @@ def text_ui(*lines: str) -> dict:
 
 # ----------------------------------------------------------------------------- whole-prompt validation
 
+def _is_link(v: Any) -> bool:
+    """An API prompt's link: [source node id, output index]."""
+    return isinstance(v, list) and len(v) == 2 and isinstance(v[0], str)
+
+
 # A node with a VALIDATE_GRAPH check declares this hidden input: the prompt check writes what it found
 # there, and the node's VALIDATE_INPUTS returns it, so ComfyUI's own validation refuses the prompt naming
 # the node (ComfyUI calls VALIDATE_INPUTS with the node's constants only, never with its neighbours').
@@ -515,7 +520,7 @@ def node_problem(cls: type, inputs: dict) -> str | None:
     same checks ComfyUI and the headless validator run; links are not judged here."""
     from anymole_core.graph.spec import ValueProblem, bounds_problem, coerce_input, input_infos, validate_inputs_args
 
-    consts = {k: v for k, v in inputs.items() if not (isinstance(v, list) and len(v) == 2 and isinstance(v[0], str))}
+    consts = {k: v for k, v in inputs.items() if not _is_link(v)}
     v_args, v_kwargs = validate_inputs_args(cls)
     for info in input_infos(cls):
         if info.name not in consts or info.is_socket:
@@ -533,10 +538,6 @@ def node_problem(cls: type, inputs: dict) -> str | None:
         if verdict is not True:
             return str(verdict)
     return None
-
-
-def _is_link(v: Any) -> bool:
-    return isinstance(v, list) and len(v) == 2 and isinstance(v[0], str)
 
 
 def graph_problems(prompt: dict, registry: dict, faulty: set) -> dict[str, str]:
@@ -592,7 +593,7 @@ def blocked_outputs(prompt: dict, registry: dict) -> tuple[list[str], dict[str, 
                 continue
             seen.add(cur)
             for v in (prompt[cur].get("inputs") or {}).values():
-                if isinstance(v, list) and len(v) == 2 and isinstance(v[0], str):
+                if _is_link(v):
                     stack.append(v[0])
         if seen & set(problems):
             blocked.append(str(nid))
