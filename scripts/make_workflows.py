@@ -101,7 +101,7 @@ TINY = dict(
     video=(64, 96), icadapt=ICADAPT.preset_widgets("cpu"), coarse=COARSE.preset_widgets("cpu"),
     fine=FINE.preset_widgets("cpu"),
     estimator=dict(backbones="tiny (CPU, random backbones + image CNN)",
-                   **ESTIMATOR.preset_widgets("cpu", steps=200, batch=16, synthetic_poses=60)),
+                   **ESTIMATOR.preset_widgets("cpu", steps=300, synthetic_poses=60)),
     mimic=MIMIC.preset_widgets("cpu", iterations=25),
     note="SMOKE CONFIGURATION: tiny random video model and estimator backbone, few steps - it shows the pipeline "
          "runs end to end on a CPU, not the paper's quality")

@@ -44,6 +44,7 @@ class EstimatorConfig:
     branch_channels: int = 256  # output of each branch's 3x3 conv
     fused_channels: int = 512  # F
     head_channels: tuple[int, ...] = (256, 128, 64)  # one x2 upsampling each (paper: three)
+    up_residual: bool = True  # a residual block after each upsampling's conv (paper); off: the conv only
     depth_hidden: tuple[int, ...] = (512, 128, 32)  # (fused + 3) -> hidden... -> 1
     depth_joint_code: str = "index"  # depth MLP's joint input: "index" j/(J-1) (paper) or "onehot" (J inputs)
     cnn_branch: bool = False
@@ -59,10 +60,12 @@ class EstimatorConfig:
     def tiny(num_joints: int, render_hw: tuple[int, int] = (128, 208)) -> "EstimatorConfig":
         """CPU default: tiny random backbones of the same code, plus the raw-image CNN branch.
 
-        A stride-8 fusion grid (a stride-16 one misses small parts), heatmaps kept at half the render
-        resolution with the soft-argmax scaled to render pixels (a training step stays cheap on 2 CPU
-        cores for many joints), one-hot joint codes for the depth MLP (see `depth`). The measurements
-        behind each choice: docs/EXPERIMENTS.md.
+        A stride-8 fusion grid (a stride-16 one misses small parts), one upsampling without a residual
+        block, so the heatmaps are at a quarter of the render resolution with the soft-argmax scaled to
+        render pixels (less than half the arithmetic per image of two upsamplings with blocks, which
+        buys more steps of smaller batches: a lower error for the same training time on 2 CPU cores),
+        one-hot joint codes for the depth MLP (see `depth`). The measurements behind each choice:
+        docs/EXPERIMENTS.md.
         """
         h, w = render_hw
         bh, bw = max(14, round(h / 14) * 14), max(14, round(w / 14) * 14)
@@ -74,7 +77,8 @@ class EstimatorConfig:
             backbone_hw=(bh, bw),
             branch_channels=32,
             fused_channels=64,
-            head_channels=(48, 24),  # stride-8 fusion grid -> heatmaps at half resolution
+            head_channels=(32,),  # stride-8 fusion grid -> heatmaps at a quarter of the render size
+            up_residual=False,
             depth_hidden=(64, 32, 16),
             depth_joint_code="onehot",
             cnn_branch=True,
@@ -122,7 +126,8 @@ def soft_argmax(heatmaps: torch.Tensor, image_hw: Optional[tuple[int, int]] = No
     Pixel-edge convention: a map peaked at column i, row r gives (i + 0.5, r + 0.5) in map cells. With
     `image_hw` = (H, W) the map covers an H x W image (cell i covers [i, i+1) * W / w), so the result
     is in image pixels: x = x_map * W / w exactly. The head keeps its heatmaps at its own resolution
-    (half the render size in the tiny config) instead of upsampling J maps: much cheaper for many joints.
+    (a quarter of the render size in the tiny config) instead of upsampling J maps: much cheaper for many
+    joints.
     """
     b, j, h, w = heatmaps.shape
     eh, ew = (h, w) if image_hw is None else image_hw
@@ -193,12 +198,12 @@ class ImageCNN(nn.Module):
 
 
 class UpStage(nn.Module):
-    """x2 bilinear upsampling, 3x3 conv to the new width, residual block."""
+    """x2 bilinear upsampling, 3x3 conv to the new width, residual block (optional)."""
 
-    def __init__(self, cin: int, cout: int):
+    def __init__(self, cin: int, cout: int, residual: bool = True):
         super().__init__()
         self.conv = conv_norm_act(cin, cout)
-        self.res = ResBlock(cout)
+        self.res = ResBlock(cout) if residual else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
@@ -263,7 +268,7 @@ class JointEstimator(nn.Module):
                                       conv_norm_act(cfg.fused_channels, cfg.fused_channels))
             ups, c = [], cfg.fused_channels
             for hc in cfg.head_channels:
-                ups.append(UpStage(c, hc))
+                ups.append(UpStage(c, hc, cfg.up_residual))
                 c = hc
             self.up = nn.Sequential(*ups)
             self.to_heatmap = nn.Conv2d(c, cfg.num_joints, 1)
@@ -351,7 +356,7 @@ class JointEstimator(nn.Module):
 
     def heatmaps(self, fused: torch.Tensor) -> torch.Tensor:
         """F -> [B,J,h,w] logits at the head's output resolution (fusion grid x 2**len(head_channels);
-        the render size in the full config, half of it in the tiny one). They cover the whole render
+        the render size in the full config, a quarter of it in the tiny one). They cover the whole render
         frame: use `soft_argmax(hm, cfg.render_hw)` for render pixels. Contiguous (not channels-last):
         the soft-argmax and the heatmap loss flatten each map, which would copy it each time."""
         return self.to_heatmap(self.up(fused)).contiguous()

@@ -51,7 +51,7 @@ def test_shapes_for_several_skeletons(j):
         hm = m.heatmaps(m.fused(m.backbone_features(x), x))
     assert y.shape == (2, j, 3)
     assert hm.shape == (2, j, *m.heatmap_hw())  # kept at the head's resolution, not upsampled
-    assert m.heatmap_hw() == (28, 44)  # stride-8 fusion grid (7 x 11) x 4
+    assert m.heatmap_hw() == (14, 22)  # stride-8 fusion grid (7 x 11) x 2 (one upsampling)
     assert torch.isfinite(y).all()
     assert ((y[..., 0] >= 0) & (y[..., 0] <= HW[1]) & (y[..., 1] >= 0) & (y[..., 1] <= HW[0])).all()
 
@@ -128,8 +128,8 @@ def test_model_coordinates_use_the_scaled_heatmaps():
     x = torch.rand(2, *HW, 3)
     with torch.no_grad():
         y, hm = m.forward_parts(m.backbone_features(x), x)
-    assert hm.shape[-2:] == (28, 44)
-    want = soft_argmax(hm) * torch.tensor([HW[1] / 44, HW[0] / 28])
+    assert hm.shape[-2:] == (14, 22)
+    want = soft_argmax(hm) * torch.tensor([HW[1] / 22, HW[0] / 14])
     assert torch.allclose(y[..., :2], want, atol=1e-4)
 
 
