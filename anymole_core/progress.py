@@ -14,7 +14,7 @@ def report(progress: Optional[ProgressFn], done: int, total: int) -> None:
         progress(done, total)
 
 
-def check(cancel: Optional[CancelFn]) -> None:
+def raise_if_cancelled(cancel: Optional[CancelFn]) -> None:
     """Call the cancellation check if there is one (it raises to interrupt)."""
     if cancel is not None:
         cancel()

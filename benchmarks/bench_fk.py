@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 from anymole_core.rig.fk import forward_kinematics  # noqa: E402
-from anymole_core.rig.rotations import quat_normalize  # noqa: E402
+from anymole_core.rig.rotations import quat_normalise  # noqa: E402
 
 
 def humanoid65() -> list[int]:
@@ -87,7 +87,7 @@ def main(argv=None) -> dict:
            "target_ms": 50.0, "note": "min_ms is the best estimate on a shared machine; see load_avg_1min",
            "runs": {}}
     rigs = (("humanoid65", humanoid65()), ("chain65", chain65()))
-    data = {name: (quat_normalize(torch.randn(args.frames, 65, 4, generator=g)),
+    data = {name: (quat_normalise(torch.randn(args.frames, 65, 4, generator=g)),
                    torch.randn(args.frames, 65, 3, generator=g)) for name, _ in rigs}
     sc = torch.ones(65, 3)
     for threads in args.threads:

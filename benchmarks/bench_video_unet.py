@@ -33,7 +33,7 @@ from anymole_core.video.sampling.ddim import ddim_sample  # noqa: E402
 from anymole_core.video.sampling.schedule import NoiseSchedule  # noqa: E402
 from anymole_core.video.sampling.settings import SamplerSettings  # noqa: E402
 from anymole_core.video.adaptation.training import diffusion_loss, freeze_for_icadapt, icadapt_optimiser  # noqa: E402
-from anymole_core.video.network.unet import UNetConfig, UNetModel, randomize_  # noqa: E402
+from anymole_core.video.network.unet import UNetConfig, UNetModel, randomise_  # noqa: E402
 
 
 def inputs(cfg: UNetConfig, b: int, t: int, h: int, w: int, device="cpu", seed: int = 1):
@@ -59,7 +59,7 @@ def timed(fn, repeat: int = 1, sync=lambda: None) -> float:
 META_CHILD = r"""
 import resource, json
 import torch
-from anymole_core.video.network.unet import UNetConfig, UNetModel, randomize_
+from anymole_core.video.network.unet import UNetConfig, UNetModel, randomise_
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 import time; t0 = time.perf_counter()
 with torch.device('meta'):
@@ -75,7 +75,7 @@ def cpu_bench(threads: int) -> dict:
     torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
     cfg = UNetConfig.tiny()
-    unet = randomize_(UNetModel(cfg)).eval()
+    unet = randomise_(UNetModel(cfg)).eval()
     sched = NoiseSchedule()
     res: dict = {"device": "cpu", "threads": threads, "config": "tiny", "unet_params": sum(p.numel() for p in unet.parameters())}
     for name, (h, w) in {"forward_s_16x40x64": (40, 64), "forward_s_16x8x16": (8, 16)}.items():
@@ -85,7 +85,7 @@ def cpu_bench(threads: int) -> dict:
             res[name] = timed(lambda: unet(xin, torch.tensor([500]), ctx, torch.tensor([5])), repeat=2)
 
     x, cc, ctx, uctx = inputs(cfg, 1, 16, 8, 16)
-    train_unet = randomize_(UNetModel(cfg)).train()
+    train_unet = randomise_(UNetModel(cfg)).train()
     opt = icadapt_optimiser(freeze_for_icadapt(train_unet), lr=1e-5)
 
     def step():

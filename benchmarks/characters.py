@@ -313,12 +313,12 @@ def rest_aligned(skeleton: Skeleton, motion: Motion) -> Motion:
     its rest rotation times the same rotation seen in the joint's rest frame, so the pose changes by it
     exactly as a generated rig's would."""
     from anymole_core.rig.fk import fk_numpy
-    from anymole_core.rig.rotations import quat_conjugate, quat_normalize
+    from anymole_core.rig.rotations import quat_conjugate, quat_normalise
 
     g = torch.tensor(fk_numpy(skeleton, skeleton.rest_pose())[1][0], dtype=torch.float64)  # [J,4]
     d = torch.tensor(motion.rotations, dtype=torch.float64)
     rest = torch.tensor(skeleton.rest_rotations, dtype=torch.float64)
-    q = quat_mul(rest.expand_as(d), quat_mul(quat_conjugate(quat_normalize(g)).expand_as(d), quat_mul(d, g.expand_as(d))))
+    q = quat_mul(rest.expand_as(d), quat_mul(quat_conjugate(quat_normalise(g)).expand_as(d), quat_mul(d, g.expand_as(d))))
     return Motion(q.numpy(), motion.translations, motion.fps, motion.name)
 
 

@@ -13,11 +13,11 @@ def render_front(character, motion, renders, frames):
 
 
 def _settings_inputs():
-    from anymole_core.mimic.config import MIMIC_PRESETS, MimicConfig
+    from anymole_core.mimic.settings import MIMIC_PRESETS, MimicSettings
 
     from ._base import SettingsInputs
 
-    return SettingsInputs(MimicConfig, MIMIC_PRESETS, "cpu", ("iterations", "lm_iterations"))
+    return SettingsInputs(MimicSettings, MIMIC_PRESETS, "cpu", ("iterations", "lm_iterations"))
 
 
 SETTINGS = _settings_inputs()
@@ -37,10 +37,10 @@ class MotionMimic:
 
         from anymole_core.mimic.from_video import mimic_video
 
-        cfg = SETTINGS.resolve(settings)
+        st = SETTINGS.resolve(settings)
         times = video.times[video.generated_mask()]
         prog = _comfy.progress_callback(max(len(times), 1), "mimic")
-        motion, frames = mimic_video(task, video, estimator, renders, cfg, progress=prog,
+        motion, frames = mimic_video(task, video, estimator, renders, st, progress=prog,
                                      cancel=_comfy.cancel_callback())
         # preview: the result rendered next to the generated video, at the video's times
         fidx = [int(round(t * task.fps)) for t in times]

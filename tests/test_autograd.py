@@ -80,16 +80,16 @@ def test_icadapt_under_inference_mode_matches_a_normal_run():
 def test_mimic_under_inference_mode():
     from tests._support import mimic_synth as S
 
-    from anymole_core.mimic.config import MimicConfig
-    from anymole_core.mimic.optimize import mimic_motion
+    from anymole_core.mimic.settings import MimicSettings
+    from anymole_core.mimic.sweep import mimic_motion
 
     task, cam = S.task(), S.camera()
     times = S.video_times(task)
-    cfg = MimicConfig(iterations=5, lr_cycle=5, restart_stall=5)
+    cfg = MimicSettings(iterations=5, lr_cycle=5, restart_stall=5)
     with torch.inference_mode():
         targets = torch.as_tensor(S.projected_targets(task, times, cam))
-        m = mimic_motion(task, None, times, cam, targets=targets, config=cfg)
-    ref = mimic_motion(task, None, times, cam, targets=S.projected_targets(task, times, cam), config=cfg)
+        m = mimic_motion(task, None, times, cam, targets=targets, settings=cfg)
+    ref = mimic_motion(task, None, times, cam, targets=S.projected_targets(task, times, cam), settings=cfg)
     assert np.allclose(m.rotations, ref.rotations) and np.allclose(m.translations, ref.translations)
 
 
@@ -98,7 +98,7 @@ def test_every_training_entry_point_is_wrapped():
     from anymole_core.estimator.scene import train_scene_estimator
     from anymole_core.estimator.train import train_estimator
     from anymole_core.mimic.from_video import mimic_video
-    from anymole_core.mimic.optimize import mimic_motion, mimic_samples
+    from anymole_core.mimic.sweep import mimic_motion, mimic_samples
     from anymole_core.video.adaptation.icadapt import finetune
 
     for fn in (finetune, train_estimator, train_scene_estimator, mimic_motion, mimic_samples, mimic_video):

@@ -32,14 +32,14 @@ def test_estimator_training_is_bitwise_repeatable(monkeypatch):
 def test_motion_mimic_is_bitwise_repeatable(monkeypatch):
     from tests._support import mimic_synth as S
 
-    from anymole_core.mimic.config import MimicConfig
-    from anymole_core.mimic.optimize import mimic_motion
+    from anymole_core.mimic.settings import MimicSettings
+    from anymole_core.mimic.sweep import mimic_motion
 
     task, cam = S.task(), S.camera()
     times = S.video_times(task)
     tg = S.projected_targets(task, times, cam)
-    cfg = MimicConfig(iterations=20, lr_cycle=10, restart_stall=10)
-    a = mimic_motion(task, None, times, cam, targets=tg, config=cfg)
+    cfg = MimicSettings(iterations=20, lr_cycle=10, restart_stall=10)
+    a = mimic_motion(task, None, times, cam, targets=tg, settings=cfg)
     torch.rand(10)
-    b = mimic_motion(task, None, times, cam, targets=tg, config=cfg)
+    b = mimic_motion(task, None, times, cam, targets=tg, settings=cfg)
     assert np.array_equal(a.rotations, b.rotations) and np.array_equal(a.translations, b.translations)

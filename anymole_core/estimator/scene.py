@@ -28,10 +28,10 @@ import torch.nn.functional as F
 from ..autograd import trains
 from ..cache import StageCache, StageResult, cached_stage, stage_key
 from ..errors import AnymoleError
-from ..progress import CancelFn, ProgressFn, check, report
+from ..progress import CancelFn, ProgressFn, raise_if_cancelled, report
 from ..rig.fk import motion_fk
 from ..rig.markers import Markers, character_markers, keypoints
-from ..rig.rotations import quat_mul, quat_normalize, axis_angle_to_quat, slerp
+from ..rig.rotations import quat_mul, quat_normalise, axis_angle_to_quat, slerp
 from ..rig.skeleton import Motion
 from ..stages import ESTIMATOR
 from .crop import boxes_from_masks, crop_images, foreground_mask, from_crop, jitter_boxes
@@ -188,7 +188,7 @@ def synthetic_pose_motion(motion: Motion, frames: Sequence[int], count: int, per
     p = tr[a] + (tr[b] - tr[a]) * t[..., None]
     if perturb_deg > 0 and not objects:
         aa = torch.randn(count, j, 3, generator=g, dtype=torch.float64) * np.deg2rad(perturb_deg) / np.sqrt(3)
-        q = quat_normalize(quat_mul(q, axis_angle_to_quat(aa)))
+        q = quat_normalise(quat_mul(q, axis_angle_to_quat(aa)))
     return Motion(q.numpy(), p.numpy(), motion.fps, "synthetic poses")
 
 
@@ -364,7 +364,7 @@ def _train(task, renders, model, views, settings: EstimatorSettings, markers: Ma
     """Train `model` in place on the render set (and synthetic poses): (losses, images, trained on
     crops, early-stopping summary or {})."""
     images, targets, weights = _training_set(task, renders, views, settings, markers, cancel)
-    check(cancel)
+    raise_if_cancelled(cancel)
     boxes = None
     if settings.crop_margin > 0:
         per_view = [renders.images.shape[1]] + ([settings.synthetic_poses] if settings.synthetic_poses > 0 else [])

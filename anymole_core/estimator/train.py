@@ -30,7 +30,7 @@ from anymole_core.fileio import atomic_path
 from anymole_core.estimator.head import EstimatorConfig, JointEstimator, grid_centres
 from anymole_core.estimator.crop import crop_images, jitter_boxes, to_crop
 from anymole_core.estimator.settings import EstimatorSettings
-from anymole_core.progress import CancelFn, ProgressFn, check, report
+from anymole_core.progress import CancelFn, ProgressFn, raise_if_cancelled, report
 
 WatchFn = Callable[[int, JointEstimator], bool]  # (steps done, model in eval mode) -> stop now?
 
@@ -159,7 +159,7 @@ def _feature_cache(model: JointEstimator, images, dev, cancel: Optional[CancelFn
     chunks = []
     n = images.shape[0] if isinstance(images, torch.Tensor) else images.n
     for i in range(0, n, 16):
-        check(cancel)
+        raise_if_cancelled(cancel)
         chunk = images[i:i + 16]
         chunks.append(model.backbone_features(chunk.to(dev)))
     return tuple(torch.cat([ch[k] for ch in chunks]) for k in range(len(model.branch_names)))
@@ -273,7 +273,7 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
     order, pos = torch.randperm(n, generator=gen), 0
     model.train()
     for step in range(s.steps):
-        check(cancel)
+        raise_if_cancelled(cancel)
         if pos + bsz > n:
             order, pos = torch.randperm(n, generator=gen), 0
         idx = order[pos:pos + bsz]

@@ -16,7 +16,7 @@ from .. import limits
 from ..errors import FormatError
 from ..rig.skeleton import Character, Motion
 from ..rig.resample import resample_motion
-from .bone_mesh import bone_mesh, joint_side, part_color
+from .bone_mesh import bone_mesh, joint_side, part_colour
 from ._util import atomic_write
 from .bvh import BvhLayout, bvh_bytes, read_bvh, read_bvh_frames, read_bvh_layout, write_bvh
 from .morph import morph_only_clips
@@ -28,7 +28,7 @@ _HINT = "supported: .bvh .gltf .glb .fbx (FBX is read only)"
 
 __all__ = [
     "load_character", "save_motion", "encode_motion", "read_bvh", "write_bvh", "read_bvh_layout", "read_bvh_frames", "BvhLayout",
-    "read_gltf", "write_glb", "write_gltf", "bone_mesh", "joint_side", "part_color",
+    "read_gltf", "write_glb", "write_gltf", "bone_mesh", "joint_side", "part_colour",
     "SUPPORTED", "WRITABLE",
 ]
 

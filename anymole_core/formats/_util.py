@@ -66,7 +66,7 @@ def q_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ], -1)
 
 
-def q_normalize(q: np.ndarray) -> np.ndarray:
+def q_normalise(q: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     return q / np.where(n > 1e-12, n, 1.0)
 
@@ -81,7 +81,7 @@ def q_axis(axis: int, angle: np.ndarray) -> np.ndarray:
 
 
 def q_to_mat(q: np.ndarray) -> np.ndarray:
-    q = q_normalize(q)
+    q = q_normalise(q)
     w, x, y, z = np.moveaxis(q, -1, 0)
     m = np.stack([
         1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
@@ -97,8 +97,8 @@ def mat_to_q(m: np.ndarray) -> np.ndarray:
 
 def q_slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Shortest-arc slerp, broadcasting t [...,1] against q [...,4]."""
-    q0 = q_normalize(q0)
-    q1 = q_normalize(q1)
+    q0 = q_normalise(q0)
+    q1 = q_normalise(q1)
     d = (q0 * q1).sum(-1, keepdims=True)
     q1 = np.where(d < 0, -q1, q1)
     d = np.clip(np.abs(d), -1.0, 1.0)
@@ -108,7 +108,7 @@ def q_slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
     ss = np.where(near, 1.0, s)
     w0 = np.where(near, 1.0 - t, np.sin((1.0 - t) * theta) / ss)
     w1 = np.where(near, t, np.sin(t * theta) / ss)
-    return q_normalize(w0 * q0 + w1 * q1)
+    return q_normalise(w0 * q0 + w1 * q1)
 
 
 def trs_matrix(t: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:

@@ -74,7 +74,8 @@ def _strip_side(name: str) -> str:
     return s.lower()
 
 
-def part_color(name: str, depth: int = 0, max_depth: int = 0, side: Optional[int] = None) -> tuple[float, float, float]:
+def part_colour(name: str, depth: int = 0, max_depth: int = 0,
+                side: Optional[int] = None) -> tuple[float, float, float]:
     """RGB in 0..1 for a body part: left in reds/oranges, right in blues/cyans, centre in greens/yellows.
 
     With `max_depth` > 0 the part's position along its chain, f = depth / max_depth, sets most of the
@@ -187,7 +188,7 @@ def bone_mesh(skeleton: Skeleton, radius_scale: float = 0.14, segments: int = 10
         r = float(np.clip(radius_scale * L, rmin, rmax))
         radius_of[joint] = max(radius_of[joint], r)
         add((a + b) / 2, _frame(d), np.array([r, r, 0.5 * L * 1.04]), joint,
-            part_color(skeleton.names[joint], int(depth[joint]), max_depth, int(sides[joint])))
+            part_colour(skeleton.names[joint], int(depth[joint]), max_depth, int(sides[joint])))
     kids = np.zeros(J, int)
     for p in skeleton.parents:
         if p >= 0:
@@ -198,7 +199,7 @@ def bone_mesh(skeleton: Skeleton, radius_scale: float = 0.14, segments: int = 10
             r = radius_of[j] or (radius_of[p] if p >= 0 else 0.0) or 2 * rmin
             r = float(np.clip(1.3 * r, rmin, rmax * 1.5))
             add(pos[j], np.eye(3), np.array([r, r, r]), j,
-                part_color(skeleton.names[j], int(depth[j]), max_depth, int(sides[j])))
+                part_colour(skeleton.names[j], int(depth[j]), max_depth, int(sides[j])))
     verts = np.concatenate(V, 0)
     ibm = np.linalg.inv(g)
     return SkinnedMesh(

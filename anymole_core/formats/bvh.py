@@ -26,7 +26,7 @@ from ..errors import FormatError
 from ..fileio import read_regular_file
 from ..rig.rotations import euler_filter, quat_to_euler
 from ..rig.skeleton import Character, Motion, Skeleton
-from ._util import FLOAT32_MAX, atomic_write, check_storable, q_axis, q_mul, q_normalize
+from ._util import FLOAT32_MAX, atomic_write, check_storable, q_axis, q_mul, q_normalise
 
 _AX = {"X": 0, "Y": 1, "Z": 2}
 _POS = {"xposition": "Xposition", "yposition": "Yposition", "zposition": "Zposition"}
@@ -357,7 +357,7 @@ def read_bvh(path: str | os.PathLike) -> tuple[Character, Motion]:
                     scale_warned = True
                 col += 1
             if q is not None:
-                rots[:, j] = q_normalize(q)
+                rots[:, j] = q_normalise(q)
         motion = Motion(rots, trans, fps, path.stem)  # made sign-continuous by Motion
     char = Character(skeleton=skel, meshes=(), name=path.stem, source=str(path), clips={"bvh": motion})
     return char, motion

@@ -38,7 +38,7 @@ from .. import limits
 from ..errors import AnymoleError, FormatError
 from ..fileio import loads_json, read_regular_file
 from ..rig.skeleton import Character, Motion, Skeleton, SkinnedMesh
-from ._util import (FLOAT32_MAX, atomic_write, check_storable, decompose, q_continuity, q_mul, q_normalize, q_slerp,
+from ._util import (FLOAT32_MAX, atomic_write, check_storable, decompose, q_continuity, q_mul, q_normalise, q_slerp,
                     trs_matrix)
 
 _GLB_MAGIC = b"glTF"
@@ -332,7 +332,7 @@ def _node_trs(doc: _Doc, n: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise doc.err(f"node {n.get('name', '')!r} has an invalid translation/rotation/scale")
     for what, v in (("translation", t), ("rotation", r), ("scale", s)):
         _float32_values(doc, n, what, v)
-    return t, q_normalize(np.array([r[3], r[0], r[1], r[2]])), s
+    return t, q_normalise(np.array([r[3], r[0], r[1], r[2]])), s
 
 
 def _float32_values(doc: _Doc, n: dict, what: str, v: np.ndarray) -> None:
@@ -433,7 +433,7 @@ def _sample(times: np.ndarray, values: np.ndarray, interp: str, t: np.ndarray, r
         v = values.reshape(K, -1)
     if K == 1:
         out = np.repeat(v[:1], len(t), 0)
-        return q_normalize(out) if rot else out
+        return q_normalise(out) if rot else out
     idx = np.searchsorted(times, t, side="right") - 1
     i = np.clip(idx, 0, K - 2)
     t0, t1 = times[i], times[i + 1]
@@ -452,7 +452,7 @@ def _sample(times: np.ndarray, values: np.ndarray, interp: str, t: np.ndarray, r
         out = v[i] * (1 - u) + v[i + 1] * u
     out = np.where((idx < 0)[:, None], v[0], out)
     out = np.where((idx >= K - 1)[:, None], v[-1], out)
-    return q_normalize(out) if rot else out
+    return q_normalise(out) if rot else out
 
 
 def _effective(g: _Graph, joints: list[int], chains: list[list[int]],
@@ -469,7 +469,7 @@ def _effective(g: _Graph, joints: list[int], chains: list[list[int]],
                 c = m if c is None else c @ m
             tc, qc, sc = decompose(c)
             t = (c[..., :3, :3] @ t[..., None])[..., 0] + c[..., :3, 3]
-            r = q_normalize(q_mul(qc, r))
+            r = q_normalise(q_mul(qc, r))
             if np.abs(sc - sc.mean(-1, keepdims=True)).max() > 1e-4 * np.abs(sc).max():
                 aniso = True
             s = sc * s
@@ -1009,7 +1009,7 @@ def _joint_node(sk: Skeleton, j: int) -> dict[str, Any]:
     t = sk.offsets[j]
     if np.any(t != 0):
         nd["translation"] = [float(x) for x in t]
-    q = q_normalize(sk.rest_rotations[j])
+    q = q_normalise(sk.rest_rotations[j])
     if not np.allclose(q, [1, 0, 0, 0], atol=0):
         nd["rotation"] = [float(q[1]), float(q[2]), float(q[3]), float(q[0])]
     s = sk.rest_scales[j]
@@ -1129,7 +1129,7 @@ class _GltfWriter:
         size = sk.size()
         tin = b.accessor(_key_times(name, mo), "SCALAR", minmax=True)
         samplers, channels = [], []
-        rot = q_continuity(q_normalize(np.asarray(mo.rotations, np.float64)))
+        rot = q_continuity(q_normalise(np.asarray(mo.rotations, np.float64)))
         for j in range(J):
             tr = mo.translations[:, j]
             if np.abs(tr - sk.offsets[j]).max() > 1e-7 * size or sk.parents[j] < 0:
@@ -1138,7 +1138,7 @@ class _GltfWriter:
                 channels.append({"sampler": len(samplers) - 1, "target": {"node": j, "path": "translation"}})
             q = rot[:, j][:, [1, 2, 3, 0]]
             samplers.append({"input": tin, "interpolation": "LINEAR",
-                             "output": b.accessor(q_normalize(q).astype(np.float32), "VEC4")})
+                             "output": b.accessor(q_normalise(q).astype(np.float32), "VEC4")})
             channels.append({"sampler": len(samplers) - 1, "target": {"node": j, "path": "rotation"}})
         for mi, w in sorted((weights or {}).items()):
             m = self.character.meshes[mi] if 0 <= mi < len(self.character.meshes) else None

@@ -2,7 +2,7 @@
 
 A plain white mesh renders every leg alike, so neither a video model nor the scene estimator can tell
 left from right or one leg from the next. Painting each vertex with the colour of the joints that skin
-it (`bone_mesh.part_color`: left reds, right blues, centre greens, shades by part; the side from the
+it (`bone_mesh.part_colour`: left reds, right blues, centre greens, shades by part; the side from the
 rest pose, `rig.sides`) makes the parts
 distinguishable; the same colours go to every renderer (GL, differentiable), so renders, the generated
 video and the image term stay consistent. Measured in benchmarks/bench_estimator.py (spider).
@@ -15,7 +15,7 @@ from dataclasses import replace
 import numpy as np
 
 from ..rig.skeleton import Character, SkinnedMesh
-from .bone_mesh import part_color, skeleton_sides
+from .bone_mesh import part_colour, skeleton_sides
 
 MODES = ("auto", "on", "off")
 
@@ -49,7 +49,7 @@ def colour_parts(character: Character, mode: str = "auto") -> Character:
     sk = character.skeleton
     depth = sk.depths()
     sides = skeleton_sides(sk)
-    jc = np.array([part_color(n, int(d), side=int(s)) for n, d, s in zip(sk.names, depth, sides)], np.float64)
+    jc = np.array([part_colour(n, int(d), side=int(s)) for n, d, s in zip(sk.names, depth, sides)], np.float64)
     meshes, changed = [], False
     for m in character.meshes:
         if mode == "on" or is_plain(m):

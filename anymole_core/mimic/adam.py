@@ -1,4 +1,4 @@
-"""Adam for the per-frame mimicking objective (the paper's optimiser, ``MimicConfig.optimizer = "adam"``).
+"""Adam for the per-frame mimicking objective (the paper's optimiser, ``MimicSettings.optimizer = "adam"``).
 
 Raw quaternions (normalised inside FK, as the research code; an axis-angle delta and the 6D
 representation measured no better, docs/EXPERIMENTS.md) and root offsets in body sizes, a
@@ -15,8 +15,8 @@ from typing import Optional
 import torch
 
 from ..errors import OptimisationError
-from ..progress import CancelFn, check
-from ..rig.rotations import quat_normalize
+from ..progress import CancelFn, raise_if_cancelled
+from ..rig.rotations import quat_normalise
 from .problem import Batch, Problem
 from .terms import frame_loss
 
@@ -67,7 +67,7 @@ class FrameAdam:
 
 
 def _loss(prob: Problem, rot_p: Optional[Tensor], root_p: Tensor, b: Batch) -> Tensor:
-    q = quat_normalize(rot_p) if prob.rotate else b.q_init
+    q = quat_normalise(rot_p) if prob.rotate else b.q_init
     return frame_loss(prob, prob.pose(q, b.root_init + prob.size * root_p, b), b)
 
 
@@ -76,7 +76,7 @@ def optimise(prob: Problem, b: Batch, stage: str = "", cancel: Optional[CancelFn
     """Adam + cyclic LR + per-frame best-state restart; returns the best (q [B,J,4], root [B,R,3]).
     start: (q, root) to begin from instead of the frame's init (the rotation term still pulls
     towards the init)."""
-    cfg = prob.cfg
+    settings = prob.settings
     nb = b.q_init.shape[0]
     root_p = torch.zeros(b.root_init.shape, dtype=prob.dtype)
     if start is not None:
@@ -87,19 +87,19 @@ def optimise(prob: Problem, b: Batch, stage: str = "", cancel: Optional[CancelFn
     if prob.rotate:
         rot_p = (b.q_init if start is None else start[0].to(prob.dtype)).clone().requires_grad_(True)
         params.append(rot_p)
-    opt = FrameAdam(params, cfg.grad_clip)
+    opt = FrameAdam(params, settings.grad_clip)
     best = torch.full((nb,), math.inf, dtype=prob.dtype)
     best_params = [p.detach().clone() for p in params]
     since = torch.zeros(nb, dtype=torch.long)
-    for it in range(cfg.iterations + 1):
-        check(cancel)
+    for it in range(settings.iterations + 1):
+        raise_if_cancelled(cancel)
         for p in params:
             p.grad = None
         per_frame = _loss(prob, rot_p, root_p, b)
         if not torch.isfinite(per_frame).all():
             raise OptimisationError(
                 f"MotionMimic ({stage}, iteration {it}): the loss became NaN/inf; lower lr_max "
-                f"(now {cfg.lr_max:g}) or the term weights, or check the renderer and camera")
+                f"(now {settings.lr_max:g}) or the term weights, or check the renderer and camera")
         lv = per_frame.detach()
         with torch.no_grad():
             better = lv < best
@@ -107,18 +107,18 @@ def optimise(prob: Problem, b: Batch, stage: str = "", cancel: Optional[CancelFn
             for bp, p in zip(best_params, params):
                 bp[better] = p.detach()[better]
             since = torch.where(better, torch.zeros_like(since), since + 1)
-        if it == cfg.iterations:
+        if it == settings.iterations:
             break
         per_frame.sum().backward()
         with torch.no_grad():
-            restart = (lv > cfg.restart_factor * best) | (since >= cfg.restart_stall)
+            restart = (lv > settings.restart_factor * best) | (since >= settings.restart_stall)
             if bool(restart.any()):
                 for bp, p in zip(best_params, params):
                     p[restart] = bp[restart]
                 opt.reset(restart)
                 since[restart] = 0
-        opt.step(cyclic_lr(it, cfg.lr_min, cfg.lr_max, cfg.lr_cycle), ~restart)
+        opt.step(cyclic_lr(it, settings.lr_min, settings.lr_max, settings.lr_cycle), ~restart)
     with torch.no_grad():
-        q = quat_normalize(best_params[1]) if prob.rotate else b.q_init
+        q = quat_normalise(best_params[1]) if prob.rotate else b.q_init
         root = b.root_init + prob.size * best_params[0]
     return q.detach(), root.detach()

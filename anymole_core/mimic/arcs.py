@@ -61,7 +61,7 @@ def reading_costs(prob, q: Tensor, t: Tensor, targets: Tensor, sigma: Tensor) ->
     over keypoints) of the poses q [n,J,4], t [n,J,3] against readings targets [n,K,3] (depth in NDC)
     with sigma [n,K,3], and the same cost of the depth channel alone."""
     z = reading_z(prob, q, t, targets, sigma)
-    c = prob.cfg.joint_robust
+    c = prob.settings.joint_robust
     return robust_loss(z.pow(2).sum(-1), c).sum(-1), robust_loss(z[..., 2].pow(2), c).sum(-1)
 
 

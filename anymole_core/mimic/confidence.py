@@ -2,7 +2,7 @@
 
 The keyframe interpolation is where the lifting starts and what it must never make worse. Each
 frame's fit therefore weighs two measured uncertainties against each other (MotionMimic's
-"measured" weighting, `MimicConfig.weighting`):
+"measured" weighting, `MimicSettings.weighting`):
 
 - The prior: how far the motion strays from keyframe interpolation. Measured on the task's own
   context: every stretch of the context as long as the gap is interpolated from its two ends the way
@@ -62,7 +62,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from ..rig.rotations import axis_angle_to_quat, quat_align, quat_conjugate, quat_mul, quat_normalize, slerp
+from ..rig.rotations import axis_angle_to_quat, quat_align, quat_conjugate, quat_mul, quat_normalise, slerp
 from ..task import Task
 from .context_prior import retrieve_reference
 from .objective import free_part, relative_vector
@@ -224,7 +224,7 @@ def _perturbed(q: Tensor, noise: Tensor, draws: int, gen: torch.Generator) -> Te
     axis = torch.randn(qq.shape[:-1] + (3,), generator=gen, dtype=q.dtype)
     axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     angle = torch.randn(qq.shape[:-1] + (1,), generator=gen, dtype=q.dtype) * noise.to(q)[None, :, None]
-    return quat_normalize(quat_mul(qq, axis_angle_to_quat(axis * angle)))
+    return quat_normalise(quat_mul(qq, axis_angle_to_quat(axis * angle)))
 
 
 def retrieval_scales(task: Task, prob, window: int, k: int, noise: Optional[Tensor] = None,

@@ -1,7 +1,7 @@
 """Sample curves at the video's times: reading them at other times, smoothing them, and assembling the
 task-rate motion from them (docs/method.md#mimic).
 
-The sweep (mimic/optimize.py) writes per gap samples at the video's times with the two keyframes as
+The sweep (mimic/sweep.py) writes per gap samples at the video's times with the two keyframes as
 first and last samples; here they are optionally Gaussian-smoothed (anchors fixed), then read at the
 task's frame times by lerp / slerp between the bracketing samples, which handles video times that are
 not on the task grid. Context, keyframes and frames outside the gaps are copied from the input.

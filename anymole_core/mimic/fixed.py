@@ -1,4 +1,4 @@
-"""The fixed weighting (``MimicConfig.weighting = "fixed"``, the paper's): every term in the fixed units
+"""The fixed weighting (``MimicSettings.weighting = "fixed"``, the paper's): every term in the fixed units
 of mimic/objective.py, a mean over its numbers, times its weight.
 
 Its only gap-dependent unit is the joint term's: pixels rescaled so the character's on-screen extent
@@ -52,13 +52,13 @@ class FixedWeighting:
         self.scales: list[float] = []
 
     @staticmethod
-    def read_samples(cfg) -> int:
+    def read_samples(settings) -> int:
         """Jittered reads per video frame the weighting needs (none: it reads no spread)."""
         return 0
 
     def set_up(self, task: Task, curves: Sequence[GapCurve], times: np.ndarray) -> None:
-        cfg = self.prob.cfg
-        self.scales = [joint_scale(projected_extent(task, self.prob.camera, (c.a, c.b)), cfg.joint_ref_extent)
+        settings = self.prob.settings
+        self.scales = [joint_scale(projected_extent(task, self.prob.camera, (c.a, c.b)), settings.joint_ref_extent)
                        for c in curves]
 
     def step(self, rows: Sequence[Row], curves: Sequence[GapCurve]) -> FixedStep:

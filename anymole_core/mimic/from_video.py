@@ -24,8 +24,8 @@ from ..rig.fk import fk_numpy
 from ..rig.skeleton import Motion
 from ..task import Task
 from .confidence import known_frame_error, reading_sigma
-from .config import MimicConfig
-from .optimize import mimic_motion
+from .settings import MimicSettings
+from .sweep import mimic_motion
 from .registry import weighting
 
 
@@ -79,25 +79,27 @@ def read_video(task: Task, video, estimator, frames: torch.Tensor, camera, sampl
 
 
 @trains
-def mimic_video(task: Task, video, estimator, renders, config: Optional[MimicConfig] = None,
-                progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None) -> tuple[Motion, torch.Tensor]:
+def mimic_video(task: Task, video, estimator, renders, settings: Optional[MimicSettings] = None,
+                progress: Optional[ProgressFn] = None,
+                cancel: Optional[CancelFn] = None) -> tuple[Motion, torch.Tensor]:
     """Fit the rig to the generated frames of `video`; returns (motion at the task's fps, the frames used)."""
-    cfg = config or MimicConfig()
+    settings = settings or MimicSettings()
     camera = renders.cameras[0]
     all_frames = frames_at_render_size(video, renders)
     gen = torch.from_numpy(video.generated_mask())
     targets = sigma = None
-    if cfg.w_joint:
-        samples = weighting(cfg.weighting).read_samples(cfg)
-        targets, sigma = read_video(task, video, estimator, all_frames, camera, samples, cfg.estimator_batch)
+    if settings.w_joint:
+        samples = weighting(settings.weighting).read_samples(settings)
+        targets, sigma = read_video(task, video, estimator, all_frames, camera, samples, settings.estimator_batch)
         targets, sigma = targets[gen], sigma[gen]
     times = video.times[gen.numpy()]
     frames = all_frames[gen]
     renderer = None
-    if cfg.w_image > 0:
+    if settings.w_image > 0:
         sr = SoftRenderer(task.character, [camera], centre=renders.centre, lighting=renders.lighting,
                           floor=renders.floor)
         renderer = lambda r, t: sr.render(r, t).rgb[0]  # noqa: E731
     motion = mimic_motion(task, frames, times, camera, targets=targets, target_sigma=sigma, renderer=renderer,
-                          config=cfg, progress=progress, cancel=cancel, markers=getattr(estimator, "markers", None))
+                          settings=settings, progress=progress, cancel=cancel,
+                          markers=getattr(estimator, "markers", None))
     return motion, frames

@@ -1,4 +1,4 @@
-"""Levenberg-Marquardt for the per-frame mimicking objective (``MimicConfig.optimizer = "lm"``).
+"""Levenberg-Marquardt for the per-frame mimicking objective (``MimicSettings.optimizer = "lm"``).
 
 Every term of the objective except the image term is a sum of squares (mimic/terms.py), so the
 frame's loss is ``|r(x)|^2`` for a residual vector r of the root offset and per-joint rotation
@@ -8,7 +8,7 @@ with exact targets after a thousand iterations, and the error builds up frame by
 keyframes inwards. Gauss-Newton steps on the same objective reach the optimum in a few dozen
 iterations, and the damping keeps every accepted step a decrease of the true loss.
 
-- Rotations: q = normalize(q_init * (1, d)), d [J,3] starting at 0: smooth everywhere (no norm of
+- Rotations: q = normalise(q_init * (1, d)), d [J,3] starting at 0: smooth everywhere (no norm of
   a zero vector), first-order equal to the axis-angle delta 2d.
 - A robust (Cauchy) term is handled by iteratively reweighted least squares: each iteration weights
   a group's residual by 1 / (1 + e^2 / c^2) at the current pose, which gives the Cauchy loss's exact
@@ -25,8 +25,8 @@ from typing import Optional
 
 import torch
 
-from ..progress import CancelFn, check
-from ..rig.rotations import quat_align, quat_conjugate, quat_mul, quat_normalize
+from ..progress import CancelFn, raise_if_cancelled
+from ..rig.rotations import quat_align, quat_conjugate, quat_mul, quat_normalise
 from . import adam
 from .problem import Batch, Pose, Problem
 from .terms import Term, active_terms, frame_loss
@@ -35,9 +35,9 @@ Tensor = torch.Tensor
 
 
 def lm_rotation(d: Tensor, q_init: Tensor) -> Tensor:
-    """q = normalize(q_init * (1, d)): the LM rotation update, d [...,3]."""
+    """q = normalise(q_init * (1, d)): the LM rotation update, d [...,3]."""
     one = torch.ones(d.shape[:-1] + (1,), dtype=d.dtype, device=d.device)
-    return quat_normalize(quat_mul(q_init.to(d), torch.cat([one, d], -1)))
+    return quat_normalise(quat_mul(q_init.to(d), torch.cat([one, d], -1)))
 
 
 def _pose(prob: Problem, x: Tensor, b: Batch) -> Pose:
@@ -92,7 +92,7 @@ def optimise(prob: Problem, b: Batch, stage: str = "", cancel: Optional[CancelFn
 
     Returns (q [B,J,4], root [B,R,3]) at the best state. The accepted steps decrease exactly the
     objective Adam would minimise (mimic/terms.py), its Adam-only terms left out."""
-    q, root = _levenberg_marquardt(prob, b, prob.cfg.lm_iterations, cancel, tol)
+    q, root = _levenberg_marquardt(prob, b, prob.settings.lm_iterations, cancel, tol)
     if len(active_terms(prob, b)) == len(active_terms(prob, b, True)):
         return q, root
     return adam.optimise(prob, b, stage, cancel, start=(q, root))
@@ -116,7 +116,7 @@ def _levenberg_marquardt(prob: Problem, b: Batch, iterations: int, cancel: Optio
     eye = torch.eye(p, dtype=dtype)
     active = torch.ones(nb, dtype=torch.bool)  # per frame, so a frame's result never depends on the batch
     for _ in range(iterations):
-        check(cancel)
+        raise_if_cancelled(cancel)
         w = _irls_weights(prob, x, b)
         with torch.no_grad():
             r, jac = _jacobian(prob, x, b, w)
@@ -150,7 +150,7 @@ def _levenberg_marquardt(prob: Problem, b: Batch, iterations: int, cancel: Optio
             break
     with torch.no_grad():
         pose = _pose(prob, x, b)
-    return quat_normalize(pose.q).detach(), pose.root.detach()
+    return quat_normalise(pose.q).detach(), pose.root.detach()
 
 
 def rotation_variance(prob: Problem, b: Batch, q: Tensor, root: Tensor) -> Tensor:
@@ -158,7 +158,7 @@ def rotation_variance(prob: Problem, b: Batch, q: Tensor, root: Tensor) -> Tenso
     a solution (q [B,J,4], root [B,R,3]) of batch b, whichever optimiser found it: the inverse of the
     Gauss-Newton normal matrix (in the measured weighting the objective is a sum of squared z-scores,
     so J^T J is the posterior precision; a robust term enters with its IRLS weights there), its 3x3
-    rotation blocks' traces over 4 (q = normalize(q_init * (1, d)) moves the unit quaternion by |dd|).
+    rotation blocks' traces over 4 (q = normalise(q_init * (1, d)) moves the unit quaternion by |dd|).
     A frame whose normal matrix is singular gets inf."""
     nr = len(prob.roots)
     rel = quat_align(quat_mul(quat_conjugate(b.q_init.to(q)), q))

@@ -1,4 +1,4 @@
-"""The measured weighting (``MimicConfig.weighting = "measured"``): every term over its standard
+"""The measured weighting (``MimicSettings.weighting = "measured"``): every term over its standard
 deviation, measured on the task's context and the estimator's own spread (mimic/confidence.py holds
 the measurements and why), so the objective is a sum of squared z-scores.
 
@@ -103,16 +103,16 @@ class MeasuredWeighting:
         self.gaps: list[MeasuredGap] = []
 
     @staticmethod
-    def read_samples(cfg) -> int:
+    def read_samples(settings) -> int:
         """Jittered reads per video frame for the readings' spread."""
-        return cfg.read_samples
+        return settings.read_samples
 
     def set_up(self, task: Task, curves: Sequence[GapCurve], times: np.ndarray) -> None:
         """The arcs, then the prior's scales from the context (one per gap length) and the gap's own
         readings, the interpolation's keypoints as the prior's targets, every standard deviation at
         the curves' times."""
-        prob, cfg = self.prob, self.prob.cfg
-        if cfg.keyframe_arc == "video" and cfg.w_joint and prob.rotate:
+        prob, settings = self.prob, self.prob.settings
+        if settings.keyframe_arc == "video" and settings.w_joint and prob.rotate:
             for c in curves:
                 choose_arcs(prob, c, self.targets, self.sigma)
         step = video_step_frames(times, task.fps)
@@ -130,21 +130,21 @@ class MeasuredWeighting:
         prior_targets = torch.cat([xy, d[..., None]], -1).to(prob.dtype)
         extent = projected_extent(task, prob.camera, (c.a, c.b))
         kp = sc.keypoints
-        if prob.cfg.w_joint:
+        if prob.settings.w_joint:
             half = torch.tensor([1.0, 1.0, 0.5 * prob.h], dtype=prob.dtype)
             seen = video_excess(self.targets[c.idx] * half, prior_targets[1:-1] * half, self.sigma[c.idx], c.s[1:-1])
             kp = torch.maximum(kp, seen)
         kp_sigma, root_sigma = prior_sigma(sc, c.s, extent, prob.size, kp)
-        fit = torch.zeros(len(c.s), len(prob.parents), dtype=prob.dtype) if prob.cfg.carry_variance else None
+        fit = torch.zeros(len(c.s), len(prob.parents), dtype=prob.dtype) if prob.settings.carry_variance else None
         return MeasuredGap(sc, self.sigma[c.idx], prior_targets, kp_sigma, root_sigma,
                            profiled_variance(sc.free, c.s).sqrt(), bridge_step_variance(sc, c.n + 1), fit)
 
     def step(self, rows: Sequence[Row], curves: Sequence[GapCurve]) -> MeasuredStep:
-        cfg = self.prob.cfg
+        settings = self.prob.settings
         rot = []
         for g, pos, side in rows:
             w = self.gaps[g]
-            start = w.start_variance(curves[g], side, cfg.middle_slerp) if w.fit_var is not None else 0.0
+            start = w.start_variance(curves[g], side, settings.middle_slerp) if w.fit_var is not None else 0.0
             rot.append((w.rotation_var + start).sqrt())
 
         def pick(field: str, shift: int = 0) -> Tensor:
@@ -156,7 +156,7 @@ class MeasuredWeighting:
 
     def after_step(self, batch: Batch, rows: Sequence[Row], q: Tensor, root: Tensor) -> None:
         """Each optimised sample's rotation variance (its Laplace posterior), for the steps it starts."""
-        if not self.prob.cfg.carry_variance:
+        if not self.prob.settings.carry_variance:
             return
         var = rotation_variance(self.prob, batch, q, root)
         for j, (g, pos, _) in enumerate(rows):
@@ -180,7 +180,7 @@ class MeasuredWeighting:
         for g, (c, ret) in enumerate(zip(curves, retrieved)):
             gap = c.b - c.a
             if gap not in measured:
-                measured[gap] = retrieval_scales(task, prob, gap, prob.cfg.context_neighbours, noise)
+                measured[gap] = retrieval_scales(task, prob, gap, prob.settings.context_neighbours, noise)
             free_ret, seen_ret = (v + ROTATION_FLOOR ** 2 for v in measured[gap])
             w = self.gaps[g]
             c.qref[1:-1], free_var = fuse_references(c.iq[1:-1], profiled_variance(w.scales.free, c.s[1:-1]), ret,
@@ -197,13 +197,13 @@ class MeasuredWeighting:
     def finish(self, curves: Sequence[GapCurve]) -> None:
         """Blend the samples whose fit still disagrees with their readings back towards the interpolation
         (confidence.fallback_weights), where the settings ask for it."""
-        prob, cfg = self.prob, self.prob.cfg
-        if not (cfg.fallback and cfg.w_joint and cfg.joint_robust):
+        prob, settings = self.prob, self.prob.settings
+        if not (settings.fallback and settings.w_joint and settings.joint_robust):
             return
         for c in curves:
             z2 = reading_z2(prob, c.q[1:-1], c.t[1:-1], self.targets[c.idx], self.sigma[c.idx])
             with torch.no_grad():
-                keep = fallback_weights(z2, cfg.joint_robust)
+                keep = fallback_weights(z2, settings.joint_robust)
                 ti = c.t[1:-1].clone()
                 ti[:, prob.roots] = c.ir[1:-1]
                 c.q[1:-1], c.t[1:-1] = blend_towards(c.q[1:-1], c.t[1:-1], c.iq[1:-1], ti, keep)

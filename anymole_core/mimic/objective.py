@@ -30,7 +30,7 @@ from __future__ import annotations
 import torch
 
 from ..rig.markers import free_axes  # noqa: F401  (re-exported: the prior and the markers share the rule)
-from ..rig.rotations import quat_align, quat_conjugate, quat_mul, quat_normalize
+from ..rig.rotations import quat_align, quat_conjugate, quat_mul, quat_normalise
 
 Tensor = torch.Tensor
 
@@ -61,7 +61,7 @@ def joint_scale(projected_extent_px: float, ref_extent: float) -> float:
 def rotation_residual(q: Tensor, q_prev: Tensor) -> Tensor:
     """[B,J,4] normalised q minus the initialising neighbour (sign-aligned to q; the sign is not
     differentiated)."""
-    q = quat_normalize(q)
+    q = quat_normalise(q)
     return q - quat_align(q_prev, q)
 
 
@@ -72,8 +72,8 @@ def relative_vector(q: Tensor, q_ref: Tensor) -> Tensor:
 
 
 def _relative_vector(q: Tensor, q_ref: Tensor) -> Tensor:
-    """relative_vector of normalize(q): the optimisers' rotations are not unit."""
-    q = quat_normalize(q)
+    """relative_vector of normalise(q): the optimisers' rotations are not unit."""
+    q = quat_normalise(q)
     return relative_vector(q, q_ref.to(q))
 
 

@@ -23,9 +23,9 @@ import torch
 
 from ..rig.fk import forward_kinematics
 from ..rig.markers import Markers, free_axes, keypoints
-from ..rig.rotations import quat_conjugate, quat_mul, quat_normalize, slerp
+from ..rig.rotations import quat_conjugate, quat_mul, quat_normalise, slerp
 from ..task import Task
-from .config import MimicConfig
+from .settings import MimicSettings
 
 Tensor = torch.Tensor
 
@@ -81,7 +81,7 @@ class Problem:
     roots: list[int]
     scales: Tensor         # [J,3] rest scales
     camera: Any
-    cfg: MimicConfig
+    settings: MimicSettings
     renderer: Optional[Renderer]
     h: float               # image height (px)
     size: float            # the character's length scale
@@ -92,7 +92,7 @@ class Problem:
     free_child: Tensor     # [J] the child whose bone is each joint's twist axis
     root_onehot: Tensor    # [J,R]
 
-    def __init__(self, task: Task, camera, config: MimicConfig, renderer: Optional[Renderer],
+    def __init__(self, task: Task, camera, settings: MimicSettings, renderer: Optional[Renderer],
                  image_height: float, size: float, dtype, markers: Optional[Markers] = None):
         sk = task.character.skeleton
         kind, child = free_axes(sk.parents, sk.offsets, sk.rest_scales)
@@ -101,7 +101,7 @@ class Problem:
         for i, r in enumerate(roots):
             onehot[r, i] = 1.0
         values = dict(markers=markers if markers is not None else Markers.none(), parents=sk.parents, roots=roots,
-                      scales=torch.tensor(sk.rest_scales, dtype=dtype), camera=camera, cfg=config,
+                      scales=torch.tensor(sk.rest_scales, dtype=dtype), camera=camera, settings=settings,
                       renderer=renderer, h=float(image_height), size=float(size), dtype=dtype,
                       rotate=not task.character.objects, free_kind=torch.as_tensor(kind),
                       nonroot=torch.as_tensor(np.asarray(sk.parents) >= 0),
@@ -203,15 +203,15 @@ class GapCurve:
         if mode == "neighbour" or src == pos:
             return q, r
         qi = quat_mul(quat_mul(q, quat_conjugate(self.iq[src])), self.iq[pos])
-        return quat_normalize(qi), r + (self.ir[pos] - self.ir[src])
+        return quat_normalise(qi), r + (self.ir[pos] - self.ir[src])
 
-    def start(self, pos: int, side: Side, roots: list[int], cfg: MimicConfig) -> tuple[Tensor, Tensor]:
+    def start(self, pos: int, side: Side, roots: list[int], settings: MimicSettings) -> tuple[Tensor, Tensor]:
         """(q [J,4], roots [R,3]) a step starts sample `pos` from."""
         if side == Side.LEFT:
-            return self.carried(self.left, pos, roots, cfg.init)
+            return self.carried(self.left, pos, roots, settings.init)
         if side == Side.RIGHT:
-            return self.carried(self.right, pos, roots, cfg.init)
-        w = cfg.middle_slerp
-        ql, rl = self.carried(self.left, pos, roots, cfg.init)
-        qr, rr = self.carried(self.right, pos, roots, cfg.init)
+            return self.carried(self.right, pos, roots, settings.init)
+        w = settings.middle_slerp
+        ql, rl = self.carried(self.left, pos, roots, settings.init)
+        qr, rr = self.carried(self.right, pos, roots, settings.init)
         return slerp(ql, qr, w), (1 - w) * rl + w * rr

@@ -1,5 +1,5 @@
 """The optimisers and weightings MotionMimic can run, keyed by their settings values
-(`MimicConfig.optimizer`, `MimicConfig.weighting`): a new one is an entry here and a choice there."""
+(`MimicSettings.optimizer`, `MimicSettings.weighting`): a new one is an entry here and a choice there."""
 
 from __future__ import annotations
 

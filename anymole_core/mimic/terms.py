@@ -13,7 +13,7 @@ negative log-likelihood, mimic/confidence.py), and rho the identity or, for a ro
 loss c^2 log(1 + x / c^2). Adam minimises the sum of the values; Levenberg-Marquardt (mimic/lm.py)
 stacks r * sqrt(weight / n) of the least-squares terms (the Cauchy ones reweighted at the current
 pose) and evaluates its steps on the same values. A new term is one entry in `TERMS` and its weight
-field in MimicConfig; every optimiser and every weighting picks it up (a new kind of standard
+field in MimicSettings; every optimiser and every weighting picks it up (a new kind of standard
 deviation: a name in weighting.SIGMAS that each weighting provides).
 """
 
@@ -40,18 +40,18 @@ def robust_loss(sq: Tensor, c: float) -> Tensor:
 class Term:
     name: str
     residual: Callable[[Problem, Pose, Batch], Tensor]  # -> [B,G,C] in the term's own units
-    weight: str            # the MimicConfig field of its weight
+    weight: str            # the MimicSettings field of its weight
     sigma: Optional[str]   # the standard deviation it is divided by (weighting.SIGMAS; None: none)
     applies: Callable[[Problem, Batch], bool] = lambda prob, b: True  # besides a weight > 0
     per_group: bool = False  # fixed weighting: normalise by the number of groups (else of entries)
-    robust: Optional[str] = None  # the MimicConfig field of its Cauchy scale on |r_g|^2 (0 = plain squares)
+    robust: Optional[str] = None  # the MimicSettings field of its Cauchy scale on |r_g|^2 (0 = plain squares)
     least_squares: bool = True  # False: Adam only (a residual too large for a Jacobian: the image term)
 
     def weight_of(self, prob: Problem) -> float:
-        return getattr(prob.cfg, self.weight)
+        return getattr(prob.settings, self.weight)
 
     def robust_scale(self, prob: Problem) -> float:
-        return getattr(prob.cfg, self.robust) if self.robust else 0.0
+        return getattr(prob.settings, self.robust) if self.robust else 0.0
 
     def active(self, prob: Problem, b: Batch) -> bool:
         return self.weight_of(prob) > 0 and b.weights.provides(self.sigma) and self.applies(prob, b)
@@ -90,7 +90,7 @@ def joint_difference(prob: Problem, xy: Tensor, depth: Tensor, targets: Tensor) 
     """[B,K,3] projected keypoints (xy px, ndc depth) minus readings (x_px, y_px, ndc) on (x, y, ndc x H/2),
     the depth scaled by sqrt(w_depth): the joint term's residual, and (over the readings' standard
     deviations) what the arc choice and the fallback judge a frame by (confidence.reading_z)."""
-    return joint_residual(xy, depth, targets, prob.h, 1.0, prob.cfg.w_depth)
+    return joint_residual(xy, depth, targets, prob.h, 1.0, prob.settings.w_depth)
 
 
 def _joint(prob: Problem, pose: Pose, b: Batch) -> Tensor:

@@ -3,7 +3,7 @@
 A term (mimic/terms.py) computes its residual in its own units and names the standard deviation it is
 divided by (`Term.sigma`, one of SIGMAS); the step's `StepWeights` divides it and says how many numbers
 the term's mean runs over. Two weightings implement the interface (mimic/registry.py keys them by
-`MimicConfig.weighting`):
+`MimicSettings.weighting`):
 
 - fixed (mimic/fixed.py, the paper's): every term in fixed units (mimic/objective.py), a mean over its
   numbers, times its weight;

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from ..errors import AnymoleError
-from ..progress import CancelFn, ProgressFn, check, report
+from ..progress import CancelFn, ProgressFn, raise_if_cancelled, report
 from ..rig.skeleton import Character, Motion
 from .cameras import Camera, check_size, points_in_view, project_joints
 from .scene import Floor, Lighting, character_meshes, skinned_frames, vertex_normals
@@ -255,7 +255,7 @@ def _render_character(r, views: _HeadlightViews, meshes, verts_np, normals_np, f
     images = np.zeros((V, F, h, w, 3), np.uint8)
     masks = np.zeros((V, F, h, w), bool)
     for fi in range(F):
-        check(cancel)
+        raise_if_cancelled(cancel)
         prims = [pyrender.Primitive(positions=verts_np[k][fi].astype(np.float32), normals=normals_np[k][fi],
                                     indices=idx, material=mat, **kw)
                  for k, ((idx, kw), mat) in enumerate(zip(static, materials))]

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from ..autograd import outside_inference
-from .rotations import matrix_to_quat, quat_mul, quat_normalize, quat_to_matrix
+from .rotations import matrix_to_quat, quat_mul, quat_normalise, quat_to_matrix
 
 if TYPE_CHECKING:  # annotations only: skeleton.py imports this module (Skeleton.size runs FK)
     from .skeleton import Motion, Skeleton, SkinnedMesh
@@ -68,7 +68,7 @@ def forward_kinematics(
     global quaternions too.
     """
     parents = [int(p) for p in np.asarray(parents).reshape(-1)]
-    q = quat_normalize(rotations)
+    q = quat_normalise(rotations)
     m = quat_to_matrix(q)
     if scales is not None:
         m = m * scales.to(m)[..., None, :]

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from ..errors import AnymoleError
-from .rotations import quat_normalize, slerp
+from .rotations import quat_normalise, slerp
 from .skeleton import Motion
 
 
@@ -54,7 +54,7 @@ def sample_motion(motion: Motion, times: np.ndarray | list[float], fps: float | 
         rot = slerp(r[torch.as_tensor(i0)], r[torch.as_tensor(i1)], wt)
         # Exact source frames stay exact (no renormalisation drift).
         exact = torch.as_tensor(w == 0.0)
-        rot = torch.where(exact[:, None, None], quat_normalize(r[torch.as_tensor(i0)]), rot)
+        rot = torch.where(exact[:, None, None], quat_normalise(r[torch.as_tensor(i0)]), rot)
     return Motion(rot.numpy(), trans, float(fps if fps is not None else motion.fps), motion.name)
 
 

@@ -19,7 +19,7 @@ Tensor = torch.Tensor
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 
 
-def quat_normalize(q: Tensor, eps: float = 1e-12) -> Tensor:
+def quat_normalise(q: Tensor, eps: float = 1e-12) -> Tensor:
     return q / q.norm(dim=-1, keepdim=True).clamp_min(eps)
 
 
@@ -52,7 +52,7 @@ def quat_rotate(q: Tensor, v: Tensor) -> Tensor:
 
 def quat_to_matrix(q: Tensor) -> Tensor:
     """Unit quaternion -> rotation matrix [...,3,3]."""
-    q = quat_normalize(q)
+    q = quat_normalise(q)
     w, x, y, z = q.unbind(-1)
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz = x * y, x * z, y * z
@@ -87,7 +87,7 @@ def matrix_to_quat(m: Tensor) -> Tensor:
     score = torch.stack([m00 + m11 + m22, m00 - m11 - m22, m11 - m00 - m22, m22 - m00 - m11], -1)
     idx = score.argmax(-1)
     q = torch.gather(cands, -2, idx[..., None, None].expand(idx.shape + (1, 4))).squeeze(-2)
-    return quat_align(quat_normalize(q))
+    return quat_align(quat_normalise(q))
 
 
 def axis_angle_to_quat(aa: Tensor) -> Tensor:
@@ -154,8 +154,8 @@ def quat_align(q, ref=None):
 
 def slerp(q0: Tensor, q1: Tensor, t: Tensor | float, shortest: bool = True) -> Tensor:
     """Spherical linear interpolation along the shortest arc (q and -q are the same rotation)."""
-    q0 = quat_normalize(q0)
-    q1 = quat_normalize(q1)
+    q0 = quat_normalise(q0)
+    q1 = quat_normalise(q1)
     t = torch.as_tensor(t, dtype=q0.dtype, device=q0.device)
     if t.dim() > 0 and t.shape[-1] != 1:
         t = t[..., None]
@@ -170,7 +170,7 @@ def slerp(q0: Tensor, q1: Tensor, t: Tensor | float, shortest: bool = True) -> T
     s_safe = torch.where(near, torch.ones_like(s), s)
     w0 = torch.where(near, 1.0 - t, torch.sin((1.0 - t) * theta) / s_safe)
     w1 = torch.where(near, t, torch.sin(t * theta) / s_safe)
-    return quat_normalize(w0 * q0 + w1 * q1)
+    return quat_normalise(w0 * q0 + w1 * q1)
 
 
 def quat_continuity(q, dim: int = 0):

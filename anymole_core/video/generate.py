@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from ..errors import AnymoleError
-from ..progress import CancelFn, ProgressFn, check, report
+from ..progress import CancelFn, ProgressFn, raise_if_cancelled, report
 from .adaptation.icadapt import to_model_input
 from .conditioning import with_interp_slots
 from .handle import VideoModelHandle
@@ -204,7 +204,7 @@ def coarse_generate(handle: VideoModelHandle, renders, n_context: int, keyframes
     total = settings.steps * len(windows)
     with handle.applied():
         for i, w in enumerate(windows):
-            check(cancel)
+            raise_if_cancelled(cancel)
             z = _sample_windows(handle, bank, [w], fps, prompt, settings, gen, progress, cancel,
                                 i * settings.steps, total)[0]
             for s in w.slots:
@@ -242,7 +242,7 @@ def fine_generate(handle: VideoModelHandle, renders, coarse: Optional[GeneratedV
     total = settings.steps * len(groups)
     with handle.applied():
         for gi, group in enumerate(groups):
-            check(cancel)
+            raise_if_cancelled(cancel)
             z = _sample_windows(handle, bank, group, fps, prompt, settings, gen, progress, cancel,
                                 gi * settings.steps, total)
             for w, zw in zip(group, z):

@@ -8,12 +8,12 @@ import math
 import torch
 from torch import Tensor
 
-from anymole_core.rig.rotations import _AXES, _check_order, quat_dot, quat_mul, quat_normalize
+from anymole_core.rig.rotations import _AXES, _check_order, quat_dot, quat_mul, quat_normalise
 
 
 def quat_to_axis_angle(q: Tensor) -> Tensor:
     """Unit quaternion -> axis-angle [...,3] with angle in [0, pi] (shortest representative)."""
-    q = quat_normalize(q)
+    q = quat_normalise(q)
     q = torch.where(q[..., :1] < 0, -q, q)
     v = q[..., 1:]
     s = v.norm(dim=-1, keepdim=True)
@@ -47,6 +47,6 @@ def euler_to_quat(angles: Tensor, order: str = "ZXY", degrees: bool = False) -> 
 
 def quat_angle(a: Tensor, b: Tensor) -> Tensor:
     """Geodesic angle (radians) between rotations a and b, sign-invariant."""
-    d = quat_dot(quat_normalize(a), quat_normalize(b)).abs().clamp(max=1.0)
+    d = quat_dot(quat_normalise(a), quat_normalise(b)).abs().clamp(max=1.0)
     return 2.0 * torch.acos(d)
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from anymole_core.formats import bone_mesh, joint_side, load_character, part_color, read_bvh
+from anymole_core.formats import bone_mesh, joint_side, load_character, part_colour, read_bvh
 from anymole_core.rig.fk import fk_numpy, motion_fk
 from tests._support.skinning import skin_character_meshes
 
@@ -77,11 +77,11 @@ def test_left_and_right_colours_differ(shared_dir):
         assert np.abs(cl - cr).max() > 0.3, (left, right)
         assert cl[0] > cl[2] and cr[2] > cr[0]  # warm left, cool right
     for name in ("LWing1", "LLeg", "JawBase.L"):
-        h = _hue(part_color(name))
+        h = _hue(part_colour(name))
         assert h < 0.12 or h > 0.95
     for name in ("RWing1", "RLeg", "JawBase.R"):
-        assert 0.5 < _hue(part_color(name)) < 0.7
-    assert part_color("LWing1") != part_color("LWing2")  # parts along a limb differ too
+        assert 0.5 < _hue(part_colour(name)) < 0.7
+    assert part_colour("LWing1") != part_colour("LWing2")  # parts along a limb differ too
 
 
 def test_end_sites_and_leaves_get_geometry(shared_dir):

@@ -9,8 +9,8 @@ from tests._support import mimic_synth as S
 
 from anymole_core.baselines import interpolate  # noqa: E402
 from anymole_core.mimic.arcs import long_arc  # noqa: E402
-from anymole_core.mimic.config import MIMIC_PRESETS, MimicConfig  # noqa: E402
-from anymole_core.mimic.optimize import mimic_motion  # noqa: E402
+from anymole_core.mimic.settings import MIMIC_PRESETS, MimicSettings  # noqa: E402
+from anymole_core.mimic.sweep import mimic_motion  # noqa: E402
 from anymole_core.rig.rotations import axis_angle_to_quat, quat_mul  # noqa: E402
 from anymole_core.rig.skeleton import Motion  # noqa: E402
 from anymole_core.settings import resolve  # noqa: E402
@@ -54,11 +54,11 @@ def _spin_task(turn: float):
 
 
 def _run(task, arc: str):
-    cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", f"lm_iterations=15, keyframe_arc={arc}")
+    cfg = resolve(MimicSettings, MIMIC_PRESETS, "cpu", f"lm_iterations=15, keyframe_arc={arc}")
     cam = S.camera()
     times = S.video_times(task)
     tg = S.projected_targets(task, times, cam)
-    return mimic_motion(task, None, times, cam, targets=tg, target_sigma=torch.full_like(tg, 0.3), config=cfg)
+    return mimic_motion(task, None, times, cam, targets=tg, target_sigma=torch.full_like(tg, 0.3), settings=cfg)
 
 
 def _heading_error(motion, task) -> float:
@@ -92,7 +92,7 @@ def test_a_root_with_one_child_is_never_put_on_the_long_arc():
     even where the readings of its swing would favour the long one."""
     from anymole_core.mimic.arcs import choose_arcs
     from anymole_core.mimic.measured import measured_readings
-    from anymole_core.mimic.optimize import _gap_curve, _gap_video_frames
+    from anymole_core.mimic.sweep import _gap_curve, _gap_video_frames
     from anymole_core.mimic.problem import Problem
     from anymole_core.rig.skeleton import Character, Skeleton
 
@@ -107,7 +107,7 @@ def test_a_root_with_one_child_is_never_put_on_the_long_arc():
     cam = S.camera()
     times = S.video_times(task)
     tg = S.projected_targets(task, times, cam)
-    cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "")
+    cfg = resolve(MimicSettings, MIMIC_PRESETS, "cpu", "")
     prob = Problem(task, cam, cfg, None, float(cam.height), sk.size(), torch.float64)
     sigma = measured_readings(torch.full_like(tg, 0.3), tg, float(cam.height), torch.float64)
     (a, b, idx), = _gap_video_frames(task, times)
@@ -163,11 +163,11 @@ def _read_as_if_from_the_front(task, times, cam):
 def _arc_choice(task, tg, spread: float):
     from anymole_core.mimic.arcs import choose_arcs
     from anymole_core.mimic.measured import measured_readings
-    from anymole_core.mimic.optimize import _gap_curve, _gap_video_frames
+    from anymole_core.mimic.sweep import _gap_curve, _gap_video_frames
     from anymole_core.mimic.problem import Problem
 
     cam, times = S.camera(), S.video_times(task)
-    cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "")
+    cfg = resolve(MimicSettings, MIMIC_PRESETS, "cpu", "")
     prob = Problem(task, cam, cfg, None, float(cam.height), task.character.skeleton.size(), torch.float64)
     sigma = measured_readings(torch.full_like(tg, spread), tg, float(cam.height), torch.float64)
     (a, b, idx), = _gap_video_frames(task, times)
@@ -182,8 +182,8 @@ def test_a_small_turn_seen_from_behind_is_not_sent_the_long_way():
     cam, times = S.camera(), S.video_times(task)
     tg = _read_as_if_from_the_front(task, times, cam)
     assert _arc_choice(task, tg, 0.3) == []
-    cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "lm_iterations=15")
-    out = mimic_motion(task, None, times, cam, targets=tg, target_sigma=torch.full_like(tg, 0.3), config=cfg)
+    cfg = resolve(MimicSettings, MIMIC_PRESETS, "cpu", "lm_iterations=15")
+    out = mimic_motion(task, None, times, cam, targets=tg, target_sigma=torch.full_like(tg, 0.3), settings=cfg)
     gen = task.generated_frames
     d = _heading(out.rotations[gen, 0]) - _heading(task.motion.rotations[gen, 0])
     err = np.abs((d + 180.0) % 360.0 - 180.0)

@@ -12,7 +12,7 @@ from tests._support import mimic_synth as S
 
 from anymole_core.mimic import lm  # noqa: E402
 from anymole_core.mimic.confidence import ROTATION_FLOOR, PriorScales, bridge_step_variance  # noqa: E402
-from anymole_core.mimic.config import MIMIC_PRESETS, MimicConfig  # noqa: E402
+from anymole_core.mimic.settings import MIMIC_PRESETS, MimicSettings  # noqa: E402
 from anymole_core.mimic.problem import Batch  # noqa: E402
 from anymole_core.settings import resolve  # noqa: E402
 
@@ -34,7 +34,7 @@ def test_a_rough_motion_keeps_its_step_variance_a_smooth_one_widens_to_its_bridg
 
 
 def _batch(sigma):
-    cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "w_rot=0, w_free=0, w_prior=0, joint_robust=0")
+    cfg = resolve(MimicSettings, MIMIC_PRESETS, "cpu", "w_rot=0, w_free=0, w_prior=0, joint_robust=0")
     _, _, prob, b = S.true_batch(cfg)
     b = replace(b, weights=S.measured_weights(b, reading=sigma, root=1.0))
     return prob, b, b.q_init, b.root_init

@@ -13,15 +13,15 @@ from tests._support import mimic_synth as S
 from anymole_core.baselines import interpolate  # noqa: E402
 from anymole_core.mimic.confidence import (PriorScales, fallback_weights, prior_scales, prior_sigma,  # noqa: E402
                                            reading_sigma, video_excess)
-from anymole_core.mimic.config import MIMIC_PRESETS, MimicConfig  # noqa: E402
-from anymole_core.mimic.optimize import mimic_motion  # noqa: E402
+from anymole_core.mimic.settings import MIMIC_PRESETS, MimicSettings  # noqa: E402
+from anymole_core.mimic.sweep import mimic_motion  # noqa: E402
 from anymole_core.mimic.problem import Problem  # noqa: E402
 from anymole_core.rig.fk import fk_numpy  # noqa: E402
 from anymole_core.rig.skeleton import Motion  # noqa: E402
 from anymole_core.settings import resolve  # noqa: E402
 from anymole_core.task import make_task  # noqa: E402
 
-CPU = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "lm_iterations=15")
+CPU = resolve(MimicSettings, MIMIC_PRESETS, "cpu", "lm_iterations=15")
 
 
 def _problem(task, cam):
@@ -115,7 +115,7 @@ def test_frames_the_estimator_misreads_stay_within_interpolations_error(setup, m
     else:
         t[bad] = t[bad][:, torch.randperm(t.shape[1], generator=torch.Generator().manual_seed(1))]
     m = mimic_motion(task, None, times, cam, targets=t, target_sigma=torch.full_like(t, 0.5),
-                     config=CPU.with_(fallback=fallback))
+                     settings=CPU.with_(fallback=fallback))
     frames = [int(round(times[i] * task.fps)) for i in bad]
     interp = interpolate(task)
     assert np.all(_joint_error(task, m, frames) <= 1.001 * _joint_error(task, interp, frames)), misread
@@ -138,11 +138,11 @@ def test_a_near_static_motion_read_with_noise_is_not_made_worse():
     gen = task.generated_frames
     e_i = _joint_error(task, interpolate(task), gen).mean()
     measured = mimic_motion(task, None, times, cam, targets=noisy, target_sigma=torch.full_like(noisy, 2.0),
-                            config=CPU)
+                            settings=CPU)
     assert _joint_error(task, measured, gen).mean() <= 1.001 * e_i
     # the fixed weighting has no such prior: the same noise makes it worse than interpolation
     fixed = CPU.with_(weighting="fixed", w_root=7e5, w_rot=3e3, w_context=1e4, joint_robust=25.0)
-    assert _joint_error(task, mimic_motion(task, None, times, cam, targets=noisy, config=fixed), gen).mean() > e_i
+    assert _joint_error(task, mimic_motion(task, None, times, cam, targets=noisy, settings=fixed), gen).mean() > e_i
 
 
 def test_the_reading_cost_is_the_joint_terms_cost_whatever_w_depth():

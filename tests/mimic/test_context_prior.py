@@ -10,11 +10,11 @@ import torch
 from tests._support import mimic_synth as S
 
 from anymole_core.mimic.context_prior import observable_features, retrieve_reference  # noqa: E402
-from anymole_core.mimic.config import MimicConfig  # noqa: E402
+from anymole_core.mimic.settings import MimicSettings  # noqa: E402
 from anymole_core.mimic.objective import free_axes, pose_residual  # noqa: E402
-from anymole_core.mimic.optimize import mimic_motion, mimic_samples  # noqa: E402
+from anymole_core.mimic.sweep import mimic_motion, mimic_samples  # noqa: E402
 from anymole_core.rig.markers import free_axes as rig_free_axes  # noqa: E402
-from anymole_core.rig.rotations import axis_angle_to_quat, quat_mul, quat_normalize  # noqa: E402
+from anymole_core.rig.rotations import axis_angle_to_quat, quat_mul, quat_normalise  # noqa: E402
 from tests._support.rotations import euler_to_quat  # noqa: E402
 from anymole_core.rig.skeleton import Motion  # noqa: E402
 from anymole_core.task import make_task  # noqa: E402
@@ -35,10 +35,10 @@ def _perturb_unobservable(q, sk, angle=0.6):
     out = q.clone()
     for j in range(sk.num_joints):
         if kind[j] == 2:
-            out[:, j] = quat_normalize(quat_mul(q[:, j], axis_angle_to_quat(torch.tensor([angle, -angle, 0.3]))))
+            out[:, j] = quat_normalise(quat_mul(q[:, j], axis_angle_to_quat(torch.tensor([angle, -angle, 0.3]))))
         elif kind[j] == 1:
             a = torch.as_tensor(sk.offsets[child[j]] / np.linalg.norm(sk.offsets[child[j]]))
-            out[:, j] = quat_normalize(quat_mul(q[:, j], axis_angle_to_quat(angle * a)))
+            out[:, j] = quat_normalise(quat_mul(q[:, j], axis_angle_to_quat(angle * a)))
     return out
 
 
@@ -52,7 +52,7 @@ def test_features_ignore_what_positions_cannot_see():
     assert torch.allclose(f0, f1, atol=1e-12)
     # an observable change (the branching spine joint) moves the features
     q2 = q.clone()
-    q2[:, 1] = quat_normalize(quat_mul(q[:, 1], axis_angle_to_quat(torch.tensor([0.3, 0.0, 0.0]))))
+    q2[:, 1] = quat_normalise(quat_mul(q[:, 1], axis_angle_to_quat(torch.tensor([0.3, 0.0, 0.0]))))
     assert (observable_features(q2, axes, kind, sk.parents) - f0).abs().max() > 0.1
 
 
@@ -67,7 +67,7 @@ def test_retrieval_returns_the_matching_known_pose():
     sign = torch.where((ref * pool[[7, 21]]).sum(-1, keepdim=True) < 0, -1.0, 1.0)
     assert torch.allclose(ref * sign, pool[[7, 21]], atol=1e-6)
     # a blend for a pose between pool poses stays a unit quaternion per joint
-    mid = quat_normalize(pool[7] + pool[8])[None]
+    mid = quat_normalise(pool[7] + pool[8])[None]
     r = retrieve_reference(mid, pool, axes, kind, sk.parents, k=3)
     assert torch.allclose(r.norm(dim=-1), torch.ones(1, sk.num_joints, dtype=r.dtype))
 
@@ -78,9 +78,9 @@ def test_pose_residual_zero_at_reference_and_ignores_roots():
     nonroot = torch.as_tensor(np.asarray(sk.parents) >= 0)
     assert pose_residual(q, q, nonroot).abs().max() < 1e-12
     q2 = q.clone()
-    q2[:, 0] = quat_normalize(quat_mul(q[:, 0], axis_angle_to_quat(torch.tensor([0.0, 1.0, 0.0]))))
+    q2[:, 0] = quat_normalise(quat_mul(q[:, 0], axis_angle_to_quat(torch.tensor([0.0, 1.0, 0.0]))))
     assert pose_residual(q2, q, nonroot).abs().max() < 1e-12  # the root's rotation (heading) is free
-    q2[:, 2] = quat_normalize(quat_mul(q[:, 2], axis_angle_to_quat(torch.tensor([0.0, 0.4, 0.0]))))
+    q2[:, 2] = quat_normalise(quat_mul(q[:, 2], axis_angle_to_quat(torch.tensor([0.0, 0.4, 0.0]))))
     r = pose_residual(q2, q, nonroot)
     assert float(r[:, 2].norm(dim=-1).max()) == pytest.approx(np.sin(0.2), rel=1e-6)
 
@@ -114,14 +114,14 @@ def test_context_reference_recovers_leaves_the_slerp_cannot():
     kind, _ = rig_free_axes(sk.parents, sk.offsets)
     leaves = np.nonzero(kind == 2)[0]
     gen = task.generated_frames
-    base = MimicConfig(optimizer="lm", lm_iterations=15, smooth_sigma=0.0)
+    base = MimicSettings(optimizer="lm", lm_iterations=15, smooth_sigma=0.0)
 
     def leaf_err(m):
         d = np.abs((m.rotations[gen][:, leaves] * task.motion.rotations[gen][:, leaves]).sum(-1))
         return float(np.mean(2.0 * np.arccos(np.clip(d, 0.0, 1.0))))
 
-    slerp_ref = mimic_motion(task, None, times, cam, targets=tg, config=base)
-    ctx = mimic_motion(task, None, times, cam, targets=tg, config=base.with_(free_reference="context"))
+    slerp_ref = mimic_motion(task, None, times, cam, targets=tg, settings=base)
+    ctx = mimic_motion(task, None, times, cam, targets=tg, settings=base.with_(free_reference="context"))
     assert leaf_err(ctx) < 0.5 * leaf_err(slerp_ref), (leaf_err(ctx), leaf_err(slerp_ref))
     # the observable pose is still the video's: joint positions as close as with the slerp reference
     from anymole_core.rig.fk import fk_numpy
@@ -137,16 +137,16 @@ def test_context_passes_report_progress():
     cam = S.camera()
     times = S.video_times(task)
     tg = S.projected_targets(task, times, cam)
-    cfg = MimicConfig(optimizer="lm", lm_iterations=5, smooth_sigma=0.0, free_reference="context", w_context=1e4)
+    cfg = MimicSettings(optimizer="lm", lm_iterations=5, smooth_sigma=0.0, free_reference="context", w_context=1e4)
     calls = []
-    mimic_samples(task, times, cam, tg, config=cfg, progress=lambda d, n: calls.append((d, n)))
+    mimic_samples(task, times, cam, tg, settings=cfg, progress=lambda d, n: calls.append((d, n)))
     n = calls[-1][1]
     assert calls[0] == (0, n) and calls[-1] == (n, n) and n % 2 == 0  # two sweeps of the same steps
     one = []
-    mimic_samples(task, times, cam, tg, config=cfg.with_(free_reference="slerp"), progress=lambda d, m: one.append(m))
+    mimic_samples(task, times, cam, tg, settings=cfg.with_(free_reference="slerp"), progress=lambda d, m: one.append(m))
     assert one[-1] * 2 == n
     with pytest.raises(ValueError, match="free_reference"):
-        MimicConfig(free_reference="dataset")
+        MimicSettings(free_reference="dataset")
 
 
 # --- the measured weighting's fusion of the two references (mimic/confidence.py) --------------------
@@ -159,7 +159,7 @@ def test_observed_and_free_parts_split_the_whole_rotation():
     sk = S.skeleton()
     axes, kind = _axes(sk)
     q = torch.tensor(S.true_motion(4).rotations)
-    q2 = quat_normalize(q + 0.2 * torch.tensor(S.true_motion(4, seed=5).rotations))
+    q2 = quat_normalise(q + 0.2 * torch.tensor(S.true_motion(4, seed=5).rotations))
     nonroot = torch.as_tensor(np.asarray(sk.parents) >= 0)
     ax = axes.expand(4, -1, -1)
     whole = pose_residual(q2, q, nonroot).pow(2).sum(-1)
@@ -188,11 +188,11 @@ def test_retrieval_error_is_measured_on_the_context():
     closer to the truth than the slerp's (measured with the gap's frames withheld); on an idle whose
     context barely moves the slerp is the closer one, so the fusion keeps it."""
     from anymole_core.mimic.confidence import prior_scales, retrieval_scales
-    from anymole_core.mimic.config import MIMIC_PRESETS
+    from anymole_core.mimic.settings import MIMIC_PRESETS
     from anymole_core.mimic.problem import Problem
     from anymole_core.settings import resolve
 
-    cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "")
+    cfg = resolve(MimicSettings, MIMIC_PRESETS, "cpu", "")
     cam = S.camera()
     for task, retrieval_wins in ((_cyclic_task(2), True), (_idle_task(), False)):
         prob = Problem(task, cam, cfg, None, float(cam.height), task.character.skeleton.size(), torch.float64)
@@ -212,11 +212,11 @@ def test_a_noisy_first_fit_makes_the_retrieval_measured_worse():
     retrieval error grows with the noise, and on an idle, whose poses differ by less than that, the
     noiseless figure is the optimistic one."""
     from anymole_core.mimic.confidence import query_noise, retrieval_scales
-    from anymole_core.mimic.config import MIMIC_PRESETS
+    from anymole_core.mimic.settings import MIMIC_PRESETS
     from anymole_core.mimic.problem import Problem
     from anymole_core.settings import resolve
 
-    cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "")
+    cfg = resolve(MimicSettings, MIMIC_PRESETS, "cpu", "")
     cam = S.camera()
     task = _idle_task()
     prob = Problem(task, cam, cfg, None, float(cam.height), task.character.skeleton.size(), torch.float64)
@@ -250,10 +250,10 @@ def test_measured_weighting_takes_the_context_pose_where_it_is_better():
     retrieved pose (clearly below the slerp reference's error); on the idle it is no worse than
     interpolation."""
     from anymole_core.baselines import interpolate
-    from anymole_core.mimic.config import MIMIC_PRESETS
+    from anymole_core.mimic.settings import MIMIC_PRESETS
     from anymole_core.settings import resolve
 
-    cfg = resolve(MimicConfig, MIMIC_PRESETS, "cpu", "lm_iterations=15")
+    cfg = resolve(MimicSettings, MIMIC_PRESETS, "cpu", "lm_iterations=15")
     assert cfg.free_reference == "context"
     cam = S.camera()
     task = _cyclic_task(2)
@@ -268,16 +268,16 @@ def test_measured_weighting_takes_the_context_pose_where_it_is_better():
         return float(np.mean(2.0 * np.arccos(np.clip(d, 0.0, 1.0))))
 
     sigma = torch.full_like(tg, 0.3)
-    fused = mimic_motion(task, None, times, cam, targets=tg, target_sigma=sigma, config=cfg)
+    fused = mimic_motion(task, None, times, cam, targets=tg, target_sigma=sigma, settings=cfg)
     slerp_only = mimic_motion(task, None, times, cam, targets=tg, target_sigma=sigma,
-                              config=cfg.with_(free_reference="slerp"))
+                              settings=cfg.with_(free_reference="slerp"))
     # (0.23 vs 0.58 before the rotation term's bridge and carried variance loosened the chain of the
     # joints readings see; 0.42 after, while every evaluation case's L2Q improved: docs/EXPERIMENTS.md)
     assert leaf_err(fused, task) < 0.8 * leaf_err(slerp_only, task), (leaf_err(fused, task), leaf_err(slerp_only, task))
     idle = _idle_task()
     it = S.video_times(idle)
     m = mimic_motion(idle, None, it, cam, targets=S.projected_targets(idle, it, cam),
-                     target_sigma=torch.full((len(it), sk.num_joints, 3), 0.3, dtype=torch.float64), config=cfg)
+                     target_sigma=torch.full((len(it), sk.num_joints, 3), 0.3, dtype=torch.float64), settings=cfg)
     gi = idle.generated_frames
     err = lambda mo: float(np.abs(mo.rotations[gi] - idle.motion.rotations[gi]).sum(-1).mean())  # noqa: E731
     assert err(m) <= 1.001 * err(interpolate(idle))

@@ -8,11 +8,11 @@ import torch
 
 from tests._support import mimic_synth as S
 
-from anymole_core.mimic.config import MimicConfig  # noqa: E402
+from anymole_core.mimic.settings import MimicSettings  # noqa: E402
 from anymole_core.mimic.objective import free_axes, free_residual  # noqa: E402
-from anymole_core.mimic.optimize import mimic_motion  # noqa: E402
+from anymole_core.mimic.sweep import mimic_motion  # noqa: E402
 from anymole_core.rig.fk import forward_kinematics, fk_numpy  # noqa: E402
-from anymole_core.rig.rotations import axis_angle_to_quat, quat_mul, quat_normalize  # noqa: E402
+from anymole_core.rig.rotations import axis_angle_to_quat, quat_mul, quat_normalise  # noqa: E402
 
 
 def free_term(q, q_ref, axes, kind):
@@ -44,9 +44,9 @@ def test_twist_is_invisible_to_positions_and_seen_by_the_term():
     j = int(np.nonzero(kind == 1)[0][0])
     axis = torch.as_tensor(sk.offsets[child[j]] / np.linalg.norm(sk.offsets[child[j]]))
     twisted = q.clone()
-    twisted[0, j] = quat_normalize(quat_mul(q[0, j], axis_angle_to_quat(0.7 * axis)))
+    twisted[0, j] = quat_normalise(quat_mul(q[0, j], axis_angle_to_quat(0.7 * axis)))
     leaf = int(np.nonzero(kind == 2)[0][0])
-    twisted[0, leaf] = quat_normalize(quat_mul(q[0, leaf], axis_angle_to_quat(torch.tensor([0.3, -0.5, 0.2]))))
+    twisted[0, leaf] = quat_normalise(quat_mul(q[0, leaf], axis_angle_to_quat(torch.tensor([0.3, -0.5, 0.2]))))
     p0 = forward_kinematics(sk.parents, q, tr).positions
     p1 = forward_kinematics(sk.parents, twisted, tr).positions
     assert torch.allclose(p0, p1, atol=1e-12)
@@ -60,7 +60,7 @@ def test_twist_is_invisible_to_positions_and_seen_by_the_term():
     # a swing of the same joint (observable) is not penalised by the twist part
     swung = q.clone()
     perp = torch.cross(axis, torch.tensor([1.0, 0.0, 0.0], dtype=q.dtype), dim=0)
-    swung[0, j] = quat_normalize(quat_mul(q[0, j], axis_angle_to_quat(0.4 * perp / perp.norm())))
+    swung[0, j] = quat_normalise(quat_mul(q[0, j], axis_angle_to_quat(0.4 * perp / perp.norm())))
     assert float(free_term(swung, q, axes, kt)) == pytest.approx(0.0, abs=1e-12)
 
 
@@ -73,7 +73,7 @@ def test_free_prior_follows_the_interpolation_where_the_video_is_blind():
     tg = S.projected_targets(task, times, cam)
     sk = task.character.skeleton
     kind, _ = free_axes(sk.parents, sk.offsets)
-    cfg = MimicConfig(iterations=40, lr_cycle=10, restart_stall=15, smooth_sigma=0.0, w_free=0.0,
+    cfg = MimicSettings(iterations=40, lr_cycle=10, restart_stall=15, smooth_sigma=0.0, w_free=0.0,
                       init="neighbour")
     from anymole_core.baselines import interpolate
 
@@ -85,8 +85,8 @@ def test_free_prior_follows_the_interpolation_where_the_video_is_blind():
         d = np.abs((m.rotations[gen][:, leaves] * interp.rotations[gen][:, leaves]).sum(-1))
         return float(np.mean(1.0 - np.clip(d, 0, 1)))
 
-    off = mimic_motion(task, None, times, cam, targets=tg, config=cfg)
-    on = mimic_motion(task, None, times, cam, targets=tg, config=cfg.with_(w_free=3e5))
+    off = mimic_motion(task, None, times, cam, targets=tg, settings=cfg)
+    on = mimic_motion(task, None, times, cam, targets=tg, settings=cfg.with_(w_free=3e5))
     assert leaf_dev(on) < 0.05 * leaf_dev(off), (leaf_dev(on), leaf_dev(off))
     # and the positions stay close to the fit without the prior (40 iterations: not fully converged)
     pt = fk_numpy(sk, task.motion)[0][gen]
@@ -98,13 +98,13 @@ def test_free_prior_follows_the_interpolation_where_the_video_is_blind():
 def test_mimic_node_widgets_come_from_the_settings():
     """The MotionMimic node's inputs are the settings dataclass: a preset choice of MIMIC_PRESETS, typed
     widgets with the fields' defaults (the default preset's values), and the overrides text."""
-    from anymole_core.mimic.config import MIMIC_PRESETS
+    from anymole_core.mimic.settings import MIMIC_PRESETS
     from anymole_core.settings import resolve
     from nodes.mimic import MotionMimic
 
     req = MotionMimic.INPUT_TYPES()["required"]
     assert tuple(req["preset"][0]) == tuple(MIMIC_PRESETS)
-    cpu = resolve(MimicConfig, MIMIC_PRESETS, req["preset"][1]["default"])
+    cpu = resolve(MimicSettings, MIMIC_PRESETS, req["preset"][1]["default"])
     assert req["iterations"][1]["default"] == cpu.iterations and req["lm_iterations"][1]["default"] == cpu.lm_iterations
     from nodes._base import node_help
 

@@ -13,13 +13,13 @@ from tests._support import mimic_synth as S
 
 from anymole_core.baselines import interpolate  # noqa: E402
 from anymole_core.mimic import adam, lm  # noqa: E402
-from anymole_core.mimic.config import MimicConfig  # noqa: E402
+from anymole_core.mimic.settings import MimicSettings  # noqa: E402
 from anymole_core.mimic.fixed import FixedStep  # noqa: E402
-from anymole_core.mimic.optimize import mimic_motion, mimic_samples  # noqa: E402
+from anymole_core.mimic.sweep import mimic_motion, mimic_samples  # noqa: E402
 from anymole_core.mimic.problem import Batch, Problem  # noqa: E402
 from anymole_core.mimic.terms import frame_loss  # noqa: E402
 from anymole_core.rig.fk import fk_numpy  # noqa: E402
-from anymole_core.rig.rotations import quat_normalize, slerp  # noqa: E402
+from anymole_core.rig.rotations import quat_normalise, slerp  # noqa: E402
 from anymole_core.task import Task  # noqa: E402
 
 
@@ -32,7 +32,7 @@ def _problem_and_batch(task, cam, cfg, nb=3, seed=0):
     q_true = torch.tensor(task.motion.rotations[frames], dtype=d)
     tr = torch.tensor(task.motion.translations[frames], dtype=d)
     noise = torch.randn(q_true.shape, generator=g, dtype=d) * 0.1
-    q0 = quat_normalize(q_true + noise)
+    q0 = quat_normalise(q_true + noise)
     pos = torch.tensor(fk_numpy(task.character.skeleton, task.motion)[0][frames])
     xy, dz = cam.project(pos)
     targets = torch.cat([xy, dz[..., None]], -1)
@@ -47,7 +47,7 @@ def _problem_and_batch(task, cam, cfg, nb=3, seed=0):
 @pytest.mark.parametrize("robust,context", [(0.0, False), (0.0, True), (25.0, False)])
 def test_residuals_square_to_the_objective(setup, robust, context):
     task, cam, _, _ = setup
-    cfg = MimicConfig(joint_robust=robust, w_free=3e5, w_context=1e4 if context else 0.0)
+    cfg = MimicSettings(joint_robust=robust, w_free=3e5, w_context=1e4 if context else 0.0)
     prob, b = _problem_and_batch(task, cam, cfg)
     b = replace(b, context=context)  # the second sweep of free_reference="context": the whole-pose pull applies
     x = torch.randn(3, 3 + 3 * task.character.num_joints, dtype=torch.float64) * 0.05
@@ -69,7 +69,7 @@ def test_residuals_square_to_the_objective(setup, robust, context):
 
 def test_jacobian_matches_autograd(setup):
     task, cam, _, _ = setup
-    prob, b = _problem_and_batch(task, cam, MimicConfig(joint_robust=0.0))
+    prob, b = _problem_and_batch(task, cam, MimicSettings(joint_robust=0.0))
     x = torch.randn(3, 3 + 3 * task.character.num_joints, dtype=torch.float64) * 0.05
     r, jac = lm._jacobian(prob, x, b, None)
     for i in range(3):
@@ -84,7 +84,7 @@ def test_jacobian_matches_autograd(setup):
 
 def test_lm_reaches_a_lower_loss_than_adam(setup):
     task, cam, _, _ = setup
-    cfg = MimicConfig(joint_robust=0.0)
+    cfg = MimicSettings(joint_robust=0.0)
     prob, b = _problem_and_batch(task, cam, cfg)
     q_a, r_a = adam.optimise(prob, b, "test", None)
     q_l, r_l = lm.optimise(prob, b)
@@ -100,9 +100,9 @@ def test_lm_reaches_a_lower_loss_than_adam(setup):
 def test_lm_recovers_a_known_motion_better_than_adam(setup):
     task, cam, times, tg = setup
     one = Task(task.character, task.motion, n_context=21, keyframes=(30,))
-    base = MimicConfig(smooth_sigma=0.0, w_rot=3000.0)
-    m_adam = mimic_motion(one, None, times, cam, targets=tg, config=base)
-    m_lm = mimic_motion(one, None, times, cam, targets=tg, config=base.with_(optimizer="lm"))
+    base = MimicSettings(smooth_sigma=0.0, w_rot=3000.0)
+    m_adam = mimic_motion(one, None, times, cam, targets=tg, settings=base)
+    m_lm = mimic_motion(one, None, times, cam, targets=tg, settings=base.with_(optimizer="lm"))
     video = [f for f in one.generated_frames if f % 2 == 0]
     sk = one.character.skeleton
     pt = fk_numpy(sk, one.motion)[0][video]
@@ -115,12 +115,12 @@ def test_lm_recovers_a_known_motion_better_than_adam(setup):
 
 def test_lm_batched_equals_gap_by_gap(setup):
     task, cam, times, tg = setup
-    cfg = MimicConfig(optimizer="lm", lm_iterations=10, smooth_sigma=0.0)
-    together = mimic_samples(task, times, cam, tg, config=cfg)
+    cfg = MimicSettings(optimizer="lm", lm_iterations=10, smooth_sigma=0.0)
+    together = mimic_samples(task, times, cam, tg, settings=cfg)
     anchors = [task.n_context - 1] + list(task.keyframes)
     for (a, b), (ts, q, t) in zip(zip(anchors[:-1], anchors[1:]), together):
         one = Task(task.character, task.motion, n_context=a + 1, keyframes=(b,))
-        (ts1, q1, t1), = mimic_samples(one, times, cam, tg, config=cfg)
+        (ts1, q1, t1), = mimic_samples(one, times, cam, tg, settings=cfg)
         assert np.allclose(q, q1, atol=1e-8) and np.allclose(t, t1, atol=1e-8)
 
 
@@ -136,16 +136,16 @@ def test_lm_with_the_image_term_refines_with_adam(setup, monkeypatch):
 
     monkeypatch.setattr(adam, "optimise", spy)
     flat = lambda q, t: torch.zeros(q.shape[0], 8, 8, 3, dtype=q.dtype) + q[:, :1, :1, None].mean()  # noqa: E731
-    cfg = MimicConfig(optimizer="lm", lm_iterations=5, iterations=5, smooth_sigma=0.0)
+    cfg = MimicSettings(optimizer="lm", lm_iterations=5, iterations=5, smooth_sigma=0.0)
     frames = torch.zeros(len(times), 8, 8, 3)
-    m = mimic_motion(task, frames, times, cam, targets=tg, renderer=flat, config=cfg)
+    m = mimic_motion(task, frames, times, cam, targets=tg, renderer=flat, settings=cfg)
     assert starts and all(s is not None for s in starts)
     assert np.array_equal(m.rotations[task.known_frames], task.motion.rotations[task.known_frames])
 
 
-def test_optimizer_name_is_checked():
+def test_an_unknown_optimiser_name_is_refused():
     with pytest.raises(ValueError, match="optimizer"):
-        MimicConfig(optimizer="sgd")
+        MimicSettings(optimizer="sgd")
 
 
 def test_lm_on_a_long_chain_with_many_parameters():
@@ -167,8 +167,8 @@ def test_lm_on_a_long_chain_with_many_parameters():
     cam = S.camera()
     times = S.video_times(task)
     tg = S.projected_targets(task, times, cam)
-    cfg = MimicConfig(optimizer="lm", lm_iterations=15, smooth_sigma=0.0, w_rot=3000.0)
-    m = mimic_motion(task, None, times, cam, targets=tg, config=cfg)
+    cfg = MimicSettings(optimizer="lm", lm_iterations=15, smooth_sigma=0.0, w_rot=3000.0)
+    m = mimic_motion(task, None, times, cam, targets=tg, settings=cfg)
     assert np.isfinite(m.rotations).all()
     gen = task.generated_frames
     pt, pm = fk_numpy(sk, task.motion)[0][gen], fk_numpy(sk, m)[0][gen]
@@ -180,10 +180,10 @@ def test_lm_moves_only_positions_of_objects(setup):
     _, cam, times, _ = setup
     task = S.task(objects=True)
     tg = S.projected_targets(task, times, cam)
-    m = mimic_motion(task, None, times, cam, targets=tg, config=MimicConfig(optimizer="lm", smooth_sigma=0.0))
+    m = mimic_motion(task, None, times, cam, targets=tg, settings=MimicSettings(optimizer="lm", smooth_sigma=0.0))
     gen = task.generated_frames
     assert np.allclose(m.rotations[gen], interpolate(task).rotations[gen], atol=1e-6)
     assert not np.allclose(m.translations[gen, 0], interpolate(task).translations[gen, 0])
     # the same optimum as Adam's (positions only: a small, well-conditioned problem)
-    adam = mimic_motion(task, None, times, cam, targets=tg, config=MimicConfig(smooth_sigma=0.0, iterations=300))
+    adam = mimic_motion(task, None, times, cam, targets=tg, settings=MimicSettings(smooth_sigma=0.0, iterations=300))
     assert np.abs(m.translations[gen, 0] - adam.translations[gen, 0]).max() < 0.02 * task.character.skeleton.size()

@@ -11,16 +11,16 @@ from tests._support import mimic_synth as S
 from anymole_core.baselines import interpolate  # noqa: E402
 from anymole_core.errors import Cancelled, OptimisationError  # noqa: E402
 from anymole_core.mimic.adam import cyclic_lr  # noqa: E402
-from anymole_core.mimic.config import MIMIC_PRESETS, MimicConfig  # noqa: E402
+from anymole_core.mimic.settings import MIMIC_PRESETS, MimicSettings  # noqa: E402
 from anymole_core.mimic.fixed import FixedStep  # noqa: E402
 from anymole_core.mimic.objective import joint_residual, rotation_residual  # noqa: E402
 from anymole_core.mimic.problem import gap_schedule  # noqa: E402
 from anymole_core.mimic.curve import interpolate_samples, smooth_samples  # noqa: E402
-from anymole_core.mimic.optimize import mimic_motion, mimic_samples  # noqa: E402
+from anymole_core.mimic.sweep import mimic_motion, mimic_samples  # noqa: E402
 from anymole_core.rig.fk import fk_numpy  # noqa: E402
 from anymole_core.task import Task  # noqa: E402
 
-FAST = MimicConfig(iterations=25, lr_cycle=10, restart_stall=10)
+FAST = MimicSettings(iterations=25, lr_cycle=10, restart_stall=10)
 
 
 def _pos(task, motion):
@@ -61,7 +61,7 @@ def test_objective_terms_units():
 
 def test_known_frames_exact_and_outside_copied(setup):
     task, cam, times, tg = setup
-    m = mimic_motion(task, None, times, cam, targets=tg, config=FAST.with_(smooth_sigma=1.0))
+    m = mimic_motion(task, None, times, cam, targets=tg, settings=FAST.with_(smooth_sigma=1.0))
     assert m.num_frames == task.motion.num_frames and m.fps == task.fps
     known = task.known_frames
     assert np.array_equal(m.rotations[known], task.motion.rotations[known])
@@ -77,8 +77,8 @@ def test_one_gap_recovers_known_motion(setup):
     1.5 % of the character size (mean) at the video frames, and < 1/3 of interpolation's error."""
     task, cam, times, tg = setup
     one = Task(task.character, task.motion, n_context=21, keyframes=(30,))
-    cfg = MimicConfig(w_root=0.0, w_rot=0.0, w_image=0.0, iterations=300, smooth_sigma=0.0, lr_max=2e-3)
-    m = mimic_motion(one, None, times, cam, targets=tg, config=cfg)
+    cfg = MimicSettings(w_root=0.0, w_rot=0.0, w_image=0.0, iterations=300, smooth_sigma=0.0, lr_max=2e-3)
+    m = mimic_motion(one, None, times, cam, targets=tg, settings=cfg)
     video = [f for f in one.generated_frames if f % 2 == 0]  # 15 fps video -> even 30 fps frames
     pt, pm, pi = _pos(one, one.motion), _pos(one, m), _pos(one, interpolate(one))
     err = np.linalg.norm(pm[video] - pt[video], axis=-1).mean()
@@ -91,11 +91,11 @@ def test_one_gap_recovers_known_motion(setup):
 def test_batched_equals_gap_by_gap(setup):
     task, cam, times, tg = setup
     cfg = FAST.with_(smooth_sigma=0.0)
-    together = mimic_samples(task, times, cam, tg, config=cfg)
+    together = mimic_samples(task, times, cam, tg, settings=cfg)
     anchors = [task.n_context - 1] + list(task.keyframes)
     for (a, b), (ts, q, t) in zip(zip(anchors[:-1], anchors[1:]), together):
         one = Task(task.character, task.motion, n_context=a + 1, keyframes=(b,))
-        (ts1, q1, t1), = mimic_samples(one, times, cam, tg, config=cfg)
+        (ts1, q1, t1), = mimic_samples(one, times, cam, tg, settings=cfg)
         assert np.allclose(ts, ts1)
         assert np.allclose(q, q1, atol=1e-9) and np.allclose(t, t1, atol=1e-9)
 
@@ -105,14 +105,14 @@ def test_estimator_nan_and_empty_give_clear_errors(setup):
     bad = tg.clone()
     bad[3, 2, 0] = float("nan")
     with pytest.raises(OptimisationError, match="estimator returned NaN"):
-        mimic_motion(task, None, times, cam, targets=bad, config=FAST)
+        mimic_motion(task, None, times, cam, targets=bad, settings=FAST)
     frames = torch.zeros(len(times), 8, 8, 3)
     with pytest.raises(OptimisationError, match="returned no joints"):
-        mimic_motion(task, frames, times, cam, estimator_fn=lambda x: torch.zeros(0, 0, 3), config=FAST)
+        mimic_motion(task, frames, times, cam, estimator_fn=lambda x: torch.zeros(0, 0, 3), settings=FAST)
     with pytest.raises(OptimisationError, match="expected estimator output"):
-        mimic_motion(task, frames, times, cam, estimator_fn=lambda x: torch.zeros(x.shape[0], 3, 3), config=FAST)
+        mimic_motion(task, frames, times, cam, estimator_fn=lambda x: torch.zeros(x.shape[0], 3, 3), settings=FAST)
     with pytest.raises(OptimisationError, match="no frames"):
-        mimic_motion(task, frames[:0], times[:0], cam, estimator_fn=lambda x: x, config=FAST)
+        mimic_motion(task, frames[:0], times[:0], cam, estimator_fn=lambda x: x, settings=FAST)
 
 
 def test_estimator_fn_is_used(setup):
@@ -124,8 +124,8 @@ def test_estimator_fn_is_used(setup):
         seen.append(imgs.shape[0])
         return tg[imgs[:, 0, 0, 0].long()]
 
-    a = mimic_motion(task, frames, times, cam, estimator_fn=est, config=FAST)
-    b = mimic_motion(task, None, times, cam, targets=tg, config=FAST)
+    a = mimic_motion(task, frames, times, cam, estimator_fn=est, settings=FAST)
+    b = mimic_motion(task, None, times, cam, targets=tg, settings=FAST)
     assert sum(seen) == len(times) and max(seen) <= FAST.estimator_batch
     assert np.allclose(a.rotations, b.rotations, atol=1e-6)
 
@@ -144,7 +144,7 @@ def test_smoothing_keeps_anchors_and_reduces_noise():
 
 def test_smoothing_never_moves_keyframes(setup):
     task, cam, times, tg = setup
-    m = mimic_motion(task, None, times, cam, targets=tg, config=FAST.with_(smooth_sigma=3.0))
+    m = mimic_motion(task, None, times, cam, targets=tg, settings=FAST.with_(smooth_sigma=3.0))
     kf = list(task.keyframes) + [task.n_context - 1]
     assert np.array_equal(m.rotations[kf], task.motion.rotations[kf])
     assert np.array_equal(m.translations[:task.n_context], task.motion.translations[:task.n_context])
@@ -167,7 +167,7 @@ def test_off_grid_video_times(setup):
     t0, t1 = (task.n_context - 1) / task.fps, task.end_frame / task.fps
     times = t0 + np.arange(int(round((t1 - t0) * 12)) + 1) / 12.0
     tg = S.projected_targets(task, times, cam)
-    m = mimic_motion(task, None, times, cam, targets=tg, config=FAST)
+    m = mimic_motion(task, None, times, cam, targets=tg, settings=FAST)
     known = task.known_frames
     assert np.array_equal(m.rotations[known], task.motion.rotations[known])
     gen = task.generated_frames
@@ -178,21 +178,21 @@ def test_off_grid_video_times(setup):
 def test_progress_and_cancel(setup):
     task, cam, times, tg = setup
     calls = []
-    mimic_motion(task, None, times, cam, targets=tg, config=FAST, progress=lambda d, n: calls.append((d, n)))
+    mimic_motion(task, None, times, cam, targets=tg, settings=FAST, progress=lambda d, n: calls.append((d, n)))
     assert calls[0] == (0, 2) and calls[-1] == (2, 2)  # 4 video frames per gap: 2 steps
 
     def cancel():
         raise Cancelled("stop")
 
     with pytest.raises(Cancelled):
-        mimic_motion(task, None, times, cam, targets=tg, config=FAST, cancel=cancel)
+        mimic_motion(task, None, times, cam, targets=tg, settings=FAST, cancel=cancel)
 
 
 def test_objects_optimise_positions_only(setup):
     _, cam, times, _ = setup
     task = S.task(objects=True)
     tg = S.projected_targets(task, times, cam)
-    m = mimic_motion(task, None, times, cam, targets=tg, config=FAST.with_(smooth_sigma=0.0))
+    m = mimic_motion(task, None, times, cam, targets=tg, settings=FAST.with_(smooth_sigma=0.0))
     gen = task.generated_frames
     # rotations are never optimised: with the "carry" init they are the keyframes' interpolation
     assert np.allclose(m.rotations[gen], interpolate(task).rotations[gen], atol=1e-6)
@@ -203,8 +203,8 @@ def test_the_paper_preset_runs(setup):
     task, cam, times, tg = setup
     from anymole_core.settings import resolve
 
-    cfg = resolve(MimicConfig, MIMIC_PRESETS, "paper", "iterations=25")
-    m = mimic_motion(task, None, times, cam, targets=tg, config=cfg)
+    cfg = resolve(MimicSettings, MIMIC_PRESETS, "paper", "iterations=25")
+    m = mimic_motion(task, None, times, cam, targets=tg, settings=cfg)
     assert np.array_equal(m.rotations[task.known_frames], task.motion.rotations[task.known_frames])
     gen = task.generated_frames
     pt, pm, pi = _pos(task, task.motion), _pos(task, m), _pos(task, interpolate(task))

@@ -9,9 +9,9 @@ import torch
 from tests._support import mimic_synth as S
 
 from anymole_core.errors import OptimisationError  # noqa: E402
-from anymole_core.mimic.config import MimicConfig  # noqa: E402
+from anymole_core.mimic.settings import MimicSettings  # noqa: E402
 from anymole_core.mimic.objective import free_axes  # noqa: E402
-from anymole_core.mimic.optimize import mimic_motion  # noqa: E402
+from anymole_core.mimic.sweep import mimic_motion  # noqa: E402
 from anymole_core.rig.fk import fk_numpy, forward_kinematics  # noqa: E402
 from anymole_core.rig.markers import bone_markers, keypoints  # noqa: E402
 from anymole_core.rig.resample import sample_motion  # noqa: E402
@@ -44,10 +44,10 @@ def test_markers_recover_the_rotations_joints_cannot_see():
     blind = np.nonzero(kind > 0)[0].tolist()  # twist-free joints and leaves
     markers = bone_markers(sk)
     assert markers.count == int((kind == 1).sum() + 2 * (kind == 2).sum())
-    cfg = MimicConfig(iterations=60, lr_cycle=10, restart_stall=15, smooth_sigma=0.0, w_free=0.0)
-    joints_only = mimic_motion(task, None, times, cam, targets=S.projected_targets(task, times, cam), config=cfg)
+    cfg = MimicSettings(iterations=60, lr_cycle=10, restart_stall=15, smooth_sigma=0.0, w_free=0.0)
+    joints_only = mimic_motion(task, None, times, cam, targets=S.projected_targets(task, times, cam), settings=cfg)
     with_markers = mimic_motion(task, None, times, cam, targets=_keypoint_targets(task, times, cam, markers),
-                                config=cfg, markers=markers)
+                                settings=cfg, markers=markers)
     e_joint = _rotation_error(task, joints_only, blind)
     e_mark = _rotation_error(task, with_markers, blind)
     assert e_mark < 0.5 * e_joint, (e_mark, e_joint)  # measured 0.065 vs 0.148 rad (interpolation: 0.32)
@@ -64,4 +64,4 @@ def test_marker_count_mismatch_is_a_clear_error():
     markers = bone_markers(task.character.skeleton)
     with pytest.raises(OptimisationError, match="bone markers"):
         mimic_motion(task, None, times, cam, targets=S.projected_targets(task, times, cam),
-                     config=MimicConfig(iterations=30, lr_cycle=10, restart_stall=15), markers=markers)
+                     settings=MimicSettings(iterations=30, lr_cycle=10, restart_stall=15), markers=markers)

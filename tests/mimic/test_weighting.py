@@ -12,9 +12,9 @@ import torch
 from tests._support import mimic_synth as S
 
 from anymole_core.errors import TaskError  # noqa: E402
-from anymole_core.mimic import config, registry  # noqa: E402
-from anymole_core.mimic.config import MimicConfig  # noqa: E402
-from anymole_core.mimic.optimize import _gap_curve, _gap_video_frames, _retrieved, _step_batch  # noqa: E402
+from anymole_core.mimic import registry, settings  # noqa: E402
+from anymole_core.mimic.settings import MimicSettings  # noqa: E402
+from anymole_core.mimic.sweep import _gap_curve, _gap_video_frames, _retrieved, _step_batch  # noqa: E402
 from anymole_core.mimic.problem import Problem  # noqa: E402
 from anymole_core.mimic.terms import TERMS, active_terms  # noqa: E402
 from anymole_core.mimic.weighting import SIGMAS  # noqa: E402
@@ -28,7 +28,7 @@ def _second_sweep_batch(name: str):
     task, cam = S.task(), S.camera()
     times = S.video_times(task)
     targets = S.projected_targets(task, times, cam).double()
-    prob = Problem(task, cam, MimicConfig(weighting=name, **EVERY_TERM), lambda q, t: torch.zeros(len(q), 4, 4, 3),
+    prob = Problem(task, cam, MimicSettings(weighting=name, **EVERY_TERM), lambda q, t: torch.zeros(len(q), 4, 4, 3),
                    float(cam.height), task.character.skeleton.size(), torch.float64)
     curves = [_gap_curve(task, prob, a, b, idx, times) for a, b, idx in _gap_video_frames(task, times)]
     w = registry.weighting(name)(prob, targets, torch.full_like(targets, 0.5))
@@ -56,7 +56,7 @@ def test_each_weighting_provides_every_sigma_a_term_reads(name, left_out):
 
 
 def test_a_term_is_an_entry_and_a_weight_field():
-    fields = {f.name for f in dataclasses.fields(MimicConfig)}
+    fields = {f.name for f in dataclasses.fields(MimicSettings)}
     for t in TERMS:
         assert t.weight in fields and (t.robust is None or t.robust in fields), t.name
         assert t.sigma is None or t.sigma in SIGMAS, t.name
@@ -64,16 +64,16 @@ def test_a_term_is_an_entry_and_a_weight_field():
 
 def test_the_problem_is_frozen():
     task, cam = S.task(), S.camera()
-    prob = Problem(task, cam, MimicConfig(), None, float(cam.height), 1.0, torch.float64)
+    prob = Problem(task, cam, MimicSettings(), None, float(cam.height), 1.0, torch.float64)
     with pytest.raises(dataclasses.FrozenInstanceError):
-        prob.cfg = MimicConfig(weighting="measured")
+        prob.settings = MimicSettings(weighting="measured")
     with pytest.raises(dataclasses.FrozenInstanceError):
         prob.rot_sigma = torch.ones(3)
 
 
 def test_the_registry_holds_the_settings_choices():
-    assert tuple(registry.OPTIMISERS) == config.OPTIMIZERS
-    assert tuple(registry.WEIGHTINGS) == config.WEIGHTINGS
+    assert tuple(registry.OPTIMISERS) == settings.OPTIMISERS
+    assert tuple(registry.WEIGHTINGS) == settings.WEIGHTINGS
 
 
 @pytest.mark.parametrize("lookup,kind", [(registry.optimiser, "optimizer"), (registry.weighting, "weighting")])

@@ -7,7 +7,7 @@ import torch
 from anymole_core.rig.fk import (
     fk_numpy, forward_kinematics, global_transforms, linear_blend_skinning, motion_fk,
     skinning_weights_dense)
-from anymole_core.rig.rotations import axis_angle_to_quat, quat_normalize, quat_to_matrix
+from anymole_core.rig.rotations import axis_angle_to_quat, quat_normalise, quat_to_matrix
 from anymole_core.rig.skeleton import Motion, Skeleton, SkinnedMesh
 from tests._support.skinning import skin_character_meshes
 
@@ -17,7 +17,7 @@ PARENTS = [-1, 0, 1, 1, 3, -1, 5]  # two roots, a branch
 
 def _pose(batch=(4,), J=len(PARENTS), seed=0, dtype=D):
     g = torch.Generator().manual_seed(seed)
-    rot = quat_normalize(torch.randn(*batch, J, 4, generator=g, dtype=dtype))
+    rot = quat_normalise(torch.randn(*batch, J, 4, generator=g, dtype=dtype))
     tr = torch.randn(*batch, J, 3, generator=g, dtype=dtype)
     return rot, tr
 
@@ -170,7 +170,7 @@ def test_rigid_skinning_matches_fk():
     mesh = SkinnedMesh(vertices=verts, faces=np.zeros((0, 3), np.int64), joints=np.array(joints)[:, None],
                        weights=np.ones((15, 1)), inverse_bind=ib)
     T = 3
-    rot = quat_normalize(torch.randn(T, 3, 4, dtype=D, generator=torch.Generator().manual_seed(2))).numpy()
+    rot = quat_normalise(torch.randn(T, 3, 4, dtype=D, generator=torch.Generator().manual_seed(2))).numpy()
     m = Motion(rot, np.tile(sk.offsets, (T, 1, 1)), 30.0)
     fk = motion_fk(sk, m)
     skinned = skin_character_meshes(sk, [mesh], fk)[0]

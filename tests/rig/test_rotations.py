@@ -13,7 +13,7 @@ D = torch.float64
 
 def _rand_quat(n, seed=0, dtype=D):
     g = torch.Generator().manual_seed(seed)
-    return R.quat_normalize(torch.randn(n, 4, generator=g, dtype=dtype))
+    return R.quat_normalise(torch.randn(n, 4, generator=g, dtype=dtype))
 
 
 def _rx(a):
@@ -41,8 +41,8 @@ def _same_rotation(a, b, atol=1e-9):
 
 def test_normalise_and_conjugate():
     raw = torch.tensor([2.0, 0, 0, 0], dtype=D)
-    assert torch.allclose(R.quat_normalize(raw), torch.tensor([1.0, 0, 0, 0], dtype=D))
-    assert torch.isfinite(R.quat_normalize(torch.zeros(4))).all()
+    assert torch.allclose(R.quat_normalise(raw), torch.tensor([1.0, 0, 0, 0], dtype=D))
+    assert torch.isfinite(R.quat_normalise(torch.zeros(4))).all()
     p = torch.tensor([1.0, 2, 3, 4], dtype=D)
     assert torch.allclose(R.quat_conjugate(p), torch.tensor([1.0, -2, -3, -4], dtype=D))
 
@@ -71,7 +71,7 @@ def test_matrix_roundtrip_all_branches():
     q = _rand_quat(200, 5)
     # Add near-180-degree rotations about each axis (the trace is negative there).
     extra = torch.tensor([[0.001, 1, 0, 0], [0.001, 0, 1, 0], [0.0, 0, 0, 1], [1.0, 0, 0, 0]], dtype=D)
-    q = torch.cat([q, R.quat_normalize(extra)])
+    q = torch.cat([q, R.quat_normalise(extra)])
     m = R.quat_to_matrix(q)
     q2 = R.matrix_to_quat(m)
     assert (q2[..., 0] >= 0).all()
@@ -167,7 +167,7 @@ def test_slerp_t12_endpoints_and_shortest_path():
     ts = torch.linspace(0, 1, 7, dtype=D)
     out = R.slerp(I.expand(7, 4), q90.expand(7, 4), ts)
     assert torch.allclose(S.quat_angle(out, I), ts * math.pi / 2, atol=1e-9)
-    near = R.quat_normalize(I + 1e-9)
+    near = R.quat_normalise(I + 1e-9)
     assert torch.isfinite(R.slerp(I, near, 0.3)).all()
 
 

@@ -161,7 +161,7 @@ def test_renders_colour_left_and_right_apart_with_anonymous_names(shared_dir):
 # --- what the renders show --------------------------------------------------------------------------
 
 ARTIFACTS = Path(os.environ.get("ANYMOLE_TEST_ARTIFACTS", SAMPLES.parents[1] / ".test_output")) / "sides"
-LEFT_HUES, RIGHT_HUES = (0.93, 0.14), (0.47, 0.72)  # part_color's bands (left reds, right blues) with shading room
+LEFT_HUES, RIGHT_HUES = (0.93, 0.14), (0.47, 0.72)  # part_colour's bands (left reds, right blues) with shading room
 
 
 def _hue_sat(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -23,7 +23,7 @@ from torch import Tensor
 from ...autograd import trains
 from ...cache import StageCache, cached_stage
 from ...errors import AnymoleError, OptimisationError
-from ...progress import CancelFn, ProgressFn, check, report
+from ...progress import CancelFn, ProgressFn, raise_if_cancelled, report
 from ...stages import ICADAPT
 from ..conditioning import Conditioning, interp_slots
 from ..handle import VideoModelHandle
@@ -97,7 +97,7 @@ def encode_context(handle: VideoModelHandle, context_images: Tensor, generator: 
         z = torch.cat([model.encode_frames(x[j:j + 8], generator=generator)
                        for j in range(0, f, 8)])
         t1 = time.perf_counter()
-        check(cancel)
+        raise_if_cancelled(cancel)
         t = torch.cat([model.encode_clip_image(x[j:j + 8]) for j in range(0, f, 8)])
         t_vae, t_clip = t_vae + t1 - t0, t_clip + time.perf_counter() - t1
         lat.append(z)
@@ -247,7 +247,7 @@ def _train(model, ctx: _Context, settings: ICAdaptSettings, gen: torch.Generator
             if loss_callback is not None:
                 loss_callback(step, total)
             report(progress, step + 1, settings.steps)
-            check(cancel)
+            raise_if_cancelled(cancel)
     timing.update(step_s=seconds, optimiser_step_s=opt_seconds, clips_per_step=micro * accum)
     return losses
 

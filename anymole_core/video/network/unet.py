@@ -346,7 +346,7 @@ def icadapt_trainable(full_key: str) -> bool:
     return full_key.startswith("image_proj_model.")
 
 
-def randomize_(model: nn.Module, seed: int = 0) -> nn.Module:
+def randomise_(model: nn.Module, seed: int = 0) -> nn.Module:
     """O(1) random weights in every parameter, in place (the official init zeroes several output
     layers, which would hide whole paths from tests and timings)."""
     g = torch.Generator().manual_seed(seed)

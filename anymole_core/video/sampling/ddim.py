@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from anymole_core.progress import CancelFn, ProgressFn, check, report
+from anymole_core.progress import CancelFn, ProgressFn, raise_if_cancelled, report
 from anymole_core.video.conditioning import Conditioning, Denoiser, unet_denoiser
 from anymole_core.video.sampling.schedule import NoiseSchedule, ddim_timesteps
 from anymole_core.video.sampling.settings import SamplerSettings
@@ -277,7 +277,7 @@ def ddim_sample(model: Union[nn.Module, Denoiser], schedule: NoiseSchedule, x_T:
     guidance = dict(guidance_scale=settings.guidance_scale, guidance_rescale=settings.guidance_rescale)
     total = len(ds.timesteps)
     for i, index in enumerate(reversed(range(total))):
-        check(cancel)
+        raise_if_cancelled(cancel)
         t = int(ds.timesteps[index])
         ts = torch.full((b,), t, dtype=torch.long, device=device)
         alphas = step_alphas(sched, ds, index, b, ndim, device)

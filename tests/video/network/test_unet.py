@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from anymole_core.errors import AnymoleError
-from anymole_core.video.network.unet import UNetConfig, UNetModel, icadapt_trainable, param_group, randomize_
+from anymole_core.video.network.unet import UNetConfig, UNetModel, icadapt_trainable, param_group, randomise_
 from tests._support.dc_fixture import strip_unet_prefix
 
 from tests._support.dc_fixture import assert_close, fixture_json, fixture_tensors, tiny_unet
@@ -105,7 +105,7 @@ def _small_inputs(seed=0):
 
 def test_gradient_checkpointing_gives_same_grads():
     torch.manual_seed(0)
-    model = randomize_(UNetModel(UNetConfig.tiny())).train()
+    model = randomise_(UNetModel(UNetConfig.tiny())).train()
     for m in model.modules():  # dropout off, checkpointing still active (it keys on .training)
         if isinstance(m, torch.nn.Dropout):
             m.p = 0.0
@@ -121,7 +121,7 @@ def test_gradient_checkpointing_gives_same_grads():
 
 def test_bf16_forward_close_to_float32():
     torch.manual_seed(0)
-    model = randomize_(UNetModel(UNetConfig.tiny())).eval()
+    model = randomise_(UNetModel(UNetConfig.tiny())).eval()
     x, t, ctx = _small_inputs(1)
     with torch.no_grad():
         ref = model(x, t, ctx)

@@ -17,7 +17,7 @@ sweep pulls the rotation parts no joint shows (and, with ``w_context``, every ro
 blend instead of the keyframe slerp; progress counts both sweeps.
 
 The run's weighting (mimic/weighting.py; mimic/fixed.py or mimic/measured.py, by
-``MimicConfig.weighting``) owns every standard deviation: it sets them up before the sweep, hands each
+``MimicSettings.weighting``) owns every standard deviation: it sets them up before the sweep, hands each
 step its frames' rows, learns from each step's result, sets the second sweep's references and may
 revise the result at the end.
 
@@ -33,13 +33,13 @@ import torch
 
 from ..autograd import trains
 from ..errors import OptimisationError, TaskError
-from ..progress import CancelFn, ProgressFn, check, report
+from ..progress import CancelFn, ProgressFn, raise_if_cancelled, report
 from ..rig.fk import fk_numpy
 from ..rig.markers import Markers
 from ..rig.rotations import slerp
 from ..rig.skeleton import Motion
 from ..task import Task
-from .config import MimicConfig
+from .settings import MimicSettings
 from .context_prior import retrieve_reference
 from .curve import assemble_motion
 from .problem import Batch, GapCurve, Problem, Renderer, gap_schedule
@@ -59,7 +59,7 @@ def _estimate(estimator_fn: EstimatorFn, frames: Tensor, batch: int, cancel: Opt
     out = []
     with torch.no_grad():
         for i in range(0, frames.shape[0], max(int(batch), 1)):
-            check(cancel)
+            raise_if_cancelled(cancel)
             out.append(torch.as_tensor(estimator_fn(frames[i:i + batch])))
     return torch.cat(out, 0) if out else torch.zeros(0, 0, 3)
 
@@ -111,10 +111,10 @@ def _gap_video_frames(task: Task, times: np.ndarray) -> list[tuple[int, int, np.
 def _step_batch(prob: Problem, w: Weighting, curves: list[GapCurve], rows: list[Row], targets: Tensor,
                 frames_t: Optional[Tensor], context: bool) -> Batch:
     """One step's batch: each row's start, references, readings and standard deviations."""
-    cfg = prob.cfg
-    starts = [curves[g].start(pos, side, prob.roots, cfg) for g, pos, side in rows]
+    settings = prob.settings
+    starts = [curves[g].start(pos, side, prob.roots, settings) for g, pos, side in rows]
     vi = [int(curves[g].idx[pos - 1]) for g, pos, _ in rows]
-    tgt = targets[vi] if cfg.w_joint else torch.zeros(len(rows), targets.shape[1], 3, dtype=prob.dtype)
+    tgt = targets[vi] if settings.w_joint else torch.zeros(len(rows), targets.shape[1], 3, dtype=prob.dtype)
     frames = frames_t[vi].to(prob.dtype) if frames_t is not None and prob.renderer is not None else None
 
     def stack(field: str) -> Tensor:
@@ -130,7 +130,7 @@ def _solve_pass(prob: Problem, w: Weighting, curves: list[GapCurve], targets: Te
                 context: bool = False) -> None:
     """One sweep of every gap from both keyframes inwards; writes the optimised samples into curves.
     context: the curves' references are retrieved context poses (the w_context term applies)."""
-    optimise = optimiser(prob.cfg.optimizer)
+    optimise = optimiser(prob.settings.optimizer)
     for k in range(n_steps):
         rows = [(g, i + 1, side) for g, c in enumerate(curves) if k < len(c.steps) for i, side in c.steps[k]]
         batch = _step_batch(prob, w, curves, rows, targets, frames_t, context)
@@ -149,13 +149,13 @@ def _retrieved(task: Task, prob: Problem, curves: list[GapCurve]) -> list[Tensor
     observable pose (mimic/context_prior.py): the second sweep's references."""
     pool = torch.tensor(task.motion.rotations[task.known_frames], dtype=prob.dtype)
     return [retrieve_reference(c.q[1:-1], pool, prob.bone_axes(c.t[:1])[0], prob.free_kind, prob.parents,
-                               prob.cfg.context_neighbours) for c in curves]
+                               prob.settings.context_neighbours) for c in curves]
 
 
 def _gap_curve(task: Task, prob: Problem, a: int, b: int, idx: np.ndarray, times: np.ndarray) -> GapCurve:
     """The gap's samples at its video frames' times: keyframes at both ends, the keyframe
     interpolation (slerp / lerp) between them as the interior's reference."""
-    cfg, dtype = prob.cfg, prob.dtype
+    settings, dtype = prob.settings, prob.dtype
     rot = torch.tensor(task.motion.rotations[[a, b]], dtype=dtype)
     tr = torch.tensor(task.motion.translations[[a, b]], dtype=dtype)
     n, nj = len(idx), rot.shape[1]
@@ -166,7 +166,7 @@ def _gap_curve(task: Task, prob: Problem, a: int, b: int, idx: np.ndarray, times
     iq = slerp(rot[0].expand(n + 2, nj, 4), rot[1].expand(n + 2, nj, 4), w.expand(n + 2, nj, 1))
     iq[0], iq[-1], t[0], t[-1] = rot[0], rot[1], tr[0], tr[1]
     return GapCurve(a, b, idx, iq.clone(), t, iq, t[:, prob.roots].clone(), iq.clone(), s,
-                    steps=gap_schedule(n, cfg.frames_per_step), left=0, right=n + 1)
+                    steps=gap_schedule(n, settings.frames_per_step), left=0, right=n + 1)
 
 
 # --- entry point ----------------------------------------------------------------------------------
@@ -174,7 +174,7 @@ def _gap_curve(task: Task, prob: Problem, a: int, b: int, idx: np.ndarray, times
 @trains
 def mimic_samples(task: Task, frame_times: Sequence[float] | np.ndarray, camera, targets: Tensor,
                   video_frames: Optional[Tensor] = None, renderer: Optional[Renderer] = None,
-                  config: Optional[MimicConfig] = None, progress: Optional[ProgressFn] = None,
+                  settings: Optional[MimicSettings] = None, progress: Optional[ProgressFn] = None,
                   cancel: Optional[CancelFn] = None, image_height: Optional[float] = None, dtype=torch.float64,
                   markers: Optional[Markers] = None, target_sigma: Optional[Tensor] = None,
                   ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -183,7 +183,7 @@ def mimic_samples(task: Task, frame_times: Sequence[float] | np.ndarray, camera,
     markers: the bone markers the targets carry after the J joints (targets [N,J+M,3]).
     target_sigma [N,K,3]: standard deviations of the targets (px; depth as NDC x H/2) for the measured
     weighting (mimic/confidence.py: reading_sigma; None: the reading resolution alone)."""
-    cfg = config or MimicConfig()
+    settings = settings or MimicSettings()
     times = np.asarray(frame_times, np.float64).reshape(-1)
     sk = task.character.skeleton
     J = sk.num_joints
@@ -191,20 +191,21 @@ def mimic_samples(task: Task, frame_times: Sequence[float] | np.ndarray, camera,
     gaps = _gap_video_frames(task, times)
     used = sorted({int(i) for _, _, idx in gaps for i in idx})
     markers = markers if markers is not None else Markers.none()
-    if cfg.w_joint:
+    if settings.w_joint:
         _check_targets(targets, len(times), J, used, markers.count)
     h = float(image_height if image_height is not None else getattr(camera, "height", 0) or
               (video_frames.shape[1] if video_frames is not None else 0))
-    if cfg.w_joint and h <= 0:
+    if settings.w_joint and h <= 0:
         raise TaskError("MotionMimic: cannot tell the image height: pass a camera with .height or image_height")
     size = _char_size(task)
-    prob = Problem(task, camera, cfg, renderer, h, size, dtype, markers)
+    prob = Problem(task, camera, settings, renderer, h, size, dtype, markers)
     frames_t = None if video_frames is None else torch.as_tensor(video_frames)
     curves = [_gap_curve(task, prob, a, b, idx, times) for a, b, idx in gaps]
-    w = weighting(cfg.weighting)(prob, targets, target_sigma)
+    w = weighting(settings.weighting)(prob, targets, target_sigma)
     w.set_up(task, curves, times)
     n_steps = max(len(c.steps) for c in curves)
-    passes = 2 if cfg.free_reference == "context" and prob.rotate and (cfg.w_free or cfg.w_context) else 1
+    second_sweep = settings.free_reference == "context" and prob.rotate and (settings.w_free or settings.w_context)
+    passes = 2 if second_sweep else 1
     report(progress, 0, passes * n_steps)
     for p in range(passes):
         if p == 1:  # second pass: unobservable parts follow the context frames nearest the first fit
@@ -225,7 +226,7 @@ def mimic_samples(task: Task, frame_times: Sequence[float] | np.ndarray, camera,
 @trains
 def mimic_motion(task: Task, video_frames: Optional[Tensor | np.ndarray], frame_times: Sequence[float] | np.ndarray,
                  camera, estimator_fn: Optional[EstimatorFn] = None, targets: Optional[Tensor | np.ndarray] = None,
-                 renderer: Optional[Renderer] = None, config: Optional[MimicConfig] = None,
+                 renderer: Optional[Renderer] = None, settings: Optional[MimicSettings] = None,
                  progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None,
                  image_height: Optional[float] = None, markers: Optional[Markers] = None,
                  target_sigma: Optional[Tensor | np.ndarray] = None) -> Motion:
@@ -242,7 +243,7 @@ def mimic_motion(task: Task, video_frames: Optional[Tensor | np.ndarray], frame_
     RGB [B,H,W,3] enables the image term (None: joint term only). The result passes through every
     keyframe exactly; context and frames outside the gaps are the input's.
     """
-    cfg = config or MimicConfig()
+    settings = settings or MimicSettings()
     task.motion.check_skeleton(task.character.skeleton, "task motion")
     times = np.asarray(frame_times, np.float64).reshape(-1)
     frames_t = None if video_frames is None else torch.as_tensor(np.asarray(video_frames) if not
@@ -256,13 +257,13 @@ def mimic_motion(task: Task, video_frames: Optional[Tensor | np.ndarray], frame_
         raise TaskError("MotionMimic: frame times contain NaN/inf")
     if frames_t is not None and frames_t.dtype == torch.uint8:
         frames_t = frames_t.float() / 255.0
-    if targets is None and cfg.w_joint:
+    if targets is None and settings.w_joint:
         if estimator_fn is None or frames_t is None:
             raise TaskError("MotionMimic: the joint term needs an estimator and the video frames (or targets)")
-        targets = _estimate(estimator_fn, frames_t.float(), cfg.estimator_batch, cancel)
+        targets = _estimate(estimator_fn, frames_t.float(), settings.estimator_batch, cancel)
     if targets is None:
         targets = torch.zeros(len(times), task.character.num_joints + (markers.count if markers else 0), 3)
-    samples = mimic_samples(task, times, camera, torch.as_tensor(targets), frames_t, renderer, cfg, progress,
+    samples = mimic_samples(task, times, camera, torch.as_tensor(targets), frames_t, renderer, settings, progress,
                             cancel, image_height, markers=markers,
                             target_sigma=None if target_sigma is None else torch.as_tensor(target_sigma))
-    return assemble_motion(task, samples, cfg.smooth_sigma)
+    return assemble_motion(task, samples, settings.smooth_sigma)

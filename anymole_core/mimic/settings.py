@@ -1,4 +1,4 @@
-"""MotionMimic's settings (`MimicConfig`) and its named presets.
+"""MotionMimic's settings (`MimicSettings`) and its named presets.
 
 Defaults: the paper's weights and schedule shape (docs/method.md#mimic) with the measured changes
 (docs/EXPERIMENTS.md): lr_max 1e-2 instead of 2e-3, the "carry" init, the free-DOF prior, a Cauchy
@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 
 from ..settings import Preset, check, presets, setting
 
-OPTIMIZERS = ("adam", "lm")  # the keys of mimic/registry.OPTIMISERS (a test checks they agree)
+OPTIMISERS = ("adam", "lm")  # the keys of mimic/registry.OPTIMISERS (a test checks they agree)
 FREE_REFERENCES = ("slerp", "context")
 INITS = ("carry", "neighbour")
 WEIGHTINGS = ("fixed", "measured")  # the keys of mimic/registry.WEIGHTINGS
@@ -19,7 +19,7 @@ ARCS = ("shortest", "video")
 
 
 @dataclass(frozen=True)
-class MimicConfig:
+class MimicSettings:
     """Weights and schedule of the mimicking optimisation (defaults: the paper's weights and schedule
     shape, docs/method.md#mimic, with the measured changes listed in docs/EXPERIMENTS.md). Presets:
     MIMIC_PRESETS."""
@@ -64,7 +64,7 @@ class MimicConfig:
                                   hi=10.0)
     optimizer: str = setting("adam", "adam: the paper's (iterations per step); lm: Levenberg-Marquardt on the same "
                                      "objective (lm_iterations per step; the image term, if on, is then refined by "
-                                     "Adam)", choices=OPTIMIZERS)
+                                     "Adam)", choices=OPTIMISERS)
     lm_iterations: int = setting(30, "Levenberg-Marquardt iterations per step", lo=1, hi=10000)
     init: str = setting("carry", "a new frame starts from its optimised neighbour moved along the keyframe "
                                  "interpolation (carry) or as a copy of it (neighbour, the paper)", choices=INITS)
@@ -88,7 +88,7 @@ class MimicConfig:
     def __post_init__(self) -> None:
         check(self)
 
-    def with_(self, **changes) -> "MimicConfig":
+    def with_(self, **changes) -> "MimicSettings":
         return replace(self, **changes)
 
 
