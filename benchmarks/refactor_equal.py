@@ -154,7 +154,9 @@ def main() -> int:
     ap.add_argument("--budget-cpu-s", type=float, default=2400.0, help="start no run once this much CPU is spent")
     ap.add_argument("--budget-wall-s", type=float, default=float("inf"), help="start no case after this long")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--work", default=str(ROOT / "benchmarks" / ".cache" / "refactor_equal"))
+    # outside the tree: the checkouts' files are not this checkout's code (the dead-code check reads benchmarks/)
+    ap.add_argument("--work", default=str(Path(tempfile.gettempdir()) / "anymole_refactor_equal"))
+    ap.add_argument("--keep-checkouts", action="store_true", help="leave the git worktrees for the next run")
     ap.add_argument("--write", action="store_true")
     args = ap.parse_args()
     if args.worker:
@@ -188,6 +190,9 @@ def main() -> int:
         rows.append(row)
         print(json.dumps({k: row.get(k) for k in ("case", "equal", "cpu_s", "files_differing")}), file=sys.stderr,
               flush=True)
+    if not args.keep_checkouts:
+        for _, path in revs.values():
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)], capture_output=True)
     emit({"benchmark": "refactor_equal", "base": {"rev": args.base, "commit": revs["base"][0]},
           "head": {"rev": args.head, "commit": revs["head"][0]}, "threads": args.threads,
           "settings": {"anymole_oracle": CUT, SMOKE: "tests/_support/fast.py FAST"},
