@@ -55,16 +55,6 @@ def comfy() -> SimpleNamespace | None:
     return _services
 
 
-def in_comfyui() -> bool:
-    return comfy() is not None
-
-
-def reset_detection() -> None:
-    """Probe again on next use (tests swap fake comfy modules in and out)."""
-    global _services
-    _services = False
-
-
 def _register_model_folder(svc: SimpleNamespace) -> None:
     fp = svc.folder_paths
     path = os.path.join(fp.models_dir, MODEL_FOLDER)
@@ -158,10 +148,6 @@ def clear_cancel() -> None:
     _cancel_signal.clear()
 
 
-def cancel_requested() -> bool:
-    return _cancel_flag.is_set()
-
-
 def check_cancel() -> None:
     """Call inside long loops: raises ComfyUI's interrupt inside ComfyUI, Cancelled headless."""
     svc = comfy()
@@ -247,12 +233,6 @@ def soft_empty_cache() -> None:
 _models_dir: Path | None = None
 
 
-def set_models_dir(path: os.PathLike | str | None) -> None:
-    """Headless model folder option (the runner's --models); None falls back to env/default."""
-    global _models_dir
-    _models_dir = None if path is None else Path(path)
-
-
 def models_dir() -> Path:
     """The folder model files live in: ComfyUI's models/anymole, else option, env var, default."""
     svc = comfy()
@@ -263,24 +243,6 @@ def models_dir() -> Path:
         return _models_dir
     env = os.environ.get(MODELS_ENV)
     return Path(env) if env else Path(DEFAULT_MODELS_DIR)
-
-
-def list_model_files(suffixes: Sequence[str] | None = None) -> list[str]:
-    """Model files (relative names, '/' separated) for a dropdown; optionally filtered by suffix."""
-    svc = comfy()
-    if svc is not None:
-        names = list(svc.folder_paths.get_filename_list(MODEL_FOLDER))
-    else:
-        root = models_dir()
-        names = []
-        if root.is_dir():
-            for p in sorted(root.rglob("*")):
-                if p.is_file():
-                    names.append(p.relative_to(root).as_posix())
-    if suffixes:
-        low = tuple(s.lower() for s in suffixes)
-        names = [n for n in names if n.lower().endswith(low)]
-    return sorted(names)
 
 
 def _model_folders() -> list[Path]:
@@ -442,11 +404,6 @@ def prefix_problem(prefix: Any) -> str | None:
     except AnymoleError as e:
         return str(e)
     return None
-
-
-def save_paths(prefix: str, exts: Sequence[str]) -> list[Path]:
-    """Fresh numbered paths in the output folder sharing one counter (e.g. .bvh and .glb)."""
-    return _outputs.next_numbered_paths(output_dir(), prefix, exts)
 
 
 def output_relpath(path: os.PathLike | str) -> str:

@@ -18,26 +18,13 @@ HOOKS = {
 # Node classes are found by nodes/__init__.py (collect_nodes), not by name.
 REGISTERED_BY = ("node",)
 
-# Used by tests only, in code another branch is rewriting now; each is for its owner to delete or move
-# to tests/_support. The test fails on an entry that is used again or gone, so the list only shrinks.
+# Used by tests only, in the estimator the lead is rewriting now: for that branch to delete or move to
+# tests/_support. The test fails on an entry that is used again or gone, so the list only shrinks.
 PENDING = {
     "anymole_core.estimator.backbones:VisionTransformer.block_outputs": "estimator (parity tests only)",
-    "anymole_core.estimator.train:resize_training_set": "estimator",
-    "anymole_core.estimator.train:read_head_config": "estimator (a saved head is never reloaded)",
-    "anymole_core.estimator.train:load_head": "estimator (a saved head is never reloaded)",
-    "anymole_core.video.network.model:VideoDiffusionModel.disable_offload": "video stages",
-    "anymole_core.video.planning:Window.new_slots": "video stages",
-    "anymole_core.video.planning:coarse_guidance_times": "video stages (tests compare the plan with it)",
-    "anymole_core.video.sampling.ddim:frame_mask": "video stages (tests build masks with it)",
-    "anymole_core.video.sampling.ddim:switch_mask": "video stages",
-    "anymole_core.video.sampling.schedule:NoiseSchedule.predict_start_from_z_and_v": "video stages (parity only)",
-    "anymole_core.video.sampling.schedule:NoiseSchedule.predict_eps_from_z_and_v": "video stages (parity only)",
-    "nodes._comfy:in_comfyui": "nodes (UI)",
-    "nodes._comfy:reset_detection": "nodes (UI; a test hook)",
-    "nodes._comfy:cancel_requested": "nodes (UI)",
-    "nodes._comfy:set_models_dir": "nodes (UI)",
-    "nodes._comfy:list_model_files": "nodes (UI)",
-    "nodes._comfy:save_paths": "nodes (UI)",
+    "anymole_core.estimator.train:resize_training_set": "estimator (nothing resizes a training set)",
+    "anymole_core.estimator.head:EstimatorConfig.from_dict": "estimator (only the tests' head reader rebuilds a "
+                                                             "config: tests/_support/estimator_heads.py)",
 }
 
 

@@ -21,13 +21,12 @@ from typing import Callable, Optional, Union
 
 import torch
 import torch.nn.functional as F
-from safetensors import safe_open
 from safetensors.torch import save_file
 
 from anymole_core.autograd import trains
-from anymole_core.errors import AnymoleError, FormatError, OptimisationError
+from anymole_core.errors import AnymoleError, OptimisationError
 from anymole_core.fileio import atomic_path
-from anymole_core.estimator.head import EstimatorConfig, JointEstimator, grid_centres
+from anymole_core.estimator.head import JointEstimator, grid_centres
 from anymole_core.estimator.crop import crop_images, jitter_boxes, to_crop
 from anymole_core.estimator.settings import EstimatorSettings
 from anymole_core.progress import CancelFn, ProgressFn, raise_if_cancelled, report
@@ -330,48 +329,3 @@ def save_head(model: JointEstimator, path: Union[str, Path]) -> Path:
     with atomic_path(path, overwrite=True) as tmp:
         save_file(tensors, str(tmp), metadata=meta)
     return path
-
-
-def read_head_config(path: Union[str, Path]) -> EstimatorConfig:
-    """The EstimatorConfig stored in a head file (to rebuild the model before `load_head`)."""
-    meta = _read_meta(Path(path))
-    return EstimatorConfig.from_dict(json.loads(meta["config"]))
-
-
-def _read_meta(path: Path) -> dict:
-    if not path.is_file():
-        raise FormatError(path, "estimator head file not found")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-    except Exception as e:  # noqa: BLE001
-        raise FormatError(path, f"not a safetensors file: {e}") from e
-    if meta.get("kind") != _META_KIND:
-        raise FormatError(path, "not an AnyMoLe estimator head")
-    return meta
-
-
-def load_head(path: Union[str, Path], model: Optional[JointEstimator] = None,
-              backbone_dir=None) -> JointEstimator:
-    """Load a saved head into `model` (or into a new model built from the file's config; its backbones
-    are then loaded from `backbone_dir`, or random-deterministic if None). Refuses a head trained on
-    other backbone weights or another config. Returns the model in eval mode."""
-    from safetensors.torch import load_file
-
-    path = Path(path)
-    meta = _read_meta(path)
-    cfg = EstimatorConfig.from_dict(json.loads(meta["config"]))
-    if model is None:
-        from anymole_core.estimator.head import build_estimator
-
-        model = build_estimator(cfg, backbone_dir)
-    elif model.cfg != cfg:
-        raise FormatError(path, "head was saved for a different estimator config")
-    if meta.get("backbone_fingerprint") != model.backbone_fingerprint():
-        raise FormatError(path, "head was trained on different backbone weights")
-    sd = load_file(str(path))
-    want = model.head_state_dict()
-    if set(sd) != set(want):
-        raise FormatError(path, "head tensors do not match the estimator")
-    model.load_state_dict({**model.state_dict(), **sd}, strict=True)
-    return model.eval()

@@ -23,7 +23,7 @@ from .adaptation.icadapt import to_model_input
 from .conditioning import with_interp_slots
 from .handle import VideoModelHandle
 from .planning import GENERATED, NEW, Window, plan_coarse_windows, plan_fine_windows
-from .sampling.ddim import KnownFrames, ddim_sample
+from .sampling.ddim import KnownFrames, ddim_sample, switch_mask
 from .sampling.settings import SAMPLER_PRESETS, SamplerSettings  # noqa: F401 (re-exported)
 
 
@@ -151,8 +151,7 @@ def _sample_windows(handle: VideoModelHandle, bank: _LatentBank, windows: Sequen
     m_known = torch.stack([i[1] for i in ins]).view(b, 1, tlen, 1, 1).to(dev)
     m_real = torch.stack([i[2] for i in ins]).view(b, 1, tlen, 1, 1).to(dev)
     x0 = with_interp_slots(x0, cond.c_concat)
-    gt = settings.guidance_t
-    known = KnownFrames(x0=x0, mask_at=lambda t: m_known if t > gt else m_real)
+    known = KnownFrames(x0=x0, mask_at=switch_mask(m_known, m_real, settings.guidance_t))
     x_T = torch.randn((b,) + shape, generator=gen).to(dev)
 
     def prog(i, n):

@@ -13,8 +13,9 @@ from anymole_core.estimator.head import (
     EstimatorConfig, JointEstimator, sample_at_pixels, soft_argmax,
 )
 from anymole_core.estimator.train import (
-    estimator_loss, heatmap_loss, load_head, resize_training_set, read_head_config, save_head, shift_batch, train_estimator,
+    estimator_loss, heatmap_loss, resize_training_set, save_head, shift_batch, train_estimator,
 )
+from tests._support.estimator_heads import load_head, read_head_config
 
 HW = (56, 84)
 

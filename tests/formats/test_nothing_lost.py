@@ -12,12 +12,13 @@ from anymole_core.formats import load_character, read_gltf
 @pytest.fixture
 def headless_out(tmp_path, monkeypatch):
     from nodes import _comfy
+    from tests._support.comfy_state import reset_comfy
 
     monkeypatch.setenv("ANYMOLE_HEADLESS", "1")
-    _comfy.reset_detection()
+    reset_comfy()
     with _comfy.headless_settings(tmp_path / "out", tmp_path / "models"):
         yield tmp_path / "out"
-    _comfy.reset_detection()
+    reset_comfy()
 
 
 def _inbetween(motion):

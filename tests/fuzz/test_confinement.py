@@ -78,17 +78,18 @@ def test_refusal_does_not_reveal_existence(tree, existing, missing):
 @pytest.fixture
 def headless(tmp_path, monkeypatch):
     from nodes import _comfy
+    from tests._support.comfy_state import reset_comfy
 
     monkeypatch.setenv("ANYMOLE_HEADLESS", "1")
     monkeypatch.delenv("ANYMOLE_CACHE_DIR", raising=False)
-    _comfy.reset_detection()
+    reset_comfy()
     out, models, elsewhere = tmp_path / "out", tmp_path / "models", tmp_path / "elsewhere"
     for d in (out, models, elsewhere):
         d.mkdir()
     (elsewhere / "weights.bin").write_bytes(b"w")
     with _comfy.headless_settings(out, models):
         yield _comfy, out, models, elsewhere
-    _comfy.reset_detection()
+    reset_comfy()
 
 
 def test_model_names_outside_the_model_folder_are_refused_alike(headless):

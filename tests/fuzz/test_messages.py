@@ -31,7 +31,6 @@ def test_sigterm_requests_cancellation_like_sigint():
     try:
         with _comfy.sigint_cancels():
             os.kill(os.getpid(), signal.SIGTERM)
-            assert _comfy.cancel_requested()
             with pytest.raises(Cancelled) as e:
                 _comfy.check_cancel()
         assert e.value.exit_code == 143 and "SIGTERM" in str(e.value) and "cache" in str(e.value)

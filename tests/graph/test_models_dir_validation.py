@@ -8,6 +8,7 @@ import pytest
 from anymole_core.graph.validate import ValidationError
 from nodes import _comfy
 from nodes.headless import prepare
+from tests._support.comfy_state import reset_comfy
 
 WORKFLOW = Path(__file__).resolve().parents[2] / "workflows" / "anymole_full.json"
 NEEDED = ("dynamicrafter/model.ckpt", "backbones/dinov2_vitb14_reg4_pretrain.pth",
@@ -19,8 +20,7 @@ def test_validation_uses_the_models_folder(tmp_path, monkeypatch):
     monkeypatch.delenv("ANYMOLE_MODELS_DIR", raising=False)
     monkeypatch.chdir(tmp_path)  # no ./models/anymole here
     monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "100000")  # the paper's estimator on a CPU: about 22 GB
-    _comfy.reset_detection()
-    _comfy.set_models_dir(None)
+    reset_comfy()
     root = tmp_path / "models_elsewhere"
     for rel in NEEDED:
         (root / rel).parent.mkdir(parents=True, exist_ok=True)

@@ -18,6 +18,7 @@ from anymole_core.graph.runner import run_workflow
 from nodes.headless import HOST
 
 from nodes import _comfy
+from tests._support.comfy_state import reset_comfy
 
 from tests._support.graph_fakes import registry
 
@@ -28,18 +29,16 @@ ROOT = Path(__file__).resolve().parents[2]
 def headless(monkeypatch):
     monkeypatch.delenv("ANYMOLE_MODELS_DIR", raising=False)
     monkeypatch.delenv("ANYMOLE_DEVICE", raising=False)
-    _comfy.reset_detection()
+    reset_comfy()
     _comfy.clear_cancel()
-    _comfy.set_models_dir(None)
     yield
-    _comfy.reset_detection()
+    reset_comfy()
     _comfy.clear_cancel()
-    _comfy.set_models_dir(None)
     outputs.set_output_dir(None)
 
 
 def test_headless_detection():
-    assert not _comfy.in_comfyui()
+    assert _comfy.comfy() is None
 
 
 def test_console_progress_bar():
@@ -72,7 +71,6 @@ def test_sigint_requests_cancellation_instead_of_killing():
     before = signal.getsignal(signal.SIGINT)  # default_int_handler; SIG_IGN under nohup or a shell's `&`
     with _comfy.sigint_cancels():
         os.kill(os.getpid(), signal.SIGINT)
-        assert _comfy.cancel_requested()
         with pytest.raises(Cancelled):
             _comfy.check_cancel()
     assert signal.getsignal(signal.SIGINT) is before
@@ -106,14 +104,11 @@ def test_model_folder_option_env_and_default(tmp_path, monkeypatch):
     assert _comfy.models_dir() == Path("models/anymole")
     monkeypatch.setenv("ANYMOLE_MODELS_DIR", str(tmp_path / "env"))
     assert _comfy.models_dir() == tmp_path / "env"
-    _comfy.set_models_dir(tmp_path / "opt")
-    assert _comfy.models_dir() == tmp_path / "opt"
     (tmp_path / "opt" / "video").mkdir(parents=True)
     (tmp_path / "opt" / "video" / "tiny.safetensors").write_bytes(b"x")
-    (tmp_path / "opt" / "notes.txt").write_text("x")
-    assert _comfy.list_model_files([".safetensors"]) == ["video/tiny.safetensors"]
-    assert _comfy.find_model_file("video/tiny.safetensors") == tmp_path / "opt" / "video" / "tiny.safetensors"
-    with pytest.raises(ModelFileMissing) as exc:
+    with _comfy.headless_settings(models=tmp_path / "opt"), pytest.raises(ModelFileMissing) as exc:
+        assert _comfy.models_dir() == tmp_path / "opt"
+        assert _comfy.find_model_file("video/tiny.safetensors") == tmp_path / "opt" / "video" / "tiny.safetensors"
         _comfy.find_model_file("dynamicrafter_512.ckpt", hint="see the README")
     assert str(tmp_path / "opt") in str(exc.value) and "dynamicrafter_512.ckpt" in str(exc.value)
 
@@ -122,8 +117,6 @@ def test_headless_settings_restore(tmp_path):
     with _comfy.headless_settings(tmp_path / "o", tmp_path / "m"):
         assert _comfy.output_dir() == tmp_path / "o" and _comfy.temp_dir() == tmp_path / "o" / "temp"
         assert _comfy.models_dir() == tmp_path / "m"
-        p = _comfy.save_paths("motion", [".bvh", ".glb"])
-        assert [x.name for x in p] == ["motion_00001_.bvh", "motion_00001_.glb"]
         assert _comfy.output_relpath(tmp_path / "o" / "a" / "b.glb") == "a/b.glb"
     assert _comfy.output_dir() == Path("anymole_output")
     assert _comfy.models_dir() == Path("models/anymole")
@@ -186,12 +179,12 @@ def fake_comfyui(tmp_path, monkeypatch):
     for name, mod in [("folder_paths", fp), ("comfy", comfy_pkg), ("comfy.utils", utils),
                       ("comfy.model_management", mm)]:
         monkeypatch.setitem(sys.modules, name, mod)
-    _comfy.reset_detection()
+    reset_comfy()
     return calls
 
 
 def test_uses_comfyui_services_when_present(fake_comfyui, tmp_path):
-    assert _comfy.in_comfyui()
+    assert _comfy.comfy() is not None
     cb = _comfy.progress_callback(10)
     cb(3, 10)
     assert fake_comfyui["progress"] == [(3, 10)]
@@ -208,8 +201,8 @@ def test_uses_comfyui_services_when_present(fake_comfyui, tmp_path):
 
 def test_forced_headless(fake_comfyui, monkeypatch):
     monkeypatch.setenv("ANYMOLE_HEADLESS", "1")
-    _comfy.reset_detection()
-    assert not _comfy.in_comfyui()
+    reset_comfy()
+    assert _comfy.comfy() is None
 
 
 def test_nothing_else_imports_comfyui():

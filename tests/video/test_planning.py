@@ -4,12 +4,16 @@ import numpy as np
 import pytest
 
 from anymole_core.errors import TaskError
-from anymole_core.video.planning import (CONTEXT, GENERATED, KEYFRAME, NEW, coarse_guidance_times,
-                                         plan_coarse_windows, plan_fine_windows)
+from anymole_core.video.planning import CONTEXT, GENERATED, KEYFRAME, NEW, plan_coarse_windows, plan_fine_windows
 
 
 def kinds(w):
     return [s.kind for s in w.slots]
+
+
+def coarse_guidance_times(windows):
+    """Times the coarse stage generates (its windows' NEW slots), as the plan says."""
+    return sorted({s.time for w in windows for s in w.slots if s.kind == NEW})
 
 
 def test_paper_layout_coarse():
@@ -39,7 +43,7 @@ def test_paper_layout_fine():
     assert [s.index for s in w.slots if s.kind == GENERATED] == [3, 6, 9, 12]
     assert w.slots[0].kind == CONTEXT and w.slots[-1].kind == KEYFRAME
     assert ws[1].slots[0].kind == KEYFRAME
-    assert len(w.new_slots) == 10
+    assert kinds(w).count(NEW) == 10
 
 
 @pytest.mark.parametrize("n_context,keyframes,fps", [(31, [51, 71, 91], 30), (25, [40, 64], 24), (61, [100, 160], 30),

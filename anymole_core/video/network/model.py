@@ -99,9 +99,6 @@ class VideoDiffusionModel(nn.Module):
         for m in (self.first_stage_model, self.cond_stage_model, self.embedder, self.image_proj_model):
             m.to(self._offload_device)
 
-    def disable_offload(self) -> None:
-        self._compute_device = None
-
     @contextmanager
     def _using(self, *modules: nn.Module) -> Iterator[torch.device]:
         """Run ``modules`` on the compute device (moving them there and back under offload)."""

@@ -264,14 +264,6 @@ class TensorSource:
             self._dict, self.mapped = _torch_load(self.path)
             self._keys = list(self._dict.keys())
 
-    @classmethod
-    def from_dict(cls, state: Mapping[str, Tensor], name: str = "<state dict>") -> "TensorSource":
-        self = cls.__new__(cls)
-        self.path, self.name, self._st = Path(name), name, None
-        self._dict = dict(state)
-        self._keys = list(self._dict)
-        return self
-
     def keys(self) -> list[str]:
         return self._keys
 

@@ -148,15 +148,7 @@ class KnownFrames:
         return self.mask_at(t) if self.mask_at is not None else self.mask
 
 
-def frame_mask(frames: Sequence[int], num_frames: int, batch: int = 1, device=None) -> Tensor:
-    """[batch, 1, num_frames, 1, 1] float mask with 1 at the given frame indices."""
-    m = torch.zeros(batch, 1, num_frames, 1, 1, device=device)
-    if len(frames):
-        m[:, :, list(frames)] = 1.0
-    return m
-
-
-def switch_mask(early: Tensor, late: Optional[Tensor], t_switch: int = 750) -> MaskFn:
+def switch_mask(early: Tensor, late: Optional[Tensor], t_switch: int) -> MaskFn:
     """mask_at(t): `early` while t > t_switch, `late` afterwards (research code: all known frames
     while t > 750, then only context frames and keyframes)."""
     return lambda t: early if t > t_switch else late

@@ -188,10 +188,3 @@ class NoiseSchedule:
         return (_extract(self.sqrt_alphas_cumprod, t, x0.ndim) * noise
                 - _extract(self.sqrt_one_minus_alphas_cumprod, t, x0.ndim) * x0)
 
-    def predict_start_from_z_and_v(self, x_t: Tensor, t: Tensor, v: Tensor) -> Tensor:
-        return (_extract(self.sqrt_alphas_cumprod, t, x_t.ndim) * x_t
-                - _extract(self.sqrt_one_minus_alphas_cumprod, t, x_t.ndim) * v)
-
-    def predict_eps_from_z_and_v(self, x_t: Tensor, t: Tensor, v: Tensor) -> Tensor:
-        return (_extract(self.sqrt_alphas_cumprod, t, x_t.ndim) * v
-                + _extract(self.sqrt_one_minus_alphas_cumprod, t, x_t.ndim) * x_t)

@@ -212,5 +212,5 @@ def test_offload_keeps_results(model, fx):
             out = model.encode_image_tokens(first)
         assert model.schedule.alphas_cumprod.dtype == torch.float32
     finally:
-        model.disable_offload()
+        model._compute_device = None  # no offload again, as the shared fixture's model was
     close(out, fx.get_tensor("ddim.img_emb"), atol=1e-4, rel=0)

@@ -7,8 +7,7 @@ import torch
 
 from anymole_core.errors import Cancelled
 from anymole_core.video.conditioning import Conditioning
-from anymole_core.video.sampling.ddim import (KnownFrames, Resample, StepAlphas, ddim_sample, ddim_step, frame_mask,
-                                     switch_mask)
+from anymole_core.video.sampling.ddim import KnownFrames, Resample, StepAlphas, ddim_sample, ddim_step, switch_mask
 from anymole_core.video.sampling.schedule import NoiseSchedule
 from anymole_core.video.sampling.settings import SamplerSettings
 
@@ -16,6 +15,13 @@ from tests._support.dc_fixture import assert_close, fixture_tensors, tiny_unet
 
 # DDIM trajectories: |diff| <= 1e-4 + 1e-5 * max|ref| (README: 1e-4; the 2-thread re-run moves them by <= 5.5e-5)
 TRAJ = dict(abs_tol=1e-4, rel_tol=1e-5)
+
+
+def frame_mask(frames, num_frames: int) -> torch.Tensor:
+    """[1, 1, num_frames, 1, 1] float mask with 1 at the given frame indices (the sampler's mask layout)."""
+    m = torch.zeros(1, 1, num_frames, 1, 1)
+    m[:, :, list(frames)] = 1.0
+    return m
 
 
 @pytest.fixture(scope="module")

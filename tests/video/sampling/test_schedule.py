@@ -58,6 +58,8 @@ def test_q_sample_and_v_consistent():
     t = torch.tensor([999, 10])
     xt = s.q_sample(x0, t, eps)
     v = s.get_v(x0, eps, t)
-    torch.testing.assert_close(s.predict_start_from_z_and_v(xt, t, v), x0, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(s.predict_eps_from_z_and_v(xt, t, v), eps, atol=1e-5, rtol=1e-5)
+    a = s.sqrt_alphas_cumprod[t].view(-1, 1, 1, 1, 1)
+    b = s.sqrt_one_minus_alphas_cumprod[t].view(-1, 1, 1, 1, 1)
+    torch.testing.assert_close(a * xt - b * v, x0, atol=1e-5, rtol=1e-5)  # the v-parametrisation's inverses
+    torch.testing.assert_close(a * v + b * xt, eps, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(xt[0], eps[0])  # zero terminal SNR: x_999 is pure noise
