@@ -140,7 +140,8 @@ def jobs(cases_spec: str, smoke: bool, folder: Path) -> list[tuple[str, str, str
     from tests._support.fast import FAST
 
     out = [(SMOKE, "smoke", SMOKE, dict(FAST))] if smoke else []
-    out += [(c.name, c.kind, "anymole_oracle", {**c.overrides(folder), **CUT}) for c in by_kind(select(cases_spec))]
+    cases = [] if cases_spec == "none" else by_kind(select(cases_spec))
+    out += [(c.name, c.kind, "anymole_oracle", {**c.overrides(folder), **CUT}) for c in cases]
     return out
 
 
@@ -149,7 +150,8 @@ def main() -> int:
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--base", default="fba84d9^1", help="the revision before the refactor")
     ap.add_argument("--head", default="HEAD", help="the revision after it")
-    ap.add_argument("--cases", default="all", help="names or kinds (benchmarks/characters.py), comma-separated")
+    ap.add_argument("--cases", default="all", help="names or kinds (benchmarks/characters.py), comma-separated; "
+                                                   "'none': the smoke workflow only")
     ap.add_argument("--no-smoke", action="store_true", help=f"leave out the smoke workflow {SMOKE}")
     ap.add_argument("--budget-cpu-s", type=float, default=2400.0, help="start no run once this much CPU is spent")
     ap.add_argument("--budget-wall-s", type=float, default=float("inf"), help="start no case after this long")
@@ -158,6 +160,7 @@ def main() -> int:
     ap.add_argument("--work", default=str(Path(tempfile.gettempdir()) / "anymole_refactor_equal"))
     ap.add_argument("--keep-checkouts", action="store_true", help="leave the git worktrees for the next run")
     ap.add_argument("--write", action="store_true")
+    ap.add_argument("--tag", default="", help="results file refactor_equal_TAG.json (with --write)")
     args = ap.parse_args()
     if args.worker:
         spec = json.loads(args.worker)
@@ -199,7 +202,8 @@ def main() -> int:
           "compared": "torch.equal of MotionMimic's motion (rotations, translations) and of the estimator's readings "
                       "of every video frame; sha256 of every file the run wrote",
           "cases": rows, "all_equal": bool(rows) and all(r.get("equal") for r in rows),
-          "not_run_budget": skipped, "cpu_s_total": round(spent, 1), "wall_s_total": round(time.time() - t0, 1)}, "refactor_equal", args.write)
+          "not_run_budget": skipped, "cpu_s_total": round(spent, 1), "wall_s_total": round(time.time() - t0, 1)},
+         "refactor_equal" + (f"_{args.tag}" if args.tag else ""), args.write)
     return 0
 
 
