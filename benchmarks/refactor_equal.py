@@ -116,13 +116,39 @@ def compare(a: Path, b: Path, fa: dict, fb: dict) -> dict:
     out = {}
     for k in ta:
         same = ta[k].shape == tb[k].shape and torch.equal(ta[k], tb[k])
-        out[k] = same if same else {"equal": False, "max_abs_diff": float((ta[k].double() - tb[k].double()).abs().max())
-                                    if ta[k].shape == tb[k].shape else f"shapes {list(ta[k].shape)} {list(tb[k].shape)}"}
+        diff = (float((ta[k].double() - tb[k].double()).abs().max()) if ta[k].shape == tb[k].shape
+                else f"shapes {list(ta[k].shape)} {list(tb[k].shape)}")
+        out[k] = True if same else {"equal": False, "max_abs_diff": diff}
     names = sorted(set(fa) | set(fb))
     out["files_differing"] = [n for n in names if fa.get(n) != fb.get(n)]
     out["files_compared"] = len(names)
     out["equal"] = all(v is True for k, v in out.items() if k in ta) and not out["files_differing"]
     return out
+
+
+def _digests(run: Path) -> dict:
+    return {f.relative_to(run).as_posix(): hashlib.sha256(f.read_bytes()).hexdigest()
+            for f in sorted(run.rglob("*")) if f.is_file()}
+
+
+def collect(work: Path, log: Path | None) -> list[dict]:
+    """The rows of an interrupted invocation, from the runs left in `work` (every case whose two sides
+    finished) and, for the CPU seconds, the per-case lines it printed to stderr (`log`)."""
+    from benchmarks.characters import CASES
+
+    cpu = {}
+    for line in (log.read_text().splitlines() if log else []):
+        if line.startswith("{"):
+            r = json.loads(line)
+            cpu[r["case"]] = r.get("cpu_s")
+    rows, names = [], sorted([SMOKE, *CASES], key=len, reverse=True)
+    for d in sorted(p for p in work.iterdir() if all((p / side / "outputs.pt").exists() for side in ("base", "head"))):
+        name = next(n for n in names if d.name.startswith(n + "_"))  # mkdtemp's prefix
+        kind = "smoke" if name == SMOKE else CASES[name].kind
+        rows.append({"case": name, "kind": kind, "workflow": SMOKE if name == SMOKE else "anymole_oracle",
+                     "cpu_s": cpu.get(name),
+                     **compare(d / "base", d / "head", _digests(d / "base" / "run"), _digests(d / "head" / "run"))})
+    return rows
 
 
 def by_kind(cases) -> list:
@@ -161,6 +187,8 @@ def main() -> int:
     ap.add_argument("--keep-checkouts", action="store_true", help="leave the git worktrees for the next run")
     ap.add_argument("--write", action="store_true")
     ap.add_argument("--tag", default="", help="results file refactor_equal_TAG.json (with --write)")
+    ap.add_argument("--collect", nargs="?", const="", metavar="LOG", help="run nothing: compare the runs an "
+                    "interrupted invocation left in --work (LOG: its stderr, for the CPU seconds)")
     args = ap.parse_args()
     if args.worker:
         spec = json.loads(args.worker)
@@ -174,7 +202,10 @@ def main() -> int:
     work = Path(args.work)
     revs = {side: checkout(rev, work / "checkouts") for side, rev in (("base", args.base), ("head", args.head))}
     spent, rows, skipped, t0 = 0.0, [], [], time.time()
-    for name, kind, workflow, roles in jobs(args.cases, not args.no_smoke, DEFAULT_DIR):
+    if args.collect is not None:
+        rows = collect(work, Path(args.collect) if args.collect else None)
+    for name, kind, workflow, roles in ([] if args.collect is not None else
+                                        jobs(args.cases, not args.no_smoke, DEFAULT_DIR)):
         if spent >= args.budget_cpu_s or time.time() - t0 >= args.budget_wall_s:
             skipped.append(name)
             continue
