@@ -195,7 +195,7 @@ def main() -> int:
         print(json.dumps(worker(Path(spec["workflow"]), Path(spec["out"]), spec["overrides"], Path(spec["checkout"]),
                                 spec["threads"])))
         return 0
-    from benchmarks.characters import DEFAULT_DIR
+    from benchmarks.characters import CASES, DEFAULT_DIR
     from benchmarks.report import emit
     from tests._support.roles import by_role
 
@@ -233,7 +233,9 @@ def main() -> int:
           "compared": "torch.equal of MotionMimic's motion (rotations, translations) and of the estimator's readings "
                       "of every video frame; sha256 of every file the run wrote",
           "cases": rows, "all_equal": bool(rows) and all(r.get("equal") for r in rows),
-          "not_run_budget": skipped, "cpu_s_total": round(spent, 1), "wall_s_total": round(time.time() - t0, 1)},
+          "not_run_budget": skipped, "cases_not_run": [n for n in CASES if n not in {r["case"] for r in rows}],
+          "cpu_s_total": round(spent or sum(sum((r.get("cpu_s") or {}).values()) for r in rows), 1),
+          "wall_s_total": round(time.time() - t0, 1)},
          "refactor_equal" + (f"_{args.tag}" if args.tag else ""), args.write)
     return 0
 
