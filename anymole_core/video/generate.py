@@ -18,12 +18,12 @@ import torch
 from torch import Tensor
 
 from ..errors import AnymoleError
-from ..progress import CancelFn, ProgressFn, check, report
+from ..progress import CancelFn, ProgressFn, raise_if_cancelled, report
 from .adaptation.icadapt import to_model_input
 from .conditioning import with_interp_slots
 from .handle import VideoModelHandle
 from .planning import GENERATED, NEW, Window, plan_coarse_windows, plan_fine_windows
-from .sampling.ddim import KnownFrames, ddim_sample
+from .sampling.ddim import KnownFrames, ddim_sample, switch_mask
 from .sampling.settings import SAMPLER_PRESETS, SamplerSettings  # noqa: F401 (re-exported)
 
 
@@ -151,8 +151,7 @@ def _sample_windows(handle: VideoModelHandle, bank: _LatentBank, windows: Sequen
     m_known = torch.stack([i[1] for i in ins]).view(b, 1, tlen, 1, 1).to(dev)
     m_real = torch.stack([i[2] for i in ins]).view(b, 1, tlen, 1, 1).to(dev)
     x0 = with_interp_slots(x0, cond.c_concat)
-    gt = settings.guidance_t
-    known = KnownFrames(x0=x0, mask_at=lambda t: m_known if t > gt else m_real)
+    known = KnownFrames(x0=x0, mask_at=switch_mask(m_known, m_real, settings.guidance_t))
     x_T = torch.randn((b,) + shape, generator=gen).to(dev)
 
     def prog(i, n):
@@ -204,7 +203,7 @@ def coarse_generate(handle: VideoModelHandle, renders, n_context: int, keyframes
     total = settings.steps * len(windows)
     with handle.applied():
         for i, w in enumerate(windows):
-            check(cancel)
+            raise_if_cancelled(cancel)
             z = _sample_windows(handle, bank, [w], fps, prompt, settings, gen, progress, cancel,
                                 i * settings.steps, total)[0]
             for s in w.slots:
@@ -242,7 +241,7 @@ def fine_generate(handle: VideoModelHandle, renders, coarse: Optional[GeneratedV
     total = settings.steps * len(groups)
     with handle.applied():
         for gi, group in enumerate(groups):
-            check(cancel)
+            raise_if_cancelled(cancel)
             z = _sample_windows(handle, bank, group, fps, prompt, settings, gen, progress, cancel,
                                 gi * settings.steps, total)
             for w, zw in zip(group, z):

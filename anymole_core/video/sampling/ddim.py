@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from anymole_core.progress import CancelFn, ProgressFn, check, report
+from anymole_core.progress import CancelFn, ProgressFn, raise_if_cancelled, report
 from anymole_core.video.conditioning import Conditioning, Denoiser, unet_denoiser
 from anymole_core.video.sampling.schedule import NoiseSchedule, ddim_timesteps
 from anymole_core.video.sampling.settings import SamplerSettings
@@ -148,15 +148,7 @@ class KnownFrames:
         return self.mask_at(t) if self.mask_at is not None else self.mask
 
 
-def frame_mask(frames: Sequence[int], num_frames: int, batch: int = 1, device=None) -> Tensor:
-    """[batch, 1, num_frames, 1, 1] float mask with 1 at the given frame indices."""
-    m = torch.zeros(batch, 1, num_frames, 1, 1, device=device)
-    if len(frames):
-        m[:, :, list(frames)] = 1.0
-    return m
-
-
-def switch_mask(early: Tensor, late: Optional[Tensor], t_switch: int = 750) -> MaskFn:
+def switch_mask(early: Tensor, late: Optional[Tensor], t_switch: int) -> MaskFn:
     """mask_at(t): `early` while t > t_switch, `late` afterwards (research code: all known frames
     while t > 750, then only context frames and keyframes)."""
     return lambda t: early if t > t_switch else late
@@ -277,7 +269,7 @@ def ddim_sample(model: Union[nn.Module, Denoiser], schedule: NoiseSchedule, x_T:
     guidance = dict(guidance_scale=settings.guidance_scale, guidance_rescale=settings.guidance_rescale)
     total = len(ds.timesteps)
     for i, index in enumerate(reversed(range(total))):
-        check(cancel)
+        raise_if_cancelled(cancel)
         t = int(ds.timesteps[index])
         ts = torch.full((b,), t, dtype=torch.long, device=device)
         alphas = step_alphas(sched, ds, index, b, ndim, device)
