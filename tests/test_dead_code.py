@@ -18,14 +18,9 @@ HOOKS = {
 # Node classes are found by nodes/__init__.py (collect_nodes), not by name.
 REGISTERED_BY = ("node",)
 
-# Used by tests only, in the estimator the lead is rewriting now: for that branch to delete or move to
-# tests/_support. The test fails on an entry that is used again or gone, so the list only shrinks.
-PENDING = {
-    "anymole_core.estimator.backbones:VisionTransformer.block_outputs": "estimator (parity tests only)",
-    "anymole_core.estimator.train:resize_training_set": "estimator (nothing resizes a training set)",
-    "anymole_core.estimator.head:EstimatorConfig.from_dict": "estimator (only the tests' head reader rebuilds a "
-                                                             "config: tests/_support/estimator_heads.py)",
-}
+# Used by tests only, and left for a reason stated here (none now). The test fails on an entry that is used
+# again or gone, so the list only shrinks.
+PENDING: dict[str, str] = {}
 
 
 def _entry_points() -> set[str]:

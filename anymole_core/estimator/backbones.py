@@ -262,20 +262,16 @@ class VisionTransformer(nn.Module):
         parts = [cls] + ([regs.expand(b, -1, -1)] if regs is not None else []) + [p]
         return torch.cat(parts, dim=1)
 
-    def block_outputs(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """Outputs of every block (pre-norm), for parity checks and intermediate features."""
+    def tokens(self, x: torch.Tensor) -> torch.Tensor:
+        """The tokens after the last block, before the final norm."""
         t = self.prepare_tokens(x)
-        outs = []
         for blk in self.blocks:
             t = blk(t)
-            outs.append(t)
-        return outs
+        return t
 
     def forward_features(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         """DINOv2-style dictionary: x_prenorm and the normed cls / register / patch tokens."""
-        t = self.prepare_tokens(x)
-        for blk in self.blocks:
-            t = blk(t)
+        t = self.tokens(x)
         n = self.norm(t)
         k = self.num_prefix_tokens
         return {
@@ -299,10 +295,7 @@ class VisionTransformer(nn.Module):
         if normed is None:
             normed = self.cfg.normed_features
         b, _, h, w = x.shape
-        t = self.prepare_tokens(x)
-        for blk in self.blocks:
-            t = blk(t)
-        t = t[:, self.num_prefix_tokens:]
+        t = self.tokens(x)[:, self.num_prefix_tokens:]
         if normed:
             t = self.norm(t)
         gh, gw = h // self.cfg.patch, w // self.cfg.patch

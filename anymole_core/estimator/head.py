@@ -94,16 +94,6 @@ class EstimatorConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    @staticmethod
-    def from_dict(d: dict) -> "EstimatorConfig":
-        d = dict(d)
-        for k in BRANCH_NAMES:
-            if d.get(k) is not None:
-                d[k] = bb.ViTConfig(**d[k])
-        for k in ("render_hw", "backbone_hw", "head_channels", "depth_hidden", "cnn_channels"):
-            d[k] = tuple(d[k])
-        return EstimatorConfig(**d)
-
 
 # ----------------------------------------------------------------------------- pure functions
 

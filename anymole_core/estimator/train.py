@@ -68,26 +68,6 @@ def heatmap_loss(logits: torch.Tensor, xy: torch.Tensor, weights: torch.Tensor, 
     return (per * wt).sum() / wt.sum().clamp_min(1e-12)
 
 
-def resize_training_set(images: torch.Tensor, targets: torch.Tensor, hw: tuple[int, int]):
-    """Resize [N,H,W,3] images to hw (bilinear, antialias) and scale target pixels to match.
-
-    Edge-based pixel coordinates (pixel i covers [i, i+1)) scale exactly: x' = x * W'/W. Depth is kept.
-    """
-    n, h, w, _ = images.shape
-    if (h, w) == tuple(hw):
-        return images, targets
-    out = []
-    for i in range(0, n, 64):
-        x = images[i:i + 64].permute(0, 3, 1, 2).float()
-        x = torch.nn.functional.interpolate(x, size=tuple(hw), mode="bilinear", antialias=True,
-                                            align_corners=False)
-        out.append(x.permute(0, 2, 3, 1).clamp(0, 1))
-    t = targets.clone().float()
-    t[..., 0] *= hw[1] / w
-    t[..., 1] *= hw[0] / h
-    return torch.cat(out), t
-
-
 def shift_batch(images: torch.Tensor, targets: torch.Tensor, max_px: int, gen: torch.Generator):
     """Integer-shift each [H,W,3] image by (dx, dy) in [-max_px, max_px]; targets move by the same."""
     if max_px <= 0:

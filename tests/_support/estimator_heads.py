@@ -12,13 +12,26 @@ from safetensors import safe_open
 
 from anymole_core.errors import FormatError
 from anymole_core.estimator.head import EstimatorConfig, JointEstimator
+from anymole_core.estimator import backbones as bb
+from anymole_core.estimator.head import BRANCH_NAMES
 from anymole_core.estimator.train import _META_KIND
+
+
+def config_from_dict(d: dict) -> EstimatorConfig:
+    """The inverse of `EstimatorConfig.to_dict` (the JSON a head file stores)."""
+    d = dict(d)
+    for k in BRANCH_NAMES:
+        if d.get(k) is not None:
+            d[k] = bb.ViTConfig(**d[k])
+    for k in ("render_hw", "backbone_hw", "head_channels", "depth_hidden", "cnn_channels"):
+        d[k] = tuple(d[k])
+    return EstimatorConfig(**d)
 
 
 def read_head_config(path: Union[str, Path]) -> EstimatorConfig:
     """The EstimatorConfig stored in a head file (to rebuild the model before `load_head`)."""
     meta = _read_meta(Path(path))
-    return EstimatorConfig.from_dict(json.loads(meta["config"]))
+    return config_from_dict(json.loads(meta["config"]))
 
 
 def _read_meta(path: Path) -> dict:
@@ -43,7 +56,7 @@ def load_head(path: Union[str, Path], model: Optional[JointEstimator] = None,
 
     path = Path(path)
     meta = _read_meta(path)
-    cfg = EstimatorConfig.from_dict(json.loads(meta["config"]))
+    cfg = config_from_dict(json.loads(meta["config"]))
     if model is None:
         from anymole_core.estimator.head import build_estimator
 

@@ -45,13 +45,22 @@ def test_tiny_config_matches_fixture(shared_dir):
         assert list(sd) == list(want)  # same order as the official state_dict
 
 
+def _block_outputs(m, x: torch.Tensor) -> list[torch.Tensor]:
+    """Every block's output (pre-norm): the parity data records the first ones."""
+    t, outs = m.prepare_tokens(x), []
+    for blk in m.blocks:
+        t = blk(t)
+        outs.append(t)
+    return outs
+
+
 @torch.no_grad()
 def test_dinov2_parity(fx):
     m = _model(fx, "dinov2")
     x = fx["in.image"]
     _close(m.interpolated_pos_embed(70, 112), fx["out.dinov2.pos_embed_interp"])
     _close(m.prepare_tokens(x), fx["out.dinov2.tokens_in"])
-    outs = m.block_outputs(x)
+    outs = _block_outputs(m, x)
     _close(outs[0], fx["out.dinov2.block0_out"])
     ff = m.forward_features(x)
     for k in ("x_prenorm", "x_norm_clstoken", "x_norm_regtokens", "x_norm_patchtokens"):
@@ -70,7 +79,7 @@ def test_fit3d_parity(fx):
     _close(m.interpolated_pos_embed(70, 112), fx["out.fit3d.pos_embed_interp"])
     _close(m.patch_embed(x), fx["out.fit3d.patch_embed_nhwc"])
     _close(m.prepare_tokens(x), fx["out.fit3d.tokens_in"])
-    outs = m.block_outputs(x)
+    outs = _block_outputs(m, x)
     _close(outs[0], fx["out.fit3d.block0_out"])
     _close(outs[1], fx["out.fit3d.block1_out"])
     ff = m.forward_features(x)

@@ -13,7 +13,7 @@ from anymole_core.estimator.head import (
     EstimatorConfig, JointEstimator, sample_at_pixels, soft_argmax,
 )
 from anymole_core.estimator.train import (
-    estimator_loss, heatmap_loss, resize_training_set, save_head, shift_batch, train_estimator,
+    estimator_loss, heatmap_loss, save_head, shift_batch, train_estimator,
 )
 from tests._support.estimator_heads import load_head, read_head_config
 
@@ -173,14 +173,6 @@ def test_shift_augmentation_moves_targets_with_pixels():
         dst = s_img[i, max(0, dy):h - max(0, -dy), max(0, dx):w - max(0, -dx)]
         assert torch.equal(src, dst)
     assert torch.equal(s_t[..., 2], t[..., 2])
-
-
-def test_resize_training_set_scales_pixels_exactly():
-    img, t = dot_images(2, 2, hw=(40, 60), seed=4)
-    r_img, r_t = resize_training_set(img, t, (20, 90))
-    assert r_img.shape == (2, 20, 90, 3)
-    assert torch.allclose(r_t[..., 0], t[..., 0] * 1.5) and torch.allclose(r_t[..., 1], t[..., 1] * 0.5)
-    assert torch.equal(r_t[..., 2], t[..., 2])
 
 
 def test_loss_is_weighted_per_sample_and_scales_depth():
