@@ -179,12 +179,12 @@ WORKFLOWS = {
 
 def thumbnail(workflow: dict, name: str, path: Path, size: tuple[int, int] = (288, 384)) -> None:
     """The template browser's card picture: the workflow's character in the middle of its context,
-    seen three-quarter from above, with the workflow's name (<name>.jpg beside the workflow)."""
-    from PIL import Image, ImageDraw, ImageFont
+    seen three-quarter from above, with the workflow's name and description (<name>.jpg beside the workflow)."""
+    from PIL import Image
 
     from anymole_core.graph.execute import execute
     from anymole_core.graph.validate import validate
-    from anymole_core.graph.workflow import load_workflow
+    from anymole_core.graph.workflow import load_workflow, workflow_description
 
     reg = default_registry()
     graph = load_workflow(workflow, reg)
@@ -202,10 +202,30 @@ def thumbnail(workflow: dict, name: str, path: Path, size: tuple[int, int] = (28
                      has_ground_truth=False)
     rs = render_multiview(shot, views=[("thumbnail", 35.0)], elevation_deg=30.0, size=size)
     img = Image.fromarray((rs.images[0, len(span.rotations) // 2].numpy() * 255 + 0.5).astype("uint8"))
-    draw = ImageDraw.Draw(img)
-    draw.rectangle([0, size[0] - 36, size[1], size[0]], fill=(30, 30, 38))
-    draw.text((12, size[0] - 30), name, fill=(235, 235, 240), font=ImageFont.load_default(size=20))
+    caption(img, name, workflow_description(workflow))
     img.save(path, format="JPEG", quality=88)
+
+
+def caption(img, name: str, description: str, pad: int = 10) -> None:
+    """The workflow's name and, wrapped below it, its description, on a dark band at the bottom of the card
+    picture: ComfyUI 0.3.64 lists a pack's templates by file name only (GET /workflow_templates) and both
+    frontends show that name as the card's title and description, so the picture is where a pack's words
+    about its template reach the template browser."""
+    from PIL import ImageDraw, ImageFont
+
+    draw = ImageDraw.Draw(img)
+    title_font, text_font = ImageFont.load_default(size=20), ImageFont.load_default(size=13)
+    lines, words = [], description.split()
+    while words:
+        line = words.pop(0)
+        while words and draw.textlength(f"{line} {words[0]}", font=text_font) <= img.width - 2 * pad:
+            line = f"{line} {words.pop(0)}"
+        lines.append(line)
+    top = img.height - (pad + 22 + 16 * len(lines) + pad // 2)
+    draw.rectangle([0, top, img.width, img.height], fill=(30, 30, 38))
+    draw.text((pad, top + pad // 2), name, fill=(235, 235, 240), font=title_font)
+    for i, line in enumerate(lines):
+        draw.text((pad, top + pad // 2 + 24 + 16 * i), line, fill=(200, 200, 210), font=text_font)
 
 
 def _as_output(cls):

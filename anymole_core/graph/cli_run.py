@@ -42,11 +42,10 @@ def _print_ui(res, out) -> None:
 
 def _workflow_note(path) -> str:
     """The workflow's own description (extra.anymole.description), e.g. that it is the smoke configuration."""
-    from anymole_core.graph.workflow import read_json
+    from anymole_core.graph.workflow import read_json, workflow_description
 
     try:
-        data = read_json(path)
-        return str(((data.get("extra") or {}).get("anymole") or {}).get("description") or "")
+        return workflow_description(read_json(path))
     except Exception:  # noqa: BLE001 - a note is optional; the run reports a broken file itself
         return ""
 

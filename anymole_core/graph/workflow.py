@@ -117,6 +117,14 @@ def read_json(path: os.PathLike | str) -> dict:
     return data
 
 
+def workflow_description(data: Mapping) -> str:
+    """A UI workflow's own description (extra.anymole.description; make_workflows.py writes it): the runner
+    prints it, the template card's picture shows it."""
+    extra = data.get("extra") if isinstance(data, Mapping) else None
+    anymole = extra.get("anymole") if isinstance(extra, Mapping) else None
+    return str((anymole.get("description") if isinstance(anymole, Mapping) else "") or "")
+
+
 def _int_id(value: Any) -> int | None:
     """A link id or slot as the int it must be (True, 1.5, '3' are not), else None."""
     if isinstance(value, bool) or not isinstance(value, int):

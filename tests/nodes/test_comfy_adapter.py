@@ -268,20 +268,54 @@ def test_templates_come_from_one_folder_with_a_thumbnail_each():
 
         with Image.open(thumb) as im:
             assert im.format == "JPEG" and min(im.size) >= 128
-    # every card its own picture
-    pictures = [p.read_bytes() for p in (ROOT / "workflows").glob("*.jpg")]
-    assert len(set(pictures)) == len(pictures)
+    # every card its own picture: pairwise, the decoded pictures differ visibly (the oracle and the CPU smoke
+    # workflow show the same character: their captions tell them apart)
+    import itertools
+
+    import numpy as np
+
+    pictures = {p.stem: np.asarray(Image.open(p).convert("L"), dtype=float) for p in (ROOT / "workflows").glob("*.jpg")}
+    for a, b in itertools.combinations(sorted(pictures), 2):
+        assert np.abs(pictures[a] - pictures[b]).mean() > 5.0, (a, b)
+
+
+def _make_workflows(monkeypatch):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_workflows", ROOT / "scripts" / "make_workflows.py")
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "make_workflows", module)  # its dataclasses look themselves up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_each_card_picture_carries_its_workflows_name_and_description(monkeypatch):
+    """The template browser titles and describes a pack's card with its file name alone (ComfyUI 0.3.64's
+    GET /workflow_templates lists names; both frontends set `description: name`), so the picture carries the
+    workflow's own description: drawing the caption of the current name and description over the shipped
+    picture again changes next to nothing, and a changed description would show."""
+    import numpy as np
+    from PIL import Image
+
+    from anymole_core.graph.workflow import workflow_description
+
+    make_workflows = _make_workflows(monkeypatch)
+    for wf in sorted((ROOT / "workflows").glob("*.json")):
+        description = workflow_description(json.loads(wf.read_text()))
+        assert len(description.split()) >= 6, (wf.stem, description)  # says what it does, not just a name
+        shipped = Image.open(wf.with_suffix(".jpg")).convert("RGB")
+        diff = {}
+        for label, text in (("same", description), ("changed", "a different description of it")):
+            again = shipped.copy()
+            make_workflows.caption(again, wf.stem, text)
+            diff[label] = np.abs(np.asarray(again, dtype=float) - np.asarray(shipped, dtype=float)).mean()
+        assert diff["same"] < 1.0 < diff["changed"], (wf.stem, diff)  # stale: run scripts/make_workflows.py
 
 
 def test_the_template_category_is_titled_with_the_pack_name_where_the_readme_installs_it(monkeypatch):
     """ComfyUI keys the category by the folder under custom_nodes/; the pack's locale (merged by ComfyUI at
     GET /i18n) titles that key, the README's clone folder, with the nodes' category name, as generated."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("make_workflows", ROOT / "scripts" / "make_workflows.py")
-    make_workflows = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "make_workflows", make_workflows)  # its dataclasses look themselves up
-    spec.loader.exec_module(make_workflows)
+    make_workflows = _make_workflows(monkeypatch)
 
     from nodes._base import DEFAULT_CATEGORY
 
