@@ -14,8 +14,8 @@ a workflow with missing model files shows the problem on the node concerned.
 
 from __future__ import annotations
 
+import itertools
 import json
-import os
 import time
 from dataclasses import dataclass
 
@@ -68,7 +68,8 @@ window.__anymole = (() => {
       await sleep(300);
     }
   }
-  async function openTemplate(module, name) {
+  // the template browser on the pack's category until the card `name` and `count` cards are there
+  async function browse(module, name, count) {
     await closeDialogs();
     await app.extensionManager.command.execute('Comfy.BrowseTemplates');
     // the category's entry in the dialog's list (1.27: a list item; 1.38: a navigation entry), innermost
@@ -81,10 +82,28 @@ window.__anymole = (() => {
     if (!card && item.closest('li')) item.closest('li').click();  // 1.27's list selects on its item
     card = card || await until(findCard);
     const dialog = card.closest('.p-dialog') || document;
-    const cards = [...dialog.querySelectorAll('img')].filter((i) => i.alt && !/logo/i.test(i.alt));
+    const listed = () => [...dialog.querySelectorAll('img')].filter((i) => i.alt && !/logo/i.test(i.alt));
+    await until(() => listed().length >= count, 15000).catch(() => null);  // the cards arrive one by one
+    return { card, cards: listed() };
+  }
+  async function showTemplates(module, name, count) {  // every card: its picture and the text on it
+    const { cards } = await browse(module, name, count);
+    await until(() => cards.every((i) => i.complete && i.naturalWidth > 0), 15000).catch(() => null);
+    await sleep(500);
+    const pixels = (img) => {  // the picture the card shows, 48 x 36 grey levels (the src is a blob: URL)
+      const c = document.createElement('canvas'); c.width = 48; c.height = 36;
+      const g = c.getContext('2d'); g.drawImage(img, 0, 0, 48, 36);
+      const d = g.getImageData(0, 0, 48, 36).data;
+      return Array.from({ length: 48 * 36 }, (_, k) => Math.round((d[4 * k] + d[4 * k + 1] + d[4 * k + 2]) / 3));
+    };
+    return cards.map((i) => { let card = i; while (card.parentElement && !card.parentElement.innerText.includes(i.alt)) card = card.parentElement;
+      return { alt: i.alt, width: i.naturalWidth, pixels: pixels(i),
+               text: (card.parentElement || card).innerText.trim().slice(0, 300) }; });
+  }
+  async function openTemplate(module, name, count) {
+    const { card, cards } = await browse(module, name, count);
     await until(() => card.complete && card.naturalWidth > 0, 15000).catch(() => null);
     const thumb = { src: card.src, width: card.naturalWidth, cards: cards.map((i) => i.alt) };
-    const before = app.graph._nodes.length ? app.graph.serialize() : null;
     card.click();
     await until(() => !document.querySelector('.p-dialog') && app.graph._nodes.length > 0, 60000);
     await sleep(500);
@@ -142,7 +161,7 @@ window.__anymole = (() => {
     await sleep(1500);
     return app.extensionManager.workflow.activeWorkflow.path;
   }
-  return { readGraph, openTemplate, setWidgets, queueAndWait, results, allResults, choose, switchTab, closeDialogs, status };
+  return { readGraph, showTemplates, openTemplate, setWidgets, queueAndWait, results, allResults, choose, switchTab, closeDialogs, status };
 })();
 true
 """
@@ -258,7 +277,7 @@ CATEGORY = json.loads((harness.ROOT / "locales" / "en" / "main.json").read_text(
 
 def _open(page, name: str) -> dict:
     """Load a shipped workflow the way an artist does: Templates -> the pack's category -> its card."""
-    return _js(page, f"__anymole.openTemplate({json.dumps(CATEGORY)}, {json.dumps(name)})", timeout=600)
+    return _js(page, f"__anymole.openTemplate({json.dumps(CATEGORY)}, {json.dumps(name)}, {len(SHIPPED)})", timeout=600)
 
 
 def _widget_values(ui_node: dict, cls) -> list[tuple[str, object]]:
@@ -285,6 +304,22 @@ def _overlapping(boxes: list[tuple[str, list]]) -> list[str]:
             if a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]:
                 bad.append(f"{na} / {nb}")
     return bad
+
+
+def test_the_template_browser_shows_every_card_with_its_own_picture(ui, page, artifacts):
+    """The pack's category lists each workflow once, each card with its own picture (<name>.jpg, which carries
+    the workflow's description: the frontend describes a pack's card by its file name)."""
+    cards = _js(page, f"__anymole.showTemplates({json.dumps(CATEGORY)}, {json.dumps(SHIPPED[0])}, {len(SHIPPED)})",
+                timeout=300)
+    page.screenshot(ui.shots(artifacts) / "templates.png")
+    _js(page, "__anymole.closeDialogs()")
+    assert sorted(c["alt"] for c in cards) == SHIPPED, [c["alt"] for c in cards]
+    for c in cards:
+        assert c["width"] >= 128, (c["alt"], c["width"])
+        assert c["alt"].replace("_", " ") in c["text"].replace("_", " "), c["text"]  # what the frontend writes on it
+    for a, b in itertools.combinations(cards, 2):  # pictures that differ on the page
+        assert sum(abs(x - y) for x, y in zip(a["pixels"], b["pixels"])) / len(a["pixels"]) > 5, (a["alt"], b["alt"])
+    (ui.shots(artifacts) / "templates.json").write_text(json.dumps({c["alt"]: c["text"] for c in cards}, indent=2))
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -382,11 +417,53 @@ def test_queued_from_the_page_it_runs_and_shows_its_results(name, ui, page, regi
     _js(page, "app.extensionManager.command.execute('Comfy.Canvas.FitView')")
     page.screenshot(ui.shots(artifacts) / f"{name}_after_run.png")
     # and at 100 % on the outputs, where the text is legible
-    out_id = next(n["id"] for n in g["nodes"] if n["type"] == "EvaluateMotion")
-    page.evaluate(f"(() => {{ const n = app.graph.getNodeById({out_id}); app.canvas.ds.scale = 1; "
-                  "app.canvas.ds.offset = [-n.pos[0] + 80, -n.pos[1] + 120]; app.canvas.setDirty(true, true); })()")
-    time.sleep(0.5)
+    _focus(page, next(n["id"] for n in g["nodes"] if n["type"] == "EvaluateMotion"))
     page.screenshot(ui.shots(artifacts) / f"{name}_results.png")
+    _after_the_run_in_nodes_2_0(ui, page, name, artifacts)
+
+
+def _focus(page, node_id) -> None:
+    """The canvas at 100 % with the node near its top left."""
+    page.evaluate(f"(() => {{ const n = app.graph.getNodeById({json.dumps(node_id)}); app.canvas.ds.scale = 1; "
+                  "app.canvas.ds.offset = [-n.pos[0] + 80, -n.pos[1] + 120]; app.canvas.setDirty(true, true); })()")
+    time.sleep(1.0)
+
+
+def _after_the_run_in_nodes_2_0(ui, page, name: str, artifacts) -> None:
+    """The run just made, seen in Nodes 2.0 (no second run): the page reloads into the Vue renderer and the
+    extension fills the boxes from the server's history. On 1.38.3 every results box on screen shows its
+    text, read-only, not red, and nothing overlaps or sticks out of a group, at the zoom that fits the
+    workflow and at 100 % on the outputs. 1.27.10's Vue nodes (a preview) draw the frontend's own widgets
+    but no extension DOM widget: there the test checks that every node is a Vue node and that the results
+    are back in the nodes' boxes (what the classic canvas shows), and records the screenshots."""
+    shots = ui.shots(artifacts, "nodes2")
+    want = EXPECTED_TEXT[name]
+    _vue(page, True)
+    try:
+        page.wait_for(f"Object.entries({json.dumps(want)}).every(([i, p]) => "
+                      "String(__anymole.allResults()[i] || '').includes(p))", 60)
+        lay = _js(page, "__anymoleVue.layout()")
+        assert len(lay["nodes"]) == lay["count"], (name, "not every node is a Vue node", lay["count"])
+        out_id = next(n["id"] for n in lay["nodes"] if n["type"] == "EvaluateMotion")
+        _js(page, "app.extensionManager.command.execute('Comfy.Canvas.FitView')")
+        time.sleep(1.0)
+        fitted = _js(page, "__anymoleVue.layout()")
+        page.screenshot(shots / f"{name}_after_run.png")
+        _focus(page, out_id)
+        close = _js(page, "__anymoleVue.layout()")
+        page.screenshot(shots / f"{name}_results.png")
+        if ui.version == VUE_PREVIEW:
+            assert _js(page, "__anymoleVue.boxes()") == []  # (drawn one day: then check them as on 1.38.3)
+            return
+        assert _vue_problems(fitted) == [] and _vue_problems(close) == [], (name, "after the run")
+        boxes = {b["node"]: b for b in _js(page, "__anymoleVue.boxes()")}
+        for nid, piece in want.items():
+            if nid in boxes:  # the boxes of the nodes on screen at 100 %
+                assert piece in boxes[nid]["value"] and boxes[nid]["readOnly"], (name, nid, boxes[nid])
+                assert boxes[nid]["color"] != RED, (name, nid, boxes[nid])
+        assert out_id in boxes, (name, "the outputs' box is not drawn", sorted(boxes))
+    finally:
+        _vue(page, False)
 
 
 def test_missing_model_files_are_shown_on_the_node(page):
@@ -440,7 +517,7 @@ def test_a_bad_override_is_refused_before_anything_runs(page, registry, figures)
     box = _js(page, "__anymole.results('9')")
     assert box["kind"] == "error" and "w_rot must be a finite number, 0 or more, got 'abc'" in box["value"], box
     assert box["value"].count("w_rot must be") == 1  # once, not once per input the check takes
-    assert "rgb(255, 107, 107)" in box["color"]  # red
+    assert RED in box["color"]
     time.sleep(2.0)
     assert _js(page, "__anymole.status.last") is None  # no execution started
     assert _js(page, "__anymole.results('5')")["value"] == ""  # ICAdapt (a branch without the fault) did not run
@@ -461,6 +538,8 @@ def test_results_stay_after_a_tab_switch_a_reload_and_in_a_new_tab(ui, page):
     _open(page, 'two_balls')  # another tab
     assert not any(_js(page, "__anymole.allResults()").values())
     assert "baseline_compare" in _js(page, "__anymole.switchTab('Workspace.PreviousOpenedWorkflow')")
+    # the boxes of nodes without text of their own come back from the server's history (a request): wait
+    page.wait_for("[1, 2, 3, 4, 5, 6, 7].every((i) => __anymole.allResults()[i])", 30)
     assert _js(page, "__anymole.allResults()") == after_run
     _load(page)  # a reload: the frontend keeps no outputs, the server's history has them
     page.wait_for("__anymole.results('5') && __anymole.results('5').value !== ''", 30)
@@ -479,7 +558,6 @@ def test_results_stay_after_a_tab_switch_a_reload_and_in_a_new_tab(ui, page):
 
 
 # Nodes 2.0 (the frontend's Vue node rendering): the DOM's own boxes of nodes and groups, on screen
-VUE_RUNS = os.environ.get("ANYMOLE_VUE_RUNS") == "1"  # re-queue the runnable workflows in Nodes 2.0 too
 VUE_SETTING = "Comfy.VueNodes.Enabled"  # the frontend's setting id (1.27.10 and 1.38.3 alike)
 VUE_HELPERS = r"""
 window.__anymoleVue = (() => {
@@ -504,6 +582,13 @@ window.__anymoleVue = (() => {
 })();
 true
 """
+
+
+RED = "rgb(255, 107, 107)"  # web/anymole.js: an error in a results box
+# 1.27.10's Vue nodes are a preview: they apply only after a reload, draw the frontend's own widgets (at
+# 100 %; at the zoom that fits a workflow only each node's title) but no DOM widget an extension adds
+# (the results box), and lay nodes out at their own heights
+VUE_PREVIEW = harness.PINNED_FRONTEND
 
 
 def _vue(page, on: bool) -> None:
@@ -533,13 +618,11 @@ def _vue_problems(lay: dict) -> list[str]:
     return bad
 
 
-# 1.27.10's Vue nodes are an early preview: they apply only after a reload and, at the zoom that fits a
-# workflow, draw each node's title alone (no widgets, no results box); Nodes 2.0 is checked on 1.38.3
-@pytest.mark.parametrize("ui", [harness.NEWER_FRONTEND], indirect=True)
-def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page, registry, artifacts):
-    """In Nodes 2.0 every shipped workflow draws without overlaps and inside its groups, before and after a
-    run (the runnable ones, re-queued: ComfyUI serves them from its cache); the results boxes are read-only
-    and a refused override shows red."""
+def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page, artifacts):
+    """In Nodes 2.0 every shipped workflow is drawn with a Vue node for each node; on 1.38.3 without overlaps
+    and inside its groups, with read-only results boxes, and a refused override shows red in its box. (The
+    runnable ones after their run: test_queued_from_the_page_it_runs_and_shows_its_results.) On 1.27.10,
+    whose Vue nodes draw no results box, the refused override is told by the pack's toast."""
     _vue(page, True)
     shots = ui.shots(artifacts, "nodes2")
     try:
@@ -548,30 +631,25 @@ def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page
             time.sleep(2.0)
             lay = _js(page, "__anymoleVue.layout()")
             assert len(lay["nodes"]) == lay["count"], (name, "not every node is a Vue node", lay["count"])
-            assert _vue_problems(lay) == [], (name, "before the run")
             boxes = _js(page, "__anymoleVue.boxes()")
-            assert boxes and all(b["readOnly"] for b in boxes), (name, boxes)
-            if name in RUNNABLE and VUE_RUNS:
-                page.evaluate(f"__anymole.setWidgets({json.dumps(fast_overrides(name, registry))})")
-                assert _js(page, "__anymole.queueAndWait(900000)", timeout=960)["status"] == "execution_success"
-                time.sleep(1.5)
-                for nid, piece in EXPECTED_TEXT[name].items():
-                    if piece == RAN:  # re-queued: served from the cache, and says so
-                        continue
-                    box = next(b for b in _js(page, "__anymoleVue.boxes()") if b["node"] == nid)
-                    assert piece in box["value"] and box["readOnly"], (name, nid, box)
-                assert _vue_problems(_js(page, "__anymoleVue.layout()")) == [], (name, "after the run")
+            if ui.version != VUE_PREVIEW:
+                assert _vue_problems(lay) == [], (name, "before the run")
+                assert boxes and all(b["readOnly"] for b in boxes), (name, boxes)
             _js(page, "app.extensionManager.command.execute('Comfy.Canvas.FitView')")
             time.sleep(1.0)
-            page.screenshot(shots / f"{name}{'_after_run' if name in RUNNABLE and VUE_RUNS else ''}.png")
+            page.screenshot(shots / f"{name}.png")
         # a refused override: red in the Vue node's box
         _open(page, "anymole_cpu_tiny")
         page.evaluate("__anymole.setWidgets({'9.overrides': 'w_rot=abc'})")
         _js(page, "app.queuePrompt(0, 1).catch(() => null)")
-        page.wait_for("__anymoleVue.boxes().some((b) => b.node === '9' && b.kind === 'error')", 60)
-        box = next(b for b in _js(page, "__anymoleVue.boxes()") if b["node"] == "9")
-        assert "w_rot must be" in box["value"] and box["color"] == "rgb(255, 107, 107)", box
+        page.wait_for("__anymole.results('9') && __anymole.results('9').kind === 'error'", 60)
+        toast = _js(page, "[...document.querySelectorAll('.p-toast-message')].map((t) => t.innerText).join(' | ')")
+        assert "AnyMoLe" in toast and "w_rot must be" in toast, toast
         _js(page, "__anymole.closeDialogs()")
+        _focus(page, 9)
+        if ui.version != VUE_PREVIEW:
+            box = next(b for b in _js(page, "__anymoleVue.boxes()") if b["node"] == "9")
+            assert "w_rot must be" in box["value"] and box["color"] == RED, box
         page.screenshot(shots / "refused_override.png")
     finally:
         _vue(page, False)
