@@ -214,18 +214,18 @@ def caption(img, name: str, description: str, pad: int = 10) -> None:
     from PIL import ImageDraw, ImageFont
 
     draw = ImageDraw.Draw(img)
-    title_font, text_font = ImageFont.load_default(size=20), ImageFont.load_default(size=13)
+    title_font, text_font = ImageFont.load_default(size=20), ImageFont.load_default(size=15)
     lines, words = [], description.split()
     while words:
         line = words.pop(0)
         while words and draw.textlength(f"{line} {words[0]}", font=text_font) <= img.width - 2 * pad:
             line = f"{line} {words.pop(0)}"
         lines.append(line)
-    top = img.height - (pad + 22 + 16 * len(lines) + pad // 2)
+    top = img.height - (pad + 22 + 18 * len(lines) + pad // 2)
     draw.rectangle([0, top, img.width, img.height], fill=(30, 30, 38))
     draw.text((pad, top + pad // 2), name, fill=(235, 235, 240), font=title_font)
     for i, line in enumerate(lines):
-        draw.text((pad, top + pad // 2 + 24 + 16 * i), line, fill=(200, 200, 210), font=text_font)
+        draw.text((pad, top + pad // 2 + 24 + 18 * i), line, fill=(200, 200, 210), font=text_font)
 
 
 def _as_output(cls):
