@@ -114,6 +114,10 @@ class Browser:
                 last = self.evaluate(f"Boolean({condition})", timeout=30)
             except (JSError, websocket.WebSocketTimeoutException):  # not yet, or a page too busy to answer
                 last = None
+            except RuntimeError as e:  # the page navigated (a reload) while it was asked: ask the new one
+                if "navigated" not in str(e) and "context" not in str(e):
+                    raise
+                last = None
             if last:
                 return last
             time.sleep(interval)
