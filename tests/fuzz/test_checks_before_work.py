@@ -189,7 +189,8 @@ def test_estimator_memory_is_estimated_at_validation_before_any_node_runs(env, m
     monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "100")  # the render and video checks pass at this size
     text = _refused(TINY, out, [], models)
     assert "node 8 (TrainSceneEstimator)" in text and "ANYMOLE_MAX_MEMORY_MB" in text, text
-    assert "lower batch" in text and "128x192" in text and "node 3" not in text and "node 4" not in text, text
+    # at batch 8 the training set is the largest part (a larger batch makes the step the largest: below)
+    assert "lower synthetic_poses" in text and "128x192" in text and "node 3" not in text and "node 4" not in text, text
     with pytest.raises(ValidationError, match="TrainSceneEstimator"):
         run_workflow(TINY, out, [], models_dir=models)
     assert _nothing_written(out) and not (out / ".anymole_cache").exists(), list(os.walk(out))
@@ -201,7 +202,7 @@ def test_estimator_memory_is_estimated_at_validation_before_any_node_runs(env, m
 @pytest.mark.parametrize("overrides,lower", [(["8.batch=256"], "lower batch"),
                                              (["8.synthetic_poses=4000"], "lower synthetic_poses"),
                                              (["8.overrides=heldout_poses=4000"], "lower heldout_poses"),
-                                             (["3.height=512", "3.width=768"], "lower batch or the render size"),
+                                             (["3.height=512", "3.width=768"], "or the render size"),
                                              (["8.backbones=dinov2_vitb14_reg4 + fit3d (published weights)",
                                                "8.preset=paper"], "lower batch")])
 def test_each_estimator_setting_moves_the_estimate_and_is_named(env, monkeypatch, overrides, lower):

@@ -24,7 +24,7 @@ CASES = [
     ({"3.views": "research", "3.height": 4096, "3.width": 4096}, "3", "ANYMOLE_MAX_MEMORY_MB"),
     # the estimator's own widgets are fine; the render size of node 3 feeding it is not (the pack's
     # prompt check, VALIDATE_GRAPH, hands its verdict to the node's VALIDATE_INPUTS)
-    ({"3.height": 1024, "3.width": 1536}, "8", "lower batch or the render size"),
+    ({"3.height": 1024, "3.width": 1536}, "8", "or the render size"),
 ]
 
 
