@@ -46,8 +46,6 @@ AMERICAN_KEPT = {
     "anymole_core.video.network.tokenizer:get_tokenizer": "open_clip.get_tokenizer",
     "anymole_core.video.network.tokenizer:tokenize": "open_clip.tokenize",
     "tests.video.network.test_tokenizer": "tests the module above",
-    "anymole_core.estimator.backbones:imagenet_normalize": "estimator, rewritten on another branch now: rename "
-                                                          "to imagenet_normalise there",
 }
 
 

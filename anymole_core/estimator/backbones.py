@@ -114,7 +114,7 @@ def resample_pos_grid(
     return x.permute(0, 2, 3, 1).reshape(1, -1, c).to(dtype)
 
 
-def imagenet_normalize(x: torch.Tensor) -> torch.Tensor:
+def imagenet_normalise(x: torch.Tensor) -> torch.Tensor:
     """[B,3,H,W] RGB in 0..1 -> the backbones' input (ImageNet mean/std, as AnyMoLe and FiT3D use)."""
     mean = torch.tensor(IMAGENET_MEAN, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
     std = torch.tensor(IMAGENET_STD, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
@@ -126,7 +126,7 @@ def preprocess(images: torch.Tensor, size_hw: tuple[int, int]) -> torch.Tensor:
     x = images.permute(0, 3, 1, 2).float()
     if tuple(x.shape[-2:]) != tuple(size_hw):
         x = F.interpolate(x, size=tuple(size_hw), mode="bilinear", antialias=True, align_corners=False)
-    return imagenet_normalize(x)
+    return imagenet_normalise(x)
 
 
 # ----------------------------------------------------------------------------- modules
