@@ -48,8 +48,6 @@ def step_gflop(model, images: torch.Tensor) -> float:
 def run(case: str, sets: list[str], cfg_changes: dict, every: int) -> dict:
     from anymole_core.estimator import scene
     from anymole_core.estimator.head import build_estimator
-    from anymole_core.estimator.scene import EstimatorHandle
-    from anymole_core.estimator.train import train_estimator
     from anymole_core.rig.markers import character_markers
 
     overrides = by_role(WORKFLOW, {**CASES[case].overrides(DEFAULT_DIR), **dict(x.split("=", 1) for x in sets)})
@@ -61,30 +59,16 @@ def run(case: str, sets: list[str], cfg_changes: dict, every: int) -> dict:
     base = scene._handle_base(task, renders, s, "variants", markers)
     t0 = time.perf_counter()
     images, targets, weights = scene._training_set(task, renders, views, s, markers, None)
-    boxes = None
-    if s.crop_margin > 0:
-        per_view = [renders.images.shape[1]] + ([s.synthetic_poses] if s.synthetic_poses > 0 else [])
-        boxes = scene._training_boxes(images, base["backgrounds"][views], per_view, s)
+    boxes = scene._training_boxes(images, base, views, renders.images.shape[1], s)
     set_s = time.perf_counter() - t0
     model = build_estimator(cfg)
     gflop = step_gflop(model, images[:s.batch])
-    himg, hjoints = profile.heldout_frames(task, renders, views)
-    if boxes is None:
-        base = {**base, "crop_margin": 0.0, "backgrounds": None}
-    rows: list[dict] = []
-    w0, c0 = time.perf_counter(), time.process_time()
-
-    def watch(step, m):
-        px = profile.heldout_error(EstimatorHandle(m, **base), himg, hjoints, views)
-        rows.append({"step": step, "heldout_px": round(px, 3), "s": round(time.perf_counter() - w0, 1)})
-        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-        return False
-
-    train_estimator(model, images, targets, weights, s, boxes=boxes, watch=watch, watch_every=every)
+    c0 = time.process_time()  # CPU seconds include rendering the held-out frames (a few seconds)
+    rows = profile.heldout_curve(task, renders, s, views, every, model, images, targets, weights, boxes, base)
     return {"case": case, "sets": sets, "cfg_changes": cfg_changes, "crops": boxes is not None,
             "training_images": int(images.shape[0]), "steps": s.steps, "batch": s.batch,
-            "gflop_step": round(gflop, 2), "gflop_total": round(gflop * s.steps), "train_wall_s":
-            round(time.perf_counter() - w0, 1), "train_cpu_s": round(time.process_time() - c0, 1),
+            "gflop_step": round(gflop, 2), "gflop_total": round(gflop * s.steps), "train_wall_s": rows[-1]["s"],
+            "train_cpu_s": round(time.process_time() - c0, 1),
             "training_set_s": round(set_s, 1), "final_heldout_px": rows[-1]["heldout_px"], "curve": rows,
             "threads": torch.get_num_threads(), "loadavg": [round(x, 2) for x in os.getloadavg()]}
 

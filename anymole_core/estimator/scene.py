@@ -272,10 +272,16 @@ def _training_set(task, renders, views: Sequence[int], settings: EstimatorSettin
     return images, targets, weights
 
 
-def _training_boxes(images: torch.Tensor, backgrounds: torch.Tensor, per_view: Sequence[int],
+def _training_boxes(images: torch.Tensor, base: dict, views: Sequence[int], known_frames: int,
                     settings: EstimatorSettings) -> Optional[torch.Tensor]:
-    """[N,4] character boxes of the (view-major) training images, or None when the character already
-    fills the frame (median box at least `crop_max_fraction` of the width: whole frames then)."""
+    """[N,4] character boxes of the (view-major) training images: each view's `known_frames` renders, then
+    its synthetic poses, against the views' backgrounds in `base` (`_handle_base`). None when crops are off
+    or the character already fills the frame (median box at least `crop_max_fraction` of the width: whole
+    frames then)."""
+    if settings.crop_margin <= 0:
+        return None
+    backgrounds = base["backgrounds"][views]
+    per_view = [known_frames] + ([settings.synthetic_poses] if settings.synthetic_poses > 0 else [])
     h, w = images.shape[1:3]
     view_of = torch.cat([torch.arange(len(backgrounds)).repeat_interleave(k) for k in per_view])
     boxes = torch.cat([boxes_from_masks(foreground_mask(images[i:i + 256], backgrounds[view_of[i:i + 256]]), (h, w),
@@ -365,10 +371,7 @@ def _train(task, renders, model, views, settings: EstimatorSettings, markers: Ma
     crops, early-stopping summary or {})."""
     images, targets, weights = _training_set(task, renders, views, settings, markers, cancel)
     raise_if_cancelled(cancel)
-    boxes = None
-    if settings.crop_margin > 0:
-        per_view = [renders.images.shape[1]] + ([settings.synthetic_poses] if settings.synthetic_poses > 0 else [])
-        boxes = _training_boxes(images, base["backgrounds"][views], per_view, settings)
+    boxes = _training_boxes(images, base, views, renders.images.shape[1], settings)
     stopper = None
     if settings.heldout_poses > 0:
         bgs = base["backgrounds"][views] if boxes is not None else None
