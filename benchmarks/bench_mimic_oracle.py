@@ -51,21 +51,54 @@ TARGET_MEDIAN, TARGET_MAX = 0.6, 1.0
 
 # --- keys -------------------------------------------------------------------------------------------
 
+def _workflow_graph(workflow: Path):
+    from anymole_core.graph.workflow import load_workflow
+    from nodes.headless import registry
+
+    reg = registry()
+    return load_workflow(workflow, reg), reg
+
+
+def oracle_code_files(workflow: Path = WORKFLOW) -> list[Path]:
+    """The files whose code decides the oracle workflow's results: the nodes/ modules of its node
+    classes and everything of ours they import (nodes/ by their own imports, anymole_core/ by
+    stages.import_closure), but the video model's (the oracle has none; the oracle video itself,
+    video/oracle.py, counts). The headless runner, the graph UI and nodes the workflow does not use
+    are left out, so an edit there leaves the stored results valid."""
+    from anymole_core import stages
+
+    graph, reg = _workflow_graph(workflow)
+    todo = sorted({reg[n.class_type].__module__ for n in graph.nodes.values()})
+    seen: dict[str, Path] = {}
+    core: set[str] = set()
+    while todo:
+        mod = todo.pop()
+        path = ROOT.joinpath(*mod.split(".")).with_suffix(".py")
+        if mod in seen or not path.is_file():
+            continue
+        seen[mod] = path
+        for target, names in stages._imports(path, mod):
+            if target.split(".")[0] == "nodes":
+                todo += [target] + [f"{target}.{n}" for n in names]
+            elif target.split(".")[0] == stages.PACKAGE:
+                core |= {target} | {f"{target}.{n}" for n in names}
+    entries = tuple(sorted(m.partition(".")[2] for m in core))
+    files = sorted(seen.values()) + stages.import_closure(entries, stages.CORE)
+    return sorted(set(p for p in files if p.relative_to(ROOT).as_posix() == "anymole_core/video/oracle.py"
+                      or not p.relative_to(ROOT).as_posix().startswith("anymole_core/video/")))
+
+
 def code_revision() -> dict:
-    """The git commit, and a digest of the code the oracle workflow runs: every .py file under
-    anymole_core/ and nodes/ except the video model's (the oracle has none; the oracle video itself,
-    video/oracle.py, counts), by syntax tree, so a comment or docstring does not make the stored
-    results stale."""
+    """The git commit, and a digest of the code the oracle workflow runs (oracle_code_files), by
+    syntax tree, so a comment or docstring does not make the stored results stale."""
     from anymole_core.stages import code_digest
 
-    files = [p for folder in ("anymole_core", "nodes") for p in sorted((ROOT / folder).rglob("*.py"))
-             if p.relative_to(ROOT).as_posix() == "anymole_core/video/oracle.py"
-             or not p.relative_to(ROOT).as_posix().startswith(("anymole_core/video/", "nodes/video.py"))]
+    files = oracle_code_files()
     digest = code_digest(files, ROOT)
     try:
         sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "anymole_core", "nodes"],
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--", *map(str, files)],
                                capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         sha, dirty = "unknown", ""
@@ -73,7 +106,10 @@ def code_revision() -> dict:
 
 
 def settings_hash(workflow: Path, overrides: dict) -> str:
-    h = hashlib.sha256(workflow.read_bytes())
+    """The workflow's nodes, their inputs and links (its API form without titles: the layout, groups
+    and notes do not count) and the overrides."""
+    api = {k: {"class_type": v["class_type"], "inputs": v["inputs"]} for k, v in _workflow_graph(workflow)[0].to_api().items()}
+    h = hashlib.sha256(json.dumps(api, sort_keys=True, default=str).encode())
     h.update(json.dumps(overrides, sort_keys=True, default=str).encode())
     return h.hexdigest()[:16]
 
