@@ -162,6 +162,29 @@ def root_excursion(task, motion) -> float:
     return float(max(out.max(), 0.0) / size)
 
 
+def root_off_deg(task, motion, interp, within: float = 45.0) -> dict:
+    """Issue 30's check: the largest angle (degrees) of any root from the truth at the generated
+    frames, the motion's where interpolation's root is within `within` degrees, and interpolation's."""
+    from tests._support.rotations import quat_angle
+
+    roots, gen = list(task.character.skeleton.roots), task.generated_frames
+    true = torch.as_tensor(np.asarray(task.motion.rotations)[gen][:, roots])
+    off = {k: np.degrees(quat_angle(torch.as_tensor(np.asarray(m.rotations)[gen][:, roots]), true).numpy())
+           for k, m in (("mimic", motion), ("interpolation", interp))}
+    held = off["mimic"][off["interpolation"] <= within]
+    return {"mimic_where_interpolation_within_45": round(float(held.max()) if held.size else 0.0, 2),
+            "mimic": round(float(off["mimic"].max()), 2), "interpolation": round(float(off["interpolation"].max()), 2)}
+
+
+def bvh_jumps(out: Path, since: float) -> int | None:
+    """Euler channel jumps above 180 degrees that the rotation does not make, in the BVH the run
+    saved (tests/_support/continuity_checks); None when it saved none."""
+    from tests._support.continuity_checks import unexplained_jumps
+
+    saved = [f for f in out.rglob("*.bvh") if f.stat().st_mtime >= since]
+    return len(unexplained_jumps(max(saved, key=lambda f: f.stat().st_mtime))) if saved else None
+
+
 class NodeCpu:
     """CPU seconds of this process per node (all its threads), from the runner's start/done messages: a
     figure the machine's other load does not inflate (one idle core runs a one-thread node in it)."""
@@ -217,6 +240,8 @@ def run_case(case: Case, args, overrides: dict) -> dict:
         "interpolation": {k: float(itp[k]) for k in ("l2p_joint", "l2q_joint") + LAFAN},
         "estimator": estimator_error(res, task),
         "root_excursion_body_sizes": round(root_excursion(task, motion), 4),
+        "root_off_deg": root_off_deg(task, motion, res.output(res.nodes_of_type("BaselineInbetween")[0], 0)),
+        "bvh_jumps": bvh_jumps(out, t0),
         "seconds": {"estimator": round(t_est, 1), "mimic": round(t_mim, 1), "run": round(wall, 1)},
         "cpu_seconds": {"estimator": round(cpu.of(res.nodes_of_type("TrainSceneEstimator")[0]), 1),
                         "mimic": round(cpu.of(res.nodes_of_type("MotionMimic")[0]), 1)},
@@ -264,7 +289,10 @@ def summary(table: dict, keys: dict, results: dict) -> dict:
                      "est_px": r["estimator"]["video_mean_px"], "root_excursion": r["root_excursion_body_sizes"],
                      "train_s": train, "mimic_s": r["seconds"]["mimic"], "budget_s": round(train + r["seconds"]["mimic"], 1),
                      "train_cpu_s": train_cpu, "mimic_cpu_s": r.get("cpu_seconds", {}).get("mimic", float("nan")),
-                     "load1": r["loadavg"]["before"][0], "commit": r.get("commit", "")})
+                     "load1": r["loadavg"]["before"][0], "commit": r.get("commit", ""),
+                     "lafan1_l2q_ratio": _ratio(r["mimic"]["lafan1_l2q"], r["interpolation"]["lafan1_l2q"], 1.0),
+                     "root_off_deg": r.get("root_off_deg", {}).get("mimic_where_interpolation_within_45"),
+                     "bvh_jumps": r.get("bvh_jumps")})
     ratios = {m: [x[m] for x in rows if x[m] is not None] for m in ("l2p_ratio", "l2q_ratio")}
     med = {m: (float(np.median(v)) if v else None) for m, v in ratios.items()}
     worst = {m: (max(v) if v else None) for m, v in ratios.items()}
@@ -272,8 +300,17 @@ def summary(table: dict, keys: dict, results: dict) -> dict:
     fly = [x["case"] for x in rows if x["root_excursion"] > 1.0]
     met = (bool(rows) and all(v is not None and v <= TARGET_MEDIAN for v in med.values()) and not over
            and not fly and not stale and len(rows) == len(CASES))
+    turns = {"root_over_45": [x["case"] for x in rows if (x["root_off_deg"] or 0.0) > 45.0],
+             "lafan1_l2q_above_1": [x["case"] for x in rows if (x["lafan1_l2q_ratio"] or 0.0) > TARGET_MAX],
+             "bvh_jumps": [x["case"] for x in rows if x["bvh_jumps"]],
+             "not_measured": [x["case"] for x in rows if x["root_off_deg"] is None or x["bvh_jumps"] is None]}
+    turns["met"] = not any(turns.values()) and not over and not stale and len(rows) == len(CASES)
     return {"cases": rows, "median": med, "max": worst, "above_1": over, "root_leaves_range": fly,
             "stale": stale, "missing": [n for n in CASES if n not in table],
+            # issue 30: a root over 45 degrees off where interpolation's is within 45, LaFAN1 L2Q above
+            # interpolation's, a saved BVH channel jumping by more than the rotation moves (not_measured:
+            # rows from before these checks), and all of it with every ratio at most 1 on the whole set
+            "turns": turns,
             "met": met, "budget_over_900s": [x["case"] for x in rows if x["budget_s"] > 900],
             # CPU seconds of estimator + mimic: what one idle core takes; two take at least half of it
             "budget_over_900_cpu_s": [x["case"] for x in rows if x["train_cpu_s"] + x["mimic_cpu_s"] > 900],
