@@ -28,6 +28,8 @@ const PRESET_VALUES = "anymole_preset_values";
 const SMOKE = "SMOKE CONFIGURATION";
 const SMOKE_LINE = "SMOKE CONFIGURATION (tiny random models)"; // one line: the box keeps room for the results
 const HISTORY_ITEMS = 64;
+const MIN_ROWS = 2; // the box's height in Nodes 2.0, in lines of text: its text's, within these
+const MAX_ROWS = 8;
 const PROBLEMS_EVENT = "anymole.problems"; // nodes/_comfy.py PROBLEMS_EVENT
 
 function isOurs(node) {
@@ -50,8 +52,14 @@ function resultBox(node) {
   el.spellcheck = false;
   el.dataset.anymole = "results";
   el.dataset.kind = "";
+  // width and height 100 %: what the classic canvas gives a DOM widget's element anyway (it sizes the box from
+  // the node); in Nodes 2.0 (1.38) the box is a grid cell of the node's widgets: it fills the node's width and
+  // the height its row gets, at least its text (rows, up to MAX_ROWS, then it scrolls)
   Object.assign(el.style, { opacity: "0.9", overflowY: "auto", whiteSpace: "pre-wrap", resize: "none",
-                            fontSize: "11px", lineHeight: "1.3" });
+                            fontSize: "11px", lineHeight: "1.3", width: "100%", height: "100%",
+                            boxSizing: "border-box" });
+  el.rows = MIN_ROWS;
+  fitRows.observe(el);
   w = node.addDOMWidget(BOX, "anymole_results", el, {
     getValue: () => el.value,
     setValue: () => {}, // results come from runs, never from a saved workflow
@@ -70,11 +78,37 @@ function render(node) {
     && !lines.some((l) => String(l).includes(SMOKE));
   const text = (smoke ? [SMOKE_LINE, ...lines] : lines).map(String).join("\n");
   el.value = text;
+  el.rows = rowsFor(el);
   el.title = text; // the whole text on hover, even where the box scrolls
   el.dataset.kind = kind;
   el.style.color = kind === "error" ? "#ff6b6b" : "";
   node.setDirtyCanvas?.(true, true);
 }
+
+// The rows the box's text takes at the box's width, MIN_ROWS to MAX_ROWS: measured at one row (the box's
+// scroll height is then its text's height), or counted from the text where the box is not on the page.
+function rowsFor(el) {
+  const lineH = parseFloat(getComputedStyle(el).lineHeight) || 14;
+  let rows;
+  if (el.isConnected && el.clientWidth > 0) {
+    el.rows = 1;
+    rows = Math.ceil((el.scrollHeight - 4) / lineH); // 4: the frontend's 2 px padding above and below
+  } else {
+    rows = el.value.split("\n").length;
+  }
+  return Math.min(MAX_ROWS, Math.max(MIN_ROWS, rows));
+}
+
+// a box whose width changes (the Vue node mounting it, a resize) wraps its text anew: its rows follow,
+// a frame later (resizing an observed element inside the observer's callback would be a resize loop)
+const boxWidths = new WeakMap();
+const fitRows = new ResizeObserver((entries) => {
+  for (const { target: el } of entries) {
+    if (!el.clientWidth || boxWidths.get(el) === el.clientWidth) continue;
+    boxWidths.set(el, el.clientWidth);
+    requestAnimationFrame(() => { el.rows = rowsFor(el); });
+  }
+});
 
 function show(node, lines, kind) {
   const w = resultBox(node);

@@ -109,9 +109,15 @@ def group(title: str, x: float, y: float, w: float, h: float, color: str = "#3f7
 # position (measured there for every node of this pack). A node saved smaller is grown to that size,
 # so a layout made from these figures is the layout the artist sees. AnyMoLe nodes get one more
 # multiline widget from the pack's frontend extension (web/anymole.js): their results box.
+# Their box gets RESULTS_H: in Nodes 2.0 (frontend 1.38) it grows with its text up to RESULTS_ROWS lines of
+# RESULTS_LINE_H px (web/anymole.js MAX_ROWS, 11 px text at 1.3) from the two of a multiline box, in a
+# layout the frontend scales by VUE_SCALE from the classic one (ensureCorrectLayoutScale); the classic canvas
+# shares the room among the node's text boxes.
 # Nodes that show an image after a run (an IMAGE output, or an image saver) keep PREVIEW_H below their
 # widgets for it, so the node does not grow into its neighbour when the preview arrives.
 TITLE_H, SOCKET_H, WIDGET_H, MULTILINE_H, BASE_H, PREVIEW_H = 30, 20, 24, 54, 14, 230
+RESULTS_ROWS, RESULTS_LINE_H, VUE_SCALE = 8, 14.3, 1.2
+RESULTS_H = MULTILINE_H + (RESULTS_ROWS - 2) * RESULTS_LINE_H / VUE_SCALE
 NODE_W = 340.0
 RESULTS_CATEGORY = "AnyMoLe"
 FIXED_SIZES = {"Preview3D": (360.0, 360.0), "Preview3DAnimation": (360.0, 360.0)}  # viewers: a square canvas
@@ -128,12 +134,11 @@ def estimated_size(cls) -> tuple[float, float]:
     sockets = sum(1 for i in infos if not i.is_widget)
     widgets = sum(1 + bool(i.has_control_after_generate) for i in infos if i.is_widget and not i.extra.get("multiline"))
     multiline = sum(1 for i in infos if i.is_widget and i.extra.get("multiline"))
-    if str(getattr(cls, "CATEGORY", "")).startswith(RESULTS_CATEGORY):
-        multiline += 1
+    results = str(getattr(cls, "CATEGORY", "")).startswith(RESULTS_CATEGORY)
     rows = max(sockets, len(return_types(cls)))
     preview = name in IMAGE_SAVERS or "IMAGE" in return_types(cls)
     return NODE_W, float(BASE_H + SOCKET_H * rows + WIDGET_H * widgets + MULTILINE_H * multiline
-                         + PREVIEW_H * preview)
+                         + RESULTS_H * results + PREVIEW_H * preview)
 
 
 def bounding(node: Mapping) -> tuple[float, float, float, float]:

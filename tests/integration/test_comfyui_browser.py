@@ -435,7 +435,8 @@ def _after_the_run_in_nodes_2_0(ui, page, name: str, artifacts) -> None:
     text, read-only, not red, and nothing overlaps or sticks out of a group, at the zoom that fits the
     workflow and at 100 % on the outputs. 1.27.10's Vue nodes (a preview) draw the frontend's own widgets
     but no extension DOM widget: there the test checks that every node is a Vue node and that the results
-    are back in the nodes' boxes (what the classic canvas shows), and records the screenshots."""
+    are back in the nodes' boxes (what the classic canvas shows), and records the screenshots. On 1.38.3 the
+    boxes are at least 80 % of their node's width and show their whole text or READABLE_LINES lines of it."""
     shots = ui.shots(artifacts, "nodes2")
     want = EXPECTED_TEXT[name]
     _vue(page, True)
@@ -462,6 +463,7 @@ def _after_the_run_in_nodes_2_0(ui, page, name: str, artifacts) -> None:
                 assert piece in boxes[nid]["value"] and boxes[nid]["readOnly"], (name, nid, boxes[nid])
                 assert boxes[nid]["color"] != RED, (name, nid, boxes[nid])
         assert out_id in boxes, (name, "the outputs' box is not drawn", sorted(boxes))
+        assert _cramped(boxes.values()) == [], name
     finally:
         _vue(page, False)
 
@@ -573,10 +575,14 @@ window.__anymoleVue = (() => {
                                                    box: screen(g._bounding || g.bounding) }));
     return { nodes, groups, scale: ds.scale, count: app.graph._nodes.length };
   }
-  function boxes() {
-    return [...document.querySelectorAll('[data-node-id] textarea[data-anymole="results"]')].map((t) => ({
-      node: t.closest('[data-node-id]').dataset.nodeId, readOnly: t.readOnly, kind: t.dataset.kind,
-      value: t.value, color: getComputedStyle(t).color }));
+  function boxes() {  // sizes: on screen (box, node) and in the box's own CSS pixels (client, scroll, line)
+    return [...document.querySelectorAll('[data-node-id] textarea[data-anymole="results"]')].map((t) => {
+      const node = t.closest('[data-node-id]');
+      return { node: node.dataset.nodeId, readOnly: t.readOnly, kind: t.dataset.kind, value: t.value,
+               color: getComputedStyle(t).color, width: t.getBoundingClientRect().width,
+               nodeWidth: node.getBoundingClientRect().width, client: t.clientHeight, scroll: t.scrollHeight,
+               line: parseFloat(getComputedStyle(t).lineHeight) };
+    });
   }
   return { layout, boxes };
 })();
@@ -585,6 +591,22 @@ true
 
 
 RED = "rgb(255, 107, 107)"  # web/anymole.js: an error in a results box
+READABLE_LINES = 6  # a results box shows its whole text, or at least this many lines of it (then it scrolls)
+
+
+def _cramped(boxes) -> list[str]:
+    """Results boxes (Nodes 2.0, __anymoleVue.boxes) narrower than 80 % of their node, or showing neither their
+    whole text nor READABLE_LINES lines of it."""
+    bad = []
+    for b in boxes:
+        if b["width"] < 0.8 * b["nodeWidth"]:
+            bad.append(f"node {b['node']}: box {b['width']:.0f} px wide in a node of {b['nodeWidth']:.0f} px")
+        if b["scroll"] > b["client"] + 1 and b["client"] < READABLE_LINES * b["line"]:
+            bad.append(f"node {b['node']}: box {b['client']} px high for {b['scroll']} px of text "
+                       f"(lines of {b['line']} px)")
+    return bad
+
+
 # 1.27.10's Vue nodes are a preview: they apply only after a reload, draw the frontend's own widgets (at
 # 100 %; at the zoom that fits a workflow only each node's title) but no DOM widget an extension adds
 # (the results box), and lay nodes out at their own heights
@@ -620,9 +642,9 @@ def _vue_problems(lay: dict) -> list[str]:
 
 def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page, artifacts):
     """In Nodes 2.0 every shipped workflow is drawn with a Vue node for each node; on 1.38.3 without overlaps
-    and inside its groups, with read-only results boxes, and a refused override shows red in its box. (The
-    runnable ones after their run: test_queued_from_the_page_it_runs_and_shows_its_results.) On 1.27.10,
-    whose Vue nodes draw no results box, the refused override is told by the pack's toast."""
+    and inside its groups, with read-only results boxes as wide as their node, and a refused override shows
+    red in its box. (The runnable ones after their run: test_queued_from_the_page_it_runs_and_shows_its_results.)
+    On 1.27.10, whose Vue nodes draw no results box, the refused override is told by the pack's toast."""
     _vue(page, True)
     shots = ui.shots(artifacts, "nodes2")
     try:
@@ -635,6 +657,7 @@ def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page
             if ui.version != VUE_PREVIEW:
                 assert _vue_problems(lay) == [], (name, "before the run")
                 assert boxes and all(b["readOnly"] for b in boxes), (name, boxes)
+                assert _cramped(boxes) == [], name
             _js(page, "app.extensionManager.command.execute('Comfy.Canvas.FitView')")
             time.sleep(1.0)
             page.screenshot(shots / f"{name}.png")
