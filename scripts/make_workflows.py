@@ -4,7 +4,8 @@
 
 The JSON files are what users load (and what ComfyUI's template browser lists, with the <name>.jpg
 thumbnails this script renders); it keeps their widget order in step with the nodes' INPUT_TYPES and
-lays the nodes out from the sizes the frontend gives them, so no two nodes or groups overlap. It also
+lays the nodes out from the sizes the frontend gives them, so no two nodes or groups overlap; a frontend
+note at the top left shows the workflow's description (extra.anymole.description) on the canvas. It also
 writes each node's help page (web/docs/<node id>.md) from the node declarations, and the template
 browser's name for the pack's category (locales/en/main.json).
 """
@@ -20,8 +21,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from anymole_core.graph.build import (TITLE_H, NodeDesc as N, build_ui_workflow, estimated_size, group,  # noqa: E402
-                                      overlaps)
+from anymole_core.graph.build import (NODE_W, TITLE_H, NodeDesc as N, add_note, build_ui_workflow,  # noqa: E402
+                                      estimated_size, group, note_size, overlaps)
+from anymole_core.graph.workflow import workflow_description  # noqa: E402
 from nodes import NODE_CLASS_MAPPINGS  # noqa: E402
 from nodes._base import DEFAULT_CATEGORY, node_help  # noqa: E402
 from nodes.headless import registry as default_registry  # noqa: E402
@@ -32,6 +34,9 @@ from nodes.video import COARSE, FINE, ICADAPT  # noqa: E402
 GAP_X, GAP_Y = 60.0, 40.0       # between columns, between stacked nodes (below a node, above the next title)
 PAD, GROUP_TITLE, TOP = 20.0, 44.0, 60.0
 GROUP_GAP = 40.0                  # between neighbouring groups
+
+
+NOTE_W = 2 * NODE_W + GAP_X       # the description note above the groups: two columns wide
 
 
 @dataclass
@@ -65,6 +70,23 @@ def lay_out(stages: list[Stage], reg) -> tuple[list[N], list[dict]]:
         groups.append(group(st.title, left, TOP, right - left, bottom + PAD - TOP, st.color))
         x += GROUP_GAP
     return nodes, groups
+
+
+def with_note(wf: dict) -> dict:
+    """The workflow with its description (extra.anymole.description, its one home) on the canvas: a frontend
+    note at the top left, the groups moved down below it. The card picture carries the same text to the
+    template browser (ComfyUI 0.3.64 gives a pack's template no description of its own)."""
+    text = workflow_description(wf)
+    if not text:
+        return wf
+    size = note_size(text, NOTE_W)
+    down = TITLE_H + size[1] + GROUP_GAP
+    for n in wf["nodes"]:
+        n["pos"][1] += down
+    for g in wf["groups"]:
+        g["bounding"][1] += down
+    left = min((g["bounding"][0] for g in wf["groups"]), default=40.0 - PAD)
+    return add_note(wf, text, (left, TOP + TITLE_H), size)
 
 
 def baseline_compare(reg) -> tuple[list, list, dict]:
@@ -184,7 +206,7 @@ def thumbnail(workflow: dict, name: str, path: Path, size: tuple[int, int] = (28
 
     from anymole_core.graph.execute import execute
     from anymole_core.graph.validate import validate
-    from anymole_core.graph.workflow import load_workflow, workflow_description
+    from anymole_core.graph.workflow import load_workflow
 
     reg = default_registry()
     graph = load_workflow(workflow, reg)
@@ -277,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
         if missing:
             print(f"skip {name}: nodes not registered: {missing}")
             continue
-        wf = build_ui_workflow(nodes, reg, groups, extra)
+        wf = with_note(build_ui_workflow(nodes, reg, groups, extra))
         problems = overlaps(wf)
         if problems:
             raise SystemExit(f"{name}: layout overlaps: {'; '.join(problems)}")

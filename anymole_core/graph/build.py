@@ -118,6 +118,7 @@ def group(title: str, x: float, y: float, w: float, h: float, color: str = "#3f7
 TITLE_H, SOCKET_H, WIDGET_H, MULTILINE_H, BASE_H, PREVIEW_H = 30, 20, 24, 54, 14, 230
 RESULTS_ROWS, RESULTS_LINE_H, VUE_SCALE = 8, 14.3, 1.2
 RESULTS_H = MULTILINE_H + (RESULTS_ROWS - 2) * RESULTS_LINE_H / VUE_SCALE
+NOTE_CHAR_W, NOTE_LINE_H, NOTE_PAD = 8.0, 16.0, 10.0
 NODE_W = 340.0
 RESULTS_CATEGORY = "AnyMoLe"
 FIXED_SIZES = {"Preview3D": (360.0, 360.0), "Preview3DAnimation": (360.0, 360.0)}  # viewers: a square canvas
@@ -141,6 +142,30 @@ def estimated_size(cls) -> tuple[float, float]:
                          + RESULTS_H * results + PREVIEW_H * preview)
 
 
+NOTE_TYPE = "Note"  # the frontend's own note (1.27 and 1.38): a virtual node, never part of the prompt
+
+
+def add_note(workflow: dict, text: str, pos: tuple[float, float], size: tuple[float, float],
+             title: str = "About this workflow") -> dict:
+    """Append a frontend note showing `text` to a UI workflow (the next free node id); the headless parser
+    ignores it like the frontend's prompt does (graph/workflow.py IGNORED_TYPES)."""
+    nid = int(workflow.get("last_node_id", 0)) + 1
+    workflow["nodes"].append({"id": nid, "type": NOTE_TYPE, "pos": list(pos), "size": list(size), "flags": {},
+                              "order": len(workflow["nodes"]), "mode": 0, "inputs": [], "outputs": [],
+                              "title": title, "properties": {}, "widgets_values": [text]})
+    workflow["last_node_id"] = nid
+    return workflow
+
+
+def note_size(text: str, width: float) -> tuple[float, float]:
+    """A note `width` wide tall enough for `text`: the frontend's textarea writes about NOTE_CHAR_W px a
+    character (its 10-12 px font), NOTE_LINE_H a line; like every node, a note has a row of sockets
+    (the frontend counts one where there are none) above its widget."""
+    per_line = max(1, int((width - 2 * NOTE_PAD) // NOTE_CHAR_W))
+    lines = sum(max(1, -(-len(line) // per_line)) for line in text.split("\n"))
+    return width, float(BASE_H + SOCKET_H + max(MULTILINE_H, NOTE_LINE_H * lines + 2 * NOTE_PAD))
+
+
 def bounding(node: Mapping) -> tuple[float, float, float, float]:
     """(x, y, w, h) of a UI node including its title bar, as the frontend draws it."""
     x, y = node["pos"]
@@ -152,8 +177,13 @@ def _overlap(a, b) -> bool:
     return a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]
 
 
+def _inside(a, b) -> bool:
+    return b[0] <= a[0] and b[1] <= a[1] and a[0] + a[2] <= b[0] + b[2] and a[1] + a[3] <= b[1] + b[3]
+
+
 def overlaps(workflow: Mapping) -> list[str]:
-    """Every pair of nodes, and every pair of groups, whose boxes overlap (a group holding a node is fine)."""
+    """Every pair of nodes, and every pair of groups, whose boxes overlap, and every node that sticks out of
+    a group it overlaps (a group holding a node is fine)."""
     found = []
     nodes = [(f"node {n['id']} ({n['type']})", bounding(n)) for n in workflow.get("nodes", [])]
     groups = [(f"group '{g['title']}'", tuple(g["bounding"])) for g in workflow.get("groups", [])]
@@ -162,4 +192,8 @@ def overlaps(workflow: Mapping) -> list[str]:
             for nb, bb in items[i + 1:]:
                 if _overlap(ba, bb):
                     found.append(f"{na} overlaps {nb}")
+    for na, ba in nodes:
+        for gb_name, gb in groups:
+            if _overlap(ba, gb) and not _inside(ba, gb):
+                found.append(f"{na} sticks out of {gb_name}")
     return found

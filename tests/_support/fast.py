@@ -27,5 +27,5 @@ def fast_overrides(name: str, registry=None) -> dict:
 
     wf = json.loads((WF / f"{name}.json").read_text())
     reg = default_registry() if registry is None else registry
-    inputs = {str(n["id"]): {i.name for i in input_infos(reg[n["type"]])} for n in wf["nodes"]}
+    inputs = {str(n["id"]): {i.name for i in input_infos(reg[n["type"]])} for n in wf["nodes"] if n["type"] in reg}
     return {k: v for k, v in by_role(wf, FAST).items() if k.split(".")[1] in inputs.get(k.split(".")[0], ())}

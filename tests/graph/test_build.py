@@ -1,11 +1,47 @@
-"""The workflow builder's layout: the room a results box gets (the figure the frontend extension's box
-grows to)."""
+"""The workflow builder's layout helpers: the description note, its size, the overlap check, and the room
+a results box gets (the figure the frontend extension's box grows to)."""
 
 import re
 
 from anymole_core.graph import build
+from anymole_core.graph.build import NOTE_TYPE, add_note, note_size, overlaps
+from anymole_core.graph.workflow import IGNORED_TYPES, parse_ui
 
+from tests._support.graph_fakes import registry, sum_workflow_api, sum_workflow_ui, ui_to_api
 from tests._support.fast import ROOT
+
+
+def test_a_note_takes_the_next_id_and_the_parser_ignores_it():
+    ui = sum_workflow_ui()
+    before = ui_to_api(ui, registry())
+    add_note(ui, "what it does", (0, -200), (300, 100))
+    note = ui["nodes"][-1]
+    assert note["type"] == NOTE_TYPE in IGNORED_TYPES
+    assert note["id"] == ui["last_node_id"] == 8 and note["widgets_values"] == ["what it does"]
+    assert ui_to_api(ui, registry()) == before == sum_workflow_api()
+    assert str(note["id"]) not in parse_ui(ui, registry()).nodes
+
+
+def test_a_longer_text_makes_a_taller_note_never_below_the_frontends_size():
+    short, long = note_size("one line", 740), note_size("word " * 200, 740)
+    assert short == (740, build.BASE_H + build.SOCKET_H + build.MULTILINE_H)
+    assert long[0] == 740 and long[1] > short[1] + 4 * build.NOTE_LINE_H
+    assert note_size("a\nb\nc\nd\ne", 740)[1] > short[1]  # each line of the text its own
+
+
+def _wf(nodes, groups):
+    return {"nodes": [{"id": i, "type": "X", "pos": list(p), "size": list(s)} for i, (p, s) in enumerate(nodes)],
+            "groups": [build.group(f"g{i}", *b) for i, b in enumerate(groups)]}
+
+
+def test_overlaps_names_a_node_sticking_out_of_a_group():
+    group = (0, 0, 400, 400)
+    assert overlaps(_wf([((20, 50), (100, 100)), ((200, 50), (100, 100))], [group])) == []
+    assert overlaps(_wf([((20, 50), (100, 100)), ((350, 50), (100, 100))], [group])) == [
+        "node 1 (X) sticks out of group 'g0'"]
+    assert overlaps(_wf([((20, 450), (100, 100))], [group])) == []  # beside the group, outside it
+    assert overlaps(_wf([((20, 50), (100, 100)), ((60, 80), (100, 100))], [group])) == [
+        "node 0 (X) overlaps node 1 (X)"]
 
 
 def test_the_layout_gives_results_boxes_the_rows_the_extension_grows_them_to():

@@ -6,7 +6,8 @@ comfy_harness.NEWER_FRONTEND), the classic canvas and Nodes 2.0 (the Vue node re
 For every shipped workflow: its card in the template browser (once, with a thumbnail) loads it; the
 graph on the page has no missing node types and no broken links, every widget holds the value the
 file gives it (control_after_generate included), no two nodes or groups overlap at the sizes the
-frontend drew them, and a screenshot is saved under .test_output/browser/. Queued from the page, the
+frontend drew them, its description is on the canvas in the frontend's note (left out of the prompt), and
+a screenshot is saved under .test_output/browser/. Queued from the page, the
 prompt the frontend builds is the one the pack's converter builds, the run finishes, and every text
 result (info, summary, smoke notice, saved paths, metrics) is readable in the node's results box;
 a workflow with missing model files shows the problem on the node concerned.
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 
 import pytest
 
+from anymole_core.graph.build import NOTE_TYPE
 from tests._support import comfy_harness as harness
 from tests.integration.cdp import Browser, find_chromium
 from tests._support.fast import WF, fast_overrides
@@ -161,7 +163,19 @@ window.__anymole = (() => {
     await sleep(1500);
     return app.extensionManager.workflow.activeWorkflow.path;
   }
-  return { readGraph, showTemplates, openTemplate, setWidgets, queueAndWait, results, allResults, choose, switchTab, closeDialogs, status };
+  function note() {  // the workflow's note as the page draws it: the classic canvas's text box or the Vue node's
+    const n = app.graph._nodes.find((x) => x.type === 'Note');
+    if (!n) return null;
+    const w = n.widgets?.find((x) => x.name === 'text');
+    const el = document.querySelector(`[data-node-id="${n.id}"] textarea`) || w?.element || w?.inputEl;
+    const r = el?.isConnected ? el.getBoundingClientRect() : null;
+    const c = app.canvas.canvas.getBoundingClientRect();
+    const drawn = Boolean(r && el.offsetParent !== null && r.width > 0 && r.height > 0 && r.left >= c.left
+                          && r.top >= c.top && r.right <= c.right && r.bottom <= c.bottom);
+    return { id: n.id, value: w?.value ?? null, shown: el?.value ?? null, drawn, virtual: Boolean(n.isVirtualNode),
+             whole: el ? el.scrollHeight <= el.clientHeight + 1 : false };
+  }
+  return { readGraph, showTemplates, openTemplate, setWidgets, queueAndWait, results, allResults, choose, switchTab, closeDialogs, status, note };
 })();
 true
 """
@@ -341,6 +355,8 @@ def test_template_loads_a_faithful_graph(name, ui, page, registry, artifacts):
         assert dst["inputs"][lk["tslot"]]["type"] in (lk["type"], "*")
     # every widget holds the file's value
     for ui_node in wf["nodes"]:
+        if ui_node["type"] == NOTE_TYPE:
+            continue  # (its text: _the_note_is_drawn)
         page_widgets = {w["name"]: w["value"] for w in by_id[ui_node["id"]]["widgets"]}
         for wname, want in _widget_values(ui_node, registry[ui_node["type"]]):
             assert page_widgets.get(wname) == want, (name, ui_node["id"], ui_node["type"], wname)
@@ -352,6 +368,25 @@ def test_template_loads_a_faithful_graph(name, ui, page, registry, artifacts):
     _js(page, "app.extensionManager.command.execute('Comfy.Canvas.FitView')")
     time.sleep(0.5)
     assert page.screenshot(ui.shots(artifacts) / f"{name}.png").stat().st_size > 10000
+    _the_note_is_drawn(page, wf, ui.shots(artifacts) / f"{name}_note.png", whole=True)
+
+
+def _the_note_is_drawn(page, wf: dict, shot, whole: bool) -> None:
+    """The workflow's description, on the canvas at 100 % in the frontend's note: its text box holds the text
+    and is on screen (`whole`: all of it, no scrolling), and the frontend keeps the note out of the prompt."""
+    from anymole_core.graph.workflow import workflow_description
+
+    want = workflow_description(wf)
+    nid = next(n["id"] for n in wf["nodes"] if n["type"] == NOTE_TYPE)
+    _focus(page, nid)
+    page.screenshot(shot)
+    note = _js(page, "__anymole.note()")
+    assert note and note["id"] == nid and note["virtual"], note
+    assert want and note["value"] == want and note["shown"] == want and note["drawn"], (note, want)
+    if whole:
+        assert note["whole"], note
+    prompt = _js(page, "app.graphToPrompt().then((p) => p.output)")
+    assert str(nid) not in prompt and NOTE_TYPE not in {v["class_type"] for v in prompt.values()}
 
 
 FRONTEND_ONLY = {"Preview3D": {"image"}, "Preview3DAnimation": {"image"}}  # the 3D viewer's own widget
@@ -642,9 +677,10 @@ def _vue_problems(lay: dict) -> list[str]:
 
 def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page, artifacts):
     """In Nodes 2.0 every shipped workflow is drawn with a Vue node for each node; on 1.38.3 without overlaps
-    and inside its groups, with read-only results boxes as wide as their node, and a refused override shows
-    red in its box. (The runnable ones after their run: test_queued_from_the_page_it_runs_and_shows_its_results.)
-    On 1.27.10, whose Vue nodes draw no results box, the refused override is told by the pack's toast."""
+    and inside its groups, with read-only results boxes as wide as their node, its description drawn in the
+    frontend's note (on 1.27.10 too), and a refused override shows red in its box. (The runnable ones after
+    their run: test_queued_from_the_page_it_runs_and_shows_its_results.) On 1.27.10, whose Vue nodes draw no
+    results box, the refused override is told by the pack's toast."""
     _vue(page, True)
     shots = ui.shots(artifacts, "nodes2")
     try:
@@ -661,6 +697,9 @@ def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page
             _js(page, "app.extensionManager.command.execute('Comfy.Canvas.FitView')")
             time.sleep(1.0)
             page.screenshot(shots / f"{name}.png")
+            # the description note, drawn by both frontends' Vue nodes at 100 % (1.27.10's preview narrow, cut)
+            _the_note_is_drawn(page, json.loads((WF / f"{name}.json").read_text()), shots / f"{name}_note.png",
+                               whole=ui.version != VUE_PREVIEW)
         # a refused override: red in the Vue node's box
         _open(page, "anymole_cpu_tiny")
         page.evaluate("__anymole.setWidgets({'9.overrides': 'w_rot=abc'})")

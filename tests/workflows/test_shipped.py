@@ -160,16 +160,44 @@ def test_video_stages_use_their_presets_as_they_are(name, icadapt, sampler):
 def test_layout_has_no_overlaps_at_the_frontend_sizes(name):
     """No two nodes and no two groups overlap, with every node at least the size the stock frontend gives
     it (a node saved smaller is grown by the frontend, which would break the layout)."""
-    from anymole_core.graph.build import estimated_size, overlaps
+    from anymole_core.graph.build import NOTE_TYPE, estimated_size, note_size, overlaps
 
     wf = json.loads((WF / f"{name}.json").read_text())
     reg = default_registry()
     assert overlaps(wf) == []
     for n in wf["nodes"]:
-        w, h = estimated_size(reg[n["type"]])
+        w, h = (note_size(n["widgets_values"][0], n["size"][0]) if n["type"] == NOTE_TYPE
+                else estimated_size(reg[n["type"]]))
         assert n["size"][0] >= w and n["size"][1] >= h, (n["id"], n["type"], n["size"], (w, h))
     inside = {n["id"]: [g["title"] for g in wf["groups"] if _contains(g["bounding"], n)] for n in wf["nodes"]}
-    assert all(len(v) == 1 for v in inside.values()), inside
+    notes = {n["id"] for n in wf["nodes"] if n["type"] == NOTE_TYPE}
+    assert all(len(v) == (0 if nid in notes else 1) for nid, v in inside.items()), inside  # the note above them
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_the_canvas_note_says_what_the_workflow_does_and_runs_ignore_it(name, tmp_path):
+    """Each shipped workflow carries one frontend note whose text is its description (extra.anymole.description,
+    written there by scripts/make_workflows.py); the headless parser, the API prompt it makes, the check and
+    the batch runner's node lookup see pack nodes only."""
+    from anymole_core.graph.batch import BatchItem, item_overrides
+    from anymole_core.graph.build import NOTE_TYPE
+    from anymole_core.graph.workflow import IGNORED_TYPES, workflow_description
+    from nodes.cli import main
+
+    wf = json.loads((WF / f"{name}.json").read_text())
+    notes = [n for n in wf["nodes"] if n["type"] == NOTE_TYPE]
+    assert len(notes) == 1 and workflow_description(wf), name
+    assert notes[0]["widgets_values"] == [workflow_description(wf)]
+    assert NOTE_TYPE in IGNORED_TYPES
+    reg = default_registry()
+    graph = load_workflow(wf, reg)
+    assert str(notes[0]["id"]) not in graph.nodes
+    assert sorted(graph.nodes) == sorted(str(n["id"]) for n in wf["nodes"] if n["type"] in reg)
+    assert NOTE_TYPE not in {v["class_type"] for v in graph.to_api().values()}
+    character = next(n["id"] for n in wf["nodes"] if n["type"] == "LoadCharacter")
+    assert item_overrides(BatchItem("x", 2, "snake (bvh)"), wf) == [f"{character}.sample=snake (bvh)", f"{character}.path="]
+    if name != "anymole_full":  # (its model files are missing here: the check says so, tested above)
+        assert main(["run", str(WF / f"{name}.json"), "--check", "--out", str(tmp_path / "out")]) == 0
 
 
 def _contains(box, node):
