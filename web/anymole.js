@@ -15,7 +15,8 @@
 // Choosing a preset sets the widgets it defines to its values (they ride on the preset widget's options,
 // `anymole_preset_values`, generated from the settings dataclasses); the artist may then edit them.
 // The box is never saved into the workflow nor sent with the prompt. Only the frontend's public
-// extension API is used (app/api modules, registerExtension hooks, api events, addDOMWidget, toast).
+// extension API is used (app/api modules, registerExtension hooks, api events, addDOMWidget, toast,
+// the version the frontend states, __COMFYUI_FRONTEND_VERSION__).
 import { app } from "../../scripts/app.js";
 import { api } from "../../scripts/api.js";
 
@@ -31,6 +32,17 @@ const HISTORY_ITEMS = 64;
 const MIN_ROWS = 2; // the box's height in Nodes 2.0, in lines of text: its text's, within these
 const MAX_ROWS = 8;
 const PROBLEMS_EVENT = "anymole.problems"; // nodes/_comfy.py PROBLEMS_EVENT
+// Frontends up to 1.27 (the one ComfyUI 0.3.64 pins) have a preview of Nodes 2.0 whose Vue nodes draw a
+// widget only if its type is in their widget registry (widgetRegistry.ts, shouldRenderAsVue), so never a
+// DOM widget of an extension's own type. There the box is a DOM widget of the type of ComfyUI's own
+// multiline text box, "customtext", which that registry draws as a textarea (WidgetTextarea.vue) and the
+// classic canvas as the box's element. Newer frontends draw DOM widgets themselves (WidgetDOM.vue) but a
+// "customtext" one as their textarea: there the box keeps its own type.
+const PREVIEW_TYPE = "customtext";
+function vuePreviewFrontend() { // the frontend's version, as it states it for extensions
+  const [major, minor] = String(globalThis.__COMFYUI_FRONTEND_VERSION__ || "").split(".").map(Number);
+  return major === 1 && minor <= 27;
+}
 
 function isOurs(node) {
   return Boolean(node?.constructor?.nodeData?.category?.startsWith(CATEGORY));
@@ -60,10 +72,13 @@ function resultBox(node) {
                             boxSizing: "border-box" });
   el.rows = MIN_ROWS;
   fitRows.observe(el);
-  w = node.addDOMWidget(BOX, "anymole_results", el, {
+  const preview = vuePreviewFrontend();
+  w = node.addDOMWidget(BOX, preview ? PREVIEW_TYPE : "anymole_results", el, {
     getValue: () => el.value,
     setValue: () => {}, // results come from runs, never from a saved workflow
     serialize: false,
+    // what the preview's textarea gets as its attributes (WidgetTextarea.vue binds the widget's options)
+    ...(preview ? { readonly: true, "data-anymole": "results" } : {}),
   });
   w.serialize = false; // not part of widgets_values (the saved workflow)
   w.options = { ...(w.options || {}), serialize: false }; // not part of the prompt
@@ -82,6 +97,9 @@ function render(node) {
   el.title = text; // the whole text on hover, even where the box scrolls
   el.dataset.kind = kind;
   el.style.color = kind === "error" ? "#ff6b6b" : "";
+  // the preview's Vue node copies a widget's value only when its callback runs: the DOM widget's value
+  // setter calls it (the value itself stays the box's text, setValue keeps nothing)
+  if (w.type === PREVIEW_TYPE) w.value = text;
   node.setDirtyCanvas?.(true, true);
 }
 

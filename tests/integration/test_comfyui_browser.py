@@ -466,12 +466,12 @@ def _focus(page, node_id) -> None:
 
 def _after_the_run_in_nodes_2_0(ui, page, name: str, artifacts) -> None:
     """The run just made, seen in Nodes 2.0 (no second run): the page reloads into the Vue renderer and the
-    extension fills the boxes from the server's history. On 1.38.3 every results box on screen shows its
-    text, read-only, not red, and nothing overlaps or sticks out of a group, at the zoom that fits the
-    workflow and at 100 % on the outputs. 1.27.10's Vue nodes (a preview) draw the frontend's own widgets
-    but no extension DOM widget: there the test checks that every node is a Vue node and that the results
-    are back in the nodes' boxes (what the classic canvas shows), and records the screenshots. On 1.38.3 the
-    boxes are at least 80 % of their node's width and show their whole text or READABLE_LINES lines of it."""
+    extension fills the boxes from the server's history. Every results box on screen at 100 % on the
+    outputs shows its text, read-only, not red, and no box's text is in the prompt or the saved workflow
+    (widgets_values); on 1.38.3 nothing overlaps or sticks out of a group, at the
+    zoom that fits the workflow and at 100 %, and the boxes are at least 80 % of their node's width and show
+    their whole text or READABLE_LINES lines of it. (1.27.10's Vue nodes, a preview, draw the box as their
+    own small textarea and lay nodes out at their own heights: there only the boxes are checked.)"""
     shots = ui.shots(artifacts, "nodes2")
     want = EXPECTED_TEXT[name]
     _vue(page, True)
@@ -488,16 +488,23 @@ def _after_the_run_in_nodes_2_0(ui, page, name: str, artifacts) -> None:
         _focus(page, out_id)
         close = _js(page, "__anymoleVue.layout()")
         page.screenshot(shots / f"{name}_results.png")
-        if ui.version == VUE_PREVIEW:
-            assert _js(page, "__anymoleVue.boxes()") == []  # (drawn one day: then check them as on 1.38.3)
-            return
-        assert _vue_problems(fitted) == [] and _vue_problems(close) == [], (name, "after the run")
         boxes = {b["node"]: b for b in _js(page, "__anymoleVue.boxes()")}
+        assert out_id in boxes, (name, "the outputs' box is not drawn", sorted(boxes))
         for nid, piece in want.items():
-            if nid in boxes:  # the boxes of the nodes on screen at 100 %
+            if nid in boxes:  # the nodes' boxes in the page (1.27.10's preview keeps those off screen, at 0 px)
                 assert piece in boxes[nid]["value"] and boxes[nid]["readOnly"], (name, nid, boxes[nid])
                 assert boxes[nid]["color"] != RED, (name, nid, boxes[nid])
-        assert out_id in boxes, (name, "the outputs' box is not drawn", sorted(boxes))
+        assert boxes[out_id]["width"] > 0 and boxes[out_id]["client"] > 0, (name, boxes[out_id])  # on screen
+        # what the boxes show is neither in the prompt the frontend builds nor in the workflow it saves
+        shown = {str(t) for t in _js(page, "__anymole.allResults()").values() if t}
+        sent = _js(page, "app.graphToPrompt().then((p) => ({ prompt: p.output, "
+                         "saved: p.workflow.nodes.map((n) => n.widgets_values || []) }))")
+        assert shown and not any("results" in n["inputs"] for n in sent["prompt"].values()), name
+        assert not shown & {v for vals in sent["saved"] for v in vals if isinstance(v, str)}, name
+        assert not shown & {v for n in sent["prompt"].values() for v in n["inputs"].values() if isinstance(v, str)}
+        if ui.version == VUE_PREVIEW:
+            return
+        assert _vue_problems(fitted) == [] and _vue_problems(close) == [], (name, "after the run")
         assert _cramped(boxes.values()) == [], name
     finally:
         _vue(page, False)
@@ -642,9 +649,9 @@ def _cramped(boxes) -> list[str]:
     return bad
 
 
-# 1.27.10's Vue nodes are a preview: they apply only after a reload, draw the frontend's own widgets (at
-# 100 %; at the zoom that fits a workflow only each node's title) but no DOM widget an extension adds
-# (the results box), and lay nodes out at their own heights
+# 1.27.10's Vue nodes are a preview: they apply only after a reload, draw only the widget types of their
+# registry (at 100 %; at the zoom that fits a workflow only each node's title), the results box as their
+# own small textarea (web/anymole.js), and lay nodes out at their own heights
 VUE_PREVIEW = harness.PINNED_FRONTEND
 
 
@@ -678,9 +685,9 @@ def _vue_problems(lay: dict) -> list[str]:
 def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page, artifacts):
     """In Nodes 2.0 every shipped workflow is drawn with a Vue node for each node; on 1.38.3 without overlaps
     and inside its groups, with read-only results boxes as wide as their node, its description drawn in the
-    frontend's note (on 1.27.10 too), and a refused override shows red in its box. (The runnable ones after
-    their run: test_queued_from_the_page_it_runs_and_shows_its_results.) On 1.27.10, whose Vue nodes draw no
-    results box, the refused override is told by the pack's toast."""
+    frontend's note (on 1.27.10 too), and a refused override shows in its box (red on 1.38.3; 1.27.10's
+    preview draws the box as its own textarea, in its own colour) and in the pack's toast. (The runnable
+    ones after their run: test_queued_from_the_page_it_runs_and_shows_its_results.)"""
     _vue(page, True)
     shots = ui.shots(artifacts, "nodes2")
     try:
@@ -709,9 +716,12 @@ def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page
         assert "AnyMoLe" in toast and "w_rot must be" in toast, toast
         _js(page, "__anymole.closeDialogs()")
         _focus(page, 9)
+        boxes = {b["node"]: b for b in _js(page, "__anymoleVue.boxes()")}
+        assert "9" in boxes, ("the box of node 9 is not drawn", sorted(boxes))
+        box = boxes["9"]
+        assert "w_rot must be" in box["value"] and box["readOnly"] and box["width"] > 0, box
         if ui.version != VUE_PREVIEW:
-            box = next(b for b in _js(page, "__anymoleVue.boxes()") if b["node"] == "9")
-            assert "w_rot must be" in box["value"] and box["color"] == RED, box
+            assert box["color"] == RED, box
         page.screenshot(shots / "refused_override.png")
     finally:
         _vue(page, False)
