@@ -47,6 +47,7 @@ RESULTS = ROOT / "benchmarks" / "results" / "bench_mimic_oracle_cases.json"
 CACHE = ROOT / "benchmarks" / ".cache"
 LAFAN = ("lafan1_l2p", "lafan1_l2q", "lafan1_npss")
 TARGET_MEDIAN, TARGET_MAX = 0.6, 1.0
+ROOT_LIMIT_DEG = 45.0  # issue 30: no root further from the truth where interpolation's is within this
 
 
 # --- keys -------------------------------------------------------------------------------------------
@@ -162,7 +163,7 @@ def root_excursion(task, motion) -> float:
     return float(max(out.max(), 0.0) / size)
 
 
-def root_off_deg(task, motion, interp, within: float = 45.0) -> dict:
+def root_off_deg(task, motion, interp, within: float = ROOT_LIMIT_DEG) -> dict:
     """Issue 30's check: the largest angle (degrees) of any root from the truth at the generated
     frames, the motion's where interpolation's root is within `within` degrees, and interpolation's."""
     from tests._support.rotations import quat_angle
@@ -300,7 +301,7 @@ def summary(table: dict, keys: dict, results: dict) -> dict:
     fly = [x["case"] for x in rows if x["root_excursion"] > 1.0]
     met = (bool(rows) and all(v is not None and v <= TARGET_MEDIAN for v in med.values()) and not over
            and not fly and not stale and len(rows) == len(CASES))
-    turns = {"root_over_45": [x["case"] for x in rows if (x["root_off_deg"] or 0.0) > 45.0],
+    turns = {"root_over_45": [x["case"] for x in rows if (x["root_off_deg"] or 0.0) > ROOT_LIMIT_DEG],
              "lafan1_l2q_above_1": [x["case"] for x in rows if (x["lafan1_l2q_ratio"] or 0.0) > TARGET_MAX],
              "bvh_jumps": [x["case"] for x in rows if x["bvh_jumps"]],
              "not_measured": [x["case"] for x in rows if x["root_off_deg"] is None or x["bvh_jumps"] is None]}
