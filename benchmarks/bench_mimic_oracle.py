@@ -32,6 +32,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import torch
@@ -266,12 +267,29 @@ def _train_seconds(r: dict, table: dict, results: dict, what: str = "seconds") -
     est = r["estimator"]
     if not est.get("cached"):
         return r.get(what, {}).get("estimator", float("nan"))
+    if what in est.get("trained_in", {}):
+        return est["trained_in"][what]
     for tab in [table] + list(results.get("tags", {}).values()):
         for other in tab.values():
             o = other.get("estimator", {})
             if o.get("key") == est["key"] and not o.get("cached"):
                 return other.get(what, {}).get("estimator", float("nan"))
     return float("nan")
+
+
+def keep_training_time(new: dict, old: Optional[dict]) -> None:
+    """A re-run (`--force`) served its estimator from the stage cache: keep the training time of the
+    row it replaces when that row trained (or itself carried) the same head, which the summary would
+    otherwise no longer find."""
+    est = new["estimator"]
+    if not est.get("cached") or not old or old.get("estimator", {}).get("key") != est["key"]:
+        return
+    o = old["estimator"]
+    if o.get("trained_in"):
+        est["trained_in"] = dict(o["trained_in"])
+    elif not o.get("cached"):
+        est["trained_in"] = {w: old[w]["estimator"] for w in ("seconds", "cpu_seconds") if w in old}
+        est["trained_in"]["commit"] = old.get("commit", "")
 
 
 def summary(table: dict, keys: dict, results: dict) -> dict:
@@ -422,6 +440,7 @@ def main() -> None:
             print(f"{case.name}: running ({code['commit']})", file=sys.stderr, flush=True)
             r = run_case(case, args, overrides)
             r.update(key=keys[case.name], settings=settings, overrides=overrides, **code)
+            keep_training_time(r, table.get(case.name))
             table[case.name] = r
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(data, indent=1, default=str))
