@@ -22,7 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from anymole_core.graph.build import (NODE_W, TITLE_H, NodeDesc as N, add_note, build_ui_workflow,  # noqa: E402
-                                      estimated_size, group, note_size, overlaps)
+                                      estimated_size, footprint, group, note_size, overlaps, preview_bounding,
+                                      preview_note_size, preview_size)
 from anymole_core.graph.workflow import workflow_description  # noqa: E402
 from nodes import NODE_CLASS_MAPPINGS  # noqa: E402
 from nodes._base import DEFAULT_CATEGORY, node_help  # noqa: E402
@@ -49,8 +50,9 @@ class Stage:
 
 
 def lay_out(stages: list[Stage], reg) -> tuple[list[N], list[dict]]:
-    """Positions for every node and a bounding box for every group, left to right, from the sizes
-    the frontend will give the nodes (graph/build.py: estimated_size), so nothing overlaps."""
+    """Positions for every node and a bounding box for every group, left to right, from the room each node
+    takes in the classic canvas and in 1.27.10's Nodes 2.0 preview (graph/build.py: footprint), so nothing
+    overlaps in either."""
     nodes, groups = [], []
     x = 40.0
     y0 = TOP + GROUP_TITLE + TITLE_H  # a node's position is below its title bar
@@ -59,11 +61,11 @@ def lay_out(stages: list[Stage], reg) -> tuple[list[N], list[dict]]:
         for col in st.columns:
             y, width = y0, 0.0
             for n in col:
-                w, h = n.size if n.size is not None else estimated_size(reg[n.type])
+                w, h = footprint(n.size if n.size is not None else estimated_size(reg[n.type]), preview_size(reg[n.type]))
                 n.pos = (x, y)
                 width = max(width, w)
-                bottom = max(bottom, y + h)
-                y += h + TITLE_H + GAP_Y
+                bottom = max(bottom, y - TITLE_H + h)
+                y += h + GAP_Y
                 nodes.append(n)
             x += width + GAP_X
         right = x - GAP_X + PAD
@@ -80,7 +82,7 @@ def with_note(wf: dict) -> dict:
     if not text:
         return wf
     size = note_size(text, NOTE_W)
-    down = TITLE_H + size[1] + GROUP_GAP
+    down = footprint(size, preview_note_size())[1] + GROUP_GAP
     for n in wf["nodes"]:
         n["pos"][1] += down
     for g in wf["groups"]:
@@ -300,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"skip {name}: nodes not registered: {missing}")
             continue
         wf = with_note(build_ui_workflow(nodes, reg, groups, extra))
-        problems = overlaps(wf)
+        problems = overlaps(wf) + overlaps(wf, lambda n: preview_bounding(n, reg))
         if problems:
             raise SystemExit(f"{name}: layout overlaps: {'; '.join(problems)}")
         (out / f"{name}.json").write_text(json.dumps(wf, indent=2) + "\n")

@@ -7,7 +7,7 @@ matches INPUT_TYPES; the files themselves are the source of truth a user loads i
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Optional, Sequence
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 from .spec import input_infos, return_types
 
@@ -125,21 +125,59 @@ FIXED_SIZES = {"Preview3D": (360.0, 360.0), "Preview3DAnimation": (360.0, 360.0)
 IMAGE_SAVERS = ("SaveImage", "PreviewImage")
 
 
+def _rows(cls) -> tuple[int, int, int, bool, bool]:
+    """What a node of this class draws: rows of sockets, one-line widgets (control_after_generate its own),
+    multiline text boxes, whether it has the pack's results box, whether it shows an image after a run."""
+    name = getattr(cls, "__name__", "")
+    infos = input_infos(cls)
+    sockets = sum(1 for i in infos if not i.is_widget)
+    widgets = sum(1 + bool(i.has_control_after_generate) for i in infos if i.is_widget and not i.extra.get("multiline"))
+    multiline = sum(1 for i in infos if i.is_widget and i.extra.get("multiline"))
+    results = str(getattr(cls, "CATEGORY", "")).startswith(RESULTS_CATEGORY)
+    preview = name in IMAGE_SAVERS or "IMAGE" in return_types(cls)
+    return max(sockets, len(return_types(cls))), widgets, multiline, results, preview
+
+
 def estimated_size(cls) -> tuple[float, float]:
     """The size the stock frontend gives a node of this class (width: NODE_W for ours), with room for
     the preview image it shows after a run."""
     name = getattr(cls, "__name__", "")
     if name in FIXED_SIZES:
         return FIXED_SIZES[name]
-    infos = input_infos(cls)
-    sockets = sum(1 for i in infos if not i.is_widget)
-    widgets = sum(1 + bool(i.has_control_after_generate) for i in infos if i.is_widget and not i.extra.get("multiline"))
-    multiline = sum(1 for i in infos if i.is_widget and i.extra.get("multiline"))
-    results = str(getattr(cls, "CATEGORY", "")).startswith(RESULTS_CATEGORY)
-    rows = max(sockets, len(return_types(cls)))
-    preview = name in IMAGE_SAVERS or "IMAGE" in return_types(cls)
+    rows, widgets, multiline, results, preview = _rows(cls)
     return NODE_W, float(BASE_H + SOCKET_H * rows + WIDGET_H * widgets + MULTILINE_H * multiline
                          + RESULTS_H * results + PREVIEW_H * preview)
+
+
+# The Nodes 2.0 preview of frontend 1.27.10 (its Vue nodes) draws a node at the size of its contents, whatever
+# size the workflow gives it (and writes that size back into the node): PREVIEW_W wide (a widget row is a
+# w-20 label, a gap-2 and a w-75 field, WidgetLayoutField.vue, beside a slot dot, with the node's pr-4 and
+# borders) and, title bar included, PREVIEW_BASE_H + PREVIEW_SOCKET_H a row of sockets + PREVIEW_WIDGET_H a
+# one-line widget (h-[30px] + gap-2) + PREVIEW_TEXT_H a text box (its 3-row textarea, the results box too);
+# the preview 3D viewer's canvas and the image previews are not drawn before a run. Measured at 100 % on every
+# node of the shipped workflows, where this rule gives each node's height to the pixel (430 px wide for all:
+# 90 px more than NODE_W, 30 px more than a column and its gap). The layout keeps room for the larger of the
+# classic and the preview footprint (footprint), so neither mode overlaps.
+PREVIEW_W, PREVIEW_BASE_H, PREVIEW_SOCKET_H, PREVIEW_WIDGET_H, PREVIEW_TEXT_H = 430.0, 91.0, 28.0, 38.0, 68.0
+
+
+def preview_size(cls) -> tuple[float, float]:
+    """(w, h) of a node of this class in 1.27.10's Nodes 2.0 preview, title bar included."""
+    rows, widgets, multiline, results, _ = _rows(cls)
+    return PREVIEW_W, PREVIEW_BASE_H + PREVIEW_SOCKET_H * rows + PREVIEW_WIDGET_H * widgets + PREVIEW_TEXT_H * (
+        multiline + results)
+
+
+def preview_note_size() -> tuple[float, float]:
+    """A note in 1.27.10's preview, title bar included: one text box (at most this tall: the frontend counts a
+    row of sockets where there are none, note_size)."""
+    return PREVIEW_W, PREVIEW_BASE_H + PREVIEW_SOCKET_H + PREVIEW_TEXT_H
+
+
+def footprint(size: tuple[float, float], preview: tuple[float, float]) -> tuple[float, float]:
+    """The room a node takes in every mode, title bar included: its classic `size` (below its title bar) or
+    its `preview` size (preview_size), whichever is larger in each direction."""
+    return max(size[0], preview[0]), max(size[1] + TITLE_H, preview[1])
 
 
 NOTE_TYPE = "Note"  # the frontend's own note (1.27 and 1.38): a virtual node, never part of the prompt
@@ -181,11 +219,19 @@ def _inside(a, b) -> bool:
     return b[0] <= a[0] and b[1] <= a[1] and a[0] + a[2] <= b[0] + b[2] and a[1] + a[3] <= b[1] + b[3]
 
 
-def overlaps(workflow: Mapping) -> list[str]:
+def preview_bounding(node: Mapping, registry: Mapping[str, type]) -> tuple[float, float, float, float]:
+    """(x, y, w, h) of a UI node as 1.27.10's Nodes 2.0 preview draws it (preview_size), title bar included."""
+    x, y = node["pos"]
+    w, h = preview_note_size() if node["type"] == NOTE_TYPE else preview_size(registry[node["type"]])
+    return float(x), float(y) - TITLE_H, w, h
+
+
+def overlaps(workflow: Mapping, box: Callable[[Mapping], tuple[float, float, float, float]] = bounding) -> list[str]:
     """Every pair of nodes, and every pair of groups, whose boxes overlap, and every node that sticks out of
-    a group it overlaps (a group holding a node is fine)."""
+    a group it overlaps (a group holding a node is fine); a node's box is `box(node)` (by default the classic
+    canvas's, bounding; the Nodes 2.0 preview's: preview_bounding)."""
     found = []
-    nodes = [(f"node {n['id']} ({n['type']})", bounding(n)) for n in workflow.get("nodes", [])]
+    nodes = [(f"node {n['id']} ({n['type']})", box(n)) for n in workflow.get("nodes", [])]
     groups = [(f"group '{g['title']}'", tuple(g["bounding"])) for g in workflow.get("groups", [])]
     for items in (nodes, groups):
         for i, (na, ba) in enumerate(items):

@@ -50,3 +50,22 @@ def test_the_layout_gives_results_boxes_the_rows_the_extension_grows_them_to():
     assert int(re.search(r"const MAX_ROWS = (\d+);", js).group(1)) == build.RESULTS_ROWS
     assert int(re.search(r"const MIN_ROWS = (\d+);", js).group(1)) == 2  # a multiline box's own two rows
     assert build.RESULTS_H > build.MULTILINE_H
+
+
+def test_the_preview_footprint_is_the_larger_of_both_modes_and_the_check_takes_either_box():
+    """1.27.10's Nodes 2.0 preview draws nodes 430 px wide and by their rows (build.preview_size; measured there
+    to the pixel on the shipped nodes, e.g. EvaluateMotion 395 px, MotionMimic 453 px with its title bar)."""
+    from nodes.headless import registry as node_registry
+
+    reg = node_registry()
+    assert build.preview_size(reg["EvaluateMotion"]) == (430.0, 395.0)
+    assert build.preview_size(reg["MotionMimic"]) == (430.0, 453.0)
+    assert build.preview_size(reg["SaveImage"]) == (430.0, 157.0)
+    assert build.footprint((340.0, 100.0), (430.0, 157.0)) == (430.0, 157.0)
+    assert build.footprint((340.0, 500.0), (430.0, 157.0)) == (430.0, 500.0 + build.TITLE_H)
+    # two EvaluateMotion nodes a classic column apart: apart on the canvas, overlapping in the preview
+    wf = {"nodes": [{"id": i, "type": "EvaluateMotion", "pos": [40.0 + 400.0 * i, 100.0], "size": [340.0, 300.0]}
+                    for i in range(2)], "groups": []}
+    assert overlaps(wf) == []
+    assert overlaps(wf, lambda n: build.preview_bounding(n, reg)) == [
+        "node 0 (EvaluateMotion) overlaps node 1 (EvaluateMotion)"]

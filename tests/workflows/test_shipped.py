@@ -159,12 +159,14 @@ def test_video_stages_use_their_presets_as_they_are(name, icadapt, sampler):
 @pytest.mark.parametrize("name", SHIPPED)
 def test_layout_has_no_overlaps_at_the_frontend_sizes(name):
     """No two nodes and no two groups overlap, with every node at least the size the stock frontend gives
-    it (a node saved smaller is grown by the frontend, which would break the layout)."""
-    from anymole_core.graph.build import NOTE_TYPE, estimated_size, note_size, overlaps
+    it (a node saved smaller is grown by the frontend, which would break the layout); nor in 1.27.10's Nodes 2.0
+    preview, which draws each node at its own size (graph/build.py preview_size)."""
+    from anymole_core.graph.build import NOTE_TYPE, estimated_size, note_size, overlaps, preview_bounding
 
     wf = json.loads((WF / f"{name}.json").read_text())
     reg = default_registry()
     assert overlaps(wf) == []
+    assert overlaps(wf, lambda n: preview_bounding(n, reg)) == []
     for n in wf["nodes"]:
         w, h = (note_size(n["widgets_values"][0], n["size"][0]) if n["type"] == NOTE_TYPE
                 else estimated_size(reg[n["type"]]))
