@@ -32,6 +32,7 @@ const HISTORY_ITEMS = 64;
 const MIN_ROWS = 2; // the box's height in Nodes 2.0, in lines of text: its text's, within these
 const MAX_ROWS = 8;
 const PROBLEMS_EVENT = "anymole.problems"; // nodes/_comfy.py PROBLEMS_EVENT
+const ERROR_COLOR = "#ff6b6b"; // a results box showing a problem
 // Frontends up to 1.27 (the one ComfyUI 0.3.64 pins) have a preview of Nodes 2.0 whose Vue nodes draw a
 // widget only if its type is in their widget registry (widgetRegistry.ts, shouldRenderAsVue), so never a
 // DOM widget of an extension's own type. There the box is a DOM widget of the type of ComfyUI's own
@@ -96,11 +97,32 @@ function render(node) {
   el.rows = rowsFor(el);
   el.title = text; // the whole text on hover, even where the box scrolls
   el.dataset.kind = kind;
-  el.style.color = kind === "error" ? "#ff6b6b" : "";
+  el.style.color = kind === "error" ? ERROR_COLOR : "";
   // the preview's Vue node copies a widget's value only when its callback runs: the DOM widget's value
-  // setter calls it (the value itself stays the box's text, setValue keeps nothing)
-  if (w.type === PREVIEW_TYPE) w.value = text;
+  // setter calls it (the value itself stays the box's text, setValue keeps nothing); its textarea reads that
+  // value only when it is drawn anew (WidgetTextarea.vue watches no change of it): the text goes into the
+  // textareas it has drawn too, so a box shows a new result, or loses an old problem, at once
+  if (w.type === PREVIEW_TYPE) {
+    w.value = text;
+    const drawn = `[data-node-id=${JSON.stringify(String(node.id))}] textarea[data-anymole="results"]`;
+    for (const t of document.querySelectorAll(drawn)) if (t !== el) t.value = text;
+  }
+  paintErrors();
   node.setDirtyCanvas?.(true, true);
+}
+
+// 1.27's preview draws the box as its own textarea and drops the style and class a widget's options give it
+// (WidgetTextarea.vue, filterWidgetProps), and re-creates it when the node is drawn anew (zoom, a reload of
+// the renderer): a style sheet rule names the Vue nodes of the open graph whose box shows a problem, so their
+// boxes are red whenever and however often the frontend draws them. (Elsewhere the box is the element above,
+// coloured directly; the rule matches it there too.)
+const errorSheet = document.createElement("style");
+errorSheet.dataset.anymole = "errors";
+function paintErrors() {
+  const boxes = ourNodes().filter((n) => boxKind(n) === "error")
+    .map((n) => `[data-node-id=${JSON.stringify(String(n.id))}] textarea[data-anymole="results"]`);
+  errorSheet.textContent = boxes.length ? `${boxes.join(",\n")} { color: ${ERROR_COLOR} !important; }` : "";
+  if (!errorSheet.isConnected) document.head.appendChild(errorSheet);
 }
 
 // The rows the box's text takes at the box's width, MIN_ROWS to MAX_ROWS: measured at one row (the box's
@@ -367,6 +389,7 @@ if (!globalThis.__anymoleResultsRegistered) { // served twice (another folder na
 
     async afterConfigureGraph() {
       for (const node of ourNodes()) hookPreset(node);
+      paintErrors(); // another graph (a tab switch, a load): its own nodes' problems
       setTimeout(() => restoreFromHistory(), 0);
     },
 

@@ -683,11 +683,12 @@ def _vue_problems(lay: dict) -> list[str]:
 
 
 def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page, artifacts):
-    """In Nodes 2.0 every shipped workflow is drawn with a Vue node for each node; on 1.38.3 without overlaps
-    and inside its groups, with read-only results boxes as wide as their node, its description drawn in the
-    frontend's note (on 1.27.10 too), and a refused override shows in its box (red on 1.38.3; 1.27.10's
-    preview draws the box as its own textarea, in its own colour) and in the pack's toast. (The runnable
-    ones after their run: test_queued_from_the_page_it_runs_and_shows_its_results.)"""
+    """In Nodes 2.0 every shipped workflow is drawn with a Vue node for each node, without overlaps and inside
+    its groups (on 1.27.10 too, whose preview draws nodes at their own, larger sizes); on 1.38.3 with read-only
+    results boxes as wide as their node; its description drawn in the frontend's note; and a refused override
+    shows in its box, in red (1.27.10's preview draws the box as its own textarea: red by the extension's
+    style sheet), and in the pack's toast, no longer red once queued without the fault. (The runnable ones
+    after their run: test_queued_from_the_page_it_runs_and_shows_its_results.)"""
     _vue(page, True)
     shots = ui.shots(artifacts, "nodes2")
     try:
@@ -697,8 +698,8 @@ def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page
             lay = _js(page, "__anymoleVue.layout()")
             assert len(lay["nodes"]) == lay["count"], (name, "not every node is a Vue node", lay["count"])
             boxes = _js(page, "__anymoleVue.boxes()")
+            assert _vue_problems(lay) == [], (name, "before the run")  # 1.27.10's preview too (its own sizes)
             if ui.version != VUE_PREVIEW:
-                assert _vue_problems(lay) == [], (name, "before the run")
                 assert boxes and all(b["readOnly"] for b in boxes), (name, boxes)
                 assert _cramped(boxes) == [], name
             _js(page, "app.extensionManager.command.execute('Comfy.Canvas.FitView')")
@@ -720,8 +721,17 @@ def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page
         assert "9" in boxes, ("the box of node 9 is not drawn", sorted(boxes))
         box = boxes["9"]
         assert "w_rot must be" in box["value"] and box["readOnly"] and box["width"] > 0, box
-        if ui.version != VUE_PREVIEW:
-            assert box["color"] == RED, box
+        assert box["color"] == RED, box  # 1.27.10's preview too, though its textarea takes no style of ours
         page.screenshot(shots / "refused_override.png")
+        # queued again without the fault, the box is no longer red (the run is stopped at once: not needed here)
+        page.evaluate("__anymole.setWidgets({'9.overrides': ''})")
+        _js(page, "(__anymole.status.last = null, app.queuePrompt(0, 1).catch(() => null))")
+        page.wait_for("__anymole.results('9').kind !== 'error'", 60)
+        _js(page, """(async () => { const end = Date.now() + 120000;  // until the run has started and stopped
+          while (!__anymole.status.last && Date.now() < end) { await app.api.interrupt();
+            await new Promise((r) => setTimeout(r, 1000)); } return __anymole.status.last; })()""", timeout=150)
+        _focus(page, 9)
+        box = {b["node"]: b for b in _js(page, "__anymoleVue.boxes()")}["9"]
+        assert box["color"] != RED and "w_rot must be" not in box["value"], box
     finally:
         _vue(page, False)
