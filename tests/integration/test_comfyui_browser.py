@@ -682,7 +682,23 @@ def _vue_problems(lay: dict) -> list[str]:
     return bad
 
 
-def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page, artifacts):
+def _drawn_at_the_preview_size(lay: dict, registry) -> None:
+    """1.27.10's preview draws each node (on screen, at 100 %) at the size the layout keeps room for
+    (graph/build.py preview_size, preview_note_size: a note at most that)."""
+    from anymole_core.graph.build import preview_note_size, preview_size
+
+    assert lay["scale"] == 1, lay["scale"]
+    drawn = [n for n in lay["nodes"] if n["box"][3] > 0]
+    assert len(drawn) >= 2, lay
+    for n in drawn:
+        if n["type"] == NOTE_TYPE:
+            assert n["box"][2] <= preview_note_size()[0] + 0.5 and n["box"][3] <= preview_note_size()[1] + 0.5, n
+        else:
+            want = preview_size(registry[n["type"]])
+            assert abs(n["box"][2] - want[0]) <= 0.5 and abs(n["box"][3] - want[1]) <= 0.5, (n, want)
+
+
+def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page, registry, artifacts):
     """In Nodes 2.0 every shipped workflow is drawn with a Vue node for each node, without overlaps and inside
     its groups (on 1.27.10 too, whose preview draws nodes at their own, larger sizes); on 1.38.3 with read-only
     results boxes as wide as their node; its description drawn in the frontend's note; and a refused override
@@ -708,6 +724,12 @@ def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page
             # the description note, drawn by both frontends' Vue nodes at 100 % (1.27.10's preview narrow, cut)
             _the_note_is_drawn(page, json.loads((WF / f"{name}.json").read_text()), shots / f"{name}_note.png",
                                whole=ui.version != VUE_PREVIEW)
+            # at 100 % (every widget drawn: the nodes at their largest), top left: still apart and inside groups
+            close = _js(page, "__anymoleVue.layout()")
+            close["nodes"] = [n for n in close["nodes"] if n["box"][2] > 0 and n["box"][3] > 0]  # (culled: 0 px)
+            assert _vue_problems(close) == [], (name, "at 100 %")
+            if ui.version == VUE_PREVIEW:
+                _drawn_at_the_preview_size(close, registry)
         # a refused override: red in the Vue node's box
         _open(page, "anymole_cpu_tiny")
         page.evaluate("__anymole.setWidgets({'9.overrides': 'w_rot=abc'})")
