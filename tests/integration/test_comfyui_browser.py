@@ -682,12 +682,29 @@ def _vue_problems(lay: dict) -> list[str]:
     return bad
 
 
-def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page, artifacts):
-    """In Nodes 2.0 every shipped workflow is drawn with a Vue node for each node; on 1.38.3 without overlaps
-    and inside its groups, with read-only results boxes as wide as their node, its description drawn in the
-    frontend's note (on 1.27.10 too), and a refused override shows in its box (red on 1.38.3; 1.27.10's
-    preview draws the box as its own textarea, in its own colour) and in the pack's toast. (The runnable
-    ones after their run: test_queued_from_the_page_it_runs_and_shows_its_results.)"""
+def _drawn_at_the_preview_size(lay: dict, registry) -> None:
+    """1.27.10's preview draws each node (on screen, at 100 %) at the size the layout keeps room for
+    (graph/build.py preview_size, preview_note_size: a note at most that)."""
+    from anymole_core.graph.build import preview_note_size, preview_size
+
+    assert lay["scale"] == 1, lay["scale"]
+    drawn = [n for n in lay["nodes"] if n["box"][3] > 0]
+    assert len(drawn) >= 2, lay
+    for n in drawn:
+        if n["type"] == NOTE_TYPE:
+            assert n["box"][2] <= preview_note_size()[0] + 0.5 and n["box"][3] <= preview_note_size()[1] + 0.5, n
+        else:
+            want = preview_size(registry[n["type"]])
+            assert abs(n["box"][2] - want[0]) <= 0.5 and abs(n["box"][3] - want[1]) <= 0.5, (n, want)
+
+
+def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page, registry, artifacts):
+    """In Nodes 2.0 every shipped workflow is drawn with a Vue node for each node, without overlaps and inside
+    its groups (on 1.27.10 too, whose preview draws nodes at their own, larger sizes); on 1.38.3 with read-only
+    results boxes as wide as their node; its description drawn in the frontend's note; and a refused override
+    shows in its box, in red (1.27.10's preview draws the box as its own textarea: red by the extension's
+    style sheet), and in the pack's toast, no longer red once queued without the fault. (The runnable ones
+    after their run: test_queued_from_the_page_it_runs_and_shows_its_results.)"""
     _vue(page, True)
     shots = ui.shots(artifacts, "nodes2")
     try:
@@ -697,8 +714,8 @@ def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page
             lay = _js(page, "__anymoleVue.layout()")
             assert len(lay["nodes"]) == lay["count"], (name, "not every node is a Vue node", lay["count"])
             boxes = _js(page, "__anymoleVue.boxes()")
+            assert _vue_problems(lay) == [], (name, "before the run")  # 1.27.10's preview too (its own sizes)
             if ui.version != VUE_PREVIEW:
-                assert _vue_problems(lay) == [], (name, "before the run")
                 assert boxes and all(b["readOnly"] for b in boxes), (name, boxes)
                 assert _cramped(boxes) == [], name
             _js(page, "app.extensionManager.command.execute('Comfy.Canvas.FitView')")
@@ -707,6 +724,12 @@ def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page
             # the description note, drawn by both frontends' Vue nodes at 100 % (1.27.10's preview narrow, cut)
             _the_note_is_drawn(page, json.loads((WF / f"{name}.json").read_text()), shots / f"{name}_note.png",
                                whole=ui.version != VUE_PREVIEW)
+            # at 100 % (every widget drawn: the nodes at their largest), top left: still apart and inside groups
+            close = _js(page, "__anymoleVue.layout()")
+            close["nodes"] = [n for n in close["nodes"] if n["box"][2] > 0 and n["box"][3] > 0]  # (culled: 0 px)
+            assert _vue_problems(close) == [], (name, "at 100 %")
+            if ui.version == VUE_PREVIEW:
+                _drawn_at_the_preview_size(close, registry)
         # a refused override: red in the Vue node's box
         _open(page, "anymole_cpu_tiny")
         page.evaluate("__anymole.setWidgets({'9.overrides': 'w_rot=abc'})")
@@ -720,8 +743,17 @@ def test_nodes_2_0_read_only_boxes_red_errors_no_overlaps_inside_groups(ui, page
         assert "9" in boxes, ("the box of node 9 is not drawn", sorted(boxes))
         box = boxes["9"]
         assert "w_rot must be" in box["value"] and box["readOnly"] and box["width"] > 0, box
-        if ui.version != VUE_PREVIEW:
-            assert box["color"] == RED, box
+        assert box["color"] == RED, box  # 1.27.10's preview too, though its textarea takes no style of ours
         page.screenshot(shots / "refused_override.png")
+        # queued again without the fault, the box is no longer red (the run is stopped at once: not needed here)
+        page.evaluate("__anymole.setWidgets({'9.overrides': ''})")
+        _js(page, "(__anymole.status.last = null, app.queuePrompt(0, 1).catch(() => null))")
+        page.wait_for("__anymole.results('9').kind !== 'error'", 60)
+        _js(page, """(async () => { const end = Date.now() + 120000;  // until the run has started and stopped
+          while (!__anymole.status.last && Date.now() < end) { await app.api.interrupt();
+            await new Promise((r) => setTimeout(r, 1000)); } return __anymole.status.last; })()""", timeout=150)
+        _focus(page, 9)
+        box = {b["node"]: b for b in _js(page, "__anymoleVue.boxes()")}["9"]
+        assert box["color"] != RED and "w_rot must be" not in box["value"], box
     finally:
         _vue(page, False)
