@@ -33,6 +33,7 @@ import torch
 from benchmarks.bench_mimic_oracle import CACHE, WORKFLOW, NodeCpu, _ratio, metrics_of
 from benchmarks.characters import DEFAULT_DIR, select
 from benchmarks.report import emit
+from tests._support.roles import by_role
 
 # --fast: half-size renders, the estimator's schedule, batch and synthetic poses and the mimic's iterations
 # cut, to fit a heavily shared CPU; the figures are then not the shipped settings' (the JSON says so)
@@ -116,7 +117,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     (case,) = select(args.case)
-    base = {**case.overrides(DEFAULT_DIR), **(FAST if args.fast else {})}
+    base = by_role(WORKFLOW, {**case.overrides(DEFAULT_DIR), **(FAST if args.fast else {})})  # node ids
     base["8.overrides"] = "incremental=true"  # the setting is off by default
     edited = {**base, "2.keyframes": ",".join(str(k) for k in edited_keyframes(base, args.keyframe, args.by))}
     work = CACHE / "edit"
