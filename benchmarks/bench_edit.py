@@ -118,7 +118,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     (case,) = select(args.case)
     base = by_role(WORKFLOW, {**case.overrides(DEFAULT_DIR), **(FAST if args.fast else {})})  # node ids
-    base["8.overrides"] = "incremental=true"  # the setting is off by default
+    base["8.overrides"] = "incremental=true"  # the default, set so the benchmark keeps measuring it
     edited = {**base, "2.keyframes": ",".join(str(k) for k in edited_keyframes(base, args.keyframe, args.by))}
     work = CACHE / "edit"
     parts: dict = {}

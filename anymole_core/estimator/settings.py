@@ -66,11 +66,11 @@ class EstimatorSettings:
                                "on the best; the head of the best reading is kept", lo=1, hi=1000)
     min_gain: float = setting(0.02, "early stopping: the relative fall of the held-out error that counts as a gain",
                               lo=0.0, hi=1.0)
-    incremental: bool = setting(False, "after an edit of the task (a keyframe moved, added or removed, another "
-                                       "context), continue the latest head trained for the same character, motion, "
-                                       "renders and settings for the changed fraction of the steps "
-                                       "(estimator/incremental.py); off = every task trains from scratch (off until "
-                                       "benchmarks/bench_edit.py shows the shipped settings' ratios within 5 %)")
+    incremental: bool = setting(True, "after an edit of the task (a keyframe moved, added or removed, another "
+                                      "context), continue the latest head trained for the same character, motion, "
+                                      "renders and settings for the changed fraction of the steps "
+                                      "(estimator/incremental.py; its figures: benchmarks/bench_edit.py); off = every "
+                                      "task trains from scratch")
 
     def __post_init__(self) -> None:
         check(self)
