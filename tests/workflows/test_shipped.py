@@ -47,7 +47,10 @@ def test_every_workflow_validates_in_both_formats(name, tmp_path, monkeypatch):
 
 
 def _files(res, suffix):
-    return [p for p in res.files if p.suffix == suffix]
+    """The run's own files of this type, outside the stage cache (its entries and the estimator's lineage
+    index are listed too when the cache lies inside the output folder)."""
+    cache = Path(os.environ["ANYMOLE_CACHE_DIR"]).resolve()
+    return [p for p in res.files if p.suffix == suffix and cache not in Path(p).resolve().parents]
 
 
 def _assert_channels_follow_the_rotations(bvh: Path) -> None:
