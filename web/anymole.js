@@ -104,8 +104,7 @@ function render(node) {
   // textareas it has drawn too, so a box shows a new result, or loses an old problem, at once
   if (w.type === PREVIEW_TYPE) {
     w.value = text;
-    const drawn = `[data-node-id=${JSON.stringify(String(node.id))}] textarea[data-anymole="results"]`;
-    for (const t of document.querySelectorAll(drawn)) if (t !== el) t.value = text;
+    for (const t of document.querySelectorAll(drawnBoxes(node))) if (t !== el) t.value = text;
   }
   paintErrors();
   node.setDirtyCanvas?.(true, true);
@@ -116,11 +115,13 @@ function render(node) {
 // the renderer): a style sheet rule names the Vue nodes of the open graph whose box shows a problem, so their
 // boxes are red whenever and however often the frontend draws them. (Elsewhere the box is the element above,
 // coloured directly; the rule matches it there too.)
+function drawnBoxes(node) { // CSS selector: the textareas the preview's Vue node of `node` draws as its box
+  return `[data-node-id=${JSON.stringify(String(node.id))}] textarea[data-anymole="results"]`;
+}
 const errorSheet = document.createElement("style");
 errorSheet.dataset.anymole = "errors";
 function paintErrors() {
-  const boxes = ourNodes().filter((n) => boxKind(n) === "error")
-    .map((n) => `[data-node-id=${JSON.stringify(String(n.id))}] textarea[data-anymole="results"]`);
+  const boxes = ourNodes().filter((n) => boxKind(n) === "error").map(drawnBoxes);
   errorSheet.textContent = boxes.length ? `${boxes.join(",\n")} { color: ${ERROR_COLOR} !important; }` : "";
   if (!errorSheet.isConnected) document.head.appendChild(errorSheet);
 }
