@@ -83,8 +83,8 @@ class EstimatorSettings:
 ESTIMATOR_PRESETS = presets(
     Preset("cpu", "the tiny from-scratch estimator on a CPU: many steps of small batches at a high rate, synthetic "
                   "poses of nearby blends with small perturbations, half of them carried onto the gaps, the depth MLP "
-                  "at a multiple of the rate, character crops, the frozen backbones' features computed once per image",
+                  "at a multiple of the rate, character crops",
            steps=2400, batch=8, lr=2e-3, synthetic_poses=600, perturb_deg=4.0, pair_span=3, depth_lr_mult=5.0,
-           crop_margin=1.25, gap_poses=0.5, backbone_once=True),
+           crop_margin=1.25, gap_poses=0.5),
     Preset("paper", "the paper's schedule (3,500 steps, lr 3e-4, no synthetic poses): for the published backbones"),
 )
