@@ -4,8 +4,9 @@ Why: an estimator at a large render size, batch or synthetic-pose count must be 
 upstream stages run, naming ANYMOLE_MAX_MEMORY_MB and the setting to lower, not after minutes of
 rendering when the allocator fails. The stage goes through three phases; its peak is the largest:
 
-- assembly: the stacked training set, the render set's views copied into it, and the synthetic
-  poses' float images before they are stacked (their renders' other buffers are freed by then);
+- assembly: the stacked training set, the render set's views copied into it, the synthetic poses'
+  float images before they are stacked (their renders' other buffers are freed by then), and in an
+  incremental re-run the parent's kept 8-bit renders (estimator/pose_renders.py);
 - held-out: the training set and the held-out poses' renders (memory.rendered_bytes; early stopping);
 - training: the training set, the held-out images, the frozen backbones' cached features, the
   network's weights (frozen once; trainable with gradient and Adam's two moments), and one step's
@@ -30,6 +31,7 @@ from .head import EstimatorConfig, JointEstimator
 from .settings import EstimatorSettings
 
 IMAGE_BYTES_PER_PIXEL = 12  # a float RGB training image
+KEPT_BYTES_PER_PIXEL = 3  # an 8-bit RGB render kept for the next edit (estimator/pose_renders.py)
 AUGMENT_COPIES = 4  # a training batch is gathered, cropped, shifted and colour-jittered: one copy each
 ADAM_COPIES = 4  # a trainable weight, its gradient and Adam's two moments
 
@@ -126,6 +128,9 @@ def estimator_footprint(cfg: EstimatorConfig, s: EstimatorSettings, views: int, 
                              f"lower synthetic_poses {size}" if syn else "lower the render size (Render Multi-View's "
                                                                          "height and width) or the context"),
         "the synthetic poses' renders": (IMAGE_BYTES_PER_PIXEL * px * views * syn, f"lower synthetic_poses {size}"),
+        # an incremental re-run holds its parent's kept renders (uint8) while it assembles its own
+        "the parent run's kept renders": (KEPT_BYTES_PER_PIXEL * px * views * syn if s.incremental else 0.0,
+                                          f"lower synthetic_poses {size}, or turn incremental off"),
         "the held-out poses": (memory.rendered_bytes(views, held, h, w), f"lower heldout_poses {size}"),
         "the backbone feature cache": (step.features * n if feature_cache_used(cfg, s) else 0.0,
                                        "turn backbone_once off or lower synthetic_poses"),
@@ -138,7 +143,8 @@ def estimator_footprint(cfg: EstimatorConfig, s: EstimatorSettings, views: int, 
     b = {k: parts.get(k, (0.0, ""))[0] for k in (*parts, *DEVICE_PARTS)}
     own = IMAGE_BYTES_PER_PIXEL * px * views * frames
     phases = {
-        "assembly": b["the training set"] + own + b["the synthetic poses' renders"],
+        "assembly": (b["the training set"] + own + b["the synthetic poses' renders"]
+                     + b["the parent run's kept renders"]),
         "held-out": b["the training set"] + b["the held-out poses"],
         "training": (b["the training set"] + IMAGE_BYTES_PER_PIXEL * px * views * held + b["the backbone feature cache"]
                      + b["the network's weights"] + b["a training step"]),

@@ -28,14 +28,15 @@ same, so the head trained before is a far better start than random weights. The 
   frame redraws every synthetic pose (they are drawn by position among the known frames), so f is
   then near 1 and the run is nearly a fresh one.
 
-What else an edit redoes. A continued head differs from its parent, so every reading of every gap
-changes, and the mimic's measured weighting reads the estimator's error on all the known frames of
-the video: Motion Mimic re-lifts every gap with the new head (about 2 % of an oracle run) rather than
-reuse an earlier gap's result read by another head. The oracle video is re-rendered (renders of the
-true motion, cheaper than a cache round trip). The coarse and fine videos stay cached per task: the
-coarse windows are autoregressive (each injects what the earlier windows generated) and the fine
-windows of a batch draw their noise from one generator in turn, so a gap's video depends on the
-other gaps' and per-gap entries would not reproduce a fresh run.
+What else an edit redoes. The synthetic poses the parent rendered too are not rendered again when the
+edit left the scene the same to a quarter of a pixel (estimator/pose_renders.py). A continued head
+differs from its parent, so every reading of every gap changes, and the mimic's measured weighting reads
+the estimator's error on all the known frames of the video: Motion Mimic re-lifts every gap with the new
+head (about 2 % of an oracle run) rather than reuse an earlier gap's result read by another head. The
+oracle video is re-rendered (renders of the true motion, cheaper than a cache round trip). The coarse
+and fine videos stay cached per task: the coarse windows are autoregressive (each injects what the
+earlier windows generated) and the fine windows of a batch draw their noise from one generator in turn,
+so a gap's video depends on the other gaps' and per-gap entries would not reproduce a fresh run.
 """
 
 from __future__ import annotations
@@ -125,8 +126,8 @@ def _index_path(cache: StageCache, lineage: str):
                     "the stage cache folder")
 
 
-def latest(cache: Optional[StageCache], lineage: Optional[str], expect: Mapping[str, Any]) -> Optional[Parent]:
-    """The lineage's most recent entry, verified, or None (no index, no entry, or a bad one)."""
+def indexed_key(cache: Optional[StageCache], lineage: Optional[str]) -> Optional[str]:
+    """The key the lineage's index names, or None (no index, or an unreadable or foreign one)."""
     if cache is None or lineage is None:
         return None
     path = _index_path(cache, lineage)
@@ -135,8 +136,15 @@ def latest(cache: Optional[StageCache], lineage: Optional[str], expect: Mapping[
         key = record["key"] if record.get("lineage") == lineage else None
     except (OSError, ValueError, TypeError, KeyError, AttributeError):
         return None
-    if not isinstance(key, str) or not key.isalnum():
+    return key if isinstance(key, str) and key.isalnum() else None
+
+
+def latest(cache: Optional[StageCache], lineage: Optional[str], expect: Mapping[str, Any]) -> Optional[Parent]:
+    """The lineage's most recent entry, verified, or None (no index, no entry, or a bad one)."""
+    key = indexed_key(cache, lineage)
+    if key is None:
         return None
+    path = _index_path(cache, lineage)
     hit = cache.load(ESTIMATOR.name, key, expect)
     if hit is None:
         log.warning("estimator index %s names %s, which is missing or corrupt: training afresh", path, key)

@@ -18,8 +18,9 @@ does. MotionMimic weighs each joint by it (mimic/confidence.py).
 
 from __future__ import annotations
 
+import logging
 from dataclasses import asdict, dataclass, field, replace
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 import torch
@@ -29,18 +30,23 @@ from ..autograd import trains
 from ..cache import StageCache, StageResult, cached_stage, stage_key
 from ..errors import AnymoleError
 from ..progress import CancelFn, ProgressFn, raise_if_cancelled, report
+from ..render.cameras import project_joints
 from ..rig.fk import motion_fk
 from ..rig.markers import Markers, character_markers, keypoints
 from ..rig.rotations import quat_mul, quat_normalise, axis_angle_to_quat, slerp
 from ..rig.skeleton import Motion
 from ..stages import ESTIMATOR
+from . import pose_renders
 from .crop import boxes_from_masks, crop_images, foreground_mask, from_crop, jitter_boxes
 from .head import EstimatorConfig, JointEstimator, build_estimator
 from .heldout import EarlyStop, HeldOut
-from .incremental import (Parent, changed_fraction, keyed_settings, latest, lineage_key, pose_digests, record,
+from .incremental import (Parent, changed_fraction, indexed_key, keyed_settings, latest, lineage_key, pose_digests,
+                          record,
                           steps_needed)
 from .settings import ESTIMATOR_PRESETS, EstimatorSettings
 from .train import shift_batch, train_estimator
+
+log = logging.getLogger("anymole.estimator")
 
 __all__ = ["ESTIMATOR_PRESETS", "EstimatorSettings", "EstimatorHandle", "EstimatorReading", "train_scene_estimator"]
 
@@ -245,31 +251,86 @@ def synthetic_motion(task, renders, settings: EstimatorSettings) -> Motion:
     return syn
 
 
+def _render_scene(renders, views: Sequence[int]) -> pose_renders.Scene:
+    """What the training views' renders depend on besides the pose (estimator/pose_renders.py)."""
+    return pose_renders.Scene(tuple(renders.cameras[v] for v in views), renders.floor, np.asarray(renders.centre),
+                              renders.lighting)
+
+
+def _usable(kept: Optional[pose_renders.KeptRenders], scene: pose_renders.Scene, shape: tuple) -> bool:
+    """Whether a parent's kept renders are this scene's renders (pose_renders.same_render), at this size."""
+    if kept is None:
+        return False
+    if tuple(kept.images.shape[:1]) + tuple(kept.images.shape[2:]) != shape:
+        log.info("kept synthetic renders are of another size: rendering every pose")
+        return False
+    j = kept.joints.reshape(-1, 3).double().numpy()
+    why = pose_renders.same_render(kept.scene, scene, np.stack([j.min(0), j.max(0)]))
+    if why:
+        log.info("kept synthetic renders not used (%s): rendering every pose", why)
+    return why is None
+
+
+def _render_poses(task, renders, syn: Motion, views: Sequence[int], digests: list,
+                  kept: Optional[pose_renders.KeptRenders],
+                  cancel: Optional[CancelFn]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(images uint8 [V,N,H,W,3], joint world positions [N,J,3] float64) of the synthetic poses in the
+    training views: the kept images of the poses the parent rendered too, the others rendered."""
+    n = syn.num_frames
+    have = kept.index() if kept is not None else {}
+    take = [have.get(d, -1) for d in digests]
+    hit = [i for i, j in enumerate(take) if j >= 0]
+    miss = [i for i, j in enumerate(take) if j < 0]
+    if not hit:  # nothing kept: the poses as drawn
+        out = renders.render_motion(task.character, syn, list(range(n)), views=views, cancel=cancel)
+        return torch.from_numpy(out.images), torch.as_tensor(np.asarray(out.joints), dtype=torch.float64)
+    src = torch.as_tensor([take[i] for i in hit])
+    images = torch.empty((len(views), n) + tuple(kept.images.shape[2:]), dtype=torch.uint8)
+    joints = torch.empty((n,) + tuple(kept.joints.shape[1:]), dtype=torch.float64)
+    images[:, hit] = kept.images[:, src]
+    joints[hit] = kept.joints[src].double()
+    if miss:
+        sub = Motion(np.asarray(syn.rotations)[miss], np.asarray(syn.translations)[miss], syn.fps, syn.name)
+        out = renders.render_motion(task.character, sub, list(range(len(miss))), views=views, cancel=cancel)
+        images[:, miss] = torch.from_numpy(out.images)
+        joints[miss] = torch.as_tensor(np.asarray(out.joints), dtype=torch.float64)
+    log.info("synthetic poses: %d of %d renders kept from the parent run, %d rendered", len(hit), n, len(miss))
+    return images, joints
+
+
 def _synthetic_set(task, renders, views: Sequence[int], settings: EstimatorSettings, markers: Markers, cams,
-                   cancel: Optional[CancelFn]):
-    """(images, targets, weights) of the synthetic training poses rendered in the training views."""
+                   cancel: Optional[CancelFn], kept: Optional[pose_renders.KeptRenders] = None):
+    """(images, targets, weights, what to keep for the next run) of the synthetic training poses rendered
+    in the training views; with `kept` (a parent run's renders) the poses it has are not rendered again."""
     syn = synthetic_motion(task, renders, settings)
     h, w = renders.height, renders.width
-    out = renders.render_motion(task.character, syn, list(range(syn.num_frames)), views=views, cancel=cancel)
-    si = out.images_f.reshape(-1, h, w, 3)
-    st = torch.cat([out.joints_px, out.joints_ndc_depth[..., None]], -1)
+    scene = _render_scene(renders, views)
+    digests = pose_digests(np.asarray(syn.rotations), np.asarray(syn.translations), np.ones(syn.num_frames))
+    kept = kept if _usable(kept, scene, (len(views), h, w, 3)) else None
+    images, joints = _render_poses(task, renders, syn, views, digests, kept, cancel)
+    xy, depth = project_joints(list(cams), joints.numpy())
+    si = images.float().div_(255.0).reshape(-1, h, w, 3)
+    st = torch.cat([xy, depth[..., None]], -1)
     if markers.count:
         st = torch.cat([st, marker_targets(task.character, syn, range(syn.num_frames), cams, markers)], 2)
-    return si, st.reshape(si.shape[0], -1, 3).float(), torch.ones(len(si))
+    mine = pose_renders.KeptRenders(digests, images, joints, scene)
+    return si, st.reshape(si.shape[0], -1, 3).float(), torch.ones(len(si)), mine
 
 
 def _training_set(task, renders, views: Sequence[int], settings: EstimatorSettings, markers: Markers,
-                  cancel: Optional[CancelFn]):
-    """(images [N,H,W,3], targets [N,K,3], weights [N]): the render set's views, then synthetic poses."""
+                  cancel: Optional[CancelFn], kept: Optional[pose_renders.KeptRenders] = None):
+    """(images [N,H,W,3], targets [N,K,3], weights [N], the synthetic renders to keep or None): the render
+    set's views, then synthetic poses (those in `kept`, a parent run's, not rendered again)."""
     images, targets, weights = renderset_training_data(renders, views, settings.keyframe_weight)
     cams = [renders.cameras[v] for v in views]
     if markers.count:
         mt = marker_targets(task.character, task.motion, renders.frames, cams, markers)
         targets = torch.cat([targets, mt.reshape(-1, markers.count, 3)], 1)
+    mine = None
     if settings.synthetic_poses > 0:
-        si, st, sw = _synthetic_set(task, renders, views, settings, markers, cams, cancel)
+        si, st, sw, mine = _synthetic_set(task, renders, views, settings, markers, cams, cancel, kept)
         images, targets, weights = torch.cat([images, si]), torch.cat([targets, st]), torch.cat([weights, sw])
-    return images, targets, weights
+    return images, targets, weights, mine
 
 
 def _training_boxes(images: torch.Tensor, base: dict, views: Sequence[int], known_frames: int,
@@ -323,7 +384,7 @@ def heldout_set(task, renders, views: Sequence[int], settings: EstimatorSettings
     (another seed), read as a video frame is: the un-jittered character box, or the whole frame."""
     s = replace(settings, synthetic_poses=settings.heldout_poses, seed=settings.seed + HELDOUT_SEED)
     cams = [renders.cameras[v] for v in views]
-    images, targets, _ = _synthetic_set(task, renders, views, s, markers, cams, cancel)
+    images, targets, _, _ = _synthetic_set(task, renders, views, s, markers, cams, cancel)
     boxes = None
     if crops:
         view_of = torch.arange(len(views)).repeat_interleave(s.synthetic_poses)
@@ -366,10 +427,17 @@ def _continue_from(task, renders, model, settings: EstimatorSettings, parent: Op
 
 
 def _train(task, renders, model, views, settings: EstimatorSettings, markers: Markers, base: dict, device,
-           progress: Optional[ProgressFn], cancel: Optional[CancelFn]) -> tuple[list, int, bool, dict]:
+           progress: Optional[ProgressFn], cancel: Optional[CancelFn],
+           keep: Optional[Callable[[Optional[pose_renders.KeptRenders]], None]] = None,
+           kept: Optional[pose_renders.KeptRenders] = None) -> tuple[list, int, bool, dict]:
     """Train `model` in place on the render set (and synthetic poses): (losses, images, trained on
-    crops, early-stopping summary or {})."""
-    images, targets, weights = _training_set(task, renders, views, settings, markers, cancel)
+    crops, early-stopping summary or {}). kept: a parent run's synthetic renders to take poses from;
+    keep(renders): called with this run's before training (incremental re-runs keep them)."""
+    images, targets, weights, mine = _training_set(task, renders, views, settings, markers, cancel, kept)
+    del kept
+    if keep is not None:
+        keep(mine)
+    del mine
     raise_if_cancelled(cancel)
     boxes = _training_boxes(images, base, views, renders.images.shape[1], settings)
     stopper = None
@@ -425,14 +493,20 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
     lineage = (lineage_key(task, renders, cfg.to_dict(), settings, model.backbone_fingerprint())
                if settings.incremental and cache is not None else None)
     inputs, parent, own = _fresh_or_continued(cache, inputs, lineage, expect)
+    run_key = stage_key(ESTIMATOR, *inputs)
     trained: dict = {}
+
+    def keep(renders_made: Optional[pose_renders.KeptRenders]) -> None:
+        if lineage is not None and renders_made is not None:  # for the lineage's next run
+            pose_renders.save(cache, run_key, renders_made)
 
     def compute():
         from .footprint import check_estimator
 
         check_estimator(cfg, settings, len(views), int(renders.images.shape[1]), device=torch.device(device).type)
         run, cont, digests = _continue_from(task, renders, model, settings, parent, device)
-        losses, n, crop, stop = _train(task, renders, model, views, run, markers, base, device, progress, cancel)
+        losses, n, crop, stop = _train(task, renders, model, views, run, markers, base, device, progress, cancel,
+                                       keep, pose_renders.load(cache, parent.key) if parent is not None else None)
         trained.update(losses=losses, num_images=n, steps_trained=len(losses), **stop, **cont)
         return model.head_state_dict(), {"losses": [float(x) for x in losses[-50:]], "config": cfg.to_dict(),
                                          "crop": crop, "steps_trained": len(losses), **stop, **cont,
@@ -442,7 +516,10 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
         res = StageResult(own.tensors, own.meta, own.key, True)
     else:
         res = cached_stage(cache, ESTIMATOR, inputs, compute, expect=expect)
+    replaced = indexed_key(cache, lineage)
     record(cache, lineage, res.key)
+    if replaced is not None and replaced != res.key:  # only the latest run is ever a parent
+        pose_renders.drop(cache, replaced)
     base["key"] = res.key
     if not res.meta.get("crop", True):  # trained on whole frames (the character fills the frame)
         base.update(crop_margin=0.0, backgrounds=None)
