@@ -9,7 +9,8 @@ L2P / L2Q ratios to the keyframe interpolation; then the incremental run's time 
 the same edited task (issue 25: at most 0.25) and its ratios against the fresh ones (within 5 %).
 CPU seconds of this process (per node and in all) are given beside the wall times: on a shared CPU
 they are the figures the other load does not inflate. `--part chain` (runs 1 and 2) and `--part fresh`
-(run 3) can run side by side; whichever ends last prints the whole result.
+(run 3) can run side by side; whichever ends last prints the whole result. The cache as run 1 left it
+stays in `benchmarks/.cache/edit/chain/after_first`, to re-run the edit alone with other code.
 
     python -m benchmarks.bench_edit                     # the shipped settings (about an hour on 2 cores)
     python -m benchmarks.bench_edit --fast --write      # smaller renders, estimator cut: NOT the default
@@ -125,6 +126,8 @@ def main() -> None:
     if args.part in ("all", "chain"):
         shutil.rmtree(work / "chain", ignore_errors=True)
         parts["first_fresh"] = run_once(base, work / "chain" / "cache", work / "chain" / "out1")
+        # the cache as the first run left it, to re-run the edit alone (other code, other settings)
+        shutil.copytree(work / "chain" / "cache", work / "chain" / "after_first")
         parts["edited_incremental"] = run_once(edited, work / "chain" / "cache", work / "chain" / "out2")
     if args.part in ("all", "fresh"):
         shutil.rmtree(work / "fresh", ignore_errors=True)
