@@ -9,7 +9,7 @@ from ._base import (ANYMOLE_ESTIMATOR, ANYMOLE_MOTION, ANYMOLE_RENDERS, ANYMOLE_
 
 def render_front(character, motion, renders, frames):
     """GL renders of `frames` of `motion` in the render set's front camera, IMAGE [F,H,W,3]."""
-    return renders.render_motion(character, motion, frames, views=[0]).images_f[0]
+    return renders.render_motion(character, motion, frames, views=[0], masks=False).images_f[0]
 
 
 def _settings_inputs():

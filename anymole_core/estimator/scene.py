@@ -235,7 +235,7 @@ def marker_targets(character, motion: Motion, frames: Sequence[int], cameras, ma
 
 def scene_backgrounds(task, renders) -> torch.Tensor:
     """[V,H,W,3] every view of the render set's scene without the character (floor, light, white)."""
-    out = renders.render_motion(task.character, task.motion, [int(renders.frames[0])])
+    out = renders.render_motion(task.character, task.motion, [int(renders.frames[0])], masks=False)
     return torch.as_tensor(out.background, dtype=torch.float32)
 
 
@@ -282,7 +282,7 @@ def _render_poses(task, renders, syn: Motion, views: Sequence[int], digests: lis
     hit = [i for i, j in enumerate(take) if j >= 0]
     miss = [i for i, j in enumerate(take) if j < 0]
     if not hit:  # nothing kept: the poses as drawn
-        out = renders.render_motion(task.character, syn, list(range(n)), views=views, cancel=cancel)
+        out = renders.render_motion(task.character, syn, list(range(n)), views=views, cancel=cancel, masks=False)
         return torch.from_numpy(out.images), torch.as_tensor(np.asarray(out.joints), dtype=torch.float64)
     src = torch.as_tensor([take[i] for i in hit])
     images = torch.empty((len(views), n) + tuple(kept.images.shape[2:]), dtype=torch.uint8)
@@ -291,7 +291,8 @@ def _render_poses(task, renders, syn: Motion, views: Sequence[int], digests: lis
     joints[hit] = kept.joints[src].double()
     if miss:
         sub = Motion(np.asarray(syn.rotations)[miss], np.asarray(syn.translations)[miss], syn.fps, syn.name)
-        out = renders.render_motion(task.character, sub, list(range(len(miss))), views=views, cancel=cancel)
+        out = renders.render_motion(task.character, sub, list(range(len(miss))), views=views, cancel=cancel,
+                                    masks=False)
         images[:, miss] = torch.from_numpy(out.images)
         joints[miss] = torch.as_tensor(np.asarray(out.joints), dtype=torch.float64)
     log.info("synthetic poses: %d of %d renders kept from the parent run, %d rendered", len(hit), n, len(miss))

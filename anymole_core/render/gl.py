@@ -127,14 +127,15 @@ def _floor_meshes(floor: Floor, pyrender) -> list:
 class RenderedFrames:
     """GL renders of some frames of a motion from V cameras, with the scene they were made in.
 
-    images uint8 [V,F,H,W,3]; masks bool [V,F,H,W] (pixel centre covered by the character); joints
+    images uint8 [V,F,H,W,3]; masks bool [V,F,H,W] (pixel centre covered by the character; None when
+    the render was asked for images only); joints
     [F,J,3] world; joints_px [V,F,J,2] and joints_ndc_depth [V,F,J] (render.cameras conventions);
     background float [V,H,W,3] 0..1: the scene without the character, what a frame's character
     mask is measured against. floor, centre and lighting are those used (to rebuild the scene).
     """
 
     images: np.ndarray
-    masks: np.ndarray
+    masks: Optional[np.ndarray]
     joints: np.ndarray
     joints_px: Tensor
     joints_ndc_depth: Tensor
@@ -241,10 +242,12 @@ def _over_floor(rgba: np.ndarray, alpha: np.ndarray, floor_img: Optional[np.ndar
 
 def _render_character(r, views: _HeadlightViews, meshes, verts_np, normals_np, floor_img: Optional[np.ndarray],
                       shape: tuple[int, int, int, int], progress: Optional[ProgressFn],
-                      cancel: Optional[CancelFn]) -> tuple[np.ndarray, np.ndarray]:
-    """(images uint8 [V,F,H,W,3], masks bool [V,F,H,W]): each frame drawn alone over a transparent
+                      cancel: Optional[CancelFn], want_masks: bool = True) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """(images uint8 [V,F,H,W,3], masks bool [V,F,H,W] or None): each frame drawn alone over a transparent
     background in every view, composited over the floor with its multisample coverage (exact for the
-    resolve's average of samples, as the floor neither occludes nor lights the character)."""
+    resolve's average of samples, as the floor neither occludes nor lights the character). Without
+    `want_masks` the silhouette pass is skipped where the shaded pass has alpha (EGL; OSMesa's RGB-only
+    pass still needs it to composite), so the images are the same and the masks None."""
     pyrender = views.pyrender
     V, F, h, w = shape
     flags = pyrender.RenderFlags.SKIP_CULL_FACES
@@ -263,27 +266,29 @@ def _render_character(r, views: _HeadlightViews, meshes, verts_np, normals_np, f
         for vi in range(V):
             views.use_view(scene, cam_nodes, light_node, vi)
             rgba, _ = r.render(scene, flags=flags | pyrender.RenderFlags.RGBA)
-            # silhouette: a single-sample (pixel centre) flat pass (cheap: no shading, no resolve)
-            seg, _ = r.render(scene, flags=flags_seg, seg_node_map={mesh_node: (255, 255, 255)})
-            masks[vi, fi] = seg[..., 0] > 127
+            if want_masks or rgba.shape[-1] != 4:
+                # silhouette: a single-sample (pixel centre) flat pass (cheap: no shading, no resolve)
+                seg, _ = r.render(scene, flags=flags_seg, seg_node_map={mesh_node: (255, 255, 255)})
+                masks[vi, fi] = seg[..., 0] > 127
             # coverage from the resolved alpha; OSMesa returns RGB only: use the hard mask there
             a = rgba[..., 3] if rgba.shape[-1] == 4 else (masks[vi, fi].astype(np.uint8) * 255)
             images[vi, fi] = _over_floor(rgba, a, None if floor_img is None else floor_img[vi])
         scene.remove_node(mesh_node)
         report(progress, fi + 1, F)
-    return images, masks
+    return images, (masks if want_masks else None)
 
 
 def render_frames(character: Character, motion: Motion, frames: Sequence[int], cameras: Sequence[Camera],
                   size: Optional[tuple[int, int]] = None, *, floor: Optional[Floor] | bool = True,
                   lighting: Lighting = Lighting(), centre: Optional[np.ndarray] = None,
                   progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None,
-                  check_framing: bool = True) -> RenderedFrames:
+                  check_framing: bool = True, masks: bool = True) -> RenderedFrames:
     """Render `frames` of `motion` from every camera.
 
     size: (height, width); default the cameras' size (cameras are resized to it otherwise).
     floor: a Floor, True (a floor under the rendered frames) or False/None (white background only).
     centre: the scene centre the headlight is aimed by (default the mean of the drawn points).
+    masks: also the silhouettes (RenderedFrames.masks; off: None, and one pass less per view and frame).
     """
     cameras, h, w = _frame_cameras(cameras, size)
     frames = [int(f) for f in frames]
@@ -311,11 +316,11 @@ def render_frames(character: Character, motion: Motion, frames: Sequence[int], c
     r = _renderer(w, h)
     views = _HeadlightViews(cameras, lighting, centre, pyrender)
     floor_img = None if floor is None else _render_floor(r, views, floor, h, w, pyrender.RenderFlags.SKIP_CULL_FACES)
-    images, masks = _render_character(r, views, meshes, verts_np, normals_np, floor_img,
-                                      (len(cameras), len(frames), h, w), progress, cancel)
+    images, sil = _render_character(r, views, meshes, verts_np, normals_np, floor_img,
+                                    (len(cameras), len(frames), h, w), progress, cancel, masks)
     background = np.full((len(cameras), h, w, 3), 255.0, np.float32) if floor_img is None else floor_img
     joints_np = joints.numpy()
     joints_px, joints_ndc_depth = project_joints(cameras, joints_np)
-    return RenderedFrames(images=images, masks=masks, joints=joints_np, joints_px=joints_px,
+    return RenderedFrames(images=images, masks=sil, joints=joints_np, joints_px=joints_px,
                           joints_ndc_depth=joints_ndc_depth, cameras=tuple(cameras), floor=floor, centre=centre,
                           lighting=lighting, background=np.clip(background, 0.0, 255.0) / 255.0)

@@ -102,13 +102,15 @@ class RenderSet:
 
 
     def render_motion(self, character: Character, motion: Motion, frames: Sequence[int],
-                      views: Optional[Sequence[int]] = None, cancel: Optional[CancelFn] = None) -> RenderedFrames:
+                      views: Optional[Sequence[int]] = None, cancel: Optional[CancelFn] = None,
+                      masks: bool = True) -> RenderedFrames:
         """GL renders of any frames of any motion in this set's scene: the same cameras (all, or
-        `views`), floor, light and centre (oracle videos, extra training poses, previews)."""
+        `views`), floor, light and centre (oracle videos, extra training poses, previews). masks: also
+        the silhouettes (off: a pass less per view and frame, the same images)."""
         cams = list(self.cameras) if views is None else [self.cameras[v] for v in views]
         return render_motion_frames(character, motion, frames, cams, None,
                                     floor=self.floor if self.floor is not None else False, lighting=self.lighting,
-                                    centre=self.centre, cancel=cancel)
+                                    centre=self.centre, cancel=cancel, masks=masks)
 
     def camera_info(self) -> list[dict]:
         """Per view: name, azimuth, intrinsics, extrinsics and projection (JSON-friendly)."""
@@ -119,11 +121,12 @@ class RenderSet:
 def render_motion_frames(character: Character, motion: Motion, frames: Sequence[int], cameras: Sequence[Camera],
                          size: Optional[tuple[int, int]] = None, floor: Optional[Floor] | bool = True,
                          lighting: Lighting = Lighting(), centre: Optional[np.ndarray] = None,
-                         progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None) -> RenderedFrames:
+                         progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None,
+                         masks: bool = True) -> RenderedFrames:
     """GL renders of any frames of any motion under given cameras (oracle videos, previews):
     render_frames with the framing check on."""
     return render_frames(character, motion, frames, cameras, size, floor=floor, lighting=lighting, centre=centre,
-                         progress=progress, cancel=cancel)
+                         progress=progress, cancel=cancel, masks=masks)
 
 
 def render_multiview(task: Task, views: str | Sequence = "paper", elevation_deg: float = 20.0,

@@ -22,7 +22,7 @@ def oracle_video(task, renders, video_fps: float = 15.0, view: int = 0) -> Gener
     times that fall between task frames take the nearest frame)."""
     times = oracle_times(task, video_fps)
     frames = [int(round(t * task.fps)) for t in times]
-    out = renders.render_motion(task.character, task.motion, frames, views=[view])
+    out = renders.render_motion(task.character, task.motion, frames, views=[view], masks=False)
     known = set(int(k) for k in task.keyframes)
     kinds = tuple(CONTEXT if f < task.n_context else KEYFRAME if f in known else NEW for f in frames)
     return GeneratedVideo(images=out.images_f[0], times=np.asarray(frames) / task.fps, kinds=kinds,

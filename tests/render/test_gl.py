@@ -44,6 +44,15 @@ def test_render_images_masks_and_joints():
     assert len(inside) >= 10 and np.mean(inside) > 0.8
 
 
+def test_images_only_skips_the_silhouettes_not_the_pixels():
+    ch, m, cams = _setup()
+    both = render_motion_frames(ch, m, [0, 2], cams, floor=True)
+    only = render_motion_frames(ch, m, [0, 2], cams, floor=True, masks=False)
+    assert only.masks is None and both.masks is not None and both.masks.any()
+    assert np.array_equal(only.images, both.images)
+    assert torch.equal(only.joints_px, both.joints_px) and np.array_equal(only.background, both.background)
+
+
 def test_rendered_frames_is_typed_and_frozen():
     ch, m, cams = _setup(size=(24, 32))
     out = gl.render_frames(ch, m, [1], cams, floor=True)
