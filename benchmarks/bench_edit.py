@@ -10,7 +10,8 @@ the same edited task (issue 25: at most 0.25) and its ratios against the fresh o
 CPU seconds of this process (per node and in all) are given beside the wall times: on a shared CPU
 they are the figures the other load does not inflate. `--part chain` (runs 1 and 2) and `--part fresh`
 (run 3) can run side by side; whichever ends last prints the whole result. The cache as run 1 left it
-stays in `benchmarks/.cache/edit/chain/after_first`, to re-run the edit alone with other code.
+stays in `benchmarks/.cache/edit/chain/after_first`, to re-run the edit alone with other code, or with
+the continued run's steps scaled (`--steps-scale K`, an experiment: docs/EXPERIMENTS.md).
 
     python -m benchmarks.bench_edit                     # the shipped settings (about an hour on 2 cores)
     python -m benchmarks.bench_edit --fast --write      # smaller renders, estimator cut: NOT the default
@@ -85,6 +86,27 @@ def edited_keyframes(overrides: dict, index: int, by: int) -> list[int]:
     return kf
 
 
+def scaled_edit(edited: dict, work: Path, k: float) -> dict:
+    """The incremental re-run alone, its steps ceil(k x f x steps) (the shipped rule is k = 1), from a copy of
+    the cache the chain's first run left."""
+    import math
+
+    import anymole_core.estimator.scene as scene
+
+    src = work / "chain" / "after_first"
+    if not src.is_dir():
+        raise SystemExit(f"{src} is missing: run the chain first (python -m benchmarks.bench_edit --part chain)")
+    dst = work / f"scaled_{k:g}"
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(src, dst / "cache")
+    shipped = scene.steps_needed
+    scene.steps_needed = lambda f, steps: int(min(max(math.ceil(k * f * steps - 1e-9), 1), steps))
+    try:
+        return {"steps_scale": k, **run_once(edited, dst / "cache", dst / "out")}
+    finally:
+        scene.steps_needed = shipped
+
+
 def _summary(args, case, parts: dict) -> dict:
     first, incremental, fresh = parts["first_fresh"], parts["edited_incremental"], parts["edited_fresh"]
 
@@ -113,15 +135,22 @@ def main() -> None:
     ap.add_argument("--fast", action="store_true", help=f"cut the estimator ({FAST}): not the shipped figure")
     ap.add_argument("--part", choices=("all", "chain", "fresh"), default="all",
                     help="chain: the first run and the incremental re-run; fresh: the edited task fresh")
+    ap.add_argument("--steps-scale", type=float, default=0.0, metavar="K",
+                    help="an experiment, not a setting: re-run only the edit, from the cache the last chain's first "
+                         "run left (chain/after_first), with the continued run's steps scaled by K; prints JSON")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--write", action="store_true", help="write benchmarks/results/bench_edit.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)
     (case,) = select(args.case)
     base = by_role(WORKFLOW, {**case.overrides(DEFAULT_DIR), **(FAST if args.fast else {})})  # node ids
     base["8.overrides"] = "incremental=true"  # the default, set so the benchmark keeps measuring it
     edited = {**base, "2.keyframes": ",".join(str(k) for k in edited_keyframes(base, args.keyframe, args.by))}
     work = CACHE / "edit"
+    if args.steps_scale > 0:
+        print(json.dumps(scaled_edit(edited, work, args.steps_scale), indent=2))
+        return
     parts: dict = {}
     if args.part in ("all", "chain"):
         shutil.rmtree(work / "chain", ignore_errors=True)
