@@ -114,7 +114,7 @@ def _floor_points(floor: Floor) -> np.ndarray:
 
 def same_render(old: Scene, new: Scene, box: np.ndarray) -> Optional[str]:
     """None when a pose rendered in `old` is the render `new` would make (module docstring), else why
-    not. box [2,3]: the lowest and highest corner of the character's points over the known frames."""
+    not. box [2,3]: the lowest and highest corner of the character's box (its joints over the poses)."""
     if len(old.cameras) != len(new.cameras) or old.lighting != new.lighting:
         return "other views or lighting"
     if any((a.width, a.height) != (b.width, b.height) for a, b in zip(old.cameras, new.cameras)):

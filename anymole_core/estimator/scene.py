@@ -41,8 +41,7 @@ from .crop import boxes_from_masks, crop_images, foreground_mask, from_crop, jit
 from .head import EstimatorConfig, JointEstimator, build_estimator
 from .heldout import EarlyStop, HeldOut
 from .incremental import (Parent, changed_fraction, indexed_key, keyed_settings, latest, lineage_key, pose_digests,
-                          record,
-                          steps_needed)
+                          record, steps_needed)
 from .settings import ESTIMATOR_PRESETS, EstimatorSettings
 from .train import shift_batch, train_estimator
 
