@@ -154,10 +154,15 @@ class KeptRenders:
 
 
 def save(cache: Optional[StageCache], key: str, kept: KeptRenders) -> None:
+    """Keep the renders of run `key` for the lineage's next run. Best effort: a cache that cannot take
+    them (a full disk, a read-only folder) costs the next edit its renders, not this run its result."""
     if cache is None:
         return
-    cache.save(STAGE, renders_key(key), {"images": kept.images.contiguous(), "joints": kept.joints.contiguous()},
-               {"digests": list(kept.digests), "scene": kept.scene.to_meta()})
+    try:
+        cache.save(STAGE, renders_key(key), {"images": kept.images.contiguous(), "joints": kept.joints.contiguous()},
+                   {"digests": list(kept.digests), "scene": kept.scene.to_meta()})
+    except OSError as e:
+        log.warning("could not keep the synthetic renders for the next edit (%s); it will render them", e)
 
 
 def load(cache: Optional[StageCache], key: str) -> Optional[KeptRenders]:
@@ -195,3 +200,5 @@ def drop(cache: Optional[StageCache], key: str) -> None:
             f.unlink()
         except FileNotFoundError:
             pass
+        except OSError as e:  # the set stays; a later run of the lineage never reads it
+            log.warning("could not remove %s (%s)", f, e)

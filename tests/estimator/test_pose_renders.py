@@ -149,3 +149,31 @@ def test_the_footprint_counts_the_parent_renders_of_an_incremental_run():
     kept = KEPT_BYTES_PER_PIXEL * HW[0] * HW[1] * 3 * SETTINGS.synthetic_poses
     assert on.phases["assembly"] - off.phases["assembly"] == pytest.approx(kept)
     assert off.parts["the parent run's kept renders"][0] == 0.0
+
+
+def test_a_cache_that_cannot_take_the_renders_does_not_fail_the_run(tmp_path, monkeypatch, caplog):
+    cache = StageCache(tmp_path / "cache")
+
+    def full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(cache, "save", full)
+    kept = pose_renders.KeptRenders(["a"], torch.zeros(1, 1, 4, 4, 3, dtype=torch.uint8),
+                                    torch.zeros(1, 2, 3, dtype=torch.float64), _scene())
+    with caplog.at_level(logging.WARNING, logger="anymole.estimator"):
+        pose_renders.save(cache, "k1", kept)
+    assert any("could not keep" in r.getMessage() for r in caplog.records)
+    assert pose_renders.load(cache, "k1") is None
+    pose_renders.drop(cache, "k1")  # nothing there: no error
+
+
+def test_kept_renders_round_trip_through_the_cache(tmp_path):
+    cache = StageCache(tmp_path / "cache")
+    kept = pose_renders.KeptRenders(["a", "b"], torch.randint(0, 255, (2, 2, 4, 4, 3), dtype=torch.uint8),
+                                    torch.rand(2, 3, 3, dtype=torch.float64), _scene(floor_dx=0.1))
+    pose_renders.save(cache, "k1", kept)
+    back = pose_renders.load(cache, "k1")
+    assert back.digests == ["a", "b"] and torch.equal(back.images, kept.images) and torch.equal(back.joints, kept.joints)
+    assert pose_renders.same_render(kept.scene, back.scene, BOX) is None
+    pose_renders.drop(cache, "k1")
+    assert pose_renders.load(cache, "k1") is None
