@@ -173,7 +173,8 @@ def test_kept_renders_round_trip_through_the_cache(tmp_path):
                                     torch.rand(2, 3, 3, dtype=torch.float64), _scene(floor_dx=0.1))
     pose_renders.save(cache, "k1", kept)
     back = pose_renders.load(cache, "k1")
-    assert back.digests == ["a", "b"] and torch.equal(back.images, kept.images) and torch.equal(back.joints, kept.joints)
+    assert back.digests == ["a", "b"] and torch.equal(back.images, kept.images)
+    assert torch.equal(back.joints, kept.joints)
     assert pose_renders.same_render(kept.scene, back.scene, BOX) is None
     pose_renders.drop(cache, "k1")
     assert pose_renders.load(cache, "k1") is None
