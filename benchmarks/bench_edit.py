@@ -60,7 +60,8 @@ def run_once(overrides: dict, cache: Path, out: Path) -> dict:
     size = max([task.character.skeleton.size()] + [float(abs(m.vertices.max(0) - m.vertices.min(0)).max())
                                                      for m in task.character.meshes])
     info = {k: est.info[k] for k in ("cached", "steps_trained", "continued_from", "changed_fraction") if k in est.info}
-    return {"keyframes": list(task.keyframes), "wall_s": round(wall, 1),
+    return {"keyframes": list(task.keyframes), "gaps": len(task.gaps()),
+            "generated_frames": int(len(task.generated_frames)), "wall_s": round(wall, 1),
             "estimator_s": round(res.timings[est_id], 1),
             "mimic_s": round(res.timings[res.nodes_of_type("MotionMimic")[0]], 1),
             "cpu_s": {"run": round(cpu_s, 1), "estimator": round(cpu.of(est_id), 1),
@@ -87,10 +88,8 @@ def edited_keyframes(overrides: dict, index: int, by: int) -> list[int]:
 
 
 def scaled_edit(edited: dict, work: Path, k: float) -> dict:
-    """The incremental re-run alone, its steps ceil(k x f x steps) (the shipped rule is k = 1), from a copy of
-    the cache the chain's first run left."""
-    import math
-
+    """The incremental re-run alone, its steps the shipped rule's for k x the changed fraction f, from a copy
+    of the cache the chain's first run left."""
     import anymole_core.estimator.scene as scene
 
     src = work / "chain" / "after_first"
@@ -100,7 +99,7 @@ def scaled_edit(edited: dict, work: Path, k: float) -> dict:
     shutil.rmtree(dst, ignore_errors=True)
     shutil.copytree(src, dst / "cache")
     shipped = scene.steps_needed
-    scene.steps_needed = lambda f, steps: int(min(max(math.ceil(k * f * steps - 1e-9), 1), steps))
+    scene.steps_needed = lambda f, steps: shipped(k * f, steps)
     try:
         return {"steps_scale": k, **run_once(edited, dst / "cache", dst / "out")}
     finally:

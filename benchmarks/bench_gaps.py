@@ -21,48 +21,32 @@ Prints JSON (benchmarks/report.py); --write puts it into benchmarks/results/benc
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
-import time
 
 import numpy as np
 import torch
 
-from benchmarks.bench_mimic_oracle import CACHE, WORKFLOW, NodeCpu, _ratio, metrics_of
+from benchmarks.bench_edit import run_once
+from benchmarks.bench_mimic_oracle import CACHE, WORKFLOW
 from benchmarks.characters import DEFAULT_DIR, select
 from benchmarks.report import emit
 from tests._support.roles import by_role
 
 
 def run_gaps(case, gaps: int, steps: int | None, work) -> dict:
-    """One run of the oracle workflow on the first `gaps` gaps of the case's default task."""
-    from nodes.headless import run_workflow
-
+    """One run of the oracle workflow on the first `gaps` gaps of the case's default task (bench_edit's run)."""
     ov = {**case.overrides(DEFAULT_DIR), "DefineTask.num_keyframes": gaps}
     if steps:
         ov["TrainSceneEstimator.steps"] = steps
     shutil.rmtree(work, ignore_errors=True)
-    os.environ["ANYMOLE_CACHE_DIR"] = str(work / "cache")
-    cpu = NodeCpu()
-    t0, c0 = time.time(), time.process_time()
-    res = run_workflow(WORKFLOW, work / "out", by_role(WORKFLOW, ov), log=cpu.log)
-    wall, cpu_s = time.time() - t0, time.process_time() - c0
-    task = res.output(res.nodes_of_type("DefineTask")[0], 0)
-    est, mim_id = res.nodes_of_type("TrainSceneEstimator")[0], res.nodes_of_type("MotionMimic")[0]
-    mim, itp = metrics_of(res, "oracle mimic"), metrics_of(res, "interpolation")
-    n, frames = len(task.gaps()), int(len(task.generated_frames))
-    size = max([task.character.skeleton.size()] + [float(np.ptp(m.vertices, 0).max()) for m in task.character.meshes])
-    secs = {"run": wall, "estimator": res.timings[est], "mimic": res.timings[mim_id]}
-    cpus = {"run": cpu_s, "estimator": cpu.of(est), "mimic": cpu.of(mim_id)}
+    r = run_once(by_role(WORKFLOW, ov), work / "cache", work / "out")
+    n, frames = r["gaps"], r["generated_frames"]
+    secs = {"run": r["wall_s"], "estimator": r["estimator_s"], "mimic": r["mimic_s"]}
     return {
-        "gaps": n, "generated_frames": frames, "keyframes": list(task.keyframes),
-        "seconds": {k: round(v, 1) for k, v in secs.items()},
-        "cpu_seconds": {k: round(v, 1) for k, v in cpus.items()},
-        "seconds_per_gap": {k: round(v / n, 2) for k, v in secs.items()},
-        "mimic_cpu_seconds_per_frame": round(cpus["mimic"] / max(frames, 1), 3),
-        "l2p_ratio": _ratio(mim["l2p_joint"], itp["l2p_joint"], size),
-        "l2q_ratio": _ratio(mim["l2q_joint"], itp["l2q_joint"], 1.0),
-        "loadavg_after": [round(x, 2) for x in os.getloadavg()],
+        "gaps": n, "generated_frames": frames, "keyframes": r["keyframes"], "seconds": secs,
+        "cpu_seconds": r["cpu_s"], "seconds_per_gap": {k: round(v / n, 2) for k, v in secs.items()},
+        "mimic_cpu_seconds_per_frame": round(r["cpu_s"]["mimic"] / max(frames, 1), 3),
+        "l2p_ratio": r["l2p_ratio"], "l2q_ratio": r["l2q_ratio"], "loadavg_after": r["loadavg"]["after"],
     }
 
 
