@@ -17,7 +17,7 @@ the continued run's steps scaled (`--steps-scale K`, an experiment: docs/EXPERIM
     python -m benchmarks.bench_edit --fast --write      # smaller renders, estimator cut: NOT the default
     python -m benchmarks.bench_edit --fast --write --part chain & python -m benchmarks.bench_edit --fast --write --part fresh
 
-Prints JSON (benchmarks/report.py); --write puts it into benchmarks/results/bench_edit.json.
+Prints JSON (benchmarks/report.py); --write puts it into benchmarks/results/bench_edit.json, one entry per case.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ import torch
 
 from benchmarks.bench_mimic_oracle import CACHE, WORKFLOW, NodeCpu, _ratio, metrics_of
 from benchmarks.characters import DEFAULT_DIR, select
-from benchmarks.report import emit
+from benchmarks.report import RESULTS, emit
 from tests._support.roles import by_role
 
 # --fast: half-size renders, the estimator's schedule, batch and synthetic poses and the mimic's iterations
@@ -59,7 +59,8 @@ def run_once(overrides: dict, cache: Path, out: Path) -> dict:
     mim, itp = metrics_of(res, "oracle mimic"), metrics_of(res, "interpolation")
     size = max([task.character.skeleton.size()] + [float(abs(m.vertices.max(0) - m.vertices.min(0)).max())
                                                      for m in task.character.meshes])
-    info = {k: est.info[k] for k in ("cached", "steps_trained", "continued_from", "changed_fraction") if k in est.info}
+    info = {k: est.info[k] for k in ("cached", "steps_trained", "continued_from", "changed_fraction", "heldout_px",
+                                     "target_px", "heldout_readings") if k in est.info}
     return {"keyframes": list(task.keyframes), "gaps": len(task.gaps()),
             "generated_frames": int(len(task.generated_frames)), "wall_s": round(wall, 1),
             "estimator_s": round(res.timings[est_id], 1),
@@ -146,7 +147,7 @@ def main() -> None:
     base = by_role(WORKFLOW, {**case.overrides(DEFAULT_DIR), **(FAST if args.fast else {})})  # node ids
     base["8.overrides"] = "incremental=true"  # the default, set so the benchmark keeps measuring it
     edited = {**base, "2.keyframes": ",".join(str(k) for k in edited_keyframes(base, args.keyframe, args.by))}
-    work = CACHE / "edit"
+    work = CACHE / "edit" / case.name
     if args.steps_scale > 0:
         print(json.dumps(scaled_edit(edited, work, args.steps_scale), indent=2))
         return
@@ -167,7 +168,15 @@ def main() -> None:
             print(json.dumps(parts, indent=2))
             return
         parts.update(json.loads(other.read_text()))
-    emit(_summary(args, case, parts), "bench_edit", args.write)
+    summary = _summary(args, case, parts)
+    emit(summary, "bench_edit", False)
+    if args.write:  # one entry per case in benchmarks/results/bench_edit.json
+        path = RESULTS / "bench_edit.json"
+        try:
+            cases = json.loads(path.read_text()).get("cases", {})
+        except (OSError, ValueError, AttributeError):
+            cases = {}
+        path.write_text(json.dumps({"benchmark": "edit", "cases": {**cases, case.name: summary}}, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -6,6 +6,9 @@ labels are exact and no image of it is ever trained on; it is read the way a vid
 `check_every` steps the mean 2D error of its keypoints (render pixels) is read; the rule, one for
 every character: stop once `patience` readings in a row have not lowered the best error by at least
 `min_gain` of it, and keep the head of the best reading (also when the schedule runs out).
+
+A continued head (estimator/incremental.py) also stops at the first reading at or below a target:
+the error its lineage's fresh run reached on its own held-out set.
 """
 
 from __future__ import annotations
@@ -44,8 +47,9 @@ class EarlyStop:
 
     heldout: HeldOut
     steps: int  # the schedule's length: at its end the best head is restored too
-    patience: int = 3
+    patience: Optional[int] = 3  # None: no stop for want of gains (only the target, or the schedule's end)
     min_gain: float = 0.02
+    target: Optional[float] = None  # stop at the first reading at or below this error (px)
     readings: list = field(default_factory=list)  # (step, error)
     best: float = float("inf")
     best_step: int = 0
@@ -64,7 +68,8 @@ class EarlyStop:
             self._mark, self._since = err, 0
         else:
             self._since += 1
-        stop = self._since >= self.patience
+        stop = ((self.patience is not None and self._since >= self.patience)
+                or (self.target is not None and err <= self.target))
         if stop or step >= self.steps:
             self.stopped_at = int(step)
             if self._state is not None and self.best_step != step:
@@ -72,5 +77,6 @@ class EarlyStop:
         return stop
 
     def summary(self) -> dict:
-        return {"heldout_readings": self.readings, "heldout_best_px": round(self.best, 4),
-                "best_step": self.best_step, "stopped_at": self.stopped_at}
+        out = {"heldout_readings": self.readings, "heldout_best_px": round(self.best, 4),
+               "best_step": self.best_step, "stopped_at": self.stopped_at}
+        return out if self.target is None else {**out, "target_px": round(self.target, 4)}

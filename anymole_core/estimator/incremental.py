@@ -22,11 +22,20 @@ same, so the head trained before is a far better start than random weights. The 
   `keyframe_weight`) of the training poses that are not among the parent's, over the total weight,
   poses compared by their exact joint rotations and translations (pixels are not compared: a camera
   re-framed by the edit changes every pixel a little, not what there is to learn). The continued run
-  takes ceil(f x steps) steps (at least one), the settings' one-cycle schedule over them; with
-  held-out early stopping on, the same rule stops it. A moved keyframe changes its own pose, the
-  synthetic blends that use it and the poses carried onto its two gaps; an added or removed known
-  frame redraws every synthetic pose (they are drawn by position among the known frames), so f is
-  then near 1 and the run is nearly a fresh one.
+  takes at most ceil(f x steps) steps (at least one): the last ones of the settings' one-cycle
+  schedule, at the rates a fresh training has there (no warm-up and no second peak for a head that is
+  already trained). A moved keyframe changes its own pose, the synthetic blends that use it and the
+  poses carried onto its two gaps; an added or removed known frame redraws every synthetic pose (they
+  are drawn by position among the known frames), so f is then near 1 and the run is nearly a fresh one.
+- **Stop.** Every run of a lineage reads its final head on a held-out set of its own task
+  (`heldout_count` poses per view, drawn like the synthetic training poses with another seed, never
+  trained on: estimator/heldout.py), and records the lineage's target: the error the fresh run at
+  the lineage's root reached on its set, handed down unchanged, so a chain of edits cannot drift. A
+  continued run reads its held-out set every `check_every` steps and stops at the first reading at
+  or below the target: it is then as good on the edited task as the fresh run was on its own. The
+  held-out poses are drawn by position among the known frames, like the training poses, so those an
+  edit did not touch are the same poses in both sets, and the comparison is mostly one of the
+  changed poses. With `heldout_poses` set, its patience rule applies as well.
 
 What else an edit redoes. The synthetic poses the parent rendered too are not rendered again when the
 edit left the scene the same to a quarter of a pixel (estimator/pose_renders.py). A continued head
@@ -107,6 +116,16 @@ def steps_needed(fraction: float, steps: int) -> int:
     return int(min(max(math.ceil(fraction * steps - 1e-9), 1), steps))
 
 
+REFERENCE_POSES = 32  # held-out poses per view read by a lineage's runs when `heldout_poses` is 0: 96 in the 3
+# training views, about a quarter of them changed by a moved keyframe, so the target is compared on ~20-25 poses
+
+
+def heldout_count(settings, lineage: bool) -> int:
+    """Held-out poses per view a run renders: the settings' (early stopping), else REFERENCE_POSES for a
+    run of a lineage (its reading and target), else none."""
+    return settings.heldout_poses if settings.heldout_poses > 0 else (REFERENCE_POSES if lineage else 0)
+
+
 @dataclass(frozen=True)
 class Parent:
     """A verified estimator entry of the lineage: its key, head tensors and metadata."""
@@ -119,6 +138,13 @@ class Parent:
     def digests(self) -> Optional[list]:
         d = self.meta.get("pose_digests")
         return d if isinstance(d, list) and all(isinstance(x, str) for x in d) else None
+
+    @property
+    def target(self) -> Optional[float]:
+        """The lineage's held-out error target (px) the parent recorded, or None (then a continued run
+        trains all its steps)."""
+        t = self.meta.get("target_px")
+        return float(t) if isinstance(t, (int, float)) and math.isfinite(t) and t > 0 else None
 
 
 def _index_path(cache: StageCache, lineage: str):

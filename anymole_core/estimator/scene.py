@@ -40,8 +40,8 @@ from . import pose_renders
 from .crop import boxes_from_masks, crop_images, foreground_mask, from_crop, jitter_boxes
 from .head import EstimatorConfig, JointEstimator, build_estimator
 from .heldout import EarlyStop, HeldOut
-from .incremental import (Parent, changed_fraction, indexed_key, keyed_settings, latest, lineage_key, pose_digests,
-                          record, steps_needed)
+from .incremental import (Parent, changed_fraction, heldout_count, indexed_key, keyed_settings, latest, lineage_key,
+                          pose_digests, record, steps_needed)
 from .settings import ESTIMATOR_PRESETS, EstimatorSettings
 from .train import shift_batch, train_estimator
 
@@ -412,27 +412,31 @@ def _load_head(model, head: dict, device) -> None:
 
 
 def _continue_from(task, renders, model, settings: EstimatorSettings, parent: Optional[Parent], device
-                   ) -> tuple[EstimatorSettings, dict, list]:
-    """(the settings of this run, what it continued from, its poses' digests): with a parent, its head
-    loaded into `model` and the schedule shortened to the changed fraction of the training set."""
+                   ) -> tuple[int, Optional[float], dict, list]:
+    """(the schedule step this run starts at, the held-out error that ends it early or None, what it
+    continued from, its poses' digests): with a parent, its head loaded into `model`, the run the
+    schedule's last steps_needed(f) steps, and the parent's target (estimator/incremental.py)."""
     if getattr(task, "motion", None) is None:
-        return settings, {}, []
+        return 0, None, {}, []
     digests, weights = training_pose_digests(task, renders, settings)
     if parent is None:
-        return settings, {}, digests
+        return 0, None, {}, digests
     f = changed_fraction(digests, weights, parent.digests)
     _load_head(model, parent.tensors, device)
-    return (replace(settings, steps=steps_needed(f, settings.steps)),
+    return (settings.steps - steps_needed(f, settings.steps), parent.target,
             {"continued_from": parent.key, "changed_fraction": round(f, 4)}, digests)
 
 
 def _train(task, renders, model, views, settings: EstimatorSettings, markers: Markers, base: dict, device,
            progress: Optional[ProgressFn], cancel: Optional[CancelFn],
            keep: Optional[Callable[[Optional[pose_renders.KeptRenders]], None]] = None,
-           kept: Optional[pose_renders.KeptRenders] = None) -> tuple[list, int, bool, dict]:
+           kept: Optional[pose_renders.KeptRenders] = None, *, start: int = 0, target: Optional[float] = None,
+           lineage: bool = False) -> tuple[list, int, bool, dict]:
     """Train `model` in place on the render set (and synthetic poses): (losses, images, trained on
     crops, early-stopping summary or {}). kept: a parent run's synthetic renders to take poses from;
-    keep(renders): called with this run's before training (incremental re-runs keep them)."""
+    keep(renders): called with this run's before training (incremental re-runs keep them). start: the
+    schedule step to begin at; target: stop at the first held-out reading at or below it; lineage: read
+    the final head on the held-out set (`heldout_px`) and pass the lineage's target on (`target_px`)."""
     images, targets, weights, mine = _training_set(task, renders, views, settings, markers, cancel, kept)
     del kept
     if keep is not None:
@@ -440,20 +444,27 @@ def _train(task, renders, model, views, settings: EstimatorSettings, markers: Ma
     del mine
     raise_if_cancelled(cancel)
     boxes = _training_boxes(images, base, views, renders.images.shape[1], settings)
-    stopper = None
-    if settings.heldout_poses > 0:
+    held = stopper = None
+    if settings.heldout_poses > 0 or lineage or target is not None:
         bgs = base["backgrounds"][views] if boxes is not None else None
-        held = heldout_set(task, renders, views, settings, markers, bgs, boxes is not None, cancel)
-        stopper = EarlyStop(held, settings.steps, settings.patience, settings.min_gain)
+        hs = replace(settings, heldout_poses=heldout_count(settings, lineage or target is not None))
+        held = heldout_set(task, renders, views, hs, markers, bgs, boxes is not None, cancel)
+    if settings.heldout_poses > 0 or target is not None:
+        stopper = EarlyStop(held, settings.steps - start, settings.patience if settings.heldout_poses > 0 else None,
+                            settings.min_gain, target)
     model, losses = train_estimator(model, images.to(device), targets.to(device), weights.to(device), settings,
                                     boxes=boxes, progress=progress, cancel=cancel, watch=stopper,
-                                    watch_every=settings.check_every)
+                                    watch_every=settings.check_every, start=start)
     if not np.isfinite(losses[-1]):
         from ..errors import OptimisationError
 
         raise OptimisationError(f"estimator training diverged (loss {losses[-1]}); lower the learning rate "
                                 f"(now {settings.lr})")
-    return losses, len(images), boxes is not None, (stopper.summary() if stopper is not None else {})
+    summary = stopper.summary() if stopper is not None else {}
+    if lineage:
+        level = held.error(model)
+        summary.update(heldout_px=round(level, 4), target_px=target if target is not None else level)
+    return losses, len(images), boxes is not None, summary
 
 
 def _fresh_or_continued(cache: Optional[StageCache], inputs: tuple, lineage: Optional[str], expect: dict
@@ -503,10 +514,12 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
     def compute():
         from .footprint import check_estimator
 
-        check_estimator(cfg, settings, len(views), int(renders.images.shape[1]), device=torch.device(device).type)
-        run, cont, digests = _continue_from(task, renders, model, settings, parent, device)
-        losses, n, crop, stop = _train(task, renders, model, views, run, markers, base, device, progress, cancel,
-                                       keep, pose_renders.load(cache, parent.key) if parent is not None else None)
+        measured = replace(settings, heldout_poses=heldout_count(settings, lineage is not None))
+        check_estimator(cfg, measured, len(views), int(renders.images.shape[1]), device=torch.device(device).type)
+        start, target, cont, digests = _continue_from(task, renders, model, settings, parent, device)
+        losses, n, crop, stop = _train(task, renders, model, views, settings, markers, base, device, progress, cancel,
+                                       keep, pose_renders.load(cache, parent.key) if parent is not None else None,
+                                       start=start, target=target, lineage=lineage is not None)
         trained.update(losses=losses, num_images=n, steps_trained=len(losses), **stop, **cont)
         return model.head_state_dict(), {"losses": [float(x) for x in losses[-50:]], "config": cfg.to_dict(),
                                          "crop": crop, "steps_trained": len(losses), **stop, **cont,
@@ -527,7 +540,8 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
         return EstimatorHandle(model.eval(), info={"cached": False, **trained}, **base)
     _load_head(model, res.tensors, device)
     report(progress, settings.steps, settings.steps)
-    kept = ("steps_trained", "heldout_best_px", "best_step", "stopped_at", "continued_from", "changed_fraction")
+    kept = ("steps_trained", "heldout_best_px", "best_step", "stopped_at", "continued_from", "changed_fraction",
+            "heldout_px", "target_px")
     stop = {k: res.meta[k] for k in kept if k in res.meta}
     return EstimatorHandle(model.eval(), info={"cached": True, "losses": res.meta.get("losses", [])[-1:], **stop},
                            **base)

@@ -16,6 +16,7 @@ augmented image's frame (`warp_features`), so their cost is paid once instead of
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Callable, Optional, Union
 
@@ -119,8 +120,10 @@ def _check_training_set(model: JointEstimator, images: torch.Tensor, targets: to
     return torch.ones(n) if weights is None else weights.reshape(n).float()
 
 
-def _optimiser(model: JointEstimator, s: EstimatorSettings):
-    """Adam over the head (the depth MLP at lr x depth_lr_mult) with a one-cycle schedule."""
+def _optimiser(model: JointEstimator, s: EstimatorSettings, start: int = 0):
+    """Adam over the head (the depth MLP at lr x depth_lr_mult) with a one-cycle schedule over s.steps,
+    advanced to step `start` (a continued head trains the schedule's tail: no warm-up from a low rate
+    and no second peak for a head that is already trained)."""
     params = [p for p in model.parameters() if p.requires_grad]
     dparams = {id(p) for p in model.depth_mlp.parameters()}
     groups = [{"params": [p for p in params if id(p) not in dparams], "lr": s.lr},
@@ -129,6 +132,11 @@ def _optimiser(model: JointEstimator, s: EstimatorSettings):
     opt = torch.optim.Adam(groups, lr=s.lr, fused=True)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=[s.lr, s.lr * s.depth_lr_mult], total_steps=s.steps,
                                                 pct_start=s.pct_start)
+    if start:
+        with warnings.catch_warnings():  # advancing the schedule before any optimiser step is the point
+            warnings.simplefilter("ignore", UserWarning)
+            for _ in range(start):
+                sched.step()
     return params, opt, sched
 
 
@@ -217,7 +225,7 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
                     weights: Optional[torch.Tensor] = None, settings: EstimatorSettings = EstimatorSettings(), *,
                     boxes: Optional[torch.Tensor] = None, progress: Optional[ProgressFn] = None,
                     cancel: Optional[CancelFn] = None, watch: Optional[WatchFn] = None,
-                    watch_every: int = 50) -> tuple[JointEstimator, list[float]]:
+                    watch_every: int = 50, start: int = 0) -> tuple[JointEstimator, list[float]]:
     """Train the head of `model` in place on images [N,H,W,3] 0..1 and targets [N,J,3] (x_px, y_px, ndc).
 
     `images` must be at the model's render resolution (targets are in its pixels). Without pixel
@@ -228,11 +236,16 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
     train on character-centred crops (estimator/crop.py) with jittered boxes instead of pixel shifts.
     watch(step, model), with the model in eval mode, every `watch_every` steps and after the last:
     a True answer ends training there (early stopping; the watcher may load other weights into the
-    model, e.g. its best so far). Returns the model (left in eval mode) and the per-step loss.
+    model, e.g. its best so far). start: train only steps start..steps-1 of the schedule (its tail:
+    a continued head); the watcher and the progress count the steps of this run. Returns the model
+    (left in eval mode) and the per-step loss.
     """
     s = settings
     cfg = model.cfg
     weights = _check_training_set(model, images, targets, weights, boxes, s.steps)
+    if not 0 <= start < s.steps:
+        raise AnymoleError(f"start step {start} is outside the schedule's {s.steps} steps")
+    total = s.steps - start
     n, h = images.shape[0], images.shape[1]
     shift_px = 0 if boxes is not None else s.shift_px(h)
     heatmap_weight = s.heatmap_weight if cfg.cnn_branch else 0.0
@@ -240,7 +253,7 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
     images, targets = images.float(), targets.float()
     model.set_depth_normalisation(targets[..., 2])
     gen = torch.Generator().manual_seed(s.seed)
-    params, opt, sched = _optimiser(model, s)
+    params, opt, sched = _optimiser(model, s, start)
     augment = shift_px > 0 or s.jitter > 0 or boxes is not None
     cache, warp = None, False
     if model.branch_names and (not augment or s.backbone_once):
@@ -251,7 +264,7 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
     curve: list[float] = []
     order, pos = torch.randperm(n, generator=gen), 0
     model.train()
-    for step in range(s.steps):
+    for done in range(total):
         raise_if_cancelled(cancel)
         if pos + bsz > n:
             order, pos = torch.randperm(n, generator=gen), 0
@@ -271,7 +284,7 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
         if heatmap_weight > 0:
             loss = loss + heatmap_weight * heatmap_loss(hm, t[..., :2], wt, s.heatmap_sigma, tuple(cfg.render_hw))
         if not torch.isfinite(loss):
-            raise OptimisationError(f"estimator loss became {loss.item()} at step {step}; lower lr")
+            raise OptimisationError(f"estimator loss became {loss.item()} at step {start + done}; lower lr")
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if s.grad_clip > 0:
@@ -279,13 +292,13 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
         opt.step()
         sched.step()
         curve.append(float(loss.detach()))
-        report(progress, step + 1, s.steps)
-        if watch is not None and ((step + 1) % max(1, watch_every) == 0 or step + 1 == s.steps):
+        report(progress, done + 1, total)
+        if watch is not None and ((done + 1) % max(1, watch_every) == 0 or done + 1 == total):
             model.eval()
-            stop = bool(watch(step + 1, model))
+            stop = bool(watch(done + 1, model))
             model.train()
             if stop:
-                report(progress, s.steps, s.steps)
+                report(progress, total, total)
                 break
     model.eval()
     return model, curve
