@@ -32,7 +32,7 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.bench_mimic_oracle import CACHE, WORKFLOW, NodeCpu, _ratio, metrics_of
+from benchmarks.bench_mimic_oracle import CACHE, WORKFLOW, NodeCpu, _ratio, estimator_error, metrics_of
 from benchmarks.characters import DEFAULT_DIR, select
 from benchmarks.report import RESULTS, emit
 from tests._support.roles import by_role
@@ -67,7 +67,8 @@ def run_once(overrides: dict, cache: Path, out: Path) -> dict:
             "mimic_s": round(res.timings[res.nodes_of_type("MotionMimic")[0]], 1),
             "cpu_s": {"run": round(cpu_s, 1), "estimator": round(cpu.of(est_id), 1),
                       "mimic": round(cpu.of(res.nodes_of_type("MotionMimic")[0]), 1)},
-            "estimator": {"key": est.key, **info},
+            "estimator": {"key": est.key, **info,
+                          **{k: v for k, v in estimator_error(res, task).items() if k.startswith("video_")}},
             "l2p_ratio": _ratio(mim["l2p_joint"], itp["l2p_joint"], size),
             "l2q_ratio": _ratio(mim["l2q_joint"], itp["l2q_joint"], 1.0),
             "loadavg": {"before": [round(x, 2) for x in load0], "after": [round(x, 2) for x in os.getloadavg()]}}

@@ -68,7 +68,8 @@ class EstimatorSettings:
                               lo=0.0, hi=1.0)
     incremental: bool = setting(True, "after an edit of the task (a keyframe moved, added or removed, another "
                                       "context), continue the latest head trained for the same character, motion, "
-                                      "renders and settings for the changed fraction of the steps "
+                                      "renders and settings on the tail of the schedule, at most the changed fraction "
+                                      "of the steps, until its held-out error is down to the lineage's fresh run's "
                                       "(estimator/incremental.py; its figures: benchmarks/bench_edit.py); off = every "
                                       "task trains from scratch")
 

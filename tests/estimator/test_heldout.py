@@ -75,6 +75,43 @@ def test_training_ends_when_the_watcher_says_stop():
     assert len(curve) == 4 and seen == [(2, False), (4, False)]  # read in eval mode, stopped at step 4
 
 
+def test_a_target_stops_at_the_first_reading_at_or_below_it_without_a_patience_rule():
+    m = small_model()
+    # no patience rule: readings without a gain go on until one reaches the target
+    stop = EarlyStop(Scripted([4.0, 4.1, 4.2, 4.3, 2.9]), steps=1000, patience=None, target=3.0)
+    said = [stop(10 * (k + 1), m) for k in range(5)]
+    assert said == [False, False, False, False, True] and stop.stopped_at == 50 and stop.best_step == 50
+    assert stop.summary()["target_px"] == 3.0
+    # a target never reached: the schedule's end, the best head kept
+    never = EarlyStop(Scripted([4.0, 3.5]), steps=20, patience=None, target=1.0)
+    assert [never(10, m), never(20, m)] == [False, False] and never.stopped_at == 20 and never.best == 3.5
+    # with a patience rule as well, whichever comes first
+    both = EarlyStop(Scripted([4.0, 4.0, 4.0]), steps=1000, patience=2, target=1.0)
+    assert [both(10, m), both(20, m), both(30, m)] == [False, False, True]
+
+
+def test_a_run_from_a_later_step_trains_the_schedules_tail_at_its_rates():
+    from anymole_core.estimator.train import _optimiser
+
+    s = EstimatorSettings(steps=100, batch=2, lr=2e-3, depth_lr_mult=5.0, synthetic_poses=0)
+    _, _, whole = _optimiser(small_model(), s)
+    rates = []
+    for _ in range(100):
+        rates.append(list(whole.get_last_lr()))
+        whole.optimizer.step()
+        whole.step()
+    _, _, tail = _optimiser(small_model(), s, start=70)
+    assert tail.get_last_lr() == pytest.approx(rates[70])  # the rates a fresh run has at step 70, both groups
+    assert rates[70][0] < 0.5 * max(r[0] for r in rates)  # not the warm-up's nor the peak's
+    img, t = frames()
+    seen = []
+    _, curve = train_estimator(small_model(), img, t, settings=s, start=70,
+                               watch=lambda step, model: seen.append(step) or False, watch_every=10)
+    assert len(curve) == 30 and seen == [10, 20, 30]  # the steps of this run, counted from its start
+    with pytest.raises(Exception, match="outside the schedule"):
+        train_estimator(small_model(), img, t, settings=s, start=100)
+
+
 def test_a_whole_frame_box_reads_like_no_box():
     m = small_model().eval()
     img, t = frames()

@@ -86,6 +86,31 @@ def test_moved_keyframe_continues_the_parent_and_chains(tmp_path):
 
 
 @pytest.mark.gl
+def test_a_continued_run_stops_at_the_lineage_roots_held_out_target(tmp_path):
+    ch, motion = _chain()
+    cache = StageCache(tmp_path / "cache")
+    s = dataclasses.replace(SETTINGS, check_every=4)
+    a = _run(ch, motion, [11, 16, 23], cache, s)
+    # a fresh run of a lineage reads its final head on its held-out set: its level is the lineage's target
+    assert a.info["steps_trained"] == STEPS and "heldout_readings" not in a.info
+    assert a.info["target_px"] == pytest.approx(a.info["heldout_px"], abs=1e-4) and a.info["heldout_px"] > 0
+    b = _run(ch, motion, [11, 18, 23], cache, s)
+    cap = steps_needed(b.info["changed_fraction"], STEPS)
+    readings = b.info["heldout_readings"]
+    assert b.info["target_px"] == a.info["target_px"]  # handed down, not its own level
+    assert [r[0] for r in readings] == sorted({*range(4, cap + 1, 4), cap})[:len(readings)]
+    reached = [i for i, (_, e) in enumerate(readings) if e <= a.info["target_px"]]
+    if reached:  # it stopped at the first reading that reached the target
+        assert len(readings) == reached[0] + 1 and b.info["steps_trained"] == readings[-1][0] <= cap
+    else:  # or trained all the steps the changed fraction allows, and kept its best head
+        assert b.info["steps_trained"] == cap and b.info["heldout_px"] == pytest.approx(b.info["heldout_best_px"], abs=1e-3)
+    # a second edit inherits the root's target, whatever level the first edit stopped at
+    c = _run(ch, motion, [11, 18, 21], cache, s)
+    assert c.info["continued_from"] == b.key and c.info["target_px"] == a.info["target_px"]
+    assert _run(ch, motion, [11, 18, 21], cache, s).info["target_px"] == a.info["target_px"]  # and from the cache
+
+
+@pytest.mark.gl
 def test_added_and_removed_keyframes_continue_too(tmp_path):
     ch, motion = _chain()
     cache = StageCache(tmp_path / "cache")
