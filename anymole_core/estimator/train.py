@@ -105,8 +105,9 @@ def colour_jitter(images: torch.Tensor, strength: float, gen: torch.Generator) -
 
 
 def _check_training_set(model: JointEstimator, images: torch.Tensor, targets: torch.Tensor,
-                        weights: Optional[torch.Tensor], boxes: Optional[torch.Tensor], steps: int) -> torch.Tensor:
-    """The per-image weights [N], after checking every input's shape."""
+                        weights: Optional[torch.Tensor], boxes: Optional[torch.Tensor], steps: int,
+                        start: int = 0) -> torch.Tensor:
+    """The per-image weights [N], after checking every input's shape (and the start step)."""
     cfg = model.cfg
     n, h, w, c = images.shape
     if (h, w) != tuple(cfg.render_hw) or c != 3:
@@ -115,6 +116,8 @@ def _check_training_set(model: JointEstimator, images: torch.Tensor, targets: to
         raise AnymoleError(f"targets {tuple(targets.shape)} do not match {n} images x {cfg.num_joints} joints x 3")
     if n == 0 or steps < 1:
         raise AnymoleError("training needs at least one image and one step")
+    if not 0 <= start < steps:
+        raise AnymoleError(f"start step {start} is outside the schedule's {steps} steps")
     if boxes is not None and tuple(boxes.shape) != (n, 4):
         raise AnymoleError(f"boxes {tuple(boxes.shape)} do not match {n} images x 4")
     return torch.ones(n) if weights is None else weights.reshape(n).float()
@@ -242,11 +245,8 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
     """
     s = settings
     cfg = model.cfg
-    weights = _check_training_set(model, images, targets, weights, boxes, s.steps)
-    if not 0 <= start < s.steps:
-        raise AnymoleError(f"start step {start} is outside the schedule's {s.steps} steps")
-    total = s.steps - start
-    n, h = images.shape[0], images.shape[1]
+    weights = _check_training_set(model, images, targets, weights, boxes, s.steps, start)
+    n, h, total = images.shape[0], images.shape[1], s.steps - start
     shift_px = 0 if boxes is not None else s.shift_px(h)
     heatmap_weight = s.heatmap_weight if cfg.cnn_branch else 0.0
     dev = next(p for p in model.parameters() if p.requires_grad).device
