@@ -1,7 +1,8 @@
 """Edit benchmark (issue 25.4): a finished anymole_oracle run, one keyframe moved by 5 frames, re-run.
 
 Three runs of the SHIPPED workflows/anymole_oracle.json on one case of benchmarks/characters.py (the
-bird sample by default), through the headless runner: (1) the case fresh, into an empty stage cache;
+bird sample by default), with `incremental=true` (off by default) so the edit continues the first run's
+head, through the headless runner: (1) the case fresh, into an empty stage cache;
 (2) the same cache, one keyframe moved (`--keyframe`, by `--by` frames): the incremental re-run; (3)
 the moved task fresh, into another empty cache. Per run the wall time, the estimator's time, how it
 was reached (fresh, continued from which parent, the changed fraction, the steps trained) and the
@@ -10,10 +11,10 @@ the same edited task (issue 25: at most 0.25) and its ratios against the fresh o
 CPU seconds of this process (per node and in all) are given beside the wall times: on a shared CPU
 they are the figures the other load does not inflate. `--part chain` (runs 1 and 2) and `--part fresh`
 (run 3) can run side by side; whichever ends last prints the whole result. The cache as run 1 left it
-stays in `benchmarks/.cache/edit/chain/after_first`, to re-run the edit alone with other code, or with
+stays in `benchmarks/.cache/edit/<case>/chain/after_first`, to re-run the edit alone with other code, or with
 the continued run's steps scaled (`--steps-scale K`, an experiment: docs/EXPERIMENTS.md).
 
-    python -m benchmarks.bench_edit                     # the shipped settings (about an hour on 2 cores)
+    python -m benchmarks.bench_edit                     # the shipped settings + incremental (about 15 min on 2 cores)
     python -m benchmarks.bench_edit --fast --write      # smaller renders, estimator cut: NOT the default
     python -m benchmarks.bench_edit --fast --write --part chain & python -m benchmarks.bench_edit --fast --write --part fresh
 
@@ -146,7 +147,7 @@ def main() -> None:
     torch.set_flush_denormal(True)
     (case,) = select(args.case)
     base = by_role(WORKFLOW, {**case.overrides(DEFAULT_DIR), **(FAST if args.fast else {})})  # node ids
-    base["8.overrides"] = "incremental=true"  # the default, set so the benchmark keeps measuring it
+    base["8.overrides"] = "incremental=true"  # not the default: what this benchmark measures
     edited = {**base, "2.keyframes": ",".join(str(k) for k in edited_keyframes(base, args.keyframe, args.by))}
     work = CACHE / "edit" / case.name
     if args.steps_scale > 0:

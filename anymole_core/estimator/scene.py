@@ -435,8 +435,9 @@ def _train(task, renders, model, views, settings: EstimatorSettings, markers: Ma
     """Train `model` in place on the render set (and synthetic poses): (losses, images, trained on
     crops, early-stopping summary or {}). kept: a parent run's synthetic renders to take poses from;
     keep(renders): called with this run's before training (incremental re-runs keep them). start: the
-    schedule step to begin at; target: stop at the first held-out reading at or below it; lineage: read
-    the final head on the held-out set (`heldout_px`) and pass the lineage's target on (`target_px`)."""
+    schedule step to begin at; target (a continued run of a lineage): stop at the first held-out reading at
+    or below it; lineage: read the final head on the held-out set (`heldout_px`) and pass the lineage's
+    target on (`target_px`)."""
     images, targets, weights, mine = _training_set(task, renders, views, settings, markers, cancel, kept)
     del kept
     if keep is not None:
@@ -445,9 +446,9 @@ def _train(task, renders, model, views, settings: EstimatorSettings, markers: Ma
     raise_if_cancelled(cancel)
     boxes = _training_boxes(images, base, views, renders.images.shape[1], settings)
     held = stopper = None
-    if settings.heldout_poses > 0 or lineage or target is not None:
+    if settings.heldout_poses > 0 or lineage:
         bgs = base["backgrounds"][views] if boxes is not None else None
-        hs = replace(settings, heldout_poses=heldout_count(settings, lineage or target is not None))
+        hs = replace(settings, heldout_poses=heldout_count(settings, lineage))
         held = heldout_set(task, renders, views, hs, markers, bgs, boxes is not None, cancel)
     if settings.heldout_poses > 0 or target is not None:
         stopper = EarlyStop(held, settings.steps - start, settings.patience if settings.heldout_poses > 0 else None,
