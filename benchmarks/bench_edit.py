@@ -35,7 +35,7 @@ import torch
 
 from benchmarks.bench_mimic_oracle import CACHE, WORKFLOW, NodeCpu, _ratio, estimator_error, metrics_of
 from benchmarks.characters import DEFAULT_DIR, select
-from benchmarks.report import RESULTS, emit
+from benchmarks.report import emit_case
 from tests._support.roles import by_role
 
 # --fast: half-size renders, the estimator's schedule, batch and synthetic poses and the mimic's iterations
@@ -170,15 +170,7 @@ def main() -> None:
             print(json.dumps(parts, indent=2))
             return
         parts.update(json.loads(other.read_text()))
-    summary = _summary(args, case, parts)
-    emit(summary, "bench_edit", False)
-    if args.write:  # one entry per case in benchmarks/results/bench_edit.json
-        path = RESULTS / "bench_edit.json"
-        try:
-            cases = json.loads(path.read_text()).get("cases", {})
-        except (OSError, ValueError, AttributeError):
-            cases = {}
-        path.write_text(json.dumps({"benchmark": "edit", "cases": {**cases, case.name: summary}}, indent=2) + "\n")
+    emit_case(_summary(args, case, parts), "bench_edit", case.name, args.write)  # one entry per case
 
 
 if __name__ == "__main__":
