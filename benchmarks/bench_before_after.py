@@ -22,7 +22,6 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 from typing import Optional
 
@@ -85,15 +84,11 @@ def remove(path: Path) -> None:
 
 
 def run_in(tree: Path, workflow: str, threads: int) -> dict:
-    """One run of `workflow` by the code in `tree` (a child process whose imports resolve there)."""
-    with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
-        f.write(PROBE)
-    env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": str(threads)}
-    try:
-        out = subprocess.run([sys.executable, f.name, str(threads), workflow], cwd=tree, env=env, capture_output=True,
-                             text=True)
-    finally:
-        os.unlink(f.name)
+    """One run of `workflow` by the code in `tree` (a child process started there: `python -c` puts its working
+    folder first on the import path)."""
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    out = subprocess.run([sys.executable, "-c", PROBE, str(threads), workflow], cwd=tree, env=env, capture_output=True,
+                         text=True)
     if out.returncode != 0:
         raise SystemExit(f"{workflow} at {tree.name} failed:\n{out.stderr[-3000:]}")
     run = json.loads(out.stdout.strip().splitlines()[-1])

@@ -38,6 +38,8 @@ from benchmarks.characters import DEFAULT_DIR, select
 from benchmarks.report import emit_case
 from tests._support.roles import by_role
 
+KEYFRAME, BY = 1, 5  # the edit: the task's keyframe 1 moved by 5 frames (issue 25)
+
 # --fast: half-size renders, the estimator's schedule, batch and synthetic poses and the mimic's iterations
 # cut, to fit a heavily shared CPU; the figures are then not the shipped settings' (the JSON says so)
 FAST = {"3.height": 64, "3.width": 96, "8.steps": 24, "8.synthetic_poses": 48, "8.batch": 8, "9.iterations": 20,
@@ -90,6 +92,14 @@ def edited_keyframes(overrides: dict, index: int, by: int) -> list[int]:
     return kf
 
 
+def edit_overrides(case, keyframe: int = KEYFRAME, by: int = BY, fast: bool = False) -> tuple[dict, dict]:
+    """(the case's task, the task with one keyframe moved) as the workflow's node-id overrides, both with
+    `incremental=true`: what this benchmark measures (it is not the default)."""
+    base = by_role(WORKFLOW, {**case.overrides(DEFAULT_DIR), **(FAST if fast else {})})  # node ids
+    base["8.overrides"] = "incremental=true"
+    return base, {**base, "2.keyframes": ",".join(str(k) for k in edited_keyframes(base, keyframe, by))}
+
+
 def scaled_edit(edited: dict, work: Path, k: float) -> dict:
     """The incremental re-run alone, its steps the shipped rule's for k x the changed fraction f, from a copy
     of the cache the chain's first run left."""
@@ -132,8 +142,8 @@ def _summary(args, case, parts: dict) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--case", default="bird", help="a case of benchmarks/characters.py")
-    ap.add_argument("--keyframe", type=int, default=1, help="which keyframe to move (index into the task's)")
-    ap.add_argument("--by", type=int, default=5, help="frames to move it by")
+    ap.add_argument("--keyframe", type=int, default=KEYFRAME, help="which keyframe to move (index into the task's)")
+    ap.add_argument("--by", type=int, default=BY, help="frames to move it by")
     ap.add_argument("--fast", action="store_true", help=f"cut the estimator ({FAST}): not the shipped figure")
     ap.add_argument("--part", choices=("all", "chain", "fresh"), default="all",
                     help="chain: the first run and the incremental re-run; fresh: the edited task fresh")
@@ -146,9 +156,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     (case,) = select(args.case)
-    base = by_role(WORKFLOW, {**case.overrides(DEFAULT_DIR), **(FAST if args.fast else {})})  # node ids
-    base["8.overrides"] = "incremental=true"  # not the default: what this benchmark measures
-    edited = {**base, "2.keyframes": ",".join(str(k) for k in edited_keyframes(base, args.keyframe, args.by))}
+    base, edited = edit_overrides(case, args.keyframe, args.by, args.fast)
     work = CACHE / "edit" / case.name
     if args.steps_scale > 0:
         print(json.dumps(scaled_edit(edited, work, args.steps_scale), indent=2))

@@ -130,20 +130,27 @@ def _ratio(a: float, b: float, size: float) -> float | None:
     return float(a / b)
 
 
+def video_truth(task, video) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(generated-frame mask [F], true joints' pixels [F,J,2], their NDC depths [F,J]) at every frame of the video."""
+    from anymole_core.rig.fk import fk_numpy
+
+    pos, _ = fk_numpy(task.character.skeleton, task.motion.frames(np.asarray(video.frame_index)))
+    with torch.no_grad():
+        xy, depth = video.camera.project(torch.as_tensor(pos))
+    return torch.from_numpy(video.generated_mask()), xy, depth
+
+
 def estimator_error(res, task) -> dict:
     """Mean / 95th percentile pixel error of the estimator on the video's generated frames."""
     from anymole_core.mimic.from_video import frames_at_render_size
-    from anymole_core.rig.fk import fk_numpy
 
     video = res.output(res.nodes_of_type("OracleVideo")[0], 0)
     est = res.output(res.nodes_of_type("TrainSceneEstimator")[0], 0)
     renders = res.output(res.nodes_of_type("RenderMultiView")[0], 0)
-    gen = video.generated_mask()
-    frames = frames_at_render_size(video, renders)[torch.from_numpy(gen)]
-    idx = np.asarray(video.frame_index)[gen]
-    pos, _ = fk_numpy(task.character.skeleton, task.motion.frames(idx))
+    gen, xy, _ = video_truth(task, video)
+    frames = frames_at_render_size(video, renders)[gen]
+    xy = xy[gen]
     with torch.no_grad():
-        xy, _ = video.camera.project(torch.as_tensor(pos))
         pred = est.estimate_joints(frames, view=video.view)
     err = (pred[..., :2].double() - xy.double()).norm(dim=-1)
     return {"video_mean_px": round(float(err.mean()), 3), "video_p95_px": round(float(err.flatten().quantile(0.95)), 3),

@@ -30,14 +30,12 @@ import tempfile
 from pathlib import Path
 from typing import Callable, Optional
 
-import numpy as np
 import torch
 
-from benchmarks.bench_edit import edited_keyframes, run_once
-from benchmarks.bench_mimic_oracle import CACHE, WORKFLOW
-from benchmarks.characters import DEFAULT_DIR, select
+from benchmarks.bench_edit import edit_overrides, run_once
+from benchmarks.bench_mimic_oracle import CACHE, WORKFLOW, video_truth
+from benchmarks.characters import select
 from benchmarks.report import emit_case
-from tests._support.roles import by_role
 
 Reading = tuple[torch.Tensor, torch.Tensor]  # (joints [N,K,3] x, y px and NDC depth; sigmas [N,K,3])
 
@@ -61,17 +59,18 @@ def swapped(own: Reading, other: Reading, part: str) -> Reading:
 
 
 def _run(overrides: dict, cache: Path, reading: Optional[Callable[[Reading], Reading]] = None,
-         floor: Optional[Callable[[torch.Tensor], torch.Tensor]] = None) -> tuple[dict, Reading, torch.Tensor]:
+         floor: Optional[Callable[[torch.Tensor], torch.Tensor]] = None) -> tuple[dict, dict]:
     """One run served from `cache`, Motion Mimic's reading (and its known-frame error) passed through the
-    given functions: (the run's figures, the head's own reading, its own known-frame error)."""
+    given functions: (the run's ratios, what the mimic was handed: the head's own `reading`, its own `known`
+    error, the `task` and the `video`)."""
     import anymole_core.mimic.from_video as fv
 
     seen: dict = {}
     read, known = fv.read_video, fv.known_frame_error
 
-    def read_video(*a, **k):
-        r = read(*a, **k)
-        seen["reading"] = r
+    def read_video(task, video, *a, **k):
+        r = read(task, video, *a, **k)
+        seen.update(reading=r, task=task, video=video)
         return reading(r) if reading else r
 
     def known_frame_error(*a, **k):
@@ -84,30 +83,21 @@ def _run(overrides: dict, cache: Path, reading: Optional[Callable[[Reading], Rea
         run = run_once(overrides, cache, Path(tempfile.mkdtemp(prefix="anymole_diag_")))
     finally:
         fv.read_video, fv.known_frame_error = read, known
-    return ({"l2p_ratio": round(run["l2p_ratio"], 4), "l2q_ratio": round(run["l2q_ratio"], 4)},
-            seen["reading"], seen["known"])
+    return {"l2p_ratio": round(run["l2p_ratio"], 4), "l2q_ratio": round(run["l2q_ratio"], 4)}, seen
 
 
-def reading_errors(overrides: dict, cache: Path, reading: Reading) -> dict:
+def reading_errors(task, video, reading: Reading) -> dict:
     """A head's reading against the truth on the video's generated frames."""
-    import os
-
-    from anymole_core.rig.fk import fk_numpy
-    from nodes.headless import run_workflow
-
-    os.environ["ANYMOLE_CACHE_DIR"] = str(cache)
-    res = run_workflow(WORKFLOW, Path(tempfile.mkdtemp(prefix="anymole_diag_")), overrides, log=lambda *a, **k: None)
-    task = res.output(res.nodes_of_type("DefineTask")[0], 0)
-    video = res.output(res.nodes_of_type("OracleVideo")[0], 0)
-    gen = torch.from_numpy(video.generated_mask())
-    pos, _ = fk_numpy(task.character.skeleton, task.motion.frames(np.asarray(video.frame_index)))
-    with torch.no_grad():
-        xy, d = video.camera.project(torch.as_tensor(pos))
+    gen, xy, depth = video_truth(task, video)
     half = float(video.camera.height) / 2
-    e = reading[0][:, :xy.shape[1]].double() - torch.cat([xy, d[..., None]], -1).double()
-    return {"xy_px": round(float(e[gen][..., :2].norm(dim=-1).mean()), 4),
-            "depth_px": round(float(e[gen][..., 2].abs().mean() * half), 4),
-            "depth_mean_signed_px": round(float(e[gen][..., 2].mean() * half), 4)}
+    e = (reading[0][:, :xy.shape[1]].double() - torch.cat([xy, depth[..., None]], -1).double())[gen]
+    return {"xy_px": round(float(e[..., :2].norm(dim=-1).mean()), 4),
+            "depth_px": round(float(e[..., 2].abs().mean() * half), 4),
+            "depth_mean_signed_px": round(float(e[..., 2].mean() * half), 4)}
+
+
+SWAPS = (("continued + fresh sigma", "sigma"), ("continued + fresh xy", "xy"), ("continued + fresh depth", "depth"),
+         ("continued - depth offset", "offset"), ("continued - joint depth offsets", "joint offsets"))
 
 
 def main() -> None:
@@ -119,27 +109,23 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     (case,) = select(args.case)
-    base = by_role(WORKFLOW, case.overrides(DEFAULT_DIR))
-    base["8.overrides"] = "incremental=true"  # as bench_edit ran it
-    edited = {**base, "2.keyframes": ",".join(str(k) for k in edited_keyframes(base, 1, 5))}
+    _, edited = edit_overrides(case)  # the edit bench_edit made
     work = CACHE / "edit" / case.name
     caches = {"fresh": work / "fresh" / "cache", "continued": work / "chain" / "cache"}
-    for name, c in caches.items():
+    for c in caches.values():
         if not c.is_dir():
             raise SystemExit(f"{c} is missing: run python -m benchmarks.bench_edit --case {case.name} first")
-    runs, own, known = {}, {}, {}
+    runs, seen = {}, {}
     for name, c in caches.items():
-        runs[name], own[name], known[name] = _run(edited, c)
-    fresh, cont = own["fresh"], own["continued"]
-    for part in ("sigma", "xy", "depth"):
-        runs[f"continued + fresh {part}"] = _run(edited, caches["continued"], lambda r, p=part: swapped(r, fresh, p))[0]
-    runs["continued - depth offset"] = _run(edited, caches["continued"], lambda r: swapped(r, fresh, "offset"))[0]
-    runs["continued - joint depth offsets"] = _run(edited, caches["continued"],
-                                                   lambda r: swapped(r, fresh, "joint offsets"))[0]
-    runs["fresh + continued known error"] = _run(edited, caches["fresh"], floor=lambda e: known["continued"].to(e))[0]
+        runs[name], seen[name] = _run(edited, c)
+    fresh = seen["fresh"]["reading"]
+    for label, part in SWAPS:
+        runs[label] = _run(edited, caches["continued"], lambda r, p=part: swapped(r, fresh, p))[0]
+    runs["fresh + continued known error"] = _run(edited, caches["fresh"],
+                                                 floor=lambda e: seen["continued"]["known"].to(e))[0]
+    readings = {n: reading_errors(v["task"], v["video"], v["reading"]) for n, v in seen.items()}
     emit_case({"benchmark": "edit_diagnosis", "case": case.name, "workflow": WORKFLOW.name, "runs": runs,
-          "readings": {n: reading_errors(edited, caches[n], r) for n, r in (("fresh", fresh), ("continued", cont))}},
-         "edit_diagnosis", case.name, args.write)
+               "readings": readings}, "edit_diagnosis", case.name, args.write)
 
 
 if __name__ == "__main__":
