@@ -12,7 +12,10 @@ CPU seconds of this process (per node and in all) are given beside the wall time
 they are the figures the other load does not inflate. `--part chain` (runs 1 and 2) and `--part fresh`
 (run 3) can run side by side; whichever ends last prints the whole result. The cache as run 1 left it
 stays in `benchmarks/.cache/edit/<case>/chain/after_first`, to re-run the edit alone with other code, or with
-the continued run's steps scaled (`--steps-scale K`, an experiment: docs/EXPERIMENTS.md).
+the continued run's steps scaled (`--steps-scale K`, an experiment: docs/EXPERIMENTS.md). `--fresh-seeds N`
+trains the edited task fresh N times (seeds 0 .. N-1 of Train Scene Estimator: data order, augmentation,
+synthetic poses), so the incremental run's ratios can be set against the spread of fresh trainings, which
+is what "as good as a fresh run" can only mean; the first seed's run is run 3.
 
     python -m benchmarks.bench_edit                     # the shipped settings + incremental (about 15 min on 2 cores)
     python -m benchmarks.bench_edit --fast --write      # smaller renders, estimator cut: NOT the default
@@ -119,12 +122,32 @@ def scaled_edit(edited: dict, work: Path, k: float) -> dict:
         scene.steps_needed = shipped
 
 
+def seeded(edited: dict, seed: int) -> dict:
+    """The edited task's overrides with Train Scene Estimator's seed set."""
+    return {**edited, **by_role(WORKFLOW, {"TrainSceneEstimator.seed": seed})}
+
+
+def fresh_spread(runs: list[dict], incremental: dict) -> dict:
+    """The fresh trainings' ratios (one per seed), their range, and the incremental run's ratios over the
+    fresh runs' mean and over the worst of them (the largest ratio)."""
+    out: dict = {"seeds": len(runs)}
+    for m in ("l2p", "l2q"):
+        vals = [r[f"{m}_ratio"] for r in runs]
+        mean = sum(vals) / len(vals)
+        out[m] = {"fresh": [round(v, 4) for v in vals], "fresh_range": round((max(vals) - min(vals)) / mean, 4),
+                  "incremental_over_mean": round(incremental[f"{m}_ratio"] / mean, 4),
+                  "incremental_over_worst": round(incremental[f"{m}_ratio"] / max(vals), 4)}
+    return out
+
+
 def _summary(args, case, parts: dict) -> dict:
     first, incremental, fresh = parts["first_fresh"], parts["edited_incremental"], parts["edited_fresh"]
 
     def rel(a, b):
         return None if a is None or b in (None, 0) else round(a / b, 4)
 
+    seeds = [fresh] + [parts[k] for k in sorted(parts) if k.startswith("edited_fresh_seed")]
+    spread = {"fresh_spread": fresh_spread(seeds, incremental)} if len(seeds) > 1 else {}
     return {
         "benchmark": "edit", "case": case.name, "workflow": WORKFLOW.name,
         "default_settings": not args.fast, "overrides_beyond_the_case": FAST if args.fast else {},
@@ -136,6 +159,7 @@ def _summary(args, case, parts: dict) -> dict:
                                    "estimator_cpu": rel(incremental["cpu_s"]["estimator"], fresh["cpu_s"]["estimator"])},
         "ratios_incremental_over_fresh": {"l2p": rel(incremental["l2p_ratio"], fresh["l2p_ratio"]),
                                           "l2q": rel(incremental["l2q_ratio"], fresh["l2q_ratio"])},
+        **spread,
     }
 
 
@@ -150,6 +174,8 @@ def main() -> None:
     ap.add_argument("--steps-scale", type=float, default=0.0, metavar="K",
                     help="an experiment, not a setting: re-run only the edit, from the cache the last chain's first "
                          "run left (chain/after_first), with the continued run's steps scaled by K; prints JSON")
+    ap.add_argument("--fresh-seeds", type=int, default=1, metavar="N",
+                    help="train the edited task fresh with seeds 0 .. N-1 (the fresh part): the spread of fresh runs")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--write", action="store_true", help="write benchmarks/results/bench_edit.json")
     args = ap.parse_args()
@@ -171,6 +197,9 @@ def main() -> None:
     if args.part in ("all", "fresh"):
         shutil.rmtree(work / "fresh", ignore_errors=True)
         parts["edited_fresh"] = run_once(edited, work / "fresh" / "cache", work / "fresh" / "out")
+        for seed in range(1, args.fresh_seeds):
+            parts[f"edited_fresh_seed{seed}"] = run_once(seeded(edited, seed), work / "fresh" / f"cache_seed{seed}",
+                                                         work / "fresh" / f"out_seed{seed}")
     if args.part != "all":  # the other part's figures, when it has finished
         (work / f"{args.part}.json").write_text(json.dumps(parts))
         other = work / ("fresh.json" if args.part == "chain" else "chain.json")

@@ -3,7 +3,9 @@
 The held-out set is rendered like the synthetic training poses (same recipe, another seed), so its
 labels are exact and no image of it is ever trained on; it is read the way a video frame is read
 (the character's un-jittered box from the background difference, or the whole frame). Every
-`check_every` steps the mean 2D error of its keypoints (render pixels) is read; the rule, one for
+`check_every` steps the mean error of its keypoints is read in the space the lifting reads them in
+(x, y px and NDC depth x H/2, the estimator's loss space: a head whose 2D readings are right but whose
+depths are off lifts worse, docs/EXPERIMENTS.md); the rule, one for
 every character: stop once `patience` readings in a row have not lowered the best error by at least
 `min_gain` of it, and keep the head of the best reading (also when the schedule runs out).
 
@@ -32,13 +34,15 @@ class HeldOut:
     boxes: Optional[torch.Tensor] = None
 
     def error(self, model: JointEstimator, batch: int = 32) -> float:
-        """Mean 2D keypoint error (frame pixels) of `model` on the held-out frames."""
+        """Mean keypoint error of `model` on the held-out frames: the norm over x, y (frame pixels) and NDC
+        depth x H/2 (frame height H), per keypoint and frame."""
         hw = tuple(model.cfg.render_hw)
         x = self.images if self.boxes is None else crop_images(self.images, self.boxes, hw)
         pred = model.predict(x, batch=batch)
         if self.boxes is not None:
             pred[..., :2] = from_crop(pred[..., :2], self.boxes, hw)
-        return float((pred[..., :2] - self.targets[..., :2].to(pred)).norm(dim=-1).mean())
+        scale = torch.tensor([1.0, 1.0, 0.5 * self.images.shape[1]], dtype=pred.dtype)
+        return float(((pred - self.targets.to(pred)) * scale).norm(dim=-1).mean())
 
 
 @dataclass

@@ -24,12 +24,15 @@ same, so the head trained before is a far better start than random weights. The 
   re-framed by the edit changes every pixel a little, not what there is to learn). The continued run
   takes at most ceil(f x steps) steps (at least one): the last ones of the settings' one-cycle
   schedule, at the rates a fresh training has there (no warm-up and no second peak for a head that is
-  already trained). A moved keyframe changes its own pose, the synthetic blends that use it and the
-  poses carried onto its two gaps; an added or removed known frame redraws every synthetic pose (they
+  already trained), and the head keeps the depth normalisation it was trained under (set anew from the
+  edited targets, it would shift every depth the head reads at once, which those low rates undo only
+  slowly). A moved keyframe changes its own pose, the synthetic blends that use it and the poses carried
+  onto its two gaps; an added or removed known frame redraws every synthetic pose (they
   are drawn by position among the known frames), so f is then near 1 and the run is nearly a fresh one.
 - **Stop.** Every run of a lineage reads its final head on a held-out set of its own task
   (`heldout_count` poses per view, drawn like the synthetic training poses with another seed, never
-  trained on: estimator/heldout.py), and records the lineage's target: the error the fresh run at
+  trained on: estimator/heldout.py; the error counts depth as the lifting reads it, since a head can
+  be right in 2D and off in depth), and records the lineage's target: the error the fresh run at
   the lineage's root reached on its set, handed down unchanged, so a chain of edits cannot drift. A
   continued run reads its held-out set every `check_every` steps and stops at the first reading at
   or below the target: it is then as good on the edited task as the fresh run was on its own. The

@@ -3,8 +3,8 @@
 Loss (docs/method.md#estimator): MSE on (x_px, y_px, ndc_depth * H/2), weighted per sample (keyframes w=3).
 Optional auxiliary heatmap cross-entropy (`heatmap_loss`, not in the paper; on by default for the
 from-scratch tiny head), on the head's own heatmap grid with targets and sigma in render pixels.
-Before training the head's depth_mean/depth_std are set from the targets (its depth output is
-normalised). Adam with a one-cycle schedule (the depth MLP optionally at a multiple of the rate),
+Before a fresh training the head's depth_mean/depth_std are set from the targets (its depth output is
+normalised); a continued one keeps its head's, so its depths do not jump at its first step. Adam with a one-cycle schedule (the depth MLP optionally at a multiple of the rate),
 grad-clip 4. Augmentation: integer shifts (targets shifted by the same pixels; the uncovered border
 repeats the edge pixels) or jittered character crops, and colour jitter. Settings:
 estimator/settings.py. Frozen backbone features are computed once and cached when no augmentation
@@ -234,8 +234,8 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
     `images` must be at the model's render resolution (targets are in its pixels). Without pixel
     augmentation (shift 0, jitter 0, no boxes) backbone features are computed once and cached. The
     heatmap loss applies to a head with the from-scratch CNN branch only (the tiny CPU config: it
-    converges much faster); the published-backbone head trains on the paper's loss. Before training,
-    the head's depth_mean/depth_std are set from the targets' depth. boxes [N,4] (cx, cy, bw, bh):
+    converges much faster); the published-backbone head trains on the paper's loss. Before a fresh
+    training (start 0), the head's depth_mean/depth_std are set from the targets' depth. boxes [N,4] (cx, cy, bw, bh):
     train on character-centred crops (estimator/crop.py) with jittered boxes instead of pixel shifts.
     watch(step, model), with the model in eval mode, every `watch_every` steps and after the last:
     a True answer ends training there (early stopping; the watcher may load other weights into the
@@ -251,7 +251,8 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
     heatmap_weight = s.heatmap_weight if cfg.cnn_branch else 0.0
     dev = next(p for p in model.parameters() if p.requires_grad).device
     images, targets = images.float(), targets.float()
-    model.set_depth_normalisation(targets[..., 2])
+    if start == 0:  # a continued head keeps the normalisation its weights were trained under
+        model.set_depth_normalisation(targets[..., 2])
     gen = torch.Generator().manual_seed(s.seed)
     params, opt, sched = _optimiser(model, s, start)
     augment = shift_px > 0 or s.jitter > 0 or boxes is not None

@@ -153,6 +153,22 @@ def test_depth_normalisation_is_set_from_targets_and_saved(tmp_path):
     assert m.depth_std.item() > 0
 
 
+def test_a_continued_training_keeps_the_heads_depth_normalisation():
+    # a run from a later step of the schedule continues a trained head: renormalising its depth output to the
+    # new targets would shift every depth it reads at once, which the schedule's low tail rates undo slowly
+    img, t = dot_images(8, 2, seed=5)
+    t[..., 2] = 0.99 + 0.004 * t[..., 2]
+    m = JointEstimator(small_cfg(2))
+    train_estimator(m, img, t, settings=ES(steps=4, batch=4, shift=0, jitter=0.0))
+    mean, std = m.depth_mean.item(), m.depth_std.item()
+    moved = t.clone()
+    moved[..., 2] += 0.003
+    train_estimator(m, img, moved, settings=ES(steps=4, batch=4, shift=0, jitter=0.0), start=2)
+    assert (m.depth_mean.item(), m.depth_std.item()) == (mean, std)
+    train_estimator(m, img, moved, settings=ES(steps=4, batch=4, shift=0, jitter=0.0))  # fresh: set anew
+    assert abs(m.depth_mean.item() - moved[..., 2].mean().item()) < 1e-6
+
+
 def test_sample_at_pixels_uses_the_same_pixel_convention():
     f = torch.arange(12.0).reshape(1, 1, 3, 4)  # a 3x4 map over a 30x40 image: cells of 10 px
     xy = torch.tensor([[[5.0, 5.0], [35.0, 25.0], [20.0, 15.0]]])

@@ -204,3 +204,25 @@ def test_backbone_once_runs_the_backbones_once_per_image(crops):
     calls.clear()
     train_estimator(m, img, t, settings=EstimatorSettings(steps=6, batch=4, synthetic_poses=0), boxes=boxes)
     assert sum(calls) == 24  # off: every step's batch
+
+
+class Reads:
+    """A stand-in head whose eval-mode reading is given: what HeldOut.error compares with its targets."""
+
+    def __init__(self, pred):
+        self.pred, self.cfg = pred, type("Cfg", (), {"render_hw": HW})()
+
+    def predict(self, images, batch: int = 32):
+        return self.pred.clone()
+
+
+def test_the_heldout_error_counts_depth_in_the_lifting_space():
+    # x, y in pixels and NDC depth x H/2: a head right in 2D but off in depth is off by that much
+    img, t = frames(4, 3)
+    assert HeldOut(img, t).error(Reads(t)) == pytest.approx(0.0, abs=1e-9)
+    off = t.clone()
+    off[..., 2] += 0.01
+    assert HeldOut(img, t).error(Reads(off)) == pytest.approx(0.01 * HW[0] / 2, rel=1e-4)
+    both = off.clone()
+    both[..., 0] += 0.75 * 0.01 * HW[0] / 2  # 3-4-5: across by 0.75 of the depth error
+    assert HeldOut(img, t).error(Reads(both)) == pytest.approx(1.25 * 0.01 * HW[0] / 2, rel=1e-4)
