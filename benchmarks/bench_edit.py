@@ -1,8 +1,9 @@
 """Edit benchmark (issue 25.4): a finished anymole_oracle run, one keyframe moved by 5 frames, re-run.
 
 Three runs of the SHIPPED workflows/anymole_oracle.json on one case of benchmarks/characters.py (the
-bird sample by default), with `incremental=true` (off by default) so the edit continues the first run's
-head, through the headless runner: (1) the case fresh, into an empty stage cache;
+bird sample by default), with `incremental=true` (the default, set here so that the benchmark measures it
+whatever the default) so the edit continues the first run's head, through the headless runner: (1) the
+case fresh, into an empty stage cache;
 (2) the same cache, one keyframe moved (`--keyframe`, by `--by` frames): the incremental re-run; (3)
 the moved task fresh, into another empty cache. Per run the wall time, the estimator's time, how it
 was reached (fresh, continued from which parent, the changed fraction, the steps trained) and the
@@ -97,7 +98,7 @@ def edited_keyframes(overrides: dict, index: int, by: int) -> list[int]:
 
 def edit_overrides(case, keyframe: int = KEYFRAME, by: int = BY, fast: bool = False) -> tuple[dict, dict]:
     """(the case's task, the task with one keyframe moved) as the workflow's node-id overrides, both with
-    `incremental=true`: what this benchmark measures (it is not the default)."""
+    `incremental=true` (the default; set so that this benchmark measures it whatever the default)."""
     base = by_role(WORKFLOW, {**case.overrides(DEFAULT_DIR), **(FAST if fast else {})})  # node ids
     base["8.overrides"] = "incremental=true"
     return base, {**base, "2.keyframes": ",".join(str(k) for k in edited_keyframes(base, keyframe, by))}

@@ -66,13 +66,12 @@ class EstimatorSettings:
                                "on the best; the head of the best reading is kept", lo=1, hi=1000)
     min_gain: float = setting(0.02, "early stopping: the relative fall of the held-out error that counts as a gain",
                               lo=0.0, hi=1.0)
-    incremental: bool = setting(False, "after an edit of the task (a keyframe moved, added or removed, another "
-                                      "context), continue the latest head trained for the same character, motion, "
-                                      "renders and settings on the tail of the schedule, at most the changed fraction "
-                                      "of the steps, until its held-out error is down to the lineage's fresh run's "
-                                      "(estimator/incremental.py): a fast look after an edit, not yet as good as a "
-                                      "fresh training on every character (benchmarks/bench_edit.py, "
-                                      "docs/EXPERIMENTS.md); off = every task trains from scratch")
+    incremental: bool = setting(True, "after an edit of the task (a keyframe moved, added or removed, another "
+                                     "context), continue the latest head trained for the same character, motion, "
+                                     "renders and settings on the tail of the schedule, at most the changed fraction "
+                                     "of the steps, until its held-out error is down to the lineage's fresh run's "
+                                     "(estimator/incremental.py; its ratios against fresh trainings of the edited "
+                                     "task: benchmarks/bench_edit.py); off = every task trains from scratch")
 
     def __post_init__(self) -> None:
         check(self)
