@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -24,6 +25,11 @@ BIN = Path(sys.executable).parent
 pytestmark = pytest.mark.ray
 
 
+# Ray 2.61 turns token authentication on for every cluster (2.59 for local ones): the nodes and the clients must
+# share a token. Set here for every Ray version the pack allows (older ones ignore it), as a user's cluster would be.
+RAY_ENV = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -33,7 +39,7 @@ def _free_port() -> int:
 def _start(args: list[str], log: Path) -> subprocess.Popen:
     return subprocess.Popen([str(BIN / "ray"), "start", *args, "--num-cpus=1", "--object-store-memory=80000000",
                              "--disable-usage-stats", "--block"], stdout=open(log, "w"), stderr=subprocess.STDOUT,
-                            start_new_session=True)
+                            start_new_session=True, env={**os.environ, **RAY_ENV})
 
 
 def _stop(p: subprocess.Popen) -> None:
@@ -73,7 +79,7 @@ def cluster(tmp_path_factory):
 def _batch(manifest: Path, workflow: str, out: Path, address: str | None, *extra: str, wait: bool = True):
     cmd = [str(BIN / "anymole"), "batch", str(manifest), "--workflow", str(ROOT / "workflows" / workflow),
            "--out", str(out), *(["--address", address] if address else []), *extra]
-    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
+    env = {**os.environ, **RAY_ENV, "OMP_WAIT_POLICY": "PASSIVE"}
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     return p.communicate(timeout=900) + (p.returncode,) if wait else p
 
