@@ -147,7 +147,7 @@ def _summary(args, case, parts: dict) -> dict:
     def rel(a, b):
         return None if a is None or b in (None, 0) else round(a / b, 4)
 
-    seeds = [fresh] + [parts[k] for k in sorted(parts) if k.startswith("edited_fresh_seed")]
+    seeds = [fresh] + [v for k, v in parts.items() if k.startswith("edited_fresh_seed")]  # in seed order
     spread = {"fresh_spread": fresh_spread(seeds, incremental)} if len(seeds) > 1 else {}
     return {
         "benchmark": "edit", "case": case.name, "workflow": WORKFLOW.name,

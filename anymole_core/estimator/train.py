@@ -4,9 +4,10 @@ Loss (docs/method.md#estimator): MSE on (x_px, y_px, ndc_depth * H/2), weighted 
 Optional auxiliary heatmap cross-entropy (`heatmap_loss`, not in the paper; on by default for the
 from-scratch tiny head), on the head's own heatmap grid with targets and sigma in render pixels.
 Before a fresh training the head's depth_mean/depth_std are set from the targets (its depth output is
-normalised); a continued one keeps its head's, so its depths do not jump at its first step. Adam with a one-cycle schedule (the depth MLP optionally at a multiple of the rate),
-grad-clip 4. Augmentation: integer shifts (targets shifted by the same pixels; the uncovered border
-repeats the edge pixels) or jittered character crops, and colour jitter. Settings:
+normalised); a continued one keeps its head's, so its depths do not jump at its first step. Adam with a
+one-cycle schedule (the depth MLP optionally at a multiple of the rate), grad-clip 4. Augmentation:
+integer shifts (targets shifted by the same pixels; the uncovered border repeats the edge pixels) or
+jittered character crops, and colour jitter. Settings:
 estimator/settings.py. Frozen backbone features are computed once and cached when no augmentation
 changes pixels, or with `backbone_once`: then the backbones see each image once, un-augmented (a
 crop in a box that holds every jittered box), and each step resamples those features into the
@@ -235,8 +236,9 @@ def train_estimator(model: JointEstimator, images: torch.Tensor, targets: torch.
     augmentation (shift 0, jitter 0, no boxes) backbone features are computed once and cached. The
     heatmap loss applies to a head with the from-scratch CNN branch only (the tiny CPU config: it
     converges much faster); the published-backbone head trains on the paper's loss. Before a fresh
-    training (start 0), the head's depth_mean/depth_std are set from the targets' depth. boxes [N,4] (cx, cy, bw, bh):
-    train on character-centred crops (estimator/crop.py) with jittered boxes instead of pixel shifts.
+    training (start 0), the head's depth_mean/depth_std are set from the targets' depth. boxes [N,4]
+    (cx, cy, bw, bh): train on character-centred crops (estimator/crop.py) with jittered boxes instead of
+    pixel shifts.
     watch(step, model), with the model in eval mode, every `watch_every` steps and after the last:
     a True answer ends training there (early stopping; the watcher may load other weights into the
     model, e.g. its best so far). start: train only steps start..steps-1 of the schedule (its tail:

@@ -1,5 +1,7 @@
 """Early stopping on a held-out render set (anymole_core/estimator/heldout.py) and the training watch hook."""
 
+from types import SimpleNamespace
+
 import pytest
 import torch
 
@@ -210,7 +212,7 @@ class Reads:
     """A stand-in head whose eval-mode reading is given: what HeldOut.error compares with its targets."""
 
     def __init__(self, pred):
-        self.pred, self.cfg = pred, type("Cfg", (), {"render_hw": HW})()
+        self.pred, self.cfg = pred, SimpleNamespace(render_hw=HW)
 
     def predict(self, images, batch: int = 32):
         return self.pred.clone()
