@@ -13,8 +13,37 @@ from anymole_core.graph.display import DISPLAY_NODES
 
 from . import NODE_CLASS_MAPPINGS, _comfy
 
+# the nodes that compute for long (train or sample): two of them independent in a plan run side by side on a
+# CPU, each on a share of the threads (anymole_core/graph/concurrency.py)
+COMPUTE_NODES = frozenset({"ICAdaptFinetune", "CoarseInpaintGen", "FineInpaintGen", "TrainSceneEstimator",
+                           "MotionMimic"})
+
+
+def published_weights(plan) -> list[str]:
+    """The planned nodes that load published weights (the full video model, the published backbones)."""
+    from .estimator import TINY as TINY_BACKBONES
+    from .video import TINY as TINY_VIDEO
+
+    tiny = {"LoadVideoModel": ("model", TINY_VIDEO), "TrainSceneEstimator": ("backbones", TINY_BACKBONES)}
+    out = []
+    for nid in plan.order:
+        rule = tiny.get(plan.graph.nodes[nid].class_type)
+        if rule is not None and plan.inputs[nid].get(rule[0]) != rule[1]:
+            out.append(nid)
+    return out
+
+
+def jobs(plan) -> int:
+    """Nodes at a time for a headless plan: two on a CPU, one on a GPU (one device, its memory sized for one
+    stage) and one where published weights load (the memory checks count the inputs' buffers, not the
+    models', so two full-size stages at once could exceed the host's memory)."""
+    if _comfy.get_torch_device().type != "cpu" or published_weights(plan):
+        return 1
+    return 2
+
+
 HOST = _runner.Host(folders=_comfy.headless_settings, interrupts=_comfy.sigint_cancels, cancel=_comfy.check_cancel,
-                    reset=_comfy.clear_cancel)
+                    reset=_comfy.clear_cancel, jobs=jobs, heavy=COMPUTE_NODES, stop=_comfy.request_cancel)
 
 
 def registry() -> dict[str, type]:

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from anymole_core.estimator import backbones as bb
+from anymole_core.rng import seeded
 
 BRANCH_NAMES = ("dinov2", "fit3d")
 
@@ -238,8 +239,7 @@ class JointEstimator(nn.Module):
         for bh in cfg.backbone_hw:
             if bh % 14:
                 raise ValueError(f"backbone_hw {cfg.backbone_hw} must be multiples of 14")
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(cfg.seed)
+        with seeded(cfg.seed):
             for i, (name, vc) in enumerate(bcfgs.items()):
                 m = backbones.get(name)
                 if m is None:

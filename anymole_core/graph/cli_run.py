@@ -26,6 +26,10 @@ def add_run_subcommand(subparsers) -> argparse.ArgumentParser:
                    help="override a widget value, e.g. --set 4.steps=10 (repeatable)")
     p.add_argument("--models", default=None, metavar="DIR",
                    help="model folder (default: $ANYMOLE_MODELS_DIR or ./models/anymole)")
+    p.add_argument("--jobs", type=int, default=None, metavar="N",
+                   help="at most N independent nodes at a time, the torch threads shared between them (default: "
+                        "what the pack allows the workflow: the AnyMoLe pack runs the estimator beside the video "
+                        "stages on a CPU; 1: one node at a time, as ComfyUI)")
     p.add_argument("--check", action="store_true", help="only parse and validate, run nothing")
     p.add_argument("--quiet", "-q", action="store_true", help="print only errors and the files written")
     p.add_argument("--traceback", action="store_true", help="show the Python traceback of a failing node")
@@ -73,7 +77,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         note = _workflow_note(args.workflow)
         if note:
             print(f"workflow: {note}", file=sys.stdout, flush=True)
-        res = run_workflow(args.workflow, args.out, args.overrides, models_dir=args.models, log=log)
+        jobs = getattr(args, "jobs", None)
+        if jobs is not None and jobs < 1:
+            print(f"error: --jobs {jobs}: give 1 or more nodes at a time", file=err)
+            return EXIT_FAILED
+        res = run_workflow(args.workflow, args.out, args.overrides, models_dir=args.models, log=log,
+                           **({} if jobs is None else {"jobs": jobs}))
     except ExecutionError as e:
         if getattr(args, "traceback", False) and e.traceback_text:
             print(e.traceback_text, file=err)

@@ -3,7 +3,9 @@
 What it reproduces of ComfyUI's execution (execution.py of 0.3.6x), because node code relies on it:
 - every node function runs inside ``torch.inference_mode()``: a node that optimises must leave it
   itself (``anymole_core.autograd``), and tensors it receives are inference tensors;
-- only the output nodes and what they depend on run, in dependency order, each node once per run;
+- only the output nodes and what they depend on run, in dependency order, each node once per run
+  (independent branches side by side in threads when the caller's schedule says so, graph/concurrency.py;
+  ComfyUI runs one node at a time);
   one node's outputs are handed by reference to every consumer (so nodes must never mutate inputs);
 - node functions get their inputs as keyword arguments (hidden PROMPT / EXTRA_PNGINFO / UNIQUE_ID
   filled in); they return a tuple or {"ui": ..., "result": (...)};
@@ -16,6 +18,8 @@ run with the node's id, type and message.
 
 from __future__ import annotations
 
+import contextvars
+import threading
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -24,6 +28,7 @@ from typing import Any, Callable, Iterable, Mapping
 import torch
 
 from anymole_core.errors import AnymoleError, Cancelled
+from anymole_core.graph.concurrency import Schedule, dependencies
 from anymole_core.graph.spec import ValueProblem, coerce_input, input_infos, return_types
 from anymole_core.graph.validate import Plan
 from anymole_core.graph.workflow import Graph, Link, Registry
@@ -111,59 +116,139 @@ def out_of_memory_advice(class_type: str, cls: type | None = None) -> str:
     return f"ran out of memory in {class_type}: {hint}; finished stages are cached and a re-run resumes after them"
 
 
-def execute(plan: Plan, registry: Registry, *, cancel: Callable[[], None] | None = None,
-            on_start: Callable[[str, str, int, int], None] | None = None,
-            on_done: Callable[[str, str, float], None] | None = None) -> ExecutionResult:
-    """Run the plan. `cancel()` is called between nodes (it raises Cancelled to stop)."""
-    res = ExecutionResult(order=list(plan.order))
-    graph = plan.graph
-    total = len(plan.order)
-    for k, nid in enumerate(plan.order, 1):
-        node = graph.nodes[nid]
-        cls = registry[node.class_type]
-        if on_start is not None:
-            on_start(nid, node.class_type, k, total)
-        t0 = time.perf_counter()
-        try:
-            if cancel is not None:
-                cancel()
-            kwargs: dict[str, Any] = {}
-            for name, value in plan.inputs[nid].items():
-                kwargs[name] = res.outputs[value.node_id][value.output] if isinstance(value, Link) else value
-            kwargs.update(_hidden_values(cls, nid, graph))
-            fn_name = getattr(cls, "FUNCTION", None)
-            obj = cls()
-            fn = getattr(obj, fn_name, None) if isinstance(fn_name, str) else None
-            if fn is None:
-                raise TypeError(f"node class has no function FUNCTION={fn_name!r}")
-            with torch.inference_mode():
-                outputs, ui = _normalise(fn(**kwargs), cls)
-        except AnymoleError as e:
-            raise ExecutionError(nid, node.class_type, str(e), node.title, e) from e
-        except (MemoryError, RuntimeError) as e:
-            if isinstance(e, RuntimeError) and "out of memory" not in str(e).lower():
-                raise ExecutionError(nid, node.class_type, _short_cause(e), node.title, e,
-                                     traceback.format_exc()) from e
-            raise ExecutionError(nid, node.class_type, out_of_memory_advice(node.class_type, cls), node.title, e,
-                                 traceback.format_exc()) from e
-        except OSError as e:  # disk full, read-only or forbidden folder, a file gone: say which and why
-            from anymole_core.errors import os_error_message
-
-            raise ExecutionError(nid, node.class_type, os_error_message(e), node.title, e,
-                                 traceback.format_exc()) from e
-        except RecursionError as e:
-            raise ExecutionError(nid, node.class_type, "an input is nested too deeply to process", node.title, e,
-                                 traceback.format_exc()) from e
-        except Exception as e:  # noqa: BLE001 - reported with node id, type and a short cause
+def _run_node(plan: Plan, registry: Registry, nid: str, outputs: Mapping[str, tuple],
+              cancel: Callable[[], None] | None) -> tuple[tuple, dict | None, float]:
+    """One node: its inputs from `outputs`, run under inference mode; (outputs, ui, seconds), or an
+    ExecutionError naming the node."""
+    node = plan.graph.nodes[nid]
+    cls = registry[node.class_type]
+    t0 = time.perf_counter()
+    try:
+        if cancel is not None:
+            cancel()
+        kwargs: dict[str, Any] = {}
+        for name, value in plan.inputs[nid].items():
+            kwargs[name] = outputs[value.node_id][value.output] if isinstance(value, Link) else value
+        kwargs.update(_hidden_values(cls, nid, plan.graph))
+        fn_name = getattr(cls, "FUNCTION", None)
+        obj = cls()
+        fn = getattr(obj, fn_name, None) if isinstance(fn_name, str) else None
+        if fn is None:
+            raise TypeError(f"node class has no function FUNCTION={fn_name!r}")
+        with torch.inference_mode():
+            result, ui = _normalise(fn(**kwargs), cls)
+    except AnymoleError as e:
+        raise ExecutionError(nid, node.class_type, str(e), node.title, e) from e
+    except (MemoryError, RuntimeError) as e:
+        if isinstance(e, RuntimeError) and "out of memory" not in str(e).lower():
             raise ExecutionError(nid, node.class_type, _short_cause(e), node.title, e,
                                  traceback.format_exc()) from e
-        dt = time.perf_counter() - t0
+        raise ExecutionError(nid, node.class_type, out_of_memory_advice(node.class_type, cls), node.title, e,
+                             traceback.format_exc()) from e
+    except OSError as e:  # disk full, read-only or forbidden folder, a file gone: say which and why
+        from anymole_core.errors import os_error_message
+
+        raise ExecutionError(nid, node.class_type, os_error_message(e), node.title, e,
+                             traceback.format_exc()) from e
+    except RecursionError as e:
+        raise ExecutionError(nid, node.class_type, "an input is nested too deeply to process", node.title, e,
+                             traceback.format_exc()) from e
+    except Exception as e:  # noqa: BLE001 - reported with node id, type and a short cause
+        raise ExecutionError(nid, node.class_type, _short_cause(e), node.title, e,
+                             traceback.format_exc()) from e
+    return result, ui, time.perf_counter() - t0
+
+
+def execute(plan: Plan, registry: Registry, *, cancel: Callable[[], None] | None = None,
+            on_start: Callable[[str, str, int, int], None] | None = None,
+            on_done: Callable[[str, str, float], None] | None = None,
+            schedule: Schedule | None = None, stop: Callable[[], None] | None = None) -> ExecutionResult:
+    """Run the plan. `cancel()` is called before each node (it raises Cancelled to stop). With a
+    `schedule` of more than one job, independent nodes run side by side in threads (graph/concurrency.py)
+    and `stop()` asks the running ones to stop once one has failed."""
+    if schedule is not None and schedule.jobs > 1:
+        return _side_by_side(plan, registry, schedule, cancel, on_start, on_done, stop)
+    res = ExecutionResult(order=list(plan.order))
+    total = len(plan.order)
+    for k, nid in enumerate(plan.order, 1):
+        ctype = plan.graph.nodes[nid].class_type
+        if on_start is not None:
+            on_start(nid, ctype, k, total)
+        outputs, ui, dt = _run_node(plan, registry, nid, res.outputs, cancel)
         res.outputs[nid] = outputs
         if ui is not None:
             res.ui[nid] = ui
         res.timings[nid] = dt
         if on_done is not None:
-            on_done(nid, node.class_type, dt)
+            on_done(nid, ctype, dt)
+    return res
+
+
+def flushes_denormals() -> bool:
+    """Whether this thread flushes denormals (torch.set_flush_denormal is a per-thread CPU flag: a worker
+    thread starts without it, and tiny random weights then run 10-70x slower)."""
+    return float((torch.tensor([1e-39]) * torch.tensor([1.0])).item()) == 0.0
+
+
+def _side_by_side(plan: Plan, registry: Registry, schedule: Schedule, cancel, on_start, on_done, stop
+                  ) -> ExecutionResult:
+    """The plan with up to `schedule.jobs` nodes at a time, each in a thread of its own with its torch
+    threads, the caller's denormal flushing and context (the record of files written); a node starts in
+    plan order once its inputs are done. After a failure nothing new starts, the running nodes are asked
+    to stop and waited for, and the first failure that is not a cancellation is raised."""
+    res = ExecutionResult(order=list(plan.order))
+    deps = dependencies(plan)
+    pending, running = list(plan.order), set()
+    failures: list[ExecutionError] = []
+    cond = threading.Condition()
+    flush, total = flushes_denormals(), len(plan.order)
+
+    def work(nid: str) -> None:
+        ctype = plan.graph.nodes[nid].class_type
+        try:
+            torch.set_num_threads(schedule.threads.get(nid, 1))
+            torch.set_flush_denormal(flush)
+            outputs, ui, dt = _run_node(plan, registry, nid, res.outputs, cancel)
+            with cond:
+                res.outputs[nid] = outputs
+                if ui is not None:
+                    res.ui[nid] = ui
+                res.timings[nid] = dt
+            if on_done is not None:
+                on_done(nid, ctype, dt)
+        except BaseException as e:  # noqa: BLE001 - handed to the main thread, which raises it
+            err = e if isinstance(e, ExecutionError) else ExecutionError(
+                nid, ctype, _short_cause(e), plan.graph.nodes[nid].title, e, traceback.format_exc())
+            with cond:
+                failures.append(err)
+            if stop is not None:
+                stop()
+        finally:
+            with cond:
+                running.discard(nid)
+                cond.notify_all()
+
+    started = 0
+    with cond:
+        while True:
+            if not failures:
+                for nid in [n for n in pending if deps[n] <= res.outputs.keys()]:
+                    if len(running) >= schedule.jobs:
+                        break
+                    pending.remove(nid)
+                    running.add(nid)
+                    started += 1
+                    if on_start is not None:
+                        on_start(nid, plan.graph.nodes[nid].class_type, started, total)
+                    threading.Thread(target=contextvars.copy_context().run, args=(work, nid), daemon=True,
+                                     name=f"anymole-node-{nid}").start()
+            if not running:
+                if failures or not pending:
+                    break
+                raise RuntimeError(f"nodes {pending} wait for inputs that no node makes")  # a plan is topological
+            cond.wait(0.5)  # a timeout, so Ctrl-C reaches the main thread's handler
+    if failures:
+        raise next((f for f in failures if not f.cancelled), failures[0])
     return res
 
 

@@ -2,8 +2,8 @@
 
 The runner knows no node pack: the caller gives it the node registry (a pack's nodes plus the headless
 display nodes, graph/display.py) and, optionally, a `Host`: what the pack lends a run (its output and
-model folders, Ctrl-C as a clean cancellation, the cancellation check between nodes). The AnyMoLe pack
-does both in nodes/headless.py, which is what `anymole run` uses.
+model folders, Ctrl-C as a clean cancellation, the cancellation check between nodes, how many of a plan's
+nodes may run at a time). The AnyMoLe pack does both in nodes/headless.py, which is what `anymole run` uses.
 """
 
 from __future__ import annotations
@@ -15,8 +15,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, ContextManager, Iterable, Mapping, Optional
 
+import torch
+
 from anymole_core.fileio import recording_writes
 from anymole_core.graph import outputs as _outputs
+from anymole_core.graph.concurrency import schedule
 from anymole_core.graph.execute import apply_overrides, execute
 from anymole_core.graph.validate import Plan, validate
 from anymole_core.graph.workflow import Graph, Registry, load_workflow
@@ -30,6 +33,9 @@ class Host:
     interrupts: Callable[[], ContextManager] = contextlib.nullcontext   # e.g. Ctrl-C requests cancellation
     cancel: Optional[Callable[[], None]] = None                         # raises to stop; called between nodes
     reset: Callable[[], None] = lambda: None                            # forget a cancellation from before
+    jobs: Callable[[Plan], int] = lambda _plan: 1                        # nodes at a time the pack allows a plan
+    heavy: frozenset = frozenset()                                      # its compute node types (concurrency.py)
+    stop: Callable[[], None] = lambda: None                             # ask running nodes to stop (one failed)
 
 
 def _plain_folders(out: Path, _models: Optional[os.PathLike]) -> ContextManager:
@@ -52,6 +58,7 @@ class RunResult:
     graph: Graph
     warnings: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    jobs: int = 1  # nodes that could run at a time (graph/concurrency.py)
 
     def nodes_of_type(self, class_type: str) -> list[str]:
         """Ids of the executed nodes of one type, in execution order."""
@@ -99,13 +106,14 @@ def prepare(workflow: os.PathLike | str | Mapping, overrides: Iterable[str] | Ma
 def run_workflow(workflow: os.PathLike | str | Mapping, out_dir: os.PathLike | str | None = None,
                  overrides: Iterable[str] | Mapping[str, Any] | None = None, registry: Registry | None = None,
                  *, host: Host | None = None, models_dir: os.PathLike | str | None = None,
-                 log: Callable[[str], None] | None = None) -> RunResult:
+                 log: Callable[[str], None] | None = None, jobs: Optional[int] = None) -> RunResult:
     """Run a workflow file/dict headless with the nodes of `registry` and return a RunResult.
 
     out_dir: where outputs go (default ./anymole_output); overrides: 'NODE_ID.INPUT=VALUE'
     strings or {'NODE_ID.INPUT': value}; host: the pack's folders and cancellation (default PLAIN);
-    models_dir: the model folder handed to the host. Raises ValidationError (nothing ran),
-    ExecutionError (a node failed), OverrideError.
+    models_dir: the model folder handed to the host; jobs: at most this many independent nodes at a time
+    (None: what the host allows the plan; 1: one at a time, as ComfyUI). Raises ValidationError (nothing
+    ran), ExecutionError (a node failed), OverrideError.
     """
     reg = _need(registry)
     host = host or PLAIN
@@ -114,6 +122,11 @@ def run_workflow(workflow: os.PathLike | str | Mapping, out_dir: os.PathLike | s
     say = log or (lambda _msg: None)
     for w in plan.graph.warnings:
         say(f"warning: {w}")
+    sched = schedule(plan, host.jobs(plan) if jobs is None else jobs, torch.get_num_threads(), host.heavy)
+    if sched.jobs > 1:
+        split = sorted((n for n, t in sched.threads.items() if t < torch.get_num_threads()), key=plan.order.index)
+        say(f"independent branches side by side: up to {sched.jobs} nodes at a time, nodes {', '.join(split)} on "
+            f"{min(sched.threads.values())} torch thread(s) each (--jobs 1: one node at a time)")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with recording_writes() as written, host.folders(out, models_dir), host.interrupts():
@@ -125,7 +138,7 @@ def run_workflow(workflow: os.PathLike | str | Mapping, out_dir: os.PathLike | s
         def done(nid: str, ctype: str, dt: float) -> None:
             say(f"[done] node {nid} {ctype} in {dt:.2f}s")
 
-        res = execute(plan, reg, cancel=host.cancel, on_start=started, on_done=done)
+        res = execute(plan, reg, cancel=host.cancel, on_start=started, on_done=done, schedule=sched, stop=host.stop)
     files = _own_files(written, out)
     return RunResult(res.outputs, res.ui, files, res.timings, res.order, out, plan.graph,
-                     list(plan.graph.warnings), time.perf_counter() - t0)
+                     list(plan.graph.warnings), time.perf_counter() - t0, sched.jobs)

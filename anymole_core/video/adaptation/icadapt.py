@@ -24,6 +24,7 @@ from ...autograd import trains
 from ...cache import StageCache, cached_stage
 from ...errors import AnymoleError, OptimisationError
 from ...progress import CancelFn, ProgressFn, raise_if_cancelled, report
+from ...rng import seeded
 from ...stages import ICADAPT
 from ..conditioning import Conditioning, interp_slots
 from ..handle import VideoModelHandle
@@ -301,10 +302,10 @@ def _adapt(handle: VideoModelHandle, imgs: Tensor, prompt: str, fps: float, sett
     dev = model.device
     checkpointing = settings.gradient_checkpointing and (dev.type == "cuda" or not handle.is_tiny)
     # dropout draws from the global generator: fork it and seed it, so a fixed seed gives the same
-    # adaptation every time (the stage cache relies on that) and the caller's stream is left as it was
-    with handle.applied(), torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []), \
+    # adaptation every time (the stage cache relies on that) and the caller's stream is left as it was;
+    # held by this thread alone while it trains (rng.py: a node beside it in the headless runner)
+    with handle.applied(), seeded(settings.seed, [dev] if dev.type == "cuda" else []), \
             _fp32_masters(model, names) as (params, dtypes):
-        torch.manual_seed(settings.seed)
         with model.adapting(checkpointing) as trainable:
             losses = _train(model, ctx, settings, gen, trainable, progress, cancel, loss_callback, timing)
             delta = {k: params[k].detach().to("cpu", dtypes[k], copy=True) for k in names}
