@@ -64,6 +64,13 @@ class ExecutionResult:
     timings: dict[str, float] = field(default_factory=dict)
     order: list[str] = field(default_factory=list)
 
+    def record(self, nid: str, outputs: tuple, ui: dict | None, seconds: float) -> None:
+        """What node `nid` returned, and how long it took."""
+        self.outputs[nid] = outputs
+        if ui is not None:
+            self.ui[nid] = ui
+        self.timings[nid] = seconds
+
 
 def _short_cause(e: BaseException) -> str:
     """A failure that is not the input's (a bug): what it said, and where to look; the exception's class
@@ -175,10 +182,7 @@ def execute(plan: Plan, registry: Registry, *, cancel: Callable[[], None] | None
         if on_start is not None:
             on_start(nid, ctype, k, total)
         outputs, ui, dt = _run_node(plan, registry, nid, res.outputs, cancel)
-        res.outputs[nid] = outputs
-        if ui is not None:
-            res.ui[nid] = ui
-        res.timings[nid] = dt
+        res.record(nid, outputs, ui, dt)
         if on_done is not None:
             on_done(nid, ctype, dt)
     return res
@@ -210,10 +214,7 @@ def _side_by_side(plan: Plan, registry: Registry, schedule: Schedule, cancel, on
             torch.set_flush_denormal(flush)
             outputs, ui, dt = _run_node(plan, registry, nid, res.outputs, cancel)
             with cond:
-                res.outputs[nid] = outputs
-                if ui is not None:
-                    res.ui[nid] = ui
-                res.timings[nid] = dt
+                res.record(nid, outputs, ui, dt)
             if on_done is not None:
                 on_done(nid, ctype, dt)
         except BaseException as e:  # noqa: BLE001 - handed to the main thread, which raises it
