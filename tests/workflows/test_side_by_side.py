@@ -9,7 +9,7 @@ import torch
 
 from anymole_core.graph import runner
 from anymole_core.graph.concurrency import Schedule
-from nodes.headless import COMPUTE_NODES, HOST, prepare, run_workflow
+from nodes.headless import COMPUTE_NODES, HOST, prepare, published_weights, run_workflow
 from tests._support.fast import WF, fast_overrides
 
 NAME = "anymole_cpu_tiny"
@@ -22,11 +22,12 @@ def _overrides():
 
 
 def _run(out, jobs, monkeypatch):
-    if jobs > 1:  # the tests run on one thread: two jobs of one thread each, as on a 2-core machine
-        monkeypatch.setattr(runner, "schedule", lambda plan, *_: Schedule(jobs, {n: 1 for n in plan.order}))
     seen: list[tuple[float, str]] = []
-    res = run_workflow(WF / f"{NAME}.json", out, _overrides(), log=lambda m: seen.append((time.perf_counter(), m)))
-    monkeypatch.undo()
+    with monkeypatch.context() as m:  # undoes only this patch, not the fixture's isolated environment
+        if jobs > 1:  # the tests run on one thread: two jobs of one thread each, as on a 2-core machine
+            m.setattr(runner, "schedule", lambda plan, *_: Schedule(jobs, {n: 1 for n in plan.order}))
+        res = run_workflow(WF / f"{NAME}.json", out, _overrides(),
+                           log=lambda msg: seen.append((time.perf_counter(), msg)))
     return res, seen
 
 
@@ -61,3 +62,24 @@ def test_the_pack_runs_the_estimator_beside_the_video_stages_on_a_cpu(isolated_e
     assert {"RenderMultiView", "MotionMimic"}.isdisjoint(split)  # before and after the branches: both threads
     oracle = prepare(WF / "anymole_oracle.json", fast_overrides("anymole_oracle"))
     assert runner.schedule(oracle, HOST.jobs(oracle), 2, COMPUTE_NODES).jobs == 1  # one compute branch
+
+
+def test_one_node_at_a_time_on_a_gpu_and_with_published_weights(isolated_env, monkeypatch):
+    from dataclasses import replace
+
+    from nodes.estimator import FULL as FULL_BACKBONES
+    from nodes.video import FULL_CKPT
+
+    plan = prepare(WF / f"{NAME}.json", fast_overrides(NAME))
+    assert published_weights(plan) == []
+    types = {plan.graph.nodes[n].class_type: n for n in plan.order}
+
+    def with_input(node_type, name, value):
+        nid = types[node_type]
+        return replace(plan, inputs={**plan.inputs, nid: {**plan.inputs[nid], name: value}})
+
+    for full, nid in ((with_input("LoadVideoModel", "model", FULL_CKPT), types["LoadVideoModel"]),
+                      (with_input("TrainSceneEstimator", "backbones", FULL_BACKBONES), types["TrainSceneEstimator"])):
+        assert published_weights(full) == [nid] and HOST.jobs(full) == 1
+    monkeypatch.setenv("ANYMOLE_DEVICE", "cuda")
+    assert HOST.jobs(plan) == 1
