@@ -30,8 +30,8 @@ class FKResult:
 
 @functools.lru_cache(maxsize=256)
 @outside_inference()  # cached: the tables outlive the call that made them (and may be saved for backward)
-def _quat_levels(parents: tuple[int, ...]) -> tuple[list[Tensor], list[Optional[Tensor]], Tensor]:
-    """Joints grouped by depth (every parent sits one level up) for the global-quaternion chain.
+def _levels(parents: tuple[int, ...]) -> tuple[list[Tensor], list[Optional[Tensor]], Tensor]:
+    """Joints grouped by depth (every parent sits one level up) for forward_kinematics' passes.
 
     Returns per level the joint indices, per level >= 1 each joint's parent slot in the level above,
     and the permutation from level order back to joint order.
@@ -61,48 +61,48 @@ def forward_kinematics(
 ) -> FKResult:
     """FK for any tree (several roots allowed). rotations [...,J,4], translations [...,J,3], scales [J,3].
 
-    Matrices: one pass over joints in order (parents first), each step batched over all leading dims,
-    so the cost grows with J only, not with the number of frames. Global quaternions: one product
-    per hierarchy level (a 65-joint humanoid has ~12), which is where the per-joint pass spent most
-    of its small kernels. root_transform (4x4, rigid) places the roots; its rotation is part of the
-    global quaternions too.
+    One pass per hierarchy level (a 65-joint humanoid has ~12, a spider's 57 joints 8), each step
+    batched over the level's joints and all leading dims: the cost grows with the depth, not with J or
+    the number of frames. A per-joint pass spent most of its time launching small kernels (the
+    mimic's Jacobians run FK under vmap and jvp, where every kernel is several); per level, each
+    joint's products are the same, so the result is bitwise a per-joint pass's. root_transform (4x4,
+    rigid) places the roots; its rotation is part of the global quaternions too.
     """
     parents = [int(p) for p in np.asarray(parents).reshape(-1)]
     q = quat_normalise(rotations)
     m = quat_to_matrix(q)
     if scales is not None:
         m = m * scales.to(m)[..., None, :]
-    lin: list[Tensor] = []
-    pos: list[Tensor] = []
+    if not parents:  # a rig without joints
+        return FKResult(positions=translations, rotations=q, linear=m)
+    levels, parent_slots, inverse = _levels(tuple(parents))
+    dev = q.device
     if root_transform is not None:
         root_transform = root_transform.to(m)
         rl, rt = root_transform[:3, :3], root_transform[:3, 3]
-    for j, p in enumerate(parents):
-        mj, tj = m[..., j, :, :], translations[..., j, :]
-        if p < 0:
-            if root_transform is not None:
-                lin.append(rl @ mj)
-                pos.append(tj @ rl.T + rt)
-            else:
-                lin.append(mj)
-                pos.append(tj)
-        else:
-            lp = lin[p]
-            lin.append(lp @ mj)
-            pos.append((lp @ tj[..., None])[..., 0] + pos[p])
-    levels, parent_slots, inverse = _quat_levels(tuple(parents))
-    dev = q.device
+    lin: list[Tensor] = []
+    pos: list[Tensor] = []
     glq: list[Tensor] = []
     for d, idx in enumerate(levels):
-        qd = q.index_select(-2, idx.to(dev))
-        glq.append(qd if d == 0 else quat_mul(glq[-1].index_select(-2, parent_slots[d].to(dev)), qd))
-    if not parents:  # a rig without joints
-        return FKResult(positions=translations, rotations=q, linear=m)
-    gq = torch.cat(glq, -2).index_select(-2, inverse.to(dev))
+        idx = idx.to(dev)
+        md, td, qd = m.index_select(-3, idx), translations.index_select(-2, idx), q.index_select(-2, idx)
+        if d == 0:  # the roots
+            lin.append(rl @ md if root_transform is not None else md)
+            pos.append(td @ rl.T + rt if root_transform is not None else td)
+            glq.append(qd)
+            continue
+        slot = parent_slots[d].to(dev)
+        lp = lin[-1].index_select(-3, slot)
+        lin.append(lp @ md)
+        pos.append((lp @ td[..., None])[..., 0] + pos[-1].index_select(-2, slot))
+        glq.append(quat_mul(glq[-1].index_select(-2, slot), qd))
+    inverse = inverse.to(dev)
+    gq = torch.cat(glq, -2).index_select(-2, inverse)
     if root_transform is not None:
         # The root transform precedes every root, so its rotation left-multiplies every global quaternion.
         gq = quat_mul(matrix_to_quat(rl).expand_as(gq), gq)
-    return FKResult(positions=torch.stack(pos, -2), rotations=gq, linear=torch.stack(lin, -3))
+    return FKResult(positions=torch.cat(pos, -2).index_select(-2, inverse), rotations=gq,
+                    linear=torch.cat(lin, -3).index_select(-3, inverse))
 
 
 def global_transforms(fk: FKResult) -> Tensor:

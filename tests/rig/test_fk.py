@@ -95,6 +95,51 @@ def test_deep_and_wide_trees_match_reference():
         assert torch.allclose(r.rotations, torch.stack(chain, 1), atol=1e-12)
 
 
+def _per_joint_fk(parents, rot, tr, scales=None, root_transform=None):
+    """The matrices one joint at a time, in joint order (parents first), with the same torch products."""
+    m = quat_to_matrix(quat_normalise(rot))
+    if scales is not None:
+        m = m * scales.to(m)[..., None, :]
+    lin, pos = [], []
+    for j, p in enumerate(parents):
+        mj, tj = m[..., j, :, :], tr[..., j, :]
+        if p >= 0:
+            lin.append(lin[p] @ mj)
+            pos.append((lin[p] @ tj[..., None])[..., 0] + pos[p])
+        elif root_transform is not None:
+            lin.append(root_transform[:3, :3] @ mj)
+            pos.append(tj @ root_transform[:3, :3].T + root_transform[:3, 3])
+        else:
+            lin.append(mj)
+            pos.append(tj)
+    return torch.stack(pos, -2), torch.stack(lin, -3)
+
+
+@pytest.mark.filterwarnings("ignore:.*torch.jit.script.*deprecated:DeprecationWarning")  # torch.func's own use
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_level_passes_are_bitwise_a_per_joint_pass(dtype):
+    """FK runs one hierarchy level at a time (fewer, larger kernels): each joint's products are those of
+    a per-joint pass, so the result is bitwise equal, under forward-mode AD too (the mimic's Jacobians)."""
+    rng = np.random.default_rng(3)
+    spider = [-1] + [0 if k == 0 else 1 + 7 * leg + k - 1 for leg in range(8) for k in range(7)]
+    M = torch.eye(4, dtype=dtype)
+    M[:3, :3] = quat_to_matrix(axis_angle_to_quat(torch.tensor([0.3, -0.2, 0.9], dtype=dtype)))
+    M[:3, 3] = torch.tensor([0.5, -1.0, 2.0], dtype=dtype)
+    for parents in (PARENTS, spider, [-1] + [int(rng.integers(0, i)) for i in range(1, 40)]):
+        rot, tr = _pose((5, 2), J=len(parents), seed=len(parents), dtype=dtype)
+        scales = torch.as_tensor(np.abs(rng.normal(1, 0.2, size=(len(parents), 3))), dtype=dtype)
+        for kw in ({}, {"scales": scales}, {"root_transform": M}):
+            r = forward_kinematics(parents, rot, tr, **kw)
+            pos, lin = _per_joint_fk(parents, rot, tr, **kw)
+            assert torch.equal(r.positions, pos) and torch.equal(r.linear, lin)
+        tangents = torch.randn((7,) + rot.shape, dtype=dtype)
+        level = torch.func.vmap(lambda t: torch.func.jvp(lambda q: forward_kinematics(parents, q, tr).positions,
+                                                         (rot,), (t,))[1])(tangents)
+        joint = torch.func.vmap(lambda t: torch.func.jvp(lambda q: _per_joint_fk(parents, q, tr)[0],
+                                                         (rot,), (t,))[1])(tangents)
+        assert torch.equal(level, joint)
+
+
 def test_float32_and_float64():
     rot, tr = _pose((6,), dtype=torch.float32)
     r32 = forward_kinematics(PARENTS, rot, tr)
