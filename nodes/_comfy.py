@@ -16,6 +16,7 @@ import signal
 import sys
 import threading
 import time
+import weakref
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, Callable, Iterator, Sequence
@@ -71,8 +72,48 @@ def _fmt_time(s: float) -> str:
     return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60:02d}:{s % 60:02d}"
 
 
+class _StatusLine:
+    """The live line of a terminal, shared by the bars running at once (nodes side by side): each redraw
+    writes every active bar of the stream on it, cut to the terminal's width, so two bars never
+    overwrite each other's text; a bar that finishes is printed on a line of its own above it. Bars are
+    held weakly: one abandoned by a failed or cancelled node leaves the line with its node."""
+
+    lock = threading.Lock()
+
+    def __init__(self) -> None:
+        self.bars: list[weakref.ref] = []
+
+    def draw(self, bar: "ConsoleProgress", final: bool) -> None:
+        with self.lock:
+            live = [b for b in (r() for r in self.bars) if b is not None and not b.finished]  # in order of start
+            if not final and bar not in live:
+                live.append(bar)
+            stream = bar.stream
+            cols = max(20, _terminal_columns(stream) - 1)
+            if final:
+                stream.write("\r\x1b[K" + bar.render(bar.done, bar.total)[:cols] + "\n")
+            self.bars = [weakref.ref(b) for b in live]
+            here = [b for b in live if b.stream is stream]
+            if here:
+                compact = len(here) > 1
+                stream.write("\r" + " | ".join(b.render(b.done, b.total, compact) for b in here)[:cols] + "\x1b[K")
+            stream.flush()
+
+
+def _terminal_columns(stream) -> int:
+    try:
+        return os.get_terminal_size(stream.fileno()).columns
+    except (AttributeError, OSError, ValueError):
+        return 120
+
+
+_STATUS = _StatusLine()
+
+
 class ConsoleProgress:
-    """A tqdm-like bar on stderr: 'label:  40%|####      | 4/10 [00:02<00:03]'."""
+    """A tqdm-like bar on stderr: 'label:  40%|####      | 4/10 [00:02<00:03]'. On a terminal it redraws
+    in place, on the line it shares with the other bars running at once; elsewhere (a pipe, a log file)
+    it prints whole lines, throttled."""
 
     def __init__(self, total: int, label: str = "", stream=None, width: int = 24, min_interval: float = 0.2):
         self.total = max(1, int(total))
@@ -86,12 +127,15 @@ class ConsoleProgress:
         self.finished = False
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
 
-    def render(self, done: int, total: int) -> str:
+    def render(self, done: int, total: int, compact: bool = False) -> str:
+        """The bar's text; compact (several bars on one line): '<label> 40% 4/10 <00:03'."""
         total = max(1, total)
         frac = min(1.0, max(0.0, done / total))
-        fill = int(round(frac * self.width))
         elapsed = time.monotonic() - self.start
         eta = elapsed / frac - elapsed if frac > 0 else 0.0
+        if compact:
+            return f"{self.label + ' ' if self.label else ''}{int(frac * 100)}% {done}/{total} <{_fmt_time(eta)}"
+        fill = int(round(frac * self.width))
         head = f"{self.label}: " if self.label else ""
         return (f"{head}{int(frac * 100):3d}%|{'#' * fill}{' ' * (self.width - fill)}| {done}/{total} "
                 f"[{_fmt_time(elapsed)}<{_fmt_time(eta)}]")
@@ -107,13 +151,12 @@ class ConsoleProgress:
         if not final and now - self.last_draw < (self.min_interval if self.tty else 5.0):
             return
         self.last_draw = now
-        line = self.render(self.done, self.total)
-        if self.tty:
-            self.stream.write("\r" + line + ("\n" if final else ""))
-        else:
-            self.stream.write(line + "\n")
-        self.stream.flush()
         self.finished = final
+        if self.tty:
+            _STATUS.draw(self, final)
+            return
+        self.stream.write(self.render(self.done, self.total) + "\n")
+        self.stream.flush()
 
 
 def progress_callback(total: int, label: str = "") -> Callable[[int, int], None]:

@@ -51,6 +51,37 @@ def test_console_progress_bar():
     assert text.count("\n") == 2  # not a tty: first and final line only (the rest is throttled)
 
 
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_console_bars_running_at_once_share_the_terminal_line():
+    """Two nodes side by side on a terminal: one live line carries both bars (neither overwrites the other's
+    text), a finished bar gets a line of its own, and a bar its node abandoned leaves the line."""
+    term = _Terminal()
+    a = _comfy.ConsoleProgress(10, "estimator", stream=term, min_interval=0.0)
+    b = _comfy.ConsoleProgress(4, "icadapt", stream=term, min_interval=0.0)
+    a.update(3)
+    b.update(1)
+    live = term.getvalue().rsplit("\r", 1)[-1]
+    assert live.startswith("estimator 30% 3/10") and "| icadapt 25% 1/4" in live and live.endswith("\x1b[K")
+    a.update(4)
+    assert term.getvalue().rsplit("\r", 1)[-1].startswith("estimator 40% 4/10 <")  # the order stays that of start
+    b.update(4)  # icadapt done: its full bar on a line of its own, the estimator alone on the live line again
+    text = term.getvalue()
+    done_line, live = text.rsplit("\n", 1)
+    assert done_line.rsplit("\r\x1b[K", 1)[-1].startswith("icadapt: 100%|")
+    assert live.startswith("\restimator:  40%|") and "icadapt" not in live
+    c = _comfy.ConsoleProgress(5, "coarse", stream=term, min_interval=0.0)
+    c.update(1)
+    del c  # its node failed: the bar is gone with it
+    a.update(5)
+    assert "coarse" not in term.getvalue().rsplit("\r", 1)[-1]
+    a.update(10)
+    assert term.getvalue().endswith("\n") and "estimator: 100%|" in term.getvalue().rsplit("\n", 2)[-2]
+
+
 def test_progress_callback_headless_writes_to_stderr(capsys):
     cb = _comfy.progress_callback(3, "steps")
     for i in range(1, 4):
