@@ -66,7 +66,9 @@ def cmd_run(args: argparse.Namespace) -> int:
               "installs (or `python -m anymole_nodes.cli run ...`)", file=err)
         return EXIT_FAILED
     prepare, run_workflow = pack.prepare, pack.run_workflow
-    log = None if args.quiet else (lambda msg: print(msg, file=err, flush=True))
+    # on a terminal a progress bar may be on the line: clear it first (the bar redraws below the message)
+    clear = "\r\x1b[K" if getattr(err, "isatty", lambda: False)() else ""
+    log = None if args.quiet else (lambda msg: print(clear + msg, file=err, flush=True))
     try:
         if getattr(args, "check", False):
             plan = prepare(args.workflow, args.overrides, out_dir=args.out, models_dir=args.models)

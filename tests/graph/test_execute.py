@@ -163,6 +163,32 @@ def test_cli_run_exit_codes_and_messages(tmp_path, capsys):
     assert "node 1 (Nope): unknown node type" in capsys.readouterr().err
 
 
+def test_cli_run_log_lines_clear_a_progress_bar_on_a_terminal(tmp_path, monkeypatch):
+    """On a terminal a node's progress bar may be on the line when the runner logs: the message clears it
+    first instead of running on after the bar; piped output stays plain lines."""
+    import io
+    from types import SimpleNamespace
+
+    from anymole_core.graph.cli_run import cmd_run
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    def run_workflow(*_a, log, **_k):
+        log("[done] node 1 Probe in 0.01s")
+        raise RuntimeError("stop here")
+
+    pack = SimpleNamespace(prepare=None, run_workflow=run_workflow)
+    args = SimpleNamespace(pack=pack, quiet=False, check=False, workflow=tmp_path / "wf.json", overrides={},
+                           out=tmp_path, models=None, jobs=None)
+    for stream, head in ((Terminal(), "\r\x1b[K"), (io.StringIO(), "")):
+        monkeypatch.setattr("sys.stderr", stream)
+        assert cmd_run(args) == 2
+        assert stream.getvalue().startswith(head + "[done] node 1 Probe in 0.01s\n")
+        assert "error: stop here" in stream.getvalue()
+
+
 def test_nodes_run_under_inference_mode_as_in_comfyui():
     """ComfyUI runs every node inside torch.inference_mode(); the runner does too, so a node that needs
     autograd and does not leave it fails here as it would there."""
