@@ -58,7 +58,7 @@ def run(case: str, sets: list[str], cfg_changes: dict, every: int) -> dict:
     views = scene.training_views(renders.view_names, s.exclude_back)
     base = scene._handle_base(task, renders, s, "variants", markers)
     t0 = time.perf_counter()
-    images, targets, weights = scene._training_set(task, renders, views, s, markers, None)
+    images, targets, weights, _ = scene._training_set(task, renders, views, s, markers, None)
     boxes = scene._training_boxes(images, base, views, renders.images.shape[1], s)
     set_s = time.perf_counter() - t0
     model = build_estimator(cfg)
