@@ -154,7 +154,7 @@ def profile(task, renders, s, steps: int, curve: bool, every: int) -> dict:
     model = build_estimator(cfg)
     views = scene.training_views(renders.view_names, s.exclude_back)
     base, t_bg = timed(scene._handle_base, task, renders, s, "profile", markers)
-    (images, targets, weights), t_set = timed(scene._training_set, task, renders, views, s, markers, None)
+    (images, targets, weights, _), t_set = timed(scene._training_set, task, renders, views, s, markers, None)
     boxes, t_box = timed(scene._training_boxes, images, base, views, renders.images.shape[1], s)
     n, h = images.shape[0], images.shape[1]
     shift_px = 0 if boxes is not None else s.shift_px(h)
