@@ -140,8 +140,9 @@ def measure_cpu(sizes: list[tuple[int, int]]) -> list[dict]:
     out = []
     for ckpt in (True, False):
         for h, w in sizes:
-            r = subprocess.run([sys.executable, __file__, "--child", str(h), str(w), "1", str(int(ckpt))],
-                               capture_output=True, text=True, env=env, check=False)
+            # as a module from the repository root: the child imports benchmarks.memstat
+            r = subprocess.run([sys.executable, "-m", "benchmarks.icadapt_memory", "--child", str(h), str(w), "1",
+                                str(int(ckpt))], capture_output=True, text=True, env=env, cwd=str(ROOT), check=False)
             if r.returncode != 0:
                 raise RuntimeError(r.stderr[-2000:])
             out.append(json.loads(r.stdout.strip().splitlines()[-1]))
