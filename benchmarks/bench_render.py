@@ -1,8 +1,9 @@
 """RenderMultiView seconds / images per second (paper default task, 4 views, 320x512) and the soft
 renderer's forward+backward ms per frame (128x128, 256x256, 320x512).
 
-Usage: python -m benchmarks.bench_render [--quick] [--threads N] [--frames F] [--no-write]
-Prints JSON; writes benchmarks/results/bench_render.json unless --no-write.
+Usage: python -m benchmarks.bench_render [--quick] [--threads N] [--frames F] [--write]
+Prints JSON; --write also writes benchmarks/results/bench_render.json (as every benchmark here: a trial run
+never replaces the recorded figures).
 
 Timings on a shared machine vary a lot: each figure carries the 1-minute load average measured
 next to it. OMP_WAIT_POLICY defaults to PASSIVE here (set before torch loads): with the default
@@ -80,7 +81,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--frames", type=int, default=4, help="frames per soft render call")
     ap.add_argument("--quick", action="store_true", help="Fox only, smaller soft sizes")
-    ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--write", action="store_true", help="also write benchmarks/results/bench_render.json")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.set_flush_denormal(True)
@@ -93,7 +94,7 @@ def main() -> None:
             for size in [(128, 128), (256, 256)] + ([] if a.quick else [(320, 512)]):
                 res["soft"].append({"asset": name, **bench_soft(rs, task, size, a.frames)})
     print(json.dumps(res, indent=1))
-    if not a.no_write:
+    if a.write:
         out = ROOT / "benchmarks" / "results" / "bench_render.json"
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(res, indent=1))
