@@ -13,7 +13,8 @@ iterations, and the damping keeps every accepted step a decrease of the true los
 - A robust (Cauchy) term is handled by iteratively reweighted least squares: each iteration weights
   a group's residual by 1 / (1 + e^2 / c^2) at the current pose, which gives the Cauchy loss's exact
   gradient there; steps are accepted on the true (Cauchy) loss.
-- Frames are independent: one damping factor per frame, the Jacobian's frame blocks only.
+- Frames are independent: one damping factor per frame, the Jacobian's frame blocks only, and once a
+  frame has converged only the frames still moving are linearised (their Jacobian is most of the work).
 Figures (Adam vs LM on the oracle benchmark): docs/EXPERIMENTS.md.
 """
 
@@ -115,15 +116,24 @@ def _levenberg_marquardt(prob: Problem, b: Batch, iterations: int, cancel: Optio
     cur = true_loss(x)
     eye = torch.eye(p, dtype=dtype)
     active = torch.ones(nb, dtype=torch.bool)  # per frame, so a frame's result never depends on the batch
+    a = g = diag = None
     for _ in range(iterations):
         raise_if_cancelled(cancel)
-        w = _irls_weights(prob, x, b)
+        # the normal equations of the frames still moving only: a converged frame takes no step, and the
+        # Jacobian is most of the work (the others keep theirs, unused)
+        live = None if bool(active.all()) else active.nonzero()[:, 0]
+        xs, bs = (x, b) if live is None else (x[live], b.frames_at(live))
+        w = _irls_weights(prob, xs, bs)
         with torch.no_grad():
-            r, jac = _jacobian(prob, x, b, w)
+            r, jac = _jacobian(prob, xs, bs, w)
             jt = jac.transpose(1, 2)
-            a = jt @ jac  # [B,P,P]
-            g = (jt @ r[..., None])[..., 0]  # [B,P]
-            diag = torch.diagonal(a, dim1=1, dim2=2).clamp_min(1e-12)
+            al = jt @ jac  # [B,P,P]
+            gl = (jt @ r[..., None])[..., 0]  # [B,P]
+            dl = torch.diagonal(al, dim1=1, dim2=2).clamp_min(1e-12)
+            if live is None:
+                a, g, diag = al, gl, dl
+            else:
+                a, g, diag = a.index_copy(0, live, al), g.index_copy(0, live, gl), diag.index_copy(0, live, dl)
         pending = active.clone()
         gain = torch.zeros(nb, dtype=dtype)
         for _try in range(8):  # raise the damping of the frames whose step did not decrease the loss

@@ -14,7 +14,7 @@ gap's sample curve, and a pose being evaluated.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, is_dataclass, replace
 from functools import cached_property
 from typing import Any, Callable, Optional, Protocol
 
@@ -42,7 +42,9 @@ class Side(enum.IntEnum):
 
 
 class StepWeights(Protocol):
-    """The standard deviations of one step's B frames as the terms read them (mimic/weighting.py)."""
+    """The standard deviations of one step's B frames as the terms read them (mimic/weighting.py). A
+    dataclass whose tensors are all per frame ([B,...]; anything else is not), so `Batch.frames_at` can cut
+    it."""
 
     prior_targets: Optional[Tensor]  # [B,K,3] the keypoint prior's targets (x_px, y_px, ndc); None: no prior
 
@@ -70,6 +72,20 @@ class Batch:
     q_ref: Optional[Tensor] = None  # [B,J,4] reference of the free-DOF prior (keyframe slerp or context pose)
     pose_ref: Optional[Tensor] = None  # [B,J,4] the context term's own reference where it is not q_ref
     context: bool = False  # the references are retrieved context poses: the w_context term applies
+
+    def frames_at(self, idx: Tensor) -> "Batch":
+        """The batch of frames idx only (every tensor of a batch and of its weights is per frame): each
+        frame's objective is its own, so its terms read the same on these frames as in the whole batch (to
+        float rounding: a batched product may round another way at another batch size)."""
+        return _frames_at(self, idx)
+
+
+def _frames_at(obj, idx: Tensor):
+    cut = {}
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        cut[f.name] = v[idx] if isinstance(v, Tensor) else _frames_at(v, idx) if is_dataclass(v) else v
+    return replace(obj, **cut)
 
 
 @dataclass(frozen=True, init=False, eq=False)

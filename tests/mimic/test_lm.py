@@ -124,6 +124,26 @@ def test_lm_batched_equals_gap_by_gap(setup):
         assert np.allclose(q, q1, atol=1e-8) and np.allclose(t, t1, atol=1e-8)
 
 
+def test_lm_solves_only_the_frames_still_moving_and_each_frame_as_if_alone(setup, monkeypatch):
+    """A frame that has converged takes no step, so LM stops computing its Jacobian: the later iterations
+    run on the frames still moving only. Each frame's objective is its own, so every frame's result is
+    what it is alone (to float rounding: a batched product may round another way at another batch size)."""
+    task, cam, _, _ = setup
+    prob, b = _problem_and_batch(task, cam, MimicSettings(joint_robust=25.0, lm_iterations=40))
+    # frame 1 starts at its own optimum: it converges at once while the others still move
+    q1, r1 = lm.optimise(prob, b.frames_at(torch.tensor([1])))
+    b = replace(b, q_init=torch.cat([b.q_init[:1], q1, b.q_init[2:]]),
+                root_init=torch.cat([b.root_init[:1], r1, b.root_init[2:]]))
+    sizes, jacobian = [], lm._jacobian
+    monkeypatch.setattr(lm, "_jacobian", lambda prob_, x, b_, w: sizes.append(x.shape[0]) or jacobian(prob_, x, b_, w))
+    q, root = lm.optimise(prob, b)
+    assert sizes[0] == 3 and min(sizes) < 3, sizes
+    for i in range(3):
+        qi, ri = lm.optimise(prob, b.frames_at(torch.tensor([i])))
+        assert torch.allclose(q[i:i + 1], qi, rtol=0, atol=1e-13) and torch.allclose(root[i:i + 1], ri, rtol=0,
+                                                                                       atol=1e-13), i
+
+
 def test_lm_with_the_image_term_refines_with_adam(setup, monkeypatch):
     """With a renderer the LM result is handed to Adam, which starts from it (not from the init)."""
     task, cam, times, tg = setup
