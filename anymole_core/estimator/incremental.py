@@ -40,8 +40,8 @@ same, so the head trained before is a far better start than random weights. The 
   edit did not touch are the same poses in both sets, and the comparison is mostly one of the
   changed poses. With `heldout_poses` set, its patience rule applies as well.
 
-What else an edit redoes. The synthetic poses the parent rendered too are not rendered again when the
-edit left the scene the same to a quarter of a pixel (estimator/pose_renders.py). A continued head
+What else an edit redoes. The synthetic poses the parent rendered too are not rendered again in the
+views the edit left the same to a quarter of a pixel (estimator/pose_renders.py). A continued head
 differs from its parent, so every reading of every gap changes, and the mimic's measured weighting reads
 the estimator's error on all the known frames of the video: Motion Mimic re-lifts every gap with the new
 head (about 2 % of an oracle run) rather than reuse an earlier gap's result read by another head. The

@@ -14,7 +14,9 @@ when the difference moves no image content by a quarter of a pixel or more (ever
 and every corner of the character's box, projected under both scenes' cameras) and changes no light's
 position relative to its distance, nor its intensity, by 0.1 % or more (a quarter of a grey level at
 full white). These limits are below what an 8-bit render resolves, so the kept images are the images a
-fresh render would give, to the rounding. Otherwise every pose is rendered again.
+fresh render would give, to the rounding. The check is per view: a view's render depends on its own
+camera and headlight only, so where an edit re-frames one camera only that view's poses are all rendered
+again.
 
 Only the lineage's latest run is ever a parent, so a run that records itself as the latest removes the
 renders of the run it replaces: the cache holds one set per lineage.
@@ -93,15 +95,15 @@ def _inside(cameras: Sequence[Camera], xy: torch.Tensor) -> torch.Tensor:
     return (xy[..., 0] >= 0) & (xy[..., 0] <= w) & (xy[..., 1] >= 0) & (xy[..., 1] <= h)
 
 
-def _moved_px(old: Sequence[Camera], new: Sequence[Camera], a: np.ndarray, b: np.ndarray) -> float:
-    """The largest image distance between points a [N,3] in `old` and their counterparts b in `new`, over
-    the points either render shows (0 when none); inf when one of them lies behind a camera in one scene
-    only."""
+def _moved_px(old: Sequence[Camera], new: Sequence[Camera], a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[V] per view the largest image distance between points a [N,3] in `old` and their counterparts b in
+    `new`, over the points either render shows (0 when none); inf when one of them lies behind the camera
+    in one scene only."""
     fa, fb = _in_front(old, a), _in_front(new, b)
     xa, xb = _project(old, a), _project(new, b)
     shown = (fa & _inside(old, xa)) | (fb & _inside(new, xb))
     d = torch.where(fa & fb, (xa - xb).norm(dim=-1), torch.full(fa.shape, float("inf"), dtype=torch.float64))
-    return float(d[shown].max()) if bool(shown.any()) else 0.0
+    return torch.where(shown, d, torch.zeros_like(d)).amax(dim=1).numpy()
 
 
 def _floor_points(floor: Floor) -> np.ndarray:
@@ -112,31 +114,44 @@ def _floor_points(floor: Floor) -> np.ndarray:
     return np.stack([x.ravel(), np.full(x.size, floor.y), z.ravel()], -1)
 
 
-def same_render(old: Scene, new: Scene, box: np.ndarray) -> Optional[str]:
-    """None when a pose rendered in `old` is the render `new` would make (module docstring), else why
-    not. box [2,3]: the lowest and highest corner of the character's box (its joints over the poses)."""
-    if len(old.cameras) != len(new.cameras) or old.lighting != new.lighting:
-        return "other views or lighting"
+def same_renders(old: Scene, new: Scene, box: np.ndarray) -> list[Optional[str]]:
+    """Per view: None when a pose rendered in `old` is the render `new` would make in that view (module
+    docstring), else why not. box [2,3]: the lowest and highest corner of the character's box (its joints
+    over the poses). A view's render depends on its own camera and light only, so an edit that re-frames
+    one camera leaves the other views' renders valid."""
+    n = len(new.cameras)
+    if len(old.cameras) != n or old.lighting != new.lighting:
+        return ["other views or lighting"] * n
     if any((a.width, a.height) != (b.width, b.height) for a, b in zip(old.cameras, new.cameras)):
-        return "another render size"
+        return ["another render size"] * n
+    if (old.floor is None) != (new.floor is None):
+        return ["a floor in one scene only"] * n
+    if new.floor is not None and (old.floor.n, old.floor.light, old.floor.dark) != (new.floor.n, new.floor.light,
+                                                                                     new.floor.dark):
+        return ["another floor"] * n
     lo, hi = np.asarray(box, np.float64)
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     shift = _moved_px(old.cameras, new.cameras, corners, corners)
-    if (old.floor is None) != (new.floor is None):
-        return "a floor in one scene only"
     if new.floor is not None:
-        if (old.floor.n, old.floor.light, old.floor.dark) != (new.floor.n, new.floor.light, new.floor.dark):
-            return "another floor"
-        shift = max(shift, _moved_px(old.cameras, new.cameras, _floor_points(old.floor), _floor_points(new.floor)))
-    if not shift < MAX_SHIFT_PX:
-        return f"the scene moved by {shift:.2f} px"
-    for ca, cb in zip(old.cameras, new.cameras):
+        shift = np.maximum(shift, _moved_px(old.cameras, new.cameras, _floor_points(old.floor),
+                                            _floor_points(new.floor)))
+    out: list[Optional[str]] = []
+    for ca, cb, moved in zip(old.cameras, new.cameras, shift):
         (pa, ia), (pb, ib) = old.lighting.light_for(ca, old.centre), new.lighting.light_for(cb, new.centre)
         dist = max(float(np.linalg.norm(pb - new.centre)), 1e-12)
-        if not (float(np.linalg.norm(pa - pb)) / dist < MAX_LIGHT_CHANGE
-                and abs(ia - ib) / max(abs(ib), 1e-12) < MAX_LIGHT_CHANGE):
-            return "the light moved"
-    return None
+        if not moved < MAX_SHIFT_PX:
+            out.append(f"the scene moved by {moved:.2f} px")
+        elif not (float(np.linalg.norm(pa - pb)) / dist < MAX_LIGHT_CHANGE
+                  and abs(ia - ib) / max(abs(ib), 1e-12) < MAX_LIGHT_CHANGE):
+            out.append("the light moved")
+        else:
+            out.append(None)
+    return out
+
+
+def same_render(old: Scene, new: Scene, box: np.ndarray) -> Optional[str]:
+    """None when every view's render is the same (same_renders), else the first view's reason why not."""
+    return next((why for why in same_renders(old, new, box) if why), None)
 
 
 @dataclass(frozen=True)

@@ -256,27 +256,45 @@ def _render_scene(renders, views: Sequence[int]) -> pose_renders.Scene:
                               renders.lighting)
 
 
-def _usable(kept: Optional[pose_renders.KeptRenders], scene: pose_renders.Scene, shape: tuple) -> bool:
-    """Whether a parent's kept renders are this scene's renders (pose_renders.same_render), at this size."""
+def _usable_views(kept: Optional[pose_renders.KeptRenders], scene: pose_renders.Scene, shape: tuple) -> list[int]:
+    """The views (positions among the training views) in which a parent's kept renders are this scene's
+    renders (pose_renders.same_renders), at this size; [] when none is."""
     if kept is None:
-        return False
+        return []
     if tuple(kept.images.shape[:1]) + tuple(kept.images.shape[2:]) != shape:
         log.info("kept synthetic renders are of another size: rendering every pose")
-        return False
+        return []
     j = kept.joints.reshape(-1, 3).double().numpy()
-    why = pose_renders.same_render(kept.scene, scene, np.stack([j.min(0), j.max(0)]))
-    if why:
-        log.info("kept synthetic renders not used (%s): rendering every pose", why)
-    return why is None
+    why = pose_renders.same_renders(kept.scene, scene, np.stack([j.min(0), j.max(0)]))
+    for v, reason in enumerate(why):
+        if reason:
+            log.info("kept synthetic renders of training view %d not used (%s): rendering all its poses", v, reason)
+    return [v for v, reason in enumerate(why) if reason is None]
+
+
+def _render_into(task, renders, syn: Motion, poses: list[int], views: Sequence[int], at: list[int],
+                 images: torch.Tensor, joints: torch.Tensor, cancel: Optional[CancelFn]) -> None:
+    """Render the synthetic poses `poses` in the training views `views` into images[at][:, poses] and their
+    joint world positions into joints[poses]."""
+    if not poses or not at:
+        return
+    sub = Motion(np.asarray(syn.rotations)[poses], np.asarray(syn.translations)[poses], syn.fps, syn.name)
+    out = renders.render_motion(task.character, sub, list(range(len(poses))), views=[views[v] for v in at],
+                                cancel=cancel, masks=False)
+    src = torch.from_numpy(out.images)
+    for i, v in enumerate(at):
+        images[v, poses] = src[i]
+    joints[poses] = torch.as_tensor(np.asarray(out.joints), dtype=torch.float64)
 
 
 def _render_poses(task, renders, syn: Motion, views: Sequence[int], digests: list,
-                  kept: Optional[pose_renders.KeptRenders],
+                  kept: Optional[pose_renders.KeptRenders], usable: Sequence[int],
                   cancel: Optional[CancelFn]) -> tuple[torch.Tensor, torch.Tensor]:
     """(images uint8 [V,N,H,W,3], joint world positions [N,J,3] float64) of the synthetic poses in the
-    training views: the kept images of the poses the parent rendered too, the others rendered."""
+    training views: in the `usable` views the kept images of the poses the parent rendered too, everything
+    else rendered."""
     n = syn.num_frames
-    have = kept.index() if kept is not None else {}
+    have = kept.index() if kept is not None and usable else {}
     take = [have.get(d, -1) for d in digests]
     hit = [i for i, j in enumerate(take) if j >= 0]
     miss = [i for i, j in enumerate(take) if j < 0]
@@ -286,15 +304,14 @@ def _render_poses(task, renders, syn: Motion, views: Sequence[int], digests: lis
     src = torch.as_tensor([take[i] for i in hit])
     images = torch.empty((len(views), n) + tuple(kept.images.shape[2:]), dtype=torch.uint8)
     joints = torch.empty((n,) + tuple(kept.joints.shape[1:]), dtype=torch.float64)
-    images[:, hit] = kept.images[:, src]
+    for v in usable:
+        images[v, hit] = kept.images[v, src]
     joints[hit] = kept.joints[src].double()
-    if miss:
-        sub = Motion(np.asarray(syn.rotations)[miss], np.asarray(syn.translations)[miss], syn.fps, syn.name)
-        out = renders.render_motion(task.character, sub, list(range(len(miss))), views=views, cancel=cancel,
-                                    masks=False)
-        images[:, miss] = torch.from_numpy(out.images)
-        joints[miss] = torch.as_tensor(np.asarray(out.joints), dtype=torch.float64)
-    log.info("synthetic poses: %d of %d renders kept from the parent run, %d rendered", len(hit), n, len(miss))
+    every = list(range(len(views)))
+    _render_into(task, renders, syn, miss, views, every, images, joints, cancel)
+    _render_into(task, renders, syn, hit, views, [v for v in every if v not in usable], images, joints, cancel)
+    log.info("synthetic poses: %d of %d renders kept from the parent run in %d of %d views, %d rendered in every view",
+             len(hit), n, len(usable), len(views), len(miss))
     return images, joints
 
 
@@ -306,8 +323,8 @@ def _synthetic_set(task, renders, views: Sequence[int], settings: EstimatorSetti
     h, w = renders.height, renders.width
     scene = _render_scene(renders, views)
     digests = pose_digests(np.asarray(syn.rotations), np.asarray(syn.translations), np.ones(syn.num_frames))
-    kept = kept if _usable(kept, scene, (len(views), h, w, 3)) else None
-    images, joints = _render_poses(task, renders, syn, views, digests, kept, cancel)
+    usable = _usable_views(kept, scene, (len(views), h, w, 3))
+    images, joints = _render_poses(task, renders, syn, views, digests, kept, usable, cancel)
     xy, depth = project_joints(list(cams), joints.numpy())
     si = images.float().div_(255.0).reshape(-1, h, w, 3)
     st = torch.cat([xy, depth[..., None]], -1)

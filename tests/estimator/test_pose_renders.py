@@ -45,6 +45,18 @@ def test_the_same_scene_within_a_quarter_pixel_and_a_thousandth_of_the_light():
     assert pose_renders.same_render(base, dataclasses.replace(base, floor=None), BOX) == "a floor in one scene only"
 
 
+def test_the_check_is_per_view_so_one_reframed_camera_keeps_the_others():
+    base = _scene()
+    moved = _scene(shift=(0.2, 0.0, 0.0))
+    one = dataclasses.replace(base, cameras=(base.cameras[0], moved.cameras[1]))
+    why = pose_renders.same_renders(base, one, BOX)
+    assert why[0] is None and "px" in why[1]
+    assert pose_renders.same_render(base, one, BOX) == why[1]
+    # what every view shares (the lighting) rules out every view
+    assert pose_renders.same_renders(base, dataclasses.replace(one, lighting=Lighting(ambient=0.5)), BOX) == [
+        "other views or lighting"] * 2
+
+
 def test_a_scene_survives_its_metadata_round_trip():
     s = _scene(floor_dx=0.1, centre_dx=0.3)
     back = pose_renders.Scene.from_meta(s.to_meta())
@@ -103,6 +115,42 @@ def test_kept_renders_give_the_fresh_training_set(caplog):
         again = _synthetic_set(tb, rb, views, SETTINGS, Markers.none(), cams_b, None, small)
     assert torch.equal(again[0], fresh[0])
     assert any("another size" in r.getMessage() for r in caplog.records)
+
+
+def _moved(cam, dx: float):
+    """The camera moved sideways by dx (world units): its images shift, its light moves with it."""
+    w2c = np.array(cam.world_to_camera, np.float64)
+    w2c[0, 3] += dx
+    return dataclasses.replace(cam, world_to_camera=w2c)
+
+
+@pytest.mark.gl
+def test_a_reframed_view_is_rendered_again_and_the_others_kept(caplog):
+    from anymole_core.estimator.scene import _synthetic_set
+    from anymole_core.rig.markers import Markers
+
+    ch, motion = _periodic()
+    views = [0, 1, 2]
+    ta, ra = _task(ch, motion, [30, 36, 42])
+    _, _, _, kept = _synthetic_set(ta, ra, views, SETTINGS, Markers.none(), [ra.cameras[v] for v in views], None)
+    tb, rb = _task(ch, motion, [30, 38, 42])
+    cams_b = [rb.cameras[v] for v in views]
+    fresh = _synthetic_set(tb, rb, views, SETTINGS, Markers.none(), cams_b, None)
+    # the parent's second view was framed elsewhere: its kept images are not this scene's (blanked here, so a
+    # use of them would show)
+    scene = dataclasses.replace(kept.scene, cameras=(kept.scene.cameras[0], _moved(kept.scene.cameras[1], 0.3),
+                                                     kept.scene.cameras[2]))
+    images = kept.images.clone()
+    images[1] = 0
+    with caplog.at_level(logging.INFO, logger="anymole.estimator"):
+        reused = _synthetic_set(tb, rb, views, SETTINGS, Markers.none(), cams_b, None,
+                                dataclasses.replace(kept, images=images, scene=scene))
+    said = [r.getMessage() for r in caplog.records]
+    assert any("training view 1 not used" in m for m in said), said
+    assert any("kept from the parent run in 2 of 3 views" in m for m in said), said
+    diff = (reused[0] - fresh[0]).abs()
+    assert float(diff.max()) <= 1.5 / 255 and float((diff > 0).float().mean()) < 0.01
+    assert torch.allclose(reused[1], fresh[1], atol=1e-4)
 
 
 @pytest.mark.gl
