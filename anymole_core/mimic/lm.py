@@ -27,7 +27,7 @@ from typing import Optional
 import torch
 
 from ..progress import CancelFn, raise_if_cancelled
-from ..rig.rotations import quat_align, quat_conjugate, quat_mul, quat_normalise
+from ..rig.rotations import quat_align, quat_conjugate, quat_mul, quat_mul_matrix, quat_normalise
 from . import adam
 from .problem import Batch, Pose, Problem
 from .terms import Term, active_terms, frame_loss
@@ -38,7 +38,7 @@ Tensor = torch.Tensor
 def lm_rotation(d: Tensor, q_init: Tensor) -> Tensor:
     """q = normalise(q_init * (1, d)): the LM rotation update, d [...,3]."""
     one = torch.ones(d.shape[:-1] + (1,), dtype=d.dtype, device=d.device)
-    return quat_normalise(quat_mul(q_init.to(d), torch.cat([one, d], -1)))
+    return quat_normalise(quat_mul_matrix(q_init.to(d), torch.cat([one, d], -1)))
 
 
 def _pose(prob: Problem, x: Tensor, b: Batch) -> Pose:
@@ -75,9 +75,11 @@ def _irls_weights(prob: Problem, x: Tensor, b: Batch) -> Reweighting:
 
 
 def _jacobian(prob: Problem, x: Tensor, b: Batch, irls: Optional[Reweighting]) -> tuple[Tensor, Tensor]:
-    """(r [B,N], J [B,N,P]) by forward-mode AD. Frames are independent, so one tangent per parameter
-    index, set in every frame at once, gives every frame's Jacobian column: P products, not B x P."""
-    f = lambda z: residuals(prob, z, b, irls)  # noqa: E731
+    """(r [B,N], J [B,N,P]) by forward-mode AD (FK's tangents in closed form, rig/fk_tangents.py). Frames
+    are independent, so one tangent per parameter index, set in every frame at once, gives every frame's
+    Jacobian column: P products, not B x P."""
+    fast = prob.for_jacobians()
+    f = lambda z: residuals(fast, z, b, irls)  # noqa: E731
     nb, p = x.shape
     tangents = torch.eye(p, dtype=x.dtype)[:, None, :].expand(p, nb, p)
     with warnings.catch_warnings():  # torch.func's own use of torch.jit.script warns on torch >= 2.10

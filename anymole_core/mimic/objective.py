@@ -30,7 +30,7 @@ from __future__ import annotations
 import torch
 
 from ..rig.markers import free_axes  # noqa: F401  (re-exported: the prior and the markers share the rule)
-from ..rig.rotations import quat_align, quat_conjugate, quat_mul, quat_normalise
+from ..rig.rotations import quat_align, quat_conjugate, quat_mul, quat_mul_matrix, quat_normalise
 
 Tensor = torch.Tensor
 
@@ -72,9 +72,10 @@ def relative_vector(q: Tensor, q_ref: Tensor) -> Tensor:
 
 
 def _relative_vector(q: Tensor, q_ref: Tensor) -> Tensor:
-    """relative_vector of normalise(q): the optimisers' rotations are not unit."""
+    """relative_vector of normalise(q): the optimisers' rotations are not unit (one 4x4 product: the
+    Jacobians run it under vmap and forward-mode AD)."""
     q = quat_normalise(q)
-    return relative_vector(q, q_ref.to(q))
+    return quat_mul_matrix(quat_conjugate(q_ref.to(q)), q)[..., 1:]
 
 
 def free_part(v: Tensor, axes: Tensor, kind: Tensor) -> Tensor:

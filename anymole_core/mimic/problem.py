@@ -13,6 +13,7 @@ gap's sample curve, and a pose being evaluated.
 
 from __future__ import annotations
 
+import copy
 import enum
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from functools import cached_property
@@ -22,6 +23,7 @@ import numpy as np
 import torch
 
 from ..rig.fk import forward_kinematics
+from ..rig.fk_tangents import forward_kinematics_tangents
 from ..rig.markers import Markers, free_axes, keypoints
 from ..rig.rotations import quat_conjugate, quat_mul, quat_normalise, slerp
 from ..task import Task
@@ -107,6 +109,7 @@ class Problem:
     nonroot: Tensor        # [J] bool
     free_child: Tensor     # [J] the child whose bone is each joint's twist axis
     root_onehot: Tensor    # [J,R]
+    tangent_fk: bool       # FK with closed-form forward-mode tangents (for_jacobians)
 
     def __init__(self, task: Task, camera, settings: MimicSettings, renderer: Optional[Renderer],
                  image_height: float, size: float, dtype, markers: Optional[Markers] = None):
@@ -121,7 +124,8 @@ class Problem:
                       renderer=renderer, h=float(image_height), size=float(size), dtype=dtype,
                       rotate=not task.character.objects, free_kind=torch.as_tensor(kind),
                       nonroot=torch.as_tensor(np.asarray(sk.parents) >= 0),
-                      free_child=torch.as_tensor(np.where(child >= 0, child, 0)), root_onehot=onehot)
+                      free_child=torch.as_tensor(np.where(child >= 0, child, 0)), root_onehot=onehot,
+                      tangent_fk=False)
         for name, value in values.items():
             object.__setattr__(self, name, value)
 
@@ -130,9 +134,18 @@ class Problem:
         v = translations[:, self.free_child] * self.scales.to(translations)[None]
         return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
+    def for_jacobians(self) -> "Problem":
+        """This problem with FK's closed-form forward-mode tangents (rig/fk_tangents.py): the same values,
+        and Jacobian columns by torch.func.jvp at a cost that does not grow with the rig's depth; no
+        reverse mode."""
+        p = copy.copy(self)
+        object.__setattr__(p, "tangent_fk", True)
+        return p
+
     def keypoints(self, q: Tensor, tr: Tensor) -> Tensor:
         """[B,J+M,3] world joints then markers."""
-        fk = forward_kinematics(self.parents, q, tr, self.scales)
+        fk = (forward_kinematics_tangents if self.tangent_fk else forward_kinematics)(self.parents, q, tr,
+                                                                                       self.scales)
         return keypoints(fk.positions, fk.linear, self.markers)
 
     def pose(self, q: Tensor, root: Tensor, b: Batch) -> "Pose":

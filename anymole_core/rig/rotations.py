@@ -50,6 +50,18 @@ def quat_rotate(q: Tensor, v: Tensor) -> Tensor:
     return v + w * t + torch.linalg.cross(u, t, dim=-1)
 
 
+def quat_left_matrix(a: Tensor) -> Tensor:
+    """[...,4,4] the matrix of left multiplication by a: a * b = quat_left_matrix(a) @ b."""
+    w, x, y, z = a.unbind(-1)
+    return torch.stack([w, -x, -y, -z, x, w, -z, y, y, z, w, -x, z, -y, x, w], -1).reshape(a.shape + (4,))
+
+
+def quat_mul_matrix(a: Tensor, b: Tensor) -> Tensor:
+    """quat_mul as one 4x4 product, equal to it to rounding. Under vmap and forward-mode AD (the mimic's
+    Jacobians) every elementwise op of quat_mul's 28 costs a dispatch of its own; this is a handful."""
+    return (quat_left_matrix(a) @ b[..., None])[..., 0]
+
+
 def quat_to_matrix(q: Tensor) -> Tensor:
     """Unit quaternion -> rotation matrix [...,3,3]."""
     q = quat_normalise(q)
