@@ -11,6 +11,7 @@ from tests._support.code_graph import ROOT, definitions, modules, references, un
 # Called by a framework, never by name in the pack.
 HOOKS = {
     "forward": "torch calls it through nn.Module.__call__",
+    "setup_context": "torch.autograd.Function.apply calls it after forward",
     "find_class": "pickle.Unpickler calls it for every global a checkpoint names",
     # ComfyUI's node protocol (looked up on the node classes by ComfyUI itself)
     "INPUT_TYPES": "ComfyUI", "VALIDATE_INPUTS": "ComfyUI", "IS_CHANGED": "ComfyUI", "check_lazy_status": "ComfyUI",

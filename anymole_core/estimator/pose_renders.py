@@ -149,11 +149,6 @@ def same_renders(old: Scene, new: Scene, box: np.ndarray) -> list[Optional[str]]
     return out
 
 
-def same_render(old: Scene, new: Scene, box: np.ndarray) -> Optional[str]:
-    """None when every view's render is the same (same_renders), else the first view's reason why not."""
-    return next((why for why in same_renders(old, new, box) if why), None)
-
-
 @dataclass(frozen=True)
 class KeptRenders:
     """A run's synthetic poses: their digests, images uint8 [V,N,H,W,3] in the training views and joint

@@ -27,22 +27,27 @@ def _scene(shift=(0.0, 0.0, 0.0), floor_dx=0.0, centre_dx=0.0) -> pose_renders.S
                               Lighting())
 
 
+def same_render(old, new, box):
+    """None when every view's render is the same, else the first view's reason why not."""
+    return next((why for why in pose_renders.same_renders(old, new, box) if why), None)
+
+
 def test_the_same_scene_within_a_quarter_pixel_and_a_thousandth_of_the_light():
     base = _scene()
-    assert pose_renders.same_render(base, _scene(), BOX) is None
+    assert same_render(base, _scene(), BOX) is None
     # a floor moved by 1e-4 of the character's size: far below a pixel
-    assert pose_renders.same_render(base, _scene(floor_dx=2e-4), BOX) is None
+    assert same_render(base, _scene(floor_dx=2e-4), BOX) is None
     # the light's aim moved by 1e-5 of its distance
-    assert pose_renders.same_render(base, _scene(centre_dx=1e-4), BOX) is None
+    assert same_render(base, _scene(centre_dx=1e-4), BOX) is None
     # cameras framed around a character that moved by a tenth of its size: pixels move
-    assert "px" in pose_renders.same_render(base, _scene(shift=(0.2, 0.0, 0.0)), BOX)
+    assert "px" in same_render(base, _scene(shift=(0.2, 0.0, 0.0)), BOX)
     # the checkerboard moved by a tenth of a square
-    assert "px" in pose_renders.same_render(base, _scene(floor_dx=0.025), BOX)
+    assert "px" in same_render(base, _scene(floor_dx=0.025), BOX)
     # the headlight aimed a tenth of the character's size away
-    assert pose_renders.same_render(base, _scene(centre_dx=0.2), BOX) == "the light moved"
+    assert same_render(base, _scene(centre_dx=0.2), BOX) == "the light moved"
     other = dataclasses.replace(base, lighting=Lighting(ambient=0.5))
-    assert pose_renders.same_render(base, other, BOX) == "other views or lighting"
-    assert pose_renders.same_render(base, dataclasses.replace(base, floor=None), BOX) == "a floor in one scene only"
+    assert same_render(base, other, BOX) == "other views or lighting"
+    assert same_render(base, dataclasses.replace(base, floor=None), BOX) == "a floor in one scene only"
 
 
 def test_the_check_is_per_view_so_one_reframed_camera_keeps_the_others():
@@ -51,7 +56,7 @@ def test_the_check_is_per_view_so_one_reframed_camera_keeps_the_others():
     one = dataclasses.replace(base, cameras=(base.cameras[0], moved.cameras[1]))
     why = pose_renders.same_renders(base, one, BOX)
     assert why[0] is None and "px" in why[1]
-    assert pose_renders.same_render(base, one, BOX) == why[1]
+    assert same_render(base, one, BOX) == why[1]
     # what every view shares (the lighting) rules out every view
     assert pose_renders.same_renders(base, dataclasses.replace(one, lighting=Lighting(ambient=0.5)), BOX) == [
         "other views or lighting"] * 2
@@ -60,7 +65,7 @@ def test_the_check_is_per_view_so_one_reframed_camera_keeps_the_others():
 def test_a_scene_survives_its_metadata_round_trip():
     s = _scene(floor_dx=0.1, centre_dx=0.3)
     back = pose_renders.Scene.from_meta(s.to_meta())
-    assert pose_renders.same_render(s, back, BOX) is None
+    assert same_render(s, back, BOX) is None
     assert back.floor == s.floor and back.lighting == s.lighting and np.array_equal(back.centre, s.centre)
 
 
@@ -223,6 +228,6 @@ def test_kept_renders_round_trip_through_the_cache(tmp_path):
     back = pose_renders.load(cache, "k1")
     assert back.digests == ["a", "b"] and torch.equal(back.images, kept.images)
     assert torch.equal(back.joints, kept.joints)
-    assert pose_renders.same_render(kept.scene, back.scene, BOX) is None
+    assert same_render(kept.scene, back.scene, BOX) is None
     pose_renders.drop(cache, "k1")
     assert pose_renders.load(cache, "k1") is None
