@@ -92,7 +92,8 @@ class _TangentFK(torch.autograd.Function):
             total = torch.einsum("ja,...axy->...jxy", on, turn)  # sum of A_a on each joint's path
             d_lin = total @ lin
             # sum over strict ancestors a of A_a (p_j - p_a) = (sum of A_a) p_j - sum of A_a p_a: products with
-            # the path table only, never a [J,J] table of differences per tangent
+            # the path table only, never a [J,J] table of differences per tangent (the difference of the two
+            # loses |p| / |p_j - p_a| ulps: harmless in the mimic's float64)
             strict = on - torch.eye(on.shape[0], dtype=on.dtype, device=on.device)
             own = (turn @ p[..., None])[..., 0]
             d_p = ((total - turn) @ p[..., None])[..., 0] - torch.einsum("ja,...ax->...jx", strict, own)

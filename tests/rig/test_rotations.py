@@ -59,6 +59,14 @@ def test_product_matches_matrix_product_and_is_associative():
     assert R.quat_mul(a[:, None], b[None, :3]).shape == (50, 3, 4)
 
 
+def test_the_4x4_product_is_the_hamilton_product():
+    g = torch.Generator().manual_seed(4)
+    a, b = torch.randn(7, 3, 4, generator=g, dtype=D), torch.randn(7, 3, 4, generator=g, dtype=D)  # not unit
+    assert torch.allclose(R.quat_mul_matrix(a, b), R.quat_mul(a, b), atol=1e-14)
+    assert torch.allclose(R.quat_left_matrix(a) @ b[..., None], R.quat_mul(a, b)[..., None], atol=1e-14)
+    assert R.quat_mul_matrix(a[:, None], b[None, :2]).shape == (7, 2, 3, 4)
+
+
 def test_quat_rotate_matches_matrix():
     q = _rand_quat(30, 4)
     v = torch.randn(30, 3, dtype=D)
