@@ -29,7 +29,7 @@ import torch
 
 from ..autograd import outside_inference
 from .fk import FKResult, forward_kinematics
-from .rotations import quat_mul, quat_normalise, quat_to_matrix
+from .rotations import quat_conjugate, quat_mul, quat_to_matrix
 
 Tensor = torch.Tensor
 
@@ -86,8 +86,7 @@ class _TangentFK(torch.autograd.Function):
             norm = rotations.norm(dim=-1, keepdim=True).clamp_min(1e-12)
             q = rotations / norm
             dq = (d_rot - q * (q * d_rot).sum(-1, keepdim=True)) / norm
-            conj = q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
-            w = 2.0 * quat_mul(dq, conj)[..., 1:]  # [...,J,3] local angular velocities (parent frame)
+            w = 2.0 * quat_mul(dq, quat_conjugate(q))[..., 1:]  # [...,J,3] local angular velocities (parent frame)
             turn = lin_p @ _skew(w) @ torch.linalg.inv(lin_p)  # A_a
             total = torch.einsum("ja,...axy->...jxy", on, turn)  # sum of A_a on each joint's path
             d_lin = total @ lin
