@@ -10,7 +10,8 @@ every character: stop once `patience` readings in a row have not lowered the bes
 `min_gain` of it, and keep the head of the best reading (also when the schedule runs out).
 
 A continued head (estimator/incremental.py) also stops at the first reading at or below a target:
-the error its lineage's fresh run reached on its own held-out set.
+the error its lineage's fresh run reached on its own held-out set. It is read once before its first step
+too (`at_start`): a parent's head that already reads the edited task at the target trains no step.
 """
 
 from __future__ import annotations
@@ -62,13 +63,26 @@ class EarlyStop:
     _since: int = 0
     _state: Optional[dict] = None
 
-    def __call__(self, step: int, model: JointEstimator) -> bool:
+    def _read(self, step: int, model: JointEstimator) -> float:
         err = self.heldout.error(model)
         self.readings.append((int(step), round(err, 4)))
         if err < self.best:
             self.best, self.best_step = err, int(step)
             self._state = {k: v.detach().clone() for k, v in model.head_state_dict().items()}
-        if len(self.readings) == 1 or err <= self._mark * (1.0 - self.min_gain):
+        return err
+
+    def at_start(self, model: JointEstimator) -> bool:
+        """Read a continued run's head before its first step: whether it is at or below the target already
+        (then there is nothing to train). The reading counts for the best head, not for the patience rule."""
+        err = self._read(0, model)
+        if self.target is not None and err <= self.target:
+            self.stopped_at = 0
+            return True
+        return False
+
+    def __call__(self, step: int, model: JointEstimator) -> bool:
+        err = self._read(step, model)
+        if self._mark == float("inf") or err <= self._mark * (1.0 - self.min_gain):
             self._mark, self._since = err, 0
         else:
             self._since += 1

@@ -22,7 +22,8 @@ same, so the head trained before is a far better start than random weights. The 
   `keyframe_weight`) of the training poses that are not among the parent's, over the total weight,
   poses compared by their exact joint rotations and translations (pixels are not compared: a camera
   re-framed by the edit changes every pixel a little, not what there is to learn). The continued run
-  takes at most ceil(f x steps) steps (at least one): the last ones of the settings' one-cycle
+  takes at most ceil(f x steps) steps (at least one, unless its parent is at the target already:
+  Stop): the last ones of the settings' one-cycle
   schedule, at the rates a fresh training has there (no warm-up and no second peak for a head that is
   already trained), and the head keeps the depth normalisation it was trained under (set anew from the
   edited targets, it would shift every depth the head reads at once, which those low rates undo only
@@ -34,8 +35,11 @@ same, so the head trained before is a far better start than random weights. The 
   trained on: estimator/heldout.py; the error counts depth as the lifting reads it, since a head can
   be right in 2D and off in depth), and records the lineage's target: the error the fresh run at
   the lineage's root reached on its set, handed down unchanged, so a chain of edits cannot drift. A
-  continued run reads its held-out set every `check_every` steps and stops at the first reading at
-  or below the target: it is then as good on the edited task as the fresh run was on its own. The
+  continued run reads its held-out set before its first step and every `check_every` steps, and stops at
+  the first reading at or below the target: it is then as good on the edited task as the fresh run was on
+  its own. A parent's head that reads the edited task at the target already trains no step (a small edit:
+  the tail's first steps would raise the error before bringing it back); the head of the best reading is
+  kept, the parent's included. The
   held-out poses are drawn by position among the known frames, like the training poses, so those an
   edit did not touch are the same poses in both sets, and the comparison is mostly one of the
   changed poses. With `heldout_poses` set, its patience rule applies as well.

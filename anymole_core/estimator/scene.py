@@ -470,10 +470,16 @@ def _train(task, renders, model, views, settings: EstimatorSettings, markers: Ma
     if settings.heldout_poses > 0 or target is not None:
         stopper = EarlyStop(held, settings.steps - start, settings.patience if settings.heldout_poses > 0 else None,
                             settings.min_gain, target)
-    model, losses = train_estimator(model, images.to(device), targets.to(device), weights.to(device), settings,
-                                    boxes=boxes, progress=progress, cancel=cancel, watch=stopper,
-                                    watch_every=settings.check_every, start=start)
-    if not np.isfinite(losses[-1]):
+    if target is not None and stopper.at_start(model.eval()):
+        # the parent's head already reads this task's held-out set at the lineage's target: kept as it is
+        # (its first steps, at the tail's rates, would first raise the error they then bring back down)
+        report(progress, settings.steps - start, settings.steps - start)
+        losses = []
+    else:
+        model, losses = train_estimator(model, images.to(device), targets.to(device), weights.to(device), settings,
+                                        boxes=boxes, progress=progress, cancel=cancel, watch=stopper,
+                                        watch_every=settings.check_every, start=start)
+    if losses and not np.isfinite(losses[-1]):
         from ..errors import OptimisationError
 
         raise OptimisationError(f"estimator training diverged (loss {losses[-1]}); lower the learning rate "

@@ -98,7 +98,8 @@ def test_a_continued_run_stops_at_the_lineage_roots_held_out_target(tmp_path):
     cap = steps_needed(b.info["changed_fraction"], STEPS)
     readings = b.info["heldout_readings"]
     assert b.info["target_px"] == a.info["target_px"]  # handed down, not its own level
-    assert [r[0] for r in readings] == sorted({*range(4, cap + 1, 4), cap})[:len(readings)]
+    # read before the first step (the parent's head), then every check_every steps
+    assert [r[0] for r in readings] == sorted({0, *range(4, cap + 1, 4), cap})[:len(readings)]
     reached = [i for i, (_, e) in enumerate(readings) if e <= a.info["target_px"]]
     if reached:  # it stopped at the first reading that reached the target
         assert len(readings) == reached[0] + 1 and b.info["steps_trained"] == readings[-1][0] <= cap
@@ -110,6 +111,54 @@ def test_a_continued_run_stops_at_the_lineage_roots_held_out_target(tmp_path):
     assert _run(ch, motion, [11, 18, 21], cache, s).info["target_px"] == a.info["target_px"]  # and from the cache
 
 
+def _reading(monkeypatch, level):
+    """Every held-out reading of a continued run says `level` times the lineage's target."""
+    from anymole_core.estimator import heldout
+
+    real = heldout.EarlyStop._read
+
+    def read(self, step, model):
+        if self.target is None:
+            return real(self, step, model)
+        err = level * self.target
+        self.readings.append((int(step), round(err, 4)))
+        if err < self.best:
+            self.best, self.best_step = err, int(step)
+            self._state = {k: v.detach().clone() for k, v in model.head_state_dict().items()}
+        return err
+
+    monkeypatch.setattr(heldout.EarlyStop, "_read", read)
+
+
+@pytest.mark.gl
+def test_a_parent_already_at_the_target_trains_no_step(tmp_path, monkeypatch):
+    ch, motion = _chain()
+    cache = StageCache(tmp_path / "cache")
+    a = _run(ch, motion, [11, 16, 23], cache)
+    _reading(monkeypatch, 1.0)  # the parent's head reads the edited task at the target
+    b = _run(ch, motion, [11, 18, 23], cache)
+    assert b.info["continued_from"] == a.key and b.info["steps_trained"] == 0 and b.info["losses"] == []
+    assert b.info["heldout_readings"] == [(0, pytest.approx(a.info["target_px"], abs=1e-4))]
+    x = torch.rand(2, *HW, 3)
+    assert torch.equal(b.estimate(x), a.estimate(x))  # the parent's head, as it was
+    # cached like any continued head, under the key naming its parent
+    b2 = _run(ch, motion, [11, 18, 23], cache)
+    assert b2.info["cached"] is True and b2.key == b.key and torch.equal(b2.estimate(x), a.estimate(x))
+
+
+@pytest.mark.gl
+def test_a_parent_above_the_target_trains_and_is_kept_only_when_no_reading_beats_it(tmp_path, monkeypatch):
+    ch, motion = _chain()
+    cache = StageCache(tmp_path / "cache")
+    a = _run(ch, motion, [11, 16, 23], cache)
+    _reading(monkeypatch, 1.5)  # above the target at every reading: the parent's (step 0) stays the best
+    b = _run(ch, motion, [11, 18, 23], cache)
+    cap = steps_needed(b.info["changed_fraction"], STEPS)
+    assert b.info["steps_trained"] == cap > 0 and b.info["best_step"] == 0
+    x = torch.rand(2, *HW, 3)
+    assert torch.equal(b.estimate(x), a.estimate(x))
+
+
 @pytest.mark.gl
 def test_added_and_removed_keyframes_continue_too(tmp_path):
     ch, motion = _chain()
@@ -118,7 +167,10 @@ def test_added_and_removed_keyframes_continue_too(tmp_path):
     b = _run(ch, motion, [11, 14, 18, 23], cache)  # added
     assert b.info["continued_from"] == a.key and 0 < b.info["changed_fraction"] <= 1
     c = _run(ch, motion, [11, 23], cache)  # removed two
-    assert c.info["continued_from"] == b.key and c.info["steps_trained"] >= 1
+    assert c.info["continued_from"] == b.key
+    assert 0 <= c.info["steps_trained"] <= steps_needed(c.info["changed_fraction"], STEPS)
+    if c.info["steps_trained"] == 0:  # only a parent already at the target trains no step
+        assert c.info["heldout_readings"][0][1] <= c.info["target_px"] + 1e-4
     d = _run(ch, motion, [11, 23], cache, n_context=4)  # another context
     assert d.info["continued_from"] == c.key
     assert torch.isfinite(d.estimate(torch.rand(2, *HW, 3))).all()
