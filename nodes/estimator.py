@@ -139,8 +139,9 @@ class TrainSceneEstimator:
         losses = est.info.get("losses") or []
         rep = (f"estimator {'loaded from cache' if est.info.get('cached') else 'trained'} ({est.key}); "
                + (f"continued from {est.info['continued_from']} after the task's edit ({est.info['changed_fraction']:.0%} "
-                  f"of the training poses changed: {est.info['steps_trained']} of {st.steps} steps); "
-                  if "continued_from" in est.info else "")
+                  f"of the training poses changed: {est.info['steps_trained']} of {st.steps} steps"
+                  + ("; its head kept: already at the held-out target" if est.info["steps_trained"] == 0 else "")
+                  + "); " if "continued_from" in est.info else "")
                + (f"{est.markers.count} bone markers; " if est.markers.count else "")
                + f"front-view training-frame error {err:.2f} px"
                + (f"; early stop: {est.info['steps_trained']} of {st.steps} steps, held-out error "
