@@ -111,23 +111,11 @@ def test_a_continued_run_stops_at_the_lineage_roots_held_out_target(tmp_path):
     assert _run(ch, motion, [11, 18, 21], cache, s).info["target_px"] == a.info["target_px"]  # and from the cache
 
 
-def _reading(monkeypatch, level):
-    """Every held-out reading of a continued run says `level` times the lineage's target."""
+def _reading(monkeypatch, px):
+    """Every held-out reading says `px`."""
     from anymole_core.estimator import heldout
 
-    real = heldout.EarlyStop._read
-
-    def read(self, step, model):
-        if self.target is None:
-            return real(self, step, model)
-        err = level * self.target
-        self.readings.append((int(step), round(err, 4)))
-        if err < self.best:
-            self.best, self.best_step = err, int(step)
-            self._state = {k: v.detach().clone() for k, v in model.head_state_dict().items()}
-        return err
-
-    monkeypatch.setattr(heldout.EarlyStop, "_read", read)
+    monkeypatch.setattr(heldout.HeldOut, "error", lambda self, model, batch=32: px)
 
 
 @pytest.mark.gl
@@ -135,7 +123,7 @@ def test_a_parent_already_at_the_target_trains_no_step(tmp_path, monkeypatch):
     ch, motion = _chain()
     cache = StageCache(tmp_path / "cache")
     a = _run(ch, motion, [11, 16, 23], cache)
-    _reading(monkeypatch, 1.0)  # the parent's head reads the edited task at the target
+    _reading(monkeypatch, a.info["target_px"])  # the parent's head reads the edited task at the target
     b = _run(ch, motion, [11, 18, 23], cache)
     assert b.info["continued_from"] == a.key and b.info["steps_trained"] == 0 and b.info["losses"] == []
     assert b.info["heldout_readings"] == [(0, pytest.approx(a.info["target_px"], abs=1e-4))]
@@ -151,7 +139,7 @@ def test_a_parent_above_the_target_trains_and_is_kept_only_when_no_reading_beats
     ch, motion = _chain()
     cache = StageCache(tmp_path / "cache")
     a = _run(ch, motion, [11, 16, 23], cache)
-    _reading(monkeypatch, 1.5)  # above the target at every reading: the parent's (step 0) stays the best
+    _reading(monkeypatch, 1.5 * a.info["target_px"])  # above the target at every reading: step 0 stays the best
     b = _run(ch, motion, [11, 18, 23], cache)
     cap = steps_needed(b.info["changed_fraction"], STEPS)
     assert b.info["steps_trained"] == cap > 0 and b.info["best_step"] == 0
