@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from . import _comfy
-from ._base import ANYMOLE_RENDERS, ANYMOLE_TASK, IMAGE, Combo, Float, Int, Out, Socket, String, node
+from ._base import ANYMOLE_RENDERS, ANYMOLE_TASK, IMAGE, Bool, Combo, Float, Int, Out, Socket, String, node
 
 
 def parse_vec3(text: str):
@@ -32,12 +32,21 @@ def parse_vec3(text: str):
               Int("width", 512, min=16, max=4096, step=8, tooltip="render width in pixels (the paper: 512)"),
               Float("distance", 0.0, min=0.0, max=1e6, tooltip="0 = automatic framing"),
               Float("fov_deg", 0.0, min=0.0, max=170.0, tooltip="0 = 40 degrees"),
-              String("look_at", "", tooltip="x,y,z; empty = centre of the motion's bounding volume")],
+              String("look_at", "", tooltip="x,y,z; empty = centre of the motion's bounding volume"),
+              Bool("keep_scene", True, optional=True,
+                   tooltip="after an edit of the task, keep the cameras, floor and light of an earlier run while "
+                           "they still frame it, so unchanged frames render as before; off = frame afresh")],
       outputs=[Out(ANYMOLE_RENDERS, "renders"),
                Out(IMAGE, "views_side_by_side", "every view of each known frame, side by side"),
                Out(IMAGE, "front", "the front view of each known frame")])
 class RenderMultiView:
-    """Render context frames and keyframes from N views (pyrender offscreen) with joint pixels, depth and masks."""
+    """Render context frames and keyframes from N views (pyrender offscreen) with joint pixels, depth and masks.
+
+    With `keep_scene` on, an edited task (a keyframe moved, another context) is rendered in the cameras, floor and
+    light an earlier run of the same character, motion and settings used, while they still frame it: every point
+    inside half the framing margin, a fresh framing no more than a few pixels away, the floor where a fresh one
+    would be (the thresholds: anymole_core/render/kept_scene.py). Its unchanged frames then render as before, so
+    ICAdapt's context clips and the estimator's kept renders stay valid. The scenes are kept in the stage cache folder (`render_scenes/`)."""
 
     @classmethod
     def VALIDATE_INPUTS(cls, views, height, width):
@@ -54,15 +63,20 @@ class RenderMultiView:
             return True
         return problem(check_render, len(resolve_views(views)), 1, height, width, at_least=True) or True
 
-    def run(self, task, views, elevation_deg, height, width, distance, fov_deg, look_at):
+    def run(self, task, views, elevation_deg, height, width, distance, fov_deg, look_at, keep_scene=True):
+        from anymole_core.render.kept_scene import SceneStore
         from anymole_core.render.renderset import render_multiview
 
         n = len(task.known_frames)
         prog = _comfy.progress_callback(n, "render")
         rs = render_multiview(task, views=views, elevation_deg=elevation_deg, size=(height, width),
                               distance=distance or None, look_at=parse_vec3(look_at), fov_deg=fov_deg or None,
-                              progress=prog, cancel=_comfy.cancel_callback())
+                              progress=prog, cancel=_comfy.cancel_callback(),
+                              scenes=SceneStore(_comfy.cache_dir()) if keep_scene else None)
         sbs = rs.side_by_side()
         # shown on the node and kept as a file in the output folder (animated WebP, numbered)
         ui = _comfy.preview_animation(sbs, fps=min(task.fps, 15.0), prefix="anymole/renders", temp=False)
+        ui.update(_comfy.text_ui(f"{n} frames x {rs.num_views} views; "
+                                 + ("cameras, floor and light kept from an earlier run" if rs.scene == "kept"
+                                    else "cameras framed on this task")))
         return _comfy.with_ui(ui, rs, sbs, rs.view_images(0))

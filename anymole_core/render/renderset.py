@@ -22,6 +22,7 @@ from ..memory import check_render
 from ..task import Task
 from .cameras import Camera, auto_frame, check_size, project_joints, resolve_views
 from .gl import RenderedFrames, render_frames
+from .kept_scene import Scene, SceneStore, frames_key, lineage_key
 from .scene import Floor, Lighting, motion_points
 
 # project_joints (cameras.py) and motion_points (scene.py) are imported from here by older callers
@@ -56,6 +57,7 @@ class RenderSet:
     lighting: Lighting = Lighting()
     centre: Optional[np.ndarray] = None
     joint_names: tuple[str, ...] = ()
+    scene: str = "framed"  # "kept": the cameras, floor and light of an earlier run (render/kept_scene.py)
 
     @property
     def num_views(self) -> int:
@@ -133,11 +135,13 @@ def render_multiview(task: Task, views: str | Sequence = "paper", elevation_deg:
                      size: tuple[int, int] = (320, 512), distance: Optional[float] = None, look_at=None,
                      fov_deg: Optional[float] = None, azimuth_offset_deg: float = 0.0, margin: float = 0.06,
                      floor: bool = True, lighting: Lighting = Lighting(), progress: Optional[ProgressFn] = None,
-                     cancel: Optional[CancelFn] = None) -> RenderSet:
+                     cancel: Optional[CancelFn] = None, scenes: Optional[SceneStore] = None) -> RenderSet:
     """Render the task's context frames and keyframes from the chosen views (size = (H, W)).
 
     Cameras are framed once from the bounding volume of joints and skinned vertices over all rendered
-    frames (fixed over time); `distance`, `look_at`, `fov_deg` override the automatic framing.
+    frames (fixed over time); `distance`, `look_at`, `fov_deg` override the automatic framing. With
+    `scenes`, a scene an earlier run of this character, motion and settings used is kept while it still
+    frames the task (render/kept_scene.py), so an edited task renders its unchanged frames as before.
     """
     h, w = int(size[0]), int(size[1])
     check_size(w, h)
@@ -148,9 +152,16 @@ def render_multiview(task: Task, views: str | Sequence = "paper", elevation_deg:
     pts = motion_points(character, motion, frames)
     cams = auto_frame(pts, [a for _, a in named], elevation_deg, 40.0 if fov_deg is None else float(fov_deg), w, h,
                       margin=margin, distance=distance, look_at=look_at)
-    fl = Floor.under(pts) if floor else None
-    out = render_motion_frames(character, motion, frames, cams, None, floor=fl if fl is not None else False,
-                               lighting=lighting, centre=pts.reshape(-1, 3).mean(0), progress=progress, cancel=cancel)
+    scene = Scene(tuple(cams), Floor.under(pts) if floor else None, pts.reshape(-1, 3).mean(0))
+    how = "framed"
+    if scenes is not None:
+        lineage = lineage_key(character, motion, [n for n, _ in named], [a for _, a in named], elevation_deg, (h, w),
+                              {"distance": distance, "look_at": None if look_at is None else list(np.ravel(look_at)),
+                               "fov_deg": fov_deg, "margin": margin}, floor, lighting)
+        scene, how = scenes.choose(lineage, frames_key(frames), scene, pts, margin)
+    out = render_motion_frames(character, motion, frames, list(scene.cameras), None,
+                               floor=scene.floor if scene.floor is not None else False, lighting=lighting,
+                               centre=scene.centre, progress=progress, cancel=cancel)
     kf = set(int(k) for k in task.keyframes)
     return RenderSet(
         view_names=tuple(n for n, _ in named), azimuths=tuple(a for _, a in named), elevation_deg=float(elevation_deg),
@@ -158,7 +169,7 @@ def render_multiview(task: Task, views: str | Sequence = "paper", elevation_deg:
         fps=task.fps, images=out.images_f, masks=torch.from_numpy(out.masks), joints_px=out.joints_px,
         joints_ndc_depth=out.joints_ndc_depth, is_keyframe=np.array([int(f) in kf for f in frames]),
         floor=out.floor, lighting=lighting, centre=np.asarray(out.centre),
-        joint_names=tuple(character.skeleton.names))
+        joint_names=tuple(character.skeleton.names), scene=how)
 
 
 def save_animated_preview(images, path: str | os.PathLike, fps: float = 15.0, loop: int = 0) -> Path:

@@ -28,3 +28,26 @@ def test_moved_keyframe_continues_the_estimator(tmp_path, monkeypatch):
     assert 1 <= est2.info["steps_trained"] < 8
     assert f"continued from {est.key}" in _texts(res, "8")
     assert any(Path(p).suffix == ".glb" for p in res.files)
+
+
+CPU_TINY = Path(__file__).resolve().parents[2] / "workflows" / "anymole_cpu_tiny.json"
+
+
+def test_moved_keyframe_keeps_the_scene_so_icadapt_comes_from_the_cache(tmp_path, monkeypatch):
+    """The context renders do not change when a keyframe moves (render/kept_scene.py): ICAdapt, which trains
+    on them, is not trained again; with keep_scene off the edit re-frames and ICAdapt trains."""
+    monkeypatch.setenv("ANYMOLE_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("ANYMOLE_HEADLESS", "1")
+    first = run_workflow(CPU_TINY, tmp_path / "out1", FAST)
+    assert "cameras framed on this task" in _texts(first, "3") and "trained" in _texts(first, "5")
+    moved = list(first.output(first.nodes_of_type("DefineTask")[0], 0).keyframes)
+    moved[1] += 5
+    edit = {**FAST, "2.keyframes": ",".join(map(str, moved))}
+    res = run_workflow(CPU_TINY, tmp_path / "out2", edit)
+    assert "kept from an earlier run" in _texts(res, "3")
+    assert "loaded from cache" in _texts(res, "5")
+    r1, r2 = first.output("3", 0), res.output("3", 0)
+    ctx = r1.context_index
+    assert (r1.images[:, ctx] == r2.images[:, ctx]).all()
+    off = run_workflow(CPU_TINY, tmp_path / "out3", {**edit, "3.keep_scene": False})
+    assert "cameras framed on this task" in _texts(off, "3") and "loaded from cache" not in _texts(off, "5")
