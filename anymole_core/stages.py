@@ -45,9 +45,13 @@ _VIDEO_MODEL = ("video.network.weights",)
 ICADAPT = Stage("icadapt", ("video.adaptation.icadapt",) + _VIDEO_MODEL, data=("video/data",))
 COARSE_VIDEO = Stage("coarse", ("video.generate",) + _VIDEO_MODEL, data=("video/data",))
 FINE_VIDEO = Stage("fine", COARSE_VIDEO.entries, data=COARSE_VIDEO.data)
+# single windows of the two videos (video/generate.py: WindowCache), so an edit samples only what it changed
+COARSE_WINDOW = Stage("coarse_window", COARSE_VIDEO.entries, data=COARSE_VIDEO.data)
+FINE_WINDOW = Stage("fine_window", COARSE_VIDEO.entries, data=COARSE_VIDEO.data)
 ESTIMATOR = Stage("estimator", ("estimator.scene", "render.renderset"))
 
-STAGES: dict[str, Stage] = {s.name: s for s in (ICADAPT, COARSE_VIDEO, FINE_VIDEO, ESTIMATOR)}
+STAGES: dict[str, Stage] = {s.name: s for s in (ICADAPT, COARSE_VIDEO, FINE_VIDEO, COARSE_WINDOW, FINE_WINDOW,
+                                                   ESTIMATOR)}
 
 
 # --- one file: its code digest and the modules it imports --------------------------------------------

@@ -188,6 +188,12 @@ class ICAdaptFinetune:
         return _comfy.with_ui(ui, adapted, curve)
 
 
+def _windows_note(video) -> str:
+    """How many of a generated video's windows an earlier run had sampled (after an edit of the task)."""
+    n, kept = video.info.get("windows", 0), video.info.get("windows_cached", 0)
+    return f"; {n - kept} of {n} windows sampled, {kept} unchanged from an earlier run" if kept else ""
+
+
 def _video_preview(video, prefix):
     return _comfy.preview_animation(video.images, fps=min(video.fps, 15.0), prefix=prefix)
 
@@ -230,11 +236,12 @@ class CoarseInpaintGen:
             "coarse", (video_model.cache_key(), renders.images[0], renders.frames, task.n_context, task.keyframes,
                        task.fps, prompt, coarse_fps, st),
             lambda: coarse_generate(video_model, renders, task.n_context, task.keyframes, task.fps, prompt,
-                                    coarse_fps=coarse_fps, settings=st, progress=prog, cancel=_comfy.cancel_callback()),
+                                    coarse_fps=coarse_fps, settings=st, progress=prog, cancel=_comfy.cancel_callback(),
+                                    cache=stage_cache()),
             getattr(video_model, "size", None))
         ui = _video_preview(video, "anymole_coarse")
         ui.update(_comfy.text_ui(f"coarse video: {video.num_frames} frames at {coarse_fps:g} fps"
-                                 + (" (cached)" if cached else "")))
+                                 + (" (cached)" if cached else _windows_note(video))))
         return _comfy.with_ui(ui, video, video.images)
 
 
@@ -267,10 +274,11 @@ class FineInpaintGen:
                      task.fps, prompt, fine_fps, st, coarse_video.latents, batch_windows),
             lambda: fine_generate(video_model, renders, coarse_video, task.n_context, task.keyframes, task.fps, prompt,
                                   fine_fps=fine_fps, settings=st, batch_windows=batch_windows, progress=prog,
-                                  cancel=_comfy.cancel_callback()),
+                                  cancel=_comfy.cancel_callback(), cache=stage_cache()),
             getattr(video_model, "size", None))
         ui = _video_preview(video, "anymole_fine")
-        ui.update(_comfy.text_ui(f"fine video: {video.num_frames} frames at {fine_fps:g} fps" + (" (cached)" if cached else "")))
+        ui.update(_comfy.text_ui(f"fine video: {video.num_frames} frames at {fine_fps:g} fps"
+                                 + (" (cached)" if cached else _windows_note(video))))
         return _comfy.with_ui(ui, video, video.images)
 
 

@@ -44,15 +44,18 @@ same, so the head trained before is a far better start than random weights. The 
   edit did not touch are the same poses in both sets, and the comparison is mostly one of the
   changed poses. With `heldout_poses` set, its patience rule applies as well.
 
-What else an edit redoes. The synthetic poses the parent rendered too are not rendered again in the
-views the edit left the same to a quarter of a pixel (estimator/pose_renders.py). A continued head
+What else an edit redoes. Render Multi-View keeps the earlier run's cameras, floor and light while they
+still frame the edited task (render/kept_scene.py), so the unchanged known frames render as before. The
+synthetic poses the parent rendered too are not rendered again in the views the edit left the same to a
+quarter of a pixel (estimator/pose_renders.py). A continued head
 differs from its parent, so every reading of every gap changes, and the mimic's measured weighting reads
 the estimator's error on all the known frames of the video: Motion Mimic re-lifts every gap with the new
 head (about 2 % of an oracle run) rather than reuse an earlier gap's result read by another head. The
-oracle video is re-rendered (renders of the true motion, cheaper than a cache round trip). The coarse
-and fine videos stay cached per task: the coarse windows are autoregressive (each injects what the
-earlier windows generated) and the fine windows of a batch draw their noise from one generator in turn,
-so a gap's video depends on the other gaps' and per-gap entries would not reproduce a fresh run.
+oracle video is re-rendered (renders of the true motion, cheaper than a cache round trip). ICAdapt trains on
+the context renders, which a kept scene leaves as they were, so it comes from the cache. The coarse and
+fine videos are kept per window (video/generate.py: each window draws from its own generator), so only
+the windows whose inputs the edit changed are sampled: the coarse windows from the moved keyframe's on (each
+injects what the earlier ones generated), and the fine windows of the gaps whose ends or guidance changed.
 """
 
 from __future__ import annotations

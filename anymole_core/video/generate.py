@@ -6,10 +6,21 @@ windows generated) are injected RePaint-style - all of them while t > 750, after
 renders. Fine: one window per gap at 15 fps, both ends as the condition, the coarse frames inside the
 gap injected as guidance while t > 750; all gaps are independent, so they are sampled as one batch.
 The slot <-> time mapping is `planning.py`. The model is used only through `backbone.VideoBackbone`.
+
+Every window draws its noise (the VAE posterior samples of its condition frames, x_T, each DDIM step's)
+from a generator of its own, seeded by the sampler seed, the stage and the window's index, and every real
+frame's latent from one seeded by its frame. So a window's result depends only on what it is given, and
+with a `WindowCache` each window is kept under a key of exactly that: the condition images, the injected
+latents and masks, fs, its seed, the model and its adaptation, the prompt and the settings. After an edit of
+the task only the windows whose inputs changed are sampled again: the coarse windows before the first
+changed one (each injects what the earlier ones generated) and the fine windows of unchanged gaps come
+from the cache, bitwise as sampled (a batch of other windows may round a row differently from a fresh
+run's batch; that is all).
 """
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
@@ -17,12 +28,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..cache import StageCache, stage_key
 from ..errors import AnymoleError
 from ..progress import CancelFn, ProgressFn, raise_if_cancelled, report
 from .adaptation.icadapt import to_model_input
 from .conditioning import with_interp_slots
 from .handle import VideoModelHandle
 from .planning import GENERATED, NEW, Window, plan_coarse_windows, plan_fine_windows
+from ..stages import COARSE_WINDOW, FINE_WINDOW, Stage
 from .sampling.ddim import KnownFrames, ddim_sample, switch_mask
 from .sampling.settings import SAMPLER_PRESETS, SamplerSettings  # noqa: F401 (re-exported)
 
@@ -61,11 +74,22 @@ def _decode(model, z: Tensor, cancel: Optional[CancelFn]) -> Tensor:
     return ((x.clamp(-1, 1) + 1) / 2).permute(0, 2, 3, 1).float().cpu()
 
 
-class _LatentBank:
-    """Latents of known frames by task frame index (encoded once) and of generated slots by time."""
+def seed_for(seed: int, *what) -> int:
+    """A generator seed for one window or frame: the sampler seed mixed with what it is for."""
+    h = hashlib.blake2b(repr((int(seed),) + what).encode(), digest_size=8)
+    return int.from_bytes(h.digest(), "little") & (2**63 - 1)
 
-    def __init__(self, handle: VideoModelHandle, images: Tensor, frames: np.ndarray, generator: torch.Generator):
-        self.handle, self.images, self.gen = handle, images, generator
+
+def _generator(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+class _LatentBank:
+    """Latents of known frames by task frame index (encoded once, each frame's posterior sample from a
+    generator seeded by the frame) and of generated slots by time."""
+
+    def __init__(self, handle: VideoModelHandle, images: Tensor, frames: np.ndarray, seed: int):
+        self.handle, self.images, self.seed = handle, images, int(seed)
         self.pos = {int(f): i for i, f in enumerate(frames)}  # task frame -> rendered position
         self.real: dict[int, Tensor] = {}
         self.by_time: dict[float, Tensor] = {}
@@ -76,7 +100,7 @@ class _LatentBank:
                 raise AnymoleError(f"frame {frame} is known but was not rendered; render the task's known frames")
             m = self.handle.model
             x = to_model_input(self.images[self.pos[frame]][None], self.handle.size).to(m.device, m.dtype)
-            self.real[frame] = m.encode_frames(x, generator=self.gen)[0]
+            self.real[frame] = m.encode_frames(x, generator=_generator(seed_for(self.seed, "frame", frame)))[0]
         return self.real[frame]
 
     def real_image(self, frame: int) -> Tensor:
@@ -131,35 +155,102 @@ def _condition_image(bank: _LatentBank, model, w: Window, fps: float, slot_index
     return model.decode_latents(z[None].to(model.device), chunk=1, cancel=cancel).float().cpu().clamp(-1, 1)
 
 
-def _sample_windows(handle: VideoModelHandle, bank: _LatentBank, windows: Sequence[Window], fps: float, prompt: str,
-                    settings: SamplerSettings, gen: torch.Generator, progress, cancel, step_offset: int,
-                    total_steps: int) -> Tensor:
-    """Sample a batch of independent windows; returns latents [B,4,T,h,w]."""
+@dataclass(frozen=True, eq=False)
+class _Row:
+    """Everything one window's sampling reads: condition images [1,3,H,W], the injected latents x0 [4,T,h,w]
+    with their masks [T], the frame-stride condition and the seed of its generator."""
+
+    first: Tensor
+    last: Tensor
+    x0: Tensor
+    known: Tensor
+    real: Tensor
+    fs: int
+    seed: int
+
+
+def _row(bank: _LatentBank, model, w: Window, fps: float, seed: int, cancel) -> _Row:
+    tlen = model.video_length
+    first = _condition_image(bank, model, w, fps, 0, cancel)
+    last = _condition_image(bank, model, w, fps, tlen - 1, cancel)
+    z = next((z for z in (_slot_latent(bank, s, fps) for s in w.slots) if z is not None), None)
+    if z is None:
+        raise AnymoleError("internal: a window with no known frame")
+    x0, known, real = _window_inputs(bank, w, fps, (model.latent_channels, tlen) + tuple(z.shape[-2:]))
+    return _Row(first, last, x0, known, real, int(w.fs), int(seed))
+
+
+@dataclass(frozen=True)
+class WindowCache:
+    """The stage cache for single windows, and what every window's result depends on besides its `_Row`:
+    the model and its adaptation (`VideoModelHandle.cache_key`), the prompt and the sampler settings."""
+
+    cache: StageCache
+    identity: tuple
+
+    def key(self, stage: Stage, row: _Row) -> str:
+        return stage_key(stage, self.identity, row.first, row.last, row.x0, row.known, row.real, row.fs, row.seed)
+
+    def load(self, stage: Stage, key: str, row: _Row) -> Optional[Tensor]:
+        hit = self.cache.load(stage.name, key, {"z": (tuple(row.x0.shape), torch.float32)})
+        return None if hit is None else hit[0]["z"]
+
+    def save(self, stage: Stage, key: str, z: Tensor) -> None:
+        self.cache.save(stage.name, key, {"z": z.float()})
+
+
+def _sample_rows(handle: VideoModelHandle, rows: Sequence[_Row], prompt: str, settings: SamplerSettings, progress,
+                 cancel, step_offset: int, total_steps: int) -> Tensor:
+    """Sample a batch of independent windows, each from its own generator; returns latents [B,4,T,h,w]."""
     model = handle.model
     dev = model.device
-    b = len(windows)
+    b = len(rows)
     tlen = model.video_length
-    first = torch.cat([_condition_image(bank, model, w, fps, 0, cancel) for w in windows]).to(dev, model.dtype)
-    last = torch.cat([_condition_image(bank, model, w, fps, tlen - 1, cancel) for w in windows]).to(dev, model.dtype)
-    fs = torch.tensor([w.fs for w in windows], device=dev)
-    cond, uncond = model.build_conditioning(first, last, prompt, fs, n_frames=tlen, generator=gen)
-    h, wd = cond.c_concat.shape[-2:]
-    shape = (model.latent_channels, tlen, h, wd)
+    gens = [_generator(r.seed) for r in rows]
+    lat = tuple(rows[0].x0.shape[-2:])
+    c = model.latent_channels
+
+    def draw(shape):
+        return torch.stack([torch.randn(shape, generator=g) for g in gens]).to(dev)
+
+    first = torch.cat([r.first for r in rows]).to(dev, model.dtype)
+    last = torch.cat([r.last for r in rows]).to(dev, model.dtype)
+    fs = torch.tensor([r.fs for r in rows], device=dev)
+    vae_noise = (draw((c,) + lat), draw((c,) + lat))
+    cond, uncond = model.build_conditioning(first, last, prompt, fs, n_frames=tlen, vae_noise=vae_noise)
     # the condition slots use the same latents in c_concat and in the injected x0
-    ins = [_window_inputs(bank, w, fps, shape) for w in windows]
-    x0 = torch.stack([i[0] for i in ins]).to(dev)
-    m_known = torch.stack([i[1] for i in ins]).view(b, 1, tlen, 1, 1).to(dev)
-    m_real = torch.stack([i[2] for i in ins]).view(b, 1, tlen, 1, 1).to(dev)
+    x0 = torch.stack([r.x0 for r in rows]).to(dev)
+    m_known = torch.stack([r.known for r in rows]).view(b, 1, tlen, 1, 1).to(dev)
+    m_real = torch.stack([r.real for r in rows]).view(b, 1, tlen, 1, 1).to(dev)
     x0 = with_interp_slots(x0, cond.c_concat)
     known = KnownFrames(x0=x0, mask_at=switch_mask(m_known, m_real, settings.guidance_t))
-    x_T = torch.randn((b,) + shape, generator=gen).to(dev)
+    x_T = draw((c, tlen) + lat)
 
     def prog(i, n):
         report(progress, step_offset + i, total_steps)
 
-    res = ddim_sample(model.denoise, model.schedule, x_T, cond, uncond, settings=settings, fs=fs, generator=gen,
+    res = ddim_sample(model.denoise, model.schedule, x_T, cond, uncond, settings=settings, fs=fs, generator=gens,
                       known=known if settings.inject_known else None, progress=prog, cancel=cancel)
     return res.x
+
+
+def _windows_z(handle: VideoModelHandle, rows: Sequence[_Row], stage: Stage, windows: Optional[WindowCache],
+               prompt: str, settings: SamplerSettings, progress, cancel, step_offset: int, total_steps: int
+               ) -> tuple[list[Tensor], int]:
+    """Each row's latents [4,T,h,w], from the cache where kept, the others sampled as one batch (and kept);
+    and how many came from the cache."""
+    keys = [windows.key(stage, r) for r in rows] if windows is not None else [None] * len(rows)
+    out: list[Optional[Tensor]] = [windows.load(stage, k, r) if windows is not None else None
+                                   for k, r in zip(keys, rows)]
+    todo = [i for i, z in enumerate(out) if z is None]
+    if todo:
+        z = _sample_rows(handle, [rows[i] for i in todo], prompt, settings, progress, cancel, step_offset, total_steps)
+        for j, i in enumerate(todo):
+            out[i] = z[j].detach().float().cpu()
+            if windows is not None:
+                windows.save(stage, keys[i], out[i])
+    report(progress, step_offset + settings.steps, total_steps)
+    return [z for z in out if z is not None], len(rows) - len(todo)
 
 
 def _check_video_memory(windows, handle: VideoModelHandle, what: str) -> None:
@@ -191,30 +282,35 @@ def _to_video(handle, windows, latents_by_time: dict, fps_video: float, view: in
 def coarse_generate(handle: VideoModelHandle, renders, n_context: int, keyframes: Sequence[int], fps: float,
                     prompt: str, coarse_fps: float = 5.0, view: int = 0,
                     settings: SamplerSettings = SamplerSettings(),
-                    progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None) -> GeneratedVideo:
-    """Autoregressive coarse video over the whole task in one view (front by default)."""
+                    progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None,
+                    cache: Optional[StageCache] = None) -> GeneratedVideo:
+    """Autoregressive coarse video over the whole task in one view (front by default). With `cache`, a
+    window whose inputs an earlier run sampled comes from it (module docstring)."""
     model = handle.model
     windows = plan_coarse_windows(n_context, keyframes, fps, coarse_fps, model.video_length)
     _check_video_memory(windows, handle, "the coarse video")
-    gen = torch.Generator().manual_seed(settings.seed)
     images = renders.images[view]
-    bank = _LatentBank(handle, images, np.asarray(renders.frames), gen)
+    bank = _LatentBank(handle, images, np.asarray(renders.frames), seed_for(settings.seed, "coarse latents"))
+    kept = None if cache is None else WindowCache(cache, (handle.cache_key(), prompt, settings))
     out: dict[float, Tensor] = {}
     total = settings.steps * len(windows)
+    from_cache = 0
     with handle.applied():
         for i, w in enumerate(windows):
             raise_if_cancelled(cancel)
-            z = _sample_windows(handle, bank, [w], fps, prompt, settings, gen, progress, cancel,
-                                i * settings.steps, total)[0]
+            row = _row(bank, model, w, fps, seed_for(settings.seed, "coarse", i), cancel)
+            (z,), hit = _windows_z(handle, [row], COARSE_WINDOW, kept, prompt, settings, progress, cancel,
+                                   i * settings.steps, total)
+            from_cache += hit
             for s in w.slots:
                 key = round(s.time, 6)
                 if s.kind == NEW:
-                    bank.by_time[key] = z[:, s.index].detach()
-                    out[key] = z[:, s.index].detach()
+                    bank.by_time[key] = z[:, s.index]
+                    out[key] = z[:, s.index]
                 elif s.real and key not in out:
-                    out[key] = z[:, s.index].detach()
+                    out[key] = z[:, s.index]
         video = _to_video(handle, windows, out, coarse_fps, view, renders.cameras[view], "coarse", cancel, fps,
-                          {"windows": len(windows), "model": handle.label})
+                          {"windows": len(windows), "windows_cached": from_cache, "model": handle.label})
     return video
 
 
@@ -222,8 +318,10 @@ def coarse_generate(handle: VideoModelHandle, renders, n_context: int, keyframes
 def fine_generate(handle: VideoModelHandle, renders, coarse: Optional[GeneratedVideo], n_context: int,
                   keyframes: Sequence[int], fps: float, prompt: str, fine_fps: float = 15.0,
                   settings: SamplerSettings = SamplerSettings(), batch_windows: int = 8,
-                  progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None) -> GeneratedVideo:
-    """Fill every gap at `fine_fps`, with the coarse frames inside the gap as early guidance."""
+                  progress: Optional[ProgressFn] = None, cancel: Optional[CancelFn] = None,
+                  cache: Optional[StageCache] = None) -> GeneratedVideo:
+    """Fill every gap at `fine_fps`, with the coarse frames inside the gap as early guidance. With `cache`,
+    the window of a gap whose inputs an earlier run sampled comes from it (module docstring)."""
     model = handle.model
     view = coarse.view if coarse is not None else 0
     coarse_times = [] if coarse is None else [float(t) for t, k in zip(coarse.times, coarse.kinds) if k == NEW]
@@ -231,26 +329,30 @@ def fine_generate(handle: VideoModelHandle, renders, coarse: Optional[GeneratedV
     _check_video_memory(windows, handle, "the fine video")
     if not windows:
         raise AnymoleError("the task has no gaps to fill (keyframes are adjacent)")
-    gen = torch.Generator().manual_seed(settings.seed + 1)
-    bank = _LatentBank(handle, renders.images[view], np.asarray(renders.frames), gen)
+    bank = _LatentBank(handle, renders.images[view], np.asarray(renders.frames), seed_for(settings.seed, "fine latents"))
     if coarse is not None and coarse.latents is not None:
         for t, z in zip(coarse.times, coarse.latents):
             bank.by_time[round(float(t), 6)] = z
+    kept = None if cache is None else WindowCache(cache, (handle.cache_key(), prompt, settings))
     out: dict[float, Tensor] = {}
-    groups = [windows[i:i + batch_windows] for i in range(0, len(windows), max(1, batch_windows))]
+    step = max(1, batch_windows)
+    groups = [list(range(len(windows)))[i:i + step] for i in range(0, len(windows), step)]
     total = settings.steps * len(groups)
+    from_cache = 0
     with handle.applied():
         for gi, group in enumerate(groups):
             raise_if_cancelled(cancel)
-            z = _sample_windows(handle, bank, group, fps, prompt, settings, gen, progress, cancel,
-                                gi * settings.steps, total)
-            for w, zw in zip(group, z):
-                for s in w.slots:
+            rows = [_row(bank, model, windows[i], fps, seed_for(settings.seed, "fine", i), cancel) for i in group]
+            zs, hit = _windows_z(handle, rows, FINE_WINDOW, kept, prompt, settings, progress, cancel,
+                                 gi * settings.steps, total)
+            from_cache += hit
+            for i, zw in zip(group, zs):
+                for s in windows[i].slots:
                     key = round(s.time, 6)
                     if s.kind in (NEW, GENERATED) or key not in out:
-                        out[key] = zw[:, s.index].detach()
+                        out[key] = zw[:, s.index]
         video = _to_video(handle, windows, out, fine_fps, view, renders.cameras[view], "fine", cancel, fps,
-                          {"windows": len(windows), "model": handle.label})
+                          {"windows": len(windows), "windows_cached": from_cache, "model": handle.label})
     return video
 
 

@@ -35,7 +35,8 @@ CPU_TINY = Path(__file__).resolve().parents[2] / "workflows" / "anymole_cpu_tiny
 
 def test_moved_keyframe_keeps_the_scene_so_icadapt_comes_from_the_cache(tmp_path, monkeypatch):
     """The context renders do not change when a keyframe moves (render/kept_scene.py): ICAdapt, which trains
-    on them, is not trained again; with keep_scene off the edit re-frames and ICAdapt trains."""
+    on them, is not trained again, and the video windows the edit left alone come from the cache; with
+    keep_scene off the edit re-frames and ICAdapt trains."""
     monkeypatch.setenv("ANYMOLE_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setenv("ANYMOLE_HEADLESS", "1")
     first = run_workflow(CPU_TINY, tmp_path / "out1", FAST)
@@ -46,6 +47,8 @@ def test_moved_keyframe_keeps_the_scene_so_icadapt_comes_from_the_cache(tmp_path
     res = run_workflow(CPU_TINY, tmp_path / "out2", edit)
     assert "kept from an earlier run" in _texts(res, "3")
     assert "loaded from cache" in _texts(res, "5")
+    # the windows before the moved keyframe are not sampled again (video/generate.py: WindowCache)
+    assert "unchanged from an earlier run" in _texts(res, "6") and "unchanged from an earlier run" in _texts(res, "7")
     r1, r2 = first.output("3", 0), res.output("3", 0)
     ctx = r1.context_index
     assert (r1.images[:, ctx] == r2.images[:, ctx]).all()

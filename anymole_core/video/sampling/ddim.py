@@ -175,7 +175,16 @@ class DDIMResult:
     unet_calls: int = 0
 
 
-def _randn(shape, generator: Optional[torch.Generator], device) -> Tensor:
+Generators = Union[torch.Generator, Sequence[torch.Generator], None]  # one, or one per batch row
+
+
+def _randn(shape, generator: Generators, device) -> Tensor:
+    """A Gaussian draw; with one generator per batch row each row is drawn from its own, as a batch of one
+    would draw it (a row's noise then depends on its generator only, whatever else is in the batch)."""
+    if isinstance(generator, (list, tuple)):
+        if len(generator) != shape[0]:
+            raise ValueError(f"{len(generator)} generators for a batch of {shape[0]}")
+        return torch.stack([_randn(tuple(shape[1:]), g, device) for g in generator])
     gdev = generator.device if generator is not None else device
     return torch.randn(shape, generator=generator, device=gdev, dtype=torch.float32).to(device)
 
@@ -196,7 +205,7 @@ class _Run:
     uncond: Optional[Conditioning]   # None: no guidance (one call per step)
     cfg_batch: bool
     known: Optional[KnownFrames]
-    generator: Optional[torch.Generator]
+    generator: Generators
     result: DDIMResult
 
     def outputs(self, x: Tensor, ts: Tensor) -> tuple[Tensor, Optional[Tensor]]:
@@ -240,7 +249,7 @@ def _branches(cond: Conditioning, uncond: Optional[Conditioning], fs, guidance_s
 def ddim_sample(model: Union[nn.Module, Denoiser], schedule: NoiseSchedule, x_T: Tensor, cond: Conditioning,
                 uncond: Optional[Conditioning] = None, *, settings: SamplerSettings = _PAPER,
                 fs: Union[Tensor, int, None] = None,
-                timestep_spacing: str = "uniform_trailing", generator: Optional[torch.Generator] = None,
+                timestep_spacing: str = "uniform_trailing", generator: Generators = None,
                 step_noise: Union[Sequence[Tensor], Callable[[int], Tensor], None] = None,
                 known: Optional[KnownFrames] = None, resample: Optional[Resample] = None,
                 keep_intermediates: bool = False, progress: Optional[ProgressFn] = None,
@@ -251,7 +260,8 @@ def ddim_sample(model: Union[nn.Module, Denoiser], schedule: NoiseSchedule, x_T:
     model: a UNetModel (called on cat([x, c_concat], 1)) or a Denoiser returning v.
     cond/uncond: the two CFG branches; uncond None or guidance_scale == 1 -> one call per step.
     step_noise[i]: replaces the Gaussian draw of step i (eta > 0); q_sample noise comes from
-    `known.q_noise`. Everything else is drawn from `generator` in a fixed order (deterministic).
+    `known.q_noise`. Everything else is drawn from `generator` in a fixed order (deterministic); a list of
+    generators, one per batch row, draws each row's noise from its own.
     settings: steps, eta, guidance scale and rescale, cfg_batch (cond and uncond as one batch: faster on a
     GPU; float rounding differs slightly); guidance_t and inject_known are the caller's (they shape `known`).
     step_callback(i, t, x_prev, pred_x0) after each step (previews); progress(i+1, S); cancel().
