@@ -49,9 +49,10 @@ FINE_VIDEO = Stage("fine", COARSE_VIDEO.entries, data=COARSE_VIDEO.data)
 COARSE_WINDOW = Stage("coarse_window", COARSE_VIDEO.entries, data=COARSE_VIDEO.data)
 FINE_WINDOW = Stage("fine_window", COARSE_VIDEO.entries, data=COARSE_VIDEO.data)
 ESTIMATOR = Stage("estimator", ("estimator.scene", "render.renderset"))
+RENDER = Stage("render_frames", ("render.renderset",))  # a render set's frames, kept per scene (render/kept_scene.py)
 
 STAGES: dict[str, Stage] = {s.name: s for s in (ICADAPT, COARSE_VIDEO, FINE_VIDEO, COARSE_WINDOW, FINE_WINDOW,
-                                                   ESTIMATOR)}
+                                                   ESTIMATOR, RENDER)}
 
 
 # --- one file: its code digest and the modules it imports --------------------------------------------

@@ -46,7 +46,9 @@ class RenderMultiView:
     light an earlier run of the same character, motion and settings used, while they still frame it: every point
     inside half the framing margin, a fresh framing no more than a few pixels away, the floor where a fresh one
     would be (the thresholds: anymole_core/render/kept_scene.py). Its unchanged frames then render as before, so
-    ICAdapt's context clips and the estimator's kept renders stay valid. The scenes are kept in the stage cache folder (`render_scenes/`)."""
+    ICAdapt's context clips and the estimator's kept renders stay valid, and they are not drawn again: each scene
+    keeps the renders of the last task drawn in it. The scenes are kept in the stage cache folder (`render_scenes/`,
+    their frames in `render_frames/`)."""
 
     @classmethod
     def VALIDATE_INPUTS(cls, views, height, width):
@@ -76,7 +78,9 @@ class RenderMultiView:
         sbs = rs.side_by_side()
         # shown on the node and kept as a file in the output folder (animated WebP, numbered)
         ui = _comfy.preview_animation(sbs, fps=min(task.fps, 15.0), prefix="anymole/renders", temp=False)
-        ui.update(_comfy.text_ui(f"{n} frames x {rs.num_views} views; "
+        kept = n - (rs.drawn if rs.drawn is not None else n)
+        ui.update(_comfy.text_ui(f"{n} frames x {rs.num_views} views"
+                                 + (f" ({rs.drawn} drawn, {kept} as an earlier run drew them)" if kept else "") + "; "
                                  + ("cameras, floor and light kept from an earlier run" if rs.scene == "kept"
                                     else "cameras framed on this task")))
         return _comfy.with_ui(ui, rs, sbs, rs.view_images(0))

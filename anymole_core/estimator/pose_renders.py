@@ -25,7 +25,7 @@ renders of the run it replaces: the cache holds one set per lineage.
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np
@@ -33,7 +33,8 @@ import torch
 
 from ..cache import StageCache, hash_inputs
 from ..render.cameras import Camera, camera_stack, project_points
-from ..render.scene import Floor, Lighting
+from ..render.kept_scene import Scene, box_corners
+from ..render.scene import Floor
 from ..stages import ESTIMATOR
 
 log = logging.getLogger("anymole.estimator")
@@ -46,32 +47,6 @@ MAX_LIGHT_CHANGE = 1e-3  # light position (relative to its distance) and intensi
 def renders_key(estimator_key: str) -> str:
     """The cache key of the synthetic renders made by the estimator run of this key."""
     return hash_inputs("estimator synthetic renders", estimator_key)
-
-
-@dataclass(frozen=True)
-class Scene:
-    """What a render depends on besides the pose: the cameras, floor, headlight centre and lighting."""
-
-    cameras: tuple[Camera, ...]
-    floor: Optional[Floor]
-    centre: np.ndarray
-    lighting: Lighting
-
-    def to_meta(self) -> dict:
-        return {"cameras": [{"width": c.width, "height": c.height, "fov_y": c.fov_y, "near": c.near, "far": c.far,
-                             "world_to_camera": np.asarray(c.world_to_camera).tolist()} for c in self.cameras],
-                "floor": None if self.floor is None else asdict(self.floor),
-                "centre": np.asarray(self.centre, np.float64).tolist(), "lighting": asdict(self.lighting)}
-
-    @staticmethod
-    def from_meta(meta: dict) -> "Scene":
-        cams = tuple(Camera(int(c["width"]), int(c["height"]), float(c["fov_y"]), np.asarray(c["world_to_camera"]),
-                            float(c["near"]), float(c["far"])) for c in meta["cameras"])
-        fl = meta.get("floor")
-        floor = None if fl is None else Floor(**{**fl, "light": tuple(fl["light"]), "dark": tuple(fl["dark"])})
-        lt = meta["lighting"]
-        return Scene(cams, floor, np.asarray(meta["centre"], np.float64),
-                     Lighting(**{**lt, "offset": tuple(lt["offset"])}))
 
 
 def _project(cameras: Sequence[Camera], pts: np.ndarray) -> torch.Tensor:
@@ -129,8 +104,7 @@ def same_renders(old: Scene, new: Scene, box: np.ndarray) -> list[Optional[str]]
     if new.floor is not None and (old.floor.n, old.floor.light, old.floor.dark) != (new.floor.n, new.floor.light,
                                                                                      new.floor.dark):
         return ["another floor"] * n
-    lo, hi = np.asarray(box, np.float64)
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    corners = box_corners(*np.asarray(box, np.float64))
     shift = _moved_px(old.cameras, new.cameras, corners, corners)
     if new.floor is not None:
         shift = np.maximum(shift, _moved_px(old.cameras, new.cameras, _floor_points(old.floor),

@@ -21,22 +21,30 @@ did), else the most recent one that frames the task, else the task's own framing
 scene is data (numbers in a small JSON file per lineage), never a cache entry: whatever it renders is
 keyed downstream by the renders themselves, so nothing can go stale. A fresh cache frames every task
 afresh, as before.
+
+Each scene also keeps the renders of the last task rendered in it (`kept_frames`, `keep_frames`: images,
+masks, joints; a stage cache entry under `render_frames/`, keyed by the lineage, the scene, the frames and
+the render code's version). A frame's render depends on its pose (the lineage fixes the motion, so its
+frame index names it) and the scene only, each frame being drawn alone over the same floor, so a kept
+frame is the render a fresh one would make, bitwise; the next run renders only the frames it lacks.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
+import torch
 
-from ..cache import hash_inputs
+from ..cache import StageCache, hash_inputs
 from ..fileio import atomic_write_bytes, confined
+from ..stages import RENDER
 from .cameras import Camera
-from .scene import Floor
+from .scene import Floor, Lighting
 
 log = logging.getLogger("anymole.render")
 
@@ -47,32 +55,31 @@ MAX_TASKS = 64  # known-frame sets remembered per scene
 FOLDER = "render_scenes"
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True)
 class Scene:
-    """What a render set's pixels depend on besides the poses: cameras, floor (None: no floor) and the
-    centre the headlights aim at."""
+    """What a render depends on besides the pose: the cameras, floor (None: no floor), headlight centre and
+    lighting (also the scene of the estimator's kept pose renders: estimator/pose_renders.py)."""
 
     cameras: tuple[Camera, ...]
     floor: Optional[Floor]
     centre: np.ndarray
+    lighting: Lighting
 
-    def to_json(self) -> dict:
-        cams = [{"width": c.width, "height": c.height, "fov_y": c.fov_y, "near": c.near, "far": c.far,
-                 "world_to_camera": np.asarray(c.world_to_camera).tolist()} for c in self.cameras]
-        floor = None if self.floor is None else {
-            "y": self.floor.y, "cx": self.floor.cx, "cz": self.floor.cz, "square": self.floor.square, "n": self.floor.n,
-            "light": list(self.floor.light), "dark": list(self.floor.dark)}
-        return {"cameras": cams, "floor": floor, "centre": [float(x) for x in np.asarray(self.centre).reshape(3)]}
+    def to_meta(self) -> dict:
+        return {"cameras": [{"width": c.width, "height": c.height, "fov_y": c.fov_y, "near": c.near, "far": c.far,
+                             "world_to_camera": np.asarray(c.world_to_camera).tolist()} for c in self.cameras],
+                "floor": None if self.floor is None else asdict(self.floor),
+                "centre": np.asarray(self.centre, np.float64).tolist(), "lighting": asdict(self.lighting)}
 
     @staticmethod
-    def from_json(d: dict) -> "Scene":
-        cams = tuple(Camera(int(c["width"]), int(c["height"]), float(c["fov_y"]), np.array(c["world_to_camera"], np.float64),
-                            float(c["near"]), float(c["far"])) for c in d["cameras"])
-        f = d["floor"]
-        floor = None if f is None else Floor(y=float(f["y"]), cx=float(f["cx"]), cz=float(f["cz"]),
-                                             square=float(f["square"]), n=int(f["n"]), light=tuple(f["light"]),
-                                             dark=tuple(f["dark"]))
-        return Scene(cams, floor, np.array(d["centre"], np.float64).reshape(3))
+    def from_meta(meta: dict) -> "Scene":
+        cams = tuple(Camera(int(c["width"]), int(c["height"]), float(c["fov_y"]), np.asarray(c["world_to_camera"]),
+                            float(c["near"]), float(c["far"])) for c in meta["cameras"])
+        fl = meta.get("floor")
+        floor = None if fl is None else Floor(**{**fl, "light": tuple(fl["light"]), "dark": tuple(fl["dark"])})
+        lt = meta["lighting"]
+        return Scene(cams, floor, np.asarray(meta["centre"], np.float64),
+                     Lighting(**{**lt, "offset": tuple(lt["offset"])}))
 
 
 def _camera_space(cam: Camera, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -85,8 +92,8 @@ def _camera_space(cam: Camera, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return ndc, depth
 
 
-def _box_corners(pts: np.ndarray) -> np.ndarray:
-    lo, hi = pts.min(0), pts.max(0)
+def box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """[8,3] the corners of the box from its lowest corner `lo` to its highest `hi`."""
     return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 
 
@@ -99,7 +106,7 @@ def keeps(kept: Scene, fresh: Scene, points: np.ndarray, margin: float) -> Optio
         return "another number of views"
     if (kept.floor is None) != (fresh.floor is None):
         return "a floor in one scene only"
-    corners = _box_corners(pts)
+    corners = box_corners(pts.min(0), pts.max(0))
     for v, (ck, cf) in enumerate(zip(kept.cameras, fresh.cameras)):
         if (ck.width, ck.height, ck.fov_y) != (cf.width, cf.height, cf.fov_y):
             return f"view {v}: another image size or field of view"
@@ -154,8 +161,9 @@ class SceneStore:
                 return []
             out = []
             for r in d["scenes"]:
-                Scene.from_json(r["scene"])  # a record that does not parse is dropped
-                out.append({"scene": r["scene"], "tasks": [str(t) for t in r["tasks"]]})
+                Scene.from_meta(r["scene"])  # a record that does not parse is dropped
+                out.append({"scene": r["scene"], "tasks": [str(t) for t in r["tasks"]],
+                            **({"frames": r["frames"]} if isinstance(r.get("frames"), str) else {})})
             return out
         except FileNotFoundError:
             return []
@@ -169,19 +177,81 @@ class SceneStore:
         order = [r for r in records if task in r["tasks"]] + [r for r in reversed(records) if task not in r["tasks"]]
         chosen, how = None, "framed"
         for r in order:
-            s = Scene.from_json(r["scene"])
+            s = Scene.from_meta(r["scene"])
             if keeps(s, fresh, points, margin) is None:
                 chosen, how = r, "kept"
                 break
         if chosen is None:
-            chosen = {"scene": fresh.to_json(), "tasks": []}
+            chosen = {"scene": fresh.to_meta(), "tasks": []}
         else:
             records.remove(chosen)
         chosen["tasks"] = ([t for t in chosen["tasks"] if t != task] + [task])[-MAX_TASKS:]
-        records = (records + [chosen])[-MAX_SCENES:]
+        records = records + [chosen]
+        for r in records[:-MAX_SCENES]:  # forgotten scenes take their kept frames with them
+            self._drop_frames(r.get("frames"))
+        records = records[-MAX_SCENES:]
         try:
             data = json.dumps({"lineage": lineage, "scenes": records}).encode()
             atomic_write_bytes(self._path(lineage), data, overwrite=True)
         except OSError as e:  # the render is right either way; the next edit may re-frame
             log.warning("could not record the render scene in %s: %s", self.root, e)
-        return (fresh if how == "framed" else Scene.from_json(chosen["scene"])), how
+        return (fresh if how == "framed" else Scene.from_meta(chosen["scene"])), how
+
+    def _record(self, lineage: str, scene: Scene) -> tuple[list[dict], Optional[dict]]:
+        records = self._read(lineage)
+        meta = json.loads(json.dumps(scene.to_meta()))  # as read back (tuples as lists)
+        return records, next((r for r in records if r["scene"] == meta), None)
+
+    def kept_frames(self, lineage: str, scene: Scene) -> Optional[dict]:
+        """The renders kept in this scene (`keep_frames`' parts and "frames" [F], the task frames), or None."""
+        _, rec = self._record(lineage, scene)
+        key = None if rec is None else rec.get("frames")
+        if not isinstance(key, str):
+            return None
+
+        def verify(t: dict, meta: dict) -> Optional[str]:
+            n = t["frames"].shape[0] if "frames" in t else -1
+            shapes = {k: tuple(t[k].shape[:2]) for k in ("images", "masks", "joints_px", "joints_ndc_depth") if k in t}
+            if len(shapes) != 4 or set(shapes.values()) != {(len(scene.cameras), n)} or t["joints"].shape[0] != n:
+                return "not a render set's frames in this scene"
+            return None
+
+        hit = StageCache(self.root).load(RENDER.name, key, verify=verify)
+        return None if hit is None else hit[0]
+
+    def keep_frames(self, lineage: str, scene: Scene, frames: Sequence[int], parts: dict) -> None:
+        """Keep these frames' renders (`parts`: images uint8 [V,F,H,W,3], masks bool [V,F,H,W], joints
+        [F,J,3], joints_px [V,F,J,2], joints_ndc_depth [V,F,J]) as the scene's, replacing the ones it kept.
+        Best effort: a cache that cannot take them costs the next run its renders, not this one its result."""
+        records, rec = self._record(lineage, scene)
+        if rec is None:
+            return
+        key = hash_inputs("render set frames", RENDER.version, lineage, rec["scene"], [int(f) for f in frames])
+        cache = StageCache(self.root)
+        if rec.get("frames") == key and cache.path(RENDER.name, key).exists():
+            return
+        tensors = {"frames": torch.tensor([int(f) for f in frames], dtype=torch.int64),
+                   **{k: torch.as_tensor(np.ascontiguousarray(v)) for k, v in parts.items()}}
+        tensors["masks"] = tensors["masks"].to(torch.uint8)
+        try:
+            cache.save(RENDER.name, key, tensors)
+            old, rec["frames"] = rec.get("frames"), key
+            atomic_write_bytes(self._path(lineage), json.dumps({"lineage": lineage, "scenes": records}).encode(),
+                               overwrite=True)
+        except OSError as e:
+            log.warning("could not keep the render set's frames in %s: %s", self.root, e)
+            return
+        if old != key:
+            self._drop_frames(old)
+
+    def _drop_frames(self, key) -> None:
+        if not isinstance(key, str):
+            return
+        p = StageCache(self.root).path(RENDER.name, key)
+        for f in (p, p.with_suffix(".sum")):
+            try:
+                f.unlink()
+            except FileNotFoundError:
+                pass
+            except OSError as e:  # never read again: the record no longer names it
+                log.warning("could not remove %s (%s)", f, e)

@@ -58,6 +58,7 @@ class RenderSet:
     centre: Optional[np.ndarray] = None
     joint_names: tuple[str, ...] = ()
     scene: str = "framed"  # "kept": the cameras, floor and light of an earlier run (render/kept_scene.py)
+    drawn: Optional[int] = None  # frames rendered by this run (the others kept from an earlier one); None: all
 
     @property
     def num_views(self) -> int:
@@ -152,24 +153,53 @@ def render_multiview(task: Task, views: str | Sequence = "paper", elevation_deg:
     pts = motion_points(character, motion, frames)
     cams = auto_frame(pts, [a for _, a in named], elevation_deg, 40.0 if fov_deg is None else float(fov_deg), w, h,
                       margin=margin, distance=distance, look_at=look_at)
-    scene = Scene(tuple(cams), Floor.under(pts) if floor else None, pts.reshape(-1, 3).mean(0))
-    how = "framed"
+    scene = Scene(tuple(cams), Floor.under(pts) if floor else None, pts.reshape(-1, 3).mean(0), lighting)
+    how, kept, lineage = "framed", None, None
     if scenes is not None:
         lineage = lineage_key(character, motion, [n for n, _ in named], [a for _, a in named], elevation_deg, (h, w),
                               {"distance": distance, "look_at": None if look_at is None else list(np.ravel(look_at)),
                                "fov_deg": fov_deg, "margin": margin}, floor, lighting)
         scene, how = scenes.choose(lineage, frames_key(frames), scene, pts, margin)
-    out = render_motion_frames(character, motion, frames, list(scene.cameras), None,
-                               floor=scene.floor if scene.floor is not None else False, lighting=lighting,
-                               centre=scene.centre, progress=progress, cancel=cancel)
+        kept = scenes.kept_frames(lineage, scene)
+    at = {} if kept is None else {int(f): i for i, f in enumerate(kept["frames"].tolist())}
+    todo = [f for f in frames if f not in at]
+    parts = None
+    if todo:
+        out = render_motion_frames(character, motion, todo, list(scene.cameras), None,
+                                   floor=scene.floor if scene.floor is not None else False, lighting=lighting,
+                                   centre=scene.centre, progress=progress, cancel=cancel)
+        parts = {"images": out.images, "masks": out.masks, "joints": out.joints, "joints_px": out.joints_px.numpy(),
+                 "joints_ndc_depth": out.joints_ndc_depth.numpy()}
+    parts = _merged(frames, todo, parts, at, kept)
+    if lineage is not None:
+        scenes.keep_frames(lineage, scene, frames, parts)
     kf = set(int(k) for k in task.keyframes)
     return RenderSet(
         view_names=tuple(n for n, _ in named), azimuths=tuple(a for _, a in named), elevation_deg=float(elevation_deg),
-        cameras=out.cameras, frames=np.asarray(frames, np.int64), frame_times=task.frame_times(frames),
-        fps=task.fps, images=out.images_f, masks=torch.from_numpy(out.masks), joints_px=out.joints_px,
-        joints_ndc_depth=out.joints_ndc_depth, is_keyframe=np.array([int(f) in kf for f in frames]),
-        floor=out.floor, lighting=lighting, centre=np.asarray(out.centre),
-        joint_names=tuple(character.skeleton.names), scene=how)
+        cameras=tuple(scene.cameras), frames=np.asarray(frames, np.int64), frame_times=task.frame_times(frames),
+        fps=task.fps, images=torch.from_numpy(parts["images"]).float().div_(255.0),
+        masks=torch.from_numpy(parts["masks"]), joints_px=torch.from_numpy(parts["joints_px"]),
+        joints_ndc_depth=torch.from_numpy(parts["joints_ndc_depth"]),
+        is_keyframe=np.array([int(f) in kf for f in frames]), floor=scene.floor, lighting=lighting,
+        centre=np.asarray(scene.centre), joint_names=tuple(character.skeleton.names), scene=how, drawn=len(todo))
+
+
+def _merged(frames: Sequence[int], todo: Sequence[int], rendered: Optional[dict], at: dict, kept: Optional[dict]
+            ) -> dict:
+    """The parts (images, masks, joints, joints_px, joints_ndc_depth) of every frame, in `frames` order: the
+    rendered ones (of `todo`) and the kept ones (`kept`, at their positions `at`). The frame axis is 1 but for
+    joints (0)."""
+    if not at:
+        return rendered
+    pos = {int(f): i for i, f in enumerate(todo)}
+    out = {}
+    for k in ("images", "masks", "joints", "joints_px", "joints_ndc_depth"):
+        axis = 0 if k == "joints" else 1
+        old = kept[k].numpy().astype(bool) if k == "masks" else kept[k].numpy()
+        pieces = [np.take(rendered[k], [pos[f]], axis=axis) if f in pos else np.take(old, [at[f]], axis=axis)
+                  for f in frames]
+        out[k] = np.concatenate(pieces, axis=axis)
+    return out
 
 
 def save_animated_preview(images, path: str | os.PathLike, fps: float = 15.0, loop: int = 0) -> Path:

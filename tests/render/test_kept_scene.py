@@ -9,7 +9,7 @@ import torch
 from anymole_core.render.cameras import auto_frame
 from anymole_core.render.kept_scene import KEEP_MOVE, Scene, SceneStore, frames_key, keeps
 from anymole_core.render.renderset import render_multiview
-from anymole_core.render.scene import Floor
+from anymole_core.render.scene import Floor, Lighting
 from anymole_core.task import make_task
 
 from tests._support.render_synth import box_chain, wave_motion
@@ -24,7 +24,7 @@ def _points(seed=0, n=400):
 
 def _scene(pts, views=(0.0, 90.0, -90.0, 180.0)):
     cams = auto_frame(pts, list(views), 20.0, 40.0, 192, 128, margin=MARGIN)
-    return Scene(tuple(cams), Floor.under(pts), pts.mean(0))
+    return Scene(tuple(cams), Floor.under(pts), pts.mean(0), Lighting())
 
 
 def test_the_same_points_are_kept_and_a_small_move_too():
@@ -96,7 +96,7 @@ def test_an_unreadable_record_frames_afresh_and_is_replaced(tmp_path):
 
 def test_a_scene_survives_its_json_exactly():
     s = _scene(_points())
-    back = Scene.from_json(json.loads(json.dumps(s.to_json())))
+    back = Scene.from_meta(json.loads(json.dumps(s.to_meta())))
     assert all(np.array_equal(x.world_to_camera, y.world_to_camera) and (x.near, x.far) == (y.near, y.far)
                for x, y in zip(s.cameras, back.cameras))
     assert back.floor == s.floor and np.array_equal(back.centre, s.centre)
@@ -118,3 +118,51 @@ def test_a_moved_keyframe_renders_the_unchanged_frames_as_before(tmp_path):
     fresh = render_multiview(moved, size=(32, 48))
     assert fresh.scene == "framed" and not torch.equal(a.images[:, :8], fresh.images[:, :8])
     assert frames_key(first.known_frames) != frames_key(moved.known_frames)
+
+
+@pytest.mark.gl
+def test_a_rerun_renders_no_frame_and_an_edit_only_the_moved_one(tmp_path, monkeypatch):
+    import shutil
+
+    import anymole_core.render.renderset as renderset
+
+    ch = box_chain()
+    m = wave_motion(ch, 24, walk=0.2)
+    first = make_task(ch, m, n_context=8, keyframes=[14, 20])
+    moved = make_task(ch, m, n_context=8, keyframes=[15, 20])
+    drawn = []
+    real = renderset.render_motion_frames
+    monkeypatch.setattr(renderset, "render_motion_frames",
+                        lambda c, mo, frames, *a, **k: drawn.append([int(f) for f in frames]) or real(c, mo, frames, *a, **k))
+    store = SceneStore(tmp_path / "a")
+    a = render_multiview(first, size=(32, 48), scenes=store)
+    again = render_multiview(first, size=(32, 48), scenes=store)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    b = render_multiview(moved, size=(32, 48), scenes=store)
+    assert drawn == [list(first.known_frames), [15]]
+    fields = ("images", "masks", "joints_px", "joints_ndc_depth")
+    assert all(torch.equal(getattr(a, f), getattr(again, f)) for f in fields)
+    # the kept frames are what rendering every frame in the same scene gives
+    shutil.rmtree(tmp_path / "b" / "render_frames")
+    whole = render_multiview(moved, size=(32, 48), scenes=SceneStore(tmp_path / "b"))
+    assert whole.scene == "kept" and drawn[-1] == list(moved.known_frames)
+    assert all(torch.equal(getattr(b, f), getattr(whole, f)) for f in fields)
+    assert b.floor == whole.floor and np.array_equal(b.centre, whole.centre)
+    # one set of frames per scene: the first task's entry was replaced by the edited task's
+    assert len(list((tmp_path / "a" / "render_frames").glob("*.safetensors"))) == 1
+
+
+@pytest.mark.gl
+def test_a_corrupt_frames_entry_is_rendered_again(tmp_path):
+    ch = box_chain()
+    m = wave_motion(ch, 24, walk=0.2)
+    task = make_task(ch, m, n_context=8, keyframes=[14, 20])
+    store = SceneStore(tmp_path)
+    a = render_multiview(task, size=(32, 48), scenes=store)
+    entry = next((tmp_path / "render_frames").glob("*.safetensors"))
+    data = bytearray(entry.read_bytes())
+    data[len(data) // 2] ^= 0x55
+    entry.write_bytes(bytes(data))
+    b = render_multiview(task, size=(32, 48), scenes=store)
+    assert torch.equal(a.images, b.images)
+    assert list((tmp_path / "render_frames").glob("*.corrupt"))

@@ -45,7 +45,7 @@ def test_moved_keyframe_keeps_the_scene_so_icadapt_comes_from_the_cache(tmp_path
     moved[1] += 5
     edit = {**FAST, "2.keyframes": ",".join(map(str, moved))}
     res = run_workflow(CPU_TINY, tmp_path / "out2", edit)
-    assert "kept from an earlier run" in _texts(res, "3")
+    assert "kept from an earlier run" in _texts(res, "3") and "(1 drawn, " in _texts(res, "3")  # the moved keyframe
     assert "loaded from cache" in _texts(res, "5")
     # the windows before the moved keyframe are not sampled again (video/generate.py: WindowCache)
     assert "unchanged from an earlier run" in _texts(res, "6") and "unchanged from an earlier run" in _texts(res, "7")
