@@ -45,7 +45,8 @@ same, so the head trained before is a far better start than random weights. The 
   changed poses. With `heldout_poses` set, its patience rule applies as well.
 
 What else an edit redoes. Render Multi-View keeps the earlier run's cameras, floor and light while they
-still frame the edited task (render/kept_scene.py), so the unchanged known frames render as before. The
+still frame the edited task (render/kept_scene.py), so the unchanged known frames render as before (and
+are not drawn again). The
 synthetic poses the parent rendered too are not rendered again in the views the edit left the same to a
 quarter of a pixel (estimator/pose_renders.py). A continued head
 differs from its parent, so every reading of every gap changes, and the mimic's measured weighting reads

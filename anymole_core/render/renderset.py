@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from ..errors import AnymoleError
-from ..progress import CancelFn, ProgressFn
+from ..progress import CancelFn, ProgressFn, report
 from ..rig.skeleton import Character, Motion
 from ..fileio import atomic_path
 from ..memory import check_render
@@ -173,6 +173,7 @@ def render_multiview(task: Task, views: str | Sequence = "paper", elevation_deg:
     parts = _merged(frames, todo, parts, at, kept)
     if lineage is not None:
         scenes.keep_frames(lineage, scene, frames, parts)
+    report(progress, len(frames), len(frames))  # the kept frames count as done
     kf = set(int(k) for k in task.keyframes)
     return RenderSet(
         view_names=tuple(n for n, _ in named), azimuths=tuple(a for _, a in named), elevation_deg=float(elevation_deg),
