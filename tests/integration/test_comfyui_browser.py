@@ -413,10 +413,10 @@ RAN = "done: ran in the last run"
 EXPECTED_TEXT = {  # node id -> a piece of the text its results box must show after the run
     "baseline_compare": {"1": "joints", "2": "frames", "3": RAN, "4": RAN, "5": "interpolation: lafan1_l2q",
                          "7": "saved anymole/"},
-    "anymole_cpu_tiny": {"1": "joints", "2": "frames", "3": RAN, "4": SMOKE, "5": "final loss", "6": "coarse video",
+    "anymole_cpu_tiny": {"1": "joints", "2": "frames", "3": "frames x 4 views", "4": SMOKE, "5": "final loss", "6": "coarse video",
                          "7": "fine video", "8": "estimator", "9": RAN, "10": "saved anymole/",
                          "12": "anymole: lafan1_l2q", "13": RAN, "14": "interpolation: lafan1_l2q", "16": RAN},
-    "anymole_oracle": {"1": "joints", "3": RAN, "7": RAN, "8": "estimator", "9": RAN, "10": "saved anymole/",
+    "anymole_oracle": {"1": "joints", "3": "frames x 4 views", "7": RAN, "8": "estimator", "9": RAN, "10": "saved anymole/",
                        "12": "oracle mimic: lafan1_l2q", "16": RAN},
     "two_balls": {"1": "joints", "4": SMOKE, "9": RAN, "10": "saved anymole/two_balls"},
 }
