@@ -174,6 +174,18 @@ class StageCache:
                 sum_path.unlink()
             return None
 
+    def remove(self, stage: str, key: str) -> None:
+        """Remove an entry and its checksum (absent: nothing to do). One that cannot be removed stays,
+        with a warning: its callers never name it again."""
+        p = self.path(stage, key)
+        for f in (p, p.with_suffix(".sum")):
+            try:
+                f.unlink()
+            except FileNotFoundError:
+                pass
+            except OSError as e:
+                log.warning("could not remove %s (%s)", f, e)
+
     def save(self, stage: str, key: str, tensors: dict, metadata: Optional[dict] = None) -> Path:
         """Atomically write an entry (tensors contiguous on the CPU), its manifest and its checksum.
 

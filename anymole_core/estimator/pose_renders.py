@@ -176,13 +176,5 @@ def load(cache: Optional[StageCache], key: str) -> Optional[KeptRenders]:
 
 def drop(cache: Optional[StageCache], key: str) -> None:
     """Remove the renders kept by run `key` (it is no longer its lineage's latest)."""
-    if cache is None:
-        return
-    p = cache.path(STAGE, renders_key(key))
-    for f in (p, p.with_suffix(".sum")):
-        try:
-            f.unlink()
-        except FileNotFoundError:
-            pass
-        except OSError as e:  # the set stays; a later run of the lineage never reads it
-            log.warning("could not remove %s (%s)", f, e)
+    if cache is not None:
+        cache.remove(STAGE, renders_key(key))

@@ -245,13 +245,5 @@ class SceneStore:
             self._drop_frames(old)
 
     def _drop_frames(self, key) -> None:
-        if not isinstance(key, str):
-            return
-        p = StageCache(self.root).path(RENDER.name, key)
-        for f in (p, p.with_suffix(".sum")):
-            try:
-                f.unlink()
-            except FileNotFoundError:
-                pass
-            except OSError as e:  # never read again: the record no longer names it
-                log.warning("could not remove %s (%s)", f, e)
+        if isinstance(key, str):
+            StageCache(self.root).remove(RENDER.name, key)

@@ -250,7 +250,7 @@ def _windows_z(handle: VideoModelHandle, rows: Sequence[_Row], stage: Stage, win
             if windows is not None:
                 windows.save(stage, keys[i], out[i])
     report(progress, step_offset + settings.steps, total_steps)
-    return [z for z in out if z is not None], len(rows) - len(todo)
+    return out, len(rows) - len(todo)
 
 
 def _check_video_memory(windows, handle: VideoModelHandle, what: str) -> None:
