@@ -7,7 +7,8 @@
 // not jump when results arrive). It is filled
 //   - from the node's `executed` message (a node that ran, or one ComfyUI served from its cache),
 //   - from the node outputs the frontend keeps per workflow (`onNodeOutputsUpdated`: switching tabs),
-//   - from the server's execution history of this workflow (a reload, a new tab).
+//   - from the server's execution history of this workflow (a reload, a new tab); there the previews come
+//     back too: each node gets the outputs of its newest run, drawn by the frontend as after that run.
 // Validation problems of a queued prompt (a bad overrides text, a missing model file) go into the box of
 // the node concerned, once each, in red, and into a toast; a new run clears them. The pack's server-side
 // prompt check sends them to the queueing page as its own websocket message ("anymole.problems", for
@@ -205,8 +206,29 @@ function workflowId() {
   }
 }
 
+// After a reload or in a new tab the frontend keeps no node outputs, so no previews either. Each node of
+// the graph still without outputs gets those of its newest run of this workflow, through the frontend's own
+// handling of an `executed` message (it draws the images and the 3D view as after that run). Not while a
+// prompt of this page runs: the frontend would count the replay as that prompt's progress. An AnyMoLe
+// node's text is left to its box's own restore.
+function replayOutputs(items) {
+  if (running) return;
+  const have = app.nodeOutputs || {};
+  for (const node of app.graph?._nodes || app.graph?.nodes || []) {
+    const id = String(node.id);
+    if (have[id]) continue;
+    const h = items.find((x) => x.prompt?.[2]?.[id]?.class_type === node.type && x.outputs?.[id]);
+    if (!h) continue;
+    const { text, ...rest } = h.outputs[id];
+    const output = isOurs(node) ? rest : h.outputs[id];
+    if (!Object.keys(output).length) continue;
+    api.dispatchCustomEvent("executed", { node: id, display_node: id, output, prompt_id: h.prompt[1] });
+  }
+}
+
 // The last completed runs of this workflow (the server's history, newest first) fill the boxes still
-// empty: after a reload or in a new tab the frontend keeps no node outputs of its own.
+// empty and put back the previews: after a reload or in a new tab the frontend keeps no node outputs of
+// its own.
 async function restoreFromHistory() {
   const id = workflowId();
   if (!id) return;
@@ -221,6 +243,7 @@ async function restoreFromHistory() {
   const items = Object.values(data || {})
     .filter((h) => h?.prompt?.[3]?.extra_pnginfo?.workflow?.id === id)
     .sort((a, b) => (b.prompt[0] ?? 0) - (a.prompt[0] ?? 0));
+  replayOutputs(items);
   for (const node of ourNodes()) {
     if (boxKind(node)) continue;
     for (const h of items) {
@@ -248,6 +271,7 @@ const RAN = "done: ran in the last run";
 const CACHED = "done: served from ComfyUI's cache in the last run (inputs unchanged)";
 const PREVIEW = "its preview is on the node";
 let current = null; // { id, ran: Set, cached: Set }
+let running = false; // a prompt of this page is executing
 
 async function historyOf(promptId) {
   // the history entry is stored just after execution_success is sent: wait for it a little
@@ -286,6 +310,7 @@ async function markDone(c) {
 
 function trackExecution() {
   api.addEventListener("execution_start", ({ detail }) => {
+    running = true;
     current = { id: detail?.prompt_id, ran: new Set(), cached: new Set(), images: new Set(), texted: new Set(),
                 workflow: workflowId() };
   });
@@ -301,7 +326,9 @@ function trackExecution() {
     if (current && detail?.output?.images?.length) current.images.add(id);
     if (current && detail?.output?.text?.length) current.texted.add(id);
   });
+  for (const end of ["execution_error", "execution_interrupted"]) api.addEventListener(end, () => { running = false; });
   api.addEventListener("execution_success", ({ detail }) => {
+    running = false;
     if (!current || current.id !== detail?.prompt_id) return;
     if (current.workflow !== workflowId()) return; // another workflow tab is open now
     markDone(current);

@@ -454,7 +454,12 @@ def test_queued_from_the_page_it_runs_and_shows_its_results(name, ui, page, regi
     # and at 100 % on the outputs, where the text is legible
     _focus(page, next(n["id"] for n in g["nodes"] if n["type"] == "EvaluateMotion"))
     page.screenshot(ui.shots(artifacts) / f"{name}_results.png")
-    _after_the_run_in_nodes_2_0(ui, page, name, artifacts)
+    # what the run gave each node besides text (the boxes hold that): images, 3D (ComfyUI's `result`)
+    outputs = _js(page, "Object.fromEntries(Object.entries(app.nodeOutputs || {}).map(([k, v]) => "
+                        "[k, Object.keys(v || {}).filter((x) => x !== 'text' && (v[x] || []).length).sort()])"
+                        ".filter(([k, kinds]) => kinds.length))")
+    assert any("images" in keys for keys in outputs.values()) or name == "baseline_compare", (name, outputs)
+    _after_the_run_in_nodes_2_0(ui, page, name, artifacts, outputs)
 
 
 def _focus(page, node_id) -> None:
@@ -464,9 +469,11 @@ def _focus(page, node_id) -> None:
     time.sleep(1.0)
 
 
-def _after_the_run_in_nodes_2_0(ui, page, name: str, artifacts) -> None:
+def _after_the_run_in_nodes_2_0(ui, page, name: str, artifacts, outputs: dict) -> None:
     """The run just made, seen in Nodes 2.0 (no second run): the page reloads into the Vue renderer and the
-    extension fills the boxes from the server's history. Every results box on screen at 100 % on the
+    extension fills the boxes and puts back the node outputs (`outputs`: node id -> the kinds of output besides
+    text the run gave it: images, 3D) from the server's history, so the previews are drawn again; on 1.38.3 each
+    node that had images shows them. Every results box on screen at 100 % on the
     outputs shows its text, read-only, not red, and no box's text is in the prompt or the saved workflow
     (widgets_values); on 1.38.3 nothing overlaps or sticks out of a group, at the
     zoom that fits the workflow and at 100 %, and the boxes are at least 80 % of their node's width and show
@@ -478,6 +485,8 @@ def _after_the_run_in_nodes_2_0(ui, page, name: str, artifacts) -> None:
     try:
         page.wait_for(f"Object.entries({json.dumps(want)}).every(([i, p]) => "
                       "String(__anymole.allResults()[i] || '').includes(p))", 60)
+        page.wait_for(f"Object.entries({json.dumps(outputs)}).every(([i, kinds]) => kinds.every((k) => "
+                      "((app.nodeOutputs || {})[i]?.[k] || []).length))", 30)
         lay = _js(page, "__anymoleVue.layout()")
         assert len(lay["nodes"]) == lay["count"], (name, "not every node is a Vue node", lay["count"])
         out_id = next(n["id"] for n in lay["nodes"] if n["type"] == "EvaluateMotion")
@@ -504,6 +513,11 @@ def _after_the_run_in_nodes_2_0(ui, page, name: str, artifacts) -> None:
         assert not shown & {v for n in sent["prompt"].values() for v in n["inputs"].values() if isinstance(v, str)}
         if ui.version == VUE_PREVIEW:
             return
+        pictured = _js(page, "[...document.querySelectorAll('[data-node-id]')].filter((e) => "
+                             "[...e.querySelectorAll('img')].some((i) => i.complete && i.naturalWidth > 0))"
+                             ".map((e) => e.dataset.nodeId)")
+        want_images = sorted(i for i, kinds in outputs.items() if "images" in kinds)
+        assert sorted(set(pictured) & set(want_images)) == want_images, (name, "previews not drawn", pictured)
         assert _vue_problems(fitted) == [] and _vue_problems(close) == [], (name, "after the run")
         assert _cramped(boxes.values()) == [], name
     finally:
@@ -579,6 +593,9 @@ def test_results_stay_after_a_tab_switch_a_reload_and_in_a_new_tab(ui, page):
     page.wait_for("[1, 2, 3, 4, 5, 6, 7].every((i) => __anymole.allResults()[i])", 60)
     after_run = _js(page, "__anymole.allResults()")
     assert all(after_run[str(i)] for i in range(1, 8)), after_run
+    view3d = "JSON.stringify((app.nodeOutputs || {})['8']?.result || null)"  # the 3D preview's file and camera
+    shown3d = _js(page, view3d)
+    assert shown3d != "null" and ".glb" in shown3d, shown3d
     _open(page, 'two_balls')  # another tab
     assert not any(_js(page, "__anymole.allResults()").values())
     assert "baseline_compare" in _js(page, "__anymole.switchTab('Workspace.PreviousOpenedWorkflow')")
@@ -588,10 +605,14 @@ def test_results_stay_after_a_tab_switch_a_reload_and_in_a_new_tab(ui, page):
     _load(page)  # a reload: the frontend keeps no outputs, the server's history has them
     page.wait_for("__anymole.results('5') && __anymole.results('5').value !== ''", 30)
     assert _js(page, "__anymole.allResults()") == after_run
+    page.wait_for(f"{view3d} !== 'null'", 30)  # the previews are put back too
+    assert _js(page, view3d) == shown3d
     page.evaluate("sessionStorage.clear()")  # a new tab: only what the browser keeps for every tab
     _load(page)
     page.wait_for("__anymole.results('5') && __anymole.results('5').value !== ''", 30)
     assert _js(page, "__anymole.allResults()") == after_run
+    page.wait_for(f"{view3d} !== 'null'", 30)
+    assert _js(page, view3d) == shown3d
     # queued again in the fresh page, everything is served from ComfyUI's cache and still says what it did
     assert _js(page, "__anymole.queueAndWait(300000)", timeout=320)["status"] == "execution_success"
     page.wait_for("__anymole.results('3').value.includes('cache')", 30)
