@@ -19,7 +19,7 @@ from typing import Any, Callable, Mapping, Optional
 import numpy as np
 import torch
 
-from .fileio import OutputExists, atomic_write_bytes, confined
+from .fileio import OutputExists, OutputWriteError, atomic_write_bytes, confined
 
 log = logging.getLogger("anymole.cache")
 
@@ -203,9 +203,23 @@ class StageCache:
             atomic_write_bytes(p, data, overwrite=False)
         except OutputExists:
             return p  # another writer's entry for the same key
-        atomic_write_bytes(p.with_suffix(".sum"), hashlib.blake2b(data, digest_size=32).hexdigest().encode(),
-                           overwrite=True)
+        try:
+            atomic_write_bytes(p.with_suffix(".sum"), hashlib.blake2b(data, digest_size=32).hexdigest().encode(),
+                               overwrite=True)
+        except OutputWriteError:  # an entry without its checksum would only be moved aside as corrupt
+            p.unlink(missing_ok=True)
+            raise
         return p
+
+    def keep(self, stage: str, key: str, tensors: dict, metadata: Optional[dict] = None) -> Optional[Path]:
+        """`save`, best effort: a cache folder that cannot take the entry (a full disk, a read-only or
+        foreign folder) costs a later run this result, not this run the result it has; a warning says why."""
+        try:
+            return self.save(stage, key, tensors, metadata)
+        except (OSError, OutputWriteError) as e:
+            log.warning("could not keep %s/%s in the stage cache %s (%s); a later run computes it again",
+                        stage, key, self.root, e)
+            return None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -237,5 +251,5 @@ def cached_stage(cache: Optional[StageCache], stage, inputs: tuple, compute, *,
             return StageResult(hit[0], hit[1], key, True)
     tensors, meta = compute()
     if cache is not None:
-        cache.save(stage.name, key, tensors, meta)
+        cache.keep(stage.name, key, tensors, meta)
     return StageResult(tensors, dict(meta or {}), key, False)

@@ -181,3 +181,61 @@ def test_forged_video_shapes_of_the_same_size_are_never_used(tmp_path_factory, s
     genuine = shape == (6, 16, 24, 3) and lat == (6, 4, 2, 3)
     assert hit == genuine and v.images.shape == (6, 16, 24, 3)
     assert len(calls) == (1 if genuine else 2)
+
+
+# --- a cache folder that cannot take an entry (a full disk, a read-only folder) ---------------------------
+
+def _disk_full_for(monkeypatch, suffixes):
+    """Writes of files ending in one of `suffixes` fail as on a full disk (at the atomic commit, where
+    fileio turns the OSError into OutputWriteError); other writes go through."""
+    import errno
+
+    import anymole_core.fileio as fileio
+
+    real = fileio._commit
+
+    def commit(tmp, final, overwrite):
+        if str(final).endswith(tuple(suffixes)):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(tmp, final, overwrite)
+
+    monkeypatch.setattr(fileio, "_commit", commit)
+
+
+def test_a_cache_that_cannot_take_a_result_costs_the_cache_not_the_result(tmp_path, monkeypatch, caplog):
+    import logging
+
+    from anymole_core.cache import cached_stage
+    from anymole_core.stages import ESTIMATOR
+
+    cache = StageCache(tmp_path)
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return {"w": torch.ones(3)}, {"steps": 2}
+
+    _disk_full_for(monkeypatch, [".safetensors"])
+    with caplog.at_level(logging.WARNING, logger="anymole.cache"):
+        res = cached_stage(cache, ESTIMATOR, ("x",), compute, expect={"w": torch.ones(3)})
+    assert not res.cached and torch.equal(res.tensors["w"], torch.ones(3)) and res.meta == {"steps": 2}
+    assert any("could not keep" in r.getMessage() and "disk is full" in r.getMessage() for r in caplog.records)
+    assert not list(tmp_path.rglob("*.safetensors"))
+    monkeypatch.undo()  # room again: the next run computes and keeps it
+    again = cached_stage(cache, ESTIMATOR, ("x",), compute, expect={"w": torch.ones(3)})
+    assert not again.cached and len(calls) == 2
+    assert cached_stage(cache, ESTIMATOR, ("x",), compute, expect={"w": torch.ones(3)}).cached and len(calls) == 2
+
+
+def test_an_entry_whose_checksum_cannot_be_written_is_not_left_behind(tmp_path, monkeypatch):
+    from anymole_core.fileio import OutputWriteError
+
+    cache = StageCache(tmp_path)
+    _disk_full_for(monkeypatch, [".sum"])
+    with pytest.raises(OutputWriteError, match="disk is full|No space"):
+        cache.save("icadapt", "k1", {"w": torch.ones(2)})
+    assert not cache.path("icadapt", "k1").exists()  # not an entry that would only be moved aside as corrupt
+    assert cache.keep("icadapt", "k1", {"w": torch.ones(2)}) is None
+    monkeypatch.undo()
+    assert cache.keep("icadapt", "k1", {"w": torch.ones(2)}) == cache.path("icadapt", "k1")
+    assert cache.load("icadapt", "k1") is not None

@@ -71,7 +71,7 @@ from typing import Any, Mapping, Optional
 import numpy as np
 
 from ..cache import StageCache, hash_inputs
-from ..fileio import atomic_write_bytes, confined
+from ..fileio import OutputWriteError, atomic_write_bytes, confined
 from ..stages import ESTIMATOR
 
 log = logging.getLogger("anymole.estimator")
@@ -190,8 +190,12 @@ def latest(cache: Optional[StageCache], lineage: Optional[str], expect: Mapping[
 
 
 def record(cache: Optional[StageCache], lineage: Optional[str], key: str) -> None:
-    """Make `key` the lineage's most recent entry (an atomic replace of the index record)."""
+    """Make `key` the lineage's most recent entry (an atomic replace of the index record). Best effort: an
+    index the cache folder cannot take costs the next edit its parent (a fresh training), not this run its head."""
     if cache is None or lineage is None:
         return
     data = json.dumps({"lineage": lineage, "key": key}).encode()
-    atomic_write_bytes(_index_path(cache, lineage), data, overwrite=True)
+    try:
+        atomic_write_bytes(_index_path(cache, lineage), data, overwrite=True)
+    except (OSError, OutputWriteError) as e:
+        log.warning("could not record the estimator's lineage in %s (%s): the next edit trains afresh", cache.root, e)

@@ -142,11 +142,8 @@ def save(cache: Optional[StageCache], key: str, kept: KeptRenders) -> None:
     them (a full disk, a read-only folder) costs the next edit its renders, not this run its result."""
     if cache is None:
         return
-    try:
-        cache.save(STAGE, renders_key(key), {"images": kept.images.contiguous(), "joints": kept.joints.contiguous()},
-                   {"digests": list(kept.digests), "scene": kept.scene.to_meta()})
-    except OSError as e:
-        log.warning("could not keep the synthetic renders for the next edit (%s); it will render them", e)
+    cache.keep(STAGE, renders_key(key), {"images": kept.images.contiguous(), "joints": kept.joints.contiguous()},
+               {"digests": list(kept.digests), "scene": kept.scene.to_meta()})
 
 
 def load(cache: Optional[StageCache], key: str) -> Optional[KeptRenders]:

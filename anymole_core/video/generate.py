@@ -196,7 +196,7 @@ class WindowCache:
         return None if hit is None else hit[0]["z"]
 
     def save(self, stage: Stage, key: str, z: Tensor) -> None:
-        self.cache.save(stage.name, key, {"z": z.float()})
+        self.cache.keep(stage.name, key, {"z": z.float()})
 
 
 def _sample_rows(handle: VideoModelHandle, rows: Sequence[_Row], prompt: str, settings: SamplerSettings, progress,

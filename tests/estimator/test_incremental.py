@@ -193,3 +193,23 @@ def test_incremental_off_trains_from_scratch(tmp_path):
     # its key is the fresh one: the same task with incremental on is served that entry
     b2 = _run(ch, motion, [11, 18, 23], cache)
     assert b2.info["cached"] is True and b2.key == b.key and a.key != b.key
+
+
+def test_an_index_the_cache_cannot_take_costs_the_next_edit_its_parent_only(tmp_path, monkeypatch, caplog):
+    import logging
+
+    from anymole_core.estimator.incremental import indexed_key, record
+    from anymole_core.fileio import OutputWriteError
+
+    def full(path, *a, **k):
+        raise OutputWriteError(path, OSError(28, "No space left on device"))
+
+    cache = StageCache(tmp_path)
+    monkeypatch.setattr("anymole_core.estimator.incremental.atomic_write_bytes", full)
+    with caplog.at_level(logging.WARNING):
+        record(cache, "lineage0", "abc123")  # a finished training is not failed by its index
+    assert any("next edit trains afresh" in r.getMessage() for r in caplog.records)
+    assert indexed_key(cache, "lineage0") is None
+    monkeypatch.undo()
+    record(cache, "lineage0", "abc123")
+    assert indexed_key(cache, "lineage0") == "abc123"

@@ -205,15 +205,17 @@ def test_the_footprint_counts_the_parent_renders_of_an_incremental_run():
 
 
 def test_a_cache_that_cannot_take_the_renders_does_not_fail_the_run(tmp_path, monkeypatch, caplog):
+    from anymole_core.fileio import OutputWriteError
+
     cache = StageCache(tmp_path / "cache")
 
-    def full(*a, **k):
-        raise OSError(28, "No space left on device")
+    def full(path, *a, **k):  # what a full disk raises through fileio's atomic writes
+        raise OutputWriteError(path, OSError(28, "No space left on device"))
 
-    monkeypatch.setattr(cache, "save", full)
+    monkeypatch.setattr("anymole_core.cache.atomic_write_bytes", full)
     kept = pose_renders.KeptRenders(["a"], torch.zeros(1, 1, 4, 4, 3, dtype=torch.uint8),
                                     torch.zeros(1, 2, 3, dtype=torch.float64), _scene())
-    with caplog.at_level(logging.WARNING, logger="anymole.estimator"):
+    with caplog.at_level(logging.WARNING):
         pose_renders.save(cache, "k1", kept)
     assert any("could not keep" in r.getMessage() for r in caplog.records)
     assert pose_renders.load(cache, "k1") is None

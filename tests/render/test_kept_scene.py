@@ -166,3 +166,36 @@ def test_a_corrupt_frames_entry_is_rendered_again(tmp_path):
     b = render_multiview(task, size=(32, 48), scenes=store)
     assert torch.equal(a.images, b.images)
     assert list((tmp_path / "render_frames").glob("*.corrupt"))
+
+
+@pytest.mark.gl
+def test_a_cache_folder_that_cannot_take_the_scene_or_frames_still_renders(tmp_path, monkeypatch, caplog):
+    """A full disk (fileio raises OutputWriteError, not OSError) costs the next edit its kept scene and
+    frames, not this render its result."""
+    import logging
+
+    from anymole_core.fileio import OutputWriteError
+
+    ch = box_chain()
+    task = make_task(ch, wave_motion(ch, 24, walk=0.2), n_context=8, keyframes=[14, 20])
+    plain = render_multiview(task, size=(32, 48))
+
+    def full(path, *a, **k):
+        raise OutputWriteError(path, OSError(28, "No space left on device"))
+
+    monkeypatch.setattr("anymole_core.render.kept_scene.atomic_write_bytes", full)
+    monkeypatch.setattr("anymole_core.cache.atomic_write_bytes", full)
+    with caplog.at_level(logging.WARNING):
+        r = render_multiview(task, size=(32, 48), scenes=SceneStore(tmp_path))
+    assert torch.equal(r.images, plain.images) and r.scene == "framed"
+    assert any("could not record the render scene" in rec.getMessage() for rec in caplog.records)
+    assert not list(tmp_path.rglob("*.safetensors")) and not list(tmp_path.rglob("*.json"))
+    # the scene's record fits, its frames do not
+    monkeypatch.undo()
+    monkeypatch.setattr("anymole_core.cache.atomic_write_bytes", full)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        r2 = render_multiview(task, size=(32, 48), scenes=SceneStore(tmp_path))
+    assert torch.equal(r2.images, plain.images)
+    assert any("could not keep the render set's frames" in rec.getMessage() for rec in caplog.records)
+    assert list(tmp_path.rglob("*.json")) and not list(tmp_path.rglob("*.safetensors"))
