@@ -102,18 +102,18 @@ class LoadVideoModel:
         else:
             dt = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}[dtype]
         path = _comfy.find_model_file(model, "DynamiCrafter_512_Interp from Doubiiu/DynamiCrafter_512_Interp")
-        kw = {}
+        files = [path]
         if model == PRUNED:
             kw = dict(pruned_path=path, clip_vision_path=_comfy.find_model_file(clip_vision, "CLIP ViT-H-14 image encoder"),
                       clip_text_path=_comfy.find_model_file(clip_text, "OpenCLIP ViT-H-14 text encoder"))
+            files += [kw["clip_vision_path"], kw["clip_text_path"]]  # the encoders shape every result too
         else:
             kw = dict(ckpt_path=path)
         offload = offload_encoders and device.type == "cuda"
         m = load_video_model(dtype=dt, device="cpu" if offload else device, **kw)
         if offload:
             m.enable_offload(device, "cpu")
-        st = path.stat()
-        wid = f"{path.name}:{st.st_size}:{int(st.st_mtime)}:{dt}"
+        wid = ":".join(f"{f.name}:{f.stat().st_size}:{int(f.stat().st_mtime)}" for f in files) + f":{dt}"
         return (VideoModelHandle(m, weights_id=wid, is_tiny=False, size=(height, width)),)
 
 
