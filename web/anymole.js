@@ -208,11 +208,20 @@ function workflowId() {
 
 // After a reload or in a new tab the frontend keeps no node outputs, so no previews either. Each node of
 // the graph still without outputs gets those of its newest run of this workflow, through the frontend's own
-// handling of an `executed` message (it draws the images and the 3D view as after that run). Not while a
-// prompt of this page runs: the frontend would count the replay as that prompt's progress. An AnyMoLe
-// node's text is left to its box's own restore.
-function replayOutputs(items) {
-  if (running) return;
+// handling of an `executed` message (it draws the images and the 3D view as after that run). Not while the
+// server runs a prompt (one queued before a reload goes on sending this page its nodes' results, which the
+// replay would interleave with). An AnyMoLe node's text is left to its box's own restore.
+async function serverBusy() {
+  try {
+    const res = await api.fetchApi("/queue");
+    return Boolean((await res.json())?.queue_running?.length);
+  } catch {
+    return true; // cannot tell: no replay
+  }
+}
+
+async function replayOutputs(items, workflow) {
+  if (await serverBusy() || workflowId() !== workflow) return;
   const have = app.nodeOutputs || {};
   for (const node of app.graph?._nodes || app.graph?.nodes || []) {
     const id = String(node.id);
@@ -243,7 +252,8 @@ async function restoreFromHistory() {
   const items = Object.values(data || {})
     .filter((h) => h?.prompt?.[3]?.extra_pnginfo?.workflow?.id === id)
     .sort((a, b) => (b.prompt[0] ?? 0) - (a.prompt[0] ?? 0));
-  replayOutputs(items);
+  await replayOutputs(items, id);
+  if (workflowId() !== id) return;
   for (const node of ourNodes()) {
     if (boxKind(node)) continue;
     for (const h of items) {
@@ -271,7 +281,6 @@ const RAN = "done: ran in the last run";
 const CACHED = "done: served from ComfyUI's cache in the last run (inputs unchanged)";
 const PREVIEW = "its preview is on the node";
 let current = null; // { id, ran: Set, cached: Set }
-let running = false; // a prompt of this page is executing
 
 async function historyOf(promptId) {
   // the history entry is stored just after execution_success is sent: wait for it a little
@@ -310,7 +319,6 @@ async function markDone(c) {
 
 function trackExecution() {
   api.addEventListener("execution_start", ({ detail }) => {
-    running = true;
     current = { id: detail?.prompt_id, ran: new Set(), cached: new Set(), images: new Set(), texted: new Set(),
                 workflow: workflowId() };
   });
@@ -326,9 +334,7 @@ function trackExecution() {
     if (current && detail?.output?.images?.length) current.images.add(id);
     if (current && detail?.output?.text?.length) current.texted.add(id);
   });
-  for (const end of ["execution_error", "execution_interrupted"]) api.addEventListener(end, () => { running = false; });
   api.addEventListener("execution_success", ({ detail }) => {
-    running = false;
     if (!current || current.id !== detail?.prompt_id) return;
     if (current.workflow !== workflowId()) return; // another workflow tab is open now
     markDone(current);
