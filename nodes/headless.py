@@ -17,6 +17,10 @@ from . import NODE_CLASS_MAPPINGS, _comfy
 # CPU, each on a share of the threads (anymole_core/graph/concurrency.py)
 COMPUTE_NODES = frozenset({"ICAdaptFinetune", "CoarseInpaintGen", "FineInpaintGen", "TrainSceneEstimator",
                            "MotionMimic"})
+# a model node -> the nodes that change its model in place: ICAdapt trains the video model's weights and each
+# video stage swaps its adaptation into them, so two of them on one model never run side by side
+# (graph/concurrency.py)
+SHARED_MODELS = {"LoadVideoModel": frozenset({"ICAdaptFinetune", "CoarseInpaintGen", "FineInpaintGen"})}
 
 
 def published_weights(plan) -> list[str]:
@@ -43,7 +47,8 @@ def jobs(plan) -> int:
 
 
 HOST = _runner.Host(folders=_comfy.headless_settings, interrupts=_comfy.sigint_cancels, cancel=_comfy.check_cancel,
-                    reset=_comfy.clear_cancel, jobs=jobs, heavy=COMPUTE_NODES, stop=_comfy.request_cancel)
+                    reset=_comfy.clear_cancel, jobs=jobs, heavy=COMPUTE_NODES, shared=SHARED_MODELS,
+                    stop=_comfy.request_cancel)
 
 
 def registry() -> dict[str, type]:

@@ -35,6 +35,7 @@ class Host:
     reset: Callable[[], None] = lambda: None                            # forget a cancellation from before
     jobs: Callable[[Plan], int] = lambda _plan: 1                        # nodes at a time the pack allows a plan
     heavy: frozenset = frozenset()                                      # its compute node types (concurrency.py)
+    shared: Mapping[str, frozenset] = field(default_factory=dict)     # model node type -> types changing it in place
     stop: Callable[[], None] = lambda: None                             # ask running nodes to stop (one failed)
 
 
@@ -122,7 +123,8 @@ def run_workflow(workflow: os.PathLike | str | Mapping, out_dir: os.PathLike | s
     say = log or (lambda _msg: None)
     for w in plan.graph.warnings:
         say(f"warning: {w}")
-    sched = schedule(plan, host.jobs(plan) if jobs is None else jobs, torch.get_num_threads(), host.heavy)
+    sched = schedule(plan, host.jobs(plan) if jobs is None else jobs, torch.get_num_threads(), host.heavy,
+                     host.shared)
     if sched.jobs > 1:
         split = sorted((n for n, t in sched.threads.items() if t < torch.get_num_threads()), key=plan.order.index)
         say(f"independent branches side by side: up to {sched.jobs} nodes at a time, nodes {', '.join(split)} on "

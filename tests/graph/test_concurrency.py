@@ -160,3 +160,34 @@ def test_seeded_draws_are_one_threads_at_a_time():
     with rng.seeded(5):
         torch.rand(3)
     assert torch.equal(torch.random.get_rng_state(), before)  # the caller's stream is left as it was
+
+
+def test_nodes_that_change_one_model_never_run_side_by_side():
+    # m makes a model that b and c both change in place (as ICAdapt and a video stage change the video
+    # model); e is independent of both; n makes another model, which only f changes
+    plan = _plan({"m": ("Light", {"seconds": 0.0, "fail": False}),
+                  "b": ("Work", {"seconds": 0.4, "fail": False, "after": ["m", 0]}),
+                  "c": ("Work", {"seconds": 0.4, "fail": False, "after": ["m", 0]}),
+                  "e": ("Work", {"seconds": 0.6, "fail": False})})
+    s = schedule(plan, 2, 2, {"Work"}, {"Light": {"Work"}})
+    assert s.jobs == 2 and s.apart == {"b": {"c"}, "c": {"b"}}
+    assert s.threads == {"m": 1, "b": 1, "c": 1, "e": 1}  # each still has e (or b and c) beside it
+    with recording_writes():
+        execute(plan, REG, schedule=s)
+    starts = {n[len("anymole-node-"):]: t for kind, n, t in EVENTS if kind == "start"}
+    ends = {n[len("anymole-node-"):]: t for kind, n, t in EVENTS if kind == "end"}
+    first, second = sorted("bc", key=starts.get)
+    assert starts[second] >= ends[first]  # one after the other
+    assert starts["e"] < ends[first]  # e beside them
+    # without the model rule b and c overlap; a node that changes another model's object is not held back
+    assert schedule(plan, 2, 2, {"Work"}).apart == {}
+    two = _plan({"m": ("Light", {"seconds": 0.0, "fail": False}), "n": ("Light", {"seconds": 0.0, "fail": False}),
+                 "b": ("Work", {"seconds": 0.0, "fail": False, "after": ["m", 0]}),
+                 "f": ("Work", {"seconds": 0.0, "fail": False, "after": ["n", 0]})})
+    assert schedule(two, 2, 2, {"Work"}, {"Light": {"Work"}}).apart == {}
+    # only the types that change the model are held apart: a reader of b's output is not
+    chain = _plan({"m": ("Light", {"seconds": 0.0, "fail": False}),
+                   "b": ("Work", {"seconds": 0.0, "fail": False, "after": ["m", 0]}),
+                   "c": ("Work", {"seconds": 0.0, "fail": False, "after": ["m", 0]}),
+                   "r": ("Light", {"seconds": 0.0, "fail": False, "after": ["b", 0]})})
+    assert "r" not in schedule(chain, 2, 2, {"Work"}, {"Light": {"Work"}}).apart

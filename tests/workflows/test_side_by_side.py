@@ -55,11 +55,15 @@ def test_side_by_side_equals_one_node_at_a_time(isolated_env, tmp_path, monkeypa
 def test_the_pack_runs_the_estimator_beside_the_video_stages_on_a_cpu(isolated_env, tmp_path):
     plan = prepare(WF / f"{NAME}.json", fast_overrides(NAME))
     assert HOST.jobs(plan) == 2
-    s = runner.schedule(plan, HOST.jobs(plan), 2, COMPUTE_NODES)
+    s = runner.schedule(plan, HOST.jobs(plan), 2, COMPUTE_NODES, HOST.shared)
     types = {n: plan.graph.nodes[n].class_type for n in plan.order}
     split = {types[n] for n, t in s.threads.items() if t == 1}
     assert {"ICAdaptFinetune", "CoarseInpaintGen", "FineInpaintGen", "TrainSceneEstimator"} <= split
     assert {"RenderMultiView", "MotionMimic"}.isdisjoint(split)  # before and after the branches: both threads
+    # the video stages change one video model in place: held apart (a chain here anyway), the rest is free
+    video = {"ICAdaptFinetune", "CoarseInpaintGen", "FineInpaintGen"}
+    assert {types[n] for n in s.apart} == video
+    assert all({types[o] for o in s.apart[n]} == video - {types[n]} for n in s.apart)
     oracle = prepare(WF / "anymole_oracle.json", fast_overrides("anymole_oracle"))
     assert runner.schedule(oracle, HOST.jobs(oracle), 2, COMPUTE_NODES).jobs == 1  # one compute branch
 
