@@ -519,8 +519,9 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
     markers = character_markers(task.character, settings.bone_markers)
     cfg = _model_for(task, renders, cfg, markers)
     model = build_estimator(cfg, backbone_dir).to(device)
-    inputs = (renders.images, renders.joints_px, renders.joints_ndc_depth, cfg.to_dict(), keyed_settings(settings),
-              model.backbone_fingerprint())
+    # the known frames and which are keyframes too: the loss weights, the synthetic and gap poses follow them
+    inputs = (renders.images, renders.joints_px, renders.joints_ndc_depth, np.asarray(renders.frames),
+              np.asarray(renders.is_keyframe, bool), cfg.to_dict(), keyed_settings(settings), model.backbone_fingerprint())
     views = training_views(renders.view_names, settings.exclude_back)
     fresh_key = stage_key(ESTIMATOR, *inputs)
     base = _handle_base(task, renders, settings, fresh_key, markers)
@@ -541,9 +542,14 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
         measured = replace(settings, heldout_poses=heldout_count(settings, lineage is not None))
         check_estimator(cfg, measured, len(views), int(renders.images.shape[1]), device=torch.device(device).type)
         start, target, cont, digests = _continue_from(task, renders, model, settings, parent, device)
-        losses, n, crop, stop = _train(task, renders, model, views, settings, markers, base, device, progress, cancel,
-                                       keep, pose_renders.load(cache, parent.key) if parent is not None else None,
-                                       start=start, target=target, lineage=lineage is not None)
+        try:
+            losses, n, crop, stop = _train(task, renders, model, views, settings, markers, base, device, progress,
+                                           cancel, keep, pose_renders.load(cache, parent.key) if parent is not None
+                                           else None, start=start, target=target, lineage=lineage is not None)
+        except BaseException:  # cancelled or failed: no head will name the renders it kept for its next edit
+            if lineage is not None:
+                pose_renders.drop(cache, run_key)
+            raise
         trained.update(losses=losses, num_images=n, steps_trained=len(losses), **stop, **cont)
         return model.head_state_dict(), {"losses": [float(x) for x in losses[-50:]], "config": cfg.to_dict(),
                                          "crop": crop, "steps_trained": len(losses), **stop, **cont,

@@ -213,3 +213,44 @@ def test_an_index_the_cache_cannot_take_costs_the_next_edit_its_parent_only(tmp_
     monkeypatch.undo()
     record(cache, "lineage0", "abc123")
     assert indexed_key(cache, "lineage0") == "abc123"
+
+
+@pytest.mark.gl
+def test_the_same_renders_with_another_keyframe_are_another_training(tmp_path):
+    """Context 0..2 with keyframes 10, 20 and context 0..1 with keyframes 2, 10, 20 render the same frames the
+    same way, but frame 2 weighs keyframe_weight in the second: its head is its own, not the first's."""
+    ch, motion = _chain()
+    cache = StageCache(tmp_path / "cache")
+    s = dataclasses.replace(SETTINGS, incremental=False, steps=4)
+    a = _run(ch, motion, [10, 20], cache, s, n_context=3)
+    b = _run(ch, motion, [2, 10, 20], cache, s, n_context=2)
+    assert a.info["cached"] is False and b.info["cached"] is False and a.key != b.key
+    assert _run(ch, motion, [2, 10, 20], cache, s, n_context=2).info["cached"] is True
+
+
+@pytest.mark.gl
+def test_a_cancelled_training_leaves_no_kept_renders_behind(tmp_path):
+    from anymole_core.estimator.pose_renders import STAGE
+    from anymole_core.estimator.scene import train_scene_estimator
+    from anymole_core.render.renderset import render_multiview
+    from anymole_core.task import make_task
+
+    class Stop(Exception):
+        pass
+
+    ch, motion = _chain()
+    cache = StageCache(tmp_path / "cache")
+    task = make_task(ch, motion, n_context=6, keyframes=[11, 16, 23])
+    r = render_multiview(task, views="paper", size=HW)
+    calls = []
+
+    def cancel():  # the artist stops the run once the training has begun
+        calls.append(1)
+        if len(calls) > 40:
+            raise Stop()
+
+    with pytest.raises(Stop):
+        train_scene_estimator(task, r, _cfg(ch.num_joints), SETTINGS, cache=cache, cancel=cancel)
+    assert not list((tmp_path / "cache" / STAGE).glob("*.safetensors"))  # nothing a later run would name
+    done = train_scene_estimator(task, r, _cfg(ch.num_joints), SETTINGS, cache=cache)
+    assert len(list((tmp_path / "cache" / STAGE).glob("*.safetensors"))) == 1 and done.info["cached"] is False
