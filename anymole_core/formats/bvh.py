@@ -45,11 +45,18 @@ class BvhLayout:
 
 # ----------------------------------------------------------------------------- reading
 
+# a (token, line) pair costs about 140 bytes in CPython (the tuple, the string, the line number, the list's
+# pointer), and a hierarchy line of n characters holds at most (n + 1) / 2 tokens
+TOKEN_BYTES_PER_CHAR = 72
+
+
 class _Tokens:
     """Whitespace tokens with line numbers, so errors can say where the file went wrong."""
 
     def __init__(self, path: Path, lines: list[str]):
         self.path = path
+        limits.check_memory(float(sum(len(line) + 1 for line in lines)) * TOKEN_BYTES_PER_CHAR,
+                            f"{path}: the hierarchy's {len(lines):,} lines as tokens")
         self.toks: list[tuple[str, int]] = []
         for ln, line in enumerate(lines, 1):
             for t in line.split():
@@ -103,7 +110,7 @@ class _Tokens:
 def _channels(tk: _Tokens, name: str) -> tuple[str, ...]:
     """The CHANNELS line of a joint (after the keyword): count, then that many channel names."""
     t = tk.next("channel count")
-    if not t.isdigit():
+    if not re.fullmatch(r"[0-9]+", t):  # ASCII digits (str.isdigit takes superscripts, which int() refuses)
         tk.i -= 1
         raise tk.error(f"joint {name!r}: CHANNELS needs a count, found {t!r}")
     n = int(t)
@@ -238,15 +245,15 @@ def _frame_block(path: Path, lines: list[str], body_start: int, frames: int, nch
     limits.enforce(limits.FRAMES, frames, f"{path}: 'Frames:'")
     limits.check_memory(float(frames) * max(nch, 1) * 80, f"{path}: {frames:,} frames x {nch} channels")
     rows = [l for l in lines[body_start:] if l.strip()]
-    flat = " ".join(rows).split()
-    if len(flat) != frames * nch:  # (values wrapped over several lines are fine when the total matches)
-        if len(rows) > frames and all(len(r.split()) == nch for r in rows[:frames]):
+    counts = [len(r.split()) for r in rows]  # a row at a time: the whole block as tokens would be ~50x the text
+    total = sum(counts)
+    if total != frames * nch:  # (values wrapped over several lines are fine when the total matches)
+        if len(rows) > frames and all(n == nch for n in counts[:frames]):
             warnings.warn(f"{path}: {len(rows) - frames} extra frame lines after the {frames} declared; ignored",
                           stacklevel=4)
-            flat = " ".join(rows[:frames]).split()
+            rows = rows[:frames]
         else:
-            for k, r in enumerate(rows[:frames]):
-                n = len(r.split())
+            for k, n in enumerate(counts[:frames]):
                 if n != nch:
                     last = " (the file looks truncated)" if k == len(rows) - 1 and n < nch else ""
                     raise FormatError(path, f"frame {k} (line {body_start + 1 + k}) has {n} values but the hierarchy "
@@ -254,13 +261,19 @@ def _frame_block(path: Path, lines: list[str], body_start: int, frames: int, nch
             if len(rows) < frames:
                 raise FormatError(path, f"file is truncated: header says {frames} frames but only {len(rows)} "
                                         "frame lines follow")
-            raise FormatError(path, f"frame data has {len(flat)} values; {frames} frames x {nch} channels "
+            raise FormatError(path, f"frame data has {total} values; {frames} frames x {nch} channels "
                                     f"need {frames * nch}")
-    try:
-        data = np.array(flat, dtype=np.float64).reshape(frames, nch)
-    except ValueError:
-        bad = next(t for t in flat if not _is_float(t))
-        raise FormatError(path, f"non-numeric value {bad!r} in the frame data") from None
+    data = np.empty(frames * nch, dtype=np.float64)
+    at = 0
+    for r in rows:
+        vals = r.split()
+        try:
+            data[at:at + len(vals)] = np.array(vals, dtype=np.float64)
+        except ValueError:
+            bad = next(t for t in vals if not _is_float(t))
+            raise FormatError(path, f"non-numeric value {bad!r} in the frame data") from None
+        at += len(vals)
+    data = data.reshape(frames, nch)
     if not np.isfinite(data).all():
         f, c = np.argwhere(~np.isfinite(data))[0]
         raise FormatError(path, f"frame {f} channel {c} is not a finite number (NaN/inf keys)")

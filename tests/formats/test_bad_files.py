@@ -70,6 +70,7 @@ def test_good_bvh_loads(tmp_path):
     ("zero_frame_time", GOOD_BVH.replace("0.0333333", "0"), "frame time"),
     ("bad_offset", GOOD_BVH.replace("OFFSET 0 1 0\n    CHANNELS", "OFFSET 0 x 0\n    CHANNELS"), "number"),
     ("unknown_keyword", GOOD_BVH.replace("JOINT spine", "BONE spine"), "unexpected"),
+    ("superscript_count", GOOD_BVH.replace("CHANNELS 3 Z", "CHANNELS \u00b3 Z"), "CHANNELS needs a count"),
     ("not_bvh", "hello world\n", "HIERARCHY"),
     ("empty", "", "empty"),
 ])
@@ -198,3 +199,15 @@ def test_bvh_frames_wrapped_over_lines_are_accepted(tmp_path):
     assert motion.num_frames == 2 and abs(motion.translations[1, 0, 1] - 1.0) < 1e-12
     cut = GOOD_BVH.replace("0 1 0 10 0 0 5 5 5", "0 1 0 10")
     _expect(_bad(tmp_path, "cut_line.bvh", cut), "truncated")
+
+
+def test_a_bvh_too_big_to_parse_is_refused_before_it_is_split_into_tokens(tmp_path, monkeypatch):
+    """The hierarchy's tokens cost about 70x its text: the memory limit (ANYMOLE_MAX_MEMORY_MB) is checked on
+    that before the file is tokenised; the frame block is parsed a line at a time."""
+    from anymole_core.limits import LimitExceeded
+
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "1")
+    load_character(_bad(tmp_path, "ok.bvh", GOOD_BVH), fps=None)  # a real file: far below it
+    junk = GOOD_BVH.replace("  JOINT spine", "  " + "x " * 20_000 + "\n  JOINT spine")
+    with pytest.raises(LimitExceeded, match="hierarchy.*ANYMOLE_MAX_MEMORY_MB"):
+        load_character(_bad(tmp_path, "junk.bvh", junk), fps=None)
