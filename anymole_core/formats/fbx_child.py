@@ -323,7 +323,8 @@ def extract(path: str, out: str) -> None:
     arrays = {"names": np.array([nodes[k]["name"] for k in joints], dtype=str),
               "parents": np.asarray(parents, np.int64),
               "rest_world": np.array([rest[nodes[k]["id"]] for k in joints]).reshape(-1, 4, 4)}
-    fps = meta["fps"] if meta["fps"] > 0 else 30.0
+    # a file without a usable rate (0, negative, not finite) is sampled at 30 fps, and says so to the parent
+    fps = meta["fps"] = meta["fps"] if math.isfinite(meta["fps"]) and meta["fps"] > 0 else 30.0
     stacks, static = _sample_stacks(scene, nodes, sub, joints, fps, arrays)
     meshes, notes = _meshes(scene, joint_ids, os.path.dirname(os.path.abspath(path)), nodes, index, rest)
     for mi, m in enumerate(meshes):

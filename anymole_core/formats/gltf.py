@@ -332,6 +332,9 @@ def _node_trs(doc: _Doc, n: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise doc.err(f"node {n.get('name', '')!r} has an invalid translation/rotation/scale")
     for what, v in (("translation", t), ("rotation", r), ("scale", s)):
         _float32_values(doc, n, what, v)
+    if np.linalg.norm(r) < 1e-12:
+        raise doc.err(f"node {n.get('name', '')!r} has the zero quaternion as its rotation, which is no rotation "
+                      "(the identity is [0, 0, 0, 1])")
     return t, q_normalise(np.array([r[3], r[0], r[1], r[2]])), s
 
 
@@ -570,6 +573,11 @@ def _read_channels(doc: _Doc, g: _Graph, an: dict, name: str, relevant: set, nod
         vals = vals.reshape(len(times) * mult, k)
         if path_ == "rotation":
             vals = vals[:, [3, 0, 1, 2]]
+            keys = vals[1::3] if mult == 3 else vals  # a cubic spline's tangents may be zero, its keys not
+            zero = np.flatnonzero(np.linalg.norm(keys, axis=1) < 1e-12)
+            if len(zero):
+                raise doc.err(f"{what}: key {int(zero[0])} at {float(times[zero[0]]):.6g} s is the zero quaternion, "
+                              "which is no rotation (re-export the animation)")
         (wchans if path_ == "weights" else chans).append((node, path_, times, vals, interp))
     return chans, wchans
 
@@ -581,6 +589,7 @@ def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]]
     relevant = set(joints) | {n for ch in chains for n in ch}
     clips: dict[str, Motion] = {}
     clip_weights: dict[str, dict[int, np.ndarray]] = {}
+    held = 0.0  # frames of the clips read so far
     for ai, an in enumerate(doc.items("animations")):
         name = str(an.get("name") or f"clip{ai}")
         base, k = name, 2
@@ -598,8 +607,14 @@ def _read_clips(doc: _Doc, g: _Graph, joints: list[int], chains: list[list[int]]
         span = (t1 - t0) * rate
         limits.check_motion(span + 1, len(relevant), f"{doc.path}: animation {name!r} ({t1 - t0:.6g} s at "
                                                       f"{rate:g} fps)")
-        # key times are float32: on the clip's own grid the last key is a frame; else never run past it
-        nf = int(round(span) if on_grid else math.floor(span + 1e-3)) + 1
+        # every clip is kept: their frames together within the memory limit, not each alone
+        limits.check_memory((held + (span + 1)) * max(len(relevant), 1) * limits.MOTION_BYTES_PER_JOINT_FRAME,
+                            f"{len(clips) + 1} animations together")
+        # key times are float32: on the clip's own grid the last key is a frame; else never run past it, to
+        # the times' own rounding (half a float32 step of each end, in frames)
+        slack = 1e-3 + (abs(t0) + abs(t1)) * float(np.finfo(np.float32).eps) * rate
+        nf = int(round(span) if on_grid else math.floor(span + slack)) + 1
+        held += nf
         ts = t0 + np.arange(nf) / rate
         T = {n: np.repeat(g.trs[n][0][None], nf, 0) for n in relevant}
         R = {n: np.repeat(g.trs[n][1][None], nf, 0) for n in relevant}

@@ -211,3 +211,70 @@ def test_a_bvh_too_big_to_parse_is_refused_before_it_is_split_into_tokens(tmp_pa
     junk = GOOD_BVH.replace("  JOINT spine", "  " + "x " * 20_000 + "\n  JOINT spine")
     with pytest.raises(LimitExceeded, match="hierarchy.*ANYMOLE_MAX_MEMORY_MB"):
         load_character(_bad(tmp_path, "junk.bvh", junk), fps=None)
+
+
+def _gltf_doc(nodes, times=None, keys=None, clips=1):
+    """A minimal glTF: `nodes`, and `clips` animations each turning node 0 through `keys` (xyzw) at `times`."""
+    import base64
+
+    import numpy as np
+
+    doc = {"asset": {"version": "2.0"}, "nodes": nodes, "scenes": [{"nodes": [0]}], "scene": 0}
+    if times is not None:
+        t, k = np.asarray(times, np.float32).tobytes(), np.asarray(keys, np.float32).tobytes()
+        doc.update(buffers=[{"byteLength": len(t + k),
+                             "uri": "data:application/octet-stream;base64," + base64.b64encode(t + k).decode()}],
+                   bufferViews=[{"buffer": 0, "byteOffset": 0, "byteLength": len(t)},
+                                {"buffer": 0, "byteOffset": len(t), "byteLength": len(k)}],
+                   accessors=[{"bufferView": 0, "componentType": 5126, "count": len(times), "type": "SCALAR"},
+                              {"bufferView": 1, "componentType": 5126, "count": len(times), "type": "VEC4"}],
+                   animations=[{"name": f"c{i}", "samplers": [{"input": 0, "output": 1}],
+                                "channels": [{"sampler": 0, "target": {"node": 0, "path": "rotation"}}]}
+                               for i in range(clips)])
+    return doc
+
+
+CHAIN = [{"name": "a", "children": [1]}, {"name": "b", "translation": [0, 1, 0]}]
+
+
+def test_a_zero_quaternion_is_no_rotation(tmp_path):
+    """A node's rotation or a rotation key of [0, 0, 0, 0] made every descendant's world rotation zero
+    (or a NaN once normalised downstream); now the file is refused, naming the node or the key."""
+    zero_node = [{"name": "a", "rotation": [0, 0, 0, 0], "children": [1]}, CHAIN[1]]
+    _expect(_write(tmp_path, "zero_node.gltf", _gltf_doc(zero_node)), "zero quaternion as its rotation")
+    doc = _gltf_doc(CHAIN, [0, 1 / 30], [[0, 0, 0, 1], [0, 0, 0, 0]])
+    _expect(_write(tmp_path, "zero_key.gltf", doc), "key 1 at 0.0333333 s is the zero quaternion")
+    fine = _gltf_doc(CHAIN, [0, 1 / 30], [[0, 0, 0, 1], [0, 0, 0.7071068, 0.7071068]])
+    assert load_character(_write(tmp_path, "fine.gltf", fine), fps=30)[1].num_frames == 2
+
+
+def test_the_clips_of_one_file_are_held_to_the_memory_limit_together(tmp_path, monkeypatch):
+    """Every clip is kept, so their frames count together: 60 clips of 10 minutes each in an 8 KB file were
+    each under the limit alone."""
+    from anymole_core.limits import LimitExceeded
+
+    monkeypatch.setenv("ANYMOLE_MAX_MEMORY_MB", "20")  # one such clip of this chain is about 15 MB
+    one = _gltf_doc(CHAIN, [0, 600], [[0, 0, 0, 1], [0, 0, 1, 0]], clips=1)
+    assert load_character(_write(tmp_path, "one.gltf", one), fps=30)[1].num_frames == 18_001
+    many = _gltf_doc(CHAIN, [0, 600], [[0, 0, 0, 1], [0, 0, 1, 0]], clips=60)
+    with pytest.raises((LimitExceeded, FormatError), match="animations together.*ANYMOLE_MAX_MEMORY_MB"):
+        load_character(_write(tmp_path, "many.gltf", many), fps=30)
+
+
+def test_a_long_clip_keeps_its_last_frame_at_a_given_rate(tmp_path):
+    """Key times are float32: past about 30,000 frames their rounding is over 1e-3 of a frame, and a clip
+    written at 30 fps read back at fps=30 lost its last frame."""
+    import numpy as np
+
+    from anymole_core.formats.gltf import read_gltf
+    from anymole_core.rig.skeleton import Character, Motion, Skeleton
+
+    sk = Skeleton(names=("a", "b"), parents=np.array([-1, 0]), offsets=np.array([[0, 0, 0], [0, 1, 0]]))
+    n = 30_726
+    ang = np.linspace(0, 3, n)
+    rot = np.zeros((n, 2, 4))
+    rot[..., 0] = 1
+    rot[:, 0, 0], rot[:, 0, 3] = np.cos(ang / 2), np.sin(ang / 2)
+    path = tmp_path / "long.glb"
+    save_motion(path, Character(skeleton=sk, meshes=(), name="x", clips={}), Motion(rot, np.tile(sk.offsets, (n, 1, 1)), 30.0, "x"))
+    assert read_gltf(path, fps=30.0).clips["anymole"].num_frames == n

@@ -227,3 +227,59 @@ def test_a_texture_beside_the_file_is_read_with_its_uvs(tmp_path, shared_dir):
     assert same.any(1).all()
     uv_err = np.where(same, np.linalg.norm(m.uvs[:, None] - glb.uvs[None], axis=-1), np.inf).min(1)
     assert uv_err.max() < 1e-4
+
+
+# one stack of 1 s that turns the hip's X by 90 degrees (ufbx reads KTime in 1/46186158000 s)
+_ONE_SECOND_STACK = """\tAnimationStack: 3000, "AnimStack::Take", "" {
+\t\tProperties70:  {
+\t\t\tP: "LocalStart", "KTime", "Time", "",0
+\t\t\tP: "LocalStop", "KTime", "Time", "",46186158000
+\t\t}
+\t}
+\tAnimationLayer: 3001, "AnimLayer::Base", "" {
+\t}
+\tAnimationCurveNode: 3002, "AnimCurveNode::R", "" {
+\t\tProperties70:  {
+\t\t\tP: "d|X", "Number", "", "A",0
+\t\t\tP: "d|Y", "Number", "", "A",0
+\t\t\tP: "d|Z", "Number", "", "A",0
+\t\t}
+\t}
+\tAnimationCurve: 3003, "AnimCurve::", "" {
+\t\tDefault: 0
+\t\tKeyVer: 4008
+\t\tKeyTime: *2 {
+\t\t\ta: 0,46186158000
+\t\t}
+\t\tKeyValueFloat: *2 {
+\t\t\ta: 0,90
+\t\t}
+\t\tKeyAttrFlags: *1 {
+\t\t\ta: 24840
+\t\t}
+\t\tKeyAttrDataFloat: *4 {
+\t\t\ta: 0,0,255790911,0
+\t\t}
+\t\tKeyAttrRefCount: *1 {
+\t\t\ta: 2
+\t\t}
+\t}
+"""
+
+
+@pytest.mark.parametrize("rate, fps", [("24", 24.0), ("-5", 30.0), ("0", 30.0)])
+def test_a_file_without_a_usable_frame_rate_is_read_at_30_fps(tmp_path, rate, fps):
+    """TimeMode 14 (custom) with CustomFrameRate: a positive rate is the clip's; 0 or a negative one is
+    sampled at 30 fps, and the clip says the rate it was sampled at (it was refused after the sampling)."""
+    from anymole_core.formats.fbx import read_fbx
+
+    s = ascii_fbx([("hip", -1, (0, 0, 0)), ("knee", 0, (0, 10, 0))])
+    s = s.replace('\t\tP: "UnitScaleFactor"', '\t\tP: "TimeMode", "enum", "", "",14\n\t\tP: "CustomFrameRate", '
+                  f'"double", "Number", "",{rate}\n\t\tP: "UnitScaleFactor"')
+    s = s.replace("Objects:  {\n", "Objects:  {\n" + _ONE_SECOND_STACK)
+    s = s.replace("Connections:  {\n", 'Connections:  {\n\tC: "OO",3001,3000\n\tC: "OO",3002,3001\n'
+                  '\tC: "OP",3002,1001, "Lcl Rotation"\n\tC: "OP",3003,3002, "d|X"\n')
+    p = tmp_path / "rate.fbx"
+    p.write_text(s)
+    m = next(iter(read_fbx(p, fps=None).clips.values()))
+    assert m.fps == fps and m.num_frames == int(fps) + 1
