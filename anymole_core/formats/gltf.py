@@ -961,6 +961,15 @@ def _pack_influences(mesh: SkinnedMesh, J: int) -> tuple[np.ndarray, np.ndarray]
     return jn, w / w.sum(1, keepdims=True)
 
 
+def _common_name(names: list[str]) -> str:
+    """The glTF name of a mesh whose primitives were read as the meshes `names`: 'box' for 'box.0', 'box.1'
+    (the reader names each primitive of a mesh of several so), else the names joined by '+'."""
+    bases = {n.rsplit(".", 1)[0] for n in names}
+    if len(bases) == 1 and all("." in n for n in names):
+        return bases.pop()
+    return "+".join(dict.fromkeys(n.rsplit(".", 1)[0] if "." in n else n for n in names))
+
+
 def _rigid_joint(mesh: SkinnedMesh) -> Optional[int]:
     """The single joint a mesh is bound to with full weight, or None."""
     if mesh.num_vertices == 0:
@@ -1053,10 +1062,13 @@ class _GltfWriter:
         self.mesh_node: dict[int, int] = {}  # mesh index -> the node that carries it (and its morph weights)
         roots = list(sk.roots)
         # A multi-object scene whose meshes each ride one object is written as plain animated nodes
-        # (no skin), which reads back as the same scene.
+        # (no skin), which reads back as the same scene; an object with several meshes (a multi-material
+        # object, read as one mesh per primitive) gets them as the primitives of one mesh, which glTF allows
+        # only without morph targets (a mesh's primitives share its weights).
         self.rigid = [_rigid_joint(m) for m in character.meshes]
+        shared = [r for r in set(self.rigid) if self.rigid.count(r) > 1]
         self.as_objects = bool(character.objects and all(r is not None for r in self.rigid)
-                               and len(set(self.rigid)) == len(self.rigid))
+                               and not any(m.num_targets for m, r in zip(character.meshes, self.rigid) if r in shared))
         self.skel_root: Optional[int] = None
         if self.as_objects:
             self.scene_nodes = list(roots)
@@ -1118,6 +1130,12 @@ class _GltfWriter:
         prim: dict[str, Any] = {"attributes": attrs, "mode": 4, "indices": self.b.accessor(
             m.faces.reshape(-1).astype(idt), "SCALAR", ELEMENT_ARRAY_BUFFER)}
         prim["material"] = self._material(mi, m)
+        if self.as_objects and "mesh" in self.nodes[self.rigid[mi]]:  # another mesh of the same object
+            k = self.nodes[self.rigid[mi]]["mesh"]
+            self.meshes[k]["primitives"].append(prim)
+            self.meshes[k]["name"] = _common_name([self.meshes[k]["name"], m.name or f"mesh{mi}"])
+            self.mesh_node[mi] = self.rigid[mi]
+            return
         mesh: dict[str, Any] = {"name": m.name or f"mesh{mi}", "primitives": [prim]}
         if m.num_targets:
             prim["targets"] = [{"POSITION": self.b.accessor(d.astype(np.float32), "VEC3", ARRAY_BUFFER, minmax=True)}
@@ -1127,10 +1145,11 @@ class _GltfWriter:
                 mesh["extras"] = {"targetNames": list(m.morph_names)}
         self.meshes.append(mesh)
         if self.as_objects:
-            self.nodes[self.rigid[mi]]["mesh"] = mi
+            self.nodes[self.rigid[mi]]["mesh"] = len(self.meshes) - 1
             self.mesh_node[mi] = self.rigid[mi]
             return
-        self.nodes.append({"name": m.name or f"mesh{mi}", "mesh": mi, "skin": self.skin_for(m.inverse_bind)})
+        self.nodes.append({"name": m.name or f"mesh{mi}", "mesh": len(self.meshes) - 1,
+                           "skin": self.skin_for(m.inverse_bind)})
         self.scene_nodes.append(len(self.nodes) - 1)
         self.mesh_node[mi] = len(self.nodes) - 1
 

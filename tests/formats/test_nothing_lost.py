@@ -123,3 +123,33 @@ def test_save_motion_interpolates_the_weights_over_the_generated_frames(headless
     a, b = gen[0] - 1, gen[-1] + 1
     u = (gen - a) / (b - a)
     assert np.allclose(w[gen], src[a] * (1 - u[:, None]) + src[b] * u[:, None], atol=1e-6)
+
+
+def test_an_object_with_two_meshes_saves_as_an_object_scene(tmp_path):
+    """A rigid object whose mesh has two primitives (two materials) reads as two meshes on one object; saved
+    as GLB it is again an object scene with the same meshes (it was written skinned, and read back as one)."""
+    import base64
+    import json
+
+    import numpy as np
+
+    from anymole_core.formats import load_character, save_motion
+
+    pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32).tobytes()
+    doc = {"asset": {"version": "2.0"}, "scenes": [{"nodes": [0]}],
+           "nodes": [{"name": "box", "mesh": 0, "children": [1]}, {"name": "ball", "translation": [0, 2, 0], "mesh": 1}],
+           "buffers": [{"byteLength": len(pos), "uri": "data:application/octet-stream;base64," + base64.b64encode(pos).decode()}],
+           "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": len(pos)}],
+           "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}],
+           "meshes": [{"name": "box", "primitives": [{"attributes": {"POSITION": 0}}, {"attributes": {"POSITION": 0}}]},
+                      {"name": "ball", "primitives": [{"attributes": {"POSITION": 0}}]}]}
+    src = tmp_path / "objects.gltf"
+    src.write_text(json.dumps(doc))
+    ch, mo = load_character(src)
+    assert ch.objects and [m.name for m in ch.meshes] == ["box.0", "box.1", "ball"]
+    save_motion(tmp_path / "out.glb", ch, mo)
+    back, mo2 = load_character(tmp_path / "out.glb")
+    assert back.objects and [m.name for m in back.meshes] == ["box.0", "box.1", "ball"]
+    assert back.skeleton.names == ch.skeleton.names
+    assert all(np.allclose(a.vertices, b.vertices) for a, b in zip(ch.meshes, back.meshes))
+    assert np.allclose(mo.rotations, mo2.rotations)
