@@ -220,7 +220,7 @@ def sigint_cancels() -> Iterator[None]:
     previous = {s: signal.getsignal(s) for s in signums}
 
     def handler(signum, frame):
-        if _cancel_flag.is_set():
+        if _cancel_signal:  # a signal asked already (the runner's own stop after a failure does not count)
             raise KeyboardInterrupt
         what = "terminate (SIGTERM)" if signum == signal.SIGTERM else "interrupt"
         sys.stderr.write(f"\n{what}: stopping at the next check (send it again to abort)\n")

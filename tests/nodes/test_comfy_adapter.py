@@ -107,6 +107,22 @@ def test_sigint_requests_cancellation_instead_of_killing():
     assert signal.getsignal(signal.SIGINT) is before
 
 
+def test_ctrl_c_after_the_runner_stopped_the_nodes_of_a_failure_still_waits_for_them():
+    """A node failed, so the runner asked the others to stop (the same flag as Ctrl-C). The artist's first
+    Ctrl-C is still a first one: the run ends with the failure's own error, not an abort that hides it; a
+    second Ctrl-C aborts."""
+    _comfy.clear_cancel()
+    try:
+        with _comfy.sigint_cancels():
+            _comfy.request_cancel()  # the runner's stop after a node failed
+            handler = signal.getsignal(signal.SIGINT)
+            handler(signal.SIGINT, None)  # the first Ctrl-C: recorded, no abort
+            with pytest.raises(KeyboardInterrupt):
+                handler(signal.SIGINT, None)
+    finally:
+        _comfy.clear_cancel()
+
+
 class LongLoop:
     @classmethod
     def INPUT_TYPES(cls):
