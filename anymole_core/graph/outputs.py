@@ -10,6 +10,7 @@ folder cannot send a file elsewhere (and every file written shows up in the fold
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import os
 import re
 from pathlib import Path
@@ -28,6 +29,9 @@ DEFAULT_OUTPUT_DIR = "anymole_output"
 MAX_TRIES = 1000
 
 _output_dir: Path | None = None
+# the run's folder as the thread that set it saw it: a node thread started with a copy of the runner's
+# context keeps the run's folder even after an abort has left the run (and restored the global)
+_run_dir: contextvars.ContextVar[Path | None] = contextvars.ContextVar("anymole_output_dir", default=None)
 
 
 # ----------------------------------------------------------------------------- headless output dir
@@ -36,22 +40,29 @@ def set_output_dir(path: os.PathLike | str | None) -> None:
     """Set the headless output folder (the runner sets it from --out); None restores the default."""
     global _output_dir
     _output_dir = None if path is None else Path(path)
+    _run_dir.set(_output_dir)
 
 
 @contextlib.contextmanager
 def using_output_dir(path: os.PathLike | str | None) -> Iterator[None]:
-    """The headless output folder for the duration of a run (the previous one restored after)."""
+    """The headless output folder for the duration of a run (the previous one restored after); threads
+    started inside it with a copy of the context (the side-by-side runner's) keep it to their end."""
     global _output_dir
     prev = _output_dir
+    token = _run_dir.set(None if path is None else Path(path))
     set_output_dir(path)
     try:
         yield
     finally:
         _output_dir = prev
+        _run_dir.reset(token)
 
 
 def get_output_dir() -> Path:
     """The headless output folder (./anymole_output unless set); created on demand by writers."""
+    run = _run_dir.get()
+    if run is not None:
+        return run
     return _output_dir if _output_dir is not None else Path(DEFAULT_OUTPUT_DIR)
 
 

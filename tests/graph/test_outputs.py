@@ -195,3 +195,26 @@ def test_a_full_disk_during_a_run_is_one_message_naming_the_node(tmp_path, monke
     err = capsys.readouterr().err
     assert "node 4 (SaveMotion" in err and "disk is full" in err and "Traceback" not in err
     assert not [p for p in (tmp_path / "out").rglob("*") if p.is_file()]
+
+
+def test_a_node_thread_keeps_the_runs_folder_after_the_run_was_left(tmp_path):
+    """An abort (a second Ctrl-C) leaves the run while side-by-side node threads still finish; the run's
+    folder stays theirs (they were started with a copy of its context), not ./anymole_output."""
+    import contextvars
+    import threading
+
+    from anymole_core.graph.outputs import get_output_dir, using_output_dir
+
+    go, seen, before = threading.Event(), [], get_output_dir()
+
+    def node():
+        go.wait(10)
+        seen.append(get_output_dir())
+
+    with using_output_dir(tmp_path / "out"):
+        t = threading.Thread(target=contextvars.copy_context().run, args=(node,))
+        t.start()
+    assert get_output_dir() == before  # the caller's folder is back
+    go.set()
+    t.join(10)
+    assert seen == [tmp_path / "out"]
