@@ -19,7 +19,7 @@ from typing import Any, Callable, Mapping, Optional
 import numpy as np
 import torch
 
-from .fileio import OutputExists, OutputWriteError, atomic_write_bytes, confined
+from .fileio import WRITE_ERRORS, OutputExists, atomic_write_bytes, confined
 
 log = logging.getLogger("anymole.cache")
 
@@ -206,7 +206,7 @@ class StageCache:
         try:
             atomic_write_bytes(p.with_suffix(".sum"), hashlib.blake2b(data, digest_size=32).hexdigest().encode(),
                                overwrite=True)
-        except OutputWriteError:  # an entry without its checksum would only be moved aside as corrupt
+        except WRITE_ERRORS:  # an entry without its checksum would only be moved aside as corrupt
             p.unlink(missing_ok=True)
             raise
         return p
@@ -216,7 +216,7 @@ class StageCache:
         foreign folder) costs a later run this result, not this run the result it has; a warning says why."""
         try:
             return self.save(stage, key, tensors, metadata)
-        except (OSError, OutputWriteError) as e:
+        except WRITE_ERRORS as e:
             log.warning("could not keep %s/%s in the stage cache %s (%s); a later run computes it again",
                         stage, key, self.root, e)
             return None

@@ -57,6 +57,11 @@ class OutputWriteError(AnymoleError):
         super().__init__(f"cannot write '{self.path}': {reason}" + (f" ({name})" if name else ""))
 
 
+# what a write that failed at the operating-system level raises: OutputWriteError from the atomic writers here,
+# a plain OSError from anything else; a best-effort write (a cache, a record for the next run) catches these
+WRITE_ERRORS = (OSError, OutputWriteError)
+
+
 # ----------------------------------------------------------------------------- confinement
 
 class PathOutside(AnymoleError):

@@ -71,7 +71,7 @@ from typing import Any, Mapping, Optional
 import numpy as np
 
 from ..cache import StageCache, hash_inputs
-from ..fileio import OutputWriteError, atomic_write_bytes, confined
+from ..fileio import WRITE_ERRORS, atomic_write_bytes, confined
 from ..stages import ESTIMATOR
 
 log = logging.getLogger("anymole.estimator")
@@ -197,5 +197,5 @@ def record(cache: Optional[StageCache], lineage: Optional[str], key: str) -> Non
     data = json.dumps({"lineage": lineage, "key": key}).encode()
     try:
         atomic_write_bytes(_index_path(cache, lineage), data, overwrite=True)
-    except (OSError, OutputWriteError) as e:
+    except WRITE_ERRORS as e:
         log.warning("could not record the estimator's lineage in %s (%s): the next edit trains afresh", cache.root, e)

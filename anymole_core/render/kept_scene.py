@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from ..cache import StageCache, hash_inputs
-from ..fileio import OutputWriteError, atomic_write_bytes, confined
+from ..fileio import WRITE_ERRORS, atomic_write_bytes, confined
 from ..stages import RENDER
 from .cameras import Camera
 from .scene import Floor, Lighting
@@ -193,7 +193,7 @@ class SceneStore:
         try:
             data = json.dumps({"lineage": lineage, "scenes": records}).encode()
             atomic_write_bytes(self._path(lineage), data, overwrite=True)
-        except (OSError, OutputWriteError) as e:  # the render is right either way; the next edit may re-frame
+        except WRITE_ERRORS as e:  # the render is right either way; the next edit may re-frame
             log.warning("could not record the render scene in %s: %s", self.root, e)
         return (fresh if how == "framed" else Scene.from_meta(chosen["scene"])), how
 
@@ -238,7 +238,7 @@ class SceneStore:
             old, rec["frames"] = rec.get("frames"), key
             atomic_write_bytes(self._path(lineage), json.dumps({"lineage": lineage, "scenes": records}).encode(),
                                overwrite=True)
-        except (OSError, OutputWriteError) as e:
+        except WRITE_ERRORS as e:
             log.warning("could not keep the render set's frames in %s: %s", self.root, e)
             return
         if old != key:
