@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping, Optional, Sequence
 
 from ..errors import AnymoleError, failure_message
-from ..fileio import atomic_write_bytes
+from ..fileio import WRITE_ERRORS, atomic_write_bytes
 
 RECORD = "anymole_item.json"
 STAGING = ".staging"
@@ -348,7 +348,13 @@ def run_item(item: BatchItem, workflow: str, overrides: Sequence[str], out_dir: 
         shutil.rmtree(staging, ignore_errors=True)
     record.seconds = round(time.perf_counter() - t0, 3)
     if record.status == "done":
-        atomic_write_bytes(out / item.name / RECORD, json.dumps(asdict(record), indent=2).encode(), overwrite=True)
+        try:
+            atomic_write_bytes(out / item.name / RECORD, json.dumps(asdict(record), indent=2).encode(),
+                               overwrite=True)
+        except WRITE_ERRORS as e:  # the item's own failure too (a full disk), not a dead worker to retry
+            record.status = "failed"
+            record.error = (f"its files are in {out / item.name}, but its record could not be written "
+                            f"({failure_message(e)}); a re-run runs it again")
     return asdict(record)
 
 

@@ -176,3 +176,27 @@ def test_bad_batch_settings_are_refused_before_anything_runs(tmp_path):
         run_batch(tmp_path / "m.csv", BASELINE, tmp_path, "nodes.headless", BatchSettings(cpus_per_item=0))
     with pytest.raises(batch.BatchError, match="no manifest"):
         run_batch(tmp_path / "m.csv", BASELINE, tmp_path, "nodes.headless")
+
+
+def test_an_item_whose_record_cannot_be_written_is_a_failed_result(tmp_path, monkeypatch):
+    """A full disk when the item's record is written: the item fails with one message naming its folder (it
+    is run again next time), and the batch goes on; it was an exception out of run_item, which a cluster
+    takes for a dead worker."""
+    from anymole_core.fileio import OutputWriteError
+    from nodes import headless
+
+    real = batch.atomic_write_bytes
+
+    def full(path, *a, **k):
+        if Path(path).name == batch.RECORD:
+            raise OutputWriteError(path, OSError(28, "No space left on device"))
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(batch, "atomic_write_bytes", full)
+    out = tmp_path / "out"
+    item = BatchItem("snake", 2, "snake (bvh)")
+    ov = batch.item_overrides(item, json.loads(BASELINE.read_text()))
+    rec = batch.run_item(item, str(BASELINE), ov, str(out), "k1", headless.__name__, threads=1,
+                         cache_dir=str(tmp_path / "cache"))
+    assert rec["status"] == "failed" and "record could not be written" in rec["error"] and "disk is full" in rec["error"]
+    assert batch.finished(out, item, "k1") is None  # run again next time
