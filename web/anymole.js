@@ -220,8 +220,8 @@ async function serverBusy() {
   }
 }
 
-async function replayOutputs(items, workflow) {
-  if (await serverBusy() || workflowId() !== workflow) return;
+async function replayOutputs(items, workflow) { // true: the outputs were handed to the frontend
+  if (await serverBusy() || workflowId() !== workflow) return false;
   const have = app.nodeOutputs || {};
   for (const node of app.graph?._nodes || app.graph?.nodes || []) {
     const id = String(node.id);
@@ -233,6 +233,7 @@ async function replayOutputs(items, workflow) {
     if (!Object.keys(output).length) continue;
     api.dispatchCustomEvent("executed", { node: id, display_node: id, output, prompt_id: h.prompt[1] });
   }
+  return true;
 }
 
 // The last completed runs of this workflow (the server's history, newest first) fill the boxes still
@@ -252,7 +253,7 @@ async function restoreFromHistory() {
   const items = Object.values(data || {})
     .filter((h) => h?.prompt?.[3]?.extra_pnginfo?.workflow?.id === id)
     .sort((a, b) => (b.prompt[0] ?? 0) - (a.prompt[0] ?? 0));
-  await replayOutputs(items, id);
+  const replayed = await replayOutputs(items, id);
   if (workflowId() !== id) return;
   for (const node of ourNodes()) {
     if (boxKind(node)) continue;
@@ -266,7 +267,7 @@ async function restoreFromHistory() {
         const cached = new Set((h.status.messages || []).filter((m) => m?.[0] === "execution_cached")
           .flatMap((m) => (m[1]?.nodes || []).map(String)));
         const how = cached.has(id) ? CACHED : RAN;
-        show(node, [h.outputs?.[id]?.images?.length ? `${how}; ${PREVIEW}` : how], "result");
+        show(node, [replayed && h.outputs?.[id]?.images?.length ? `${how}; ${PREVIEW}` : how], "result");
       } else {
         continue;
       }
