@@ -521,7 +521,8 @@ def train_scene_estimator(task, renders, cfg: Optional[EstimatorConfig] = None,
     model = build_estimator(cfg, backbone_dir).to(device)
     # the known frames and which are keyframes too: the loss weights, the synthetic and gap poses follow them
     inputs = (renders.images, renders.joints_px, renders.joints_ndc_depth, np.asarray(renders.frames),
-              np.asarray(renders.is_keyframe, bool), cfg.to_dict(), keyed_settings(settings), model.backbone_fingerprint())
+              np.asarray(renders.is_keyframe, bool), cfg.to_dict(), keyed_settings(settings),
+              model.backbone_fingerprint())
     views = training_views(renders.view_names, settings.exclude_back)
     fresh_key = stage_key(ESTIMATOR, *inputs)
     base = _handle_base(task, renders, settings, fresh_key, markers)

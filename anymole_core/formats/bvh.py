@@ -245,13 +245,27 @@ def _frame_block(path: Path, lines: list[str], body_start: int, frames: int, nch
     limits.enforce(limits.FRAMES, frames, f"{path}: 'Frames:'")
     limits.check_memory(float(frames) * max(nch, 1) * 80, f"{path}: {frames:,} frames x {nch} channels")
     rows = [l for l in lines[body_start:] if l.strip()]
-    counts = [len(r.split()) for r in rows]  # a row at a time: the whole block as tokens would be ~50x the text
+    # a row at a time, each split once (the whole block as tokens would be ~50x the text); a non-numeric value
+    # is reported after the line counts are checked, as the first problem is the one to fix
+    values: list[Optional[np.ndarray]] = []
+    counts: list[int] = []
+    bad: Optional[tuple[int, str]] = None  # (row, the first non-numeric value)
+    for k, r in enumerate(rows):
+        vals = r.split()
+        counts.append(len(vals))
+        try:
+            values.append(np.array(vals, dtype=np.float64))
+        except ValueError:
+            values.append(None)
+            if bad is None:
+                bad = (k, next(t for t in vals if not _is_float(t)))
     total = sum(counts)
     if total != frames * nch:  # (values wrapped over several lines are fine when the total matches)
         if len(rows) > frames and all(n == nch for n in counts[:frames]):
             warnings.warn(f"{path}: {len(rows) - frames} extra frame lines after the {frames} declared; ignored",
                           stacklevel=4)
-            rows = rows[:frames]
+            values = values[:frames]
+            bad = bad if bad is not None and bad[0] < frames else None
         else:
             for k, n in enumerate(counts[:frames]):
                 if n != nch:
@@ -263,17 +277,9 @@ def _frame_block(path: Path, lines: list[str], body_start: int, frames: int, nch
                                         "frame lines follow")
             raise FormatError(path, f"frame data has {total} values; {frames} frames x {nch} channels "
                                     f"need {frames * nch}")
-    data = np.empty(frames * nch, dtype=np.float64)
-    at = 0
-    for r in rows:
-        vals = r.split()
-        try:
-            data[at:at + len(vals)] = np.array(vals, dtype=np.float64)
-        except ValueError:
-            bad = next(t for t in vals if not _is_float(t))
-            raise FormatError(path, f"non-numeric value {bad!r} in the frame data") from None
-        at += len(vals)
-    data = data.reshape(frames, nch)
+    if bad is not None:
+        raise FormatError(path, f"non-numeric value {bad[1]!r} in the frame data")
+    data = (np.concatenate(values) if values else np.zeros(0)).reshape(frames, nch)
     if not np.isfinite(data).all():
         f, c = np.argwhere(~np.isfinite(data))[0]
         raise FormatError(path, f"frame {f} channel {c} is not a finite number (NaN/inf keys)")

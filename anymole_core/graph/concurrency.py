@@ -72,8 +72,8 @@ def schedule(plan: Plan, jobs: int, threads: int, heavy: Collection[str],
              shared: Optional[Mapping[str, Collection[str]]] = None) -> Schedule:
     """The plan's schedule for at most `jobs` nodes at a time on `threads` torch threads in all.
 
-    Side by side only when two compute nodes are independent and read no model object in common, and there
-    is a thread for each job; otherwise one node at a time on all the threads, as ComfyUI runs it."""
+    Side by side only when two compute nodes are independent and change no model object in common, and
+    there is a thread for each job; otherwise one node at a time on all the threads, as ComfyUI runs it."""
     threads = max(1, int(threads))
     jobs = max(1, min(int(jobs), threads))
     never = apart(plan, shared or {})

@@ -198,8 +198,9 @@ def _side_by_side(plan: Plan, registry: Registry, schedule: Schedule, cancel, on
                   ) -> ExecutionResult:
     """The plan with up to `schedule.jobs` nodes at a time, each in a thread of its own with its torch
     threads, the caller's denormal flushing and context (the record of files written); a node starts in
-    plan order once its inputs are done and no node it must stay apart from runs. After a failure nothing new starts, the running nodes are asked
-    to stop and waited for, and the first failure that is not a cancellation is raised."""
+    plan order once its inputs are done and no node it must stay apart from runs. After a failure nothing
+    new starts, the running nodes are asked to stop and waited for, and the first failure that is not a
+    cancellation is raised."""
     res = ExecutionResult(order=list(plan.order))
     deps = dependencies(plan)
     pending, running = list(plan.order), set()
@@ -237,7 +238,7 @@ def _side_by_side(plan: Plan, registry: Registry, schedule: Schedule, cancel, on
                     if len(running) >= schedule.jobs:
                         break
                     if running & schedule.apart.get(nid, frozenset()):
-                        continue  # it reads a model object a running node reads (concurrency.py)
+                        continue  # it changes a model object a running node changes (concurrency.py)
                     pending.remove(nid)
                     running.add(nid)
                     started += 1

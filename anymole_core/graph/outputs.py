@@ -49,8 +49,8 @@ def using_output_dir(path: os.PathLike | str | None) -> Iterator[None]:
     started inside it with a copy of the context (the side-by-side runner's) keep it to their end."""
     global _output_dir
     prev = _output_dir
-    token = _run_dir.set(None if path is None else Path(path))
-    set_output_dir(path)
+    _output_dir = None if path is None else Path(path)
+    token = _run_dir.set(_output_dir)
     try:
         yield
     finally:
